@@ -1,0 +1,1 @@
+"""HOPHY agents: vehicle models, the learned traversal cost, mission planning, agent processes."""

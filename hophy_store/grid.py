@@ -1,0 +1,85 @@
+"""The metric cell grid every layer lives on, and the 8-connected move set.
+
+Cells are ``(row, col)``; the flat index of a cell is ``row * width + col``.  Directions are
+numbered N, NE, E, SE, S, SW, W, NW (k = 0..7); this order is part of the public interface
+(the cost export's band order, the planner's cost arrays).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+#: (dr, dc) per direction k: N, NE, E, SE, S, SW, W, NW.
+DIRS: np.ndarray = np.array(
+    [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)], dtype=np.int64
+)
+DIR_NAMES: tuple[str, ...] = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
+#: Length of each move in cells (1 axial, sqrt 2 diagonal).
+DIR_LEN: np.ndarray = np.sqrt((DIRS**2).sum(axis=1)).astype(np.float64)
+#: Index of the opposite direction.
+DIR_OPPOSITE: np.ndarray = np.array([4, 5, 6, 7, 0, 1, 2, 3], dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A north-up metric grid: ``height`` x ``width`` square cells of ``cell_size_m``.
+
+    ``transform`` is the GDAL/rasterio affine ``(a, b, c, d, e, f)``:
+    ``x = a*col + b*row + c``, ``y = d*col + e*row + f`` for the cell's upper-left corner.
+    ``crs`` is any string rasterio understands (``"EPSG:32612"`` or WKT).
+    """
+
+    height: int
+    width: int
+    transform: tuple[float, float, float, float, float, float]
+    crs: str
+    cell_size_m: float
+
+    def __post_init__(self) -> None:
+        if self.height < 1 or self.width < 1:
+            raise InputError(f"grid must have at least one cell, got {self.height} x {self.width}")
+        if not (self.cell_size_m > 0):
+            raise InputError(f"cell size must be positive, got {self.cell_size_m!r} m")
+        if len(self.transform) != 6:
+            raise InputError(f"transform needs 6 coefficients, got {self.transform!r}")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.height, self.width)
+
+    @property
+    def n_cells(self) -> int:
+        return self.height * self.width
+
+    def cell_to_map(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Map coordinates (store CRS) of cell centres."""
+        a, b, c, d, e, f = self.transform
+        cc = np.asarray(cols, dtype=np.float64) + 0.5
+        rr = np.asarray(rows, dtype=np.float64) + 0.5
+        return a * cc + b * rr + c, d * cc + e * rr + f
+
+    def map_to_cell(self, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cell (row, col) containing each map coordinate; may lie outside the grid."""
+        a, b, c, d, e, f = self.transform
+        det = a * e - b * d
+        x = np.asarray(xs, dtype=np.float64) - c
+        y = np.asarray(ys, dtype=np.float64) - f
+        col = (e * x - b * y) / det
+        row = (-d * x + a * y) / det
+        return np.floor(row).astype(np.int64), np.floor(col).astype(np.int64)
+
+    def contains(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        rows = np.asarray(rows)
+        cols = np.asarray(cols)
+        return (rows >= 0) & (rows < self.height) & (cols >= 0) & (cols < self.width)
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) in the store CRS."""
+        a, b, c, d, e, f = self.transform
+        xs = [c, c + a * self.width, c + b * self.height, c + a * self.width + b * self.height]
+        ys = [f, f + d * self.width, f + e * self.height, f + d * self.width + e * self.height]
+        return (min(xs), min(ys), max(xs), max(ys))

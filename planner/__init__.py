@@ -1,0 +1,1 @@
+"""HOPHY planners: the in-memory hierarchical planner, search kernels and baselines."""
