@@ -1,0 +1,251 @@
+"""The ``hophy`` command line.  Each command is a thin wrapper over a library function."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+
+from hophy_store.errors import HophyError
+
+
+def _emit(obj: dict[str, Any], as_json: bool, text: Callable[[dict[str, Any]], str]) -> None:
+    if as_json:
+        click.echo(json.dumps(obj, default=_json_default))
+    else:
+        click.echo(text(obj))
+
+
+def _json_default(o: Any) -> Any:
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, (bytes, bytearray)):
+        return o.hex()
+    return str(o)
+
+
+class _Group(click.Group):
+    """Turns HOPHY's own errors into one clear line and exit code 2, not a traceback."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except HophyError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option("0.1.0", prog_name="hophy")
+def main() -> None:
+    """HOPHY: hierarchical off-road path and mission planning over real terrain."""
+
+
+def _log(quiet: bool) -> Callable[[str], None]:
+    return (lambda _m: None) if quiet else (lambda m: click.echo(m, err=True))
+
+
+# -- build / info / sql -----------------------------------------------------------------------
+
+@main.command()
+@click.option("--map", "map_name", help="A shipped map (see `hophy maps`).")
+@click.option("--dem", type=click.Path(dir_okay=False), help="DEM GeoTIFF.")
+@click.option("--landcover", type=click.Path(dir_okay=False), help="Land-cover GeoTIFF.")
+@click.option("--legend", default="nlcd", show_default=True,
+              help="Land-cover legend: nlcd, nalcms, worldcover, nlcd8, hophy8 or a CSV path.")
+@click.option("--default-class", help="HOPHY class for a DEM without land cover (e.g. herbaceous).")
+@click.option("--cell-size", type=float, help="Target cell size in metres (default: the DEM's).")
+@click.option("--crs", help="Target metric CRS, e.g. EPSG:32612 (default: UTM zone of the centre).")
+@click.option("--preset", type=click.Choice(["wharton", "humphrey", "rainier"]),
+              help="Paper parameter preset (default: by map or grid size).")
+@click.option("--a-fine", type=int, help="A_fine: minimum fine segment area (cells).")
+@click.option("--alpha-f", type=int, help="alpha_f: fine MorphSimplify scale (cells).")
+@click.option("--alpha-c", type=int, help="alpha_c: coarse MorphSimplify scale (cells).")
+@click.option("--a-min", type=int, help="A_min: minimum coarse region area (cells).")
+@click.option("--name", help="Map name stored in the file (default: --map or the store's stem).")
+@click.option("--store", "store_path", required=True, type=click.Path(dir_okay=False),
+              help="Output store file (.duckdb).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing store file.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--quiet", is_flag=True, help="No progress output.")
+def build(map_name: str | None, dem: str | None, landcover: str | None, legend: str,
+          default_class: str | None, cell_size: float | None, crs: str | None,
+          preset: str | None, a_fine: int | None, alpha_f: int | None, alpha_c: int | None,
+          a_min: int | None, name: str | None, store_path: str, overwrite: bool,
+          as_json: bool, quiet: bool) -> None:
+    """Build a store from a shipped map or a DEM + land-cover pair."""
+    from hophy_store.hierarchy import BuildParams
+    from hophy_store.ingest import load_terrain
+    from hophy_store.maps import map_spec
+    from hophy_store.pipeline import build as build_store
+
+    from .vehicles import load_catalog
+
+    if (map_name is None) == (dem is None):
+        raise click.UsageError("give either --map NAME or --dem FILE (with --landcover FILE "
+                               "or --default-class CLASS)")
+    base: BuildParams | None = None
+    if preset:
+        base = BuildParams.from_preset(preset)
+    elif map_name:
+        base = BuildParams.from_preset(map_spec(map_name).preset)
+    overrides = {k: v for k, v in (("a_fine", a_fine), ("alpha_f", alpha_f),
+                                   ("alpha_c", alpha_c), ("a_min", a_min)) if v is not None}
+    terrain = None
+    if dem is not None:
+        terrain = load_terrain(dem, landcover, legend=legend, crs=crs, cell_size_m=cell_size,
+                               default_class=default_class)
+        if base is None:
+            base = BuildParams.for_size(int(terrain.valid.sum()))
+    if overrides:
+        b = base or BuildParams()
+        base = BuildParams(**{"a_fine": b.a_fine, "alpha_f": b.alpha_f, "alpha_c": b.alpha_c,
+                              "a_min": b.a_min, **overrides}, preset="custom")
+    t0 = time.perf_counter()
+    report = build_store(store_path, map_name=name or map_name, terrain=terrain, params=base,
+                         agents=load_catalog(), overwrite=overwrite, progress=not quiet,
+                         log=_log(quiet or as_json))
+    out = {**report.to_dict(), "total_s": round(time.perf_counter() - t0, 3)}
+    _emit(out, as_json, lambda o: (
+        f"built {o['store']} ({o['map']}): {o['gsnodes']} GSNodes, {o['coarse_regions']} coarse "
+        f"regions, {o['gsnode_edges']} directed edges in {o['total_s']:.1f} s"))
+
+
+@main.command()
+@click.argument("store", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def info(store: str, as_json: bool) -> None:
+    """Grid, CRS, build parameters and table counts of a store."""
+    from hophy_store.store import open_store
+
+    with open_store(store) as s:
+        out = s.info()
+
+    def text(o: dict[str, Any]) -> str:
+        c = o["counts"]
+        return "\n".join([
+            f"store        {o['store']}",
+            f"map          {o['map']}",
+            f"grid         {o['height']} x {o['width']} cells of {o['cell_size_m']:.2f} m "
+            f"({o['valid_cells']} valid)",
+            f"crs          {o['crs']}",
+            f"params       A_fine={o['params']['a_fine']} alpha_f={o['params']['alpha_f']} "
+            f"alpha_c={o['params']['alpha_c']} A_min={o['params']['a_min']} ({o['params']['preset']})",
+            f"gsnodes      {c['gsnodes']}",
+            f"regions      {c['coarse_regions']}",
+            f"edges        {c['gsnode_edges']} (GSNode), {c['coarse_edges']} (coarse)",
+            f"hyperedges   {c['hyperedges']} ({c['memberships']} memberships)",
+            f"agents       {', '.join(o['agents'])}",
+            f"seq          {o['seq']}",
+        ])
+
+    _emit(out, as_json, text)
+
+
+@main.command()
+@click.argument("store", type=click.Path(dir_okay=False))
+@click.argument("query")
+@click.option("--max-rows", default=10_000, show_default=True, help="Refuse larger results.")
+@click.option("--timeout", "timeout_s", default=30.0, show_default=True, help="Seconds.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object {columns, rows}.")
+def sql(store: str, query: str, max_rows: int, timeout_s: float, as_json: bool) -> None:
+    """Run one read-only SELECT on a store and print the rows."""
+    from hophy_store.store import open_store
+
+    with open_store(store) as s:
+        tab = s.sql(query, max_rows=max_rows, timeout_s=timeout_s)
+    rows = [list(r.values()) for r in tab.to_pylist()]
+    out = {"columns": tab.column_names, "rows": rows}
+    _emit(out, as_json, lambda o: _table_text(o["columns"], o["rows"]))
+
+
+def _table_text(columns: list[str], rows: list[list[Any]]) -> str:
+    cells = [[_fmt(v) for v in r] for r in rows]
+    widths = [max([len(c)] + [len(r[i]) for r in cells]) for i, c in enumerate(columns)]
+    line = "  ".join(c.ljust(w) for c, w in zip(columns, widths))
+    body = ["  ".join(v.ljust(w) for v, w in zip(r, widths)) for r in cells]
+    return "\n".join([line, "  ".join("-" * w for w in widths), *body,
+                      f"({len(rows)} row{'s' if len(rows) != 1 else ''})"])
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, (bytes, bytearray)):
+        return f"<{len(v)} bytes>"
+    return str(v)
+
+
+@main.command("maps")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def maps_cmd(as_json: bool) -> None:
+    """List the maps shipped with HOPHY."""
+    from hophy_store.maps import list_maps
+
+    specs = list_maps()
+    out = {"maps": [{"name": m.name, "description": m.description, "preset": m.preset}
+                    for m in specs]}
+    _emit(out, as_json, lambda o: "\n".join(
+        f"{m['name']:<12} {m['preset']:<9} {m['description']}" for m in o["maps"]))
+
+
+# -- demo ----------------------------------------------------------------------------------------
+
+@main.command()
+@click.option("--map", "map_names", multiple=True, default=("gardiner", "zion"),
+              show_default=True, help="Shipped map(s) to run on.")
+@click.option("--out", "out_dir", default="hophy-demo", show_default=True,
+              type=click.Path(file_okay=False), help="Folder for stores and outputs.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def demo(map_names: tuple[str, ...], out_dir: str, as_json: bool) -> None:
+    """The main job on the shipped data: build each map's store and summarise it."""
+    from hophy_store.maps import map_spec
+    from hophy_store.pipeline import build as build_store
+    from hophy_store.store import open_store
+
+    from .vehicles import load_catalog
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log = _log(as_json)
+    results = []
+    for name in map_names:
+        map_spec(name)  # unknown names fail before any work
+        path = out / f"{name}.duckdb"
+        rep = build_store(path, map_name=name, agents=load_catalog(), overwrite=True,
+                          progress=not as_json, log=log)
+        with open_store(path) as s:
+            by_class = s.sql(
+                "SELECT c.name AS landcover, count(*) AS gsnodes, sum(n.area_cells) AS cells "
+                "FROM gsnodes n JOIN landcover_classes c USING (landcover) "
+                "GROUP BY ALL ORDER BY cells DESC").to_pylist()
+            info_ = s.info()
+        results.append({**rep.to_dict(), "grid": [info_["height"], info_["width"]],
+                        "cell_size_m": info_["cell_size_m"], "by_class": by_class})
+    summary = {"out": str(out), "maps": results}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+
+    def text(o: dict[str, Any]) -> str:
+        lines = []
+        for m in o["maps"]:
+            lines.append(f"{m['map']}: {m['grid'][0]} x {m['grid'][1]} cells @ "
+                         f"{m['cell_size_m']:.1f} m -> {m['gsnodes']} GSNodes, "
+                         f"{m['coarse_regions']} coarse regions, {m['gsnode_edges']} edges "
+                         f"(build {m['build_s']:.2f} s) -> {m['store']}")
+            for row in m["by_class"]:
+                lines.append(f"    {row['landcover']:<12} {row['gsnodes']:>6} GSNodes "
+                             f"{row['cells']:>9} cells")
+        lines.append(f"summary written to {o['out']}/summary.json")
+        return "\n".join(lines)
+
+    _emit(summary, as_json, text)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

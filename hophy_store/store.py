@@ -1,0 +1,588 @@
+"""The DuckDB store: one file per map holding layers, hierarchy, hyperedges, agents, changelog.
+
+The file is the source of truth and plain SQL reads it.  ``create_store`` writes a new file
+atomically (a temporary file renamed into place, so a failed build leaves nothing behind);
+``open_store`` opens read-only unless asked to write and checks the schema version.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import duckdb
+import numpy as np
+import pyarrow as pa
+
+from .agentspec import AgentSpec
+from .errors import InputError, NotFoundError, ReadOnlyError, SchemaVersionError, StoreError
+from .grid import Grid
+from .hierarchy import BuildParams, Hierarchy
+from .hyperedges import agent_mask, build_hyperedges
+from .terrain import HOPHY_CLASSES, Terrain
+
+#: Schema version this library reads and writes.
+SCHEMA_VERSION = 1
+LIBRARY_VERSION = "0.1.0"
+
+#: Statement types the read-only SQL interface runs.
+_READ_ONLY_TYPES = {duckdb.StatementType.SELECT}
+
+
+def schema_sql() -> list[tuple[str, str]]:
+    """The DDL files shipped with the package, as (name, text), in apply order."""
+    root = resources.files("hophy_store.schema")
+    files = sorted(p for p in root.iterdir() if p.name.endswith(".sql"))
+    return [(p.name, p.read_text(encoding="utf-8")) for p in files]
+
+
+@dataclass(frozen=True)
+class MapInfo:
+    """The ``maps`` row: georeference, build parameters and provenance."""
+
+    name: str
+    grid: Grid
+    params: BuildParams
+    valid_cells: int
+    build_seconds: float
+    built_at: str
+    source: dict[str, Any]
+
+
+class Store:
+    """An open HOPHY store.  Use as a context manager; one writer process at a time."""
+
+    def __init__(self, path: Path, con: duckdb.DuckDBPyConnection, *, writable: bool) -> None:
+        self.path = path
+        self.con = con
+        self.writable = writable
+        self._lock = threading.RLock()
+        self._map_info: MapInfo | None = None
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def close(self) -> None:
+        with self._lock:
+            if self.con is not None:
+                self.con.close()
+                self.con = None  # type: ignore[assignment]
+
+    def __enter__(self) -> "Store":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _require_open(self) -> duckdb.DuckDBPyConnection:
+        if self.con is None:
+            raise StoreError(f"store {self.path} is closed")
+        return self.con
+
+    # -- metadata -------------------------------------------------------------------------
+    @property
+    def map_info(self) -> MapInfo:
+        if self._map_info is None:
+            self._map_info = _read_map_info(self._require_open())
+        return self._map_info
+
+    @property
+    def grid(self) -> Grid:
+        return self.map_info.grid
+
+    @property
+    def map_name(self) -> str:
+        return self.map_info.name
+
+    def seq(self) -> int:
+        """Sequence number of the last committed change (0 = as built)."""
+        row = self._require_open().execute("SELECT max(seq) FROM changelog").fetchone()
+        return int(row[0]) if row and row[0] is not None else 0
+
+    def counts(self) -> dict[str, int]:
+        con = self._require_open()
+        out = {}
+        for table in ("gsnodes", "coarse_regions", "gsnode_edges", "coarse_edges",
+                      "hyperedges", "memberships", "agents", "changelog"):
+            out[table] = int(con.execute(f"SELECT count(*) FROM {table}").fetchone()[0])
+        return out
+
+    def info(self) -> dict[str, Any]:
+        """A summary for ``hophy info``: grid, CRS, counts, parameters, seq."""
+        mi = self.map_info
+        return {
+            "store": str(self.path),
+            "map": mi.name,
+            "schema_version": SCHEMA_VERSION,
+            "height": mi.grid.height,
+            "width": mi.grid.width,
+            "cells": mi.grid.n_cells,
+            "valid_cells": mi.valid_cells,
+            "cell_size_m": mi.grid.cell_size_m,
+            "crs": mi.grid.crs,
+            "bounds": list(mi.grid.bounds()),
+            "params": {"a_fine": mi.params.a_fine, "alpha_f": mi.params.alpha_f,
+                       "alpha_c": mi.params.alpha_c, "a_min": mi.params.a_min,
+                       "preset": mi.params.preset},
+            "build_seconds": mi.build_seconds,
+            "built_at": mi.built_at,
+            "seq": self.seq(),
+            "counts": self.counts(),
+            "agents": [a.name for a in self.agents()],
+        }
+
+    def agents(self) -> list[AgentSpec]:
+        """Agent specs stored with the map, in bit order."""
+        rel = self._require_open().sql(
+            "SELECT name, vehicle_class, max_grade_pct, target_speed_mps, mass_kg, allowed_classes,"
+            " rolling_factor, traction_factor, clearance_m, power_w, description"
+            " FROM agents ORDER BY bit")
+        cols = rel.columns
+        return [AgentSpec.from_row(dict(zip(cols, r))) for r in rel.fetchall()]
+
+    def agent(self, name: str) -> AgentSpec:
+        for a in self.agents():
+            if a.name == name:
+                return a
+        known = [a.name for a in self.agents()]
+        raise NotFoundError(f"agent {name!r} is not in store {self.path}; known agents: {known}")
+
+    def agent_bit(self, name: str) -> int:
+        row = self._require_open().execute("SELECT bit FROM agents WHERE name = ?", [name]).fetchone()
+        if row is None:
+            self.agent(name)  # raises with the list of names
+        return int(row[0])
+
+    # -- bulk reads ------------------------------------------------------------------------
+    def load_terrain(self) -> Terrain:
+        """The cell layers as a ``Terrain`` (bit-identical to what was stored)."""
+        mi = self.map_info
+        tab = self._require_open().sql(
+            "SELECT valid, elevation_m, landcover, grade_pct, roughness FROM layers").to_arrow_table()
+        shape = mi.grid.shape
+        return Terrain(
+            grid=mi.grid,
+            elevation_m=_f32(tab["elevation_m"], shape),
+            landcover=tab["landcover"].to_numpy().astype(np.uint8, copy=False).reshape(shape),
+            grade_pct=_f32(tab["grade_pct"], shape),
+            roughness=_f32(tab["roughness"], shape),
+            valid=tab["valid"].to_numpy(zero_copy_only=False).astype(bool).reshape(shape),
+            source=mi.source.get("terrain", {}),
+        )
+
+    def load_hierarchy(self, *, geometry: bool = False) -> Hierarchy:
+        """The hierarchy arrays (as built; context state is in :meth:`node_state`)."""
+        con = self._require_open()
+        mi = self.map_info
+        shape = mi.grid.shape
+        cells = con.sql("SELECT cell_id, label, gsnode_id FROM layers").to_arrow_table()
+        cell_id = cells["cell_id"].to_numpy()
+        if cell_id.shape[0] != mi.grid.n_cells or (
+            cell_id.shape[0] and (cell_id[0] != 0 or cell_id[-1] != cell_id.shape[0] - 1)
+        ):
+            raise StoreError(f"layers table of {self.path} is not a full row-major raster")
+        geom_col = ", geometry" if geometry else ""
+        n = con.sql(
+            "SELECT coarse_id, label, landcover, grade_bin, area_cells, mean_elev_m, centroid_x,"
+            " centroid_y, bbox_row0, bbox_col0, bbox_row1, bbox_col1" + geom_col +
+            " FROM gsnodes ORDER BY node_id").to_arrow_table()
+        e = con.sql("SELECT src, dst, boundary_cells FROM gsnode_edges ORDER BY src, dst"
+                    ).to_arrow_table()
+        c = con.sql("SELECT label, area_cells, n_gsnodes, centroid_x, centroid_y"
+                    " FROM coarse_regions ORDER BY coarse_id").to_arrow_table()
+        ce = con.sql("SELECT src, dst, boundary_cells FROM coarse_edges ORDER BY src, dst"
+                     ).to_arrow_table()
+        grid = mi.grid
+        return Hierarchy(
+            params=mi.params,
+            label=cells["label"].to_numpy().astype(np.uint8).reshape(shape),
+            node_of_cell=cells["gsnode_id"].to_numpy().astype(np.int32).reshape(shape),
+            node_coarse=n["coarse_id"].to_numpy().astype(np.int32),
+            node_label=n["label"].to_numpy().astype(np.uint8),
+            node_landcover=n["landcover"].to_numpy().astype(np.uint8),
+            node_grade_bin=n["grade_bin"].to_numpy().astype(np.uint8),
+            node_area=n["area_cells"].to_numpy().astype(np.int32),
+            node_mean_elev=n["mean_elev_m"].to_numpy().astype(np.float32),
+            node_centroid_rc=_map_to_rc(grid, n["centroid_x"].to_numpy(), n["centroid_y"].to_numpy()),
+            node_bbox=np.stack([n[k].to_numpy() for k in
+                                ("bbox_row0", "bbox_col0", "bbox_row1", "bbox_col1")],
+                               axis=1).astype(np.int32).reshape(-1, 4),
+            node_geometry=n["geometry"].to_pylist() if geometry else [],
+            edge_src=e["src"].to_numpy().astype(np.int32),
+            edge_dst=e["dst"].to_numpy().astype(np.int32),
+            edge_boundary=e["boundary_cells"].to_numpy().astype(np.int32),
+            coarse_label=c["label"].to_numpy().astype(np.uint8),
+            coarse_area=c["area_cells"].to_numpy().astype(np.int32),
+            coarse_n_nodes=c["n_gsnodes"].to_numpy().astype(np.int32),
+            coarse_centroid_rc=_map_to_rc(grid, c["centroid_x"].to_numpy(), c["centroid_y"].to_numpy()),
+            coarse_edge_src=ce["src"].to_numpy().astype(np.int32),
+            coarse_edge_dst=ce["dst"].to_numpy().astype(np.int32),
+            coarse_edge_boundary=ce["boundary_cells"].to_numpy().astype(np.int32),
+            build_seconds=mi.build_seconds,
+        )
+
+    def node_state(self) -> pa.Table:
+        """Current context state per GSNode (ordered by node_id)."""
+        return self._require_open().sql(
+            "SELECT node_id, friction_factor, weather, feasible, blocked_cells, agent_mask"
+            " FROM gsnodes ORDER BY node_id").to_arrow_table()
+
+    def blocked_cell_ids(self) -> np.ndarray:
+        tab = self._require_open().sql("SELECT cell_id FROM blocked_cells ORDER BY cell_id"
+                                       ).to_arrow_table()
+        return tab["cell_id"].to_numpy().astype(np.int64)
+
+    # -- SQL ---------------------------------------------------------------------------------
+    def sql(self, query: str, params: Sequence[Any] | None = None, *, max_rows: int = 100_000,
+            timeout_s: float = 30.0) -> pa.Table:
+        """Run one read-only SELECT and return its rows as an Arrow table.
+
+        Anything but a single SELECT (writes, DDL, PRAGMA, several statements) raises
+        ``ReadOnlyError``; more than ``max_rows`` rows or ``timeout_s`` raise ``InputError``.
+        """
+        with self._lock:
+            return run_read_only(self._require_open(), query, params, max_rows=max_rows,
+                                 timeout_s=timeout_s)
+
+    def transaction(self) -> "_Transaction":
+        """``with store.transaction() as con:`` — commit on success, roll back on error."""
+        if not self.writable:
+            raise ReadOnlyError(f"store {self.path} is open read-only; open it with write=True")
+        return _Transaction(self)
+
+
+class _Transaction:
+    def __init__(self, store: Store) -> None:
+        self.store = store
+
+    def __enter__(self) -> duckdb.DuckDBPyConnection:
+        self.store._lock.acquire()
+        con = self.store._require_open()
+        con.execute("BEGIN TRANSACTION")
+        return con
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        con = self.store._require_open()
+        try:
+            if exc_type is None:
+                con.execute("COMMIT")
+            else:
+                con.execute("ROLLBACK")
+        finally:
+            self.store._lock.release()
+
+
+def run_read_only(con: duckdb.DuckDBPyConnection, query: str, params: Sequence[Any] | None = None,
+                  *, max_rows: int = 100_000, timeout_s: float = 30.0) -> pa.Table:
+    """Run a single SELECT statement with a row and time limit (see :meth:`Store.sql`)."""
+    if not isinstance(query, str) or not query.strip():
+        raise InputError("empty SQL: pass one SELECT statement, e.g. \"SELECT count(*) FROM gsnodes\"")
+    try:
+        statements = con.extract_statements(query)
+    except duckdb.Error as exc:
+        raise InputError(f"SQL does not parse: {exc}") from None
+    if len(statements) != 1:
+        raise ReadOnlyError(f"one statement at a time, got {len(statements)}; "
+                            "split them into separate calls")
+    if statements[0].type not in _READ_ONLY_TYPES:
+        kind = statements[0].type.name
+        raise ReadOnlyError(f"only SELECT statements are allowed here, got {kind}; "
+                            "change state through update operators (hophy update …)")
+    timer = threading.Timer(timeout_s, con.interrupt)
+    timer.start()
+    try:
+        rel = con.sql(query, params=list(params) if params else None)
+        if rel is None:
+            raise ReadOnlyError("statement returned no rows; only SELECT is allowed")
+        tab = rel.limit(max_rows + 1).to_arrow_table()
+    except duckdb.InterruptException:
+        raise InputError(f"query exceeded the time limit of {timeout_s:g} s") from None
+    except duckdb.PermissionException as exc:
+        raise ReadOnlyError(f"refused: {exc}") from None
+    except duckdb.Error as exc:
+        raise InputError(f"SQL error: {exc}") from None
+    finally:
+        timer.cancel()
+    if tab.num_rows > max_rows:
+        raise InputError(f"query returned more than {max_rows} rows; add a LIMIT or aggregate")
+    return tab
+
+
+# -- create -------------------------------------------------------------------------------------
+
+def create_store(path: str | os.PathLike, terrain: Terrain, hierarchy: Hierarchy,
+                 agents: Sequence[AgentSpec], *, map_name: str, overwrite: bool = False,
+                 source: dict[str, Any] | None = None) -> Path:
+    """Write a new store file atomically and return its path.
+
+    Raises ``StoreError`` when the path exists (unless ``overwrite``) or the folder is not
+    writable; on any error nothing is left at ``path``.
+    """
+    path = Path(path)
+    _check_target(path, overwrite)
+    names = [a.name for a in agents]
+    if len(set(names)) != len(names):
+        raise InputError(f"agent names must be unique, got {names}")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    _remove_db(tmp)
+    try:
+        con = duckdb.connect(str(tmp))
+        try:
+            _write_all(con, terrain, hierarchy, agents, map_name, source or {})
+            con.execute("CHECKPOINT")
+        finally:
+            con.close()
+        os.replace(tmp, path)
+    except duckdb.Error as exc:
+        _remove_db(tmp)
+        raise StoreError(f"could not write store {path}: {exc}") from exc
+    except OSError as exc:
+        _remove_db(tmp)
+        raise StoreError(f"could not write store {path}: {exc.strerror or exc}; "
+                         "check free disk space and folder permissions") from exc
+    except BaseException:
+        _remove_db(tmp)
+        raise
+    return path
+
+
+def _check_target(path: Path, overwrite: bool) -> None:
+    if path.exists():
+        if not overwrite:
+            raise StoreError(f"store {path} already exists; pass overwrite=True (--overwrite) "
+                             "to replace it or choose another path")
+        if path.is_dir():
+            raise StoreError(f"store path {path} is a directory; give a file name like map.duckdb")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise StoreError(f"folder {parent} does not exist; create it first")
+    if not os.access(parent, os.W_OK):
+        raise StoreError(f"folder {parent} is not writable; choose a store path in a writable folder")
+
+
+def _remove_db(p: Path) -> None:
+    for q in (p, p.with_name(p.name + ".wal")):
+        try:
+            q.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def _write_all(con: duckdb.DuckDBPyConnection, terrain: Terrain, h: Hierarchy,
+               agents: Sequence[AgentSpec], map_name: str, source: dict[str, Any]) -> None:
+    grid = terrain.grid
+    now = datetime.now(timezone.utc).replace(tzinfo=None)
+    ddl = schema_sql()
+    con.execute("BEGIN TRANSACTION")
+    con.execute(ddl[0][1])
+    con.execute("INSERT INTO schema_version VALUES (?, ?, ?)",
+                [SCHEMA_VERSION, f"hophy {LIBRARY_VERSION}", now])
+    a, b, c, d, e, f = grid.transform
+    xmin, ymin, xmax, ymax = grid.bounds()
+    p = h.params
+    src = {"terrain": terrain.source, **source}
+    con.execute(
+        "INSERT INTO maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?,"
+        " ?, ?, ?)",
+        [map_name, grid.crs, grid.height, grid.width, grid.cell_size_m, a, b, c, d, e, f,
+         xmin, ymin, xmax, ymax, int(terrain.valid.sum()), p.a_fine, p.alpha_f, p.alpha_c,
+         p.a_min, p.preset, float(h.build_seconds), now, json.dumps(src, sort_keys=True)])
+    _insert_arrow(con, "landcover_classes", pa.table({
+        "landcover": pa.array(np.arange(len(HOPHY_CLASSES) + 1, dtype=np.uint8)),
+        "name": ["invalid", *HOPHY_CLASSES]}))
+    _insert_arrow(con, "layers", _layers_table(terrain, h))
+    _insert_arrow(con, "coarse_regions", _coarse_table(grid, h))
+    _insert_arrow(con, "gsnodes", _nodes_table(grid, h, agents))
+    _insert_arrow(con, "gsnode_edges", pa.table({
+        "src": h.edge_src, "dst": h.edge_dst, "boundary_cells": h.edge_boundary,
+        "feasible": np.ones(h.n_edges, dtype=bool)}))
+    _insert_arrow(con, "coarse_edges", pa.table({
+        "src": h.coarse_edge_src, "dst": h.coarse_edge_dst,
+        "boundary_cells": h.coarse_edge_boundary}))
+    hs = build_hyperedges(h, agents)
+    _insert_arrow(con, "hyperedges", pa.table({
+        "hyperedge_id": hs.ids, "type": hs.types, "key": hs.keys, "params": hs.params,
+        "created_seq": np.zeros(len(hs.ids), dtype=np.int64)}))
+    _insert_arrow(con, "memberships", pa.table({
+        "hyperedge_id": hs.member_hyperedge, "node_id": hs.member_node}))
+    _insert_arrow(con, "agents", _agents_table(agents))
+    con.execute(
+        "INSERT INTO changelog VALUES (0, ?, 'build', 'build', ?, ?, ?, ?, ?)",
+        [now, json.dumps({"map": map_name}), h.n_nodes, h.n_edges, int(terrain.valid.sum()),
+         1000.0 * float(h.build_seconds)])
+    for _, text in ddl[1:]:
+        con.execute(text)
+    con.execute("COMMIT")
+
+
+def _insert_arrow(con: duckdb.DuckDBPyConnection, table: str, data: pa.Table) -> None:
+    con.register("_hophy_in", data)
+    try:
+        cols = ", ".join(f'"{c}"' for c in data.column_names)
+        con.execute(f"INSERT INTO {table} ({cols}) SELECT {cols} FROM _hophy_in")
+    finally:
+        con.unregister("_hophy_in")
+
+
+def _nullable_f32(arr: np.ndarray, valid: np.ndarray) -> pa.Array:
+    return pa.array(np.ascontiguousarray(arr, dtype=np.float32).ravel(), mask=~valid.ravel())
+
+
+def _layers_table(t: Terrain, h: Hierarchy) -> pa.Table:
+    H, W = t.grid.shape
+    n = H * W
+    valid = t.valid.ravel()
+    return pa.table({
+        "cell_id": np.arange(n, dtype=np.int64),
+        "cell_row": np.repeat(np.arange(H, dtype=np.int32), W),
+        "cell_col": np.tile(np.arange(W, dtype=np.int32), H),
+        "valid": valid,
+        "elevation_m": _nullable_f32(t.elevation_m, valid),
+        "landcover": t.landcover.ravel(),
+        "grade_pct": _nullable_f32(t.grade_pct, valid),
+        "roughness": _nullable_f32(t.roughness, valid),
+        "label": h.label.ravel(),
+        "gsnode_id": h.node_of_cell.ravel().astype(np.int32),
+    })
+
+
+def _rc_to_map(grid: Grid, rc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # centroids are in cell units with cell centres at +0.5; the grid helper adds 0.5 itself
+    return grid.cell_to_map(rc[:, 0] - 0.5, rc[:, 1] - 0.5)
+
+
+def _map_to_rc(grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    a, b, c, d, e, f = grid.transform
+    det = a * e - b * d
+    xx = np.asarray(x, dtype=np.float64) - c
+    yy = np.asarray(y, dtype=np.float64) - f
+    col = (e * xx - b * yy) / det
+    row = (-d * xx + a * yy) / det
+    return np.stack([row, col], axis=1).reshape(-1, 2)
+
+
+def _nodes_table(grid: Grid, h: Hierarchy, agents: Sequence[AgentSpec]) -> pa.Table:
+    cx, cy = _rc_to_map(grid, h.node_centroid_rc)
+    geom = h.node_geometry if len(h.node_geometry) == h.n_nodes else [None] * h.n_nodes
+    return pa.table({
+        "node_id": np.arange(h.n_nodes, dtype=np.int32),
+        "coarse_id": h.node_coarse,
+        "label": h.node_label,
+        "landcover": h.node_landcover,
+        "grade_bin": h.node_grade_bin,
+        "area_cells": h.node_area,
+        "mean_elev_m": h.node_mean_elev.astype(np.float32),
+        "centroid_x": cx,
+        "centroid_y": cy,
+        "bbox_row0": h.node_bbox[:, 0],
+        "bbox_col0": h.node_bbox[:, 1],
+        "bbox_row1": h.node_bbox[:, 2],
+        "bbox_col1": h.node_bbox[:, 3],
+        "geometry": pa.array(geom, type=pa.binary()),
+        "agent_mask": agent_mask(h, agents),
+    })
+
+
+def _coarse_table(grid: Grid, h: Hierarchy) -> pa.Table:
+    cx, cy = _rc_to_map(grid, h.coarse_centroid_rc)
+    return pa.table({
+        "coarse_id": np.arange(h.n_coarse, dtype=np.int32),
+        "label": h.coarse_label,
+        "area_cells": h.coarse_area,
+        "n_gsnodes": h.coarse_n_nodes,
+        "centroid_x": cx,
+        "centroid_y": cy,
+    })
+
+
+def _agents_table(agents: Sequence[AgentSpec]) -> pa.Table:
+    rows = [a.to_row() for a in agents]
+    cols: dict[str, Any] = {k: [r[k] for r in rows] for k in rows[0]} if rows else {
+        k: [] for k in ("name", "vehicle_class", "max_grade_pct", "target_speed_mps", "mass_kg",
+                        "allowed_classes", "rolling_factor", "traction_factor", "clearance_m",
+                        "power_w", "description")}
+    cols["bit"] = list(range(len(rows)))
+    cols["allowed_classes"] = pa.array(cols["allowed_classes"], type=pa.list_(pa.string()))
+    return pa.table(cols)
+
+
+# -- open ---------------------------------------------------------------------------------------
+
+def open_store(path: str | os.PathLike, *, write: bool = False) -> Store:
+    """Open an existing store (read-only unless ``write``), checking that it is a HOPHY store
+    of this schema version."""
+    path = Path(path)
+    if not path.exists():
+        raise StoreError(f"store {path} does not exist; build one with `hophy build --map gardiner "
+                         f"--store {path}`")
+    if path.is_dir():
+        raise StoreError(f"store path {path} is a directory, not a DuckDB file")
+    config = {} if write else {"enable_external_access": False}
+    try:
+        con = duckdb.connect(str(path), read_only=not write, config=config)
+    except duckdb.IOException as exc:
+        msg = str(exc)
+        if "lock" in msg.lower():
+            raise StoreError(
+                f"store {path} is open for writing in another process (a running `hophy serve`?): "
+                "use `--connect ENDPOINT` to work through that service, or stop it first") from None
+        raise StoreError(f"{path} is not a readable DuckDB store: {msg}") from None
+    except duckdb.Error as exc:
+        raise StoreError(f"{path} is not a readable DuckDB store: {exc}") from None
+    try:
+        _check_schema(con, path)
+    except BaseException:
+        con.close()
+        raise
+    return Store(path, con, writable=write)
+
+
+def _check_schema(con: duckdb.DuckDBPyConnection, path: Path) -> None:
+    try:
+        row = con.execute("SELECT max(version) FROM schema_version").fetchone()
+    except duckdb.CatalogException:
+        raise StoreError(f"{path} is a DuckDB file but not a HOPHY store (no schema_version "
+                         "table); build one with `hophy build`") from None
+    version = row[0] if row else None
+    if version is None:
+        raise StoreError(f"{path} has an empty schema_version table; rebuild the store")
+    if int(version) > SCHEMA_VERSION:
+        raise SchemaVersionError(
+            f"{path} uses store schema version {version}, newer than this library's "
+            f"{SCHEMA_VERSION}; upgrade hophy to read it")
+    if int(version) < SCHEMA_VERSION:
+        raise SchemaVersionError(
+            f"{path} uses store schema version {version}, older than this library's "
+            f"{SCHEMA_VERSION}; rebuild it with `hophy build --overwrite`")
+
+
+def _read_map_info(con: duckdb.DuckDBPyConnection) -> MapInfo:
+    rel = con.sql("SELECT * FROM maps")
+    cols = rel.columns
+    rows = rel.fetchall()
+    if len(rows) != 1:
+        raise StoreError(f"a store holds exactly one map; found {len(rows)} rows in maps")
+    r = dict(zip(cols, rows[0]))
+    grid = Grid(height=int(r["height"]), width=int(r["width"]),
+                transform=(r["t_a"], r["t_b"], r["t_c"], r["t_d"], r["t_e"], r["t_f"]),
+                crs=r["crs"], cell_size_m=float(r["cell_size_m"]))
+    params = BuildParams(int(r["a_fine"]), int(r["alpha_f"]), int(r["alpha_c"]), int(r["a_min"]),
+                         preset=r["preset"])
+    return MapInfo(name=r["map_name"], grid=grid, params=params, valid_cells=int(r["valid_cells"]),
+                   build_seconds=float(r["build_seconds"]), built_at=str(r["built_at"]),
+                   source=json.loads(r["source"]))
+
+
+def _f32(col: pa.ChunkedArray, shape: tuple[int, int]) -> np.ndarray:
+    return col.to_numpy().astype(np.float32, copy=False).reshape(shape)
+
+
+def iter_tables(store: Store) -> Iterator[str]:
+    """Names of the store's tables (for docs and ``hophy info``)."""
+    for (name,) in store._require_open().execute(
+            "SELECT table_name FROM information_schema.tables ORDER BY 1").fetchall():
+        yield name
