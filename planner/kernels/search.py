@@ -1,0 +1,408 @@
+"""Exact directed 8-connected search on per-direction cost arrays (numba, ``cache=True``).
+
+Graph: cell ``i = r * W + c``; ``costs[k, i]`` (float32, shape ``(8, H*W)``) is the cost of the
+move from ``i`` in direction ``k`` (``hophy_store.grid.DIRS`` order N, NE, E, SE, S, SW, W, NW),
+``+inf`` where infeasible.  Moves leaving the grid are never taken, whatever their cost says.
+
+Priority queue: a binary heap of ``uint64`` keys, ``float32 bits of f`` in the high word and the
+cell index in the low word, so one integer comparison orders the queue.  Rounding ``f`` to
+float32 (downwards) makes the order slightly coarse, so the searches here are written to stay
+exact anyway:
+
+- distances ``g`` are accumulated in float64 and a cell whose ``g`` improves after it was
+  closed is reopened (label-correcting; rare, only within one float32 ulp of ``f``);
+- A* stops only when the smallest key still queued is ``>= g(goal)``.  Keys are rounded down,
+  so every queued entry then has a true ``f >= g(goal)`` and no better path can remain.
+
+This is exact for any admissible heuristic, which matters because the landmark (ALT) bounds
+read float32 tables and are consistent only up to rounding.
+
+Workspaces (``stamp``, ``g``, ``h``, ``parent``) are sized to the grid and reused across
+queries: a per-query generation number ``gen`` marks which entries are current, so a query
+costs what it touches, not ``O(H*W)``.  ``stamp[i] == 2*gen`` means touched (``g``/``h``
+valid), ``2*gen + 1`` means closed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: Run status codes returned by :func:`astar_run`.
+RUNNING = 0
+FOUND = 1
+NO_PATH = 2
+
+#: Indices into the int64 state array of an A* run.
+ST_HEAP_SIZE = 0
+ST_EXPANSIONS = 1
+ST_REOPENED = 2
+ST_STATUS = 3
+ST_LEN = 4
+
+#: Relative safety margin on landmark bounds: covers the float32 rounding of both table
+#: entries (each at most 2**-24 relative) with room to spare.
+ALT_MARGIN = 2.0**-21
+
+_DR = np.array([-1, -1, 0, 1, 1, 1, 0, -1], dtype=np.int64)
+_DC = np.array([0, 1, 1, 1, 0, -1, -1, -1], dtype=np.int64)
+_LOW32 = np.uint64(0xFFFFFFFF)
+
+
+# ----------------------------------------------------------------------------- heap
+
+
+@njit(cache=True, inline="always")
+def _key(f: float, node: int, buf32: np.ndarray, bits: np.ndarray) -> np.uint64:
+    """Heap key: float32(f) rounded down (f >= 0), then the node index."""
+    buf32[0] = np.float32(f)
+    b = bits[0]
+    if np.float64(buf32[0]) > f and b > 0:
+        b -= 1  # next float32 below: positive floats order like their bit patterns
+    return (np.uint64(b) << np.uint64(32)) | np.uint64(node)
+
+
+@njit(cache=True, inline="always")
+def _key_value(key: np.uint64, buf32: np.ndarray, bits: np.ndarray) -> float:
+    """The (rounded-down) f a key carries."""
+    bits[0] = np.uint32(key >> np.uint64(32))
+    return np.float64(buf32[0])
+
+
+@njit(cache=True)
+def _heap_push(heap: np.ndarray, size: int, key: np.uint64) -> np.ndarray:
+    """Push ``key``; returns the heap array (reallocated when full).  Caller bumps ``size``."""
+    if size >= heap.shape[0]:
+        bigger = np.empty(heap.shape[0] * 2, dtype=np.uint64)
+        bigger[:size] = heap[:size]
+        heap = bigger
+    i = size
+    while i > 0:
+        parent = (i - 1) >> 1
+        pk = heap[parent]
+        if pk <= key:
+            break
+        heap[i] = pk
+        i = parent
+    heap[i] = key
+    return heap
+
+
+@njit(cache=True)
+def _heap_pop(heap: np.ndarray, size: int) -> np.uint64:
+    """Remove and return the smallest key of a heap of ``size`` >= 1 (caller decrements)."""
+    top = heap[0]
+    last = heap[size - 1]
+    n = size - 1
+    i = 0
+    while True:
+        child = 2 * i + 1
+        if child >= n:
+            break
+        if child + 1 < n and heap[child + 1] < heap[child]:
+            child += 1
+        if heap[child] >= last:
+            break
+        heap[i] = heap[child]
+        i = child
+    if n > 0:
+        heap[i] = last
+    return top
+
+
+# ----------------------------------------------------------------------------- heuristic
+
+
+@njit(cache=True, inline="always")
+def _base_h(v: int, goal_r: int, goal_c: int, w: int, per_move: float, per_cell: float) -> float:
+    """per_move * chebyshev + per_cell * octile, in cells (consistent for 8-moves)."""
+    dr = abs(v // w - goal_r)
+    dc = abs(v % w - goal_c)
+    lo = min(dr, dc)
+    hi = max(dr, dc)
+    return per_move * hi + per_cell * ((hi - lo) + np.sqrt(2.0) * lo)
+
+
+@njit(cache=True, inline="always")
+def _alt_h(v: int, fwd: np.ndarray, rev: np.ndarray, fwd_t: np.ndarray, rev_t: np.ndarray) -> float:
+    """Landmark lower bound on d(v, t); tables are cell-major ``(N, L)``.
+
+    ``fwd[v, l] = d(L, v)`` and ``rev[v, l] = d(v, L)``.  Unreachable entries (+inf) give no
+    bound, except where they prove v cannot reach t at all (then +inf is the bound).
+    """
+    best = 0.0
+    n_l = fwd.shape[1]
+    for l in range(n_l):
+        a = np.float64(fwd_t[l])  # d(L, t)
+        b = np.float64(fwd[v, l])  # d(L, v)
+        if b < np.inf:
+            if a == np.inf:
+                return np.inf  # L reaches v but not t: v cannot reach t
+            x = a - b - ALT_MARGIN * (a + b)
+            if x > best:
+                best = x
+        c = np.float64(rev[v, l])  # d(v, L)
+        e = np.float64(rev_t[l])  # d(t, L)
+        if e < np.inf:
+            if c == np.inf:
+                return np.inf  # t reaches L but v does not: v cannot reach t
+            x = c - e - ALT_MARGIN * (c + e)
+            if x > best:
+                best = x
+    return best
+
+
+# ----------------------------------------------------------------------------- A*
+
+
+@njit(cache=True)
+def astar_init(
+    start: int,
+    goal: int,
+    w: int,
+    h_params: np.ndarray,
+    fwd: np.ndarray,
+    rev: np.ndarray,
+    stamp: np.ndarray,
+    g: np.ndarray,
+    hcache: np.ndarray,
+    parent: np.ndarray,
+    heap: np.ndarray,
+    state: np.ndarray,
+    gen: int,
+) -> np.ndarray:
+    """Start an A* run: touch ``start``, queue it, reset ``state``.  Returns the heap."""
+    buf32 = np.zeros(1, dtype=np.float32)
+    bits = buf32.view(np.uint32)
+    for j in range(ST_LEN):
+        state[j] = 0
+    fwd_t = fwd[goal].copy()
+    rev_t = rev[goal].copy()
+    hs = _base_h(start, goal // w, goal % w, w, h_params[0], h_params[1])
+    if fwd.shape[1] > 0:
+        hs = max(hs, _alt_h(start, fwd, rev, fwd_t, rev_t))
+    stamp[start] = 2 * gen
+    g[start] = 0.0
+    hcache[start] = hs
+    parent[start] = -1
+    if hs == np.inf:
+        state[ST_STATUS] = NO_PATH
+        return heap
+    heap = _heap_push(heap, 0, _key(hs, start, buf32, bits))
+    state[ST_HEAP_SIZE] = 1
+    return heap
+
+
+@njit(cache=True, nogil=True)
+def astar_run(
+    costs: np.ndarray,
+    h: int,
+    w: int,
+    goal: int,
+    mask: np.ndarray,
+    h_params: np.ndarray,
+    fwd: np.ndarray,
+    rev: np.ndarray,
+    stamp: np.ndarray,
+    g: np.ndarray,
+    hcache: np.ndarray,
+    parent: np.ndarray,
+    heap: np.ndarray,
+    state: np.ndarray,
+    gen: int,
+    budget: int,
+) -> tuple[int, np.ndarray]:
+    """Continue an A* run for at most ``budget`` more expansions.
+
+    ``mask`` is a uint8 flat array (length H*W; only nonzero cells may be entered) or an
+    empty array for no mask.  ``fwd``/``rev`` are cell-major ``(N, L)`` float32 landmark
+    tables, ``L = 0`` for none.  ``h_params = [per_move, per_cell]``.
+    Returns ``(status, heap)``: RUNNING (budget spent), FOUND or NO_PATH.
+    """
+    buf32 = np.zeros(1, dtype=np.float32)
+    bits = buf32.view(np.uint32)
+    if state[ST_STATUS] != RUNNING:
+        return state[ST_STATUS], heap
+    use_mask = mask.shape[0] > 0
+    use_alt = fwd.shape[1] > 0
+    goal_r = goal // w
+    goal_c = goal % w
+    per_move = h_params[0]
+    per_cell = h_params[1]
+    fwd_t = fwd[goal].copy()
+    rev_t = rev[goal].copy()
+    open_tag = 2 * gen
+    closed_tag = 2 * gen + 1
+    size = state[ST_HEAP_SIZE]
+    expansions = state[ST_EXPANSIONS]
+    reopened = state[ST_REOPENED]
+    stop_at = expansions + budget
+    status = RUNNING
+    while True:
+        if size == 0:
+            status = FOUND if stamp[goal] >= open_tag and g[goal] < np.inf else NO_PATH
+            break
+        if stamp[goal] >= open_tag and _key_value(heap[0], buf32, bits) >= g[goal]:
+            status = FOUND
+            break
+        if expansions >= stop_at:
+            break
+        key = _heap_pop(heap, size)
+        size -= 1
+        u = np.int64(key & _LOW32)
+        if stamp[u] == closed_tag:
+            continue
+        stamp[u] = closed_tag
+        if u == goal:
+            continue
+        expansions += 1
+        gu = g[u]
+        ur = u // w
+        uc = u % w
+        for k in range(8):
+            c = costs[k, u]
+            if not (c < np.inf):
+                continue
+            vr = ur + _DR[k]
+            vc = uc + _DC[k]
+            if vr < 0 or vr >= h or vc < 0 or vc >= w:
+                continue
+            v = vr * w + vc
+            if use_mask and mask[v] == 0:
+                continue
+            gv = gu + np.float64(c)
+            sv = stamp[v]
+            if sv < open_tag:
+                hv = _base_h(v, goal_r, goal_c, w, per_move, per_cell)
+                if use_alt:
+                    hv = max(hv, _alt_h(v, fwd, rev, fwd_t, rev_t))
+                stamp[v] = open_tag
+                hcache[v] = hv
+                g[v] = np.inf
+            elif gv >= g[v]:
+                continue
+            elif sv == closed_tag:
+                stamp[v] = open_tag
+                reopened += 1
+            hv = hcache[v]
+            if hv == np.inf:
+                continue
+            if gv >= g[v]:
+                continue
+            g[v] = gv
+            parent[v] = k
+            heap = _heap_push(heap, size, _key(gv + hv, v, buf32, bits))
+            size += 1
+    state[ST_HEAP_SIZE] = size
+    state[ST_EXPANSIONS] = expansions
+    state[ST_REOPENED] = reopened
+    state[ST_STATUS] = status
+    return status, heap
+
+
+@njit(cache=True)
+def trace_path(goal: int, w: int, parent: np.ndarray) -> np.ndarray:
+    """Flat cell indices start..goal, following the entering directions in ``parent``."""
+    n = 1
+    v = goal
+    while parent[v] >= 0:
+        k = parent[v]
+        v = v - (_DR[k] * w + _DC[k])
+        n += 1
+    out = np.empty(n, dtype=np.int64)
+    v = goal
+    i = n - 1
+    out[i] = v
+    while parent[v] >= 0:
+        k = parent[v]
+        v = v - (_DR[k] * w + _DC[k])
+        i -= 1
+        out[i] = v
+    return out
+
+
+@njit(cache=True)
+def path_cost(costs: np.ndarray, w: int, path: np.ndarray) -> float:
+    """Sum in float64 of the move costs along a flat-index path (+inf on a non-move)."""
+    total = 0.0
+    for i in range(path.shape[0] - 1):
+        u = path[i]
+        v = path[i + 1]
+        dr = v // w - u // w
+        dc = v % w - u % w
+        found = -1
+        for k in range(8):
+            if _DR[k] == dr and _DC[k] == dc:
+                found = k
+        if found < 0:
+            return np.inf
+        total += np.float64(costs[found, u])
+    return total
+
+
+# ----------------------------------------------------------------------------- Dijkstra
+
+
+@njit(cache=True, nogil=True)
+def dijkstra(
+    costs: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool
+) -> np.ndarray:
+    """One-to-all distances (float64, +inf unreachable) from the cells in ``sources``.
+
+    ``reverse=False``: ``d[v] = d(sources, v)`` along forward moves.  ``reverse=True``:
+    ``d[v] = d(v, sources)``, i.e. Dijkstra on the reversed graph, where the move into ``v``
+    in direction ``k`` comes from ``u = v - DIRS[k]`` and costs ``costs[k, u]``.
+    ``mask`` as in :func:`astar_run` (sources are used even if masked out).
+    """
+    n = h * w
+    buf32 = np.zeros(1, dtype=np.float32)
+    bits = buf32.view(np.uint32)
+    dist = np.full(n, np.inf)
+    closed = np.zeros(n, dtype=np.uint8)
+    use_mask = mask.shape[0] > 0
+    heap = np.empty(1 << 16, dtype=np.uint64)
+    size = 0
+    for s in sources:
+        if dist[s] > 0.0:
+            dist[s] = 0.0
+            heap = _heap_push(heap, size, _key(0.0, s, buf32, bits))
+            size += 1
+    while size > 0:
+        key = _heap_pop(heap, size)
+        size -= 1
+        u = np.int64(key & _LOW32)
+        if closed[u]:
+            continue
+        closed[u] = 1
+        du = dist[u]
+        ur = u // w
+        uc = u % w
+        for k in range(8):
+            if reverse:
+                vr = ur - _DR[k]
+                vc = uc - _DC[k]
+            else:
+                vr = ur + _DR[k]
+                vc = uc + _DC[k]
+            if vr < 0 or vr >= h or vc < 0 or vc >= w:
+                continue
+            v = vr * w + vc
+            if use_mask and mask[v] == 0:
+                continue
+            c = costs[k, v] if reverse else costs[k, u]
+            if not (c < np.inf):
+                continue
+            dv = du + np.float64(c)
+            if dv < dist[v]:
+                dist[v] = dv
+                closed[v] = 0  # reopen: only within float32 rounding of the key order
+                heap = _heap_push(heap, size, _key(dv, v, buf32, bits))
+                size += 1
+    return dist
+
+
+@njit(cache=True, nogil=True)
+def store_column(table: np.ndarray, col: int, dist: np.ndarray) -> None:
+    """``table[:, col] = float32(dist)`` (a landmark column of a cell-major table)."""
+    for i in range(dist.shape[0]):
+        table[i, col] = np.float32(dist[i])

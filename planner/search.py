@@ -1,0 +1,511 @@
+"""Exact directed pixel search: validated Python layer over :mod:`planner.kernels.search`.
+
+``astar`` answers one start-goal query on per-direction costs (``(8, H*W)`` or ``(8, H, W)``
+float32, ``+inf`` infeasible; see :mod:`planner.costs`) with the exact optimum, optionally
+restricted to a cell mask (a corridor) and sped up by landmark lower bounds
+(:class:`Landmarks`, "ALT").  Expected outcomes are a status on the result, not exceptions:
+
+>>> import numpy as np
+>>> costs = np.ones((8, 3, 3), dtype=np.float32)
+>>> r = astar(costs, (3, 3), (0, 0), (2, 2), cell_size_m=1.0, lower_bound=(1.0, 0.0))
+>>> r.status, r.cost, r.cells.tolist()
+('EXACT', 2.0, [[0, 0], [1, 1], [2, 2]])
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from hophy_store.errors import InputError
+from hophy_store.grid import DIRS
+
+from .kernels import search as K
+
+__all__ = [
+    "Landmarks",
+    "SearchResult",
+    "SearchWorkspace",
+    "astar",
+    "border_landmark_cells",
+    "dijkstra",
+    "valid_cells",
+]
+
+Status = Literal["EXACT", "NO_PATH", "TIMEOUT", "INVALID_START", "INVALID_GOAL"]
+
+#: Expansions per kernel call when a time limit is set (a few ms of work).
+_TIME_CHUNK = 16384
+_NO_TABLE_CACHE: dict[int, np.ndarray] = {}
+
+
+@dataclass(frozen=True, eq=False)
+class SearchResult:
+    """Outcome of one query.
+
+    ``cost`` is the float64 sum of the move costs along ``cells`` (+inf unless EXACT);
+    ``cells`` is ``(n, 2)`` int64 ``(row, col)`` from start to goal (empty unless EXACT);
+    ``expansions`` counts expanded cells; ``ms`` is wall time inside :func:`astar`.
+    """
+
+    status: Status
+    cost: float
+    cells: np.ndarray
+    expansions: int
+    ms: float
+    reopened: int = 0
+
+    @property
+    def feasible(self) -> bool:
+        return self.status == "EXACT"
+
+
+class SearchWorkspace:
+    """Per-grid scratch arrays reused across queries (about 22 bytes per cell).
+
+    A query touches only the cells it reaches; a generation counter tells current entries
+    from stale ones, so nothing is cleared between queries.  Not thread-safe: use one per
+    thread (:func:`astar` keeps one per thread and grid size by default).
+    """
+
+    def __init__(self, n_cells: int) -> None:
+        if n_cells >= 2**32:
+            raise InputError(f"grid of {n_cells} cells is too large: at most 2**32 - 1 cells")
+        self.n_cells = int(n_cells)
+        self.stamp = np.zeros(n_cells, dtype=np.int32)
+        self.g = np.empty(n_cells, dtype=np.float64)
+        self.h = np.empty(n_cells, dtype=np.float64)
+        self.parent = np.empty(n_cells, dtype=np.int8)
+        self.heap = np.empty(1 << 16, dtype=np.uint64)
+        self.state = np.zeros(K.ST_LEN, dtype=np.int64)
+        self._gen = 0
+
+    def next_generation(self) -> int:
+        """A fresh generation number; clears the stamps once every ~10**9 queries."""
+        self._gen += 1
+        if self._gen >= 2**30 - 1:
+            self.stamp[:] = 0
+            self._gen = 1
+        return self._gen
+
+
+_local = threading.local()
+
+
+def _workspace(n_cells: int) -> SearchWorkspace:
+    ws = getattr(_local, "ws", None)
+    if ws is None or ws.n_cells != n_cells:
+        ws = SearchWorkspace(n_cells)
+        _local.ws = ws
+    return ws
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _check_shape(shape: tuple[int, int]) -> tuple[int, int]:
+    try:
+        h, w = (int(x) for x in shape)
+    except (TypeError, ValueError):
+        raise InputError(f"shape must be (height, width), got {shape!r}") from None
+    if h < 1 or w < 1:
+        raise InputError(f"shape must be positive, got {shape!r}")
+    return h, w
+
+
+def _flat_costs(costs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The (8, H*W) float32 C-contiguous view of ``costs``; raises InputError otherwise."""
+    h, w = shape
+    if not isinstance(costs, np.ndarray):
+        raise InputError(f"costs must be a numpy array, got {type(costs).__name__}")
+    if costs.dtype != np.float32:
+        raise InputError(
+            f"costs must be float32, got {costs.dtype}; convert once with costs.astype(np.float32)"
+        )
+    if costs.shape not in ((8, h * w), (8, h, w)):
+        raise InputError(f"costs must have shape (8, {h * w}) or (8, {h}, {w}), got {costs.shape}")
+    if not costs.flags.c_contiguous:
+        raise InputError("costs must be C-contiguous; convert once with np.ascontiguousarray(costs)")
+    return costs.reshape(8, h * w)
+
+
+def _flat_mask(mask: np.ndarray | None, n: int) -> np.ndarray:
+    if mask is None:
+        return np.empty(0, dtype=np.uint8)
+    mask = np.asarray(mask)
+    if mask.size != n:
+        raise InputError(f"mask must have one entry per cell ({n}), got shape {mask.shape}")
+    if mask.dtype == np.bool_:
+        mask = mask.view(np.uint8)
+    elif mask.dtype != np.uint8:
+        raise InputError(f"mask must be bool or uint8, got {mask.dtype}")
+    return np.ascontiguousarray(mask.reshape(n))
+
+
+def _cell_index(rc: tuple[int, int], shape: tuple[int, int], what: str) -> int:
+    try:
+        r, c = (int(x) for x in rc)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be a (row, col) pair of integers, got {rc!r}") from None
+    h, w = shape
+    if not (0 <= r < h and 0 <= c < w):
+        raise InputError(f"{what} {(r, c)} is outside the grid of {h} x {w} cells")
+    return r * w + c
+
+
+def _lower_bound(lower_bound: tuple[float, float], cell_size_m: float) -> np.ndarray:
+    per_move, per_m = (float(x) for x in lower_bound)
+    if not (cell_size_m > 0 and np.isfinite(cell_size_m)):
+        raise InputError(f"cell_size_m must be positive and finite, got {cell_size_m!r}")
+    if not (per_move >= 0 and per_m >= 0 and np.isfinite(per_move) and np.isfinite(per_m)):
+        raise InputError(f"lower_bound (per_move, per_m) must be finite and >= 0, got {lower_bound!r}")
+    return np.array([per_move, per_m * float(cell_size_m)], dtype=np.float64)
+
+
+def _has_out_move(costs: np.ndarray, v: int, shape: tuple[int, int]) -> bool:
+    h, w = shape
+    r, c = divmod(v, w)
+    for k, (dr, dc) in enumerate(DIRS):
+        if 0 <= r + dr < h and 0 <= c + dc < w and np.isfinite(costs[k, v]):
+            return True
+    return False
+
+
+def _has_in_move(costs: np.ndarray, v: int, shape: tuple[int, int]) -> bool:
+    h, w = shape
+    r, c = divmod(v, w)
+    for k, (dr, dc) in enumerate(DIRS):
+        ur, uc = r - dr, c - dc
+        if 0 <= ur < h and 0 <= uc < w and np.isfinite(costs[k, ur * w + uc]):
+            return True
+    return False
+
+
+def _no_tables(n: int) -> np.ndarray:
+    tab = _NO_TABLE_CACHE.get(n)
+    if tab is None:
+        tab = np.empty((n, 0), dtype=np.float32)
+        _NO_TABLE_CACHE[n] = tab
+    return tab
+
+
+# ----------------------------------------------------------------------------- A*
+
+
+def astar(
+    costs: np.ndarray,
+    shape: tuple[int, int],
+    start_rc: tuple[int, int],
+    goal_rc: tuple[int, int],
+    *,
+    cell_size_m: float,
+    lower_bound: tuple[float, float],
+    mask: np.ndarray | None = None,
+    landmarks: Landmarks | None = None,
+    max_expansions: int | None = None,
+    time_limit_s: float | None = None,
+    workspace: SearchWorkspace | None = None,
+) -> SearchResult:
+    """Exact shortest directed 8-connected path from ``start_rc`` to ``goal_rc``.
+
+    ``lower_bound = (per_move, per_m)`` (``CostModel.lower_bound``) must bound every move's
+    cost from below as ``per_move + per_m * length_m``; the heuristic is
+    ``per_move * chebyshev + per_m * cell_size_m * octile`` (cells), max'ed with the landmark
+    bounds when ``landmarks`` is given (tables built on these costs or on lower ones).
+    ``mask`` (bool/uint8, ``(H, W)`` or ``(H*W,)``): only cells where it is true are entered.
+    Budgets (``max_expansions``, ``time_limit_s``) end the search with status TIMEOUT.
+
+    Statuses: EXACT (optimal path found), NO_PATH, TIMEOUT, INVALID_START (start has no
+    feasible move out or is masked out), INVALID_GOAL (likewise for moves in).
+    Raises InputError for malformed arrays or endpoints outside the grid.
+    """
+    t0 = time.perf_counter()
+    shape = _check_shape(shape)
+    h, w = shape
+    n = h * w
+    flat = _flat_costs(costs, shape)
+    s = _cell_index(start_rc, shape, "start")
+    t = _cell_index(goal_rc, shape, "goal")
+    h_params = _lower_bound(lower_bound, cell_size_m)
+    m = _flat_mask(mask, n)
+    if landmarks is not None:
+        if not isinstance(landmarks, Landmarks):
+            raise InputError(f"landmarks must be a Landmarks object, got {type(landmarks).__name__}")
+        if landmarks.shape != shape:
+            raise InputError(f"landmarks were built for a {landmarks.shape} grid, not {shape}")
+        fwd, rev = landmarks.fwd_cells, landmarks.rev_cells
+    else:
+        fwd = rev = _no_tables(n)
+    budget = None if max_expansions is None else int(max_expansions)
+    if budget is not None and budget < 0:
+        raise InputError(f"max_expansions must be >= 0, got {max_expansions!r}")
+    if time_limit_s is not None and not time_limit_s > 0:
+        raise InputError(f"time_limit_s must be > 0, got {time_limit_s!r}")
+
+    def done(status: Status, cost: float = np.inf, path: np.ndarray | None = None, exp: int = 0,
+             reopened: int = 0) -> SearchResult:
+        cells = np.empty((0, 2), dtype=np.int64) if path is None else np.stack(divmod(path, w), axis=1)
+        return SearchResult(status, float(cost), cells, int(exp), (time.perf_counter() - t0) * 1e3,
+                            int(reopened))
+
+    if not _has_out_move(flat, s, shape) or (m.size and not m[s]):
+        return done("INVALID_START")
+    if not _has_in_move(flat, t, shape) or (m.size and not m[t]):
+        return done("INVALID_GOAL")
+    if s == t:
+        return done("EXACT", 0.0, np.array([s], dtype=np.int64))
+
+    ws = workspace if workspace is not None else _workspace(n)
+    if ws.n_cells != n:
+        raise InputError(f"workspace is for {ws.n_cells} cells, the grid has {n}")
+    gen = ws.next_generation()
+    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, ws.stamp, ws.g, ws.h, ws.parent,
+                           ws.heap, ws.state, gen)
+    remaining = budget if budget is not None else np.iinfo(np.int64).max // 2
+    deadline = None if time_limit_s is None else t0 + float(time_limit_s)
+    status = int(ws.state[K.ST_STATUS])
+    while status == K.RUNNING:
+        chunk = remaining if deadline is None else min(remaining, _TIME_CHUNK)
+        before = int(ws.state[K.ST_EXPANSIONS])
+        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, ws.stamp, ws.g, ws.h,
+                                      ws.parent, ws.heap, ws.state, gen, chunk)
+        remaining -= int(ws.state[K.ST_EXPANSIONS]) - before
+        if status == K.RUNNING and (remaining <= 0 or (deadline is not None and time.perf_counter() >= deadline)):
+            break
+    exp = int(ws.state[K.ST_EXPANSIONS])
+    reopened = int(ws.state[K.ST_REOPENED])
+    if status == K.FOUND:
+        path = K.trace_path(t, w, ws.parent)
+        return done("EXACT", ws.g[t], path, exp, reopened)
+    if status == K.NO_PATH:
+        return done("NO_PATH", exp=exp, reopened=reopened)
+    return done("TIMEOUT", exp=exp, reopened=reopened)
+
+
+def dijkstra(
+    costs: np.ndarray,
+    shape: tuple[int, int],
+    sources_rc: np.ndarray,
+    *,
+    reverse: bool = False,
+    mask: np.ndarray | None = None,
+) -> np.ndarray:
+    """Exact one-to-all distances (float64 ``(H, W)``, +inf unreachable).
+
+    ``reverse=False``: distance from the nearest source to each cell; ``reverse=True``:
+    distance from each cell to the nearest source (Dijkstra on the reversed graph).
+    ``sources_rc`` is one ``(row, col)`` or an ``(n, 2)`` array.
+    """
+    shape = _check_shape(shape)
+    flat = _flat_costs(costs, shape)
+    src = np.asarray(sources_rc, dtype=np.int64).reshape(-1, 2)
+    idx = np.array([_cell_index(rc, shape, "source") for rc in src], dtype=np.int64)
+    m = _flat_mask(mask, shape[0] * shape[1])
+    return K.dijkstra(flat, shape[0], shape[1], idx, m, bool(reverse)).reshape(shape)
+
+
+# ----------------------------------------------------------------------------- landmarks
+
+
+def valid_cells(costs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bool (H, W): cells with at least one feasible move out and one feasible move in."""
+    shape = _check_shape(shape)
+    h, w = shape
+    c3 = _flat_costs(costs, shape).reshape(8, h, w)
+    out_ok = np.zeros(shape, dtype=bool)
+    in_ok = np.zeros(shape, dtype=bool)
+    for k, (dr, dc) in enumerate(DIRS):
+        fin = np.isfinite(c3[k])
+        # source rows/cols whose move in direction k stays on the grid
+        rs = slice(max(0, -dr), h - max(0, dr))
+        cs = slice(max(0, -dc), w - max(0, dc))
+        rt = slice(max(0, dr), h - max(0, -dr))
+        ct = slice(max(0, dc), w - max(0, -dc))
+        ok = fin[rs, cs]
+        out_ok[rs, cs] |= ok
+        in_ok[rt, ct] |= ok
+    return out_ok & in_ok
+
+
+def _border_targets(shape: tuple[int, int], n: int) -> list[tuple[float, float]]:
+    """Border points: corners, edge midpoints, quarter points, eighth points, ..."""
+    h, w = shape
+    perimeter_pts: list[tuple[float, float]] = []
+    seen: set[tuple[float, float]] = set()
+    denom = 1
+    while len(perimeter_pts) < n and denom <= 4096:
+        for i in range(denom + 1):
+            f = i / denom
+            for p in ((0.0, f * (w - 1)), (h - 1.0, (1 - f) * (w - 1)),
+                      (f * (h - 1), w - 1.0), ((1 - f) * (h - 1), 0.0)):
+                key = (round(p[0], 6), round(p[1], 6))
+                if key not in seen:
+                    seen.add(key)
+                    perimeter_pts.append(p)
+        denom *= 2
+    return perimeter_pts[:n]
+
+
+def border_landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
+    """Up to ``n`` distinct flat cell indices: the valid cells nearest to border points
+    (corners first, then edge midpoints, quarter points, ...).  ``valid`` is bool (H, W)."""
+    h, w = valid.shape
+    vr, vc = np.nonzero(valid)
+    if vr.size == 0:
+        raise InputError("no valid cell to place landmarks on: every cell lacks a feasible move")
+    chosen: list[int] = []
+    for tr, tc in _border_targets((h, w), 4 * n + 8):
+        if len(chosen) >= n:
+            break
+        i = int(np.argmin((vr - tr) ** 2 + (vc - tc) ** 2))
+        cell = int(vr[i]) * w + int(vc[i])
+        if cell not in chosen:
+            chosen.append(cell)
+    return np.array(chosen, dtype=np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class Landmarks:
+    """Landmark distance tables for ALT lower bounds on one grid.
+
+    ``cells`` (L,) flat indices; ``fwd_cells[v, l] = d(landmark l, v)`` and
+    ``rev_cells[v, l] = d(v, landmark l)`` (float32, cell-major ``(H*W, L)`` so one query
+    reads one cache line per cell).  ``fwd``/``rev`` give the ``(L, H*W)`` views.
+    Tables built on some costs stay valid lower bounds for any costs that are pointwise
+    greater or equal (rain, blockage), and for any mask.
+    """
+
+    shape: tuple[int, int]
+    cells: np.ndarray
+    fwd_cells: np.ndarray
+    rev_cells: np.ndarray
+    build_s: float = 0.0
+    meta: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = self.shape[0] * self.shape[1]
+        L = self.cells.shape[0]
+        for name in ("fwd_cells", "rev_cells"):
+            tab = getattr(self, name)
+            if tab.dtype != np.float32 or tab.shape != (n, L) or not tab.flags.c_contiguous:
+                raise InputError(f"Landmarks.{name} must be C-contiguous float32 ({n}, {L}), "
+                                 f"got {tab.dtype} {tab.shape}")
+
+    @property
+    def fwd(self) -> np.ndarray:
+        """``(L, H*W)`` view: ``fwd[l, v] = d(landmark l, v)``."""
+        return self.fwd_cells.T
+
+    @property
+    def rev(self) -> np.ndarray:
+        """``(L, H*W)`` view: ``rev[l, v] = d(v, landmark l)``."""
+        return self.rev_cells.T
+
+    @property
+    def n_landmarks(self) -> int:
+        return int(self.cells.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.fwd_cells.nbytes + self.rev_cells.nbytes)
+
+    @classmethod
+    def build(
+        cls,
+        costs: np.ndarray,
+        shape: tuple[int, int],
+        n: int = 16,
+        *,
+        cells: np.ndarray | None = None,
+        mask: np.ndarray | None = None,
+        threads: int = 2,
+        progress: bool = True,
+        meta: dict[str, str] | None = None,
+    ) -> Landmarks:
+        """Run ``2 * n`` one-to-all Dijkstras (forward and reverse) from border landmarks.
+
+        ``cells`` overrides the placement (flat indices).  ``threads`` Dijkstras run at once
+        (the kernel releases the GIL); memory is the tables (8 bytes per cell per landmark)
+        plus ~9 bytes per cell per thread.  ``progress`` shows a tqdm bar on stderr.
+        """
+        t0 = time.perf_counter()
+        shape = _check_shape(shape)
+        h, w = shape
+        nc = h * w
+        flat = _flat_costs(costs, shape)
+        m = _flat_mask(mask, nc)
+        if cells is None:
+            if n < 1:
+                raise InputError(f"need at least one landmark, got n={n}")
+            valid = valid_cells(flat, shape)
+            if m.size:
+                valid &= m.reshape(shape).astype(bool)
+            cells = border_landmark_cells(valid, n)
+        cells = np.asarray(cells, dtype=np.int64).ravel()
+        if cells.size == 0 or cells.min() < 0 or cells.max() >= nc:
+            raise InputError(f"landmark cells must be flat indices in [0, {nc}), got {cells!r}")
+        L = cells.size
+        fwd = np.empty((nc, L), dtype=np.float32)
+        rev = np.empty((nc, L), dtype=np.float32)
+        jobs = [(l, rv) for l in range(L) for rv in (False, True)]
+
+        def run(job: tuple[int, bool]) -> None:
+            l, rv = job
+            dist = K.dijkstra(flat, h, w, cells[l : l + 1], m, rv)
+            K.store_column(rev if rv else fwd, l, dist)
+
+        _run_jobs(run, jobs, threads, progress, "landmark tables")
+        return cls(shape, cells, fwd, rev, time.perf_counter() - t0, dict(meta or {}))
+
+    def save(self, path: str | Path) -> None:
+        """Write an uncompressed ``.npz`` (tables as stored, ~8 bytes per cell per landmark)."""
+        meta_keys = np.array(list(self.meta.keys()), dtype=str)
+        meta_vals = np.array(list(self.meta.values()), dtype=str)
+        np.savez(path, format=np.array(1), shape=np.array(self.shape, dtype=np.int64),
+                 cells=self.cells, fwd_cells=self.fwd_cells, rev_cells=self.rev_cells,
+                 build_s=np.array(self.build_s), meta_keys=meta_keys, meta_vals=meta_vals)
+
+    @classmethod
+    def load(cls, path: str | Path, shape: tuple[int, int] | None = None) -> Landmarks:
+        """Read tables written by :meth:`save`; ``shape`` (optional) must match."""
+        try:
+            z = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read landmark tables from {path}: {exc}") from exc
+        with z:
+            if "format" not in z or int(z["format"]) != 1:
+                raise InputError(f"{path} is not a HOPHY landmark file (format 1)")
+            got = tuple(int(x) for x in z["shape"])
+            if shape is not None and got != tuple(shape):
+                raise InputError(f"{path} holds tables for a {got} grid, expected {tuple(shape)}")
+            meta = dict(zip(z["meta_keys"].tolist(), z["meta_vals"].tolist(), strict=True))
+            return cls(got, z["cells"], z["fwd_cells"], z["rev_cells"], float(z["build_s"]), meta)
+
+
+def _run_jobs(fn: Callable, jobs: list, threads: int, progress: bool, what: str) -> None:
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc=what, unit="dijkstra")
+    try:
+        if threads <= 1:
+            for j in jobs:
+                fn(j)
+                if bar is not None:
+                    bar.update(1)
+        else:
+            with ThreadPoolExecutor(max_workers=threads) as pool:
+                for _ in pool.map(fn, jobs):
+                    if bar is not None:
+                        bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
