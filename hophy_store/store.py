@@ -100,15 +100,15 @@ class Store:
 
     def seq(self) -> int:
         """Sequence number of the last committed change (0 = as built)."""
-        row = self._require_open().execute("SELECT max(seq) FROM changelog").fetchone()
-        return int(row[0]) if row and row[0] is not None else 0
+        v = _scalar(self._require_open(), "SELECT max(seq) FROM changelog")
+        return int(v) if v is not None else 0
 
     def counts(self) -> dict[str, int]:
         con = self._require_open()
         out = {}
         for table in ("gsnodes", "coarse_regions", "gsnode_edges", "coarse_edges",
                       "hyperedges", "memberships", "agents", "changelog"):
-            out[table] = int(con.execute(f"SELECT count(*) FROM {table}").fetchone()[0])
+            out[table] = int(_scalar(con, f"SELECT count(*) FROM {table}"))
         return out
 
     def info(self) -> dict[str, Any]:
@@ -152,10 +152,10 @@ class Store:
         raise NotFoundError(f"agent {name!r} is not in store {self.path}; known agents: {known}")
 
     def agent_bit(self, name: str) -> int:
-        row = self._require_open().execute("SELECT bit FROM agents WHERE name = ?", [name]).fetchone()
-        if row is None:
+        rows = self._require_open().execute("SELECT bit FROM agents WHERE name = ?", [name]).fetchall()
+        if not rows:
             self.agent(name)  # raises with the list of names
-        return int(row[0])
+        return int(rows[0][0])
 
     # -- bulk reads ------------------------------------------------------------------------
     def load_terrain(self) -> Terrain:
@@ -543,11 +543,10 @@ def open_store(path: str | os.PathLike, *, write: bool = False) -> Store:
 
 def _check_schema(con: duckdb.DuckDBPyConnection, path: Path) -> None:
     try:
-        row = con.execute("SELECT max(version) FROM schema_version").fetchone()
+        version = _scalar(con, "SELECT max(version) FROM schema_version")
     except duckdb.CatalogException:
         raise StoreError(f"{path} is a DuckDB file but not a HOPHY store (no schema_version "
                          "table); build one with `hophy build`") from None
-    version = row[0] if row else None
     if version is None:
         raise StoreError(f"{path} has an empty schema_version table; rebuild the store")
     if int(version) > SCHEMA_VERSION:
@@ -575,6 +574,13 @@ def _read_map_info(con: duckdb.DuckDBPyConnection) -> MapInfo:
     return MapInfo(name=r["map_name"], grid=grid, params=params, valid_cells=int(r["valid_cells"]),
                    build_seconds=float(r["build_seconds"]), built_at=str(r["built_at"]),
                    source=json.loads(r["source"]))
+
+
+def _scalar(con: duckdb.DuckDBPyConnection, query: str, params: Sequence[Any] | None = None) -> Any:
+    """First column of the first row (fetching the whole result, which DuckDB 2 requires
+    before the connection is used again)."""
+    rows = con.execute(query, list(params) if params else []).fetchall()
+    return rows[0][0] if rows else None
 
 
 def _f32(col: pa.ChunkedArray, shape: tuple[int, int]) -> np.ndarray:

@@ -61,6 +61,10 @@ class CostModel(Protocol):
         """
         ...
 
+    def costs_at(self, inputs: CellInputs, agent: AgentSpec, flat: np.ndarray) -> np.ndarray:
+        """Costs ``(8, n)`` float32 of leaving each cell ``flat[i]`` (flat index r*W + c)."""
+        ...
+
     def move_terms(
         self,
         inputs: CellInputs,

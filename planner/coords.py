@@ -1,0 +1,71 @@
+"""Endpoint parsing and coordinate conversion between cells, the store CRS and lon/lat."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hophy_store.errors import InputError
+from hophy_store.grid import Grid
+
+CRS_CHOICES = ("cell", "map", "lonlat")
+
+
+def _pair(value: Any, what: str) -> tuple[float, float]:
+    if isinstance(value, str):
+        parts = value.replace(";", ",").split(",")
+        if len(parts) != 2:
+            raise InputError(f"{what} {value!r} must be two numbers 'X,Y'")
+        try:
+            a, b = float(parts[0]), float(parts[1])
+        except ValueError:
+            raise InputError(f"{what} {value!r} must be two numbers 'X,Y'") from None
+    else:
+        try:
+            arr = np.asarray(value, dtype=np.float64).ravel()
+        except (TypeError, ValueError):
+            raise InputError(f"{what} {value!r} must be a pair of numbers") from None
+        if arr.shape != (2,):
+            raise InputError(f"{what} {value!r} must be a pair of numbers, got {arr.size} values")
+        a, b = float(arr[0]), float(arr[1])
+    if not (np.isfinite(a) and np.isfinite(b)):
+        raise InputError(f"{what} {value!r} has a non-finite coordinate")
+    return a, b
+
+
+def parse_point(value: Any, crs: str, grid: Grid, *, what: str = "point") -> tuple[int, int]:
+    """Cell ``(row, col)`` of a point given as ``(row, col)`` (``crs="cell"``), ``(x, y)`` in the
+    store CRS (``"map"``) or ``(lon, lat)`` (``"lonlat"``).  The cell may lie outside the grid."""
+    if crs not in CRS_CHOICES:
+        raise InputError(f"unknown crs {crs!r}; choose one of {list(CRS_CHOICES)}")
+    a, b = _pair(value, what)
+    if crs == "cell":
+        if a != int(a) or b != int(b):
+            raise InputError(f"{what} {value!r}: cell coordinates must be integers (row, col)")
+        return int(a), int(b)
+    if crs == "lonlat":
+        if not (-180.0 <= a <= 180.0 and -90.0 <= b <= 90.0):
+            raise InputError(f"{what} {value!r} is not a lon,lat pair (lon in [-180,180], "
+                             "lat in [-90,90])")
+        xs, ys = from_lonlat(grid, np.array([[a, b]]))
+        a, b = float(xs[0]), float(ys[0])
+    r, c = grid.map_to_cell(np.array([a]), np.array([b]))
+    return int(r[0]), int(c[0])
+
+
+def to_lonlat(grid: Grid, xy: np.ndarray) -> np.ndarray:
+    """(n, 2) lon/lat of (n, 2) store-CRS coordinates."""
+    if len(xy) == 0:
+        return np.zeros((0, 2))
+    from rasterio.warp import transform
+
+    lon, lat = transform(grid.crs, "EPSG:4326", xy[:, 0].tolist(), xy[:, 1].tolist())
+    return np.stack([np.asarray(lon), np.asarray(lat)], axis=1)
+
+
+def from_lonlat(grid: Grid, lonlat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from rasterio.warp import transform
+
+    xs, ys = transform("EPSG:4326", grid.crs, lonlat[:, 0].tolist(), lonlat[:, 1].tolist())
+    return np.asarray(xs), np.asarray(ys)

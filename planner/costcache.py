@@ -1,0 +1,106 @@
+"""Per-cell directed costs for one agent and context, computed lazily by tiles.
+
+The planner asks for the cells a search may touch; only the tiles covering them are scored by
+the cost model.  A change set invalidates exactly the tiles whose cells (or whose neighbours'
+cells, since a move's cost depends on both ends) changed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hophy_store.agentspec import AgentSpec
+
+from .costs import CellInputs, CostModel
+
+TILE = 128
+
+
+class TiledCosts:
+    """A full ``(8, H*W)`` float32 cost array whose tiles are filled on demand."""
+
+    def __init__(self, inputs: CellInputs, model: CostModel, agent: AgentSpec,
+                 tile: int = TILE) -> None:
+        self.model = model
+        self.agent = agent
+        self.tile = tile
+        self.inputs = inputs
+        h, w = inputs.grid.shape
+        self.shape = (h, w)
+        self.costs = np.full((8, h * w), np.inf, dtype=np.float32)
+        self._view = self.costs.reshape(8, h, w)
+        self.nty = (h + tile - 1) // tile
+        self.ntx = (w + tile - 1) // tile
+        self.ready = np.zeros((self.nty, self.ntx), dtype=bool)
+        self.tiles_computed = 0
+
+    def set_inputs(self, inputs: CellInputs) -> None:
+        self.inputs = inputs
+
+    def _compute(self, ty: int, tx: int) -> None:
+        t = self.tile
+        r0, c0 = ty * t, tx * t
+        r1, c1 = min(r0 + t, self.shape[0]), min(c0 + t, self.shape[1])
+        self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
+            self.inputs, self.agent, (r0, c0, r1, c1))
+        self.ready[ty, tx] = True
+        self.tiles_computed += 1
+
+    def ensure_tiles(self, need: np.ndarray) -> int:
+        """Compute the tiles flagged in ``need`` (bool (nty, ntx)) that are not ready."""
+        todo = np.argwhere(need & ~self.ready)
+        if len(todo) > 16:
+            # many tiles: score their bounding rows in strips (fewer calls, parallel kernel)
+            for ty in np.unique(todo[:, 0]):
+                txs = todo[todo[:, 0] == ty, 1]
+                self._compute_strip(int(ty), int(txs.min()), int(txs.max()) + 1)
+        else:
+            for ty, tx in todo:
+                self._compute(int(ty), int(tx))
+        return len(todo)
+
+    def _compute_strip(self, ty: int, tx0: int, tx1: int) -> None:
+        t = self.tile
+        r0, c0 = ty * t, tx0 * t
+        r1, c1 = min(r0 + t, self.shape[0]), min(tx1 * t, self.shape[1])
+        self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
+            self.inputs, self.agent, (r0, c0, r1, c1))
+        self.tiles_computed += int((~self.ready[ty, tx0:tx1]).sum())
+        self.ready[ty, tx0:tx1] = True
+
+    def ensure_mask(self, mask: np.ndarray) -> int:
+        """Make costs ready for every cell where ``mask`` (bool (H, W)) is true."""
+        return self.ensure_tiles(self.tiles_of(mask))
+
+    def ensure_all(self) -> int:
+        return self.ensure_tiles(np.ones_like(self.ready))
+
+    def tiles_of(self, mask: np.ndarray) -> np.ndarray:
+        h, w = self.shape
+        t = self.tile
+        pad = np.zeros((self.nty * t, self.ntx * t), dtype=bool)
+        pad[:h, :w] = mask
+        return pad.reshape(self.nty, t, self.ntx, t).any(axis=(1, 3))
+
+    def invalidate_cells(self, rows: np.ndarray, cols: np.ndarray) -> int:
+        """Drop the tiles holding these cells or any of their 8 neighbours (a move's cost depends
+        on both its ends).  Returns how many ready tiles were dropped."""
+        rows = np.asarray(rows, dtype=np.int64)
+        cols = np.asarray(cols, dtype=np.int64)
+        if rows.size == 0:
+            return 0
+        h, w = self.shape
+        keys = []
+        for dr in (-1, 0, 1):
+            ty = np.clip(rows + dr, 0, h - 1) // self.tile
+            for dc in (-1, 0, 1):
+                tx = np.clip(cols + dc, 0, w - 1) // self.tile
+                keys.append(ty * self.ntx + tx)
+        flat = np.unique(np.concatenate(keys))
+        ready = self.ready.reshape(-1)
+        was = int(ready[flat].sum())
+        ready[flat] = False
+        return was
+
+    def invalidate_all(self) -> None:
+        self.ready[:] = False

@@ -1,0 +1,253 @@
+"""The in-memory HOPHY planner (paper Alg. 2) and the full-grid oracle.
+
+query: locate the endpoints' GSNodes and Coarse Regions -> hyperedge filter for the agent and
+context -> coarse route on the bridge graph -> GSNode route inside that corridor of regions
+(widened to neighbours if it fails) -> raster corridor around the GSNode route -> exact
+directed pixel A* inside it, widened until the whole grid when the corridor holds no path.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Sequence
+
+import numpy as np
+
+from hophy_store.agentspec import AgentSpec
+from hophy_store.errors import InputError, NotFoundError
+from hophy_store.grid import DIRS, Grid
+from hophy_store.snapshot import Snapshot
+
+from .abstract import AbstractGraph
+from .coords import parse_point, to_lonlat
+from .costcache import TiledCosts
+from .costs import CellInputs, CostModel
+from .kernels.corridor import full_mask, polyline_corridor
+from .path import Path
+from .search import Landmarks, astar
+
+METHODS = ("hophy", "astar")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner knobs; defaults follow the paper where it gives one."""
+
+    corridor_radius: int = 192  # cells around the GSNode route
+    widen_factor: float = 2.0  # corridor radius growth per retry
+    coarse_routing: bool = True  # route over Coarse Regions before the GSNode search
+    region_widen_steps: int = 2  # neighbour rings added to the region corridor on failure
+    landmarks: int = 16  # ALT landmarks (0: octile heuristic only)
+    time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
+
+    def __post_init__(self) -> None:
+        if self.corridor_radius < 1:
+            raise InputError(f"corridor_radius must be >= 1 cell, got {self.corridor_radius}")
+        if self.widen_factor <= 1.0:
+            raise InputError(f"widen_factor must be > 1, got {self.widen_factor}")
+        if self.landmarks < 0:
+            raise InputError(f"landmarks must be >= 0, got {self.landmarks}")
+        if self.time_limit_s is not None and self.time_limit_s <= 0:
+            raise InputError(f"time_limit_s must be positive, got {self.time_limit_s}")
+
+
+def cell_inputs(snap: Snapshot) -> CellInputs:
+    """Per-cell cost-model inputs for the snapshot's context state."""
+    t = snap.terrain
+    node = snap.hierarchy.node_of_cell
+    ff = snap.state.friction_factor.astype(np.float32)
+    friction = np.ones(t.grid.shape, dtype=np.float32)
+    ok = node >= 0
+    friction[ok] = ff[node[ok]]
+    blocked = np.zeros(t.grid.n_cells, dtype=bool)
+    blocked[snap.blocked_cell_ids] = True
+    return CellInputs(grid=t.grid, elevation_m=t.elevation_m, landcover=t.landcover,
+                      roughness=t.roughness, valid=t.valid, friction=friction,
+                      blocked=blocked.reshape(t.grid.shape))
+
+
+class Planner:
+    """Answers path queries for one agent on one map.
+
+    ``source`` is a ``Snapshot``, an open ``Store`` or a store path.  ``cost_model`` implements
+    ``planner.costs.CostModel``.  ``agent`` is a name in the map's ``agents`` table or a spec.
+    """
+
+    def __init__(self, source: Any, cost_model: CostModel, agent: str | AgentSpec,
+                 config: PlannerConfig | None = None, *, landmarks: Landmarks | None = None
+                 ) -> None:
+        self.snapshot = _as_snapshot(source)
+        self.model = cost_model
+        self.config = config or PlannerConfig()
+        snap = self.snapshot
+        if isinstance(agent, AgentSpec):
+            self.agent = agent
+            names = [a.name for a in snap.agents]
+            self.agent_bit = snap.agent_bit(agent.name) if agent.name in names else None
+        else:
+            self.agent = snap.agent(agent)
+            self.agent_bit = snap.agent_bit(agent)
+        self.grid: Grid = snap.grid
+        self.inputs = cell_inputs(snap)
+        self.costs = TiledCosts(self.inputs, cost_model, self.agent)
+        self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
+        self.abstract = AbstractGraph(snap, self.agent, self.agent_bit, cost_model, self.inputs)
+        self.landmarks = landmarks
+        self.queries = 0
+
+    # -- landmarks -----------------------------------------------------------------------------
+    def build_landmarks(self, n: int | None = None, *, progress: bool = False) -> Landmarks:
+        """Compute ALT landmark tables on the current costs (whole grid)."""
+        self.costs.ensure_all()
+        lm = Landmarks.build(self.costs.costs, self.grid.shape, n=n or self.config.landmarks,
+                             cell_size_m=self.grid.cell_size_m, progress=progress)
+        self.landmarks = lm
+        return lm
+
+    # -- queries -------------------------------------------------------------------------------
+    def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",
+              time_limit_s: float | None = None) -> Path:
+        """Plan from ``start`` to ``goal``.
+
+        Points are ``(row, col)`` for ``crs="cell"``, ``(x, y)`` in the store CRS for ``"map"``,
+        ``(lon, lat)`` for ``"lonlat"`` (tuples, arrays or ``"x,y"`` strings).  Expected
+        outcomes (no path, invalid endpoint, timeout) are a ``status``; malformed input raises
+        ``InputError``.
+        """
+        t0 = time.perf_counter()
+        if method not in METHODS:
+            raise InputError(f"unknown method {method!r}; choose one of {list(METHODS)}")
+        limit = time_limit_s if time_limit_s is not None else self.config.time_limit_s
+        s_rc = parse_point(start, crs, self.grid, what="start")
+        g_rc = parse_point(goal, crs, self.grid, what="goal")
+        bad = self._check_endpoint(s_rc, "start") or self._check_endpoint(g_rc, "goal")
+        if bad is not None:
+            return replace(bad, query_ms=_ms(t0), method=method, agent=self.agent.name)
+        if method == "astar":
+            res, stats = self._oracle(s_rc, g_rc, limit, t0)
+        else:
+            res, stats = self._hophy(s_rc, g_rc, limit, t0)
+        self.queries += 1
+        return self._finish(res, stats, method, t0)
+
+    def _check_endpoint(self, rc: tuple[int, int], what: str) -> Path | None:
+        status = "INVALID_START" if what == "start" else "INVALID_GOAL"
+        r, c = rc
+        if not self.grid.contains(r, c):
+            return Path(status=status, message=f"{what} cell {rc} is outside the map "
+                        f"({self.grid.height} rows x {self.grid.width} cols)")
+        if not self.inputs.valid[r, c]:
+            return Path(status=status, message=f"{what} cell {rc} has no data (invalid cell)")
+        lc = int(self.inputs.landcover[r, c])
+        if lc not in self.agent.allowed_codes:
+            from hophy_store.terrain import HOPHY_CLASSES
+
+            return Path(status=status, message=f"{what} cell {rc} is {HOPHY_CLASSES[lc - 1]}, "
+                        f"which agent {self.agent.name!r} cannot enter")
+        if self.inputs.blocked[r, c]:
+            return Path(status=status, message=f"{what} cell {rc} is blocked")
+        return None
+
+    def _search(self, s_rc: tuple[int, int], g_rc: tuple[int, int], mask: np.ndarray | None,
+                limit: float | None, t0: float):
+        if mask is None:
+            self.costs.ensure_all()
+        else:
+            self.costs.ensure_mask(mask)
+        remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
+        return astar(self.costs.costs, self.grid.shape, s_rc, g_rc,
+                     cell_size_m=self.grid.cell_size_m, lower_bound=self.lower_bound,
+                     mask=None if mask is None else mask.ravel(), landmarks=self.landmarks,
+                     time_limit_s=remaining)
+
+    def _oracle(self, s_rc, g_rc, limit, t0):
+        res = self._search(s_rc, g_rc, None, limit, t0)
+        return res, {"corridor_cells": self.grid.n_cells, "widenings": 0}
+
+    def _hophy(self, s_rc, g_rc, limit, t0):
+        snap = self.snapshot
+        node = snap.hierarchy.node_of_cell
+        ns, ng = int(node[s_rc]), int(node[g_rc])
+        route = self.abstract.route(ns, ng, coarse=self.config.coarse_routing)
+        stats: dict[str, Any] = {"gsnode_route": int(len(route.nodes)),
+                                 "coarse_route": int(len(route.regions)),
+                                 "abstract_widenings": route.widenings}
+        waypoints = self.abstract.waypoints(route.nodes, s_rc, g_rc)
+        radius = self.config.corridor_radius
+        widenings = 0
+        while True:
+            if radius >= max(self.grid.shape):
+                res = self._search(s_rc, g_rc, None, limit, t0)
+                stats["corridor_cells"] = self.grid.n_cells
+                break
+            bbox, sub = polyline_corridor(waypoints, radius, self.grid.shape)
+            mask = full_mask(bbox, sub, self.grid.shape)
+            res = self._search(s_rc, g_rc, mask, limit, t0)
+            if res.status != "NO_PATH":
+                stats["corridor_cells"] = int(mask.sum())
+                break
+            radius = int(radius * self.config.widen_factor)
+            widenings += 1
+        stats["widenings"] = widenings
+        stats["corridor_radius"] = radius
+        return res, stats
+
+    def _finish(self, res, stats: dict[str, Any], method: str, t0: float) -> Path:
+        if res.status != "EXACT":
+            msg = {"NO_PATH": "no path exists between start and goal for this agent and context",
+                   "TIMEOUT": "the time limit ran out before a path was found"}.get(res.status, "")
+            return Path(status=res.status, query_ms=_ms(t0), expansions=int(res.expansions),
+                        method=method, agent=self.agent.name, message=msg, stats=stats)
+        cells = np.asarray(res.cells, dtype=np.int64).reshape(-1, 2)
+        figures = self.path_figures(cells)
+        xs, ys = self.grid.cell_to_map(cells[:, 0], cells[:, 1])
+        xy = np.stack([xs, ys], axis=1)
+        return Path(status="EXACT", cost=figures["cost"], length_m=figures["length_m"],
+                    time_s=figures["time_s"], energy=figures["energy"], risk=figures["risk"],
+                    cells=cells, xy=xy, lonlat=to_lonlat(self.grid, xy), query_ms=_ms(t0),
+                    expansions=int(res.expansions), method=method, agent=self.agent.name,
+                    stats={**stats, "search_cost": float(res.cost)})
+
+    def path_figures(self, cells: np.ndarray) -> dict[str, float]:
+        """Cost, length, time, energy and risk summed over the moves of a cell path."""
+        if len(cells) < 2:
+            return {"cost": 0.0, "length_m": 0.0, "time_s": 0.0, "energy": 0.0, "risk": 0.0}
+        d = np.diff(cells, axis=0)
+        dir_of = {(int(a), int(b)): k for k, (a, b) in enumerate(DIRS)}
+        try:
+            dirs = np.array([dir_of[(int(a), int(b))] for a, b in d], dtype=np.int64)
+        except KeyError:
+            raise InputError("path has a step that is not an 8-neighbour move") from None
+        r, c = cells[:-1, 0], cells[:-1, 1]
+        flat = r * self.grid.width + c
+        cost = self.costs.costs[dirs, flat].astype(np.float64)
+        terms = self.model.move_terms(self.inputs, self.agent, r, c, dirs)
+        return {"cost": float(cost.sum()), "length_m": float(np.sum(terms.length_m)),
+                "time_s": float(np.sum(terms.time_s)), "energy": float(np.sum(terms.energy)),
+                "risk": float(np.sum(terms.risk))}
+
+    def query_many(self, pairs: Sequence[tuple[Any, Any]], **kw: Any) -> list[Path]:
+        return [self.query(s, g, **kw) for s, g in pairs]
+
+
+def _ms(t0: float) -> float:
+    return 1000.0 * (time.perf_counter() - t0)
+
+
+def _as_snapshot(source: Any) -> Snapshot:
+    from hophy_store.snapshot import from_store
+    from hophy_store.store import Store, open_store
+
+    if isinstance(source, Snapshot):
+        return source
+    if isinstance(source, Store):
+        return from_store(source)
+    if isinstance(source, (str, os.PathLike)):
+        with open_store(source) as s:
+            return from_store(s)
+    raise InputError(f"Planner needs a Snapshot, a Store or a store path, got {type(source).__name__}")
+
+
+__all__ = ["Planner", "PlannerConfig", "METHODS", "cell_inputs", "NotFoundError"]
