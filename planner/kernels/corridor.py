@@ -30,15 +30,16 @@ def polyline_corridor(
     """Cells within about ``radius_cells`` of the polyline through ``route_rc`` ((n, 2) row, col).
 
     Returns ``(bbox, mask)`` with ``mask`` a bool array of the bbox's size.  The pen is
-    ``2 * radius + 1`` cells wide with round caps, so every cell within ``radius - 1`` of the
-    line is inside and none farther than ``radius + 1``.  OpenCV draws at most 32767 px
-    thick; wider radii fall back to :func:`cells_corridor`.
+    ``2 * radius`` cells wide with round caps (OpenCV's thick pen reaches about half a cell
+    beyond half its width), so every cell within ``radius - 0.5`` of the line is inside and
+    none farther than ``radius + 1``.  OpenCV draws at most 32767 px thick; wider radii fall
+    back to :func:`cells_corridor`.
     """
     route = np.asarray(route_rc, dtype=np.int64).reshape(-1, 2)
     radius = int(radius_cells)
     bbox = _bbox_around(route[:, 0], route[:, 1], radius, shape)
     r0, c0, r1, c1 = bbox
-    if 2 * radius + 1 > 32767:
+    if 2 * radius > 32767:
         return cells_corridor(route, radius, shape)
     canvas = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)
     pts = np.stack([route[:, 1] - c0, route[:, 0] - r0], axis=1).astype(np.int32)
@@ -49,7 +50,7 @@ def polyline_corridor(
     if len(pts) == 1:
         cv2.circle(canvas, (int(pts[0, 0]), int(pts[0, 1])), radius, 1, thickness=-1)
     else:
-        cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, 1, thickness=2 * radius + 1)
+        cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, 1, thickness=max(1, 2 * radius))
     return bbox, canvas.view(bool)
 
 

@@ -245,16 +245,19 @@ def astar_run(
         if stamp[goal] >= open_tag and _key_value(heap[0], buf32, bits) >= g[goal]:
             status = FOUND
             break
-        if expansions >= stop_at:
-            break
         key = _heap_pop(heap, size)
         size -= 1
         u = np.int64(key & _LOW32)
         if stamp[u] == closed_tag:
             continue
-        stamp[u] = closed_tag
         if u == goal:
+            stamp[u] = closed_tag
             continue
+        if expansions >= stop_at:
+            heap = _heap_push(heap, size, key)  # put it back: the run may be resumed
+            size += 1
+            break
+        stamp[u] = closed_tag
         expansions += 1
         gu = g[u]
         ur = u // w

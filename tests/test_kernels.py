@@ -1,0 +1,190 @@
+"""Search and corridor kernels against independent references (scipy, brute force)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
+
+from hophy_store.grid import DIRS
+from planner.kernels import corridor as C
+from planner.kernels import search as K
+
+
+def directed_csr(costs: np.ndarray, mask: np.ndarray | None = None) -> csr_matrix:
+    """The directed move graph of ``costs`` (8, H, W) as a scipy CSR matrix (float64)."""
+    _, h, w = costs.shape
+    r, c = np.mgrid[:h, :w]
+    src, dst, val = [], [], []
+    for k, (dr, dc) in enumerate(DIRS):
+        r2, c2 = r + dr, c + dc
+        ok = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w) & np.isfinite(costs[k])
+        if mask is not None:
+            ok &= mask & mask[np.clip(r2, 0, h - 1), np.clip(c2, 0, w - 1)]
+        src.append((r * w + c)[ok])
+        dst.append((r2 * w + c2)[ok])
+        val.append(costs[k][ok].astype(np.float64))
+    n = h * w
+    return csr_matrix((np.concatenate(val), (np.concatenate(src), np.concatenate(dst))), shape=(n, n))
+
+
+def random_costs(rng: np.random.Generator, h: int, w: int, p_inf: float = 0.15) -> np.ndarray:
+    costs = rng.uniform(0.35, 3.0, (8, h, w)).astype(np.float32)
+    costs[rng.random((8, h, w)) < p_inf] = np.inf
+    wall = rng.integers(1, w - 1)
+    costs[:, :, wall] = np.where(rng.random(h) < 0.8, np.inf, costs[:, :, wall])
+    return costs
+
+
+NO_MASK = np.empty(0, dtype=np.uint8)
+
+
+# ----------------------------------------------------------------------------- heap
+
+
+def test_heap_sorts_like_numpy():
+    rng = np.random.default_rng(1)
+    keys = rng.integers(0, 2**63, 5000, dtype=np.int64).astype(np.uint64)
+    heap = np.empty(4, dtype=np.uint64)  # forces several reallocations
+    for i, k in enumerate(keys):
+        heap = K._heap_push(heap, i, k)
+    out = [K._heap_pop(heap, n) for n in range(len(keys), 0, -1)]
+    np.testing.assert_array_equal(np.array(out, dtype=np.uint64), np.sort(keys))
+
+
+def test_key_rounds_down_and_orders():
+    buf = np.zeros(1, dtype=np.float32)
+    bits = buf.view(np.uint32)
+    rng = np.random.default_rng(2)
+    fs = np.sort(rng.uniform(0, 1e4, 2000))
+    keys = [K._key(f, 7, buf, bits) for f in fs]
+    assert all(a <= b for a, b in zip(keys, keys[1:], strict=False))
+    for f, key in zip(fs, keys, strict=True):
+        v = K._key_value(key, buf, bits)
+        assert v <= f and f - v <= 2 * np.spacing(np.float32(f))
+        assert int(key) & 0xFFFFFFFF == 7
+
+
+# ----------------------------------------------------------------------------- Dijkstra
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("reverse", [False, True])
+def test_dijkstra_matches_scipy(seed, reverse):
+    rng = np.random.default_rng(seed)
+    h, w = 23, 31
+    costs = random_costs(rng, h, w)
+    src = int(rng.integers(0, h * w))
+    got = K.dijkstra(costs.reshape(8, -1), h, w, np.array([src]), NO_MASK, reverse)
+    g = directed_csr(costs)
+    ref = scipy_dijkstra(g.T.tocsr() if reverse else g, indices=src)
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(got[fin], ref[fin], rtol=1e-12)
+
+
+def test_dijkstra_masked_and_multi_source():
+    rng = np.random.default_rng(5)
+    h, w = 20, 20
+    costs = random_costs(rng, h, w, 0.05)
+    mask = rng.random((h, w)) < 0.7
+    srcs = np.flatnonzero(mask.ravel())[:3]
+    got = K.dijkstra(costs.reshape(8, -1), h, w, srcs, mask.ravel().view(np.uint8), False)
+    ref = scipy_dijkstra(directed_csr(costs, mask), indices=srcs, min_only=True)
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(got[fin], ref[fin], rtol=1e-12)
+    assert np.all(np.isinf(got[~mask.ravel()]))
+
+
+def test_dijkstra_exact_with_near_ties():
+    """Costs a few float32 ulps apart: the float32 heap keys cannot order them, the
+    float64 distances (with reopening) must still be exact."""
+    rng = np.random.default_rng(6)
+    h, w = 60, 60
+    base = np.float32(10.0)
+    steps = rng.integers(0, 4, (8, h, w)).astype(np.float32)
+    costs = (base + steps * np.spacing(base)).astype(np.float32)
+    got = K.dijkstra(costs.reshape(8, -1), h, w, np.array([0]), NO_MASK, False)
+    ref = scipy_dijkstra(directed_csr(costs), indices=0)
+    np.testing.assert_allclose(got, ref, rtol=1e-13)
+
+
+# ----------------------------------------------------------------------------- paths
+
+
+def test_trace_path_and_path_cost():
+    w = 5
+    parent = np.full(25, -1, dtype=np.int8)
+    # 0 -> 6 (SE, k=3) -> 7 (E, k=2) -> 2 (N, k=0)
+    parent[6], parent[7], parent[2] = 3, 2, 0
+    path = K.trace_path(2, w, parent)
+    np.testing.assert_array_equal(path, [0, 6, 7, 2])
+    costs = np.arange(8 * 25, dtype=np.float32).reshape(8, 25)
+    assert K.path_cost(costs, w, path) == costs[3, 0] + costs[2, 6] + costs[0, 7]
+    assert K.path_cost(costs, w, np.array([0, 2])) == np.inf  # not a move
+
+
+# ----------------------------------------------------------------------------- corridors
+
+
+def _dist_to_polyline(shape, route):
+    rr, cc = np.mgrid[: shape[0], : shape[1]].astype(np.float64)
+    best = np.full(shape, np.inf)
+    pts = route.astype(np.float64)
+    for (r0, c0), (r1, c1) in zip(pts[:-1], pts[1:], strict=True):
+        dr, dc = r1 - r0, c1 - c0
+        L2 = dr * dr + dc * dc
+        t = np.zeros(shape) if L2 == 0 else np.clip(((rr - r0) * dr + (cc - c0) * dc) / L2, 0, 1)
+        best = np.minimum(best, np.hypot(rr - (r0 + t * dr), cc - (c0 + t * dc)))
+    return best
+
+
+@pytest.mark.parametrize("radius", [1, 3, 8, 25])
+def test_polyline_corridor_within_one_cell_of_exact(radius):
+    shape = (60, 70)
+    route = np.array([[5, 5], [20, 40], [50, 45], [50, 60]])
+    bbox, sub = C.polyline_corridor(route, radius, shape)
+    mask = C.full_mask(bbox, sub, shape)
+    d = _dist_to_polyline(shape, route)
+    assert mask[d <= radius - 0.5].all()
+    assert not mask[d > radius + 1].any()
+    assert mask[route[:, 0], route[:, 1]].all()
+
+
+def test_polyline_corridor_single_point_and_edges():
+    shape = (10, 10)
+    bbox, sub = C.polyline_corridor(np.array([[0, 0], [0, 0]]), 2, shape)
+    assert bbox == (0, 0, 3, 3)
+    mask = C.full_mask(bbox, sub, shape)
+    rr, cc = np.mgrid[:10, :10]
+    np.testing.assert_array_equal(mask, rr**2 + cc**2 <= 4)
+
+
+def test_cells_corridor_is_exact_euclidean():
+    rng = np.random.default_rng(3)
+    shape = (40, 50)
+    cells = np.stack([rng.integers(0, 40, 6), rng.integers(0, 50, 6)], axis=1)
+    bbox, sub = C.cells_corridor(cells, 5.5, shape)
+    mask = C.full_mask(bbox, sub, shape)
+    rr, cc = np.mgrid[:40, :50]
+    d2 = np.min([(rr - r) ** 2 + (cc - c) ** 2 for r, c in cells], axis=0)
+    np.testing.assert_array_equal(mask, d2 <= 5.5**2)
+
+
+def test_node_corridor_matches_brute_force():
+    rng = np.random.default_rng(4)
+    shape = (30, 40)
+    node_of_cell = (rng.integers(0, 12, (6, 8)).repeat(5, 0).repeat(5, 1)).astype(np.int32)
+    node_of_cell[0, :] = -1
+    ids = np.array([2, 7])
+    bbox, sub = C.node_corridor(node_of_cell, ids, 3.0)
+    mask = C.full_mask(bbox, sub, shape)
+    member = np.isin(node_of_cell, ids)
+    rr, cc = np.mgrid[:30, :40]
+    mr, mc = np.nonzero(member)
+    d2 = np.min((rr[..., None] - mr) ** 2 + (cc[..., None] - mc) ** 2, axis=-1)
+    np.testing.assert_array_equal(mask, d2 <= 9)
+    empty_bbox, empty = C.node_corridor(node_of_cell, np.array([99]), 3.0)
+    assert empty_bbox == (0, 0, 0, 0) and empty.size == 0
