@@ -109,7 +109,7 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
                               "a_min": b.a_min, **overrides}, preset="custom")
     t0 = time.perf_counter()
     report = build_store(store_path, map_name=name or map_name, terrain=terrain, params=base,
-                         agents=load_catalog(), overwrite=overwrite, progress=not quiet,
+                         agents=list(load_catalog().values()), overwrite=overwrite, progress=not quiet,
                          log=_log(quiet or as_json))
     out = {**report.to_dict(), "total_s": round(time.perf_counter() - t0, 3)}
     _emit(out, as_json, lambda o: (
@@ -195,6 +195,96 @@ def maps_cmd(as_json: bool) -> None:
         f"{m['name']:<12} {m['preset']:<9} {m['description']}" for m in o["maps"]))
 
 
+# -- query -------------------------------------------------------------------------------------
+
+def _cli_point(text: str, crs: str, what: str) -> tuple[float, float]:
+    """CLI points are X,Y; with --crs cell, X is the column and Y the row."""
+    from planner.coords import _pair
+
+    x, y = _pair(text, what)
+    return (y, x) if crs == "cell" else (x, y)
+
+
+def _read_pairs(path: str, crs: str) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+    import csv
+
+    from hophy_store.errors import InputError
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"pairs file {path} does not exist")
+    with p.open(newline="") as f:
+        reader = csv.DictReader(f)
+        need = {"sx", "sy", "gx", "gy"}
+        if not reader.fieldnames or not need <= set(reader.fieldnames):
+            raise InputError(f"pairs file {path} needs the header sx,sy,gx,gy "
+                             f"(got {reader.fieldnames})")
+        out = []
+        for i, row in enumerate(reader, start=2):
+            try:
+                sx, sy, gx, gy = (float(row[k]) for k in ("sx", "sy", "gx", "gy"))
+            except (TypeError, ValueError):
+                raise InputError(f"{path}:{i}: sx,sy,gx,gy must be numbers, got {row}") from None
+            if crs == "cell":
+                out.append(((sy, sx), (gy, gx)))
+            else:
+                out.append(((sx, sy), (gx, gy)))
+    return out
+
+
+@main.command()
+@click.argument("store", type=click.Path(dir_okay=False))
+@click.option("--start", help="Start X,Y (with --crs cell: column,row).")
+@click.option("--goal", help="Goal X,Y (with --crs cell: column,row).")
+@click.option("--pairs", "pairs_file", type=click.Path(dir_okay=False),
+              help="CSV with header sx,sy,gx,gy: many queries in one process, one JSON line each.")
+@click.option("--crs", type=click.Choice(["cell", "map", "lonlat"]), default="cell",
+              show_default=True, help="Coordinate system of the points.")
+@click.option("--agent", default="jackal", show_default=True, help="Agent name in the store.")
+@click.option("--method", type=click.Choice(["hophy", "astar"]), default="hophy",
+              show_default=True, help="hophy (hierarchical) or astar (full-grid oracle).")
+@click.option("--time-limit", "time_limit_s", type=float, help="Seconds per query (TIMEOUT status).")
+@click.option("--geojson", "geojson_out", type=click.Path(dir_okay=False),
+              help="Write the path(s) as a GeoJSON FeatureCollection.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object per query.")
+def query(store: str, start: str | None, goal: str | None, pairs_file: str | None, crs: str,
+          agent: str, method: str, time_limit_s: float | None, geojson_out: str | None,
+          as_json: bool) -> None:
+    """Plan a path (or many with --pairs) and print cost, length, time and energy."""
+    from planner import Planner
+
+    from .costmodel import MLPCostModel
+
+    if pairs_file is None and (start is None or goal is None):
+        raise click.UsageError("give --start and --goal, or --pairs FILE.csv")
+    if pairs_file is not None and (start is not None or goal is not None):
+        raise click.UsageError("give either --start/--goal or --pairs, not both")
+    pairs = (_read_pairs(pairs_file, crs) if pairs_file else
+             [(_cli_point(start, crs, "start"), _cli_point(goal, crs, "goal"))])
+    planner = Planner(store, MLPCostModel(), agent)
+    features = []
+    for s, g in pairs:
+        path = planner.query(s, g, crs=crs, method=method, time_limit_s=time_limit_s)
+        features.append(path.to_geojson())
+        d = path.to_dict(with_path=True)
+        if as_json or pairs_file:
+            click.echo(json.dumps(d, default=_json_default))
+        else:
+            click.echo(_path_text(d))
+    if geojson_out:
+        Path(geojson_out).write_text(json.dumps({"type": "FeatureCollection",
+                                                 "features": features}))
+
+
+def _path_text(d: dict[str, Any]) -> str:
+    if not d["feasible"]:
+        return f"{d['status']}: {d.get('message', '')} ({d['query_ms']:.1f} ms)"
+    return (f"{d['status']} {d['method']} path for {d['agent']}: cost {d['cost']:.3f}, "
+            f"{d['length_m']:.0f} m, {d['time_s']:.0f} s, energy {d['energy']:.0f} J, "
+            f"{len(d['path_cells'])} cells, {d['query_ms']:.1f} ms, "
+            f"{d['expansions']} expansions")
+
+
 # -- demo ----------------------------------------------------------------------------------------
 
 @main.command()
@@ -218,7 +308,7 @@ def demo(map_names: tuple[str, ...], out_dir: str, as_json: bool) -> None:
     for name in map_names:
         map_spec(name)  # unknown names fail before any work
         path = out / f"{name}.duckdb"
-        rep = build_store(path, map_name=name, agents=load_catalog(), overwrite=True,
+        rep = build_store(path, map_name=name, agents=list(load_catalog().values()), overwrite=True,
                           progress=not as_json, log=log)
         with open_store(path) as s:
             by_class = s.sql(

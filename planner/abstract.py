@@ -52,7 +52,7 @@ class AbstractGraph:
         ok = flat >= 0
         costs = np.full((8, flat.size), np.inf, dtype=np.float64)
         if ok.any():
-            costs[:, ok] = model.costs_at(inputs, self.agent, flat[ok])
+            costs[:, ok] = model.cell_costs(inputs, self.agent, flat[ok])
         from hophy_store.grid import DIR_LEN
 
         per_m = costs / (DIR_LEN[:, None] * self.cell_size_m)

@@ -61,8 +61,8 @@ class CostModel(Protocol):
         """
         ...
 
-    def costs_at(self, inputs: CellInputs, agent: AgentSpec, flat: np.ndarray) -> np.ndarray:
-        """Costs ``(8, n)`` float32 of leaving each cell ``flat[i]`` (flat index r*W + c)."""
+    def cell_costs(self, inputs: CellInputs, agent: AgentSpec, cells: np.ndarray) -> np.ndarray:
+        """Costs ``(8, n)`` float32 of leaving each cell ``cells[i]`` (flat index r*W + c)."""
         ...
 
     def move_terms(
