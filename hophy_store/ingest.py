@@ -68,8 +68,8 @@ _EARTH_RADIUS_M: float = 6_371_008.8
 _OUTSIDE: int = -1  # land-cover fill outside the source raster (codes are read as int32)
 _GRADE_METHOD = (
     "Horn (1981) 3x3 weighted finite differences, 100*|grad z|; a missing neighbour (nodata "
-    "or off-grid) is extrapolated linearly through the centre from its opposite neighbour, "
-    "or set to the centre value if that is missing too"
+    "or off-grid) is extrapolated on the plane through the centre with the axial slopes "
+    "(central difference, else one-sided, else flat)"
 )
 _ROUGHNESS_METHOD = (
     "RMS residual (m) of the 3x3 window to its least-squares plane, same neighbour filling"
@@ -99,12 +99,23 @@ class _Raster:
     @property
     def bounds(self) -> tuple[float, float, float, float]:
         h, w = self.shape
-        x0, y0 = self.transform * (0, 0)
-        x1, y1 = self.transform * (w, h)
+        x0, y0 = _apply(self.transform, 0, 0)
+        x1, y1 = _apply(self.transform, w, h)
         return (min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1))
 
     def lonlat_bounds(self) -> tuple[float, float, float, float]:
         return transform_bounds(self.crs, "EPSG:4326", *self.bounds, densify_pts=21)
+
+
+def _apply(t: Affine, x: float, y: float) -> tuple[float, float]:
+    """Affine ``t`` applied to the point (x, y) (spelled out: affine's operators changed)."""
+    return t.a * x + t.b * y + t.c, t.d * x + t.e * y + t.f
+
+
+def _shift(t: Affine, cols: int, rows: int) -> Affine:
+    """The transform of the same grid starting ``cols``/``rows`` cells further in."""
+    x, y = _apply(t, cols, rows)
+    return Affine(t.a, t.b, x, t.d, t.e, y)
 
 
 def _sha256(path: Path) -> str:
@@ -351,12 +362,12 @@ def _exact_grid(ref: _Raster, bbox_lonlat: tuple[float, float, float, float] | N
     if bbox_lonlat is not None:
         box = transform_bounds("EPSG:4326", ref.crs, *bbox_lonlat, densify_pts=21)
         inv = ~ref.transform
-        cols, rows = zip(*(inv * (x, y) for x in (box[0], box[2]) for y in (box[1], box[3])))
+        cols, rows = zip(*(_apply(inv, x, y) for x in (box[0], box[2]) for y in (box[1], box[3])))
         c0, c1 = max(0, math.floor(min(cols))), min(w, math.ceil(max(cols)))
         r0, r1 = max(0, math.floor(min(rows))), min(h, math.ceil(max(rows)))
         if c0 >= c1 or r0 >= r1:
             raise RasterError(f"bbox_lonlat {bbox_lonlat} does not overlap {ref.path}")
-    transform = ref.transform * Affine.translation(c0, r0)
+    transform = _shift(ref.transform, c0, r0)
     how = f"the {ref.role}'s own grid{' cut by bbox' if bbox_lonlat else ''} (no resampling)"
     return GridPlan(ref.crs, transform, r1 - r0, c1 - c0, dx * f, dy * f, how)
 
@@ -415,7 +426,7 @@ def _warp(
 
 
 def _subgrid_offset(r: _Raster, plan: GridPlan) -> tuple[int, int] | None:
-    col, row = ~r.transform * (plan.transform.c, plan.transform.f)
+    col, row = _apply(~r.transform, plan.transform.c, plan.transform.f)
     r0, c0 = int(round(row)), int(round(col))
     aligned = abs(row - r0) < 1e-6 and abs(col - c0) < 1e-6
     inside = r0 >= 0 and c0 >= 0 and r0 + plan.height <= r.shape[0] and c0 + plan.width <= r.shape[1]
@@ -433,23 +444,37 @@ _NEIGHBOURS: tuple[tuple[int, int], ...] = (
 def _filled_neighbours(
     zp: np.ndarray, nan_p: np.ndarray, r0: int, r1: int
 ) -> tuple[np.ndarray, dict]:
-    """Centre block and its 8 neighbour blocks (rows r0..r1 of the unpadded grid), with missing
-    neighbours extrapolated through the centre from the opposite one."""
+    """Centre block and its 8 neighbour blocks (rows r0..r1 of the unpadded grid); a missing
+    neighbour is extrapolated on the plane through the centre whose slopes come from the
+    axial neighbours (central difference if both exist, one-sided if one, flat if none)."""
     w = zp.shape[1] - 2
     centre = zp[r0 + 1 : r1 + 1, 1 : w + 1]
-    raw = {
-        (dr, dc): zp[r0 + 1 + dr : r1 + 1 + dr, 1 + dc : w + 1 + dc] for dr, dc in _NEIGHBOURS
-    }
+
+    def view(a: np.ndarray, dr: int, dc: int) -> np.ndarray:
+        return a[r0 + 1 + dr : r1 + 1 + dr, 1 + dc : w + 1 + dc]
+
+    raw = {k: view(zp, *k) for k in _NEIGHBOURS}
+    miss = {k: view(nan_p, *k) for k in _NEIGHBOURS}
+    if not any(m.any() for m in miss.values()):
+        return centre, raw
+    slope_c = _axial_slope(centre, raw[(0, -1)], raw[(0, 1)], miss[(0, -1)], miss[(0, 1)])
+    slope_r = _axial_slope(centre, raw[(-1, 0)], raw[(1, 0)], miss[(-1, 0)], miss[(1, 0)])
     filled = {}
     for (dr, dc), n in raw.items():
-        miss = nan_p[r0 + 1 + dr : r1 + 1 + dr, 1 + dc : w + 1 + dc]
-        if not miss.any():
-            filled[(dr, dc)] = n
-            continue
-        opp = raw[(-dr, -dc)]
-        guess = np.where(np.isnan(opp), centre, 2.0 * centre - opp)
-        filled[(dr, dc)] = np.where(miss, guess, n)
+        m = miss[(dr, dc)]
+        filled[(dr, dc)] = np.where(m, centre + dr * slope_r + dc * slope_c, n) if m.any() else n
     return centre, filled
+
+
+def _axial_slope(
+    c: np.ndarray, lo: np.ndarray, hi: np.ndarray, lo_miss: np.ndarray, hi_miss: np.ndarray
+) -> np.ndarray:
+    """Elevation change per cell along one axis from the neighbours at -1 and +1."""
+    both = (hi - lo) / 2.0
+    only_hi = hi - c
+    only_lo = c - lo
+    out = np.where(lo_miss, np.where(hi_miss, 0.0, only_hi), np.where(hi_miss, only_lo, both))
+    return out
 
 
 def _padded(elev: np.ndarray) -> np.ndarray:
