@@ -3,7 +3,7 @@
 Steps (all in :func:`load_terrain`):
 
 1. Read both rasters (band 1) with rasterio; nodata, NaN and +-inf elevations are no data.
-2. Choose the target grid (:func:`plan_grid`): a projected metric CRS (the one given, the
+2. Choose the target grid (``_plan_grid``): a projected metric CRS (the one given, the
    reference raster's own if it is metric, else the WGS84 UTM zone of the map centre,
    EPSG 326zz north / 327zz south), a square cell size (given, else the reference raster's
    converted to metres) and an extent (the reference raster's footprint, or where both
@@ -44,11 +44,9 @@ from .terrain import HOPHY_CLASSES, Terrain
 
 __all__ = [
     "load_terrain",
-    "plan_grid",
     "utm_epsg",
     "grade_pct_horn",
     "roughness_plane_rms",
-    "GridPlan",
     "MIN_OVERLAP_FRACTION",
     "MIN_VALID_SIDE",
     "ELEVATION_RANGE_M",
@@ -271,7 +269,7 @@ def _pixel_size_m(r: _Raster) -> tuple[float, float]:
     return px * f, py * f
 
 
-def plan_grid(
+def _plan_grid(
     dem: _Raster,
     lc: _Raster | None,
     *,
@@ -284,9 +282,8 @@ def plan_grid(
     ref = lc if (grid_from == "landcover" and lc is not None) else dem
     if grid_from == "landcover" and lc is None:
         raise InputError("grid_from='landcover' needs a land-cover raster")
-    extent_ll = ref.lonlat_bounds() if grid_from != "auto" or lc is None else _check_overlap(dem, lc)
-    if grid_from != "auto" and lc is not None:
-        _check_overlap(dem, lc)
+    overlap_ll = _check_overlap(dem, lc) if lc is not None else None
+    extent_ll = overlap_ll if grid_from == "auto" and overlap_ll else ref.lonlat_bounds()
     if bbox_lonlat is not None:
         extent_ll = _cut_bbox(extent_ll, bbox_lonlat)
     exact = crs is None and cell_size_m is None and _is_metric(ref.crs) and grid_from != "auto"
@@ -299,7 +296,9 @@ def plan_grid(
         how_cs = "the DEM's pixel size in metres (geometric mean of x and y)"
     else:
         if not (cell_size_m > 0 and math.isfinite(cell_size_m)):
-            raise InputError(f"cell_size_m must be a positive number of metres, got {cell_size_m!r}")
+            raise InputError(
+                f"cell_size_m must be a positive number of metres, got {cell_size_m!r}"
+            )
         cs, how_cs = float(cell_size_m), "given"
     if grid_from == "auto" or bbox_lonlat is not None:
         box = transform_bounds("EPSG:4326", target, *extent_ll, densify_pts=21)
@@ -308,7 +307,8 @@ def plan_grid(
     x0, y0 = math.floor(box[0] / cs) * cs, math.floor(box[1] / cs) * cs
     x1, y1 = math.ceil(box[2] / cs) * cs, math.ceil(box[3] / cs) * cs
     width, height = int(round((x1 - x0) / cs)), int(round((y1 - y0) / cs))
-    what = "both rasters' overlap" if grid_from == "auto" and lc is not None else f"the {ref.role}'s footprint"
+    auto_overlap = grid_from == "auto" and lc is not None
+    what = "both rasters' overlap" if auto_overlap else f"the {ref.role}'s footprint"
     how = f"{what}{' cut by bbox' if bbox_lonlat else ''}; cell {cs:g} m ({how_cs})"
     return GridPlan(target, Affine(cs, 0.0, x0, 0.0, -cs, y1), height, width, cs, cs, how)
 
@@ -439,31 +439,84 @@ def _subgrid_offset(r: _Raster, plan: GridPlan) -> tuple[int, int] | None:
 _NEIGHBOURS: tuple[tuple[int, int], ...] = (
     (-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1),
 )
+Window = dict[tuple[int, int], np.ndarray]
 
 
-def _filled_neighbours(
-    zp: np.ndarray, nan_p: np.ndarray, r0: int, r1: int
-) -> tuple[np.ndarray, dict]:
-    """Centre block and its 8 neighbour blocks (rows r0..r1 of the unpadded grid); a missing
-    neighbour is extrapolated on the plane through the centre whose slopes come from the
-    axial neighbours (central difference if both exist, one-sided if one, flat if none)."""
-    w = zp.shape[1] - 2
-    centre = zp[r0 + 1 : r1 + 1, 1 : w + 1]
+def grade_pct_horn(elev_m: np.ndarray, dx_m: float, dy_m: float) -> np.ndarray:
+    """Slope magnitude in percent (100 * |grad z|) by Horn's 3x3 method; NaN where elevation is
+    NaN.  ``dx_m``/``dy_m``: column / row spacing in metres.  A missing neighbour (NaN or off
+    the grid) is extrapolated on the plane through the centre with the axial slopes, so the
+    result is exact on planes everywhere, borders and holes included."""
+    return _derivatives(elev_m, dx_m, dy_m)[0]
 
-    def view(a: np.ndarray, dr: int, dc: int) -> np.ndarray:
-        return a[r0 + 1 + dr : r1 + 1 + dr, 1 + dc : w + 1 + dc]
 
-    raw = {k: view(zp, *k) for k in _NEIGHBOURS}
-    miss = {k: view(nan_p, *k) for k in _NEIGHBOURS}
-    if not any(m.any() for m in miss.values()):
-        return centre, raw
+def roughness_plane_rms(elev_m: np.ndarray) -> np.ndarray:
+    """Roughness in metres: RMS residual of each 3x3 window to its least-squares plane (0 on a
+    plane; independent of cell size); NaN where elevation is NaN.  Missing neighbours are
+    filled as in :func:`grade_pct_horn`."""
+    return _derivatives(elev_m, 1.0, 1.0)[1]
+
+
+def _derivatives(elev_m: np.ndarray, dx_m: float, dy_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(grade_pct, roughness_m) as float32.  Interior cells in row blocks with plain slicing;
+    the few cells whose window touches a missing value are redone on gathered windows."""
+    elev = np.asarray(elev_m)
+    # float32 input is worked in float32 (half the memory traffic; offsets from the centre
+    # keep the roughness sums well inside its precision); anything else in float64.
+    work = np.float32 if elev.dtype == np.float32 else np.float64
+    h, w = elev.shape
+    zp = np.full((h + 2, w + 2), np.nan, dtype=work)
+    zp[1:-1, 1:-1] = elev
+    grade = np.empty((h, w), dtype=np.float32)
+    rough = np.empty((h, w), dtype=np.float32)
+    for r0 in range(0, h, _BLOCK_ROWS):
+        r1 = min(h, r0 + _BLOCK_ROWS)
+        centre = zp[r0 + 1 : r1 + 1, 1 : w + 1]
+        win = {(dr, dc): zp[r0 + 1 + dr : r1 + 1 + dr, 1 + dc : w + 1 + dc] for dr, dc in _NEIGHBOURS}
+        grade[r0:r1], rough[r0:r1] = _window_terms(centre, win, dx_m, dy_m)
+    # NaN spreads from a missing neighbour: those cells (with an elevation) get filled windows.
+    rows, cols = np.nonzero(np.isnan(grade) & np.isfinite(elev))
+    if rows.size:
+        centre = zp[rows + 1, cols + 1]
+        raw = {(dr, dc): zp[rows + 1 + dr, cols + 1 + dc] for dr, dc in _NEIGHBOURS}
+        grade[rows, cols], rough[rows, cols] = _window_terms(centre, _fill(centre, raw), dx_m, dy_m)
+    return grade, rough
+
+
+def _window_terms(
+    centre: np.ndarray, n: Window, dx_m: float, dy_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Horn grade (%) and plane-residual RMS (m) from a centre and its 8 neighbours."""
+    # Work on offsets from the centre: the weights of every sum below add up to zero, so the
+    # results are unchanged, and float32 keeps full precision at 4000 m elevations.
+    d = {k: v - centre for k, v in n.items()}
+    ex = (d[(-1, 1)] + 2 * d[(0, 1)] + d[(1, 1)]) - (d[(-1, -1)] + 2 * d[(0, -1)] + d[(1, -1)])
+    ey = (d[(1, -1)] + 2 * d[(1, 0)] + d[(1, 1)]) - (d[(-1, -1)] + 2 * d[(-1, 0)] + d[(-1, 1)])
+    gx, gy = ex / (8 * dx_m), ey / (8 * dy_m)
+    grade = 100.0 * np.sqrt(gx * gx + gy * gy)
+    # Least-squares plane over the 9 cells at x, y in {-1, 0, 1}: sum x^2 = sum y^2 = 6, the
+    # plane's x / y coefficients are sum(x d) / 6, sum(y d) / 6, its mean sum(d) / 9.
+    s1 = np.zeros_like(centre)
+    s2 = np.zeros_like(centre)
+    for v in d.values():
+        s1 += v
+        s2 += v * v
+    sx = (d[(-1, 1)] + d[(0, 1)] + d[(1, 1)]) - (d[(-1, -1)] + d[(0, -1)] + d[(1, -1)])
+    sy = (d[(1, -1)] + d[(1, 0)] + d[(1, 1)]) - (d[(-1, -1)] + d[(-1, 0)] + d[(-1, 1)])
+    rss = s2 - s1 * s1 / 9.0 - sx * sx / 6.0 - sy * sy / 6.0
+    return grade, np.sqrt(np.maximum(rss, 0.0) / 9.0)
+
+
+def _fill(centre: np.ndarray, raw: Window) -> Window:
+    """Missing neighbours extrapolated on the plane through the centre whose slopes come from
+    the axial neighbours (central difference if both exist, one-sided if one, flat if none)."""
+    miss = {k: np.isnan(v) for k, v in raw.items()}
     slope_c = _axial_slope(centre, raw[(0, -1)], raw[(0, 1)], miss[(0, -1)], miss[(0, 1)])
     slope_r = _axial_slope(centre, raw[(-1, 0)], raw[(1, 0)], miss[(-1, 0)], miss[(1, 0)])
-    filled = {}
-    for (dr, dc), n in raw.items():
-        m = miss[(dr, dc)]
-        filled[(dr, dc)] = np.where(m, centre + dr * slope_r + dc * slope_c, n) if m.any() else n
-    return centre, filled
+    return {
+        (dr, dc): np.where(miss[(dr, dc)], centre + dr * slope_r + dc * slope_c, v)
+        for (dr, dc), v in raw.items()
+    }
 
 
 def _axial_slope(
@@ -471,71 +524,7 @@ def _axial_slope(
 ) -> np.ndarray:
     """Elevation change per cell along one axis from the neighbours at -1 and +1."""
     both = (hi - lo) / 2.0
-    only_hi = hi - c
-    only_lo = c - lo
-    out = np.where(lo_miss, np.where(hi_miss, 0.0, only_hi), np.where(hi_miss, only_lo, both))
-    return out
-
-
-def _padded(elev: np.ndarray) -> np.ndarray:
-    zp = np.full((elev.shape[0] + 2, elev.shape[1] + 2), np.nan, dtype=np.float64)
-    zp[1:-1, 1:-1] = elev
-    return zp
-
-
-def grade_pct_horn(elev_m: np.ndarray, dx_m: float, dy_m: float) -> np.ndarray:
-    """Slope magnitude in percent (100 * |grad z|) by Horn's 3x3 method; NaN where elevation is
-    NaN.  ``dx_m``/``dy_m``: column / row spacing in metres.  Exact on planes, borders included
-    (missing neighbours are extrapolated, see the module docstring)."""
-    return _derivatives(elev_m, dx_m, dy_m, want_roughness=False)[0]
-
-
-def roughness_plane_rms(elev_m: np.ndarray) -> np.ndarray:
-    """Roughness in metres: RMS residual of each 3x3 window to its least-squares plane (0 on a
-    plane; independent of cell size); NaN where elevation is NaN."""
-    return _derivatives(elev_m, 1.0, 1.0, want_roughness=True)[1]
-
-
-def _derivatives(
-    elev_m: np.ndarray, dx_m: float, dy_m: float, *, want_roughness: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
-    elev = np.asarray(elev_m, dtype=np.float64)
-    h, w = elev.shape
-    zp = _padded(elev)
-    nan_p = np.isnan(zp)
-    grade = np.full((h, w), np.nan, dtype=np.float32)
-    rough = np.full((h, w), np.nan, dtype=np.float32)
-    for r0 in range(0, h, _BLOCK_ROWS):
-        r1 = min(h, r0 + _BLOCK_ROWS)
-        centre, n = _filled_neighbours(zp, nan_p, r0, r1)
-        gx = ((n[(-1, 1)] + 2 * n[(0, 1)] + n[(1, 1)]) - (n[(-1, -1)] + 2 * n[(0, -1)] + n[(1, -1)])) / (8 * dx_m)
-        gy = ((n[(1, -1)] + 2 * n[(1, 0)] + n[(1, 1)]) - (n[(-1, -1)] + 2 * n[(-1, 0)] + n[(-1, 1)])) / (8 * dy_m)
-        grade[r0:r1] = 100.0 * np.sqrt(gx * gx + gy * gy)
-        if want_roughness:
-            rough[r0:r1] = _plane_rms(centre, n)
-    bad = np.isnan(elev)
-    grade[bad] = np.nan
-    rough[bad] = np.nan
-    return grade, rough
-
-
-def _plane_rms(centre: np.ndarray, n: dict) -> np.ndarray:
-    # Offsets from the centre keep the sums small (no cancellation at 4000 m elevations).
-    s1 = np.zeros_like(centre)
-    sx = np.zeros_like(centre)
-    sy = np.zeros_like(centre)
-    s2 = np.zeros_like(centre)
-    for (dr, dc), v in n.items():
-        d = v - centre
-        s1 += d
-        s2 += d * d
-        if dc:
-            sx += dc * d
-        if dr:
-            sy += dr * d
-    # Least-squares plane over the 9 cells at x, y in {-1, 0, 1}: sum x^2 = sum y^2 = 6.
-    rss = s2 - s1 * s1 / 9.0 - sx * sx / 6.0 - sy * sy / 6.0
-    return np.sqrt(np.maximum(rss, 0.0) / 9.0)
+    return np.where(lo_miss, np.where(hi_miss, 0.0, hi - c), np.where(hi_miss, c - lo, both))
 
 
 # --------------------------------------------------------------------------- the entry point
@@ -587,7 +576,7 @@ def load_terrain(
             f"DEM-only input ({dem.path}) needs default_class= one of {list(HOPHY_CLASSES)}, "
             "or a land-cover raster"
         )
-    plan = plan_grid(
+    plan = _plan_grid(
         dem, lc, crs=crs, cell_size_m=cell_size_m, grid_from=grid_from, bbox_lonlat=bbox_lonlat
     )
     elev = _warp(z_src, dem, plan, Resampling.bilinear, np.float32, np.nan, np.nan)
@@ -599,8 +588,10 @@ def load_terrain(
     landcover[~valid] = 0
     for layer in (elev, grade, rough):
         layer[~valid] = np.nan
-    grid = Grid(plan.height, plan.width, tuple(plan.transform)[:6], _crs_string(plan.crs), plan.cell_size_m)
-    source = _provenance(dem, lc, leg, plan, default_class, bbox_lonlat, n_nonfinite, time.perf_counter() - t0)
+    transform = tuple(plan.transform)[:6]
+    grid = Grid(plan.height, plan.width, transform, _crs_string(plan.crs), plan.cell_size_m)
+    seconds = time.perf_counter() - t0
+    source = _provenance(dem, lc, leg, plan, default_class, bbox_lonlat, n_nonfinite, seconds)
     return Terrain(grid, elev, landcover, grade, rough, valid, source)
 
 

@@ -44,7 +44,9 @@ def data_dir() -> Path:
     if env:
         path = Path(env).expanduser()
         if not (path / MAPS_FILE).is_file():
-            raise InputError(f"HOPHY_DATA={env} holds no {MAPS_FILE}; point it at HOPHY's data/ folder")
+            raise InputError(
+                f"HOPHY_DATA={env} holds no {MAPS_FILE}; point it at HOPHY's data/ folder"
+            )
         return path
     path = Path(__file__).resolve().parent.parent / "data"
     if not (path / MAPS_FILE).is_file():
@@ -79,16 +81,16 @@ class MapSpec:
     def __post_init__(self) -> None:
         where = f"map {self.name!r}"
         if self.grid_from not in _GRID_FROM:
-            raise InputError(f"{where}: grid_from must be one of {_GRID_FROM}, got {self.grid_from!r}")
-        if self.cell_size_m is not None and not (
-            isinstance(self.cell_size_m, (int, float)) and math.isfinite(self.cell_size_m) and self.cell_size_m > 0
-        ):
-            raise InputError(f"{where}: cell_size_m must be a positive number, got {self.cell_size_m!r}")
+            raise InputError(f"{where}: grid_from must be one of {_GRID_FROM}: {self.grid_from!r}")
+        cs = self.cell_size_m
+        if cs is not None and not (isinstance(cs, (int, float)) and math.isfinite(cs) and cs > 0):
+            raise InputError(f"{where}: cell_size_m must be a positive number, got {cs!r}")
         if self.preset not in PRESETS:
-            raise InputError(f"{where}: preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+            raise InputError(f"{where}: preset must be one of {sorted(PRESETS)}: {self.preset!r}")
         if self.default_class is not None and self.default_class not in HOPHY_CLASSES:
             raise InputError(
-                f"{where}: default_class must be one of {list(HOPHY_CLASSES)}, got {self.default_class!r}"
+                f"{where}: default_class must be one of {list(HOPHY_CLASSES)}: "
+                f"{self.default_class!r}"
             )
         if self.landcover_path is None and self.default_class is None:
             raise InputError(f"{where}: a DEM-only map needs default_class")
