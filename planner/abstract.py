@@ -15,6 +15,8 @@ from .kernels.graph import csr_astar, node_representatives, sample_cells_per_nod
 
 #: Cells sampled per GSNode to estimate its cost per metre.
 SAMPLES_PER_NODE = 12
+#: Weight multiplier on edges into nodes the filter excludes, when no feasible route exists.
+SOFT_PENALTY = 10.0
 
 
 @dataclass(frozen=True)
@@ -39,8 +41,8 @@ class AbstractGraph:
         flat_nodes = h.node_of_cell.ravel()
         self.rep_cell = node_representatives(flat_nodes, h.node_centroid_rc, width)
         self.rate = self._node_rates(model, inputs, flat_nodes)
-        self.allowed = self.filter()
         self._build_graphs()
+        self.refresh()
 
     # -- weights -----------------------------------------------------------------------------
     def _node_rates(self, model: CostModel, inputs: CellInputs, flat_nodes: np.ndarray
@@ -105,13 +107,41 @@ class AbstractGraph:
     def refresh(self) -> None:
         """Recompute the filter after a context change (weights stay: they guide only)."""
         self.allowed = self.filter()
+        self._components()
+
+    def _components(self) -> None:
+        """Connected components of the graph induced by the allowed nodes (-1: not allowed)."""
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        h = self.h
+        keep = self.allowed[h.edge_src] & self.allowed[h.edge_dst]
+        g = csr_matrix((np.ones(int(keep.sum()), dtype=np.int8),
+                        (h.edge_src[keep], h.edge_dst[keep])), shape=(h.n_nodes, h.n_nodes))
+        _, comp = connected_components(g, directed=False)
+        self.component = np.where(self.allowed, comp, -1)
+        # the soft graph: excluded nodes stay usable at a penalty, so a route always exists
+        # where the GSNode graph connects the endpoints
+        indptr, indices, w, order = self.node_csr
+        penalty = np.where(self.allowed[indices], 1.0, SOFT_PENALTY)
+        self.soft_weights = w * penalty
+
+    def _reach(self, node: int) -> set[int]:
+        """Components of the allowed graph that ``node`` touches (itself or a neighbour)."""
+        indptr, indices, _, _ = self.node_csr
+        comps = {int(c) for c in self.component[indices[indptr[node]:indptr[node + 1]]] if c >= 0}
+        if self.component[node] >= 0:
+            comps.add(int(self.component[node]))
+        return comps
 
     # -- routing -----------------------------------------------------------------------------
-    def _node_search(self, allowed: np.ndarray, ns: int, ng: int) -> np.ndarray:
+    def _node_search(self, allowed: np.ndarray, ns: int, ng: int,
+                     weights: np.ndarray | None = None) -> np.ndarray:
         indptr, indices, w, _ = self.node_csr
         cr = self.h.node_centroid_rc
         hh = np.hypot(*(cr - cr[ng]).T) * self.cell_size_m * self.min_rate
-        _, path = csr_astar(indptr, indices, w, allowed, hh, np.array([ns]), np.array([ng]))
+        _, path = csr_astar(indptr, indices, w if weights is None else weights, allowed, hh,
+                            np.array([ns]), np.array([ng]))
         return path
 
     def _coarse_search(self, allowed_regions: np.ndarray, cs: int, cg: int) -> np.ndarray:
@@ -131,26 +161,32 @@ class AbstractGraph:
             sel[np.concatenate(nb)] = True
         return np.flatnonzero(sel)
 
-    def route(self, ns: int, ng: int, *, coarse: bool = True, widen_steps: int = 2
+    def route(self, ns: int, ng: int, *, coarse: bool = True, widen_steps: int = 1
               ) -> AbstractRoute:
-        """GSNode route from ``ns`` to ``ng`` through feasible nodes (paper Alg. 2).
+        """GSNode route from ``ns`` to ``ng`` (paper Alg. 2).
 
-        Tries the coarse corridor, then neighbour rings, then every feasible node, then every
-        node; returns an empty route when the graph does not connect them (the pixel search
-        then decides)."""
+        Feasible nodes only (the endpoints always count): first inside the coarse route's
+        regions, widened by ``widen_steps`` rings of neighbouring regions, then anywhere.  When
+        the feasible nodes do not connect the endpoints (checked in O(degree) from the
+        precomputed components), excluded nodes are used at a penalty; an empty route means
+        the GSNode graph does not connect them at all (the pixel search then decides)."""
         h = self.h
-        allowed = self.allowed.copy()
-        allowed[[ns, ng]] = True
-        cs, cg = int(h.node_coarse[ns]), int(h.node_coarse[ng])
-        regions = np.zeros(0, dtype=np.int64)
+        if ns == ng:
+            return AbstractRoute(np.array([ns]), np.array([h.node_coarse[ns]]), 0)
         widenings = 0
-        if coarse:
-            region_ok = np.zeros(h.n_coarse, dtype=bool)
-            region_ok[h.node_coarse[allowed]] = True
-            regions = (np.array([cs]) if cs == cg else self._coarse_search(region_ok, cs, cg))
-            corridor = regions
-            for step in range(widen_steps + 1):
-                if corridor.size:
+        regions = np.zeros(0, dtype=np.int64)
+        if self._reach(ns) & self._reach(ng):
+            allowed = self.allowed.copy()
+            allowed[[ns, ng]] = True
+            cs, cg = int(h.node_coarse[ns]), int(h.node_coarse[ng])
+            if coarse:
+                region_ok = np.zeros(h.n_coarse, dtype=bool)
+                region_ok[h.node_coarse[allowed]] = True
+                regions = np.array([cs]) if cs == cg else self._coarse_search(region_ok, cs, cg)
+                corridor = regions
+                for _ in range(widen_steps + 1):
+                    if corridor.size == 0:
+                        break
                     in_corr = np.zeros(h.n_coarse, dtype=bool)
                     in_corr[corridor] = True
                     path = self._node_search(allowed & in_corr[h.node_coarse], ns, ng)
@@ -158,10 +194,10 @@ class AbstractGraph:
                         return AbstractRoute(path, regions, widenings)
                     corridor = self._ring(corridor)
                     widenings += 1
-        path = self._node_search(allowed, ns, ng)
-        if path.size:
-            return AbstractRoute(path, regions, widenings)
-        path = self._node_search(np.ones(h.n_nodes, dtype=bool), ns, ng)
+            path = self._node_search(allowed, ns, ng)
+            if path.size:
+                return AbstractRoute(path, regions, widenings)
+        path = self._node_search(np.ones(h.n_nodes, dtype=bool), ns, ng, self.soft_weights)
         return AbstractRoute(path, regions, widenings + 1)
 
     def waypoints(self, nodes: np.ndarray, s_rc: tuple[int, int], g_rc: tuple[int, int]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -29,13 +30,23 @@ class Path:
     risk: float = 0.0
     cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
     xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    lonlat: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    crs: str = ""
     query_ms: float = 0.0
     expansions: int = 0
     method: str = "hophy"
     agent: str = ""
     message: str = ""
     stats: dict[str, Any] = field(default_factory=dict)
+
+    @cached_property
+    def lonlat(self) -> np.ndarray:
+        """(n, 2) lon/lat of the path cells (computed on first use)."""
+        if len(self.xy) == 0 or not self.crs:
+            return np.zeros((0, 2))
+        from rasterio.warp import transform
+
+        lon, lat = transform(self.crs, "EPSG:4326", self.xy[:, 0].tolist(), self.xy[:, 1].tolist())
+        return np.stack([np.asarray(lon), np.asarray(lat)], axis=1)
 
     @property
     def feasible(self) -> bool:

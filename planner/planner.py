@@ -21,7 +21,7 @@ from hophy_store.grid import DIRS, Grid
 from hophy_store.snapshot import Snapshot
 
 from .abstract import AbstractGraph
-from .coords import parse_point, to_lonlat
+from .coords import parse_point
 from .costcache import TiledCosts
 from .costs import CellInputs, CostModel
 from .kernels.corridor import full_mask, polyline_corridor
@@ -38,7 +38,7 @@ class PlannerConfig:
     corridor_radius: int = 192  # cells around the GSNode route
     widen_factor: float = 2.0  # corridor radius growth per retry
     coarse_routing: bool = True  # route over Coarse Regions before the GSNode search
-    region_widen_steps: int = 2  # neighbour rings added to the region corridor on failure
+    region_widen_steps: int = 1  # neighbour rings added to the region corridor on failure
     landmarks: int = 16  # ALT landmarks (0: octile heuristic only)
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
 
@@ -102,7 +102,7 @@ class Planner:
         """Compute ALT landmark tables on the current costs (whole grid)."""
         self.costs.ensure_all()
         lm = Landmarks.build(self.costs.costs, self.grid.shape, n=n or self.config.landmarks,
-                             cell_size_m=self.grid.cell_size_m, progress=progress)
+                             progress=progress)
         self.landmarks = lm
         return lm
 
@@ -170,7 +170,8 @@ class Planner:
         snap = self.snapshot
         node = snap.hierarchy.node_of_cell
         ns, ng = int(node[s_rc]), int(node[g_rc])
-        route = self.abstract.route(ns, ng, coarse=self.config.coarse_routing)
+        route = self.abstract.route(ns, ng, coarse=self.config.coarse_routing,
+                                    widen_steps=self.config.region_widen_steps)
         stats: dict[str, Any] = {"gsnode_route": int(len(route.nodes)),
                                  "coarse_route": int(len(route.regions)),
                                  "abstract_widenings": route.widenings}
@@ -206,7 +207,7 @@ class Planner:
         xy = np.stack([xs, ys], axis=1)
         return Path(status="EXACT", cost=figures["cost"], length_m=figures["length_m"],
                     time_s=figures["time_s"], energy=figures["energy"], risk=figures["risk"],
-                    cells=cells, xy=xy, lonlat=to_lonlat(self.grid, xy), query_ms=_ms(t0),
+                    cells=cells, xy=xy, crs=self.grid.crs, query_ms=_ms(t0),
                     expansions=int(res.expansions), method=method, agent=self.agent.name,
                     stats={**stats, "search_cost": float(res.cost)})
 
@@ -215,11 +216,9 @@ class Planner:
         if len(cells) < 2:
             return {"cost": 0.0, "length_m": 0.0, "time_s": 0.0, "energy": 0.0, "risk": 0.0}
         d = np.diff(cells, axis=0)
-        dir_of = {(int(a), int(b)): k for k, (a, b) in enumerate(DIRS)}
-        try:
-            dirs = np.array([dir_of[(int(a), int(b))] for a, b in d], dtype=np.int64)
-        except KeyError:
-            raise InputError("path has a step that is not an 8-neighbour move") from None
+        if np.abs(d).max() > 1 or (np.abs(d).sum(axis=1) == 0).any():
+            raise InputError("path has a step that is not an 8-neighbour move")
+        dirs = _DIR_OF_STEP[(d[:, 0] + 1) * 3 + (d[:, 1] + 1)]
         r, c = cells[:-1, 0], cells[:-1, 1]
         flat = r * self.grid.width + c
         cost = self.costs.costs[dirs, flat].astype(np.float64)
@@ -230,6 +229,12 @@ class Planner:
 
     def query_many(self, pairs: Sequence[tuple[Any, Any]], **kw: Any) -> list[Path]:
         return [self.query(s, g, **kw) for s, g in pairs]
+
+
+#: Direction number k of a step (dr, dc), indexed by (dr + 1) * 3 + (dc + 1).
+_DIR_OF_STEP = np.full(9, -1, dtype=np.int64)
+for _k, (_dr, _dc) in enumerate(DIRS):
+    _DIR_OF_STEP[(_dr + 1) * 3 + (_dc + 1)] = _k
 
 
 def _ms(t0: float) -> float:

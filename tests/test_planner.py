@@ -1,0 +1,216 @@
+"""The planner against an independent exact reference (scipy's Dijkstra on the same directed
+costs), on the real gardiner map with the shipped cost model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from hophy_store.errors import InputError, NotFoundError
+from hophy_store.grid import DIRS
+
+
+@pytest.fixture(scope="module")
+def cost_model():
+    from agents.costmodel import MLPCostModel
+
+    return MLPCostModel()
+
+
+@pytest.fixture(scope="module")
+def catalog_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy):
+    """gardiner with the shipped agent catalog (the cost model knows those agents)."""
+    from agents.vehicles import load_catalog
+    from hophy_store.store import create_store
+
+    path = tmp_path_factory.mktemp("planner") / "gardiner.duckdb"
+    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
+                 map_name="gardiner")
+    return path
+
+
+@pytest.fixture(scope="module")
+def planner(catalog_store, cost_model):
+    from planner import Planner
+
+    p = Planner(catalog_store, cost_model, "jackal")
+    p.costs.ensure_all()
+    return p
+
+
+@pytest.fixture(scope="module")
+def planner_alt(catalog_store, cost_model):
+    from planner import Planner
+
+    p = Planner(catalog_store, cost_model, "jackal")
+    p.build_landmarks(8)
+    return p
+
+
+def _graph(costs: np.ndarray, shape: tuple[int, int]) -> csr_matrix:
+    """The directed 8-connected graph of a (8, H*W) cost array, built independently."""
+    h, w = shape
+    rows, cols = np.divmod(np.arange(h * w), w)
+    src, dst, wt = [], [], []
+    for k, (dr, dc) in enumerate(DIRS):
+        r2, c2 = rows + dr, cols + dc
+        ok = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w) & np.isfinite(costs[k])
+        src.append(np.flatnonzero(ok))
+        dst.append((r2 * w + c2)[ok])
+        wt.append(costs[k][ok].astype(np.float64))
+    return csr_matrix((np.concatenate(wt), (np.concatenate(src), np.concatenate(dst))),
+                      shape=(h * w, h * w))
+
+
+@pytest.fixture(scope="module")
+def reference(planner):
+    return _graph(planner.costs.costs, planner.grid.shape)
+
+
+def _pairs(planner, n: int, seed: int) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    rng = np.random.default_rng(seed)
+    ok = np.argwhere(planner.inputs.valid & np.isin(planner.inputs.landcover,
+                                                     planner.agent.allowed_codes))
+    return [(tuple(map(int, ok[rng.integers(len(ok))])), tuple(map(int, ok[rng.integers(len(ok))])))
+            for _ in range(n)]
+
+
+def _check_path(planner, path) -> float:
+    cells = path.cells
+    assert (cells[0] >= 0).all() and planner.grid.contains(cells[:, 0], cells[:, 1]).all()
+    if len(cells) == 1:
+        return 0.0
+    steps = np.diff(cells, axis=0)
+    assert (np.abs(steps).max(axis=1) == 1).all(), "every step is an 8-neighbour move"
+    lut = {tuple(d): k for k, d in enumerate(DIRS.tolist())}
+    ks = np.array([lut[tuple(s)] for s in steps.tolist()])
+    w = planner.grid.width
+    c = planner.costs.costs[ks, cells[:-1, 0] * w + cells[:-1, 1]].astype(np.float64)
+    assert np.isfinite(c).all(), "no infeasible move on the path"
+    return float(c.sum())
+
+
+def test_oracle_equals_scipy_dijkstra(planner, reference):
+    w = planner.grid.width
+    for s, g in _pairs(planner, 6, seed=1):
+        ref = dijkstra(reference, indices=s[0] * w + s[1])[g[0] * w + g[1]]
+        res = planner.query(s, g, method="astar")
+        if not np.isfinite(ref):
+            assert res.status == "NO_PATH"
+            continue
+        assert res.status == "EXACT"
+        assert res.cost == pytest.approx(ref, rel=1e-6)
+        assert _check_path(planner, res) == pytest.approx(res.cost, rel=1e-9)
+
+
+def test_hophy_never_below_optimum_and_exact_on_seeded_pairs(planner, reference):
+    w = planner.grid.width
+    deltas = []
+    for s, g in _pairs(planner, 12, seed=2):
+        ref = dijkstra(reference, indices=s[0] * w + s[1])[g[0] * w + g[1]]
+        res = planner.query(s, g)
+        if not np.isfinite(ref):
+            assert res.status == "NO_PATH"
+            continue
+        assert res.status == "EXACT", res.message
+        assert res.cost >= ref * (1 - 1e-9)
+        assert _check_path(planner, res) == pytest.approx(res.cost, rel=1e-9)
+        deltas.append(100.0 * (res.cost - ref) / ref)
+    assert deltas and np.median(deltas) == pytest.approx(0.0, abs=1e-6)
+    assert max(deltas) <= 0.5
+
+
+def test_landmarks_keep_answers_exact(planner, planner_alt):
+    for s, g in _pairs(planner, 8, seed=3):
+        a = planner.query(s, g, method="astar")
+        b = planner_alt.query(s, g, method="astar")
+        assert a.status == b.status
+        if a.feasible:
+            assert b.cost == pytest.approx(a.cost, rel=1e-6)
+            assert b.expansions <= a.expansions
+
+
+def test_path_figures_are_consistent(planner):
+    s, g = _pairs(planner, 1, seed=4)[0]
+    res = planner.query(s, g)
+    assert res.feasible
+    assert res.length_m >= planner.grid.cell_size_m * (max(abs(s[0] - g[0]), abs(s[1] - g[1])))
+    assert res.time_s > 0 and res.energy > 0
+    gj = res.to_geojson()
+    assert gj["geometry"]["type"] == "LineString"
+    assert len(gj["geometry"]["coordinates"]) == len(res.cells)
+    lon, lat = gj["geometry"]["coordinates"][0]
+    assert -111.0 < lon < -110.5 and 44.9 < lat < 45.1  # Gardiner, Montana
+    d = res.to_dict()
+    assert d["path_cells"][0] == list(s) and d["path_cells"][-1] == list(g)
+
+
+def test_map_and_lonlat_endpoints_match_cells(planner):
+    s, g = _pairs(planner, 1, seed=5)[0]
+    by_cell = planner.query(s, g)
+    xs, ys = planner.grid.cell_to_map(np.array([s[0], g[0]]), np.array([s[1], g[1]]))
+    by_map = planner.query((xs[0], ys[0]), (xs[1], ys[1]), crs="map")
+    assert by_map.cost == pytest.approx(by_cell.cost)
+    ll = by_cell.lonlat
+    by_ll = planner.query(tuple(ll[0]), tuple(ll[-1]), crs="lonlat")
+    assert by_ll.cost == pytest.approx(by_cell.cost)
+
+
+def test_endpoint_statuses(planner):
+    h, w = planner.grid.shape
+    ok = _pairs(planner, 1, seed=6)[0][0]
+    assert planner.query((-1, 5), ok).status == "INVALID_START"
+    assert planner.query(ok, (h, 0)).status == "INVALID_GOAL"
+    assert "outside the map" in planner.query((-1, 5), ok).message
+    water = np.argwhere(planner.inputs.landcover == 8)
+    if len(water):
+        r = planner.query(ok, tuple(water[0]))
+        assert r.status == "INVALID_GOAL" and "cannot enter" in r.message
+    same = planner.query(ok, ok)
+    assert same.status == "EXACT" and same.cost == 0.0 and len(same.cells) == 1
+
+
+def test_bad_input_raises(planner, catalog_store, cost_model):
+    from planner import Planner
+
+    with pytest.raises(InputError):
+        planner.query("1,2,3", (0, 0))
+    with pytest.raises(InputError):
+        planner.query((0.5, 1), (0, 0))
+    with pytest.raises(InputError):
+        planner.query((0, 0), (1, 1), crs="utm")
+    with pytest.raises(InputError):
+        planner.query((0, 0), (1, 1), method="dijkstra")
+    with pytest.raises(InputError):
+        planner.query((500.0, 100.0), (1, 1), crs="lonlat")
+    with pytest.raises(NotFoundError):
+        Planner(catalog_store, cost_model, "no-such-robot")
+
+
+def test_time_limit_returns_timeout(planner):
+    s, g = (5, 5), (planner.grid.height - 6, planner.grid.width - 6)
+    r = planner.query(s, g, method="astar", time_limit_s=1e-6)
+    assert r.status in ("TIMEOUT", "INVALID_START", "INVALID_GOAL")
+    if r.status == "TIMEOUT":
+        assert not r.feasible and "time limit" in r.message
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.integers(0, 10_000), st.integers(0, 10_000))
+def test_property_paths_valid_and_reversible(planner, a, b):
+    ok = np.argwhere(planner.inputs.valid & np.isin(planner.inputs.landcover,
+                                                     planner.agent.allowed_codes))
+    s = tuple(map(int, ok[a % len(ok)]))
+    g = tuple(map(int, ok[b % len(ok)]))
+    fwd = planner.query(s, g)
+    back = planner.query(g, s)
+    assert fwd.status in ("EXACT", "NO_PATH")
+    if fwd.feasible:
+        assert _check_path(planner, fwd) == pytest.approx(fwd.cost, rel=1e-9)
+        assert tuple(fwd.cells[0]) == s and tuple(fwd.cells[-1]) == g
+    if back.feasible:
+        assert tuple(back.cells[0]) == g and tuple(back.cells[-1]) == s
