@@ -24,9 +24,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from scipy.ndimage import find_objects
-from scipy.sparse import csr_matrix
 
 from .errors import InputError
 from .geometry import region_polygons_wkb
@@ -80,9 +79,9 @@ def build_hierarchy(terrain: Terrain, params: BuildParams, *, progress: bool = F
     log = _Progress(progress)
 
     raw = terrain.label
-    fine_label = fine_labels(raw, params.alpha_f, params.a_fine)
-    log.step("fine labels")
-    region = coarse_regions(raw, fine_label, params.alpha_c, params.a_min)
+    fine_label, segments, n_seg = fine_labels(raw, params.alpha_f, params.a_fine)
+    log.step(f"fine labels, {n_seg} fine segments")
+    region = coarse_regions(raw, segments, n_seg, params.alpha_c, params.a_min)
     log.step("coarse regions")
     node_of_cell, n_nodes = components8(_region_label_key(region, fine_label))
     log.step(f"{n_nodes} GSNodes")
@@ -126,69 +125,106 @@ def build_hierarchy(terrain: Terrain, params: BuildParams, *, progress: bool = F
 # Steps 2-4: label rasters and regions
 
 
-def fine_labels(label: np.ndarray, alpha_f: int, a_fine: int) -> np.ndarray:
-    """``M_f``: the label raster simplified at ``alpha_f``, with every fine segment (8-connected
-    patch) below ``a_fine`` cells relabelled to the neighbour it shares the longest boundary
-    with.  Invalid cells (label 0) stay 0."""
+def fine_labels(label: np.ndarray, alpha_f: int, a_fine: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """``M_f`` and its fine segments.
+
+    The label raster is simplified at ``alpha_f``; its 8-connected patches are the fine
+    segments, and every segment below ``a_fine`` cells merges into the neighbour it shares the
+    longest boundary with, taking its label.  Returns the final label raster (0 invalid), the
+    segment id raster (int32, -1 invalid) and the number of segments.
+    """
     m_f = simplify_labels(label, alpha_f)
-    if a_fine <= 1:
-        return m_f
     seg, n_seg = components8(_label_key(m_f))
-    sizes = np.bincount(seg[seg >= 0], minlength=n_seg)
+    if a_fine <= 1:
+        return m_f, seg, n_seg
+    sizes = _sizes(seg, n_seg)
     if not (sizes < a_fine).any():
-        return m_f
-    mapping, _, rep = merge_small_regions(sizes, region_adjacency(seg, n_seg), a_fine)
-    seg_label = np.zeros(n_seg, dtype=np.uint8)
-    seg_label[seg[seg >= 0]] = m_f[seg >= 0]
-    new_label = seg_label[rep[mapping]]
-    out = np.zeros_like(m_f)
-    valid = seg >= 0
-    out[valid] = new_label[seg[valid]]
-    return out
+        return m_f, seg, n_seg
+    mapping, n_groups, rep = merge_small_regions(sizes, region_adjacency(seg, n_seg), a_fine)
+    seg_label = _value_per_region(seg, m_f, n_seg)
+    group_label = np.append(seg_label[rep], np.uint8(0))  # index -1 -> invalid
+    groups = _relabel(seg, mapping)
+    return group_label[groups], groups, n_groups
 
 
 def coarse_regions(
-    label: np.ndarray, fine_label: np.ndarray, alpha_c: int, a_min: int
+    label: np.ndarray, segments: np.ndarray, n_seg: int, alpha_c: int, a_min: int
 ) -> np.ndarray:
     """Coarse Region id per cell (int32, -1 invalid), ids ``0..C-1``, every region 8-connected
     and made of whole fine segments."""
     m_c = simplify_labels(label, alpha_c)
     poly, n_poly = components8(_label_key(m_c))
     poly, n_poly = _merge_regions(poly, n_poly, a_min)
-
-    seg, n_seg = components8(_label_key(fine_label))
-    seg_poly = majority_overlap(seg, poly, n_seg, n_poly)
-    assigned = np.full(seg.shape, -1, dtype=np.int32)
-    valid = seg >= 0
-    assigned[valid] = seg_poly[seg[valid]]
-
+    seg_poly = majority_overlap(segments, poly, n_seg, n_poly)
+    assigned = _relabel(segments, seg_poly)
     pieces, n_pieces = components8(assigned)
     region, _ = _merge_regions(pieces, n_pieces, a_min)
     return region
 
 
 def _merge_regions(region: np.ndarray, n: int, min_cells: int) -> tuple[np.ndarray, int]:
-    valid = region >= 0
-    sizes = np.bincount(region[valid], minlength=n)
+    sizes = _sizes(region, n)
     if min_cells <= 1 or not (sizes < min_cells).any():
         return region, n
     mapping, n_new, _ = merge_small_regions(sizes, region_adjacency(region, n), min_cells)
-    out = np.full(region.shape, -1, dtype=np.int32)
-    out[valid] = mapping.astype(np.int32)[region[valid]]
-    return out, n_new
+    return _relabel(region, mapping), n_new
+
+
+def _sizes(region: np.ndarray, n: int) -> np.ndarray:
+    """Cells per region id (ids ``0..n-1``, -1 ignored)."""
+    return np.bincount(region.ravel() + 1, minlength=n + 1)[1:]
+
+
+def _relabel(region: np.ndarray, mapping: np.ndarray) -> np.ndarray:
+    """``mapping[region]`` per cell, keeping -1 on invalid cells."""
+    lut = np.append(mapping.astype(np.int32), np.int32(-1))  # region -1 reads the last entry
+    return lut[region]
+
+
+def _value_per_region(region: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """The value of ``values`` at each region's cells (constant per region by construction)."""
+    out = np.zeros(n, dtype=values.dtype)
+    valid = region >= 0
+    out[region[valid]] = values[valid]
+    return out
 
 
 def majority_overlap(part: np.ndarray, whole: np.ndarray, n_part: int, n_whole: int) -> np.ndarray:
     """For each id of ``part`` the id of ``whole`` that covers most of its cells (ties: the
-    lowest id).  Both rasters share the valid mask (-1 elsewhere)."""
-    valid = part >= 0
-    p = part[valid]
-    w = whole[valid]
-    counts = csr_matrix(
-        (np.ones(p.shape[0], dtype=np.int32), (p, w)), shape=(n_part, n_whole)
-    )
-    counts.sum_duplicates()
-    return np.asarray(counts.argmax(axis=1)).ravel().astype(np.int32)
+    lowest id).  Both rasters share the valid mask (-1 elsewhere); every part id has a cell."""
+    first, mixed = _first_whole_kernel(part, whole, n_part)
+    out = first.astype(np.int32)
+    if mixed.any():
+        # Only parts that straddle several wholes need counting (few, at polygon borders).
+        sel = (part >= 0) & mixed[np.maximum(part, 0)]
+        p = part[sel].astype(np.int64)
+        w = whole[sel].astype(np.int64)
+        keys, counts = np.unique(p * n_whole + w, return_counts=True)
+        kp, kw = keys // n_whole, keys % n_whole
+        order = np.lexsort((kw, -counts, kp))  # per part: most cells first, then lowest id
+        kp, kw = kp[order], kw[order]
+        lead = np.ones(kp.shape[0], dtype=bool)
+        lead[1:] = kp[1:] != kp[:-1]
+        out[kp[lead]] = kw[lead]
+    return out
+
+
+@numba.njit(cache=True)
+def _first_whole_kernel(part, whole, n_part):  # type: ignore[no-untyped-def]
+    """Per part id: the whole id at its first cell, and whether any cell has another."""
+    first = np.full(n_part, -1, dtype=np.int64)
+    mixed = np.zeros(n_part, dtype=np.bool_)
+    h, w = part.shape
+    for r in range(h):
+        for c in range(w):
+            p = part[r, c]
+            if p < 0:
+                continue
+            if first[p] < 0:
+                first[p] = whole[r, c]
+            elif whole[r, c] != first[p]:
+                mixed[p] = True
+    return first, mixed
 
 
 def _label_key(label: np.ndarray) -> np.ndarray:
@@ -221,39 +257,24 @@ def node_attributes(
     elevation is the area-weighted mean over the node's cells with a finite elevation (NaN if
     none).
     """
-    valid = node_of_cell >= 0
-    ids = node_of_cell[valid]
-    rows, cols = np.nonzero(valid)
-
-    coarse = np.empty(n_nodes, dtype=np.int32)
-    coarse[ids] = region[valid]
-    node_label = np.empty(n_nodes, dtype=np.uint8)
-    node_label[ids] = label[valid]
-
-    area = np.bincount(ids, minlength=n_nodes)
-    elev = terrain.elevation_m[valid].astype(np.float64)
-    finite = np.isfinite(elev)
-    elev_sum = np.bincount(ids[finite], weights=elev[finite], minlength=n_nodes)
-    elev_n = np.bincount(ids[finite], minlength=n_nodes)
+    first, area, sums, elev_n, bbox, lc_counts = _node_stats_kernel(
+        node_of_cell, terrain.elevation_m, terrain.landcover, n_nodes
+    )
+    fr, fc = np.divmod(first, node_of_cell.shape[1])
+    node_label = label[fr, fc].astype(np.uint8)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean_elev = (elev_sum / elev_n).astype(np.float32)
-
-    centroid = np.empty((n_nodes, 2), dtype=np.float64)
-    centroid[:, 0] = np.bincount(ids, weights=rows + 0.5, minlength=n_nodes) / area
-    centroid[:, 1] = np.bincount(ids, weights=cols + 0.5, minlength=n_nodes) / area
-
-    bbox = np.empty((n_nodes, 4), dtype=np.int32)
-    for i, (sr, sc) in enumerate(find_objects(node_of_cell + 1, max_label=n_nodes)):
-        bbox[i] = (sr.start, sc.start, sr.stop, sc.stop)
+        mean_elev = (sums[:, 2] / elev_n).astype(np.float32)
+    centroid = sums[:, :2] / area[:, None]
 
     steep = node_label == STEEP_LABEL
-    landcover = ((node_label.astype(np.int32) - 1) // 3 + 1).astype(np.uint8)
-    grade_bin = ((node_label.astype(np.int32) - 1) % 3).astype(np.uint8)
+    lab = node_label.astype(np.int32)
+    landcover = ((lab - 1) // 3 + 1).astype(np.uint8)
+    grade_bin = ((lab - 1) % 3).astype(np.uint8)
     grade_bin[steep] = 3
-    if steep.any():
-        landcover[steep] = _majority_landcover(ids, terrain.landcover[valid], steep)[steep]
+    lc_counts[:, 0] = 0  # code 0 = no class: never the answer while a class exists
+    landcover[steep] = lc_counts[steep].argmax(axis=1).astype(np.uint8)
     return {
-        "coarse": coarse,
+        "coarse": region[fr, fc].astype(np.int32),
         "label": node_label,
         "landcover": landcover,
         "grade_bin": grade_bin,
@@ -264,14 +285,43 @@ def node_attributes(
     }
 
 
-def _majority_landcover(ids: np.ndarray, landcover: np.ndarray, which: np.ndarray) -> np.ndarray:
-    """Most common land-cover code per node (only nodes flagged in ``which``; ties: lowest)."""
-    sel = which[ids]
-    n = which.shape[0]
-    keys = ids[sel].astype(np.int64) * 9 + landcover[sel].astype(np.int64)
-    counts = np.bincount(keys, minlength=n * 9).reshape(n, 9)
-    counts[:, 0] = 0  # code 0 = no class: never the answer while a class exists
-    return counts.argmax(axis=1).astype(np.uint8)
+@numba.njit(cache=True)
+def _node_stats_kernel(node, elev, landcover, n):  # type: ignore[no-untyped-def]
+    """One pass over the cells: first cell (flat index), area, sums of row/col centres and
+    finite elevations, finite-elevation count, bbox and land-cover counts per node."""
+    h, w = node.shape
+    first = np.full(n, -1, dtype=np.int64)
+    area = np.zeros(n, dtype=np.int64)
+    sums = np.zeros((n, 3), dtype=np.float64)
+    elev_n = np.zeros(n, dtype=np.int64)
+    bbox = np.empty((n, 4), dtype=np.int32)
+    lc_counts = np.zeros((n, 9), dtype=np.int64)
+    for r in range(h):
+        for c in range(w):
+            i = node[r, c]
+            if i < 0:
+                continue
+            if area[i] == 0:
+                first[i] = r * w + c
+                bbox[i, 0] = r
+                bbox[i, 1] = c
+                bbox[i, 2] = r + 1
+                bbox[i, 3] = c + 1
+            else:
+                bbox[i, 1] = min(bbox[i, 1], c)
+                bbox[i, 2] = r + 1
+                bbox[i, 3] = max(bbox[i, 3], c + 1)
+            area[i] += 1
+            sums[i, 0] += r + 0.5
+            sums[i, 1] += c + 0.5
+            e = elev[r, c]
+            if np.isfinite(e):
+                sums[i, 2] += e
+                elev_n[i] += 1
+            lc = landcover[r, c]
+            if lc < 9:
+                lc_counts[i, lc] += 1
+    return first, area, sums, elev_n, bbox, lc_counts
 
 
 def directed_edges(adj: Adjacency) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

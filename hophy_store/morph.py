@@ -18,16 +18,6 @@ from scipy.sparse.csgraph import connected_components
 
 from .errors import InputError
 
-# The four "forward" 8-neighbour offsets (E, SE, S, SW); with their opposites they cover all
-# eight directions, so each unordered 8-adjacent cell pair is visited exactly once.
-_FORWARD_SLICES: tuple[tuple[tuple[slice, slice], tuple[slice, slice]], ...] = (
-    ((slice(None), slice(None, -1)), (slice(None), slice(1, None))),  # E
-    ((slice(None, -1), slice(None, -1)), (slice(1, None), slice(1, None))),  # SE
-    ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),  # S
-    ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1))),  # SW
-)
-
-
 # ---------------------------------------------------------------------------------------------
 # MorphSimplify
 
@@ -44,8 +34,8 @@ def simplify_labels(label: np.ndarray, alpha: int) -> np.ndarray:
     are filled from the surrounding patches (the closing of the gaps).  Invalid cells stay 0.
 
     ``alpha`` 0 or 1 is the identity.  If no cell survives (a map smaller than the disk), the
-    labels are returned unchanged.  The fill uses OpenCV's 5x5 Euclidean approximation of the
-    nearest survivor; exact ties go to either side.
+    labels are returned unchanged.  Distances to survivors use OpenCV's 5x5 chamfer
+    approximation of the Euclidean distance (within ~2 %); exact ties go to either side.
 
     Raises :class:`InputError` for a label raster that is not 2-D ``uint8`` or a negative alpha.
     """
@@ -63,11 +53,11 @@ def simplify_labels(label: np.ndarray, alpha: int) -> np.ndarray:
     if not survivor.any():
         return label.copy()
     # Cells closer than `radius` to a survivor lie in its disk, which holds one label: they
-    # keep theirs (exact distances).  The rest take the nearest survivor's label.
-    keep = _distance_to(survivor) < radius
-    _, nearest = cv2.distanceTransformWithLabels(
+    # keep theirs.  The rest take the nearest survivor's label.
+    to_survivor, nearest = cv2.distanceTransformWithLabels(
         (~survivor).view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
     )
+    keep = to_survivor < radius
     # DIST_LABEL_PIXEL gives each zero pixel (survivor) its own id; read their labels back.
     ids = nearest[survivor]
     label_of_id = np.zeros(int(ids.max()) + 1, dtype=np.uint8)
@@ -132,15 +122,18 @@ def _components8_kernel(key: np.ndarray) -> tuple[np.ndarray, int]:
             k = key[r, c]
             if k < 0:
                 continue
+            # Decision tree: when N matches, NW, NE and W are already joined to N if they
+            # match (they were compared with N or with each other earlier), so one union is
+            # enough; otherwise W covers NW (vertical neighbours), NE needs its own union.
+            if r > 0 and key[r - 1, c] == k:
+                _union(parent, i, i - w)
+                continue
             if c > 0 and key[r, c - 1] == k:
                 _union(parent, i, i - 1)
-            if r > 0:
-                if c > 0 and key[r - 1, c - 1] == k:
-                    _union(parent, i, i - w - 1)
-                if key[r - 1, c] == k:
-                    _union(parent, i, i - w)
-                if c + 1 < w and key[r - 1, c + 1] == k:
-                    _union(parent, i, i - w + 1)
+            elif r > 0 and c > 0 and key[r - 1, c - 1] == k:
+                _union(parent, i, i - w - 1)
+            if r > 0 and c + 1 < w and key[r - 1, c + 1] == k:
+                _union(parent, i, i - w + 1)
     out = np.full((h, w), -1, dtype=np.int32)
     n = 0
     for r in range(h):
@@ -208,15 +201,43 @@ def region_adjacency(region: np.ndarray, n: int) -> Adjacency:
 
     ``region`` is an int raster with ids ``0..n-1`` and -1 for invalid cells (ignored).
     """
-    keys = []
-    for sa, sb in _FORWARD_SLICES:
-        ra = region[sa]
-        rb = region[sb]
-        m = (ra != rb) & (ra >= 0) & (rb >= 0)
-        a = ra[m].astype(np.int64)
-        b = rb[m].astype(np.int64)
-        keys.append(np.minimum(a, b) * n + np.maximum(a, b))
-    return Adjacency.from_keys(np.concatenate(keys), max(n, 1))
+    r = np.ascontiguousarray(region, dtype=np.int32)
+    keys = _adjacency_keys_kernel(r, np.int64(max(n, 1)))
+    return Adjacency.from_keys(keys, max(n, 1))
+
+
+@numba.njit(cache=True)
+def _adjacency_keys_kernel(region: np.ndarray, n: np.int64) -> np.ndarray:
+    """``min(a, b) * n + max(a, b)`` for every 8-adjacent cell pair of distinct valid regions
+    (each unordered cell pair once: E, SE, S, SW of every cell)."""
+    h, w = region.shape
+    dr = (0, 1, 1, 1)
+    dc = (1, 1, 0, -1)
+    out = np.empty(0, dtype=np.int64)
+    k = 0
+    for phase in range(2):  # count, then fill
+        if phase == 1:
+            out = np.empty(k, dtype=np.int64)
+        k = 0
+        for r in range(h):
+            for c in range(w):
+                a = region[r, c]
+                if a < 0:
+                    continue
+                for j in range(4):
+                    rr = r + dr[j]
+                    cc = c + dc[j]
+                    if rr >= h or cc < 0 or cc >= w:
+                        continue
+                    b = region[rr, cc]
+                    if b < 0 or b == a:
+                        continue
+                    if phase == 1:
+                        lo = min(a, b)
+                        hi = max(a, b)
+                        out[k] = np.int64(lo) * n + np.int64(hi)
+                    k += 1
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

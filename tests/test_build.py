@@ -1,10 +1,9 @@
 """Hierarchy build (paper §III): every invariant checked against brute force on real crops of
-the Zion rasters and on small synthetic label rasters."""
+the shipped maps (Zion, Rainier) and on small synthetic label rasters."""
 
 from __future__ import annotations
 
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,10 +12,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from hophy_store.build import build_hierarchy
+from hophy_store.build import build_hierarchy, majority_overlap
 from hophy_store.errors import InputError
 from hophy_store.grid import DIRS, Grid
 from hophy_store.hierarchy import BuildParams, Hierarchy
+from hophy_store.maps import load_map
 from hophy_store.morph import (
     components8,
     merge_small_regions,
@@ -25,49 +25,23 @@ from hophy_store.morph import (
 )
 from hophy_store.terrain import STEEP_LABEL, Terrain
 
-RAW = Path("/work/shared/data/raw")
-USE_LOAD_MAP = False
 EIGHT = np.ones((3, 3), dtype=bool)
-#: spDataLarge 8-class NLCD code -> HOPHY class code.
-NLCD8_TO_HOPHY = np.array([0, 8, 7, 6, 1, 2, 3, 5, 4] + [0] * 247, dtype=np.uint8)
 
 
 # ---------------------------------------------------------------------------------------------
 # Terrains
 
 
-def _maps_load(name: str):
-    try:
-        from hophy_store.maps import load_map  # type: ignore[import-not-found]
-    except ImportError:
-        return None
-    return load_map(name)
+@pytest.fixture(scope="module")
+def zion() -> Terrain:
+    """Zion (NLCD + SRTM on a 31.5 m grid, 1.46 M cells), as shipped."""
+    return load_map("zion")
 
 
 @pytest.fixture(scope="module")
-def zion() -> Terrain:
-    """Zion at 30 m: shipped map if ``hophy_store.maps`` exists, else NLCD 8-class + SRTM
-    resampled onto the NLCD grid with a central-difference grade."""
-    if USE_LOAD_MAP:
-        t = _maps_load("zion")
-        if t is not None:
-            return t
-    rasterio = pytest.importorskip("rasterio")
-    from rasterio.warp import Resampling, reproject
-
-    with rasterio.open(RAW / "zion/nlcd.tif") as src:
-        lc = NLCD8_TO_HOPHY[src.read(1)]
-        tr, crs, shape = src.transform, src.crs, src.shape
-    with rasterio.open(RAW / "zion/srtm.tif") as src:
-        dem = np.full(shape, np.nan, dtype=np.float32)
-        reproject(src.read(1).astype(np.float32), dem, src_transform=src.transform,
-                  src_crs=src.crs, src_nodata=src.nodata, dst_transform=tr, dst_crs=crs,
-                  dst_nodata=np.nan, resampling=Resampling.bilinear)
-    cell = float(abs(tr.a))
-    gy, gx = np.gradient(dem.astype(np.float64), cell)
-    grade = (100 * np.hypot(gx, gy)).astype(np.float32)
-    valid = (lc > 0) & np.isfinite(dem) & np.isfinite(grade)
-    return _terrain(lc, dem, grade, valid, tuple(tr)[:6], crs.to_string(), cell)
+def rainier() -> Terrain:
+    """Rainier (NED 30 m, glacier mask land cover), as shipped."""
+    return load_map("rainier")
 
 
 def _terrain(lc, dem, grade, valid, transform, crs, cell) -> Terrain:
@@ -176,13 +150,17 @@ def check_hierarchy(hi: Hierarchy, t: Terrain, *, edges: bool = True) -> None:
         assert ndimage.label(region == k, structure=EIGHT)[1] == 1, f"region {k} not connected"
 
     # Geometry: one WKB polygon per node, area = cells * cell area.
-    a, b, _, d, e, _ = t.grid.transform
+    a, b, c0, d, e, f0 = t.grid.transform
     cell_area = abs(a * e - b * d)
     assert len(hi.node_geometry) == n
     for i in range(n):
         g = shapely.from_wkb(hi.node_geometry[i])
         assert g.geom_type in ("Polygon", "MultiPolygon") and g.is_valid
         assert np.isclose(g.area, area[i] * cell_area)
+        if b == 0 and d == 0:  # north-up: the outline's bounds are the bbox's cell edges
+            r0, q0, r1, q1 = hi.node_bbox[i]
+            xs, ys = c0 + a * np.array([q0, q1]), f0 + e * np.array([r0, r1])
+            assert np.allclose(g.bounds, [xs.min(), ys.min(), xs.max(), ys.max()])
 
     # GSGraph: exactly the ordered pairs of 8-adjacent distinct nodes, both directions, sorted.
     keys = hi.edge_src.astype(np.int64) * max(n, 1) + hi.edge_dst
@@ -240,6 +218,28 @@ def test_real_crop_invariants(zion, preset, window):
     assert hi.n_nodes > 1 and hi.n_coarse >= 1
     check_hierarchy(hi, t)
     check_min_sizes(hi, t)
+
+
+def test_rainier_crop_with_glacier(rainier):
+    t = crop(rainier, 300, 300, 150, 150)
+    assert (t.landcover == 8).any() and (t.label == STEEP_LABEL).any()
+    hi = build_hierarchy(t, BuildParams.from_preset("rainier"))
+    check_hierarchy(hi, t)
+    check_min_sizes(hi, t)
+    # steep nodes take the majority land cover of their cells
+    for i in np.flatnonzero(hi.node_label == STEEP_LABEL):
+        lc = t.landcover[hi.node_of_cell == i]
+        counts = np.bincount(lc, minlength=9)
+        assert hi.node_landcover[i] == counts.argmax()
+
+
+def test_build_is_deterministic(zion):
+    t = crop(zion, 500, 500, 200, 200)
+    h1 = build_hierarchy(t, BuildParams.from_preset("humphrey"))
+    h2 = build_hierarchy(t, BuildParams.from_preset("humphrey"))
+    for name in h1.array_fields():
+        assert np.array_equal(getattr(h1, name), getattr(h2, name), equal_nan=True), name
+    assert h1.node_geometry == h2.node_geometry
 
 
 def test_direct_raster_nodes_are_label_patches(zion):
@@ -425,6 +425,19 @@ def test_merge_small_regions_longest_boundary():
     assert n_new == 2
     assert mapping[2] == mapping[1] != mapping[0]
     assert rep[mapping[1]] == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_part=st.integers(1, 8), n_whole=st.integers(1, 5))
+def test_majority_overlap_matches_counting(seed, n_part, n_whole):
+    rng = np.random.default_rng(seed)
+    part = rng.integers(-1, n_part, (9, 11)).astype(np.int32)
+    whole = np.where(part >= 0, rng.integers(0, n_whole, part.shape), -1).astype(np.int32)
+    present = np.unique(part[part >= 0])
+    got = majority_overlap(part, whole, n_part, n_whole)
+    for p in present:
+        counts = np.bincount(whole[part == p], minlength=n_whole)
+        assert got[p] == counts.argmax()  # argmax: first (lowest) id among ties
 
 
 def test_simplify_labels_identity_and_invalid_kept():
