@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -98,14 +99,20 @@ def pick_pairs(valid: np.ndarray, dist_cells: float, n: int, rng: np.random.Gene
     return pairs
 
 
+_CPU_MS: list[float] = []
+
+
 def timed(fn, repeats: int):
-    """(result of the last run, median ms)."""
-    times = []
+    """(result of the last run, median wall ms); the median CPU ms goes to ``_CPU_MS``
+    (the process's own CPU time: on a shared, loaded machine wall time overstates cost)."""
+    times, cpu = [], []
     res = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = fn()
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    _CPU_MS.append(statistics.median(cpu))
     return res, statistics.median(times)
 
 
@@ -138,6 +145,7 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
 
     def bench(name: str, pairs: list, reps: int, exact: dict | None = None, **kw) -> dict:
         ms, exps, out = [], [], {}
+        _CPU_MS.clear()
         for p in pairs:
             res, t = timed(lambda p=p: astar(costs_now[0], shape, p[0], p[1], **lb, **kw), reps)
             assert res.status == "EXACT", (name, p, res.status)
@@ -148,9 +156,11 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
             exps.append(res.expansions)
             out[p] = res
         row = {"query": name, "n": len(pairs), "median_ms": statistics.median(ms),
-               "max_ms": max(ms), "median_expansions": int(statistics.median(exps))}
+               "median_cpu_ms": statistics.median(_CPU_MS), "max_ms": max(ms),
+               "median_expansions": int(statistics.median(exps))}
         rows.append(row)
-        print(f"  {name:44s} {row['median_ms']:9.1f} ms  {row['median_expansions']:>9d} exp", flush=True)
+        print(f"  {name:44s} {row['median_ms']:9.1f} ms  {row['median_cpu_ms']:9.1f} cpu ms  "
+              f"{row['median_expansions']:>9d} exp", flush=True)
         return out
 
     costs_now = [costs]
@@ -160,11 +170,12 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
     oct_s = bench("octile, ~1000-cell", short, repeats)
     exact = {p: r.cost for p, r in {**oct_c, **oct_s}.items()}
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     lm = Landmarks.build(costs, shape, n_landmarks, threads=2, progress=False)
     alt_build_s = time.perf_counter() - t0
+    alt_build_cpu_s = time.process_time() - c0
     print(f"  ALT {n_landmarks} border landmarks: build {alt_build_s:.1f} s, "
-          f"{lm.nbytes / 2**20:.0f} MiB tables", flush=True)
+          f"({alt_build_cpu_s:.1f} CPU s over 2 threads), {lm.nbytes / 2**20:.0f} MiB tables", flush=True)
     bench(f"ALT-{n_landmarks}, corner to corner", corners, repeats, exact, landmarks=lm)
     bench(f"ALT-{n_landmarks}, ~1000-cell", short, repeats, exact, landmarks=lm)
 
@@ -172,12 +183,14 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
     radius = max(4, int(192 * min(1.0, scale * 2)))
     masks = {}
     mask_ms = []
+    _CPU_MS.clear()
     for p, r in {**oct_c, **oct_s}.items():
         (bbox, sub), t = timed(lambda r=r: polyline_corridor(r.cells, radius, shape), repeats)
         mask_ms.append(t)
         masks[p] = full_mask(bbox, sub, shape)
     rows.append({"query": f"corridor mask r={radius} (cv2.polylines)", "n": len(masks),
                  "median_ms": statistics.median(mask_ms), "max_ms": max(mask_ms),
+                 "median_cpu_ms": statistics.median(_CPU_MS),
                  "median_expansions": 0})
     print(f"  {'corridor mask r=%d (cv2.polylines)' % radius:44s} "
           f"{statistics.median(mask_ms):9.1f} ms", flush=True)
@@ -186,6 +199,7 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
         for use_lm in (None, lm):
             tag = f"ALT-{n_landmarks}" if use_lm is not None else "octile"
             ms, exps = [], []
+            _CPU_MS.clear()
             for p in pairs:
                 res, t = timed(lambda p=p: astar(costs, shape, p[0], p[1], **lb, mask=masks[p],
                                                  landmarks=use_lm), repeats)
@@ -194,9 +208,10 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
                 exps.append(res.expansions)
             row = {"query": f"{tag} in corridor, {name}", "n": len(pairs),
                    "median_ms": statistics.median(ms), "max_ms": max(ms),
+                   "median_cpu_ms": statistics.median(_CPU_MS),
                    "median_expansions": int(statistics.median(exps))}
             rows.append(row)
-            print(f"  {row['query']:44s} {row['median_ms']:9.1f} ms  "
+            print(f"  {row['query']:44s} {row['median_ms']:9.1f} ms  {row['median_cpu_ms']:9.1f} cpu ms  "
                   f"{row['median_expansions']:>9d} exp", flush=True)
 
     # stale tables: costs rise 10 % on the western half; tables stay admissible
@@ -212,7 +227,9 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
     return {
         "benchmark": "search", "python": sys.version.split()[0], "machine": platform.machine(),
         "scale": scale, "repeats": repeats, "seed": seed, "grid": info,
+        "load_average_at_end": list(os.getloadavg()),
         "alt": {"landmarks": n_landmarks, "build_s": round(alt_build_s, 2),
+                "build_cpu_s": round(alt_build_cpu_s, 2),
                 "tables_mib": round(lm.nbytes / 2**20, 1)},
         "corridor": {"radius_cells": radius, "median_cells": corridor_cells},
         "rows": rows,
@@ -221,12 +238,13 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
 
 def print_table(result: dict) -> None:
     print()
-    print(f"{'query':48s} {'n':>3s} {'median ms':>10s} {'max ms':>9s} {'expansions':>11s}")
+    print(f"{'query':48s} {'n':>3s} {'median ms':>10s} {'cpu ms':>9s} {'max ms':>9s} {'expansions':>11s}")
     for r in result["rows"]:
-        print(f"{r['query']:48s} {r['n']:3d} {r['median_ms']:10.1f} {r['max_ms']:9.1f} "
-              f"{r['median_expansions']:11d}")
+        print(f"{r['query']:48s} {r['n']:3d} {r['median_ms']:10.1f} {r['median_cpu_ms']:9.1f} "
+              f"{r['max_ms']:9.1f} {r['median_expansions']:11d}")
     a = result["alt"]
-    print(f"ALT build: {a['landmarks']} landmarks, {a['build_s']} s, {a['tables_mib']} MiB; "
+    print(f"ALT build: {a['landmarks']} landmarks, {a['build_s']} s ({a['build_cpu_s']} CPU s), "
+          f"{a['tables_mib']} MiB; load average {result['load_average_at_end']}; "
           f"corridor median {result['corridor']['median_cells']} cells")
 
 

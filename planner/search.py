@@ -80,8 +80,7 @@ class SearchWorkspace:
             raise InputError(f"grid of {n_cells} cells is too large: at most 2**32 - 1 cells")
         self.n_cells = int(n_cells)
         self.stamp = np.zeros(n_cells, dtype=np.int32)
-        self.g = np.empty(n_cells, dtype=np.float64)
-        self.h = np.empty(n_cells, dtype=np.float64)
+        self.gh = np.empty(2 * n_cells, dtype=np.float64)  # g and h interleaved per cell
         self.parent = np.empty(n_cells, dtype=np.int8)
         self.heap = np.empty(1 << 16, dtype=np.uint64)
         self.state = np.zeros(K.ST_LEN, dtype=np.int64)
@@ -266,7 +265,7 @@ def astar(
     if ws.n_cells != n:
         raise InputError(f"workspace is for {ws.n_cells} cells, the grid has {n}")
     gen = ws.next_generation()
-    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, ws.stamp, ws.g, ws.h, ws.parent,
+    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, ws.stamp, ws.gh, ws.parent,
                            ws.heap, ws.state, gen)
     remaining = budget if budget is not None else np.iinfo(np.int64).max // 2
     deadline = None if time_limit_s is None else t0 + float(time_limit_s)
@@ -274,7 +273,7 @@ def astar(
     while status == K.RUNNING:
         chunk = remaining if deadline is None else min(remaining, _TIME_CHUNK)
         before = int(ws.state[K.ST_EXPANSIONS])
-        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, ws.stamp, ws.g, ws.h,
+        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, ws.stamp, ws.gh,
                                       ws.parent, ws.heap, ws.state, gen, chunk)
         remaining -= int(ws.state[K.ST_EXPANSIONS]) - before
         if status == K.RUNNING and (remaining <= 0 or (deadline is not None and time.perf_counter() >= deadline)):
@@ -283,7 +282,7 @@ def astar(
     reopened = int(ws.state[K.ST_REOPENED])
     if status == K.FOUND:
         path = K.trace_path(t, w, ws.parent)
-        return done("EXACT", ws.g[t], path, exp, reopened)
+        return done("EXACT", ws.gh[2 * t], path, exp, reopened)
     if status == K.NO_PATH:
         return done("NO_PATH", exp=exp, reopened=reopened)
     return done("TIMEOUT", exp=exp, reopened=reopened)

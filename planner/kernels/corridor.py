@@ -13,6 +13,9 @@ import numpy as np
 #: (r0, c0, r1, c1): rows r0..r1-1, cols c0..c1-1.
 BBox = tuple[int, int, int, int]
 
+#: Douglas-Peucker tolerance (cells) for simplifying routes before drawing them thick.
+_SIMPLIFY_CELLS = 1.0
+
 
 def _bbox_around(rows: np.ndarray, cols: np.ndarray, radius: int, shape: tuple[int, int]) -> BBox:
     h, w = shape
@@ -32,7 +35,8 @@ def polyline_corridor(
     Returns ``(bbox, mask)`` with ``mask`` a bool array of the bbox's size.  The pen is
     ``2 * radius`` cells wide with round caps (OpenCV's thick pen reaches about half a cell
     beyond half its width), so every cell within ``radius - 0.5`` of the line is inside and
-    none farther than ``radius + 1``.  OpenCV draws at most 32767 px thick; wider radii fall
+    none farther than ``radius + 1`` (``radius + 2`` for radii >= 4, where long routes are
+    simplified to within one cell first).  OpenCV draws at most 32767 px thick; wider radii fall
     back to :func:`cells_corridor`.
     """
     route = np.asarray(route_rc, dtype=np.int64).reshape(-1, 2)
@@ -43,14 +47,19 @@ def polyline_corridor(
         return cells_corridor(route, radius, shape)
     canvas = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)
     pts = np.stack([route[:, 1] - c0, route[:, 0] - r0], axis=1).astype(np.int32)
-    # drop consecutive duplicates: cv2 handles them, but long routes draw faster without
     keep = np.ones(len(pts), dtype=bool)
     keep[1:] = np.any(pts[1:] != pts[:-1], axis=1)
     pts = pts[keep]
     if len(pts) == 1:
         cv2.circle(canvas, (int(pts[0, 0]), int(pts[0, 1])), radius, 1, thickness=-1)
-    else:
-        cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, 1, thickness=max(1, 2 * radius))
+        return bbox, canvas.view(bool)
+    pen = 2 * radius
+    if len(pts) > 2 and radius >= 4:
+        # a pixel route has a vertex per cell and each thick segment costs ~radius**2 to
+        # draw: simplify to within _SIMPLIFY_CELLS and widen the pen by as much
+        pts = cv2.approxPolyDP(pts.reshape(-1, 1, 2), _SIMPLIFY_CELLS, False).reshape(-1, 2)
+        pen += 2 * int(np.ceil(_SIMPLIFY_CELLS))
+    cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, 1, thickness=max(1, pen))
     return bbox, canvas.view(bool)
 
 

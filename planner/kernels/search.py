@@ -17,10 +17,10 @@ exact anyway:
 This is exact for any admissible heuristic, which matters because the landmark (ALT) bounds
 read float32 tables and are consistent only up to rounding.
 
-Workspaces (``stamp``, ``g``, ``h``, ``parent``) are sized to the grid and reused across
+Workspaces (``stamp``, ``gh`` = g and h interleaved, ``parent``) are sized to the grid and reused across
 queries: a per-query generation number ``gen`` marks which entries are current, so a query
 costs what it touches, not ``O(H*W)``.  ``stamp[i] == 2*gen`` means touched (``g``/``h``
-valid), ``2*gen + 1`` means closed.
+valid), ``2*gen + 1`` means closed; ``gh[2*i]`` is g and ``gh[2*i + 1]`` the cached h.
 """
 
 from __future__ import annotations
@@ -114,10 +114,10 @@ def _heap_pop(heap: np.ndarray, size: int) -> np.uint64:
 
 
 @njit(cache=True, inline="always")
-def _base_h(v: int, goal_r: int, goal_c: int, w: int, per_move: float, per_cell: float) -> float:
+def _base_h(r: int, c: int, goal_r: int, goal_c: int, per_move: float, per_cell: float) -> float:
     """per_move * chebyshev + per_cell * octile, in cells (consistent for 8-moves)."""
-    dr = abs(v // w - goal_r)
-    dc = abs(v % w - goal_c)
+    dr = abs(r - goal_r)
+    dc = abs(c - goal_c)
     lo = min(dr, dc)
     hi = max(dr, dc)
     return per_move * hi + per_cell * ((hi - lo) + np.sqrt(2.0) * lo)
@@ -164,8 +164,7 @@ def astar_init(
     fwd: np.ndarray,
     rev: np.ndarray,
     stamp: np.ndarray,
-    g: np.ndarray,
-    hcache: np.ndarray,
+    gh: np.ndarray,
     parent: np.ndarray,
     heap: np.ndarray,
     state: np.ndarray,
@@ -178,12 +177,12 @@ def astar_init(
         state[j] = 0
     fwd_t = fwd[goal].copy()
     rev_t = rev[goal].copy()
-    hs = _base_h(start, goal // w, goal % w, w, h_params[0], h_params[1])
+    hs = _base_h(start // w, start % w, goal // w, goal % w, h_params[0], h_params[1])
     if fwd.shape[1] > 0:
         hs = max(hs, _alt_h(start, fwd, rev, fwd_t, rev_t))
     stamp[start] = 2 * gen
-    g[start] = 0.0
-    hcache[start] = hs
+    gh[2 * start] = 0.0
+    gh[2 * start + 1] = hs
     parent[start] = -1
     if hs == np.inf:
         state[ST_STATUS] = NO_PATH
@@ -204,8 +203,7 @@ def astar_run(
     fwd: np.ndarray,
     rev: np.ndarray,
     stamp: np.ndarray,
-    g: np.ndarray,
-    hcache: np.ndarray,
+    gh: np.ndarray,
     parent: np.ndarray,
     heap: np.ndarray,
     state: np.ndarray,
@@ -240,9 +238,9 @@ def astar_run(
     status = RUNNING
     while True:
         if size == 0:
-            status = FOUND if stamp[goal] >= open_tag and g[goal] < np.inf else NO_PATH
+            status = FOUND if stamp[goal] >= open_tag and gh[2 * goal] < np.inf else NO_PATH
             break
-        if stamp[goal] >= open_tag and _key_value(heap[0], buf32, bits) >= g[goal]:
+        if stamp[goal] >= open_tag and _key_value(heap[0], buf32, bits) >= gh[2 * goal]:
             status = FOUND
             break
         key = _heap_pop(heap, size)
@@ -259,7 +257,7 @@ def astar_run(
             break
         stamp[u] = closed_tag
         expansions += 1
-        gu = g[u]
+        gu = gh[2 * u]
         ur = u // w
         uc = u % w
         for k in range(8):
@@ -276,23 +274,23 @@ def astar_run(
             gv = gu + np.float64(c)
             sv = stamp[v]
             if sv < open_tag:
-                hv = _base_h(v, goal_r, goal_c, w, per_move, per_cell)
+                hv = _base_h(vr, vc, goal_r, goal_c, per_move, per_cell)
                 if use_alt:
                     hv = max(hv, _alt_h(v, fwd, rev, fwd_t, rev_t))
                 stamp[v] = open_tag
-                hcache[v] = hv
-                g[v] = np.inf
-            elif gv >= g[v]:
+                gh[2 * v + 1] = hv
+                gh[2 * v] = np.inf
+            elif gv >= gh[2 * v]:
                 continue
             elif sv == closed_tag:
                 stamp[v] = open_tag
                 reopened += 1
-            hv = hcache[v]
+            hv = gh[2 * v + 1]
             if hv == np.inf:
                 continue
-            if gv >= g[v]:
+            if gv >= gh[2 * v]:
                 continue
-            g[v] = gv
+            gh[2 * v] = gv
             parent[v] = k
             heap = _heap_push(heap, size, _key(gv + hv, v, buf32, bits))
             size += 1
