@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -35,11 +36,12 @@ def run_one(name: str, repeat: int, preset: str | None) -> dict:
     params = (BuildParams.from_preset(preset) if preset
               else BuildParams.for_size(terrain.grid.n_cells))
     build_hierarchy(terrain, params)  # warm-up: numba kernels, caches
-    times = []
+    times, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         hier = build_hierarchy(terrain, params)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     s = hier.summary()
     return {
         "map": name,
@@ -53,6 +55,9 @@ def run_one(name: str, repeat: int, preset: str | None) -> dict:
         "coarse_edges": s["coarse_edges"],
         "build_s_median": statistics.median(times),
         "build_s": times,
+        # CPU seconds of this process: robust to other load on a shared machine
+        "build_cpu_s_median": statistics.median(cpu),
+        "load_avg_1min": os.getloadavg()[0],
         "load_rss_mb": load_rss,
         "peak_rss_mb": _rss_mb(),
     }
@@ -60,9 +65,10 @@ def run_one(name: str, repeat: int, preset: str | None) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--maps", default="gardiner,zion,rainier,zion-fine", help="comma-separated map names")
+    ap.add_argument("--maps", default="gardiner,zion,rainier,zion-fine",
+                    help="comma-separated map names")
     ap.add_argument("--repeat", type=int, default=3, help="timed builds per map (median)")
-    ap.add_argument("--preset", default=None, help="wharton|humphrey|rainier (default: by size)")
+    ap.add_argument("--preset", default=None, help="wharton|humphrey|rainier (default: the map's)")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)  # child-process mode
     args = ap.parse_args(argv)
@@ -82,10 +88,11 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
 
     print(f"{'map':<11}{'cells':>10}{'preset':>10}{'GSNodes':>9}{'regions':>9}{'edges':>9}"
-          f"{'build s':>9}{'load MB':>9}{'peak MB':>9}")
+          f"{'build s':>9}{'cpu s':>7}{'load MB':>9}{'peak MB':>9}")
     for r in rows:
         print(f"{r['map']:<11}{r['cells']:>10}{r['preset']:>10}{r['gsnodes']:>9}{r['regions']:>9}"
-              f"{r['edges']:>9}{r['build_s_median']:>9.2f}{r['load_rss_mb']:>9.0f}"
+              f"{r['edges']:>9}{r['build_s_median']:>9.2f}{r['build_cpu_s_median']:>7.2f}"
+              f"{r['load_rss_mb']:>9.0f}"
               f"{r['peak_rss_mb']:>9.0f}")
     if args.out:
         args.out.write_text(json.dumps({"benchmark": "build", "results": rows}, indent=2))

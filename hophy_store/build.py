@@ -61,7 +61,8 @@ def build_hierarchy(terrain: Terrain, params: BuildParams, *, progress: bool = F
 
     Every valid cell belongs to exactly one GSNode, every GSNode (an 8-connected set of cells
     of one joint label) to exactly one Coarse Region, and no region is empty.  Invalid cells
-    get label 0 and node -1.  ``progress`` prints the time of each step.
+    (not ``terrain.valid``, or without a land-cover class) get label 0 and node -1 and belong
+    to nothing.  ``progress`` prints the time of each step.
 
     Raises :class:`InputError` if ``terrain`` or ``params`` has the wrong type or the grid is
     too large for int32 cell ids.

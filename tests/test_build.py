@@ -289,6 +289,34 @@ def test_whole_zion_map(zion):
     assert fwd == {(d, s, c) for s, d, c in fwd}
 
 
+@pytest.mark.slow
+def test_zion_fine_full_build():
+    """The 8.6 M-cell map with the paper's Rainier preset: invariants (vectorised checks) and a
+    generous CPU-time bound (the benchmark measures the real number)."""
+    import time
+
+    t = load_map("zion-fine")
+    c0 = time.process_time()
+    hi = build_hierarchy(t, BuildParams.from_preset("rainier"))
+    cpu_s = time.process_time() - c0
+    assert cpu_s < 30.0, f"zion-fine build took {cpu_s:.1f} CPU s"
+    assert np.array_equal(hi.node_of_cell < 0, ~t.valid)
+    assert hi.node_area.sum() == t.valid.sum()
+    assert np.all(np.bincount(hi.node_coarse, minlength=hi.n_coarse) > 0)
+    assert np.all(hi.coarse_area >= hi.params.a_min)  # no nodata islands on this map
+    # one label per node: every cell's label equals its node's label
+    v = t.valid
+    assert np.array_equal(hi.label[v], hi.node_label[hi.node_of_cell[v]])
+    assert len(hi.node_geometry) == hi.n_nodes
+
+
+def test_progress_prints_each_step(capsys):
+    t = terrain_from_labels(np.array([[1, 1, 4], [1, 4, 4]], dtype=np.uint8))
+    build_hierarchy(t, BuildParams(), progress=True)
+    out = capsys.readouterr().out
+    assert "GSNodes" in out and "geometry" in out
+
+
 # ---------------------------------------------------------------------------------------------
 # Synthetic rasters
 
@@ -353,7 +381,7 @@ label_rasters = st.integers(1, 4).flatmap(
 )
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(spec=label_rasters, a_fine=st.integers(0, 6), alpha_f=st.integers(0, 4),
        alpha_c=st.integers(0, 8), a_min=st.integers(0, 60), invalid_frac=st.sampled_from(
            [0.0, 0.1, 0.4]))
