@@ -1,0 +1,203 @@
+"""Agent catalog and vehicle parameters.
+
+An agent is an :class:`~hophy_store.agentspec.AgentSpec` (plain data).  The shipped catalog is
+``agents/catalog/agents.toml``; users add agents from their own TOML files of the same form (one
+table per agent, keys = ``AgentSpec`` field names)::
+
+    [mybot]
+    vehicle_class = "wheeled"
+    max_grade_pct = 30.0
+    target_speed_mps = 0.8
+
+Vehicle parameters that are not part of the spec (drivetrain efficiency, tip-over geometry, ...)
+are kept here keyed by ``vehicle_class``; surface tables (base friction per land-cover class,
+rain friction reductions) are kept here too, as data.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from hophy_store.agentspec import AgentSpec
+from hophy_store.errors import InputError, NotFoundError
+from hophy_store.terrain import CLASS_CODE, HOPHY_CLASSES
+
+__all__ = [
+    "BASE_FRICTION",
+    "RAIN_FRICTION_REDUCTION",
+    "VehicleParams",
+    "VEHICLE_PARAMS",
+    "base_friction_table",
+    "rain_friction_factor",
+    "vehicle_params",
+    "load_catalog",
+    "load_agent_file",
+    "get_agent",
+    "agent_names",
+]
+
+#: Effective dry friction coefficient (tyre/track on ground) per HOPHY land-cover class.
+#: Assumed values from tyre-terramechanics tables: leaf litter/roots, brush, grass, mud, tilled
+#: soil, rock and gravel, pavement, snow.  Rain multiplies them by ``1 - reduction``.
+BASE_FRICTION: dict[str, float] = {
+    "forest": 0.55,
+    "shrub": 0.60,
+    "herbaceous": 0.50,
+    "wetland": 0.35,
+    "cropland": 0.55,
+    "barren": 0.65,
+    "developed": 0.80,
+    "water_snow": 0.25,
+}
+
+#: Fractional friction reduction under rain, (light, medium), per class (the paper's table).
+#: The store's rain operator sets a node's ``friction_factor = 1 - reduction``.
+RAIN_FRICTION_REDUCTION: dict[str, tuple[float, float]] = {
+    "forest": (0.08, 0.15),
+    "shrub": (0.10, 0.20),
+    "herbaceous": (0.15, 0.25),
+    "wetland": (0.20, 0.30),
+    "cropland": (0.12, 0.22),
+    "barren": (0.05, 0.10),
+    "developed": (0.03, 0.06),
+    "water_snow": (0.0, 0.0),
+}
+
+_RAIN_LEVELS = {"dry": None, "light": 0, "medium": 1}
+
+
+def base_friction_table() -> np.ndarray:
+    """Base friction indexed by class code (float64, length 9; index 0 = invalid -> 0)."""
+    table = np.zeros(len(HOPHY_CLASSES) + 1, dtype=np.float64)
+    for name, mu in BASE_FRICTION.items():
+        table[CLASS_CODE[name]] = mu
+    return table
+
+
+def rain_friction_factor(landcover: np.ndarray, level: str) -> np.ndarray:
+    """Context friction multiplier per cell (float32) for ``level`` in dry | light | medium."""
+    if level not in _RAIN_LEVELS:
+        raise InputError(f"unknown weather {level!r}; use one of {list(_RAIN_LEVELS)}")
+    table = np.ones(len(HOPHY_CLASSES) + 1, dtype=np.float32)
+    idx = _RAIN_LEVELS[level]
+    if idx is not None:
+        for name, red in RAIN_FRICTION_REDUCTION.items():
+            table[CLASS_CODE[name]] = 1.0 - red[idx]
+    return table[np.asarray(landcover, dtype=np.intp)]
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Vehicle-class parameters of the teacher model that ``AgentSpec`` does not carry.
+
+    - ``efficiency``: drivetrain efficiency, battery to ground (0..1]
+    - ``hotel_power_w``: electronics/idle power drawn whatever the motion
+    - ``tan_tip``: tangent of the static pitch tip-over angle (half wheelbase / CoG height)
+    - ``tan_slow``: slope tangent at which the controller's speed falls to 1/2 of target
+    - ``roughness_per_clearance``: the DEM roughness (m) that halves speed, per metre of
+      ground clearance (DEM roughness is a cell-scale proxy for sub-cell obstacles)
+    - ``speed_range_mps``: target speeds the learned model is trained for
+    """
+
+    efficiency: float
+    hotel_power_w: float
+    tan_tip: float
+    tan_slow: float
+    roughness_per_clearance: float
+    speed_range_mps: tuple[float, float]
+
+
+VEHICLE_PARAMS: dict[str, VehicleParams] = {
+    "wheeled": VehicleParams(
+        efficiency=0.70, hotel_power_w=20.0, tan_tip=1.0, tan_slow=0.6,
+        roughness_per_clearance=8.0, speed_range_mps=(0.2, 2.0),
+    ),
+    "tracked": VehicleParams(
+        efficiency=0.60, hotel_power_w=150.0, tan_tip=1.2, tan_slow=0.7,
+        roughness_per_clearance=8.0, speed_range_mps=(0.3, 5.0),
+    ),
+}
+
+
+def vehicle_params(vehicle_class: str) -> VehicleParams:
+    """Teacher parameters of a vehicle class; NotFoundError lists the known classes."""
+    try:
+        return VEHICLE_PARAMS[vehicle_class]
+    except KeyError:
+        raise NotFoundError(
+            f"no vehicle model for vehicle_class {vehicle_class!r}; known: {sorted(VEHICLE_PARAMS)}"
+        ) from None
+
+
+def _parse_agents(doc: Mapping[str, object], origin: str) -> dict[str, AgentSpec]:
+    out: dict[str, AgentSpec] = {}
+    for name, table in doc.items():
+        if not isinstance(table, dict):
+            raise InputError(
+                f"{origin}: top-level key {name!r} must be a table [{name}] of agent fields"
+            )
+        if "name" in table and table["name"] != name:
+            raise InputError(f"{origin}: table [{name}] has name = {table['name']!r}; drop it")
+        row = dict(table, name=name)
+        try:
+            spec = AgentSpec.from_row(row)
+        except InputError as exc:
+            raise InputError(f"{origin}: {exc}") from None
+        except TypeError as exc:  # wrong value types reach the dataclass comparisons
+            raise InputError(f"{origin}: agent {name!r} has a field of the wrong type: {exc}") from None
+        vehicle_params(spec.vehicle_class)  # unknown classes fail at load, not at query
+        out[name] = spec
+    return out
+
+
+def load_agent_file(path: str | Path) -> dict[str, AgentSpec]:
+    """Agents defined in a user TOML file (one table per agent)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot read agent file {p}: {exc.strerror or exc}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"agent file {p} is not valid TOML: {exc}") from None
+    return _parse_agents(doc, str(p))
+
+
+def _shipped() -> dict[str, AgentSpec]:
+    text = resources.files("agents.catalog").joinpath("agents.toml").read_text(encoding="utf-8")
+    return _parse_agents(tomllib.loads(text), "agents/catalog/agents.toml")
+
+
+def load_catalog(extra_files: Iterable[str | Path] = ()) -> dict[str, AgentSpec]:
+    """The shipped agents plus those of ``extra_files``; a name defined twice is an error."""
+    catalog = _shipped()
+    for f in extra_files:
+        for name, spec in load_agent_file(f).items():
+            if name in catalog:
+                raise InputError(
+                    f"agent {name!r} in {f} is already defined (shipped or in an earlier file); "
+                    "give it another name"
+                )
+            catalog[name] = spec
+    return catalog
+
+
+def agent_names(extra_files: Iterable[str | Path] = ()) -> list[str]:
+    """Names of all known agents, sorted."""
+    return sorted(load_catalog(extra_files))
+
+
+def get_agent(name: str, extra_files: Iterable[str | Path] = ()) -> AgentSpec:
+    """The agent called ``name``; NotFoundError lists the known names."""
+    catalog = load_catalog(extra_files)
+    try:
+        return catalog[name]
+    except KeyError:
+        raise NotFoundError(f"unknown agent {name!r}; known agents: {sorted(catalog)}") from None
