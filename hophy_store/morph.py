@@ -2,8 +2,9 @@
 region adjacency and small-region merging.
 
 Everything works on whole rasters with vectorised numpy, OpenCV distance transforms and two
-small numba kernels (union-find labelling).  Labels are ``uint8`` with 0 = invalid; region ids
-are ``int32`` with -1 = invalid.
+small numba kernels (union-find labelling, adjacent-pair keys).  Labels are ``uint8`` with
+0 = invalid; region ids are ``int32`` with -1 = invalid.  Connectivity is 8 throughout, the
+moves of the pixel planner.
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ def simplify_labels(label: np.ndarray, alpha: int) -> np.ndarray:
 
     The structuring element is a disk of diameter ``alpha`` cells.  A valid cell *survives the
     opening* when no label boundary (a 4-adjacent pair of cells with different labels, invalid
-    counting as its own label) lies within ``(alpha - 1) / 2`` cells of it, i.e. the disk
-    centred on it fits inside its own patch.  Every valid cell then takes the label of its
+    counting as its own label) lies closer than ``(alpha - 1) / 2`` cells, i.e. the disk
+    centred on it fits inside its own patch (so strips narrower than ``alpha`` cells, for even
+    ``alpha`` ``alpha + 1``, vanish).  Every valid cell then takes the label of its
     nearest survivor: cells covered by a surviving disk keep their label (the opening), and
     the cells the opening removed (patches and strips narrower than the disk, convex corners)
     are filled from the surrounding patches (the closing of the gaps).  Invalid cells stay 0.
@@ -47,7 +49,7 @@ def simplify_labels(label: np.ndarray, alpha: int) -> np.ndarray:
         return label.copy()
     valid = label > 0
     radius = (alpha - 1) / 2.0
-    # Distance of every cell to the nearest boundary cell (cv2 wants the targets as zeros).
+    # Exact distance of every cell to the nearest boundary cell.
     dist = _distance_to(label_boundary(label))
     survivor = valid & (dist >= radius)
     if not survivor.any():

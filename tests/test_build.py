@@ -367,6 +367,18 @@ def test_diagonal_touch_is_one_node_and_an_edge():
     assert hi.edge_boundary.tolist() == [4, 4]
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 9), (9, 1), (2, 2)])
+@pytest.mark.parametrize("preset", ["wharton", "rainier"])
+def test_tiny_maps(shape, preset):
+    rng = np.random.default_rng(sum(shape))
+    lab = rng.choice(np.array([0, 2, 9, 25], dtype=np.uint8), size=shape)
+    lab.flat[0] = 2
+    t = terrain_from_labels(lab)
+    hi = build_hierarchy(t, BuildParams.from_preset(preset))
+    check_hierarchy(hi, t)
+    check_min_sizes(hi, t)
+
+
 def test_bad_input_raises():
     with pytest.raises(InputError, match="Terrain"):
         build_hierarchy(np.zeros((3, 3)), BuildParams())  # type: ignore[arg-type]
