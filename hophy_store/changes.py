@@ -1,0 +1,418 @@
+"""Change sets: what one committed update operator changed, with old and new values.
+
+A ``ChangeSet`` has three typed change tables (GSNodes, directed GSNode edges, cells), each
+``(id…, attribute, old, new)``; values are float64 (booleans 0/1, weather codes 0 dry / 1 light /
+2 medium, class codes).  Node attributes: ``friction_factor``, ``weather``, ``feasible``,
+``blocked_cells``, ``agent:<name>`` (one bit of ``agent_mask``), ``landcover``, ``label``,
+``grade_bin``.  Edge attribute: ``feasible``.  Cell attributes: ``blocked`` (0/1),
+``landcover``, ``label``.
+
+Rows are in canonical order: feasibility attributes first, then cost, then relabel, each by
+id; every (id, attribute) appears at most once, so applying the rows in any order gives the
+same state.  ``apply_to_state`` is the pure function a planner uses to mirror the store.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.ipc as ipc
+
+from .errors import InputError
+from .snapshot import NodeState
+from .weather import WEATHER_CODE, WEATHER_LEVELS
+
+KINDS: tuple[str, ...] = ("feasibility", "cost", "relabel")
+NODE_ATTRIBUTES: tuple[str, ...] = ("blocked_cells", "feasible", "agent:", "friction_factor",
+                                    "weather", "landcover", "label", "grade_bin")
+EDGE_ATTRIBUTES: tuple[str, ...] = ("feasible",)
+CELL_ATTRIBUTES: tuple[str, ...] = ("blocked", "landcover", "label")
+AGENT_PREFIX = "agent:"
+
+_MAGIC = b"HOPHYCHG"
+_VERSION = 1
+
+
+def _sorted(a: np.ndarray) -> bool:
+    return bool(a.size < 2 or (a[1:] >= a[:-1]).all())
+
+
+def _attr_rank(attribute: str, order: tuple[str, ...]) -> int:
+    if attribute.startswith(AGENT_PREFIX) and AGENT_PREFIX in order:
+        return order.index(AGENT_PREFIX)
+    try:
+        return order.index(attribute)
+    except ValueError:
+        raise InputError(f"unknown change attribute {attribute!r}; known: {list(order)}") from None
+
+
+@dataclass(frozen=True, eq=False)
+class ChangeTable:
+    """Change rows for one entity type: ``ids`` int columns, ``attribute``, ``old``, ``new``."""
+
+    ids: dict[str, np.ndarray]
+    attribute: np.ndarray  # str (M,)
+    old: np.ndarray  # float64 (M,)
+    new: np.ndarray  # float64 (M,)
+
+    @classmethod
+    def empty(cls, id_cols: dict[str, type]) -> "ChangeTable":
+        return cls({k: np.zeros(0, dtype=t) for k, t in id_cols.items()},
+                   np.zeros(0, dtype=str), np.zeros(0), np.zeros(0))
+
+    def __len__(self) -> int:
+        return int(self.attribute.shape[0])
+
+    def groups(self) -> list[tuple[str, np.ndarray]]:
+        """(attribute, row indices) per distinct attribute, in first-seen order.
+
+        Rows usually come in runs of one attribute, so this compares neighbours instead of
+        sorting strings."""
+        n = len(self)
+        if n == 0:
+            return []
+        a = self.attribute
+        heads = np.concatenate([[0], np.flatnonzero(a[1:] != a[:-1]) + 1, [n]])
+        runs: dict[str, list[np.ndarray]] = {}
+        for lo, hi in zip(heads[:-1], heads[1:]):
+            runs.setdefault(str(a[lo]), []).append(np.arange(lo, hi))
+        return [(k, v[0] if len(v) == 1 else np.concatenate(v)) for k, v in runs.items()]
+
+    def canonical(self, order: tuple[str, ...]) -> "ChangeTable":
+        """Rows sorted by (attribute rank, attribute, ids…)."""
+        if len(self) == 0:
+            return self
+        parts = []
+        for attr, idx in sorted(self.groups(), key=lambda g: (_attr_rank(g[0], order), g[0])):
+            keys = [self.ids[k][idx] for k in reversed(list(self.ids))]
+            parts.append(idx[np.lexsort(keys)] if len(keys) > 1 or not _sorted(keys[0])
+                         else idx)
+        idx = np.concatenate(parts)
+        if np.array_equal(idx, np.arange(len(self))):
+            return self
+        return self.take(idx)
+
+    def attribute_arrow(self) -> pa.Array:
+        """The attribute column as a dictionary-encoded Arrow array (cheap to build)."""
+        names: list[str] = []
+        codes = np.empty(len(self), dtype=np.int32)
+        for i, (attr, idx) in enumerate(self.groups()):
+            names.append(attr)
+            codes[idx] = i
+        return pa.DictionaryArray.from_arrays(pa.array(codes), pa.array(names, type=pa.string()))
+
+    def take(self, idx: np.ndarray) -> "ChangeTable":
+        return ChangeTable({k: v[idx] for k, v in self.ids.items()}, self.attribute[idx],
+                           self.old[idx], self.new[idx])
+
+    def inverse(self) -> "ChangeTable":
+        rev = np.arange(len(self))[::-1]
+        t = self.take(rev)
+        return ChangeTable(t.ids, t.attribute, t.new, t.old)
+
+    def equals(self, other: "ChangeTable") -> bool:
+        return (list(self.ids) == list(other.ids)
+                and all(np.array_equal(self.ids[k], other.ids[k]) for k in self.ids)
+                and np.array_equal(self.attribute.astype(str), other.attribute.astype(str))
+                and np.array_equal(self.old, other.old, equal_nan=True)
+                and np.array_equal(self.new, other.new, equal_nan=True))
+
+    def where(self, attribute: str) -> np.ndarray:
+        """Bool mask of the rows for ``attribute``."""
+        return self.attribute == attribute
+
+    def to_arrow(self) -> pa.Table:
+        cols: dict[str, Any] = dict(self.ids)
+        cols["attribute"] = self.attribute_arrow()
+        cols["old"] = self.old
+        cols["new"] = self.new
+        return pa.table(cols)
+
+    @classmethod
+    def from_arrow(cls, tab: pa.Table, id_cols: dict[str, type]) -> "ChangeTable":
+        missing = [c for c in (*id_cols, "attribute", "old", "new") if c not in tab.column_names]
+        if missing:
+            raise InputError(f"change table lacks columns {missing}")
+        col = tab["attribute"].combine_chunks() if tab.num_rows else pa.array([], pa.string())
+        if not pa.types.is_dictionary(col.type):
+            col = col.dictionary_encode()
+        names = np.array(col.dictionary.to_pylist() or [""], dtype=str)
+        attr = names[col.indices.to_numpy(zero_copy_only=False).astype(np.int64)]
+        return cls({k: tab[k].to_numpy().astype(t) for k, t in id_cols.items()},
+                   attr.reshape(-1),
+                   tab["old"].to_numpy(zero_copy_only=False).astype(np.float64),
+                   tab["new"].to_numpy(zero_copy_only=False).astype(np.float64))
+
+
+NODE_IDS: dict[str, type] = {"node_id": np.int32}
+EDGE_IDS: dict[str, type] = {"src": np.int32, "dst": np.int32}
+CELL_IDS: dict[str, type] = {"cell_id": np.int64}
+
+
+def node_changes(node_id: np.ndarray, attribute: np.ndarray | str, old: np.ndarray,
+                 new: np.ndarray) -> ChangeTable:
+    """A node change table (``attribute`` may be one string for all rows)."""
+    return _table(NODE_IDS, (node_id,), attribute, old, new)
+
+
+def edge_changes(src: np.ndarray, dst: np.ndarray, attribute: np.ndarray | str, old: np.ndarray,
+                 new: np.ndarray) -> ChangeTable:
+    return _table(EDGE_IDS, (src, dst), attribute, old, new)
+
+
+def cell_changes(cell_id: np.ndarray, attribute: np.ndarray | str, old: np.ndarray,
+                 new: np.ndarray) -> ChangeTable:
+    return _table(CELL_IDS, (cell_id,), attribute, old, new)
+
+
+def _table(id_cols: dict[str, type], ids: tuple[np.ndarray, ...], attribute: np.ndarray | str,
+           old: np.ndarray, new: np.ndarray) -> ChangeTable:
+    n = int(np.asarray(ids[0]).shape[0])
+    attr = (np.full(n, attribute, dtype=object).astype(str) if isinstance(attribute, str)
+            else np.asarray(attribute, dtype=str))
+    return ChangeTable({k: np.asarray(v).astype(t) for (k, t), v in zip(id_cols.items(), ids)},
+                       attr.reshape(n), np.asarray(old, np.float64).reshape(n),
+                       np.asarray(new, np.float64).reshape(n))
+
+
+def concat(tables: list[ChangeTable], id_cols: dict[str, type]) -> ChangeTable:
+    """Stack change tables with the same id columns."""
+    tables = [t for t in tables if len(t)]
+    if not tables:
+        return ChangeTable.empty(id_cols)
+    return ChangeTable({k: np.concatenate([t.ids[k] for t in tables]).astype(dt)
+                        for k, dt in id_cols.items()},
+                       np.concatenate([t.attribute.astype(str) for t in tables]),
+                       np.concatenate([t.old for t in tables]),
+                       np.concatenate([t.new for t in tables]))
+
+
+@dataclass(frozen=True, eq=False)
+class ChangeSet:
+    """One committed update: changelog fields plus node, edge and cell change rows.
+
+    ``seq`` is the changelog sequence number, ``kind`` one of ``KINDS``, ``params`` the
+    operator's parameters (JSON-able), ``applied_at`` an ISO-8601 UTC time and
+    ``elapsed_ms`` the store-side time up to the changelog row (the commit follows it).
+    """
+
+    seq: int
+    operator: str
+    kind: str
+    params: dict[str, Any]
+    applied_at: str
+    nodes: ChangeTable = field(default_factory=lambda: ChangeTable.empty(NODE_IDS))
+    edges: ChangeTable = field(default_factory=lambda: ChangeTable.empty(EDGE_IDS))
+    cells: ChangeTable = field(default_factory=lambda: ChangeTable.empty(CELL_IDS))
+    elapsed_ms: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise InputError(f"change set kind {self.kind!r} is not one of {list(KINDS)}")
+        if self.seq < 0:
+            raise InputError(f"change set seq must be >= 0, got {self.seq}")
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, ChangeSet):
+            return NotImplemented
+        return (self.seq == other.seq and self.operator == other.operator
+                and self.kind == other.kind and self.params == other.params
+                and self.applied_at == other.applied_at and self.elapsed_ms == other.elapsed_ms
+                and self.nodes.equals(other.nodes) and self.edges.equals(other.edges)
+                and self.cells.equals(other.cells))
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def is_empty(self) -> bool:
+        return len(self.nodes) == 0 and len(self.edges) == 0 and len(self.cells) == 0
+
+    def canonical(self) -> "ChangeSet":
+        """The same change set with rows in canonical order."""
+        return ChangeSet(self.seq, self.operator, self.kind, self.params, self.applied_at,
+                         self.nodes.canonical(NODE_ATTRIBUTES),
+                         self.edges.canonical(EDGE_ATTRIBUTES),
+                         self.cells.canonical(CELL_ATTRIBUTES), self.elapsed_ms)
+
+    def affected_nodes(self) -> np.ndarray:
+        """Sorted int32 ids of GSNodes with a node row or an incident edge row.
+
+        Every operator that changes cells also writes a row for their nodes (blocked-cell
+        counts, land cover), so cell changes are covered too.
+        """
+        parts = [self.nodes.ids["node_id"], self.edges.ids["src"], self.edges.ids["dst"]]
+        return np.unique(np.concatenate(parts).astype(np.int32))
+
+    def inverse(self) -> "ChangeSet":
+        """Old and new swapped, rows in reverse order (not yet committed: seq stays)."""
+        params = {"inverse_of": self.seq, "operator": self.operator}
+        return ChangeSet(self.seq, "inverse", self.kind, params, self.applied_at,
+                         self.nodes.inverse(), self.edges.inverse(), self.cells.inverse(),
+                         self.elapsed_ms)
+
+    def summary(self) -> dict[str, Any]:
+        """seq, operator, kind and row counts, for the CLI and logs."""
+        return {"seq": self.seq, "operator": self.operator, "kind": self.kind,
+                "nodes": len(self.nodes), "edges": len(self.edges), "cells": len(self.cells),
+                "elapsed_ms": self.elapsed_ms}
+
+    # -- encoding ------------------------------------------------------------------------------
+    def to_bytes(self) -> bytes:
+        """Compact encoding: a header, JSON metadata and three Arrow IPC streams."""
+        meta = {"seq": self.seq, "operator": self.operator, "kind": self.kind,
+                "params": self.params, "applied_at": self.applied_at,
+                "elapsed_ms": self.elapsed_ms}
+        mj = json.dumps(meta, sort_keys=True).encode()
+        out = io.BytesIO()
+        out.write(_MAGIC + struct.pack("<II", _VERSION, len(mj)) + mj)
+        for table in (self.nodes, self.edges, self.cells):
+            tab = table.to_arrow()
+            sink = pa.BufferOutputStream()
+            with ipc.new_stream(sink, tab.schema) as w:
+                w.write_table(tab)
+            buf = sink.getvalue()
+            out.write(struct.pack("<Q", buf.size))
+            out.write(buf)
+        return out.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> "ChangeSet":
+        """Decode :meth:`to_bytes` output; raises ``InputError`` when the bytes are malformed."""
+        try:
+            mv = memoryview(data)
+            if bytes(mv[:8]) != _MAGIC:
+                raise InputError("not a HOPHY change set (bad magic bytes)")
+            version, mlen = struct.unpack_from("<II", mv, 8)
+            if version != _VERSION:
+                raise InputError(f"change set encoding version {version} is not {_VERSION}; "
+                                 "upgrade hophy on both ends")
+            pos = 16
+            if pos + mlen > len(mv):
+                raise InputError("change set is truncated (metadata)")
+            meta = json.loads(bytes(mv[pos:pos + mlen]))
+            pos += mlen
+            tables = []
+            for id_cols in (NODE_IDS, EDGE_IDS, CELL_IDS):
+                (blen,) = struct.unpack_from("<Q", mv, pos)
+                pos += 8
+                if pos + blen > len(mv):
+                    raise InputError("change set is truncated (change rows)")
+                tab = ipc.open_stream(pa.py_buffer(mv[pos:pos + blen])).read_all()
+                tables.append(ChangeTable.from_arrow(tab, id_cols))
+                pos += blen
+            if pos != len(mv):
+                raise InputError(f"change set has {len(mv) - pos} trailing bytes")
+            return cls(int(meta["seq"]), str(meta["operator"]), str(meta["kind"]),
+                       dict(meta["params"]), str(meta["applied_at"]), *tables,
+                       elapsed_ms=float(meta["elapsed_ms"]))
+        except InputError:
+            raise
+        except (struct.error, ValueError, KeyError, TypeError, pa.ArrowException,
+                UnicodeDecodeError) as exc:
+            raise InputError(f"malformed change set: {exc}") from None
+
+    # -- mirroring -------------------------------------------------------------------------------
+    def apply_to_state(self, state: NodeState, blocked_cell_ids: np.ndarray, *,
+                       agent_bits: Mapping[str, int] | None = None, check: bool = True,
+                       ) -> tuple[NodeState, np.ndarray]:
+        """New (state, sorted blocked cell ids) after this change set; inputs are not modified.
+
+        ``agent_bits`` maps agent names to their ``agent_mask`` bit (default: the change set's
+        ``params['agent_bits']``).  With ``check`` the current values must equal the rows'
+        old values, else ``InputError`` (the mirror is out of step: resync from a snapshot).
+        Relabel attributes (landcover, label, grade_bin) are not part of ``NodeState``; see
+        :func:`apply_to_labels`.
+        """
+        st = state.copy()
+        bits = dict(self.params.get("agent_bits", {}))
+        bits.update(agent_bits or {})
+        n = self.nodes
+        for attr, sel in n.groups():
+            ids = n.ids["node_id"][sel].astype(np.int64)
+            old, new = n.old[sel], n.new[sel]
+            cur = _current(st, str(attr), ids, bits)
+            if cur is None:
+                continue
+            if check and not np.array_equal(cur, old):
+                bad = int(ids[np.flatnonzero(cur != old)[0]])
+                raise InputError(f"change set {self.seq}: node {bad} {attr} differs from the "
+                                 "change's old value; the state is out of step, resync from a "
+                                 "snapshot")
+            _assign(st, str(attr), ids, new, bits)
+        blocked = _apply_blocked(self, np.asarray(blocked_cell_ids, dtype=np.int64), check)
+        return st, blocked
+
+
+def _current(st: NodeState, attr: str, ids: np.ndarray, bits: Mapping[str, int]) -> np.ndarray | None:
+    if attr == "friction_factor":
+        return st.friction_factor[ids]
+    if attr == "feasible":
+        return st.feasible[ids].astype(np.float64)
+    if attr == "blocked_cells":
+        return st.blocked_cells[ids].astype(np.float64)
+    if attr == "weather":
+        return np.array([WEATHER_CODE[st.weather[i]] for i in ids], dtype=np.float64)
+    if attr.startswith(AGENT_PREFIX):
+        bit = _agent_bit(attr, bits)
+        return ((st.agent_mask[ids] >> np.uint64(bit)) & np.uint64(1)).astype(np.float64)
+    return None
+
+
+def _assign(st: NodeState, attr: str, ids: np.ndarray, new: np.ndarray,
+            bits: Mapping[str, int]) -> None:
+    if attr == "friction_factor":
+        st.friction_factor[ids] = new
+    elif attr == "feasible":
+        st.feasible[ids] = new != 0
+    elif attr == "blocked_cells":
+        st.blocked_cells[ids] = new.astype(np.int32)
+    elif attr == "weather":
+        for i, v in zip(ids, new):
+            st.weather[int(i)] = WEATHER_LEVELS[int(v)]
+    elif attr.startswith(AGENT_PREFIX):
+        b = np.uint64(1) << np.uint64(_agent_bit(attr, bits))
+        on = new != 0
+        st.agent_mask[ids[on]] |= b
+        st.agent_mask[ids[~on]] &= ~b
+
+
+def _agent_bit(attr: str, bits: Mapping[str, int]) -> int:
+    name = attr[len(AGENT_PREFIX):]
+    if name not in bits:
+        raise InputError(f"change attribute {attr!r}: agent bit unknown; pass "
+                         f"agent_bits={{'{name}': bit}} (the store's agents.bit)")
+    return int(bits[name])
+
+
+def _apply_blocked(cs: ChangeSet, blocked: np.ndarray, check: bool) -> np.ndarray:
+    c = cs.cells
+    sel = c.attribute == "blocked"
+    if not sel.any():
+        return np.sort(blocked)
+    ids = c.ids["cell_id"][sel]
+    new = c.new[sel] != 0
+    if check:
+        was = np.isin(ids, blocked)
+        if not np.array_equal(was, c.old[sel] != 0):
+            raise InputError(f"change set {cs.seq}: blocked cells differ from the change's old "
+                             "values; resync from a snapshot")
+    out = np.setdiff1d(blocked, ids[~new])
+    return np.union1d(out, ids[new]).astype(np.int64)
+
+
+def apply_to_labels(cs: ChangeSet, node_landcover: np.ndarray, node_label: np.ndarray,
+                    node_grade_bin: np.ndarray, cell_landcover: np.ndarray,
+                    cell_label: np.ndarray) -> None:
+    """Apply relabel rows in place to a planner's label arrays (cells flat, row-major)."""
+    targets = {"landcover": node_landcover, "label": node_label, "grade_bin": node_grade_bin}
+    for attr, arr in targets.items():
+        sel = cs.nodes.attribute == attr
+        arr[cs.nodes.ids["node_id"][sel]] = cs.nodes.new[sel].astype(arr.dtype)
+    for attr, arr in (("landcover", cell_landcover), ("label", cell_label)):
+        sel = cs.cells.attribute == attr
+        arr.reshape(-1)[cs.cells.ids["cell_id"][sel]] = cs.cells.new[sel].astype(arr.dtype)

@@ -1,0 +1,1244 @@
+"""Contextual update operators Ω = (τ, {e_i}, φ_V, φ_E), applied to the store as change sets.
+
+τ is the operator's ``kind`` (cost | feasibility | relabel); the support U(Ω) = ∩ e_i is
+selected by SQL over ``memberships`` and the indexed single-valued columns (land cover, grade
+bin, the agent bitmask); φ_V / φ_E are computed in memory on the support rows and their
+incident directed edges (an in-memory CSR mirror of ``gsnode_edges``).  ``Updater.apply``
+then writes, in one DuckDB transaction, the state (``UPDATE … FROM`` registered Arrow
+tables), the ``changelog`` row and the change rows: an outbox, all or nothing.
+
+Operators: :class:`Rain`, :class:`Block`, :class:`Clear`, :class:`SetAgentFeasibility`,
+:class:`Relabel`, :class:`Inverse`.  Every one accepts ``within``: extra hyperedge keys
+(``"landcover=forest"``, ``"grade_bin=1"``, ``"agent=jackal"`` or any ``hyperedges.key``)
+intersected into its support.
+
+Decisions: a no-op update still takes a seq (an empty change set), so the changelog records
+every accepted operator and subscribers see contiguous numbers.  Weather and blockage
+hyperedges are created once per area (keyed by a digest of its cells) and kept as history;
+they are not state, so inverses do not remove them.  Edge feasibility is always
+``feasible[src] and feasible[dst]``.  ``Block`` only closes nodes, ``Clear`` only opens them.
+One ``Updater`` per store file is the only writer of context state (its mirrors assume so).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Iterable, Sequence
+
+import duckdb
+import numpy as np
+import pyarrow as pa
+
+from .changes import (AGENT_PREFIX, CELL_IDS, EDGE_IDS, KINDS, NODE_IDS, ChangeSet, ChangeTable,
+                      cell_changes, concat, edge_changes, node_changes)
+from .errors import InputError, NotFoundError, StoreError
+from .grid import Grid
+from .hyperedges import GRADE_BIN_LOWER_PCT
+from .store import Store
+from .terrain import CLASS_CODE, HOPHY_CLASSES, STEEP_LABEL, grade_bin
+from .weather import WEATHER_CODE, check_level, friction_factor
+
+__all__ = ["Area", "Operator", "Rain", "Block", "Clear", "SetAgentFeasibility", "Relabel",
+           "Inverse", "Updater", "define_hyperedge"]
+
+LONLAT = "EPSG:4326"
+
+
+# -- areas ----------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Area:
+    """A polygonal area: a shapely Polygon/MultiPolygon in ``crs`` (None: the store CRS)."""
+
+    geometry: Any
+    crs: str | None = None
+
+    @classmethod
+    def parse(cls, value: Any) -> "Area":
+        """Accept an ``Area``, a shapely polygon (store CRS), a GeoJSON dict or a GeoJSON file
+        path (both lon/lat, EPSG:4326)."""
+        from shapely.geometry import shape
+        from shapely.geometry.base import BaseGeometry
+
+        if isinstance(value, Area):
+            return value
+        if isinstance(value, BaseGeometry):
+            return cls(_check_polygon(value, "area"), None)
+        if isinstance(value, (str, os.PathLike)):
+            path = Path(value)
+            if not path.is_file():
+                raise InputError(f"area file {path} does not exist; pass a GeoJSON file in lon/lat")
+            try:
+                value = json.loads(path.read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise InputError(f"area file {path} is not GeoJSON: {exc}") from None
+        if isinstance(value, dict):
+            geom = _geojson_geometry(value)
+            try:
+                g = shape(geom)
+            except Exception as exc:  # shapely raises several types for bad GeoJSON
+                raise InputError(f"area GeoJSON geometry is malformed: {exc}") from None
+            g = _check_polygon(g, "GeoJSON area")
+            x0, y0, x1, y1 = g.bounds
+            if x0 < -180 or x1 > 180 or y0 < -90 or y1 > 90:
+                raise InputError(f"GeoJSON area bounds {g.bounds} are not lon/lat degrees; pass "
+                                 "a shapely polygon in the store CRS for projected coordinates")
+            return cls(g, LONLAT)
+        raise InputError(f"area must be a shapely Polygon/MultiPolygon, a GeoJSON dict or a "
+                         f"GeoJSON file path, got {type(value).__name__}")
+
+    def to_params(self) -> dict[str, Any]:
+        from shapely.geometry import mapping
+
+        return {"crs": self.crs or "store", "geometry": json.loads(json.dumps(mapping(self.geometry)))}
+
+    def in_store_crs(self, grid: Grid) -> Any:
+        if self.crs is None:
+            return self.geometry
+        from rasterio.warp import transform_geom
+        from shapely.geometry import mapping, shape
+
+        return shape(transform_geom(self.crs, grid.crs, mapping(self.geometry)))
+
+    def cell_mask(self, grid: Grid) -> np.ndarray:
+        """Bool (H, W): cells whose centre lies in the area (all touched cells for areas smaller
+        than a cell).  Raises ``InputError`` when the area misses the map."""
+        import shapely
+        from affine import Affine
+        from rasterio.features import rasterize
+
+        geom = self.in_store_crs(grid)
+        x0, y0, x1, y1 = grid.bounds()
+        gx0, gy0, gx1, gy1 = geom.bounds
+        if gx1 < x0 or gx0 > x1 or gy1 < y0 or gy0 > y1:
+            raise InputError(f"area bounds {tuple(round(v, 1) for v in geom.bounds)} lie outside "
+                             f"the map ({x0:.1f}, {y0:.1f}, {x1:.1f}, {y1:.1f}) in {grid.crs[:40]}; "
+                             "check the coordinates and their CRS")
+        # all touched cells are the candidates; a cell is in when its centre is (GDAL's
+        # default mode also takes some boundary cells along the outline)
+        touched = rasterize([(geom, 1)], out_shape=grid.shape, transform=Affine(*grid.transform),
+                            fill=0, dtype="uint8", all_touched=True).reshape(-1).astype(bool)
+        cand = np.flatnonzero(touched)
+        if cand.size == 0:
+            raise InputError("area covers no cell of the map; enlarge it or check its CRS")
+        x, y = grid.cell_to_map(*np.divmod(cand, grid.width))
+        inside = shapely.contains_xy(geom, x, y)
+        mask = np.zeros(grid.n_cells, dtype=bool)
+        mask[cand[inside] if inside.any() else cand] = True
+        mask = mask.reshape(grid.shape)
+        return mask
+
+
+def _geojson_geometry(obj: dict) -> dict:
+    kind = obj.get("type")
+    if kind == "Feature":
+        return _geojson_geometry(obj.get("geometry") or {})
+    if kind == "FeatureCollection":
+        feats = obj.get("features") or []
+        if len(feats) != 1:
+            raise InputError(f"area FeatureCollection must hold exactly one feature, got "
+                             f"{len(feats)}; merge them into one MultiPolygon")
+        return _geojson_geometry(feats[0])
+    if kind in ("Polygon", "MultiPolygon"):
+        return obj
+    raise InputError(f"area GeoJSON must be a Polygon or MultiPolygon (or a Feature of one), "
+                     f"got type {kind!r}")
+
+
+def _check_polygon(g: Any, what: str) -> Any:
+    if g.geom_type not in ("Polygon", "MultiPolygon"):
+        raise InputError(f"{what} must be a Polygon or MultiPolygon, got {g.geom_type}")
+    if g.is_empty:
+        raise InputError(f"{what} is empty; give a polygon with an interior")
+    if not g.is_valid:
+        from shapely.validation import explain_validity
+
+        raise InputError(f"{what} is not a valid polygon ({explain_validity(g)}); fix it, e.g. "
+                         "with shapely.make_valid(area)")
+    if g.area <= 0:
+        raise InputError(f"{what} has zero area; give a polygon with an interior")
+    return g
+
+
+def _parse_area(area: Any) -> Area | None:
+    return None if area is None else Area.parse(area)
+
+
+def _parse_nodes(nodes: Any) -> tuple[int, ...] | None:
+    if nodes is None:
+        return None
+    arr = np.asarray(nodes)
+    if arr.ndim != 1 or (arr.size and not np.issubdtype(arr.dtype, np.integer)):
+        raise InputError(f"nodes must be a 1-D sequence of GSNode ids (integers), got {arr!r:.80}")
+    if arr.size and arr.min() < 0:
+        raise InputError(f"GSNode ids must be >= 0, got {int(arr.min())}")
+    return tuple(int(v) for v in np.unique(arr))
+
+
+def _parse_within(within: Iterable[str]) -> tuple[str, ...]:
+    if isinstance(within, str):
+        within = (within,)
+    out = tuple(within)
+    for key in out:
+        if not isinstance(key, str) or "=" not in key:
+            raise InputError(f"within keys look like 'landcover=forest', 'grade_bin=1' or "
+                             f"'agent=jackal', got {key!r}")
+    return out
+
+
+# -- operators ------------------------------------------------------------------------------------
+
+class Operator:
+    """Base of the update operators (frozen dataclasses).  ``kind`` is τ."""
+
+    operator: ClassVar[str] = ""
+
+    @property
+    def kind(self) -> str:
+        raise NotImplementedError
+
+    def params(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _plan(self, ctx: "_Context") -> "_Rows":
+        raise NotImplementedError
+
+
+@dataclass
+class _Rows:
+    nodes: list[ChangeTable] = field(default_factory=list)
+    edges: list[ChangeTable] = field(default_factory=list)
+    cells: list[ChangeTable] = field(default_factory=list)
+    agent_bits: dict[str, int] = field(default_factory=dict)
+
+
+def _common_params(area: Area | None, within: tuple[str, ...]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if area is not None:
+        out["area"] = area.to_params()
+    if within:
+        out["within"] = list(within)
+    return out
+
+
+@dataclass(frozen=True)
+class Rain(Operator):
+    """Rain of ``level`` ("light" | "medium") over ``area`` (None: the whole map).
+
+    Support: the weather hyperedge of the GSNodes touching the area ∩ each land-cover class;
+    each node's friction factor becomes ``1 - reduction[class][level]`` (``weather.py``).
+    """
+
+    level: str
+    area: Any = None
+    within: tuple[str, ...] = ()
+    operator: ClassVar[str] = "rain"
+
+    def __post_init__(self) -> None:
+        check_level(self.level)
+        object.__setattr__(self, "area", _parse_area(self.area))
+        object.__setattr__(self, "within", _parse_within(self.within))
+
+    @property
+    def kind(self) -> str:
+        return "cost"
+
+    def params(self) -> dict[str, Any]:
+        return {"level": self.level, **_common_params(self.area, self.within)}
+
+    def _plan(self, ctx: "_Context") -> "_Rows":
+        cells = ctx.area_cells(self.area)
+        he = ctx.area_hyperedge("weather", cells)
+        rows = ctx.support(("landcover", "friction_factor", "weather"),
+                           [("hyperedge", he), *ctx.within_filters(self.within)])
+        code = WEATHER_CODE[self.level]
+        ids = rows["node_id"]
+        new_f = friction_factor(rows["landcover"], code)
+        return _Rows(nodes=[_changed(ids, "friction_factor", rows["friction_factor"], new_f),
+                            _changed(ids, "weather", rows["weather"], np.full(ids.shape, code))])
+
+
+@dataclass(frozen=True)
+class Block(Operator):
+    """Block the valid cells of ``area``; GSNodes with ≥ ``min_cells`` blocked cells and a
+    blocked fraction ≥ ``min_fraction`` become infeasible, with their incident directed edges."""
+
+    area: Any
+    min_cells: int = 4
+    min_fraction: float = 0.08
+    operator: ClassVar[str] = "block"
+
+    def __post_init__(self) -> None:
+        if self.area is None:
+            raise InputError("Block needs an area (a polygon or GeoJSON); to block a whole map "
+                             "there is nothing left to plan on")
+        object.__setattr__(self, "area", _parse_area(self.area))
+        _check_thresholds(self.min_cells, self.min_fraction)
+
+    @property
+    def kind(self) -> str:
+        return "feasibility"
+
+    def params(self) -> dict[str, Any]:
+        return {"min_cells": int(self.min_cells), "min_fraction": float(self.min_fraction),
+                **_common_params(self.area, ())}
+
+    def _plan(self, ctx: "_Context") -> "_Rows":
+        m = ctx.mirror
+        cells = ctx.area_cells(self.area)
+        he = ctx.area_hyperedge("blockage", cells)
+        new_cells = cells[~m.cell_blocked[cells]]
+        rows = ctx.support(("area_cells", "blocked_cells", "feasible"), [("hyperedge", he)])
+        ids = rows["node_id"]
+        add = _count_per_node(m.node_of_cell[new_cells], ids)
+        count = rows["blocked_cells"] + add
+        closed = _meets(count, rows["area_cells"], self.min_cells, self.min_fraction)
+        feas = rows["feasible"] & ~closed
+        return _Rows(nodes=[_changed(ids, "blocked_cells", rows["blocked_cells"], count),
+                            _changed(ids, "feasible", rows["feasible"], feas)],
+                     edges=[ctx.edge_rows(ids, feas)],
+                     cells=[cell_changes(new_cells, "blocked", np.zeros(new_cells.size),
+                                         np.ones(new_cells.size))])
+
+
+def _check_thresholds(min_cells: int, min_fraction: float) -> None:
+    if isinstance(min_cells, bool) or not isinstance(min_cells, (int, np.integer)) or min_cells < 1:
+        raise InputError(f"min_cells must be an integer >= 1, got {min_cells!r} (paper: 4)")
+    if not isinstance(min_fraction, (int, float)) or not (0.0 < float(min_fraction) <= 1.0):
+        raise InputError(f"min_fraction must be in (0, 1], got {min_fraction!r} (paper: 0.08)")
+
+
+def _meets(count: np.ndarray, area: np.ndarray, min_cells: int, min_fraction: float) -> np.ndarray:
+    return (count >= min_cells) & (count >= min_fraction * area)
+
+
+def _count_per_node(node_of_cells: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    out = np.zeros(ids.shape, dtype=np.int64)
+    if node_of_cells.size:
+        u, c = np.unique(node_of_cells, return_counts=True)
+        pos = np.searchsorted(ids, u)
+        ok = (pos < ids.size) & (ids[np.minimum(pos, ids.size - 1)] == u) if ids.size else pos < 0
+        out[pos[ok]] = c[ok]
+    return out
+
+
+_CLEAR_WHAT = ("all", "rain", "block")
+
+
+@dataclass(frozen=True)
+class Clear(Operator):
+    """Back to the dry (``what="rain"``), unblocked (``"block"``) or both (``"all"``) state in
+    ``area`` (None: everywhere).  Nodes whose blocked cells drop below the thresholds (or to
+    zero) become feasible again; a clear never closes a node."""
+
+    what: str = "all"
+    area: Any = None
+    min_cells: int = 4
+    min_fraction: float = 0.08
+    operator: ClassVar[str] = "clear"
+
+    def __post_init__(self) -> None:
+        if self.what not in _CLEAR_WHAT:
+            raise InputError(f"Clear(what={self.what!r}): choose one of {list(_CLEAR_WHAT)}")
+        object.__setattr__(self, "area", _parse_area(self.area))
+        _check_thresholds(self.min_cells, self.min_fraction)
+
+    @property
+    def kind(self) -> str:
+        # feasibility applies before cost: a clear of both is a feasibility change first
+        return "cost" if self.what == "rain" else "feasibility"
+
+    def params(self) -> dict[str, Any]:
+        return {"what": self.what, "min_cells": int(self.min_cells),
+                "min_fraction": float(self.min_fraction), **_common_params(self.area, ())}
+
+    def _plan(self, ctx: "_Context") -> "_Rows":
+        out = _Rows()
+        touched = None if self.area is None else ctx.mirror.touched_nodes(ctx.area_cells(self.area))
+        if self.what in ("all", "block"):
+            self._clear_block(ctx, touched, out)
+        if self.what in ("all", "rain"):
+            filters: list[tuple] = [("wet", None)]
+            if touched is not None:
+                filters.append(("nodes", touched))
+            rows = ctx.support(("friction_factor", "weather"), filters)
+            ids = rows["node_id"]
+            out.nodes += [_changed(ids, "friction_factor", rows["friction_factor"],
+                                   np.ones(ids.shape)),
+                          _changed(ids, "weather", rows["weather"], np.zeros(ids.shape))]
+        return out
+
+    def _clear_block(self, ctx: "_Context", touched: np.ndarray | None, out: _Rows) -> None:
+        m = ctx.mirror
+        blocked = np.flatnonzero(m.cell_blocked)
+        if self.area is not None:
+            blocked = blocked[ctx.area_mask(self.area).reshape(-1)[blocked]]
+        out.cells.append(cell_changes(blocked, "blocked", np.ones(blocked.size),
+                                      np.zeros(blocked.size)))
+        if touched is None:
+            rows = ctx.support(("area_cells", "blocked_cells", "feasible"), [("dirty", None)])
+        else:
+            rows = ctx.support(("area_cells", "blocked_cells", "feasible"),
+                               [("nodes", m.touched_nodes(blocked))])
+        ids = rows["node_id"]
+        count = rows["blocked_cells"] - _count_per_node(m.node_of_cell[blocked], ids)
+        if touched is None:
+            feas = np.ones(ids.shape, dtype=bool)
+        else:
+            feas = rows["feasible"] | ~_meets(count, rows["area_cells"], self.min_cells,
+                                              self.min_fraction)
+        out.nodes += [_changed(ids, "blocked_cells", rows["blocked_cells"], count),
+                      _changed(ids, "feasible", rows["feasible"], feas)]
+        out.edges.append(ctx.edge_rows(ids, feas, everywhere=touched is None))
+
+
+@dataclass(frozen=True)
+class SetAgentFeasibility(Operator):
+    """Set ``agent``'s feasibility bit (``agent_mask``, agent hyperedge) on the given GSNodes
+    (``nodes``), the nodes touching ``area``, or — with neither — every node in ``within``."""
+
+    agent: str
+    feasible: bool
+    nodes: Any = None
+    area: Any = None
+    within: tuple[str, ...] = ()
+    operator: ClassVar[str] = "agent"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.agent, str) or not self.agent:
+            raise InputError(f"agent must be an agent name, got {self.agent!r}")
+        if not isinstance(self.feasible, (bool, np.bool_)):
+            raise InputError(f"feasible must be True or False, got {self.feasible!r}")
+        _init_selection(self)
+        if self.nodes is None and self.area is None and not self.within:
+            raise InputError("SetAgentFeasibility needs nodes=…, area=… or within=(…) to say "
+                             "where the agent's feasibility changes")
+
+    @property
+    def kind(self) -> str:
+        return "feasibility"
+
+    def params(self) -> dict[str, Any]:
+        return {"agent": self.agent, "feasible": bool(self.feasible),
+                **_selection_params(self)}
+
+    def _plan(self, ctx: "_Context") -> "_Rows":
+        bit = ctx.mirror.agent_bit(self.agent)
+        rows = ctx.support(("agent_mask",), ctx.selection_filters(self))
+        ids = rows["node_id"]
+        old = ((rows["agent_mask"] >> np.uint64(bit)) & np.uint64(1)).astype(np.float64)
+        new = np.full(ids.shape, 1.0 if self.feasible else 0.0)
+        return _Rows(nodes=[_changed(ids, AGENT_PREFIX + self.agent, old, new)],
+                     agent_bits={self.agent: bit})
+
+
+@dataclass(frozen=True)
+class Relabel(Operator):
+    """Give the GSNodes in the selection (``nodes``, touching ``area``, ∩ ``within``) the land
+    cover ``landcover`` (a class name or code).
+
+    The node's label follows (``3(l-1) + b + 1``, 25 stays for > 35 % grade; the grade bin is
+    the terrain's and does not change), so do all its valid cells' land cover and label in
+    ``layers``, its land-cover hyperedge membership, its agents' feasibility bits (recomputed
+    from the agent specs) and, under rain, its friction factor.
+    """
+
+    landcover: str | int
+    nodes: Any = None
+    area: Any = None
+    within: tuple[str, ...] = ()
+    operator: ClassVar[str] = "relabel"
+
+    def __post_init__(self) -> None:
+        code = self.landcover
+        if isinstance(code, str):
+            if code not in CLASS_CODE:
+                raise InputError(f"land cover {code!r} is not a HOPHY class; use one of "
+                                 f"{list(HOPHY_CLASSES)}")
+            code = CLASS_CODE[code]
+        if isinstance(code, bool) or not isinstance(code, (int, np.integer)) or not (
+                1 <= int(code) <= len(HOPHY_CLASSES)):
+            raise InputError(f"land cover code must be 1..{len(HOPHY_CLASSES)}, got {code!r}")
+        object.__setattr__(self, "landcover", HOPHY_CLASSES[int(code) - 1])
+        _init_selection(self)
+        if self.nodes is None and self.area is None and not self.within:
+            raise InputError("Relabel needs nodes=…, area=… or within=(…) to say what to relabel")
+
+    @property
+    def kind(self) -> str:
+        return "relabel"
+
+    def params(self) -> dict[str, Any]:
+        return {"landcover": self.landcover, **_selection_params(self)}
+
+    def _plan(self, ctx: "_Context") -> "_Rows":
+        m = ctx.mirror
+        code = CLASS_CODE[str(self.landcover)]
+        rows = ctx.support(("landcover", "label", "grade_bin", "weather", "friction_factor",
+                            "agent_mask"), ctx.selection_filters(self))
+        ids = rows["node_id"]
+        gb = rows["grade_bin"].astype(np.int64)
+        new_label = _joint(code, gb)
+        new_f = np.where(rows["weather"] > 0, friction_factor(code, rows["weather"]),
+                         rows["friction_factor"])
+        out = _Rows(nodes=[_changed(ids, "landcover", rows["landcover"], np.full(ids.shape, code)),
+                           _changed(ids, "label", rows["label"], new_label),
+                           _changed(ids, "friction_factor", rows["friction_factor"], new_f)])
+        lower = np.asarray(GRADE_BIN_LOWER_PCT)[gb]
+        for name, bit, spec in m.agents:
+            old = ((rows["agent_mask"] >> np.uint64(bit)) & np.uint64(1)).astype(np.float64)
+            new = float(code in spec.allowed_codes) * (lower < spec.max_grade_pct)
+            out.nodes.append(_changed(ids, AGENT_PREFIX + name, old, new.astype(np.float64)))
+            out.agent_bits[name] = bit
+        cells = m.cells_of(ids)
+        cells = cells[m.cell_valid[cells]]
+        out.cells += [
+            _changed_cells(cells, "landcover", m.cell_landcover[cells], np.full(cells.shape, code)),
+            _changed_cells(cells, "label", m.cell_label[cells],
+                           _joint(code, m.cell_grade_bin[cells].astype(np.int64)))]
+        return out
+
+
+def _joint(code: int, gb: np.ndarray) -> np.ndarray:
+    return np.where(gb == 3, STEEP_LABEL, 3 * (code - 1) + gb + 1).astype(np.float64)
+
+
+def _init_selection(op: Any) -> None:
+    object.__setattr__(op, "nodes", _parse_nodes(op.nodes))
+    object.__setattr__(op, "area", _parse_area(op.area))
+    object.__setattr__(op, "within", _parse_within(op.within))
+
+
+def _selection_params(op: Any) -> dict[str, Any]:
+    out = _common_params(op.area, op.within)
+    if op.nodes is not None:
+        out["nodes"] = list(op.nodes)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Inverse(Operator):
+    """Undo a committed change set: every row goes back to its old value.
+
+    The current store values must equal the change set's new values (apply inverses newest
+    first), else ``InputError``.
+    """
+
+    change_set: ChangeSet
+    operator: ClassVar[str] = "inverse"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.change_set, ChangeSet):
+            raise InputError(f"Inverse needs a ChangeSet, got {type(self.change_set).__name__}")
+
+    @property
+    def kind(self) -> str:
+        return self.change_set.kind
+
+    def params(self) -> dict[str, Any]:
+        return {"inverse_of": int(self.change_set.seq), "operator": self.change_set.operator}
+
+    def _plan(self, ctx: "_Context") -> "_Rows":
+        inv = self.change_set.inverse()
+        bits = {k: int(v) for k, v in self.change_set.params.get("agent_bits", {}).items()}
+        for name in {a[len(AGENT_PREFIX):] for a in inv.nodes.attribute
+                     if a.startswith(AGENT_PREFIX)}:
+            bits.setdefault(name, ctx.mirror.agent_bit(name))
+        cur = ctx.current_node_values(inv.nodes, bits)
+        _require_equal(cur, inv.nodes.old, inv.nodes, self.change_set.seq, "node")
+        cur_e = ctx.mirror.edge_values(inv.edges)
+        _require_equal(cur_e, inv.edges.old, inv.edges, self.change_set.seq, "edge")
+        cur_c = ctx.mirror.cell_values(inv.cells)
+        _require_equal(cur_c, inv.cells.old, inv.cells, self.change_set.seq, "cell")
+        return _Rows(nodes=[inv.nodes], edges=[inv.edges], cells=[inv.cells], agent_bits=bits)
+
+
+def _require_equal(cur: np.ndarray, expect: np.ndarray, t: ChangeTable, seq: int, what: str) -> None:
+    bad = np.flatnonzero(cur != expect)
+    if bad.size:
+        i = int(bad[0])
+        ident = {k: int(v[i]) for k, v in t.ids.items()}
+        raise InputError(f"cannot invert change set {seq}: {what} {ident} {t.attribute[i]} is "
+                         f"{cur[i]:g}, not the change's new value {expect[i]:g}; invert later "
+                         "change sets first (newest first)")
+
+
+def _changed(ids: np.ndarray, attribute: str, old: np.ndarray, new: np.ndarray) -> ChangeTable:
+    old = np.asarray(old, dtype=np.float64)
+    new = np.asarray(new, dtype=np.float64)
+    sel = old != new
+    return node_changes(ids[sel], attribute, old[sel], new[sel])
+
+
+def _changed_cells(ids: np.ndarray, attribute: str, old: np.ndarray, new: np.ndarray) -> ChangeTable:
+    old = np.asarray(old, dtype=np.float64)
+    new = np.asarray(new, dtype=np.float64)
+    sel = old != new
+    return cell_changes(ids[sel], attribute, old[sel], new[sel])
+
+
+# -- the in-memory mirror ------------------------------------------------------------------------
+
+class _Mirror:
+    """What the updater keeps in memory: cell → node map, node → cells CSR, the directed edge
+    CSR (out and in) with edge feasibility, node feasibility, blocked and label rasters."""
+
+    def __init__(self, store: Store) -> None:
+        con = store._require_open()
+        self.grid = store.grid
+        cells = con.sql("SELECT gsnode_id, valid, landcover, label, grade_pct FROM layers "
+                        "ORDER BY cell_id").to_arrow_table()
+        self.node_of_cell = cells["gsnode_id"].to_numpy().astype(np.int32)
+        self.cell_valid = cells["valid"].to_numpy(zero_copy_only=False).astype(bool)
+        self.cell_landcover = cells["landcover"].to_numpy().astype(np.uint8)
+        self.cell_label = cells["label"].to_numpy().astype(np.uint8)
+        gp = cells["grade_pct"].to_numpy(zero_copy_only=False).astype(np.float32)
+        self.cell_grade_bin = grade_bin(np.nan_to_num(gp, nan=0.0))
+        nodes = con.sql("SELECT node_id, feasible FROM gsnodes ORDER BY node_id").to_arrow_table()
+        self.n_nodes = nodes.num_rows
+        if self.n_nodes and nodes["node_id"][self.n_nodes - 1].as_py() != self.n_nodes - 1:
+            raise StoreError(f"gsnodes of {store.path} are not numbered 0..N-1")
+        self.node_feasible = nodes["feasible"].to_numpy(zero_copy_only=False).astype(bool)
+        self._node_cells(self.node_of_cell)
+        edges = con.sql("SELECT src, dst, feasible FROM gsnode_edges ORDER BY src, dst"
+                        ).to_arrow_table()
+        self.edge_src = edges["src"].to_numpy().astype(np.int32)
+        self.edge_dst = edges["dst"].to_numpy().astype(np.int32)
+        self.edge_feasible = edges["feasible"].to_numpy(zero_copy_only=False).astype(bool)
+        self.edge_key = self.edge_src.astype(np.int64) * self.n_nodes + self.edge_dst
+        self.out_ptr = _ptr(self.edge_src, self.n_nodes)
+        self.in_order = np.argsort(self.edge_dst, kind="stable").astype(np.int64)
+        self.in_ptr = _ptr(self.edge_dst[self.in_order], self.n_nodes)
+        self.cell_blocked = np.zeros(self.node_of_cell.size, dtype=bool)
+        self.cell_blocked[store.blocked_cell_ids()] = True
+        self.agents = [(a.name, store.agent_bit(a.name), a) for a in store.agents()]
+        self.reload_hyperedges(con)
+
+    def _node_cells(self, node_of_cell: np.ndarray) -> None:
+        valid = np.flatnonzero(node_of_cell >= 0)
+        order = np.argsort(node_of_cell[valid], kind="stable")
+        self.cell_order = valid[order].astype(np.int64)
+        self.cell_ptr = _ptr(node_of_cell[self.cell_order], self.n_nodes)
+
+    def reload_hyperedges(self, con: duckdb.DuckDBPyConnection) -> None:
+        rows = con.execute("SELECT hyperedge_id, type, key FROM hyperedges").fetchall()
+        self.hyperedge_ids = {str(k): int(i) for i, _, k in rows}
+
+    def agent_bit(self, name: str) -> int:
+        for n, bit, _ in self.agents:
+            if n == name:
+                return bit
+        raise NotFoundError(f"agent {name!r} is not in this store; known agents: "
+                            f"{[a[0] for a in self.agents]}")
+
+    def touched_nodes(self, cells: np.ndarray) -> np.ndarray:
+        n = self.node_of_cell[cells]
+        return np.unique(n[n >= 0]).astype(np.int32)
+
+    def cells_of(self, nodes: np.ndarray) -> np.ndarray:
+        return _gather(self.cell_ptr, self.cell_order, nodes)
+
+    def incident_edges(self, nodes: np.ndarray) -> np.ndarray:
+        """Sorted unique edge indices with ``src`` or ``dst`` in ``nodes`` (CSR, no scan)."""
+        out_e = _gather(self.out_ptr, np.arange(self.edge_src.size, dtype=np.int64), nodes)
+        in_e = _gather(self.in_ptr, self.in_order, nodes)
+        return np.unique(np.concatenate([out_e, in_e]))
+
+    def edge_index(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        key = src.astype(np.int64) * self.n_nodes + dst
+        pos = np.searchsorted(self.edge_key, key)
+        if pos.size and (pos.max() >= self.edge_key.size or
+                         not np.array_equal(self.edge_key[pos], key)):
+            raise InputError("change set names GSNode edges that are not in this store; it was "
+                             "made for another map")
+        return pos
+
+    def edge_values(self, t: ChangeTable) -> np.ndarray:
+        idx = self.edge_index(t.ids["src"], t.ids["dst"])
+        return self.edge_feasible[idx].astype(np.float64)
+
+    def cell_values(self, t: ChangeTable) -> np.ndarray:
+        ids = t.ids["cell_id"]
+        if ids.size and (ids.min() < 0 or ids.max() >= self.node_of_cell.size):
+            raise InputError("change set names cells outside this map; it was made for another map")
+        out = np.empty(ids.shape, dtype=np.float64)
+        for attr, arr in (("blocked", self.cell_blocked), ("landcover", self.cell_landcover),
+                          ("label", self.cell_label)):
+            sel = t.attribute == attr
+            out[sel] = arr[ids[sel]]
+        return out
+
+    def commit(self, cs: ChangeSet) -> None:
+        """Bring the mirror to the state after ``cs`` (called after its commit)."""
+        n = cs.nodes
+        sel = n.attribute == "feasible"
+        self.node_feasible[n.ids["node_id"][sel]] = n.new[sel] != 0
+        e = cs.edges
+        if len(e):
+            self.edge_feasible[self.edge_index(e.ids["src"], e.ids["dst"])] = e.new != 0
+        c = cs.cells
+        for attr, arr in (("blocked", self.cell_blocked), ("landcover", self.cell_landcover),
+                          ("label", self.cell_label)):
+            s = c.attribute == attr
+            arr[c.ids["cell_id"][s]] = c.new[s].astype(arr.dtype)
+
+
+def _ptr(sorted_keys: np.ndarray, n: int) -> np.ndarray:
+    return np.searchsorted(sorted_keys, np.arange(n + 1)).astype(np.int64)
+
+
+def _gather(ptr: np.ndarray, values: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    nodes = np.asarray(nodes, dtype=np.int64)
+    if nodes.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    starts, ends = ptr[nodes], ptr[nodes + 1]
+    lens = ends - starts
+    total = int(lens.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offs = np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(total)
+    return values[offs]
+
+
+# -- the transaction context -------------------------------------------------------------------------
+
+_STATE_COLUMNS = ("landcover", "grade_bin", "agent_mask", "weather", "feasible", "blocked_cells",
+                  "area_cells", "friction_factor", "label")
+
+
+class _Context:
+    """Reads and bookkeeping inside one update transaction."""
+
+    def __init__(self, con: duckdb.DuckDBPyConnection, updater: "Updater", seq: int) -> None:
+        self.con = con
+        self.updater = updater
+        self.mirror = updater._mirror
+        self.seq = seq
+        self._registered: list[str] = []
+        self._masks: dict[int, np.ndarray] = {}
+        self.new_hyperedges = False
+
+    # areas
+    def area_mask(self, area: Area) -> np.ndarray:
+        key = id(area)
+        if key not in self._masks:
+            self._masks[key] = area.cell_mask(self.mirror.grid)
+        return self._masks[key]
+
+    def area_cells(self, area: Area | None) -> np.ndarray:
+        """Valid cell ids (int64) in the area, or every valid cell."""
+        valid = self.mirror.cell_valid
+        if area is None:
+            return np.flatnonzero(valid)
+        cells = np.flatnonzero(self.area_mask(area).reshape(-1) & valid)
+        if cells.size == 0:
+            raise InputError("area covers only invalid (nodata) cells of the map; move it onto "
+                             "the terrain")
+        return cells
+
+    def area_hyperedge(self, type_: str, cells: np.ndarray) -> int:
+        """Id of the ``type_`` hyperedge of the nodes touching ``cells``; created if new."""
+        bits = np.zeros(self.mirror.node_of_cell.size, dtype=bool)
+        bits[cells] = True
+        digest = hashlib.sha1(np.packbits(bits).tobytes()).hexdigest()
+        key = f"{type_}:area={digest[:16]}"
+        he = self.mirror.hyperedge_ids.get(key)
+        if he is not None:
+            return he
+        nodes = self.mirror.touched_nodes(cells)
+        he = _insert_hyperedge(self.con, self, type_, key, nodes,
+                               {"cells": int(cells.size), "nodes": int(nodes.size)}, self.seq)
+        self.new_hyperedges = True
+        self.mirror.hyperedge_ids[key] = he
+        return he
+
+    # support
+    def within_filters(self, within: tuple[str, ...]) -> list[tuple]:
+        out: list[tuple] = []
+        for key in within:
+            name, _, value = key.partition("=")
+            if name == "landcover" and value in CLASS_CODE:
+                out.append(("landcover", CLASS_CODE[value]))
+            elif name == "grade_bin" and value in ("0", "1", "2", "3"):
+                out.append(("grade_bin", int(value)))
+            elif name == "agent":
+                out.append(("agent", self.mirror.agent_bit(value)))
+            elif key in self.mirror.hyperedge_ids:
+                out.append(("hyperedge", self.mirror.hyperedge_ids[key]))
+            else:
+                raise NotFoundError(f"no hyperedge with key {key!r}; see SELECT key FROM "
+                                    "hyperedges (e.g. 'landcover=forest', 'grade_bin=1', "
+                                    "'agent=jackal')")
+        return out
+
+    def selection_filters(self, op: Any) -> list[tuple]:
+        out = self.within_filters(op.within)
+        if op.nodes is not None:
+            nodes = np.asarray(op.nodes, dtype=np.int32)
+            if nodes.size and nodes.max() >= self.mirror.n_nodes:
+                raise InputError(f"GSNode id {int(nodes.max())} is out of range; this store has "
+                                 f"nodes 0..{self.mirror.n_nodes - 1}")
+            out.append(("nodes", nodes))
+        if op.area is not None:
+            out.append(("nodes", self.mirror.touched_nodes(self.area_cells(op.area))))
+        return out
+
+    def support(self, columns: Sequence[str], filters: list[tuple]) -> dict[str, np.ndarray]:
+        """Rows (node_id ascending) of the nodes in ∩ filters, with ``columns``."""
+        if self.updater.dispatch == "scan":
+            return self._support_scan(columns, filters)
+        where, params = [], []
+        for kind, value in filters:
+            if kind == "hyperedge":
+                where.append("node_id IN (SELECT node_id FROM memberships WHERE hyperedge_id = ?)")
+                params.append(int(value))
+            elif kind == "landcover":
+                where.append("landcover = ?")
+                params.append(int(value))
+            elif kind == "grade_bin":
+                where.append("grade_bin = ?")
+                params.append(int(value))
+            elif kind == "agent":
+                where.append("(agent_mask >> ?) & 1 = 1")
+                params.append(int(value))
+            elif kind == "nodes":
+                name = self.register({"node_id": np.asarray(value, dtype=np.int32)})
+                where.append(f"node_id IN (SELECT node_id FROM {name})")
+            elif kind == "wet":
+                where.append("weather <> 'dry'")
+            elif kind == "dirty":
+                where.append("(blocked_cells > 0 OR NOT feasible)")
+            else:
+                raise AssertionError(kind)
+        cols = ", ".join(("node_id", *columns))
+        sql = f"SELECT {cols} FROM gsnodes"
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        res = self.con.execute(sql + " ORDER BY node_id", params).fetchnumpy()
+        return _rows_to_arrays(res, columns)
+
+    def _support_scan(self, columns: Sequence[str], filters: list[tuple]) -> dict[str, np.ndarray]:
+        """Ablation: read every GSNode and test each against every filter."""
+        res = self.con.execute(f"SELECT node_id, {', '.join(_STATE_COLUMNS)} FROM gsnodes "
+                               "ORDER BY node_id").fetchnumpy()
+        rows = _rows_to_arrays(res, _STATE_COLUMNS)
+        keep = np.ones(rows["node_id"].shape, dtype=bool)
+        members = None
+        for kind, value in filters:
+            if kind == "hyperedge":
+                if members is None:
+                    members = self.con.execute(
+                        "SELECT hyperedge_id, node_id FROM memberships").fetchnumpy()
+                sel = members["node_id"][members["hyperedge_id"] == value]
+                keep &= np.isin(rows["node_id"], sel)
+            elif kind in ("landcover", "grade_bin"):
+                keep &= rows[kind] == value
+            elif kind == "agent":
+                keep &= ((rows["agent_mask"] >> np.uint64(value)) & np.uint64(1)) == 1
+            elif kind == "nodes":
+                keep &= np.isin(rows["node_id"], value)
+            elif kind == "wet":
+                keep &= rows["weather"] != 0
+            elif kind == "dirty":
+                keep &= (rows["blocked_cells"] > 0) | ~rows["feasible"]
+        return {k: rows[k][keep] for k in ("node_id", *columns)}
+
+    def current_node_values(self, t: ChangeTable, bits: dict[str, int]) -> np.ndarray:
+        ids = np.unique(t.ids["node_id"])
+        out = np.empty(len(t), dtype=np.float64)
+        if ids.size == 0:
+            return out
+        if ids.max() >= self.mirror.n_nodes:
+            raise InputError("change set names GSNodes that are not in this store")
+        rows = self.support(_STATE_COLUMNS, [("nodes", ids)])
+        pos = np.searchsorted(rows["node_id"], t.ids["node_id"])
+        for a, sel in t.groups():
+            if a.startswith(AGENT_PREFIX):
+                mask = rows["agent_mask"][pos[sel]]
+                out[sel] = (mask >> np.uint64(bits[a[len(AGENT_PREFIX):]])) & np.uint64(1)
+            else:
+                out[sel] = rows[a][pos[sel]]
+        return out
+
+    def edge_rows(self, ids: np.ndarray, feas: np.ndarray, *, everywhere: bool = False
+                  ) -> ChangeTable:
+        """Edge feasibility rows after nodes ``ids`` take feasibility ``feas``."""
+        m = self.mirror
+        node_feas = m.node_feasible.copy()
+        node_feas[ids] = feas
+        changed = ids[feas != m.node_feasible[ids]]
+        e = np.arange(m.edge_src.size) if everywhere else m.incident_edges(changed)
+        new = node_feas[m.edge_src[e]] & node_feas[m.edge_dst[e]]
+        old = m.edge_feasible[e]
+        sel = new != old
+        e = e[sel]
+        return edge_changes(m.edge_src[e], m.edge_dst[e], "feasible", old[sel], new[sel])
+
+    # registration
+    def register(self, columns: dict[str, Any]) -> str:
+        name = f"_hophy_u{len(self._registered)}"
+        self.con.register(name, pa.table(columns))
+        self._registered.append(name)
+        return name
+
+    def unregister_all(self) -> None:
+        for name in self._registered:
+            try:
+                self.con.unregister(name)
+            except duckdb.Error:
+                pass
+        self._registered.clear()
+
+
+def _rows_to_arrays(res: dict[str, Any], columns: Iterable[str]) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {"node_id": np.asarray(res["node_id"]).astype(np.int32)}
+    for c in columns:
+        v = np.asarray(res[c])
+        if c == "weather":
+            v = np.select([v == "light", v == "medium"], [1, 2], 0).astype(np.int64)
+        elif c == "feasible":
+            v = v.astype(bool)
+        elif c == "agent_mask":
+            v = v.astype(np.uint64)
+        elif c == "friction_factor":
+            v = v.astype(np.float64)
+        else:
+            v = v.astype(np.int64)
+        out[c] = v
+    return out
+
+
+def _insert_hyperedge(con: duckdb.DuckDBPyConnection, ctx: _Context | None, type_: str, key: str,
+                      nodes: np.ndarray, params: dict[str, Any], seq: int) -> int:
+    he = int(con.execute("SELECT coalesce(max(hyperedge_id), -1) + 1 FROM hyperedges"
+                         ).fetchall()[0][0])
+    con.execute("INSERT INTO hyperedges VALUES (?, ?, ?, ?, ?)",
+                [he, type_, key, json.dumps(params, sort_keys=True), seq])
+    if nodes.size == 0:
+        return he
+    cols = {"hyperedge_id": np.full(nodes.size, he, dtype=np.int32),
+            "node_id": np.asarray(nodes, dtype=np.int32)}
+    if ctx is not None:
+        name = ctx.register(cols)
+        con.execute(f"INSERT INTO memberships SELECT hyperedge_id, node_id FROM {name}")
+        return he
+    con.register("_hophy_he", pa.table(cols))
+    try:
+        con.execute("INSERT INTO memberships SELECT hyperedge_id, node_id FROM _hophy_he")
+    finally:
+        con.unregister("_hophy_he")
+    return he
+
+
+# -- writing a change set --------------------------------------------------------------------------
+
+_NODE_COLUMN_SQL = {
+    "friction_factor": "friction_factor = c.v",
+    "weather": "weather = c.v",
+    "feasible": "feasible = c.v",
+    "blocked_cells": "blocked_cells = c.v",
+    "landcover": "landcover = c.v",
+    "label": "label = c.v",
+    "grade_bin": "grade_bin = c.v",
+}
+_WEATHER_NAMES = np.array(["dry", "light", "medium"], dtype=object)
+
+
+def _node_value_column(attr: str, new: np.ndarray) -> Any:
+    if attr == "weather":
+        return pa.DictionaryArray.from_arrays(pa.array(new.astype(np.int32)),
+                                              pa.array(list(_WEATHER_NAMES), type=pa.string()))
+    if attr == "feasible":
+        return new != 0
+    if attr in ("blocked_cells",):
+        return new.astype(np.int32)
+    if attr in ("landcover", "label", "grade_bin"):
+        return new.astype(np.uint8)
+    return new
+
+
+def _write_state(ctx: _Context, cs: ChangeSet, bits: dict[str, int]) -> None:
+    """Persist the rows' new values: one ``UPDATE … FROM`` per attribute, plus blocked cells,
+    layer labels and the land-cover / agent hyperedge memberships."""
+    con, n = ctx.con, cs.nodes
+    groups = n.groups()
+    agent_attrs = [a for a, _ in groups if a.startswith(AGENT_PREFIX)]
+    for a, sel in groups:
+        if a.startswith(AGENT_PREFIX):
+            continue
+        name = ctx.register({"node_id": n.ids["node_id"][sel],
+                             "v": _node_value_column(a, n.new[sel])})
+        con.execute(f"UPDATE gsnodes SET {_NODE_COLUMN_SQL[a]} FROM {name} c "
+                    "WHERE gsnodes.node_id = c.node_id")
+    if agent_attrs:
+        _write_agent_bits(ctx, n, agent_attrs, bits)
+    _write_landcover_memberships(ctx, n)
+    e = cs.edges
+    if len(e):
+        name = ctx.register({"src": e.ids["src"], "dst": e.ids["dst"], "v": e.new != 0})
+        con.execute(f"UPDATE gsnode_edges SET feasible = c.v FROM {name} c "
+                    "WHERE gsnode_edges.src = c.src AND gsnode_edges.dst = c.dst")
+    _write_cells(ctx, cs)
+
+
+def _write_agent_bits(ctx: _Context, n: ChangeTable, attrs: list[str], bits: dict[str, int]) -> None:
+    sel = np.isin(n.attribute, attrs)
+    ids = n.ids["node_id"][sel]
+    bit = np.array([bits[a[len(AGENT_PREFIX):]] for a in n.attribute[sel]], dtype=np.uint64)
+    flag = np.uint64(1) << bit
+    on = n.new[sel] != 0
+    u, inv = np.unique(ids, return_inverse=True)
+    clear = np.zeros(u.size, dtype=np.uint64)
+    setb = np.zeros(u.size, dtype=np.uint64)
+    np.bitwise_or.at(clear, inv, flag)
+    np.bitwise_or.at(setb, inv[on], flag[on])
+    name = ctx.register({"node_id": u.astype(np.int32), "keep": ~clear, "setb": setb})
+    ctx.con.execute(f"UPDATE gsnodes SET agent_mask = (agent_mask & c.keep) | c.setb FROM {name} c "
+                    "WHERE gsnodes.node_id = c.node_id")
+    # agents added after the build may have no hyperedge: their bit is the only record
+    he_of = {a: ctx.mirror.hyperedge_ids.get("agent=" + a[len(AGENT_PREFIX):], -1) for a in attrs}
+    he = np.array([he_of[a] for a in n.attribute[sel]], dtype=np.int32)
+    ok = he >= 0
+    _move_memberships(ctx, ids[ok], he[ok], on[ok], delete_in=None)
+
+
+def _write_landcover_memberships(ctx: _Context, n: ChangeTable) -> None:
+    sel = n.attribute == "landcover"
+    if not sel.any():
+        return
+    ids = n.ids["node_id"][sel]
+    codes = n.new[sel].astype(np.int64)
+    he = np.empty(ids.size, dtype=np.int32)
+    for code in np.unique(codes):
+        key = f"landcover={HOPHY_CLASSES[code - 1]}"
+        hid = ctx.mirror.hyperedge_ids.get(key)
+        if hid is None:
+            hid = _insert_hyperedge(ctx.con, ctx, "terrain", key, np.zeros(0, np.int32),
+                                    {"landcover": int(code), "name": HOPHY_CLASSES[code - 1]},
+                                    ctx.seq)
+            ctx.mirror.hyperedge_ids[key] = hid
+            ctx.new_hyperedges = True
+        he[codes == code] = hid
+    lc_he = [v for k, v in ctx.mirror.hyperedge_ids.items() if k.startswith("landcover=")]
+    _move_memberships(ctx, ids, he, np.ones(ids.size, dtype=bool), delete_in=lc_he)
+
+
+def _move_memberships(ctx: _Context, ids: np.ndarray, he: np.ndarray, on: np.ndarray,
+                      delete_in: list[int] | None) -> None:
+    """Delete (node, hyperedge) rows — or all of a node's rows in ``delete_in`` — then insert
+    the rows with ``on``."""
+    if ids.size == 0:
+        return
+    con = ctx.con
+    if delete_in is None:
+        name = ctx.register({"hyperedge_id": he, "node_id": ids.astype(np.int32)})
+        con.execute(f"DELETE FROM memberships m USING {name} c WHERE m.hyperedge_id = "
+                    "c.hyperedge_id AND m.node_id = c.node_id")
+    else:
+        name = ctx.register({"node_id": ids.astype(np.int32)})
+        con.execute(f"DELETE FROM memberships WHERE node_id IN (SELECT node_id FROM {name}) AND "
+                    f"hyperedge_id IN ({', '.join(str(int(h)) for h in delete_in)})")
+    if on.any():
+        name = ctx.register({"hyperedge_id": he[on], "node_id": ids[on].astype(np.int32)})
+        con.execute(f"INSERT INTO memberships SELECT hyperedge_id, node_id FROM {name}")
+
+
+def _write_cells(ctx: _Context, cs: ChangeSet) -> None:
+    con, c = ctx.con, cs.cells
+    sel = c.attribute == "blocked"
+    if sel.any():
+        ids = c.ids["cell_id"][sel]
+        on = c.new[sel] != 0
+        if (~on).any():
+            name = ctx.register({"cell_id": ids[~on]})
+            con.execute(f"DELETE FROM blocked_cells WHERE cell_id IN (SELECT cell_id FROM {name})")
+        if on.any():
+            name = ctx.register({"cell_id": ids[on],
+                                 "node_id": ctx.mirror.node_of_cell[ids[on]].astype(np.int32)})
+            con.execute(f"INSERT INTO blocked_cells SELECT cell_id, node_id, ? FROM {name}",
+                        [cs.seq])
+    for attr in ("landcover", "label"):
+        sel = c.attribute == attr
+        if sel.any():
+            name = ctx.register({"cell_id": c.ids["cell_id"][sel],
+                                 "v": c.new[sel].astype(np.uint8)})
+            con.execute(f"UPDATE layers SET {attr} = c.v FROM {name} c "
+                        "WHERE layers.cell_id = c.cell_id")
+
+
+def _write_log(ctx: _Context, cs: ChangeSet, applied: datetime) -> None:
+    con = ctx.con
+    for table, t in (("change_nodes", cs.nodes), ("change_edges", cs.edges),
+                     ("change_cells", cs.cells)):
+        if len(t) == 0:
+            continue
+        cols = {**t.ids, "attribute": t.attribute_arrow(), "old": t.old, "new": t.new}
+        name = ctx.register(cols)
+        id_list = ", ".join(t.ids)
+        con.execute(f"INSERT INTO {table} SELECT ?, {id_list}, attribute, old, new FROM {name}",
+                    [cs.seq])
+    con.execute("INSERT INTO changelog VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [cs.seq, applied, cs.operator, cs.kind, json.dumps(cs.params, sort_keys=True),
+                 len(cs.nodes), len(cs.edges), len(cs.cells), cs.elapsed_ms])
+
+
+def _iso(ts: datetime) -> str:
+    return ts.replace(tzinfo=timezone.utc).isoformat(timespec="microseconds")
+
+
+# -- the updater ----------------------------------------------------------------------------------
+
+_DISPATCH = ("indexed", "scan")
+
+
+class Updater:
+    """Applies operators to a store opened with ``write=True``; the only writer of its state.
+
+    ``dispatch="scan"`` selects supports by reading every GSNode instead of the indexed SQL
+    intersection (the ablation baseline; same change sets).  ``before_commit(con, change_set)``
+    runs inside the transaction after every row is written; an exception there rolls the whole
+    update back.
+    """
+
+    def __init__(self, store: Store, *, dispatch: str = "indexed",
+                 before_commit: Callable[[duckdb.DuckDBPyConnection, ChangeSet], None] | None = None,
+                 ) -> None:
+        if not store.writable:
+            raise InputError(f"store {store.path} is open read-only; open it with "
+                             "open_store(path, write=True) to apply updates")
+        if dispatch not in _DISPATCH:
+            raise InputError(f"dispatch must be one of {list(_DISPATCH)}, got {dispatch!r}")
+        self.store = store
+        self.dispatch = dispatch
+        self.before_commit = before_commit
+        with store._lock:
+            self._mirror = _Mirror(store)
+
+    def apply(self, op: Operator) -> ChangeSet:
+        """Apply ``op`` in one transaction and return its committed change set."""
+        if not isinstance(op, Operator):
+            raise InputError(f"apply needs an update operator (Rain, Block, Clear, …), got "
+                             f"{type(op).__name__}")
+        t0 = time.perf_counter()
+        applied = datetime.now(timezone.utc).replace(tzinfo=None)
+        params = json.loads(json.dumps(op.params(), sort_keys=True))
+        ctx = None
+        try:
+            with self.store.transaction() as con:
+                seq = int(con.execute("SELECT coalesce(max(seq), 0) + 1 FROM changelog"
+                                      ).fetchall()[0][0])
+                ctx = _Context(con, self, seq)
+                rows = op._plan(ctx)
+                if rows.agent_bits:
+                    params["agent_bits"] = dict(sorted(rows.agent_bits.items()))
+                cs = ChangeSet(seq, op.operator, op.kind, params, _iso(applied),
+                               concat(rows.nodes, NODE_IDS), concat(rows.edges, EDGE_IDS),
+                               concat(rows.cells, CELL_IDS)).canonical()
+                _write_state(ctx, cs, rows.agent_bits)
+                cs = _with_elapsed(cs, 1000.0 * (time.perf_counter() - t0))
+                _write_log(ctx, cs, applied)
+                if self.before_commit is not None:
+                    self.before_commit(con, cs)
+                ctx.unregister_all()
+        except BaseException:
+            if ctx is not None and ctx.new_hyperedges:
+                self._mirror.reload_hyperedges(self.store._require_open())
+            raise
+        finally:
+            if ctx is not None:
+                ctx.unregister_all()
+        self._mirror.commit(cs)
+        return cs
+
+    def apply_many(self, ops: Sequence[Operator]) -> list[ChangeSet]:
+        """Apply several operators, feasibility before cost before relabel (stable order)."""
+        order = sorted(range(len(ops)), key=lambda i: KINDS.index(ops[i].kind))
+        return [self.apply(ops[i]) for i in order]
+
+    def apply_inverse(self, change_set: ChangeSet) -> ChangeSet:
+        """Undo ``change_set`` (see :class:`Inverse`)."""
+        return self.apply(Inverse(change_set))
+
+    def changes_since(self, seq: int) -> list[ChangeSet]:
+        """Committed change sets with sequence number > ``seq`` (the build, seq 0, excluded)."""
+        return changes_since(self.store, seq)
+
+    def define_hyperedge(self, type_: str, key: str, node_ids: Sequence[int],
+                         params: dict[str, Any] | None = None) -> int:
+        """Add a hyperedge (e.g. a region) usable in ``within``; returns its id."""
+        hid = define_hyperedge(self.store, type_, key, node_ids, params)
+        self._mirror.reload_hyperedges(self.store._require_open())
+        return hid
+
+
+def _with_elapsed(cs: ChangeSet, ms: float) -> ChangeSet:
+    return ChangeSet(cs.seq, cs.operator, cs.kind, cs.params, cs.applied_at, cs.nodes, cs.edges,
+                     cs.cells, elapsed_ms=float(ms))
+
+
+def define_hyperedge(store: Store, type_: str, key: str, node_ids: Sequence[int],
+                     params: dict[str, Any] | None = None) -> int:
+    """Insert a hyperedge and its memberships in one transaction; returns its id.
+
+    Raises ``InputError`` when the key exists or a node id is out of range.
+    """
+    if not isinstance(type_, str) or not type_ or not isinstance(key, str) or "=" not in key:
+        raise InputError(f"hyperedge type must be a name and key look like 'name=value', got "
+                         f"{type_!r}, {key!r}")
+    nodes = np.unique(np.asarray(node_ids, dtype=np.int64))
+    with store.transaction() as con:
+        n = int(con.execute("SELECT count(*) FROM gsnodes").fetchall()[0][0])
+        if nodes.size and (nodes.min() < 0 or nodes.max() >= n):
+            raise InputError(f"hyperedge nodes must be GSNode ids 0..{n - 1}")
+        if con.execute("SELECT count(*) FROM hyperedges WHERE key = ?", [key]).fetchall()[0][0]:
+            raise InputError(f"a hyperedge with key {key!r} exists; choose another key")
+        seq = int(con.execute("SELECT coalesce(max(seq), 0) FROM changelog").fetchall()[0][0])
+        return _insert_hyperedge(con, None, type_, key, nodes.astype(np.int32), params or {}, seq)
+
+
+def changes_since(store: Store, seq: int) -> list[ChangeSet]:
+    """Change sets with sequence number > ``seq`` read back from the store, oldest first."""
+    if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)) or seq < 0:
+        raise InputError(f"seq must be an integer >= 0, got {seq!r}")
+    con = store._require_open()
+    with store._lock:
+        log = con.execute("SELECT seq, applied_at, operator, kind, params, elapsed_ms FROM changelog"
+                          " WHERE seq > ? AND seq > 0 ORDER BY seq", [int(seq)]).fetchall()
+        tabs = {}
+        for table, ids in (("change_nodes", NODE_IDS), ("change_edges", EDGE_IDS),
+                           ("change_cells", CELL_IDS)):
+            id_list = ", ".join(ids)
+            tabs[table] = con.sql(
+                f"SELECT seq, {id_list}, attribute, old_value AS old, new_value AS new FROM {table}"
+                f" WHERE seq > {int(seq)}").to_arrow_table()
+    split = {t: _split_by_seq(tab, ids) for (t, ids), tab in
+             zip((("change_nodes", NODE_IDS), ("change_edges", EDGE_IDS),
+                  ("change_cells", CELL_IDS)), tabs.values())}
+    out = []
+    for s, applied, operator, kind, params, elapsed in log:
+        parts = [split[t].get(int(s), ChangeTable.empty(ids)) for t, ids in
+                 (("change_nodes", NODE_IDS), ("change_edges", EDGE_IDS),
+                  ("change_cells", CELL_IDS))]
+        out.append(ChangeSet(int(s), operator, kind, json.loads(params), _iso(applied), *parts,
+                             elapsed_ms=float(elapsed)).canonical())
+    return out
+
+
+def _split_by_seq(tab: pa.Table, ids: dict[str, type]) -> dict[int, ChangeTable]:
+    if tab.num_rows == 0:
+        return {}
+    t = ChangeTable.from_arrow(tab, ids)
+    seqs = tab["seq"].to_numpy()
+    order = np.argsort(seqs, kind="stable")
+    seqs = seqs[order]
+    t = t.take(order)
+    bounds = np.flatnonzero(np.diff(seqs)) + 1
+    starts = np.concatenate([[0], bounds])
+    ends = np.concatenate([bounds, [seqs.size]])
+    return {int(seqs[a]): t.take(np.arange(a, b)) for a, b in zip(starts, ends)}

@@ -1,0 +1,463 @@
+"""Update operators on a real gardiner store: change sets against brute-force recomputation,
+inverses, commutation, the outbox transaction, change-set read-back and parameter checks."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Polygon, box
+
+from hophy_store.changes import ChangeSet
+from hophy_store.errors import InputError, NotFoundError, ReadOnlyError
+from hophy_store.store import open_store
+from hophy_store.terrain import CLASS_CODE, HOPHY_CLASSES
+from hophy_store.updates import (Block, Clear, Inverse, Rain, Relabel, SetAgentFeasibility,
+                                 Updater)
+from hophy_store.weather import RAIN_FRICTION_REDUCTION
+
+
+@pytest.fixture()
+def store(tmp_path, gardiner_store_path):
+    path = tmp_path / "g.duckdb"
+    shutil.copy(gardiner_store_path, path)
+    with open_store(path, write=True) as s:
+        yield s
+
+
+@pytest.fixture()
+def up(store):
+    return Updater(store)
+
+
+# -- brute-force references (scan everything in numpy) ---------------------------------------
+
+def read_state(s) -> dict[str, np.ndarray]:
+    con = s.con
+    n = con.execute("SELECT node_id, friction_factor, weather, feasible, blocked_cells, agent_mask,"
+                    " landcover, label, grade_bin, area_cells FROM gsnodes ORDER BY node_id"
+                    ).fetchnumpy()
+    e = con.execute("SELECT src, dst, feasible FROM gsnode_edges ORDER BY src, dst").fetchnumpy()
+    b = con.execute("SELECT cell_id, node_id FROM blocked_cells ORDER BY cell_id").fetchnumpy()
+    c = con.execute("SELECT landcover, label, gsnode_id, valid FROM layers ORDER BY cell_id"
+                    ).fetchnumpy()
+    m = con.execute("SELECT m.hyperedge_id, m.node_id FROM memberships m JOIN hyperedges h "
+                    "USING (hyperedge_id) WHERE h.type IN ('terrain', 'agent') "
+                    "ORDER BY 1, 2").fetchnumpy()
+    out = {f"node_{k}": np.asarray(v) for k, v in n.items()}
+    out.update({f"edge_{k}": np.asarray(v) for k, v in e.items()})
+    out.update({f"blocked_{k}": np.asarray(v) for k, v in b.items()})
+    out.update({f"cell_{k}": np.asarray(v) for k, v in c.items()})
+    out.update({f"member_{k}": np.asarray(v) for k, v in m.items()})
+    return out
+
+
+def assert_same_state(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+
+
+def cell_centres_in(s, geom) -> np.ndarray:
+    """Flat bool: cell centre strictly inside ``geom`` (shapely, independent of rasterize)."""
+    g = s.grid
+    rows, cols = np.divmod(np.arange(g.n_cells), g.width)
+    x, y = g.cell_to_map(rows, cols)
+    return shapely.contains_xy(geom, x, y)
+
+
+def node_rows(cs: ChangeSet, attr: str) -> dict[int, tuple[float, float]]:
+    sel = cs.nodes.attribute == attr
+    return {int(i): (float(o), float(n)) for i, o, n in
+            zip(cs.nodes.ids["node_id"][sel], cs.nodes.old[sel], cs.nodes.new[sel])}
+
+
+def expected_rain(state: dict, touched: np.ndarray, level: str) -> tuple[dict, dict]:
+    li = {"light": 0, "medium": 1}[level]
+    fr, we = {}, {}
+    for node in touched:
+        lc = int(state["node_landcover"][node])
+        new_f = 1.0 - RAIN_FRICTION_REDUCTION[HOPHY_CLASSES[lc - 1]][li]
+        old_f = float(state["node_friction_factor"][node])
+        if new_f != old_f:
+            fr[int(node)] = (old_f, new_f)
+        old_w = {"dry": 0.0, "light": 1.0, "medium": 2.0}[state["node_weather"][node]]
+        if old_w != li + 1:
+            we[int(node)] = (old_w, float(li + 1))
+    return fr, we
+
+
+def touched_nodes(state: dict, mask: np.ndarray) -> np.ndarray:
+    nodes = state["cell_gsnode_id"][mask & state["cell_valid"]]
+    return np.unique(nodes[nodes >= 0])
+
+
+def an_area(s, frac=(0.2, 0.25, 0.55, 0.6)):
+    x0, y0, x1, y1 = s.grid.bounds()
+    c = s.grid.cell_size_m
+    w, h = x1 - x0, y1 - y0
+    # offsets of 0.3 cells keep every cell centre off the boundary
+    return box(x0 + frac[0] * w + 0.3 * c, y0 + frac[1] * h + 0.3 * c,
+               x0 + frac[2] * w + 0.3 * c, y0 + frac[3] * h + 0.3 * c)
+
+
+# -- rain ------------------------------------------------------------------------------------
+
+def test_rain_in_area_matches_brute_force(store, up):
+    area = an_area(store)
+    before = read_state(store)
+    cs = up.apply(Rain("light", area))
+    fr, we = expected_rain(before, touched_nodes(before, cell_centres_in(store, area)), "light")
+    assert node_rows(cs, "friction_factor") == fr
+    assert node_rows(cs, "weather") == we
+    assert len(cs.edges) == 0 and len(cs.cells) == 0
+    assert set(np.unique(cs.nodes.attribute)) == {"friction_factor", "weather"}
+    after = read_state(store)
+    ids = np.array(sorted(fr))
+    assert np.array_equal(after["node_friction_factor"][ids], [fr[i][1] for i in ids])
+    untouched = np.setdiff1d(np.arange(after["node_node_id"].size), list(we))
+    assert (after["node_weather"][untouched] == "dry").all()
+    row = store.con.execute("SELECT type, key FROM hyperedges WHERE created_seq = ?",
+                            [cs.seq]).fetchall()
+    assert row and row[0][0] == "weather"
+
+
+def test_rain_everywhere_light_then_medium(store, up):
+    before = read_state(store)
+    every = np.arange(before["node_node_id"].size)
+    cs1 = up.apply(Rain("light"))
+    fr, we = expected_rain(before, every, "light")
+    assert node_rows(cs1, "friction_factor") == fr and node_rows(cs1, "weather") == we
+    mid = read_state(store)
+    cs2 = up.apply(Rain("medium"))
+    fr2, we2 = expected_rain(mid, every, "medium")
+    assert node_rows(cs2, "friction_factor") == fr2 and node_rows(cs2, "weather") == we2
+    # water/snow keeps friction 1.0 but still gets wet
+    water = np.flatnonzero(before["node_landcover"] == CLASS_CODE["water_snow"])
+    if water.size:
+        assert not set(water.tolist()) & set(fr)
+        assert set(water.tolist()) <= set(we)
+    # the 'all' weather hyperedge is reused by the second rain
+    n_he = store.con.execute("SELECT count(*) FROM hyperedges WHERE type = 'weather'").fetchall()
+    assert n_he[0][0] == 1
+
+
+# -- block -----------------------------------------------------------------------------------
+
+def expected_block(state: dict, mask: np.ndarray, min_cells=4, min_fraction=0.08):
+    valid = state["cell_valid"]
+    blocked = np.zeros(valid.size, dtype=bool)
+    blocked[state["blocked_cell_id"]] = True
+    new = mask & valid & ~blocked
+    all_blocked = blocked | new
+    nodes = state["cell_gsnode_id"]
+    count = np.bincount(nodes[all_blocked], minlength=state["node_node_id"].size)
+    closed = (count >= min_cells) & (count >= min_fraction * state["node_area_cells"])
+    feas = state["node_feasible"] & ~closed
+    efeas = feas[state["edge_src"]] & feas[state["edge_dst"]]
+    return np.flatnonzero(new), count, feas, efeas
+
+
+def check_block(store, cs, before, mask, **kw):
+    new_cells, count, feas, efeas = expected_block(before, mask, **kw)
+    sel = cs.cells.attribute == "blocked"
+    assert np.array_equal(cs.cells.ids["cell_id"][sel], new_cells)
+    assert (cs.cells.new[sel] == 1).all() and (cs.cells.old[sel] == 0).all()
+    old_count = before["node_blocked_cells"]
+    exp_counts = {int(i): (float(old_count[i]), float(count[i]))
+                  for i in np.flatnonzero(count != old_count)}
+    assert node_rows(cs, "blocked_cells") == exp_counts
+    exp_feas = {int(i): (float(before["node_feasible"][i]), float(feas[i]))
+                for i in np.flatnonzero(feas != before["node_feasible"])}
+    assert node_rows(cs, "feasible") == exp_feas
+    changed = np.flatnonzero(efeas != before["edge_feasible"])
+    got = sorted(zip(cs.edges.ids["src"].tolist(), cs.edges.ids["dst"].tolist()))
+    assert got == sorted(zip(before["edge_src"][changed].tolist(),
+                             before["edge_dst"][changed].tolist()))
+    after = read_state(store)
+    assert np.array_equal(after["node_blocked_cells"], count)
+    assert np.array_equal(after["node_feasible"], feas)
+    assert np.array_equal(after["edge_feasible"], efeas)
+    assert np.array_equal(np.sort(after["blocked_cell_id"]),
+                          np.flatnonzero(new_cells_mask(before, new_cells)))
+
+
+def new_cells_mask(before, new_cells):
+    m = np.zeros(before["cell_valid"].size, dtype=bool)
+    m[before["blocked_cell_id"]] = True
+    m[new_cells] = True
+    return m
+
+
+def test_block_matches_brute_force(store, up):
+    area = an_area(store, (0.4, 0.4, 0.5, 0.5))
+    before = read_state(store)
+    cs = up.apply(Block(area))
+    assert len(cs.edges) > 0 and node_rows(cs, "feasible")
+    check_block(store, cs, before, cell_centres_in(store, area))
+    assert store.con.execute("SELECT count(*) FROM hyperedges WHERE type = 'blockage'"
+                             ).fetchall()[0][0] == 1
+
+
+def test_block_thresholds_are_configurable(store, up):
+    area = an_area(store, (0.4, 0.4, 0.45, 0.45))
+    before = read_state(store)
+    cs = up.apply(Block(area, min_cells=50, min_fraction=0.5))
+    check_block(store, cs, before, cell_centres_in(store, area), min_cells=50, min_fraction=0.5)
+
+
+def test_block_then_rain_then_overlapping_block(store, up):
+    a1 = an_area(store, (0.3, 0.3, 0.5, 0.5))
+    a2 = an_area(store, (0.45, 0.45, 0.7, 0.6))
+    before = read_state(store)
+    cs = up.apply(Block(a1))
+    check_block(store, cs, before, cell_centres_in(store, a1))
+    mid = read_state(store)
+    cs = up.apply(Rain("medium", a2))
+    fr, we = expected_rain(mid, touched_nodes(mid, cell_centres_in(store, a2)), "medium")
+    assert node_rows(cs, "friction_factor") == fr and node_rows(cs, "weather") == we
+    assert len(cs.edges) == 0
+    mid2 = read_state(store)
+    cs = up.apply(Block(a2))
+    check_block(store, cs, mid2, cell_centres_in(store, a2))
+
+
+def test_clear_everything_restores_the_build_state(store, up):
+    initial = read_state(store)
+    up.apply(Block(an_area(store, (0.3, 0.3, 0.5, 0.5))))
+    up.apply(Rain("light"))
+    up.apply(Rain("medium", an_area(store)))
+    cs = up.apply(Clear())
+    assert cs.kind == "feasibility"
+    # feasibility rows come before cost rows
+    attrs = list(dict.fromkeys(cs.nodes.attribute.tolist()))
+    assert attrs == ["blocked_cells", "feasible", "friction_factor", "weather"]
+    assert_same_state(read_state(store), initial)
+
+
+def test_clear_in_area_only_touches_that_area(store, up):
+    a1 = an_area(store, (0.1, 0.1, 0.3, 0.3))
+    a2 = an_area(store, (0.6, 0.6, 0.8, 0.8))
+    up.apply(Block(a1))
+    up.apply(Rain("light", a1))
+    keep = read_state(store)
+    up.apply(Block(a2))
+    up.apply(Rain("light", a2))
+    up.apply(Clear("block", area=a2))
+    up.apply(Clear("rain", area=a2))
+    assert_same_state(read_state(store), keep)
+
+
+# -- inverses, commutation, relabel, agents ---------------------------------------------------
+
+def test_each_change_set_then_its_inverse_restores_the_state(store, up):
+    area = an_area(store, (0.35, 0.35, 0.55, 0.55))
+    up.apply(Rain("light"))  # a non-trivial starting state
+    up.apply(Block(an_area(store, (0.5, 0.5, 0.6, 0.6))))
+    ops = [Rain("medium", area), Block(area), Clear("block"), Clear(),
+           Relabel("barren", area=area), SetAgentFeasibility("jackal", False, area=area),
+           Relabel("water_snow", within=("landcover=shrub", "grade_bin=1"))]
+    for op in ops:
+        start = read_state(store)
+        cs = up.apply(op)
+        assert not cs.is_empty(), op
+        inv = up.apply(Inverse(cs))
+        assert inv.kind == cs.kind and inv.params["inverse_of"] == cs.seq
+        assert_same_state(read_state(store), start)
+        up.apply(op)  # leave the change in place for the next operator
+
+
+def test_inverse_out_of_order_is_refused(store, up):
+    area = an_area(store)
+    cs1 = up.apply(Rain("light", area))
+    up.apply(Rain("medium", area))
+    with pytest.raises(InputError, match="newest first"):
+        up.apply(Inverse(cs1))
+
+
+def test_disjoint_operators_commute(tmp_path, gardiner_store_path):
+    ops = []
+    states = []
+    for order in (0, 1):
+        path = tmp_path / f"c{order}.duckdb"
+        shutil.copy(gardiner_store_path, path)
+        with open_store(path, write=True) as s:
+            up = Updater(s)
+            ops = [Rain("medium", an_area(s, (0.2, 0.2, 0.6, 0.6))),
+                   Block(an_area(s, (0.4, 0.4, 0.7, 0.7))),
+                   SetAgentFeasibility("husky", False, within=("landcover=forest",))]
+            for op in (ops if order == 0 else ops[::-1]):
+                up.apply(op)
+            states.append(read_state(s))
+    assert_same_state(states[0], states[1])
+
+
+def test_relabel_keeps_nodes_cells_and_memberships_consistent(store, up):
+    area = an_area(store, (0.3, 0.3, 0.5, 0.5))
+    up.apply(Rain("light", area))
+    cs = up.apply(Relabel("wetland", area=area))
+    st = read_state(store)
+    nodes = touched_nodes(st, cell_centres_in(store, area))
+    assert (st["node_landcover"][nodes] == CLASS_CODE["wetland"]).all()
+    gb = st["node_grade_bin"].astype(int)
+    lab = np.where(gb == 3, 25, 3 * (st["node_landcover"].astype(int) - 1) + gb + 1)
+    assert np.array_equal(st["node_label"], lab)
+    cells = np.isin(st["cell_gsnode_id"], nodes) & st["cell_valid"]
+    assert (st["cell_landcover"][cells] == CLASS_CODE["wetland"]).all()
+    lc_he = dict(store.con.execute("SELECT key, hyperedge_id FROM hyperedges").fetchall())
+    wet = st["member_node_id"][st["member_hyperedge_id"] == lc_he["landcover=wetland"]]
+    assert np.array_equal(np.sort(wet), np.flatnonzero(st["node_landcover"] == CLASS_CODE["wetland"]))
+    # rained nodes take wetland's friction
+    fr = node_rows(cs, "friction_factor")
+    assert fr and all(abs(new - (1 - RAIN_FRICTION_REDUCTION["wetland"][0])) < 1e-12
+                      for _, new in fr.values())
+    # agent bitmask equals the agent hyperedge membership for every agent
+    for name, bit in store.con.execute("SELECT name, bit FROM agents").fetchall():
+        members = st["member_node_id"][st["member_hyperedge_id"] == lc_he[f"agent={name}"]]
+        bits = np.flatnonzero((st["node_agent_mask"].astype(np.uint64) >> np.uint64(bit)) & np.uint64(1))
+        assert np.array_equal(np.sort(members), bits), name
+
+
+def test_agent_feasibility_within_hyperedges(store, up):
+    st = read_state(store)
+    cs = up.apply(SetAgentFeasibility("jackal", False,
+                                      within=("landcover=forest", "grade_bin=0", "agent=jackal")))
+    bit = store.agent_bit("jackal")
+    has = ((st["node_agent_mask"].astype(np.uint64) >> np.uint64(bit)) & np.uint64(1)) == 1
+    exp = np.flatnonzero((st["node_landcover"] == 1) & (st["node_grade_bin"] == 0) & has)
+    assert np.array_equal(cs.nodes.ids["node_id"], exp) and exp.size
+    assert cs.params["agent_bits"] == {"jackal": bit}
+
+
+def test_scan_dispatch_gives_the_same_change_sets(tmp_path, gardiner_store_path):
+    results = []
+    for dispatch in ("indexed", "scan"):
+        path = tmp_path / f"{dispatch}.duckdb"
+        shutil.copy(gardiner_store_path, path)
+        with open_store(path, write=True) as s:
+            up = Updater(s, dispatch=dispatch)
+            area = an_area(s)
+            ops = [Rain("light", area), Block(area), Clear("rain", area=area),
+                   SetAgentFeasibility("husky", False, within=("landcover=shrub", "agent=jackal")),
+                   Relabel("forest", within=("landcover=herbaceous", "grade_bin=2")), Clear()]
+            results.append([up.apply(op) for op in ops])
+    for a, b in zip(*results):
+        assert a.nodes.equals(b.nodes) and a.edges.equals(b.edges) and a.cells.equals(b.cells)
+
+
+# -- outbox, read-back, no-ops ---------------------------------------------------------------
+
+def test_a_failure_mid_transaction_commits_nothing(store):
+    def fail(con, cs):
+        con.execute("SELECT * FROM no_such_table").fetchall()
+
+    initial = read_state(store)
+    log = store.con.execute("SELECT count(*) FROM changelog").fetchall()
+    up = Updater(store, before_commit=fail)
+    area = an_area(store)
+    for op in (Rain("light", area), Block(area), Relabel("barren", area=area)):
+        with pytest.raises(Exception, match="no_such_table"):
+            up.apply(op)
+        assert_same_state(read_state(store), initial)
+        assert store.con.execute("SELECT count(*) FROM changelog").fetchall() == log
+        for t in ("change_nodes", "change_edges", "change_cells"):
+            assert store.con.execute(f"SELECT count(*) FROM {t}").fetchall()[0][0] == 0
+        assert store.con.execute("SELECT count(*) FROM hyperedges WHERE created_seq > 0"
+                                 ).fetchall()[0][0] == 0
+    up.before_commit = None
+    cs = up.apply(Block(area))  # the mirror was not touched by the failed attempts
+    assert cs.seq == 1
+    check_block(store, cs, initial, cell_centres_in(store, area))
+
+
+def test_changes_since_equals_what_apply_returned(store, up):
+    area = an_area(store)
+    ops = [Rain("light"), Block(area), Relabel("developed", area=area),
+           SetAgentFeasibility("husky", True, nodes=[0, 1, 2]), Clear("rain"), Clear()]
+    returned = [up.apply(op) for op in ops]
+    assert [c.seq for c in returned] == list(range(1, len(ops) + 1))
+    back = up.changes_since(0)
+    assert len(back) == len(returned)
+    for a, b in zip(returned, back):
+        assert a == b, a.seq
+        assert ChangeSet.from_bytes(a.to_bytes()) == a
+    assert up.changes_since(3) == returned[3:]
+    assert up.changes_since(len(ops)) == []
+    rows = store.con.execute("SELECT n_nodes, n_edges, n_cells FROM changelog WHERE seq > 0 "
+                             "ORDER BY seq").fetchall()
+    assert rows == [(len(c.nodes), len(c.edges), len(c.cells)) for c in returned]
+
+
+def test_a_no_op_update_still_takes_a_seq(store, up):
+    cs = up.apply(Clear())
+    assert cs.is_empty() and cs.seq == 1
+    assert store.seq() == 1
+
+
+# -- bad parameters ------------------------------------------------------------------------------
+
+def test_bad_parameters_say_the_fix(store, up):
+    with pytest.raises(InputError, match="light"):
+        Rain("heavy")
+    with pytest.raises(InputError, match="Clear"):
+        Rain("dry")
+    with pytest.raises(InputError, match="min_cells"):
+        Block(an_area(store), min_cells=0)
+    with pytest.raises(InputError, match="min_fraction"):
+        Block(an_area(store), min_fraction=1.5)
+    with pytest.raises(InputError, match="needs an area"):
+        Block(None)
+    with pytest.raises(InputError, match="empty"):
+        Rain("light", Polygon())
+    with pytest.raises(InputError, match="not a valid polygon"):
+        Rain("light", Polygon([(0, 0), (1, 1), (1, 0), (0, 1)]))
+    with pytest.raises(InputError, match="Polygon"):
+        Rain("light", shapely.Point(0, 0).buffer(1).exterior)
+    with pytest.raises(InputError, match="does not exist"):
+        Rain("light", "/no/such/area.geojson")
+    with pytest.raises(InputError, match="lon/lat"):
+        Rain("light", {"type": "Polygon", "coordinates": [[(5e5, 4e6), (5e5 + 10, 4e6),
+                                                           (5e5, 4e6 + 10), (5e5, 4e6)]]})
+    with pytest.raises(InputError, match="outside the map"):
+        up.apply(Rain("light", box(0, 0, 100, 100)))
+    with pytest.raises(InputError, match="Clear"):
+        Clear("snow")
+    with pytest.raises(InputError, match="HOPHY class"):
+        Relabel("lava", nodes=[1])
+    with pytest.raises(InputError, match="nodes="):
+        Relabel("forest")
+    with pytest.raises(InputError, match="out of range"):
+        up.apply(Relabel("forest", nodes=[10**7]))
+    with pytest.raises(NotFoundError, match="known agents"):
+        up.apply(SetAgentFeasibility("rover", True, nodes=[1]))
+    with pytest.raises(NotFoundError, match="hyperedge"):
+        up.apply(Rain("light", within=("region=nowhere",)))
+    with pytest.raises(InputError, match="dispatch"):
+        Updater(store, dispatch="fast")
+    assert store.seq() == 0  # nothing was committed
+
+
+def test_lonlat_geojson_area(store, up, tmp_path):
+    from rasterio.warp import transform_geom
+    from shapely.geometry import mapping
+
+    area = an_area(store)
+    lonlat = transform_geom(store.grid.crs, "EPSG:4326", mapping(area))
+    f = tmp_path / "area.geojson"
+    import json
+    f.write_text(json.dumps({"type": "Feature", "geometry": lonlat, "properties": {}}))
+    cs_file = up.apply(Rain("light", f))
+    nodes_store_crs = touched_nodes(read_state(store), cell_centres_in(store, area))
+    got = np.unique(cs_file.nodes.ids["node_id"])
+    # reprojection moves edges by well under a cell: the node sets nearly coincide
+    assert np.setdiff1d(got, nodes_store_crs).size <= 0.05 * got.size
+
+
+def test_read_only_store_refuses_an_updater(gardiner_store_path):
+    with open_store(gardiner_store_path) as s:
+        with pytest.raises(InputError, match="write=True"):
+            Updater(s)
+        with pytest.raises(ReadOnlyError):
+            s.transaction()
