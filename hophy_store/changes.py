@@ -250,7 +250,9 @@ class ChangeSet:
 
     def inverse(self) -> "ChangeSet":
         """Old and new swapped, rows in reverse order (not yet committed: seq stays)."""
-        params = {"inverse_of": self.seq, "operator": self.operator}
+        params: dict[str, Any] = {"inverse_of": self.seq, "operator": self.operator}
+        if "agent_bits" in self.params:
+            params["agent_bits"] = dict(self.params["agent_bits"])
         return ChangeSet(self.seq, "inverse", self.kind, params, self.applied_at,
                          self.nodes.inverse(), self.edges.inverse(), self.cells.inverse(),
                          self.elapsed_ms)

@@ -1,0 +1,126 @@
+"""ChangeSet: canonical order, inverse, Arrow IPC encoding, mirroring a state; weather table."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from shapely.geometry import box
+
+from hophy_store.changes import (ChangeSet, apply_to_labels, cell_changes, concat, edge_changes,
+                                 node_changes, NODE_IDS)
+from hophy_store.errors import InputError
+from hophy_store.snapshot import NodeState, from_store
+from hophy_store.store import open_store
+from hophy_store.terrain import CLASS_CODE
+from hophy_store.updates import Block, Rain, Relabel, SetAgentFeasibility, Updater
+from hophy_store.weather import RAIN_FRICTION_REDUCTION, friction_factor, friction_table
+
+
+def small_set(seq=3) -> ChangeSet:
+    nodes = concat([node_changes(np.array([5, 2]), "friction_factor", [1.0, 1.0], [0.9, 0.85]),
+                    node_changes(np.array([2]), "feasible", [1.0], [0.0]),
+                    node_changes(np.array([7]), "agent:jackal", [1.0], [0.0])], NODE_IDS)
+    return ChangeSet(seq, "rain", "cost", {"level": "light", "agent_bits": {"jackal": 0}},
+                     "2024-01-01T00:00:00.000000+00:00", nodes,
+                     edge_changes(np.array([2, 3]), np.array([3, 2]), "feasible", [1, 1], [0, 0]),
+                     cell_changes(np.array([10, 11], dtype=np.int64), "blocked", [0, 0], [1, 1]),
+                     elapsed_ms=1.5).canonical()
+
+
+def test_canonical_order_puts_feasibility_before_cost():
+    cs = small_set()
+    assert cs.nodes.attribute.tolist() == ["feasible", "agent:jackal", "friction_factor",
+                                           "friction_factor"]
+    assert cs.nodes.ids["node_id"].tolist() == [2, 7, 2, 5]
+    assert cs.affected_nodes().tolist() == [2, 3, 5, 7]
+
+
+def test_inverse_swaps_and_reverses():
+    cs = small_set()
+    inv = cs.inverse()
+    assert inv.nodes.ids["node_id"].tolist() == [5, 2, 7, 2]
+    assert np.array_equal(inv.nodes.old, cs.nodes.new[::-1])
+    assert np.array_equal(inv.nodes.new, cs.nodes.old[::-1])
+    assert inv.inverse().nodes.equals(cs.nodes)
+
+
+def test_bytes_round_trip_and_malformed_input():
+    cs = small_set()
+    data = cs.to_bytes()
+    assert ChangeSet.from_bytes(data) == cs
+    empty = ChangeSet(9, "clear", "feasibility", {}, "t")
+    assert ChangeSet.from_bytes(empty.to_bytes()) == empty
+    for bad in (b"", b"nonsense", data[:20], data[:-3], data + b"x",
+                b"HOPHYCHG" + b"\x02\x00\x00\x00" + data[12:]):
+        with pytest.raises(InputError):
+            ChangeSet.from_bytes(bad)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.binary(max_size=300))
+def test_from_bytes_never_crashes_unexpectedly(data):
+    try:
+        ChangeSet.from_bytes(b"HOPHYCHG" + data)
+    except InputError:
+        pass
+
+
+def test_apply_to_state_checks_old_values():
+    n = 10
+    state = NodeState(np.ones(n), np.ones(n, bool), np.zeros(n, np.int32),
+                      np.ones(n, np.uint64), ["dry"] * n)
+    cs = small_set()
+    new, blocked = cs.apply_to_state(state, np.array([3], dtype=np.int64))
+    assert new.friction_factor[5] == 0.9 and new.friction_factor[2] == 0.85
+    assert not new.feasible[2] and new.agent_mask[7] == 0 and new.agent_mask[6] == 1
+    assert blocked.tolist() == [3, 10, 11]
+    assert state.friction_factor[5] == 1.0  # input untouched
+    back, b2 = cs.inverse().apply_to_state(new, blocked)
+    assert np.array_equal(back.friction_factor, state.friction_factor)
+    assert np.array_equal(back.agent_mask, state.agent_mask) and b2.tolist() == [3]
+    with pytest.raises(InputError, match="resync"):
+        cs.apply_to_state(new, blocked)  # applied twice: old values no longer match
+
+
+def test_weather_table():
+    t = friction_table()
+    assert t.shape == (3, 9) and (t[0] == 1.0).all()
+    assert friction_factor(CLASS_CODE["forest"], 1) == pytest.approx(0.92)
+    assert friction_factor(CLASS_CODE["wetland"], 2) == pytest.approx(0.70)
+    assert friction_factor(CLASS_CODE["water_snow"], 2) == 1.0
+    assert len(RAIN_FRICTION_REDUCTION) == 8
+    with pytest.raises(InputError):
+        friction_factor(9, 1)
+
+
+def test_planner_mirror_equals_the_store(tmp_path, gardiner_store_path):
+    """A state mirrored with apply_to_state / apply_to_labels equals a fresh snapshot."""
+    path = tmp_path / "m.duckdb"
+    shutil.copy(gardiner_store_path, path)
+    with open_store(path, write=True) as s:
+        snap = from_store(s)
+        state, blocked = snap.state, snap.blocked_cell_ids
+        h, t = snap.hierarchy, snap.terrain
+        lab = [h.node_landcover.copy(), h.node_label.copy(), h.node_grade_bin.copy(),
+               t.landcover.copy(), h.label.copy()]
+        up = Updater(s)
+        x0, y0, x1, y1 = s.grid.bounds()
+        a = box(x0 + 0.3 * (x1 - x0), y0 + 0.3 * (y1 - y0), x0 + 0.6 * (x1 - x0),
+                y0 + 0.6 * (y1 - y0))
+        for op in (Rain("medium", a), Block(a), Relabel("barren", area=a),
+                   SetAgentFeasibility("husky", False, area=a)):
+            cs = ChangeSet.from_bytes(up.apply(op).to_bytes())
+            state, blocked = cs.apply_to_state(state, blocked)
+            apply_to_labels(cs, *lab)
+        fresh = from_store(s)
+    for name in ("friction_factor", "feasible", "blocked_cells", "agent_mask"):
+        assert np.array_equal(getattr(state, name), getattr(fresh.state, name)), name
+    assert state.weather == fresh.state.weather
+    assert np.array_equal(blocked, fresh.blocked_cell_ids)
+    f = fresh.hierarchy
+    for mine, theirs in zip(lab, [f.node_landcover, f.node_label, f.node_grade_bin,
+                                  fresh.terrain.landcover, f.label]):
+        assert np.array_equal(mine, theirs)
