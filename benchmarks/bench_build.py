@@ -26,7 +26,7 @@ def _rss_mb() -> float:
 
 def run_one(name: str, repeat: int, preset: str | None) -> dict:
     """Load one map and build it ``repeat`` times (plus a warm-up); this process's numbers."""
-    from hophy_store.build import build_hierarchy
+    from hophy_store.construct import build_hierarchy
     from hophy_store.hierarchy import BuildParams
     from hophy_store.maps import load_map
 

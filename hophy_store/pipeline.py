@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .agentspec import AgentSpec
-from .build import build_hierarchy
+from .construct import build_hierarchy
 from .errors import StoreError
 from .hierarchy import BuildParams, Hierarchy
 from .maps import load_map, map_spec

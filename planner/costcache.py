@@ -72,6 +72,14 @@ class TiledCosts:
         """Make costs ready for every cell where ``mask`` (bool (H, W)) is true."""
         return self.ensure_tiles(self.tiles_of(mask))
 
+    def ensure_box(self, bbox: tuple[int, int, int, int]) -> int:
+        """Make costs ready for every cell of ``bbox`` = (r0, c0, r1, c1)."""
+        r0, c0, r1, c1 = bbox
+        t = self.tile
+        need = np.zeros_like(self.ready)
+        need[r0 // t:(r1 - 1) // t + 1, c0 // t:(c1 - 1) // t + 1] = True
+        return self.ensure_tiles(need)
+
     def ensure_all(self) -> int:
         return self.ensure_tiles(np.ones_like(self.ready))
 

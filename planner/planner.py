@@ -24,7 +24,8 @@ from .abstract import AbstractGraph
 from .coords import parse_point
 from .costcache import TiledCosts
 from .costs import CellInputs, CostModel
-from .kernels.corridor import full_mask, polyline_corridor
+from .kernels.certify import uncertified_in_box
+from .kernels.corridor import polyline_corridor
 from .path import Path
 from .search import Landmarks, astar
 
@@ -38,6 +39,8 @@ class PlannerConfig:
     corridor_radius: int = 192  # cells around the GSNode route
     widen_factor: float = 2.0  # corridor radius growth per retry
     coarse_routing: bool = True  # route over Coarse Regions before the GSNode search
+    radius_per_extent: float = 0.5  # corridor radius at least this fraction of the trip extent
+    max_widenings: int = 0  # corridor retries before the whole grid
     region_widen_steps: int = 1  # neighbour rings added to the region corridor on failure
     landmarks: int = 16  # ALT landmarks (0: octile heuristic only)
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
@@ -95,6 +98,9 @@ class Planner:
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self.abstract = AbstractGraph(snap, self.agent, self.agent_bit, cost_model, self.inputs)
         self.landmarks = landmarks
+        self._valid_flat = self.inputs.valid.ravel()
+        self._mask = np.zeros(self.grid.n_cells, dtype=bool)
+        self._mask_bbox = None
         self.queries = 0
 
     # -- landmarks -----------------------------------------------------------------------------
@@ -150,16 +156,29 @@ class Planner:
             return Path(status=status, message=f"{what} cell {rc} is blocked")
         return None
 
+    def _set_mask(self, bbox, sub: np.ndarray) -> np.ndarray:
+        """Write the corridor into the reusable full-grid mask (clearing only the last bbox)."""
+        grid2d = self._mask.reshape(self.grid.shape)
+        if self._mask_bbox is not None:
+            a0, b0, a1, b1 = self._mask_bbox
+            grid2d[a0:a1, b0:b1] = False
+        r0, c0, r1, c1 = bbox
+        grid2d[r0:r1, c0:c1] = sub
+        self._mask_bbox = bbox
+        return self._mask
+
     def _search(self, s_rc: tuple[int, int], g_rc: tuple[int, int], mask: np.ndarray | None,
-                limit: float | None, t0: float):
+                limit: float | None, t0: float, bbox=None):
         if mask is None:
             self.costs.ensure_all()
+        elif bbox is not None:
+            self.costs.ensure_box(bbox)
         else:
             self.costs.ensure_mask(mask)
         remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
         return astar(self.costs.costs, self.grid.shape, s_rc, g_rc,
                      cell_size_m=self.grid.cell_size_m, lower_bound=self.lower_bound,
-                     mask=None if mask is None else mask.ravel(), landmarks=self.landmarks,
+                     mask=mask, landmarks=self.landmarks,
                      time_limit_s=remaining)
 
     def _oracle(self, s_rc, g_rc, limit, t0):
@@ -176,24 +195,46 @@ class Planner:
                                  "coarse_route": int(len(route.regions)),
                                  "abstract_widenings": route.widenings}
         waypoints = self.abstract.waypoints(route.nodes, s_rc, g_rc)
-        radius = self.config.corridor_radius
+        # landmark bounds are a fixed fraction below the truth, so a corridor can only be
+        # certified when its radius grows with the trip: scale it with the route's extent
+        extent = int(np.abs(waypoints - waypoints[0]).max()) if len(waypoints) else 0
+        radius = max(self.config.corridor_radius, int(self.config.radius_per_extent * extent))
         widenings = 0
-        while True:
-            if radius >= max(self.grid.shape):
-                res = self._search(s_rc, g_rc, None, limit, t0)
-                stats["corridor_cells"] = self.grid.n_cells
-                break
+        expansions = 0
+        while radius < max(self.grid.shape) and widenings <= self.config.max_widenings:
             bbox, sub = polyline_corridor(waypoints, radius, self.grid.shape)
-            mask = full_mask(bbox, sub, self.grid.shape)
-            res = self._search(s_rc, g_rc, mask, limit, t0)
-            if res.status != "NO_PATH":
-                stats["corridor_cells"] = int(mask.sum())
+            res = self._search(s_rc, g_rc, self._set_mask(bbox, sub), limit, t0, bbox=bbox)
+            expansions += res.expansions
+            if res.status == "TIMEOUT":
                 break
+            if res.status == "EXACT":
+                open_ring = self._uncertified(bbox, sub, s_rc, g_rc, res.cost)
+                if open_ring == 0:
+                    stats.update(corridor_cells=int(sub.sum()), certified=True)
+                    break
+                stats["uncertified_ring_cells"] = open_ring
             radius = int(radius * self.config.widen_factor)
             widenings += 1
+        else:
+            # the corridor would cover the map: search the whole grid (exact by itself)
+            res = self._search(s_rc, g_rc, None, limit, t0)
+            expansions += res.expansions
+            stats.update(corridor_cells=self.grid.n_cells, certified=res.status == "EXACT")
         stats["widenings"] = widenings
         stats["corridor_radius"] = radius
+        stats["expansions_total"] = expansions
         return res, stats
+
+    def _uncertified(self, bbox, sub: np.ndarray, s_rc, g_rc, upper: float) -> int:
+        """Ring cells of the corridor through which a cheaper path could still pass."""
+        h, w = self.grid.shape
+        lm = self.landmarks
+        fwd = lm.fwd_cells if lm is not None else _EMPTY_TABLE
+        rev = lm.rev_cells if lm is not None else _EMPTY_TABLE
+        hp = np.array([self.lower_bound[0], self.lower_bound[1] * self.grid.cell_size_m])
+        return int(uncertified_in_box(np.ascontiguousarray(sub), int(bbox[0]), int(bbox[1]), h, w,
+                                      s_rc[0] * w + s_rc[1], g_rc[0] * w + g_rc[1], hp, fwd, rev,
+                                      float(upper), self._valid_flat))
 
     def _finish(self, res, stats: dict[str, Any], method: str, t0: float) -> Path:
         if res.status != "EXACT":
@@ -230,6 +271,8 @@ class Planner:
     def query_many(self, pairs: Sequence[tuple[Any, Any]], **kw: Any) -> list[Path]:
         return [self.query(s, g, **kw) for s, g in pairs]
 
+
+_EMPTY_TABLE = np.empty((1, 0), dtype=np.float32)
 
 #: Direction number k of a step (dr, dc), indexed by (dr + 1) * 3 + (dc + 1).
 _DIR_OF_STEP = np.full(9, -1, dtype=np.int64)

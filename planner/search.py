@@ -141,11 +141,10 @@ def _flat_mask(mask: np.ndarray | None, n: int) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.size != n:
         raise InputError(f"mask must have one entry per cell ({n}), got shape {mask.shape}")
-    if mask.dtype == np.bool_:
-        mask = mask.view(np.uint8)
-    elif mask.dtype != np.uint8:
+    if mask.dtype not in (np.bool_, np.uint8):
         raise InputError(f"mask must be bool or uint8, got {mask.dtype}")
-    return np.ascontiguousarray(mask.reshape(n))
+    mask = np.ascontiguousarray(mask).reshape(n)  # no copy for the usual contiguous mask
+    return mask.view(np.uint8) if mask.dtype == np.bool_ else mask
 
 
 def _cell_index(rc: tuple[int, int], shape: tuple[int, int], what: str) -> int:
@@ -430,7 +429,9 @@ class Landmarks:
     ) -> Landmarks:
         """Run ``2 * n`` one-to-all Dijkstras (forward and reverse) from border landmarks.
 
-        ``cells`` overrides the placement (flat indices).  ``threads`` Dijkstras run at once
+        ``cells`` overrides the placement (flat indices).  With ``mask``, distances are those
+        of the masked subgraph, so the tables bound only queries inside that mask (or a
+        smaller one).  ``threads`` Dijkstras run at once
         (the kernel releases the GIL); memory is the tables (8 bytes per cell per landmark)
         plus ~9 bytes per cell per thread.  ``progress`` shows a tqdm bar on stderr.
         """

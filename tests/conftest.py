@@ -26,7 +26,7 @@ def gardiner_terrain():
 
 @pytest.fixture(scope="session")
 def gardiner_hierarchy(gardiner_terrain):
-    from hophy_store.build import build_hierarchy
+    from hophy_store.construct import build_hierarchy
     from hophy_store.hierarchy import BuildParams
 
     return build_hierarchy(gardiner_terrain, BuildParams.from_preset("wharton"))

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from hophy_store.build import build_hierarchy, majority_overlap
+from hophy_store.construct import build_hierarchy, majority_overlap
 from hophy_store.errors import InputError
 from hophy_store.grid import DIRS, Grid
 from hophy_store.hierarchy import BuildParams, Hierarchy
