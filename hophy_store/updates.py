@@ -253,10 +253,12 @@ class Rain(Operator):
         return {"level": self.level, **_common_params(self.area, self.within)}
 
     def _plan(self, ctx: "_Context") -> "_Rows":
-        cells = ctx.area_cells(self.area)
-        he = ctx.area_hyperedge("weather", cells)
-        rows = ctx.support(("landcover", "friction_factor", "weather"),
-                           [("hyperedge", he), *ctx.within_filters(self.within)])
+        filters = ctx.within_filters(self.within)
+        if self.area is None:
+            ctx.whole_map_hyperedge("weather")  # ∩ all nodes is the identity: not a filter
+        else:
+            filters.append(("hyperedge", ctx.area_hyperedge("weather", ctx.area_cells(self.area))))
+        rows = ctx.support(("landcover", "friction_factor", "weather"), filters)
         code = WEATHER_CODE[self.level]
         ids = rows["node_id"]
         new_f = friction_factor(rows["landcover"], code)
@@ -756,6 +758,18 @@ class _Context:
                                {"cells": int(cells.size), "nodes": int(nodes.size)}, self.seq)
         self.new_hyperedges = True
         self.mirror.hyperedge_ids[key] = he
+        return he
+
+    def whole_map_hyperedge(self, type_: str) -> int:
+        """Id of the ``type_`` hyperedge holding every GSNode; created if new."""
+        key = f"{type_}:area=all"
+        he = self.mirror.hyperedge_ids.get(key)
+        if he is None:
+            he = _insert_hyperedge(self.con, self, type_, key,
+                                   np.arange(self.mirror.n_nodes, dtype=np.int32),
+                                   {"nodes": int(self.mirror.n_nodes)}, self.seq)
+            self.new_hyperedges = True
+            self.mirror.hyperedge_ids[key] = he
         return he
 
     # support
