@@ -72,13 +72,15 @@ def _log(quiet: bool) -> Callable[[str], None]:
 @click.option("--store", "store_path", required=True, type=click.Path(dir_okay=False),
               help="Output store file (.duckdb).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing store file.")
+@click.option("--landmarks", "n_landmarks", default=16, show_default=True,
+              help="ALT landmark tables per agent (0: none; queries then use a weaker bound).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", is_flag=True, help="No progress output.")
 def build(map_name: str | None, dem: str | None, landcover: str | None, legend: str,
           default_class: str | None, cell_size: float | None, crs: str | None,
           preset: str | None, a_fine: int | None, alpha_f: int | None, alpha_c: int | None,
           a_min: int | None, name: str | None, store_path: str, overwrite: bool,
-          as_json: bool, quiet: bool) -> None:
+          n_landmarks: int, as_json: bool, quiet: bool) -> None:
     """Build a store from a shipped map or a DEM + land-cover pair."""
     from hophy_store.hierarchy import BuildParams
     from hophy_store.ingest import load_terrain
@@ -111,10 +113,48 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
     report = build_store(store_path, map_name=name or map_name, terrain=terrain, params=base,
                          agents=list(load_catalog().values()), overwrite=overwrite, progress=not quiet,
                          log=_log(quiet or as_json))
-    out = {**report.to_dict(), "total_s": round(time.perf_counter() - t0, 3)}
+    prep = _prepare(store_path, None, n_landmarks, progress=not (quiet or as_json))
+    out = {**report.to_dict(), "landmarks": prep, "total_s": round(time.perf_counter() - t0, 3)}
     _emit(out, as_json, lambda o: (
         f"built {o['store']} ({o['map']}): {o['gsnodes']} GSNodes, {o['coarse_regions']} coarse "
         f"regions, {o['gsnode_edges']} directed edges in {o['total_s']:.1f} s"))
+
+
+def _prepare(store: str, agents: list[str] | None, n: int, *, progress: bool
+             ) -> dict[str, float]:
+    """Compute and save landmark tables per agent; returns seconds per agent."""
+    from hophy_store.store import open_store
+    from planner import Planner
+
+    from .costmodel import MLPCostModel
+
+    if n <= 0:
+        return {}
+    with open_store(store) as s:
+        names = agents or [a.name for a in s.agents()]
+        model = MLPCostModel()
+        out = {}
+        for name in names:
+            t = time.perf_counter()
+            planner = Planner(s, model, name, landmarks=None)
+            planner.build_landmarks(n, progress=progress, save=True)
+            out[name] = round(time.perf_counter() - t, 2)
+    return out
+
+
+@main.command()
+@click.argument("store", type=click.Path(dir_okay=False))
+@click.option("--agent", "agents", multiple=True, help="Agent(s) to prepare (default: all).")
+@click.option("--landmarks", "n_landmarks", default=16, show_default=True,
+              help="Landmarks per agent.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, as_json: bool) -> None:
+    """Compute the per-agent landmark tables that make exact queries fast."""
+    if n_landmarks < 1:
+        raise click.BadParameter("need at least 1 landmark", param_hint="--landmarks")
+    out = {"store": store, "landmarks": n_landmarks,
+           "seconds": _prepare(store, list(agents) or None, n_landmarks, progress=not as_json)}
+    _emit(out, as_json, lambda o: "\n".join(f"{a}: {t:.1f} s" for a, t in o["seconds"].items()))
 
 
 @main.command()
@@ -310,6 +350,7 @@ def demo(map_names: tuple[str, ...], out_dir: str, as_json: bool) -> None:
         path = out / f"{name}.duckdb"
         rep = build_store(path, map_name=name, agents=list(load_catalog().values()), overwrite=True,
                           progress=not as_json, log=log)
+        _prepare(str(path), None, 16, progress=not as_json)
         with open_store(path) as s:
             by_class = s.sql(
                 "SELECT c.name AS landcover, count(*) AS gsnodes, sum(n.area_cells) AS cells "

@@ -79,9 +79,9 @@ class Planner:
     """
 
     def __init__(self, source: Any, cost_model: CostModel, agent: str | AgentSpec,
-                 config: PlannerConfig | None = None, *, landmarks: Landmarks | None = None
-                 ) -> None:
-        self.snapshot = _as_snapshot(source)
+                 config: PlannerConfig | None = None, *,
+                 landmarks: Landmarks | str | None = "auto") -> None:
+        self.snapshot, self.store_path, self._built_at, self._relabelled = _as_snapshot(source)
         self.model = cost_model
         self.config = config or PlannerConfig()
         snap = self.snapshot
@@ -97,6 +97,11 @@ class Planner:
         self.costs = TiledCosts(self.inputs, cost_model, self.agent)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self.abstract = AbstractGraph(snap, self.agent, self.agent_bit, cost_model, self.inputs)
+        if isinstance(landmarks, str):
+            if landmarks != "auto":
+                raise InputError(f"landmarks must be 'auto', None or a Landmarks object, "
+                                 f"got {landmarks!r}")
+            landmarks = self._load_landmarks() if self.config.landmarks else None
         self.landmarks = landmarks
         self._valid_flat = self.inputs.valid.ravel()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
@@ -104,12 +109,31 @@ class Planner:
         self.queries = 0
 
     # -- landmarks -----------------------------------------------------------------------------
-    def build_landmarks(self, n: int | None = None, *, progress: bool = False) -> Landmarks:
-        """Compute ALT landmark tables on the current costs (whole grid)."""
+    def _stamp(self) -> dict[str, object]:
+        return {"map": self.snapshot.map_name, "built_at": self._built_at,
+                "shape": list(self.grid.shape)}
+
+    def _load_landmarks(self) -> Landmarks | None:
+        if self.store_path is None or self._relabelled:
+            return None  # tables from as-built costs may overestimate after a relabel
+        from .landmarks import load_landmarks
+
+        return load_landmarks(self.store_path, self.agent.name, self._stamp())
+
+    def build_landmarks(self, n: int | None = None, *, progress: bool = False,
+                        save: bool = False) -> Landmarks:
+        """Compute ALT landmark tables on the current costs (whole grid); ``save`` writes
+        them beside the store for later planners (as-built context only)."""
         self.costs.ensure_all()
-        lm = Landmarks.build(self.costs.costs, self.grid.shape, n=n or self.config.landmarks,
+        lm = Landmarks.build(self.costs.costs, self.grid.shape, n=n or self.config.landmarks or 16,
                              progress=progress)
         self.landmarks = lm
+        if save:
+            if self.store_path is None:
+                raise InputError("save=True needs a planner built from a store file")
+            from .landmarks import save_landmarks
+
+            save_landmarks(self.store_path, self.agent.name, lm, self._stamp())
         return lm
 
     # -- queries -------------------------------------------------------------------------------
@@ -284,17 +308,23 @@ def _ms(t0: float) -> float:
     return 1000.0 * (time.perf_counter() - t0)
 
 
-def _as_snapshot(source: Any) -> Snapshot:
+def _as_snapshot(source: Any) -> tuple[Snapshot, str | None, str | None, bool]:
+    """(snapshot, store path, the store's build time, whether any relabel was committed);
+    path and time are None for a bare snapshot."""
     from hophy_store.snapshot import from_store
     from hophy_store.store import Store, open_store
 
+    def of_store(st: Store) -> tuple[Snapshot, str | None, str | None, bool]:
+        n = st.sql("SELECT count(*) AS n FROM changelog WHERE kind = 'relabel'").to_pylist()[0]["n"]
+        return from_store(st), str(st.path), st.map_info.built_at, bool(n)
+
     if isinstance(source, Snapshot):
-        return source
+        return source, None, None, False
     if isinstance(source, Store):
-        return from_store(source)
+        return of_store(source)
     if isinstance(source, (str, os.PathLike)):
         with open_store(source) as s:
-            return from_store(s)
+            return of_store(s)
     raise InputError(f"Planner needs a Snapshot, a Store or a store path, got {type(source).__name__}")
 
 

@@ -1,0 +1,71 @@
+"""Per-agent landmark (ALT) tables kept beside a store file, memory-mapped on load.
+
+Tables are derived data: ``<store>.alt/<agent>.fwd.npy``, ``.rev.npy`` and ``.json``.  They
+are computed once per agent on the store's as-built (dry, unblocked) costs; rain and blockage
+only raise costs, so the bounds stay admissible after those updates.  Memory-mapping lets
+every planner process on a machine share one copy in the page cache and start instantly.
+A table set whose metadata does not match the store (rebuilt map, other grid) is ignored.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from hophy_store.errors import InputError
+
+from .search import Landmarks
+
+FORMAT = 1
+
+
+def tables_dir(store_path: str | os.PathLike) -> Path:
+    p = Path(store_path)
+    return p.with_name(p.name + ".alt")
+
+
+def _paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path, Path]:
+    d = tables_dir(store_path)
+    return d / f"{agent}.fwd.npy", d / f"{agent}.rev.npy", d / f"{agent}.json"
+
+
+def save_landmarks(store_path: str | os.PathLike, agent: str, lm: Landmarks,
+                   stamp: dict[str, object]) -> Path:
+    """Write the tables atomically (temporary names, then rename; metadata last)."""
+    fwd_p, rev_p, meta_p = _paths(store_path, agent)
+    fwd_p.parent.mkdir(parents=True, exist_ok=True)
+    for arr, dst in ((lm.fwd_cells, fwd_p), (lm.rev_cells, rev_p)):
+        tmp = dst.with_name(dst.name + f".tmp-{os.getpid()}")
+        with open(tmp, "wb") as f:
+            np.save(f, arr)
+        os.replace(tmp, dst)
+    meta = {"format": FORMAT, "agent": agent, "shape": list(lm.shape),
+            "cells": lm.cells.astype(int).tolist(), "build_s": lm.build_s, **stamp}
+    tmp = meta_p.with_name(meta_p.name + f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, meta_p)
+    return meta_p
+
+
+def load_landmarks(store_path: str | os.PathLike, agent: str,
+                   stamp: dict[str, object]) -> Landmarks | None:
+    """Memory-mapped tables for ``agent`` if present and made for this store, else None."""
+    fwd_p, rev_p, meta_p = _paths(store_path, agent)
+    if not (meta_p.is_file() and fwd_p.is_file() and rev_p.is_file()):
+        return None
+    try:
+        meta = json.loads(meta_p.read_text())
+    except (OSError, ValueError):
+        return None
+    if meta.get("format") != FORMAT or any(meta.get(k) != v for k, v in stamp.items()):
+        return None
+    try:
+        fwd = np.asarray(np.load(fwd_p, mmap_mode="c"))
+        rev = np.asarray(np.load(rev_p, mmap_mode="c"))
+        return Landmarks(tuple(meta["shape"]), np.asarray(meta["cells"], dtype=np.int64), fwd,
+                         rev, float(meta.get("build_s", 0.0)), {"source": str(meta_p)})
+    except (OSError, ValueError, InputError):
+        return None
