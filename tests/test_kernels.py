@@ -69,14 +69,20 @@ def test_key_rounds_down_and_orders():
 # ----------------------------------------------------------------------------- Dijkstra
 
 
+def _buckets(costs, h, w, src, mask, reverse):
+    lo, hi = K.finite_cost_range(costs)
+    return K._dijkstra_buckets(costs, h, w, src, mask, reverse, lo, hi)
+
+
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("reverse", [False, True])
-def test_dijkstra_matches_scipy(seed, reverse):
+@pytest.mark.parametrize("kernel", [K.dijkstra, K._dijkstra_heap, _buckets])
+def test_dijkstra_matches_scipy(seed, reverse, kernel):
     rng = np.random.default_rng(seed)
     h, w = 23, 31
     costs = random_costs(rng, h, w)
     src = int(rng.integers(0, h * w))
-    got = K.dijkstra(costs.reshape(8, -1), h, w, np.array([src]), NO_MASK, reverse)
+    got = kernel(costs.reshape(8, -1), h, w, np.array([src]), NO_MASK, reverse)
     g = directed_csr(costs)
     ref = scipy_dijkstra(g.T.tocsr() if reverse else g, indices=src)
     np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
@@ -96,6 +102,18 @@ def test_dijkstra_masked_and_multi_source():
     fin = np.isfinite(ref)
     np.testing.assert_allclose(got[fin], ref[fin], rtol=1e-12)
     assert np.all(np.isinf(got[~mask.ravel()]))
+
+
+def test_dijkstra_wide_cost_range_uses_the_heap_and_stays_exact():
+    rng = np.random.default_rng(8)
+    h, w = 30, 30
+    costs = random_costs(rng, h, w)
+    costs[0, :5, :5] = 1e-4  # max / min far above MAX_BUCKETS
+    lo, hi = K.finite_cost_range(costs.reshape(8, -1))
+    assert hi / lo > K.MAX_BUCKETS
+    got = K.dijkstra(costs.reshape(8, -1), h, w, np.array([0]), NO_MASK, False)
+    ref = scipy_dijkstra(directed_csr(costs), indices=0)
+    np.testing.assert_allclose(got, ref, rtol=1e-12)
 
 
 def test_dijkstra_exact_with_near_ties():

@@ -179,7 +179,7 @@ def test_masked_astar_equals_scipy_on_masked_subgraph():
     g = directed_csr(costs, mask)
     for start, goal in [((5, 5), (35, 45)), ((35, 45), (5, 5)), ((20, 30), (6, 8))]:
         ref = scipy_dijkstra(g, indices=start[0] * w + start[1])[goal[0] * w + goal[1]]
-        for m in (mask, mask.ravel().view(np.uint8)):
+        for m in (mask, mask.ravel().view(np.uint8), np.repeat(mask, 2, axis=1)[:, ::2]):
             res = astar(costs, (h, w), start, goal, mask=m, **LB)
             if np.isfinite(ref):
                 assert res.status == "EXACT" and res.cost == pytest.approx(ref, rel=1e-9)

@@ -344,6 +344,26 @@ def path_cost(costs: np.ndarray, w: int, path: np.ndarray) -> float:
 # ----------------------------------------------------------------------------- Dijkstra
 
 
+#: Most buckets a bucket-queue Dijkstra may use (max cost / min cost); beyond, a heap.
+MAX_BUCKETS = 1 << 14
+
+
+@njit(cache=True, nogil=True)
+def finite_cost_range(costs: np.ndarray) -> tuple[float, float]:
+    """(smallest, largest) finite cost; (+inf, 0) when there is none."""
+    lo = np.inf
+    hi = 0.0
+    for k in range(costs.shape[0]):
+        for i in range(costs.shape[1]):
+            c = np.float64(costs[k, i])
+            if c < np.inf:
+                if c < lo:
+                    lo = c
+                if c > hi:
+                    hi = c
+    return lo, hi
+
+
 @njit(cache=True, nogil=True)
 def dijkstra(
     costs: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool
@@ -354,7 +374,112 @@ def dijkstra(
     ``d[v] = d(v, sources)``, i.e. Dijkstra on the reversed graph, where the move into ``v``
     in direction ``k`` comes from ``u = v - DIRS[k]`` and costs ``costs[k, u]``.
     ``mask`` as in :func:`astar_run` (sources are used even if masked out).
+
+    With a positive smallest cost ``m`` and ``max / m <= MAX_BUCKETS`` this is Dial's bucket
+    queue with bucket width ``m`` (no cell in a bucket can improve another of the same
+    bucket, so the order is exact); otherwise a binary heap.  Both reopen a cell whose
+    distance improves, so float rounding at bucket edges cannot make them inexact.
     """
+    lo, hi = finite_cost_range(costs)
+    if lo > 0.0 and lo < np.inf and hi / lo < MAX_BUCKETS - 2:
+        return _dijkstra_buckets(costs, h, w, sources, mask, reverse, lo, hi)
+    return _dijkstra_heap(costs, h, w, sources, mask, reverse)
+
+
+@njit(cache=True, nogil=True)
+def _dijkstra_buckets(
+    costs: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool,
+    width: float, max_cost: float,
+) -> np.ndarray:
+    """Dial's algorithm: circular buckets of ``width`` holding singly linked entry lists."""
+    n = h * w
+    n_buckets = 1
+    while n_buckets < max_cost / width + 2:
+        n_buckets *= 2
+    bmask = n_buckets - 1
+    inv_width = 1.0 / width
+    dist = np.full(n, np.inf)
+    closed = np.zeros(n, dtype=np.uint8)
+    use_mask = mask.shape[0] > 0
+    head = np.full(n_buckets, -1, dtype=np.int64)
+    ent_node = np.empty(1 << 16, dtype=np.int64)
+    ent_next = np.empty(1 << 16, dtype=np.int64)
+    free = -1
+    n_ent = 0
+    queued = 0
+    for s in sources:
+        if dist[s] > 0.0:
+            dist[s] = 0.0
+            ent_node[n_ent] = s
+            ent_next[n_ent] = head[0]
+            head[0] = n_ent
+            n_ent += 1
+            queued += 1
+    cur = 0  # absolute bucket number being drained
+    while queued > 0:
+        slot = cur & bmask
+        e = head[slot]
+        if e < 0:
+            cur += 1
+            continue
+        head[slot] = ent_next[e]
+        u = ent_node[e]
+        ent_next[e] = free
+        free = e
+        queued -= 1
+        if closed[u]:
+            continue
+        closed[u] = 1
+        du = dist[u]
+        ur = u // w
+        uc = u % w
+        for k in range(8):
+            if reverse:
+                vr = ur - _DR[k]
+                vc = uc - _DC[k]
+            else:
+                vr = ur + _DR[k]
+                vc = uc + _DC[k]
+            if vr < 0 or vr >= h or vc < 0 or vc >= w:
+                continue
+            v = vr * w + vc
+            if use_mask and mask[v] == 0:
+                continue
+            c = costs[k, v] if reverse else costs[k, u]
+            if not (c < np.inf):
+                continue
+            dv = du + np.float64(c)
+            if dv < dist[v]:
+                dist[v] = dv
+                closed[v] = 0  # reopen: only possible through rounding at a bucket edge
+                b = np.int64(dv * inv_width)
+                if b < cur:
+                    b = cur
+                if free >= 0:
+                    e = free
+                    free = ent_next[e]
+                else:
+                    if n_ent >= ent_node.shape[0]:
+                        bigger = np.empty(2 * n_ent, dtype=np.int64)
+                        bigger[:n_ent] = ent_node[:n_ent]
+                        ent_node = bigger
+                        bigger = np.empty(2 * n_ent, dtype=np.int64)
+                        bigger[:n_ent] = ent_next[:n_ent]
+                        ent_next = bigger
+                    e = n_ent
+                    n_ent += 1
+                ent_node[e] = v
+                ent_next[e] = head[b & bmask]
+                head[b & bmask] = e
+                queued += 1
+    return dist
+
+
+@njit(cache=True, nogil=True)
+def _dijkstra_heap(
+    costs: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool
+) -> np.ndarray:
+    """Dijkstra with the uint64-key binary heap (any non-negative costs)."""
     n = h * w
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
