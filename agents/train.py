@@ -50,13 +50,63 @@ def _normalise(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return (2.0 * (np.clip(x, lo, hi) - lo) / (hi - lo) - 1.0).astype(np.float32)
 
 
+#: Index of the friction feature (the network is monotone in it by construction).
+FRICTION = teacher.FEATURES.index("friction")
+#: (layer-1, layer-2) units that see friction; the rest never do and are unconstrained.
+N_FRICTION_UNITS: tuple[int, int] = (4, 24)
+
+
 def _build_net(torch):  # type: ignore[no-untyped-def]
+    """The 5 -> 10 -> 48 -> 3 tanh MLP, sign-constrained so that every output is monotone in
+    friction: the first ``N_FRICTION_UNITS`` layer-1 units have friction weights <= 0 (they
+    fall as friction rises), the others have none; layer-2 unit j has a fixed sign s_j
+    (alternating +1/-1) and weights s_j * softplus(.) from the friction units (free from the
+    others), so it falls (s_j = +1) or rises (s_j = -1) with friction; the cost and risk
+    heads weigh unit j by s_j * softplus(.), the speed head by -s_j * softplus(.).  So cost and
+    risk never fall and speed never rises when friction falls (rain), whatever the training."""
     nn = torch.nn
-    return nn.Sequential(
-        nn.Linear(len(teacher.FEATURES), HIDDEN[0]), nn.Tanh(),
-        nn.Linear(HIDDEN[0], HIDDEN[1]), nn.Tanh(),
-        nn.Linear(HIDDEN[1], 3),
-    )
+    F = torch.nn.functional
+    n_in, (n1, n2) = len(teacher.FEATURES), HIDDEN
+
+    class MonotoneMLP(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.l1 = nn.Linear(n_in, n1)
+            self.l2 = nn.Linear(n1, n2)
+            self.l3 = nn.Linear(n2, 3)
+            sign = torch.ones(n2)
+            sign[1::2] = -1.0
+            self.register_buffer("sign", sign)
+            self.register_buffer("head", torch.tensor([1.0, 1.0, -1.0]))
+            fa, fc = N_FRICTION_UNITS
+            m1 = torch.zeros(n1, n_in)  # friction weights of the friction units A (<= 0)
+            m1[:fa, FRICTION] = 1.0
+            f1 = torch.ones(n1, n_in)  # free weights: no unit outside A sees friction
+            f1[:, FRICTION] = 0.0
+            m2 = torch.zeros(n2, n1)  # C <- A: sign-constrained
+            m2[:fc, :fa] = 1.0
+            f2 = torch.ones(n2, n1)  # D <- A: zero; * <- B: free
+            f2[:, :fa] = 0.0
+            m3 = torch.zeros(3, n2)  # heads <- C: sign-constrained; <- D: free
+            m3[:, :fc] = 1.0
+            for name, t in (("m1", m1), ("f1", f1), ("m2", m2), ("f2", f2), ("m3", m3)):
+                self.register_buffer(name, t)
+
+        def effective(self):  # type: ignore[no-untyped-def]
+            sp = F.softplus
+            w1 = self.l1.weight * self.f1 - sp(self.l1.weight) * self.m1
+            w2 = self.l2.weight * self.f2 + self.sign[:, None] * sp(self.l2.weight) * self.m2
+            w3c = self.head[:, None] * self.sign[None, :] * sp(self.l3.weight)
+            w3 = self.l3.weight * (1 - self.m3) + w3c * self.m3
+            return w1, self.l1.bias, w2, self.l2.bias, w3, self.l3.bias
+
+        def forward(self, x):  # type: ignore[no-untyped-def]
+            w1, b1, w2, b2, w3, b3 = self.effective()
+            h = torch.tanh(F.linear(x, w1, b1))
+            h = torch.tanh(F.linear(h, w2, b2))
+            return F.linear(h, w3, b3)
+
+    return MonotoneMLP()
 
 
 def _rel_err_summary(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
@@ -130,11 +180,10 @@ def train_agent_model(agent: AgentSpec, seed: int = 0) -> tuple[dict[str, np.nda
         torch.set_num_threads(prev_threads)
         torch.use_deterministic_algorithms(False)
 
-    lin = [m for m in net if isinstance(m, torch.nn.Linear)]
     weights: dict[str, np.ndarray] = {}
-    for i, layer in enumerate(lin, start=1):
-        weights[f"w{i}"] = layer.weight.detach().numpy().astype(np.float32).copy()
-        weights[f"b{i}"] = layer.bias.detach().numpy().astype(np.float32).copy()
+    with torch.no_grad():
+        for i, arr in enumerate(net.effective()):
+            weights[("w", "b")[i % 2] + str(i // 2 + 1)] = arr.detach().numpy().astype(np.float32).copy()
     weights.update(
         x_lo=lo, x_hi=hi, y_mean=y_mean.astype(np.float64), y_std=y_std.astype(np.float64),
     )

@@ -160,7 +160,7 @@ F2, F3, F4, F5, F6, F7, F8, F9, F10 = (float(v) for v in _INV_FACT[2:])
 
 @njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def exp_poly(x: float) -> float:
-    """exp(x) for |x| <= 41, relative error < 1e-15: ``2^k e^r``, |r| <= ln2 / 2, Taylor to
+    """exp(x) for |x| <= 41, relative error < 1e-12: ``2^k e^r``, |r| <= ln2 / 2, Taylor to
     degree 10 (a branch-free form that vectorises, unlike the libm call)."""
     x = min(max(x, -41.0), 41.0)
     k = math.floor(x * _LOG2E + 0.5)
