@@ -39,17 +39,22 @@ class AbstractGraph:
         self.cell_size_m = snap.grid.cell_size_m
         width = snap.grid.width
         flat_nodes = h.node_of_cell.ravel()
+        self._samples: np.ndarray | None = None
         self.rep_cell = node_representatives(flat_nodes, h.node_centroid_rc, width)
         self.rate = self._node_rates(model, inputs, flat_nodes)
         self._build_graphs()
         self.refresh()
 
     # -- weights -----------------------------------------------------------------------------
-    def _node_rates(self, model: CostModel, inputs: CellInputs, flat_nodes: np.ndarray
-                    ) -> np.ndarray:
-        """Median directed cost per metre over sampled cells of each node (inf if none finite)."""
+    def _node_rates(self, model: CostModel, inputs: CellInputs, flat_nodes: np.ndarray,
+                    nodes: np.ndarray | None = None) -> np.ndarray:
+        """Median directed cost per metre over sampled cells of each node (inf if none finite);
+        for ``nodes`` only when given (the same seeded samples as the full estimate)."""
         h = self.h
-        samples = sample_cells_per_node(flat_nodes, h.n_nodes, SAMPLES_PER_NODE, 12345)
+        if self._samples is None:
+            self._samples = sample_cells_per_node(flat_nodes, h.n_nodes, SAMPLES_PER_NODE, 12345)
+        samples = self._samples if nodes is None else self._samples[nodes]
+        n_out = samples.shape[0]
         flat = samples.ravel()
         ok = flat >= 0
         costs = np.full((8, flat.size), np.inf, dtype=np.float64)
@@ -58,8 +63,7 @@ class AbstractGraph:
         from hophy_store.grid import DIR_LEN
 
         per_m = costs / (DIR_LEN[:, None] * self.cell_size_m)
-        per_m = per_m.reshape(8, h.n_nodes, SAMPLES_PER_NODE).transpose(1, 0, 2).reshape(
-            h.n_nodes, -1)
+        per_m = per_m.reshape(8, n_out, SAMPLES_PER_NODE).transpose(1, 0, 2).reshape(n_out, -1)
         per_m[~np.isfinite(per_m)] = np.nan
         with np.errstate(all="ignore"):
             import warnings
@@ -80,6 +84,15 @@ class AbstractGraph:
             bit = np.uint64(1) << np.uint64(self.agent_bit)
             ok &= (st.agent_mask & bit) != 0
         return ok
+
+    def update_rates(self, model: CostModel, inputs: CellInputs, nodes: np.ndarray) -> None:
+        """Re-estimate the cost per metre of ``nodes`` after a context change and re-weight
+        the graphs (the weights only guide the corridor; exactness never depends on them)."""
+        if len(nodes) == 0:
+            return
+        fresh = self._node_rates(model, inputs, self.h.node_of_cell.ravel(), nodes=nodes)
+        self.rate[nodes] = fresh
+        self._build_graphs()
 
     def _build_graphs(self) -> None:
         h = self.h

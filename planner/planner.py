@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
@@ -19,6 +19,9 @@ from hophy_store.agentspec import AgentSpec
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import DIRS, Grid
 from hophy_store.snapshot import Snapshot
+
+if TYPE_CHECKING:
+    from hophy_store.changes import ChangeSet
 
 from .abstract import AbstractGraph
 from .coords import parse_point
@@ -106,6 +109,8 @@ class Planner:
         self._valid_flat = self.inputs.valid.ravel()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
+        self._node_cells: tuple[np.ndarray, np.ndarray] | None = None
+        self.applied = 0
         self.queries = 0
 
     # -- landmarks -----------------------------------------------------------------------------
@@ -135,6 +140,74 @@ class Planner:
 
             save_landmarks(self.store_path, self.agent.name, lm, self._stamp())
         return lm
+
+    # -- change sets ----------------------------------------------------------------------------
+    @property
+    def seq(self) -> int:
+        """Changelog seq of the state this planner answers for."""
+        return self.snapshot.seq
+
+    def apply(self, cs: "ChangeSet") -> dict[str, int]:
+        """Apply a committed change set (the next seq) and invalidate exactly what it touches:
+        the cost tiles around changed cells, the rates of changed GSNodes, the abstract
+        filter; landmark tables only after a relabel (which may lower costs)."""
+        from dataclasses import replace as _replace
+
+        from hophy_store.changes import apply_to_labels
+
+        snap = self.snapshot
+        if cs.seq != snap.seq + 1:
+            raise InputError(f"change set {cs.seq} does not follow this planner's seq {snap.seq}; "
+                             "apply change sets in order or resync from a snapshot")
+        bits = {a.name: i for i, a in enumerate(snap.agents)}
+        state, blocked = cs.apply_to_state(snap.state, snap.blocked_cell_ids, agent_bits=bits)
+        h = snap.hierarchy
+        t = snap.terrain
+        relabel = bool(np.isin(cs.nodes.attribute, ("landcover", "label", "grade_bin")).any())
+        if relabel:
+            apply_to_labels(cs, h.node_landcover, h.node_label, h.node_grade_bin,
+                            t.landcover, h.label)
+        self.snapshot = _replace(snap, seq=cs.seq, state=state, blocked_cell_ids=blocked)
+        self.abstract.snap = self.snapshot
+        # cells whose cost inputs changed: nodes with a new friction, changed cells
+        fnodes = cs.nodes.ids["node_id"][cs.nodes.attribute == "friction_factor"].astype(np.int64)
+        changed = [self._cells_of(fnodes)]
+        if len(fnodes):
+            ff = state.friction_factor.astype(np.float32)
+            self.inputs.friction.reshape(-1)[changed[0]] = ff[h.node_of_cell.reshape(-1)[changed[0]]]
+        bsel = cs.cells.attribute == "blocked"
+        if bsel.any():
+            ids = cs.cells.ids["cell_id"][bsel].astype(np.int64)
+            self.inputs.blocked.reshape(-1)[ids] = cs.cells.new[bsel] != 0
+            changed.append(ids)
+        if relabel:
+            lsel = cs.cells.attribute == "landcover"
+            changed.append(cs.cells.ids["cell_id"][lsel].astype(np.int64))
+        cells = np.unique(np.concatenate(changed)) if changed else np.zeros(0, np.int64)
+        rows, cols = np.divmod(cells, self.grid.width)
+        dropped = self.costs.invalidate_cells(rows, cols)
+        # a move's cost depends on both ends: re-rate nodes of changed cells and of neighbours
+        near = _with_neighbours(rows, cols, self.grid.shape)
+        rate_nodes = np.unique(np.concatenate([fnodes, h.node_of_cell.reshape(-1)[near]]))
+        rate_nodes = rate_nodes[rate_nodes >= 0]
+        self.abstract.update_rates(self.model, self.inputs, rate_nodes)
+        self.abstract.refresh()
+        if relabel:
+            self.landmarks = None
+        self.applied += 1
+        return {"seq": cs.seq, "cells": int(cells.size), "tiles_dropped": dropped,
+                "nodes_reweighted": int(rate_nodes.size)}
+
+    def _cells_of(self, nodes: np.ndarray) -> np.ndarray:
+        if len(nodes) == 0:
+            return np.zeros(0, dtype=np.int64)
+        if self._node_cells is None:
+            from .kernels.graph import cells_by_node
+
+            self._node_cells = cells_by_node(self.snapshot.hierarchy.node_of_cell.reshape(-1),
+                                             self.snapshot.hierarchy.n_nodes)
+        indptr, cells = self._node_cells
+        return np.concatenate([cells[indptr[n]:indptr[n + 1]] for n in nodes])
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",
@@ -302,6 +375,16 @@ _EMPTY_TABLE = np.empty((1, 0), dtype=np.float32)
 _DIR_OF_STEP = np.full(9, -1, dtype=np.int64)
 for _k, (_dr, _dc) in enumerate(DIRS):
     _DIR_OF_STEP[(_dr + 1) * 3 + (_dc + 1)] = _k
+
+
+def _with_neighbours(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Flat ids of the cells and their 8-neighbours (clipped to the grid, unique)."""
+    h, w = shape
+    if rows.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    out = [np.clip(rows + dr, 0, h - 1) * w + np.clip(cols + dc, 0, w - 1)
+           for dr in (-1, 0, 1) for dc in (-1, 0, 1)]
+    return np.unique(np.concatenate(out))
 
 
 def _ms(t0: float) -> float:

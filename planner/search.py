@@ -275,7 +275,8 @@ def astar(
         status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, ws.stamp, ws.gh,
                                       ws.parent, ws.heap, ws.state, gen, chunk)
         remaining -= int(ws.state[K.ST_EXPANSIONS]) - before
-        if status == K.RUNNING and (remaining <= 0 or (deadline is not None and time.perf_counter() >= deadline)):
+        out_of_time = deadline is not None and time.perf_counter() >= deadline
+        if status == K.RUNNING and (remaining <= 0 or out_of_time):
             break
     exp = int(ws.state[K.ST_EXPANSIONS])
     reopened = int(ws.state[K.ST_REOPENED])
