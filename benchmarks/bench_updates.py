@@ -41,13 +41,13 @@ AGENTS = (
 
 def build_store(name: str, preset: str, folder: Path) -> Path:
     """Build (once, cached in ``folder``) a store for a shipped map."""
-    from hophy_store.build import build_hierarchy
-    from hophy_store.hierarchy import BuildParams
-    from hophy_store.maps import load_map
-    from hophy_store.store import create_store
-
     path = folder / f"{name}-{preset}.duckdb"
     if not path.exists():
+        from hophy_store.construct import build_hierarchy
+        from hophy_store.hierarchy import BuildParams
+        from hophy_store.maps import load_map
+        from hophy_store.store import create_store
+
         terrain = load_map(name)
         h = build_hierarchy(terrain, BuildParams.from_preset(preset))
         create_store(path, terrain, h, AGENTS, map_name=name)
