@@ -152,6 +152,11 @@ def _alt_h(v: int, fwd: np.ndarray, rev: np.ndarray, fwd_t: np.ndarray, rev_t: n
     return best
 
 
+#: Public names for the bounds, for other kernels that combine them (e.g. certificates).
+base_h = _base_h
+alt_h = _alt_h
+
+
 # ----------------------------------------------------------------------------- A*
 
 
