@@ -266,6 +266,7 @@ def torch_directed_costs(
     weights: dict[str, np.ndarray],
     window: tuple[int, int, int, int] | None = None,
     dtype: str = "float64",
+    chunk: int = 1 << 20,
 ) -> np.ndarray:
     """Reference costs ``(8, h, w)`` float32: features and rules in numpy, the MLP in torch.
 
@@ -309,10 +310,13 @@ def torch_directed_costs(
         x = np.stack([100.0 * tan[ok], r_m[ok], mu[ok],
                       np.full(ok.sum(), agent.target_speed_mps), np.full(ok.sum(), dist)], axis=1)
         z = torch.from_numpy(2.0 * (np.clip(x, lo, hi) - lo) / (hi - lo) - 1.0).to(tdt)
+        parts = []
         with torch.no_grad():
-            a = torch.tanh(z @ layers[0][0].T + layers[0][1])
-            a = torch.tanh(a @ layers[1][0].T + layers[1][1])
-            y = (a @ layers[2][0].T + layers[2][1]).to(torch.float64).numpy()
+            for i in range(0, len(z), chunk):  # bounded memory for the 48-unit layer
+                a = torch.tanh(z[i : i + chunk] @ layers[0][0].T + layers[0][1])
+                a = torch.tanh(a @ layers[1][0].T + layers[1][1])
+                parts.append((a @ layers[2][0].T + layers[2][1]).to(torch.float64).numpy())
+        y = np.concatenate(parts) if parts else np.empty((0, 3))
         y = np.exp(y * weights["y_std"] + weights["y_mean"])
         per = dist / teacher.L0_M
         t = dist * np.sqrt(1.0 + tan[ok] ** 2) / (np.minimum(y[:, 2], 1.0) * agent.target_speed_mps)
