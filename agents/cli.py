@@ -111,7 +111,8 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
                               "a_min": b.a_min, **overrides}, preset="custom")
     t0 = time.perf_counter()
     report = build_store(store_path, map_name=name or map_name, terrain=terrain, params=base,
-                         agents=list(load_catalog().values()), overwrite=overwrite, progress=not quiet,
+                         agents=list(load_catalog().values()), overwrite=overwrite,
+                         progress=not (quiet or as_json),
                          log=_log(quiet or as_json))
     prep = _prepare(store_path, None, n_landmarks, progress=not (quiet or as_json))
     out = {**report.to_dict(), "landmarks": prep, "total_s": round(time.perf_counter() - t0, 3)}
@@ -323,6 +324,71 @@ def _path_text(d: dict[str, Any]) -> str:
             f"{d['length_m']:.0f} m, {d['time_s']:.0f} s, energy {d['energy']:.0f} J, "
             f"{len(d['path_cells'])} cells, {d['query_ms']:.1f} ms, "
             f"{d['expansions']} expansions")
+
+
+# -- costs / training --------------------------------------------------------------------------
+
+@main.command()
+@click.argument("store", type=click.Path(dir_okay=False))
+@click.option("--agent", default="jackal", show_default=True, help="Agent name in the store.")
+@click.option("--weather", type=click.Choice(["current", "dry", "light", "medium"]),
+              default="current", show_default=True,
+              help="current: the store's context state; dry/light/medium: that rain everywhere.")
+@click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
+              help="Output GeoTIFF (8 bands N, NE, E, SE, S, SW, W, NW; +inf infeasible).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def costs(store: str, agent: str, weather: str, out_path: str, as_json: bool) -> None:
+    """Export the directed transition costs of an agent as an 8-band GeoTIFF."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from hophy_store.snapshot import from_store
+    from hophy_store.store import open_store
+    from hophy_store.weather import friction_table
+    from planner.planner import cell_inputs
+
+    from .costmodel import MLPCostModel
+    from .export import export_costs
+
+    with open_store(store) as s:
+        spec = s.agent(agent)
+        snap = from_store(s)
+    inputs = cell_inputs(snap)
+    if weather != "current":
+        level = {"dry": 0, "light": 1, "medium": 2}[weather]
+        friction = friction_table()[level][snap.terrain.landcover]
+        inputs = replace(inputs, friction=np.ascontiguousarray(friction, dtype=np.float32))
+    t = time.perf_counter()
+    export_costs(inputs, spec, MLPCostModel(), out_path)
+    out = {"out": out_path, "agent": agent, "weather": weather, "bands": 8,
+           "height": snap.grid.height, "width": snap.grid.width,
+           "seconds": round(time.perf_counter() - t, 3)}
+    _emit(out, as_json, lambda o: f"wrote {o['out']} ({o['height']} x {o['width']} cells, 8 bands, "
+                                  f"agent {o['agent']}, weather {o['weather']})")
+
+
+@main.command("train-cost")
+@click.option("--seed", default=0, show_default=True, help="Training seed.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False),
+              help="Output folder (default: data/cost_model, the shipped weights).")
+@click.option("--agent", "agent_names", multiple=True, help="Agent(s) to train (default: all).")
+@click.option("--json", "as_json", is_flag=True, help="Print the training report as JSON.")
+def train_cost(seed: int, out_dir: str | None, agent_names: tuple[str, ...], as_json: bool) -> None:
+    """Train the traversal-cost MLP (torch, CPU) from the documented vehicle model."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise click.ClickException("training needs torch: pip install 'hophy[train]' "
+                                   "(torch==2.13.0, the CPU build)") from None
+    from .train import train_cost_model
+    from .vehicles import get_agent
+
+    agents = [get_agent(n) for n in agent_names] or None
+    report = train_cost_model(seed=seed, out_dir=out_dir, agents=agents)
+    _emit(report, as_json, lambda o: "\n".join(
+        f"{name}: {m['n_samples']} samples, {m['epochs']} epochs in {m['train_seconds']:.1f} s, "
+        f"held-out MSE {m['final_holdout_mse']:.3g}" for name, m in o["models"].items()))
 
 
 # -- demo ----------------------------------------------------------------------------------------

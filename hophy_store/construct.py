@@ -21,6 +21,7 @@ valid cells smaller than ``a_min``, surrounded by nodata or the map edge).
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 
@@ -53,7 +54,7 @@ class _Progress:
 
     def step(self, what: str) -> None:
         if self.enabled:
-            print(f"[build {time.perf_counter() - self.t0:7.2f} s] {what}", flush=True)
+            print(f"[build {time.perf_counter() - self.t0:7.2f} s] {what}", file=sys.stderr, flush=True)
 
 
 def build_hierarchy(terrain: Terrain, params: BuildParams, *, progress: bool = False) -> Hierarchy:
