@@ -29,6 +29,7 @@ from planner.costs import CellInputs, MoveTerms, Window
 from planner.kernels import cost as K
 
 from . import teacher
+from .vehicles import base_friction_table, physics_signature
 
 __all__ = [
     "OBJECTIVE_WEIGHTS",
@@ -55,17 +56,11 @@ def weights_dir() -> Path:
     return data_dir() / "cost_model"
 
 
-def _physics(agent: AgentSpec) -> dict[str, object]:
-    from .train import physics_signature  # pure python; train imports torch lazily
-
-    return physics_signature(agent)
-
-
 def find_weights(agent: AgentSpec, directory: str | Path | None = None) -> Path:
     """The weights file for ``agent``: ``<agent>.npz`` if its physics match the agent's, else
     any file trained for the same physics.  NotFoundError says what exists and how to fix it."""
     d = Path(directory) if directory is not None else weights_dir()
-    want = _physics(agent)
+    want = physics_signature(agent)
     own = d / f"{agent.name}.npz"
     files = sorted(d.glob("*.npz")) if d.is_dir() else []
     ordered = ([own] if own in files else []) + [f for f in files if f != own]
@@ -201,8 +196,6 @@ class MLPCostModel:
         phys[K.P_SPEED] = agent.target_speed_mps
         phys[K.P_W_COST], phys[K.P_W_RISK], phys[K.P_W_TIME], phys[K.P_W_STEP] = OBJECTIVE_WEIGHTS
         phys[K.P_L0] = teacher.L0_M
-        from .vehicles import base_friction_table
-
         allowed = np.zeros(9, dtype=np.uint8)
         allowed[list(agent.allowed_codes)] = 1
         return _Packed(

@@ -14,7 +14,6 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import time
-from dataclasses import asdict
 from pathlib import Path
 from typing import Iterable
 
@@ -24,9 +23,9 @@ from hophy_store.agentspec import AgentSpec
 from hophy_store.errors import InputError
 
 from . import teacher
-from .vehicles import load_catalog
+from .vehicles import load_catalog, physics_signature
 
-__all__ = ["HIDDEN", "EPOCHS", "train_agent_model", "train_cost_model", "physics_signature"]
+__all__ = ["HIDDEN", "EPOCHS", "train_agent_model", "train_cost_model", "torch_directed_costs"]
 
 HIDDEN: tuple[int, int] = (10, 48)
 EPOCHS = 1000
@@ -36,14 +35,6 @@ LR = 2e-2
 HOLDOUT = 0.1
 #: Size of the clean (noise-free) teacher test set for the error report.
 N_TEST = 5000
-
-
-def physics_signature(agent: AgentSpec) -> dict[str, object]:
-    """The spec fields that change the teacher's physics (a model serves agents that match)."""
-    return {
-        k: getattr(agent, k)
-        for k in ("vehicle_class", "mass_kg", "rolling_factor", "traction_factor", "clearance_m", "power_w")
-    }
 
 
 def _normalise(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ __all__ = [
     "base_friction_table",
     "rain_friction_factor",
     "vehicle_params",
+    "physics_signature",
     "load_catalog",
     "load_agent_file",
     "get_agent",
@@ -133,6 +134,15 @@ def vehicle_params(vehicle_class: str) -> VehicleParams:
         raise NotFoundError(
             f"no vehicle model for vehicle_class {vehicle_class!r}; known: {sorted(VEHICLE_PARAMS)}"
         ) from None
+
+
+def physics_signature(agent: AgentSpec) -> dict[str, object]:
+    """The spec fields that change the teacher's physics; a trained model serves every agent
+    with the same signature (its own speed, grade limit and classes apply)."""
+    return {
+        k: getattr(agent, k)
+        for k in ("vehicle_class", "mass_kg", "rolling_factor", "traction_factor", "clearance_m", "power_w")
+    }
 
 
 def _parse_agents(doc: Mapping[str, object], origin: str) -> dict[str, AgentSpec]:

@@ -350,3 +350,25 @@ def test_retraining_reproduces_the_shipped_weights() -> None:
     x = teacher.sample_inputs(JACKAL, 2000, np.random.default_rng(7))
     a, b = _predict_terms(weights, x), _predict_terms(shipped, x)
     np.testing.assert_allclose(a, b, rtol=1e-4)
+
+
+def test_queries_never_import_torch() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from hophy_store.maps import load_map\n"
+        "from planner.costs import CellInputs\n"
+        "from agents.costmodel import MLPCostModel\n"
+        "from agents.vehicles import get_agent\n"
+        "t = load_map('gardiner')\n"
+        "inp = CellInputs(t.grid, t.elevation_m, t.landcover, np.nan_to_num(t.roughness), t.valid,\n"
+        "                 np.ones(t.grid.shape, np.float32), np.zeros(t.grid.shape, bool))\n"
+        "c = MLPCostModel().directed_costs(inp, get_agent('jackal'), (0, 0, 40, 40))\n"
+        "assert np.isfinite(c).any()\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
