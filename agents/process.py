@@ -1,0 +1,507 @@
+"""Agent processes: a planner that follows a map's store service over Zenoh and answers queries.
+
+:class:`AgentProcess` is a :class:`~hophy_store.bus.BusFollower` whose ``reset`` builds a
+:class:`~planner.Planner` from the service's snapshot and whose ``apply`` hands each change set,
+strictly in sequence, to ``Planner.apply``.  It serves path queries on
+``hophy/<map>/agents/<name>/query`` and publishes its status on ``.../status`` after every
+change and every ``status_interval_s``.  Missions (routes, progress, replanning when a change
+touches the GSNodes ahead) attach through :attr:`AgentProcess.on_change`.
+
+:class:`AgentClient` sends path queries to running agents; :class:`StatusWatcher` follows their
+status.  Query request (JSON)::
+
+    {"start": [x, y], "goal": [x, y], "crs": "cell"|"map"|"lonlat", "method": "hophy"|"astar",
+     "time_limit_s": 5.0, "min_seq": 12, "with_path": true}
+
+``min_seq`` makes the agent wait (up to ``wait_s``, default 10 s) until it has applied that
+change set, so a caller can read its own update.  The reply is ``{"seq", "agent", "path"}`` with
+``path = Path.to_dict()``; with ``crs="cell"`` points are ``(row, col)``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import zenoh
+
+from hophy_store.bus import (BusClient, BusConfig, BusFollower, FrameError, FrameKind, Keys,
+                             decode_frame, encode_frame, validate_name)
+from hophy_store.changes import ChangeSet
+from hophy_store.errors import HophyError, InputError
+from hophy_store.service import info_key
+from hophy_store.snapshot import Snapshot
+from planner import Planner
+from planner.planner import PlannerConfig
+from planner.search import Landmarks
+
+__all__ = ["AgentProcess", "AgentClient", "StatusWatcher", "parse_query_request",
+           "MAX_QUERY_REQUEST_BYTES"]
+
+logger = logging.getLogger(__name__)
+
+MAX_QUERY_REQUEST_BYTES = 64 * 1024
+_QUERY_KEYS = {"start", "goal", "crs", "method", "time_limit_s", "min_seq", "wait_s", "with_path"}
+_HISTORY_MAX = 100_000
+
+
+# -- query requests ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class QueryRequest:
+    """A validated path query sent to an agent."""
+
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    crs: str = "cell"
+    method: str = "hophy"
+    time_limit_s: float | None = None
+    min_seq: int = 0
+    wait_s: float = 10.0
+    with_path: bool = True
+
+    def to_json(self) -> bytes:
+        return json.dumps({"start": list(self.start), "goal": list(self.goal), "crs": self.crs,
+                           "method": self.method, "time_limit_s": self.time_limit_s,
+                           "min_seq": self.min_seq, "wait_s": self.wait_s,
+                           "with_path": self.with_path}).encode()
+
+
+def _point(v: Any, what: str) -> tuple[float, float]:
+    if (not isinstance(v, (list, tuple)) or len(v) != 2 or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+        raise InputError(f"query {what} must be a pair of finite numbers, got {v!r:.60}")
+    return float(v[0]), float(v[1])
+
+
+def parse_query_request(data: bytes) -> QueryRequest:
+    """Decode and validate a query request; raises :class:`InputError` naming the problem."""
+    if len(data) > MAX_QUERY_REQUEST_BYTES:
+        raise InputError(f"query request of {len(data)} bytes is over {MAX_QUERY_REQUEST_BYTES}")
+    try:
+        obj = json.loads(bytes(data).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"query request is not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise InputError("query request must be a JSON object with start and goal")
+    unknown = sorted(set(obj) - _QUERY_KEYS)
+    if unknown:
+        raise InputError(f"unknown key(s) {unknown} in query request; allowed: {sorted(_QUERY_KEYS)}")
+    crs, method = obj.get("crs", "cell"), obj.get("method", "hophy")
+    if crs not in ("cell", "map", "lonlat"):
+        raise InputError(f"query crs must be cell, map or lonlat, got {crs!r:.40}")
+    if not isinstance(method, str):
+        raise InputError(f"query method must be a string, got {method!r:.40}")
+    limit = obj.get("time_limit_s")
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float))
+                              or not limit > 0):
+        raise InputError(f"time_limit_s must be a positive number, got {limit!r:.40}")
+    min_seq, wait_s = obj.get("min_seq", 0), obj.get("wait_s", 10.0)
+    if isinstance(min_seq, bool) or not isinstance(min_seq, int) or min_seq < 0:
+        raise InputError(f"min_seq must be an integer >= 0, got {min_seq!r:.40}")
+    if isinstance(wait_s, bool) or not isinstance(wait_s, (int, float)) or not 0 <= wait_s <= 300:
+        raise InputError(f"wait_s must be a number of seconds in [0, 300], got {wait_s!r:.40}")
+    with_path = obj.get("with_path", True)
+    if not isinstance(with_path, bool):
+        raise InputError(f"with_path must be true or false, got {with_path!r:.40}")
+    return QueryRequest(_point(obj.get("start"), "start"), _point(obj.get("goal"), "goal"), crs,
+                        method, None if limit is None else float(limit), min_seq, float(wait_s),
+                        with_path)
+
+
+def _error_reply(exc: BaseException) -> bytes:
+    body = json.dumps({"error": type(exc).__name__, "message": str(exc)}).encode()
+    return encode_frame(FrameKind.ERROR, 0, body)
+
+
+# -- the agent process -----------------------------------------------------------------------------
+
+class AgentProcess:
+    """A planner for ``agent_name`` on ``map_name`` that follows the store service.
+
+    ``name`` (default ``agent_name``) names the process on the bus, so two processes can
+    plan for the same vehicle.  ``tables`` is a store path whose landmark sidecar tables (``hophy prepare``) this process
+    may read; they are used when made for this map and no relabel has been committed (else
+    queries run on the octile bound, still exact).  ``cost_model`` defaults to
+    :class:`agents.costmodel.MLPCostModel`.  ``drop_filter`` is the follower's test hook.
+    Use as a context manager; :meth:`run_forever` serves until SIGINT/SIGTERM.
+    """
+
+    def __init__(self, bus_config: BusConfig, map_name: str, agent_name: str, *,
+                 tables: str | os.PathLike | None = None, cost_model: Any = None,
+                 planner_config: PlannerConfig | None = None, status_interval_s: float = 1.0,
+                 drop_filter: Callable[[int], bool] | None = None,
+                 start_timeout_s: float = 30.0, request_timeout_s: float = 10.0,
+                 name: str | None = None) -> None:
+        self.bus_config = bus_config
+        self.keys = Keys(map_name)
+        self.agent_name = validate_name("agent", agent_name)
+        #: the process's name on the bus (its query and status keys); default: the agent's
+        self.name = validate_name("agent", name or agent_name)
+        self.tables = None if tables is None else str(tables)
+        self._model = cost_model
+        self.planner_config = planner_config
+        self.status_interval_s = float(status_interval_s)
+        self.on_change: list[Callable[[ChangeSet], None]] = []
+        #: ("reset", seq) and ("apply", seq) in the order they happened.
+        self.history: list[tuple[str, int]] = []
+        self.planner: Planner | None = None
+        self.queries = 0
+        self.last_update_ms = 0.0
+        self._cond = threading.Condition()
+        self._status_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._landmarks: tuple[tuple, Landmarks | None] | None = None
+        self._follower = BusFollower(bus_config, map_name, self._apply, self._reset,
+                                     drop_filter=drop_filter, start_timeout_s=start_timeout_s,
+                                     request_timeout_s=request_timeout_s)
+        self._session: zenoh.Session | None = None
+        self._queryable: zenoh.Queryable | None = None
+        self._publisher: zenoh.Publisher | None = None
+        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._status_thread: threading.Thread | None = None
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def __enter__(self) -> "AgentProcess":
+        self.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def start(self) -> None:
+        """Open the endpoint session, load the first snapshot, serve queries and status."""
+        if self._session is not None:
+            return
+        self._stop.clear()
+        if self._model is None:
+            from .costmodel import MLPCostModel
+
+            self._model = MLPCostModel()
+        self._session = self.bus_config.open_session()
+        try:
+            self._publisher = self._session.declare_publisher(
+                self.keys.agent_status(self.name), reliability=zenoh.Reliability.RELIABLE)
+            self._follower.start()
+            self._executor = concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix=f"hophy-agent-{self.name}")
+            self._queryable = self._session.declare_queryable(
+                self.keys.agent_query(self.name), self._on_query, complete=True)
+            self._status_thread = threading.Thread(target=self._status_loop, daemon=True,
+                                                   name=f"hophy-status-{self.name}")
+            self._status_thread.start()
+            self.publish_status()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Undeclare everything and close both sessions.  Idempotent."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._status_thread is not None:
+            self._status_thread.join()
+            self._status_thread = None
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+        self._follower.close()
+        with self._status_lock:
+            if self._publisher is not None:
+                self._publisher.undeclare()
+                self._publisher = None
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def run_forever(self, *, ready: Callable[[], None] | None = None) -> None:
+        """Serve until SIGINT/SIGTERM (main thread) or :meth:`stop`; then close cleanly."""
+        self.start()
+        previous: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, lambda *_a: self._stop.set())
+        try:
+            if ready is not None:
+                ready()
+            while not self._stop.wait(0.2):
+                if self._follower.error is not None:
+                    raise self._follower.error
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            self.close()
+
+    def stop(self) -> None:
+        """Make :meth:`run_forever` return."""
+        self._stop.set()
+
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def seq(self) -> int | None:
+        """The change-set seq the planner answers for (None before the first snapshot)."""
+        p = self.planner
+        return None if p is None else p.seq
+
+    def stats(self) -> dict[str, Any]:
+        """Status fields: seq, queries answered, last update ms, follower counters."""
+        fs = self._follower.stats()
+        return {"agent": self.name, "vehicle": self.agent_name, "map": self.keys.map_name, "seq": self.seq,
+                "queries": self.queries, "last_update_ms": round(self.last_update_ms, 3),
+                "applied": fs.applied, "snapshots": fs.snapshots, "gaps": fs.gaps,
+                "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,
+                "dropped": fs.dropped, "landmarks": bool(self.planner and self.planner.landmarks),
+                "pid": os.getpid()}
+
+    def wait_for_seq(self, seq: int, timeout_s: float) -> bool:
+        """Block until the planner has applied ``seq``; False on timeout."""
+        return self._follower.wait_for_seq(seq, timeout_s)
+
+    def publish_status(self) -> None:
+        """Publish the status now (also done after every change and periodically)."""
+        st = self.stats()
+        frame = encode_frame(FrameKind.AGENT_STATUS, st["seq"] or 0, json.dumps(st).encode())
+        with self._status_lock:
+            if self._publisher is not None:
+                try:
+                    self._publisher.put(frame)
+                except zenoh.ZError as exc:  # session closing
+                    logger.debug("status not sent: %s", exc)
+
+    def _status_loop(self) -> None:
+        while not self._stop.wait(self.status_interval_s):
+            self.publish_status()
+
+    # -- follower callbacks (follower thread) ---------------------------------------------------
+    def _reset(self, seq: int, payload: bytes) -> None:
+        t0 = time.perf_counter()
+        snap = Snapshot.from_bytes(payload)
+        if snap.seq != seq:
+            raise InputError(f"snapshot says seq {snap.seq} but arrived as {seq}")
+        planner = Planner(snap, self._model, self.agent_name, self.planner_config,
+                          landmarks=self._landmarks_for(snap))
+        with self._cond:
+            self.planner = planner
+            self._record("reset", seq)
+            self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
+            self._cond.notify_all()
+        self.publish_status()
+
+    def _apply(self, seq: int, payload: bytes) -> None:
+        t0 = time.perf_counter()
+        cs = ChangeSet.from_bytes(payload)
+        if cs.seq != seq:
+            raise InputError(f"change set says seq {cs.seq} but arrived as {seq}")
+        with self._cond:
+            assert self.planner is not None
+            self.planner.apply(cs)
+            self._record("apply", seq)
+            self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
+            self._cond.notify_all()
+        self.publish_status()
+        for callback in list(self.on_change):
+            try:
+                callback(cs)
+            except Exception:  # noqa: BLE001 - a mission hook must not stop the follower
+                logger.exception("on_change callback failed for change set %d", cs.seq)
+
+    def _record(self, what: str, seq: int) -> None:
+        if len(self.history) < _HISTORY_MAX:
+            self.history.append((what, seq))
+
+    def _landmarks_for(self, snap: Snapshot) -> Landmarks | None:
+        """The sidecar tables for this agent if they fit this map and no relabel happened."""
+        if self.tables is None:
+            return None
+        info = self._service_info()
+        if info is None or int(info.get("relabels", 1)) > 0:
+            return None  # tables made on as-built costs may overestimate after a relabel
+        stamp = {"map": snap.map_name, "built_at": info.get("built_at"),
+                 "shape": list(snap.grid.shape)}
+        key = tuple(json.dumps(stamp, sort_keys=True))
+        if self._landmarks is None or self._landmarks[0] != key:
+            from planner.landmarks import load_landmarks
+
+            lm = load_landmarks(self.tables, self.agent_name, stamp)
+            if lm is None:
+                logger.warning("no landmark tables for %s beside %s; queries use the octile "
+                               "bound (run `hophy prepare`)", self.agent_name, self.tables)
+            self._landmarks = (key, lm)
+        return self._landmarks[1]
+
+    def _service_info(self) -> dict[str, Any] | None:
+        assert self._session is not None
+        deadline = time.monotonic() + 5.0
+        body = encode_frame(FrameKind.SQL_REQUEST, 0, b"")
+        while time.monotonic() < deadline:
+            for reply in self._session.get(info_key(self.keys.map_name), payload=body, timeout=2.0):
+                if reply.ok is not None:
+                    try:
+                        frame = decode_frame(reply.ok.payload.to_bytes(), expect=FrameKind.SQL_REPLY)
+                        return json.loads(frame.payload)
+                    except (FrameError, ValueError):
+                        return None
+            time.sleep(0.05)
+        logger.warning("the store service did not describe itself; running without landmarks")
+        return None
+
+    # -- queries ------------------------------------------------------------------------------
+    def _on_query(self, query: zenoh.Query) -> None:
+        # Zenoh thread: hand over at once
+        executor = self._executor
+        try:
+            if executor is None or self._stop.is_set():
+                raise RuntimeError("closing")
+            executor.submit(self._serve_query, query)
+        except RuntimeError:
+            self._reply(query, None, InputError("the agent process is shutting down"))
+
+    def _serve_query(self, query: zenoh.Query) -> None:
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            frame = decode_frame(raw, expect=FrameKind.AGENT_QUERY_REQUEST,
+                                 max_payload_bytes=MAX_QUERY_REQUEST_BYTES)
+            reply = self.answer(parse_query_request(frame.payload))
+            self._reply(query, encode_frame(FrameKind.AGENT_QUERY_REPLY, frame.seq,
+                                            json.dumps(reply).encode()), None)
+        except Exception as exc:  # noqa: BLE001 - every failure becomes an error reply
+            logger.warning("query to %s refused: %s", self.name, exc)
+            self._reply(query, None, exc)
+
+    def _reply(self, query: zenoh.Query, ok: bytes | None, err: BaseException | None) -> None:
+        key = self.keys.agent_query(self.name)
+        try:
+            if ok is not None:
+                query.reply(key, ok)
+            else:
+                query.reply_err(_error_reply(err or RuntimeError("unknown")))
+        except zenoh.ZError as exc:
+            logger.warning("reply on %s not sent: %s", key, exc)
+        finally:
+            query.drop()
+
+    def answer(self, req: QueryRequest) -> dict[str, Any]:
+        """Plan ``req`` on the current state (after waiting for ``req.min_seq``)."""
+        deadline = time.monotonic() + req.wait_s
+        with self._cond:
+            while self.planner is None or self.planner.seq < req.min_seq:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._stop.is_set():
+                    raise HophyError(f"agent {self.name} is at seq {self.seq}, not yet at "
+                                     f"{req.min_seq} after {req.wait_s:g} s")
+                self._cond.wait(remaining)
+            path = self.planner.query(req.start, req.goal, crs=req.crs, method=req.method,
+                                      time_limit_s=req.time_limit_s)
+            self.queries += 1
+            seq = self.planner.seq
+        return {"seq": seq, "agent": self.name, "path": path.to_dict(with_path=req.with_path)}
+
+
+# -- clients -----------------------------------------------------------------------------------
+
+class AgentClient:
+    """Send path queries to agent processes of one map (``hophy query --connect``)."""
+
+    def __init__(self, bus_config: BusConfig, map_name: str, *, timeout_s: float = 30.0) -> None:
+        self._client = BusClient(bus_config, map_name, timeout_s=timeout_s)
+        self.keys = Keys(map_name)
+
+    def __enter__(self) -> "AgentClient":
+        self._client.open()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._client.close()
+
+    def query(self, agent: str, start: Any, goal: Any, *, crs: str = "cell",
+              method: str = "hophy", time_limit_s: float | None = None, min_seq: int = 0,
+              wait_s: float = 10.0, with_path: bool = True) -> dict[str, Any]:
+        """Ask ``agent``'s process; returns ``{"seq", "agent", "path"}``.
+
+        Raises ``BusTimeoutError`` when no such agent runs, ``RemoteError`` when it refuses.
+        """
+        req = QueryRequest(_point(list(start), "start"), _point(list(goal), "goal"), crs, method,
+                           time_limit_s, int(min_seq), float(wait_s), bool(with_path))
+        frame = self._client.request(self.keys.agent_query(agent), FrameKind.AGENT_QUERY_REQUEST,
+                                     FrameKind.AGENT_QUERY_REPLY, req.to_json(), idempotent=True)
+        return json.loads(frame.payload)
+
+
+class StatusWatcher:
+    """Keep the latest status of every agent of a map; wait for one to reach a seq."""
+
+    def __init__(self, bus_config: BusConfig, map_name: str) -> None:
+        self.bus_config = bus_config
+        self.keys = Keys(map_name)
+        self.latest: dict[str, dict[str, Any]] = {}
+        #: (monotonic time received, agent, seq) of every status seen
+        self.events: list[tuple[float, str, int]] = []
+        self._cond = threading.Condition()
+        self._session: zenoh.Session | None = None
+        self._sub: zenoh.Subscriber | None = None
+
+    def __enter__(self) -> "StatusWatcher":
+        self._session = self.bus_config.open_session()
+        try:
+            self._sub = self._session.declare_subscriber(self.keys.all_agent_status, self._on)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        t = time.perf_counter()
+        try:
+            frame = decode_frame(sample.payload.to_bytes(), expect=FrameKind.AGENT_STATUS)
+            st = json.loads(frame.payload)
+        except (FrameError, ValueError):
+            return
+        with self._cond:
+            self.latest[str(st.get("agent"))] = st
+            self.events.append((t, str(st.get("agent")), int(st.get("seq") or 0)))
+            self._cond.notify_all()
+
+    def wait_for(self, agents: list[str], seq: int, timeout_s: float) -> dict[str, float]:
+        """Block until each agent reported ``seq`` or later; their arrival times (perf_counter).
+
+        Raises ``TimeoutError`` naming the agents that did not get there."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                seen: dict[str, float] = {}
+                for t, a, s in self.events:
+                    if a in agents and s >= seq and a not in seen:
+                        seen[a] = t
+                if len(seen) == len(agents):
+                    return seen
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    late = {a: self.latest.get(a, {}).get("seq") for a in agents if a not in seen}
+                    raise TimeoutError(f"agents {late} did not reach seq {seq} in {timeout_s:g} s")
+                self._cond.wait(min(remaining, 0.5))

@@ -1,0 +1,478 @@
+"""The store service: the one process that writes a map's DuckDB file, serving it over Zenoh.
+
+``StoreService(store_path, bus_config)`` opens the store for writing, builds an
+:class:`~hophy_store.updates.Updater` and a :class:`~hophy_store.bus.BusServer` whose handlers
+answer
+
+- ``hophy/<map>/snapshot``  — the full state at the current seq (encoded once per seq),
+- ``hophy/<map>/changelog`` — change sets after a seq (from the store's change tables),
+- ``hophy/<map>/update``    — typed JSON update requests (:func:`parse_update_request`),
+- ``hophy/<map>/sql``       — one read-only SELECT with row and time limits,
+- ``hophy/<map>/info``      — what is served: map, store path, seq, build time (JSON).
+
+Every handler and every update runs on the server's single worker thread: an update commits
+and is published there, so no snapshot is answered between a commit and its publication, and
+nothing uncommitted is ever published.  The DuckDB connection runs with external access
+disabled (no file reads from SQL).  A lock file beside the store (``<store>.serve.lock``) makes
+a second service on the same file fail at once with a clear message.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import math
+import os
+import signal
+import threading
+from pathlib import Path
+from typing import Any, Callable
+
+from .bus import BusServer, Frame, FrameKind, Keys, encode_frame, validate_name
+from .bus_config import BusConfig
+from .changes import ChangeSet
+from .errors import InputError, StoreError
+from .snapshot import from_store
+from .store import Store, open_store
+from .updates import Block, Clear, Operator, Rain, Relabel, SetAgentFeasibility, Updater
+
+__all__ = ["StoreService", "parse_update_request", "parse_sql_request", "info_key",
+           "find_services", "resolve_map",
+           "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES"]
+
+logger = logging.getLogger(__name__)
+
+#: Ceiling on one update request (JSON with an optional GeoJSON area).
+MAX_UPDATE_REQUEST_BYTES = 1024 * 1024
+#: Ceiling on one SQL request.
+MAX_SQL_REQUEST_BYTES = 64 * 1024
+#: Most change sets one changelog reply carries; older followers load a snapshot instead.
+MAX_CHANGELOG_ENTRIES = 2000
+
+_MAX_LIST = 100_000  # node ids in one request
+_MAX_WITHIN = 16
+_MAX_KEY_CHARS = 128
+
+
+def info_key(map_name: str) -> str:
+    """``hophy/<map>/info``: queryable describing the service (framed like SQL replies)."""
+    return f"{Keys(map_name).root}/info"
+
+
+# -- update requests ---------------------------------------------------------------------------
+
+_AREA = "area"
+#: Allowed keys per operator (besides "op"), with their checkers.
+_SCHEMA: dict[str, dict[str, str]] = {
+    "rain": {"level": "level", "area": "area", "within": "within"},
+    "block": {"area": "area", "min_cells": "count", "min_fraction": "fraction"},
+    "clear": {"what": "what", "area": "area", "min_cells": "count", "min_fraction": "fraction"},
+    "agent": {"agent": "name", "feasible": "bool", "nodes": "nodes", "area": "area",
+              "within": "within"},
+    "relabel": {"landcover": "landcover", "nodes": "nodes", "area": "area", "within": "within"},
+}
+_REQUIRED = {"rain": ("level",), "block": ("area",), "clear": (), "agent": ("agent", "feasible"),
+             "relabel": ("landcover",)}
+
+
+def _fail(msg: str) -> InputError:
+    return InputError(f"update request refused: {msg}")
+
+
+def _check_value(op: str, key: str, kind: str, v: Any) -> Any:
+    where = f"{op}.{key}"
+    if kind in ("level", "what", "name"):
+        if not isinstance(v, str) or not v or len(v) > 64:
+            raise _fail(f"{where} must be a short string, got {type(v).__name__}")
+        return v
+    if kind == "bool":
+        if not isinstance(v, bool):
+            raise _fail(f"{where} must be true or false, got {v!r:.40}")
+        return v
+    if kind == "count":
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise _fail(f"{where} must be an integer, got {v!r:.40}")
+        return v
+    if kind == "fraction":
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise _fail(f"{where} must be a number, got {v!r:.40}")
+        return float(v)
+    if kind == "landcover":
+        if isinstance(v, bool) or not isinstance(v, (str, int)):
+            raise _fail(f"{where} must be a class name or code, got {v!r:.40}")
+        return v
+    if kind == "nodes":
+        if not isinstance(v, list) or len(v) > _MAX_LIST or not all(
+                isinstance(x, int) and not isinstance(x, bool) for x in v):
+            raise _fail(f"{where} must be a list of at most {_MAX_LIST} integer GSNode ids")
+        return v
+    if kind == "within":
+        if not isinstance(v, list) or len(v) > _MAX_WITHIN or not all(
+                isinstance(x, str) and 0 < len(x) <= _MAX_KEY_CHARS for x in v):
+            raise _fail(f"{where} must be a list of at most {_MAX_WITHIN} hyperedge keys "
+                        f"(strings up to {_MAX_KEY_CHARS} characters)")
+        return tuple(v)
+    if kind == "area":
+        if v is None:
+            return None
+        if not isinstance(v, dict):
+            raise _fail(f"{where} must be a GeoJSON object in lon/lat, got {type(v).__name__}")
+        return v
+    raise AssertionError(kind)
+
+
+def parse_update_request(data: bytes | str | dict, *,
+                         max_bytes: int = MAX_UPDATE_REQUEST_BYTES) -> Operator:
+    """Decode a typed update request into an operator, refusing anything off-schema.
+
+    A request is a JSON object ``{"op": "rain"|"block"|"clear"|"agent"|"relabel", …}`` with
+    exactly the keys that operator takes (``rain``: level, area, within; ``block``: area,
+    min_cells, min_fraction; ``clear``: what, area, min_cells, min_fraction; ``agent``: agent,
+    feasible, nodes, area, within; ``relabel``: landcover, nodes, area, within).  Areas are
+    GeoJSON geometries (or Features) in lon/lat.  Unknown keys or operators, wrong types,
+    payloads over ``max_bytes`` and values the operator rejects raise :class:`InputError`.
+    Nothing in a request is evaluated or pasted into SQL.
+    """
+    if isinstance(data, dict):
+        obj = data
+    else:
+        raw = data.encode() if isinstance(data, str) else bytes(data)
+        if len(raw) > max_bytes:
+            raise _fail(f"{len(raw)} bytes is over the limit of {max_bytes} bytes; send a "
+                        "simpler area polygon")
+        try:
+            obj = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise _fail(f"not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise _fail(f"expected a JSON object, got {type(obj).__name__}")
+    op = obj.get("op")
+    if not isinstance(op, str) or op not in _SCHEMA:
+        raise _fail(f"'op' must be one of {sorted(_SCHEMA)}, got {op!r:.40}")
+    schema = _SCHEMA[op]
+    unknown = sorted(set(obj) - set(schema) - {"op"})
+    if unknown:
+        raise _fail(f"unknown key(s) {unknown} for op {op!r}; allowed: {sorted(schema)}")
+    missing = [k for k in _REQUIRED[op] if obj.get(k) is None]
+    if missing:
+        raise _fail(f"op {op!r} needs {missing}")
+    kw = {k: _check_value(op, k, schema[k], v) for k, v in obj.items() if k != "op"}
+    kw = {k: v for k, v in kw.items() if v is not None}
+    cls: Callable[..., Operator] = {"rain": Rain, "block": Block, "clear": Clear,
+                                    "agent": SetAgentFeasibility, "relabel": Relabel}[op]
+    try:
+        return cls(**kw)
+    except InputError as exc:
+        raise _fail(str(exc)) from None
+
+
+def parse_sql_request(data: bytes, *, max_bytes: int = MAX_SQL_REQUEST_BYTES,
+                      max_rows: int = 10_000, timeout_s: float = 10.0) -> tuple[str, int, float]:
+    """``{"sql": "SELECT …", "max_rows": n, "timeout_s": t}`` -> (sql, rows, seconds).
+
+    The client may lower the service's row and time limits, never raise them.
+    """
+    if len(data) > max_bytes:
+        raise InputError(f"SQL request of {len(data)} bytes is over the limit of {max_bytes}")
+    try:
+        obj = json.loads(bytes(data).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"SQL request is not JSON ({exc}); send {{\"sql\": \"SELECT …\"}}") from None
+    if not isinstance(obj, dict) or not isinstance(obj.get("sql"), str):
+        raise InputError("SQL request must be a JSON object with a string 'sql'")
+    unknown = sorted(set(obj) - {"sql", "max_rows", "timeout_s"})
+    if unknown:
+        raise InputError(f"unknown key(s) {unknown} in SQL request; allowed: sql, max_rows, timeout_s")
+    rows, secs = obj.get("max_rows", max_rows), obj.get("timeout_s", timeout_s)
+    if isinstance(rows, bool) or not isinstance(rows, int) or rows < 1:
+        raise InputError(f"max_rows must be a positive integer, got {rows!r:.40}")
+    if isinstance(secs, bool) or not isinstance(secs, (int, float)) or not (secs > 0):
+        raise InputError(f"timeout_s must be a positive number, got {secs!r:.40}")
+    return obj["sql"], min(rows, max_rows), min(float(secs), timeout_s)
+
+
+def _json_value(v: Any) -> Any:
+    if isinstance(v, (bytes, bytearray)):
+        return v.hex()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    if isinstance(v, (str, int, float, bool)) or v is None:
+        return v
+    if isinstance(v, (list, tuple)):
+        return [_json_value(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _json_value(x) for k, x in v.items()}
+    return str(v)
+
+
+# -- the lock file -------------------------------------------------------------------------------
+
+class _ServeLock:
+    """An exclusive ``flock`` on ``<store>.serve.lock`` held while the service runs."""
+
+    def __init__(self, store_path: Path) -> None:
+        self.store_path = store_path
+        self.path = store_path.with_name(store_path.name + ".serve.lock")
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise StoreError(f"cannot create the lock file {self.path}: {exc.strerror}; the "
+                             "store's folder must be writable to serve it") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            other = os.read(fd, 64).decode(errors="replace").strip()
+            os.close(fd)
+            who = f" (pid {other})" if other else ""
+            raise StoreError(f"store {self.store_path} is already "
+                             f"served by another process{who}; use `--connect ENDPOINT` to work "
+                             "through it, or stop it first") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+# -- the service -----------------------------------------------------------------------------------
+
+class StoreService:
+    """Serve one store file over the bus (see the module docstring).  Use as a context manager.
+
+    ``map_name`` overrides the key prefix (default: the store's map name).  ``sql_max_rows``
+    and ``sql_timeout_s`` cap every SQL request; ``max_update_bytes`` caps update requests.
+    Raises :class:`StoreError` when another process serves or writes the file.
+    """
+
+    def __init__(self, store_path: str | os.PathLike, bus_config: BusConfig, *,
+                 map_name: str | None = None, sql_max_rows: int = 10_000,
+                 sql_timeout_s: float = 10.0, max_update_bytes: int = MAX_UPDATE_REQUEST_BYTES,
+                 heartbeat_s: float = 1.0) -> None:
+        self.store_path = Path(store_path)
+        self.bus_config = bus_config
+        self._map_name = None if map_name is None else validate_name("map", map_name)
+        self.sql_max_rows = int(sql_max_rows)
+        self.sql_timeout_s = float(sql_timeout_s)
+        self.max_update_bytes = int(max_update_bytes)
+        self.heartbeat_s = float(heartbeat_s)
+        self.store: Store | None = None
+        self.updater: Updater | None = None
+        self.server: BusServer | None = None
+        self._lock = _ServeLock(self.store_path)
+        self._snapshot: tuple[int, bytes] | None = None
+        self._stop = threading.Event()
+        self.updates_applied = 0
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    @property
+    def map_name(self) -> str:
+        if self._map_name is None:
+            raise StoreError("StoreService is not open")
+        return self._map_name
+
+    def __enter__(self) -> "StoreService":
+        self.open()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Lock, open the store for writing, start serving."""
+        if self.server is not None:
+            return
+        if not self.store_path.exists():
+            raise StoreError(f"store {self.store_path} does not exist; build one with "
+                             f"`hophy build --map gardiner --store {self.store_path}`")
+        self._lock.acquire()
+        try:
+            self.store = self._open_store()
+            # file reads from SQL stay off for the service's lifetime (cannot be re-enabled)
+            self.store.con.execute("SET enable_external_access = false")
+            self.updater = Updater(self.store)
+            if self._map_name is None:
+                self._map_name = validate_name("map", self.store.map_name)
+            self.server = BusServer(
+                self.bus_config, self._map_name, head_seq=self.store.seq(),
+                changelog=self._changelog, snapshot=self._snapshot_bytes,
+                update=self._update, sql=self._sql, heartbeat_s=self.heartbeat_s,
+                max_request_bytes=max(self.max_update_bytes, MAX_SQL_REQUEST_BYTES) + 1024)
+            self.server.open()
+            self.server.add_queryable(info_key(self._map_name), FrameKind.SQL_REQUEST,
+                                      self._answer_info)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_store(self) -> Store:
+        try:
+            return open_store(self.store_path, write=True)
+        except StoreError as exc:
+            if "another process" in str(exc):
+                raise StoreError(f"store {self.store_path} is open for writing in another "
+                                 "process; stop it (only one process may write a store) or "
+                                 "use `--connect ENDPOINT` to reach its service") from None
+            raise
+
+    def close(self) -> None:
+        """Stop serving, close the store, release the lock.  Idempotent."""
+        if self.server is not None:
+            self.server.close()
+            self.server = None
+        if self.store is not None:
+            self.store.close()
+            self.store = None
+        self.updater = None
+        self._snapshot = None
+        self._lock.release()
+
+    def stop(self) -> None:
+        """Make :meth:`serve_forever` return (thread- and signal-safe)."""
+        self._stop.set()
+
+    def serve_forever(self, *, ready: Callable[[], None] | None = None) -> None:
+        """Serve until SIGINT/SIGTERM (main thread) or :meth:`stop`; then close cleanly."""
+        self.open()
+        previous: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, lambda *_a: self._stop.set())
+        try:
+            if ready is not None:
+                ready()
+            while not self._stop.wait(0.2):
+                pass
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            self.close()
+
+    # -- in-process use --------------------------------------------------------------------------
+    @property
+    def seq(self) -> int:
+        """The last committed (and published) sequence number."""
+        return self._server().head_seq
+
+    def apply(self, op: Operator) -> ChangeSet:
+        """Apply ``op``, commit, publish; on the worker thread like bus requests."""
+        return self._server().call(self._apply_and_publish, op)  # type: ignore[return-value]
+
+    def _server(self) -> BusServer:
+        if self.server is None:
+            raise StoreError("StoreService is not open: use `with StoreService(...) as svc:`")
+        return self.server
+
+    # -- handlers (worker thread) --------------------------------------------------------------
+    def _apply_and_publish(self, op: Operator) -> ChangeSet:
+        assert self.updater is not None and self.server is not None
+        cs = self.updater.apply(op)
+        self.server.publish_change(cs.seq, cs.to_bytes())
+        self.updates_applied += 1
+        return cs
+
+    def _snapshot_bytes(self) -> tuple[int, bytes]:
+        assert self.store is not None
+        seq = self.store.seq()
+        if self._snapshot is None or self._snapshot[0] != seq:
+            snap = from_store(self.store)
+            self._snapshot = (snap.seq, snap.to_bytes())
+        return self._snapshot
+
+    def _changelog(self, since: int) -> list[tuple[int, bytes]]:
+        assert self.updater is not None and self.store is not None
+        head = self.store.seq()
+        if head - since > MAX_CHANGELOG_ENTRIES:
+            raise InputError(f"changelog since {since} holds {head - since} change sets, over "
+                             f"{MAX_CHANGELOG_ENTRIES}; load a snapshot instead")
+        return [(cs.seq, cs.to_bytes()) for cs in self.updater.changes_since(since)]
+
+    def _update(self, request: bytes) -> bytes:
+        op = parse_update_request(request, max_bytes=self.max_update_bytes)
+        cs = self._apply_and_publish(op)
+        return json.dumps(_json_value(cs.summary())).encode()
+
+    def _sql(self, request: bytes) -> bytes:
+        assert self.store is not None
+        query, rows, secs = parse_sql_request(request, max_rows=self.sql_max_rows,
+                                              timeout_s=self.sql_timeout_s)
+        tab = self.store.sql(query, max_rows=rows, timeout_s=secs)
+        out = {"columns": tab.column_names,
+               "rows": [_json_value(list(r.values())) for r in tab.to_pylist()]}
+        return json.dumps(out).encode()
+
+    def info(self) -> dict[str, Any]:
+        """What this service serves (map, store, seq, build time, relabels so far)."""
+        assert self.store is not None
+        relabels = self.store.sql("SELECT count(*) AS n FROM changelog WHERE kind = 'relabel'"
+                                  ).to_pylist()[0]["n"]
+        return {"map": self.map_name, "store": str(self.store_path.resolve()),
+                "seq": self.store.seq(), "built_at": self.store.map_info.built_at,
+                "relabels": int(relabels), "pid": os.getpid(),
+                "agents": [a.name for a in self.store.agents()]}
+
+    def _answer_info(self, request: Frame) -> bytes:
+        return encode_frame(FrameKind.SQL_REPLY, request.seq, json.dumps(self.info()).encode())
+
+
+# -- discovery ----------------------------------------------------------------------------------
+
+def find_services(bus_config: BusConfig, *, timeout_s: float = 5.0,
+                  prefix: str = "hophy") -> list[dict[str, Any]]:
+    """Ask every reachable store service to describe itself (``hophy/*/info``).
+
+    Returns their :meth:`StoreService.info` dicts (possibly empty after ``timeout_s``).
+    """
+    import time
+
+    from .bus import decode_frame
+
+    body = encode_frame(FrameKind.SQL_REQUEST, 0, b"")
+    deadline = time.monotonic() + timeout_s
+    with bus_config.open_session() as session:
+        while True:
+            found: dict[str, dict[str, Any]] = {}
+            remaining = max(0.1, deadline - time.monotonic())
+            for reply in session.get(f"{validate_name('prefix', prefix)}/*/info", payload=body,
+                                     timeout=min(remaining, 2.0)):
+                if reply.ok is None:
+                    continue
+                try:
+                    frame = decode_frame(reply.ok.payload.to_bytes(), expect=FrameKind.SQL_REPLY)
+                    info = json.loads(frame.payload)
+                except ValueError:  # FrameError is a ValueError too
+                    continue
+                found[f"{info.get('map')}|{info.get('store')}"] = info
+            if found or time.monotonic() >= deadline:
+                return sorted(found.values(), key=lambda i: str(i.get("map")))
+            time.sleep(0.05)
+
+
+def resolve_map(bus_config: BusConfig, store: str | None, *, timeout_s: float = 5.0) -> str:
+    """The map name served for ``store`` (a store path or a map name) at ``bus_config``.
+
+    With ``store`` None the one service reachable is used.  Raises :class:`StoreError` when no
+    service answers or none serves that store.
+    """
+    services = find_services(bus_config, timeout_s=timeout_s)
+    if not services:
+        raise StoreError(f"no HOPHY store service answered via {bus_config.describe()} within "
+                         f"{timeout_s:g} s; start one with `hophy serve STORE --listen ENDPOINT`")
+    if store is None:
+        if len(services) > 1:
+            raise StoreError(f"{len(services)} services answer ({[s['map'] for s in services]}); "
+                             "name the store or map")
+        return str(services[0]["map"])
+    wanted = str(Path(store).resolve()) if os.path.exists(store) else None
+    for s in services:
+        if s.get("store") == wanted or s.get("map") == store:
+            return str(s["map"])
+    served = ", ".join(f"{s.get('map')} ({s.get('store')})" for s in services)
+    raise StoreError(f"no service at {bus_config.describe()} serves {store}; served: {served}")
