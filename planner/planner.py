@@ -27,7 +27,6 @@ from .abstract import AbstractGraph
 from .coords import parse_point
 from .costcache import TiledCosts
 from .costs import CellInputs, CostModel
-from .kernels.certify import uncertified_in_box
 from .kernels.corridor import polyline_corridor
 from .path import Path
 from .search import Landmarks, astar
@@ -42,7 +41,7 @@ class PlannerConfig:
     corridor_radius: int = 192  # cells around the GSNode route
     widen_factor: float = 2.0  # corridor radius growth per retry
     coarse_routing: bool = True  # route over Coarse Regions before the GSNode search
-    radius_per_extent: float = 0.5  # corridor radius at least this fraction of the trip extent
+    radius_per_extent: float = 0.6  # corridor radius at least this fraction of the trip extent
     max_widenings: int = 0  # corridor retries before the whole grid
     region_widen_steps: int = 1  # neighbour rings added to the region corridor on failure
     landmarks: int = 16  # ALT landmarks (0: octile heuristic only)
@@ -304,12 +303,12 @@ class Planner:
             expansions += res.expansions
             if res.status == "TIMEOUT":
                 break
-            if res.status == "EXACT":
-                open_ring = self._uncertified(bbox, sub, s_rc, g_rc, res.cost)
-                if open_ring == 0:
-                    stats.update(corridor_cells=int(sub.sum()), certified=True)
-                    break
-                stats["uncertified_ring_cells"] = open_ring
+            if res.status in ("EXACT", "NO_PATH") and res.exit_bound >= res.cost:
+                # no path leaving the corridor can be cheaper (or, with no path inside and
+                # no move out of the reached set, none exists at all)
+                stats.update(corridor_cells=int(sub.sum()), certified=True)
+                break
+            stats["exit_bound"] = res.exit_bound
             radius = int(radius * self.config.widen_factor)
             widenings += 1
         else:
@@ -321,17 +320,6 @@ class Planner:
         stats["corridor_radius"] = radius
         stats["expansions_total"] = expansions
         return res, stats
-
-    def _uncertified(self, bbox, sub: np.ndarray, s_rc, g_rc, upper: float) -> int:
-        """Ring cells of the corridor through which a cheaper path could still pass."""
-        h, w = self.grid.shape
-        lm = self.landmarks
-        fwd = lm.fwd_cells if lm is not None else _EMPTY_TABLE
-        rev = lm.rev_cells if lm is not None else _EMPTY_TABLE
-        hp = np.array([self.lower_bound[0], self.lower_bound[1] * self.grid.cell_size_m])
-        return int(uncertified_in_box(np.ascontiguousarray(sub), int(bbox[0]), int(bbox[1]), h, w,
-                                      s_rc[0] * w + s_rc[1], g_rc[0] * w + g_rc[1], hp, fwd, rev,
-                                      float(upper), self._valid_flat))
 
     def _finish(self, res, stats: dict[str, Any], method: str, t0: float) -> Path:
         if res.status != "EXACT":
@@ -368,8 +356,6 @@ class Planner:
     def query_many(self, pairs: Sequence[tuple[Any, Any]], **kw: Any) -> list[Path]:
         return [self.query(s, g, **kw) for s, g in pairs]
 
-
-_EMPTY_TABLE = np.empty((1, 0), dtype=np.float32)
 
 #: Direction number k of a step (dr, dc), indexed by (dr + 1) * 3 + (dc + 1).
 _DIR_OF_STEP = np.full(9, -1, dtype=np.int64)

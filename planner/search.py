@@ -61,6 +61,9 @@ class SearchResult:
     expansions: int
     ms: float
     reopened: int = 0
+    #: With a mask: the smallest f over moves leaving the mask from expanded cells (a lower
+    #: bound on every path that leaves it; +inf when the search never reached its edge).
+    exit_bound: float = float("inf")
 
     @property
     def feasible(self) -> bool:
@@ -247,11 +250,13 @@ def astar(
     if time_limit_s is not None and not time_limit_s > 0:
         raise InputError(f"time_limit_s must be > 0, got {time_limit_s!r}")
 
+    exit_best = np.full(1, np.inf)
+
     def done(status: Status, cost: float = np.inf, path: np.ndarray | None = None, exp: int = 0,
              reopened: int = 0) -> SearchResult:
         cells = np.empty((0, 2), dtype=np.int64) if path is None else np.stack(divmod(path, w), axis=1)
         return SearchResult(status, float(cost), cells, int(exp), (time.perf_counter() - t0) * 1e3,
-                            int(reopened))
+                            int(reopened), float(exit_best[0]))
 
     if not _has_out_move(flat, s, shape) or (m.size and not m[s]):
         return done("INVALID_START")
@@ -273,7 +278,7 @@ def astar(
         chunk = remaining if deadline is None else min(remaining, _TIME_CHUNK)
         before = int(ws.state[K.ST_EXPANSIONS])
         status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, ws.stamp, ws.gh,
-                                      ws.parent, ws.heap, ws.state, gen, chunk)
+                                      ws.parent, ws.heap, ws.state, gen, chunk, exit_best)
         remaining -= int(ws.state[K.ST_EXPANSIONS]) - before
         out_of_time = deadline is not None and time.perf_counter() >= deadline
         if status == K.RUNNING and (remaining <= 0 or out_of_time):

@@ -214,3 +214,50 @@ def test_property_paths_valid_and_reversible(planner, a, b):
         assert tuple(fwd.cells[0]) == s and tuple(fwd.cells[-1]) == g
     if back.feasible:
         assert tuple(back.cells[0]) == g and tuple(back.cells[-1]) == s
+
+
+def test_narrow_corridors_are_widened_until_certified(catalog_store, cost_model, planner, reference):
+    """With a 2-cell corridor the optimum often leaves it: the exit bound must catch that and
+    the answer must still equal the exact optimum."""
+    from planner import Planner, PlannerConfig
+
+    narrow = Planner(catalog_store, cost_model, "jackal",
+                     PlannerConfig(corridor_radius=2, radius_per_extent=0.0, max_widenings=3),
+                     landmarks=None)
+    w = planner.grid.width
+    widened = 0
+    for s, g in _pairs(planner, 10, seed=7):
+        ref = dijkstra(reference, indices=s[0] * w + s[1])[g[0] * w + g[1]]
+        res = narrow.query(s, g)
+        if not np.isfinite(ref):
+            assert res.status == "NO_PATH"
+            continue
+        assert res.cost == pytest.approx(ref, rel=1e-9)
+        widened += res.stats["widenings"] > 0
+    assert widened > 0, "a 2-cell corridor should need widening on real terrain"
+
+
+def test_masked_search_exit_bound(planner):
+    """exit_bound is a lower bound on paths leaving the mask: below the masked optimum when a
+    cheaper path leaves it, at or above it when the mask holds the optimum."""
+    from planner.search import astar
+
+    s, g = _pairs(planner, 1, seed=8)[0]
+    full = planner.query(s, g, method="astar")
+    assert full.feasible
+    shape = planner.grid.shape
+    on_path = np.zeros(shape, dtype=bool)
+    on_path[full.cells[:, 0], full.cells[:, 1]] = True
+    res = astar(planner.costs.costs, shape, s, g, cell_size_m=planner.grid.cell_size_m,
+                lower_bound=planner.lower_bound, mask=on_path)
+    assert res.cost == pytest.approx(full.cost, rel=1e-9)
+    box = np.zeros(shape, dtype=bool)
+    r0, r1 = sorted((s[0], g[0]))
+    c0, c1 = sorted((s[1], g[1]))
+    box[r0:r1 + 1, c0:c1 + 1] = True
+    boxed = astar(planner.costs.costs, shape, s, g, cell_size_m=planner.grid.cell_size_m,
+                  lower_bound=planner.lower_bound, mask=box)
+    if boxed.feasible and boxed.cost > full.cost * (1 + 1e-9):
+        assert boxed.exit_bound <= full.cost * (1 + 1e-9)
+    if boxed.feasible and boxed.exit_bound >= boxed.cost:
+        assert boxed.cost == pytest.approx(full.cost, rel=1e-9)

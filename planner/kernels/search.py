@@ -214,8 +214,13 @@ def astar_run(
     state: np.ndarray,
     gen: int,
     budget: int,
+    exit_best: np.ndarray,
 ) -> tuple[int, np.ndarray]:
     """Continue an A* run for at most ``budget`` more expansions.
+
+    ``exit_best[0]`` is lowered to the smallest ``g(u) + w(u, v) + h(v)`` over moves from
+    expanded cells ``u`` onto cells ``v`` the mask excludes: a lower bound on any path that
+    leaves the mask, so a masked optimum no larger than it is optimal on the whole grid.
 
     ``mask`` is a uint8 flat array (length H*W; only nonzero cells may be entered) or an
     empty array for no mask.  ``fwd``/``rev`` are cell-major ``(N, L)`` float32 landmark
@@ -275,6 +280,13 @@ def astar_run(
                 continue
             v = vr * w + vc
             if use_mask and mask[v] == 0:
+                fe = gu + np.float64(c)
+                if fe < exit_best[0]:
+                    he = _base_h(vr, vc, goal_r, goal_c, per_move, per_cell)
+                    if use_alt:
+                        he = max(he, _alt_h(v, fwd, rev, fwd_t, rev_t))
+                    if fe + he < exit_best[0]:
+                        exit_best[0] = fe + he
                 continue
             gv = gu + np.float64(c)
             sv = stamp[v]
