@@ -195,10 +195,19 @@ def info(store: str, as_json: bool) -> None:
 @click.option("--max-rows", default=10_000, show_default=True, help="Refuse larger results.")
 @click.option("--timeout", "timeout_s", default=30.0, show_default=True, help="Seconds.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object {columns, rows}.")
-def sql(store: str, query: str, max_rows: int, timeout_s: float, as_json: bool) -> None:
+@click.option("--connect", "connect", multiple=True,
+              help="Run it through the store service at this endpoint (STORE: served store or map).")
+def sql(store: str, query: str, max_rows: int, timeout_s: float, as_json: bool,
+        connect: tuple[str, ...]) -> None:
     """Run one read-only SELECT on a store and print the rows."""
     from hophy_store.store import open_store
 
+    if connect:
+        from .cli_bus import sql_remote
+
+        out = sql_remote(connect, store, query, max_rows=max_rows, timeout_s=timeout_s)
+        _emit(out, as_json, lambda o: _table_text(o["columns"], o["rows"]))
+        return
     with open_store(store) as s:
         tab = s.sql(query, max_rows=max_rows, timeout_s=timeout_s)
     rows = [list(r.values()) for r in tab.to_pylist()]
@@ -288,9 +297,11 @@ def _read_pairs(path: str, crs: str) -> list[tuple[tuple[float, float], tuple[fl
 @click.option("--geojson", "geojson_out", type=click.Path(dir_okay=False),
               help="Write the path(s) as a GeoJSON FeatureCollection.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object per query.")
+@click.option("--connect", "connect", multiple=True,
+              help="Ask the running agent process --agent through the service at this endpoint.")
 def query(store: str, start: str | None, goal: str | None, pairs_file: str | None, crs: str,
           agent: str, method: str, time_limit_s: float | None, geojson_out: str | None,
-          as_json: bool) -> None:
+          as_json: bool, connect: tuple[str, ...]) -> None:
     """Plan a path (or many with --pairs) and print cost, length, time and energy."""
     from planner import Planner
 
@@ -302,6 +313,16 @@ def query(store: str, start: str | None, goal: str | None, pairs_file: str | Non
         raise click.UsageError("give either --start/--goal or --pairs, not both")
     pairs = (_read_pairs(pairs_file, crs) if pairs_file else
              [(_cli_point(start, crs, "start"), _cli_point(goal, crs, "goal"))])
+    if connect:
+        from .cli_bus import query_remote
+
+        if geojson_out:
+            raise click.UsageError("--geojson needs the store file; drop --connect to use it")
+        for d in query_remote(connect, store, pairs, crs=crs, agent=agent, method=method,
+                              time_limit_s=time_limit_s):
+            click.echo(json.dumps(d, default=_json_default) if as_json or pairs_file
+                       else _path_text(d))
+        return
     planner = Planner(store, MLPCostModel(), agent)
     features = []
     for s, g in pairs:
@@ -345,19 +366,18 @@ def costs(store: str, agent: str, weather: str, out_path: str, as_json: bool) ->
 
     from hophy_store.snapshot import from_store
     from hophy_store.store import open_store
-    from hophy_store.weather import friction_table
     from planner.planner import cell_inputs
 
     from .costmodel import MLPCostModel
     from .export import export_costs
+    from .vehicles import rain_friction_factor
 
     with open_store(store) as s:
         spec = s.agent(agent)
         snap = from_store(s)
     inputs = cell_inputs(snap)
     if weather != "current":
-        level = {"dry": 0, "light": 1, "medium": 2}[weather]
-        friction = friction_table()[level][snap.terrain.landcover]
+        friction = rain_friction_factor(snap.terrain.landcover, weather)
         inputs = replace(inputs, friction=np.ascontiguousarray(friction, dtype=np.float32))
     t = time.perf_counter()
     export_costs(inputs, spec, MLPCostModel(), out_path)
@@ -443,6 +463,10 @@ def demo(map_names: tuple[str, ...], out_dir: str, as_json: bool) -> None:
 
     _emit(summary, as_json, text)
 
+
+from . import cli_bus  # noqa: E402  (serve, agent, update; --connect paths)
+
+cli_bus.register(main)
 
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -27,6 +27,7 @@ import numpy as np
 from hophy_store.agentspec import AgentSpec
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.terrain import CLASS_CODE, HOPHY_CLASSES
+from hophy_store.weather import RAIN_FRICTION_REDUCTION, WEATHER_CODE, friction_table
 
 __all__ = [
     "BASE_FRICTION",
@@ -57,19 +58,6 @@ BASE_FRICTION: dict[str, float] = {
     "water_snow": 0.25,
 }
 
-#: Fractional friction reduction under rain, (light, medium), per class (the paper's table).
-#: The store's rain operator sets a node's ``friction_factor = 1 - reduction``.
-RAIN_FRICTION_REDUCTION: dict[str, tuple[float, float]] = {
-    "forest": (0.08, 0.15),
-    "shrub": (0.10, 0.20),
-    "herbaceous": (0.15, 0.25),
-    "wetland": (0.20, 0.30),
-    "cropland": (0.12, 0.22),
-    "barren": (0.05, 0.10),
-    "developed": (0.03, 0.06),
-    "water_snow": (0.0, 0.0),
-}
-
 _RAIN_LEVELS = {"dry": None, "light": 0, "medium": 1}
 
 
@@ -85,11 +73,7 @@ def rain_friction_factor(landcover: np.ndarray, level: str) -> np.ndarray:
     """Context friction multiplier per cell (float32) for ``level`` in dry | light | medium."""
     if level not in _RAIN_LEVELS:
         raise InputError(f"unknown weather {level!r}; use one of {list(_RAIN_LEVELS)}")
-    table = np.ones(len(HOPHY_CLASSES) + 1, dtype=np.float32)
-    idx = _RAIN_LEVELS[level]
-    if idx is not None:
-        for name, red in RAIN_FRICTION_REDUCTION.items():
-            table[CLASS_CODE[name]] = 1.0 - red[idx]
+    table = friction_table()[WEATHER_CODE[level]].astype(np.float32)
     return table[np.asarray(landcover, dtype=np.intp)]
 
 

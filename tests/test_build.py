@@ -313,7 +313,7 @@ def test_zion_fine_full_build():
 def test_progress_prints_each_step(capsys):
     t = terrain_from_labels(np.array([[1, 1, 4], [1, 4, 4]], dtype=np.uint8))
     build_hierarchy(t, BuildParams(), progress=True)
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err  # progress goes to stderr, keeping stdout for results
     assert "GSNodes" in out and "geometry" in out
 
 
