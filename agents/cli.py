@@ -414,59 +414,26 @@ def train_cost(seed: int, out_dir: str | None, agent_names: tuple[str, ...], as_
 # -- demo ----------------------------------------------------------------------------------------
 
 @main.command()
-@click.option("--map", "map_names", multiple=True, default=("gardiner", "zion"),
-              show_default=True, help="Shipped map(s) to run on.")
+@click.option("--map", "map_name", default="gardiner", show_default=True,
+              help="Shipped map to run on (see `hophy maps`).")
 @click.option("--out", "out_dir", default="hophy-demo", show_default=True,
-              type=click.Path(file_okay=False), help="Folder for stores and outputs.")
+              type=click.Path(file_okay=False), help="Folder for the store and outputs.")
+@click.option("--pairs", "n_pairs", default=24, show_default=True, help="Queries per context.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def demo(map_names: tuple[str, ...], out_dir: str, as_json: bool) -> None:
-    """The main job on the shipped data: build each map's store and summarise it."""
+def demo(map_name: str, out_dir: str, n_pairs: int, as_json: bool) -> None:
+    """The main job on the shipped data: build, query vs the oracle, rain, block, replan."""
     from hophy_store.maps import map_spec
-    from hophy_store.pipeline import build as build_store
-    from hophy_store.store import open_store
 
-    from .vehicles import load_catalog
+    from .demo import run_demo
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    log = _log(as_json)
-    results = []
-    for name in map_names:
-        map_spec(name)  # unknown names fail before any work
-        path = out / f"{name}.duckdb"
-        rep = build_store(path, map_name=name, agents=list(load_catalog().values()), overwrite=True,
-                          progress=not as_json, log=log)
-        _prepare(str(path), None, 16, progress=not as_json)
-        with open_store(path) as s:
-            by_class = s.sql(
-                "SELECT c.name AS landcover, count(*) AS gsnodes, sum(n.area_cells) AS cells "
-                "FROM gsnodes n JOIN landcover_classes c USING (landcover) "
-                "GROUP BY ALL ORDER BY cells DESC").to_pylist()
-            info_ = s.info()
-        results.append({**rep.to_dict(), "grid": [info_["height"], info_["width"]],
-                        "cell_size_m": info_["cell_size_m"], "by_class": by_class})
-    summary = {"out": str(out), "maps": results}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    map_spec(map_name)  # an unknown name fails before any work
+    summary = run_demo(map_name, Path(out_dir), n_pairs=n_pairs, log=_log(as_json))
+    _emit(summary, as_json, lambda o: (
+        f"demo on {o['map']} done in {o['total_s']:.1f} s: {o['build']['gsnodes']} GSNodes, "
+        f"{o['build']['coarse_regions']} coarse regions; HOPHY "
+        f"{o['queries']['dry']['speedup']}x faster than pixel A* at equal cost "
+        f"(max dcost {o['queries']['dry']['max_dcost_pct']} %); outputs in {out_dir}/"))
 
-    def text(o: dict[str, Any]) -> str:
-        lines = []
-        for m in o["maps"]:
-            lines.append(f"{m['map']}: {m['grid'][0]} x {m['grid'][1]} cells @ "
-                         f"{m['cell_size_m']:.1f} m -> {m['gsnodes']} GSNodes, "
-                         f"{m['coarse_regions']} coarse regions, {m['gsnode_edges']} edges "
-                         f"(build {m['build_s']:.2f} s) -> {m['store']}")
-            for row in m["by_class"]:
-                lines.append(f"    {row['landcover']:<12} {row['gsnodes']:>6} GSNodes "
-                             f"{row['cells']:>9} cells")
-        lines.append(f"summary written to {o['out']}/summary.json")
-        return "\n".join(lines)
-
-    _emit(summary, as_json, text)
-
-
-from . import cli_bus  # noqa: E402  (serve, agent, update; --connect paths)
-
-cli_bus.register(main)
 
 if __name__ == "__main__":  # pragma: no cover
     main()

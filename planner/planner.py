@@ -110,6 +110,7 @@ class Planner:
         self._mask_bbox = None
         self._node_cells: tuple[np.ndarray, np.ndarray] | None = None
         self.applied = 0
+        self._use_landmarks = True
         self.queries = 0
 
     # -- landmarks -----------------------------------------------------------------------------
@@ -210,17 +211,21 @@ class Planner:
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",
-              time_limit_s: float | None = None) -> Path:
+              time_limit_s: float | None = None, heuristic: str = "auto") -> Path:
         """Plan from ``start`` to ``goal``.
 
         Points are ``(row, col)`` for ``crs="cell"``, ``(x, y)`` in the store CRS for ``"map"``,
         ``(lon, lat)`` for ``"lonlat"`` (tuples, arrays or ``"x,y"`` strings).  Expected
         outcomes (no path, invalid endpoint, timeout) are a ``status``; malformed input raises
-        ``InputError``.
+        ``InputError``.  ``heuristic="octile"`` ignores the landmark tables (the paper's plain
+        pixel A* oracle); ``"auto"`` uses them when loaded.  Both are exact.
         """
         t0 = time.perf_counter()
         if method not in METHODS:
             raise InputError(f"unknown method {method!r}; choose one of {list(METHODS)}")
+        if heuristic not in ("auto", "octile"):
+            raise InputError(f"heuristic must be 'auto' or 'octile', got {heuristic!r}")
+        self._use_landmarks = heuristic == "auto"
         limit = time_limit_s if time_limit_s is not None else self.config.time_limit_s
         s_rc = parse_point(start, crs, self.grid, what="start")
         g_rc = parse_point(goal, crs, self.grid, what="goal")
@@ -274,7 +279,7 @@ class Planner:
         remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
         return astar(self.costs.costs, self.grid.shape, s_rc, g_rc,
                      cell_size_m=self.grid.cell_size_m, lower_bound=self.lower_bound,
-                     mask=mask, landmarks=self.landmarks,
+                     mask=mask, landmarks=self.landmarks if self._use_landmarks else None,
                      time_limit_s=remaining)
 
     def _oracle(self, s_rc, g_rc, limit, t0):
