@@ -435,5 +435,9 @@ def demo(map_name: str, out_dir: str, n_pairs: int, as_json: bool) -> None:
         f"(max dcost {o['queries']['dry']['max_dcost_pct']} %); outputs in {out_dir}/"))
 
 
+from . import cli_bus  # noqa: E402  (serve, agent, update; --connect paths)
+
+cli_bus.register(main)
+
 if __name__ == "__main__":  # pragma: no cover
     main()

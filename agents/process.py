@@ -33,8 +33,8 @@ from typing import Any, Callable
 
 import zenoh
 
-from hophy_store.bus import (BusClient, BusConfig, BusFollower, FrameError, FrameKind, Keys,
-                             decode_frame, encode_frame, validate_name)
+from hophy_store.bus import (BusClient, BusConfig, BusFollower, BusTimeoutError, FrameError,
+                             FrameKind, Keys, decode_frame, encode_frame, validate_name)
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
 from hophy_store.service import info_key
@@ -258,7 +258,8 @@ class AgentProcess:
     def stats(self) -> dict[str, Any]:
         """Status fields: seq, queries answered, last update ms, follower counters."""
         fs = self._follower.stats()
-        return {"agent": self.name, "vehicle": self.agent_name, "map": self.keys.map_name, "seq": self.seq,
+        return {"agent": self.name, "vehicle": self.agent_name, "map": self.keys.map_name,
+                "seq": self.seq,
                 "queries": self.queries, "last_update_ms": round(self.last_update_ms, 3),
                 "applied": fs.applied, "snapshots": fs.snapshots, "gaps": fs.gaps,
                 "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,
@@ -437,8 +438,16 @@ class AgentClient:
         """
         req = QueryRequest(_point(list(start), "start"), _point(list(goal), "goal"), crs, method,
                            time_limit_s, int(min_seq), float(wait_s), bool(with_path))
-        frame = self._client.request(self.keys.agent_query(agent), FrameKind.AGENT_QUERY_REQUEST,
-                                     FrameKind.AGENT_QUERY_REPLY, req.to_json(), idempotent=True)
+        key = self.keys.agent_query(agent)
+        try:
+            frame = self._client.request(key, FrameKind.AGENT_QUERY_REQUEST,
+                                         FrameKind.AGENT_QUERY_REPLY, req.to_json(),
+                                         idempotent=True)
+        except BusTimeoutError:
+            raise BusTimeoutError(
+                f"no agent process {agent!r} answered on {key} within {self._client.timeout_s:g} s "
+                f"via {self._client.config.describe()}: start `hophy agent --connect ENDPOINT "
+                f"--map {self.keys.map_name} --agent {agent}`, or check the names") from None
         return json.loads(frame.payload)
 
 

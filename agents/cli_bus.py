@@ -1,0 +1,336 @@
+"""``hophy serve``, ``hophy agent``, ``hophy update`` and the ``--connect`` paths of query/sql.
+
+Thin wrappers: :class:`hophy_store.service.StoreService`, :class:`agents.process.AgentProcess`,
+:func:`hophy_store.service.parse_update_request` (the one schema for updates, whether applied to
+the file here or sent to a service).  ``register(group)`` attaches the commands to ``hophy``.
+
+Topology: ``hophy serve`` runs a Zenoh *router* session by default, so agents and one-shot
+commands connect to it as *clients* and hear each other through it (two peers joined only by a
+third do not, without gossip).  ``HOPHY_ZENOH_CONFIG`` names a Zenoh JSON5 file (auth, TLS)
+for commands that take no ``--config``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import click
+
+from hophy_store.errors import InputError
+
+__all__ = ["register", "query_remote", "sql_remote", "bus_config"]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+CONFIG_ENV = "HOPHY_ZENOH_CONFIG"
+
+
+def bus_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "client",
+               config_file: str | None = None):
+    """A ``BusConfig`` for a CLI command (config file: the option, else ``$HOPHY_ZENOH_CONFIG``)."""
+    from hophy_store.bus_config import BusConfig
+
+    return BusConfig(mode=mode, listen=tuple(listen), connect=tuple(connect),  # type: ignore[arg-type]
+                     config_file=config_file or os.environ.get(CONFIG_ENV) or None)
+
+
+def _emit(obj: dict[str, Any], as_json: bool, text: Callable[[dict[str, Any]], str]) -> None:
+    click.echo(json.dumps(obj, default=str) if as_json else text(obj))
+    sys.stdout.flush()
+
+
+def _logging() -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+
+def _map_for(config: Any, store: str | None, map_name: str | None, timeout_s: float) -> str:
+    if map_name:
+        return map_name
+    from hophy_store.service import resolve_map
+
+    return resolve_map(config, store, timeout_s=timeout_s)
+
+
+# -- serve ---------------------------------------------------------------------------------------
+
+@click.command()
+@click.argument("store", type=click.Path(dir_okay=False))
+@click.option("--listen", "listen", multiple=True,
+              help=f"Endpoint to listen on (repeatable; default {DEFAULT_LISTEN}).")
+@click.option("--connect", "connect", multiple=True, help="Router/peer endpoint to dial (repeatable).")
+@click.option("--mode", type=click.Choice(["router", "peer"]), default="router", show_default=True,
+              help="Zenoh session mode: router relays between the agents and clients connected.")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True),
+              help="Zenoh JSON5 config (authentication, TLS); the options above apply on top.")
+@click.option("--map", "map_name", help="Key name to serve under (default: the store's map name).")
+@click.option("--sql-max-rows", default=10_000, show_default=True, help="Row limit per SQL request.")
+@click.option("--sql-timeout", "sql_timeout_s", default=10.0, show_default=True,
+              help="Seconds per SQL request.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
+def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: str,
+          config_file: str | None, map_name: str | None, sql_max_rows: int,
+          sql_timeout_s: float, as_json: bool) -> None:
+    """Serve a store over Zenoh: changes, changelog, snapshot, updates, read-only SQL.
+
+    The one process that writes the file; stops cleanly on Ctrl-C or SIGTERM.
+    """
+    from hophy_store.service import StoreService
+
+    _logging()
+    cfg = bus_config(listen=listen or (DEFAULT_LISTEN,), connect=connect, mode=mode,
+                     config_file=config_file)
+    svc = StoreService(store, cfg, map_name=map_name, sql_max_rows=sql_max_rows,
+                       sql_timeout_s=sql_timeout_s)
+
+    def ready() -> None:
+        out = {"ready": True, "map": svc.map_name, "store": store, "seq": svc.seq,
+               "listen": list(cfg.listen), "pid": os.getpid()}
+        _emit(out, as_json, lambda o: (f"serving {o['map']} ({o['store']}) at seq {o['seq']} on "
+                                       f"{', '.join(o['listen'])}; Ctrl-C to stop"))
+
+    svc.serve_forever(ready=ready)
+    if not as_json:
+        click.echo(f"stopped serving {store} after {svc.updates_applied} update(s)", err=True)
+
+
+# -- agent ---------------------------------------------------------------------------------------
+
+@click.command()
+@click.option("--connect", "connect", multiple=True, required=True,
+              help="The store service (or a router) endpoint, e.g. tcp/127.0.0.1:7447.")
+@click.option("--map", "map_name", required=True, help="Map name served on the bus.")
+@click.option("--agent", "agent_name", required=True, help="Agent (vehicle) name in the store.")
+@click.option("--name", help="Name of this process on the bus (default: the agent name).")
+@click.option("--tables", type=click.Path(dir_okay=False),
+              help="Store path whose landmark tables (hophy prepare) this machine can read.")
+@click.option("--listen", "listen", multiple=True, help="Endpoint to listen on too (optional).")
+@click.option("--mode", type=click.Choice(["client", "peer"]), default="client",
+              show_default=True, help="Zenoh session mode (client of the service's router).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True),
+              help="Zenoh JSON5 config (authentication, TLS).")
+@click.option("--status-interval", "status_s", default=1.0, show_default=True,
+              help="Seconds between status publications (also sent after every change).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
+def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | None,
+          tables: str | None, listen: tuple[str, ...], mode: str, config_file: str | None,
+          status_s: float, as_json: bool) -> None:
+    """Run a planner process that follows the store service and answers path queries.
+
+    Queries arrive on hophy/MAP/agents/NAME/query; status goes to hophy/MAP/agents/NAME/status.
+    """
+    from .process import AgentProcess
+
+    _logging()
+    cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file)
+    proc = AgentProcess(cfg, map_name, agent_name, name=name, tables=tables,
+                        status_interval_s=status_s)
+
+    def ready() -> None:
+        st = proc.stats()
+        _emit({"ready": True, **st}, as_json, lambda o: (
+            f"agent {o['agent']} ({o['vehicle']}) following {o['map']} at seq {o['seq']}"
+            f"{' with landmark tables' if o['landmarks'] else ''}; Ctrl-C to stop"))
+
+    proc.run_forever(ready=ready)
+
+
+# -- update --------------------------------------------------------------------------------------
+
+def _common(f: Callable) -> Callable:
+    opts = [
+        click.option("--connect", "connect", multiple=True,
+                     help="Send through the store service at this endpoint instead of writing "
+                          "the file."),
+        click.option("--map", "map_name", help="Map name on the bus (default: asked of the service)."),
+        click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True),
+                     help="Zenoh JSON5 config (authentication, TLS)."),
+        click.option("--timeout", "timeout_s", default=10.0, show_default=True,
+                     help="Seconds to wait for the service."),
+        click.option("--json", "as_json", is_flag=True,
+                     help="Print one JSON object (seq, operator, kind, nodes, edges, cells)."),
+    ]
+    for opt in reversed(opts):
+        f = opt(f)
+    return f
+
+
+def _area(path: str | None) -> dict[str, Any] | None:
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"area file {path} does not exist; pass a GeoJSON file in lon/lat")
+    try:
+        obj = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"area file {path} is not GeoJSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise InputError(f"area file {path} must hold a GeoJSON object (Polygon, Feature, …)")
+    return obj
+
+
+def apply_request(store: str, request: dict[str, Any], *, connect: Sequence[str] = (),
+                  map_name: str | None = None, config_file: str | None = None,
+                  timeout_s: float = 10.0) -> dict[str, Any]:
+    """Apply one typed update request to the file, or through a service with ``connect``;
+    returns the change set summary (plus ``via``)."""
+    from hophy_store.service import parse_update_request
+
+    op = parse_update_request(request)  # validate here too: bad input never reaches the bus
+    if connect:
+        from hophy_store.bus import BusClient
+
+        cfg = bus_config(connect=connect, config_file=config_file)
+        name = _map_for(cfg, store, map_name, timeout_s)
+        with BusClient(cfg, name, timeout_s=timeout_s) as client:
+            out = json.loads(client.update(json.dumps(request).encode()))
+        return {**out, "via": "service", "map": name}
+    from hophy_store.store import open_store
+    from hophy_store.updates import Updater
+
+    with open_store(store, write=True) as s:
+        cs = Updater(s).apply(op)
+    return {**cs.summary(), "via": "file", "map": s.map_name}
+
+
+def _print_summary(out: dict[str, Any], as_json: bool) -> None:
+    _emit(out, as_json, lambda o: (
+        f"seq {o['seq']}: {o['operator']} ({o['kind']}) changed {o['nodes']} node, {o['edges']} "
+        f"edge and {o['cells']} cell rows in {o['elapsed_ms']:.1f} ms (via {o['via']})"))
+
+
+@click.group()
+@click.argument("store", type=click.Path(dir_okay=False))
+@click.pass_context
+def update(ctx: click.Context, store: str) -> None:
+    """Apply a contextual update (rain, block, clear, agent feasibility) to STORE.
+
+    Works on the file directly, or through a running `hophy serve` with --connect ENDPOINT
+    (STORE then names the served store or map).  Prints the change set summary.
+    """
+    ctx.obj = {"store": store}
+
+
+def _run(ctx: click.Context, request: dict[str, Any], connect: tuple[str, ...],
+         map_name: str | None, config_file: str | None, timeout_s: float, as_json: bool) -> None:
+    out = apply_request(ctx.obj["store"], request, connect=connect, map_name=map_name,
+                        config_file=config_file, timeout_s=timeout_s)
+    _print_summary(out, as_json)
+
+
+@update.command()
+@click.option("--level", type=click.Choice(["light", "medium"]), required=True,
+              help="Rain level (friction reductions per land-cover class).")
+@click.option("--area", "area_file", type=click.Path(dir_okay=False),
+              help="GeoJSON polygon (lon/lat) where it rains (default: the whole map).")
+@click.option("--within", multiple=True, help="Extra hyperedge key, e.g. landcover=forest.")
+@_common
+@click.pass_context
+def rain(ctx: click.Context, level: str, area_file: str | None, within: tuple[str, ...],
+         connect: tuple[str, ...], map_name: str | None, config_file: str | None,
+         timeout_s: float, as_json: bool) -> None:
+    """Rain of a level over an area (or the whole map)."""
+    req: dict[str, Any] = {"op": "rain", "level": level}
+    if area_file:
+        req["area"] = _area(area_file)
+    if within:
+        req["within"] = list(within)
+    _run(ctx, req, connect, map_name, config_file, timeout_s, as_json)
+
+
+@update.command()
+@click.option("--area", "area_file", type=click.Path(dir_okay=False), required=True,
+              help="GeoJSON polygon (lon/lat) of the blocked area.")
+@click.option("--min-cells", type=int, help="Blocked cells that close a GSNode (default 4).")
+@click.option("--min-fraction", type=float, help="Blocked fraction that closes it (default 0.08).")
+@_common
+@click.pass_context
+def block(ctx: click.Context, area_file: str, min_cells: int | None, min_fraction: float | None,
+          connect: tuple[str, ...], map_name: str | None, config_file: str | None,
+          timeout_s: float, as_json: bool) -> None:
+    """Block the cells of an area (GSNodes over the thresholds leave the abstract search)."""
+    req: dict[str, Any] = {"op": "block", "area": _area(area_file)}
+    if min_cells is not None:
+        req["min_cells"] = min_cells
+    if min_fraction is not None:
+        req["min_fraction"] = min_fraction
+    _run(ctx, req, connect, map_name, config_file, timeout_s, as_json)
+
+
+@update.command()
+@click.option("--what", type=click.Choice(["all", "rain", "block"]), default="all",
+              show_default=True, help="Clear rain, blockages or both.")
+@click.option("--area", "area_file", type=click.Path(dir_okay=False),
+              help="GeoJSON polygon (lon/lat) to clear (default: everywhere).")
+@_common
+@click.pass_context
+def clear(ctx: click.Context, what: str, area_file: str | None, connect: tuple[str, ...],
+          map_name: str | None, config_file: str | None, timeout_s: float,
+          as_json: bool) -> None:
+    """Back to the dry and/or unblocked state."""
+    req: dict[str, Any] = {"op": "clear", "what": what}
+    if area_file:
+        req["area"] = _area(area_file)
+    _run(ctx, req, connect, map_name, config_file, timeout_s, as_json)
+
+
+@update.command("agent")
+@click.option("--agent", "agent_name", required=True, help="Agent whose feasibility changes.")
+@click.option("--feasible/--infeasible", required=True, help="Open or close the selection.")
+@click.option("--area", "area_file", type=click.Path(dir_okay=False),
+              help="GeoJSON polygon (lon/lat): the GSNodes touching it.")
+@click.option("--within", multiple=True, help="Hyperedge key(s), e.g. landcover=wetland.")
+@_common
+@click.pass_context
+def agent_feasibility(ctx: click.Context, agent_name: str, feasible: bool,
+                      area_file: str | None, within: tuple[str, ...], connect: tuple[str, ...],
+                      map_name: str | None, config_file: str | None, timeout_s: float,
+                      as_json: bool) -> None:
+    """Set an agent's feasibility on the GSNodes of an area and/or hyperedges."""
+    req: dict[str, Any] = {"op": "agent", "agent": agent_name, "feasible": feasible}
+    if area_file:
+        req["area"] = _area(area_file)
+    if within:
+        req["within"] = list(within)
+    _run(ctx, req, connect, map_name, config_file, timeout_s, as_json)
+
+
+# -- remote query / sql (called by `hophy query/sql --connect`) ----------------------------------
+
+def query_remote(connect: Sequence[str], store: str, pairs: Sequence[tuple[Any, Any]], *,
+                 crs: str, agent: str, method: str, time_limit_s: float | None,
+                 timeout_s: float = 30.0) -> list[dict[str, Any]]:
+    """Ask the agent process ``agent`` (through the service at ``connect``) for each pair;
+    returns ``Path.to_dict()`` results with the agent's ``seq`` added."""
+    from .process import AgentClient
+
+    cfg = bus_config(connect=connect)
+    name = _map_for(cfg, store, None, min(timeout_s, 10.0))
+    out = []
+    with AgentClient(cfg, name, timeout_s=timeout_s) as client:
+        for s, g in pairs:
+            r = client.query(agent, s, g, crs=crs, method=method, time_limit_s=time_limit_s)
+            out.append({**r["path"], "seq": r["seq"], "process": r["agent"]})
+    return out
+
+
+def sql_remote(connect: Sequence[str], store: str, query: str, *, max_rows: int,
+               timeout_s: float) -> dict[str, Any]:
+    """Run one read-only SELECT through the service; ``{"columns", "rows"}``."""
+    from hophy_store.bus import BusClient
+
+    cfg = bus_config(connect=connect)
+    name = _map_for(cfg, store, None, 10.0)
+    body = json.dumps({"sql": query, "max_rows": max_rows, "timeout_s": timeout_s}).encode()
+    with BusClient(cfg, name, timeout_s=timeout_s + 10.0) as client:
+        return json.loads(client.sql(body))
+
+
+def register(group: click.Group) -> None:
+    """Attach serve, agent and update to the ``hophy`` group."""
+    for cmd in (serve, agent, update):
+        group.add_command(cmd)
