@@ -156,6 +156,7 @@ class AgentProcess:
         self.planner: Planner | None = None
         self.queries = 0
         self.last_update_ms = 0.0
+        self.reset_seq: int | None = None  # seq of the last snapshot loaded
         self._cond = threading.Condition()
         self._status_lock = threading.Lock()
         self._stop = threading.Event()
@@ -259,7 +260,7 @@ class AgentProcess:
         """Status fields: seq, queries answered, last update ms, follower counters."""
         fs = self._follower.stats()
         return {"agent": self.name, "vehicle": self.agent_name, "map": self.keys.map_name,
-                "seq": self.seq,
+                "seq": self.seq, "reset_seq": self.reset_seq,
                 "queries": self.queries, "last_update_ms": round(self.last_update_ms, 3),
                 "applied": fs.applied, "snapshots": fs.snapshots, "gaps": fs.gaps,
                 "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,
@@ -295,6 +296,7 @@ class AgentProcess:
                           landmarks=self._landmarks_for(snap))
         with self._cond:
             self.planner = planner
+            self.reset_seq = seq
             self._record("reset", seq)
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
             self._cond.notify_all()

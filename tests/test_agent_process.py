@@ -1,0 +1,316 @@
+"""Agent processes following a store service over real Zenoh on loopback.
+
+After scripted update sequences every agent must answer a fixed query set exactly like a
+planner built fresh from the store file at the final seq (the independent reference), apply
+every change set once and in order, resync after lost messages, and catch up after a restart.
+"""
+
+from __future__ import annotations
+
+import json
+import selectors
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from agents.process import AgentClient, AgentProcess, StatusWatcher, parse_query_request
+from hophy_store.bus import RemoteError
+from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+from hophy_store.errors import InputError
+from hophy_store.service import StoreService, parse_update_request
+from hophy_store.store import create_store
+
+ROOT = Path(__file__).resolve().parents[1]
+REL_TOL = 1e-9
+
+
+# -- fixtures and helpers -------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def template_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
+    from agents.vehicles import load_catalog
+
+    path = tmp_path_factory.mktemp("agents") / "template.duckdb"
+    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
+                 map_name="gardiner")
+    return path
+
+
+@pytest.fixture()
+def store_path(template_store, tmp_path) -> Path:
+    dst = tmp_path / "gardiner.duckdb"
+    shutil.copy(template_store, dst)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def model():
+    from agents.costmodel import MLPCostModel
+
+    return MLPCostModel()
+
+
+def _pairs(shape: tuple[int, int]) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    h, w = shape
+    return [((8, 8), (h - 9, w - 9)), ((h // 2, 6), (h // 2 + 20, w - 8)),
+            ((h - 12, w // 3), (10, w // 2)), ((h // 3, w // 3), (h // 3 + 40, w // 3 + 60))]
+
+
+def _area(grid, f0: float, f1: float, g0: float, g1: float) -> dict:
+    from rasterio.warp import transform
+
+    x0, y0, x1, y1 = grid.bounds()
+    xs = [x0 + f0 * (x1 - x0), x0 + f1 * (x1 - x0)]
+    ys = [y0 + g0 * (y1 - y0), y0 + g1 * (y1 - y0)]
+    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
+                         [ys[0], ys[0], ys[1], ys[1]])
+    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
+    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+
+
+def _script(grid, n: int) -> list[dict]:
+    """``n`` update requests: rain in areas (both levels), blockages, clears of each kind."""
+    areas = [_area(grid, a, a + 0.25, b, b + 0.25) for a, b in
+             ((0.1, 0.1), (0.4, 0.3), (0.6, 0.6), (0.2, 0.55), (0.5, 0.05), (0.05, 0.7))]
+    cycle = []
+    for i, area in enumerate(areas):
+        cycle.append({"op": "rain", "level": ("light", "medium")[i % 2], "area": area})
+        cycle.append({"op": "block", "area": areas[(i + 2) % len(areas)]})
+        if i % 2:
+            cycle.append({"op": "clear", "what": "rain", "area": areas[(i + 1) % len(areas)]})
+        if i % 3 == 2:
+            cycle.append({"op": "clear", "what": "block"})
+    cycle.append({"op": "clear", "what": "all", "area": areas[1]})
+    return [cycle[i % len(cycle)] for i in range(n)]
+
+
+def _fresh_answers(store: Path, agent: str, model, pairs) -> list[tuple[str, float | None]]:
+    """The reference: a planner built from the store file (no service running)."""
+    from planner import Planner
+
+    p = Planner(str(store), model, agent)
+    return [(r.status, r.cost if r.feasible else None) for r in (p.query(s, g) for s, g in pairs)]
+
+
+def _remote_answers(cfg: BusConfig, name: str, pairs, min_seq: int) -> list[tuple[str, float | None]]:
+    out = []
+    with AgentClient(cfg, "gardiner", timeout_s=60) as c:
+        for s, g in pairs:
+            r = c.query(name, s, g, min_seq=min_seq, with_path=False)
+            assert r["seq"] == min_seq
+            out.append((r["path"]["status"], r["path"]["cost"]))
+    return out
+
+
+def _assert_same(got, want) -> None:
+    assert sum(c is not None for _, c in want) >= len(want) // 2  # mostly real paths
+    assert [s for s, _ in got] == [s for s, _ in want]
+    for (_, a), (_, b) in zip(got, want):
+        if b is None:
+            assert a is None
+        else:
+            assert abs(a - b) <= REL_TOL * abs(b), (a, b)
+
+
+def _assert_history_clean(history: list[tuple[str, int]], final: int) -> None:
+    """Each apply is the next seq after the last apply or reset: nothing lost, nothing twice."""
+    assert history and history[0][0] == "reset"
+    last = None
+    for what, seq in history:
+        if what == "apply":
+            assert seq == last + 1, history
+        last = seq
+    assert last == final
+
+
+def _serve(store: Path) -> tuple[StoreService, BusConfig]:
+    ep = free_tcp_endpoint()
+    svc = StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.2)
+    svc.open()
+    return svc, BusConfig(mode="client", connect=(ep,))
+
+
+def _apply_all(svc: StoreService, requests: list[dict]) -> None:
+    for req in requests:
+        svc.apply(parse_update_request(req))
+
+
+# -- request parsing ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("bad", [b"[]", b'{"start": [1, 2]}', b'{"start": [1], "goal": [1, 2]}',
+                                 b'{"start": [1, 2], "goal": [1, "x"]}',
+                                 b'{"start": [1, 2], "goal": [1, 2], "crs": "utm"}',
+                                 b'{"start": [1, 2], "goal": [1, 2], "eval": "1"}',
+                                 b'{"start": [1, 2], "goal": [1, 2], "min_seq": -1}',
+                                 b'{"start": [1, 2], "goal": [NaN, 2]}'])
+def test_query_request_refused(bad):
+    with pytest.raises(InputError):
+        parse_query_request(bad)
+
+
+# -- in-process agents (fast) ---------------------------------------------------------------------
+
+def test_agent_follows_updates_and_answers_like_a_fresh_planner(store_path, model,
+                                                                 gardiner_terrain):
+    grid = gardiner_terrain.grid
+    pairs = _pairs(grid.shape)
+    script = _script(grid, 14)
+    svc, cfg = _serve(store_path)
+    changes: list[int] = []
+    try:
+        with AgentProcess(cfg, "gardiner", "jackal", cost_model=model) as ag, \
+                StatusWatcher(cfg, "gardiner") as watch:
+            ag.on_change.append(lambda cs: changes.append(cs.seq))
+            _apply_all(svc, script)
+            final = svc.seq
+            assert final == len(script)
+            watch.wait_for(["jackal"], final, timeout_s=30)
+            got = _remote_answers(cfg, "jackal", pairs, final)
+            with pytest.raises(RemoteError, match="not yet at"):
+                with AgentClient(cfg, "gardiner", timeout_s=10) as c:
+                    c.query("jackal", pairs[0][0], pairs[0][1], min_seq=final + 1, wait_s=0.2)
+            _assert_history_clean(ag.history, final)
+            st = ag.stats()
+            assert st["queries"] == len(pairs) and st["applied"] == final and st["duplicates"] == 0
+            assert watch.latest["jackal"]["seq"] == final
+    finally:
+        svc.close()
+    assert changes == list(range(1, final + 1))
+    _assert_same(got, _fresh_answers(store_path, "jackal", model, pairs))
+
+
+def test_agent_that_drops_messages_detects_the_gap_and_resyncs(store_path, model,
+                                                               gardiner_terrain):
+    grid = gardiner_terrain.grid
+    pairs = _pairs(grid.shape)[:2]
+    svc, cfg = _serve(store_path)
+    try:
+        with AgentProcess(cfg, "gardiner", "warthog", cost_model=model,
+                          drop_filter=lambda seq: seq % 4 == 0) as ag:
+            _apply_all(svc, _script(grid, 12))  # 12 is dropped too: the heartbeat shows it
+            final = svc.seq
+            assert ag.wait_for_seq(final, timeout_s=30)
+            st = ag.stats()
+            assert st["dropped"] >= 1 and st["gaps"] >= 1
+            assert st["changelog_fetches"] >= 1 and st["snapshots"] == 1
+            _assert_history_clean(ag.history, final)
+            assert [s for w, s in ag.history if w == "apply"] == list(range(1, final + 1))
+            got = _remote_answers(cfg, "warthog", pairs, final)
+    finally:
+        svc.close()
+    _assert_same(got, _fresh_answers(store_path, "warthog", model, pairs))
+
+
+def test_unknown_agent_and_bad_query_are_clear_errors(store_path, model):
+    svc, cfg = _serve(store_path)
+    try:
+        with pytest.raises(Exception, match="not in map"):
+            AgentProcess(cfg, "gardiner", "hovercraft", cost_model=model).start()
+        with AgentProcess(cfg, "gardiner", "jackal", cost_model=model), \
+                AgentClient(cfg, "gardiner", timeout_s=10) as c:
+            r = c.query("jackal", (8, 8), (10_000, 5), with_path=False)
+            assert r["path"]["status"] == "INVALID_GOAL"
+            with pytest.raises(RemoteError, match="unknown method"):
+                c.query("jackal", (5, 5), (20, 20), method="teleport")
+    finally:
+        svc.close()
+
+
+# -- real agent processes -------------------------------------------------------------------------
+
+def _spawn_agent(ep: str, agent: str, name: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "--connect", ep,
+                             "--map", "gardiner", "--agent", agent, "--name", name,
+                             "--status-interval", "0.5", "--json"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _ready(proc: subprocess.Popen, timeout_s: float) -> dict:
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if sel.select(timeout=0.2):
+                line = proc.stdout.readline()
+                if line:
+                    return json.loads(line)
+            if proc.poll() is not None:
+                raise AssertionError(f"agent exited {proc.returncode}: {proc.stderr.read()}")
+    finally:
+        sel.close()
+    raise AssertionError(f"agent not ready within {timeout_s} s")
+
+
+def _stop(proc: subprocess.Popen, *, kill: bool = False) -> int:
+    if proc.poll() is None:
+        if kill:
+            proc.kill()
+        else:
+            proc.terminate()
+    try:
+        rc = proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        rc = proc.wait(timeout=10)
+    for f in (proc.stdout, proc.stderr):
+        if f is not None:
+            f.close()
+    return rc
+
+
+@pytest.mark.slow
+def test_two_agent_processes_after_50_updates_with_a_kill_and_restart(store_path, model,
+                                                                      gardiner_terrain):
+    """A service, two agent processes; one is killed mid-stream and restarted; after 54
+    updates both answer exactly like a fresh planner on the file, with no update lost or
+    applied twice."""
+    grid = gardiner_terrain.grid
+    pairs = _pairs(grid.shape)
+    script = _script(grid, 54)
+    svc, cfg = _serve(store_path)
+    ep = cfg.connect[0]
+    procs: list[subprocess.Popen] = []
+    try:
+        a = _spawn_agent(ep, "jackal", "alpha")
+        b = _spawn_agent(ep, "warthog", "bravo")
+        procs += [a, b]
+        assert _ready(a, 90)["seq"] == 0 and _ready(b, 90)["seq"] == 0
+        with StatusWatcher(cfg, "gardiner") as watch:
+            _apply_all(svc, script[:20])
+            watch.wait_for(["alpha", "bravo"], 20, timeout_s=60)
+            assert _stop(b, kill=True) != 0  # killed mid-stream
+            _apply_all(svc, script[20:35])
+            b = _spawn_agent(ep, "warthog", "bravo")
+            procs.append(b)
+            assert _ready(b, 90)["seq"] >= 35  # caught up from the snapshot
+            _apply_all(svc, script[35:])
+            final = svc.seq
+            assert final == len(script)
+            watch.wait_for(["alpha", "bravo"], final, timeout_s=60)
+            got_a = _remote_answers(cfg, "alpha", pairs, final)
+            got_b = _remote_answers(cfg, "bravo", pairs, final)
+            time.sleep(0.7)  # one more periodic status with the query counts
+            st_a, st_b = watch.latest["alpha"], watch.latest["bravo"]
+        # alpha applied every change set exactly once, from its first snapshot on
+        assert (st_a["seq"], st_a["applied"], st_a["snapshots"], st_a["duplicates"]) == (
+            final, final, 1, 0)
+        assert st_a["queries"] == len(pairs) and st_b["queries"] == len(pairs)
+        # the restarted bravo: one snapshot at >= 35, then each later change once
+        assert st_b["seq"] == final and st_b["snapshots"] == 1 and st_b["reset_seq"] >= 35
+        assert st_b["applied"] == final - st_b["reset_seq"] and st_b["duplicates"] == 0
+        for p in (a, b):
+            assert _stop(p) == 0  # SIGTERM: clean exit, sessions closed
+    finally:
+        for p in procs:
+            _stop(p, kill=True)
+        svc.close()
+    want_a = _fresh_answers(store_path, "jackal", model, pairs)
+    want_b = _fresh_answers(store_path, "warthog", model, pairs)
+    _assert_same(got_a, want_a)
+    _assert_same(got_b, want_b)
+
