@@ -164,6 +164,19 @@ class MLPCostModel:
             self._weights[agent.name] = w
         return self._weights[agent.name]
 
+    def fingerprint(self, agent: AgentSpec) -> str:
+        """Identity of this agent's cost function: a digest of its weights and spec.  Derived
+        data (landmark tables) made under another fingerprint must not be reused."""
+        import hashlib
+        import json as _json
+
+        w = self.weights_for(agent)
+        h = hashlib.sha256(_json.dumps(agent.to_row(), sort_keys=True).encode())
+        for key in sorted(w):
+            h.update(key.encode())
+            h.update(np.ascontiguousarray(w[key]).tobytes())
+        return h.hexdigest()[:16]
+
     def _pack(self, agent: AgentSpec, cell_size_m: float) -> _Packed:
         w = self.weights_for(agent)
         lo, hi = w["x_lo"], w["x_hi"]

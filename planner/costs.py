@@ -76,6 +76,11 @@ class CostModel(Protocol):
         """Terms of the moves from ``(rows[i], cols[i])`` in direction ``dirs[i]``."""
         ...
 
+    def fingerprint(self, agent: AgentSpec) -> str:
+        """A short string that changes whenever this agent's costs could change (weights,
+        spec); tables derived from the costs are keyed by it."""
+        ...
+
     def lower_bound(self, agent: AgentSpec) -> tuple[float, float]:
         """``(per_move, per_m)``, both >= 0 and not both 0, such that every feasible move in
         every context costs at least ``per_move + per_m * length_m``.  The admissible,

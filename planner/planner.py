@@ -116,7 +116,7 @@ class Planner:
     # -- landmarks -----------------------------------------------------------------------------
     def _stamp(self) -> dict[str, object]:
         return {"map": self.snapshot.map_name, "built_at": self._built_at,
-                "shape": list(self.grid.shape)}
+                "shape": list(self.grid.shape), "cost_model": self.model.fingerprint(self.agent)}
 
     def _load_landmarks(self) -> Landmarks | None:
         if self.store_path is None or self._relabelled:

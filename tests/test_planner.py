@@ -261,3 +261,26 @@ def test_masked_search_exit_bound(planner):
         assert boxed.exit_bound <= full.cost * (1 + 1e-9)
     if boxed.feasible and boxed.exit_bound >= boxed.cost:
         assert boxed.cost == pytest.approx(full.cost, rel=1e-9)
+
+
+def test_saved_landmarks_are_reused_only_for_the_same_cost_model(tmp_path, catalog_store, cost_model):
+    import shutil
+
+    from agents.costmodel import MLPCostModel
+    from planner import Planner
+
+    store = tmp_path / "g.duckdb"
+    shutil.copy(catalog_store, store)
+    first = Planner(store, cost_model, "jackal")
+    assert first.landmarks is None
+    first.build_landmarks(4, save=True)
+    again = Planner(store, cost_model, "jackal")
+    assert again.landmarks is not None and again.landmarks.n_landmarks == 4
+    assert np.array_equal(again.landmarks.fwd_cells, first.landmarks.fwd_cells)
+
+    class Retrained(MLPCostModel):
+        def fingerprint(self, agent):
+            return "another-model"
+
+    other = Planner(store, Retrained(), "jackal")
+    assert other.landmarks is None, "tables from other costs could overestimate: never reuse them"
