@@ -263,7 +263,6 @@ def _stop(proc: subprocess.Popen, *, kill: bool = False) -> int:
     return rc
 
 
-@pytest.mark.slow
 def test_two_agent_processes_after_50_updates_with_a_kill_and_restart(store_path, model,
                                                                       gardiner_terrain):
     """A service, two agent processes; one is killed mid-stream and restarted; after 54

@@ -69,6 +69,17 @@ def service(store_path):
         yield svc, BusConfig(mode="client", connect=(ep,))
 
 
+@pytest.fixture(scope="module")
+def sql_service(template_store, tmp_path_factory):
+    """One service for the read-only SQL tests (they never change the store)."""
+    path = tmp_path_factory.mktemp("sql") / "gardiner.duckdb"
+    shutil.copy(template_store, path)
+    ep = free_tcp_endpoint()
+    with StoreService(path, BusConfig(mode="router", listen=(ep,)),
+                      sql_max_rows=1000, sql_timeout_s=5.0) as svc:
+        yield svc, BusConfig(mode="client", connect=(ep,))
+
+
 def _seq_of(store: Path) -> int:
     with open_store(store) as s:
         return s.seq()
@@ -178,8 +189,8 @@ def test_malformed_and_oversized_updates_leave_the_store_unchanged(service):
     ("SELECT * FROM layers", "more than 1000 rows"),
     ("PRAGMA database_list", "only SELECT"),
 ])
-def test_sql_endpoint_refuses(service, query, error):
-    _svc, cfg = service
+def test_sql_endpoint_refuses(sql_service, query, error):
+    _svc, cfg = sql_service
     with BusClient(cfg, "gardiner", timeout_s=10) as c:
         with pytest.raises(RemoteError) as info:
             c.sql(json.dumps({"sql": query}).encode())
@@ -189,8 +200,8 @@ def test_sql_endpoint_refuses(service, query, error):
     assert not os.path.exists("/tmp/hophy-leak.csv")
 
 
-def test_sql_request_schema_refused(service):
-    _svc, cfg = service
+def test_sql_request_schema_refused(sql_service):
+    _svc, cfg = sql_service
     with BusClient(cfg, "gardiner", timeout_s=10) as c:
         for payload in (b"SELECT 1", b'{"sql": 1}', b'{"sql": "SELECT 1", "max_rows": -1}',
                         b'{"sql": "SELECT 1", "write": true}'):
@@ -291,8 +302,16 @@ def test_cli_serve_refuses_a_served_file_and_stops_on_sigterm(store_path, gardin
 
 
 def test_cli_help_for_every_bus_command():
+    from click.testing import CliRunner
+
+    from agents.cli import main
+
+    runner = CliRunner()
     for args in (("serve", "--help"), ("agent", "--help"), ("update", "--help"),
                  ("update", "S", "rain", "--help"), ("update", "S", "block", "--help"),
-                 ("update", "S", "clear", "--help"), ("update", "S", "agent", "--help")):
-        r = _cli(*args)
-        assert r.returncode == 0 and "Usage:" in r.stdout, (args, r.stderr)
+                 ("update", "S", "clear", "--help"), ("update", "S", "agent", "--help"),
+                 ("query", "--help"), ("sql", "--help")):
+        r = runner.invoke(main, list(args))
+        assert r.exit_code == 0 and "Usage:" in r.output, (args, r.output)
+        if args[0] in ("query", "sql", "update") and len(args) > 2 or args[0] in ("query", "sql"):
+            assert "--connect" in r.output, args
