@@ -438,6 +438,8 @@ def demo(map_name: str, out_dir: str, n_pairs: int, as_json: bool) -> None:
 from . import cli_bus  # noqa: E402  (serve, agent, update; --connect paths)
 
 cli_bus.register(main)
+from . import cli_mission; cli_mission.register(main)  # noqa: E402,E702  (mission, bench mission)
 
 if __name__ == "__main__":  # pragma: no cover
     main()
+from . import cli_bench  # noqa: E402,F401
