@@ -257,10 +257,20 @@ class ChangeSet:
                          self.nodes.inverse(), self.edges.inverse(), self.cells.inverse(),
                          self.elapsed_ms)
 
+    def counts(self) -> tuple[int, int, int]:
+        """Distinct GSNodes, directed edges and cells with at least one change row."""
+        n = int(np.unique(self.nodes.ids["node_id"]).size)
+        e = int(np.unique(self.edges.ids["src"].astype(np.int64) * (1 << 32)
+                          + self.edges.ids["dst"].astype(np.int64)).size)
+        c = int(np.unique(self.cells.ids["cell_id"]).size)
+        return n, e, c
+
     def summary(self) -> dict[str, Any]:
-        """seq, operator, kind and row counts, for the CLI and logs."""
+        """seq, operator, kind, distinct nodes / edges / cells changed and change rows."""
+        n, e, c = self.counts()
         return {"seq": self.seq, "operator": self.operator, "kind": self.kind,
-                "nodes": len(self.nodes), "edges": len(self.edges), "cells": len(self.cells),
+                "nodes": n, "edges": e, "cells": c,
+                "rows": len(self.nodes) + len(self.edges) + len(self.cells),
                 "elapsed_ms": self.elapsed_ms}
 
     # -- encoding ------------------------------------------------------------------------------

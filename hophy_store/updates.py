@@ -1099,7 +1099,7 @@ def _write_log(ctx: _Context, cs: ChangeSet, applied: datetime) -> None:
                     [cs.seq])
     con.execute("INSERT INTO changelog VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 [cs.seq, applied, cs.operator, cs.kind, json.dumps(cs.params, sort_keys=True),
-                 len(cs.nodes), len(cs.edges), len(cs.cells), cs.elapsed_ms])
+                 *cs.counts(), cs.elapsed_ms])
 
 
 def _iso(ts: datetime) -> str:

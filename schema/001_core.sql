@@ -135,9 +135,9 @@ CREATE TABLE changelog (
     operator    VARCHAR NOT NULL,          -- build | rain | block | clear | agent | relabel | ...
     kind        VARCHAR NOT NULL,          -- build | cost | feasibility | relabel
     params      VARCHAR NOT NULL,          -- JSON
-    n_nodes     INTEGER NOT NULL,
-    n_edges     INTEGER NOT NULL,
-    n_cells     INTEGER NOT NULL,
+    n_nodes     INTEGER NOT NULL,          -- distinct GSNodes changed
+    n_edges     INTEGER NOT NULL,          -- distinct directed edges changed
+    n_cells     INTEGER NOT NULL,          -- distinct cells changed
     elapsed_ms  DOUBLE NOT NULL
 );
 

@@ -387,7 +387,9 @@ def test_changes_since_equals_what_apply_returned(store, up):
     assert up.changes_since(len(ops)) == []
     rows = store.con.execute("SELECT n_nodes, n_edges, n_cells FROM changelog WHERE seq > 0 "
                              "ORDER BY seq").fetchall()
-    assert rows == [(len(c.nodes), len(c.edges), len(c.cells)) for c in returned]
+    assert rows == [c.counts() for c in returned]
+    for c in returned:  # counts are distinct ids, not rows (a node can change several attributes)
+        assert c.counts()[0] == len(set(c.nodes.ids["node_id"].tolist()))
 
 
 def test_a_no_op_update_still_takes_a_seq(store, up):
