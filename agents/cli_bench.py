@@ -1,0 +1,80 @@
+"""``hophy bench``: the paper's evaluation (tables, JSON and figures) from the command line.
+
+Thin wrappers over ``benchmarks/harness.py`` of a source checkout (the benchmarks are not
+part of the installed package).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import click
+
+from hophy_store.errors import InputError
+
+from .cli import main
+
+_EXPERIMENTS = ("paths", "replan", "init", "ablation", "scaling")
+
+
+def _harness() -> ModuleType:
+    folder = Path(__file__).resolve().parents[1] / "benchmarks"
+    if not (folder / "harness.py").is_file():
+        raise InputError(f"the benchmark harness is not at {folder / 'harness.py'}; `hophy bench` "
+                         "runs from a HOPHY source checkout")
+    if str(folder) not in sys.path:
+        sys.path.insert(0, str(folder))
+    return importlib.import_module("harness")
+
+
+@main.group()
+def bench() -> None:
+    """Benchmarks of the paper's §V: HOPHY against A*, CLEAR, PRM+A*, RRT*, RRT-Connect."""
+
+
+def _options(f):
+    f = click.option("--maps", default="gardiner,zion", show_default=True,
+                     help="Comma-separated shipped maps (e.g. gardiner,zion,rainier,zion-fine).")(f)
+    f = click.option("--pairs", default=90, show_default=True, type=click.IntRange(min=1),
+                     help="Distance-stratified start-goal pairs per map (replanning: a third).")(f)
+    f = click.option("--seed", default=0, show_default=True, help="Pair and RRT seed.")(f)
+    f = click.option("--agent", default="jackal", show_default=True, help="Agent name.")(f)
+    f = click.option("--scale", default=1.0, show_default=True,
+                     type=click.FloatRange(0.0, 1.0, min_open=True),
+                     help="Shrink repetitions and sweep sizes (CI: 0.1).")(f)
+    f = click.option("--out", "out_dir", default="results", show_default=True,
+                     type=click.Path(file_okay=False), help="Results folder (JSON + PNG).")(f)
+    f = click.option("--cache", "cache_dir", type=click.Path(file_okay=False),
+                     help="Folder for the stores built for the benchmark (default OUT/stores).")(f)
+    return f
+
+
+def _run(experiments: tuple[str, ...], maps: str, pairs: int, seed: int, agent: str,
+         scale: float, out_dir: str, cache_dir: str | None) -> None:
+    h = _harness()
+    names = tuple(m.strip() for m in maps.split(",") if m.strip())
+    if not names:
+        raise click.BadParameter("give at least one map", param_hint="--maps")
+    opts = h.RunOptions(maps=names, pairs=pairs, seed=seed, agent=agent, out=Path(out_dir),
+                        cache=Path(cache_dir) if cache_dir else None, scale=scale)
+    h.run(experiments, opts, echo=click.echo)
+
+
+def _command(name: str, doc: str) -> None:
+    @bench.command(name, help=doc)
+    @_options
+    def cmd(**kw) -> None:
+        _run((name,) if name != "all" else _EXPERIMENTS, **kw)
+
+
+_command("paths", "Path planning table: success, Δcost %, Δlength %, query ms per method; "
+                  "query time vs path length figure.")
+_command("replan", "Replanning under light rain, medium rain and a blockage: update and query "
+                   "ms for A*, CLEAR, PRM+A*, HOPHY; speed-quality figure.")
+_command("init", "Initialization time per method and map, and init ÷ mean HOPHY query.")
+_command("ablation", "Coarse routing on/off (GSNode search ms); indexed dispatch vs full scan.")
+_command("scaling", "Update time vs affected GSNodes 16 … 4096 (log-log slope, R²).")
+_command("all", "Every experiment above, in one run.")

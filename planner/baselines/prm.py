@@ -1,0 +1,172 @@
+"""2-stage PRM + A* (after Zheng et al. 2024): a probabilistic roadmap, then pixel refinement.
+
+Stage 1: a roadmap of seeded uniform samples on free cells, each joined to its ``k`` nearest
+samples by straight raster segments scored cell by cell in both directions (a direction whose
+segment crosses an infeasible move is no edge); a query links the start to its ``k`` nearest
+samples, those of the goal to the goal, and takes the roadmap's shortest path.  Stage 2: the
+roadmap path is dilated into a corridor of ``corridor_radius`` cells and exact directed pixel
+A* (:func:`planner.search.astar`, octile bound) runs inside it.  The roadmap path lies in the
+corridor, so stage 2 always succeeds when stage 1 did.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from hophy_store.errors import InputError
+
+from ..kernels import baselines as K
+from ..kernels.corridor import polyline_corridor
+from ..path import Path
+from ..search import astar
+from . import common as C
+
+if TYPE_CHECKING:
+    from ..planner import Planner
+
+METHOD = "prm"
+
+
+@dataclass(frozen=True)
+class PRMConfig:
+    """``samples`` roadmap nodes (0: one per ``cells_per_sample`` free cells, 500..20000),
+    ``k`` nearest neighbours per node, ``corridor_radius`` cells for the refinement."""
+
+    samples: int = 0
+    cells_per_sample: int = 256
+    k: int = 10
+    corridor_radius: int = 12
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.samples < 0 or self.cells_per_sample < 1:
+            raise InputError(f"samples must be >= 0 and cells_per_sample >= 1, got "
+                             f"{self.samples}, {self.cells_per_sample}")
+        if self.k < 1:
+            raise InputError(f"k must be >= 1, got {self.k}")
+        if self.corridor_radius < 1:
+            raise InputError(f"corridor_radius must be >= 1 cell, got {self.corridor_radius}")
+
+    def n_samples(self, n_free: int) -> int:
+        if self.samples:
+            return min(self.samples, n_free)
+        return int(min(n_free, np.clip(n_free // self.cells_per_sample, 500, 20000)))
+
+
+class PRMRoadmap:
+    """The roadmap of one planner's map; :meth:`reweight` after the costs change."""
+
+    def __init__(self, planner: "Planner", config: PRMConfig | None = None) -> None:
+        t0 = time.perf_counter()
+        self.config = cfg = config or PRMConfig()
+        self.shape = planner.grid.shape
+        self.width = planner.grid.width
+        free = C.free_cells(planner)
+        if free.size == 0:
+            raise InputError("no free cell to sample a roadmap on: the agent can enter no cell")
+        rng = np.random.default_rng(cfg.seed)
+        n = cfg.n_samples(int(free.size))
+        pick = np.unique(rng.integers(0, free.size, size=2 * n))
+        pick = rng.permutation(pick)[:n]
+        self.nodes = C.rc_array(np.sort(free[pick]), self.width)
+        self.tree = cKDTree(self.nodes)
+        k = min(cfg.k + 1, len(self.nodes))
+        _, nb = self.tree.query(self.nodes, k=k)
+        nb = np.asarray(nb).reshape(len(self.nodes), k)
+        src = np.repeat(np.arange(len(self.nodes)), k - 1)
+        dst = nb[:, 1:].ravel()
+        # symmetric k-NN graph, both directions scored separately (costs are directed)
+        a = np.minimum(src, dst)
+        b = np.maximum(src, dst)
+        u = np.unique(a * len(self.nodes) + b)
+        a, b = np.divmod(u, len(self.nodes))
+        self._edge_src = np.concatenate([a, b]).astype(np.int64)
+        self._edge_dst = np.concatenate([b, a]).astype(np.int64)
+        self._mask = np.zeros(planner.grid.n_cells, dtype=bool)
+        self._mask_bbox: tuple[int, int, int, int] | None = None
+        self.reweight(planner)
+        self.build_s = time.perf_counter() - t0
+
+    @property
+    def n_nodes(self) -> int:
+        return int(len(self.nodes))
+
+    def reweight(self, planner: "Planner") -> float:
+        """Re-score every roadmap edge on the planner's current costs; returns seconds."""
+        t0 = time.perf_counter()
+        costs = C.full_costs(planner)
+        w = C.segments_cost(costs, self.width, self.nodes[self._edge_src],
+                            self.nodes[self._edge_dst])
+        ok = np.isfinite(w)
+        self.indptr, self.indices, self.weights = C.csr(
+            len(self.nodes), self._edge_src[ok], self._edge_dst[ok], w[ok])
+        self.n_edges = int(ok.sum())
+        self.stamp = C.cost_stamp(planner)
+        return time.perf_counter() - t0
+
+    def _links(self, costs: np.ndarray, rc: tuple[int, int], out: bool
+               ) -> tuple[np.ndarray, np.ndarray]:
+        k = min(self.config.k, len(self.nodes))
+        _, nb = self.tree.query(np.asarray(rc, dtype=np.float64), k=k)
+        nb = np.atleast_1d(np.asarray(nb, dtype=np.int64))
+        here = np.tile(np.asarray(rc, dtype=np.int64), (len(nb), 1))
+        if out:
+            return nb, C.segments_cost(costs, self.width, here, self.nodes[nb])
+        return nb, C.segments_cost(costs, self.width, self.nodes[nb], here)
+
+    def roadmap_route(self, planner: "Planner", s: tuple[int, int], g: tuple[int, int]
+                      ) -> tuple[float, np.ndarray]:
+        """Stage 1: (cost, waypoints start..goal) on the roadmap; (+inf, empty) if none."""
+        if self.stamp != C.cost_stamp(planner):
+            self.reweight(planner)
+        costs = C.full_costs(planner)
+        src, src_cost = self._links(costs, s, out=True)
+        dst, dst_cost = self._links(costs, g, out=False)
+        total, route = K.graph_route(self.indptr, self.indices, self.weights, src, src_cost,
+                                     dst, dst_cost)
+        direct = C.segment_cost(costs, self.width, s, g)
+        if not (np.isfinite(total) or np.isfinite(direct)):
+            return np.inf, np.zeros((0, 2), dtype=np.int64)
+        if direct <= total:
+            return direct, np.array([s, g], dtype=np.int64)
+        return total, np.concatenate([[s], self.nodes[route], [g]]).astype(np.int64)
+
+    def _corridor(self, waypoints: np.ndarray) -> tuple[np.ndarray, int]:
+        """Write the corridor around ``waypoints`` into the reusable full-grid mask; returns
+        (mask, corridor cells)."""
+        m2 = self._mask.reshape(self.shape)
+        if self._mask_bbox is not None:
+            a0, b0, a1, b1 = self._mask_bbox
+            m2[a0:a1, b0:b1] = False
+        bbox, sub = polyline_corridor(waypoints, self.config.corridor_radius, self.shape)
+        r0, c0, r1, c1 = bbox
+        m2[r0:r1, c0:c1] = sub
+        # the drawn segments are inside the pen; keep their cells in for certain
+        cells = C.waypoint_cells(waypoints)
+        m2[cells[:, 0], cells[:, 1]] = True
+        self._mask_bbox = bbox
+        return self._mask, int(m2[r0:r1, c0:c1].sum())
+
+    def plan(self, planner: "Planner", s: tuple[int, int], g: tuple[int, int], t0: float
+             ) -> Path:
+        road_cost, wp = self.roadmap_route(planner, s, g)
+        stats = {"roadmap_nodes": self.n_nodes, "roadmap_edges": self.n_edges}
+        if len(wp) == 0:
+            return C.no_path(planner, METHOD, t0, "no route on the probabilistic roadmap (a "
+                             "pixel path may still exist)", stats)
+        stats.update(roadmap_cost=float(road_cost), waypoints=int(len(wp)))
+        mask, n_corridor = self._corridor(wp)
+        res = astar(C.full_costs(planner), self.shape, s, g,
+                    cell_size_m=planner.grid.cell_size_m, lower_bound=planner.lower_bound,
+                    mask=mask)
+        stats["corridor_cells"] = n_corridor
+        if res.status != "EXACT":  # cannot happen: the roadmap path lies in the corridor
+            cells = C.waypoint_cells(wp)
+            stats["refine_status"] = res.status
+            return C.path_from_cells(planner, cells, METHOD, t0, stats)
+        return C.path_from_cells(planner, res.cells, METHOD, t0, stats, res.expansions)
