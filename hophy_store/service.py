@@ -26,6 +26,7 @@ import math
 import os
 import signal
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -270,6 +271,8 @@ class StoreService:
         self._snapshot: tuple[int, bytes] | None = None
         self._stop = threading.Event()
         self.updates_applied = 0
+        #: apply (SQL + commit), encode and publish times of the last update, in ms
+        self.last_update_timing: dict[str, float] = {}
 
     # -- lifecycle ------------------------------------------------------------------------------
     @property
@@ -373,9 +376,17 @@ class StoreService:
     # -- handlers (worker thread) --------------------------------------------------------------
     def _apply_and_publish(self, op: Operator) -> ChangeSet:
         assert self.updater is not None and self.server is not None
+        t0 = time.perf_counter()
         cs = self.updater.apply(op)
-        self.server.publish_change(cs.seq, cs.to_bytes())
+        t1 = time.perf_counter()
+        payload = cs.to_bytes()
+        t2 = time.perf_counter()
+        self.server.publish_change(cs.seq, payload)
+        t3 = time.perf_counter()
         self.updates_applied += 1
+        self.last_update_timing = {"seq": cs.seq, "apply_ms": 1000 * (t1 - t0),
+                                   "encode_ms": 1000 * (t2 - t1), "publish_ms": 1000 * (t3 - t2),
+                                   "bytes": len(payload)}
         return cs
 
     def _snapshot_bytes(self) -> tuple[int, bytes]:
@@ -430,8 +441,6 @@ def find_services(bus_config: BusConfig, *, timeout_s: float = 5.0,
 
     Returns their :meth:`StoreService.info` dicts (possibly empty after ``timeout_s``).
     """
-    import time
-
     from .bus import decode_frame
 
     body = encode_frame(FrameKind.SQL_REQUEST, 0, b"")

@@ -1,0 +1,239 @@
+"""Replanning through the bus: a store service and two agent processes following it.
+
+    python benchmarks/bench_replan.py [--maps gardiner zion zion-fine] [--repeat 5]
+                                      [--landmarks 0] [--store-dir DIR] [--out replan.json]
+
+Gated goals (issue 5): store-side light rain on gardiner <= 15 ms; visible in two planners
+<= 25 ms.  For each map the store is built once (cached in ``--store-dir``), served in this
+process (:class:`StoreService`, router session) and followed by two ``hophy agent`` processes
+(jackal and warthog, client sessions).  Per scenario — light rain and medium rain over the
+whole map, light rain over a central area, a central blockage — and per repeat:
+
+- ``sql_commit_ms``: ``Updater.apply`` in the service (support SQL, state write, changelog,
+  commit) — the store-side figure the goal is about; ``publish_ms``: encoding the change set
+  and publishing it;
+- ``store_ms``: ``StoreService.apply`` wall time (worker hand-off, SQL, commit, publish);
+- ``visible_ms``: publish -> both agents' status reports the new seq (their ``Planner.apply``
+  included), measured on this process's clock from the status arrivals; ``agent_apply_ms``
+  the slower agent's own decode + ``Planner.apply`` time (from its status);
+- ``update_query_ms``: start of the update -> a query answered by an agent at the new seq
+  (the query round trip included), and ``query_ms`` the agent's own planning time.
+
+The state is cleared after each repeat (not timed).  Medians over repeats; the first repeat is
+a warm-up and dropped.  ``--landmarks N`` prepares ALT tables so agents use them (``--tables``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import selectors
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+GOALS = {"store_ms_light_rain_gardiner": 15.0, "visible_ms_light_rain_gardiner": 25.0}
+AGENTS = (("jackal", "bench-jackal"), ("warthog", "bench-warthog"))
+
+
+def _area(grid, f0: float, f1: float) -> dict:
+    from rasterio.warp import transform
+
+    x0, y0, x1, y1 = grid.bounds()
+    xs = [x0 + f0 * (x1 - x0), x0 + f1 * (x1 - x0)]
+    ys = [y0 + f0 * (y1 - y0), y0 + f1 * (y1 - y0)]
+    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
+                         [ys[0], ys[0], ys[1], ys[1]])
+    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
+    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+
+
+def scenarios(grid) -> dict[str, tuple[dict, dict]]:
+    """name -> (update request, the request that undoes it)."""
+    centre = _area(grid, 0.4, 0.6)
+    return {
+        "light rain": ({"op": "rain", "level": "light"}, {"op": "clear", "what": "rain"}),
+        "medium rain": ({"op": "rain", "level": "medium"}, {"op": "clear", "what": "rain"}),
+        "light rain (area)": ({"op": "rain", "level": "light", "area": _area(grid, 0.3, 0.7)},
+                              {"op": "clear", "what": "rain"}),
+        "blockage": ({"op": "block", "area": centre}, {"op": "clear", "what": "block"}),
+    }
+
+
+def ensure_store(name: str, store_dir: Path, landmarks: int) -> Path:
+    from agents.vehicles import load_catalog
+    from hophy_store.pipeline import build
+
+    path = store_dir / f"{name}.duckdb"
+    if not path.exists():
+        print(f"building {name} ...", file=sys.stderr)
+        build(path, map_name=name, agents=list(load_catalog().values()))
+    if landmarks:
+        from agents.cli import _prepare
+
+        _prepare(str(path), [a for a, _ in AGENTS], landmarks, progress=False)
+    return path
+
+
+def spawn_agent(ep: str, map_name: str, agent: str, name: str, tables: Path | None
+                ) -> subprocess.Popen:
+    args = [sys.executable, "-m", "agents.cli", "agent", "--connect", ep, "--map", map_name,
+            "--agent", agent, "--name", name, "--status-interval", "5", "--json"]
+    if tables is not None:
+        args += ["--tables", str(tables)]
+    return subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+
+
+def wait_ready(proc: subprocess.Popen, timeout_s: float) -> dict:
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if sel.select(timeout=0.5):
+                line = proc.stdout.readline()
+                if line:
+                    return json.loads(line)
+            if proc.poll() is not None:
+                raise RuntimeError(f"agent process exited with {proc.returncode}")
+    finally:
+        sel.close()
+    raise RuntimeError(f"agent process not ready within {timeout_s} s")
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+    if proc.stdout is not None:
+        proc.stdout.close()
+
+
+def _pair(shape: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    h, w = shape
+    return (h // 4, w // 4), (3 * h // 4, 3 * w // 4)
+
+
+def bench_map(name: str, store: Path, repeat: int, tables: Path | None) -> dict:
+    from agents.process import AgentClient, StatusWatcher
+    from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+    from hophy_store.service import StoreService, parse_update_request
+    from hophy_store.store import open_store
+
+    with open_store(store) as s:
+        grid = s.grid
+    ep = free_tcp_endpoint()
+    cfg = BusConfig(mode="client", connect=(ep,))
+    names = [n for _, n in AGENTS]
+    procs: list[subprocess.Popen] = []
+    rows = []
+    with StoreService(store, BusConfig(mode="router", listen=(ep,))) as svc:
+        try:
+            t0 = time.perf_counter()
+            procs = [spawn_agent(ep, name, a, n, tables) for a, n in AGENTS]
+            ready = [wait_ready(p, 600) for p in procs]
+            start_s = time.perf_counter() - t0
+            with StatusWatcher(cfg, name) as watch, AgentClient(cfg, name, timeout_s=120) as client:
+                start, goal = _pair(grid.shape)
+                dry = client.query(names[0], start, goal, min_seq=svc.seq, with_path=False)
+                for scen, (req, undo) in scenarios(grid).items():
+                    samples = []
+                    for i in range(repeat + 1):
+                        op = parse_update_request(req)
+                        t_start = time.perf_counter()
+                        cs = svc.apply(op)
+                        t_pub = time.perf_counter()
+                        seen = watch.wait_for(names, cs.seq, timeout_s=120)
+                        t_vis = max(seen.values())
+                        r = client.query(names[0], start, goal, min_seq=cs.seq, with_path=False)
+                        t_q = time.perf_counter()
+                        timing = dict(svc.last_update_timing)
+                        agent_ms = [watch.latest[n]["last_update_ms"] for n in names]
+                        if i:
+                            samples.append({
+                                "sql_commit_ms": timing["apply_ms"],
+                                "publish_ms": timing["encode_ms"] + timing["publish_ms"],
+                                "agent_apply_ms": max(agent_ms),
+                                "store_ms": 1000 * (t_pub - t_start),
+                                "visible_ms": 1000 * (t_vis - t_pub),
+                                "update_query_ms": 1000 * (t_q - t_start),
+                                "query_ms": r["path"]["query_ms"],
+                                "cost": r["path"]["cost"], "nodes": len(cs.nodes),
+                                "cells": len(cs.cells)})
+                        cs_undo = svc.apply(parse_update_request(undo))
+                        watch.wait_for(names, cs_undo.seq, timeout_s=120)
+                    row = {"map": name, "scenario": scen, "repeats": len(samples)}
+                    for k in ("sql_commit_ms", "publish_ms", "store_ms", "visible_ms",
+                              "agent_apply_ms", "update_query_ms", "query_ms"):
+                        row[k] = round(statistics.median(s[k] for s in samples), 3)
+                    row["node_rows"] = samples[0]["nodes"]
+                    row["cell_rows"] = samples[0]["cells"]
+                    row["dry_cost"] = dry["path"]["cost"]
+                    row["cost"] = samples[0]["cost"]
+                    rows.append(row)
+                    print(_line(row), file=sys.stderr)
+        finally:
+            for p in procs:
+                stop(p)
+    return {"map": name, "grid": list(grid.shape), "agents_start_s": round(start_s, 2),
+            "landmarks": [bool(r.get("landmarks")) for r in ready], "rows": rows}
+
+
+HEADER = (f"{'map':<10} {'scenario':<18} {'sql+commit':>10} {'publish':>8} {'store ms':>9}"
+          f" {'visible ms':>10} {'agent apply':>11} {'query ms':>9} {'upd+query':>10} {'nodes':>6}")
+
+
+def _line(r: dict) -> str:
+    return (f"{r['map']:<10} {r['scenario']:<18} {r['sql_commit_ms']:>10.2f}"
+            f" {r['publish_ms']:>8.2f} {r['store_ms']:>9.2f} {r['visible_ms']:>10.2f}"
+            f" {r['agent_apply_ms']:>11.1f} {r['query_ms']:>9.1f} {r['update_query_ms']:>10.1f}"
+            f" {r['node_rows']:>6}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", nargs="+", default=["gardiner"])
+    ap.add_argument("--repeat", type=int, default=5, help="timed repeats per scenario")
+    ap.add_argument("--landmarks", type=int, default=0,
+                    help="prepare N ALT landmarks per agent and let agents use them")
+    ap.add_argument("--store-dir", type=Path, help="cache built stores here (default: temp)")
+    ap.add_argument("--out", type=Path, help="write results as JSON here")
+    args = ap.parse_args(argv)
+    store_dir = args.store_dir or Path(tempfile.mkdtemp(prefix="hophy-replan-"))
+    store_dir.mkdir(parents=True, exist_ok=True)
+    results = []
+    print(HEADER, file=sys.stderr)
+    for name in args.maps:
+        store = ensure_store(name, store_dir, args.landmarks)
+        results.append(bench_map(name, store, args.repeat, store if args.landmarks else None))
+    gates = {}
+    for m in results:
+        if m["map"] == "gardiner":
+            light = next(r for r in m["rows"] if r["scenario"] == "light rain")
+            gates = {"store_ms_light_rain_gardiner": light["sql_commit_ms"],
+                     "visible_ms_light_rain_gardiner": light["visible_ms"]}
+    out = {"benchmark": "replan", "goals": GOALS, "measured": gates,
+           "met": {k: gates[k] <= v for k, v in GOALS.items() if k in gates},
+           "maps": results, "repeat": args.repeat, "landmarks": args.landmarks,
+           "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
+                       "load": os.getloadavg()}}
+    print("\n".join([HEADER] + [_line(r) for m in results for r in m["rows"]]))
+    print(json.dumps({"measured": gates, "met": out["met"]}))
+    if args.out:
+        args.out.write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
