@@ -114,10 +114,12 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
               help="Zenoh JSON5 config (authentication, TLS).")
 @click.option("--status-interval", "status_s", default=1.0, show_default=True,
               help="Seconds between status publications (also sent after every change).")
+@click.option("--start-timeout", "start_timeout_s", default=30.0, show_default=True,
+              help="Seconds to wait for the store service's first snapshot.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
 def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | None,
           tables: str | None, listen: tuple[str, ...], mode: str, config_file: str | None,
-          status_s: float, as_json: bool) -> None:
+          status_s: float, start_timeout_s: float, as_json: bool) -> None:
     """Run a planner process that follows the store service and answers path queries.
 
     Queries arrive on hophy/MAP/agents/NAME/query; status goes to hophy/MAP/agents/NAME/status.
@@ -127,7 +129,7 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     _logging()
     cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file)
     proc = AgentProcess(cfg, map_name, agent_name, name=name, tables=tables,
-                        status_interval_s=status_s)
+                        status_interval_s=status_s, start_timeout_s=start_timeout_s)
 
     def ready() -> None:
         st = proc.stats()

@@ -133,6 +133,10 @@ class AgentProcess:
     queries run on the octile bound, still exact).  ``cost_model`` defaults to
     :class:`agents.costmodel.MLPCostModel`.  ``drop_filter`` is the follower's test hook.
     Use as a context manager; :meth:`run_forever` serves until SIGINT/SIGTERM.
+
+    Queries run one at a time and hold the planner while they search, so a change set that
+    arrives meanwhile is applied right after the query (never under it); a new snapshot's
+    planner is built beside the old one, which keeps answering until the swap.
     """
 
     def __init__(self, bus_config: BusConfig, map_name: str, agent_name: str, *,

@@ -313,3 +313,27 @@ def test_two_agent_processes_after_50_updates_with_a_kill_and_restart(store_path
     _assert_same(got_a, want_a)
     _assert_same(got_b, want_b)
 
+
+
+def test_agent_uses_the_stores_landmark_tables_when_it_can_read_them(store_path, model,
+                                                                     gardiner_terrain):
+    from planner import Planner
+
+    with_tables = Planner(str(store_path), model, "jackal", landmarks=None)
+    with_tables.build_landmarks(4, save=True)  # sidecar tables beside the store
+    pairs = _pairs(gardiner_terrain.grid.shape)[:2]
+    svc, cfg = _serve(store_path)
+    try:
+        with AgentProcess(cfg, "gardiner", "jackal", cost_model=model, tables=store_path) as ag, \
+                AgentProcess(cfg, "gardiner", "jackal", cost_model=model, name="plain") as plain:
+            assert ag.stats()["landmarks"] and not plain.stats()["landmarks"]
+            _apply_all(svc, _script(gardiner_terrain.grid, 6))
+            final = svc.seq
+            got = _remote_answers(cfg, "jackal", pairs, final)
+            got_plain = _remote_answers(cfg, "plain", pairs, final)
+            assert ag.planner.landmarks is not None  # rain and blockage keep them admissible
+    finally:
+        svc.close()
+    want = _fresh_answers(store_path, "jackal", model, pairs)
+    _assert_same(got, want)
+    _assert_same(got_plain, want)
