@@ -62,14 +62,17 @@ class Grid:
         rr = np.asarray(rows, dtype=np.float64) + 0.5
         return a * cc + b * rr + c, d * cc + e * rr + f
 
-    def map_to_cell(self, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Cell (row, col) containing each map coordinate; may lie outside the grid."""
+    def map_to_rc(self, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fractional (row, col) of map coordinates (cell centres at +0.5)."""
         a, b, c, d, e, f = self.transform
         det = a * e - b * d
         x = np.asarray(xs, dtype=np.float64) - c
         y = np.asarray(ys, dtype=np.float64) - f
-        col = (e * x - b * y) / det
-        row = (-d * x + a * y) / det
+        return (-d * x + a * y) / det, (e * x - b * y) / det
+
+    def map_to_cell(self, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cell (row, col) containing each map coordinate; may lie outside the grid."""
+        row, col = self.map_to_rc(xs, ys)
         return np.floor(row).astype(np.int64), np.floor(col).astype(np.int64)
 
     def contains(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:

@@ -456,12 +456,7 @@ def _rc_to_map(grid: Grid, rc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _map_to_rc(grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    a, b, c, d, e, f = grid.transform
-    det = a * e - b * d
-    xx = np.asarray(x, dtype=np.float64) - c
-    yy = np.asarray(y, dtype=np.float64) - f
-    col = (e * xx - b * yy) / det
-    row = (-d * xx + a * yy) / det
+    row, col = grid.map_to_rc(x, y)
     return np.stack([row, col], axis=1).reshape(-1, 2)
 
 
