@@ -81,6 +81,12 @@ class TiledCosts:
         return self.ensure_tiles(need)
 
     def ensure_all(self) -> int:
+        """Make every cell's costs ready (one whole-grid evaluation when none are)."""
+        if not self.ready.any():
+            self._view[:] = self.model.directed_costs(self.inputs, self.agent, None)
+            self.ready[:] = True
+            self.tiles_computed += self.ready.size
+            return int(self.ready.size)
         return self.ensure_tiles(np.ones_like(self.ready))
 
     def tiles_of(self, mask: np.ndarray) -> np.ndarray:
