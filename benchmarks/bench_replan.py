@@ -54,6 +54,9 @@ def _area(grid, f0: float, f1: float) -> dict:
     return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
 
 
+SCENARIOS = ("light rain", "medium rain", "light rain (area)", "blockage")
+
+
 def scenarios(grid) -> dict[str, tuple[dict, dict]]:
     """name -> (update request, the request that undoes it)."""
     centre = _area(grid, 0.4, 0.6)
@@ -125,7 +128,8 @@ def _pair(shape: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
     return (h // 4, w // 4), (3 * h // 4, 3 * w // 4)
 
 
-def bench_map(name: str, store: Path, repeat: int, tables: Path | None) -> dict:
+def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
+              only: list[str] | None = None) -> dict:
     from agents.process import AgentClient, StatusWatcher
     from hophy_store.bus_config import BusConfig, free_tcp_endpoint
     from hophy_store.service import StoreService, parse_update_request
@@ -148,6 +152,8 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None) -> dict:
                 start, goal = _pair(grid.shape)
                 dry = client.query(names[0], start, goal, min_seq=svc.seq, with_path=False)
                 for scen, (req, undo) in scenarios(grid).items():
+                    if only and scen not in only:
+                        continue
                     samples = []
                     for i in range(repeat + 1):
                         op = parse_update_request(req)
@@ -207,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=5, help="timed repeats per scenario")
     ap.add_argument("--landmarks", type=int, default=0,
                     help="prepare N ALT landmarks per agent and let agents use them")
+    ap.add_argument("--scenarios", nargs="+", choices=list(SCENARIOS),
+                    help="run only these scenarios (default: all)")
     ap.add_argument("--store-dir", type=Path, help="cache built stores here (default: temp)")
     ap.add_argument("--out", type=Path, help="write results as JSON here")
     args = ap.parse_args(argv)
@@ -216,13 +224,15 @@ def main(argv: list[str] | None = None) -> int:
     print(HEADER, file=sys.stderr)
     for name in args.maps:
         store = ensure_store(name, store_dir, args.landmarks)
-        results.append(bench_map(name, store, args.repeat, store if args.landmarks else None))
+        results.append(bench_map(name, store, args.repeat, store if args.landmarks else None,
+                                 args.scenarios))
     gates = {}
     for m in results:
         if m["map"] == "gardiner":
-            light = next(r for r in m["rows"] if r["scenario"] == "light rain")
-            gates = {"store_ms_light_rain_gardiner": light["sql_commit_ms"],
-                     "visible_ms_light_rain_gardiner": light["visible_ms"]}
+            light = next((r for r in m["rows"] if r["scenario"] == "light rain"), None)
+            if light is not None:
+                gates = {"store_ms_light_rain_gardiner": light["sql_commit_ms"],
+                         "visible_ms_light_rain_gardiner": light["visible_ms"]}
     out = {"benchmark": "replan", "goals": GOALS, "measured": gates,
            "met": {k: gates[k] <= v for k, v in GOALS.items() if k in gates},
            "maps": results, "repeat": args.repeat, "landmarks": args.landmarks,

@@ -263,6 +263,7 @@ def _stop(proc: subprocess.Popen, *, kill: bool = False) -> int:
     return rc
 
 
+@pytest.mark.slow
 def test_two_agent_processes_after_50_updates_with_a_kill_and_restart(store_path, model,
                                                                       gardiner_terrain):
     """A service, two agent processes; one is killed mid-stream and restarted; after 54
@@ -324,16 +325,18 @@ def test_agent_uses_the_stores_landmark_tables_when_it_can_read_them(store_path,
     pairs = _pairs(gardiner_terrain.grid.shape)[:2]
     svc, cfg = _serve(store_path)
     try:
-        with AgentProcess(cfg, "gardiner", "jackal", cost_model=model, tables=store_path) as ag, \
-                AgentProcess(cfg, "gardiner", "jackal", cost_model=model, name="plain") as plain:
-            assert ag.stats()["landmarks"] and not plain.stats()["landmarks"]
+        # one planner per test process: the planner's warning filters are process-wide
+        with AgentProcess(cfg, "gardiner", "jackal", cost_model=model, tables=store_path) as ag:
+            assert ag.stats()["landmarks"]
             _apply_all(svc, _script(gardiner_terrain.grid, 6))
             final = svc.seq
             got = _remote_answers(cfg, "jackal", pairs, final)
-            got_plain = _remote_answers(cfg, "plain", pairs, final)
             assert ag.planner.landmarks is not None  # rain and blockage keep them admissible
     finally:
         svc.close()
-    want = _fresh_answers(store_path, "jackal", model, pairs)
+    want = _fresh_answers(store_path, "jackal", model, pairs)  # loads the same tables
+    no_tables = Planner(str(store_path), model, "jackal", landmarks=None)
+    plain = [(r.status, r.cost if r.feasible else None)
+             for r in (no_tables.query(s, g) for s, g in pairs)]
     _assert_same(got, want)
-    _assert_same(got_plain, want)
+    _assert_same(got, plain)  # exact either way
