@@ -20,6 +20,8 @@ from ..search import valid_cells
 if TYPE_CHECKING:
     from ..planner import Planner
 
+#: Segment batches at least this large are scored on all cores.
+_PARALLEL_MIN = 4096
 #: Per-planner state: built baselines and the cost stamp they were weighted for.
 _STATE: "weakref.WeakKeyDictionary[Planner, dict[str, Any]]" = weakref.WeakKeyDictionary()
 
@@ -72,6 +74,8 @@ def segments_cost(costs: np.ndarray, width: int, src_rc: np.ndarray, dst_rc: np.
         raise InputError(f"segment ends differ in shape: {src.shape} vs {dst.shape}")
     if len(src) == 0:
         return np.zeros(0, dtype=np.float64)
+    if len(src) < _PARALLEL_MIN:
+        return K.segments_cost_serial(costs, int(width), src, dst)
     return K.segments_cost(costs, int(width), src, dst)
 
 

@@ -34,13 +34,17 @@ METHOD = "prm"
 
 @dataclass(frozen=True)
 class PRMConfig:
-    """``samples`` roadmap nodes (0: one per ``cells_per_sample`` free cells, 500..20000),
-    ``k`` nearest neighbours per node, ``corridor_radius`` cells for the refinement."""
+    """``samples`` roadmap nodes (0: one per ``cells_per_sample`` free cells, between 500 and
+    ``max_samples``), ``k`` nearest neighbours per node, ``corridor_radius`` cells for the
+    refinement.  Defaults: measured on gardiner and zion, denser roadmaps connect more pairs
+    (straight edges across terrain with scattered infeasible moves fail often) up to about
+    one node per 16 free cells."""
 
     samples: int = 0
-    cells_per_sample: int = 256
-    k: int = 10
-    corridor_radius: int = 12
+    cells_per_sample: int = 16
+    max_samples: int = 100_000
+    k: int = 15
+    corridor_radius: int = 24
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -55,7 +59,7 @@ class PRMConfig:
     def n_samples(self, n_free: int) -> int:
         if self.samples:
             return min(self.samples, n_free)
-        return int(min(n_free, np.clip(n_free // self.cells_per_sample, 500, 20000)))
+        return int(min(n_free, np.clip(n_free // self.cells_per_sample, 500, self.max_samples)))
 
 
 class PRMRoadmap:

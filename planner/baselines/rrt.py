@@ -1,11 +1,12 @@
 """RRT* and RRT-Connect on the raster, scored on the shared directed costs.
 
-Samples are free cells (uniform, seeded, with a small goal bias); every tree edge is a straight
-raster segment checked and scored move by move (``+inf`` = rejected).  Each query makes
+Samples are free cells (uniform, seeded, with a small goal bias); a tree grows toward a sample
+by up to one step, stopping before the first infeasible move on the way; every tree edge is a
+straight raster segment checked and scored move by move (``+inf`` = rejected).  Each query makes
 ``attempts`` independent runs (seeds derived from the query seed) and reports the cheapest
 feasible one; the time is the sum over all attempts.  Paper settings: RRT* 3000 iterations,
 RRT-Connect 10000, three attempts each.  The step grows with the map (1/50 of its diagonal,
-5..40 cells), so on the largest maps a fixed iteration budget covers less of the map, which
+5..20 cells), so on the largest maps a fixed iteration budget covers less of the map, which
 is where the paper reports RRT* failing most.
 """
 
@@ -29,7 +30,7 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class RRTConfig:
-    """``variant`` "star" | "connect"; ``step_cells`` 0 = auto (diagonal / 50, 5..40)."""
+    """``variant`` "star" | "connect"; ``step_cells`` 0 = auto (diagonal / 50, 5..20)."""
 
     variant: str = "star"
     iterations: int = 3000
@@ -54,7 +55,7 @@ class RRTConfig:
     def step_for(self, shape: tuple[int, int]) -> float:
         if self.step_cells:
             return float(self.step_cells)
-        return float(np.clip(np.hypot(*shape) / 50.0, 5.0, 40.0))
+        return float(np.clip(np.hypot(*shape) / 50.0, 5.0, 20.0))
 
 
 RRT_STAR = RRTConfig("star", 3000)

@@ -118,6 +118,17 @@ def segments_cost(costs: np.ndarray, w: int, src_rc: np.ndarray, dst_rc: np.ndar
     return out
 
 
+@njit(cache=True)
+def segments_cost_serial(costs: np.ndarray, w: int, src_rc: np.ndarray, dst_rc: np.ndarray
+                         ) -> np.ndarray:
+    """:func:`segments_cost` on one thread (no pool start-up: for a handful of segments)."""
+    m = src_rc.shape[0]
+    out = np.empty(m, dtype=np.float64)
+    for i in range(m):
+        out[i] = segment_cost(costs, w, src_rc[i, 0], src_rc[i, 1], dst_rc[i, 0], dst_rc[i, 1])
+    return out
+
+
 # ----------------------------------------------------------------------------- graph search
 
 
@@ -254,6 +265,56 @@ def _steer(r0: int, c0: int, r1: int, c1: int, step: float) -> tuple[int, int]:
 
 
 @njit(cache=True)
+def _advance(costs: np.ndarray, w: int, r0: int, c0: int, r1: int, c1: int, forward: bool
+             ) -> tuple[int, int]:
+    """The last cell of the Bresenham line (r0, c0) -> (r1, c1) reached before its first
+    infeasible move (``forward``: moves along the line; else the reverse moves, for a tree
+    travelled toward its root).  Returns (r0, c0) when the first move is infeasible."""
+    dr = abs(r1 - r0)
+    dc = abs(c1 - c0)
+    sr = 1 if r1 > r0 else -1
+    sc = 1 if c1 > c0 else -1
+    err = dc - dr
+    r = r0
+    c = c0
+    while r != r1 or c != c1:
+        e2 = 2 * err
+        mr = 0
+        mc = 0
+        if e2 > -dr:
+            err -= dr
+            mc = sc
+        if e2 < dc:
+            err += dc
+            mr = sr
+        k = _DIR_OF_STEP[(mr + 1) * 3 + (mc + 1)]
+        if forward:
+            v = costs[k, r * w + c]
+        else:
+            v = costs[(k + 4) % 8, (r + mr) * w + (c + mc)]
+        if not v < np.inf:
+            break
+        r += mr
+        c += mc
+    return r, c
+
+
+@njit(cache=True)
+def _reach(costs: np.ndarray, w: int, r0: int, c0: int, qr: int, qc: int, step: float,
+           forward: bool) -> tuple[int, int, float]:
+    """Steer from (r0, c0) toward (qr, qc) by at most ``step`` cells, stopping before the
+    first infeasible move; returns the new cell and the cost of the tree edge to it (drawn
+    from its first end in the direction of travel), +inf when no progress is possible."""
+    tr, tc = _steer(r0, c0, qr, qc, step)
+    nr, nc = _advance(costs, w, r0, c0, tr, tc, forward)
+    if nr == r0 and nc == c0:
+        return nr, nc, np.inf
+    if forward:
+        return nr, nc, segment_cost(costs, w, r0, c0, nr, nc)
+    return nr, nc, segment_cost(costs, w, nr, nc, r0, c0)
+
+
+@njit(cache=True)
 def _unlink(first: np.ndarray, nxt: np.ndarray, parent: int, child: int) -> None:
     if first[parent] == child:
         first[parent] = nxt[child]
@@ -292,7 +353,8 @@ def rrt_star(costs: np.ndarray, w: int, free: np.ndarray, sr: int, sc: int, gr: 
              iterations: int, step: float, goal_bias: float, gamma: float, seed: int
              ) -> tuple[float, np.ndarray, int]:
     """RRT* on the raster: ``iterations`` samples from the cells ``free`` (flat ids) with goal
-    bias, steering by ``step`` cells, choose-parent and rewiring within
+    bias, steering by up to ``step`` cells (stopped before the first infeasible move),
+    choose-parent and rewiring within
     ``min(gamma * sqrt(ln n / n), 2 * step)`` cells; every edge is a segment scored on the
     directed costs (parent -> child).  Goal links are tried from every node within ``step``.
 
@@ -319,10 +381,7 @@ def rrt_star(costs: np.ndarray, w: int, free: np.ndarray, sr: int, sc: int, gr: 
     for _ in range(iterations):
         qr, qc = _sample(free, w, gr, gc, goal_bias)
         i_near = _nearest(rr, cc, n, qr, qc)
-        nr, nc = _steer(rr[i_near], cc[i_near], qr, qc, step)
-        if nr == rr[i_near] and nc == cc[i_near]:
-            continue
-        c_link = segment_cost(costs, w, rr[i_near], cc[i_near], nr, nc)
+        nr, nc, c_link = _reach(costs, w, rr[i_near], cc[i_near], qr, qc, step, True)
         if not c_link < np.inf:
             continue
         radius = min(gamma * np.sqrt(np.log(n + 1.0) / (n + 1.0)), 2.0 * step)
@@ -396,16 +455,10 @@ def rrt_star(costs: np.ndarray, w: int, free: np.ndarray, sr: int, sc: int, gr: 
 @njit(cache=True)
 def _extend(costs: np.ndarray, w: int, rr: np.ndarray, cc: np.ndarray, par: np.ndarray,
             n: int, i: int, qr: int, qc: int, step: float, forward: bool) -> int:
-    """One RRT extension of a tree from its node ``i`` toward (qr, qc): index of the new node
-    (``n``), or -1 if the step is infeasible or empty.  ``forward``: edges run parent -> child
+    """One RRT extension of a tree from its node ``i`` toward (qr, qc), stopped before the
+    first infeasible move: index of the new node (``n``), or -1 if no progress is possible.  ``forward``: edges run parent -> child
     (start tree), else child -> parent (goal tree, travelled toward its root)."""
-    nr, nc = _steer(rr[i], cc[i], qr, qc, step)
-    if nr == rr[i] and nc == cc[i]:
-        return -1
-    if forward:
-        c = segment_cost(costs, w, rr[i], cc[i], nr, nc)
-    else:
-        c = segment_cost(costs, w, nr, nc, rr[i], cc[i])
+    nr, nc, c = _reach(costs, w, rr[i], cc[i], qr, qc, step, forward)
     if not c < np.inf:
         return -1
     rr[n] = nr
