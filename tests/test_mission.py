@@ -146,6 +146,30 @@ def test_matrix_rows_equal_per_pair_queries(planners):
         assert np.isnan(m.time_s[1 - a]).all()
 
 
+def test_coarse_matrices_are_real_routes_above_the_optimum(planners):
+    from agents.mission import MissionAgent, mission_matrices, random_tasks
+
+    tasks = random_tasks(planners, 5, seed=12)
+    depot = tuple(int(v) for v in random_tasks(planners, 1, seed=13)[0])
+    agents = [MissionAgent("j1", "jackal", depot)]
+    exact = mission_matrices(planners, agents, tasks)["jackal"]
+    fast = mission_matrices(planners, agents, tasks, coarsen=2)["jackal"]
+    p = planners["jackal"]
+    ok = np.isfinite(exact.cost)
+    assert (np.isfinite(fast.cost) == ok).all()
+    assert (fast.cost[ok] >= exact.cost[ok] * (1 - 1e-9)).all()
+    for i in range(fast.n_points):
+        for j in range(1, fast.n_points):
+            if i == j or not ok[i, j]:
+                continue
+            route = fast.route(i, j)
+            assert tuple(route[0]) == tuple(fast.points_rc[i])
+            assert tuple(route[-1]) == tuple(fast.points_rc[j])
+            fig = p.path_figures(route)  # raises on a non-move
+            assert fig["cost"] == pytest.approx(fast.cost[i, j], rel=1e-9)
+            assert fig["time_s"] == pytest.approx(fast.time_s[i, j], rel=1e-9)
+
+
 def test_unreachable_task_is_inf_and_reported(planners):
     from agents.mission import MissionAgent, allocate, random_tasks
 

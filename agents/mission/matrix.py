@@ -99,66 +99,179 @@ def _rows_cols(points_rc: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 
 def travel_matrices(planner: Any, points_rc: np.ndarray, sources: np.ndarray, targets: np.ndarray,
-                    *, n_depots: int, threads: int = 2,
+                    *, n_depots: int, threads: int = 2, coarsen: int = 1,
                     progress: Callable[[int], None] | None = None) -> TravelMatrices:
     """Matrices of ``planner``'s agent from each point in ``sources`` to each in ``targets``
     (indices into ``points_rc``); everything else is NaN.
 
     ``planner`` is a :class:`planner.Planner` (its current context: rain and blockages
     count).  ``threads`` searches run at once (the kernels release the GIL); ``progress(n)``
-    is called after each finished source.  Raises ``InputError`` for points off the grid.
+    is called after each finished source.  ``coarsen = 1``: exact cost-optimal routes.
+    ``coarsen = k > 1``: the fast approximation of :func:`_coarse_results` (real, feasible
+    routes whose cost is at or above the optimum).  Raises ``InputError`` for points off the
+    grid.
     """
     t0 = time.perf_counter()
     grid = planner.grid
-    h, w = grid.shape
     flat_pts = _rows_cols(points_rc, grid.shape)
     sources = np.asarray(sources, dtype=np.int64).ravel()
     targets = np.asarray(targets, dtype=np.int64).ravel()
-    P = flat_pts.size
+    if coarsen < 1:
+        raise InputError(f"coarsen must be >= 1, got {coarsen}")
     planner.costs.ensure_all()
-    costs_cm = np.ascontiguousarray(planner.costs.costs.T)  # cell-major (H*W, 8)
-    lo, hi = KS.finite_cost_range(planner.costs.costs)
+    if coarsen == 1:
+        results = _exact_results(planner, flat_pts, sources, targets, threads, progress)
+    else:
+        results = _coarse_results(planner, flat_pts, sources, targets, coarsen, threads, progress)
+    return _assemble(planner, points_rc, n_depots, sources, targets, flat_pts, results, t0)
+
+
+def _width(costs: np.ndarray) -> tuple[float, float]:
+    lo, hi = KS.finite_cost_range(costs)
     if not np.isfinite(lo):
-        raise InputError(f"agent {planner.agent.name!r} has no feasible move on this map")
+        raise InputError("the agent has no feasible move on this map")
     # exact for any width (the search reopens); Dial's width unless the cost range is extreme
-    width = max(float(lo), float(hi) / KS.MAX_BUCKETS)
+    return max(float(lo), float(hi) / KS.MAX_BUCKETS), float(hi)
+
+
+def _run_sources(costs_cm: np.ndarray, shape: tuple[int, int], src_cells: np.ndarray,
+                 target_cells: np.ndarray, threads: int,
+                 progress: Callable[[int], None] | None,
+                 ) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+    """One :func:`dijkstra_targets` per source cell (``threads`` at once): cell ->
+    ``(indptr, cells, expansions)`` of the traced paths to every target."""
+    h, w = shape
+    width, hi = _width(costs_cm.T)
     no_mask = np.empty(0, dtype=np.uint8)
-    target_cells = flat_pts[targets]
-    # one search per distinct source cell
-    uniq_src, first = np.unique(flat_pts[sources], return_index=True)
     local = threading.local()
-    results: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, int]] = {}
+    results: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
 
     def run(src_cell: int) -> None:
         ws = getattr(local, "ws", None)
         if ws is None:
             ws = local.ws = MatrixWorkspace(h * w)
         gen = ws.next_gen()
-        exp = KM.dijkstra_targets(costs_cm, h, w, int(src_cell), target_cells, no_mask, width,
-                                  float(hi), ws.stamp, ws.dist, ws.parent, ws.is_target, gen)
-        indptr, cells = KM.trace_targets(int(src_cell), target_cells, w, ws.stamp, ws.parent, gen)
-        reached = ws.stamp[target_cells] >= 2 * gen
-        dist = np.where(reached, ws.dist[target_cells], np.inf)
-        results[int(src_cell)] = (dist, indptr, cells, int(exp))
-
-    def run_and_report(src_cell: int) -> None:
-        run(src_cell)
+        exp = KM.dijkstra_targets(costs_cm, h, w, src_cell, target_cells, no_mask, width, hi,
+                                  ws.stamp, ws.dist, ws.parent, ws.is_target, gen)
+        indptr, cells = KM.trace_targets(src_cell, target_cells, w, ws.stamp, ws.parent, gen)
+        results[src_cell] = (indptr, cells, int(exp))
         if progress is not None:
             progress(1)
 
-    if threads <= 1 or uniq_src.size <= 1:
-        for c in uniq_src:
-            run_and_report(int(c))
+    cells = [int(c) for c in np.unique(src_cells)]
+    if threads <= 1 or len(cells) <= 1:
+        for c in cells:
+            run(c)
     else:
         with ThreadPoolExecutor(max_workers=threads) as pool:
-            list(pool.map(run_and_report, [int(c) for c in uniq_src]))
-    del costs_cm
-    return _assemble(planner, points_rc, n_depots, sources, targets, flat_pts, results, t0)
+            list(pool.map(run, cells))
+    return results
+
+
+def _exact_results(planner: Any, flat_pts: np.ndarray, sources: np.ndarray, targets: np.ndarray,
+                   threads: int, progress: Callable[[int], None] | None
+                   ) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+    """Exact cost-optimal routes: one one-to-many search per distinct source cell."""
+    costs_cm = np.ascontiguousarray(planner.costs.costs.T)  # cell-major (H*W, 8)
+    return _run_sources(costs_cm, planner.grid.shape, flat_pts[sources], flat_pts[targets],
+                        threads, progress)
+
+
+def _connector(planner: Any, a: tuple[int, int], b: tuple[int, int]) -> np.ndarray | None:
+    if a == b:
+        return np.array([a[0] * planner.grid.width + a[1]], dtype=np.int64)
+    q = planner.query(a, b, method="astar")
+    if not q.feasible:
+        return None
+    return q.cells[:, 0] * planner.grid.width + q.cells[:, 1]
+
+
+def _anchor_for(planner: Any, rc: tuple[int, int], k: int, off: int, ccost: np.ndarray,
+                hc: int, wc: int, radius: int = 3):
+    """Nearest coarse cell with usable moves whose anchor connects both ways to ``rc``:
+    ``(coarse index, path rc -> anchor, path anchor -> rc)`` or None."""
+    R0, C0 = min(rc[0] // k, hc - 1), min(rc[1] // k, wc - 1)
+    cand = [(max(abs(dr), abs(dc)), dr * dr + dc * dc, R0 + dr, C0 + dc)
+            for dr in range(-radius, radius + 1) for dc in range(-radius, radius + 1)
+            if 0 <= R0 + dr < hc and 0 <= C0 + dc < wc]
+    for _, _, R, C in sorted(cand):
+        ci = R * wc + C
+        if not np.isfinite(ccost[ci]).any():
+            continue
+        anchor = (R * k + off, C * k + off)
+        out = _connector(planner, rc, anchor)
+        back = _connector(planner, anchor, rc) if out is not None else None
+        if out is not None and back is not None:
+            return ci, out, back
+    return None
+
+
+def _coarse_results(planner: Any, flat_pts: np.ndarray, sources: np.ndarray,
+                    targets: np.ndarray, k: int, threads: int,
+                    progress: Callable[[int], None] | None
+                    ) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+    """Fast approximate routes on a ``k``-times coarser grid.
+
+    Every point is joined to the anchor of a nearby coarse cell by exact short paths (both
+    ways); anchors are joined by one-to-many searches on the coarse grid, whose moves are
+    straight runs of ``k`` fine moves (:func:`planner.kernels.matrix.coarse_costs`).  A route
+    is point -> anchor -> coarse path expanded to fine cells -> anchor -> point: a real,
+    feasible fine path, so its figures are exact for that route; its cost is at or above the
+    optimum.
+    """
+    grid = planner.grid
+    h, w = grid.shape
+    off = k // 2
+    hc, wc = h // k, w // k
+    ccost = KM.coarse_costs(planner.costs.costs, h, w, k, off)
+    used = np.unique(np.concatenate([flat_pts[sources], flat_pts[targets]]))
+    anchors: dict[int, Any] = {}
+    for cell in used:
+        rc = (int(cell) // w, int(cell) % w)
+        anchors[int(cell)] = _anchor_for(planner, rc, k, off, ccost, hc, wc)
+    src_cells = np.unique(flat_pts[sources])
+    tgt_cells = flat_pts[targets]
+    tgt_anchor = np.array([anchors[int(c)][0] if anchors[int(c)] is not None else -1
+                           for c in tgt_cells], dtype=np.int64)
+    src_anchor = {int(c): anchors[int(c)][0] for c in src_cells if anchors[int(c)] is not None}
+    reach = tgt_anchor >= 0
+    coarse = _run_sources(ccost, (hc, wc), np.array(sorted(set(src_anchor.values())), np.int64),
+                          tgt_anchor[reach], threads, progress) if src_anchor and reach.any() else {}
+    results: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+    for c in src_cells:
+        c = int(c)
+        parts: list[np.ndarray] = []
+        lens = np.zeros(len(tgt_cells), dtype=np.int64)
+        exp = 0
+        if c in src_anchor:
+            indptr_c, cells_c, exp = coarse[src_anchor[c]]
+            optr, fine = KM.expand_coarse(cells_c, indptr_c, wc, w, k, off)
+            out_path = anchors[c][1]
+            for n, j in enumerate(np.flatnonzero(reach)):
+                t = int(tgt_cells[j])
+                if t == c:
+                    route = np.array([c], dtype=np.int64)
+                elif optr[n + 1] == optr[n]:
+                    continue
+                else:
+                    route = np.concatenate([out_path, fine[optr[n] + 1:optr[n + 1]],
+                                            anchors[t][2][1:]])
+                parts.append(route)
+                lens[j] = len(route)
+        else:
+            for j in np.flatnonzero(tgt_cells == c):
+                parts.append(np.array([c], dtype=np.int64))
+                lens[j] = 1
+        # parts were appended in target order (unreached targets skipped)
+        indptr = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+        cells = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        results[c] = (indptr, cells, exp)
+    return results
 
 
 def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int, sources: np.ndarray,
               targets: np.ndarray, flat_pts: np.ndarray,
-              results: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, int]],
+              results: dict[int, tuple[np.ndarray, np.ndarray, int]],
               t0: float) -> TravelMatrices:
     """Matrices from the per-source searches: one batched ``move_terms`` call for all routes."""
     w = planner.grid.width
@@ -168,14 +281,11 @@ def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int, sources: np.nd
     seg_cells: list[np.ndarray] = []
     seg_keys: list[np.ndarray] = []
     seg_len: list[np.ndarray] = []
-    order = []
     for i in sources:
-        dist, indptr, cells, _ = results[int(flat_pts[i])]
-        cost[i, targets] = dist
+        indptr, cells, _ = results[int(flat_pts[i])]
         seg_cells.append(cells)
         seg_len.append(np.diff(indptr))
         seg_keys.append(int(i) * P + targets)
-        order.append(int(i))
     all_cells = np.concatenate(seg_cells) if seg_cells else np.zeros(0, np.int64)
     lens = np.concatenate(seg_len) if seg_len else np.zeros(0, np.int64)
     keys = np.concatenate(seg_keys) if seg_keys else np.zeros(0, np.int64)
@@ -188,6 +298,8 @@ def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int, sources: np.nd
 
     ki, kj = np.divmod(keys, P)
     ok = lens > 0
+    move_cost = planner.costs.costs[dirs, rows * w + cols]
+    cost[ki, kj] = np.where(ok, seg_sum(move_cost), np.inf)
     tim[ki, kj] = np.where(ok, seg_sum(terms.time_s), np.inf)
     energy[ki, kj] = np.where(ok, seg_sum(terms.energy), np.inf)
     length[ki, kj] = np.where(ok, seg_sum(terms.length_m), np.inf)
@@ -198,7 +310,7 @@ def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int, sources: np.nd
     r_cells = np.empty(int(r_indptr[-1]), dtype=np.int32 if planner.grid.n_cells < 2**31 else np.int64)
     for n, k in enumerate(keys):
         r_cells[r_indptr[k]:r_indptr[k + 1]] = all_cells[indptr[n]:indptr[n + 1]]
-    exp = sum(results[c][3] for c in results)
+    exp = sum(results[c][2] for c in results)
     return TravelMatrices(agent_type=planner.agent.name,
                           points_rc=np.asarray(points_rc, dtype=np.int64).reshape(-1, 2),
                           n_depots=int(n_depots), cost=cost, time_s=tim, energy=energy,

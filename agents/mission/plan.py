@@ -149,12 +149,13 @@ def random_tasks(planners: Mapping[str, Any], n: int, seed: int) -> np.ndarray:
 
 
 def mission_matrices(planners: Mapping[str, Any], agents: Sequence[MissionAgent],
-                     tasks_rc: np.ndarray, *, threads: int = 2, progress: bool = False
-                     ) -> dict[str, TravelMatrices]:
+                     tasks_rc: np.ndarray, *, threads: int = 2, coarsen: int = 1,
+                     progress: bool = False) -> dict[str, TravelMatrices]:
     """Travel matrices per agent type over the points (depots in agent order, then tasks).
 
     Per type, rows are its agents' depots and every task; columns every task and its
-    agents' depots.  ``progress`` shows one tqdm bar (stderr) over all searches.
+    agents' depots.  ``coarsen`` as in :func:`agents.mission.matrix.travel_matrices` (1:
+    exact).  ``progress`` shows one tqdm bar (stderr) over all searches.
     """
     tasks_rc = np.asarray(tasks_rc, dtype=np.int64).reshape(-1, 2)
     A = len(agents)
@@ -179,7 +180,7 @@ def mission_matrices(planners: Mapping[str, Any], agents: Sequence[MissionAgent]
         bar = tqdm(total=total, desc="travel matrices", unit="search")
     try:
         return {t: travel_matrices(planners[t], points, src, tgt, n_depots=A, threads=threads,
-                                   progress=None if bar is None else bar.update)
+                                   coarsen=coarsen, progress=None if bar is None else bar.update)
                 for t, (src, tgt) in jobs.items()}
     finally:
         if bar is not None:
@@ -243,12 +244,14 @@ def _stitch(m: TravelMatrices, legs: list[tuple[int, int]]) -> np.ndarray:
 
 def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_rc: np.ndarray,
              *, service_s: float | np.ndarray = 0.0, return_to_depot: bool = False,
-             config: GAConfig | None = None, threads: int = 2, progress: bool = False,
-             matrices: Mapping[str, TravelMatrices] | None = None) -> MissionPlan:
+             config: GAConfig | None = None, threads: int = 2, coarsen: int = 1,
+             progress: bool = False, matrices: Mapping[str, TravelMatrices] | None = None
+             ) -> MissionPlan:
     """Plan a mission: matrices (unless given), GA allocation, stitched routes.
 
     ``planners`` maps agent type -> :class:`planner.Planner` for that type; ``tasks_rc`` is
-    ``(N, 2)`` cells; ``service_s`` a scalar or one value per task.  Raises ``InputError``
+    ``(N, 2)`` cells; ``service_s`` a scalar or one value per task; ``coarsen`` > 1 builds
+    the matrices on a coarser search grid (faster, routes near-optimal).  Raises ``InputError``
     for an empty team, a task no agent can reach or cells off the map.
     """
     agents = list(agents)
@@ -264,7 +267,7 @@ def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_
     t0 = time.perf_counter()
     if matrices is None:
         matrices = mission_matrices(planners, agents, tasks_rc, threads=threads,
-                                    progress=progress)
+                                    coarsen=coarsen, progress=progress)
     t1 = time.perf_counter()
     travel, ret, service, feasible = problem_arrays(matrices, agents, service,
                                                     return_to_depot=return_to_depot)

@@ -224,3 +224,72 @@ def path_moves(cells: np.ndarray, indptr: np.ndarray, w: int
             dirs[o] = kk
             o += 1
     return rows, cols, dirs, mptr
+
+
+@njit(cache=True, nogil=True)
+def coarse_costs(costs: np.ndarray, h: int, w: int, k: int, off: int) -> np.ndarray:
+    """Cell-major ``(Hc*Wc, 8)`` float32 costs of a ``k``-times coarser grid.
+
+    ``costs`` is the fine direction-major ``(8, H*W)`` array.  Coarse cell ``(R, C)`` stands
+    for its anchor fine cell ``(R*k + off, C*k + off)``; a coarse move in direction ``d`` is
+    the straight run of ``k`` fine moves in ``d`` from one anchor to the next, and costs their
+    sum (``+inf`` if any is infeasible).  ``Hc = h // k``, ``Wc = w // k``.
+    """
+    hc = h // k
+    wc = w // k
+    out = np.full((hc * wc, 8), np.inf, dtype=np.float32)
+    for R in range(hc):
+        for C in range(wc):
+            ar = R * k + off
+            ac = C * k + off
+            for d in range(8):
+                R2 = R + _DR[d]
+                C2 = C + _DC[d]
+                if R2 < 0 or R2 >= hc or C2 < 0 or C2 >= wc:
+                    continue
+                total = 0.0
+                r = ar
+                c = ac
+                for _s in range(k):
+                    x = costs[d, r * w + c]
+                    if not (x < np.inf):
+                        total = np.inf
+                        break
+                    total += np.float64(x)
+                    r += _DR[d]
+                    c += _DC[d]
+                out[R * wc + C, d] = np.float32(total)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def expand_coarse(cells: np.ndarray, indptr: np.ndarray, wc: int, w: int, k: int, off: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Fine flat-index paths of coarse paths (``cells``/``indptr`` over the coarse grid of
+    :func:`coarse_costs`): anchor to anchor, ``k`` fine cells per coarse move."""
+    n = indptr.shape[0] - 1
+    optr = np.zeros(n + 1, dtype=np.int64)
+    for j in range(n):
+        m = indptr[j + 1] - indptr[j]
+        optr[j + 1] = optr[j] + (1 + (m - 1) * k if m > 0 else 0)
+    out = np.empty(optr[n], dtype=np.int64)
+    for j in range(n):
+        if indptr[j + 1] == indptr[j]:
+            continue
+        o = optr[j]
+        u = cells[indptr[j]]
+        r = (u // wc) * k + off
+        c = (u % wc) * k + off
+        out[o] = r * w + c
+        o += 1
+        for i in range(indptr[j], indptr[j + 1] - 1):
+            a = cells[i]
+            b = cells[i + 1]
+            dr = b // wc - a // wc
+            dc = b % wc - a % wc
+            for _s in range(k):
+                r += dr
+                c += dc
+                out[o] = r * w + c
+                o += 1
+    return optr, out
