@@ -34,8 +34,8 @@ def bus_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (), mode:
     """A ``BusConfig`` for a CLI command (config file: the option, else ``$HOPHY_ZENOH_CONFIG``)."""
     from hophy_store.bus_config import BusConfig
 
-    return BusConfig(mode=mode, listen=tuple(listen), connect=tuple(connect),  # type: ignore[arg-type]
-                     config_file=config_file or os.environ.get(CONFIG_ENV) or None)
+    return BusConfig(mode=mode,  # type: ignore[arg-type]
+                     listen=tuple(listen), connect=tuple(connect), config_file=config_file or os.environ.get(CONFIG_ENV) or None)
 
 
 def _emit(obj: dict[str, Any], as_json: bool, text: Callable[[dict[str, Any]], str]) -> None:
@@ -61,13 +61,15 @@ def _map_for(config: Any, store: str | None, map_name: str | None, timeout_s: fl
 @click.argument("store", type=click.Path(dir_okay=False))
 @click.option("--listen", "listen", multiple=True,
               help=f"Endpoint to listen on (repeatable; default {DEFAULT_LISTEN}).")
-@click.option("--connect", "connect", multiple=True, help="Router/peer endpoint to dial (repeatable).")
+@click.option("--connect", "connect", multiple=True,
+              help="Router/peer endpoint to dial (repeatable).")
 @click.option("--mode", type=click.Choice(["router", "peer"]), default="router", show_default=True,
               help="Zenoh session mode: router relays between the agents and clients connected.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True),
               help="Zenoh JSON5 config (authentication, TLS); the options above apply on top.")
 @click.option("--map", "map_name", help="Key name to serve under (default: the store's map name).")
-@click.option("--sql-max-rows", default=10_000, show_default=True, help="Row limit per SQL request.")
+@click.option("--sql-max-rows", default=10_000, show_default=True,
+              help="Row limit per SQL request.")
 @click.option("--sql-timeout", "sql_timeout_s", default=10.0, show_default=True,
               help="Seconds per SQL request.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
@@ -147,7 +149,8 @@ def _common(f: Callable) -> Callable:
         click.option("--connect", "connect", multiple=True,
                      help="Send through the store service at this endpoint instead of writing "
                           "the file."),
-        click.option("--map", "map_name", help="Map name on the bus (default: asked of the service)."),
+        click.option("--map", "map_name",
+                     help="Map name on the bus (default: asked of the service)."),
         click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True),
                      help="Zenoh JSON5 config (authentication, TLS)."),
         click.option("--timeout", "timeout_s", default=10.0, show_default=True,

@@ -76,8 +76,10 @@ class QueryRequest:
 
 
 def _point(v: Any, what: str) -> tuple[float, float]:
-    if (not isinstance(v, (list, tuple)) or len(v) != 2 or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+    def number(x: Any) -> bool:
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+    if not isinstance(v, (list, tuple)) or len(v) != 2 or not all(number(x) for x in v):
         raise InputError(f"query {what} must be a pair of finite numbers, got {v!r:.60}")
     return float(v[0]), float(v[1])
 
@@ -94,7 +96,8 @@ def parse_query_request(data: bytes) -> QueryRequest:
         raise InputError("query request must be a JSON object with start and goal")
     unknown = sorted(set(obj) - _QUERY_KEYS)
     if unknown:
-        raise InputError(f"unknown key(s) {unknown} in query request; allowed: {sorted(_QUERY_KEYS)}")
+        raise InputError(f"unknown key(s) {unknown} in query request; "
+                         f"allowed: {sorted(_QUERY_KEYS)}")
     crs, method = obj.get("crs", "cell"), obj.get("method", "hophy")
     if crs not in ("cell", "map", "lonlat"):
         raise InputError(f"query crs must be cell, map or lonlat, got {crs!r:.40}")
@@ -128,9 +131,9 @@ class AgentProcess:
     """A planner for ``agent_name`` on ``map_name`` that follows the store service.
 
     ``name`` (default ``agent_name``) names the process on the bus, so two processes can
-    plan for the same vehicle.  ``tables`` is a store path whose landmark sidecar tables (``hophy prepare``) this process
-    may read; they are used when made for this map and no relabel has been committed (else
-    queries run on the octile bound, still exact).  ``cost_model`` defaults to
+    plan for the same vehicle.  ``tables`` is a store path whose landmark sidecar tables
+    (``hophy prepare``) this process may read; they are used when made for this map and no
+    relabel has been committed (else queries run on the octile bound, still exact).  ``cost_model`` defaults to
     :class:`agents.costmodel.MLPCostModel`.  ``drop_filter`` is the follower's test hook.
     Use as a context manager; :meth:`run_forever` serves until SIGINT/SIGTERM.
 
@@ -356,7 +359,8 @@ class AgentProcess:
             for reply in self._session.get(info_key(self.keys.map_name), payload=body, timeout=2.0):
                 if reply.ok is not None:
                     try:
-                        frame = decode_frame(reply.ok.payload.to_bytes(), expect=FrameKind.SQL_REPLY)
+                        frame = decode_frame(reply.ok.payload.to_bytes(),
+                                             expect=FrameKind.SQL_REPLY)
                         return json.loads(frame.payload)
                     except (FrameError, ValueError):
                         return None

@@ -179,12 +179,14 @@ def parse_sql_request(data: bytes, *, max_bytes: int = MAX_SQL_REQUEST_BYTES,
     try:
         obj = json.loads(bytes(data).decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:
-        raise InputError(f"SQL request is not JSON ({exc}); send {{\"sql\": \"SELECT …\"}}") from None
+        raise InputError(f"SQL request is not JSON ({exc}); send "
+                         "{\"sql\": \"SELECT …\"}") from None
     if not isinstance(obj, dict) or not isinstance(obj.get("sql"), str):
         raise InputError("SQL request must be a JSON object with a string 'sql'")
     unknown = sorted(set(obj) - {"sql", "max_rows", "timeout_s"})
     if unknown:
-        raise InputError(f"unknown key(s) {unknown} in SQL request; allowed: sql, max_rows, timeout_s")
+        raise InputError(f"unknown key(s) {unknown} in SQL request; "
+                         "allowed: sql, max_rows, timeout_s")
     rows, secs = obj.get("max_rows", max_rows), obj.get("timeout_s", timeout_s)
     if isinstance(rows, bool) or not isinstance(rows, int) or rows < 1:
         raise InputError(f"max_rows must be a positive integer, got {rows!r:.40}")

@@ -96,7 +96,8 @@ def _fresh_answers(store: Path, agent: str, model, pairs) -> list[tuple[str, flo
     return [(r.status, r.cost if r.feasible else None) for r in (p.query(s, g) for s, g in pairs)]
 
 
-def _remote_answers(cfg: BusConfig, name: str, pairs, min_seq: int) -> list[tuple[str, float | None]]:
+def _remote_answers(cfg: BusConfig, name: str, pairs, min_seq: int
+                    ) -> list[tuple[str, float | None]]:
     out = []
     with AgentClient(cfg, "gardiner", timeout_s=60) as c:
         for s, g in pairs:

@@ -136,7 +136,8 @@ def test_update_snapshot_changelog_through_the_service(service, gardiner_terrain
     svc, cfg = service
     area = _area_lonlat(gardiner_terrain.grid, 0.2, 0.5, 0.2, 0.5)
     with BusClient(cfg, "gardiner", timeout_s=10) as c:
-        r1 = json.loads(c.update(json.dumps({"op": "rain", "level": "light", "area": area}).encode()))
+        rain = {"op": "rain", "level": "light", "area": area}
+        r1 = json.loads(c.update(json.dumps(rain).encode()))
         r2 = json.loads(c.update(json.dumps({"op": "block", "area": area}).encode()))
         assert (r1["seq"], r1["operator"], r2["seq"], r2["operator"]) == (1, "rain", 2, "block")
         assert r1["nodes"] > 0 and r2["cells"] > 0 and r2["edges"] > 0
@@ -161,8 +162,10 @@ def test_malformed_and_oversized_updates_leave_the_store_unchanged(service):
         b"\xff\xfe", b"{}", b'{"op": "rain", "level": "light", "extra": 1}',
         b'{"op": "block", "area": {"type": "Polygon", "coordinates": [[[0, 0], [1, 1], [0, 0]]]}}',
         # SQL injection through an operator parameter: the key is looked up, never pasted
-        b'{"op": "rain", "level": "light", "within": ["landcover=forest\' OR 1=1; DROP TABLE gsnodes; --"]}',
-        b'{"op": "agent", "agent": "nobody\'; DELETE FROM agents; --", "feasible": false, "nodes": [1]}',
+        json.dumps({"op": "rain", "level": "light",
+                    "within": ["landcover=forest' OR 1=1; DROP TABLE gsnodes; --"]}).encode(),
+        json.dumps({"op": "agent", "agent": "nobody'; DELETE FROM agents; --",
+                    "feasible": False, "nodes": [1]}).encode(),
         json.dumps({"op": "rain", "level": "light", "pad": "x" * (2 * 1024 * 1024)}).encode(),
     ]
     with BusClient(cfg, "gardiner", timeout_s=10) as c:
@@ -238,7 +241,8 @@ def test_cli_update_on_the_file_without_a_service(store_path, gardiner_terrain, 
     assert r.returncode == 0 and json.loads(r.stdout)["seq"] == 3, r.stderr
     assert _seq_of(store_path) == 3
     r = _cli("update", str(store_path), "block", "--area", str(tmp_path / "missing.geojson"))
-    assert r.returncode == 2 and r.stderr.startswith("error: area file") and _seq_of(store_path) == 3
+    assert r.returncode == 2 and r.stderr.startswith("error: area file")
+    assert _seq_of(store_path) == 3
 
 
 def _spawn(*args: str) -> subprocess.Popen:
