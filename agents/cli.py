@@ -62,6 +62,10 @@ def _log(quiet: bool) -> Callable[[str], None]:
 @click.option("--default-class", help="HOPHY class for a DEM without land cover (e.g. herbaceous).")
 @click.option("--cell-size", type=float, help="Target cell size in metres (default: the DEM's).")
 @click.option("--crs", help="Target metric CRS, e.g. EPSG:32612 (default: UTM zone of the centre).")
+@click.option("--grid-from", type=click.Choice(["auto", "dem", "landcover"]), default="auto",
+              show_default=True, help="Reuse this raster's grid exactly (auto: the overlap, "
+              "on the DEM's cell size).")
+@click.option("--bbox", help="Crop to W,S,E,N in lon/lat degrees.")
 @click.option("--preset", type=click.Choice(["wharton", "humphrey", "rainier"]),
               help="Paper parameter preset (default: by map or grid size).")
 @click.option("--a-fine", type=int, help="A_fine: minimum fine segment area (cells).")
@@ -78,7 +82,7 @@ def _log(quiet: bool) -> Callable[[str], None]:
 @click.option("--quiet", is_flag=True, help="No progress output.")
 def build(map_name: str | None, dem: str | None, landcover: str | None, legend: str,
           default_class: str | None, cell_size: float | None, crs: str | None,
-          preset: str | None, a_fine: int | None, alpha_f: int | None, alpha_c: int | None,
+          grid_from: str, bbox: str | None, preset: str | None, a_fine: int | None, alpha_f: int | None, alpha_c: int | None,
           a_min: int | None, name: str | None, store_path: str, overwrite: bool,
           n_landmarks: int, as_json: bool, quiet: bool) -> None:
     """Build a store from a shipped map or a DEM + land-cover pair."""
@@ -102,7 +106,8 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
     terrain = None
     if dem is not None:
         terrain = load_terrain(dem, landcover, legend=legend, crs=crs, cell_size_m=cell_size,
-                               default_class=default_class)
+                               default_class=default_class, grid_from=grid_from,
+                               bbox_lonlat=_bbox(bbox))
         if base is None:
             base = BuildParams.for_size(int(terrain.valid.sum()))
     if overrides:
@@ -119,6 +124,18 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
     _emit(out, as_json, lambda o: (
         f"built {o['store']} ({o['map']}): {o['gsnodes']} GSNodes, {o['coarse_regions']} coarse "
         f"regions, {o['gsnode_edges']} directed edges in {o['total_s']:.1f} s"))
+
+
+def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        w, s_, e, n = (float(p) for p in parts)
+    except ValueError:
+        raise click.BadParameter(f"{text!r} must be four numbers W,S,E,N (lon/lat degrees)",
+                                 param_hint="--bbox") from None
+    return (w, s_, e, n)
 
 
 def _prepare(store: str, agents: list[str] | None, n: int, *, progress: bool
