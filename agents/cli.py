@@ -457,6 +457,8 @@ from . import cli_bus  # noqa: E402  (serve, agent, update; --connect paths)
 cli_bus.register(main)
 from . import cli_mission; cli_mission.register(main)  # noqa: E402,E702  (mission, bench mission)
 
+from . import cli_render  # noqa: E402,F401
+
 if __name__ == "__main__":  # pragma: no cover
     main()
 from . import cli_bench  # noqa: E402,F401

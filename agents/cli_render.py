@@ -1,0 +1,64 @@
+"""``hophy render``: a map picture (PNG) of a store — a thin wrapper over ``agents.render``."""
+
+from __future__ import annotations
+
+import click
+
+from hophy_store.errors import InputError
+
+from .cli import _emit, main
+from .render import LAYERS, MAX_DISPLAY_CELLS
+
+
+@main.command()
+@click.argument("store", type=click.Path(dir_okay=False))
+@click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
+              help="Output PNG file.")
+@click.option("--layer", default="landcover", show_default=True,
+              help=f"What to colour: {' | '.join(LAYERS)}.")
+@click.option("--paths", "paths_file", type=click.Path(dir_okay=False),
+              help="GeoJSON FeatureCollection of LineStrings in lon/lat (hophy query --geojson, "
+                   "hophy demo's routes.geojson): one colour per properties.context or .method.")
+@click.option("--changes", "seq", type=int,
+              help="Highlight the GSNodes (and cells) change set SEQ touched.")
+@click.option("--title", help="Figure title (default: map, layer and change set).")
+@click.option("--max-cells", default=MAX_DISPLAY_CELLS, show_default=True, type=click.IntRange(min=50),
+              help="Longest displayed side in cells; larger maps are downsampled for display.")
+@click.option("--palette", is_flag=True, help="Write a 256-colour PNG (several times smaller).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def render(store: str, out_path: str, layer: str, paths_file: str | None, seq: int | None,
+           title: str | None, max_cells: int, palette: bool, as_json: bool) -> None:
+    """Draw a map picture: hillshaded land cover, grade, GSNodes or Coarse Regions, with
+    routes and the GSNodes a change set touched."""
+    from hophy_store.store import open_store
+
+    from .render import change_highlight, load_routes, map_layers, render_map
+
+    if layer not in LAYERS:  # fail before loading anything
+        raise InputError(f"unknown layer {layer!r}; choose one of {', '.join(LAYERS)}")
+    with open_store(store) as s:
+        highlight = change_highlight(s, seq) if seq is not None else None
+        layers = map_layers(s)
+    routes = load_routes(paths_file, layers.grid) if paths_file else ()
+    report = render_map(layers, out_path, layer=layer, routes=routes, highlight=highlight,
+                        title=title, max_display_cells=max_cells, palette=palette)
+    _emit(report.to_dict(), as_json, lambda o: (
+        f"wrote {o['out']} ({o['width_px']} x {o['height_px']} px, layer {o['layer']}, "
+        f"{o['routes']} routes{', ' + '; '.join(o['notes']) if o['notes'] else ''}) "
+        f"in {o['seconds']:.1f} s"))
+
+
+def _attach_to_script_group() -> None:
+    """Under ``python -m agents.cli`` the running group is ``__main__.main``, a second copy of
+    ``agents.cli.main``: give it the command too."""
+    import sys
+
+    script = sys.modules.get("__main__")
+    spec = getattr(script, "__spec__", None)
+    group = getattr(script, "main", None)
+    if spec is not None and spec.name == "agents.cli" and isinstance(group, click.Group) \
+            and group is not main and "render" not in group.commands:
+        group.add_command(render)
+
+
+_attach_to_script_group()
