@@ -284,3 +284,38 @@ def test_saved_landmarks_are_reused_only_for_the_same_cost_model(tmp_path, catal
 
     other = Planner(store, Retrained(), "jackal")
     assert other.landmarks is None, "tables from other costs could overestimate: never reuse them"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("map_name", ["zion", "rainier"])
+def test_hophy_exact_on_stratified_pairs_of_shipped_maps(tmp_path, map_name, cost_model):
+    """Seeded distance-stratified pairs on more shipped maps: success wherever scipy finds a
+    path, median and max delta-cost 0 against scipy's Dijkstra on the same directed costs."""
+    from agents.vehicles import load_catalog
+    from hophy_store.pipeline import build
+    from planner import Planner
+    from planner.pairs import stratified_pairs
+
+    store = tmp_path / f"{map_name}.duckdb"
+    build(store, map_name=map_name, agents=list(load_catalog().values()))
+    p = Planner(store, cost_model, "jackal")
+    p.build_landmarks(8)
+    graph = _graph(p.costs.costs, p.grid.shape)
+    ok = p.inputs.valid & np.isin(p.inputs.landcover, p.agent.allowed_codes)
+    pairs = stratified_pairs(ok, 12, seed=0)
+    w = p.grid.width
+    sources = np.unique(pairs[:, 0] * w + pairs[:, 1])
+    dist = dijkstra(graph, indices=sources)
+    row = {s: i for i, s in enumerate(sources.tolist())}
+    deltas = []
+    for sr, sc, gr, gc in pairs.tolist():
+        ref = dist[row[sr * w + sc], gr * w + gc]
+        res = p.query((sr, sc), (gr, gc))
+        if not np.isfinite(ref):
+            assert res.status == "NO_PATH"
+            continue
+        assert res.status == "EXACT"
+        deltas.append(100.0 * (res.cost - ref) / ref)
+    assert len(deltas) >= 8
+    assert np.median(deltas) == pytest.approx(0.0, abs=1e-6)
+    assert max(deltas) <= 1e-6
