@@ -209,12 +209,15 @@ def _load_bench_module() -> Any:
 @click.option("--out", "out_path", default="results/mission.json", show_default=True,
               type=click.Path(dir_okay=False), help="JSON report.")
 @click.option("--seed", default=0, show_default=True)
+@click.option("--coarsen", default="2", show_default=True,
+              help="Comma-separated coarse-matrix factors to run as well ('' for none).")
 def bench_mission(maps_: str, cases: str, runs: int, oracle_pairs: int, cache: str,
-                  out_path: str, seed: int) -> None:
+                  out_path: str, seed: int, coarsen: str) -> None:
     """Mission benchmark: matrices + GA time and makespan, HOPHY vs pixel-A* oracle."""
     mod = _load_bench_module()
     report = mod.run(maps=[m for m in maps_.split(",") if m], cases=mod.parse_cases(cases),
-                     runs=runs, oracle_pairs=oracle_pairs, cache=Path(cache), seed=seed)
+                     runs=runs, oracle_pairs=oracle_pairs, cache=Path(cache), seed=seed,
+                     coarsen=tuple(int(k) for k in coarsen.split(",") if k.strip()))
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     Path(out_path).write_text(json.dumps(report, indent=1, default=_json_default))
     click.echo(mod.table(report))

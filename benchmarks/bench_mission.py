@@ -88,8 +88,30 @@ def _oracle(planners: dict, mats: dict, pairs_per_type: int, seed: int) -> dict[
     return out
 
 
+def _coarse_row(used: dict, agents: list, tasks: np.ndarray, plan: Any, k: int, runs: int,
+                seed: int) -> dict[str, Any]:
+    """The same case with ``coarsen=k`` matrices, its plan re-timed on the exact matrices."""
+    from agents.mission import GAConfig, allocate, makespan_from_matrices
+
+    for p in used.values():
+        p.costs.invalidate_all()
+    fast = allocate(used, agents, tasks, config=GAConfig(runs=runs, seed=seed), coarsen=k)
+    on_exact, _ = makespan_from_matrices(plan.matrices, agents, fast.routes, plan.service_s)
+    excess = []
+    for t, m in fast.matrices.items():
+        e = plan.matrices[t].cost
+        ok = np.isfinite(e) & (e > 0)
+        excess.append((m.cost[ok] - e[ok]) / e[ok])
+    ex = np.concatenate(excess)
+    return {"coarsen": k, "matrix_s": fast.matrix_s, "ga_s": fast.optimise_s,
+            "total_s": fast.matrix_s + fast.optimise_s, "makespan_s": fast.makespan_s,
+            "makespan_on_exact_s": on_exact,
+            "makespan_rel_vs_exact": (fast.makespan_s - plan.makespan_s) / plan.makespan_s,
+            "cost_excess_mean": float(ex.mean()), "cost_excess_max": float(ex.max())}
+
+
 def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
-             oracle_pairs: int, seed: int) -> dict[str, Any]:
+             oracle_pairs: int, seed: int, coarsen: tuple[int, ...] = ()) -> dict[str, Any]:
     from dataclasses import replace
 
     from agents.mission import GAConfig, allocate, random_tasks
@@ -116,6 +138,7 @@ def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
         "makespan_ga_only_s": ga_plain.makespan_s, "ga_only_s": ga_plain.seconds,
         "infeasible_pairs": len(plan.infeasible),
     }
+    row["coarse"] = [_coarse_row(used, agents, tasks, plan, k, runs, seed) for k in coarsen]
     orc = _oracle(used, plan.matrices, oracle_pairs, seed)
     tm = orc.pop("time_matrices")
     row["oracle"] = orc
@@ -128,7 +151,8 @@ def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
 
 
 def run(maps: list[str], cases: list[tuple[int, int]], runs: int = 10, oracle_pairs: int = 60,
-        cache: Path = ROOT / "results" / "stores", seed: int = 0) -> dict[str, Any]:
+        cache: Path = ROOT / "results" / "stores", seed: int = 0,
+        coarsen: tuple[int, ...] = (2,)) -> dict[str, Any]:
     """The whole benchmark; returns the JSON report."""
     import os
 
@@ -145,7 +169,7 @@ def run(maps: list[str], cases: list[tuple[int, int]], runs: int = 10, oracle_pa
             print(f"[{name}] {n_agents} agents / {n_tasks} tasks …", file=sys.stderr, flush=True)
             for p in planners.values():
                 p.costs.invalidate_all()  # every case pays for its cost arrays
-            r = run_case(name, planners, n_agents, n_tasks, runs, oracle_pairs, seed)
+            r = run_case(name, planners, n_agents, n_tasks, runs, oracle_pairs, seed, coarsen)
             r["cells"] = grid.n_cells
             rows.append(r)
     return {"rows": rows, "seed": seed, "oracle_pairs": oracle_pairs,
@@ -166,6 +190,15 @@ def table(report: dict[str, Any]) -> str:
             f"{o['query_ms_mean']:>8.1f} {o['full_matrix_s_estimate']:>14.0f} "
             f"{o['max_rel_diff_cost']:>10.1e} "
             f"{r.get('oracle_makespan_s', float('nan')):>11.1f}")
+    for r in report["rows"]:
+        for c in r.get("coarse", []):
+            lines.append(
+                f"  {r['map']} {r['agents']}/{r['tasks']} coarsen={c['coarsen']}: matrix "
+                f"{c['matrix_s']:.2f} s + GA {c['ga_s']:.2f} s = {c['total_s']:.2f} s, makespan "
+                f"{c['makespan_s']:.1f} s ({100 * c['makespan_rel_vs_exact']:+.2f} % vs exact "
+                f"matrices; its order on exact routes {c['makespan_on_exact_s']:.1f} s), route "
+                f"cost excess mean {100 * c['cost_excess_mean']:.2f} % max "
+                f"{100 * c['cost_excess_max']:.1f} %")
     return "\n".join(lines)
 
 
@@ -177,10 +210,13 @@ def main() -> None:
     ap.add_argument("--oracle-pairs", type=int, default=60)
     ap.add_argument("--cache", type=Path, default=ROOT / "results" / "stores")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--coarsen", type=int, nargs="*", default=[2],
+                    help="also run the case with these coarse-matrix factors")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "mission.json")
     a = ap.parse_args()
     sys.path.insert(0, str(ROOT))
-    rep = run(a.maps, parse_cases(a.cases), a.runs, a.oracle_pairs, a.cache, a.seed)
+    rep = run(a.maps, parse_cases(a.cases), a.runs, a.oracle_pairs, a.cache, a.seed,
+              tuple(a.coarsen))
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(rep, indent=1, default=float))
     print(table(rep))

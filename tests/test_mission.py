@@ -170,6 +170,24 @@ def test_coarse_matrices_are_real_routes_above_the_optimum(planners):
             assert fig["time_s"] == pytest.approx(fast.time_s[i, j], rel=1e-9)
 
 
+def test_coarse_allocation_has_exact_legs(planners):
+    from agents.mission import MissionAgent, allocate, makespan_from_matrices, random_tasks
+
+    tasks = random_tasks(planners, 6, seed=21)
+    depots = random_tasks(planners, 2, seed=22)
+    agents = [MissionAgent("j1", "jackal", tuple(depots[0])),
+              MissionAgent("w1", "warthog", tuple(depots[1]))]
+    exact = allocate(planners, agents, tasks, config=GAConfig(runs=2))
+    fast = allocate(planners, agents, tasks, config=GAConfig(runs=2), coarsen=2)
+    m, _ = makespan_from_matrices(fast.matrices, agents, fast.routes, fast.service_s)
+    assert m == pytest.approx(fast.makespan_s, rel=1e-12)
+    for a, ag in enumerate(agents):  # every leg of the coarse plan is the exact optimum
+        stops = [a] + [2 + int(j) for j in fast.routes[a]]
+        for i, j in zip(stops[:-1], stops[1:]):
+            assert fast.matrices[ag.agent_type].cost[i, j] == pytest.approx(
+                exact.matrices[ag.agent_type].cost[i, j], rel=1e-9)
+
+
 def test_unreachable_task_is_inf_and_reported(planners):
     from agents.mission import MissionAgent, allocate, random_tasks
 

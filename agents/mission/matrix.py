@@ -19,7 +19,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from hophy_store.errors import InputError
 from planner.kernels import matrix as KM
 from planner.kernels import search as KS
 
-__all__ = ["TravelMatrices", "travel_matrices", "MatrixWorkspace"]
+__all__ = ["TravelMatrices", "travel_matrices", "refine_pairs", "MatrixWorkspace"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,7 +123,61 @@ def travel_matrices(planner: Any, points_rc: np.ndarray, sources: np.ndarray, ta
         results = _exact_results(planner, flat_pts, sources, targets, threads, progress)
     else:
         results = _coarse_results(planner, flat_pts, sources, targets, coarsen, threads, progress)
-    return _assemble(planner, points_rc, n_depots, sources, targets, flat_pts, results, t0)
+    entries = [(int(i), targets, *results[int(flat_pts[i])][:2]) for i in sources]
+    exp = sum(r[2] for r in results.values())
+    return _assemble(planner, points_rc, n_depots, entries, exp, t0)
+
+
+def refine_pairs(planner: Any, m: TravelMatrices, pairs: Sequence[tuple[int, int]], *,
+                 threads: int = 2) -> TravelMatrices:
+    """``m`` with the entries and routes of ``pairs`` replaced by exact cost-optimal ones.
+
+    One exact search per distinct source, stopping at that source's own targets (cheap for the
+    short legs of a planned route).  Used to make the legs of a plan exact after optimising
+    over coarse matrices.
+    """
+    t0 = time.perf_counter()
+    flat_pts = _rows_cols(m.points_rc, planner.grid.shape)
+    by_src: dict[int, list[int]] = {}
+    for i, j in pairs:
+        by_src.setdefault(int(i), []).append(int(j))
+    if not by_src:
+        return m
+    planner.costs.ensure_all()
+    costs_cm = np.ascontiguousarray(planner.costs.costs.T)
+    entries = []
+    exp = 0
+    for i, tj in by_src.items():
+        tgt = np.asarray(sorted(set(tj)), dtype=np.int64)
+        res = _run_sources(costs_cm, planner.grid.shape, flat_pts[i:i + 1], flat_pts[tgt], 1,
+                           None)
+        indptr, cells, e = res[int(flat_pts[i])]
+        entries.append((i, tgt, indptr, cells))
+        exp += e
+    fresh = _assemble(planner, m.points_rc, m.n_depots, entries, exp, t0)
+    return _merge(m, fresh, [(i, int(j)) for i, tgt, _, _ in entries for j in tgt])
+
+
+def _merge(m: TravelMatrices, fresh: TravelMatrices, pairs: list[tuple[int, int]]
+           ) -> TravelMatrices:
+    P = m.n_points
+    out = {k: getattr(m, k).copy() for k in ("cost", "time_s", "energy", "length_m")}
+    use_fresh = np.zeros(P * P, dtype=bool)
+    for i, j in pairs:
+        use_fresh[i * P + j] = True
+        for k in out:
+            out[k][i, j] = getattr(fresh, k)[i, j]
+    lens = np.where(use_fresh, np.diff(fresh.route_indptr), np.diff(m.route_indptr))
+    indptr = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    cells = np.empty(int(indptr[-1]), dtype=m.route_cells.dtype)
+    for key in np.flatnonzero(lens):
+        src = fresh if use_fresh[key] else m
+        cells[indptr[key]:indptr[key + 1]] = src.route_cells[
+            src.route_indptr[key]:src.route_indptr[key + 1]]
+    return TravelMatrices(agent_type=m.agent_type, points_rc=m.points_rc, n_depots=m.n_depots,
+                          route_indptr=indptr, route_cells=cells, width=m.width,
+                          seconds=m.seconds + fresh.seconds,
+                          expansions=m.expansions + fresh.expansions, **out)
 
 
 def _width(costs: np.ndarray) -> tuple[float, float]:
@@ -269,23 +323,22 @@ def _coarse_results(planner: Any, flat_pts: np.ndarray, sources: np.ndarray,
     return results
 
 
-def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int, sources: np.ndarray,
-              targets: np.ndarray, flat_pts: np.ndarray,
-              results: dict[int, tuple[np.ndarray, np.ndarray, int]],
+def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int,
+              entries: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]], expansions: int,
               t0: float) -> TravelMatrices:
-    """Matrices from the per-source searches: one batched ``move_terms`` call for all routes."""
+    """Matrices from traced routes ``(source index, target indices, indptr, cells)``: one
+    batched ``move_terms`` call for all routes."""
     w = planner.grid.width
-    P = flat_pts.size
+    P = int(np.asarray(points_rc).reshape(-1, 2).shape[0])
     cost = np.full((P, P), np.nan)
     tim, energy, length = cost.copy(), cost.copy(), cost.copy()
     seg_cells: list[np.ndarray] = []
     seg_keys: list[np.ndarray] = []
     seg_len: list[np.ndarray] = []
-    for i in sources:
-        indptr, cells, _ = results[int(flat_pts[i])]
+    for i, targets, indptr, cells in entries:
         seg_cells.append(cells)
         seg_len.append(np.diff(indptr))
-        seg_keys.append(int(i) * P + targets)
+        seg_keys.append(int(i) * P + np.asarray(targets, dtype=np.int64))
     all_cells = np.concatenate(seg_cells) if seg_cells else np.zeros(0, np.int64)
     lens = np.concatenate(seg_len) if seg_len else np.zeros(0, np.int64)
     keys = np.concatenate(seg_keys) if seg_keys else np.zeros(0, np.int64)
@@ -310,7 +363,7 @@ def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int, sources: np.nd
     r_cells = np.empty(int(r_indptr[-1]), dtype=np.int32 if planner.grid.n_cells < 2**31 else np.int64)
     for n, k in enumerate(keys):
         r_cells[r_indptr[k]:r_indptr[k + 1]] = all_cells[indptr[n]:indptr[n + 1]]
-    exp = sum(results[c][2] for c in results)
+    exp = expansions
     return TravelMatrices(agent_type=planner.agent.name,
                           points_rc=np.asarray(points_rc, dtype=np.int64).reshape(-1, 2),
                           n_depots=int(n_depots), cost=cost, time_s=tim, energy=energy,

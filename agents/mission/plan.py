@@ -25,7 +25,7 @@ import numpy as np
 from hophy_store.errors import InputError
 
 from .ga import GAConfig, GAResult, solve_ga
-from .matrix import TravelMatrices, travel_matrices
+from .matrix import TravelMatrices, refine_pairs, travel_matrices
 
 __all__ = ["MissionAgent", "MissionPlan", "allocate", "problem_arrays", "mission_matrices",
            "makespan_from_matrices", "random_tasks", "parse_team", "replan_remaining"]
@@ -231,6 +231,15 @@ def makespan_from_matrices(matrices: Mapping[str, TravelMatrices],
     return float(times.max()) if A else 0.0, times
 
 
+def _legs(a: int, route: np.ndarray, n_agents: int, return_to_depot: bool
+          ) -> list[tuple[int, int]]:
+    """Point pairs (matrix indices) of agent ``a``'s legs along its ordered tasks."""
+    stops = [a] + [n_agents + int(j) for j in route]
+    if return_to_depot and len(route):
+        stops.append(a)
+    return list(zip(stops[:-1], stops[1:]))
+
+
 def _stitch(m: TravelMatrices, legs: list[tuple[int, int]]) -> np.ndarray:
     parts = []
     for n, (i, j) in enumerate(legs):
@@ -250,8 +259,11 @@ def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_
     """Plan a mission: matrices (unless given), GA allocation, stitched routes.
 
     ``planners`` maps agent type -> :class:`planner.Planner` for that type; ``tasks_rc`` is
-    ``(N, 2)`` cells; ``service_s`` a scalar or one value per task; ``coarsen`` > 1 builds
-    the matrices on a coarser search grid (faster, routes near-optimal).  Raises ``InputError``
+    ``(N, 2)`` cells; ``service_s`` a scalar or one value per task.  ``coarsen`` > 1 builds
+    the matrices on a ``coarsen``-times coarser search grid (faster; entries at or above the
+    optimum), then replaces the legs of the chosen plan by exact cost-optimal routes, so the
+    plan's figures are exact for its routes (``matrix_s`` includes that step).  Raises
+    ``InputError``
     for an empty team, a task no agent can reach or cells off the map.
     """
     agents = list(agents)
@@ -274,11 +286,23 @@ def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_
     ga = solve_ga(travel, ret, service, feasible, config)
     t2 = time.perf_counter()
     A = len(agents)
+    legs_of = [_legs(a, r, A, return_to_depot) for a, r in enumerate(ga.routes)]
+    agent_time = ga.agent_time_s
+    makespan = ga.makespan_s
+    if coarsen > 1:
+        # coarse matrices chose the allocation; the plan's own legs become exact
+        matrices = dict(matrices)
+        for t in {ag.agent_type for ag in agents}:
+            pairs = [leg for a, ag in enumerate(agents) if ag.agent_type == t
+                     for leg in legs_of[a]]
+            matrices[t] = refine_pairs(planners[t], matrices[t], pairs, threads=threads)
+        makespan, agent_time = makespan_from_matrices(matrices, agents, ga.routes, service,
+                                                      return_to_depot=return_to_depot)
+    t3 = time.perf_counter()
     paths, energy, length = [], np.zeros(A), np.zeros(A)
     for a, (ag, r) in enumerate(zip(agents, ga.routes)):
         m = matrices[ag.agent_type]
-        stops = [a] + [A + int(j) for j in r] + ([a] if return_to_depot and len(r) else [])
-        legs = list(zip(stops[:-1], stops[1:]))
+        legs = legs_of[a]
         energy[a] = sum(m.energy[i, j] for i, j in legs)
         length[a] = sum(m.length_m[i, j] for i, j in legs)
         paths.append(_stitch(m, legs) if legs else np.array([ag.depot_rc], dtype=np.int64))
@@ -286,9 +310,9 @@ def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_
                   for t, m in matrices.items() for i, j in m.infeasible_pairs()]
     return MissionPlan(agents=agents, tasks_rc=tasks_rc, service_s=service,
                        return_to_depot=return_to_depot, matrices=dict(matrices),
-                       assign=ga.assign, routes=ga.routes, agent_time_s=ga.agent_time_s,
-                       agent_energy=energy, agent_length_m=length, makespan_s=ga.makespan_s,
-                       paths=paths, ga=ga, matrix_s=t1 - t0, optimise_s=t2 - t1,
+                       assign=ga.assign, routes=ga.routes, agent_time_s=agent_time,
+                       agent_energy=energy, agent_length_m=length, makespan_s=makespan,
+                       paths=paths, ga=ga, matrix_s=(t1 - t0) + (t3 - t2), optimise_s=t2 - t1,
                        infeasible=infeasible)
 
 
