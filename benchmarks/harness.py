@@ -93,6 +93,17 @@ def open_map(name: str, cache: Path, n_pairs: int, seed: int, agent: str, out: P
     t = time.perf_counter()
     planner = Planner(store, MLPCostModel(), agent)
     load_s = time.perf_counter() - t
+    if planner.landmarks is None and planner.config.landmarks:
+        # tables missing or made for another store/cost model: rebuild them (timed in init)
+        from agents.cli import _prepare
+
+        log(f"[{name}] landmark tables do not match the store: rebuilding")
+        _prepare(str(store), [agent], planner.config.landmarks, progress=False)
+        t = time.perf_counter()
+        planner = Planner(store, MLPCostModel(), agent)
+        load_s = time.perf_counter() - t
+        if planner.landmarks is None:
+            raise RuntimeError(f"landmark tables for {name} still do not load after a rebuild")
     t = time.perf_counter()
     planner.costs.ensure_all()
     costs_s = time.perf_counter() - t
@@ -265,7 +276,9 @@ def exp_replan(mb: MapBench, n_pairs: int, seed: int = 0,
     from hophy_store.updates import Clear, Updater
     from planner import Planner, baselines
 
-    pairs = mb.pairs[:n_pairs]
+    # spread over the distance strata (pairs come stratum by stratum)
+    pick = np.unique(np.linspace(0, len(mb.pairs) - 1, n_pairs).round().astype(np.int64))
+    pairs = mb.pairs[pick]
     tmp = Path(tempfile.mkdtemp(prefix="hophy-replan-"))
     out: list[dict] = []
     try:
