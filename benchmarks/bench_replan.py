@@ -7,7 +7,8 @@ Gated goals (issue 5): store-side light rain on gardiner <= 15 ms; visible in tw
 <= 25 ms.  For each map the store is built once (cached in ``--store-dir``), served in this
 process (:class:`StoreService`, router session) and followed by two ``hophy agent`` processes
 (jackal and warthog, client sessions).  Per scenario — light rain and medium rain over the
-whole map, light rain over a central area, a central blockage — and per repeat:
+whole map, light rain over a central area (40 % of the extent) and a small one (10 %), a
+central blockage — and per repeat:
 
 - ``sql_commit_ms``: ``Updater.apply`` in the service (support SQL, state write, changelog,
   commit) — the store-side figure the goal is about; ``publish_ms``: encoding the change set
@@ -54,7 +55,7 @@ def _area(grid, f0: float, f1: float) -> dict:
     return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
 
 
-SCENARIOS = ("light rain", "medium rain", "light rain (area)", "blockage")
+SCENARIOS = ("light rain", "medium rain", "light rain (area)", "light rain (small)", "blockage")
 
 
 def scenarios(grid) -> dict[str, tuple[dict, dict]]:
@@ -65,6 +66,8 @@ def scenarios(grid) -> dict[str, tuple[dict, dict]]:
         "medium rain": ({"op": "rain", "level": "medium"}, {"op": "clear", "what": "rain"}),
         "light rain (area)": ({"op": "rain", "level": "light", "area": _area(grid, 0.3, 0.7)},
                               {"op": "clear", "what": "rain"}),
+        "light rain (small)": ({"op": "rain", "level": "light", "area": _area(grid, 0.45, 0.55)},
+                               {"op": "clear", "what": "rain"}),
         "blockage": ({"op": "block", "area": centre}, {"op": "clear", "what": "block"}),
     }
 
@@ -196,12 +199,12 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
             "landmarks": [bool(r.get("landmarks")) for r in ready], "rows": rows}
 
 
-HEADER = (f"{'map':<10} {'scenario':<18} {'sql+commit':>10} {'publish':>8} {'store ms':>9}"
+HEADER = (f"{'map':<10} {'scenario':<19} {'sql+commit':>10} {'publish':>8} {'store ms':>9}"
           f" {'visible ms':>10} {'agent apply':>11} {'query ms':>9} {'upd+query':>10} {'nodes':>6}")
 
 
 def _line(r: dict) -> str:
-    return (f"{r['map']:<10} {r['scenario']:<18} {r['sql_commit_ms']:>10.2f}"
+    return (f"{r['map']:<10} {r['scenario']:<19} {r['sql_commit_ms']:>10.2f}"
             f" {r['publish_ms']:>8.2f} {r['store_ms']:>9.2f} {r['visible_ms']:>10.2f}"
             f" {r['agent_apply_ms']:>11.1f} {r['query_ms']:>9.1f} {r['update_query_ms']:>10.1f}"
             f" {r['node_rows']:>6}")
