@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from hophy_store.errors import InputError
@@ -36,6 +38,9 @@ def render(store: str, out_path: str, layer: str, paths_file: str | None, seq: i
 
     if layer not in LAYERS:  # fail before loading anything
         raise InputError(f"unknown layer {layer!r}; choose one of {', '.join(LAYERS)}")
+    if paths_file is not None and not Path(paths_file).is_file():
+        raise InputError(f"paths file {paths_file} does not exist; write one with "
+                         "`hophy query S ... --geojson FILE`")
     with open_store(store) as s:
         highlight = change_highlight(s, seq) if seq is not None else None
         layers = map_layers(s)

@@ -453,18 +453,14 @@ _LEGEND_W_IN = 3.3
 
 
 def _crs_label(crs: str) -> str:
-    from rasterio.crs import CRS
-
-    try:
-        c = CRS.from_user_input(crs)
-    except Exception:  # noqa: BLE001 - any unreadable CRS text just prints as given
-        return str(crs)[:40]
-    epsg = c.to_epsg()
-    if epsg:
-        return f"EPSG:{epsg}"
-    wkt = c.to_wkt()
-    name = wkt.split('"')[1] if '"' in wkt else wkt
-    return name[:40]
+    """Short CRS name: the EPSG code as given, else the name in the WKT (guessing an EPSG
+    code from WKT is slow and can pick a look-alike datum)."""
+    text = str(crs).strip()
+    if text.upper().startswith("EPSG:") or len(text) <= 24:
+        return text
+    if '"' in text:
+        return text.split('"')[1][:48]
+    return text[:48]
 
 
 def _route_colours(labels: Sequence[str]) -> dict[str, str]:
@@ -613,7 +609,7 @@ def _base_image(layers: MapLayers, layer: str, s: int, handles: list[Any]) -> np
                     for c, lab in zip(GRADE_COLOURS, labels)]
     elif layer == "gsnodes":
         pale = 0.55 * landcover_rgb(lc) + 0.45
-        rgb = shade_colours(pale, shade, strength=0.8)
+        rgb = shade_colours(pale, shade, strength=0.6)
         n = int(layers.node_coarse.shape[0])
         handles.append(_line_handle("#1a1a1a", 0.8, f"GSNode boundary ({n} GSNodes)"))
         handles += [Patch(facecolor=0.55 * _hex_rgb([LANDCOVER_COLOURS[HOPHY_CLASSES[c - 1]]])[0]
@@ -624,7 +620,7 @@ def _base_image(layers: MapLayers, layer: str, s: int, handles: list[Any]) -> np
         coarse = _stride(layers.coarse_of_cell(), s)
         tints = _hex_rgb(_REGION_TINTS)
         rgb = tints[np.maximum(coarse, 0) % len(tints)]
-        rgb = shade_colours(0.6 * rgb + 0.4, shade, strength=0.8)
+        rgb = shade_colours(0.6 * rgb + 0.4, shade, strength=0.65)
         n_c = int(layers.node_coarse.max()) + 1 if layers.node_coarse.size else 0
         handles.append(_line_handle("#000000", 1.6, f"Coarse Region boundary ({n_c} regions)"))
         handles.append(_line_handle("#3a3a3a", 0.5,
@@ -641,15 +637,14 @@ def _line_handle(colour: str, width: float, label: str) -> Any:
 
 def _draw_boundaries(ax: Any, view: _View, ids: np.ndarray, *, colour: str, width: float,
                      alpha: float, zorder: int) -> None:
-    from matplotlib.collections import LineCollection
-
     seg = boundary_segments(ids)
     if not len(seg):
         return
     x, y = view.edge_to_map(seg[..., 0], seg[..., 1])
-    lc = LineCollection(np.stack([x, y], axis=-1), colors=colour, linewidths=width, alpha=alpha,
-                        zorder=zorder, capstyle="projecting")
-    ax.add_collection(lc)
+    # one polyline broken by NaN: far faster to build and draw than a LineCollection
+    nan = np.full((len(seg), 1), np.nan)
+    ax.plot(np.hstack([x, nan]).ravel(), np.hstack([y, nan]).ravel(), color=colour,
+            linewidth=width, alpha=alpha, zorder=zorder, solid_capstyle="projecting")
 
 
 def _draw_highlight(ax: Any, view: _View, layers: MapLayers, hl: ChangeHighlight,
@@ -667,7 +662,7 @@ def _draw_highlight(ax: Any, view: _View, layers: MapLayers, hl: ChangeHighlight
     t_mask, c_mask = touched[ids], closed[ids]
     over = np.zeros(ids.shape + (4,), dtype=np.float32)
     over[..., :3] = to_rgb(HIGHLIGHT_COLOUR)
-    over[..., 3] = np.where(c_mask, 0.55, np.where(t_mask, 0.28, 0.0))
+    over[..., 3] = np.where(c_mask, 0.5, np.where(t_mask, 0.2, 0.0))
     cells = _cell_mask(hl.cell_ids, layers.grid.shape)
     if s > 1:
         cells = block_mean(cells.astype(np.float32), s) > 0
@@ -675,11 +670,11 @@ def _draw_highlight(ax: Any, view: _View, layers: MapLayers, hl: ChangeHighlight
     ax.imshow(over, extent=view.image_extent, origin="upper", interpolation="nearest", zorder=5)
     _draw_boundaries(ax, view, np.where(t_mask, ids, -1), colour=HIGHLIGHT_COLOUR, width=1.4,
                      alpha=1.0, zorder=6)
-    handles.append(Patch(facecolor=(*to_rgb(HIGHLIGHT_COLOUR), 0.28), edgecolor=HIGHLIGHT_COLOUR,
+    handles.append(Patch(facecolor=(*to_rgb(HIGHLIGHT_COLOUR), 0.2), edgecolor=HIGHLIGHT_COLOUR,
                          linewidth=1.4, label=f"GSNodes touched by seq {hl.seq} "
                                               f"({len(hl.node_ids)})"))
     if len(hl.closed_node_ids):
-        handles.append(Patch(facecolor=(*to_rgb(HIGHLIGHT_COLOUR), 0.55),
+        handles.append(Patch(facecolor=(*to_rgb(HIGHLIGHT_COLOUR), 0.5),
                              edgecolor=HIGHLIGHT_COLOUR, linewidth=1.4,
                              label=f"GSNodes closed ({len(hl.closed_node_ids)})"))
     if len(hl.cell_ids):
@@ -706,7 +701,7 @@ def _draw_routes(ax: Any, routes: Sequence[Route], handles: list[Any]) -> None:
     for i, lab in enumerate(labels):
         group = [r for r in routes if r.label == lab]
         # earlier groups are drawn wider underneath, so identical routes stay visible
-        width = 1.4 + min(1.1 * (n - 1 - i), 3.3)
+        width = 1.4 + min(1.1 * (n - 1 - i), 2.8)
         for r in group:
             ax.plot(r.xy[:, 0], r.xy[:, 1], color=colours[lab], linewidth=width,
                     solid_capstyle="round", zorder=10 + i,
@@ -809,7 +804,8 @@ def _subtitle(grid: Grid, s: int) -> str:
     text = (f"{grid.height} × {grid.width} cells of {grid.cell_size_m:.1f} m, "
             f"{_crs_label(grid.crs)}; hillshade az {SUN_AZIMUTH_DEG:g}°, alt {SUN_ALTITUDE_DEG:g}°")
     if s > 1:
-        text += f"; shown downsampled {s}× for display (block mean / every {s}th cell)"
+        text += (f"; shown at 1/{s} resolution for display (elevation and grade: block mean; "
+                 "classes and ids: sampled)")
     return text
 
 
@@ -825,7 +821,7 @@ def _save(fig: Any, out: Path, dpi: int, palette: bool) -> None:
 
         canvas.draw()
         img = Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3])
-        img.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE
+        img.quantize(colors=256, method=Image.Quantize.MAXCOVERAGE, dither=Image.Dither.NONE
                      ).save(out, format="PNG", optimize=True)
     except OSError as exc:
         raise InputError(f"could not write {out}: {exc.strerror or exc}; check the folder "
