@@ -485,9 +485,7 @@ def render_map(layers: MapLayers, out: str | os.PathLike, *, layer: str = "landc
     writes a 256-colour PNG (several times smaller).  Raises ``InputError`` for an unknown
     layer or an unwritable output path.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+    # a bare Figure drawn by the Agg canvas: no pyplot, no display, the caller's backend untouched
     from matplotlib.figure import Figure
 
     if layer not in LAYERS:
@@ -663,13 +661,17 @@ def _draw_highlight(ax: Any, view: _View, layers: MapLayers, hl: ChangeHighlight
     over = np.zeros(ids.shape + (4,), dtype=np.float32)
     over[..., :3] = to_rgb(HIGHLIGHT_COLOUR)
     over[..., 3] = np.where(c_mask, 0.5, np.where(t_mask, 0.2, 0.0))
-    cells = _cell_mask(hl.cell_ids, layers.grid.shape)
-    if s > 1:
-        cells = block_mean(cells.astype(np.float32), s) > 0
-    over[cells] = (*to_rgb(CHANGED_CELL_COLOUR), 0.9)
     ax.imshow(over, extent=view.image_extent, origin="upper", interpolation="nearest", zorder=5)
     _draw_boundaries(ax, view, np.where(t_mask, ids, -1), colour=HIGHLIGHT_COLOUR, width=1.4,
                      alpha=1.0, zorder=6)
+    cells = _cell_mask(hl.cell_ids, layers.grid.shape)
+    if s > 1:
+        cells = block_mean(cells.astype(np.float32), s) > 0
+    if cells.any():  # the changed cells themselves go on top of the node outlines
+        dots = np.zeros(cells.shape + (4,), dtype=np.float32)
+        dots[cells] = (*to_rgb(CHANGED_CELL_COLOUR), 0.9)
+        ax.imshow(dots, extent=view.image_extent, origin="upper", interpolation="nearest",
+                  zorder=7)
     handles.append(Patch(facecolor=(*to_rgb(HIGHLIGHT_COLOUR), 0.2), edgecolor=HIGHLIGHT_COLOUR,
                          linewidth=1.4, label=f"GSNodes touched by seq {hl.seq} "
                                               f"({len(hl.node_ids)})"))
