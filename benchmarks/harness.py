@@ -429,7 +429,8 @@ def exp_init(mb: MapBench, hophy_query_ms: float | None = None) -> dict:
 
 
 def print_init(res: dict) -> None:
-    print(f"\ninitialization on {res['map']} (mean HOPHY query {res['hophy_query_ms_mean']:.2f} ms)")
+    q = res["hophy_query_ms_mean"]
+    print(f"\ninitialization on {res['map']} (mean HOPHY query {q:.2f} ms)")
     print(f"{'method':<12} {'init s':>9} {'÷ HOPHY query':>14}  parts")
     for m, r in res["methods"].items():
         parts = ", ".join(f"{k}={v:.2f}" for k, v in r.items()

@@ -456,8 +456,9 @@ def rrt_star(costs: np.ndarray, w: int, free: np.ndarray, sr: int, sc: int, gr: 
 def _extend(costs: np.ndarray, w: int, rr: np.ndarray, cc: np.ndarray, par: np.ndarray,
             n: int, i: int, qr: int, qc: int, step: float, forward: bool) -> int:
     """One RRT extension of a tree from its node ``i`` toward (qr, qc), stopped before the
-    first infeasible move: index of the new node (``n``), or -1 if no progress is possible.  ``forward``: edges run parent -> child
-    (start tree), else child -> parent (goal tree, travelled toward its root)."""
+    first infeasible move: index of the new node (``n``), or -1 if no progress is possible.
+    ``forward``: edges run parent -> child (start tree), else child -> parent (goal tree,
+    travelled toward its root)."""
     nr, nc, c = _reach(costs, w, rr[i], cc[i], qr, qc, step, forward)
     if not c < np.inf:
         return -1
