@@ -18,7 +18,9 @@ the rest are children of binary-tournament parents, crossed with probability ``c
 (one of: move a task to another feasible agent, swap two tasks in the order, reverse a stretch
 of the order).  ``local_search`` improves each run's final best by first-improvement moves
 (relocate a task to any position of any feasible agent, swap two tasks between agents,
-reverse a stretch of one route) until none improves the (makespan, sum) pair.
+reverse a stretch of one route) until none improves the (makespan, sum) pair; with
+``ls_every = k`` the generation's best is also improved every ``k`` iterations (a memetic
+step: the improved individual stays in the population and breeds).
 """
 
 from __future__ import annotations
@@ -50,10 +52,15 @@ class GAConfig:
     runs: int = 10
     seed: int = 0
     local_search: bool = True
+    #: also improve the best individual by local search every this many iterations (0: only
+    #: each run's final best); the improved individual replaces it in the population
+    ls_every: int = 10
 
     def __post_init__(self) -> None:
         if self.population < 2:
             raise InputError(f"population must be >= 2, got {self.population}")
+        if self.ls_every < 0:
+            raise InputError(f"ls_every must be >= 0, got {self.ls_every}")
         if self.iterations < 0 or self.runs < 1:
             raise InputError(f"iterations must be >= 0 and runs >= 1, got {self.iterations}, "
                              f"{self.runs}")
@@ -359,7 +366,8 @@ def _tournament(ms, ss):
 
 
 @njit(cache=True)
-def _ga_run(travel, ret, service, feasible, pop, iters, n_elite, p_cx, p_mut, seed, ls):
+def _ga_run(travel, ret, service, feasible, pop, iters, n_elite, p_cx, p_mut, seed, ls,
+            ls_every):
     np.random.seed(seed)
     A = travel.shape[0]
     N = service.shape[0]
@@ -386,6 +394,11 @@ def _ga_run(travel, ret, service, feasible, pop, iters, n_elite, p_cx, p_mut, se
                 if _better(ms[idx[k]], ss[idx[k]], ms[idx[best]], ss[idx[best]]):
                     best = k
             idx[e], idx[best] = idx[best], idx[e]
+        if ls and ls_every > 0 and it > 0 and it % ls_every == 0:
+            b = idx[0]
+            assigns[b], orders[b] = _local_search(assigns[b], orders[b], travel, ret, service,
+                                                  feasible)
+            ms[b], ss[b] = _score(_agent_times(assigns[b], orders[b], travel, ret, service, A))
         history[it] = ms[idx[0]]
         if it == iters:
             break
@@ -467,7 +480,7 @@ def solve_ga(travel: np.ndarray, ret: np.ndarray, service: np.ndarray, feasible:
     for r in range(cfg.runs):
         a, o, hist = _ga_run(travel, ret, service, feasible, cfg.population, cfg.iterations,
                              cfg.n_elite, cfg.crossover, cfg.mutation, cfg.seed + r,
-                             cfg.local_search)
+                             cfg.local_search, cfg.ls_every)
         t = _agent_times(a, o, travel, ret, service, A)
         m, s = float(t.max()), float(t.sum())
         per_run.append(m)
