@@ -7,7 +7,6 @@ group gets the ``mission`` subcommand, otherwise one is created).
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
