@@ -134,7 +134,8 @@ class BusConfig:
             raise BusError(
                 f"cannot open a Zenoh session as {self.describe()}: {exc}. "
                 "Check that the endpoints are reachable (is `hophy serve` or a router running?) "
-                "and that listen ports are free"
+                "that listen ports are free, and that the credentials are right if the service "
+                "requires authentication (--config)"
             ) from exc
 
 

@@ -50,6 +50,8 @@ __all__ = [
     "MIN_OVERLAP_FRACTION",
     "MIN_VALID_SIDE",
     "ELEVATION_RANGE_M",
+    "MAX_SOURCE_CELLS",
+    "MAX_GRID_CELLS",
 ]
 
 GridFrom = Literal["auto", "dem", "landcover"]
@@ -60,6 +62,13 @@ MIN_OVERLAP_FRACTION: float = 0.25
 MIN_VALID_SIDE: int = 8
 #: Elevations outside this range are taken as undeclared nodata (an error, not a guess).
 ELEVATION_RANGE_M: tuple[float, float] = (-1000.0, 9000.0)
+#: Largest source raster read (cells of band 1), checked from the header before any pixel is
+#: read: 10,000 x 10,000.  A bigger file (or a header-only 60,000 x 60,000 one) is refused
+#: instead of allocating gigabytes; crop or downsample it first.
+MAX_SOURCE_CELLS: int = 100_000_000
+#: Largest target grid: ~2.3x the paper's largest map (3198 x 2613); building the hierarchy
+#: needs roughly 0.5 kB per cell at its peak.
+MAX_GRID_CELLS: int = 20_000_000
 #: Largest relative difference between a reference grid's x and y pixel size it is reused with.
 MAX_ANISOTROPY: float = 0.01
 _EARTH_RADIUS_M: float = 6_371_008.8
@@ -133,6 +142,7 @@ def _read_raster(path_like: str | os.PathLike[str], role: str) -> _Raster:
             # A file without georeference warns on open; we raise our own error below.
             warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)
             with rasterio.open(path) as ds:
+                _check_source_size(path, role, ds.height, ds.width)
                 data = ds.read(1)
                 crs, transform, nodata = ds.crs, ds.transform, ds.nodata
     except rasterio.errors.RasterioError as exc:
@@ -150,6 +160,24 @@ def _read_raster(path_like: str | os.PathLike[str], role: str) -> _Raster:
             "rewrite it north-up, e.g. with `gdalwarp`"
         )
     return _Raster(path, role, data, nodata, crs, transform, _sha256(path))
+
+
+def _check_source_size(path: Path, role: str, height: int, width: int) -> None:
+    if height * width > MAX_SOURCE_CELLS:
+        raise RasterError(
+            f"{role} {path} is {height} x {width} cells, over the limit of {MAX_SOURCE_CELLS:,} "
+            "cells read at once; crop it to the area you need (`gdal_translate -projwin …`) or "
+            "downsample it (`gdalwarp -tr …`)"
+        )
+
+
+def _check_grid_size(plan: "GridPlan") -> None:
+    if plan.height * plan.width > MAX_GRID_CELLS:
+        raise InputError(
+            f"the target grid would be {plan.height} x {plan.width} cells "
+            f"({plan.cell_size_m:g} m), over the limit of {MAX_GRID_CELLS:,} cells; use a larger "
+            "cell_size_m or a smaller bbox_lonlat"
+        )
 
 
 def _dem_as_float(dem: _Raster) -> tuple[np.ndarray, int]:
@@ -557,7 +585,9 @@ def load_terrain(
 
     Raises RasterError (missing/unreadable file, no CRS, rasters that overlap on less than
     :data:`MIN_OVERLAP_FRACTION` of the smaller footprint, unknown class codes, all nodata,
-    fewer than 8x8 valid cells, implausible elevations) and InputError for bad parameters.
+    fewer than 8x8 valid cells, implausible elevations, a source raster over
+    :data:`MAX_SOURCE_CELLS`) and InputError for bad parameters (or a target grid over
+    :data:`MAX_GRID_CELLS`).
     """
     t0 = time.perf_counter()
     if grid_from not in ("auto", "dem", "landcover"):
@@ -579,6 +609,7 @@ def load_terrain(
     plan = _plan_grid(
         dem, lc, crs=crs, cell_size_m=cell_size_m, grid_from=grid_from, bbox_lonlat=bbox_lonlat
     )
+    _check_grid_size(plan)
     elev = _warp(z_src, dem, plan, Resampling.bilinear, np.float32, np.nan, np.nan)
     landcover = _landcover_on_grid(lc, leg, plan, elev, default_class)
     has_elev = np.isfinite(elev)

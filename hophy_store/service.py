@@ -40,7 +40,7 @@ from .updates import Block, Clear, Operator, Rain, Relabel, SetAgentFeasibility,
 
 __all__ = ["StoreService", "parse_update_request", "parse_sql_request", "info_key",
            "find_services", "resolve_map",
-           "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES"]
+           "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES", "MAX_SQL_REPLY_BYTES"]
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +48,8 @@ logger = logging.getLogger(__name__)
 MAX_UPDATE_REQUEST_BYTES = 1024 * 1024
 #: Ceiling on one SQL request.
 MAX_SQL_REQUEST_BYTES = 64 * 1024
+#: Ceiling on the result of one SQL request (Arrow bytes, checked before it is encoded).
+MAX_SQL_REPLY_BYTES = 64 * 1024 * 1024
 #: Most change sets one changelog reply carries; older followers load a snapshot instead.
 MAX_CHANGELOG_ENTRIES = 2000
 
@@ -416,7 +418,7 @@ class StoreService:
         assert self.store is not None
         query, rows, secs = parse_sql_request(request, max_rows=self.sql_max_rows,
                                               timeout_s=self.sql_timeout_s)
-        tab = self.store.sql(query, max_rows=rows, timeout_s=secs)
+        tab = self.store.sql(query, max_rows=rows, timeout_s=secs, max_bytes=MAX_SQL_REPLY_BYTES)
         out = {"columns": tab.column_names,
                "rows": [_json_value(list(r.values())) for r in tab.to_pylist()]}
         return json.dumps(out).encode()

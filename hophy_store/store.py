@@ -238,15 +238,16 @@ class Store:
 
     # -- SQL ---------------------------------------------------------------------------------
     def sql(self, query: str, params: Sequence[Any] | None = None, *, max_rows: int = 100_000,
-            timeout_s: float = 30.0) -> pa.Table:
+            timeout_s: float = 30.0, max_bytes: int | None = None) -> pa.Table:
         """Run one read-only SELECT and return its rows as an Arrow table.
 
         Anything but a single SELECT (writes, DDL, PRAGMA, several statements) raises
-        ``ReadOnlyError``; more than ``max_rows`` rows or ``timeout_s`` raise ``InputError``.
+        ``ReadOnlyError``; more than ``max_rows`` rows, more than ``max_bytes`` bytes of
+        results (None: no byte limit) or ``timeout_s`` raise ``InputError``.
         """
         with self._lock:
             return run_read_only(self._require_open(), query, params, max_rows=max_rows,
-                                 timeout_s=timeout_s)
+                                 timeout_s=timeout_s, max_bytes=max_bytes)
 
     def transaction(self) -> "_Transaction":
         """``with store.transaction() as con:`` — commit on success, roll back on error."""
@@ -277,7 +278,8 @@ class _Transaction:
 
 
 def run_read_only(con: duckdb.DuckDBPyConnection, query: str, params: Sequence[Any] | None = None,
-                  *, max_rows: int = 100_000, timeout_s: float = 30.0) -> pa.Table:
+                  *, max_rows: int = 100_000, timeout_s: float = 30.0,
+                  max_bytes: int | None = None) -> pa.Table:
     """Run a single SELECT statement with a row and time limit (see :meth:`Store.sql`)."""
     if not isinstance(query, str) or not query.strip():
         raise InputError("empty SQL: pass one SELECT statement, e.g. \"SELECT count(*) FROM gsnodes\"")
@@ -309,6 +311,9 @@ def run_read_only(con: duckdb.DuckDBPyConnection, query: str, params: Sequence[A
         timer.cancel()
     if tab.num_rows > max_rows:
         raise InputError(f"query returned more than {max_rows} rows; add a LIMIT or aggregate")
+    if max_bytes is not None and tab.nbytes > max_bytes:
+        raise InputError(f"query returned {tab.nbytes} bytes, over the limit of {max_bytes}; "
+                         "select fewer or smaller columns")
     return tab
 
 
@@ -339,7 +344,8 @@ def create_store(path: str | os.PathLike, terrain: Terrain, hierarchy: Hierarchy
         os.replace(tmp, path)
     except duckdb.Error as exc:
         _remove_db(tmp)
-        raise StoreError(f"could not write store {path}: {exc}") from exc
+        raise StoreError(f"could not write store {path}: {exc}; check free disk space and "
+                         "folder permissions") from exc
     except OSError as exc:
         _remove_db(tmp)
         raise StoreError(f"could not write store {path}: {exc.strerror or exc}; "
@@ -530,10 +536,38 @@ def open_store(path: str | os.PathLike, *, write: bool = False) -> Store:
         raise StoreError(f"{path} is not a readable DuckDB store: {exc}") from None
     try:
         _check_schema(con, path)
+        _check_complete(con, path)
+        store = Store(path, con, writable=write)
+        store.map_info  # read now: a damaged file fails here, not in the middle of a command
+    except duckdb.Error as exc:
+        con.close()
+        raise StoreError(f"{path} is not a readable DuckDB store (damaged or truncated?): "
+                         f"{exc}; rebuild it or restore a copy") from None
     except BaseException:
         con.close()
         raise
-    return Store(path, con, writable=write)
+    return store
+
+
+_DB_HEADER_BYTES = 3 * 4096  # DuckDB's main header and its two database headers
+
+
+def _check_complete(con: duckdb.DuckDBPyConnection, path: Path) -> None:
+    """Refuse a file shorter than the blocks its header declares (a truncated copy or
+    download), which DuckDB itself opens and only fails on when a missing block is read.
+    Skipped while a WAL is pending: replaying it may allocate blocks not yet on disk."""
+    if path.with_name(path.name + ".wal").exists():
+        return
+    rows = con.execute("SELECT block_size, total_blocks FROM pragma_database_size()").fetchall()
+    if not rows:
+        return
+    block_size, total_blocks = (int(v) for v in rows[0])
+    need = _DB_HEADER_BYTES + block_size * total_blocks
+    have = path.stat().st_size
+    if have < need:
+        raise StoreError(f"{path} is truncated: {have} bytes where its header declares "
+                         f"{total_blocks} blocks of {block_size} bytes ({need} bytes); "
+                         "rebuild it or restore a complete copy")
 
 
 def _check_schema(con: duckdb.DuckDBPyConnection, path: Path) -> None:
