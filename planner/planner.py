@@ -127,10 +127,21 @@ class Planner:
 
     def build_landmarks(self, n: int | None = None, *, progress: bool = False,
                         save: bool = False) -> Landmarks:
-        """Compute ALT landmark tables on the current costs (whole grid); ``save`` writes
-        them beside the store for later planners (as-built context only)."""
-        self.costs.ensure_all()
-        lm = Landmarks.build(self.costs.costs, self.grid.shape, n=n or self.config.landmarks or 16,
+        """Compute ALT landmark tables on the as-built (dry, unblocked) costs of the whole grid.
+
+        Rain and blockage only raise costs, so the tables stay admissible in every context
+        this planner can reach except after a relabel (which drops them).  ``save`` writes them
+        beside the store for later planners."""
+        if self._relabelled:
+            raise InputError("this store has committed relabels: landmark tables from its "
+                             "as-built costs could overestimate; rebuild the store to use them")
+        dry = self._dry_inputs()
+        if dry is self.inputs:
+            self.costs.ensure_all()
+            costs = self.costs.costs
+        else:
+            costs = self.model.directed_costs(dry, self.agent).reshape(8, -1)
+        lm = Landmarks.build(costs, self.grid.shape, n=n or self.config.landmarks or 16,
                              progress=progress)
         self.landmarks = lm
         if save:
@@ -140,6 +151,14 @@ class Planner:
 
             save_landmarks(self.store_path, self.agent.name, lm, self._stamp())
         return lm
+
+    def _dry_inputs(self) -> CellInputs:
+        """The cost inputs of the as-built context (the current ones when they are that)."""
+        inp = self.inputs
+        if (inp.friction == 1.0).all() and not inp.blocked.any():
+            return inp
+        return replace(inp, friction=np.ones_like(inp.friction),
+                       blocked=np.zeros_like(inp.blocked))
 
     # -- change sets ----------------------------------------------------------------------------
     @property
@@ -193,7 +212,8 @@ class Planner:
         self.abstract.update_rates(self.model, self.inputs, rate_nodes)
         self.abstract.refresh()
         if relabel:
-            self.landmarks = None
+            self.landmarks = None  # relabels can lower costs below the tables' context
+            self._relabelled = True
         self.applied += 1
         return {"seq": cs.seq, "cells": int(cells.size), "tiles_dropped": dropped,
                 "nodes_reweighted": int(rate_nodes.size)}

@@ -109,3 +109,28 @@ def test_out_of_order_change_set_refused(store_copy):
         second = up.apply(Rain("medium"))
     with pytest.raises(InputError, match="does not follow"):
         p.apply(second)
+
+
+def test_landmarks_built_in_rain_stay_admissible_after_clear(store_copy):
+    """Tables are always computed on the as-built costs, so clearing rain (which lowers costs
+    again) cannot make them overestimate."""
+    from agents.costmodel import MLPCostModel
+    from hophy_store.store import open_store
+    from hophy_store.updates import Clear, Rain, Updater
+    from planner import Planner
+
+    model = MLPCostModel()
+    p = Planner(store_copy, model, "jackal", landmarks=None)
+    pairs = _pairs(p, 5, seed=21)
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Rain("medium")))
+        p.build_landmarks(4)
+        p.apply(up.apply(Clear("rain")))
+    plain = Planner(store_copy, model, "jackal", landmarks=None)
+    for s, g in pairs:
+        a = p.query(s, g, method="astar")
+        b = plain.query(s, g, method="astar")
+        assert a.status == b.status
+        if a.feasible:
+            assert a.cost == pytest.approx(b.cost, rel=1e-9)
