@@ -452,13 +452,20 @@ def demo(map_name: str, out_dir: str, n_pairs: int, as_json: bool) -> None:
         f"(max dcost {o['queries']['dry']['max_dcost_pct']} %); outputs in {out_dir}/"))
 
 
-from . import cli_bus  # noqa: E402  (serve, agent, update; --connect paths)
+def _register_commands() -> None:
+    """Attach the command groups that live in their own modules (service and agents, missions,
+    rendering, benchmarks)."""
+    from . import cli_bench, cli_bus, cli_mission, cli_render  # noqa: F401  (decorators attach)
 
-cli_bus.register(main)
-from . import cli_mission; cli_mission.register(main)  # noqa: E402,E702  (mission, bench mission)
+    cli_bus.register(main)
+    cli_mission.register(main)
 
-from . import cli_render  # noqa: E402,F401
 
 if __name__ == "__main__":  # pragma: no cover
-    main()
-from . import cli_bench  # noqa: E402,F401
+    # ``python -m agents.cli`` runs this file as a second module; run the canonical group,
+    # which the command modules attach to
+    from agents.cli import main as _canonical_main
+
+    _canonical_main()
+else:
+    _register_commands()

@@ -51,19 +51,3 @@ def render(store: str, out_path: str, layer: str, paths_file: str | None, seq: i
         f"wrote {o['out']} ({o['width_px']} x {o['height_px']} px, layer {o['layer']}, "
         f"{o['routes']} routes{', ' + '; '.join(o['notes']) if o['notes'] else ''}) "
         f"in {o['seconds']:.1f} s"))
-
-
-def _attach_to_script_group() -> None:
-    """Under ``python -m agents.cli`` the running group is ``__main__.main``, a second copy of
-    ``agents.cli.main``: give it the command too."""
-    import sys
-
-    script = sys.modules.get("__main__")
-    spec = getattr(script, "__spec__", None)
-    group = getattr(script, "main", None)
-    if spec is not None and spec.name == "agents.cli" and isinstance(group, click.Group) \
-            and group is not main and "render" not in group.commands:
-        group.add_command(render)
-
-
-_attach_to_script_group()

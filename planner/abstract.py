@@ -64,13 +64,12 @@ class AbstractGraph:
 
         per_m = costs / (DIR_LEN[:, None] * self.cell_size_m)
         per_m = per_m.reshape(8, n_out, SAMPLES_PER_NODE).transpose(1, 0, 2).reshape(n_out, -1)
-        per_m[~np.isfinite(per_m)] = np.nan
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                rate = np.nanmedian(per_m, axis=1)
+        finite = np.isfinite(per_m)
+        per_m[~finite] = np.nan
+        rate = np.full(n_out, np.inf)
+        some = finite.any(axis=1)  # all-NaN rows would warn: their rate stays inf
+        if some.any():
+            rate[some] = np.nanmedian(per_m[some], axis=1)
         lb_move, lb_m = model.lower_bound(self.agent)
         floor = lb_m + lb_move / (np.sqrt(2.0) * self.cell_size_m)
         rate = np.where(np.isfinite(rate), np.maximum(rate, floor), np.inf)

@@ -96,24 +96,12 @@ class TiledCosts:
         pad[:h, :w] = mask
         return pad.reshape(self.nty, t, self.ntx, t).any(axis=(1, 3))
 
-    def invalidate_cells(self, rows: np.ndarray, cols: np.ndarray) -> int:
-        """Drop the tiles holding these cells or any of their 8 neighbours (a move's cost depends
-        on both its ends).  Returns how many ready tiles were dropped."""
-        rows = np.asarray(rows, dtype=np.int64)
-        cols = np.asarray(cols, dtype=np.int64)
-        if rows.size == 0:
-            return 0
-        h, w = self.shape
-        keys = []
-        for dr in (-1, 0, 1):
-            ty = np.clip(rows + dr, 0, h - 1) // self.tile
-            for dc in (-1, 0, 1):
-                tx = np.clip(cols + dc, 0, w - 1) // self.tile
-                keys.append(ty * self.ntx + tx)
-        flat = np.unique(np.concatenate(keys))
-        ready = self.ready.reshape(-1)
-        was = int(ready[flat].sum())
-        ready[flat] = False
+    def invalidate_mask(self, mask: np.ndarray) -> int:
+        """Drop the tiles holding any cell of ``mask`` (bool (H, W)); returns how many ready
+        tiles were dropped.  The caller includes neighbours of changed cells in the mask."""
+        tiles = self.tiles_of(mask)
+        was = int((self.ready & tiles).sum())
+        self.ready &= ~tiles
         return was
 
     def invalidate_all(self) -> None:

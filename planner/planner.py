@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Sequence
 
+import cv2
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
@@ -108,7 +109,6 @@ class Planner:
         self._valid_flat = self.inputs.valid.ravel()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
-        self._node_cells: tuple[np.ndarray, np.ndarray] | None = None
         self.applied = 0
         self._use_landmarks = True
         self.queries = 0
@@ -188,46 +188,41 @@ class Planner:
                             t.landcover, h.label)
         self.snapshot = _replace(snap, seq=cs.seq, state=state, blocked_cell_ids=blocked)
         self.abstract.snap = self.snapshot
-        # cells whose cost inputs changed: nodes with a new friction, changed cells
+        # cells whose cost inputs changed (boolean masks: sets here can be the whole map)
+        node_flat = h.node_of_cell.reshape(-1)
+        changed = np.zeros(self.grid.n_cells, dtype=bool)
         fnodes = cs.nodes.ids["node_id"][cs.nodes.attribute == "friction_factor"].astype(np.int64)
-        changed = [self._cells_of(fnodes)]
         if len(fnodes):
+            hit = np.zeros(h.n_nodes + 1, dtype=bool)  # index -1 (invalid cells) stays False
+            hit[fnodes] = True
+            fcells = hit[node_flat]
             ff = state.friction_factor.astype(np.float32)
-            self.inputs.friction.reshape(-1)[changed[0]] = ff[h.node_of_cell.reshape(-1)[changed[0]]]
+            self.inputs.friction.reshape(-1)[fcells] = ff[node_flat[fcells]]
+            changed |= fcells
         bsel = cs.cells.attribute == "blocked"
         if bsel.any():
             ids = cs.cells.ids["cell_id"][bsel].astype(np.int64)
             self.inputs.blocked.reshape(-1)[ids] = cs.cells.new[bsel] != 0
-            changed.append(ids)
+            changed[ids] = True
         if relabel:
-            lsel = cs.cells.attribute == "landcover"
-            changed.append(cs.cells.ids["cell_id"][lsel].astype(np.int64))
-        cells = np.unique(np.concatenate(changed)) if changed else np.zeros(0, np.int64)
-        rows, cols = np.divmod(cells, self.grid.width)
-        dropped = self.costs.invalidate_cells(rows, cols)
-        # a move's cost depends on both ends: re-rate nodes of changed cells and of neighbours
-        near = _with_neighbours(rows, cols, self.grid.shape)
-        rate_nodes = np.unique(np.concatenate([fnodes, h.node_of_cell.reshape(-1)[near]]))
-        rate_nodes = rate_nodes[rate_nodes >= 0]
+            changed[cs.cells.ids["cell_id"][cs.cells.attribute == "landcover"]] = True
+        # a move's cost depends on both ends: the changed cells and their 8 neighbours
+        near = cv2.dilate(changed.reshape(self.grid.shape).view(np.uint8),
+                          np.ones((3, 3), np.uint8)).view(bool)
+        dropped = self.costs.invalidate_mask(near)
+        hit_nodes = np.zeros(h.n_nodes + 1, dtype=bool)
+        hit_nodes[node_flat[near.reshape(-1)]] = True
+        hit_nodes[fnodes] = True
+        rate_nodes = np.flatnonzero(hit_nodes[:h.n_nodes])
+        cells = changed
         self.abstract.update_rates(self.model, self.inputs, rate_nodes)
         self.abstract.refresh()
         if relabel:
             self.landmarks = None  # relabels can lower costs below the tables' context
             self._relabelled = True
         self.applied += 1
-        return {"seq": cs.seq, "cells": int(cells.size), "tiles_dropped": dropped,
+        return {"seq": cs.seq, "cells": int(cells.sum()), "tiles_dropped": dropped,
                 "nodes_reweighted": int(rate_nodes.size)}
-
-    def _cells_of(self, nodes: np.ndarray) -> np.ndarray:
-        if len(nodes) == 0:
-            return np.zeros(0, dtype=np.int64)
-        if self._node_cells is None:
-            from .kernels.graph import cells_by_node
-
-            self._node_cells = cells_by_node(self.snapshot.hierarchy.node_of_cell.reshape(-1),
-                                             self.snapshot.hierarchy.n_nodes)
-        indptr, cells = self._node_cells
-        return np.concatenate([cells[indptr[n]:indptr[n + 1]] for n in nodes])
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",
@@ -386,16 +381,6 @@ class Planner:
 _DIR_OF_STEP = np.full(9, -1, dtype=np.int64)
 for _k, (_dr, _dc) in enumerate(DIRS):
     _DIR_OF_STEP[(_dr + 1) * 3 + (_dc + 1)] = _k
-
-
-def _with_neighbours(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Flat ids of the cells and their 8-neighbours (clipped to the grid, unique)."""
-    h, w = shape
-    if rows.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    out = [np.clip(rows + dr, 0, h - 1) * w + np.clip(cols + dc, 0, w - 1)
-           for dr in (-1, 0, 1) for dc in (-1, 0, 1)]
-    return np.unique(np.concatenate(out))
 
 
 def _ms(t0: float) -> float:

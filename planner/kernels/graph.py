@@ -156,23 +156,3 @@ def sample_cells_per_node(node_of_cell: np.ndarray, n_nodes: int, per_node: int,
                 out[k, j] = i
         seen[k] = s + 1
     return out
-
-
-@nb.njit(cache=True)
-def cells_by_node(node_of_cell: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """CSR index node -> its flat cell ids (a counting sort; cells ascending per node)."""
-    indptr = np.zeros(n_nodes + 1, dtype=np.int64)
-    for i in range(node_of_cell.shape[0]):
-        k = node_of_cell[i]
-        if k >= 0:
-            indptr[k + 1] += 1
-    for k in range(n_nodes):
-        indptr[k + 1] += indptr[k]
-    fill = indptr[:-1].copy()
-    cells = np.empty(indptr[n_nodes], dtype=np.int64)
-    for i in range(node_of_cell.shape[0]):
-        k = node_of_cell[i]
-        if k >= 0:
-            cells[fill[k]] = i
-            fill[k] += 1
-    return indptr, cells
