@@ -109,9 +109,12 @@ def test_infeasible_assignments_never_chosen():
 
 def test_local_search_helps_on_a_larger_instance():
     travel, r, service, feas = _synthetic(5, 40, 11)
-    plain = solve_ga(travel, r, service, feas, GAConfig(runs=2, local_search=False))
-    ls = solve_ga(travel, r, service, feas, GAConfig(runs=2, local_search=True))
+    plain = solve_ga(travel, r, service, feas,
+                     GAConfig(runs=2, local_search=False, greedy_seed=False))  # the paper's GA
+    ls = solve_ga(travel, r, service, feas, GAConfig(runs=2, local_search=True, greedy_seed=False))
+    full = solve_ga(travel, r, service, feas, GAConfig(runs=2))
     assert ls.makespan_s < plain.makespan_s
+    assert full.makespan_s < plain.makespan_s
 
 
 # ----------------------------------------------------------------------------- matrices

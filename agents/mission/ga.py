@@ -18,7 +18,9 @@ the rest are children of binary-tournament parents, crossed with probability ``c
 (one of: move a task to another feasible agent, swap two tasks in the order, reverse a stretch
 of the order).  ``local_search`` improves each run's final best by first-improvement moves
 (relocate a task to any position of any feasible agent, swap two tasks between agents,
-reverse a stretch of one route) until none improves the (makespan, sum) pair; with
+reverse a stretch of one route) until none improves the (makespan, sum) pair.  With
+``greedy_seed`` one initial individual per run is built by cheapest insertion (tasks in a random
+order per run) rather than at random.  With
 ``ls_every = k`` the generation's best is also improved every ``k`` iterations (a memetic
 step: the improved individual stays in the population and breeds).
 """
@@ -55,6 +57,9 @@ class GAConfig:
     #: also improve the best individual by local search every this many iterations (0: only
     #: each run's final best); the improved individual replaces it in the population
     ls_every: int = 10
+    #: one individual of each run's initial population is built by greedy insertion (tasks
+    #: in a random order per run) instead of at random
+    greedy_seed: bool = True
 
     def __post_init__(self) -> None:
         if self.population < 2:
@@ -297,6 +302,50 @@ def _local_search(assign, order, travel, ret, service, feasible):
     return _from_routes(routes, lens, order.shape[0])
 
 
+# ----------------------------------------------------------------------------- greedy seed
+
+
+@njit(cache=True)
+def _greedy_insertion(travel, ret, service, feasible, order_in):
+    """Insert tasks (in ``order_in``) one by one where the (makespan, sum) pair grows least."""
+    A = travel.shape[0]
+    N = service.shape[0]
+    routes = np.empty((A, N), dtype=np.int64)
+    lens = np.zeros(A, dtype=np.int64)
+    t = np.zeros(A)
+    buf = np.empty(N, dtype=np.int64)
+    best_buf = np.empty(N, dtype=np.int64)
+    for p in range(N):
+        j = order_in[p]
+        bm = np.inf
+        bs = np.inf
+        ba = -1
+        bt = 0.0
+        for a in range(A):
+            if not feasible[a, j]:
+                continue
+            n = lens[a]
+            for q in range(n + 1):
+                k = 0
+                for i in range(n + 1):
+                    if i == q:
+                        buf[k] = j
+                        k += 1
+                    if i < n:
+                        buf[k] = routes[a, i]
+                        k += 1
+                ta = _route_time(a, buf, n + 1, travel, ret, service)
+                m = max(_max_except(t, a, a), ta)
+                s = t.sum() - t[a] + ta
+                if ba < 0 or _better(m, s, bm, bs):
+                    bm, bs, ba, bt = m, s, a, ta
+                    best_buf[:n + 1] = buf[:n + 1]
+        routes[ba, :lens[ba] + 1] = best_buf[:lens[ba] + 1]
+        lens[ba] += 1
+        t[ba] = bt
+    return _from_routes(routes, lens, N)
+
+
 # ----------------------------------------------------------------------------- GA
 
 
@@ -367,7 +416,7 @@ def _tournament(ms, ss):
 
 @njit(cache=True)
 def _ga_run(travel, ret, service, feasible, pop, iters, n_elite, p_cx, p_mut, seed, ls,
-            ls_every):
+            ls_every, seeded):
     np.random.seed(seed)
     A = travel.shape[0]
     N = service.shape[0]
@@ -379,6 +428,8 @@ def _ga_run(travel, ret, service, feasible, pop, iters, n_elite, p_cx, p_mut, se
         for j in range(N):
             assigns[i, j] = _random_feasible(feasible, j)
         orders[i] = np.random.permutation(N)
+        if i == 0 and seeded:
+            assigns[0], orders[0] = _greedy_insertion(travel, ret, service, feasible, orders[0])
         ms[i], ss[i] = _score(_agent_times(assigns[i], orders[i], travel, ret, service, A))
     history = np.empty(iters + 1)
     new_a = np.empty_like(assigns)
@@ -480,7 +531,7 @@ def solve_ga(travel: np.ndarray, ret: np.ndarray, service: np.ndarray, feasible:
     for r in range(cfg.runs):
         a, o, hist = _ga_run(travel, ret, service, feasible, cfg.population, cfg.iterations,
                              cfg.n_elite, cfg.crossover, cfg.mutation, cfg.seed + r,
-                             cfg.local_search, cfg.ls_every)
+                             cfg.local_search, cfg.ls_every, cfg.greedy_seed)
         t = _agent_times(a, o, travel, ret, service, A)
         m, s = float(t.max()), float(t.sum())
         per_run.append(m)
