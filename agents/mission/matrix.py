@@ -145,15 +145,23 @@ def refine_pairs(planner: Any, m: TravelMatrices, pairs: Sequence[tuple[int, int
         return m
     planner.costs.ensure_all()
     costs_cm = np.ascontiguousarray(planner.costs.costs.T)
+    targets = {i: np.asarray(sorted(set(tj)), dtype=np.int64) for i, tj in by_src.items()}
+    # distinct source points may share a cell: one search per cell, to all its targets
+    cell_tg: dict[int, set[int]] = {}
+    for i, tg in targets.items():
+        cell_tg.setdefault(int(flat_pts[i]), set()).update(int(j) for j in tg)
+    order = {c: np.asarray(sorted(tg), dtype=np.int64) for c, tg in cell_tg.items()}
+    res = _run_jobs(costs_cm, planner.grid.shape,
+                    [(c, flat_pts[tg]) for c, tg in order.items()], threads, None)
     entries = []
-    exp = 0
-    for i, tj in by_src.items():
-        tgt = np.asarray(sorted(set(tj)), dtype=np.int64)
-        res = _run_sources(costs_cm, planner.grid.shape, flat_pts[i:i + 1], flat_pts[tgt], 1,
-                           None)
-        indptr, cells, e = res[int(flat_pts[i])]
-        entries.append((i, tgt, indptr, cells))
-        exp += e
+    for i, tg in targets.items():
+        c = int(flat_pts[i])
+        indptr, cells, _ = res[c]
+        pos = np.searchsorted(order[c], tg)
+        sub_ptr = np.concatenate([[0], np.cumsum(indptr[pos + 1] - indptr[pos])]).astype(np.int64)
+        sub = np.concatenate([cells[indptr[p]:indptr[p + 1]] for p in pos])
+        entries.append((i, tg, sub_ptr, sub))
+    exp = sum(r[2] for r in res.values())
     fresh = _assemble(planner, m.points_rc, m.n_depots, entries, exp, t0)
     return _merge(m, fresh, [(i, int(j)) for i, tgt, _, _ in entries for j in tgt])
 
@@ -192,15 +200,26 @@ def _run_sources(costs_cm: np.ndarray, shape: tuple[int, int], src_cells: np.nda
                  target_cells: np.ndarray, threads: int,
                  progress: Callable[[int], None] | None,
                  ) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
-    """One :func:`dijkstra_targets` per source cell (``threads`` at once): cell ->
-    ``(indptr, cells, expansions)`` of the traced paths to every target."""
+    """One :func:`dijkstra_targets` per distinct source cell to the same targets:
+    cell -> ``(indptr, cells, expansions)`` of the traced paths to every target."""
+    jobs = [(int(c), target_cells) for c in np.unique(src_cells)]
+    return _run_jobs(costs_cm, shape, jobs, threads, progress)
+
+
+def _run_jobs(costs_cm: np.ndarray, shape: tuple[int, int],
+              jobs: list[tuple[int, np.ndarray]], threads: int,
+              progress: Callable[[int], None] | None,
+              ) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+    """Searches ``(source cell, its target cells)``, ``threads`` at once, one workspace per
+    thread: source cell -> ``(indptr, cells, expansions)``."""
     h, w = shape
     width, hi = _width(costs_cm.T)
     no_mask = np.empty(0, dtype=np.uint8)
     local = threading.local()
     results: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
 
-    def run(src_cell: int) -> None:
+    def run(job: tuple[int, np.ndarray]) -> None:
+        src_cell, target_cells = job
         ws = getattr(local, "ws", None)
         if ws is None:
             ws = local.ws = MatrixWorkspace(h * w)
@@ -212,13 +231,12 @@ def _run_sources(costs_cm: np.ndarray, shape: tuple[int, int], src_cells: np.nda
         if progress is not None:
             progress(1)
 
-    cells = [int(c) for c in np.unique(src_cells)]
-    if threads <= 1 or len(cells) <= 1:
-        for c in cells:
-            run(c)
+    if threads <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            run(job)
     else:
         with ThreadPoolExecutor(max_workers=threads) as pool:
-            list(pool.map(run, cells))
+            list(pool.map(run, jobs))
     return results
 
 
