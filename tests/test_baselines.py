@@ -126,10 +126,16 @@ def test_baseline_finds_scored_paths(planner, method):
 def test_prm_refinement_never_worse_than_its_roadmap(planner):
     from planner import baselines
 
+    checked = 0
     for s, g in PAIRS:
         p = baselines.plan(planner, "prm", s, g)
         assert p.feasible
-        assert p.cost <= p.stats["roadmap_cost"] * (1 + 1e-9)
+        if p.stats["roadmap_feasible"]:  # the roadmap path itself is in the corridor
+            assert p.cost <= p.stats["roadmap_true_cost"] * (1 + 1e-9)
+            checked += 1
+        else:
+            assert p.stats["roadmap_true_cost"] is None
+    assert checked >= 1
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -222,9 +228,11 @@ def _harness():
     return harness
 
 
-def test_harness_smoke(tmp_path):
+def test_harness_smoke(tmp_path, catalog_store):
     """paths + init on gardiner with 3 pairs: tables, JSON and the figure are written."""
     h = _harness()
+    (tmp_path / "stores").mkdir()
+    shutil.copy(catalog_store, tmp_path / "stores" / "gardiner.duckdb")  # skip the build
     opts = h.RunOptions(maps=("gardiner",), pairs=3, out=tmp_path, scale=0.05)
     res = h.run(("paths", "init"), opts, echo=lambda _m: None)
     paths = json.loads((tmp_path / "paths.json").read_text())["results"][0]

@@ -1,12 +1,15 @@
 """2-stage PRM + A* (after Zheng et al. 2024): a probabilistic roadmap, then pixel refinement.
 
 Stage 1: a roadmap of seeded uniform samples on free cells, each joined to its ``k`` nearest
-samples by straight raster segments scored cell by cell in both directions (a direction whose
-segment crosses an infeasible move is no edge); a query links the start to its ``k`` nearest
+samples by straight raster segments checked and scored cell by cell in both directions: a
+segment through a cell the agent cannot occupy is no edge; along the others each move costs its
+directed cost, an infeasible move ``infeasible_factor`` x the median move cost (stage 1 is a
+guide: on steep maps almost every straight segment crosses some infeasible move, and a roadmap
+of strictly feasible segments falls apart).  A query links the start to its ``k`` nearest
 samples, those of the goal to the goal, and takes the roadmap's shortest path.  Stage 2: the
 roadmap path is dilated into a corridor of ``corridor_radius`` cells and exact directed pixel
-A* (:func:`planner.search.astar`, octile bound) runs inside it.  The roadmap path lies in the
-corridor, so stage 2 always succeeds when stage 1 did.
+A* (:func:`planner.search.astar`, octile bound) runs inside it; no feasible path inside the
+corridor is a failure (NO_PATH), as in the two-stage method.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class PRMConfig:
     max_samples: int = 100_000
     k: int = 15
     corridor_radius: int = 24
+    infeasible_factor: float = 20.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -55,6 +59,8 @@ class PRMConfig:
             raise InputError(f"k must be >= 1, got {self.k}")
         if self.corridor_radius < 1:
             raise InputError(f"corridor_radius must be >= 1 cell, got {self.corridor_radius}")
+        if not self.infeasible_factor > 0:
+            raise InputError(f"infeasible_factor must be > 0, got {self.infeasible_factor}")
 
     def n_samples(self, n_free: int) -> int:
         if self.samples:
@@ -104,14 +110,23 @@ class PRMRoadmap:
         """Re-score every roadmap edge on the planner's current costs; returns seconds."""
         t0 = time.perf_counter()
         costs = C.full_costs(planner)
-        w = C.segments_cost(costs, self.width, self.nodes[self._edge_src],
-                            self.nodes[self._edge_dst])
+        self._free = np.zeros(planner.grid.n_cells, dtype=np.uint8)
+        self._free[C.free_cells(planner)] = 1
+        finite = costs[np.isfinite(costs)]
+        step = max(1, finite.size // 200_000)
+        self.penalty = float(self.config.infeasible_factor * np.median(finite[::step]))
+        w = self._guide(costs, self.nodes[self._edge_src], self.nodes[self._edge_dst])
         ok = np.isfinite(w)
         self.indptr, self.indices, self.weights = C.csr(
             len(self.nodes), self._edge_src[ok], self._edge_dst[ok], w[ok])
         self.n_edges = int(ok.sum())
         self.stamp = C.cost_stamp(planner)
         return time.perf_counter() - t0
+
+    def _guide(self, costs: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        src = np.ascontiguousarray(src, dtype=np.int64)
+        dst = np.ascontiguousarray(dst, dtype=np.int64)
+        return K.segments_guide_cost(costs, self.width, self._free, src, dst, self.penalty)
 
     def _links(self, costs: np.ndarray, rc: tuple[int, int], out: bool
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -120,12 +135,13 @@ class PRMRoadmap:
         nb = np.atleast_1d(np.asarray(nb, dtype=np.int64))
         here = np.tile(np.asarray(rc, dtype=np.int64), (len(nb), 1))
         if out:
-            return nb, C.segments_cost(costs, self.width, here, self.nodes[nb])
-        return nb, C.segments_cost(costs, self.width, self.nodes[nb], here)
+            return nb, self._guide(costs, here, self.nodes[nb])
+        return nb, self._guide(costs, self.nodes[nb], here)
 
     def roadmap_route(self, planner: "Planner", s: tuple[int, int], g: tuple[int, int]
                       ) -> tuple[float, np.ndarray]:
-        """Stage 1: (cost, waypoints start..goal) on the roadmap; (+inf, empty) if none."""
+        """Stage 1: (guide cost, waypoints start..goal) on the roadmap; (+inf, empty) if
+        none."""
         if self.stamp != C.cost_stamp(planner):
             self.reweight(planner)
         costs = C.full_costs(planner)
@@ -133,7 +149,7 @@ class PRMRoadmap:
         dst, dst_cost = self._links(costs, g, out=False)
         total, route = K.graph_route(self.indptr, self.indices, self.weights, src, src_cost,
                                      dst, dst_cost)
-        direct = C.segment_cost(costs, self.width, s, g)
+        direct = float(self._guide(costs, np.array([s]), np.array([g]))[0])
         if not (np.isfinite(total) or np.isfinite(direct)):
             return np.inf, np.zeros((0, 2), dtype=np.int64)
         if direct <= total:
@@ -153,6 +169,7 @@ class PRMRoadmap:
         # the drawn segments are inside the pen; keep their cells in for certain
         cells = C.waypoint_cells(waypoints)
         m2[cells[:, 0], cells[:, 1]] = True
+        self._last_cells = cells
         self._mask_bbox = bbox
         return self._mask, int(m2[r0:r1, c0:c1].sum())
 
@@ -169,8 +186,24 @@ class PRMRoadmap:
                     cell_size_m=planner.grid.cell_size_m, lower_bound=planner.lower_bound,
                     mask=mask)
         stats["corridor_cells"] = n_corridor
-        if res.status != "EXACT":  # cannot happen: the roadmap path lies in the corridor
-            cells = C.waypoint_cells(wp)
+        roadmap_true = _true_cost(C.full_costs(planner), self.width, self._last_cells)
+        stats["roadmap_feasible"] = bool(np.isfinite(roadmap_true))
+        stats["roadmap_true_cost"] = roadmap_true if np.isfinite(roadmap_true) else None
+        if res.status != "EXACT":
             stats["refine_status"] = res.status
-            return C.path_from_cells(planner, cells, METHOD, t0, stats)
+            return C.no_path(planner, METHOD, t0, "no feasible path inside the corridor around "
+                             "the roadmap route (a pixel path may still exist)", stats,
+                             res.expansions)
         return C.path_from_cells(planner, res.cells, METHOD, t0, stats, res.expansions)
+
+
+def _true_cost(costs: np.ndarray, width: int, cells: np.ndarray) -> float:
+    """Sum of the directed move costs along ``cells`` (+inf if one is infeasible)."""
+    if len(cells) < 2:
+        return 0.0
+    d = np.diff(cells, axis=0)
+    k = _DIR_OF_STEP[(d[:, 0] + 1) * 3 + (d[:, 1] + 1)]
+    return float(costs[k, cells[:-1, 0] * width + cells[:-1, 1]].astype(np.float64).sum())
+
+
+_DIR_OF_STEP = K._DIR_OF_STEP

@@ -55,6 +55,54 @@ def segment_cost(costs: np.ndarray, w: int, r0: int, c0: int, r1: int, c1: int) 
 
 
 @njit(cache=True)
+def segment_guide_cost(costs: np.ndarray, w: int, free: np.ndarray, r0: int, c0: int, r1: int,
+                       c1: int, penalty: float) -> float:
+    """A guide cost of the Bresenham line: +inf if it crosses a cell that is not ``free``
+    (uint8 per flat cell), else the directed move costs with each infeasible move charged
+    ``penalty`` instead."""
+    dr = abs(r1 - r0)
+    dc = abs(c1 - c0)
+    sr = 1 if r1 > r0 else -1
+    sc = 1 if c1 > c0 else -1
+    err = dc - dr
+    r = r0
+    c = c0
+    if free[r * w + c] == 0:
+        return np.inf
+    total = 0.0
+    while r != r1 or c != c1:
+        e2 = 2 * err
+        mr = 0
+        mc = 0
+        if e2 > -dr:
+            err -= dr
+            mc = sc
+        if e2 < dc:
+            err += dc
+            mr = sr
+        k = _DIR_OF_STEP[(mr + 1) * 3 + (mc + 1)]
+        v = costs[k, r * w + c]
+        total += v if v < np.inf else penalty
+        r += mr
+        c += mc
+        if free[r * w + c] == 0:
+            return np.inf
+    return total
+
+
+@njit(cache=True, parallel=True)
+def segments_guide_cost(costs: np.ndarray, w: int, free: np.ndarray, src_rc: np.ndarray,
+                        dst_rc: np.ndarray, penalty: float) -> np.ndarray:
+    """:func:`segment_guide_cost` of ``src_rc[i] -> dst_rc[i]`` for every i (float64)."""
+    m = src_rc.shape[0]
+    out = np.empty(m, dtype=np.float64)
+    for i in prange(m):
+        out[i] = segment_guide_cost(costs, w, free, src_rc[i, 0], src_rc[i, 1], dst_rc[i, 0],
+                                    dst_rc[i, 1], penalty)
+    return out
+
+
+@njit(cache=True)
 def segment_cells(r0: int, c0: int, r1: int, c1: int) -> np.ndarray:
     """``(n, 2)`` int64 cells of the Bresenham line from (r0, c0) to (r1, c1), both ends
     included; consecutive cells are 8-neighbours."""
