@@ -299,7 +299,6 @@ def test_hophy_serve_sigkilled_at_random_moments_during_updates(store_path, gard
     service carries on from the last committed seq."""
     from hophy_store.service import parse_update_request
     from hophy_store.updates import Updater
-    from hophy_store.weather import WEATHER_CODE
 
     ep = free_tcp_endpoint()
     cfg = BusConfig(mode="client", connect=(ep,))
@@ -334,7 +333,7 @@ def test_hophy_serve_sigkilled_at_random_moments_during_updates(store_path, gard
             last = level
         if committed:
             # whole: every GSNode carries the weather of the last committed rain
-            assert set(st["nodes"]["weather"]) == {WEATHER_CODE[last]}
+            assert set(st["nodes"]["weather"]) == {last}
     assert committed >= 1, "no update committed in five tries: kill later"
     with open_store(store_path, write=True) as s:  # the next writer continues the sequence
         Updater(s).apply(parse_update_request({"op": "clear"}))

@@ -636,8 +636,8 @@ def test_service_with_usrpwd_keeps_out_peers_without_credentials(tmp_path, catal
                 assert r.returncode == 0, r.stderr
                 assert json.loads(r.stdout)["seq"] == 1
                 assert ag.wait_for_seq(1, 20)
-                r = hophy("update", str(store), "rain", "--level", "medium", "--connect", ep,
-                          "--timeout", "2")
+                r = cli("update", str(store), "rain", "--level", "medium", "--connect", ep,
+                        "--timeout", "2")
                 one_clear_line(r, "credentials")
                 time.sleep(0.5)
             finally:
