@@ -1,36 +1,108 @@
-"""The main job on the shipped data: build, query against the oracle, rain, block, replan."""
+"""The main job on the shipped data.
+
+Build the store; answer a batch of queries with HOPHY and with full-grid pixel A*; plan a
+small heterogeneous mission; start the store service and two agent processes that follow it
+over Zenoh; apply light rain and a blockage through the service and let the agents replan;
+write a summary, GeoJSON routes and pictures.  Child processes are stopped on exit and on
+Ctrl-C.
+"""
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from hophy_store.errors import HophyError
 
-def _box_around(grid, r: int, c: int, half: int):
-    from shapely.geometry import box
 
-    r0, r1 = max(r - half, 0), min(r + half, grid.height - 1)
-    c0, c1 = max(c - half, 0), min(c + half, grid.width - 1)
-    x0, y0 = grid.cell_to_map(np.array([r1]), np.array([c0]))
-    x1, y1 = grid.cell_to_map(np.array([r0]), np.array([c1]))
-    return box(float(x0[0]), float(y0[0]), float(x1[0]), float(y1[0]))
+class DemoError(HophyError, RuntimeError):
+    """A demo step failed (a child process did not start, an agent did not follow)."""
+
+
+def _box_lonlat(grid, r: int, c: int, half: int) -> dict[str, Any]:
+    """A GeoJSON polygon (lon/lat) around cell (r, c)."""
+    from rasterio.warp import transform
+
+    r0, r1 = max(r - half, 0), min(r + half + 1, grid.height)
+    c0, c1 = max(c - half, 0), min(c + half + 1, grid.width)
+    a, b, cc, d, e, f = grid.transform
+    xs = [a * c0 + cc, a * c1 + cc, a * c1 + cc, a * c0 + cc]
+    ys = [e * r0 + f, e * r0 + f, e * r1 + f, e * r1 + f]
+    lon, lat = transform(grid.crs, "EPSG:4326", xs, ys)
+    ring = [[float(x), float(y)] for x, y in zip(lon, lat)]
+    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+
+
+class _Child:
+    """A ``hophy`` subprocess that prints one JSON line when it is ready."""
+
+    def __init__(self, args: list[str], log_path: Path, timeout_s: float = 60.0) -> None:
+        self.args = args
+        self.log = open(log_path, "w")
+        self.proc = subprocess.Popen([sys.executable, "-m", "agents.cli", *args],
+                                     stdout=subprocess.PIPE, stderr=self.log, text=True,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        deadline = time.monotonic() + timeout_s
+        line = ""
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if line.strip().startswith("{"):
+                self.ready = json.loads(line)
+                return
+            if self.proc.poll() is not None:
+                break
+        self.stop()
+        raise DemoError(f"`hophy {' '.join(args)}` did not start (see {log_path})")
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.log.close()
+
+
+def _batch(planner, pairs, label: str, log: Callable[[str], None]) -> dict[str, Any]:
+    """HOPHY and the plain pixel A* oracle on the same pairs and costs."""
+    rows = [(planner.query(s, g, method="astar", heuristic="octile"), planner.query(s, g))
+            for s, g in pairs]
+    both = [(o, q) for o, q in rows if o.feasible and q.feasible]
+    d = [100 * (q.cost - o.cost) / o.cost for o, q in both]
+    om = float(np.median([o.query_ms for o, _ in rows]))
+    hm = float(np.median([q.query_ms for _, q in rows]))
+    res = {"context": label, "pairs": len(rows), "with_path": len(both),
+           "oracle_median_ms": round(om, 2), "hophy_median_ms": round(hm, 2),
+           "speedup": round(om / max(hm, 1e-9), 1),
+           "max_dcost_pct": round(max(d), 6) if d else None}
+    log(f"  {label:<18} {len(both)}/{len(rows)} paths, pixel A* {om:.1f} ms, HOPHY {hm:.1f} ms "
+        f"({res['speedup']}x), max dcost {res['max_dcost_pct']} %")
+    return {**res, "rows": rows}
 
 
 def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
              log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run the demo on one shipped map and write ``summary.json`` and ``routes.geojson``."""
+    """Run the demo on one shipped map; returns the summary also written to ``summary.json``."""
+    from hophy_store.bus_config import BusConfig, free_tcp_endpoint
     from hophy_store.pipeline import build
-    from hophy_store.store import open_store
-    from hophy_store.updates import Block, Rain, Updater
     from planner import Planner
     from planner.pairs import stratified_pairs
 
     from .cli import _prepare
+    from .cli_bus import apply_request
+    from .cli_mission import run_mission
     from .costmodel import MLPCostModel
+    from .process import AgentClient, StatusWatcher
     from .vehicles import load_catalog
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -38,68 +110,128 @@ def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
     t0 = time.perf_counter()
     rep = build(store, map_name=map_name, agents=list(load_catalog().values()), overwrite=True,
                 log=log)
-    log(f"landmark tables for each agent …")
+    log("landmark tables for each agent …")
     lm_s = _prepare(str(store), None, 16, progress=False)
     model = MLPCostModel()
-    hophy = Planner(store, model, "jackal")
-    ok = hophy.inputs.valid & np.isin(hophy.inputs.landcover, hophy.agent.allowed_codes)
+    planner = Planner(store, model, "jackal")
+    ok = planner.inputs.valid & np.isin(planner.inputs.landcover, planner.agent.allowed_codes)
     pairs = [((int(a), int(b)), (int(c), int(d)))
              for a, b, c, d in stratified_pairs(ok, n_pairs, seed)]
-    hophy.query(*pairs[0])
-    hophy.query(*pairs[0], method="astar", heuristic="octile")
+    planner.query(*pairs[0])  # compile / load kernels outside the timings
+    planner.query(*pairs[0], method="astar", heuristic="octile")
+    log(f"queries on {map_name} (HOPHY vs full-grid pixel A*, same costs):")
+    dry = _batch(planner, pairs, "dry", log)
 
-    def batch(label: str) -> dict[str, Any]:
-        rows = []
-        for s, g in pairs:
-            o = hophy.query(s, g, method="astar", heuristic="octile")
-            q = hophy.query(s, g)
-            rows.append((o, q))
-        both = [(o, q) for o, q in rows if o.feasible and q.feasible]
-        d = [100 * (q.cost - o.cost) / o.cost for o, q in both]
-        om = float(np.median([o.query_ms for o, _ in rows]))
-        hm = float(np.median([q.query_ms for _, q in rows]))
-        res = {"context": label, "pairs": len(rows), "with_path": len(both),
-               "oracle_median_ms": round(om, 2), "hophy_median_ms": round(hm, 2),
-               "speedup": round(om / max(hm, 1e-9), 1),
-               "max_dcost_pct": round(max(d), 6) if d else None,
-               "mean_cost": round(float(np.mean([q.cost for _, q in both])), 3) if both else None}
-        log(f"  {label:<12} {len(both)}/{len(rows)} paths, oracle {om:.1f} ms, HOPHY {hm:.1f} ms "
-            f"({res['speedup']}x), max dcost {res['max_dcost_pct']} %")
-        return {**res, "paths": [q for _, q in rows]}
+    log("mission: 1 jackal + 1 warthog, 8 random tasks …")
+    mission = run_mission(str(store), "jackal:1,warthog:1", tasks=None, n_random=8, seed=seed,
+                          service_s=60.0, return_to_depot=False, runs=3,
+                          out_dir=str(out_dir / "mission"))
+    log(f"  makespan {mission['makespan_s']:.0f} s (matrices {mission['matrix_s']:.2f} s, "
+        f"GA {mission['optimise_s']:.2f} s) -> {out_dir / 'mission'}")
 
-    log(f"queries on {map_name} (HOPHY vs full-grid pixel A*):")
-    dry = batch("dry")
-    with open_store(store, write=True) as st:
-        up = Updater(st)
-        cs_rain = up.apply(Rain("light"))
-        hophy.apply(cs_rain)
-        rain = batch("light rain")
-        s, g = pairs[len(pairs) // 2]
-        before = hophy.query(s, g)
-        mid = before.cells[len(before.cells) // 2]
-        cs_block = up.apply(Block(area=_box_around(hophy.grid, int(mid[0]), int(mid[1]), 4)))
-        hophy.apply(cs_block)
-        after = hophy.query(s, g)
-    blocked = hophy.inputs.blocked
-    avoided = bool(after.feasible and not blocked[after.cells[:, 0], after.cells[:, 1]].any())
-    log(f"  blockage on a route: {cs_block.summary()['nodes']} GSNodes changed, replanned path "
-        f"cost {before.cost:.1f} -> {after.cost:.1f}, avoids the block: {avoided}")
-    features = [p.to_geojson() for p in dry["paths"] if p.feasible]
-    for f_, ctx in ((before.to_geojson(), "before block"), (after.to_geojson(), "after block")):
-        f_["properties"]["context"] = ctx
-        features.append(f_)
-    (out_dir / "routes.geojson").write_text(json.dumps({"type": "FeatureCollection",
-                                                       "features": features}))
+    endpoint = free_tcp_endpoint()
+    cfg = BusConfig(mode="client", connect=(endpoint,))
+    s, g = pairs[len(pairs) // 2]
+    live: dict[str, Any] = {}
+    log(f"store service on {endpoint} with two agent processes …")
+    with ExitStack() as stack:
+        service = _Child(["serve", str(store), "--listen", endpoint, "--json"],
+                         out_dir / "serve.log")
+        stack.callback(service.stop)
+        for name in ("jackal", "warthog"):
+            child = _Child(["agent", "--connect", endpoint, "--map", map_name, "--agent", name,
+                            "--tables", str(store), "--json"], out_dir / f"agent-{name}.log")
+            stack.callback(child.stop)
+        watcher = stack.enter_context(StatusWatcher(cfg, map_name))
+        client = stack.enter_context(AgentClient(cfg, map_name))
+        current = {a: client.query(a, s, g)["path"] for a in ("jackal", "warthog")}
+        live["dry"] = {"cost": {a: current[a]["cost"] for a in current}}
+        for label in ("light rain", "blockage"):
+            if label == "light rain":
+                request: dict[str, Any] = {"op": "rain", "level": "light"}
+            else:  # block the middle of jackal's current route
+                before = current["jackal"]
+                mid = before["path_cells"][len(before["path_cells"]) // 2]
+                request = {"op": "block", "area": _box_lonlat(planner.grid, mid[0], mid[1], 5)}
+            t = time.perf_counter()
+            summary = apply_request(str(store), request, connect=[endpoint])
+            seen = watcher.wait_for(["jackal", "warthog"], summary["seq"], timeout_s=60)
+            visible_ms = 1000 * (max(seen.values()) - t)
+            after = {a: client.query(a, s, g)["path"] for a in ("jackal", "warthog")}
+            live[label] = {"change_set": summary, "visible_in_both_agents_ms": round(visible_ms, 1),
+                           "cost": {a: after[a]["cost"] for a in after}}
+            log(f"  {label:<12} seq {summary['seq']}: {summary['nodes']} GSNodes changed, "
+                f"visible in both agents after {visible_ms:.0f} ms; jackal cost "
+                f"{current['jackal']['cost']:.1f} -> {after['jackal']['cost']:.1f}, warthog "
+                f"{current['warthog']['cost']:.1f} -> {after['warthog']['cost']:.1f}")
+            current = after
+        last = current
+    # the service has released the file: check the agents' answers against a fresh planner
+    fresh = Planner(store, model, "jackal")
+    check = fresh.query(s, g)
+    blocked = fresh.inputs.blocked
+    cells = np.asarray(last["jackal"]["path_cells"])
+    avoided = bool(not blocked[cells[:, 0], cells[:, 1]].any())
+    agrees = bool(abs(check.cost - last["jackal"]["cost"]) <= 1e-9 * check.cost)
+    log(f"  jackal's replanned route avoids the block: {avoided}; equals a fresh planner: {agrees}")
+    log(f"queries after rain and the blockage:")
+    wet = _batch(fresh, pairs, "rain + blockage", log)
+    pictures = _pictures(store, out_dir, dry["rows"], before, last["jackal"], fresh)
     summary = {
         "map": map_name, "store": str(store), "build": rep.to_dict(), "landmarks_s": lm_s,
-        "queries": {k: {kk: vv for kk, vv in v.items() if kk != "paths"}
-                    for k, v in (("dry", dry), ("light_rain", rain))},
-        "rain_change_set": cs_rain.summary(), "block_change_set": cs_block.summary(),
-        "replan": {"cost_before": before.cost, "cost_after": after.cost,
-                   "avoids_block": avoided},
+        "queries": {k: {kk: vv for kk, vv in v.items() if kk != "rows"}
+                    for k, v in (("dry", dry), ("rain_and_block", wet))},
+        "mission": {k: mission[k] for k in ("makespan_s", "matrix_s", "optimise_s", "agents")},
+        "service": live,
+        "replan": {"avoids_block": avoided, "agent_equals_fresh_planner": agrees},
+        "pictures": pictures,
         "total_s": round(time.perf_counter() - t0, 2),
-        "outputs": {"summary": str(out_dir / "summary.json"),
-                    "routes": str(out_dir / "routes.geojson")},
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary
+
+
+def _pictures(store: Path, out_dir: Path, dry_rows, before: dict, after: dict, planner
+              ) -> list[str]:
+    """routes.geojson and two PNGs: the dry routes, and the blockage with the replan."""
+    from hophy_store.store import open_store
+
+    from .render import change_highlight, map_layers, render_map, routes_from_geojson
+
+    features = []
+    for o, q in dry_rows[:6]:
+        for p in (o, q):
+            if p.feasible:
+                features.append(p.to_geojson())
+    (out_dir / "routes.geojson").write_text(json.dumps({"type": "FeatureCollection",
+                                                       "features": features}))
+
+    def feature(d: dict, context: str) -> dict:
+        cells = np.asarray(d["path_cells"])
+        xs, ys = planner.grid.cell_to_map(cells[:, 0], cells[:, 1])
+        from rasterio.warp import transform
+
+        lon, lat = transform(planner.grid.crs, "EPSG:4326", xs.tolist(), ys.tolist())
+        return {"type": "Feature", "geometry": {"type": "LineString",
+                                                "coordinates": [list(t) for t in zip(lon, lat)]},
+                "properties": {"context": context, "method": "hophy", "cost": d["cost"],
+                               "length_m": d["length_m"]}}
+
+    replan = {"type": "FeatureCollection",
+              "features": [feature(before, "before block"), feature(after, "after block")]}
+    out = []
+    with open_store(store) as st:
+        layers = map_layers(st)
+        grid = layers.grid
+        p1 = out_dir / "routes.png"
+        render_map(layers, p1, routes=routes_from_geojson(json.loads(
+            (out_dir / "routes.geojson").read_text()), grid),
+            title=f"{st.map_name}: HOPHY and pixel A* routes (dry)")
+        out.append(str(p1))
+        seq = st.seq()
+        p2 = out_dir / "blockage.png"
+        render_map(layers, p2, layer="gsnodes", routes=routes_from_geojson(replan, grid),
+                   highlight=change_highlight(st, seq),
+                   title=f"{st.map_name}: blockage (seq {seq}) and the agent's replanned route")
+        out.append(str(p2))
+    return out
