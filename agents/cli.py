@@ -308,8 +308,9 @@ def _read_pairs(path: str, crs: str) -> list[tuple[tuple[float, float], tuple[fl
 @click.option("--crs", type=click.Choice(["cell", "map", "lonlat"]), default="cell",
               show_default=True, help="Coordinate system of the points.")
 @click.option("--agent", default="jackal", show_default=True, help="Agent name in the store.")
-@click.option("--method", type=click.Choice(["hophy", "astar"]), default="hophy",
-              show_default=True, help="hophy (hierarchical) or astar (full-grid oracle).")
+@click.option("--method", type=click.Choice(["hophy", "astar", "clear", "prm", "rrtstar",
+                                             "rrtconnect"]), default="hophy", show_default=True,
+              help="hophy (hierarchical), astar (full-grid oracle) or a baseline.")
 @click.option("--time-limit", "time_limit_s", type=float, help="Seconds per query (TIMEOUT status).")
 @click.option("--geojson", "geojson_out", type=click.Path(dir_okay=False),
               help="Write the path(s) as a GeoJSON FeatureCollection.")

@@ -32,7 +32,10 @@ from .kernels.corridor import polyline_corridor
 from .path import Path
 from .search import Landmarks, astar
 
-METHODS = ("hophy", "astar")
+#: hophy: the hierarchical planner; astar: the full-grid oracle; the rest are the baselines
+#: of ``planner.baselines`` (scored with the same directed costs).
+METHODS = ("hophy", "astar", "clear", "prm", "rrtstar", "rrtconnect")
+_BASELINES = ("clear", "prm", "rrtstar", "rrtconnect")
 
 
 @dataclass(frozen=True)
@@ -226,14 +229,17 @@ class Planner:
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",
-              time_limit_s: float | None = None, heuristic: str = "auto") -> Path:
+              time_limit_s: float | None = None, heuristic: str = "auto", seed: int = 0
+              ) -> Path:
         """Plan from ``start`` to ``goal``.
 
         Points are ``(row, col)`` for ``crs="cell"``, ``(x, y)`` in the store CRS for ``"map"``,
         ``(lon, lat)`` for ``"lonlat"`` (tuples, arrays or ``"x,y"`` strings).  Expected
         outcomes (no path, invalid endpoint, timeout) are a ``status``; malformed input raises
         ``InputError``.  ``heuristic="octile"`` ignores the landmark tables (the paper's plain
-        pixel A* oracle); ``"auto"`` uses them when loaded.  Both are exact.
+        pixel A* oracle); ``"auto"`` uses them when loaded.  Both are exact.  ``method`` picks
+        HOPHY, the oracle, or a baseline (``clear``, ``prm``, ``rrtstar``, ``rrtconnect``; the
+        sampling ones are deterministic for ``seed``).
         """
         t0 = time.perf_counter()
         if method not in METHODS:
@@ -247,6 +253,11 @@ class Planner:
         bad = self._check_endpoint(s_rc, "start") or self._check_endpoint(g_rc, "goal")
         if bad is not None:
             return replace(bad, query_ms=_ms(t0), method=method, agent=self.agent.name)
+        if method in _BASELINES:
+            from .baselines import plan
+
+            self.queries += 1
+            return plan(self, method, s_rc, g_rc, seed=seed)
         if method == "astar":
             res, stats = self._oracle(s_rc, g_rc, limit, t0)
         else:

@@ -192,11 +192,16 @@ def test_bad_input_raises(planner, catalog_store, cost_model):
 
 
 def test_time_limit_returns_timeout(planner):
-    s, g = (5, 5), (planner.grid.height - 6, planner.grid.width - 6)
-    r = planner.query(s, g, method="astar", time_limit_s=1e-6)
-    assert r.status in ("TIMEOUT", "INVALID_START", "INVALID_GOAL")
-    if r.status == "TIMEOUT":
-        assert not r.feasible and "time limit" in r.message
+    from planner.pairs import stratified_pairs
+
+    ok = planner.inputs.valid & np.isin(planner.inputs.landcover, planner.agent.allowed_codes)
+    sr, sc, gr, gc = stratified_pairs(ok, 1, seed=3, strata=((0.7, 0.95),))[0].tolist()
+    full = planner.query((sr, sc), (gr, gc), method="astar", heuristic="octile")
+    assert full.feasible and full.expansions > 20_000  # more than one time-check chunk
+    r = planner.query((sr, sc), (gr, gc), method="astar", heuristic="octile", time_limit_s=1e-6)
+    assert r.status == "TIMEOUT" and not r.feasible and "time limit" in r.message
+    again = planner.query((sr, sc), (gr, gc), method="astar", heuristic="octile")
+    assert again.cost == full.cost
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
