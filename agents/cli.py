@@ -12,22 +12,11 @@ import click
 
 from hophy_store.errors import HophyError
 
-
-def _emit(obj: dict[str, Any], as_json: bool, text: Callable[[dict[str, Any]], str]) -> None:
-    if as_json:
-        click.echo(json.dumps(obj, default=_json_default))
-    else:
-        click.echo(text(obj))
+from .cli_common import emit, json_default
 
 
-def _json_default(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, (bytes, bytearray)):
-        return o.hex()
-    return str(o)
+_emit = emit
+_json_default = json_default
 
 
 class _Group(click.Group):

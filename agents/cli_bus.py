@@ -15,11 +15,12 @@ from __future__ import annotations
 import json
 import logging
 import os
-import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import click
+
+from .cli_common import emit as _emit
 
 from hophy_store.errors import InputError
 
@@ -36,11 +37,6 @@ def bus_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (), mode:
 
     return BusConfig(mode=mode,  # type: ignore[arg-type]
                      listen=tuple(listen), connect=tuple(connect), config_file=config_file or os.environ.get(CONFIG_ENV) or None)
-
-
-def _emit(obj: dict[str, Any], as_json: bool, text: Callable[[dict[str, Any]], str]) -> None:
-    click.echo(json.dumps(obj, default=str) if as_json else text(obj))
-    sys.stdout.flush()
 
 
 def _logging() -> None:

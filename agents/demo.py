@@ -174,7 +174,7 @@ def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
     avoided = bool(not blocked[cells[:, 0], cells[:, 1]].any())
     agrees = bool(abs(check.cost - last["jackal"]["cost"]) <= 1e-9 * check.cost)
     log(f"  jackal's replanned route avoids the block: {avoided}; equals a fresh planner: {agrees}")
-    log(f"queries after rain and the blockage:")
+    log("queries after rain and the blockage:")
     wet = _batch(fresh, pairs, "rain + blockage", log)
     pictures = _pictures(store, out_dir, dry["rows"], before, last["jackal"], fresh)
     summary = {

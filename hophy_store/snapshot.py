@@ -11,6 +11,7 @@ import io
 import json
 import struct
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -21,6 +22,9 @@ from .errors import InputError
 from .grid import Grid
 from .hierarchy import BuildParams, Hierarchy
 from .terrain import Terrain
+
+if TYPE_CHECKING:
+    from .store import Store
 
 _MAGIC = b"HOPHYSNP"
 _VERSION = 1
@@ -202,7 +206,7 @@ def _assemble(meta: dict, tabs: dict[str, pa.Table]) -> Snapshot:
                     blocked_cell_ids=_np(tabs["blocked"], "cell", np.int64), agents=agents)
 
 
-def from_store(store: "Store") -> Snapshot:  # type: ignore[name-defined]  # noqa: F821
+def from_store(store: "Store") -> Snapshot:
     """Read a consistent snapshot from an open store (one read transaction)."""
     con = store._require_open()
     con.execute("BEGIN TRANSACTION")
