@@ -126,6 +126,9 @@ class PRMRoadmap:
     def _guide(self, costs: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         src = np.ascontiguousarray(src, dtype=np.int64)
         dst = np.ascontiguousarray(dst, dtype=np.int64)
+        if len(src) < C._PARALLEL_MIN:
+            return K.segments_guide_cost_serial(costs, self.width, self._free, src, dst,
+                                                self.penalty)
         return K.segments_guide_cost(costs, self.width, self._free, src, dst, self.penalty)
 
     def _links(self, costs: np.ndarray, rc: tuple[int, int], out: bool

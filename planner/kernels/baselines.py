@@ -103,6 +103,18 @@ def segments_guide_cost(costs: np.ndarray, w: int, free: np.ndarray, src_rc: np.
 
 
 @njit(cache=True)
+def segments_guide_cost_serial(costs: np.ndarray, w: int, free: np.ndarray, src_rc: np.ndarray,
+                               dst_rc: np.ndarray, penalty: float) -> np.ndarray:
+    """:func:`segments_guide_cost` on one thread (for a handful of segments)."""
+    m = src_rc.shape[0]
+    out = np.empty(m, dtype=np.float64)
+    for i in range(m):
+        out[i] = segment_guide_cost(costs, w, free, src_rc[i, 0], src_rc[i, 1], dst_rc[i, 0],
+                                    dst_rc[i, 1], penalty)
+    return out
+
+
+@njit(cache=True)
 def segment_cells(r0: int, c0: int, r1: int, c1: int) -> np.ndarray:
     """``(n, 2)`` int64 cells of the Bresenham line from (r0, c0) to (r1, c1), both ends
     included; consecutive cells are 8-neighbours."""
