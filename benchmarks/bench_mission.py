@@ -122,6 +122,8 @@ def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
     depots = random_tasks(planners, n_agents, seed + 7919)
     agents = _team(n_agents, depots)
     used = {a.agent_type: planners[a.agent_type] for a in agents}
+    for p in used.values():
+        p.costs.invalidate_all()  # choosing tasks computed them: the matrices pay for them
     cpu0 = time.process_time()
     plan = allocate(used, agents, tasks, config=GAConfig(runs=runs, seed=seed), progress=True)
     cpu = time.process_time() - cpu0
@@ -167,8 +169,6 @@ def run(maps: list[str], cases: list[tuple[int, int]], runs: int = 10, oracle_pa
         grid = planners["jackal"].grid
         for n_agents, n_tasks in cases:
             print(f"[{name}] {n_agents} agents / {n_tasks} tasks …", file=sys.stderr, flush=True)
-            for p in planners.values():
-                p.costs.invalidate_all()  # every case pays for its cost arrays
             r = run_case(name, planners, n_agents, n_tasks, runs, oracle_pairs, seed, coarsen)
             r["cells"] = grid.n_cells
             rows.append(r)

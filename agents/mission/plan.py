@@ -126,9 +126,27 @@ def common_feasible_cells(planners: Mapping[str, Any]) -> np.ndarray:
     return ok
 
 
+def mutually_reachable(planners: Mapping[str, Any], seed_rc: tuple[int, int]) -> np.ndarray:
+    """Bool (H, W): cells every agent type can reach from ``seed_rc`` and come back from
+    (the intersection over types of the strongly connected part holding the seed), on the
+    planners' current costs."""
+    from planner.kernels.matrix import reachable
+
+    out = None
+    for p in planners.values():
+        p.costs.ensure_all()
+        h, w = p.grid.shape
+        s = int(seed_rc[0]) * w + int(seed_rc[1])
+        both = (reachable(p.costs.costs, h, w, s, False)
+                & reachable(p.costs.costs, h, w, s, True)).reshape(h, w)
+        out = both if out is None else out & both
+    return out
+
+
 def random_tasks(planners: Mapping[str, Any], n: int, seed: int) -> np.ndarray:
-    """``n`` distinct seeded random cells ``(row, col)`` standing in the largest region every
-    agent type can reach (so every task is feasible for every type)."""
+    """``n`` distinct seeded random cells ``(row, col)`` that every agent type can travel
+    between both ways: inside the largest region of cells every type may stand on, and
+    mutually reachable for every type (so every ordered pair has a path for every type)."""
     from scipy import ndimage
 
     ok = common_feasible_cells(planners)
@@ -136,12 +154,18 @@ def random_tasks(planners: Mapping[str, Any], n: int, seed: int) -> np.ndarray:
     if k == 0:
         raise InputError("no cell is feasible for every agent type on this map")
     sizes = np.bincount(lab.ravel())[1:]
-    cells = np.flatnonzero(lab.ravel() == 1 + int(np.argmax(sizes)))
+    region = lab == 1 + int(np.argmax(sizes))
+    w = next(iter(planners.values())).grid.width
+    # seed the reachability at the region cell nearest its centroid
+    rr, cc = np.nonzero(region)
+    i = int(np.argmin((rr - rr.mean()) ** 2 + (cc - cc.mean()) ** 2))
+    cells = np.flatnonzero((region & mutually_reachable(planners, (int(rr[i]), int(cc[i]))))
+                           .ravel())
     if cells.size < n:
-        raise InputError(f"asked for {n} random tasks, the common region has {cells.size} cells")
+        raise InputError(f"asked for {n} random tasks, only {cells.size} cells are mutually "
+                         "reachable for every agent type")
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.choice(cells, size=n, replace=False))
-    w = next(iter(planners.values())).grid.width
     return np.stack(np.divmod(pick, w), axis=1).astype(np.int64)
 
 

@@ -293,3 +293,38 @@ def expand_coarse(cells: np.ndarray, indptr: np.ndarray, wc: int, w: int, k: int
                 out[o] = r * w + c
                 o += 1
     return optr, out
+
+
+@njit(cache=True, nogil=True)
+def reachable(costs: np.ndarray, h: int, w: int, seed: int, reverse: bool) -> np.ndarray:
+    """Bool ``(H*W,)``: cells reachable from ``seed`` by feasible moves (``reverse``: cells
+    that can reach it).  ``costs`` direction-major ``(8, H*W)``; breadth-first, no costs."""
+    seen = np.zeros(h * w, dtype=np.bool_)
+    stack = np.empty(h * w, dtype=np.int64)
+    top = 0
+    seen[seed] = True
+    stack[0] = seed
+    top = 1
+    while top > 0:
+        top -= 1
+        u = stack[top]
+        ur = u // w
+        uc = u % w
+        for k in range(8):
+            if reverse:
+                vr = ur - _DR[k]
+                vc = uc - _DC[k]
+            else:
+                vr = ur + _DR[k]
+                vc = uc + _DC[k]
+            if vr < 0 or vr >= h or vc < 0 or vc >= w:
+                continue
+            v = vr * w + vc
+            if seen[v]:
+                continue
+            c = costs[k, v] if reverse else costs[k, u]
+            if c < np.inf:
+                seen[v] = True
+                stack[top] = v
+                top += 1
+    return seen
