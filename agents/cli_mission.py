@@ -16,17 +16,13 @@ import numpy as np
 
 from hophy_store.errors import InputError
 
+from .cli_common import emit, json_default
+
 __all__ = ["register", "run_mission", "read_tasks_geojson"]
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    return str(o)
-
-
-def _emit(obj: dict[str, Any], as_json: bool, text: Any) -> None:
-    click.echo(json.dumps(obj, default=_json_default) if as_json else text(obj))
+_emit = emit
+_json_default = json_default
 
 
 def read_tasks_geojson(path: str, grid: Any) -> tuple[np.ndarray, np.ndarray | None]:
