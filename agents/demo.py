@@ -50,17 +50,24 @@ class _Child:
         self.proc = subprocess.Popen([sys.executable, "-m", "agents.cli", *args],
                                      stdout=subprocess.PIPE, stderr=self.log, text=True,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:  # an interrupt while it starts must not leave it running
+            self.ready = self._wait_ready(timeout_s)
+        except BaseException:
+            self.stop()
+            raise
+        if self.ready is None:
+            self.stop()
+            raise DemoError(f"`hophy {' '.join(args)}` did not start (see {log_path})")
+
+    def _wait_ready(self, timeout_s: float) -> dict[str, Any] | None:
         deadline = time.monotonic() + timeout_s
-        line = ""
         while time.monotonic() < deadline:
             line = self.proc.stdout.readline()
             if line.strip().startswith("{"):
-                self.ready = json.loads(line)
-                return
+                return json.loads(line)
             if self.proc.poll() is not None:
-                break
-        self.stop()
-        raise DemoError(f"`hophy {' '.join(args)}` did not start (see {log_path})")
+                return None
+        return None
 
     def stop(self, timeout_s: float = 10.0) -> None:
         if self.proc.poll() is None:
@@ -70,6 +77,8 @@ class _Child:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
         self.log.close()
 
 

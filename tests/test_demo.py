@@ -37,3 +37,47 @@ def test_demo_runs_end_to_end(tmp_path):
 
     with open_store(out / "gardiner.duckdb", write=True) as st:
         assert st.seq() == 2
+
+
+def test_ctrl_c_stops_the_service_and_agents(tmp_path):
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "demo", "--out", str(out),
+                             "--pairs", "4"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    children: list[int] = []
+    try:
+        deadline = time.monotonic() + 300
+        for line in proc.stdout:
+            if "store service on" in line:
+                break
+            assert time.monotonic() < deadline, "the demo never started its service"
+        # wait until the service and both agents are up, then interrupt the demo alone
+        while time.monotonic() < deadline and len(children) < 3:
+            time.sleep(0.2)
+            ps = subprocess.run(["ps", "-o", "pid=", "--ppid", str(proc.pid)],
+                                capture_output=True, text=True)
+            children = [int(p) for p in ps.stdout.split()]
+        assert len(children) >= 3, children
+        proc.send_signal(signal.SIGINT)
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+    assert proc.returncode != 0
+    time.sleep(0.5)
+    alive = []
+    for pid in children:
+        try:
+            os.kill(pid, 0)
+            alive.append(pid)
+        except ProcessLookupError:
+            pass
+    info = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-p", ",".join(map(str, alive))],
+                          capture_output=True, text=True).stdout if alive else ""
+    assert alive == [], f"child processes left running after Ctrl-C: {info}"
