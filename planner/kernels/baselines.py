@@ -15,6 +15,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from .heap import heap_pop as _pop
+from .heap import heap_push as _push
+
 #: Direction number k of a step (dr, dc), indexed by (dr + 1) * 3 + (dc + 1); -1 = no move.
 _DIR_OF_STEP = np.array([7, 0, 1, 6, -1, 2, 5, 4, 3], dtype=np.int64)
 
@@ -190,41 +193,6 @@ def segments_cost_serial(costs: np.ndarray, w: int, src_rc: np.ndarray, dst_rc: 
 
 
 # ----------------------------------------------------------------------------- graph search
-
-
-@njit(cache=True)
-def _push(keys: np.ndarray, vals: np.ndarray, size: int, key: float, val: int) -> int:
-    i = size
-    keys[i] = key
-    vals[i] = val
-    while i > 0:
-        p = (i - 1) >> 1
-        if keys[p] <= keys[i]:
-            break
-        keys[p], keys[i] = keys[i], keys[p]
-        vals[p], vals[i] = vals[i], vals[p]
-        i = p
-    return size + 1
-
-
-@njit(cache=True)
-def _pop(keys: np.ndarray, vals: np.ndarray, size: int) -> int:
-    size -= 1
-    keys[0] = keys[size]
-    vals[0] = vals[size]
-    i = 0
-    while True:
-        a = 2 * i + 1
-        if a >= size:
-            break
-        b = a + 1
-        m = a if (b >= size or keys[a] <= keys[b]) else b
-        if keys[i] <= keys[m]:
-            break
-        keys[m], keys[i] = keys[i], keys[m]
-        vals[m], vals[i] = vals[i], vals[m]
-        i = m
-    return size
 
 
 @njit(cache=True)

@@ -5,41 +5,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-
-@nb.njit(cache=True)
-def _heap_push(keys: np.ndarray, vals: np.ndarray, size: int, k: float, v: int) -> int:
-    i = size
-    keys[i] = k
-    vals[i] = v
-    while i > 0:
-        p = (i - 1) >> 1
-        if keys[p] <= keys[i]:
-            break
-        keys[p], keys[i] = keys[i], keys[p]
-        vals[p], vals[i] = vals[i], vals[p]
-        i = p
-    return size + 1
-
-
-@nb.njit(cache=True)
-def _heap_pop(keys: np.ndarray, vals: np.ndarray, size: int) -> int:
-    size -= 1
-    keys[0] = keys[size]
-    vals[0] = vals[size]
-    i = 0
-    while True:
-        l_ = 2 * i + 1
-        if l_ >= size:
-            break
-        c = l_
-        if l_ + 1 < size and keys[l_ + 1] < keys[l_]:
-            c = l_ + 1
-        if keys[i] <= keys[c]:
-            break
-        keys[c], keys[i] = keys[i], keys[c]
-        vals[c], vals[i] = vals[i], vals[c]
-        i = c
-    return size
+from .heap import heap_pop as _heap_pop
+from .heap import heap_push as _heap_push
 
 
 @nb.njit(cache=True)
