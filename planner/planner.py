@@ -9,6 +9,7 @@ directed pixel A* inside it, widened until the whole grid when the corridor hold
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Sequence
@@ -50,6 +51,7 @@ class PlannerConfig:
     region_widen_steps: int = 1  # neighbour rings added to the region corridor on failure
     landmarks: int = 16  # ALT landmarks (0: octile heuristic only)
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
+    refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
 
     def __post_init__(self) -> None:
         if self.corridor_radius < 1:
@@ -109,6 +111,10 @@ class Planner:
                                  f"got {landmarks!r}")
             landmarks = self._load_landmarks() if self.config.landmarks else None
         self.landmarks = landmarks
+        self._base_landmarks = landmarks  # as-built tables: admissible in every context
+        self._lowered = 0  # count of applied changes that may have lowered some cost
+        self._refresh_thread: threading.Thread | None = None
+        self._lm_lock = threading.Lock()  # installs of refreshed tables vs. cost decreases
         self._valid_flat = self.inputs.valid.ravel()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
@@ -146,7 +152,7 @@ class Planner:
             costs = self.model.directed_costs(dry, self.agent).reshape(8, -1)
         lm = Landmarks.build(costs, self.grid.shape, n=n or self.config.landmarks or 16,
                              progress=progress)
-        self.landmarks = lm
+        self.landmarks = self._base_landmarks = lm
         if save:
             if self.store_path is None:
                 raise InputError("save=True needs a planner built from a store file")
@@ -154,6 +160,37 @@ class Planner:
 
             save_landmarks(self.store_path, self.agent.name, lm, self._stamp())
         return lm
+
+    def refresh_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
+        """Rebuild the landmark tables on the *current* costs in a background thread, so that
+        queries after rain or a blockage get bounds as tight as on a dry map.
+
+        Queries keep using the current tables meanwhile.  The new tables are installed only if
+        no change that could lower a cost (clearing rain, unblocking, a relabel) was applied
+        while they were built; such a change also drops installed context tables back to the
+        as-built ones.  Returns False when a refresh is already running.  ``wait`` joins it."""
+        if self._refresh_thread is not None and self._refresh_thread.is_alive():
+            if wait:
+                self._refresh_thread.join()
+            return False
+        self.costs.ensure_all()
+        costs = self.costs.costs.copy()  # a consistent copy: later changes edit the live array
+        started_at = self._lowered
+        count = n or (self._base_landmarks.n_landmarks if self._base_landmarks is not None
+                      else self.config.landmarks or 16)
+
+        def work() -> None:
+            lm = Landmarks.build(costs, self.grid.shape, n=count, threads=1, progress=False)
+            with self._lm_lock:
+                if self._lowered == started_at and not self._relabelled:
+                    self.landmarks = lm
+
+        self._refresh_thread = threading.Thread(target=work, name="landmark-refresh",
+                                                daemon=True)
+        self._refresh_thread.start()
+        if wait:
+            self._refresh_thread.join()
+        return True
 
     def _dry_inputs(self) -> CellInputs:
         """The cost inputs of the as-built context (the current ones when they are that)."""
@@ -222,7 +259,15 @@ class Planner:
         self.abstract.refresh()
         if relabel:
             self.landmarks = None  # relabels can lower costs below the tables' context
+            self._base_landmarks = None
             self._relabelled = True
+        if relabel or _may_lower_costs(cs):
+            with self._lm_lock:
+                self._lowered += 1
+                if self.landmarks is not self._base_landmarks:
+                    self.landmarks = self._base_landmarks  # context tables may overestimate
+        elif self.config.refresh_landmarks and self.landmarks is not None and cells.any():
+            self.refresh_landmarks()
         self.applied += 1
         return {"seq": cs.seq, "cells": int(cells.sum()), "tiles_dropped": dropped,
                 "nodes_reweighted": int(rate_nodes.size)}
@@ -392,6 +437,15 @@ class Planner:
 _DIR_OF_STEP = np.full(9, -1, dtype=np.int64)
 for _k, (_dr, _dc) in enumerate(DIRS):
     _DIR_OF_STEP[(_dr + 1) * 3 + (_dc + 1)] = _k
+
+
+def _may_lower_costs(cs: "ChangeSet") -> bool:
+    """True when a change set raises a friction factor, unblocks a cell or reopens a node: a
+    cost may then fall below what tables built on the previous state assumed."""
+    n, c = cs.nodes, cs.cells
+    fr = n.attribute == "friction_factor"
+    bl = c.attribute == "blocked"
+    return bool((n.new[fr] > n.old[fr]).any() or (c.new[bl] < c.old[bl]).any())
 
 
 def _ms(t0: float) -> float:

@@ -134,3 +134,38 @@ def test_landmarks_built_in_rain_stay_admissible_after_clear(store_copy):
         assert a.status == b.status
         if a.feasible:
             assert a.cost == pytest.approx(b.cost, rel=1e-9)
+
+
+def test_refreshed_landmarks_after_rain_and_revert_after_clear(store_copy):
+    """Tables rebuilt on rainy costs tighten the bounds; clearing the rain (costs fall again)
+    must put the as-built tables back.  Answers stay exact throughout."""
+    from agents.costmodel import MLPCostModel
+    from hophy_store.store import open_store
+    from hophy_store.updates import Clear, Rain, Updater
+    from planner import Planner
+
+    model = MLPCostModel()
+    p = Planner(store_copy, model, "jackal", landmarks=None)
+    base = p.build_landmarks(4)
+    pairs = _pairs(p, 6, seed=31)
+
+    def check(st):
+        plain = Planner(st, model, "jackal", landmarks=None)
+        for s, g in pairs:
+            a, b = p.query(s, g, method="astar"), plain.query(s, g, method="astar")
+            assert a.status == b.status
+            if a.feasible:
+                assert a.cost == pytest.approx(b.cost, rel=1e-9)
+
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Rain("medium")))
+        stale = sum(p.query(s, g, method="astar").expansions for s, g in pairs)
+        assert p.refresh_landmarks(wait=True)
+        assert p.landmarks is not base
+        fresh = sum(p.query(s, g, method="astar").expansions for s, g in pairs)
+        assert fresh <= stale
+        check(st)
+        p.apply(up.apply(Clear("rain")))
+        assert p.landmarks is base, "costs fell: the rainy tables could overestimate"
+        check(st)
