@@ -278,6 +278,14 @@ class AgentProcess:
         """Block until the planner has applied ``seq``; False on timeout."""
         return self._follower.wait_for_seq(seq, timeout_s)
 
+    def with_planner(self, fn: Callable[[Planner], Any]) -> Any:
+        """Run ``fn(planner)`` holding the planner (no change set or query runs meanwhile);
+        raises :class:`InputError` before the first snapshot."""
+        with self._cond:
+            if self.planner is None:
+                raise InputError(f"agent {self.name} has no snapshot yet; start it first")
+            return fn(self.planner)
+
     def publish_status(self) -> None:
         """Publish the status now (also done after every change and periodically)."""
         st = self.stats()

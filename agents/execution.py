@@ -1,0 +1,291 @@
+"""Route execution for an agent process: follow a route, publish progress, replan on a block.
+
+A :class:`RouteExecutor` attaches to a running :class:`agents.process.AgentProcess`.  It holds
+the agent's route (``(n, 2)`` cells on the store grid, e.g. one agent's path of a
+:class:`agents.mission.plan.MissionPlan`), advances along it in simulated time with
+:meth:`RouteExecutor.step` (each move takes the cost model's ``time_s`` for it), and publishes
+JSON events on ``hophy/<map>/agents/<name>/progress``::
+
+    {"event": "progress"|"route"|"replanned"|"no_path"|"arrived", "seq": 12, "agent": "alpha",
+     "position_index": 40, "cell": [r, c], "goal": [r, c], "remaining_cells": 88,
+     "remaining_m": 231.5, "remaining_cost": 310.2, ...}
+
+``"replanned"`` adds ``change_seq``, ``old_remaining_cost`` (the old route's remaining move
+costs after the change, null when a move became infeasible; blocked cells are not priced, so
+``blocked_ahead`` counts them), ``new_remaining_cost`` and the new ``route``.  After every change set the agent applies,
+the executor checks the cells ahead: when they lie in GSNodes the change touched and a cell
+ahead is now blocked or a move ahead is now infeasible, it replans from the current cell to
+the goal with the agent's own planner (:func:`agents.mission.plan.replan_remaining`) and
+swaps the remaining route.  When no path remains the agent stops and says ``"no_path"``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hophy_store.changes import ChangeSet
+from hophy_store.errors import InputError
+from hophy_store.grid import DIRS
+
+from .mission.plan import replan_remaining
+from .process import AgentProcess
+
+__all__ = ["RouteExecutor", "progress_key"]
+
+logger = logging.getLogger(__name__)
+
+_EVENTS_MAX = 10_000
+
+
+def progress_key(process: AgentProcess) -> str:
+    """The key an agent process's route progress is published on."""
+    return f"{process.keys.root}/agents/{process.name}/progress"
+
+
+def _move_dirs(cells: np.ndarray) -> np.ndarray:
+    """Direction indices (into ``DIRS``) of the moves along ``cells``; InputError if a step
+    is not an 8-neighbour move."""
+    d = np.diff(cells, axis=0)
+    if len(d) and (np.abs(d).max() > 1 or (np.abs(d).sum(axis=1) == 0).any()):
+        raise InputError("route has a step that is not an 8-neighbour move; pass path cells")
+    lut = np.full(9, -1, dtype=np.int64)
+    lut[(DIRS[:, 0] + 1) * 3 + (DIRS[:, 1] + 1)] = np.arange(len(DIRS))
+    return lut[(d[:, 0] + 1) * 3 + (d[:, 1] + 1)]
+
+
+def _finite(msg: dict[str, Any]) -> dict[str, Any]:
+    """``inf`` costs as JSON null (strict JSON has no infinity)."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in msg.items()}
+
+
+def _check_route(planner: Any, cells: Any) -> np.ndarray:
+    arr = np.asarray(cells, dtype=np.int64)
+    if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) == 0:
+        raise InputError(f"a route must be (n, 2) cells (row, col), got shape {arr.shape}")
+    h, w = planner.grid.shape
+    if (arr < 0).any() or (arr[:, 0] >= h).any() or (arr[:, 1] >= w).any():
+        raise InputError(f"route leaves the {h} x {w} map grid")
+    _move_dirs(arr)
+    return arr.copy()
+
+
+class RouteExecutor:
+    """Drives one agent process along a route and replans it when a block lies ahead.
+
+    Use as a context manager (opens its own Zenoh session for the progress publisher and
+    registers on ``process.on_change``).  :meth:`step` is called by the owner (a test, a
+    simulation loop); change sets arrive on the follower thread, so the state is locked.
+    """
+
+    def __init__(self, process: AgentProcess) -> None:
+        self.process = process
+        self.key = progress_key(process)
+        #: every event published, oldest first
+        self.events: list[dict[str, Any]] = []
+        self._lock = threading.RLock()
+        self._cells = np.zeros((0, 2), dtype=np.int64)
+        self._move_time_s = np.zeros(0)
+        self._index = 0
+        self._elapsed_s = 0.0  # time already spent on the current move
+        self._stopped = False  # no path remains
+        self._session: zenoh.Session | None = None
+        self._publisher: zenoh.Publisher | None = None
+        self._seq = 0
+
+    # -- lifecycle --------------------------------------------------------------------------
+    def __enter__(self) -> "RouteExecutor":
+        self.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def start(self) -> None:
+        """Open the progress publisher and follow the process's change sets."""
+        if self._session is not None:
+            return
+        self._session = self.process.bus_config.open_session()
+        self._publisher = self._session.declare_publisher(
+            self.key, reliability=zenoh.Reliability.RELIABLE)
+        self.process.on_change.append(self.on_change)
+
+    def close(self) -> None:
+        """Stop following change sets and close the session.  Idempotent."""
+        if self.on_change in self.process.on_change:
+            self.process.on_change.remove(self.on_change)
+        with self._lock:
+            if self._publisher is not None:
+                self._publisher.undeclare()
+                self._publisher = None
+            if self._session is not None:
+                self._session.close()
+                self._session = None
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def route(self) -> np.ndarray:
+        """The current route's cells (the remaining part starts at :attr:`position_index`)."""
+        with self._lock:
+            return self._cells.copy()
+
+    @property
+    def position_index(self) -> int:
+        with self._lock:
+            return self._index
+
+    @property
+    def cell(self) -> tuple[int, int]:
+        """The cell the agent stands on."""
+        with self._lock:
+            if len(self._cells) == 0:
+                raise InputError("the executor has no route; call set_route first")
+            r, c = self._cells[self._index]
+            return int(r), int(c)
+
+    @property
+    def remaining(self) -> np.ndarray:
+        """Cells from the current cell to the goal."""
+        with self._lock:
+            return self._cells[self._index:].copy()
+
+    @property
+    def arrived(self) -> bool:
+        with self._lock:
+            return len(self._cells) > 0 and self._index == len(self._cells) - 1
+
+    @property
+    def stopped(self) -> bool:
+        """True when a change left no path to the goal."""
+        with self._lock:
+            return self._stopped
+
+    # -- route ------------------------------------------------------------------------------
+    def set_route(self, cells: Any) -> None:
+        """Take a new route (``(n, 2)`` path cells); the agent starts at its first cell."""
+        arr = self.process.with_planner(lambda p: _check_route(p, cells))
+        with self._lock:
+            self._replace(arr, 0)
+            self._stopped = False
+            self._publish("route")
+
+    def route_to(self, goal_rc: tuple[int, int]) -> bool:
+        """Plan from the current cell to ``goal_rc`` and take that route; False (and the
+        route unchanged) when the planner finds no path."""
+        with self._lock:
+            start = self.cell
+
+        def plan(p: Any) -> Any:
+            return p.query(start, (int(goal_rc[0]), int(goal_rc[1])))
+
+        path = self.process.with_planner(plan)
+        if not path.feasible:
+            return False
+        self.set_route(path.cells)
+        return True
+
+    def step(self, dt_s: float) -> int:
+        """Advance ``dt_s`` simulated seconds along the route; returns the position index.
+        Publishes ``"progress"`` (or ``"arrived"`` on reaching the goal)."""
+        if not dt_s >= 0 or not math.isfinite(dt_s):
+            raise InputError(f"dt_s must be a finite number of seconds >= 0, got {dt_s!r}")
+        with self._lock:
+            if len(self._cells) == 0:
+                raise InputError("the executor has no route; call set_route first")
+            if self._stopped or self.arrived:
+                return self._index
+            budget = self._elapsed_s + float(dt_s)
+            while self._index < len(self._move_time_s):
+                t = self._move_time_s[self._index]
+                if budget < t:
+                    break
+                budget -= t
+                self._index += 1
+            self._elapsed_s = budget if self._index < len(self._move_time_s) else 0.0
+            self._publish("arrived" if self.arrived else "progress")
+            return self._index
+
+    # -- change sets (follower thread) ----------------------------------------------------------
+    def on_change(self, cs: ChangeSet) -> None:
+        """Replan the remaining route if ``cs`` blocks it (called after the planner applied
+        ``cs``)."""
+        with self._lock:
+            if len(self._cells) == 0 or self._stopped or self.arrived:
+                return
+            cells, index = self._cells, self._index
+            outcome = self.process.with_planner(lambda p: self._replan(p, cells, index, cs))
+            if outcome is None:
+                return
+            new_cells, old_cost, n_blocked, new_cost = outcome
+            old = {"change_seq": cs.seq, "old_remaining_cost": old_cost,
+                   "blocked_ahead": n_blocked}
+            if len(new_cells) == 0:
+                self._stopped = True
+                self._publish("no_path", **old)
+                return
+            self._replace(new_cells, 0)
+            self._publish("replanned", **old, new_remaining_cost=new_cost)
+
+    @staticmethod
+    def _replan(planner: Any, cells: np.ndarray, index: int, cs: ChangeSet
+                ) -> tuple[np.ndarray, float, int, float] | None:
+        """``(new_cells, old_cost, n_blocked_ahead, new_cost)`` if the change blocks the route ahead, else
+        None.  Runs holding the planner, which has applied ``cs``."""
+        ahead = cells[index:]
+        nodes = np.unique(planner.snapshot.hierarchy.node_of_cell[ahead[:, 0], ahead[:, 1]])
+        if not np.isin(nodes, cs.affected_nodes()).any():
+            return None
+        old_cost = planner.path_figures(ahead)["cost"]
+        n_blocked = int(planner.inputs.blocked[ahead[:, 0], ahead[:, 1]].sum())
+        if n_blocked == 0 and math.isfinite(old_cost):
+            return None  # touched, but still passable: keep the route
+        new = replan_remaining(planner, cells, index, cs)  # planner is at cs.seq already
+        if new is None:  # cannot happen: the node test above passed
+            return None
+        new_cost = planner.path_figures(new)["cost"] if len(new) else math.inf
+        return new, old_cost, n_blocked, new_cost
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _replace(self, cells: np.ndarray, index: int) -> None:
+        def times(p: Any) -> np.ndarray:
+            dirs = _move_dirs(cells)
+            if len(dirs) == 0:
+                return np.zeros(0)
+            terms = p.model.move_terms(p.inputs, p.agent, cells[:-1, 0], cells[:-1, 1], dirs)
+            return np.asarray(terms.time_s, dtype=np.float64)
+
+        self._cells = cells
+        self._move_time_s = self.process.with_planner(times)
+        self._index = index
+        self._elapsed_s = 0.0
+
+    def _figures(self) -> dict[str, Any]:
+        rest = self._cells[self._index:]
+        figs = self.process.with_planner(lambda p: p.path_figures(rest))
+        r, c = rest[0]
+        g = self._cells[-1]
+        return {"position_index": self._index, "cell": [int(r), int(c)],
+                "goal": [int(g[0]), int(g[1])], "remaining_cells": int(len(rest)),
+                "remaining_m": figs["length_m"], "remaining_cost": figs["cost"],
+                "remaining_time_s": figs["time_s"]}
+
+    def _publish(self, event: str, **extra: Any) -> None:
+        self._seq += 1
+        msg = {"event": event, "seq": self._seq, "agent": self.process.name,
+               "planner_seq": self.process.seq, **self._figures(), **extra}
+        if event in ("replanned", "route"):
+            msg["route"] = self._cells[self._index:].tolist()
+        if len(self.events) < _EVENTS_MAX:
+            self.events.append(msg)
+        if self._publisher is not None:
+            try:
+                self._publisher.put(json.dumps(_finite(msg)).encode())
+            except zenoh.ZError as exc:  # session closing
+                logger.debug("progress not sent: %s", exc)

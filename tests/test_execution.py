@@ -1,0 +1,211 @@
+"""Route execution over real Zenoh on loopback: progress, and replanning after a blockage.
+
+A real store service and agent process on gardiner; the agent drives a route in simulated
+time; a Block update sent through the service over the bus lands on cells ahead.  The
+replacement route must avoid every blocked cell, start at the agent's cell, end at the goal
+and cost what a fresh query from there costs.  A change that does not block the route ahead
+(rain on it, a block elsewhere) must not replan.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from agents.execution import RouteExecutor, progress_key
+from agents.process import AgentProcess
+from hophy_store.bus import BusClient
+from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+from hophy_store.errors import InputError
+from hophy_store.service import StoreService
+from hophy_store.store import create_store
+
+REL_TOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def template_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
+    from agents.vehicles import load_catalog
+
+    path = tmp_path_factory.mktemp("execution") / "template.duckdb"
+    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
+                 map_name="gardiner")
+    return path
+
+
+@pytest.fixture()
+def bus(template_store, tmp_path):
+    """A store service on a free loopback port; yields the client config."""
+    store = tmp_path / "gardiner.duckdb"
+    shutil.copy(template_store, store)
+    ep = free_tcp_endpoint()
+    svc = StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.2)
+    svc.open()
+    try:
+        yield BusConfig(mode="client", connect=(ep,))
+    finally:
+        svc.close()
+
+
+@pytest.fixture(scope="module")
+def model():
+    from agents.costmodel import MLPCostModel
+
+    return MLPCostModel()
+
+
+def _box_lonlat(grid, r: int, c: int, half: int) -> dict:
+    """A GeoJSON polygon (lon/lat) around the cells (r +- half, c +- half)."""
+    from rasterio.warp import transform
+
+    r0, r1 = max(r - half, 0), min(r + half + 1, grid.height)
+    c0, c1 = max(c - half, 0), min(c + half + 1, grid.width)
+    a, _, x0, _, e, y0 = grid.transform[:6]
+    xs = [a * c0 + x0, a * c1 + x0, a * c1 + x0, a * c0 + x0]
+    ys = [e * r0 + y0, e * r0 + y0, e * r1 + y0, e * r1 + y0]
+    lon, lat = transform(grid.crs, "EPSG:4326", xs, ys)
+    ring = [[float(x), float(y)] for x, y in zip(lon, lat)]
+    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+
+
+class _Events:
+    """Collects the JSON messages on a progress key (a real subscriber on its own session)."""
+
+    def __init__(self, cfg: BusConfig, key: str) -> None:
+        self.items: list[dict] = []
+        self._cond = threading.Condition()
+        self._session = cfg.open_session()
+        self._sub = self._session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._cond:
+            self.items.append(json.loads(sample.payload.to_bytes()))
+            self._cond.notify_all()
+
+    def wait_for(self, event: str, timeout_s: float) -> dict:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                for m in self.items:
+                    if m["event"] == event:
+                        return m
+                left = deadline - time.monotonic()
+                assert left > 0, f"no {event!r} event within {timeout_s} s: {[m['event'] for m in self.items]}"
+                self._cond.wait(left)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._session.close()
+
+
+def _update(cfg: BusConfig, request: dict) -> int:
+    with BusClient(cfg, "gardiner", timeout_s=20) as c:
+        return int(json.loads(c.update(json.dumps(request).encode()))["seq"])
+
+
+def _start_route(ag: AgentProcess, ex: RouteExecutor, shape) -> np.ndarray:
+    h, w = shape
+    path = ag.with_planner(lambda p: p.query((8, 8), (h - 9, w - 9)))
+    assert path.feasible and len(path.cells) > 60
+    ex.set_route(path.cells)
+    return path.cells
+
+
+def _total_time_s(ag: AgentProcess, cells: np.ndarray) -> float:
+    return ag.with_planner(lambda p: p.path_figures(cells))["time_s"]
+
+
+def test_a_block_ahead_makes_the_agent_replan_around_it(bus, model, gardiner_terrain):
+    grid = gardiner_terrain.grid
+    with AgentProcess(bus, "gardiner", "jackal", cost_model=model, name="alpha") as ag, \
+            RouteExecutor(ag) as ex:
+        events = _Events(bus, progress_key(ag))
+        try:
+            route = _start_route(ag, ex, grid.shape)
+            goal = tuple(int(x) for x in route[-1])
+            ex.step(0.3 * _total_time_s(ag, route))
+            idx = ex.position_index
+            assert 0 < idx < len(route) - 1 and ex.cell == tuple(route[idx])
+            events.wait_for("progress", 10)
+            # block the route well ahead of the agent
+            r, c = (int(x) for x in route[idx + (len(route) - idx) // 2])
+            seq = _update(bus, {"op": "block", "area": _box_lonlat(grid, r, c, 4)})
+            assert ag.wait_for_seq(seq, timeout_s=20)
+            msg = events.wait_for("replanned", 10)
+            here = ex.cell
+            assert here == tuple(route[idx])  # replanning does not move the agent
+            new = ex.remaining
+            blocked = ag.with_planner(lambda p: p.inputs.blocked.copy())
+            assert blocked[r, c] and blocked[route[idx:, 0], route[idx:, 1]].any()
+            assert not blocked[new[:, 0], new[:, 1]].any()
+            assert tuple(new[0]) == here and tuple(new[-1]) == goal
+            fresh = ag.with_planner(lambda p: p.query(here, goal))
+            new_cost = ag.with_planner(lambda p: p.path_figures(new))["cost"]
+            assert abs(new_cost - fresh.cost) <= REL_TOL * fresh.cost
+            n_blocked = int(blocked[route[idx:, 0], route[idx:, 1]].sum())
+            assert msg["change_seq"] == seq and msg["blocked_ahead"] == n_blocked
+            # the way through the block was no dearer
+            assert msg["old_remaining_cost"] <= fresh.cost * (1 + REL_TOL)
+            assert abs(msg["new_remaining_cost"] - fresh.cost) <= REL_TOL * fresh.cost
+            assert msg["route"] == new.tolist() and msg["cell"] == list(here)
+            # it keeps going on the new route and arrives
+            ex.step(1e9)
+            assert ex.arrived and ex.cell == goal
+            events.wait_for("arrived", 10)
+            assert [m["event"] for m in ex.events] == ["route", "progress", "replanned",
+                                                       "arrived"]
+        finally:
+            events.close()
+
+
+def test_changes_that_do_not_block_the_route_ahead_do_not_replan(bus, model, gardiner_terrain):
+    grid = gardiner_terrain.grid
+    with AgentProcess(bus, "gardiner", "jackal", cost_model=model, name="bravo") as ag, \
+            RouteExecutor(ag) as ex:
+        seen: list = []
+        ag.on_change.append(seen.append)
+        route = _start_route(ag, ex, grid.shape)
+        ex.step(0.2 * _total_time_s(ag, route))
+        idx = ex.position_index
+        ahead = route[idx:]
+        node_of_cell = ag.with_planner(lambda p: p.snapshot.hierarchy.node_of_cell)
+        ahead_nodes = set(np.unique(node_of_cell[ahead[:, 0], ahead[:, 1]]).tolist())
+        # a block in a corner whose GSNodes are off the route ahead
+        h, w = grid.shape
+        far = next((r, c) for r, c in ((h - 8, 8), (8, w - 8), (h // 2, w - 8), (h - 8, w // 2))
+                   if not ahead_nodes & set(np.unique(
+                       node_of_cell[r - 6:r + 7, c - 6:c + 7]).tolist()))
+        seq1 = _update(bus, {"op": "block", "area": _box_lonlat(grid, *far, 3)})
+        # rain over the route ahead: touches its GSNodes, raises costs, blocks nothing
+        mid = ahead[len(ahead) // 2]
+        seq2 = _update(bus, {"op": "rain", "level": "medium",
+                             "area": _box_lonlat(grid, int(mid[0]), int(mid[1]), 10)})
+        assert ag.wait_for_seq(seq2, timeout_s=20) and seq2 == seq1 + 1
+        assert [cs.seq for cs in seen] == [seq1, seq2]
+        assert not ahead_nodes & set(seen[0].affected_nodes().tolist())
+        assert ahead_nodes & set(seen[1].affected_nodes().tolist())  # rain touched the route
+        assert [m["event"] for m in ex.events] == ["route", "progress"]
+        assert np.array_equal(ex.remaining, ahead) and ex.position_index == idx
+        blocked = ag.with_planner(lambda p: p.inputs.blocked)
+        assert blocked[far] and not blocked[ahead[:, 0], ahead[:, 1]].any()
+
+
+def test_bad_routes_are_refused(bus, model):
+    with AgentProcess(bus, "gardiner", "jackal", cost_model=model) as ag, \
+            RouteExecutor(ag) as ex:
+        with pytest.raises(InputError, match="no route"):
+            ex.step(1.0)
+        with pytest.raises(InputError, match="8-neighbour"):
+            ex.set_route([[5, 5], [5, 7]])
+        with pytest.raises(InputError, match="leaves"):
+            ex.set_route([[5, 5], [-1, 5]])
+        ex.set_route([[5, 5], [5, 6]])
+        with pytest.raises(InputError, match="dt_s"):
+            ex.step(-1.0)
