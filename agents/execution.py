@@ -12,41 +12,103 @@ JSON events on ``hophy/<map>/agents/<name>/progress``::
 
 ``"replanned"`` adds ``change_seq``, ``old_remaining_cost`` (the old route's remaining move
 costs after the change, null when a move became infeasible; blocked cells are not priced, so
-``blocked_ahead`` counts them), ``new_remaining_cost`` and the new ``route``.  After every change set the agent applies,
-the executor checks the cells ahead: when they lie in GSNodes the change touched and a cell
-ahead is now blocked or a move ahead is now infeasible, it replans from the current cell to
-the goal with the agent's own planner (:func:`agents.mission.plan.replan_remaining`) and
-swaps the remaining route.  When no path remains the agent stops and says ``"no_path"``.
+``blocked_ahead`` counts them), ``new_remaining_cost`` and the new ``route``.  After every
+change set the agent applies, the executor checks the cells ahead: when they lie in GSNodes
+the change touched and a cell ahead is now blocked or a move ahead is now infeasible, it
+replans from the current cell to the goal with the agent's own planner
+(:func:`agents.mission.plan.replan_remaining`) and swaps the remaining route.  Other changes
+(rain raising costs ahead) keep the route.  When no path remains the agent stops and says ``"no_path"``.
+
+Routes can be handed to a running executor over the bus on ``.../agents/<name>/route``
+(:func:`send_route`): a JSON request ``{"cells": [[r, c], ...]}`` (a path) or ``{"goal": [r, c]}``
+(planned from the current cell) is answered with ``{"ok": true, "position_index", "cell",
+"goal", "remaining_cells", ...}`` or ``{"ok": false, "error", "message"}``.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import logging
 import math
 import threading
+import time
 from typing import Any
 
 import numpy as np
 import zenoh
 
+from hophy_store.bus import BusConfig, BusTimeoutError, Keys, RemoteError
 from hophy_store.changes import ChangeSet
-from hophy_store.errors import InputError
+from hophy_store.errors import HophyError, InputError
 from hophy_store.grid import DIRS
 
 from .mission.plan import replan_remaining
 from .process import AgentProcess
 
-__all__ = ["RouteExecutor", "progress_key"]
+__all__ = ["RouteExecutor", "progress_key", "route_key", "send_route", "parse_route_request",
+           "MAX_ROUTE_REQUEST_BYTES"]
 
 logger = logging.getLogger(__name__)
 
 _EVENTS_MAX = 10_000
+MAX_ROUTE_REQUEST_BYTES = 4 * 1024 * 1024
 
 
 def progress_key(process: AgentProcess) -> str:
     """The key an agent process's route progress is published on."""
     return f"{process.keys.root}/agents/{process.name}/progress"
+
+
+def route_key(map_name: str, name: str) -> str:
+    """Queryable of an agent process's executor: new routes (see :func:`send_route`)."""
+    return f"{Keys(map_name).root}/agents/{name}/route"
+
+
+def send_route(bus_config: BusConfig, map_name: str, name: str, request: dict[str, Any], *,
+               timeout_s: float = 10.0) -> dict[str, Any]:
+    """Hand a route (``{"cells": ...}``) or a goal (``{"goal": [r, c]}``) to the executor of
+    agent process ``name``; returns its reply.  Raises :class:`BusTimeoutError` when nothing
+    answers and :class:`RemoteError` when the executor refused the request."""
+    body = json.dumps(request).encode()
+    key = route_key(map_name, name)
+    deadline = time.monotonic() + timeout_s
+    with bus_config.open_session() as session:
+        while time.monotonic() < deadline:  # the queryable may not be matched yet
+            left = max(deadline - time.monotonic(), 0.1)
+            for reply in session.get(key, payload=body, timeout=left):
+                if reply.ok is None:
+                    continue
+                out = json.loads(reply.ok.payload.to_bytes())
+                if not out.get("ok"):
+                    raise RemoteError(f"agent {name} refused the route: {out.get('message')}",
+                                      str(out.get("error", "")), str(out.get("message", "")))
+                return out
+            time.sleep(0.1)
+    raise BusTimeoutError(f"no route executor answered on {key} within {timeout_s:g} s; is "
+                          f"`hophy agent --name {name}` running with a route executor?")
+
+
+def parse_route_request(data: bytes) -> dict[str, np.ndarray]:
+    """``{"cells": (n, 2)}`` or ``{"goal": (2,)}`` int64 arrays from a route request."""
+    if len(data) > MAX_ROUTE_REQUEST_BYTES:
+        raise InputError(f"route request of {len(data)} bytes is over {MAX_ROUTE_REQUEST_BYTES}")
+    try:
+        obj = json.loads(bytes(data).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"route request is not JSON ({exc})") from None
+    if not isinstance(obj, dict) or len(obj) != 1 or next(iter(obj)) not in ("cells", "goal"):
+        raise InputError('a route request is {"cells": [[r, c], ...]} or {"goal": [r, c]}')
+    (what, value), = obj.items()
+    try:
+        arr = np.asarray(value, dtype=np.int64)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"route {what} must be integers (row, col), got {value!r:.60}") from None
+    want = (2,) if what == "goal" else None
+    if (want and arr.shape != want) or (not want and (arr.ndim != 2 or arr.shape[1:] != (2,))):
+        raise InputError(f"route {what} has shape {arr.shape}; expected "
+                         f"{'(2,)' if want else '(n, 2)'}")
+    return {what: arr}
 
 
 def _move_dirs(cells: np.ndarray) -> np.ndarray:
@@ -98,6 +160,8 @@ class RouteExecutor:
         self._stopped = False  # no path remains
         self._session: zenoh.Session | None = None
         self._publisher: zenoh.Publisher | None = None
+        self._queryable: zenoh.Queryable | None = None
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._seq = 0
 
     # -- lifecycle --------------------------------------------------------------------------
@@ -115,12 +179,23 @@ class RouteExecutor:
         self._session = self.process.bus_config.open_session()
         self._publisher = self._session.declare_publisher(
             self.key, reliability=zenoh.Reliability.RELIABLE)
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix=f"hophy-route-{self.process.name}")
+        self._queryable = self._session.declare_queryable(
+            route_key(self.process.keys.map_name, self.process.name), self._on_route,
+            complete=True)
         self.process.on_change.append(self.on_change)
 
     def close(self) -> None:
         """Stop following change sets and close the session.  Idempotent."""
         if self.on_change in self.process.on_change:
             self.process.on_change.remove(self.on_change)
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
         with self._lock:
             if self._publisher is not None:
                 self._publisher.undeclare()
@@ -212,6 +287,40 @@ class RouteExecutor:
             self._publish("arrived" if self.arrived else "progress")
             return self._index
 
+    # -- routes over the bus (Zenoh thread, then the pool) -------------------------------------
+    def _on_route(self, query: zenoh.Query) -> None:
+        pool = self._pool
+        try:
+            if pool is None:
+                raise RuntimeError("closing")
+            pool.submit(self._serve_route, query)
+        except RuntimeError:
+            self._reply(query, {"ok": False, "error": "HophyError",
+                                "message": "the route executor is shutting down"})
+
+    def _serve_route(self, query: zenoh.Query) -> None:
+        try:
+            req = parse_route_request(query.payload.to_bytes() if query.payload else b"")
+            if "cells" in req:
+                self.set_route(req["cells"])
+            elif not self.route_to((int(req["goal"][0]), int(req["goal"][1]))):
+                raise InputError(f"no path from {self.cell} to {req['goal'].tolist()}")
+            with self._lock:
+                reply = {"ok": True, "agent": self.process.name, **self._figures()}
+        except (HophyError, ValueError) as exc:
+            logger.warning("route for %s refused: %s", self.process.name, exc)
+            reply = {"ok": False, "error": type(exc).__name__, "message": str(exc)}
+        self._reply(query, reply)
+
+    def _reply(self, query: zenoh.Query, reply: dict[str, Any]) -> None:
+        try:
+            query.reply(route_key(self.process.keys.map_name, self.process.name),
+                        json.dumps(_finite(reply)).encode())
+        except zenoh.ZError as exc:
+            logger.warning("route reply not sent: %s", exc)
+        finally:
+            query.drop()
+
     # -- change sets (follower thread) ----------------------------------------------------------
     def on_change(self, cs: ChangeSet) -> None:
         """Replan the remaining route if ``cs`` blocks it (called after the planner applied
@@ -236,8 +345,8 @@ class RouteExecutor:
     @staticmethod
     def _replan(planner: Any, cells: np.ndarray, index: int, cs: ChangeSet
                 ) -> tuple[np.ndarray, float, int, float] | None:
-        """``(new_cells, old_cost, n_blocked_ahead, new_cost)`` if the change blocks the route ahead, else
-        None.  Runs holding the planner, which has applied ``cs``."""
+        """``(new_cells, old_cost, n_blocked_ahead, new_cost)`` if the change blocks the route
+        ahead, else None.  Runs holding the planner, which has applied ``cs``."""
         ahead = cells[index:]
         nodes = np.unique(planner.snapshot.hierarchy.node_of_cell[ahead[:, 0], ahead[:, 1]])
         if not np.isin(nodes, cs.affected_nodes()).any():

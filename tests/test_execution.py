@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from agents.execution import RouteExecutor, progress_key
+from agents.execution import RouteExecutor, parse_route_request, progress_key, send_route
 from agents.process import AgentProcess
-from hophy_store.bus import BusClient
+from hophy_store.bus import BusClient, RemoteError
 from hophy_store.bus_config import BusConfig, free_tcp_endpoint
 from hophy_store.errors import InputError
 from hophy_store.service import StoreService
@@ -97,7 +97,8 @@ class _Events:
                     if m["event"] == event:
                         return m
                 left = deadline - time.monotonic()
-                assert left > 0, f"no {event!r} event within {timeout_s} s: {[m['event'] for m in self.items]}"
+                seen = [m["event"] for m in self.items]
+                assert left > 0, f"no {event!r} event within {timeout_s} s: {seen}"
                 self._cond.wait(left)
 
     def close(self) -> None:
@@ -110,11 +111,14 @@ def _update(cfg: BusConfig, request: dict) -> int:
         return int(json.loads(c.update(json.dumps(request).encode()))["seq"])
 
 
-def _start_route(ag: AgentProcess, ex: RouteExecutor, shape) -> np.ndarray:
+def _start_route(cfg: BusConfig, ag: AgentProcess, ex: RouteExecutor, shape) -> np.ndarray:
+    """Plan a route across the map and hand it to the executor over the bus."""
     h, w = shape
     path = ag.with_planner(lambda p: p.query((8, 8), (h - 9, w - 9)))
     assert path.feasible and len(path.cells) > 60
-    ex.set_route(path.cells)
+    reply = send_route(cfg, "gardiner", ag.name, {"cells": path.cells.tolist()})
+    assert reply["ok"] and reply["remaining_cells"] == len(path.cells)
+    assert np.array_equal(ex.route, path.cells) and ex.position_index == 0
     return path.cells
 
 
@@ -128,7 +132,7 @@ def test_a_block_ahead_makes_the_agent_replan_around_it(bus, model, gardiner_ter
             RouteExecutor(ag) as ex:
         events = _Events(bus, progress_key(ag))
         try:
-            route = _start_route(ag, ex, grid.shape)
+            route = _start_route(bus, ag, ex, grid.shape)
             goal = tuple(int(x) for x in route[-1])
             ex.step(0.3 * _total_time_s(ag, route))
             idx = ex.position_index
@@ -171,7 +175,7 @@ def test_changes_that_do_not_block_the_route_ahead_do_not_replan(bus, model, gar
             RouteExecutor(ag) as ex:
         seen: list = []
         ag.on_change.append(seen.append)
-        route = _start_route(ag, ex, grid.shape)
+        route = _start_route(bus, ag, ex, grid.shape)
         ex.step(0.2 * _total_time_s(ag, route))
         idx = ex.position_index
         ahead = route[idx:]
@@ -197,7 +201,7 @@ def test_changes_that_do_not_block_the_route_ahead_do_not_replan(bus, model, gar
         assert blocked[far] and not blocked[ahead[:, 0], ahead[:, 1]].any()
 
 
-def test_bad_routes_are_refused(bus, model):
+def test_routes_over_the_bus_and_bad_routes_are_refused(bus, model):
     with AgentProcess(bus, "gardiner", "jackal", cost_model=model) as ag, \
             RouteExecutor(ag) as ex:
         with pytest.raises(InputError, match="no route"):
@@ -206,6 +210,23 @@ def test_bad_routes_are_refused(bus, model):
             ex.set_route([[5, 5], [5, 7]])
         with pytest.raises(InputError, match="leaves"):
             ex.set_route([[5, 5], [-1, 5]])
-        ex.set_route([[5, 5], [5, 6]])
+        with pytest.raises(RemoteError, match="8-neighbour"):
+            send_route(bus, "gardiner", "jackal", {"cells": [[5, 5], [5, 7]]})
+        with pytest.raises(RemoteError, match="no route"):  # a goal needs a position first
+            send_route(bus, "gardiner", "jackal", {"goal": [40, 40]})
+        send_route(bus, "gardiner", "jackal", {"cells": [[10, 10], [10, 11]]})
+        reply = send_route(bus, "gardiner", "jackal", {"goal": [60, 80]})
+        want = ag.with_planner(lambda p: p.query((10, 10), (60, 80)))
+        assert reply["ok"] and reply["cell"] == [10, 10] and reply["goal"] == [60, 80]
+        assert abs(reply["remaining_cost"] - want.cost) <= REL_TOL * want.cost
+        assert np.array_equal(ex.route, want.cells)
         with pytest.raises(InputError, match="dt_s"):
             ex.step(-1.0)
+
+
+@pytest.mark.parametrize("bad", [b"[]", b'{"cells": [1, 2]}', b'{"goal": [1]}',
+                                 b'{"goal": [1, 2], "cells": [[1, 2]]}', b'{"goal": ["a", 2]}',
+                                 b'{"route": [[1, 2]]}', b"\xff"])
+def test_route_request_refused(bad):
+    with pytest.raises(InputError):
+        parse_route_request(bad)
