@@ -115,12 +115,21 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
 @click.option("--start-timeout", "start_timeout_s", default=30.0, show_default=True,
               help="Seconds to wait for the store service's first snapshot.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
+@click.option("--route", "route_file", type=click.Path(dir_okay=False, exists=True),
+              help='Drive this route: JSON {"cells": [[row, col], ...]} on the store grid.')
+@click.option("--executor", is_flag=True,
+              help="Run a route executor (implied by --route): routes arrive on .../route.")
+@click.option("--sim-rate", "sim_rate", default=1.0, show_default=True,
+              help="Simulated seconds driven per real second.")
 def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | None,
           tables: str | None, listen: tuple[str, ...], mode: str, config_file: str | None,
-          status_s: float, start_timeout_s: float, as_json: bool) -> None:
+          status_s: float, start_timeout_s: float, as_json: bool, route_file: str | None,
+          executor: bool, sim_rate: float) -> None:
     """Run a planner process that follows the store service and answers path queries.
 
     Queries arrive on hophy/MAP/agents/NAME/query; status goes to hophy/MAP/agents/NAME/status.
+    With --route or --executor it also drives a route (progress and replanning after a
+    blockage on hophy/MAP/agents/NAME/progress; new routes on hophy/MAP/agents/NAME/route).
     """
     from .process import AgentProcess
 
@@ -129,13 +138,36 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     proc = AgentProcess(cfg, map_name, agent_name, name=name, tables=tables,
                         status_interval_s=status_s, start_timeout_s=start_timeout_s)
 
-    def ready() -> None:
-        st = proc.stats()
-        _emit({"ready": True, **st}, as_json, lambda o: (
-            f"agent {o['agent']} ({o['vehicle']}) following {o['map']} at seq {o['seq']}"
-            f"{' with landmark tables' if o['landmarks'] else ''}; Ctrl-C to stop"))
+    route = None
+    if route_file is not None:
+        from .execution import parse_route_request
 
-    proc.run_forever(ready=ready)
+        route = parse_route_request(Path(route_file).read_bytes()).get("cells")
+        if route is None:
+            raise InputError(f'route file {route_file} must hold {{"cells": [[row, col], ...]}}')
+    drive = None
+
+    def ready() -> None:
+        nonlocal drive
+        if route is not None or executor:
+            from .execution import RouteExecutor
+
+            drive = RouteExecutor(proc)
+            drive.start()
+            if route is not None:
+                drive.set_route(route)
+            drive.drive(rate=sim_rate)
+        st = proc.stats()
+        _emit({"ready": True, **st, "executor": drive is not None}, as_json, lambda o: (
+            f"agent {o['agent']} ({o['vehicle']}) following {o['map']} at seq {o['seq']}"
+            f"{' with landmark tables' if o['landmarks'] else ''}"
+            f"{' driving a route' if o['executor'] else ''}; Ctrl-C to stop"))
+
+    try:
+        proc.run_forever(ready=ready)
+    finally:
+        if drive is not None:
+            drive.close()
 
 
 # -- update --------------------------------------------------------------------------------------

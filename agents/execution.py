@@ -17,12 +17,13 @@ change set the agent applies, the executor checks the cells ahead: when they lie
 the change touched and a cell ahead is now blocked or a move ahead is now infeasible, it
 replans from the current cell to the goal with the agent's own planner
 (:func:`agents.mission.plan.replan_remaining`) and swaps the remaining route.  Other changes
-(rain raising costs ahead) keep the route.  When no path remains the agent stops and says ``"no_path"``.
+(rain raising costs ahead) keep the route.
 
 Routes can be handed to a running executor over the bus on ``.../agents/<name>/route``
-(:func:`send_route`): a JSON request ``{"cells": [[r, c], ...]}`` (a path) or ``{"goal": [r, c]}``
-(planned from the current cell) is answered with ``{"ok": true, "position_index", "cell",
-"goal", "remaining_cells", ...}`` or ``{"ok": false, "error", "message"}``.
+(:func:`send_route`): a JSON request ``{"cells": [[r, c], ...]}`` (a path) or
+``{"goal": [r, c]}`` (planned from the current cell) is answered with ``{"ok": true,
+"position_index", "cell", "goal", "remaining_cells", ...}`` or ``{"ok": false, "error",
+"message"}``.
 """
 
 from __future__ import annotations
@@ -162,6 +163,8 @@ class RouteExecutor:
         self._publisher: zenoh.Publisher | None = None
         self._queryable: zenoh.Queryable | None = None
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._driver: threading.Thread | None = None
+        self._halt = threading.Event()
         self._seq = 0
 
     # -- lifecycle --------------------------------------------------------------------------
@@ -187,7 +190,11 @@ class RouteExecutor:
         self.process.on_change.append(self.on_change)
 
     def close(self) -> None:
-        """Stop following change sets and close the session.  Idempotent."""
+        """Stop driving and following change sets; close the session.  Idempotent."""
+        self._halt.set()
+        if self._driver is not None:
+            self._driver.join()
+            self._driver = None
         if self.on_change in self.process.on_change:
             self.process.on_change.remove(self.on_change)
         if self._queryable is not None:
@@ -286,6 +293,30 @@ class RouteExecutor:
             self._elapsed_s = budget if self._index < len(self._move_time_s) else 0.0
             self._publish("arrived" if self.arrived else "progress")
             return self._index
+
+    def drive(self, rate: float = 1.0, interval_s: float = 0.5) -> None:
+        """Step in the background: every ``interval_s`` real seconds, ``rate * interval_s``
+        simulated seconds (until :meth:`close`).  Idle while there is no route."""
+        if not (rate > 0 and interval_s > 0 and math.isfinite(rate * interval_s)):
+            raise InputError(f"drive rate and interval must be positive, got {rate}, "
+                             f"{interval_s}")
+        if self._driver is not None:
+            raise InputError("the executor is already driving")
+        self._halt.clear()
+
+        def loop() -> None:
+            while not self._halt.wait(interval_s):
+                with self._lock:
+                    has_route = len(self._cells) > 0
+                if has_route:
+                    try:
+                        self.step(rate * interval_s)
+                    except HophyError as exc:  # keep driving; the next step may succeed
+                        logger.warning("step of %s failed: %s", self.process.name, exc)
+
+        self._driver = threading.Thread(target=loop, daemon=True,
+                                        name=f"hophy-drive-{self.process.name}")
+        self._driver.start()
 
     # -- routes over the bus (Zenoh thread, then the pool) -------------------------------------
     def _on_route(self, query: zenoh.Query) -> None:

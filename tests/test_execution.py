@@ -41,17 +41,22 @@ def template_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Pa
 
 
 @pytest.fixture()
-def bus(template_store, tmp_path):
-    """A store service on a free loopback port; yields the client config."""
+def served(template_store, tmp_path):
+    """A store service on a free loopback port: ``(service, client config, store path)``."""
     store = tmp_path / "gardiner.duckdb"
     shutil.copy(template_store, store)
     ep = free_tcp_endpoint()
     svc = StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.2)
     svc.open()
     try:
-        yield BusConfig(mode="client", connect=(ep,))
+        yield svc, BusConfig(mode="client", connect=(ep,)), store
     finally:
         svc.close()
+
+
+@pytest.fixture()
+def bus(served) -> BusConfig:
+    return served[1]
 
 
 @pytest.fixture(scope="module")
@@ -230,3 +235,64 @@ def test_routes_over_the_bus_and_bad_routes_are_refused(bus, model):
 def test_route_request_refused(bad):
     with pytest.raises(InputError):
         parse_route_request(bad)
+
+
+# -- a real `hophy agent` process driving a route ----------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_hophy_agent_process_drives_its_route_and_replans_after_a_block(
+        template_store, served, model, gardiner_terrain, tmp_path):
+    import selectors
+    import subprocess
+    import sys
+
+    from agents.process import AgentClient
+    from planner import Planner
+
+    svc, bus, store = served
+    grid = gardiner_terrain.grid
+    h, w = grid.shape
+    route = Planner(str(template_store), model, "jackal").query((8, 8), (h - 9, w - 9)).cells
+    goal = [int(x) for x in route[-1]]
+    route_file = tmp_path / "route.json"
+    route_file.write_text(json.dumps({"cells": route.tolist()}))
+    events = _Events(bus, "hophy/gardiner/agents/delta/progress")
+    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "--connect",
+                             bus.connect[0], "--map", "gardiner", "--agent", "jackal", "--name",
+                             "delta", "--route", str(route_file), "--sim-rate", "100", "--json"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        assert sel.select(timeout=90), "the agent process did not get ready"
+        sel.close()
+        ready = json.loads(proc.stdout.readline())
+        assert ready["ready"] and ready["executor"] and ready["agent"] == "delta"
+        first = events.wait_for("progress", 10)
+        assert first["goal"] == goal and first["position_index"] > 0
+        # block the last fifth of the route: far enough ahead at 100x
+        r, c = (int(x) for x in route[int(0.8 * len(route))])
+        seq = _update(bus, {"op": "block", "area": _box_lonlat(grid, r, c, 4)})
+        msg = events.wait_for("replanned", 20)
+        new = np.asarray(msg["route"])
+        assert msg["change_seq"] == seq and msg["blocked_ahead"] > 0
+        assert list(new[0]) == msg["cell"] and list(new[-1]) == goal
+        with AgentClient(bus, "gardiner", timeout_s=20) as client:
+            fresh = client.query("delta", tuple(msg["cell"]), tuple(goal), min_seq=seq,
+                                 with_path=False)["path"]
+        assert abs(msg["new_remaining_cost"] - fresh["cost"]) <= REL_TOL * fresh["cost"]
+        proc.terminate()
+        assert proc.wait(timeout=20) == 0
+    finally:
+        events.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        proc.stdout.close()
+        proc.stderr.close()
+    # the replacement avoids every blocked cell of the final state (independent planner)
+    svc.close()
+    blocked = Planner(str(store), model, "jackal").inputs.blocked
+    assert blocked[r, c] and not blocked[new[:, 0], new[:, 1]].any()
