@@ -110,8 +110,6 @@ class Area:
         """Bool (H, W): cells whose centre lies in the area (all touched cells for areas smaller
         than a cell).  Raises ``InputError`` when the area misses the map."""
         import shapely
-        from affine import Affine
-        from rasterio.features import rasterize
 
         geom = self.in_store_crs(grid)
         x0, y0, x1, y1 = grid.bounds()
@@ -120,19 +118,42 @@ class Area:
             raise InputError(f"area bounds {tuple(round(v, 1) for v in geom.bounds)} lie outside "
                              f"the map ({x0:.1f}, {y0:.1f}, {x1:.1f}, {y1:.1f}) in {grid.crs[:40]}; "
                              "check the coordinates and their CRS")
-        # all touched cells are the candidates; a cell is in when its centre is (GDAL's
-        # default mode also takes some boundary cells along the outline)
-        touched = rasterize([(geom, 1)], out_shape=grid.shape, transform=Affine(*grid.transform),
-                            fill=0, dtype="uint8", all_touched=True).reshape(-1).astype(bool)
-        cand = np.flatnonzero(touched)
+        # candidates: the polygons filled on the grid and grown by one cell, so every cell the
+        # outline touches is among them; then the exact test on cell centres
+        cand = np.flatnonzero(_outline_cells(geom, grid))
         if cand.size == 0:
             raise InputError("area covers no cell of the map; enlarge it or check its CRS")
-        x, y = grid.cell_to_map(*np.divmod(cand, grid.width))
+        rows, cols = np.divmod(cand, grid.width)
+        x, y = grid.cell_to_map(rows, cols)
         inside = shapely.contains_xy(geom, x, y)
+        if not inside.any():  # smaller than a cell: the cells it touches
+            a, _, _, _, e, _ = grid.transform
+            hx, hy = abs(a) / 2.0, abs(e) / 2.0
+            inside = shapely.intersects(geom, shapely.box(x - hx, y - hy, x + hx, y + hy))
+            if not inside.any():
+                raise InputError("area covers no cell of the map; enlarge it or check its CRS")
         mask = np.zeros(grid.n_cells, dtype=bool)
-        mask[cand[inside] if inside.any() else cand] = True
-        mask = mask.reshape(grid.shape)
-        return mask
+        mask[cand[inside]] = True
+        return mask.reshape(grid.shape)
+
+
+def _outline_cells(geom: Any, grid: Grid) -> np.ndarray:
+    """Bool (H, W): cells covered by the polygons' outer rings (OpenCV scan fill, sub-cell
+    precision), grown by one cell."""
+    import cv2
+
+    mask = np.zeros(grid.shape, dtype=np.uint8)
+    polys = list(getattr(geom, "geoms", [geom]))
+    scale = 16  # 4 fractional bits
+    for poly in polys:
+        ring = np.asarray(poly.exterior.coords)
+        r, c = grid.map_to_rc(ring[:, 0], ring[:, 1])
+        # cell (i, j) spans [i, i+1) x [j, j+1): shift by half a cell so pixel centres align
+        pts = np.stack([c - 0.5, r - 0.5], axis=1) * scale
+        pts = np.clip(pts, -(2 ** 26), 2 ** 26).round().astype(np.int32)
+        cv2.fillPoly(mask, [pts.reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=4)
+        cv2.polylines(mask, [pts.reshape(-1, 1, 2)], True, 1, lineType=cv2.LINE_8, shift=4)
+    return cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
 
 
 def _geojson_geometry(obj: dict) -> dict:
