@@ -34,7 +34,7 @@ from hophy_store.grid import DIR_LEN, DIRS
 from planner.kernels.corridor import full_mask, polyline_corridor
 from planner.search import Landmarks, astar, dijkstra, valid_cells
 
-DEM = Path("/work/shared/data/raw/zion/srtm.tif")
+DEM = Path(__file__).resolve().parents[1] / "data" / "raw" / "zion" / "srtm.tif"
 CELL_M = 12.5
 BASE_SHAPE = (2600, 3300)
 #: cost per cell of length on flat ground; the heuristic's lower bound

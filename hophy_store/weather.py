@@ -1,4 +1,4 @@
-"""Weather levels and how rain scales friction per land-cover class (DESIGN.md §6).
+"""Weather levels and how rain scales friction per land-cover class (the paper's table).
 
 Rain lowers the friction (traction) available on each class by a fraction; the store keeps
 the resulting multiplier per GSNode as ``gsnodes.friction_factor = 1 - reduction`` (1.0 dry).

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import rasterio
@@ -23,7 +25,7 @@ from planner.search import (
     valid_cells,
 )
 
-ZION_DEM = "/work/shared/data/raw/zion/srtm.tif"
+ZION_DEM = str(Path(__file__).resolve().parents[1] / "data" / "raw" / "zion" / "srtm.tif")
 
 
 def directed_csr(costs: np.ndarray, mask: np.ndarray | None = None) -> csr_matrix:
