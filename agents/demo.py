@@ -216,13 +216,13 @@ def _pictures(store: Path, out_dir: Path, dry_rows, before: dict, after: dict, p
                                                        "features": features}))
 
     def feature(d: dict, context: str) -> dict:
+        from planner.coords import to_lonlat
+
         cells = np.asarray(d["path_cells"])
         xs, ys = planner.grid.cell_to_map(cells[:, 0], cells[:, 1])
-        from rasterio.warp import transform
-
-        lon, lat = transform(planner.grid.crs, "EPSG:4326", xs.tolist(), ys.tolist())
+        lonlat = to_lonlat(planner.grid.crs, np.stack([xs, ys], axis=1))
         return {"type": "Feature", "geometry": {"type": "LineString",
-                                                "coordinates": [list(t) for t in zip(lon, lat)]},
+                                                "coordinates": lonlat.tolist()},
                 "properties": {"context": context, "method": "hophy", "cost": d["cost"],
                                "length_m": d["length_m"]}}
 

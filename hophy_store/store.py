@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import duckdb
 import numpy as np
@@ -614,10 +614,3 @@ def _scalar(con: duckdb.DuckDBPyConnection, query: str, params: Sequence[Any] | 
 
 def _f32(col: pa.ChunkedArray, shape: tuple[int, int]) -> np.ndarray:
     return col.to_numpy().astype(np.float32, copy=False).reshape(shape)
-
-
-def iter_tables(store: Store) -> Iterator[str]:
-    """Names of the store's tables (for docs and ``hophy info``)."""
-    for (name,) in store._require_open().execute(
-            "SELECT table_name FROM information_schema.tables ORDER BY 1").fetchall():
-        yield name

@@ -54,13 +54,13 @@ def parse_point(value: Any, crs: str, grid: Grid, *, what: str = "point") -> tup
     return int(r[0]), int(c[0])
 
 
-def to_lonlat(grid: Grid, xy: np.ndarray) -> np.ndarray:
-    """(n, 2) lon/lat of (n, 2) store-CRS coordinates."""
+def to_lonlat(crs: str, xy: np.ndarray) -> np.ndarray:
+    """(n, 2) lon/lat of (n, 2) coordinates in ``crs``."""
     if len(xy) == 0:
         return np.zeros((0, 2))
     from rasterio.warp import transform
 
-    lon, lat = transform(grid.crs, "EPSG:4326", xy[:, 0].tolist(), xy[:, 1].tolist())
+    lon, lat = transform(crs, "EPSG:4326", xy[:, 0].tolist(), xy[:, 1].tolist())
     return np.stack([np.asarray(lon), np.asarray(lat)], axis=1)
 
 

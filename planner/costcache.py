@@ -34,9 +34,6 @@ class TiledCosts:
         self.ready = np.zeros((self.nty, self.ntx), dtype=bool)
         self.tiles_computed = 0
 
-    def set_inputs(self, inputs: CellInputs) -> None:
-        self.inputs = inputs
-
     def _compute(self, ty: int, tx: int) -> None:
         t = self.tile
         r0, c0 = ty * t, tx * t
@@ -67,10 +64,6 @@ class TiledCosts:
             self.inputs, self.agent, (r0, c0, r1, c1))
         self.tiles_computed += int((~self.ready[ty, tx0:tx1]).sum())
         self.ready[ty, tx0:tx1] = True
-
-    def ensure_mask(self, mask: np.ndarray) -> int:
-        """Make costs ready for every cell where ``mask`` (bool (H, W)) is true."""
-        return self.ensure_tiles(self.tiles_of(mask))
 
     def ensure_box(self, bbox: tuple[int, int, int, int]) -> int:
         """Make costs ready for every cell of ``bbox`` = (r0, c0, r1, c1)."""

@@ -41,12 +41,11 @@ class Path:
     @cached_property
     def lonlat(self) -> np.ndarray:
         """(n, 2) lon/lat of the path cells (computed on first use)."""
-        if len(self.xy) == 0 or not self.crs:
+        if not self.crs:
             return np.zeros((0, 2))
-        from rasterio.warp import transform
+        from .coords import to_lonlat
 
-        lon, lat = transform(self.crs, "EPSG:4326", self.xy[:, 0].tolist(), self.xy[:, 1].tolist())
-        return np.stack([np.asarray(lon), np.asarray(lat)], axis=1)
+        return to_lonlat(self.crs, self.xy)
 
     @property
     def feasible(self) -> bool:

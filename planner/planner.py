@@ -12,7 +12,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -115,7 +115,6 @@ class Planner:
         self._lowered = 0  # count of applied changes that may have lowered some cost
         self._refresh_thread: threading.Thread | None = None
         self._lm_lock = threading.Lock()  # installs of refreshed tables vs. cost decreases
-        self._valid_flat = self.inputs.valid.ravel()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
         self.applied = 0
@@ -343,10 +342,8 @@ class Planner:
                 limit: float | None, t0: float, bbox=None):
         if mask is None:
             self.costs.ensure_all()
-        elif bbox is not None:
-            self.costs.ensure_box(bbox)
         else:
-            self.costs.ensure_mask(mask)
+            self.costs.ensure_box(bbox)
         remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
         return astar(self.costs.costs, self.grid.shape, s_rc, g_rc,
                      cell_size_m=self.grid.cell_size_m, lower_bound=self.lower_bound,
@@ -429,8 +426,6 @@ class Planner:
                 "time_s": float(np.sum(terms.time_s)), "energy": float(np.sum(terms.energy)),
                 "risk": float(np.sum(terms.risk))}
 
-    def query_many(self, pairs: Sequence[tuple[Any, Any]], **kw: Any) -> list[Path]:
-        return [self.query(s, g, **kw) for s, g in pairs]
 
 
 #: Direction number k of a step (dr, dc), indexed by (dr + 1) * 3 + (dc + 1).
