@@ -24,7 +24,7 @@ import numpy as np
 
 from hophy_store.agentspec import AgentSpec
 from hophy_store.errors import InputError, NotFoundError
-from hophy_store.grid import DIR_LEN
+from hophy_store.grid import DIR_LEN, DIRS
 from planner.costs import CellInputs, MoveTerms, Window
 from planner.kernels import cost as K
 
@@ -112,6 +112,43 @@ class _Packed:
     def args(self) -> tuple[np.ndarray, ...]:
         return (self.phys, self.base_mu, self.allowed, self.w1, self.pre1, self.w2t,
                 self.b2, self.w3, self.b3, self.xn, self.yn)
+
+
+DR_ARR = np.array([d[0] for d in DIRS], dtype=np.int64)
+DC_ARR = np.array([d[1] for d in DIRS], dtype=np.int64)
+_LAYER_DTYPES = (("elevation_m", np.float32), ("landcover", np.uint8), ("roughness", np.float32),
+                 ("valid", np.bool_), ("friction", np.float32), ("blocked", np.bool_))
+
+
+def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: np.ndarray
+                 ) -> tuple[np.ndarray, ...] | None:
+    """Flat views of the whole-grid layers when they already have the kernel's dtypes and are
+    C-contiguous (None otherwise), after checking the layers on the moves' end cells only."""
+    shape = inputs.grid.shape
+    arrs = []
+    for name, dtype in _LAYER_DTYPES:
+        arr = getattr(inputs, name)
+        if not (isinstance(arr, np.ndarray) and arr.shape == shape and arr.dtype == dtype
+                and arr.flags.c_contiguous):
+            return None
+        arrs.append(arr.reshape(-1))
+    H, W = shape
+    nr = np.clip(rows + DR_ARR[dirs], 0, H - 1)
+    nc = np.clip(cols + DC_ARR[dirs], 0, W - 1)
+    inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
+    ends = np.concatenate([rows[inside] * W + cols[inside], (nr * W + nc)[inside]])
+    elev, lc, rough, valid, fric, _ = arrs
+    v = valid[ends]
+    lcv = lc[ends][v]
+    if ((lcv < 1) | (lcv > 8)).any():
+        raise InputError("valid cells on the path have land-cover codes outside 1..8; mark them invalid")
+    for name, arr, lo in (("elevation_m", elev, None), ("roughness", rough, 0.0), ("friction", fric, 0.0)):
+        x = arr[ends][v]
+        bad = ~np.isfinite(x) if lo is None else ~(x >= lo) | ~np.isfinite(x)
+        if bad.any():
+            need = "finite" if lo is None else f"finite and >= {lo}"
+            raise InputError(f"CellInputs.{name} must be {need} on valid cells; {int(bad.sum())} are not")
+    return tuple(arrs)
 
 
 def _prepare_layers(inputs: CellInputs, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, ...]:
@@ -277,10 +314,16 @@ class MLPCostModel:
         if rows.size == 0:
             e = np.empty(0)
             return MoveTerms(cost=e, energy=e.copy(), time_s=e.copy(), risk=e.copy(), length_m=e.copy())
-        hr0, hc0 = min(max(int(rows.min()) - 1, 0), H - 1), min(max(int(cols.min()) - 1, 0), W - 1)
-        hr1, hc1 = max(min(int(rows.max()) + 2, H), hr0 + 1), max(min(int(cols.max()) + 2, W), hc0 + 1)
-        layers = _prepare_layers(inputs, hr0, hr1, hc0, hc1)
-        out = K.move_terms(rows - hr0, cols - hc0, dirs, hc1 - hc0, *layers, *packed.args())
+        layers = _full_layers(inputs, rows, cols, dirs)
+        if layers is not None:  # typed full-grid arrays: no copy, only the moves' cells checked
+            out = K.move_terms(rows, cols, dirs, W, *layers, *packed.args())
+        else:
+            hr0 = min(max(int(rows.min()) - 1, 0), H - 1)
+            hc0 = min(max(int(cols.min()) - 1, 0), W - 1)
+            hr1 = max(min(int(rows.max()) + 2, H), hr0 + 1)
+            hc1 = max(min(int(cols.max()) + 2, W), hc0 + 1)
+            layers = _prepare_layers(inputs, hr0, hr1, hc0, hc1)
+            out = K.move_terms(rows - hr0, cols - hc0, dirs, hc1 - hc0, *layers, *packed.args())
         # moves whose source lies outside the map come out +inf from the local bounds check
         off = ~inputs.grid.contains(rows, cols)
         out[:4, off] = np.inf

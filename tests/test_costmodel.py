@@ -177,6 +177,30 @@ def test_move_terms_match_costs(dry, model) -> None:
     assert np.all(t.time_s[f] >= t.length_m[f] / WARTHOG.target_speed_mps)
 
 
+def test_move_terms_same_with_and_without_copies(dry, model) -> None:
+    """Typed whole-grid layers are read in place; other layouts go through a window copy."""
+    from dataclasses import replace
+
+    inp, _ = dry
+    h, w = inp.grid.shape
+    rng = np.random.default_rng(2)
+    rows, cols, dirs = rng.integers(0, h, 3000), rng.integers(0, w, 3000), rng.integers(0, 8, 3000)
+    typed = replace(inp, elevation_m=inp.elevation_m.astype(np.float32),
+                    roughness=inp.roughness.astype(np.float32), friction=inp.friction.astype(np.float32))
+    other = replace(typed, elevation_m=typed.elevation_m.astype(np.float64))  # not the kernel's dtype
+    a = model.move_terms(typed, JACKAL, rows, cols, dirs)
+    b = model.move_terms(other, JACKAL, rows, cols, dirs)
+    for name in ("cost", "energy", "time_s", "risk"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    bad = typed.elevation_m.copy()
+    r, c = int(rows[0]), int(cols[0])
+    bad[r, c] = np.nan
+    valid = typed.valid.copy()
+    valid[r, c] = True
+    with pytest.raises(InputError, match="elevation_m must be finite"):
+        model.move_terms(replace(typed, elevation_m=bad, valid=valid), JACKAL, rows[:1], cols[:1], dirs[:1])
+
+
 # -- the objective's properties on real terrain -----------------------------------------------
 
 

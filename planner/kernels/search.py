@@ -127,28 +127,23 @@ def _base_h(r: int, c: int, goal_r: int, goal_c: int, per_move: float, per_cell:
 def _alt_h(v: int, fwd: np.ndarray, rev: np.ndarray, fwd_t: np.ndarray, rev_t: np.ndarray) -> float:
     """Landmark lower bound on d(v, t); tables are cell-major ``(N, L)``.
 
-    ``fwd[v, l] = d(L, v)`` and ``rev[v, l] = d(v, L)``.  Unreachable entries (+inf) give no
-    bound, except where they prove v cannot reach t at all (then +inf is the bound).
+    ``fwd[v, l] = d(L, v)`` and ``rev[v, l] = d(v, L)``.  Each bound is
+    ``a (1 - m) - b (1 + m)`` with the safety margin ``m`` (float32 table rounding), written so
+    that unreachable entries (+inf) fall out of the arithmetic without branches: ``inf - finite``
+    is +inf (v provably cannot reach t), ``finite - inf`` is -inf (no bound) and ``inf - inf``
+    is NaN, which no comparison keeps (no bound).
     """
+    lo = 1.0 - ALT_MARGIN
+    hi = 1.0 + ALT_MARGIN
     best = 0.0
     n_l = fwd.shape[1]
     for l in range(n_l):
-        a = np.float64(fwd_t[l])  # d(L, t)
-        b = np.float64(fwd[v, l])  # d(L, v)
-        if b < np.inf:
-            if a == np.inf:
-                return np.inf  # L reaches v but not t: v cannot reach t
-            x = a - b - ALT_MARGIN * (a + b)
-            if x > best:
-                best = x
-        c = np.float64(rev[v, l])  # d(v, L)
-        e = np.float64(rev_t[l])  # d(t, L)
-        if e < np.inf:
-            if c == np.inf:
-                return np.inf  # t reaches L but v does not: v cannot reach t
-            x = c - e - ALT_MARGIN * (c + e)
-            if x > best:
-                best = x
+        x = np.float64(fwd_t[l]) * lo - np.float64(fwd[v, l]) * hi  # d(L,t) - d(L,v)
+        y = np.float64(rev[v, l]) * lo - np.float64(rev_t[l]) * hi  # d(v,L) - d(t,L)
+        if x > best:
+            best = x
+        if y > best:
+            best = y
     return best
 
 
