@@ -4,7 +4,7 @@ Graph: cell ``i = r * W + c``; ``costs[k, i]`` (float32, shape ``(8, H*W)``) is 
 move from ``i`` in direction ``k`` (``hophy_store.grid.DIRS`` order N, NE, E, SE, S, SW, W, NW),
 ``+inf`` where infeasible.  Moves leaving the grid are never taken, whatever their cost says.
 
-Priority queue: a binary heap of ``uint64`` keys, ``float32 bits of f`` in the high word and the
+Priority queue: a 4-ary heap of ``uint64`` keys, ``float32 bits of f`` in the high word and the
 cell index in the low word, so one integer comparison orders the queue.  Rounding ``f`` to
 float32 (downwards) makes the order slightly coarse, so the searches here are written to stay
 exact anyway:
@@ -71,14 +71,16 @@ def _key_value(key: np.uint64, buf32: np.ndarray, bits: np.ndarray) -> float:
 
 @njit(cache=True)
 def _heap_push(heap: np.ndarray, size: int, key: np.uint64) -> np.ndarray:
-    """Push ``key``; returns the heap array (reallocated when full).  Caller bumps ``size``."""
+    """Push ``key`` on a 4-ary min-heap; returns the heap array (reallocated when full).
+    Caller bumps ``size``.  Four children per node halve the depth of a binary heap, and the
+    four siblings share a cache line, so pops touch fewer lines."""
     if size >= heap.shape[0]:
         bigger = np.empty(heap.shape[0] * 2, dtype=np.uint64)
         bigger[:size] = heap[:size]
         heap = bigger
     i = size
     while i > 0:
-        parent = (i - 1) >> 1
+        parent = (i - 1) >> 2
         pk = heap[parent]
         if pk <= key:
             break
@@ -96,15 +98,19 @@ def _heap_pop(heap: np.ndarray, size: int) -> np.uint64:
     n = size - 1
     i = 0
     while True:
-        child = 2 * i + 1
-        if child >= n:
+        first = 4 * i + 1
+        if first >= n:
             break
-        if child + 1 < n and heap[child + 1] < heap[child]:
-            child += 1
-        if heap[child] >= last:
+        best = first
+        best_key = heap[first]
+        for j in range(first + 1, min(first + 4, n)):
+            if heap[j] < best_key:
+                best_key = heap[j]
+                best = j
+        if best_key >= last:
             break
-        heap[i] = heap[child]
-        i = child
+        heap[i] = best_key
+        i = best
     if n > 0:
         heap[i] = last
     return top
@@ -389,7 +395,7 @@ def dijkstra(
 
     With a positive smallest cost ``m`` and ``max / m <= MAX_BUCKETS`` this is Dial's bucket
     queue with bucket width ``m`` (no cell in a bucket can improve another of the same
-    bucket, so the order is exact); otherwise a binary heap.  Both reopen a cell whose
+    bucket, so the order is exact); otherwise a 4-ary heap.  Both reopen a cell whose
     distance improves, so float rounding at bucket edges cannot make them inexact.
     """
     lo, hi = finite_cost_range(costs)
@@ -491,7 +497,7 @@ def _dijkstra_buckets(
 def _dijkstra_heap(
     costs: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool
 ) -> np.ndarray:
-    """Dijkstra with the uint64-key binary heap (any non-negative costs)."""
+    """Dijkstra with the uint64-key 4-ary heap (any non-negative costs)."""
     n = h * w
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
