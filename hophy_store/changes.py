@@ -17,6 +17,7 @@ from __future__ import annotations
 import io
 import json
 import struct
+from operator import itemgetter
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -139,11 +140,14 @@ class ChangeTable:
         missing = [c for c in (*id_cols, "attribute", "old", "new") if c not in tab.column_names]
         if missing:
             raise InputError(f"change table lacks columns {missing}")
-        col = tab["attribute"].combine_chunks() if tab.num_rows else pa.array([], pa.string())
-        if not pa.types.is_dictionary(col.type):
-            col = col.dictionary_encode()
-        names = np.array(col.dictionary.to_pylist() or [""], dtype=str)
-        attr = names[col.indices.to_numpy(zero_copy_only=False).astype(np.int64)]
+        if tab.num_rows == 0:  # no dictionary to decode (and no pyarrow.compute import)
+            attr = np.zeros(0, dtype=str)
+        else:
+            col = tab["attribute"].combine_chunks()
+            if not pa.types.is_dictionary(col.type):
+                col = col.dictionary_encode()
+            names = np.array(col.dictionary.to_pylist() or [""], dtype=str)
+            attr = names[col.indices.to_numpy(zero_copy_only=False).astype(np.int64)]
         return cls({k: tab[k].to_numpy().astype(t) for k, t in id_cols.items()},
                    attr.reshape(-1),
                    tab["old"].to_numpy(zero_copy_only=False).astype(np.float64),
@@ -174,7 +178,7 @@ def cell_changes(cell_id: np.ndarray, attribute: np.ndarray | str, old: np.ndarr
 def _table(id_cols: dict[str, type], ids: tuple[np.ndarray, ...], attribute: np.ndarray | str,
            old: np.ndarray, new: np.ndarray) -> ChangeTable:
     n = int(np.asarray(ids[0]).shape[0])
-    attr = (np.full(n, attribute, dtype=object).astype(str) if isinstance(attribute, str)
+    attr = (np.full(n, attribute) if isinstance(attribute, str)
             else np.asarray(attribute, dtype=str))
     return ChangeTable({k: np.asarray(v).astype(t) for (k, t), v in zip(id_cols.items(), ids)},
                        attr.reshape(n), np.asarray(old, np.float64).reshape(n),
@@ -188,7 +192,8 @@ def concat(tables: list[ChangeTable], id_cols: dict[str, type]) -> ChangeTable:
         return ChangeTable.empty(id_cols)
     return ChangeTable({k: np.concatenate([t.ids[k] for t in tables]).astype(dt)
                         for k, dt in id_cols.items()},
-                       np.concatenate([t.attribute.astype(str) for t in tables]),
+                       np.concatenate([t.attribute if t.attribute.dtype.kind == "U"
+                                       else t.attribute.astype(str) for t in tables]),
                        np.concatenate([t.old for t in tables]),
                        np.concatenate([t.new for t in tables]))
 
@@ -368,7 +373,10 @@ def _current(st: NodeState, attr: str, ids: np.ndarray, bits: Mapping[str, int])
     if attr == "blocked_cells":
         return st.blocked_cells[ids].astype(np.float64)
     if attr == "weather":
-        return np.array([WEATHER_CODE[st.weather[i]] for i in ids], dtype=np.float64)
+        if ids.size == 0:
+            return np.zeros(0)
+        names = itemgetter(*ids.tolist())(st.weather) if ids.size > 1 else (st.weather[ids[0]],)
+        return np.fromiter(map(WEATHER_CODE.__getitem__, names), np.float64, ids.size)
     if attr.startswith(AGENT_PREFIX):
         bit = _agent_bit(attr, bits)
         return ((st.agent_mask[ids] >> np.uint64(bit)) & np.uint64(1)).astype(np.float64)
@@ -384,8 +392,10 @@ def _assign(st: NodeState, attr: str, ids: np.ndarray, new: np.ndarray,
     elif attr == "blocked_cells":
         st.blocked_cells[ids] = new.astype(np.int32)
     elif attr == "weather":
-        for i, v in zip(ids, new):
-            st.weather[int(i)] = WEATHER_LEVELS[int(v)]
+        # one vectorised pass over an object array beats a Python loop over thousands of ids
+        names = np.array(st.weather, dtype=object)
+        names[ids] = np.asarray(WEATHER_LEVELS, dtype=object)[new.astype(np.int64)]
+        st.weather[:] = names.tolist()
     elif attr.startswith(AGENT_PREFIX):
         b = np.uint64(1) << np.uint64(_agent_bit(attr, bits))
         on = new != 0

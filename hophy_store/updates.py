@@ -985,27 +985,39 @@ _NODE_COLUMN_SQL = {
 _WEATHER_NAMES = np.array(["dry", "light", "medium"], dtype=object)
 
 
-def _node_value_column(attr: str, new: np.ndarray) -> Any:
+def _node_value_column(attr: str, new: np.ndarray, missing: np.ndarray | None = None) -> Any:
+    """The Arrow column holding ``new`` values of ``attr`` (null where ``missing``)."""
     if attr == "weather":
-        return pa.DictionaryArray.from_arrays(pa.array(new.astype(np.int32)),
-                                              pa.array(list(_WEATHER_NAMES), type=pa.string()))
+        codes = pa.array(new.astype(np.int32), mask=missing)
+        return pa.DictionaryArray.from_arrays(codes, pa.array(list(_WEATHER_NAMES),
+                                                              type=pa.string()))
     if attr == "feasible":
-        return new != 0
-    if attr in ("blocked_cells",):
-        return new.astype(np.int32)
-    if attr in ("landcover", "label", "grade_bin"):
-        return new.astype(np.uint8)
-    return new
+        values: np.ndarray = new != 0
+    elif attr in ("blocked_cells",):
+        values = new.astype(np.int32)
+    elif attr in ("landcover", "label", "grade_bin"):
+        values = new.astype(np.uint8)
+    else:
+        values = new
+    return values if missing is None else pa.array(values, mask=missing)
+
+
+#: Node columns no index covers: written together in one wide ``UPDATE``.
+_UNINDEXED_NODE_COLUMNS = ("friction_factor", "weather", "feasible", "blocked_cells", "label")
 
 
 def _write_state(ctx: _Context, cs: ChangeSet, bits: dict[str, int]) -> None:
-    """Persist the rows' new values: one ``UPDATE … FROM`` per attribute, plus blocked cells,
-    layer labels and the land-cover / agent hyperedge memberships."""
+    """Persist the rows' new values: one ``UPDATE … FROM`` for the unindexed node columns
+    (nulls keep a column's value), one per indexed column, plus edges, blocked cells, layer
+    labels and the land-cover / agent hyperedge memberships."""
     con, n = ctx.con, cs.nodes
     groups = n.groups()
     agent_attrs = [a for a, _ in groups if a.startswith(AGENT_PREFIX)]
+    plain = [(a, sel) for a, sel in groups if a in _UNINDEXED_NODE_COLUMNS]
+    if len(plain) > 1:
+        _write_wide(ctx, n, plain)
     for a, sel in groups:
-        if a.startswith(AGENT_PREFIX):
+        if a.startswith(AGENT_PREFIX) or (len(plain) > 1 and a in _UNINDEXED_NODE_COLUMNS):
             continue
         name = ctx.register({"node_id": n.ids["node_id"][sel],
                              "v": _node_value_column(a, n.new[sel])})
@@ -1020,6 +1032,25 @@ def _write_state(ctx: _Context, cs: ChangeSet, bits: dict[str, int]) -> None:
         con.execute(f"UPDATE gsnode_edges SET feasible = c.v FROM {name} c "
                     "WHERE gsnode_edges.src = c.src AND gsnode_edges.dst = c.dst")
     _write_cells(ctx, cs)
+
+
+def _write_wide(ctx: _Context, n: ChangeTable, plain: list[tuple[str, np.ndarray]]) -> None:
+    """One ``UPDATE`` for several attributes: a row per node touched, a nullable column per
+    attribute (null: that node's value stays)."""
+    ids = np.unique(np.concatenate([n.ids["node_id"][sel] for _, sel in plain]))
+    cols: dict[str, Any] = {"node_id": ids}
+    sets = []
+    for a, sel in plain:
+        pos = np.searchsorted(ids, n.ids["node_id"][sel])
+        missing = np.ones(ids.size, dtype=bool)
+        missing[pos] = False
+        full = np.zeros(ids.size, dtype=np.float64)
+        full[pos] = n.new[sel]
+        cols[a] = _node_value_column(a, full, missing)
+        sets.append(f"{a} = coalesce(c.{a}, gsnodes.{a})")
+    name = ctx.register(cols)
+    ctx.con.execute(f"UPDATE gsnodes SET {', '.join(sets)} FROM {name} c "
+                    "WHERE gsnodes.node_id = c.node_id")
 
 
 def _write_agent_bits(ctx: _Context, n: ChangeTable, attrs: list[str], bits: dict[str, int]) -> None:
@@ -1154,6 +1185,7 @@ class Updater:
         self.before_commit = before_commit
         with store._lock:
             self._mirror = _Mirror(store)
+            self._seq = store.seq()
 
     def apply(self, op: Operator) -> ChangeSet:
         """Apply ``op`` in one transaction and return its committed change set."""
@@ -1166,8 +1198,7 @@ class Updater:
         ctx = None
         try:
             with self.store.transaction() as con:
-                seq = int(con.execute("SELECT coalesce(max(seq), 0) + 1 FROM changelog"
-                                      ).fetchall()[0][0])
+                seq = self._seq + 1  # the only writer: no SELECT max(seq) per update
                 ctx = _Context(con, self, seq)
                 rows = op._plan(ctx)
                 if rows.agent_bits:
@@ -1181,15 +1212,26 @@ class Updater:
                 if self.before_commit is not None:
                     self.before_commit(con, cs)
                 ctx.unregister_all()
-        except BaseException:
+        except BaseException as exc:
             if ctx is not None and ctx.new_hyperedges:
                 self._mirror.reload_hyperedges(self.store._require_open())
+            if isinstance(exc, duckdb.ConstraintException):
+                self._check_seq()
             raise
         finally:
             if ctx is not None:
                 ctx.unregister_all()
+        self._seq = cs.seq
         self._mirror.commit(cs)
         return cs
+
+    def _check_seq(self) -> None:
+        """Raise ``StoreError`` when the changelog moved on without this updater."""
+        head = self.store.seq()
+        if head != self._seq:
+            raise StoreError(f"store {self.store.path} has changelog seq {head}, but this "
+                             f"updater last wrote {self._seq}: another updater wrote to it. "
+                             "Keep one Updater per store (create a new one to continue)")
 
     def apply_many(self, ops: Sequence[Operator]) -> list[ChangeSet]:
         """Apply several operators, feasibility before cost before relabel (stable order)."""

@@ -11,10 +11,11 @@ from hophy_store.agentspec import AgentSpec
 from hophy_store.snapshot import Snapshot
 
 from .costs import CellInputs, CostModel
-from .kernels.graph import csr_astar, node_representatives, sample_cells_per_node, to_csr
+from .kernels.graph import csr_astar, node_representatives, to_csr
+from .noderates import SAMPLES_PER_NODE, NodeRates, unique_ids
 
-#: Cells sampled per GSNode to estimate its cost per metre.
-SAMPLES_PER_NODE = 12
+__all__ = ["AbstractGraph", "AbstractRoute", "SAMPLES_PER_NODE", "SOFT_PENALTY"]
+
 #: Weight multiplier on edges into nodes the filter excludes, when no feasible route exists.
 SOFT_PENALTY = 10.0
 
@@ -27,7 +28,11 @@ class AbstractRoute:
 
 
 class AbstractGraph:
-    """GSNode and coarse CSR graphs weighted by the cost model, filtered for one agent."""
+    """GSNode and coarse CSR graphs weighted by the cost model, filtered for one agent.
+
+    Context changes reach it through :meth:`mark_changed` (rates) and :meth:`refresh` (the
+    filter); both are cheap and lazy: rates whose context was never seen are estimated, and
+    weights, filter and components rebuilt, on the next route (or read of ``allowed``)."""
 
     def __init__(self, snap: Snapshot, agent: AgentSpec, agent_bit: int | None,
                  model: CostModel, inputs: CellInputs) -> None:
@@ -39,42 +44,72 @@ class AbstractGraph:
         self.cell_size_m = snap.grid.cell_size_m
         width = snap.grid.width
         flat_nodes = h.node_of_cell.ravel()
-        self._samples: np.ndarray | None = None
         self.rep_cell = node_representatives(flat_nodes, h.node_centroid_rc, width)
-        self.rate = self._node_rates(model, inputs, flat_nodes)
-        self._build_graphs()
-        self.refresh()
+        self.rates = NodeRates(h.node_of_cell, h.n_nodes, model, agent, inputs)
+        self.rate = self.rates.rate  # updated in place
+        self._stale = np.zeros(h.n_nodes, dtype=bool)  # rates to estimate before the next use
+        self.rates.compute(np.arange(h.n_nodes), snap.state.friction_factor)
+        self._static_graphs()
+        self._allowed: np.ndarray | None = None
+        self._weights_dirty = True
+        self._filter_dirty = True
+        self.ensure_current()
+
+    # -- context changes ----------------------------------------------------------------------
+    def mark_changed(self, friction_nodes: np.ndarray, cells: np.ndarray, *,
+                     relabel: bool = False) -> np.ndarray:
+        """Note a context change: the friction factor of ``friction_nodes`` and the blocked
+        state or land cover of ``cells`` (flat ids) changed (the inputs already hold the new
+        values).  Rates whose context was seen before are set from the cache now; the others
+        are estimated on the next use.  Returns the sorted nodes whose rates may change."""
+        if relabel:
+            self.rates.clear_cache()
+        nodes = unique_ids(np.concatenate([self.rates.affected_by_nodes(friction_nodes),
+                                           self.rates.affected_by_cells(cells)]),
+                           self.h.n_nodes)
+        if nodes.size == 0:
+            return nodes
+        hit, miss = self.rates.lookup(nodes, self.snap.state.friction_factor)
+        self._stale[hit] = False
+        self._stale[miss] = True
+        self._weights_dirty = True
+        return nodes
+
+    def refresh(self) -> None:
+        """Note that feasibility or agent bits may have changed: the filter is recomputed on
+        its next use."""
+        self._filter_dirty = True
+
+    def ensure_current(self) -> None:
+        """Estimate pending rates, then rebuild what depends on them or on the filter."""
+        if self._stale.any():
+            stale = np.flatnonzero(self._stale)
+            self.rates.compute(stale, self.snap.state.friction_factor)
+            self._stale[stale] = False
+            self._weights_dirty = True
+        if self._weights_dirty:
+            self._reweight()
+        if self._filter_dirty or self._weights_dirty:
+            allowed = self.filter()
+            if self._allowed is None or not np.array_equal(allowed, self._allowed):
+                self._allowed = allowed
+                self._components()
+            self._soft_weights()
+        self._weights_dirty = self._filter_dirty = False
+
+    @property
+    def allowed(self) -> np.ndarray:
+        """Bool (N,): nodes the abstract search may use now (see :meth:`filter`)."""
+        self.ensure_current()
+        assert self._allowed is not None
+        return self._allowed
+
+    @property
+    def pending(self) -> int:
+        """How many node rates wait to be estimated."""
+        return int(self._stale.sum())
 
     # -- weights -----------------------------------------------------------------------------
-    def _node_rates(self, model: CostModel, inputs: CellInputs, flat_nodes: np.ndarray,
-                    nodes: np.ndarray | None = None) -> np.ndarray:
-        """Median directed cost per metre over sampled cells of each node (inf if none finite);
-        for ``nodes`` only when given (the same seeded samples as the full estimate)."""
-        h = self.h
-        if self._samples is None:
-            self._samples = sample_cells_per_node(flat_nodes, h.n_nodes, SAMPLES_PER_NODE, 12345)
-        samples = self._samples if nodes is None else self._samples[nodes]
-        n_out = samples.shape[0]
-        flat = samples.ravel()
-        ok = flat >= 0
-        costs = np.full((8, flat.size), np.inf, dtype=np.float64)
-        if ok.any():
-            costs[:, ok] = model.cell_costs(inputs, self.agent, flat[ok])
-        from hophy_store.grid import DIR_LEN
-
-        per_m = costs / (DIR_LEN[:, None] * self.cell_size_m)
-        per_m = per_m.reshape(8, n_out, SAMPLES_PER_NODE).transpose(1, 0, 2).reshape(n_out, -1)
-        finite = np.isfinite(per_m)
-        per_m[~finite] = np.nan
-        rate = np.full(n_out, np.inf)
-        some = finite.any(axis=1)  # all-NaN rows would warn: their rate stays inf
-        if some.any():
-            rate[some] = np.nanmedian(per_m[some], axis=1)
-        lb_move, lb_m = model.lower_bound(self.agent)
-        floor = lb_m + lb_move / (np.sqrt(2.0) * self.cell_size_m)
-        rate = np.where(np.isfinite(rate), np.maximum(rate, floor), np.inf)
-        return rate
-
     def filter(self) -> np.ndarray:
         """Nodes the abstract search may use: in the agent's hyperedge and feasible now."""
         st = self.snap.state
@@ -84,42 +119,48 @@ class AbstractGraph:
             ok &= (st.agent_mask & bit) != 0
         return ok
 
-    def update_rates(self, model: CostModel, inputs: CellInputs, nodes: np.ndarray) -> None:
-        """Re-estimate the cost per metre of ``nodes`` after a context change and re-weight
-        the graphs (the weights only guide the corridor; exactness never depends on them)."""
-        if len(nodes) == 0:
-            return
-        fresh = self._node_rates(model, inputs, self.h.node_of_cell.ravel(), nodes=nodes)
-        self.rate[nodes] = fresh
-        self._build_graphs()
-
-    def _build_graphs(self) -> None:
+    def _static_graphs(self) -> None:
+        """The CSR structure and centroid distances of both graphs (weights come later)."""
         h = self.h
         cr = h.node_centroid_rc
-        d = np.hypot(*(cr[h.edge_src] - cr[h.edge_dst]).T) * self.cell_size_m
-        d = np.maximum(d, self.cell_size_m)
-        rate = np.where(np.isfinite(self.rate), self.rate, np.nan)
-        fallback = np.nanmax(rate) if np.isfinite(rate).any() else 1.0
-        rate = np.where(np.isfinite(rate), rate, fallback * 10)
-        w = 0.5 * (rate[h.edge_src] + rate[h.edge_dst]) * d
-        self.min_rate = float(np.nanmin(rate)) if rate.size else 1.0
-        self.node_csr = to_csr(h.n_nodes, h.edge_src, h.edge_dst, w)
-        # coarse: area-weighted mean rate per region, centroid distance
-        area = h.node_area.astype(np.float64)
-        csum = np.bincount(h.node_coarse, weights=area * rate, minlength=h.n_coarse)
-        carea = np.bincount(h.node_coarse, weights=area, minlength=h.n_coarse)
-        crate = csum / np.maximum(carea, 1.0)
+        d = np.maximum(np.hypot(*(cr[h.edge_src] - cr[h.edge_dst]).T) * self.cell_size_m,
+                       self.cell_size_m)
+        indptr, indices, _, order = to_csr(h.n_nodes, h.edge_src, h.edge_dst, d)
+        self._node_csr_static = (indptr, indices, order)
+        self._edge_src_o = h.edge_src[order].astype(np.int64)
+        self._edge_dst_o = h.edge_dst[order].astype(np.int64)
+        self._edge_d_o = d[order]
         ccr = h.coarse_centroid_rc
-        cd = np.hypot(*(ccr[h.coarse_edge_src] - ccr[h.coarse_edge_dst]).T) * self.cell_size_m
-        cw = 0.5 * (crate[h.coarse_edge_src] + crate[h.coarse_edge_dst]) * np.maximum(
-            cd, self.cell_size_m)
-        self.coarse_csr = to_csr(h.n_coarse, h.coarse_edge_src, h.coarse_edge_dst, cw)
-        self.coarse_min_rate = float(crate.min()) if crate.size else 1.0
+        cd = np.maximum(np.hypot(*(ccr[h.coarse_edge_src] - ccr[h.coarse_edge_dst]).T)
+                        * self.cell_size_m, self.cell_size_m)
+        cindptr, cindices, _, corder = to_csr(h.n_coarse, h.coarse_edge_src, h.coarse_edge_dst,
+                                              cd)
+        self._coarse_csr_static = (cindptr, cindices, corder)
+        self._cedge_src_o = h.coarse_edge_src[corder].astype(np.int64)
+        self._cedge_dst_o = h.coarse_edge_dst[corder].astype(np.int64)
+        self._cedge_d_o = cd[corder]
+        self._area = h.node_area.astype(np.float64)
+        self._carea = np.maximum(np.bincount(h.node_coarse, weights=self._area,
+                                             minlength=h.n_coarse), 1.0)
 
-    def refresh(self) -> None:
-        """Recompute the filter after a context change (weights stay: they guide only)."""
-        self.allowed = self.filter()
-        self._components()
+    def _reweight(self) -> None:
+        """Edge weights from the current rates: mean rate of the two ends times the centroid
+        distance; unreachable nodes (inf rate) weigh ten times the largest finite rate."""
+        h = self.h
+        finite = np.isfinite(self.rate)
+        fallback = float(self.rate[finite].max()) if finite.any() else 1.0
+        rate = np.where(finite, self.rate, fallback * 10)
+        self.min_rate = float(rate.min()) if rate.size else 1.0
+        w = 0.5 * (rate[self._edge_src_o] + rate[self._edge_dst_o]) * self._edge_d_o
+        indptr, indices, order = self._node_csr_static
+        self.node_csr = (indptr, indices, w, order)
+        # coarse: area-weighted mean rate per region
+        crate = np.bincount(h.node_coarse, weights=self._area * rate,
+                            minlength=h.n_coarse) / self._carea
+        cw = 0.5 * (crate[self._cedge_src_o] + crate[self._cedge_dst_o]) * self._cedge_d_o
+        cindptr, cindices, corder = self._coarse_csr_static
+        self.coarse_csr = (cindptr, cindices, cw, corder)
+        self.coarse_min_rate = float(crate.min()) if crate.size else 1.0
 
     def _components(self) -> None:
         """Connected components of the graph induced by the allowed nodes (-1: not allowed)."""
@@ -127,15 +168,18 @@ class AbstractGraph:
         from scipy.sparse.csgraph import connected_components
 
         h = self.h
-        keep = self.allowed[h.edge_src] & self.allowed[h.edge_dst]
+        allowed = self._allowed
+        keep = allowed[h.edge_src] & allowed[h.edge_dst]
         g = csr_matrix((np.ones(int(keep.sum()), dtype=np.int8),
                         (h.edge_src[keep], h.edge_dst[keep])), shape=(h.n_nodes, h.n_nodes))
         _, comp = connected_components(g, directed=False)
-        self.component = np.where(self.allowed, comp, -1)
-        # the soft graph: excluded nodes stay usable at a penalty, so a route always exists
-        # where the GSNode graph connects the endpoints
-        indptr, indices, w, order = self.node_csr
-        penalty = np.where(self.allowed[indices], 1.0, SOFT_PENALTY)
+        self.component = np.where(allowed, comp, -1)
+
+    def _soft_weights(self) -> None:
+        """The soft graph: excluded nodes stay usable at a penalty, so a route always exists
+        where the GSNode graph connects the endpoints."""
+        _, indices, w, _ = self.node_csr
+        penalty = np.where(self._allowed[indices], 1.0, SOFT_PENALTY)
         self.soft_weights = w * penalty
 
     def _reach(self, node: int) -> set[int]:
@@ -183,6 +227,7 @@ class AbstractGraph:
         precomputed components), excluded nodes are used at a penalty; an empty route means
         the GSNode graph does not connect them at all (the pixel search then decides)."""
         h = self.h
+        self.ensure_current()
         if ns == ng:
             return AbstractRoute(np.array([ns]), np.array([h.node_coarse[ns]]), 0)
         widenings = 0

@@ -14,7 +14,6 @@ import time
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
@@ -30,6 +29,7 @@ from .coords import parse_point
 from .costcache import TiledCosts
 from .costs import CellInputs, CostModel
 from .kernels.corridor import polyline_corridor
+from .kernels.layers import fill_from_nodes
 from .path import Path
 from .search import Landmarks, astar
 
@@ -207,10 +207,10 @@ class Planner:
 
     def apply(self, cs: "ChangeSet") -> dict[str, int]:
         """Apply a committed change set (the next seq) and invalidate exactly what it touches:
-        the cost tiles around changed cells, the rates of changed GSNodes, the abstract
-        filter; landmark tables only after a relabel (which may lower costs)."""
-        from dataclasses import replace as _replace
-
+        the cost tiles around changed cells, the rates of GSNodes whose sampled moves read a
+        changed cell (from a per-context cache, else estimated on the next query), the
+        abstract filter; landmark tables only after a relabel (which may lower costs).  The
+        work is proportional to the change set: no whole-grid temporaries."""
         from hophy_store.changes import apply_to_labels
 
         snap = self.snapshot
@@ -220,42 +220,20 @@ class Planner:
         bits = {a.name: i for i, a in enumerate(snap.agents)}
         state, blocked = cs.apply_to_state(snap.state, snap.blocked_cell_ids, agent_bits=bits)
         h = snap.hierarchy
-        t = snap.terrain
         relabel = bool(np.isin(cs.nodes.attribute, ("landcover", "label", "grade_bin")).any())
         if relabel:
             apply_to_labels(cs, h.node_landcover, h.node_label, h.node_grade_bin,
-                            t.landcover, h.label)
-        self.snapshot = _replace(snap, seq=cs.seq, state=state, blocked_cell_ids=blocked)
+                            snap.terrain.landcover, h.label)
+        self.snapshot = replace(snap, seq=cs.seq, state=state, blocked_cell_ids=blocked)
         self.abstract.snap = self.snapshot
-        # cells whose cost inputs changed (boolean masks: sets here can be the whole map)
-        node_flat = h.node_of_cell.reshape(-1)
-        changed = np.zeros(self.grid.n_cells, dtype=bool)
-        fnodes = cs.nodes.ids["node_id"][cs.nodes.attribute == "friction_factor"].astype(np.int64)
-        if len(fnodes):
-            hit = np.zeros(h.n_nodes + 1, dtype=bool)  # index -1 (invalid cells) stays False
-            hit[fnodes] = True
-            fcells = hit[node_flat]
-            ff = state.friction_factor.astype(np.float32)
-            self.inputs.friction.reshape(-1)[fcells] = ff[node_flat[fcells]]
-            changed |= fcells
-        bsel = cs.cells.attribute == "blocked"
-        if bsel.any():
-            ids = cs.cells.ids["cell_id"][bsel].astype(np.int64)
-            self.inputs.blocked.reshape(-1)[ids] = cs.cells.new[bsel] != 0
-            changed[ids] = True
-        if relabel:
-            changed[cs.cells.ids["cell_id"][cs.cells.attribute == "landcover"]] = True
-        # a move's cost depends on both ends: the changed cells and their 8 neighbours
-        near = cv2.dilate(changed.reshape(self.grid.shape).view(np.uint8),
-                          np.ones((3, 3), np.uint8)).view(bool)
-        dropped = self.costs.invalidate_mask(near)
-        hit_nodes = np.zeros(h.n_nodes + 1, dtype=bool)
-        hit_nodes[node_flat[near.reshape(-1)]] = True
-        hit_nodes[fnodes] = True
-        rate_nodes = np.flatnonzero(hit_nodes[:h.n_nodes])
-        cells = changed
-        self.abstract.update_rates(self.model, self.inputs, rate_nodes)
+        fnodes = cs.nodes.ids["node_id"][cs.nodes.where("friction_factor")].astype(np.int64)
+        self._write_friction(fnodes, state.friction_factor)
+        cells = self._write_cells(cs)
+        dropped = (self.costs.invalidate_nodes(h.node_of_cell, fnodes)
+                   + self.costs.invalidate_cells(cells))
+        rate_nodes = self.abstract.mark_changed(fnodes, cells, relabel=relabel)
         self.abstract.refresh()
+        n_cells = _changed_cell_count(h, fnodes, cells)
         if relabel:
             self.landmarks = None  # relabels can lower costs below the tables' context
             self._base_landmarks = None
@@ -265,11 +243,34 @@ class Planner:
                 self._lowered += 1
                 if self.landmarks is not self._base_landmarks:
                     self.landmarks = self._base_landmarks  # context tables may overestimate
-        elif self.config.refresh_landmarks and self.landmarks is not None and cells.any():
+        elif self.config.refresh_landmarks and self.landmarks is not None and n_cells:
             self.refresh_landmarks()
         self.applied += 1
-        return {"seq": cs.seq, "cells": int(cells.sum()), "tiles_dropped": dropped,
+        return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
                 "nodes_reweighted": int(rate_nodes.size)}
+
+    def _write_friction(self, nodes: np.ndarray, friction_factor: np.ndarray) -> None:
+        """Copy the new friction factors of ``nodes`` into the friction layer, over the rows
+        their bounding boxes span (every cell there gets its node's current factor)."""
+        if nodes.size == 0:
+            return
+        h = self.snapshot.hierarchy
+        width = self.grid.width
+        boxes = h.node_bbox[nodes]
+        lo, hi = int(boxes[:, 0].min()) * width, int(boxes[:, 2].max()) * width
+        fill_from_nodes(friction_factor.astype(np.float32), h.node_of_cell.reshape(-1),
+                        self.inputs.friction.reshape(-1), lo, hi, 1.0)
+
+    def _write_cells(self, cs: "ChangeSet") -> np.ndarray:
+        """Apply blocked-cell rows to the blocked layer; returns the sorted flat ids of cells
+        whose own inputs changed (blocked or relabelled)."""
+        c = cs.cells
+        bsel = c.attribute == "blocked"
+        ids = c.ids["cell_id"][bsel].astype(np.int64)
+        if ids.size:
+            self.inputs.blocked.reshape(-1)[ids] = c.new[bsel] != 0
+        relabelled = c.ids["cell_id"][c.attribute == "landcover"].astype(np.int64)
+        return np.union1d(ids, relabelled)
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",
@@ -432,6 +433,12 @@ class Planner:
 _DIR_OF_STEP = np.full(9, -1, dtype=np.int64)
 for _k, (_dr, _dc) in enumerate(DIRS):
     _DIR_OF_STEP[(_dr + 1) * 3 + (_dc + 1)] = _k
+
+
+def _changed_cell_count(h: Any, friction_nodes: np.ndarray, cells: np.ndarray) -> int:
+    """Cells whose cost inputs changed: those of the friction nodes plus the other cells."""
+    inside = np.isin(h.node_of_cell.reshape(-1)[cells], friction_nodes)
+    return int(h.node_area[friction_nodes].sum()) + int((~inside).sum())
 
 
 def _may_lower_costs(cs: "ChangeSet") -> bool:
