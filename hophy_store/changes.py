@@ -40,6 +40,19 @@ _MAGIC = b"HOPHYCHG"
 _VERSION = 1
 
 
+def distinct_count(ids: np.ndarray) -> int:
+    """Number of distinct integers in ``ids`` (a mark-and-count over their span when it is
+    small, a sort otherwise)."""
+    if ids.size == 0:
+        return 0
+    lo, hi = int(ids.min()), int(ids.max())
+    if hi - lo < 8 * ids.size:
+        mark = np.zeros(hi - lo + 1, dtype=bool)
+        mark[ids - lo] = True
+        return int(np.count_nonzero(mark))
+    return int(np.unique(ids).size)
+
+
 def _sorted(a: np.ndarray) -> bool:
     return bool(a.size < 2 or (a[1:] >= a[:-1]).all())
 
@@ -264,10 +277,10 @@ class ChangeSet:
 
     def counts(self) -> tuple[int, int, int]:
         """Distinct GSNodes, directed edges and cells with at least one change row."""
-        n = int(np.unique(self.nodes.ids["node_id"]).size)
-        e = int(np.unique(self.edges.ids["src"].astype(np.int64) * (1 << 32)
-                          + self.edges.ids["dst"].astype(np.int64)).size)
-        c = int(np.unique(self.cells.ids["cell_id"]).size)
+        n = distinct_count(self.nodes.ids["node_id"])
+        e = distinct_count(self.edges.ids["src"].astype(np.int64) * (1 << 32)
+                           + self.edges.ids["dst"].astype(np.int64))
+        c = distinct_count(self.cells.ids["cell_id"])
         return n, e, c
 
     def summary(self) -> dict[str, Any]:

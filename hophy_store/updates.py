@@ -851,7 +851,7 @@ class _Context:
                 where.append("(blocked_cells > 0 OR NOT feasible)")
             else:
                 raise AssertionError(kind)
-        cols = ", ".join(("node_id", *columns))
+        cols = ", ".join(("node_id", *(_SELECT_AS.get(c, c) for c in columns)))
         sql = f"SELECT {cols} FROM gsnodes"
         if where:
             sql += " WHERE " + " AND ".join(where)
@@ -931,11 +931,16 @@ class _Context:
         self._registered.clear()
 
 
+#: Columns selected as an expression: the weather name as its code (no string arrays).
+_SELECT_AS = {"weather": "CASE weather WHEN 'light' THEN 1 WHEN 'medium' THEN 2 ELSE 0 END "
+                         "AS weather"}
+
+
 def _rows_to_arrays(res: dict[str, Any], columns: Iterable[str]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {"node_id": np.asarray(res["node_id"]).astype(np.int32)}
     for c in columns:
         v = np.asarray(res[c])
-        if c == "weather":
+        if c == "weather" and v.dtype.kind in "OUS":  # names (the scan reads the column)
             v = np.select([v == "light", v == "medium"], [1, 2], 0).astype(np.int64)
         elif c == "feasible":
             v = v.astype(bool)
@@ -1037,7 +1042,7 @@ def _write_state(ctx: _Context, cs: ChangeSet, bits: dict[str, int]) -> None:
 def _write_wide(ctx: _Context, n: ChangeTable, plain: list[tuple[str, np.ndarray]]) -> None:
     """One ``UPDATE`` for several attributes: a row per node touched, a nullable column per
     attribute (null: that node's value stays)."""
-    ids = np.unique(np.concatenate([n.ids["node_id"][sel] for _, sel in plain]))
+    ids = _distinct(np.concatenate([n.ids["node_id"][sel] for _, sel in plain]))
     cols: dict[str, Any] = {"node_id": ids}
     sets = []
     for a, sel in plain:
@@ -1051,6 +1056,16 @@ def _write_wide(ctx: _Context, n: ChangeTable, plain: list[tuple[str, np.ndarray
     name = ctx.register(cols)
     ctx.con.execute(f"UPDATE gsnodes SET {', '.join(sets)} FROM {name} c "
                     "WHERE gsnodes.node_id = c.node_id")
+
+
+def _distinct(ids: np.ndarray) -> np.ndarray:
+    """Sorted distinct node ids (a mark over their span: node ids are dense)."""
+    if ids.size == 0:
+        return ids
+    lo = int(ids.min())
+    mark = np.zeros(int(ids.max()) - lo + 1, dtype=bool)
+    mark[ids - lo] = True
+    return (np.flatnonzero(mark) + lo).astype(ids.dtype)
 
 
 def _write_agent_bits(ctx: _Context, n: ChangeTable, attrs: list[str], bits: dict[str, int]) -> None:

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from shapely.geometry import box
 
-from hophy_store.changes import (ChangeSet, apply_to_labels, cell_changes, concat, edge_changes,
-                                 node_changes, NODE_IDS)
+from hophy_store.changes import (ChangeSet, apply_to_labels, cell_changes, concat,
+                                 distinct_count, edge_changes, node_changes, NODE_IDS)
 from hophy_store.errors import InputError
 from hophy_store.snapshot import NodeState, from_store
 from hophy_store.store import open_store
@@ -124,3 +124,24 @@ def test_planner_mirror_equals_the_store(tmp_path, gardiner_store_path):
     for mine, theirs in zip(lab, [f.node_landcover, f.node_label, f.node_grade_bin,
                                   fresh.terrain.landcover, f.label]):
         assert np.array_equal(mine, theirs)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.integers(-2**40, 2**40), max_size=40), st.integers(0, 3))
+def test_distinct_count_equals_unique(values, spread):
+    ids = np.array(values, dtype=np.int64) >> (10 * spread)  # dense and sparse spans
+    assert distinct_count(ids) == np.unique(ids).size
+
+
+def test_weather_rows_apply_to_many_nodes_at_once():
+    n = 5000
+    state = NodeState(np.ones(n), np.ones(n, bool), np.zeros(n, np.int32),
+                      np.zeros(n, np.uint64), ["dry"] * n)
+    ids = np.arange(0, n, 3)
+    cs = ChangeSet(1, "rain", "cost", {}, "2024-01-01T00:00:00.000000+00:00",
+                   node_changes(ids, "weather", np.zeros(ids.size), np.full(ids.size, 2.0)))
+    new, _ = cs.apply_to_state(state, np.zeros(0, np.int64))
+    assert new.weather == ["medium" if i % 3 == 0 else "dry" for i in range(n)]
+    assert state.weather == ["dry"] * n  # the input is not modified
+    with pytest.raises(InputError, match="out of step"):
+        cs.apply_to_state(new, np.zeros(0, np.int64))

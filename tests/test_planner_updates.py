@@ -4,9 +4,12 @@ store at the same seq (real DuckDB file, real update operators)."""
 from __future__ import annotations
 
 import shutil
+import statistics
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 from shapely.geometry import box
 
 from hophy_store.errors import InputError
@@ -40,7 +43,7 @@ def _pairs(planner, n, seed):
 def test_following_planner_equals_fresh_planner(store_copy):
     from agents.costmodel import MLPCostModel
     from hophy_store.store import open_store
-    from hophy_store.updates import Block, Clear, Rain, Updater
+    from hophy_store.updates import Block, Clear, Rain, Relabel, Updater
     from planner import Planner
 
     model = MLPCostModel()
@@ -50,10 +53,13 @@ def test_following_planner_equals_fresh_planner(store_copy):
     pairs = _pairs(follower, 6, seed=11)
     for s, g in pairs:  # warm every cache the updates must then invalidate
         follower.query(s, g)
-    ops = [Rain("light", area=_area(grid, 0, 0, h // 2, w // 2)),
+    quarter = _area(grid, 0, 0, h // 2, w // 2)
+    ops = [Rain("light", area=quarter),
            Block(area=_area(grid, h // 3, w // 3, h // 3 + 25, w // 3 + 25)),
            Rain("medium"),
            Clear("rain", area=_area(grid, 0, 0, h // 2, w)),
+           Rain("light", area=quarter),  # contexts seen before: cached rates
+           Relabel("barren", area=_area(grid, h // 2, w // 2, h // 2 + 30, w // 2 + 30)),
            Clear("all")]
     with open_store(store_copy, write=True) as st:
         up = Updater(st)
@@ -63,15 +69,126 @@ def test_following_planner_equals_fresh_planner(store_copy):
             assert info["seq"] == cs.seq == follower.seq
             st.con.execute("CHECKPOINT")
             fresh = Planner(st, model, "jackal", landmarks=None)
+            _assert_same_abstract(follower, fresh, op)
             follower.costs.ensure_all()
             fresh.costs.ensure_all()
             assert np.array_equal(follower.costs.costs, fresh.costs.costs), op
-            assert np.array_equal(follower.abstract.allowed, fresh.abstract.allowed), op
+            assert np.array_equal(follower.inputs.friction, fresh.inputs.friction), op
+            assert np.array_equal(follower.inputs.blocked, fresh.inputs.blocked), op
             for s, g in pairs:
                 a, b = follower.query(s, g), fresh.query(s, g)
                 assert a.status == b.status, op
                 if a.feasible:
                     assert a.cost == pytest.approx(b.cost, rel=1e-9), op
+
+
+def _assert_same_abstract(a, b, what) -> None:
+    """Rates, weights, filter and components of two planners' abstract graphs are equal."""
+    x, y = a.abstract, b.abstract
+    x.ensure_current()
+    y.ensure_current()
+    assert np.array_equal(x.rate, y.rate), what
+    assert np.array_equal(x.node_csr[2], y.node_csr[2]), what
+    assert np.array_equal(x.coarse_csr[2], y.coarse_csr[2]), what
+    assert np.array_equal(x.soft_weights, y.soft_weights), what
+    assert np.array_equal(x.allowed, y.allowed), what
+    assert np.array_equal(x.component, y.component), what
+
+
+def test_a_repeated_context_is_a_cache_lookup(store_copy):
+    """Rates are estimated once per (node, friction context): rain that was seen before, or
+    dry again, costs no cost-model evaluation, and the weights still equal a fresh planner's."""
+    from agents.costmodel import MLPCostModel
+    from hophy_store.store import open_store
+    from hophy_store.updates import Clear, Rain, Updater
+    from planner import Planner
+
+    model = MLPCostModel()
+    p = Planner(store_copy, model, "jackal", landmarks=None)
+    rates = p.abstract.rates
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        info = p.apply(up.apply(Rain("light")))
+        assert info["nodes_reweighted"] > 0.9 * p.snapshot.hierarchy.n_nodes
+        assert p.abstract.pending > 0, "a context never seen waits for the next query"
+        p.abstract.ensure_current()
+        assert p.abstract.pending == 0
+        p.apply(up.apply(Clear("rain")))
+        assert p.abstract.pending == 0, "the dry context was estimated at construction"
+        misses = rates.misses
+        p.apply(up.apply(Rain("light")))
+        assert p.abstract.pending == 0 and rates.misses == misses
+        st.con.execute("CHECKPOINT")
+        _assert_same_abstract(p, Planner(st, model, "jackal", landmarks=None), "cached")
+
+
+def test_patch_costs_equal_costs_on_the_map(store_copy):
+    """Costs scored on gathered 3 x 3 patches equal those scored on the map, at the border,
+    next to invalid and blocked cells, under uneven friction."""
+    from dataclasses import replace
+
+    from agents.costmodel import MLPCostModel
+    from planner import Planner
+    from planner.noderates import patch_inputs
+
+    model = MLPCostModel()
+    p = Planner(store_copy, model, "jackal", landmarks=None)
+    rng = np.random.default_rng(3)
+    h, w = p.grid.shape
+    inp = replace(p.inputs, friction=rng.uniform(0.3, 1.0, (h, w)).astype(np.float32),
+                  blocked=rng.random((h, w)) < 0.1)
+    border = np.concatenate([np.arange(w), (h - 1) * w + np.arange(w), np.arange(h) * w,
+                             np.arange(h) * w + w - 1])
+    cells = np.concatenate([rng.choice(h * w, 3000, replace=False), border])
+    patch, centre = patch_inputs(inp, cells)
+    expect = model.cell_costs(inp, p.agent, cells)
+    got = model.cell_costs(patch, p.agent, centre)
+    assert np.isfinite(expect).any() and np.isinf(expect).any()
+    assert np.array_equal(got, expect)
+
+
+def test_tile_invalidation_matches_a_dilated_mask(store_copy):
+    """Dropping tiles by node and by cell drops exactly the tiles a one-cell dilation of the
+    changed cells reaches (scipy reference)."""
+    from scipy.ndimage import binary_dilation
+
+    from agents.costmodel import MLPCostModel
+    from planner import Planner
+    from planner.costcache import TiledCosts
+
+    p = Planner(store_copy, MLPCostModel(), "jackal", landmarks=None)
+    node2d = p.snapshot.hierarchy.node_of_cell
+    n_nodes = p.snapshot.hierarchy.n_nodes
+    tc = TiledCosts(p.inputs, p.model, p.agent, tile=16)
+    rng = np.random.default_rng(8)
+    for k_nodes, k_cells in ((0, 5), (3, 0), (40, 200), (n_nodes, 0)):
+        nodes = rng.choice(n_nodes, k_nodes, replace=False)
+        cells = rng.choice(p.grid.n_cells, k_cells, replace=False)
+        tc.ready[:] = True
+        dropped = tc.invalidate_nodes(node2d, nodes) + tc.invalidate_cells(cells)
+        changed = np.isin(node2d, nodes)
+        changed.reshape(-1)[cells] = True
+        expect = tc.tiles_of(binary_dilation(changed, structure=np.ones((3, 3), bool)))
+        assert np.array_equal(~tc.ready, expect)
+        assert dropped == int(expect.sum())
+
+
+@settings(max_examples=60, deadline=None)
+@given(hst.lists(hst.lists(hst.one_of(hst.floats(-1e6, 1e6), hst.just(float("inf")),
+                                   hst.just(float("nan"))), min_size=1, max_size=9),
+                min_size=1, max_size=6))
+def test_median_finite_is_the_median_of_finite_values(rows):
+    from planner.noderates import median_finite
+
+    k = max(len(r) for r in rows)
+    values = np.array([r + [float("nan")] * (k - len(r)) for r in rows])
+    got = median_finite(values)
+    for row, g in zip(values, got):
+        fin = row[np.isfinite(row)]
+        if fin.size == 0:
+            assert np.isnan(g)
+        else:
+            assert g == statistics.median(fin.tolist())
 
 
 def test_blocked_cells_are_avoided(store_copy):

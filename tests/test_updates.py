@@ -11,7 +11,7 @@ import shapely
 from shapely.geometry import Polygon, box
 
 from hophy_store.changes import ChangeSet
-from hophy_store.errors import InputError, NotFoundError, ReadOnlyError
+from hophy_store.errors import InputError, NotFoundError, ReadOnlyError, StoreError
 from hophy_store.store import open_store
 from hophy_store.terrain import CLASS_CODE, HOPHY_CLASSES
 from hophy_store.updates import (Block, Clear, Inverse, Rain, Relabel, SetAgentFeasibility,
@@ -396,6 +396,33 @@ def test_a_no_op_update_still_takes_a_seq(store, up):
     cs = up.apply(Clear())
     assert cs.is_empty() and cs.seq == 1
     assert store.seq() == 1
+
+
+def test_one_statement_updates_several_columns_and_keeps_the_others(store, up):
+    """Rain changes the weather of every node but the friction only where the class has a
+    reduction (not water/snow): the one wide UPDATE must leave those frictions alone."""
+    before = read_state(store)
+    cs = up.apply(Rain("light"))
+    after = read_state(store)
+    fr, we = node_rows(cs, "friction_factor"), node_rows(cs, "weather")
+    assert set(fr) < set(we), "some nodes change weather only"
+    expect_f = before["node_friction_factor"].copy()
+    for node, (_, new) in fr.items():
+        expect_f[node] = new
+    assert np.array_equal(after["node_friction_factor"], expect_f)
+    assert set(after["node_weather"].tolist()) == {"light"}
+    for k in before:
+        if k not in ("node_friction_factor", "node_weather"):
+            assert np.array_equal(before[k], after[k]), k
+
+
+def test_a_second_writer_is_refused_with_the_fix(store):
+    first, second = Updater(store), Updater(store)
+    first.apply(Rain("light"))
+    with pytest.raises(StoreError, match="one Updater per store"):
+        second.apply(Rain("medium"))
+    assert store.seq() == 1
+    assert first.apply(Clear()).seq == 2  # the first updater still writes
 
 
 # -- bad parameters ------------------------------------------------------------------------------
