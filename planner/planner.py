@@ -52,6 +52,7 @@ class PlannerConfig:
     landmarks: int = 16  # ALT landmarks (0: octile heuristic only)
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
+    grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
 
     def __post_init__(self) -> None:
         if self.corridor_radius < 1:
@@ -60,6 +61,9 @@ class PlannerConfig:
             raise InputError(f"widen_factor must be > 1, got {self.widen_factor}")
         if self.landmarks < 0:
             raise InputError(f"landmarks must be >= 0, got {self.landmarks}")
+        if not 0.0 < self.grid_search_fraction:
+            raise InputError(f"grid_search_fraction must be > 0 (above 1: never), "
+                             f"got {self.grid_search_fraction}")
         if self.time_limit_s is not None and self.time_limit_s <= 0:
             raise InputError(f"time_limit_s must be positive, got {self.time_limit_s}")
 
@@ -355,44 +359,69 @@ class Planner:
         res = self._search(s_rc, g_rc, None, limit, t0)
         return res, {"corridor_cells": self.grid.n_cells, "widenings": 0}
 
+    def _radius(self, extent: int) -> int:
+        # landmark bounds are a fixed fraction below the truth, so a corridor can only be
+        # certified when its radius grows with the trip: scale it with the trip's extent
+        return max(self.config.corridor_radius, int(self.config.radius_per_extent * extent))
+
+    def _covers_grid(self, bbox: tuple[int, int, int, int]) -> bool:
+        """True when a corridor of this bbox would cover so much of the grid that building and
+        checking the mask costs more than it saves: the whole-grid search is then cheaper."""
+        r0, c0, r1, c1 = bbox
+        return (r1 - r0) * (c1 - c0) >= self.config.grid_search_fraction * self.grid.n_cells
+
+    def _endpoint_bbox(self, s_rc, g_rc) -> tuple[int, int, int, int]:
+        """The smallest bbox any corridor between the endpoints can have."""
+        h, w = self.grid.shape
+        extent = max(abs(s_rc[0] - g_rc[0]), abs(s_rc[1] - g_rc[1]))
+        r = self._radius(extent)
+        return (max(0, min(s_rc[0], g_rc[0]) - r), max(0, min(s_rc[1], g_rc[1]) - r),
+                min(h, max(s_rc[0], g_rc[0]) + r + 1), min(w, max(s_rc[1], g_rc[1]) + r + 1))
+
     def _hophy(self, s_rc, g_rc, limit, t0):
+        stats: dict[str, Any] = {"strategy": "corridor"}
+        if self._covers_grid(self._endpoint_bbox(s_rc, g_rc)):
+            return self._grid_search(s_rc, g_rc, limit, t0, stats, 0, self.grid.n_cells, 0)
         snap = self.snapshot
         node = snap.hierarchy.node_of_cell
         ns, ng = int(node[s_rc]), int(node[g_rc])
         route = self.abstract.route(ns, ng, coarse=self.config.coarse_routing,
                                     widen_steps=self.config.region_widen_steps)
-        stats: dict[str, Any] = {"gsnode_route": int(len(route.nodes)),
-                                 "coarse_route": int(len(route.regions)),
-                                 "abstract_widenings": route.widenings}
+        stats.update(gsnode_route=int(len(route.nodes)), coarse_route=int(len(route.regions)),
+                     abstract_widenings=route.widenings)
         waypoints = self.abstract.waypoints(route.nodes, s_rc, g_rc)
-        # landmark bounds are a fixed fraction below the truth, so a corridor can only be
-        # certified when its radius grows with the trip: scale it with the route's extent
         extent = int(np.abs(waypoints - waypoints[0]).max()) if len(waypoints) else 0
-        radius = max(self.config.corridor_radius, int(self.config.radius_per_extent * extent))
+        radius = self._radius(extent)
         widenings = 0
         expansions = 0
         while radius < max(self.grid.shape) and widenings <= self.config.max_widenings:
             bbox, sub = polyline_corridor(waypoints, radius, self.grid.shape)
+            if self._covers_grid(bbox):
+                break
             res = self._search(s_rc, g_rc, self._set_mask(bbox, sub), limit, t0, bbox=bbox)
             expansions += res.expansions
-            if res.status == "TIMEOUT":
-                break
-            if res.status in ("EXACT", "NO_PATH") and res.exit_bound >= res.cost:
-                # no path leaving the corridor can be cheaper (or, with no path inside and
-                # no move out of the reached set, none exists at all)
-                stats.update(corridor_cells=int(sub.sum()), certified=True)
-                break
+            certified = res.status in ("EXACT", "NO_PATH") and res.exit_bound >= res.cost
+            if certified or res.status == "TIMEOUT":
+                # certified: no path leaving the corridor can be cheaper (or, with no path
+                # inside and no move out of the reached set, none exists at all)
+                stats.update(corridor_cells=int(np.count_nonzero(sub)), certified=certified,
+                             widenings=widenings, corridor_radius=radius,
+                             expansions_total=expansions)
+                return res, stats
             stats["exit_bound"] = res.exit_bound
             radius = int(radius * self.config.widen_factor)
             widenings += 1
-        else:
-            # the corridor would cover the map: search the whole grid (exact by itself)
-            res = self._search(s_rc, g_rc, None, limit, t0)
-            expansions += res.expansions
-            stats.update(corridor_cells=self.grid.n_cells, certified=res.status == "EXACT")
-        stats["widenings"] = widenings
-        stats["corridor_radius"] = radius
-        stats["expansions_total"] = expansions
+        return self._grid_search(s_rc, g_rc, limit, t0, stats, widenings, radius, expansions)
+
+    def _grid_search(self, s_rc, g_rc, limit, t0, stats: dict[str, Any], widenings: int,
+                     radius: int, expansions: int):
+        """The whole-grid search, exact by itself (the corridor would cover the map, or it
+        could not be certified)."""
+        res = self._search(s_rc, g_rc, None, limit, t0)
+        stats.update(strategy="corridor, then grid" if widenings else "grid",
+                     corridor_cells=self.grid.n_cells, certified=res.status == "EXACT",
+                     widenings=widenings, corridor_radius=radius,
+                     expansions_total=expansions + res.expansions)
         return res, stats
 
     def _finish(self, res, stats: dict[str, Any], method: str, t0: float) -> Path:

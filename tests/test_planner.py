@@ -324,3 +324,33 @@ def test_hophy_exact_on_stratified_pairs_of_shipped_maps(tmp_path, map_name, cos
     assert len(deltas) >= 8
     assert np.median(deltas) == pytest.approx(0.0, abs=1e-6)
     assert max(deltas) <= 1e-6
+
+
+def test_corridor_covering_most_of_the_grid_searches_the_grid(catalog_store, cost_model, planner,
+                                                              reference):
+    """A corridor whose bbox would hold most of the grid only adds mask work: the planner
+    searches the whole grid instead (exact by itself); forced corridors give the same costs."""
+    from planner import Planner, PlannerConfig
+
+    knobs = dict(corridor_radius=16, radius_per_extent=0.3, max_widenings=2)
+    auto = Planner(catalog_store, cost_model, "jackal", PlannerConfig(**knobs), landmarks=None)
+    always = Planner(catalog_store, cost_model, "jackal",
+                     PlannerConfig(**knobs, grid_search_fraction=2.0), landmarks=None)
+    w = planner.grid.width
+    seen = set()
+    for s, g in _pairs(planner, 16, seed=8):
+        a, b = auto.query(s, g), always.query(s, g)
+        assert a.status == b.status
+        if not a.feasible:
+            continue
+        ref = dijkstra(reference, indices=s[0] * w + s[1])[g[0] * w + g[1]]
+        assert a.cost == pytest.approx(ref, rel=1e-9) and b.cost == pytest.approx(ref, rel=1e-9)
+        assert b.stats["strategy"] != "grid"
+        seen.add(a.stats["strategy"])
+        bbox = auto._endpoint_bbox(s, g)
+        covers = (bbox[2] - bbox[0]) * (bbox[3] - bbox[1]) >= 0.5 * planner.grid.n_cells
+        if covers:
+            assert a.stats["strategy"] == "grid" and a.stats["corridor_cells"] == planner.grid.n_cells
+    assert "grid" in seen and "corridor" in seen
+    with pytest.raises(InputError, match="grid_search_fraction"):
+        PlannerConfig(grid_search_fraction=0.0)
