@@ -78,6 +78,7 @@ def _depots(text: tuple[str, ...], n_agents: int, planners: dict, seed: int) -> 
 def run_mission(store: str, team: str, *, tasks: str | None, n_random: int | None, seed: int,
                 service_s: float, return_to_depot: bool, depots: tuple[str, ...] = (),
                 runs: int = 10, local_search: bool = True, threads: int = 2, coarsen: int = 1,
+                nearest: int = 0,
                 progress: bool = False, out_dir: str | None = None) -> dict[str, Any]:
     """Plan a mission on ``store``; returns the summary (and writes files under ``out_dir``)."""
     from planner import Planner
@@ -112,7 +113,8 @@ def run_mission(store: str, team: str, *, tasks: str | None, n_random: int | Non
             k += 1
     cfg = GAConfig(runs=runs, seed=seed, local_search=local_search)
     plan = allocate(planners, agents, tasks_rc, service_s=svc, return_to_depot=return_to_depot,
-                    config=cfg, threads=threads, coarsen=coarsen, progress=progress)
+                    config=cfg, threads=threads, coarsen=coarsen, nearest=nearest,
+                    progress=progress)
     out = {"store": store, "seed": seed, "coarsen": coarsen, **plan.summary(), "load_s": round(load_s, 3),
            "total_s": round(time.perf_counter() - t0, 3),
            "tasks_rc": plan.tasks_rc.astype(int).tolist()}
@@ -154,6 +156,9 @@ def _mission_text(o: dict[str, Any]) -> str:
               help="Agents return to their depot (default: the mission ends at the last task).")
 @click.option("--runs", default=10, show_default=True, help="Seeded GA runs (best is kept).")
 @click.option("--no-local-search", is_flag=True, help="GA only, without the local-search step.")
+@click.option("--nearest", default=0, show_default=True,
+              help="exact searches only to each point's K nearest targets (0: all); the plan's "
+                   "legs are made exact afterwards")
 @click.option("--coarsen", default=1, show_default=True,
               help="1: exact cost-optimal matrices; K>1: faster matrices on a K-times coarser "
                    "search grid (near-optimal routes, see docs/mission.md).")
@@ -162,13 +167,14 @@ def _mission_text(o: dict[str, Any]) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def mission(store: str, team: str, tasks_file: str | None, n_random: int | None, seed: int,
             service_s: float, depots: tuple[str, ...], return_to_depot: bool, runs: int,
-            no_local_search: bool, coarsen: int, out_dir: str | None, as_json: bool) -> None:
+            no_local_search: bool, nearest: int, coarsen: int, out_dir: str | None,
+            as_json: bool) -> None:
     """Allocate tasks to a heterogeneous team and plan its routes (min-max makespan)."""
     if (tasks_file is None) == (n_random is None):
         raise click.UsageError("give either --tasks FILE.geojson or --random N")
     out = run_mission(store, team, tasks=tasks_file, n_random=n_random, seed=seed,
                       service_s=service_s, return_to_depot=return_to_depot, depots=depots,
-                      runs=runs, local_search=not no_local_search, coarsen=coarsen,
+                      runs=runs, local_search=not no_local_search, coarsen=coarsen, nearest=nearest,
                       progress=not as_json,
                       out_dir=out_dir)
     _emit(out, as_json, _mission_text)

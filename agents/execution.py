@@ -16,11 +16,14 @@ costs after the change, null when a move became infeasible; blocked cells are no
 change set the agent applies, the executor checks the cells ahead: when they lie in GSNodes
 the change touched and a cell ahead is now blocked or a move ahead is now infeasible, it
 replans from the current cell to the goal with the agent's own planner
-(:func:`agents.mission.plan.replan_remaining`) and swaps the remaining route.  Other changes
-(rain raising costs ahead) keep the route.
+(:func:`agents.mission.plan.replan_route`) through the task waypoints still ahead and swaps
+the remaining route.  Other changes (rain raising costs ahead) keep the route.  After a resync
+from a snapshot (a gap in the change stream) the same check runs with every GSNode ahead
+counted as touched, since a snapshot does not say what changed.
 
 Routes can be handed to a running executor over the bus on ``.../agents/<name>/route``
-(:func:`send_route`): a JSON request ``{"cells": [[r, c], ...]}`` (a path) or
+(:func:`send_route`): a JSON request ``{"cells": [[r, c], ...]}`` (a path, optionally with
+``"waypoints": [i, ...]``, indices of task cells in it that a replanned route keeps) or
 ``{"goal": [r, c]}`` (planned from the current cell) is answered with ``{"ok": true,
 "position_index", "cell", "goal", "remaining_cells", ...}`` or ``{"ok": false, "error",
 "message"}``.
@@ -44,7 +47,7 @@ from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
 from hophy_store.grid import DIRS
 
-from .mission.plan import replan_remaining
+from .mission.plan import replan_route
 from .process import AgentProcess
 
 __all__ = ["RouteExecutor", "progress_key", "route_key", "send_route", "parse_route_request",
@@ -91,25 +94,31 @@ def send_route(bus_config: BusConfig, map_name: str, name: str, request: dict[st
 
 
 def parse_route_request(data: bytes) -> dict[str, np.ndarray]:
-    """``{"cells": (n, 2)}`` or ``{"goal": (2,)}`` int64 arrays from a route request."""
+    """``{"cells": (n, 2)}`` (plus ``"waypoints": (k,)`` when given) or ``{"goal": (2,)}``
+    int64 arrays from a route request."""
     if len(data) > MAX_ROUTE_REQUEST_BYTES:
         raise InputError(f"route request of {len(data)} bytes is over {MAX_ROUTE_REQUEST_BYTES}")
     try:
         obj = json.loads(bytes(data).decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:
         raise InputError(f"route request is not JSON ({exc})") from None
-    if not isinstance(obj, dict) or len(obj) != 1 or next(iter(obj)) not in ("cells", "goal"):
-        raise InputError('a route request is {"cells": [[r, c], ...]} or {"goal": [r, c]}')
-    (what, value), = obj.items()
-    try:
-        arr = np.asarray(value, dtype=np.int64)
-    except (TypeError, ValueError, OverflowError):
-        raise InputError(f"route {what} must be integers (row, col), got {value!r:.60}") from None
-    want = (2,) if what == "goal" else None
-    if (want and arr.shape != want) or (not want and (arr.ndim != 2 or arr.shape[1:] != (2,))):
-        raise InputError(f"route {what} has shape {arr.shape}; expected "
-                         f"{'(2,)' if want else '(n, 2)'}")
-    return {what: arr}
+    shapes = ({"cells"}, {"goal"}, {"cells", "waypoints"})
+    if not isinstance(obj, dict) or set(obj) not in shapes:
+        raise InputError('a route request is {"cells": [[r, c], ...]} (optionally with '
+                         '"waypoints": [i, ...]) or {"goal": [r, c]}')
+    out: dict[str, np.ndarray] = {}
+    for what, value in obj.items():
+        try:
+            arr = np.asarray(value, dtype=np.int64)
+        except (TypeError, ValueError, OverflowError):
+            raise InputError(f"route {what} must be integers, got {value!r:.60}") from None
+        want = {"goal": "(2,)", "cells": "(n, 2)", "waypoints": "(k,)"}[what]
+        ok = {"goal": arr.shape == (2,), "cells": arr.ndim == 2 and arr.shape[1:] == (2,),
+              "waypoints": arr.ndim == 1}[what]
+        if not ok:
+            raise InputError(f"route {what} has shape {arr.shape}; expected {want}")
+        out[what] = arr
+    return out
 
 
 def _move_dirs(cells: np.ndarray) -> np.ndarray:
@@ -156,6 +165,7 @@ class RouteExecutor:
         self._lock = threading.RLock()
         self._cells = np.zeros((0, 2), dtype=np.int64)
         self._move_time_s = np.zeros(0)
+        self._waypoints = np.zeros(0, dtype=np.int64)  # task cells of the route (indices)
         self._index = 0
         self._elapsed_s = 0.0  # time already spent on the current move
         self._stopped = False  # no path remains
@@ -188,6 +198,7 @@ class RouteExecutor:
             route_key(self.process.keys.map_name, self.process.name), self._on_route,
             complete=True)
         self.process.on_change.append(self.on_change)
+        self.process.on_resync.append(self.on_resync)
 
     def close(self) -> None:
         """Stop driving and following change sets; close the session.  Idempotent."""
@@ -197,6 +208,8 @@ class RouteExecutor:
             self._driver = None
         if self.on_change in self.process.on_change:
             self.process.on_change.remove(self.on_change)
+        if self.on_resync in self.process.on_resync:
+            self.process.on_resync.remove(self.on_resync)
         if self._queryable is not None:
             self._queryable.undeclare()
             self._queryable = None
@@ -239,6 +252,12 @@ class RouteExecutor:
             return self._cells[self._index:].copy()
 
     @property
+    def waypoints(self) -> np.ndarray:
+        """Indices into :attr:`route` of the task cells still to visit."""
+        with self._lock:
+            return self._waypoints[self._waypoints > self._index].copy()
+
+    @property
     def arrived(self) -> bool:
         with self._lock:
             return len(self._cells) > 0 and self._index == len(self._cells) - 1
@@ -250,11 +269,17 @@ class RouteExecutor:
             return self._stopped
 
     # -- route ------------------------------------------------------------------------------
-    def set_route(self, cells: Any) -> None:
-        """Take a new route (``(n, 2)`` path cells); the agent starts at its first cell."""
+    def set_route(self, cells: Any, waypoints: Any = ()) -> None:
+        """Take a new route (``(n, 2)`` path cells); the agent starts at its first cell.
+        ``waypoints``: indices into ``cells`` of task cells that a replanned route must still
+        visit in order (:func:`agents.mission.plan.task_waypoints` of a mission plan)."""
         arr = self.process.with_planner(lambda p: _check_route(p, cells))
+        wp = np.asarray(waypoints, dtype=np.int64).reshape(-1)
+        if len(wp) and ((wp < 0).any() or (wp >= len(arr)).any() or (np.diff(wp) <= 0).any()):
+            raise InputError(f"waypoints must be increasing indices into the route of "
+                             f"{len(arr)} cells, got {wp.tolist()[:10]}")
         with self._lock:
-            self._replace(arr, 0)
+            self._replace(arr, 0, wp)
             self._stopped = False
             self._publish("route")
 
@@ -333,7 +358,7 @@ class RouteExecutor:
         try:
             req = parse_route_request(query.payload.to_bytes() if query.payload else b"")
             if "cells" in req:
-                self.set_route(req["cells"])
+                self.set_route(req["cells"], req.get("waypoints", ()))
             elif not self.route_to((int(req["goal"][0]), int(req["goal"][1]))):
                 raise InputError(f"no path from {self.cell} to {req['goal'].tolist()}")
             with self._lock:
@@ -356,44 +381,54 @@ class RouteExecutor:
     def on_change(self, cs: ChangeSet) -> None:
         """Replan the remaining route if ``cs`` blocks it (called after the planner applied
         ``cs``)."""
+        self._check_ahead(cs.seq, cs.affected_nodes())
+
+    def on_resync(self, seq: int) -> None:
+        """After the process reloaded a snapshot (a gap in the change stream): the same check
+        as :meth:`on_change`, with every GSNode ahead counted as touched."""
+        self._check_ahead(seq, None)
+
+    def _check_ahead(self, seq: int, touched: np.ndarray | None) -> None:
         with self._lock:
             if len(self._cells) == 0 or self._stopped or self.arrived:
                 return
-            cells, index = self._cells, self._index
-            outcome = self.process.with_planner(lambda p: self._replan(p, cells, index, cs))
+            cells, index, wp = self._cells, self._index, self._waypoints
+            outcome = self.process.with_planner(
+                lambda p: self._replan(p, cells, index, wp, touched))
             if outcome is None:
                 return
-            new_cells, old_cost, n_blocked, new_cost = outcome
-            old = {"change_seq": cs.seq, "old_remaining_cost": old_cost,
+            new_cells, new_wp, old_cost, n_blocked, new_cost = outcome
+            old = {"change_seq": seq, "old_remaining_cost": old_cost,
                    "blocked_ahead": n_blocked}
             if len(new_cells) == 0:
                 self._stopped = True
                 self._publish("no_path", **old)
                 return
-            self._replace(new_cells, 0)
+            self._replace(new_cells, 0, new_wp)
             self._publish("replanned", **old, new_remaining_cost=new_cost)
 
     @staticmethod
-    def _replan(planner: Any, cells: np.ndarray, index: int, cs: ChangeSet
-                ) -> tuple[np.ndarray, float, int, float] | None:
-        """``(new_cells, old_cost, n_blocked_ahead, new_cost)`` if the change blocks the route
-        ahead, else None.  Runs holding the planner, which has applied ``cs``."""
+    def _replan(planner: Any, cells: np.ndarray, index: int, waypoints: np.ndarray,
+                touched: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray, float, int, float] | None:
+        """``(new_cells, new_waypoints, old_cost, n_blocked_ahead, new_cost)`` if the state
+        blocks the route ahead, else None.  ``touched``: the GSNodes a change set affected
+        (None: all of them).  Runs holding the planner, which is at the new state."""
         ahead = cells[index:]
-        nodes = np.unique(planner.snapshot.hierarchy.node_of_cell[ahead[:, 0], ahead[:, 1]])
-        if not np.isin(nodes, cs.affected_nodes()).any():
-            return None
+        if touched is not None:
+            nodes = np.unique(planner.snapshot.hierarchy.node_of_cell[ahead[:, 0], ahead[:, 1]])
+            if not np.isin(nodes, touched).any():
+                return None
         old_cost = planner.path_figures(ahead)["cost"]
         n_blocked = int(planner.inputs.blocked[ahead[:, 0], ahead[:, 1]].sum())
         if n_blocked == 0 and math.isfinite(old_cost):
             return None  # touched, but still passable: keep the route
-        new = replan_remaining(planner, cells, index, cs)  # planner is at cs.seq already
-        if new is None:  # cannot happen: the node test above passed
-            return None
+        new, new_wp = replan_route(planner, cells, index, waypoints)
         new_cost = planner.path_figures(new)["cost"] if len(new) else math.inf
-        return new, old_cost, n_blocked, new_cost
+        return new, new_wp, old_cost, n_blocked, new_cost
 
     # -- helpers ----------------------------------------------------------------------------
-    def _replace(self, cells: np.ndarray, index: int) -> None:
+    def _replace(self, cells: np.ndarray, index: int, waypoints: np.ndarray) -> None:
         def times(p: Any) -> np.ndarray:
             dirs = _move_dirs(cells)
             if len(dirs) == 0:
@@ -402,6 +437,7 @@ class RouteExecutor:
             return np.asarray(terms.time_s, dtype=np.float64)
 
         self._cells = cells
+        self._waypoints = np.asarray(waypoints, dtype=np.int64)
         self._move_time_s = self.process.with_planner(times)
         self._index = index
         self._elapsed_s = 0.0
@@ -422,6 +458,8 @@ class RouteExecutor:
                "planner_seq": self.process.seq, **self._figures(), **extra}
         if event in ("replanned", "route"):
             msg["route"] = self._cells[self._index:].tolist()
+            msg["waypoints"] = (self._waypoints[self._waypoints >= self._index]
+                                - self._index).tolist()
         if len(self.events) < _EVENTS_MAX:
             self.events.append(msg)
         if self._publisher is not None:

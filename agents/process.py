@@ -158,6 +158,9 @@ class AgentProcess:
         self.planner_config = planner_config
         self.status_interval_s = float(status_interval_s)
         self.on_change: list[Callable[[ChangeSet], None]] = []
+        #: called with the seq after a snapshot replaced the planner (a resync after a gap,
+        #: or the first load): listeners must re-check their state, nothing says what changed
+        self.on_resync: list[Callable[[int], None]] = []
         #: ("reset", seq) and ("apply", seq) in the order they happened.
         self.history: list[tuple[str, int]] = []
         self.planner: Planner | None = None
@@ -316,6 +319,11 @@ class AgentProcess:
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
             self._cond.notify_all()
         self.publish_status()
+        for callback in list(self.on_resync):
+            try:
+                callback(seq)
+            except Exception:  # noqa: BLE001 - a mission hook must not stop the follower
+                logger.exception("on_resync callback failed for snapshot %d", seq)
 
     def _apply(self, seq: int, payload: bytes) -> None:
         t0 = time.perf_counter()

@@ -110,8 +110,28 @@ def _coarse_row(used: dict, agents: list, tasks: np.ndarray, plan: Any, k: int, 
             "cost_excess_mean": float(ex.mean()), "cost_excess_max": float(ex.max())}
 
 
+def _nearest_row(used: dict, agents: list, tasks: np.ndarray, plan: Any, k: int, runs: int,
+                 seed: int) -> dict[str, Any]:
+    """The same case with ``nearest=k`` matrices (exact legs at the end), against the plan on
+    exact matrices with the same seeds."""
+    from agents.mission import GAConfig, allocate, makespan_from_matrices
+
+    for p in used.values():
+        p.costs.invalidate_all()
+    cpu0 = time.process_time()
+    fast = allocate(used, agents, tasks, config=GAConfig(runs=runs, seed=seed), nearest=k)
+    cpu = time.process_time() - cpu0
+    on_exact, _ = makespan_from_matrices(plan.matrices, agents, fast.routes, plan.service_s)
+    return {"nearest": k, "matrix_s": fast.matrix_s, "ga_s": fast.optimise_s,
+            "total_s": fast.matrix_s + fast.optimise_s, "cpu_s": cpu,
+            "makespan_s": fast.makespan_s, "makespan_on_exact_s": on_exact,
+            "exact_rounds": fast.exact_rounds,
+            "makespan_rel_vs_exact": (fast.makespan_s - plan.makespan_s) / plan.makespan_s}
+
+
 def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
-             oracle_pairs: int, seed: int, coarsen: tuple[int, ...] = ()) -> dict[str, Any]:
+             oracle_pairs: int, seed: int, coarsen: tuple[int, ...] = (),
+             nearest: tuple[int, ...] = ()) -> dict[str, Any]:
     from dataclasses import replace
 
     from agents.mission import GAConfig, allocate, random_tasks
@@ -141,6 +161,7 @@ def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
         "infeasible_pairs": len(plan.infeasible),
     }
     row["coarse"] = [_coarse_row(used, agents, tasks, plan, k, runs, seed) for k in coarsen]
+    row["nearest"] = [_nearest_row(used, agents, tasks, plan, k, runs, seed) for k in nearest]
     orc = _oracle(used, plan.matrices, oracle_pairs, seed)
     tm = orc.pop("time_matrices")
     row["oracle"] = orc
@@ -154,7 +175,7 @@ def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
 
 def run(maps: list[str], cases: list[tuple[int, int]], runs: int = 10, oracle_pairs: int = 60,
         cache: Path = ROOT / "results" / "stores", seed: int = 0,
-        coarsen: tuple[int, ...] = (2,)) -> dict[str, Any]:
+        coarsen: tuple[int, ...] = (2,), nearest: tuple[int, ...] = (10,)) -> dict[str, Any]:
     """The whole benchmark; returns the JSON report."""
     import os
 
@@ -169,7 +190,8 @@ def run(maps: list[str], cases: list[tuple[int, int]], runs: int = 10, oracle_pa
         grid = planners["jackal"].grid
         for n_agents, n_tasks in cases:
             print(f"[{name}] {n_agents} agents / {n_tasks} tasks …", file=sys.stderr, flush=True)
-            r = run_case(name, planners, n_agents, n_tasks, runs, oracle_pairs, seed, coarsen)
+            r = run_case(name, planners, n_agents, n_tasks, runs, oracle_pairs, seed, coarsen,
+                         nearest)
             r["cells"] = grid.n_cells
             rows.append(r)
     return {"rows": rows, "seed": seed, "oracle_pairs": oracle_pairs,
@@ -199,6 +221,14 @@ def table(report: dict[str, Any]) -> str:
                 f"matrices; its order on exact routes {c['makespan_on_exact_s']:.1f} s), route "
                 f"cost excess mean {100 * c['cost_excess_mean']:.2f} % max "
                 f"{100 * c['cost_excess_max']:.1f} %")
+    for r in report["rows"]:
+        for c in r.get("nearest", []):
+            lines.append(
+                f"  {r['map']} {r['agents']}/{r['tasks']} nearest={c['nearest']}: matrix "
+                f"{c['matrix_s']:.2f} s + GA {c['ga_s']:.2f} s = {c['total_s']:.2f} s (CPU "
+                f"{c['cpu_s']:.1f} s), makespan {c['makespan_s']:.1f} s "
+                f"({100 * c['makespan_rel_vs_exact']:+.2f} % vs exact matrices, "
+                f"{c['exact_rounds']} exact-leg rounds)")
     return "\n".join(lines)
 
 
@@ -212,11 +242,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--coarsen", type=int, nargs="*", default=[2],
                     help="also run the case with these coarse-matrix factors")
+    ap.add_argument("--nearest", type=int, nargs="*", default=[10],
+                    help="also run the case with matrices exact to each point's K nearest")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "mission.json")
     a = ap.parse_args()
     sys.path.insert(0, str(ROOT))
     rep = run(a.maps, parse_cases(a.cases), a.runs, a.oracle_pairs, a.cache, a.seed,
-              tuple(a.coarsen))
+              tuple(a.coarsen), tuple(a.nearest))
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(rep, indent=1, default=float))
     print(table(rep))

@@ -229,9 +229,79 @@ def test_routes_over_the_bus_and_bad_routes_are_refused(bus, model):
             ex.step(-1.0)
 
 
+def _detour_route(ag: AgentProcess, shape) -> tuple[np.ndarray, int]:
+    """A two-task route: corner -> a waypoint off the straight way -> the far corner;
+    returns ``(cells, index of the waypoint)``."""
+    h, w = shape
+    start, via, goal = (8, 8), (h - 9, 8), (h - 9, w - 9)
+    a = ag.with_planner(lambda p: p.query(start, via))
+    b = ag.with_planner(lambda p: p.query(via, goal))
+    assert a.feasible and b.feasible
+    return np.concatenate([a.cells, b.cells[1:]]), len(a.cells) - 1
+
+
+def test_replanning_a_multi_task_route_keeps_the_remaining_tasks(bus, model, gardiner_terrain):
+    grid = gardiner_terrain.grid
+    with AgentProcess(bus, "gardiner", "jackal", cost_model=model, name="delta") as ag, \
+            RouteExecutor(ag) as ex:
+        route, wp = _detour_route(ag, grid.shape)
+        reply = send_route(bus, "gardiner", ag.name, {"cells": route.tolist(), "waypoints": [wp]})
+        assert reply["ok"] and ex.waypoints.tolist() == [wp]
+        ex.step(0.1 * _total_time_s(ag, route[:wp + 1]))
+        idx = ex.position_index
+        assert 0 < idx < wp
+        r, c = (int(x) for x in route[(idx + wp) // 2])  # block the first leg, before the task
+        seq = _update(bus, {"op": "block", "area": _box_lonlat(grid, r, c, 3)})
+        assert ag.wait_for_seq(seq, timeout_s=20)
+        deadline = time.monotonic() + 10
+        while not any(m["event"] == "replanned" for m in ex.events):
+            assert time.monotonic() < deadline, [m["event"] for m in ex.events]
+            time.sleep(0.05)
+        new, new_wp = ex.remaining, ex.waypoints
+        task = tuple(int(x) for x in route[wp])
+        assert len(new_wp) == 1 and tuple(ex.route[new_wp[0]]) == task  # still visits the task
+        here, goal = tuple(new[0]), tuple(int(x) for x in route[-1])
+        assert tuple(new[-1]) == goal
+        blocked = ag.with_planner(lambda p: p.inputs.blocked.copy())
+        assert not blocked[new[:, 0], new[:, 1]].any()
+        # the new route is the optimum through the task: here -> task -> goal
+        want = sum(ag.with_planner(lambda p, s=s, g=g: p.query(s, g)).cost
+                   for s, g in ((here, task), (task, goal)))
+        got = ag.with_planner(lambda p: p.path_figures(new))["cost"]
+        assert abs(got - want) <= 1e-9 * want
+        msg = [m for m in ex.events if m["event"] == "replanned"][-1]
+        assert msg["waypoints"] == [int(new_wp[0])]
+
+
+def test_a_resync_from_a_snapshot_runs_the_same_replan_check(bus, model, gardiner_terrain):
+    """A block the executor never saw as a change set (it arrived while the stream had a
+    gap) is found after the snapshot resync, and the route is replanned."""
+    grid = gardiner_terrain.grid
+    with AgentProcess(bus, "gardiner", "jackal", cost_model=model, name="echo") as ag, \
+            RouteExecutor(ag) as ex:
+        route, wp = _detour_route(ag, grid.shape)
+        ex.set_route(route, [wp])
+        ag.on_change.remove(ex.on_change)  # live change sets do not reach the executor
+        r, c = (int(x) for x in route[wp // 2])
+        seq = _update(bus, {"op": "block", "area": _box_lonlat(grid, r, c, 3)})
+        assert ag.wait_for_seq(seq, timeout_s=20)
+        assert [m["event"] for m in ex.events] == ["route"]  # not replanned yet
+        with BusClient(bus, "gardiner", timeout_s=20) as client:
+            snap_seq, payload = client.snapshot()
+        assert snap_seq >= seq
+        ag._reset(snap_seq, payload)  # what the follower does to resync after a gap
+        assert [m["event"] for m in ex.events] == ["route", "replanned"]
+        new = ex.remaining
+        blocked = ag.with_planner(lambda p: p.inputs.blocked.copy())
+        assert blocked[route[:, 0], route[:, 1]].any() and not blocked[new[:, 0], new[:, 1]].any()
+        assert tuple(ex.route[ex.waypoints[0]]) == tuple(route[wp])
+
+
 @pytest.mark.parametrize("bad", [b"[]", b'{"cells": [1, 2]}', b'{"goal": [1]}',
                                  b'{"goal": [1, 2], "cells": [[1, 2]]}', b'{"goal": ["a", 2]}',
-                                 b'{"route": [[1, 2]]}', b"\xff"])
+                                 b'{"route": [[1, 2]]}', b"\xff",
+                                 b'{"goal": [1, 2], "waypoints": [1]}',
+                                 b'{"cells": [[1, 2]], "waypoints": [[1]]}'])
 def test_route_request_refused(bad):
     with pytest.raises(InputError):
         parse_route_request(bad)

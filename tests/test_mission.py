@@ -350,3 +350,45 @@ def test_mission_cli_end_to_end(tmp_path, catalog_store, planners):
                           "--agents", "jackal:1", "--random", "3", "--agents", "nobody:1"],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert bad.returncode != 0 and "nobody" in bad.stderr
+
+
+def test_nearest_matrices_are_exact_where_flagged_and_plans_use_only_exact_legs(planners):
+    """Bounded searches (each point's 3 nearest targets): flagged entries equal the full
+    exact matrices, chained entries are real routes at or above the optimum, and a plan made
+    on them ends with every leg exact and its makespan recomputed from exact entries."""
+    from agents.mission import MissionAgent, allocate, mission_matrices, random_tasks
+    from agents.mission.plan import _legs
+
+    tasks = random_tasks(planners, 9, seed=5)
+    depots = random_tasks(planners, 2, seed=55)
+    agents = [MissionAgent("j1", "jackal", tuple(int(v) for v in depots[0])),
+              MissionAgent("w1", "warthog", tuple(int(v) for v in depots[1]))]
+    full = mission_matrices(planners, agents, tasks)
+    near = mission_matrices(planners, agents, tasks, nearest=3)
+    for t in full:
+        f, n = full[t], near[t]
+        ok = ~np.isnan(f.cost)
+        assert n.exact[ok].any() and not n.exact[ok].all()
+        ex = n.exact & ok
+        assert np.array_equal(n.cost[ex], f.cost[ex])
+        assert (n.cost[ok & ~ex] >= f.cost[ok & ~ex] * (1 - 1e-12)).all()
+        i, j = map(int, np.argwhere(ok & ~ex)[0])
+        fig = planners[t].path_figures(n.route(i, j))
+        assert fig["cost"] == pytest.approx(n.cost[i, j], rel=1e-9)
+    plan = allocate(planners, agents, tasks, nearest=3, config=GAConfig(runs=2))
+    for a, ag in enumerate(agents):
+        m = plan.matrices[ag.agent_type]
+        for i, j in _legs(a, plan.routes[a], 2, False):
+            assert m.is_exact(i, j)
+            assert m.time_s[i, j] == pytest.approx(full[ag.agent_type].time_s[i, j], rel=1e-9)
+    on_full = evaluate(plan.assign, np.concatenate(plan.routes),
+                       *__import__("agents.mission.plan", fromlist=["x"]).problem_arrays(
+                           full, agents, plan.service_s)[:3])
+    assert on_full.max() == pytest.approx(plan.makespan_s, rel=1e-9)
+
+
+def test_ga_is_deterministic_for_its_seeds():
+    travel, r, service, feas = _synthetic(4, 30, 2)
+    a = solve_ga(travel, r, service, feas, GAConfig(runs=3, seed=4))
+    b = solve_ga(travel, r, service, feas, GAConfig(runs=3, seed=4))
+    assert a.makespan_s == b.makespan_s and np.array_equal(a.assign, b.assign)

@@ -36,7 +36,7 @@ from numba import njit
 
 from hophy_store.errors import InputError
 
-__all__ = ["GAConfig", "GAResult", "solve_ga", "evaluate", "routes_of"]
+__all__ = ["GAConfig", "GAResult", "solve_ga", "evaluate", "routes_of", "improve"]
 
 _EPS = 1e-9
 
@@ -60,8 +60,15 @@ class GAConfig:
     #: one individual of each run's initial population is built by greedy insertion (tasks
     #: in a random order per run) instead of at random
     greedy_seed: bool = True
+    #: rounds of iterated local search on each run's final best (ruin and recreate of
+    #: ``ils_size`` neighbouring tasks, then descent); 0: one descent only
+    ils_rounds: int = 300
+    ils_size: int = 5
 
     def __post_init__(self) -> None:
+        if self.ils_rounds < 0 or self.ils_size < 1:
+            raise InputError(f"ils_rounds must be >= 0 and ils_size >= 1, got "
+                             f"{self.ils_rounds}, {self.ils_size}")
         if self.population < 2:
             raise InputError(f"population must be >= 2, got {self.population}")
         if self.ls_every < 0:
@@ -285,12 +292,8 @@ def _try_reverse(routes, lens, t, travel, ret, service):
 
 
 @njit(cache=True)
-def _local_search(assign, order, travel, ret, service, feasible):
-    A = travel.shape[0]
-    routes, lens = _to_routes(assign, order, A)
-    t = np.zeros(A)
-    for a in range(A):
-        t[a] = _route_time(a, routes[a], lens[a], travel, ret, service)
+def _descend(routes, lens, t, travel, ret, service, feasible):
+    """First-improvement descent on routes in place until no move improves."""
     for _ in range(100000):
         if _try_relocate(routes, lens, t, travel, ret, service, feasible):
             continue
@@ -299,7 +302,117 @@ def _local_search(assign, order, travel, ret, service, feasible):
         if _try_reverse(routes, lens, t, travel, ret, service):
             continue
         break
+
+
+@njit(cache=True)
+def _local_search(assign, order, travel, ret, service, feasible):
+    A = travel.shape[0]
+    routes, lens = _to_routes(assign, order, A)
+    t = np.zeros(A)
+    for a in range(A):
+        t[a] = _route_time(a, routes[a], lens[a], travel, ret, service)
+    _descend(routes, lens, t, travel, ret, service, feasible)
     return _from_routes(routes, lens, order.shape[0])
+
+
+@njit(cache=True)
+def _insert_best(routes, lens, t, j, travel, ret, service, feasible, buf, best_buf):
+    """Insert task ``j`` where the (makespan, sum) pair grows least (in place)."""
+    A = routes.shape[0]
+    bm = np.inf
+    bs = np.inf
+    ba = -1
+    bt = 0.0
+    total = t.sum()
+    for a in range(A):
+        if not feasible[a, j]:
+            continue
+        n = lens[a]
+        other = _max_except(t, a, a)
+        for q in range(n + 1):
+            k = 0
+            for i in range(n + 1):
+                if i == q:
+                    buf[k] = j
+                    k += 1
+                if i < n:
+                    buf[k] = routes[a, i]
+                    k += 1
+            ta = _route_time(a, buf, n + 1, travel, ret, service)
+            m = max(other, ta)
+            s = total - t[a] + ta
+            if ba < 0 or _better(m, s, bm, bs):
+                bm, bs, ba, bt = m, s, a, ta
+                best_buf[:n + 1] = buf[:n + 1]
+    routes[ba, :lens[ba] + 1] = best_buf[:lens[ba] + 1]
+    lens[ba] += 1
+    t[ba] = bt
+
+
+@njit(cache=True)
+def _ruin_recreate(routes, lens, t, k, travel, ret, service, feasible):
+    """Remove ``k`` tasks (a random one and its nearest by travel time, so a neighbourhood
+    is rebuilt) and reinsert them one by one at their cheapest position."""
+    A = routes.shape[0]
+    N = service.shape[0]
+    seed_task = np.random.randint(N)
+    near = np.empty(N)
+    for j in range(N):
+        near[j] = travel[0, 1 + seed_task, j] + travel[0, 1 + j, seed_task]
+    near[seed_task] = -1.0
+    picked = np.argsort(near)[:k]
+    gone = np.zeros(N, dtype=np.bool_)
+    for j in picked:
+        gone[j] = True
+    for a in range(A):
+        n = 0
+        for i in range(lens[a]):
+            if not gone[routes[a, i]]:
+                routes[a, n] = routes[a, i]
+                n += 1
+        lens[a] = n
+        t[a] = _route_time(a, routes[a], n, travel, ret, service)
+    buf = np.empty(N, dtype=np.int64)
+    best_buf = np.empty(N, dtype=np.int64)
+    for j in np.random.permutation(picked):
+        _insert_best(routes, lens, t, j, travel, ret, service, feasible, buf, best_buf)
+
+
+@njit(cache=True)
+def _ils(assign, order, travel, ret, service, feasible, rounds, k):
+    """Iterated local search: ``rounds`` of ruin-and-recreate of ``k`` neighbouring tasks
+    followed by descent, accepting a result that is not worse; returns the best seen."""
+    A = travel.shape[0]
+    N = service.shape[0]
+    routes, lens = _to_routes(assign, order, A)
+    t = np.zeros(A)
+    for a in range(A):
+        t[a] = _route_time(a, routes[a], lens[a], travel, ret, service)
+    _descend(routes, lens, t, travel, ret, service, feasible)
+    best_r = routes.copy()
+    best_l = lens.copy()
+    bm, bs = _score(t)
+    cur_r = routes.copy()
+    cur_l = lens.copy()
+    cur_t = t.copy()
+    kk = min(k, N)
+    for _ in range(rounds):
+        routes[:] = cur_r
+        lens[:] = cur_l
+        t[:] = cur_t
+        _ruin_recreate(routes, lens, t, kk, travel, ret, service, feasible)
+        _descend(routes, lens, t, travel, ret, service, feasible)
+        m, s = _score(t)
+        cm, cs = _score(cur_t)
+        if not _better(cm, cs, m, s):
+            cur_r[:] = routes
+            cur_l[:] = lens
+            cur_t[:] = t
+            if _better(m, s, bm, bs):
+                best_r[:] = routes
+                best_l[:] = lens
+                bm, bs = m, s
+    return _from_routes(best_r, best_l, N)
 
 
 # ----------------------------------------------------------------------------- greedy seed
@@ -416,7 +529,7 @@ def _tournament(ms, ss):
 
 @njit(cache=True)
 def _ga_run(travel, ret, service, feasible, pop, iters, n_elite, p_cx, p_mut, seed, ls,
-            ls_every, seeded):
+            ls_every, seeded, ils_rounds, ils_size):
     np.random.seed(seed)
     A = travel.shape[0]
     N = service.shape[0]
@@ -479,7 +592,11 @@ def _ga_run(travel, ret, service, feasible, pop, iters, n_elite, p_cx, p_mut, se
     best_a = assigns[b].copy()
     best_o = orders[b].copy()
     if ls:
-        best_a, best_o = _local_search(best_a, best_o, travel, ret, service, feasible)
+        if ils_rounds > 0:
+            best_a, best_o = _ils(best_a, best_o, travel, ret, service, feasible, ils_rounds,
+                                  ils_size)
+        else:
+            best_a, best_o = _local_search(best_a, best_o, travel, ret, service, feasible)
     return best_a, best_o, history
 
 
@@ -513,6 +630,19 @@ def routes_of(assign: np.ndarray, order: np.ndarray, n_agents: int) -> list[np.n
     return [routes[a, :lens[a]].copy() for a in range(n_agents)]
 
 
+def improve(assign: np.ndarray, order: np.ndarray, travel: np.ndarray, ret: np.ndarray,
+            service: np.ndarray, feasible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The GA's local search from one chromosome: ``(assign, order)`` at a local optimum of
+    the (makespan, sum) pair (relocate, swap between agents, reverse a stretch)."""
+    travel = np.ascontiguousarray(travel, dtype=np.float64)
+    ret = np.ascontiguousarray(ret, dtype=np.float64)
+    service = np.ascontiguousarray(service, dtype=np.float64)
+    feasible = np.ascontiguousarray(feasible, dtype=np.bool_)
+    _check_problem(travel, ret, service, feasible)
+    return _local_search(np.asarray(assign, np.int64).copy(), np.asarray(order, np.int64).copy(),
+                         travel, ret, service, feasible)
+
+
 def solve_ga(travel: np.ndarray, ret: np.ndarray, service: np.ndarray, feasible: np.ndarray,
              config: GAConfig | None = None) -> GAResult:
     """Run ``config.runs`` seeded GA runs (seeds ``seed .. seed + runs - 1``) and keep the
@@ -531,7 +661,8 @@ def solve_ga(travel: np.ndarray, ret: np.ndarray, service: np.ndarray, feasible:
     for r in range(cfg.runs):
         a, o, hist = _ga_run(travel, ret, service, feasible, cfg.population, cfg.iterations,
                              cfg.n_elite, cfg.crossover, cfg.mutation, cfg.seed + r,
-                             cfg.local_search, cfg.ls_every, cfg.greedy_seed)
+                             cfg.local_search, cfg.ls_every, cfg.greedy_seed, cfg.ils_rounds,
+                             cfg.ils_size)
         t = _agent_times(a, o, travel, ret, service, A)
         m, s = float(t.max()), float(t.sum())
         per_run.append(m)

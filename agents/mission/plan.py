@@ -24,11 +24,12 @@ import numpy as np
 
 from hophy_store.errors import InputError
 
-from .ga import GAConfig, GAResult, solve_ga
+from .ga import GAConfig, GAResult, evaluate, improve, solve_ga
 from .matrix import TravelMatrices, refine_pairs, travel_matrices
 
 __all__ = ["MissionAgent", "MissionPlan", "allocate", "problem_arrays", "mission_matrices",
-           "makespan_from_matrices", "random_tasks", "parse_team", "replan_remaining"]
+           "makespan_from_matrices", "random_tasks", "parse_team", "replan_remaining",
+           "replan_route", "task_waypoints"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,8 @@ class MissionPlan:
     matrix_s: float = 0.0
     optimise_s: float = 0.0
     infeasible: list[dict[str, Any]] = field(default_factory=list)
+    #: rounds of "make the used legs exact, re-optimise" after approximate matrices
+    exact_rounds: int = 0
 
     @property
     def total_energy(self) -> float:
@@ -88,6 +91,7 @@ class MissionPlan:
             "return_to_depot": bool(self.return_to_depot),
             "matrix_s": round(self.matrix_s, 3),
             "optimise_s": round(self.optimise_s, 3),
+            "exact_rounds": int(self.exact_rounds),
             "ga_run_makespans_s": ([] if self.ga is None else
                                    [float(x) for x in self.ga.run_makespans_s]),
             "infeasible_pairs": self.infeasible,
@@ -174,12 +178,13 @@ def random_tasks(planners: Mapping[str, Any], n: int, seed: int) -> np.ndarray:
 
 def mission_matrices(planners: Mapping[str, Any], agents: Sequence[MissionAgent],
                      tasks_rc: np.ndarray, *, threads: int = 2, coarsen: int = 1,
-                     progress: bool = False) -> dict[str, TravelMatrices]:
+                     nearest: int = 0, progress: bool = False) -> dict[str, TravelMatrices]:
     """Travel matrices per agent type over the points (depots in agent order, then tasks).
 
     Per type, rows are its agents' depots and every task; columns every task and its
-    agents' depots.  ``coarsen`` as in :func:`agents.mission.matrix.travel_matrices` (1:
-    exact).  ``progress`` shows one tqdm bar (stderr) over all searches.
+    agents' depots.  ``coarsen`` and ``nearest`` as in
+    :func:`agents.mission.matrix.travel_matrices` (1 and 0: every entry exact).
+    ``progress`` shows one tqdm bar (stderr) over all searches.
     """
     tasks_rc = np.asarray(tasks_rc, dtype=np.int64).reshape(-1, 2)
     A = len(agents)
@@ -204,7 +209,8 @@ def mission_matrices(planners: Mapping[str, Any], agents: Sequence[MissionAgent]
         bar = tqdm(total=total, desc="travel matrices", unit="search")
     try:
         return {t: travel_matrices(planners[t], points, src, tgt, n_depots=A, threads=threads,
-                                   coarsen=coarsen, progress=None if bar is None else bar.update)
+                                   coarsen=coarsen, nearest=nearest,
+                                   progress=None if bar is None else bar.update)
                 for t, (src, tgt) in jobs.items()}
     finally:
         if bar is not None:
@@ -255,6 +261,18 @@ def makespan_from_matrices(matrices: Mapping[str, TravelMatrices],
     return float(times.max()) if A else 0.0, times
 
 
+def task_waypoints(plan: "MissionPlan", a: int) -> np.ndarray:
+    """Indices into ``plan.paths[a]`` of agent ``a``'s task cells, in visiting order (the
+    ``waypoints`` to keep when its route is replanned)."""
+    m = plan.matrices[plan.agents[a].agent_type]
+    idx, pos = [], 0
+    for i, j in _legs(a, plan.routes[a], len(plan.agents), plan.return_to_depot):
+        pos += max(len(m.route(i, j)) - 1, 0)
+        if j >= len(plan.agents):
+            idx.append(pos)
+    return np.asarray(idx, dtype=np.int64)
+
+
 def _legs(a: int, route: np.ndarray, n_agents: int, return_to_depot: bool
           ) -> list[tuple[int, int]]:
     """Point pairs (matrix indices) of agent ``a``'s legs along its ordered tasks."""
@@ -275,20 +293,27 @@ def _stitch(m: TravelMatrices, legs: list[tuple[int, int]]) -> np.ndarray:
 # ----------------------------------------------------------------------------- allocate
 
 
+#: most rounds of "make the plan's legs exact, re-optimise locally" after approximate matrices
+MAX_EXACT_ROUNDS = 25
+
+
 def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_rc: np.ndarray,
              *, service_s: float | np.ndarray = 0.0, return_to_depot: bool = False,
              config: GAConfig | None = None, threads: int = 2, coarsen: int = 1,
-             progress: bool = False, matrices: Mapping[str, TravelMatrices] | None = None
-             ) -> MissionPlan:
+             nearest: int = 0, progress: bool = False,
+             matrices: Mapping[str, TravelMatrices] | None = None) -> MissionPlan:
     """Plan a mission: matrices (unless given), GA allocation, stitched routes.
 
     ``planners`` maps agent type -> :class:`planner.Planner` for that type; ``tasks_rc`` is
-    ``(N, 2)`` cells; ``service_s`` a scalar or one value per task.  ``coarsen`` > 1 builds
-    the matrices on a ``coarsen``-times coarser search grid (faster; entries at or above the
-    optimum), then replaces the legs of the chosen plan by exact cost-optimal routes, so the
-    plan's figures are exact for its routes (``matrix_s`` includes that step).  Raises
-    ``InputError``
-    for an empty team, a task no agent can reach or cells off the map.
+    ``(N, 2)`` cells; ``service_s`` a scalar or one value per task.  ``coarsen`` > 1 (a
+    coarser search grid) or ``nearest`` = K > 0 (exact entries to each point's K nearest
+    targets, chains of them beyond) build cheaper matrices whose other entries are real
+    routes at or above the optimum.  Then, whenever the plan uses an inexact leg, those legs
+    are made exact (:func:`agents.mission.matrix.refine_pairs`) and the plan re-optimised
+    by local search on the updated matrices, until every leg it uses is exact: the plan's
+    routes, times and makespan are always those of cost-optimal legs (``matrix_s`` includes
+    the refinement).  Raises ``InputError`` for an empty team, a task no agent can reach or
+    cells off the map.
     """
     agents = list(agents)
     if not agents:
@@ -303,28 +328,37 @@ def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_
     t0 = time.perf_counter()
     if matrices is None:
         matrices = mission_matrices(planners, agents, tasks_rc, threads=threads,
-                                    coarsen=coarsen, progress=progress)
+                                    coarsen=coarsen, nearest=nearest, progress=progress)
+    matrices = dict(matrices)
     t1 = time.perf_counter()
-    travel, ret, service, feasible = problem_arrays(matrices, agents, service,
-                                                    return_to_depot=return_to_depot)
-    ga = solve_ga(travel, ret, service, feasible, config)
+    arrays = problem_arrays(matrices, agents, service, return_to_depot=return_to_depot)
+    ga = solve_ga(*arrays, config)
     t2 = time.perf_counter()
     A = len(agents)
-    legs_of = [_legs(a, r, A, return_to_depot) for a, r in enumerate(ga.routes)]
-    agent_time = ga.agent_time_s
-    makespan = ga.makespan_s
-    if coarsen > 1:
-        # coarse matrices chose the allocation; the plan's own legs become exact
-        matrices = dict(matrices)
-        for t in {ag.agent_type for ag in agents}:
-            pairs = [leg for a, ag in enumerate(agents) if ag.agent_type == t
-                     for leg in legs_of[a]]
+    assign, order = ga.assign, np.concatenate(ga.routes).astype(np.int64)
+    rounds, ls_s = 0, 0.0
+    while True:
+        routes = _routes(assign, order, A)
+        todo = _inexact_legs(matrices, agents, routes, return_to_depot)
+        if not todo:
+            break
+        if rounds >= MAX_EXACT_ROUNDS:
+            raise InputError(f"the plan still used inexact legs after {rounds} rounds; use "
+                             "exact matrices (coarsen=1, nearest=0)")
+        for t, pairs in todo.items():
             matrices[t] = refine_pairs(planners[t], matrices[t], pairs, threads=threads)
-        makespan, agent_time = makespan_from_matrices(matrices, agents, ga.routes, service,
-                                                      return_to_depot=return_to_depot)
+        rounds += 1
+        ts = time.perf_counter()
+        arrays = problem_arrays(matrices, agents, service, return_to_depot=return_to_depot)
+        assign, order = improve(assign, order, *arrays)
+        ls_s += time.perf_counter() - ts
+    routes = _routes(assign, order, A)
+    agent_time = evaluate(assign, order, *arrays[:3])
+    makespan = float(agent_time.max())
     t3 = time.perf_counter()
+    legs_of = [_legs(a, r, A, return_to_depot) for a, r in enumerate(routes)]
     paths, energy, length = [], np.zeros(A), np.zeros(A)
-    for a, (ag, r) in enumerate(zip(agents, ga.routes)):
+    for a, (ag, r) in enumerate(zip(agents, routes)):
         m = matrices[ag.agent_type]
         legs = legs_of[a]
         energy[a] = sum(m.energy[i, j] for i, j in legs)
@@ -333,11 +367,31 @@ def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_
     infeasible = [{"agent_type": t, "from": int(i), "to": int(j)}
                   for t, m in matrices.items() for i, j in m.infeasible_pairs()]
     return MissionPlan(agents=agents, tasks_rc=tasks_rc, service_s=service,
-                       return_to_depot=return_to_depot, matrices=dict(matrices),
-                       assign=ga.assign, routes=ga.routes, agent_time_s=agent_time,
+                       return_to_depot=return_to_depot, matrices=matrices,
+                       assign=assign, routes=routes, agent_time_s=agent_time,
                        agent_energy=energy, agent_length_m=length, makespan_s=makespan,
-                       paths=paths, ga=ga, matrix_s=(t1 - t0) + (t3 - t2), optimise_s=t2 - t1,
-                       infeasible=infeasible)
+                       paths=paths, ga=ga, matrix_s=(t1 - t0) + (t3 - t2) - ls_s,
+                       optimise_s=(t2 - t1) + ls_s, infeasible=infeasible,
+                       exact_rounds=rounds)
+
+
+def _routes(assign: np.ndarray, order: np.ndarray, n_agents: int) -> list[np.ndarray]:
+    from .ga import routes_of
+
+    return routes_of(assign, order, n_agents)
+
+
+def _inexact_legs(matrices: Mapping[str, TravelMatrices], agents: Sequence[MissionAgent],
+                  routes: Sequence[np.ndarray], return_to_depot: bool
+                  ) -> dict[str, list[tuple[int, int]]]:
+    """Per agent type, the legs of the plan whose matrix entry is not exact."""
+    out: dict[str, list[tuple[int, int]]] = {}
+    for a, (ag, r) in enumerate(zip(agents, routes)):
+        m = matrices[ag.agent_type]
+        for i, j in _legs(a, r, len(agents), return_to_depot):
+            if not m.is_exact(i, j):
+                out.setdefault(ag.agent_type, []).append((i, j))
+    return out
 
 
 # ----------------------------------------------------------------------------- replanning
@@ -367,14 +421,40 @@ def replan_remaining(planner: Any, route_cells: np.ndarray, position_index: int,
     nodes = np.unique(node_of_cell[ahead[:, 0], ahead[:, 1]])
     if not np.isin(nodes, change_set.affected_nodes()).any():
         return None
-    keep = sorted({int(i) for i in waypoints if int(i) > position_index} | {len(cells) - 1})
-    stops = [tuple(cells[position_index])] + [tuple(cells[i]) for i in keep]
-    parts = []
-    for n, (s, g) in enumerate(zip(stops[:-1], stops[1:])):
-        if s == g:
-            continue
-        path = planner.query(tuple(int(x) for x in s), tuple(int(x) for x in g))
-        if not path.feasible:
-            return np.zeros((0, 2), dtype=np.int64)
-        parts.append(path.cells if not parts else path.cells[1:])
-    return np.concatenate(parts) if parts else cells[position_index:position_index + 1].copy()
+    return replan_route(planner, cells, position_index, waypoints)[0]
+
+
+def replan_route(planner: Any, route_cells: np.ndarray, position_index: int,
+                 waypoints: Sequence[int] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Plan again from ``route_cells[position_index]`` through the waypoints still ahead
+    (indices into ``route_cells``, e.g. task cells) to the route's last cell, on the
+    planner's current state.
+
+    Returns ``(cells, waypoints)``: the new cells from the position to the end and the
+    indices of the kept waypoints in them (the last cell included only if it was a
+    waypoint); ``cells`` is empty ``(0, 2)`` when some leg has no path any more.  Raises
+    ``InputError`` for a position off the route.
+    """
+    cells = np.asarray(route_cells, dtype=np.int64).reshape(-1, 2)
+    if not 0 <= position_index < len(cells):
+        raise InputError(f"position_index {position_index} is outside the route of "
+                         f"{len(cells)} cells")
+    last = len(cells) - 1
+    wanted = {int(i) for i in waypoints if position_index < int(i) <= last}
+    keep = sorted(wanted | {last})
+    here = tuple(int(x) for x in cells[position_index])
+    parts: list[np.ndarray] = [np.array([here], dtype=np.int64)]
+    n_cells = 1
+    new_wp: list[int] = []
+    for i in keep:
+        goal = tuple(int(x) for x in cells[i])
+        if goal != here:
+            path = planner.query(here, goal)
+            if not path.feasible:
+                return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+            parts.append(path.cells[1:])
+            n_cells += len(path.cells) - 1
+            here = goal
+        if i in wanted:
+            new_wp.append(n_cells - 1)
+    return np.concatenate(parts), np.asarray(new_wp, dtype=np.int64)

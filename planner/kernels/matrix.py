@@ -1,20 +1,26 @@
 """One-to-many exact directed search for travel matrices (numba, ``cache=True``, ``nogil``).
 
-Same graph as :mod:`planner.kernels.search`, but costs are *cell-major*: ``costs[i, k]`` (float32,
-shape ``(H*W, 8)``, ``np.ascontiguousarray(planner_costs.T)``) is the cost of the move from cell
-``i = r * W + c`` in direction ``k`` (N, NE, E, SE, S, SW, W, NW), ``+inf`` where infeasible;
-moves leaving the grid are never taken.  One expansion then reads one cache line of costs
-instead of eight (about 20 % faster than the direction-major layout on a one-to-all search).
+Same graph as :mod:`planner.kernels.search`, but costs are *cell-major* and *guarded*:
+``costs[i, k]`` (float32, shape ``(H*W, 8)``, made by :func:`cell_major`) is the cost of the
+move from cell ``i = r * W + c`` in direction ``k`` (N, NE, E, SE, S, SW, W, NW), ``+inf``
+where infeasible **and for every move that would leave the grid**.  An expansion then reads
+one cache line of costs and finds its neighbours as ``i + offset[k]`` with no division or
+bounds test.
 
-:func:`dijkstra_targets` runs Dijkstra from one source and stops as soon as no target can
-still improve, leaving distances and entering directions (parents) in a reusable workspace
-so the caller can trace the shortest path to every target.  The queue is a Dial bucket queue
-of ``width`` (the smallest move cost gives Dial's exact order; a wider bucket only makes the
-search label-correcting: cells whose distance improves are reopened, so it stays exact).
+:func:`dijkstra_targets` runs Dijkstra from one source until ``need`` of its targets are
+settled (every target, or only the nearest ones), in a reusable :class:`workspace
+<agents.mission.matrix.MatrixWorkspace>`: ``dist`` (float64), ``parent`` (int8, the
+direction of the move entering a cell) and a list of the cells touched, so the next search
+resets only those.  A cell is closed by negating its distance (``dist < 0``: settled at
+``-dist``), which folds the closed flag into the distance test: an improvement must beat
+``|dist|``.
 
-Stop rule: every queued entry has a distance of at least ``cur * width`` (its bucket), and a
-path through it can only be longer, so once ``(cur - 1) * width`` exceeds the largest target
-distance nothing can improve any target (one bucket of margin for float rounding).
+The queue is Dial's bucket queue of ``width`` (the smallest move cost): no cell of a bucket
+can improve another of the same bucket, so a target is final when it is expanded and the
+search may stop right there.  A wider bucket (extreme cost ranges) makes the search label
+correcting: improved cells are reopened, and the search then stops only when no queued entry
+can still improve a target (``(cur - 1) * width`` above the largest target distance).
+Buckets are flat int32 stacks (no linked entries).
 """
 
 from __future__ import annotations
@@ -24,154 +30,192 @@ from numba import njit
 
 _DR = np.array([-1, -1, 0, 1, 1, 1, 0, -1], dtype=np.int64)
 _DC = np.array([0, 1, 1, 1, 0, -1, -1, -1], dtype=np.int64)
+#: added to every stored distance (see :func:`dijkstra_targets`)
+BIAS = 1.0
+
+
+@njit(cache=True, nogil=True)
+def cell_major(costs: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Guarded cell-major ``(H*W, 8)`` float32 copy of direction-major ``(8, H*W)`` costs:
+    moves leaving the grid become ``+inf``."""
+    n = h * w
+    out = np.empty((n, 8), dtype=np.float32)
+    for i in range(n):
+        r = i // w
+        c = i - r * w
+        for k in range(8):
+            r2 = r + _DR[k]
+            c2 = c + _DC[k]
+            if r2 < 0 or r2 >= h or c2 < 0 or c2 >= w:
+                out[i, k] = np.inf
+            else:
+                out[i, k] = costs[k, i]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def reset_workspace(dist: np.ndarray, touched: np.ndarray, n_touched: int) -> None:
+    """Set ``dist`` back to ``+inf`` on the cells a previous search touched."""
+    for i in range(n_touched):
+        dist[touched[i]] = np.inf
 
 
 @njit(cache=True, nogil=True)
 def dijkstra_targets(
     costs: np.ndarray,
-    h: int,
     w: int,
     source: int,
     targets: np.ndarray,
-    mask: np.ndarray,
+    need: int,
     width: float,
+    lo: float,
     max_cost: float,
-    stamp: np.ndarray,
     dist: np.ndarray,
     parent: np.ndarray,
     is_target: np.ndarray,
-    gen: int,
-) -> int:
-    """Distances from ``source`` until every target in ``targets`` is final; returns the
-    number of cell expansions.
+    touched: np.ndarray,
+) -> tuple[int, int, int, float]:
+    """Dijkstra from ``source`` until ``need`` distinct targets are settled (``need`` >= the
+    number of distinct targets: all of them).
 
-    Workspace (one per thread, sized to the grid): ``stamp`` int32, ``dist`` float64,
-    ``parent`` int8, ``is_target`` uint8 (all zeros on entry, restored on return).  After the
-    call, ``stamp[v] >= 2 * gen`` marks cells whose ``dist[v]`` / ``parent[v]`` belong to
-    this search; ``parent[v]`` is the direction of the move entering ``v`` (-1 at the source).
-    A target never reached keeps ``stamp[t] < 2 * gen`` (unreachable: distance +inf).
-    ``mask`` (uint8, empty = no mask): only cells where it is non-zero are entered.
+    ``costs`` guarded cell-major (:func:`cell_major`); ``dist`` all ``+inf`` on entry (see
+    :func:`reset_workspace`), ``is_target`` all zeros (restored on return); ``touched`` int32
+    receives the cells whose ``dist`` was written.  After the call a cell ``v`` with
+    ``dist[v] < 0`` is settled at distance ``-dist[v] - BIAS`` and ``parent[v]`` is the
+    direction of the move entering it (-1 at the source); every target with ``dist >= 0`` is
+    unsettled and at least ``radius`` away (``+inf`` when every target was settled).  ``lo`` is the smallest move cost (Dial's order when
+    ``width <= lo``).
+
+    Returns ``(expansions, n_touched, settled targets, radius)``.
     """
     n_buckets = 1
     while n_buckets < max_cost / width + 2:
         n_buckets *= 2
     bmask = n_buckets - 1
     inv_width = 1.0 / width
-    open_tag = 2 * gen
-    closed_tag = 2 * gen + 1
-    use_mask = mask.shape[0] > 0
+    dial = width <= lo
+    off = np.empty(8, dtype=np.int64)
+    for k in range(8):
+        off[k] = _DR[k] * w + _DC[k]
     n_targets = 0
     for t in targets:
         if is_target[t] == 0:
             is_target[t] = 1
             n_targets += 1
-    reached = 0
-    head = np.full(n_buckets, -1, dtype=np.int64)
-    ent_node = np.empty(1 << 16, dtype=np.int64)
-    ent_next = np.empty(1 << 16, dtype=np.int64)
-    free = -1
-    n_ent = 1
-    ent_node[0] = source
-    ent_next[0] = -1
-    head[0] = 0
+    if need > n_targets or not dial:
+        need = n_targets
+    cap = 1024
+    stacks = np.empty((n_buckets, cap), dtype=np.int32)
+    top = np.zeros(n_buckets, dtype=np.int64)
+    # distances are stored plus BIAS so that every stored value is > 0 and negation can
+    # mark a closed cell even at the source or after zero-cost moves
+    cur = np.int64(BIAS * inv_width)
+    stacks[cur & bmask, 0] = source
+    top[cur & bmask] = 1
     queued = 1
-    stamp[source] = open_tag
-    dist[source] = 0.0
+    dist[source] = BIAS
     parent[source] = -1
-    if is_target[source]:
-        reached += 1
+    touched[0] = source
+    n_touched = 1
+    settled = 0
     expansions = 0
-    cur = 0
+    radius = np.inf
     while queued > 0:
         slot = cur & bmask
-        e = head[slot]
-        if e < 0:
+        n_slot = top[slot]
+        if n_slot == 0:
             cur += 1
-            if reached == n_targets:
+            # targets are checked once per bucket, not per expansion: no target array in
+            # the hot loop
+            settled = _count_settled(targets, dist)
+            if dial and settled >= need:
+                radius = (cur - 1) * width - BIAS
+                break
+            if not dial and settled == n_targets:
                 far = 0.0
                 for t in targets:
-                    if dist[t] > far:
-                        far = dist[t]
+                    if -dist[t] > far:
+                        far = -dist[t]
                 if (cur - 1) * width > far:
                     break
             continue
-        head[slot] = ent_next[e]
-        u = ent_node[e]
-        ent_next[e] = free
-        free = e
+        top[slot] -= 1
+        u = stacks[slot, top[slot]]
         queued -= 1
-        if stamp[u] == closed_tag:
-            continue
-        stamp[u] = closed_tag
-        expansions += 1
         du = dist[u]
-        ur = u // w
-        uc = u % w
+        if du < 0.0:
+            continue  # stale entry: expanded since it was queued
+        dist[u] = -du
+        expansions += 1
         for k in range(8):
-            vr = ur + _DR[k]
-            vc = uc + _DC[k]
-            if vr < 0 or vr >= h or vc < 0 or vc >= w:
-                continue
             c = costs[u, k]
             if not (c < np.inf):
                 continue
-            v = vr * w + vc
-            if use_mask and mask[v] == 0:
-                continue
+            v = u + off[k]
             dv = du + np.float64(c)
-            sv = stamp[v]
-            if sv >= open_tag:
-                if dv >= dist[v]:
-                    continue
-            elif is_target[v]:
-                reached += 1
-            stamp[v] = open_tag  # first touch, or reopen after an improvement
+            dold = dist[v]
+            if dold == np.inf:
+                touched[n_touched] = v
+                n_touched += 1
+            elif not (dv < abs(dold)):
+                continue
             dist[v] = dv
             parent[v] = k
             b = np.int64(dv * inv_width)
             if b < cur:
                 b = cur
-            if free >= 0:
-                e = free
-                free = ent_next[e]
-            else:
-                if n_ent >= ent_node.shape[0]:
-                    bigger = np.empty(2 * n_ent, dtype=np.int64)
-                    bigger[:n_ent] = ent_node[:n_ent]
-                    ent_node = bigger
-                    bigger = np.empty(2 * n_ent, dtype=np.int64)
-                    bigger[:n_ent] = ent_next[:n_ent]
-                    ent_next = bigger
-                e = n_ent
-                n_ent += 1
-            ent_node[e] = v
-            ent_next[e] = head[b & bmask]
-            head[b & bmask] = e
+            s = b & bmask
+            if top[s] >= stacks.shape[1]:
+                bigger = np.empty((n_buckets, 2 * stacks.shape[1]), dtype=np.int32)
+                for q in range(n_buckets):
+                    bigger[q, :top[q]] = stacks[q, :top[q]]
+                stacks = bigger
+            stacks[s, top[s]] = v
+            top[s] += 1
             queued += 1
+    settled = _count_settled(targets, dist)
     for t in targets:
         is_target[t] = 0
-    return expansions
+    if settled >= n_targets:
+        radius = np.inf
+    return expansions, n_touched, settled, radius
 
 
 @njit(cache=True, nogil=True)
-def trace_targets(
-    source: int, targets: np.ndarray, w: int, stamp: np.ndarray, parent: np.ndarray, gen: int,
-) -> tuple[np.ndarray, np.ndarray]:
+def _count_settled(targets: np.ndarray, dist: np.ndarray) -> int:
+    """Distinct settled targets (``is_target`` must not be needed: duplicates counted once
+    by checking earlier occurrences)."""
+    n = 0
+    for i in range(targets.shape[0]):
+        t = targets[i]
+        if dist[t] < 0.0:
+            dup = False
+            for j in range(i):
+                if targets[j] == t:
+                    dup = True
+                    break
+            if not dup:
+                n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def trace_targets(source: int, targets: np.ndarray, w: int, dist: np.ndarray,
+                  parent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Shortest paths source -> each target from a :func:`dijkstra_targets` workspace.
 
     Returns ``(indptr, cells)``: path ``j`` is ``cells[indptr[j]:indptr[j + 1]]`` (flat
-    indices, source first, target last); an unreached target gets an empty path.
+    indices, source first, target last); a target not settled gets an empty path.
     """
     n = targets.shape[0]
     indptr = np.zeros(n + 1, dtype=np.int64)
-    open_tag = 2 * gen
     for j in range(n):
         t = targets[j]
         m = 0
-        if stamp[t] >= open_tag:
+        if _settled(t, source, dist):
             m = 1
             v = t
-            while parent[v] >= 0:
+            while v != source:
                 k = parent[v]
                 v = v - (_DR[k] * w + _DC[k])
                 m += 1
@@ -184,12 +228,17 @@ def trace_targets(
         v = targets[j]
         i = indptr[j + 1] - 1
         cells[i] = v
-        while parent[v] >= 0:
+        while v != source:
             k = parent[v]
             v = v - (_DR[k] * w + _DC[k])
             i -= 1
             cells[i] = v
     return indptr, cells
+
+
+@njit(cache=True, nogil=True)
+def _settled(v: int, source: int, dist: np.ndarray) -> bool:
+    return dist[v] < 0.0
 
 
 @njit(cache=True, nogil=True)
