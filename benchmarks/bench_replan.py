@@ -2,6 +2,7 @@
 
     python benchmarks/bench_replan.py [--maps gardiner zion zion-fine] [--repeat 5]
                                       [--landmarks 0] [--store-dir DIR] [--out replan.json]
+    python benchmarks/bench_replan.py --in-process --maps zion-fine [--pairs 10] [--repeat 3]
 
 Gated goals (issue 5): store-side light rain on gardiner <= 15 ms; visible in two planners
 <= 25 ms.  For each map the store is built once (cached in ``--store-dir``), served in this
@@ -19,6 +20,11 @@ central blockage — and per repeat:
   the slower agent's own decode + ``Planner.apply`` time (from its status);
 - ``update_query_ms``: start of the update -> a query answered by an agent at the new seq
   (the query round trip included), and ``query_ms`` the agent's own planning time.
+
+``--in-process`` measures what ``hophy bench all`` calls replanning, without the bus: store
+update + ``Planner.apply`` + queries on stratified pairs, for a context the planner never saw
+(cold) and for one seen before (warm); goal (issue 5): mean update + query on zion-fine
+<= 80 ms.  The agent uses the landmark tables beside the store when they match.
 
 The state is cleared after each repeat (not timed).  Medians over repeats; the first repeat is
 a warm-up and dropped.  ``--landmarks N`` prepares ALT tables so agents use them (``--tables``).
@@ -199,6 +205,98 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
             "landmarks": [bool(r.get("landmarks")) for r in ready], "rows": rows}
 
 
+def _copy_store(store: Path, folder: Path) -> Path:
+    """A writable copy of ``store`` with its landmark tables linked, not copied."""
+    import shutil
+
+    from planner.landmarks import tables_dir
+
+    dst = folder / store.name
+    shutil.copy(store, dst)
+    alt = tables_dir(store)
+    if alt.exists():
+        os.symlink(alt.resolve(), tables_dir(dst), target_is_directory=True)
+    return dst
+
+
+def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int) -> dict:
+    """Update + query in one process, as ``hophy bench all`` replans: store update
+    (``Updater.apply``), ``Planner.apply``, then ``n_pairs`` stratified queries.  Per scenario
+    the first application is "cold" (a context the planner never saw: its rates and cost
+    tiles are computed by the queries) and the next ``repeat`` are "warm" (the same context
+    again, undone in between)."""
+    import numpy as np
+    from shapely.geometry import box
+
+    from agents.costmodel import MLPCostModel
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Clear, Rain, Updater
+    from planner import Planner
+    from planner.pairs import stratified_pairs
+
+    tmp = Path(tempfile.mkdtemp(prefix="hophy-replan-ip-"))
+    rows = []
+    try:
+        copy = _copy_store(store, tmp)
+        with open_store(copy, write=True) as st:
+            up = Updater(st)
+            planner = Planner(st, MLPCostModel(), AGENTS[0][0])
+            planner.costs.ensure_all()
+            ok = planner.inputs.valid & np.isin(planner.inputs.landcover,
+                                                planner.agent.allowed_codes)
+            pairs = stratified_pairs(ok, n_pairs, 0)
+            for p in pairs:  # warm: dry queries, as after a planner's start
+                planner.query(tuple(p[:2]), tuple(p[2:]))
+            x0, y0, x1, y1 = st.grid.bounds()
+            cx, cy, dx, dy = (x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 10, (y1 - y0) / 10
+            scen = [("light rain", Rain("light"), Clear("rain")),
+                    ("medium rain", Rain("medium"), Clear("rain")),
+                    ("blocked", Block(box(cx - dx, cy - dy, cx + dx, cy + dy)), Clear("block"))]
+            for label, op, undo in scen:
+                for i in range(repeat + 1):
+                    t0 = time.perf_counter()
+                    cs = up.apply(op)
+                    t1 = time.perf_counter()
+                    planner.apply(cs)
+                    t2 = time.perf_counter()
+                    q = [planner.query(tuple(p[:2]), tuple(p[2:])).query_ms for p in pairs]
+                    rows.append({"map": name, "scenario": label, "cold": i == 0,
+                                 "store_ms": 1000 * (t1 - t0), "apply_ms": 1000 * (t2 - t1),
+                                 "first_query_ms": q[0], "mean_query_ms": float(np.mean(q)),
+                                 "median_query_ms": float(np.median(q))})
+                    planner.apply(up.apply(undo))
+    finally:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+    out = []
+    for label in dict.fromkeys(r["scenario"] for r in rows):
+        for cold in (True, False):
+            sel = [r for r in rows if r["scenario"] == label and r["cold"] == cold]
+            if not sel:
+                continue
+            row = {"map": name, "scenario": label, "cold": cold, "repeats": len(sel),
+                   "pairs": n_pairs}
+            for k in ("store_ms", "apply_ms", "first_query_ms", "mean_query_ms",
+                      "median_query_ms"):
+                row[k] = round(statistics.median(r[k] for r in sel), 2)
+            row["update_ms"] = round(row["store_ms"] + row["apply_ms"], 2)
+            row["update_plus_mean_query_ms"] = round(row["update_ms"] + row["mean_query_ms"], 2)
+            out.append(row)
+    return {"map": name, "rows": out}
+
+
+IP_HEADER = (f"{'map':<10} {'scenario':<12} {'ctx':<5} {'store ms':>9} {'apply ms':>9}"
+             f" {'update ms':>10} {'1st query':>10} {'mean query':>11} {'upd+mean q':>11}")
+
+
+def _ip_line(r: dict) -> str:
+    return (f"{r['map']:<10} {r['scenario']:<12} {'cold' if r['cold'] else 'warm':<5}"
+            f" {r['store_ms']:>9.1f} {r['apply_ms']:>9.1f} {r['update_ms']:>10.1f}"
+            f" {r['first_query_ms']:>10.1f} {r['mean_query_ms']:>11.1f}"
+            f" {r['update_plus_mean_query_ms']:>11.1f}")
+
+
 HEADER = (f"{'map':<10} {'scenario':<19} {'sql+commit':>10} {'publish':>8} {'store ms':>9}"
           f" {'visible ms':>10} {'agent apply':>11} {'query ms':>9} {'upd+query':>10} {'nodes':>6}")
 
@@ -220,7 +318,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="run only these scenarios (default: all)")
     ap.add_argument("--store-dir", type=Path, help="cache built stores here (default: temp)")
     ap.add_argument("--out", type=Path, help="write results as JSON here")
+    ap.add_argument("--in-process", action="store_true",
+                    help="update + query in one process (no bus), cold and warm contexts")
+    ap.add_argument("--pairs", type=int, default=10, help="queries per update (--in-process)")
     args = ap.parse_args(argv)
+    if args.in_process:
+        return _main_in_process(args)
     store_dir = args.store_dir or Path(tempfile.mkdtemp(prefix="hophy-replan-"))
     store_dir.mkdir(parents=True, exist_ok=True)
     results = []
@@ -243,6 +346,26 @@ def main(argv: list[str] | None = None) -> int:
                        "load": os.getloadavg()}}
     print("\n".join([HEADER] + [_line(r) for m in results for r in m["rows"]]))
     print(json.dumps({"measured": gates, "met": out["met"]}))
+    if args.out:
+        args.out.write_text(json.dumps(out, indent=2))
+    return 0
+
+
+def _main_in_process(args: argparse.Namespace) -> int:
+    store_dir = args.store_dir or Path(tempfile.mkdtemp(prefix="hophy-replan-"))
+    store_dir.mkdir(parents=True, exist_ok=True)
+    results = []
+    print(IP_HEADER, file=sys.stderr)
+    for name in args.maps:
+        store = ensure_store(name, store_dir, args.landmarks)
+        res = bench_in_process(name, store, args.repeat, args.pairs)
+        for r in res["rows"]:
+            print(_ip_line(r), file=sys.stderr)
+        results.append(res)
+    print("\n".join([IP_HEADER] + [_ip_line(r) for m in results for r in m["rows"]]))
+    out = {"benchmark": "replan-in-process", "maps": results, "repeat": args.repeat,
+           "pairs": args.pairs, "machine": {"python": platform.python_version(),
+                                            "cpus": os.cpu_count(), "load": os.getloadavg()}}
     if args.out:
         args.out.write_text(json.dumps(out, indent=2))
     return 0

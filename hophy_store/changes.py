@@ -425,19 +425,32 @@ def _agent_bit(attr: str, bits: Mapping[str, int]) -> int:
 
 
 def _apply_blocked(cs: ChangeSet, blocked: np.ndarray, check: bool) -> np.ndarray:
+    """The sorted blocked cell ids after the change set's ``blocked`` rows (merges of sorted
+    arrays: blockages can hold hundreds of thousands of cells)."""
     c = cs.cells
     sel = c.attribute == "blocked"
     if not sel.any():
-        return np.sort(blocked)
-    ids = c.ids["cell_id"][sel]
+        return blocked if _sorted(blocked) else np.sort(blocked)
+    blocked = blocked if _sorted(blocked) else np.sort(blocked)
+    ids = c.ids["cell_id"][sel].astype(np.int64)
     new = c.new[sel] != 0
     if check:
-        was = np.isin(ids, blocked)
+        was = _members(ids, blocked)
         if not np.array_equal(was, c.old[sel] != 0):
             raise InputError(f"change set {cs.seq}: blocked cells differ from the change's old "
                              "values; resync from a snapshot")
-    out = np.setdiff1d(blocked, ids[~new])
-    return np.union1d(out, ids[new]).astype(np.int64)
+    off = np.sort(ids[~new])
+    out = np.concatenate([blocked[~_members(blocked, off)], ids[new]])
+    out.sort()
+    return out[np.r_[True, out[1:] != out[:-1]]] if out.size else out
+
+
+def _members(values: np.ndarray, sorted_set: np.ndarray) -> np.ndarray:
+    """Bool per value: is it in ``sorted_set`` (binary search, no hashing)."""
+    if sorted_set.size == 0:
+        return np.zeros(values.shape, dtype=bool)
+    pos = np.minimum(np.searchsorted(sorted_set, values), sorted_set.size - 1)
+    return sorted_set[pos] == values
 
 
 def apply_to_labels(cs: ChangeSet, node_landcover: np.ndarray, node_label: np.ndarray,

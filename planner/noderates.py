@@ -65,7 +65,8 @@ def unique_ids(ids: np.ndarray, n: int) -> np.ndarray:
     many (no sort), ``np.unique`` when they are few."""
     ids = np.asarray(ids)
     if ids.size * 16 < n:
-        return np.unique(ids).astype(np.int64)
+        out = np.sort(ids).astype(np.int64)  # a sort beats numpy's hashing unique here
+        return out[np.r_[True, out[1:] != out[:-1]]] if out.size else out
     mark = np.zeros(n, dtype=bool)
     mark[ids] = True
     return np.flatnonzero(mark)
@@ -152,6 +153,7 @@ class NodeRates:
         self._floor = lb_m + lb_move / (np.sqrt(2.0) * self.cell_size_m)
         self._build_context()
         self._build_sample_index()
+        self._all_neighbourhoods: np.ndarray | None = None  # built for large cell changes
         self.blocked_near = self._blocked_count(np.arange(self.n_nodes))
         self._cache_key = np.zeros((self.n_nodes, CACHE_SLOTS), dtype=np.uint64)
         self._cache_rate = np.zeros((self.n_nodes, CACHE_SLOTS), dtype=np.float64)
@@ -211,22 +213,40 @@ class NodeRates:
         blocked-neighbourhood counts from the current inputs."""
         if cells.size == 0:
             return np.zeros(0, dtype=np.int64)
+        if 9 * cells.size > self._sample_sorted.size:
+            owners = self._owners_dense(cells)
+        else:
+            owners = self._owners_sparse(cells)
+        if owners.size:
+            self.blocked_near[owners] = self._blocked_count(owners)
+        return owners
+
+    def _owners_sparse(self, cells: np.ndarray) -> np.ndarray:
+        """Owners of the samples within one cell of a few ``cells`` (binary search)."""
         h, w = self.shape
         r, c = np.divmod(np.asarray(cells, dtype=np.int64), w)
         rr = (r[:, None] + _OFF_R).ravel()
         cc = (c[:, None] + _OFF_C).ravel()
         ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-        q = np.unique(rr[ok] * w + cc[ok])
+        q = np.sort(rr[ok] * w + cc[ok])
+        q = q[np.r_[True, q[1:] != q[:-1]]] if q.size else q
         pos = np.searchsorted(self._sample_sorted, q)
         pos = np.minimum(pos, max(self._sample_sorted.size - 1, 0))
         hit = self._sample_sorted.size > 0
         found = q[self._sample_sorted[pos] == q] if hit else q[:0]
         lo = np.searchsorted(self._sample_sorted, found, side="left")
         hi = np.searchsorted(self._sample_sorted, found, side="right")
-        owners = unique_ids(self._sample_owner[_ranges(lo, hi)], self.n_nodes)
-        if owners.size:
-            self.blocked_near[owners] = self._blocked_count(owners)
-        return owners
+        return unique_ids(self._sample_owner[_ranges(lo, hi)], self.n_nodes)
+
+    def _owners_dense(self, cells: np.ndarray) -> np.ndarray:
+        """Owners of the samples within one cell of many ``cells``: every sample
+        neighbourhood tested against a mark of the cells (cost independent of their number)."""
+        if self._all_neighbourhoods is None:
+            self._all_neighbourhoods = self._neighbourhoods(np.arange(self.n_nodes))
+        nb = self._all_neighbourhoods
+        mark = np.zeros(self.shape[0] * self.shape[1] + 1, dtype=bool)  # [-1]: no cell
+        mark[cells] = True
+        return np.flatnonzero(mark[nb].any(axis=1))
 
     # -- context keys and the cache ----------------------------------------------------------------
     def keys(self, nodes: np.ndarray, friction_factor: np.ndarray) -> np.ndarray:

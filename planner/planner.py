@@ -274,7 +274,9 @@ class Planner:
         if ids.size:
             self.inputs.blocked.reshape(-1)[ids] = c.new[bsel] != 0
         relabelled = c.ids["cell_id"][c.attribute == "landcover"].astype(np.int64)
-        return np.union1d(ids, relabelled)
+        cells = np.concatenate([ids, relabelled]) if relabelled.size else ids
+        cells = np.sort(cells)
+        return cells[np.r_[True, cells[1:] != cells[:-1]]] if cells.size else cells
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",
@@ -366,9 +368,12 @@ class Planner:
 
     def _covers_grid(self, bbox: tuple[int, int, int, int]) -> bool:
         """True when a corridor of this bbox would cover so much of the grid that building and
-        checking the mask costs more than it saves: the whole-grid search is then cheaper."""
+        checking the mask costs more than it saves, and every cost tile is already scored (a
+        cold or freshly invalidated planner scores only the corridor's tiles instead): the
+        whole-grid search is then cheaper."""
         r0, c0, r1, c1 = bbox
-        return (r1 - r0) * (c1 - c0) >= self.config.grid_search_fraction * self.grid.n_cells
+        big = (r1 - r0) * (c1 - c0) >= self.config.grid_search_fraction * self.grid.n_cells
+        return big and bool(self.costs.ready.all())
 
     def _endpoint_bbox(self, s_rc, g_rc) -> tuple[int, int, int, int]:
         """The smallest bbox any corridor between the endpoints can have."""
