@@ -326,6 +326,15 @@ def test_hophy_exact_on_stratified_pairs_of_shipped_maps(tmp_path, map_name, cos
     assert max(deltas) <= 1e-6
 
 
+def _far_pair(planner, seed: int) -> tuple[tuple[int, int], tuple[int, int]]:
+    """A start-goal pair at least half the map apart (seeded)."""
+    h, w = planner.grid.shape
+    for s, g in _pairs(planner, 400, seed):
+        if max(abs(s[0] - g[0]), abs(s[1] - g[1])) > max(h, w) // 2:
+            return s, g
+    raise AssertionError("no distant pair found")
+
+
 def test_corridor_covering_most_of_the_grid_searches_the_grid(catalog_store, cost_model, planner,
                                                               reference):
     """A corridor whose bbox would hold most of the grid only adds mask work: the planner
@@ -337,6 +346,9 @@ def test_corridor_covering_most_of_the_grid_searches_the_grid(catalog_store, cos
     always = Planner(catalog_store, cost_model, "jackal",
                      PlannerConfig(**knobs, grid_search_fraction=2.0), landmarks=None)
     w = planner.grid.width
+    far = _far_pair(planner, seed=9)
+    assert auto.query(*far).stats["strategy"] != "grid"  # cold: score only a corridor's tiles
+    auto.costs.ensure_all()
     seen = set()
     for s, g in _pairs(planner, 16, seed=8):
         a, b = auto.query(s, g), always.query(s, g)
