@@ -151,10 +151,14 @@ class NodeRates:
                                              SAMPLE_SEED)
         lb_move, lb_m = model.lower_bound(agent)
         self._floor = lb_m + lb_move / (np.sqrt(2.0) * self.cell_size_m)
-        self._build_context()
+        nb = self._neighbourhoods(np.arange(self.n_nodes))
+        small = nb.size == 0 or int(nb.max()) < 2**31 - 1
+        self._all_neighbourhoods = nb.astype(np.int32) if small else nb
+        self._build_context(nb)
         self._build_sample_index()
-        self._all_neighbourhoods: np.ndarray | None = None  # built for large cell changes
-        self.blocked_near = self._blocked_count(np.arange(self.n_nodes))
+        blocked = self.inputs.blocked.reshape(-1)
+        self.blocked_near = (self._blocked_count(np.arange(self.n_nodes)) if blocked.any()
+                             else np.zeros(self.n_nodes, dtype=np.int64))
         self._cache_key = np.zeros((self.n_nodes, CACHE_SLOTS), dtype=np.uint64)
         self._cache_rate = np.zeros((self.n_nodes, CACHE_SLOTS), dtype=np.float64)
         self._cache_used = np.zeros((self.n_nodes, CACHE_SLOTS), dtype=bool)
@@ -175,10 +179,9 @@ class NodeRates:
         ok = (s[:, :, None] >= 0) & (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
         return np.where(ok, rr * w + cc, -1).reshape(len(nodes), -1)
 
-    def _build_context(self) -> None:
-        """Per node, the distinct nodes its samples' neighbourhoods touch (CSR), and the
-        inverse: per node, the nodes whose rates read its friction."""
-        nb = self._neighbourhoods(np.arange(self.n_nodes))
+    def _build_context(self, nb: np.ndarray) -> None:
+        """Per node, the distinct nodes its samples' neighbourhoods ``nb`` touch (CSR), and
+        the inverse: per node, the nodes whose rates read its friction."""
         ctx = np.where(nb >= 0, self._node_flat[np.maximum(nb, 0)], -1)
         ctx.sort(axis=1)
         keep = ctx >= 0
@@ -198,7 +201,7 @@ class NodeRates:
         self._sample_owner = owner[ok][order]
 
     def _blocked_count(self, nodes: np.ndarray) -> np.ndarray:
-        nb = self._neighbourhoods(nodes)
+        nb = self._all_neighbourhoods[nodes]
         blocked = self.inputs.blocked.reshape(-1)
         return (blocked[np.maximum(nb, 0)] & (nb >= 0)).sum(axis=1).astype(np.int64)
 
@@ -241,8 +244,6 @@ class NodeRates:
     def _owners_dense(self, cells: np.ndarray) -> np.ndarray:
         """Owners of the samples within one cell of many ``cells``: every sample
         neighbourhood tested against a mark of the cells (cost independent of their number)."""
-        if self._all_neighbourhoods is None:
-            self._all_neighbourhoods = self._neighbourhoods(np.arange(self.n_nodes))
         nb = self._all_neighbourhoods
         mark = np.zeros(self.shape[0] * self.shape[1] + 1, dtype=bool)  # [-1]: no cell
         mark[cells] = True
@@ -310,8 +311,10 @@ class NodeRates:
         ok = s >= 0
         costs = np.full((8, s.size), np.inf, dtype=np.float32)
         if ok.any():
-            patch, centre = patch_inputs(self.inputs, s[ok])
-            costs[:, ok] = self.model.cell_costs(patch, self.agent, centre)
+            where = np.flatnonzero(ok)
+            where = where[np.argsort(s[where], kind="stable")]  # row-major: cache-friendly
+            patch, centre = patch_inputs(self.inputs, s[where])
+            costs[:, where] = self.model.cell_costs(patch, self.agent, centre)
         per_m = costs / (DIR_LEN[:, None] * self.cell_size_m)
         per_m = per_m.reshape(8, nodes.size, SAMPLES_PER_NODE).transpose(1, 0, 2)
         rate = median_finite(per_m.reshape(nodes.size, -1))
