@@ -429,33 +429,7 @@ def _greedy_insertion(travel, ret, service, feasible, order_in):
     buf = np.empty(N, dtype=np.int64)
     best_buf = np.empty(N, dtype=np.int64)
     for p in range(N):
-        j = order_in[p]
-        bm = np.inf
-        bs = np.inf
-        ba = -1
-        bt = 0.0
-        for a in range(A):
-            if not feasible[a, j]:
-                continue
-            n = lens[a]
-            for q in range(n + 1):
-                k = 0
-                for i in range(n + 1):
-                    if i == q:
-                        buf[k] = j
-                        k += 1
-                    if i < n:
-                        buf[k] = routes[a, i]
-                        k += 1
-                ta = _route_time(a, buf, n + 1, travel, ret, service)
-                m = max(_max_except(t, a, a), ta)
-                s = t.sum() - t[a] + ta
-                if ba < 0 or _better(m, s, bm, bs):
-                    bm, bs, ba, bt = m, s, a, ta
-                    best_buf[:n + 1] = buf[:n + 1]
-        routes[ba, :lens[ba] + 1] = best_buf[:lens[ba] + 1]
-        lens[ba] += 1
-        t[ba] = bt
+        _insert_best(routes, lens, t, order_in[p], travel, ret, service, feasible, buf, best_buf)
     return _from_routes(routes, lens, N)
 
 
