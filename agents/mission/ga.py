@@ -305,12 +305,19 @@ def _descend(routes, lens, t, travel, ret, service, feasible):
 
 
 @njit(cache=True)
-def _local_search(assign, order, travel, ret, service, feasible):
+def _routes_and_times(assign, order, travel, ret, service):
+    """Per-agent routes (padded rows), their lengths and completion times."""
     A = travel.shape[0]
     routes, lens = _to_routes(assign, order, A)
     t = np.zeros(A)
     for a in range(A):
         t[a] = _route_time(a, routes[a], lens[a], travel, ret, service)
+    return routes, lens, t
+
+
+@njit(cache=True)
+def _local_search(assign, order, travel, ret, service, feasible):
+    routes, lens, t = _routes_and_times(assign, order, travel, ret, service)
     _descend(routes, lens, t, travel, ret, service, feasible)
     return _from_routes(routes, lens, order.shape[0])
 
@@ -382,12 +389,8 @@ def _ruin_recreate(routes, lens, t, k, travel, ret, service, feasible):
 def _ils(assign, order, travel, ret, service, feasible, rounds, k):
     """Iterated local search: ``rounds`` of ruin-and-recreate of ``k`` neighbouring tasks
     followed by descent, accepting a result that is not worse; returns the best seen."""
-    A = travel.shape[0]
     N = service.shape[0]
-    routes, lens = _to_routes(assign, order, A)
-    t = np.zeros(A)
-    for a in range(A):
-        t[a] = _route_time(a, routes[a], lens[a], travel, ret, service)
+    routes, lens, t = _routes_and_times(assign, order, travel, ret, service)
     _descend(routes, lens, t, travel, ret, service, feasible)
     best_r = routes.copy()
     best_l = lens.copy()
