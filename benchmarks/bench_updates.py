@@ -11,7 +11,8 @@
    GSNode with the same mutations (cost and feasibility operators).
 
 Informational (not gated).  Each timing is the median over ``--repeat`` applications after one
-warm-up; every forward update is undone (by the opposite level, bit or an Inverse) so each
+warm-up (the rain figures over ``--rain-repeat``, 15 by default, against a busy machine's
+noise); every forward update is undone (by the opposite level, bit or an Inverse) so each
 application changes exactly the support.  ``--scale`` shrinks repetitions and the largest size.
 """
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import sys
@@ -165,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--store-dir", type=Path, help="cache built stores here (default: a temp dir)")
     ap.add_argument("--sweep-map", default="zion")
     ap.add_argument("--sweep-preset", default="wharton")
+    ap.add_argument("--rain-repeat", type=int, default=15,
+                    help="applications per rain median (the gated figure; default 15)")
     args = ap.parse_args(argv)
     if not (0.0 < args.scale <= 1.0):
         ap.error("--scale must be in (0, 1]")
@@ -177,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         g = build_store("gardiner", "wharton", folder)
         work = tmp / "gardiner-work.duckdb"
         shutil.copy(g, work)
-        rain = bench_rain(work, repeat)
+        rain = bench_rain(work, max(args.rain_repeat, repeat))
         print(f"{'map':10} {'area':10} {'nodes':>6} {'rows':>6} {'update ms':>10} "
               f"{'pre-commit':>10} goal")
         for r in rain:
@@ -207,7 +211,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"log-log fit {k:12}: slope {v['slope']:.3f}, R² {v['r2']:.4f}")
         result = {"rain": rain, "sweep": indexed, "ablation_scan": scan, "fits": fits,
                   "sweep_map": args.sweep_map, "sweep_preset": args.sweep_preset,
-                  "landcover": cls, "repeat": repeat, "scale": args.scale}
+                  "landcover": cls, "repeat": repeat, "scale": args.scale,
+                  "rain_repeat": max(args.rain_repeat, repeat),
+                  "machine": {"cpus": os.cpu_count(), "load": os.getloadavg()}}
         if args.out:
             args.out.write_text(json.dumps(result, indent=2))
     finally:

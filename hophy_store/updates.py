@@ -855,8 +855,14 @@ class _Context:
         sql = f"SELECT {cols} FROM gsnodes"
         if where:
             sql += " WHERE " + " AND ".join(where)
-        res = self.con.execute(sql + " ORDER BY node_id", params).fetchnumpy()
-        return _rows_to_arrays(res, columns)
+        # rows come back in storage order, node order unless a relabel moved some: sorting
+        # here when needed is cheaper than an ORDER BY on every update
+        rows = _rows_to_arrays(self.con.execute(sql, params).fetchnumpy(), columns)
+        ids = rows["node_id"]
+        if ids.size > 1 and not (ids[1:] > ids[:-1]).all():
+            order = np.argsort(ids, kind="stable")
+            rows = {k: v[order] for k, v in rows.items()}
+        return rows
 
     def _support_scan(self, columns: Sequence[str], filters: list[tuple]) -> dict[str, np.ndarray]:
         """Ablation: read every GSNode and test each against every filter."""
