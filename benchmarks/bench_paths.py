@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -87,6 +88,7 @@ def run_map(name: str, n_pairs: int, seed: int, cache: Path, agent: str, landmar
             "oracle_exp": o.expansions, "alt_exp": a.expansions, "hophy_exp": q.expansions,
             "hophy_status": q.status, "certified": bool(q.stats.get("certified", False)),
             "corridor_cells": q.stats.get("corridor_cells"),
+            "strategy": q.stats.get("strategy"),
         })
         if (i + 1) % 10 == 0:
             print(f"[{name}] {i + 1}/{len(pairs)} pairs", file=sys.stderr, flush=True)
@@ -110,6 +112,8 @@ def run_map(name: str, n_pairs: int, seed: int, cache: Path, agent: str, landmar
         "speedup_ratio_of_medians": float(np.median(om) / np.median(hm)) if hm else None,
         "certified_in_corridor": int(sum(1 for r in ok_rows if r["certified"] and
                                          (r["corridor_cells"] or 0) < hophy.grid.n_cells)),
+        "strategies": {k: int(sum(1 for r in ok_rows if r["strategy"] == k))
+                       for k in ("corridor", "grid", "corridor, then grid")},
         "rows": rows,
     }
 
@@ -141,7 +145,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['oracle_ms']['median']:>13.1f} {r['alt_ms']['median']:>10.1f} "
               f"{r['hophy_ms']['median']:>8.1f}/{r['hophy_ms']['p95']:<8.1f}"
               f"{r['speedup_median_of_ratios']:>7.1f}x")
-    meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "command": " ".join(sys.argv)}
+    for r in results:
+        st = r["strategies"]
+        print(f"{r['map']}: {st['corridor']} certified in a corridor, {st['grid']} searched the "
+              f"whole grid at once, {st['corridor, then grid']} widened to it; planner start "
+              f"{r['planner_init_s']:.2f} s")
+    meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_1min": os.getloadavg()[0],
+            "command": " ".join(sys.argv)}
     out.write_text(json.dumps({"meta": meta, "maps": results}, indent=1, default=float))
     print(f"wrote {out}")
     return 0
