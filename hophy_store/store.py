@@ -553,20 +553,22 @@ _DB_HEADER_BYTES = 3 * 4096  # DuckDB's main header and its two database headers
 
 
 def _check_complete(con: duckdb.DuckDBPyConnection, path: Path) -> None:
-    """Refuse a file shorter than the blocks its header declares (a truncated copy or
-    download), which DuckDB itself opens and only fails on when a missing block is read.
-    Skipped while a WAL is pending: replaying it may allocate blocks not yet on disk."""
+    """Refuse a file shorter than the blocks it uses (a truncated copy or download), which
+    DuckDB itself opens and only fails on when a missing block is read.  Only used blocks
+    count: a checkpoint trims free blocks off the end of the file while the header still
+    counts them.  Skipped while a WAL is pending: replaying it may allocate blocks not yet on
+    disk."""
     if path.with_name(path.name + ".wal").exists():
         return
-    rows = con.execute("SELECT block_size, total_blocks FROM pragma_database_size()").fetchall()
+    rows = con.execute("SELECT block_size, used_blocks FROM pragma_database_size()").fetchall()
     if not rows:
         return
-    block_size, total_blocks = (int(v) for v in rows[0])
-    need = _DB_HEADER_BYTES + block_size * total_blocks
+    block_size, used_blocks = (int(v) for v in rows[0])
+    need = _DB_HEADER_BYTES + block_size * used_blocks
     have = path.stat().st_size
     if have < need:
-        raise StoreError(f"{path} is truncated: {have} bytes where its header declares "
-                         f"{total_blocks} blocks of {block_size} bytes ({need} bytes); "
+        raise StoreError(f"{path} is truncated: {have} bytes where it uses {used_blocks} "
+                         f"blocks of {block_size} bytes ({need} bytes); "
                          "rebuild it or restore a complete copy")
 
 

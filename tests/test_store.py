@@ -202,3 +202,27 @@ def test_grid_round_trip_of_coordinates(gardiner_store_path):
     x, y = g.cell_to_map(rows, cols)
     r2, c2 = g.map_to_cell(x, y)
     assert np.array_equal(r2, rows) and np.array_equal(c2, cols)
+
+
+def test_store_with_trimmed_free_blocks_opens(tmp_path, gardiner_store_path):
+    """A checkpoint trims free blocks off the end of the file while the header still counts
+    them, so a healthy store can be shorter than all its blocks (seen after long update
+    histories); the truncation check must not refuse it. A cut copy is refused in
+    test_reliability."""
+    path = tmp_path / "g.duckdb"
+    shutil.copy(gardiner_store_path, path)
+    con = duckdb.connect(str(path))
+    con.execute("CREATE TABLE scratch AS SELECT range AS a, random() AS b FROM range(2000000)")
+    con.close()
+    con = duckdb.connect(str(path))
+    con.execute("DROP TABLE scratch")
+    con.close()
+    con = duckdb.connect(str(path), read_only=True)
+    block_size, total, free = con.execute(
+        "SELECT block_size, total_blocks, free_blocks FROM pragma_database_size()").fetchone()
+    con.close()
+    assert free > 0 and path.stat().st_size < 3 * 4096 + block_size * total  # the scenario
+    with open_store(path) as st:
+        assert st.seq() >= 0
+    with open_store(path, write=True) as st:
+        assert st.seq() >= 0
