@@ -5,9 +5,18 @@ the cost model.  A change set invalidates exactly the tiles whose cells (or whos
 cells, since a move's cost depends on both ends) changed: by GSNode through a node -> tiles
 index for node-wide changes (rain), by cell for cell changes (blockage), never through a
 whole-grid mask.
+
+Scored tiles are remembered by the context they were scored in: a digest of the changeable
+inputs they read (friction, blockage, land cover on the tile and its one-cell halo).  A tile
+about to be re-scored is first looked up by its current digest, so a context seen before
+(rain that stops, a blockage that is cleared, the same rain level again) costs a copy instead
+of a cost-model evaluation.  The remembered tiles live in an LRU under a byte budget.
 """
 
 from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
 
 import numpy as np
 
@@ -16,13 +25,15 @@ from hophy_store.agentspec import AgentSpec
 from .costs import CellInputs, CostModel
 
 TILE = 128
+#: Default memory for tiles of other contexts (about two contexts of an 8.6 M-cell map).
+STASH_BYTES = 512 << 20
 
 
 class TiledCosts:
     """A full ``(8, H*W)`` float32 cost array whose tiles are filled on demand."""
 
     def __init__(self, inputs: CellInputs, model: CostModel, agent: AgentSpec,
-                 tile: int = TILE) -> None:
+                 tile: int = TILE, stash_bytes: int = STASH_BYTES) -> None:
         self.model = model
         self.agent = agent
         self.tile = tile
@@ -35,37 +46,109 @@ class TiledCosts:
         self.ntx = (w + tile - 1) // tile
         self.ready = np.zeros((self.nty, self.ntx), dtype=bool)
         self.tiles_computed = 0
+        self.tiles_reused = 0  # tiles brought back for a context seen before
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
+        # digest of the inputs each tile's current cost values were scored from (None: none)
+        self._keys: list[list[bytes | None]] = [[None] * self.ntx for _ in range(self.nty)]
+        self._stash: OrderedDict[tuple[int, int, bytes], np.ndarray] = OrderedDict()
+        self._stash_nbytes = 0
+        self.stash_bytes = int(stash_bytes)
 
-    def _compute(self, ty: int, tx: int) -> None:
+    def _inputs_key(self, ty: int, tx: int) -> bytes:
+        """Digest of the changeable inputs a tile's costs read (the tile and its halo)."""
+        t = self.tile
+        h, w = self.shape
+        r0, c0 = ty * t, tx * t
+        sl = (slice(max(r0 - 1, 0), min(r0 + t + 1, h)), slice(max(c0 - 1, 0), min(c0 + t + 1, w)))
+        d = hashlib.blake2b(digest_size=16)
+        for arr in (self.inputs.friction, self.inputs.blocked, self.inputs.landcover):
+            d.update(np.ascontiguousarray(arr[sl]).tobytes())
+        return d.digest()
+
+    def _tile_view(self, ty: int, tx: int) -> np.ndarray:
+        t = self.tile
+        return self._view[:, ty * t:min((ty + 1) * t, self.shape[0]),
+                          tx * t:min((tx + 1) * t, self.shape[1])]
+
+    def _reuse(self, ty: int, tx: int) -> bytes | None:
+        """Make a not-ready tile ready without scoring it when its inputs' context was seen
+        (its own values still match, or a remembered copy does); otherwise remember the
+        values it holds and return the digest the fresh scores will have."""
+        key = self._inputs_key(ty, tx)
+        old = self._keys[ty][tx]
+        if old == key:  # the change was undone before the tile was needed again
+            self.ready[ty, tx] = True
+            self.tiles_reused += 1
+            return None
+        view = self._tile_view(ty, tx)
+        if old is not None and self.stash_bytes > 0:
+            self._remember(ty, tx, old, view)
+        hit = self._stash.pop((ty, tx, key), None)
+        if hit is None:
+            return key
+        self._stash_nbytes -= hit.nbytes
+        view[:] = hit
+        self._keys[ty][tx] = key
+        self.ready[ty, tx] = True
+        self.tiles_reused += 1
+        return None
+
+    def _remember(self, ty: int, tx: int, key: bytes, values: np.ndarray) -> None:
+        entry = (ty, tx, key)
+        if entry in self._stash:
+            self._stash.move_to_end(entry)
+            return
+        self._stash[entry] = values.copy()
+        self._stash_nbytes += values.nbytes
+        while self._stash_nbytes > self.stash_bytes and self._stash:
+            _, dropped = self._stash.popitem(last=False)
+            self._stash_nbytes -= dropped.nbytes
+
+    def _compute(self, ty: int, tx: int, key: bytes) -> None:
         t = self.tile
         r0, c0 = ty * t, tx * t
         r1, c1 = min(r0 + t, self.shape[0]), min(c0 + t, self.shape[1])
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self.inputs, self.agent, (r0, c0, r1, c1))
+        self._keys[ty][tx] = key
         self.ready[ty, tx] = True
         self.tiles_computed += 1
 
     def ensure_tiles(self, need: np.ndarray) -> int:
-        """Compute the tiles flagged in ``need`` (bool (nty, ntx)) that are not ready."""
+        """Make the tiles flagged in ``need`` (bool (nty, ntx)) ready: brought back when their
+        inputs' context was seen before, scored otherwise.  Returns how many were not ready."""
         todo = np.argwhere(need & ~self.ready)
-        if len(todo) > 16:
+        keys: dict[tuple[int, int], bytes] = {}
+        for ty, tx in todo:
+            key = self._reuse(int(ty), int(tx))
+            if key is not None:
+                keys[int(ty), int(tx)] = key
+        if len(keys) > 16:
             # many tiles: score their bounding rows in strips (fewer calls, parallel kernel)
-            for ty in np.unique(todo[:, 0]):
-                txs = todo[todo[:, 0] == ty, 1]
-                self._compute_strip(int(ty), int(txs.min()), int(txs.max()) + 1)
+            rows = np.array(sorted(keys), dtype=np.int64).reshape(-1, 2)
+            for ty in np.unique(rows[:, 0]):
+                txs = rows[rows[:, 0] == ty, 1]
+                self._compute_strip(int(ty), int(txs.min()), int(txs.max()) + 1, keys)
         else:
-            for ty, tx in todo:
-                self._compute(int(ty), int(tx))
+            for (ty, tx), key in keys.items():
+                self._compute(ty, tx, key)
         return len(todo)
 
-    def _compute_strip(self, ty: int, tx0: int, tx1: int) -> None:
+    def _compute_strip(self, ty: int, tx0: int, tx1: int,
+                       keys: dict[tuple[int, int], bytes]) -> None:
         t = self.tile
         r0, c0 = ty * t, tx0 * t
         r1, c1 = min(r0 + t, self.shape[0]), min(tx1 * t, self.shape[1])
+        # ready tiles inside the strip are re-scored to the values they already hold
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self.inputs, self.agent, (r0, c0, r1, c1))
-        self.tiles_computed += int((~self.ready[ty, tx0:tx1]).sum())
+        for tx in range(tx0, tx1):
+            if (ty, tx) in keys:
+                self._keys[ty][tx] = keys[ty, tx]
+                self.tiles_computed += 1
+            elif not self.ready[ty, tx]:
+                self._keys[ty][tx] = self._inputs_key(ty, tx)
+                self.tiles_computed += 1
         self.ready[ty, tx0:tx1] = True
 
     def ensure_box(self, bbox: tuple[int, int, int, int]) -> int:
@@ -77,9 +160,12 @@ class TiledCosts:
         return self.ensure_tiles(need)
 
     def ensure_all(self) -> int:
-        """Make every cell's costs ready (one whole-grid evaluation when none are)."""
-        if not self.ready.any():
+        """Make every cell's costs ready (one whole-grid evaluation when none was ever
+        scored)."""
+        if not self.ready.any() and all(k is None for row in self._keys for k in row):
             self._view[:] = self.model.directed_costs(self.inputs, self.agent, None)
+            self._keys = [[self._inputs_key(ty, tx) for tx in range(self.ntx)]
+                          for ty in range(self.nty)]
             self.ready[:] = True
             self.tiles_computed += self.ready.size
             return int(self.ready.size)
@@ -138,7 +224,11 @@ class TiledCosts:
         return was
 
     def invalidate_all(self) -> None:
+        """Forget every score, remembered contexts included (the next use re-scores)."""
         self.ready[:] = False
+        self._keys = [[None] * self.ntx for _ in range(self.nty)]
+        self._stash.clear()
+        self._stash_nbytes = 0
 
 
 def node_tile_index(node_of_cell: np.ndarray, tile: int) -> tuple[np.ndarray, np.ndarray]:

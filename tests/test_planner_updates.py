@@ -286,3 +286,44 @@ def test_refreshed_landmarks_after_rain_and_revert_after_clear(store_copy):
         p.apply(up.apply(Clear("rain")))
         assert p.landmarks is base, "costs fell: the rainy tables could overestimate"
         check(st)
+
+
+def test_cost_tiles_of_a_context_seen_before_are_reused(store_copy):
+    """Rain, clear, rain again: the second rain and the clear bring their tiles back instead
+    of scoring them, and every state's costs equal a fresh scoring of the same inputs."""
+    from agents.costmodel import MLPCostModel
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Clear, Rain, Updater
+    from planner import Planner
+    from planner.costcache import TiledCosts
+
+    model = MLPCostModel()
+    p = Planner(store_copy, model, "jackal", landmarks=None)
+    grid = p.grid
+    h, w = grid.shape
+    p.costs.ensure_all()
+    n_tiles = p.costs.ready.size
+    ops = [Rain("light"), Clear("rain"), Rain("light"), Rain("medium"), Clear("rain"),
+           Block(area=_area(grid, h // 3, w // 3, h // 3 + 20, w // 3 + 20)), Clear("block")]
+    reused = []
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        for op in ops:
+            p.apply(up.apply(op))
+            before = p.costs.tiles_reused
+            p.costs.ensure_all()
+            reused.append(p.costs.tiles_reused - before)
+            fresh = TiledCosts(p.inputs, model, p.agent)
+            fresh.ensure_all()
+            assert np.array_equal(p.costs.costs, fresh.costs), op
+    # light rain and dry were both seen before from the third op on: all tiles come back
+    assert reused[0] == 0 and reused[1] == n_tiles and reused[2] == n_tiles, reused
+    assert reused[3] == 0  # medium rain is new
+    assert reused[4] == n_tiles and reused[6] > 0, reused
+    # without a budget only undone-before-use tiles are reused
+    q = Planner(store_copy, model, "jackal", landmarks=None)
+    q.costs.stash_bytes = 0
+    q.costs.ensure_all()
+    q.costs.invalidate_cells(np.array([h // 2 * w + w // 2]))
+    q.costs.ensure_all()
+    assert q.costs.tiles_reused >= 1  # same inputs: its own values were still right
