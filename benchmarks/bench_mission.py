@@ -3,6 +3,8 @@ tasks and depots, 10 GA runs (paper settings) on HOPHY's travel matrices, agains
 pixel-A* oracle matrices (per-pair full-grid queries, ``method="astar"``, no landmarks).
 
 Per map and case: matrix time (all types), GA time (with and without local search), makespan;
+``--baseline prm`` (cases up to ``--baseline-max-tasks``): the same GA on travel times from the
+baseline's per-pair queries, and that allocation re-timed on the exact matrices;
 oracle: per-pair query time on ``--oracle-pairs`` sampled ordered pairs per type (0: every
 pair, which is what the oracle-matrix makespan needs), the largest relative difference of
 those entries against HOPHY's, and the extrapolated time of the full oracle matrix.  When the
@@ -129,9 +131,47 @@ def _nearest_row(used: dict, agents: list, tasks: np.ndarray, plan: Any, k: int,
             "makespan_rel_vs_exact": (fast.makespan_s - plan.makespan_s) / plan.makespan_s}
 
 
+def _baseline_row(used: dict, agents: list, plan: Any, method: str, runs: int,
+                  seed: int) -> dict[str, Any]:
+    """Travel-time matrices from per-pair queries of a baseline planner (``method``), the GA
+    on them, and that allocation re-timed on the exact matrices (the routes the agents would
+    drive if they then planned each leg exactly)."""
+    from dataclasses import replace
+
+    from agents.mission import GAConfig, makespan_from_matrices
+    from agents.mission.ga import solve_ga
+    from agents.mission.plan import problem_arrays
+    from hophy_store.errors import InputError
+
+    t0 = time.perf_counter()
+    mats, failed, pairs = {}, 0, 0
+    for t, m in plan.matrices.items():
+        T = np.full_like(m.time_s, np.nan)
+        np.fill_diagonal(T, 0.0)
+        for i, j in np.argwhere(~np.isnan(m.time_s) & ~np.eye(m.n_points, dtype=bool)):
+            q = used[t].query(tuple(m.points_rc[i]), tuple(m.points_rc[j]), method=method,
+                              seed=seed)
+            T[i, j] = q.time_s if q.feasible else np.inf
+            failed += not q.feasible and np.isfinite(m.time_s[i, j])
+            pairs += 1
+        mats[t] = replace(m, time_s=T)
+    out: dict[str, Any] = {"method": method, "matrix_s": time.perf_counter() - t0,
+                           "pairs": pairs, "failed_pairs": int(failed)}
+    try:
+        sol = solve_ga(*problem_arrays(mats, agents, plan.service_s), GAConfig(runs=runs, seed=seed))
+    except InputError as exc:  # a task the baseline cannot reach for any agent
+        out["error"] = str(exc)
+        return out
+    on_exact, _ = makespan_from_matrices(plan.matrices, agents, sol.routes, plan.service_s)
+    out.update(ga_s=sol.seconds, makespan_own_s=sol.makespan_s, makespan_on_exact_s=on_exact,
+               makespan_rel_vs_hophy=(on_exact - plan.makespan_s) / plan.makespan_s)
+    return out
+
+
 def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
              oracle_pairs: int, seed: int, coarsen: tuple[int, ...] = (),
-             nearest: tuple[int, ...] = ()) -> dict[str, Any]:
+             nearest: tuple[int, ...] = (), baseline: str | None = None,
+             baseline_max_tasks: int = 20) -> dict[str, Any]:
     from dataclasses import replace
 
     from agents.mission import GAConfig, allocate, random_tasks
@@ -162,6 +202,8 @@ def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
     }
     row["coarse"] = [_coarse_row(used, agents, tasks, plan, k, runs, seed) for k in coarsen]
     row["nearest"] = [_nearest_row(used, agents, tasks, plan, k, runs, seed) for k in nearest]
+    if baseline and n_tasks <= baseline_max_tasks:
+        row["baseline"] = _baseline_row(used, agents, plan, baseline, runs, seed)
     orc = _oracle(used, plan.matrices, oracle_pairs, seed)
     tm = orc.pop("time_matrices")
     row["oracle"] = orc
@@ -175,7 +217,8 @@ def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
 
 def run(maps: list[str], cases: list[tuple[int, int]], runs: int = 10, oracle_pairs: int = 60,
         cache: Path = ROOT / "results" / "stores", seed: int = 0,
-        coarsen: tuple[int, ...] = (2,), nearest: tuple[int, ...] = (10,)) -> dict[str, Any]:
+        coarsen: tuple[int, ...] = (2,), nearest: tuple[int, ...] = (10,),
+        baseline: str | None = None, baseline_max_tasks: int = 20) -> dict[str, Any]:
     """The whole benchmark; returns the JSON report."""
     import os
 
@@ -191,7 +234,7 @@ def run(maps: list[str], cases: list[tuple[int, int]], runs: int = 10, oracle_pa
         for n_agents, n_tasks in cases:
             print(f"[{name}] {n_agents} agents / {n_tasks} tasks …", file=sys.stderr, flush=True)
             r = run_case(name, planners, n_agents, n_tasks, runs, oracle_pairs, seed, coarsen,
-                         nearest)
+                         nearest, baseline, baseline_max_tasks)
             r["cells"] = grid.n_cells
             rows.append(r)
     return {"rows": rows, "seed": seed, "oracle_pairs": oracle_pairs,
@@ -229,6 +272,18 @@ def table(report: dict[str, Any]) -> str:
                 f"{c['cpu_s']:.1f} s), makespan {c['makespan_s']:.1f} s "
                 f"({100 * c['makespan_rel_vs_exact']:+.2f} % vs exact matrices, "
                 f"{c['exact_rounds']} exact-leg rounds)")
+    for r in report["rows"]:
+        b = r.get("baseline")
+        if not b:
+            continue
+        head = (f"  {r['map']} {r['agents']}/{r['tasks']} {b['method']} matrices: "
+                f"{b['matrix_s']:.1f} s for {b['pairs']} pairs, {b['failed_pairs']} without a path")
+        if "error" in b:
+            lines.append(f"{head}; no allocation: {b['error']}")
+        else:
+            lines.append(f"{head}; makespan on its own times {b['makespan_own_s']:.1f} s, its "
+                         f"allocation driven on exact legs {b['makespan_on_exact_s']:.1f} s "
+                         f"({100 * b['makespan_rel_vs_hophy']:+.2f} % vs HOPHY's plan)")
     return "\n".join(lines)
 
 
@@ -244,11 +299,16 @@ def main() -> None:
                     help="also run the case with these coarse-matrix factors")
     ap.add_argument("--nearest", type=int, nargs="*", default=[10],
                     help="also run the case with matrices exact to each point's K nearest")
+    ap.add_argument("--baseline", choices=["prm", "clear", "rrtstar", "rrtconnect"], default=None,
+                    help="also plan on travel times from this baseline's per-pair queries")
+    ap.add_argument("--baseline-max-tasks", type=int, default=20,
+                    help="run the baseline only on cases with at most this many tasks "
+                         "(it queries every ordered pair)")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "mission.json")
     a = ap.parse_args()
     sys.path.insert(0, str(ROOT))
     rep = run(a.maps, parse_cases(a.cases), a.runs, a.oracle_pairs, a.cache, a.seed,
-              tuple(a.coarsen), tuple(a.nearest))
+              tuple(a.coarsen), tuple(a.nearest), a.baseline, a.baseline_max_tasks)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(rep, indent=1, default=float))
     print(table(rep))
