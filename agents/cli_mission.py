@@ -197,6 +197,13 @@ def _load_bench_module() -> Any:
     return mod
 
 
+def _ints(text: str, what: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(k) for k in text.split(",") if k.strip())
+    except ValueError:
+        raise InputError(f"{what} takes comma-separated integers, got {text!r}") from None
+
+
 @click.command("mission")
 @click.option("--maps", "maps_", default="zion,zion-fine", show_default=True,
               help="Comma-separated shipped maps.")
@@ -212,13 +219,22 @@ def _load_bench_module() -> Any:
 @click.option("--seed", default=0, show_default=True)
 @click.option("--coarsen", default="2", show_default=True,
               help="Comma-separated coarse-matrix factors to run as well ('' for none).")
+@click.option("--nearest", default="10", show_default=True,
+              help="Comma-separated K: also run with matrices exact to each point's K nearest "
+                   "('' for none).")
+@click.option("--baseline", type=click.Choice(["prm", "clear", "rrtstar", "rrtconnect"]),
+              default=None, help="Also plan on a baseline planner's per-pair travel times.")
+@click.option("--baseline-max-tasks", default=20, show_default=True,
+              help="Run the baseline only on cases with at most this many tasks.")
 def bench_mission(maps_: str, cases: str, runs: int, oracle_pairs: int, cache: str,
-                  out_path: str, seed: int, coarsen: str) -> None:
+                  out_path: str, seed: int, coarsen: str, nearest: str, baseline: str | None,
+                  baseline_max_tasks: int) -> None:
     """Mission benchmark: matrices + GA time and makespan, HOPHY vs pixel-A* oracle."""
     mod = _load_bench_module()
     report = mod.run(maps=[m for m in maps_.split(",") if m], cases=mod.parse_cases(cases),
                      runs=runs, oracle_pairs=oracle_pairs, cache=Path(cache), seed=seed,
-                     coarsen=tuple(int(k) for k in coarsen.split(",") if k.strip()))
+                     coarsen=_ints(coarsen, "--coarsen"), nearest=_ints(nearest, "--nearest"),
+                     baseline=baseline, baseline_max_tasks=baseline_max_tasks)
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     Path(out_path).write_text(json.dumps(report, indent=1, default=_json_default))
     click.echo(mod.table(report))

@@ -392,3 +392,25 @@ def test_ga_is_deterministic_for_its_seeds():
     a = solve_ga(travel, r, service, feas, GAConfig(runs=3, seed=4))
     b = solve_ga(travel, r, service, feas, GAConfig(runs=3, seed=4))
     assert a.makespan_s == b.makespan_s and np.array_equal(a.assign, b.assign)
+
+
+def test_bench_mission_cli_with_oracle_nearest_and_baseline(tmp_path):
+    """``hophy bench mission`` end to end on gardiner: with every oracle pair computed, the
+    GA on pixel-A* matrices gives HOPHY's makespan; nearest-K and a baseline's matrices run."""
+    out = tmp_path / "m.json"
+    cmd = [sys.executable, "-m", "agents.cli", "bench", "mission", "--maps", "gardiner",
+           "--cases", "2x5", "--runs", "2", "--oracle-pairs", "0", "--coarsen", "",
+           "--nearest", "3", "--baseline", "prm", "--cache", str(tmp_path / "stores"),
+           "--out", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stderr
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["oracle"]["all_pairs"] and row["oracle"]["max_rel_diff_cost"] < 1e-9
+    assert row["oracle_makespan_s"] == pytest.approx(row["makespan_s"], rel=1e-9)
+    near = row["nearest"][0]
+    assert near["nearest"] == 3 and near["makespan_on_exact_s"] == pytest.approx(
+        near["makespan_s"], rel=1e-9)  # the reported makespan is on exact legs
+    base = row["baseline"]
+    assert base["method"] == "prm" and base["pairs"] > 0
+    assert "error" in base or base["makespan_on_exact_s"] >= row["makespan_s"] * (1 - 0.05)
+    assert "prm matrices" in res.stdout
