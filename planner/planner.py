@@ -8,9 +8,11 @@ directed pixel A* inside it, widened until the whole grid when the corridor hold
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -53,6 +55,7 @@ class PlannerConfig:
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
+    context_tables: int = 2  # refreshed landmark table sets kept per context (LRU; 0: none)
 
     def __post_init__(self) -> None:
         if self.corridor_radius < 1:
@@ -61,6 +64,8 @@ class PlannerConfig:
             raise InputError(f"widen_factor must be > 1, got {self.widen_factor}")
         if self.landmarks < 0:
             raise InputError(f"landmarks must be >= 0, got {self.landmarks}")
+        if self.context_tables < 0:
+            raise InputError(f"context_tables must be >= 0, got {self.context_tables}")
         if not 0.0 < self.grid_search_fraction:
             raise InputError(f"grid_search_fraction must be > 0 (above 1: never), "
                              f"got {self.grid_search_fraction}")
@@ -119,6 +124,8 @@ class Planner:
         self._lowered = 0  # count of applied changes that may have lowered some cost
         self._refresh_thread: threading.Thread | None = None
         self._lm_lock = threading.Lock()  # installs of refreshed tables vs. cost decreases
+        # context digest -> tables refreshed on exactly that context's costs (LRU)
+        self._context_tables: OrderedDict[bytes, Landmarks] = OrderedDict()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
         self.applied = 0
@@ -179,13 +186,17 @@ class Planner:
         self.costs.ensure_all()
         costs = self.costs.costs.copy()  # a consistent copy: later changes edit the live array
         started_at = self._lowered
+        context = self._context_key()
         count = n or (self._base_landmarks.n_landmarks if self._base_landmarks is not None
                       else self.config.landmarks or 16)
 
         def work() -> None:
             lm = Landmarks.build(costs, self.grid.shape, n=count, threads=1, progress=False)
             with self._lm_lock:
-                if self._lowered == started_at and not self._relabelled:
+                if self._relabelled:
+                    return
+                self._remember_context_tables(context, lm)
+                if self._lowered == started_at:
                     self.landmarks = lm
 
         self._refresh_thread = threading.Thread(target=work, name="landmark-refresh",
@@ -194,6 +205,24 @@ class Planner:
         if wait:
             self._refresh_thread.join()
         return True
+
+    def _context_key(self) -> bytes:
+        """Digest of the context state the costs depend on (friction per GSNode, blocked
+        cells); equal digests mean equal costs while no relabel was applied."""
+        snap = self.snapshot
+        d = hashlib.blake2b(digest_size=16)
+        d.update(np.ascontiguousarray(snap.state.friction_factor, dtype=np.float32).tobytes())
+        d.update(np.sort(np.asarray(snap.blocked_cell_ids, dtype=np.int64)).tobytes())
+        return d.digest()
+
+    def _remember_context_tables(self, context: bytes, lm: Landmarks) -> None:
+        """Keep refreshed tables for their context (caller holds ``_lm_lock``)."""
+        if self.config.context_tables <= 0:
+            return
+        self._context_tables[context] = lm
+        self._context_tables.move_to_end(context)
+        while len(self._context_tables) > self.config.context_tables:
+            self._context_tables.popitem(last=False)
 
     def _dry_inputs(self) -> CellInputs:
         """The cost inputs of the as-built context (the current ones when they are that)."""
@@ -242,12 +271,20 @@ class Planner:
             self.landmarks = None  # relabels can lower costs below the tables' context
             self._base_landmarks = None
             self._relabelled = True
+            self._context_tables.clear()
+        seen = None
+        if self._context_tables and not self._relabelled:
+            seen = self._context_tables.get(self._context_key())
         if relabel or _may_lower_costs(cs):
             with self._lm_lock:
                 self._lowered += 1
                 if self.landmarks is not self._base_landmarks:
                     self.landmarks = self._base_landmarks  # context tables may overestimate
-        elif self.config.refresh_landmarks and self.landmarks is not None and n_cells:
+        if seen is not None:
+            with self._lm_lock:  # tables refreshed on exactly these costs before
+                self.landmarks = seen
+        elif (not (relabel or _may_lower_costs(cs)) and self.config.refresh_landmarks
+              and self.landmarks is not None and n_cells):
             self.refresh_landmarks()
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,

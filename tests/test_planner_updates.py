@@ -286,6 +286,13 @@ def test_refreshed_landmarks_after_rain_and_revert_after_clear(store_copy):
         p.apply(up.apply(Clear("rain")))
         assert p.landmarks is base, "costs fell: the rainy tables could overestimate"
         check(st)
+        rainy = p._context_tables[next(reversed(p._context_tables))]
+        p.apply(up.apply(Rain("medium")))  # the same context again: its tables come back
+        assert p.landmarks is rainy
+        check(st)
+        p.apply(up.apply(Rain("light")))  # light after medium: friction rises, costs fall
+        assert p.landmarks is base, "costs fell: back to the as-built tables"
+        check(st)
 
 
 def test_cost_tiles_of_a_context_seen_before_are_reused(store_copy):
