@@ -2,7 +2,7 @@
 
     python benchmarks/bench_replan.py [--maps gardiner zion zion-fine] [--repeat 5]
                                       [--landmarks 0] [--store-dir DIR] [--out replan.json]
-    python benchmarks/bench_replan.py --in-process --maps zion-fine [--pairs 10] [--repeat 3]
+    python benchmarks/bench_replan.py --in-process --maps zion-fine [--pairs 10] [--repeat 3] [--refresh]
 
 Gated goals (issue 5): store-side light rain on gardiner <= 15 ms; visible in two planners
 <= 25 ms.  For each map the store is built once (cached in ``--store-dir``), served in this
@@ -219,12 +219,15 @@ def _copy_store(store: Path, folder: Path) -> Path:
     return dst
 
 
-def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int) -> dict:
+def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int,
+                     refresh: bool = False) -> dict:
     """Update + query in one process, as ``hophy bench all`` replans: store update
     (``Updater.apply``), ``Planner.apply``, then ``n_pairs`` stratified queries.  Per scenario
     the first application is "cold" (a context the planner never saw: its rates and cost
     tiles are computed by the queries) and the next ``repeat`` are "warm" (the same context
-    again, undone in between)."""
+    again, undone in between).  With ``refresh`` the planner rebuilds its landmark tables on
+    the new costs after the cold application (``Planner.refresh_landmarks``, timed), so the
+    warm applications find that context's tables already made."""
     import numpy as np
     from shapely.geometry import box
 
@@ -264,6 +267,10 @@ def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int) -> dict:
                                  "store_ms": 1000 * (t1 - t0), "apply_ms": 1000 * (t2 - t1),
                                  "first_query_ms": q[0], "mean_query_ms": float(np.mean(q)),
                                  "median_query_ms": float(np.median(q))})
+                    if refresh and i == 0 and planner.landmarks is not None:
+                        t3 = time.perf_counter()
+                        planner.refresh_landmarks(wait=True)
+                        rows[-1]["refresh_s"] = time.perf_counter() - t3
                     planner.apply(up.apply(undo))
     finally:
         import shutil
@@ -280,6 +287,8 @@ def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int) -> dict:
             for k in ("store_ms", "apply_ms", "first_query_ms", "mean_query_ms",
                       "median_query_ms"):
                 row[k] = round(statistics.median(r[k] for r in sel), 2)
+            if any("refresh_s" in r for r in sel):
+                row["refresh_s"] = round(max(r.get("refresh_s", 0.0) for r in sel), 2)
             row["update_ms"] = round(row["store_ms"] + row["apply_ms"], 2)
             row["update_plus_mean_query_ms"] = round(row["update_ms"] + row["mean_query_ms"], 2)
             out.append(row)
@@ -287,14 +296,16 @@ def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int) -> dict:
 
 
 IP_HEADER = (f"{'map':<10} {'scenario':<12} {'ctx':<5} {'store ms':>9} {'apply ms':>9}"
-             f" {'update ms':>10} {'1st query':>10} {'mean query':>11} {'upd+mean q':>11}")
+             f" {'update ms':>10} {'1st query':>10} {'mean query':>11} {'upd+mean q':>11}"
+             f" {'refresh s':>9}")
 
 
 def _ip_line(r: dict) -> str:
     return (f"{r['map']:<10} {r['scenario']:<12} {'cold' if r['cold'] else 'warm':<5}"
             f" {r['store_ms']:>9.1f} {r['apply_ms']:>9.1f} {r['update_ms']:>10.1f}"
             f" {r['first_query_ms']:>10.1f} {r['mean_query_ms']:>11.1f}"
-            f" {r['update_plus_mean_query_ms']:>11.1f}")
+            f" {r['update_plus_mean_query_ms']:>11.1f}"
+            f" {r['refresh_s'] if 'refresh_s' in r else float('nan'):>9.1f}")
 
 
 HEADER = (f"{'map':<10} {'scenario':<19} {'sql+commit':>10} {'publish':>8} {'store ms':>9}"
@@ -321,6 +332,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--in-process", action="store_true",
                     help="update + query in one process (no bus), cold and warm contexts")
     ap.add_argument("--pairs", type=int, default=10, help="queries per update (--in-process)")
+    ap.add_argument("--refresh", action="store_true",
+                    help="--in-process: rebuild the landmark tables after each cold update "
+                         "(timed), so warm updates reuse that context's tables")
     args = ap.parse_args(argv)
     if args.in_process:
         return _main_in_process(args)
@@ -358,7 +372,7 @@ def _main_in_process(args: argparse.Namespace) -> int:
     print(IP_HEADER, file=sys.stderr)
     for name in args.maps:
         store = ensure_store(name, store_dir, args.landmarks)
-        res = bench_in_process(name, store, args.repeat, args.pairs)
+        res = bench_in_process(name, store, args.repeat, args.pairs, args.refresh)
         for r in res["rows"]:
             print(_ip_line(r), file=sys.stderr)
         results.append(res)
