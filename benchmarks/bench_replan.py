@@ -205,20 +205,6 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
             "landmarks": [bool(r.get("landmarks")) for r in ready], "rows": rows}
 
 
-def _copy_store(store: Path, folder: Path) -> Path:
-    """A writable copy of ``store`` with its landmark tables linked, not copied."""
-    import shutil
-
-    from planner.landmarks import tables_dir
-
-    dst = folder / store.name
-    shutil.copy(store, dst)
-    alt = tables_dir(store)
-    if alt.exists():
-        os.symlink(alt.resolve(), tables_dir(dst), target_is_directory=True)
-    return dst
-
-
 def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int,
                      refresh: bool = False) -> dict:
     """Update + query in one process, as ``hophy bench all`` replans: store update
@@ -236,6 +222,10 @@ def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int,
     from hophy_store.updates import Block, Clear, Rain, Updater
     from planner import Planner
     from planner.pairs import stratified_pairs
+
+    if str(Path(__file__).resolve().parent) not in sys.path:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from harness import _copy_store  # the writable store copy of the paper harness
 
     tmp = Path(tempfile.mkdtemp(prefix="hophy-replan-ip-"))
     rows = []
