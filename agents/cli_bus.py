@@ -121,10 +121,14 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
               help="Run a route executor (implied by --route): routes arrive on .../route.")
 @click.option("--sim-rate", "sim_rate", default=1.0, show_default=True,
               help="Simulated seconds driven per real second.")
+@click.option("--refresh-landmarks", is_flag=True,
+              help="Rebuild the landmark tables in the background after rain or a blockage "
+                   "(one core; seconds to minutes by map size), and keep them for when the same "
+                   "context comes back. Queries stay exact meanwhile.")
 def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | None,
           tables: str | None, listen: tuple[str, ...], mode: str, config_file: str | None,
           status_s: float, start_timeout_s: float, as_json: bool, route_file: str | None,
-          executor: bool, sim_rate: float) -> None:
+          executor: bool, sim_rate: float, refresh_landmarks: bool) -> None:
     """Run a planner process that follows the store service and answers path queries.
 
     Queries arrive on hophy/MAP/agents/NAME/query; status goes to hophy/MAP/agents/NAME/status.
@@ -135,7 +139,10 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
 
     _logging()
     cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file)
+    from planner.planner import PlannerConfig
+
     proc = AgentProcess(cfg, map_name, agent_name, name=name, tables=tables,
+                        planner_config=PlannerConfig(refresh_landmarks=refresh_landmarks),
                         status_interval_s=status_s, start_timeout_s=start_timeout_s)
 
     route = None

@@ -275,6 +275,7 @@ class AgentProcess:
                 "applied": fs.applied, "snapshots": fs.snapshots, "gaps": fs.gaps,
                 "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,
                 "dropped": fs.dropped, "landmarks": bool(self.planner and self.planner.landmarks),
+                "landmark_contexts": self.planner.landmark_contexts if self.planner else 0,
                 "pid": os.getpid()}
 
     def wait_for_seq(self, seq: int, timeout_s: float) -> bool:

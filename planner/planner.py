@@ -171,6 +171,11 @@ class Planner:
             save_landmarks(self.store_path, self.agent.name, lm, self._stamp())
         return lm
 
+    @property
+    def landmark_contexts(self) -> int:
+        """How many contexts have refreshed tables kept (see ``PlannerConfig.context_tables``)."""
+        return len(self._context_tables)
+
     def refresh_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
         """Rebuild the landmark tables on the *current* costs in a background thread, so that
         queries after rain or a blockage get bounds as tight as on a dry map.

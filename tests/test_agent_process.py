@@ -341,3 +341,42 @@ def test_agent_uses_the_stores_landmark_tables_when_it_can_read_them(store_path,
              for r in (no_tables.query(s, g) for s, g in pairs)]
     _assert_same(got, want)
     _assert_same(got, plain)  # exact either way
+
+
+def test_agent_process_refreshes_landmarks_after_rain(store_path, model, gardiner_terrain):
+    """``hophy agent --refresh-landmarks`` (a real process) rebuilds its tables on the rainy
+    costs in the background, reports the kept context, and answers exactly meanwhile and
+    after."""
+    from agents.process import StatusWatcher
+    from planner import Planner
+
+    Planner(str(store_path), model, "jackal", landmarks=None).build_landmarks(4, save=True)
+    pairs = _pairs(gardiner_terrain.grid.shape)[:3]
+    svc, cfg = _serve(store_path)
+    ep = cfg.connect[0]
+    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "--connect", ep,
+                             "--map", "gardiner", "--agent", "jackal", "--tables", str(store_path),
+                             "--refresh-landmarks", "--status-interval", "0.3", "--json"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready = _ready(proc, 60)
+        assert ready["landmarks"] and ready["landmark_contexts"] == 0
+        with StatusWatcher(cfg, "gardiner") as watch:
+            _apply_all(svc, [{"op": "rain", "level": "medium"}])
+            final = svc.seq
+            during = _remote_answers(cfg, "jackal", pairs, final)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                st = watch.latest.get("jackal", {})
+                if st.get("seq") == final and st.get("landmark_contexts", 0) >= 1:
+                    break
+                time.sleep(0.2)
+            else:
+                raise AssertionError(f"no refreshed tables reported: {watch.latest}")
+        after = _remote_answers(cfg, "jackal", pairs, final)
+    finally:
+        assert _stop(proc) in (0, -15)
+        svc.close()
+    want = _fresh_answers(store_path, "jackal", model, pairs)
+    _assert_same(during, want)
+    _assert_same(after, want)
