@@ -75,9 +75,15 @@ def run_map(name: str, n_pairs: int, seed: int, cache: Path, agent: str, landmar
     rows = []
     for i, (sr, sc, gr, gc) in enumerate(pairs):
         s, g = (int(sr), int(sc)), (int(gr), int(gc))
-        o = oracle.query(s, g, method="astar")
-        a = hophy.query(s, g, method="astar")
-        q = hophy.query(s, g)
+        # alternate the order: whichever runs second on a pair finds its cells in cache
+        if i % 2 == 0:
+            o = oracle.query(s, g, method="astar")
+            a = hophy.query(s, g, method="astar")
+            q = hophy.query(s, g)
+        else:
+            q = hophy.query(s, g)
+            a = hophy.query(s, g, method="astar")
+            o = oracle.query(s, g, method="astar")
         rows.append({
             "pair": i, "start": s, "goal": g, "exists": o.feasible,
             "oracle_ms": o.query_ms, "alt_ms": a.query_ms, "hophy_ms": q.query_ms,

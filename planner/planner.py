@@ -55,6 +55,9 @@ class PlannerConfig:
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
+    # the same with landmark tables: ALT focuses the search as tightly as a certified corridor
+    # (equal expansions on every benchmark pair), so once the tiles are scored the mask only costs
+    grid_search_fraction_alt: float = 0.0
     context_tables: int = 2  # refreshed landmark table sets kept per context (LRU; 0: none)
 
     def __post_init__(self) -> None:
@@ -69,6 +72,9 @@ class PlannerConfig:
         if not 0.0 < self.grid_search_fraction:
             raise InputError(f"grid_search_fraction must be > 0 (above 1: never), "
                              f"got {self.grid_search_fraction}")
+        if not 0.0 <= self.grid_search_fraction_alt:
+            raise InputError(f"grid_search_fraction_alt must be >= 0 (above 1: never), "
+                             f"got {self.grid_search_fraction_alt}")
         if self.time_limit_s is not None and self.time_limit_s <= 0:
             raise InputError(f"time_limit_s must be positive, got {self.time_limit_s}")
 
@@ -409,13 +415,17 @@ class Planner:
         return max(self.config.corridor_radius, int(self.config.radius_per_extent * extent))
 
     def _covers_grid(self, bbox: tuple[int, int, int, int]) -> bool:
-        """True when a corridor of this bbox would cover so much of the grid that building and
-        checking the mask costs more than it saves, and every cost tile is already scored (a
-        cold or freshly invalidated planner scores only the corridor's tiles instead): the
-        whole-grid search is then cheaper."""
+        """True when a whole-grid search is cheaper than a corridor of this bbox: every cost
+        tile is already scored (a cold or freshly invalidated planner scores only the
+        corridor's tiles instead) and the corridor would cover so much of the grid that
+        building and checking the mask costs more than it saves.  With landmark tables in use
+        the share is ``grid_search_fraction_alt`` (0: always, once the tiles are scored)."""
+        if not self.costs.ready.all():
+            return False
+        alt = self._use_landmarks and self.landmarks is not None
+        frac = self.config.grid_search_fraction_alt if alt else self.config.grid_search_fraction
         r0, c0, r1, c1 = bbox
-        big = (r1 - r0) * (c1 - c0) >= self.config.grid_search_fraction * self.grid.n_cells
-        return big and bool(self.costs.ready.all())
+        return (r1 - r0) * (c1 - c0) >= frac * self.grid.n_cells
 
     def _endpoint_bbox(self, s_rc, g_rc) -> tuple[int, int, int, int]:
         """The smallest bbox any corridor between the endpoints can have."""

@@ -366,3 +366,27 @@ def test_corridor_covering_most_of_the_grid_searches_the_grid(catalog_store, cos
     assert "grid" in seen and "corridor" in seen
     with pytest.raises(InputError, match="grid_search_fraction"):
         PlannerConfig(grid_search_fraction=0.0)
+
+
+def test_with_landmarks_warm_planners_search_the_grid(catalog_store, cost_model, planner_alt,
+                                                      reference):
+    """With landmark tables and every tile scored, HOPHY searches the whole grid (ALT focuses
+    it as tightly as a certified corridor); forcing corridors gives the same exact costs."""
+    from planner import Planner, PlannerConfig
+
+    forced = Planner(catalog_store, cost_model, "jackal",
+                     PlannerConfig(corridor_radius=16, radius_per_extent=0.3,
+                                   grid_search_fraction_alt=2.0), landmarks=planner_alt.landmarks)
+    planner_alt.costs.ensure_all()
+    forced.costs.ensure_all()
+    w = planner_alt.grid.width
+    for s, g in _pairs(planner_alt, 8, seed=12):
+        a, b = planner_alt.query(s, g), forced.query(s, g)
+        assert a.status == b.status
+        if not a.feasible:
+            continue
+        ref = dijkstra(reference, indices=s[0] * w + s[1])[g[0] * w + g[1]]
+        assert a.cost == pytest.approx(ref, rel=1e-9) and b.cost == pytest.approx(ref, rel=1e-9)
+        assert a.stats["strategy"] == "grid" and b.stats["strategy"] != "grid"
+    with pytest.raises(InputError, match="grid_search_fraction_alt"):
+        PlannerConfig(grid_search_fraction_alt=-1.0)
