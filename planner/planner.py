@@ -286,7 +286,8 @@ class Planner:
         seen = None
         if self._context_tables and not self._relabelled:
             seen = self._context_tables.get(self._context_key())
-        if relabel or _may_lower_costs(cs):
+        lowers = relabel or _may_lower_costs(cs)
+        if lowers:
             with self._lm_lock:
                 self._lowered += 1
                 if self.landmarks is not self._base_landmarks:
@@ -294,8 +295,8 @@ class Planner:
         if seen is not None:
             with self._lm_lock:  # tables refreshed on exactly these costs before
                 self.landmarks = seen
-        elif (not (relabel or _may_lower_costs(cs)) and self.config.refresh_landmarks
-              and self.landmarks is not None and n_cells):
+        elif (not lowers and self.config.refresh_landmarks and self.landmarks is not None
+              and n_cells):
             self.refresh_landmarks()
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
