@@ -178,11 +178,6 @@ class TiledCosts:
         pad[:h, :w] = mask
         return pad.reshape(self.nty, t, self.ntx, t).any(axis=(1, 3))
 
-    def invalidate_mask(self, mask: np.ndarray) -> int:
-        """Drop the tiles holding any cell of ``mask`` (bool (H, W)); returns how many ready
-        tiles were dropped.  The caller includes neighbours of changed cells in the mask."""
-        return self._drop(np.flatnonzero(self.tiles_of(mask)))
-
     def invalidate_nodes(self, node_of_cell: np.ndarray, nodes: np.ndarray) -> int:
         """Drop the tiles whose costs read a cell of ``nodes`` (a cell of the node in the tile
         or in its one-cell halo); returns how many ready tiles were dropped.  The node ->
