@@ -23,6 +23,7 @@ import numpy as np
 from hophy_store.agentspec import AgentSpec
 
 from .costs import CellInputs, CostModel
+from .kernels.bidir import fill_cell_major
 
 TILE = 128
 #: Default memory for tiles of other contexts (about two contexts of an 8.6 M-cell map).
@@ -53,6 +54,11 @@ class TiledCosts:
         self._stash: OrderedDict[tuple[int, int, bytes], np.ndarray] = OrderedDict()
         self._stash_nbytes = 0
         self.stash_bytes = int(stash_bytes)
+        # cell-major copies for the bidirectional search, made on first use; tiles whose
+        # values changed since they were last copied are flagged here
+        self._out_cm: np.ndarray | None = None
+        self._in_cm: np.ndarray | None = None
+        self._layout_stale = np.ones((self.nty, self.ntx), dtype=bool)
 
     def _inputs_key(self, ty: int, tx: int) -> bytes:
         """Digest of the changeable inputs a tile's costs read (the tile and its halo)."""
@@ -88,6 +94,7 @@ class TiledCosts:
             return key
         self._stash_nbytes -= hit.nbytes
         view[:] = hit
+        self._layout_stale[ty, tx] = True
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
         self.tiles_reused += 1
@@ -110,6 +117,7 @@ class TiledCosts:
         r1, c1 = min(r0 + t, self.shape[0]), min(c0 + t, self.shape[1])
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self.inputs, self.agent, (r0, c0, r1, c1))
+        self._layout_stale[ty, tx] = True
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
         self.tiles_computed += 1
@@ -142,6 +150,7 @@ class TiledCosts:
         # ready tiles inside the strip are re-scored to the values they already hold
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self.inputs, self.agent, (r0, c0, r1, c1))
+        self._layout_stale[ty, tx0:tx1] = True
         for tx in range(tx0, tx1):
             if (ty, tx) in keys:
                 self._keys[ty][tx] = keys[ty, tx]
@@ -164,12 +173,35 @@ class TiledCosts:
         scored)."""
         if not self.ready.any() and all(k is None for row in self._keys for k in row):
             self._view[:] = self.model.directed_costs(self.inputs, self.agent, None)
+            self._layout_stale[:] = True
             self._keys = [[self._inputs_key(ty, tx) for tx in range(self.ntx)]
                           for ty in range(self.nty)]
             self.ready[:] = True
             self.tiles_computed += self.ready.size
             return int(self.ready.size)
         return self.ensure_tiles(np.ones_like(self.ready))
+
+    def search_layouts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cell-major ``(out_cm, in_cm)`` copies of the whole grid's costs (see
+        :func:`planner.bidirectional.cell_major_layouts`), for a search that reads one row per
+        cell.  Every tile is made ready first; only tiles whose values changed since the last
+        call are copied again (64 bytes per cell, allocated on first use)."""
+        self.ensure_all()
+        h, w = self.shape
+        if self._out_cm is None or self._in_cm is None:
+            self._out_cm = np.empty((h * w, 8), dtype=np.float32)
+            self._in_cm = np.empty((h * w, 8), dtype=np.float32)
+            self._layout_stale[:] = True
+        t = self.tile
+        if self._layout_stale.all():
+            fill_cell_major(self.costs, h, w, 0, h, 0, w, self._out_cm, self._in_cm)
+        else:
+            for ty, tx in np.argwhere(self._layout_stale):
+                r0, c0 = int(ty) * t, int(tx) * t
+                fill_cell_major(self.costs, h, w, r0, min(r0 + t, h), c0, min(c0 + t, w),
+                                self._out_cm, self._in_cm)
+        self._layout_stale[:] = False
+        return self._out_cm, self._in_cm
 
     def tiles_of(self, mask: np.ndarray) -> np.ndarray:
         h, w = self.shape
@@ -221,6 +253,7 @@ class TiledCosts:
     def invalidate_all(self) -> None:
         """Forget every score, remembered contexts included (the next use re-scores)."""
         self.ready[:] = False
+        self._layout_stale[:] = True
         self._keys = [[None] * self.ntx for _ in range(self.nty)]
         self._stash.clear()
         self._stash_nbytes = 0

@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from hophy_store.changes import ChangeSet
 
 from .abstract import AbstractGraph
+from .bidirectional import BidirectionalSearch, bidirectional_astar
 from .coords import parse_point
 from .costcache import TiledCosts
 from .costs import CellInputs, CostModel
@@ -59,6 +60,9 @@ class PlannerConfig:
     # (equal expansions on every benchmark pair), so once the tiles are scored the mask only costs
     grid_search_fraction_alt: float = 0.0
     context_tables: int = 2  # refreshed landmark table sets kept per context (LRU; 0: none)
+    # whole-grid queries with landmark tables search from both ends at once, the backward
+    # side on a second thread (exact; about 44 + 64 bytes per cell more memory)
+    bidirectional: bool = True
 
     def __post_init__(self) -> None:
         if self.corridor_radius < 1:
@@ -136,6 +140,7 @@ class Planner:
         self._mask_bbox = None
         self.applied = 0
         self._use_landmarks = True
+        self._bidir: BidirectionalSearch | None = None
         self.queries = 0
 
     # -- landmarks -----------------------------------------------------------------------------
@@ -406,6 +411,34 @@ class Planner:
                      mask=mask, landmarks=self.landmarks if self._use_landmarks else None,
                      time_limit_s=remaining)
 
+    def _search_bidirectional(self, s_rc, g_rc, limit: float | None, t0: float):
+        """Whole-grid bidirectional ALT, or None when it does not apply (configured off, no
+        tables in use, or another thread is using this planner's workspace)."""
+        if not (self.config.bidirectional and self._use_landmarks and self.landmarks is not None):
+            return None
+        if self._bidir is None:
+            self._bidir = BidirectionalSearch(self.grid.n_cells)
+        if not self._bidir.lock.acquire(blocking=False):
+            return None
+        try:
+            out_cm, in_cm = self.costs.search_layouts()
+            remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
+            return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
+                                       cell_size_m=self.grid.cell_size_m,
+                                       lower_bound=self.lower_bound, landmarks=self.landmarks,
+                                       time_limit_s=remaining, search=self._bidir,
+                                       locked=True)
+        finally:
+            self._bidir.lock.release()
+
+    def close(self) -> None:
+        """Stop the planner's helper threads (the bidirectional search's worker; a running
+        landmark refresh is waited for).  The planner stays usable; threads restart on use."""
+        if self._bidir is not None:
+            self._bidir.close()
+        if self._refresh_thread is not None:
+            self._refresh_thread.join()
+
     def _oracle(self, s_rc, g_rc, limit, t0):
         res = self._search(s_rc, g_rc, None, limit, t0)
         return res, {"corridor_cells": self.grid.n_cells, "widenings": 0}
@@ -474,8 +507,14 @@ class Planner:
     def _grid_search(self, s_rc, g_rc, limit, t0, stats: dict[str, Any], widenings: int,
                      radius: int, expansions: int):
         """The whole-grid search, exact by itself (the corridor would cover the map, or it
-        could not be certified)."""
-        res = self._search(s_rc, g_rc, None, limit, t0)
+        could not be certified): from both ends at once when configured and tables are in
+        use, otherwise forward A*."""
+        res = self._search_bidirectional(s_rc, g_rc, limit, t0)
+        if res is None:
+            res = self._search(s_rc, g_rc, None, limit, t0)
+            stats["search"] = "forward"
+        else:
+            stats["search"] = "bidirectional"
         stats.update(strategy="corridor, then grid" if widenings else "grid",
                      corridor_cells=self.grid.n_cells, certified=res.status == "EXACT",
                      widenings=widenings, corridor_radius=radius,

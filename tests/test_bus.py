@@ -523,7 +523,9 @@ def test_unfillable_gap_falls_back_to_a_snapshot() -> None:
         result = collect(procs, out)["f0"]
     assert_in_order_exactly_once(result, 70, store.state.hex())
     resets = [seq for kind, seq in result["events"] if kind == "reset"]
-    assert resets[0] == 30 and len(resets) == 2 and resets[1] >= 51
+    # the second snapshot is taken once the gap is seen: on change 51, or earlier when a
+    # heartbeat inside the dropped run reveals it (a slow publisher lets one slip in)
+    assert resets[0] == 30 and len(resets) == 2 and resets[1] > 40
     assert result["stats"]["snapshots"] == 2
 
 

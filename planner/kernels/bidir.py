@@ -1,0 +1,364 @@
+"""Exact bidirectional ALT search, the two directions on two threads (numba, ``nogil``).
+
+The forward search grows from the start over outgoing moves, the backward search from the
+goal over incoming moves; both order their queues by the *average* landmark potential
+``p(v) = (h_t(v) - h_s(v)) / 2`` (``h_t``: lower bound on ``d(v, goal)``, ``h_s``: on
+``d(start, v)``), forward key ``g_f + p``, backward key ``g_b - p``.  ``mu`` is the cheapest
+``g_f(v) + g_b(v)`` seen so far, i.e. the best start-goal path found.
+
+Why the answer is exact although the float32 tables make ``p`` consistent only up to rounding:
+for any two cells ``x``, ``y`` the tables give ``p(x) - p(y) <= d(x, y) + slack`` with
+``slack = m * mu + 2 u (1 + m) D`` (``m`` the ALT safety margin, ``u`` the table rounding,
+``D`` the largest finite table entry; see :func:`_slack`), directly and not edge by edge.
+Both searches are label-correcting (a cell whose ``g`` improves is queued again), so while a
+path ``P`` cheaper than ``mu`` exists, the forward side holds a queued cell ``x`` of ``P`` with
+``g_f(x)`` at most its prefix along ``P`` and the backward side such a cell ``y``, with ``x``
+before ``y`` on ``P`` (otherwise they met on ``P`` and ``mu`` would not exceed its cost).
+Then ``key_f(x) + key_b(y) <= cost(P) + slack``.  So stopping once
+``top_f + top_b >= mu + 2 * slack`` proves that no path is cheaper than ``mu``; one ``slack``
+covers the rounding, the other lets each side read the other's queue top late (a published
+top minus ``slack`` stays below every later key, by the same inequality).
+
+Threads share only: ``mu`` of each side and the published queue tops (one writer each, on
+separate cache lines; a stale read only delays stopping), a stop flag, and each side's ``g``
+array, read by the other when it labels a cell to detect meetings.  A label write, a fence,
+then the read of the other side's mark and label makes sure that of two sides labelling the
+same cell at once at least one sees the other (the store-buffer pattern).  Labels of cells not
+touched in this query are +inf and marks 0 (reset from the touched lists after each query), so
+nothing stale from an earlier query can be read.
+
+Cost layouts are cell-major: ``out_cm[u, k]`` is the cost of the move from ``u`` in direction
+``k``, ``in_cm[v, k]`` the cost of the move into ``v`` in direction ``k`` (from ``v - d_k``), so
+each expansion reads one 32-byte row.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, types
+from numba.extending import intrinsic
+
+from .search import (_DC, _DR, _LOW32, ALT_MARGIN, _base_h, _heap_pop, _heap_push, _key,
+                     _key_value)
+
+#: Slots of the shared float64 array, one cache line (8 doubles) apart.
+SH_MU_F = 0
+SH_MU_B = 8
+SH_TOP_F = 16
+SH_TOP_B = 24
+SH_DONE = 32  # set by a side that concluded, or by the caller to cancel
+SH_RESULT = 40  # 1 once a side proved mu optimal (or exhausted its side: no cheaper path)
+SH_LEN = 48
+
+#: Iterations between reads of the other side's shared values.
+SYNC_EVERY = 32
+
+#: Relative rounding of a table entry: float32 of a float64 distance (2**-24) plus the float64
+#: Dijkstra's own error, doubled for room.
+TABLE_ROUND = 2.0**-23
+
+
+@intrinsic
+def _fence(typingctx):
+    """A sequentially consistent memory fence (also a compiler barrier)."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        builder.fence("seq_cst")
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+#: Table entries are clamped to this before use, so that no NaN can arise (``inf - inf``) and
+#: the bound loop vectorises; a bound at or above ``BIG / 2`` means "provably unreachable".
+BIG = 1e30
+
+
+@njit(cache=True, fastmath={"nnan", "nsz", "reassoc", "contract"})
+def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, fs, rs, ft, rt):
+    """The bounds of :func:`_bounds` on entries clamped to ``BIG`` (``fs``..``rt`` are the
+    endpoints' rows, already clamped).  With every operand finite no NaN can occur, which is
+    what the fast-math flags promise the compiler; infinities are not assumed away."""
+    vr = v // w
+    vc = v % w
+    ht = _base_h(vr, vc, tr, tc, per_move, per_cell)
+    hs = _base_h(vr, vc, sr, sc, per_move, per_cell)
+    lo = 1.0 - ALT_MARGIN
+    hi = 1.0 + ALT_MARGIN
+    for l in range(fwd.shape[1]):
+        fv = min(np.float64(fwd[v, l]), BIG)
+        rv = min(np.float64(rev[v, l]), BIG)
+        ht = max(ht, ft[l] * lo - fv * hi)  # d(L,t) - d(L,v)
+        ht = max(ht, rv * lo - rt[l] * hi)  # d(v,L) - d(t,L)
+        hs = max(hs, fv * lo - fs[l] * hi)  # d(L,v) - d(L,s)
+        hs = max(hs, rs[l] * lo - rv * hi)  # d(s,L) - d(v,L)
+    return ht, hs
+
+
+@njit(cache=True, inline="always")
+def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, fs, rs, ft, rt):
+    """(lower bound on d(v, t), lower bound on d(s, v)): the octile bound and the landmark
+    bounds, +inf when the tables prove the pair unreachable.
+
+    Clamping +inf entries to ``BIG`` keeps every case right: a reachable entry against a
+    clamped one gives about ``+BIG`` exactly when the infinite bound is sound (e.g. L reaches
+    v but not t, so v cannot reach t) and a large negative number (no bound) otherwise; two
+    clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN."""
+    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, fs, rs, ft, rt)
+    if ht >= 0.5 * BIG:
+        ht = np.inf
+    if hs >= 0.5 * BIG:
+        hs = np.inf
+    return ht, hs
+
+
+@njit(cache=True, inline="always")
+def _row(table, v):
+    """A table row as float64, +inf clamped to ``BIG``."""
+    out = table[v].astype(np.float64)
+    for l in range(out.shape[0]):
+        if out[l] > BIG:
+            out[l] = BIG
+    return out
+
+
+@njit(cache=True, inline="always")
+def _slack(mu, dmax):
+    """Bound on ``p(x) - p(y) - d(x, y)`` for cells of any path cheaper than ``mu``, with room
+    for the float64 arithmetic of labels and keys."""
+    return ALT_MARGIN * mu + 2.0 * TABLE_ROUND * (1.0 + ALT_MARGIN) * dmax + 1e-9 * mu + 1e-12
+
+
+@njit(cache=True)
+def bidir_init(side, src, s, t, w, params, fwd, rev, stamp, gp, parent, mark, heap, sh, gen):
+    """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
+    the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
+    buf32 = np.zeros(1, dtype=np.float32)
+    bits = buf32.view(np.uint32)
+    fs = _row(fwd, s)
+    rs = _row(rev, s)
+    ft = _row(fwd, t)
+    rt = _row(rev, t)
+    ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], fwd, rev,
+                     fs, rs, ft, rt)
+    q = 0.5 * (ht - hs) if side == 0 else 0.5 * (hs - ht)
+    stamp[src] = 2 * gen
+    gp[2 * src] = 0.0
+    gp[2 * src + 1] = q
+    parent[src] = -1
+    mark[src] = 1
+    k = q if q > 0.0 else 0.0
+    if not (k < np.inf):
+        k = 0.0
+    heap = _heap_push(heap, 0, _key(k, src, buf32, bits))
+    sh[SH_TOP_F + 8 * side] = _key_value(heap[0], buf32, bits)
+    return heap, (ht < np.inf and hs < np.inf)
+
+
+@njit(cache=True, nogil=True)
+def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, mark, other_gp,
+              other_mark, heap, touched, sh, meet, gen, max_exp):
+    """Run one side until the pair is decided, the other side decided it, or ``max_exp``
+    expansions.  ``params = [per_move, per_cell, largest finite table entry]``.
+    Returns ``(heap, touched, n_touched, expansions)``; ``meet[side]`` is the cell where this
+    side's best ``mu`` (``sh[SH_MU_F + 8 * side]``) was found."""
+    buf32 = np.zeros(1, dtype=np.float32)
+    bits = buf32.view(np.uint32)
+    fs = _row(fwd, s)
+    rs = _row(rev, s)
+    ft = _row(fwd, t)
+    rt = _row(rev, t)
+    sr = s // w
+    sc = s % w
+    tr = t // w
+    tc = t % w
+    per_move = params[0]
+    per_cell = params[1]
+    dmax = params[2]
+    open_tag = 2 * gen
+    closed_tag = 2 * gen + 1
+    sgn = 1 if side == 0 else -1
+    size = 1
+    touched[0] = s if side == 0 else t
+    n_touched = 1
+    mu_own = np.inf
+    other_top = 0.0
+    limit = np.inf  # own top at or above this decides the pair
+    tick = 0
+    exp = 0
+    upd = np.empty(8, dtype=np.int64)
+    while True:
+        if size == 0:  # this side is exhausted: mu is the optimum (+inf: no path)
+            sh[SH_RESULT] = 1.0
+            sh[SH_DONE] = 1.0
+            break
+        top = _key_value(heap[0], buf32, bits)
+        if tick == 0:
+            if sh[SH_DONE] != 0.0:
+                break
+            if exp >= max_exp:
+                sh[SH_DONE] = 1.0
+                break
+            sh[SH_TOP_F + 8 * side] = top
+            other_top = sh[SH_TOP_B - 8 * side]
+            mu = min(sh[SH_MU_F], sh[SH_MU_B], mu_own)
+            limit = mu + 2.0 * _slack(mu, dmax) - other_top
+            tick = SYNC_EVERY
+        tick -= 1
+        if top >= limit:
+            sh[SH_RESULT] = 1.0
+            sh[SH_DONE] = 1.0
+            break
+        key = _heap_pop(heap, size)
+        size -= 1
+        u = np.int64(key & _LOW32)
+        if stamp[u] == closed_tag:
+            continue
+        stamp[u] = closed_tag
+        exp += 1
+        gu = gp[2 * u]
+        ur = u // w
+        uc = u % w
+        n_up = 0
+        for k in range(8):
+            c = cm[u, k]
+            if not (c < np.inf):
+                continue
+            vr = ur + sgn * _DR[k]
+            vc = uc + sgn * _DC[k]
+            if vr < 0 or vr >= h or vc < 0 or vc >= w:
+                continue
+            v = vr * w + vc
+            gv = gu + np.float64(c)
+            sv = stamp[v]
+            if sv < open_tag:
+                ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev,
+                                 fs, rs, ft, rt)
+                if ht < np.inf and hs < np.inf:
+                    q = 0.5 * (ht - hs) if side == 0 else 0.5 * (hs - ht)
+                else:
+                    q = np.inf  # provably off every start-goal path
+                stamp[v] = open_tag
+                gp[2 * v + 1] = q
+                if n_touched >= touched.shape[0]:
+                    bigger = np.empty(2 * touched.shape[0], dtype=np.int64)
+                    bigger[:n_touched] = touched[:n_touched]
+                    touched = bigger
+                touched[n_touched] = v
+                n_touched += 1
+            elif gv >= gp[2 * v]:
+                continue
+            elif sv == closed_tag:
+                stamp[v] = open_tag  # reopened: label-correcting
+            q = gp[2 * v + 1]
+            if q == np.inf or gv >= gp[2 * v]:
+                continue
+            gp[2 * v] = gv
+            parent[v] = k
+            mark[v] = 1
+            kv = gv + q
+            if kv < 0.0:
+                kv = 0.0  # only by float noise: keys are >= g / 2 >= 0
+            heap = _heap_push(heap, size, _key(kv, v, buf32, bits))
+            size += 1
+            upd[n_up] = v
+            n_up += 1
+        if n_up > 0:
+            _fence()
+            for i in range(n_up):
+                v = upd[i]
+                if other_mark[v] == 0:
+                    continue
+                go = other_gp[2 * v]
+                if go < np.inf:
+                    cand = gp[2 * v] + go
+                    if cand < mu_own:
+                        mu_own = cand
+                        meet[side] = v
+                        sh[SH_MU_F + 8 * side] = cand
+                        lim = cand + 2.0 * _slack(cand, dmax) - other_top
+                        if lim < limit:
+                            limit = lim
+    return heap, touched, n_touched, exp
+
+
+@njit(cache=True)
+def bidir_reset(gp, mark, touched, n):
+    """Back to untouched (+inf label, no mark) for the cells a query touched."""
+    for i in range(n):
+        v = touched[i]
+        gp[2 * v] = np.inf
+        mark[v] = 0
+
+
+@njit(cache=True)
+def bidir_trace(meet, w, parent_f, parent_b, limit):
+    """Flat cells start..meet..goal from the two parent arrays (-1 when a chain is longer than
+    ``limit`` cells, which only a corrupted workspace could cause)."""
+    n = 1
+    v = meet
+    while parent_f[v] >= 0 and n <= limit:
+        k = parent_f[v]
+        v = v - (_DR[k] * w + _DC[k])
+        n += 1
+    m = 0
+    v = meet
+    while parent_b[v] >= 0 and m <= limit:
+        k = parent_b[v]
+        v = v + (_DR[k] * w + _DC[k])
+        m += 1
+    if n > limit or m > limit:
+        return np.full(1, -1, dtype=np.int64)
+    out = np.empty(n + m, dtype=np.int64)
+    v = meet
+    i = n - 1
+    out[i] = v
+    while parent_f[v] >= 0:
+        k = parent_f[v]
+        v = v - (_DR[k] * w + _DC[k])
+        i -= 1
+        out[i] = v
+    v = meet
+    i = n
+    while parent_b[v] >= 0:
+        k = parent_b[v]
+        v = v + (_DR[k] * w + _DC[k])
+        out[i] = v
+        i += 1
+    return out
+
+
+@njit(cache=True, nogil=True)
+def fill_cell_major(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
+    """Refresh the cell-major layouts of ``costs`` (``(8, H*W)``) for rows ``r0:r1`` and
+    columns ``c0:c1``: ``out_cm`` for those cells, ``in_cm`` for them and the one-cell ring
+    around (their incoming moves start inside).  Moves leaving the grid get +inf in ``in_cm``
+    (``out_cm`` copies ``costs`` as is; searches never take a move off the grid)."""
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            u = r * w + c
+            for k in range(8):
+                out_cm[u, k] = costs[k, u]
+    for r in range(max(r0 - 1, 0), min(r1 + 1, h)):
+        for c in range(max(c0 - 1, 0), min(c1 + 1, w)):
+            v = r * w + c
+            for k in range(8):
+                ur = r - _DR[k]
+                uc = c - _DC[k]
+                if ur < 0 or ur >= h or uc < 0 or uc >= w:
+                    in_cm[v, k] = np.inf
+                else:
+                    in_cm[v, k] = costs[k, ur * w + uc]
+
+
+@njit(cache=True, nogil=True)
+def finite_max(a):
+    """Largest finite entry of a float32 array (0.0 when none)."""
+    flat = a.reshape(-1)
+    best = 0.0
+    for i in range(flat.shape[0]):
+        x = np.float64(flat[i])
+        if x < np.inf and x > best:
+            best = x
+    return best

@@ -1,0 +1,211 @@
+"""planner.bidirectional: exact two-thread bidirectional ALT — against scipy and forward A*."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
+
+from hophy_store.errors import InputError
+from hophy_store.grid import DIR_LEN, DIRS
+from planner.bidirectional import BidirectionalSearch, bidirectional_astar, cell_major_layouts
+from planner.search import Landmarks, astar, valid_cells
+from test_search import (  # noqa: F401  (dem_crop is a fixture)
+    LB,
+    assert_valid_path,
+    dem_crop,
+    directed_csr,
+    random_costs,
+    random_queries,
+)
+
+
+def tables(costs: np.ndarray, n: int = 6) -> Landmarks:
+    h, w = costs.shape[1:]
+    return Landmarks.build(costs, (h, w), n, progress=False, threads=1)
+
+
+def bidir(costs, start, goal, lm, search=None, **kw):
+    h, w = costs.shape[1:]
+    out_cm, in_cm = cell_major_layouts(costs, (h, w))
+    return bidirectional_astar(out_cm, in_cm, (h, w), start, goal, landmarks=lm, search=search,
+                               **{**LB, **kw})
+
+
+def test_cell_major_layouts_hold_outgoing_and_incoming_moves():
+    rng = np.random.default_rng(0)
+    h, w = 5, 7
+    costs = random_costs(rng, h, w, 0.2)
+    out_cm, in_cm = cell_major_layouts(costs, (h, w))
+    assert np.array_equal(out_cm, costs.reshape(8, -1).T)
+    for v in range(h * w):
+        r, c = divmod(v, w)
+        for k, (dr, dc) in enumerate(DIRS):
+            ur, uc = r - dr, c - dc
+            want = costs[k, ur, uc] if (0 <= ur < h and 0 <= uc < w) else np.inf
+            assert in_cm[v, k] == want or (np.isinf(want) and np.isinf(in_cm[v, k]))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_equals_scipy_on_random_grids_and_reuses_its_workspace(seed):
+    """Random directed costs with infeasible moves, a leaky wall and a sealed box: every
+    status occurs; the search object is reused across all queries (stale labels of earlier
+    queries must never leak into later ones)."""
+    rng = np.random.default_rng(seed)
+    h, w = 25, 34
+    costs = random_costs(rng, h, w)
+    lm = tables(costs)
+    dist = scipy_dijkstra(directed_csr(costs))
+    ws = BidirectionalSearch(h * w)
+    seen = set()
+    try:
+        for start, goal in random_queries(rng, costs, 80):
+            ref = dist[start[0] * w + start[1], goal[0] * w + goal[1]]
+            res = bidir(costs, start, goal, lm, search=ws)
+            seen.add(res.status)
+            if res.status == "EXACT":
+                assert res.cost == pytest.approx(ref, rel=1e-9)
+                assert_valid_path(costs, res, start, goal)
+            elif res.status == "NO_PATH":
+                assert ref == np.inf
+            else:
+                assert res.status in ("INVALID_START", "INVALID_GOAL")
+                assert ref == np.inf or start == goal
+    finally:
+        ws.close()
+    assert "EXACT" in seen and "NO_PATH" in seen
+
+
+def test_equals_forward_astar_on_real_dem_with_fresh_and_stale_tables(dem_crop):
+    """Uphill-biased costs from the Zion DEM; tables built on these costs, and on costs 30 %
+    lower on one half (stale but admissible, as after rain)."""
+    costs, kw = dem_crop
+    h, w = costs.shape[1:]
+    lower = costs.copy()
+    lower[:, :, : w // 2] *= np.float32(0.7)
+    rng = np.random.default_rng(5)
+    ws = BidirectionalSearch(h * w)
+    n_exact = 0
+    try:
+        for lm in (tables(costs, 8), tables(lower, 8)):
+            for start, goal in random_queries(rng, costs, 40):
+                ref = astar(costs, (h, w), start, goal, landmarks=lm, **kw)
+                out_cm, in_cm = cell_major_layouts(costs, (h, w))
+                res = bidirectional_astar(out_cm, in_cm, (h, w), start, goal, landmarks=lm,
+                                          search=ws, **kw)
+                assert res.status == ref.status
+                if res.status == "EXACT":
+                    n_exact += 1
+                    assert res.cost == pytest.approx(ref.cost, rel=1e-12)
+                    assert_valid_path(costs, res, start, goal)
+    finally:
+        ws.close()
+    assert n_exact >= 40
+
+
+def test_exact_when_costs_tie_below_float32_resolution():
+    rng = np.random.default_rng(7)
+    h, w = 80, 80
+    base = np.float32(10.0)
+    costs = (base + rng.integers(0, 4, (8, h, w)) * np.spacing(base)).astype(np.float32)
+    ref = scipy_dijkstra(directed_csr(costs), indices=0)
+    lm = tables(costs, 4)
+    for goal in [(79, 79), (0, 79), (40, 77), (79, 3)]:
+        res = bidir(costs, (0, 0), goal, lm, lower_bound=(10.0, 0.0))
+        assert res.cost == pytest.approx(ref[goal[0] * w + goal[1]], rel=1e-14)
+        assert_valid_path(costs, res, (0, 0), goal)
+
+
+def test_statuses_and_budget():
+    costs = np.ones((8, 10, 10), dtype=np.float32)
+    costs[[1, 2, 3], :, 4] = np.inf  # a one-way wall: nothing moves east out of column 4
+    lm = tables(costs, 4)
+    kw = dict(lower_bound=(1.0, 0.0))
+    assert bidir(costs, (0, 0), (9, 9), lm, **kw).status == "NO_PATH"
+    back = bidir(costs, (9, 9), (0, 0), lm, **kw)
+    assert back.status == "EXACT" and back.cost == 9.0
+    same = bidir(costs, (2, 2), (2, 2), lm, **kw)
+    assert same.status == "EXACT" and same.cost == 0.0 and same.cells.tolist() == [[2, 2]]
+    dead = costs.copy()
+    dead[:, 0, 0] = np.inf  # (0, 0) has no move out
+    assert bidir(dead, (0, 0), (3, 3), lm, **kw).status == "INVALID_START"
+    for k, (dr, dc) in enumerate(DIRS):  # (5, 5) has no move in
+        dead[k, 5 - dr, 5 - dc] = np.inf
+    assert bidir(dead, (3, 3), (5, 5), lm, **kw).status == "INVALID_GOAL"
+
+    rng = np.random.default_rng(4)
+    big = random_costs(rng, 200, 200, 0.02)
+    lm_big = tables(big, 4)
+    ws = BidirectionalSearch(200 * 200)
+    try:
+        res = bidir(big, (199, 0), (199, 199), lm_big, search=ws, max_expansions=10)
+        assert res.status == "TIMEOUT" and res.cells.shape == (0, 2)
+        full = bidir(big, (199, 0), (199, 199), lm_big, search=ws)
+        ref = scipy_dijkstra(directed_csr(big), indices=199 * 200)[199 * 200 + 199]
+        assert full.status == "EXACT" and full.cost == pytest.approx(ref, rel=1e-9)
+    finally:
+        ws.close()
+
+
+def test_bad_inputs_raise_input_error():
+    costs = np.ones((8, 4, 5), dtype=np.float32)
+    lm = tables(costs, 2)
+    out_cm, in_cm = cell_major_layouts(costs, (4, 5))
+    call = dict(cell_size_m=1.0, lower_bound=(1.0, 0.0), landmarks=lm)
+    with pytest.raises(InputError, match="out_cm"):
+        bidirectional_astar(out_cm.T.copy(), in_cm, (4, 5), (0, 0), (3, 4), **call)
+    with pytest.raises(InputError, match="in_cm"):
+        bidirectional_astar(out_cm, in_cm.astype(np.float64), (4, 5), (0, 0), (3, 4), **call)
+    with pytest.raises(InputError, match="outside the grid"):
+        bidirectional_astar(out_cm, in_cm, (4, 5), (0, 0), (4, 0), **call)
+    with pytest.raises(InputError, match="landmark tables"):
+        bidirectional_astar(out_cm, in_cm, (4, 5), (0, 0), (3, 4), cell_size_m=1.0,
+                            lower_bound=(1.0, 0.0), landmarks=None)  # type: ignore[arg-type]
+    other = tables(np.ones((8, 5, 4), dtype=np.float32), 2)
+    with pytest.raises(InputError, match="built for a"):
+        bidirectional_astar(out_cm, in_cm, (4, 5), (0, 0), (3, 4), cell_size_m=1.0,
+                            lower_bound=(1.0, 0.0), landmarks=other)
+    with pytest.raises(InputError, match="float32"):
+        cell_major_layouts(costs.astype(np.float64), (4, 5))
+
+
+@st.composite
+def small_grids(draw):
+    h = draw(st.integers(1, 8))
+    w = draw(st.integers(2, 8))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    p_inf = draw(st.sampled_from([0.0, 0.2, 0.5]))
+    costs = rng.choice(np.array([0.35, 0.5, 1.0, 2.0, 7.5], np.float32), (8, h, w))
+    costs = (costs * DIR_LEN[:, None, None]).astype(np.float32)
+    costs[rng.random((8, h, w)) < p_inf] = np.inf
+    start = (draw(st.integers(0, h - 1)), draw(st.integers(0, w - 1)))
+    goal = (draw(st.integers(0, h - 1)), draw(st.integers(0, w - 1)))
+    return costs, start, goal
+
+
+@settings(max_examples=120, deadline=None)
+@given(small_grids(), st.integers(1, 5), st.floats(1.0, 2.0))
+def test_property_exact_with_fresh_or_stale_tables(case, n_landmarks, rise):
+    costs, start, goal = case
+    h, w = costs.shape[1:]
+    assume(valid_cells(costs, (h, w)).any())
+    lm = tables(costs, n_landmarks)
+    raised = (costs * np.float32(rise)).astype(np.float32)
+    ref = scipy_dijkstra(directed_csr(raised), indices=start[0] * w + start[1])[goal[0] * w + goal[1]]
+    res = bidir(raised, start, goal, lm)
+    if res.status == "EXACT":
+        assert res.cost == pytest.approx(ref, rel=1e-9, abs=1e-12)
+        assert_valid_path(raised, res, start, goal)
+    elif start != goal:
+        assert ref == np.inf
+        assert res.status in ("NO_PATH", "INVALID_START", "INVALID_GOAL")
+
+
+def test_doctest_example():
+    import doctest
+
+    import planner.bidirectional
+
+    assert doctest.testmod(planner.bidirectional).failed == 0
