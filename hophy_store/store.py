@@ -64,6 +64,8 @@ class Store:
         self.writable = writable
         self._lock = threading.RLock()
         self._map_info: MapInfo | None = None
+        self._threads: int | None = None  # DuckDB's thread setting while on one thread
+        self._threads_default: int | None = None  # read on the first update
 
     # -- lifecycle -----------------------------------------------------------------------
     def close(self) -> None:
@@ -79,9 +81,34 @@ class Store:
         self.close()
 
     def _require_open(self) -> duckdb.DuckDBPyConnection:
+        con = self._raw_con()
+        if self._threads is not None:  # back to all threads for anything but updates
+            with self._lock:
+                if self._threads is not None:
+                    con.execute(f"SET threads = {int(self._threads)}")
+                    self._threads = None
+        return con
+
+    def _raw_con(self) -> duckdb.DuckDBPyConnection:
         if self.con is None:
             raise StoreError(f"store {self.path} is closed")
         return self.con
+
+    def _single_threaded(self) -> duckdb.DuckDBPyConnection:
+        """The connection with DuckDB on one thread, kept so until the store is next used for
+        anything else (reads, SQL, snapshots restore the setting).  An update's statements
+        touch thousands of rows, where waking a thread pool costs more than it saves, and
+        switching the setting costs about 0.6 ms each way: back-to-back updates switch once.
+        Call with ``_lock`` held."""
+        con = self._raw_con()
+        if self._threads is None:
+            if self._threads_default is None:
+                self._threads_default = int(
+                    con.execute("SELECT current_setting('threads')").fetchall()[0][0])
+            if self._threads_default > 1:
+                con.execute("SET threads = 1")
+                self._threads = self._threads_default
+        return con
 
     # -- metadata -------------------------------------------------------------------------
     @property
@@ -262,12 +289,16 @@ class _Transaction:
 
     def __enter__(self) -> duckdb.DuckDBPyConnection:
         self.store._lock.acquire()
-        con = self.store._require_open()
-        con.execute("BEGIN TRANSACTION")
+        try:
+            con = self.store._raw_con()
+            con.execute("BEGIN TRANSACTION")
+        except BaseException:
+            self.store._lock.release()
+            raise
         return con
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        con = self.store._require_open()
+        con = self.store._raw_con()
         try:
             if exc_type is None:
                 con.execute("COMMIT")

@@ -26,11 +26,10 @@ import hashlib
 import json
 import os
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Iterable, Iterator, Sequence
+from typing import Any, Callable, ClassVar, Iterable, Sequence
 
 import duckdb
 import numpy as np
@@ -1208,8 +1207,6 @@ class Updater:
         with store._lock:
             self._mirror = _Mirror(store)
             self._seq = store.seq()
-            self._threads = int(store.con.execute("SELECT current_setting('threads')"
-                                                  ).fetchall()[0][0])
 
     def apply(self, op: Operator) -> ChangeSet:
         """Apply ``op`` in one transaction and return its committed change set."""
@@ -1221,8 +1218,8 @@ class Updater:
         params = json.loads(json.dumps(op.params(), sort_keys=True))
         ctx = None
         try:
-            with self.store._lock, _one_thread(self.store._require_open(), self._threads), \
-                    self.store.transaction() as con:
+            with self.store._lock, self.store.transaction() as con:
+                self.store._single_threaded()
                 seq = self._seq + 1  # the only writer: no SELECT max(seq) per update
                 ctx = _Context(con, self, seq)
                 rows = op._plan(ctx)
@@ -1277,20 +1274,6 @@ class Updater:
         hid = define_hyperedge(self.store, type_, key, node_ids, params)
         self._mirror.reload_hyperedges(self.store._require_open())
         return hid
-
-
-@contextmanager
-def _one_thread(con: duckdb.DuckDBPyConnection, threads: int) -> Iterator[None]:
-    """Run DuckDB on one thread meanwhile: an update's statements touch thousands of rows, where
-    waking a thread pool costs more than it saves (measured: ~3 ms of ~15 on gardiner)."""
-    if threads <= 1:
-        yield
-        return
-    con.execute("SET threads = 1")
-    try:
-        yield
-    finally:
-        con.execute(f"SET threads = {int(threads)}")
 
 
 def _with_elapsed(cs: ChangeSet, ms: float) -> ChangeSet:

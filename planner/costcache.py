@@ -193,7 +193,7 @@ class TiledCosts:
             self._in_cm = np.empty((h * w, 8), dtype=np.float32)
             self._layout_stale[:] = True
         t = self.tile
-        if self._layout_stale.all():
+        if self._layout_stale.mean() > 0.25:  # one parallel pass beats many tile copies
             fill_cell_major(self.costs, h, w, 0, h, 0, w, self._out_cm, self._in_cm)
         else:
             for ty, tx in np.argwhere(self._layout_stale):

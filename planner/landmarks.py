@@ -10,6 +10,7 @@ A table set whose metadata does not match the store (rebuilt map, other grid) is
 from __future__ import annotations
 
 import json
+import mmap
 import os
 from pathlib import Path
 
@@ -50,6 +51,18 @@ def save_landmarks(store_path: str | os.PathLike, agent: str, lm: Landmarks,
     return meta_p
 
 
+def _read_ahead(m: np.memmap) -> None:
+    """Ask the kernel to read the mapped file in the background, so that the first queries
+    do not stall on page faults in tables they happen to touch first (the call itself does
+    not wait)."""
+    mm = getattr(m, "_mmap", None)
+    if mm is not None and hasattr(mmap, "MADV_WILLNEED"):
+        try:
+            mm.madvise(mmap.MADV_WILLNEED)
+        except (OSError, ValueError):
+            pass  # advisory only
+
+
 def load_landmarks(store_path: str | os.PathLike, agent: str,
                    stamp: dict[str, object]) -> Landmarks | None:
     """Memory-mapped tables for ``agent`` if present and made for this store, else None."""
@@ -63,8 +76,10 @@ def load_landmarks(store_path: str | os.PathLike, agent: str,
     if meta.get("format") != FORMAT or any(meta.get(k) != v for k, v in stamp.items()):
         return None
     try:
-        fwd = np.asarray(np.load(fwd_p, mmap_mode="c"))
-        rev = np.asarray(np.load(rev_p, mmap_mode="c"))
+        maps = [np.load(fwd_p, mmap_mode="c"), np.load(rev_p, mmap_mode="c")]
+        for m in maps:
+            _read_ahead(m)
+        fwd, rev = (np.asarray(m) for m in maps)
         return Landmarks(tuple(meta["shape"]), np.asarray(meta["cells"], dtype=np.int64), fwd,
                          rev, float(meta.get("build_s", 0.0)), {"source": str(meta_p)})
     except (OSError, ValueError, InputError):

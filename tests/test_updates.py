@@ -490,3 +490,20 @@ def test_read_only_store_refuses_an_updater(gardiner_store_path):
             Updater(s)
         with pytest.raises(ReadOnlyError):
             s.transaction()
+
+
+def _threads(s) -> int:
+    return int(s._raw_con().execute("SELECT current_setting('threads')").fetchall()[0][0])
+
+
+def test_updates_run_on_one_duckdb_thread_and_any_other_use_restores_them(store):
+    store._raw_con().execute("SET threads = 2")
+    up = Updater(store)
+    up.apply(Rain("light"))
+    assert _threads(store) == 1  # kept for the next update
+    up.apply(Clear("rain"))
+    assert _threads(store) == 1
+    assert store.sql("SELECT count(*) AS n FROM gsnodes").column("n")[0].as_py() > 0
+    assert _threads(store) == 2  # a read gets every thread back
+    cs = up.apply(Rain("medium"))
+    assert cs.seq == 3 and store.seq() == 3 and _threads(store) == 2

@@ -35,7 +35,7 @@ each expansion reads one 32-byte row.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, types
+from numba import njit, prange, types
 from numba.extending import intrinsic
 
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, _base_h, _heap_pop, _heap_push, _key,
@@ -329,27 +329,56 @@ def bidir_trace(meet, w, parent_f, parent_b, limit):
     return out
 
 
-@njit(cache=True, nogil=True)
+#: Below this many cells a layout refresh runs on one thread.
+PARALLEL_FILL_CELLS = 1 << 20
+
+
 def fill_cell_major(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
     """Refresh the cell-major layouts of ``costs`` (``(8, H*W)``) for rows ``r0:r1`` and
     columns ``c0:c1``: ``out_cm`` for those cells, ``in_cm`` for them and the one-cell ring
-    around (their incoming moves start inside).  Moves leaving the grid get +inf in ``in_cm``
-    (``out_cm`` copies ``costs`` as is; searches never take a move off the grid)."""
-    for r in range(r0, r1):
+    around (their incoming moves start inside).  Moves that would start off the grid get +inf
+    in ``in_cm`` (``out_cm`` copies ``costs`` as is; searches never take a move off the
+    grid).  Large boxes use both cores."""
+    big = (r1 - r0) * (c1 - c0) >= PARALLEL_FILL_CELLS
+    (_fill_parallel if big else _fill_serial)(costs, h, w, r0, r1, c0, c1, out_cm, in_cm)
+
+
+@njit(cache=True, inline="always")
+def _fill_out_row(costs, w, r, c0, c1, out_cm):
+    base = r * w
+    for k in range(8):
         for c in range(c0, c1):
-            u = r * w + c
-            for k in range(8):
-                out_cm[u, k] = costs[k, u]
-    for r in range(max(r0 - 1, 0), min(r1 + 1, h)):
+            out_cm[base + c, k] = costs[k, base + c]
+
+
+@njit(cache=True, inline="always")
+def _fill_in_row(costs, h, w, r, c0, c1, in_cm):
+    base = r * w
+    for k in range(8):
+        ur = r - _DR[k]
+        dc = _DC[k]
         for c in range(max(c0 - 1, 0), min(c1 + 1, w)):
-            v = r * w + c
-            for k in range(8):
-                ur = r - _DR[k]
-                uc = c - _DC[k]
-                if ur < 0 or ur >= h or uc < 0 or uc >= w:
-                    in_cm[v, k] = np.inf
-                else:
-                    in_cm[v, k] = costs[k, ur * w + uc]
+            uc = c - dc
+            if ur < 0 or ur >= h or uc < 0 or uc >= w:
+                in_cm[base + c, k] = np.inf
+            else:
+                in_cm[base + c, k] = costs[k, ur * w + uc]
+
+
+@njit(cache=True, nogil=True)
+def _fill_serial(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
+    for r in range(r0, r1):
+        _fill_out_row(costs, w, r, c0, c1, out_cm)
+    for r in range(max(r0 - 1, 0), min(r1 + 1, h)):
+        _fill_in_row(costs, h, w, r, c0, c1, in_cm)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _fill_parallel(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
+    for r in prange(r0, r1):
+        _fill_out_row(costs, w, r, c0, c1, out_cm)
+    for r in prange(max(r0 - 1, 0), min(r1 + 1, h)):
+        _fill_in_row(costs, h, w, r, c0, c1, in_cm)
 
 
 @njit(cache=True, nogil=True)
