@@ -65,7 +65,7 @@ def _check_layout(a: np.ndarray, n: int, name: str) -> None:
 
 
 class BidirectionalSearch:
-    """Workspaces for both directions on one grid (about 44 bytes per cell) and the worker
+    """Workspaces for both directions on one grid (about 42 bytes per cell) and the worker
     thread that runs the backward side.  Reuse one per grid; queries on one object are
     serialised by ``lock`` (a caller may try it without blocking and search otherwise).  ``close`` stops the worker thread."""
 
@@ -77,7 +77,6 @@ class BidirectionalSearch:
         self.stamp = [np.zeros(n, dtype=np.int32) for _ in range(2)]
         self.gp = [np.full(2 * n, np.inf) for _ in range(2)]
         self.parent = [np.empty(n, dtype=np.int8) for _ in range(2)]
-        self.mark = [np.zeros(n, dtype=np.uint8) for _ in range(2)]
         self.heap = [np.empty(1 << 16, dtype=np.uint64) for _ in range(2)]
         self.touched = [np.empty(1 << 16, dtype=np.int64) for _ in range(2)]
         self._gen = 0
@@ -127,8 +126,7 @@ class BidirectionalSearch:
         for side, src in ((0, s), (1, t)):
             self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, fwd, rev,
                                                 self.stamp[side], self.gp[side],
-                                                self.parent[side], self.mark[side],
-                                                self.heap[side], sh, gen)
+                                                self.parent[side], self.heap[side], sh, gen)
             reachable = reachable and ok
         n_touched = [1, 1]
         try:
@@ -138,8 +136,8 @@ class BidirectionalSearch:
 
             def side_args(side: int) -> tuple:
                 return (side, out_cm if side == 0 else in_cm, h, w, s, t, params, fwd, rev,
-                        self.stamp[side], self.gp[side], self.parent[side], self.mark[side],
-                        self.gp[1 - side], self.mark[1 - side], self.heap[side],
+                        self.stamp[side], self.gp[side], self.parent[side],
+                        self.stamp[1 - side], self.gp[1 - side], self.heap[side],
                         self.touched[side], sh, meet, gen, per_side)
 
             timer = None
@@ -176,8 +174,7 @@ class BidirectionalSearch:
         finally:
             for side in (0, 1):
                 self.touched[side][0] = s if side == 0 else t  # the source, even if unrun
-                KB.bidir_reset(self.gp[side], self.mark[side], self.touched[side],
-                               n_touched[side])
+                KB.bidir_reset(self.gp[side], self.touched[side], n_touched[side])
 
 
 def bidirectional_astar(

@@ -21,11 +21,12 @@ top minus ``slack`` stays below every later key, by the same inequality).
 
 Threads share only: ``mu`` of each side and the published queue tops (one writer each, on
 separate cache lines; a stale read only delays stopping), a stop flag, and each side's ``g``
-array, read by the other when it labels a cell to detect meetings.  A label write, a fence,
-then the read of the other side's mark and label makes sure that of two sides labelling the
-same cell at once at least one sees the other (the store-buffer pattern).  Labels of cells not
-touched in this query are +inf and marks 0 (reset from the touched lists after each query), so
-nothing stale from an earlier query can be read.
+and stamp arrays, read by the other when it labels a cell to detect meetings.  A label write,
+a fence, then the read of the other side's stamp and label makes sure that of two sides
+labelling the same cell at once at least one sees the other (the store-buffer pattern).
+Stamps carry the query's generation, and labels of cells not touched in this query are +inf
+(reset from the touched lists after each query), so nothing stale from an earlier query can
+be read, whatever order the two loads happen in.
 
 Cost layouts are cell-major: ``out_cm[u, k]`` is the cost of the move from ``u`` in direction
 ``k``, ``in_cm[v, k]`` the cost of the move into ``v`` in direction ``k`` (from ``v - d_k``), so
@@ -131,7 +132,7 @@ def _slack(mu, dmax):
 
 
 @njit(cache=True)
-def bidir_init(side, src, s, t, w, params, fwd, rev, stamp, gp, parent, mark, heap, sh, gen):
+def bidir_init(side, src, s, t, w, params, fwd, rev, stamp, gp, parent, heap, sh, gen):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
     the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
@@ -147,7 +148,6 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, stamp, gp, parent, mark, he
     gp[2 * src] = 0.0
     gp[2 * src + 1] = q
     parent[src] = -1
-    mark[src] = 1
     k = q if q > 0.0 else 0.0
     if not (k < np.inf):
         k = 0.0
@@ -157,8 +157,8 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, stamp, gp, parent, mark, he
 
 
 @njit(cache=True, nogil=True)
-def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, mark, other_gp,
-              other_mark, heap, touched, sh, meet, gen, max_exp):
+def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, other_stamp,
+              other_gp, heap, touched, sh, meet, gen, max_exp):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table entry]``.
     Returns ``(heap, touched, n_touched, expansions)``; ``meet[side]`` is the cell where this
@@ -256,7 +256,6 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, mark, o
                 continue
             gp[2 * v] = gv
             parent[v] = k
-            mark[v] = 1
             kv = gv + q
             if kv < 0.0:
                 kv = 0.0  # only by float noise: keys are >= g / 2 >= 0
@@ -268,7 +267,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, mark, o
             _fence()
             for i in range(n_up):
                 v = upd[i]
-                if other_mark[v] == 0:
+                if other_stamp[v] < open_tag:  # not touched by the other side in this query
                     continue
                 go = other_gp[2 * v]
                 if go < np.inf:
@@ -284,12 +283,10 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, mark, o
 
 
 @njit(cache=True)
-def bidir_reset(gp, mark, touched, n):
-    """Back to untouched (+inf label, no mark) for the cells a query touched."""
+def bidir_reset(gp, touched, n):
+    """Back to +inf labels for the cells a query touched."""
     for i in range(n):
-        v = touched[i]
-        gp[2 * v] = np.inf
-        mark[v] = 0
+        gp[2 * touched[i]] = np.inf
 
 
 @njit(cache=True)
