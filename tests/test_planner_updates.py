@@ -334,3 +334,41 @@ def test_cost_tiles_of_a_context_seen_before_are_reused(store_copy):
     q.costs.invalidate_cells(np.array([h // 2 * w + w // 2]))
     q.costs.ensure_all()
     assert q.costs.tiles_reused >= 1  # same inputs: its own values were still right
+
+
+def test_bidirectional_queries_stay_exact_as_the_planner_follows_updates(store_copy):
+    """Whole-grid queries go bidirectional once every tile is scored; after each update the
+    cell-major cost copies they read equal a fresh transposition of the live costs, and the
+    answers equal the octile oracle's."""
+    from agents.costmodel import MLPCostModel
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Clear, Rain, Updater
+    from planner import Planner
+    from planner.bidirectional import cell_major_layouts
+
+    model = MLPCostModel()
+    p = Planner(store_copy, model, "jackal", landmarks=None)
+    p.build_landmarks(6)
+    grid = p.grid
+    h, w = grid.shape
+    pairs = _pairs(p, 8, seed=41)
+    ops = [Rain("light", area=_area(grid, 0, 0, h // 2, w // 2)),
+           Block(area=_area(grid, h // 3, w // 3, h // 3 + 25, w // 3 + 25)),
+           Rain("medium"), Clear("rain"), Clear("all")]
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        for op in [None, *ops]:
+            if op is not None:
+                p.apply(up.apply(op))
+            p.costs.ensure_all()
+            for s, g in pairs:
+                a = p.query(s, g)
+                b = p.query(s, g, method="astar", heuristic="octile")
+                assert a.status == b.status, op
+                if a.feasible:
+                    assert a.stats["search"] == "bidirectional"
+                    assert a.cost == pytest.approx(b.cost, rel=1e-9), op
+            out_cm, in_cm = cell_major_layouts(p.costs.costs, (h, w))
+            got_out, got_in = p.costs.search_layouts()
+            assert np.array_equal(got_out, out_cm) and np.array_equal(got_in, in_cm), op
+    p.close()
