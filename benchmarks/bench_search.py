@@ -31,6 +31,7 @@ import numpy as np
 import rasterio
 
 from hophy_store.grid import DIR_LEN, DIRS
+from planner.bidirectional import BidirectionalSearch, bidirectional_astar, cell_major_layouts
 from planner.kernels.corridor import full_mask, polyline_corridor
 from planner.search import Landmarks, astar, dijkstra, valid_cells
 
@@ -143,11 +144,16 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
     astar(costs, shape, short[0][0], short[0][1], **lb)
     rows: list[dict] = []
 
-    def bench(name: str, pairs: list, reps: int, exact: dict | None = None, **kw) -> dict:
+    def bench(name: str, pairs: list, reps: int, exact: dict | None = None, fn=None,
+              **kw) -> dict:
         ms, exps, out = [], [], {}
         _CPU_MS.clear()
         for p in pairs:
-            res, t = timed(lambda p=p: astar(costs_now[0], shape, p[0], p[1], **lb, **kw), reps)
+            if fn is None:
+                res, t = timed(lambda p=p: astar(costs_now[0], shape, p[0], p[1], **lb, **kw),
+                               reps)
+            else:
+                res, t = timed(lambda p=p: fn(p), reps)
             assert res.status == "EXACT", (name, p, res.status)
             if exact is not None:
                 ref = exact[p]
@@ -178,6 +184,17 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
           f"({alt_build_cpu_s:.1f} CPU s over 2 threads), {lm.nbytes / 2**20:.0f} MiB tables", flush=True)
     bench(f"ALT-{n_landmarks}, corner to corner", corners, repeats, exact, landmarks=lm)
     bench(f"ALT-{n_landmarks}, ~1000-cell", short, repeats, exact, landmarks=lm)
+    out_cm, in_cm = cell_major_layouts(costs, shape)
+    both = BidirectionalSearch(h * w)
+
+    def bidir(p):
+        return bidirectional_astar(out_cm, in_cm, shape, p[0], p[1], landmarks=lm, search=both,
+                                   **lb)
+
+    bidir(short[0])  # start its worker thread and scan the tables once, outside the timings
+    bench(f"bidirectional ALT-{n_landmarks}, corner to corner", corners, repeats, exact, bidir)
+    bench(f"bidirectional ALT-{n_landmarks}, ~1000-cell", short, repeats, exact, bidir)
+    both.close()
 
     # corridors: radius 192 around the optimal route of each query
     radius = max(4, int(192 * min(1.0, scale * 2)))

@@ -82,7 +82,6 @@ class BidirectionalSearch:
         self._gen = 0
         self._pool: ThreadPoolExecutor | None = None
         self.lock = threading.Lock()
-        self._dmax: dict[int, float] = {}
 
     def _next_generation(self) -> int:
         self._gen += 1
@@ -97,14 +96,6 @@ class BidirectionalSearch:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="hophy-backward")
         return self._pool
 
-    def table_max(self, landmarks: Landmarks) -> float:
-        """Largest finite entry of the tables (cached per table object)."""
-        key = id(landmarks.fwd_cells)
-        if key not in self._dmax:
-            self._dmax = {key: max(KB.finite_max(landmarks.fwd_cells),
-                                   KB.finite_max(landmarks.rev_cells))}
-        return self._dmax[key]
-
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
@@ -117,7 +108,7 @@ class BidirectionalSearch:
         with status FOUND, NO_PATH or TIMEOUT.  Call with ``lock`` held."""
         h, w = shape
         fwd, rev = landmarks.fwd_cells, landmarks.rev_cells
-        params = np.array([h_params[0], h_params[1], self.table_max(landmarks)])
+        params = np.array([h_params[0], h_params[1], landmarks.finite_max()])
         gen = self._next_generation()
         sh = np.zeros(KB.SH_LEN)
         sh[KB.SH_MU_F] = sh[KB.SH_MU_B] = np.inf

@@ -44,7 +44,8 @@ def save_landmarks(store_path: str | os.PathLike, agent: str, lm: Landmarks,
             np.save(f, arr)
         os.replace(tmp, dst)
     meta = {"format": FORMAT, "agent": agent, "shape": list(lm.shape),
-            "cells": lm.cells.astype(int).tolist(), "build_s": lm.build_s, **stamp}
+            "cells": lm.cells.astype(int).tolist(), "build_s": lm.build_s,
+            "finite_max": lm.finite_max(), **stamp}
     tmp = meta_p.with_name(meta_p.name + f".tmp-{os.getpid()}")
     tmp.write_text(json.dumps(meta, indent=1))
     os.replace(tmp, meta_p)
@@ -80,7 +81,10 @@ def load_landmarks(store_path: str | os.PathLike, agent: str,
         for m in maps:
             _read_ahead(m)
         fwd, rev = (np.asarray(m) for m in maps)
+        extra = {"source": str(meta_p)}
+        if isinstance(meta.get("finite_max"), (int, float)):
+            extra["finite_max"] = repr(float(meta["finite_max"]))
         return Landmarks(tuple(meta["shape"]), np.asarray(meta["cells"], dtype=np.int64), fwd,
-                         rev, float(meta.get("build_s", 0.0)), {"source": str(meta_p)})
+                         rev, float(meta.get("build_s", 0.0)), extra)
     except (OSError, ValueError, InputError):
         return None

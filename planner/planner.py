@@ -61,7 +61,7 @@ class PlannerConfig:
     grid_search_fraction_alt: float = 0.0
     context_tables: int = 2  # refreshed landmark table sets kept per context (LRU; 0: none)
     # whole-grid queries with landmark tables search from both ends at once, the backward
-    # side on a second thread (exact; about 44 + 64 bytes per cell more memory)
+    # side on a second thread (exact; about 42 + 64 bytes per cell more memory)
     bidirectional: bool = True
 
     def __post_init__(self) -> None:

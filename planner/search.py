@@ -28,6 +28,7 @@ from hophy_store.errors import InputError
 from hophy_store.grid import DIRS
 
 from .kernels import search as K
+from .kernels.bidir import finite_max
 
 __all__ = [
     "Landmarks",
@@ -187,6 +188,10 @@ def _has_in_move(costs: np.ndarray, v: int, shape: tuple[int, int]) -> bool:
         if 0 <= ur < h and 0 <= uc < w and np.isfinite(costs[k, ur * w + uc]):
             return True
     return False
+
+
+def _finite_max(table: np.ndarray) -> float:
+    return float(finite_max(table))
 
 
 def _no_tables(n: int) -> np.ndarray:
@@ -412,6 +417,15 @@ class Landmarks:
         """``(L, H*W)`` view: ``rev[l, v] = d(v, landmark l)``."""
         return self.rev_cells.T
 
+    def finite_max(self) -> float:
+        """The largest finite table entry (recorded when the tables were built; scanned and
+        remembered for tables that predate the record)."""
+        got = self.meta.get("finite_max")
+        if got is None:
+            got = repr(max(_finite_max(self.fwd_cells), _finite_max(self.rev_cells)))
+            self.meta["finite_max"] = got
+        return float(got)
+
     @property
     def n_landmarks(self) -> int:
         return int(self.cells.shape[0])
@@ -468,7 +482,8 @@ class Landmarks:
             K.store_column(rev if rv else fwd, l, dist)
 
         _run_jobs(run, jobs, threads, progress, "landmark tables")
-        return cls(shape, cells, fwd, rev, time.perf_counter() - t0, dict(meta or {}))
+        meta = {**(meta or {}), "finite_max": repr(max(_finite_max(fwd), _finite_max(rev)))}
+        return cls(shape, cells, fwd, rev, time.perf_counter() - t0, meta)
 
     def save(self, path: str | Path) -> None:
         """Write an uncompressed ``.npz`` (tables as stored, ~8 bytes per cell per landmark)."""

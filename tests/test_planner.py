@@ -282,6 +282,11 @@ def test_saved_landmarks_are_reused_only_for_the_same_cost_model(tmp_path, catal
     again = Planner(store, cost_model, "jackal")
     assert again.landmarks is not None and again.landmarks.n_landmarks == 4
     assert np.array_equal(again.landmarks.fwd_cells, first.landmarks.fwd_cells)
+    # the largest finite entry (the bidirectional search's rounding margin) is saved with them
+    assert again.landmarks.meta["finite_max"] == first.landmarks.meta["finite_max"]
+    assert again.landmarks.finite_max() == max(
+        float(t[np.isfinite(t)].max()) for t in (first.landmarks.fwd_cells,
+                                                 first.landmarks.rev_cells))
 
     class Retrained(MLPCostModel):
         def fingerprint(self, agent):

@@ -380,7 +380,9 @@ def test_landmarks_save_load_roundtrip(tmp_path):
     np.testing.assert_array_equal(back.cells, lm.cells)
     np.testing.assert_array_equal(back.fwd_cells, lm.fwd_cells)
     np.testing.assert_array_equal(back.rev_cells, lm.rev_cells)
-    assert back.meta == {"agent": "jackal"} and back.shape == (12, 16)
+    assert back.meta == lm.meta and back.meta["agent"] == "jackal" and back.shape == (12, 16)
+    finite = np.concatenate([lm.fwd_cells.ravel(), lm.rev_cells.ravel()])
+    assert back.finite_max() == float(finite[np.isfinite(finite)].max())
     with pytest.raises(InputError, match="expected"):
         Landmarks.load(path, (16, 12))
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
