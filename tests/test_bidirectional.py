@@ -149,6 +149,23 @@ def test_statuses_and_budget():
         ws.close()
 
 
+def test_time_limit_stops_both_sides_then_the_next_query_is_exact():
+    rng = np.random.default_rng(8)
+    h, w = 400, 400
+    costs = (rng.uniform(0.35, 3.0, (8, h, w)) * DIR_LEN[:, None, None]).astype(np.float32)
+    lm = tables(costs, 2)
+    ws = BidirectionalSearch(h * w)
+    try:
+        slow = bidir(costs, (399, 0), (0, 399), lm, search=ws, time_limit_s=1e-4)
+        assert slow.status == "TIMEOUT" and slow.cells.shape == (0, 2)
+        full = bidir(costs, (399, 0), (0, 399), lm, search=ws)
+        ref = scipy_dijkstra(directed_csr(costs), indices=399 * w)[399]
+        assert full.status == "EXACT" and full.cost == pytest.approx(ref, rel=1e-9)
+        assert full.ms > 1.0  # long enough that the 0.1 ms limit above really cut it short
+    finally:
+        ws.close()
+
+
 def test_bad_inputs_raise_input_error():
     costs = np.ones((8, 4, 5), dtype=np.float32)
     lm = tables(costs, 2)
