@@ -119,41 +119,79 @@ class Area:
                              f"the map ({x0:.1f}, {y0:.1f}, {x1:.1f}, {y1:.1f}) in {grid.crs[:40]}; "
                              "check the coordinates and their CRS")
         # candidates: the polygons filled on the grid and grown by one cell, so every cell the
-        # outline touches is among them; then the exact test on cell centres
-        cand = np.flatnonzero(_outline_cells(geom, grid))
-        if cand.size == 0:
+        # outline touches is among them; then the exact test on the centres of the candidates
+        # near a ring (the others are inside or outside by a margin the fill cannot get wrong)
+        win, cand, sure = _raster_candidates(geom, grid)
+        if not cand.any():
             raise InputError("area covers no cell of the map; enlarge it or check its CRS")
-        rows, cols = np.divmod(cand, grid.width)
-        x, y = grid.cell_to_map(rows, cols)
-        inside = shapely.contains_xy(geom, x, y)
+        r0, c0 = win[0], win[1]
+        check = cand & ~sure
+        rows, cols = np.nonzero(check)
+        x, y = grid.cell_to_map(rows + r0, cols + c0)
+        exact = np.zeros_like(cand)
+        exact[rows, cols] = shapely.contains_xy(geom, x, y)
+        inside = sure | exact
         if not inside.any():  # smaller than a cell: the cells it touches
+            rows, cols = np.nonzero(cand)
+            x, y = grid.cell_to_map(rows + r0, cols + c0)
             a, _, _, _, e, _ = grid.transform
             hx, hy = abs(a) / 2.0, abs(e) / 2.0
-            inside = shapely.intersects(geom, shapely.box(x - hx, y - hy, x + hx, y + hy))
-            if not inside.any():
+            hit = shapely.intersects(geom, shapely.box(x - hx, y - hy, x + hx, y + hy))
+            if not hit.any():
                 raise InputError("area covers no cell of the map; enlarge it or check its CRS")
-        mask = np.zeros(grid.n_cells, dtype=bool)
-        mask[cand[inside]] = True
-        return mask.reshape(grid.shape)
+            inside[rows[hit], cols[hit]] = True
+        mask = np.zeros(grid.shape, dtype=bool)
+        mask[r0:win[2], c0:win[3]] = inside
+        return mask
 
 
-def _outline_cells(geom: Any, grid: Grid) -> np.ndarray:
-    """Bool (H, W): cells covered by the polygons' outer rings (OpenCV scan fill, sub-cell
-    precision), grown by one cell."""
+def _raster_candidates(geom: Any, grid: Grid) -> tuple[tuple[int, int, int, int], np.ndarray,
+                                                      np.ndarray]:
+    """``(window, candidates, sure)`` over the window ``(r0, c0, r1, c1)`` of the grid that
+    holds the area plus a margin (cropped to the grid): ``candidates`` are the cells the polygons' outer rings fill
+    or cross (OpenCV scan fill, sub-cell precision), grown by one cell; ``sure`` are filled
+    cells more than two cells from every ring (outer or hole) and outside every hole, whose
+    centres are inside the area whatever the fill's rounding."""
     import cv2
 
-    mask = np.zeros(grid.shape, dtype=np.uint8)
+    h, w = grid.shape
     polys = list(getattr(geom, "geoms", [geom]))
+    rings = [np.asarray(p.exterior.coords) for p in polys]
+    rc = [np.stack(grid.map_to_rc(r[:, 0], r[:, 1]), axis=1) for r in rings]
+    lo = np.floor(np.min([x.min(axis=0) for x in rc], axis=0)).astype(int) - 3
+    hi = np.ceil(np.max([x.max(axis=0) for x in rc], axis=0)).astype(int) + 4
+    # the canvas reaches 3 cells past the map's edges, so rings just off the map still mark
+    # the cells near them; the result is cropped to the map at the end
+    r0, c0 = max(int(lo[0]), -3), max(int(lo[1]), -3)
+    r1, c1 = max(min(int(hi[0]), h + 3), r0), max(min(int(hi[1]), w + 3), c0)
+    shape = (r1 - r0, c1 - c0)
+    fill = np.zeros(shape, dtype=np.uint8)
+    line = np.zeros(shape, dtype=np.uint8)
+    holes = np.zeros(shape, dtype=np.uint8)
     scale = 16  # 4 fractional bits
-    for poly in polys:
-        ring = np.asarray(poly.exterior.coords)
-        r, c = grid.map_to_rc(ring[:, 0], ring[:, 1])
+
+    def pts(coords: np.ndarray) -> np.ndarray:
+        r, c = grid.map_to_rc(coords[:, 0], coords[:, 1])
         # cell (i, j) spans [i, i+1) x [j, j+1): shift by half a cell so pixel centres align
-        pts = np.stack([c - 0.5, r - 0.5], axis=1) * scale
-        pts = np.clip(pts, -(2 ** 26), 2 ** 26).round().astype(np.int32)
-        cv2.fillPoly(mask, [pts.reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=4)
-        cv2.polylines(mask, [pts.reshape(-1, 1, 2)], True, 1, lineType=cv2.LINE_8, shift=4)
-    return cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
+        p = np.stack([c - 0.5 - c0, r - 0.5 - r0], axis=1) * scale
+        return np.clip(p, -(2 ** 26), 2 ** 26).round().astype(np.int32).reshape(-1, 1, 2)
+
+    if shape[0] > 0 and shape[1] > 0:
+        for poly in polys:
+            ext = pts(np.asarray(poly.exterior.coords))
+            cv2.fillPoly(fill, [ext], 1, lineType=cv2.LINE_8, shift=4)
+            cv2.polylines(line, [ext], True, 1, lineType=cv2.LINE_8, shift=4)
+            for ring in poly.interiors:
+                hole = pts(np.asarray(ring.coords))
+                cv2.fillPoly(holes, [hole], 1, lineType=cv2.LINE_8, shift=4)
+                cv2.polylines(line, [hole], True, 1, lineType=cv2.LINE_8, shift=4)
+    cand = cv2.dilate(fill | line, np.ones((3, 3), np.uint8)).astype(bool)
+    near = cv2.dilate(line, np.ones((5, 5), np.uint8)).astype(bool)
+    sure = fill.astype(bool) & ~near & ~holes.astype(bool)
+    wr0, wc0 = max(r0, 0), max(c0, 0)
+    wr1, wc1 = max(min(r1, h), wr0), max(min(c1, w), wc0)
+    crop = (slice(wr0 - r0, wr1 - r0), slice(wc0 - c0, wc1 - c0))
+    return (wr0, wc0, wr1, wc1), cand[crop], sure[crop]
 
 
 def _geojson_geometry(obj: dict) -> dict:

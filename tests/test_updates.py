@@ -8,6 +8,8 @@ import shutil
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 from shapely.geometry import Polygon, box
 
 from hophy_store.changes import ChangeSet
@@ -25,6 +27,12 @@ def store(tmp_path, gardiner_store_path):
     shutil.copy(gardiner_store_path, path)
     with open_store(path, write=True) as s:
         yield s
+
+
+@pytest.fixture(scope="module")
+def gardiner_grid(gardiner_store_path):
+    with open_store(gardiner_store_path) as s:
+        return s.grid
 
 
 @pytest.fixture()
@@ -507,3 +515,57 @@ def test_updates_run_on_one_duckdb_thread_and_any_other_use_restores_them(store)
     assert _threads(store) == 2  # a read gets every thread back
     cs = up.apply(Rain("medium"))
     assert cs.seq == 3 and store.seq() == 3 and _threads(store) == 2
+
+
+@settings(max_examples=60, deadline=None)
+@given(hst.integers(0, 2**31 - 1), hst.integers(1, 3), hst.booleans(), hst.floats(0.3, 300.0))
+def test_area_cells_equal_a_centre_scan_of_every_cell(gardiner_grid, seed, parts, hole, size):
+    """Random star-shaped polygons (some with holes, some multi-part, some smaller than a
+    cell, some running off the map): the cells an area selects are exactly the cells whose
+    centre lies strictly inside it, as a shapely scan of every cell centre finds them (or the
+    touched cells for an area inside one cell)."""
+    from shapely.geometry import MultiPolygon
+    from shapely.ops import unary_union
+
+    from hophy_store.updates import Area
+
+    g = gardiner_grid
+    rng = np.random.default_rng(seed)
+    a = abs(g.transform[0])
+    x0, y0, x1, y1 = g.bounds()
+    polys = []
+    for _ in range(parts):
+        cx, cy = rng.uniform(x0 - 5 * a, x1 + 5 * a), rng.uniform(y0 - 5 * a, y1 + 5 * a)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 9))
+        rad = size * a * rng.uniform(0.4, 1.0, 9)
+        shell = np.stack([cx + rad * np.cos(ang), cy + rad * np.sin(ang)], axis=1)
+        holes = [np.stack([cx + 0.25 * rad * np.cos(ang), cy + 0.25 * rad * np.sin(ang)], axis=1)
+                 ] if hole else []
+        polys.append(Polygon(shell, holes))
+    polys = [p for p in polys if p.is_valid]
+    try:
+        geom = unary_union(polys)
+    except shapely.errors.GEOSException:  # a degenerate draw; nothing to compare
+        return
+    if not polys or not geom.is_valid or geom.is_empty or geom.geom_type not in ("Polygon", "MultiPolygon"):
+        return
+    if isinstance(geom, MultiPolygon) and len(geom.geoms) == 0:
+        return
+    gx0, gy0, gx1, gy1 = geom.bounds
+    area = Area(geom)
+    if gx1 < x0 or gx0 > x1 or gy1 < y0 or gy0 > y1:
+        with pytest.raises(InputError, match="outside"):
+            area.cell_mask(g)
+        return
+    rows, cols = np.divmod(np.arange(g.n_cells), g.width)
+    x, y = g.cell_to_map(rows, cols)
+    want = shapely.contains_xy(geom, x, y)
+    if not want.any():
+        hx, hy = abs(g.transform[0]) / 2, abs(g.transform[4]) / 2
+        want = shapely.intersects(geom, shapely.box(x - hx, y - hy, x + hx, y + hy))
+    if not want.any():
+        with pytest.raises(InputError, match="covers no cell"):
+            area.cell_mask(g)
+        return
+    got = area.cell_mask(g).ravel()
+    assert np.array_equal(got, want)
