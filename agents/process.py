@@ -229,6 +229,8 @@ class AgentProcess:
             self._executor.shutdown(wait=True)
             self._executor = None
         self._follower.close()
+        if self.planner is not None:
+            self.planner.close()
         with self._status_lock:
             if self._publisher is not None:
                 self._publisher.undeclare()
@@ -314,11 +316,13 @@ class AgentProcess:
         planner = Planner(snap, self._model, self.agent_name, self.planner_config,
                           landmarks=self._landmarks_for(snap))
         with self._cond:
-            self.planner = planner
+            replaced, self.planner = self.planner, planner
             self.reset_seq = seq
             self._record("reset", seq)
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
             self._cond.notify_all()
+        if replaced is not None:
+            replaced.close()  # its search worker thread; no query can hold it any more
         self.publish_status()
         for callback in list(self.on_resync):
             try:

@@ -432,12 +432,11 @@ class Planner:
             self._bidir.lock.release()
 
     def close(self) -> None:
-        """Stop the planner's helper threads (the bidirectional search's worker; a running
-        landmark refresh is waited for).  The planner stays usable; threads restart on use."""
+        """Stop the bidirectional search's worker thread (a running landmark refresh, a daemon
+        thread, is left to finish or to end with the process).  The planner stays usable; the
+        worker restarts on the next whole-grid query."""
         if self._bidir is not None:
             self._bidir.close()
-        if self._refresh_thread is not None:
-            self._refresh_thread.join()
 
     def _oracle(self, s_rc, g_rc, limit, t0):
         res = self._search(s_rc, g_rc, None, limit, t0)
