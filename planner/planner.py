@@ -61,7 +61,8 @@ class PlannerConfig:
     grid_search_fraction_alt: float = 0.0
     context_tables: int = 2  # refreshed landmark table sets kept per context (LRU; 0: none)
     # whole-grid queries with landmark tables search from both ends at once, the backward
-    # side on a second thread (exact; about 42 + 64 bytes per cell more memory)
+    # side on a second thread (exact; about 42 + 64 bytes per cell more memory; only when the
+    # process may use two cores or more)
     bidirectional: bool = True
 
     def __post_init__(self) -> None:
@@ -413,8 +414,10 @@ class Planner:
 
     def _search_bidirectional(self, s_rc, g_rc, limit: float | None, t0: float):
         """Whole-grid bidirectional ALT, or None when it does not apply (configured off, no
-        tables in use, or another thread is using this planner's workspace)."""
-        if not (self.config.bidirectional and self._use_landmarks and self.landmarks is not None):
+        tables in use, a single usable core, or another thread is using this planner's
+        workspace)."""
+        if not (self.config.bidirectional and self._use_landmarks and self.landmarks is not None
+                and _usable_cores() >= 2):
             return None
         if self._bidir is None:
             self._bidir = BidirectionalSearch(self.grid.n_cells)
@@ -573,6 +576,14 @@ def _may_lower_costs(cs: "ChangeSet") -> bool:
     fr = n.attribute == "friction_factor"
     bl = c.attribute == "blocked"
     return bool((n.new[fr] > n.old[fr]).any() or (c.new[bl] < c.old[bl]).any())
+
+
+def _usable_cores() -> int:
+    """Cores this process may run on (the two sides of a bidirectional search need two)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _ms(t0: float) -> float:

@@ -372,3 +372,25 @@ def test_bidirectional_queries_stay_exact_as_the_planner_follows_updates(store_c
             got_out, got_in = p.costs.search_layouts()
             assert np.array_equal(got_out, out_cm) and np.array_equal(got_in, in_cm), op
     p.close()
+
+
+def test_one_usable_core_or_the_switch_off_means_forward_search(store_copy, monkeypatch):
+    from agents.costmodel import MLPCostModel
+    from planner import Planner, PlannerConfig
+    import planner.planner as planner_module
+
+    model = MLPCostModel()
+    on = Planner(store_copy, model, "jackal", landmarks=None)
+    on.build_landmarks(4)
+    off = Planner(store_copy, model, "jackal", PlannerConfig(bidirectional=False), landmarks=None)
+    off.landmarks = on.landmarks
+    for p in (on, off):
+        p.costs.ensure_all()
+    s, g = _pairs(on, 1, seed=51)[0]
+    a, b = on.query(s, g), off.query(s, g)
+    assert a.stats["search"] == "bidirectional" and b.stats["search"] == "forward"
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)
+    monkeypatch.setattr(planner_module, "_usable_cores", lambda: 1)
+    c = on.query(s, g)
+    assert c.stats["search"] == "forward" and c.cost == pytest.approx(a.cost, rel=1e-12)
+    on.close()
