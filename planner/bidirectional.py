@@ -157,8 +157,8 @@ class BidirectionalSearch:
             if not mu < np.inf:
                 return "NO_PATH", np.inf, None, expansions
             m = int(meet[0] if sh[KB.SH_MU_F] <= sh[KB.SH_MU_B] else meet[1])
-            path = KB.bidir_trace(m, w, self.parent[0], self.parent[1], self.n_cells)
-            if path[0] < 0 or path[0] != s or path[-1] != t:
+            path = KB.bidir_trace(m, w, self.parent[0], self.parent[1])
+            if path[0] != s or path[-1] != t:
                 raise RuntimeError("bidirectional search left an inconsistent parent chain; "
                                    "this is a bug: please report it with the query")
             return "FOUND", float(mu), path, expansions

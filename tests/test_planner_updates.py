@@ -3,7 +3,6 @@ store at the same seq (real DuckDB file, real update operators)."""
 
 from __future__ import annotations
 
-import shutil
 import statistics
 
 import numpy as np

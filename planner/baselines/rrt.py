@@ -12,7 +12,6 @@ is where the paper reports RRT* failing most.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 

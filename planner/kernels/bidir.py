@@ -40,7 +40,7 @@ from numba import njit, prange, types
 from numba.extending import intrinsic
 
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, _base_h, _heap_pop, _heap_push, _key,
-                     _key_value)
+                     _key_value, trace_path)
 
 #: Slots of the shared float64 array, one cache line (8 doubles) apart.
 SH_MU_F = 0
@@ -131,29 +131,40 @@ def _slack(mu, dmax):
     return ALT_MARGIN * mu + 2.0 * TABLE_ROUND * (1.0 + ALT_MARGIN) * dmax + 1e-9 * mu + 1e-12
 
 
+@njit(cache=True, inline="always")
+def _endpoint_rows(fwd, rev, s, t):
+    """The start's and the goal's table rows ``(fs, rs, ft, rt)``, clamped."""
+    return _row(fwd, s), _row(rev, s), _row(fwd, t), _row(rev, t)
+
+
+@njit(cache=True, inline="always")
+def _side_potential(side, ht, hs):
+    """The key offset of a cell for one side: ``p`` forward, ``-p`` backward, with
+    ``p = (ht - hs) / 2``; +inf when a bound proves the cell off every start-goal path."""
+    if not (ht < np.inf and hs < np.inf):
+        return np.inf
+    return 0.5 * (ht - hs) if side == 0 else 0.5 * (hs - ht)
+
+
 @njit(cache=True)
 def bidir_init(side, src, s, t, w, params, fwd, rev, stamp, gp, parent, heap, sh, gen):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
     the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
-    fs = _row(fwd, s)
-    rs = _row(rev, s)
-    ft = _row(fwd, t)
-    rt = _row(rev, t)
+    fs, rs, ft, rt = _endpoint_rows(fwd, rev, s, t)
     ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], fwd, rev,
                      fs, rs, ft, rt)
-    q = 0.5 * (ht - hs) if side == 0 else 0.5 * (hs - ht)
+    q = _side_potential(side, ht, hs)
     stamp[src] = 2 * gen
     gp[2 * src] = 0.0
     gp[2 * src + 1] = q
     parent[src] = -1
-    k = q if q > 0.0 else 0.0
-    if not (k < np.inf):
-        k = 0.0
+    reachable = q < np.inf
+    k = q if (reachable and q > 0.0) else 0.0
     heap = _heap_push(heap, 0, _key(k, src, buf32, bits))
     sh[SH_TOP_F + 8 * side] = _key_value(heap[0], buf32, bits)
-    return heap, (ht < np.inf and hs < np.inf)
+    return heap, reachable
 
 
 @njit(cache=True, nogil=True)
@@ -165,10 +176,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, other_s
     side's best ``mu`` (``sh[SH_MU_F + 8 * side]``) was found."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
-    fs = _row(fwd, s)
-    rs = _row(rev, s)
-    ft = _row(fwd, t)
-    rt = _row(rev, t)
+    fs, rs, ft, rt = _endpoint_rows(fwd, rev, s, t)
     sr = s // w
     sc = s % w
     tr = t // w
@@ -235,10 +243,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, other_s
             if sv < open_tag:
                 ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev,
                                  fs, rs, ft, rt)
-                if ht < np.inf and hs < np.inf:
-                    q = 0.5 * (ht - hs) if side == 0 else 0.5 * (hs - ht)
-                else:
-                    q = np.inf  # provably off every start-goal path
+                q = _side_potential(side, ht, hs)
                 stamp[v] = open_tag
                 gp[2 * v + 1] = q
                 if n_touched >= touched.shape[0]:
@@ -290,39 +295,21 @@ def bidir_reset(gp, touched, n):
 
 
 @njit(cache=True)
-def bidir_trace(meet, w, parent_f, parent_b, limit):
-    """Flat cells start..meet..goal from the two parent arrays (-1 when a chain is longer than
-    ``limit`` cells, which only a corrupted workspace could cause)."""
-    n = 1
-    v = meet
-    while parent_f[v] >= 0 and n <= limit:
-        k = parent_f[v]
-        v = v - (_DR[k] * w + _DC[k])
-        n += 1
+def bidir_trace(meet, w, parent_f, parent_b):
+    """Flat cells start..meet..goal: the forward parents back to the start, then the backward
+    ones on to the goal (a backward parent ``k`` means the path goes on by move ``k``)."""
+    head = trace_path(meet, w, parent_f)
     m = 0
     v = meet
-    while parent_b[v] >= 0 and m <= limit:
-        k = parent_b[v]
-        v = v + (_DR[k] * w + _DC[k])
-        m += 1
-    if n > limit or m > limit:
-        return np.full(1, -1, dtype=np.int64)
-    out = np.empty(n + m, dtype=np.int64)
-    v = meet
-    i = n - 1
-    out[i] = v
-    while parent_f[v] >= 0:
-        k = parent_f[v]
-        v = v - (_DR[k] * w + _DC[k])
-        i -= 1
-        out[i] = v
-    v = meet
-    i = n
     while parent_b[v] >= 0:
-        k = parent_b[v]
-        v = v + (_DR[k] * w + _DC[k])
+        v = v + (_DR[parent_b[v]] * w + _DC[parent_b[v]])
+        m += 1
+    out = np.empty(head.shape[0] + m, dtype=np.int64)
+    out[: head.shape[0]] = head
+    v = meet
+    for i in range(head.shape[0], head.shape[0] + m):
+        v = v + (_DR[parent_b[v]] * w + _DC[parent_b[v]])
         out[i] = v
-        i += 1
     return out
 
 
