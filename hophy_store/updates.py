@@ -148,10 +148,10 @@ class Area:
 def _raster_candidates(geom: Any, grid: Grid) -> tuple[tuple[int, int, int, int], np.ndarray,
                                                       np.ndarray]:
     """``(window, candidates, sure)`` over the window ``(r0, c0, r1, c1)`` of the grid that
-    holds the area plus a margin (cropped to the grid): ``candidates`` are the cells the polygons' outer rings fill
-    or cross (OpenCV scan fill, sub-cell precision), grown by one cell; ``sure`` are filled
-    cells more than two cells from every ring (outer or hole) and outside every hole, whose
-    centres are inside the area whatever the fill's rounding."""
+    holds the area plus a margin (cropped to the grid): ``candidates`` are the cells the
+    polygons' outer rings fill or cross (OpenCV scan fill, sub-cell precision), grown by one
+    cell; ``sure`` are filled cells more than two cells from every ring (outer or hole) and
+    outside every hole, whose centres are inside the area whatever the fill's rounding."""
     import cv2
 
     h, w = grid.shape

@@ -3,8 +3,9 @@
 :func:`bidirectional_astar` answers the same query as :func:`planner.search.astar` with
 landmarks and no mask, with the same optimum, by growing a forward search from the start and
 a backward search from the goal at once (:mod:`planner.kernels.bidir` explains the stopping
-rule and why it stays exact with float32 tables).  On the shipped maps it expands about 40 %
-fewer cells than the one-directional search, and the two directions run in parallel.
+rule and why it stays exact with float32 tables).  On the shipped maps its two sides together
+expand 20–45 % fewer cells than the one-directional search (median per pair), and they run in
+parallel.
 
 It reads the costs in two cell-major layouts (:func:`cell_major_layouts`):
 
@@ -31,7 +32,8 @@ from hophy_store.errors import InputError
 
 from .kernels import bidir as KB
 from .kernels import search as K
-from .search import Landmarks, SearchResult, _cell_index, _check_shape, _lower_bound
+from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
+                     _flat_costs, _has_in_move, _has_out_move, _lower_bound)
 
 __all__ = ["BidirectionalSearch", "bidirectional_astar", "cell_major_layouts"]
 
@@ -41,19 +43,11 @@ def cell_major_layouts(costs: np.ndarray, shape: tuple[int, int]) -> tuple[np.nd
     ``u`` in direction ``k``, ``in_cm[v, k]`` that of the move into ``v`` in direction ``k``
     (+inf when it would start off the grid).  ``costs`` as for :func:`planner.search.astar`."""
     h, w = _check_shape(shape)
-    flat = _flat8(costs, h * w)
+    flat = _flat_costs(costs, (h, w))
     out_cm = np.empty((h * w, 8), dtype=np.float32)
     in_cm = np.empty((h * w, 8), dtype=np.float32)
     KB.fill_cell_major(flat, h, w, 0, h, 0, w, out_cm, in_cm)
     return out_cm, in_cm
-
-
-def _flat8(costs: np.ndarray, n: int) -> np.ndarray:
-    if not isinstance(costs, np.ndarray) or costs.dtype != np.float32:
-        raise InputError("costs must be a float32 numpy array of shape (8, H*W) or (8, H, W)")
-    if costs.size != 8 * n or costs.shape[0] != 8 or not costs.flags.c_contiguous:
-        raise InputError(f"costs must be C-contiguous (8, {n}) or (8, H, W), got {costs.shape}")
-    return costs.reshape(8, n)
 
 
 def _check_layout(a: np.ndarray, n: int, name: str) -> None:
@@ -67,7 +61,8 @@ def _check_layout(a: np.ndarray, n: int, name: str) -> None:
 class BidirectionalSearch:
     """Workspaces for both directions on one grid (about 42 bytes per cell) and the worker
     thread that runs the backward side.  Reuse one per grid; queries on one object are
-    serialised by ``lock`` (a caller may try it without blocking and search otherwise).  ``close`` stops the worker thread."""
+    serialised by ``lock`` (a caller may try it without blocking and search otherwise).
+    ``close`` stops the worker thread."""
 
     def __init__(self, n_cells: int) -> None:
         if n_cells >= 2**32:
@@ -205,11 +200,9 @@ def bidirectional_astar(
     s = _cell_index(start_rc, shape, "start")
     t = _cell_index(goal_rc, shape, "goal")
     h_params = _lower_bound(lower_bound, cell_size_m)
-    budget = np.iinfo(np.int64).max // 4 if max_expansions is None else int(max_expansions)
-    if budget < 0:
-        raise InputError(f"max_expansions must be >= 0, got {max_expansions!r}")
-    if time_limit_s is not None and not time_limit_s > 0:
-        raise InputError(f"time_limit_s must be > 0, got {time_limit_s!r}")
+    budget = _check_budgets(max_expansions, time_limit_s)
+    if budget is None:
+        budget = np.iinfo(np.int64).max // 4
 
     def done(status: str, cost: float = np.inf, path: np.ndarray | None = None,
              exp: int = 0) -> SearchResult:
@@ -218,9 +211,10 @@ def bidirectional_astar(
         return SearchResult(status, float(cost), cells, int(exp),  # type: ignore[arg-type]
                             (time.perf_counter() - t0) * 1e3)
 
-    if not _has_move(out_cm, s, shape, forward=True):
+    by_direction = out_cm.T  # the (8, H*W) view the endpoint checks read
+    if not _has_out_move(by_direction, s, shape):
         return done("INVALID_START")
-    if not _has_move(in_cm, t, shape, forward=False):
+    if not _has_in_move(by_direction, t, shape):
         return done("INVALID_GOAL")
     if s == t:
         return done("EXACT", 0.0, np.array([s], dtype=np.int64))
@@ -240,29 +234,5 @@ def bidirectional_astar(
             ws.close()
     if status == "FOUND":
         assert path is not None
-        return done("EXACT", _path_cost_cm(out_cm, w, path), path, exp)
+        return done("EXACT", K.path_cost(by_direction, w, path), path, exp)
     return done(status, exp=exp)
-
-
-def _has_move(cm: np.ndarray, v: int, shape: tuple[int, int], *, forward: bool) -> bool:
-    """A finite move out of (forward) or into (backward) ``v`` that stays on the grid."""
-    h, w = shape
-    r, c = divmod(v, w)
-    sgn = 1 if forward else -1
-    for k in range(8):
-        rr, cc = r + sgn * int(K._DR[k]), c + sgn * int(K._DC[k])
-        if 0 <= rr < h and 0 <= cc < w and np.isfinite(cm[v, k]):
-            return True
-    return False
-
-
-def _path_cost_cm(out_cm: np.ndarray, w: int, path: np.ndarray) -> float:
-    """float64 sum of the move costs along a flat path, read from the outgoing layout."""
-    u, v = path[:-1], path[1:]
-    dr, dc = v // w - u // w, v % w - u % w
-    k = np.full(u.shape, -1, dtype=np.int64)
-    for j in range(8):
-        k[(dr == K._DR[j]) & (dc == K._DC[j])] = j
-    if (k < 0).any():
-        return float("inf")
-    return float(np.sum(out_cm[u, k].astype(np.float64)))

@@ -190,8 +190,14 @@ def _has_in_move(costs: np.ndarray, v: int, shape: tuple[int, int]) -> bool:
     return False
 
 
-def _finite_max(table: np.ndarray) -> float:
-    return float(finite_max(table))
+def _check_budgets(max_expansions: int | None, time_limit_s: float | None) -> int | None:
+    """``max_expansions`` as an int (None: no budget); raises InputError for bad budgets."""
+    budget = None if max_expansions is None else int(max_expansions)
+    if budget is not None and budget < 0:
+        raise InputError(f"max_expansions must be >= 0, got {max_expansions!r}")
+    if time_limit_s is not None and not time_limit_s > 0:
+        raise InputError(f"time_limit_s must be > 0, got {time_limit_s!r}")
+    return budget
 
 
 def _no_tables(n: int) -> np.ndarray:
@@ -249,11 +255,7 @@ def astar(
         fwd, rev = landmarks.fwd_cells, landmarks.rev_cells
     else:
         fwd = rev = _no_tables(n)
-    budget = None if max_expansions is None else int(max_expansions)
-    if budget is not None and budget < 0:
-        raise InputError(f"max_expansions must be >= 0, got {max_expansions!r}")
-    if time_limit_s is not None and not time_limit_s > 0:
-        raise InputError(f"time_limit_s must be > 0, got {time_limit_s!r}")
+    budget = _check_budgets(max_expansions, time_limit_s)
 
     exit_best = np.full(1, np.inf)
 
@@ -422,7 +424,7 @@ class Landmarks:
         remembered for tables that predate the record)."""
         got = self.meta.get("finite_max")
         if got is None:
-            got = repr(max(_finite_max(self.fwd_cells), _finite_max(self.rev_cells)))
+            got = repr(max(finite_max(self.fwd_cells), finite_max(self.rev_cells)))
             self.meta["finite_max"] = got
         return float(got)
 
@@ -482,8 +484,9 @@ class Landmarks:
             K.store_column(rev if rv else fwd, l, dist)
 
         _run_jobs(run, jobs, threads, progress, "landmark tables")
-        meta = {**(meta or {}), "finite_max": repr(max(_finite_max(fwd), _finite_max(rev)))}
-        return cls(shape, cells, fwd, rev, time.perf_counter() - t0, meta)
+        lm = cls(shape, cells, fwd, rev, time.perf_counter() - t0, dict(meta or {}))
+        lm.finite_max()  # recorded with the tables (the bidirectional search's margin)
+        return lm
 
     def save(self, path: str | Path) -> None:
         """Write an uncompressed ``.npz`` (tables as stored, ~8 bytes per cell per landmark)."""
