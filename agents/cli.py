@@ -197,6 +197,23 @@ def info(store: str, as_json: bool) -> None:
 
 @main.command()
 @click.argument("store", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def migrate(store: str, as_json: bool) -> None:
+    """Upgrade a store written by an older hophy to this schema version, in place (one
+    transaction; its changelog, state and landmark tables are kept)."""
+    from hophy_store.store import SCHEMA_VERSION, open_store, stored_schema_version
+
+    before = stored_schema_version(store)
+    with open_store(store, write=True):
+        pass
+    out = {"store": store, "from": before, "to": SCHEMA_VERSION}
+    _emit(out, as_json, lambda o: (f"{o['store']}: schema {o['from']} -> {o['to']}"
+                                   if o["from"] != o["to"] else
+                                   f"{o['store']}: already at schema {o['to']}"))
+
+
+@main.command()
+@click.argument("store", type=click.Path(dir_okay=False))
 @click.argument("query")
 @click.option("--max-rows", default=10_000, show_default=True, help="Refuse larger results.")
 @click.option("--timeout", "timeout_s", default=30.0, show_default=True, help="Seconds.")

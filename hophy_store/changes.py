@@ -37,7 +37,7 @@ CELL_ATTRIBUTES: tuple[str, ...] = ("blocked", "landcover", "label")
 AGENT_PREFIX = "agent:"
 
 _MAGIC = b"HOPHYCHG"
-_VERSION = 1
+_VERSION = 2  # 2: cell rows as runs
 
 
 def distinct_count(ids: np.ndarray) -> int:
@@ -74,6 +74,8 @@ class ChangeTable:
     attribute: np.ndarray  # str (M,)
     old: np.ndarray  # float64 (M,)
     new: np.ndarray  # float64 (M,)
+    #: (attribute, row indices) per attribute, computed once (tables are immutable)
+    _groups: list[tuple[str, np.ndarray]] | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def empty(cls, id_cols: dict[str, type]) -> "ChangeTable":
@@ -87,11 +89,18 @@ class ChangeTable:
         """(attribute, row indices) per distinct attribute, in first-seen order.
 
         Rows usually come in runs of one attribute, so this compares neighbours instead of
-        sorting strings."""
+        sorting strings; the result is kept (a blockage has hundreds of thousands of rows)."""
+        if self._groups is None:
+            object.__setattr__(self, "_groups", self._find_groups())
+        return self._groups  # type: ignore[return-value]
+
+    def _find_groups(self) -> list[tuple[str, np.ndarray]]:
         n = len(self)
         if n == 0:
             return []
         a = self.attribute
+        if a.strides == (0,):  # one attribute broadcast over every row (see _table)
+            return [(str(a[0]), np.arange(n))]
         heads = np.concatenate([[0], np.flatnonzero(a[1:] != a[:-1]) + 1, [n]])
         runs: dict[str, list[np.ndarray]] = {}
         for lo, hi in zip(heads[:-1], heads[1:]):
@@ -110,7 +119,12 @@ class ChangeTable:
         idx = np.concatenate(parts)
         if np.array_equal(idx, np.arange(len(self))):
             return self
-        return self.take(idx)
+        out = self.take(idx)
+        heads = np.cumsum([0] + [p.size for p in parts])
+        names = [a for a, _ in sorted(self.groups(), key=lambda g: (_attr_rank(g[0], order), g[0]))]
+        object.__setattr__(out, "_groups", [(a, np.arange(lo, hi)) for a, lo, hi in
+                                            zip(names, heads[:-1], heads[1:])])
+        return out
 
     def attribute_arrow(self) -> pa.Array:
         """The attribute column as a dictionary-encoded Arrow array (cheap to build)."""
@@ -139,7 +153,49 @@ class ChangeTable:
 
     def where(self, attribute: str) -> np.ndarray:
         """Bool mask of the rows for ``attribute``."""
-        return self.attribute == attribute
+        mask = np.zeros(len(self), dtype=bool)
+        for attr, idx in self.groups():
+            if attr == attribute:
+                mask[idx] = True
+        return mask
+
+    def rows(self, attribute: str) -> np.ndarray:
+        """Row indices (ascending) of ``attribute``'s rows."""
+        got = [idx for attr, idx in self.groups() if attr == attribute]
+        return got[0] if len(got) == 1 else np.zeros(0, dtype=np.int64)
+
+    def where_any(self, attributes: tuple[str, ...] | list[str]) -> np.ndarray:
+        """Bool mask of the rows for any of ``attributes``."""
+        mask = np.zeros(len(self), dtype=bool)
+        for attr, idx in self.groups():
+            if attr in attributes:
+                mask[idx] = True
+        return mask
+
+    def to_runs(self) -> pa.Table:
+        """A cell change table as runs: ``cell_lo``, ``cell_hi`` (exclusive), ``attribute``,
+        ``old``, ``new`` (a blockage of a polygon is a few runs per raster row)."""
+        if list(self.ids) != ["cell_id"]:
+            raise InputError(f"only cell change tables encode as runs, not {list(self.ids)}")
+        codes = self.attribute_arrow()
+        lo, hi, code, old, new = cell_runs(self.ids["cell_id"],
+                                           codes.indices.to_numpy(zero_copy_only=False),
+                                           self.old, self.new)
+        attr = pa.DictionaryArray.from_arrays(pa.array(code.astype(np.int32)), codes.dictionary)
+        return pa.table({"cell_lo": lo, "cell_hi": hi, "attribute": attr, "old": old,
+                         "new": new})
+
+    @classmethod
+    def from_runs(cls, tab: pa.Table) -> "ChangeTable":
+        """Inverse of :meth:`to_runs`."""
+        missing = [c for c in ("cell_lo", "cell_hi", "attribute", "old", "new")
+                   if c not in tab.column_names]
+        if missing:
+            raise InputError(f"cell run table lacks columns {missing}")
+        runs = cls.from_arrow(tab.rename_columns(
+            ["cell_id" if c == "cell_lo" else c for c in tab.column_names]), CELL_IDS)
+        ids, run = expand_runs(runs.ids["cell_id"], tab["cell_hi"].to_numpy())
+        return cls({"cell_id": ids}, runs.attribute[run], runs.old[run], runs.new[run])
 
     def to_arrow(self) -> pa.Table:
         cols: dict[str, Any] = dict(self.ids)
@@ -167,6 +223,39 @@ class ChangeTable:
                    tab["new"].to_numpy(zero_copy_only=False).astype(np.float64))
 
 
+def cell_runs(ids: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Run-length encode cell rows: ``(lo, hi, *run_values)``, each run the half-open id range
+    ``[lo, hi)`` of consecutive rows whose ids step by one and whose ``values`` agree.
+
+    Rows are taken in the order given (canonical change rows and sorted cell ids make the
+    fewest runs); :func:`expand_runs` inverts it exactly."""
+    ids = np.asarray(ids, dtype=np.int64)
+    if ids.size == 0:
+        return (np.zeros(0, np.int64), np.zeros(0, np.int64), *(np.asarray(v)[:0] for v in values))
+    brk = ids[1:] != ids[:-1] + 1
+    for v in values:
+        v = np.asarray(v)
+        if v.dtype.kind == "f":
+            brk |= ~((v[1:] == v[:-1]) | (np.isnan(v[1:]) & np.isnan(v[:-1])))
+        else:
+            brk |= v[1:] != v[:-1]
+    heads = np.concatenate([[0], np.flatnonzero(brk) + 1])
+    ends = np.concatenate([heads[1:], [ids.size]])
+    return (ids[heads], ids[ends - 1] + 1, *(np.asarray(v)[heads] for v in values))
+
+
+def expand_runs(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(cell ids, run index of each)`` for half-open runs ``[lo, hi)``, in run order."""
+    lo = np.asarray(lo, dtype=np.int64)
+    n = np.asarray(hi, dtype=np.int64) - lo
+    if n.size and n.min() < 1:
+        raise InputError("cell runs must be non-empty (hi > lo)")
+    run = np.repeat(np.arange(n.size), n)
+    start = np.cumsum(n) - n
+    ids = lo[run] + (np.arange(run.size) - start[run])
+    return ids, run
+
+
 NODE_IDS: dict[str, type] = {"node_id": np.int32}
 EDGE_IDS: dict[str, type] = {"src": np.int32, "dst": np.int32}
 CELL_IDS: dict[str, type] = {"cell_id": np.int64}
@@ -191,7 +280,7 @@ def cell_changes(cell_id: np.ndarray, attribute: np.ndarray | str, old: np.ndarr
 def _table(id_cols: dict[str, type], ids: tuple[np.ndarray, ...], attribute: np.ndarray | str,
            old: np.ndarray, new: np.ndarray) -> ChangeTable:
     n = int(np.asarray(ids[0]).shape[0])
-    attr = (np.full(n, attribute) if isinstance(attribute, str)
+    attr = (np.broadcast_to(np.array(attribute), (n,)) if isinstance(attribute, str)
             else np.asarray(attribute, dtype=str))
     return ChangeTable({k: np.asarray(v).astype(t) for (k, t), v in zip(id_cols.items(), ids)},
                        attr.reshape(n), np.asarray(old, np.float64).reshape(n),
@@ -203,6 +292,10 @@ def concat(tables: list[ChangeTable], id_cols: dict[str, type]) -> ChangeTable:
     tables = [t for t in tables if len(t)]
     if not tables:
         return ChangeTable.empty(id_cols)
+    if (len(tables) == 1 and list(tables[0].ids) == list(id_cols)
+            and all(tables[0].ids[k].dtype == dt for k, dt in id_cols.items())
+            and tables[0].attribute.dtype.kind == "U"):
+        return tables[0]  # immutable: nothing to copy
     return ChangeTable({k: np.concatenate([t.ids[k] for t in tables]).astype(dt)
                         for k, dt in id_cols.items()},
                        np.concatenate([t.attribute if t.attribute.dtype.kind == "U"
@@ -293,15 +386,15 @@ class ChangeSet:
 
     # -- encoding ------------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact encoding: a header, JSON metadata and three Arrow IPC streams."""
+        """Compact encoding: a header, JSON metadata and three Arrow IPC streams (node rows, edge
+        rows, cell rows as runs)."""
         meta = {"seq": self.seq, "operator": self.operator, "kind": self.kind,
                 "params": self.params, "applied_at": self.applied_at,
                 "elapsed_ms": self.elapsed_ms}
         mj = json.dumps(meta, sort_keys=True).encode()
         out = io.BytesIO()
         out.write(_MAGIC + struct.pack("<II", _VERSION, len(mj)) + mj)
-        for table in (self.nodes, self.edges, self.cells):
-            tab = table.to_arrow()
+        for tab in (self.nodes.to_arrow(), self.edges.to_arrow(), self.cells.to_runs()):
             sink = pa.BufferOutputStream()
             with ipc.new_stream(sink, tab.schema) as w:
                 w.write_table(tab)
@@ -327,13 +420,14 @@ class ChangeSet:
             meta = json.loads(bytes(mv[pos:pos + mlen]))
             pos += mlen
             tables = []
-            for id_cols in (NODE_IDS, EDGE_IDS, CELL_IDS):
+            for id_cols in (NODE_IDS, EDGE_IDS, None):
                 (blen,) = struct.unpack_from("<Q", mv, pos)
                 pos += 8
                 if pos + blen > len(mv):
                     raise InputError("change set is truncated (change rows)")
                 tab = ipc.open_stream(pa.py_buffer(mv[pos:pos + blen])).read_all()
-                tables.append(ChangeTable.from_arrow(tab, id_cols))
+                tables.append(ChangeTable.from_runs(tab) if id_cols is None
+                              else ChangeTable.from_arrow(tab, id_cols))
                 pos += blen
             if pos != len(mv):
                 raise InputError(f"change set has {len(mv) - pos} trailing bytes")
@@ -428,7 +522,7 @@ def _apply_blocked(cs: ChangeSet, blocked: np.ndarray, check: bool) -> np.ndarra
     """The sorted blocked cell ids after the change set's ``blocked`` rows (merges of sorted
     arrays: blockages can hold hundreds of thousands of cells)."""
     c = cs.cells
-    sel = c.attribute == "blocked"
+    sel = c.where("blocked")
     if not sel.any():
         return blocked if _sorted(blocked) else np.sort(blocked)
     blocked = blocked if _sorted(blocked) else np.sort(blocked)
@@ -439,9 +533,14 @@ def _apply_blocked(cs: ChangeSet, blocked: np.ndarray, check: bool) -> np.ndarra
         if not np.array_equal(was, c.old[sel] != 0):
             raise InputError(f"change set {cs.seq}: blocked cells differ from the change's old "
                              "values; resync from a snapshot")
-    off = np.sort(ids[~new])
-    out = np.concatenate([blocked[~_members(blocked, off)], ids[new]])
-    out.sort()
+    off = ids[~new]
+    if not _sorted(off):
+        off = np.sort(off)
+    on = ids[new]
+    if not _sorted(on):
+        on = np.sort(on)
+    out = np.concatenate([blocked[~_members(blocked, off)] if off.size else blocked, on])
+    out.sort(kind="stable")  # two sorted runs: a linear merge
     return out[np.r_[True, out[1:] != out[:-1]]] if out.size else out
 
 
@@ -459,8 +558,8 @@ def apply_to_labels(cs: ChangeSet, node_landcover: np.ndarray, node_label: np.nd
     """Apply relabel rows in place to a planner's label arrays (cells flat, row-major)."""
     targets = {"landcover": node_landcover, "label": node_label, "grade_bin": node_grade_bin}
     for attr, arr in targets.items():
-        sel = cs.nodes.attribute == attr
+        sel = cs.nodes.where(attr)
         arr[cs.nodes.ids["node_id"][sel]] = cs.nodes.new[sel].astype(arr.dtype)
     for attr, arr in (("landcover", cell_landcover), ("label", cell_label)):
-        sel = cs.cells.attribute == attr
+        sel = cs.cells.where(attr)
         arr.reshape(-1)[cs.cells.ids["cell_id"][sel]] = cs.cells.new[sel].astype(arr.dtype)

@@ -21,14 +21,16 @@ import numpy as np
 import pyarrow as pa
 
 from .agentspec import AgentSpec
+from .changes import cell_runs, expand_runs
 from .errors import InputError, NotFoundError, ReadOnlyError, SchemaVersionError, StoreError
 from .grid import Grid
 from .hierarchy import BuildParams, Hierarchy
 from .hyperedges import agent_mask, build_hyperedges
 from .terrain import HOPHY_CLASSES, Terrain
 
-#: Schema version this library reads and writes.
-SCHEMA_VERSION = 1
+#: Schema version this library reads and writes (2: cell state and cell change rows as runs;
+#: a version-1 store is upgraded in place when opened for writing).
+SCHEMA_VERSION = 2
 LIBRARY_VERSION = "0.1.0"
 
 #: Statement types the read-only SQL interface runs.
@@ -259,9 +261,11 @@ class Store:
             " FROM gsnodes ORDER BY node_id").to_arrow_table()
 
     def blocked_cell_ids(self) -> np.ndarray:
-        tab = self._require_open().sql("SELECT cell_id FROM blocked_cells ORDER BY cell_id"
+        """Sorted int64 ids of the blocked cells."""
+        tab = self._require_open().sql("SELECT cell_lo, cell_hi FROM blocked_runs"
                                        ).to_arrow_table()
-        return tab["cell_id"].to_numpy().astype(np.int64)
+        ids, _ = expand_runs(tab["cell_lo"].to_numpy(), tab["cell_hi"].to_numpy())
+        return np.sort(ids)
 
     # -- SQL ---------------------------------------------------------------------------------
     def sql(self, query: str, params: Sequence[Any] | None = None, *, max_rows: int = 100_000,
@@ -566,7 +570,7 @@ def open_store(path: str | os.PathLike, *, write: bool = False) -> Store:
     except duckdb.Error as exc:
         raise StoreError(f"{path} is not a readable DuckDB store: {exc}") from None
     try:
-        _check_schema(con, path)
+        _check_schema(con, path, upgrade=write)
         _check_complete(con, path)
         store = Store(path, con, writable=write)
         store.map_info  # read now: a damaged file fails here, not in the middle of a command
@@ -603,7 +607,27 @@ def _check_complete(con: duckdb.DuckDBPyConnection, path: Path) -> None:
                          "rebuild it or restore a complete copy")
 
 
-def _check_schema(con: duckdb.DuckDBPyConnection, path: Path) -> None:
+def stored_schema_version(path: str | os.PathLike) -> int:
+    """The schema version a store file records (read-only; no other check)."""
+    path = Path(path)
+    if not path.is_file():
+        raise StoreError(f"store {path} does not exist; build one with `hophy build`")
+    try:
+        con = duckdb.connect(str(path), read_only=True)
+    except duckdb.Error as exc:
+        raise StoreError(f"{path} is not a readable DuckDB store: {exc}") from None
+    try:
+        v = _scalar(con, "SELECT max(version) FROM schema_version")
+    except duckdb.CatalogException:
+        raise StoreError(f"{path} is a DuckDB file but not a HOPHY store") from None
+    finally:
+        con.close()
+    if v is None:
+        raise StoreError(f"{path} has an empty schema_version table; rebuild the store")
+    return int(v)
+
+
+def _check_schema(con: duckdb.DuckDBPyConnection, path: Path, *, upgrade: bool) -> None:
     try:
         version = _scalar(con, "SELECT max(version) FROM schema_version")
     except duckdb.CatalogException:
@@ -615,10 +639,65 @@ def _check_schema(con: duckdb.DuckDBPyConnection, path: Path) -> None:
         raise SchemaVersionError(
             f"{path} uses store schema version {version}, newer than this library's "
             f"{SCHEMA_VERSION}; upgrade hophy to read it")
-    if int(version) < SCHEMA_VERSION:
+    if int(version) == 1 and upgrade:
+        _upgrade_v1(con)
+    elif int(version) == 1:
+        raise SchemaVersionError(
+            f"{path} uses store schema version 1; open it for writing once to upgrade it in "
+            f"place to version {SCHEMA_VERSION} (`hophy migrate {path}`)")
+    elif int(version) < SCHEMA_VERSION:
         raise SchemaVersionError(
             f"{path} uses store schema version {version}, older than this library's "
             f"{SCHEMA_VERSION}; rebuild it with `hophy build --overwrite`")
+
+
+def _statements(text: str) -> list[str]:
+    """The statements of a DDL file, comments removed, each stripped."""
+    lines = [ln.split("--", 1)[0] for ln in text.splitlines()]
+    return [st.strip() for st in "\n".join(lines).split(";") if st.strip()]
+
+
+def _upgrade_v1(con: duckdb.DuckDBPyConnection) -> None:
+    """Schema 1 → 2 in one transaction: per-cell ``blocked_cells`` and ``change_cells`` tables
+    become run tables with views of the same names and columns; nothing is lost."""
+    ddl = {name: _statements(text) for name, text in schema_sql()}
+    run_tables = [st for st in ddl["001_core.sql"]
+                  if st.startswith(("CREATE TABLE blocked_runs", "CREATE TABLE change_cell_runs"))]
+    views = [st for st in ddl["002_indexes.sql"]
+             if st.startswith(("CREATE VIEW blocked_cells", "CREATE VIEW change_cells"))]
+    assert len(run_tables) == 2 and len(views) == 2, "schema files lack the schema-2 objects"
+    con.execute("BEGIN TRANSACTION")
+    try:
+        for blk in run_tables:
+            con.execute(blk)
+        b = con.sql("SELECT cell_id, seq FROM blocked_cells ORDER BY seq, cell_id"
+                    ).to_arrow_table()
+        lo, hi, seq = cell_runs(b["cell_id"].to_numpy(), b["seq"].to_numpy())
+        _insert_arrow(con, "blocked_runs", pa.table({"cell_lo": lo, "cell_hi": hi, "seq": seq}))
+        c = con.sql("SELECT seq, cell_id, attribute, old_value, new_value FROM change_cells "
+                    "ORDER BY seq, attribute, cell_id").to_arrow_table()
+        attr = c["attribute"].combine_chunks().dictionary_encode()
+        lo, hi, seq, code, old, new = cell_runs(
+            c["cell_id"].to_numpy(), c["seq"].to_numpy(),
+            attr.indices.to_numpy(zero_copy_only=False),
+            c["old_value"].to_numpy(zero_copy_only=False).astype(np.float64),
+            c["new_value"].to_numpy(zero_copy_only=False).astype(np.float64))
+        names = np.array(attr.dictionary.to_pylist() or [""], dtype=object)
+        _insert_arrow(con, "change_cell_runs", pa.table({
+            "seq": seq, "cell_lo": lo, "cell_hi": hi, "attribute": pa.array(names[code],
+                                                                             type=pa.string()),
+            "old_value": old, "new_value": new}))
+        con.execute("DROP TABLE blocked_cells")
+        con.execute("DROP TABLE change_cells")
+        for blk in views:
+            con.execute(blk)
+        con.execute("INSERT INTO schema_version VALUES (?, ?, ?)",
+                    [SCHEMA_VERSION, f"hophy {LIBRARY_VERSION} (upgraded from 1)",
+                     datetime.now(timezone.utc).replace(tzinfo=None)])
+        con.execute("COMMIT")
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise
 
 
 def _read_map_info(con: duckdb.DuckDBPyConnection) -> MapInfo:

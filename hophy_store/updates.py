@@ -36,7 +36,8 @@ import numpy as np
 import pyarrow as pa
 
 from .changes import (AGENT_PREFIX, CELL_IDS, EDGE_IDS, KINDS, NODE_IDS, ChangeSet, ChangeTable,
-                      cell_changes, concat, edge_changes, node_changes)
+                      cell_changes, cell_runs, concat, edge_changes, expand_runs,
+                      node_changes)
 from .errors import InputError, NotFoundError, StoreError
 from .grid import Grid
 from .hyperedges import GRADE_BIN_LOWER_PCT
@@ -109,6 +110,14 @@ class Area:
     def cell_mask(self, grid: Grid) -> np.ndarray:
         """Bool (H, W): cells whose centre lies in the area (all touched cells for areas smaller
         than a cell).  Raises ``InputError`` when the area misses the map."""
+        (r0, c0, r1, c1), inside = self.cell_window(grid)
+        mask = np.zeros(grid.shape, dtype=bool)
+        mask[r0:r1, c0:c1] = inside
+        return mask
+
+    def cell_window(self, grid: Grid) -> tuple[tuple[int, int, int, int], np.ndarray]:
+        """``((r0, c0, r1, c1), inside)``: :meth:`cell_mask` on the window of the grid that
+        holds the area (the mask is False outside it)."""
         import shapely
 
         geom = self.in_store_crs(grid)
@@ -140,9 +149,7 @@ class Area:
             if not hit.any():
                 raise InputError("area covers no cell of the map; enlarge it or check its CRS")
             inside[rows[hit], cols[hit]] = True
-        mask = np.zeros(grid.shape, dtype=bool)
-        mask[r0:win[2], c0:win[3]] = inside
-        return mask
+        return win, inside
 
 
 def _raster_candidates(geom: Any, grid: Grid) -> tuple[tuple[int, int, int, int], np.ndarray,
@@ -380,7 +387,12 @@ def _meets(count: np.ndarray, area: np.ndarray, min_cells: int, min_fraction: fl
 
 
 def _count_per_node(node_of_cells: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """How many of ``node_of_cells`` (node ids, -1: none) fall on each node of ``ids``
+    (sorted)."""
     out = np.zeros(ids.shape, dtype=np.int64)
+    if node_of_cells.size and ids.size and node_of_cells.min() >= 0:
+        counts = np.bincount(node_of_cells, minlength=int(ids.max()) + 1)
+        return counts[ids].astype(np.int64)
     if node_of_cells.size:
         u, c = np.unique(node_of_cells, return_counts=True)
         pos = np.searchsorted(ids, u)
@@ -731,14 +743,14 @@ class _Mirror:
         out = np.empty(ids.shape, dtype=np.float64)
         for attr, arr in (("blocked", self.cell_blocked), ("landcover", self.cell_landcover),
                           ("label", self.cell_label)):
-            sel = t.attribute == attr
+            sel = t.where(attr)
             out[sel] = arr[ids[sel]]
         return out
 
     def commit(self, cs: ChangeSet) -> None:
         """Bring the mirror to the state after ``cs`` (called after its commit)."""
         n = cs.nodes
-        sel = n.attribute == "feasible"
+        sel = n.where("feasible")
         self.node_feasible[n.ids["node_id"][sel]] = n.new[sel] != 0
         e = cs.edges
         if len(e):
@@ -746,7 +758,7 @@ class _Mirror:
         c = cs.cells
         for attr, arr in (("blocked", self.cell_blocked), ("landcover", self.cell_landcover),
                           ("label", self.cell_label)):
-            s = c.attribute == attr
+            s = c.where(attr)
             arr[c.ids["cell_id"][s]] = c.new[s].astype(arr.dtype)
 
 
@@ -783,21 +795,35 @@ class _Context:
         self.seq = seq
         self._registered: list[str] = []
         self._masks: dict[int, np.ndarray] = {}
+        self._windows: dict[int, tuple[tuple[int, int, int, int], np.ndarray]] = {}
         self.new_hyperedges = False
 
     # areas
     def area_mask(self, area: Area) -> np.ndarray:
         key = id(area)
         if key not in self._masks:
-            self._masks[key] = area.cell_mask(self.mirror.grid)
+            (r0, c0, r1, c1), inside = self._area_window(area)
+            mask = np.zeros(self.mirror.grid.shape, dtype=bool)
+            mask[r0:r1, c0:c1] = inside
+            self._masks[key] = mask
         return self._masks[key]
 
+    def _area_window(self, area: Area) -> tuple[tuple[int, int, int, int], np.ndarray]:
+        key = id(area)
+        if key not in self._windows:
+            self._windows[key] = area.cell_window(self.mirror.grid)
+        return self._windows[key]
+
     def area_cells(self, area: Area | None) -> np.ndarray:
-        """Valid cell ids (int64) in the area, or every valid cell."""
+        """Valid cell ids (int64, ascending) in the area, or every valid cell."""
         valid = self.mirror.cell_valid
         if area is None:
             return np.flatnonzero(valid)
-        cells = np.flatnonzero(self.area_mask(area).reshape(-1) & valid)
+        (r0, c0, r1, c1), inside = self._area_window(area)
+        w = self.mirror.grid.width
+        inside = inside & valid.reshape(-1, w)[r0:r1, c0:c1]
+        rows, cols = np.nonzero(inside)
+        cells = (rows.astype(np.int64) + r0) * w + (cols + c0)
         if cells.size == 0:
             raise InputError("area covers only invalid (nodata) cells of the map; move it onto "
                              "the terrain")
@@ -1113,7 +1139,7 @@ def _distinct(ids: np.ndarray) -> np.ndarray:
 
 
 def _write_agent_bits(ctx: _Context, n: ChangeTable, attrs: list[str], bits: dict[str, int]) -> None:
-    sel = np.isin(n.attribute, attrs)
+    sel = n.where_any(attrs)
     ids = n.ids["node_id"][sel]
     bit = np.array([bits[a[len(AGENT_PREFIX):]] for a in n.attribute[sel]], dtype=np.uint64)
     flag = np.uint64(1) << bit
@@ -1134,7 +1160,7 @@ def _write_agent_bits(ctx: _Context, n: ChangeTable, attrs: list[str], bits: dic
 
 
 def _write_landcover_memberships(ctx: _Context, n: ChangeTable) -> None:
-    sel = n.attribute == "landcover"
+    sel = n.where("landcover")
     if not sel.any():
         return
     ids = n.ids["node_id"][sel]
@@ -1176,20 +1202,21 @@ def _move_memberships(ctx: _Context, ids: np.ndarray, he: np.ndarray, on: np.nda
 
 def _write_cells(ctx: _Context, cs: ChangeSet) -> None:
     con, c = ctx.con, cs.cells
-    sel = c.attribute == "blocked"
+    sel = c.where("blocked")
     if sel.any():
         ids = c.ids["cell_id"][sel]
         on = c.new[sel] != 0
         if (~on).any():
-            name = ctx.register({"cell_id": ids[~on]})
-            con.execute(f"DELETE FROM blocked_cells WHERE cell_id IN (SELECT cell_id FROM {name})")
+            off = ids[~on]
+            _unblock_runs(ctx, off if _ascending(off) else np.sort(off))
         if on.any():
-            name = ctx.register({"cell_id": ids[on],
-                                 "node_id": ctx.mirror.node_of_cell[ids[on]].astype(np.int32)})
-            con.execute(f"INSERT INTO blocked_cells SELECT cell_id, node_id, ? FROM {name}",
+            on_ids = ids[on]
+            lo, hi = cell_runs(on_ids if _ascending(on_ids) else np.sort(on_ids))
+            name = ctx.register({"cell_lo": lo, "cell_hi": hi})
+            con.execute(f"INSERT INTO blocked_runs SELECT cell_lo, cell_hi, ? FROM {name}",
                         [cs.seq])
     for attr in ("landcover", "label"):
-        sel = c.attribute == attr
+        sel = c.where(attr)
         if sel.any():
             name = ctx.register({"cell_id": c.ids["cell_id"][sel],
                                  "v": c.new[sel].astype(np.uint8)})
@@ -1197,10 +1224,33 @@ def _write_cells(ctx: _Context, cs: ChangeSet) -> None:
                         "WHERE layers.cell_id = c.cell_id")
 
 
+def _ascending(a: np.ndarray) -> bool:
+    return bool(a.size < 2 or (a[1:] >= a[:-1]).all())
+
+
+def _unblock_runs(ctx: _Context, off: np.ndarray) -> None:
+    """Remove the sorted cell ids ``off`` from ``blocked_runs``: the runs they cut are
+    replaced by what is left of them, each keeping its seq."""
+    con = ctx.con
+    runs = con.sql("SELECT cell_lo, cell_hi, seq FROM blocked_runs ORDER BY cell_lo"
+                   ).to_arrow_table()
+    lo, hi = runs["cell_lo"].to_numpy(), runs["cell_hi"].to_numpy()
+    hit = np.searchsorted(off, hi) > np.searchsorted(off, lo)  # some off cell in [lo, hi)
+    if not hit.any():
+        return
+    cells, run = expand_runs(lo[hit], hi[hit])
+    keep = off[np.minimum(np.searchsorted(off, cells), off.size - 1)] != cells
+    nlo, nhi, nseq = cell_runs(cells[keep], runs["seq"].to_numpy()[hit][run[keep]])
+    name = ctx.register({"cell_lo": lo[hit]})
+    con.execute(f"DELETE FROM blocked_runs WHERE cell_lo IN (SELECT cell_lo FROM {name})")
+    if nlo.size:
+        name = ctx.register({"cell_lo": nlo, "cell_hi": nhi, "seq": nseq})
+        con.execute(f"INSERT INTO blocked_runs SELECT cell_lo, cell_hi, seq FROM {name}")
+
+
 def _write_log(ctx: _Context, cs: ChangeSet, applied: datetime) -> None:
     con = ctx.con
-    for table, t in (("change_nodes", cs.nodes), ("change_edges", cs.edges),
-                     ("change_cells", cs.cells)):
+    for table, t in (("change_nodes", cs.nodes), ("change_edges", cs.edges)):
         if len(t) == 0:
             continue
         cols = {**t.ids, "attribute": t.attribute_arrow(), "old": t.old, "new": t.new}
@@ -1208,6 +1258,10 @@ def _write_log(ctx: _Context, cs: ChangeSet, applied: datetime) -> None:
         id_list = ", ".join(t.ids)
         con.execute(f"INSERT INTO {table} SELECT ?, {id_list}, attribute, old, new FROM {name}",
                     [cs.seq])
+    if len(cs.cells):
+        name = ctx.register(cs.cells.to_runs())
+        con.execute(f"INSERT INTO change_cell_runs SELECT ?, cell_lo, cell_hi, attribute, old, new"
+                    f" FROM {name}", [cs.seq])
     con.execute("INSERT INTO changelog VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 [cs.seq, applied, cs.operator, cs.kind, json.dumps(cs.params, sort_keys=True),
                  *cs.counts(), cs.elapsed_ms])
@@ -1349,14 +1403,14 @@ def changes_since(store: Store, seq: int) -> list[ChangeSet]:
                           " WHERE seq > ? AND seq > 0 ORDER BY seq", [int(seq)]).fetchall()
         tabs = {}
         for table, ids in (("change_nodes", NODE_IDS), ("change_edges", EDGE_IDS),
-                           ("change_cells", CELL_IDS)):
+                           ("change_cell_runs", {"cell_lo": np.int64, "cell_hi": np.int64})):
             id_list = ", ".join(ids)
             tabs[table] = con.sql(
                 f"SELECT seq, {id_list}, attribute, old_value AS old, new_value AS new FROM {table}"
                 f" WHERE seq > {int(seq)}").to_arrow_table()
-    split = {t: _split_by_seq(tab, ids) for (t, ids), tab in
-             zip((("change_nodes", NODE_IDS), ("change_edges", EDGE_IDS),
-                  ("change_cells", CELL_IDS)), tabs.values())}
+    split = {"change_nodes": _split_by_seq(tabs["change_nodes"], NODE_IDS),
+             "change_edges": _split_by_seq(tabs["change_edges"], EDGE_IDS),
+             "change_cells": _split_runs_by_seq(tabs["change_cell_runs"])}
     out = []
     for s, applied, operator, kind, params, elapsed in log:
         parts = [split[t].get(int(s), ChangeTable.empty(ids)) for t, ids in
@@ -1365,6 +1419,17 @@ def changes_since(store: Store, seq: int) -> list[ChangeSet]:
         out.append(ChangeSet(int(s), operator, kind, json.loads(params), _iso(applied), *parts,
                              elapsed_ms=float(elapsed)).canonical())
     return out
+
+
+def _split_runs_by_seq(tab: pa.Table) -> dict[int, ChangeTable]:
+    if tab.num_rows == 0:
+        return {}
+    order = np.argsort(tab["seq"].to_numpy(), kind="stable")
+    tab = tab.take(pa.array(order))
+    seqs = tab["seq"].to_numpy()
+    heads = np.concatenate([[0], np.flatnonzero(np.diff(seqs)) + 1, [seqs.size]])
+    return {int(seqs[a]): ChangeTable.from_runs(tab.slice(a, b - a))
+            for a, b in zip(heads[:-1], heads[1:])}
 
 
 def _split_by_seq(tab: pa.Table, ids: dict[str, type]) -> dict[int, ChangeTable]:

@@ -24,6 +24,7 @@ from hophy_store.agentspec import AgentSpec
 
 from .costs import CellInputs, CostModel
 from .kernels.bidir import fill_cell_major
+from .kernels.layers import mark_tiles_near
 
 TILE = 128
 #: Default memory for tiles of other contexts (about two contexts of an 8.6 M-cell map).
@@ -234,17 +235,17 @@ class TiledCosts:
         cells = np.asarray(cells, dtype=np.int64)
         if cells.size == 0:
             return 0
-        h, w = self.shape
-        t = self.tile
-        r, c = np.divmod(cells, w)
-        ty = np.stack([np.maximum(r - 1, 0), r, np.minimum(r + 1, h - 1)]) // t
-        tx = np.stack([np.maximum(c - 1, 0), c, np.minimum(c + 1, w - 1)]) // t
-        return self._drop((ty[:, None, :] * self.ntx + tx[None, :, :]).ravel())
+        hit = np.zeros(self.ready.size, dtype=bool)
+        mark_tiles_near(cells, self.shape[0], self.shape[1], self.tile, self.ntx, hit)
+        return self._drop_marked(hit)
 
     def _drop(self, flat_tiles: np.ndarray) -> int:
         """Mark the tiles (flat ids, repeats allowed) not ready; how many were ready."""
         hit = np.zeros(self.ready.size, dtype=bool)
         hit[flat_tiles] = True
+        return self._drop_marked(hit)
+
+    def _drop_marked(self, hit: np.ndarray) -> int:
         ready = self.ready.reshape(-1)
         was = int((ready & hit).sum())
         ready &= ~hit

@@ -156,6 +156,7 @@ class NodeRates:
         self._all_neighbourhoods = nb.astype(np.int32) if small else nb
         self._build_context(nb)
         self._build_sample_index()
+        self._build_sample_box()
         blocked = self.inputs.blocked.reshape(-1)
         self.blocked_near = (self._blocked_count(np.arange(self.n_nodes)) if blocked.any()
                              else np.zeros(self.n_nodes, dtype=np.int64))
@@ -242,12 +243,32 @@ class NodeRates:
         return unique_ids(self._sample_owner[_ranges(lo, hi)], self.n_nodes)
 
     def _owners_dense(self, cells: np.ndarray) -> np.ndarray:
-        """Owners of the samples within one cell of many ``cells``: every sample
-        neighbourhood tested against a mark of the cells (cost independent of their number)."""
-        nb = self._all_neighbourhoods
-        mark = np.zeros(self.shape[0] * self.shape[1] + 1, dtype=bool)  # [-1]: no cell
+        """Owners of the samples within one cell of many ``cells``: the neighbourhoods of the
+        nodes whose sample box meets the cells' box, tested against a mark of the cells."""
+        w = self.shape[1]
+        rows = cells // w
+        cols = cells - rows * w
+        box = self._sample_box
+        near = np.flatnonzero((box[:, 0] <= rows.max()) & (box[:, 2] >= rows.min())
+                              & (box[:, 1] <= cols.max()) & (box[:, 3] >= cols.min()))
+        if near.size == 0:
+            return near.astype(np.int64)
+        mark = np.zeros(self.shape[0] * w + 1, dtype=bool)  # [-1]: no cell
         mark[cells] = True
-        return np.flatnonzero(mark[nb].any(axis=1))
+        return near[mark[self._all_neighbourhoods[near]].any(axis=1)].astype(np.int64)
+
+    def _build_sample_box(self) -> None:
+        """Per node ``(r0, c0, r1, c1)``, inclusive: the box of its samples' neighbourhoods
+        (empty, r0 > r1, for a node without samples)."""
+        w = self.shape[1]
+        s = self.samples
+        ok = s >= 0
+        r, c = np.divmod(np.maximum(s, 0), w)
+        big = np.iinfo(np.int64).max
+        self._sample_box = np.stack([np.where(ok, r, big).min(axis=1) - 1,
+                                     np.where(ok, c, big).min(axis=1) - 1,
+                                     np.where(ok, r, -big).max(axis=1) + 1,
+                                     np.where(ok, c, -big).max(axis=1) + 1], axis=1)
 
     # -- context keys and the cache ----------------------------------------------------------------
     def keys(self, nodes: np.ndarray, friction_factor: np.ndarray) -> np.ndarray:

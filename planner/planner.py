@@ -270,7 +270,7 @@ class Planner:
         bits = {a.name: i for i, a in enumerate(snap.agents)}
         state, blocked = cs.apply_to_state(snap.state, snap.blocked_cell_ids, agent_bits=bits)
         h = snap.hierarchy
-        relabel = bool(np.isin(cs.nodes.attribute, ("landcover", "label", "grade_bin")).any())
+        relabel = bool(cs.nodes.where_any(("landcover", "label", "grade_bin")).any())
         if relabel:
             apply_to_labels(cs, h.node_landcover, h.node_label, h.node_grade_bin,
                             snap.terrain.landcover, h.label)
@@ -324,13 +324,15 @@ class Planner:
         """Apply blocked-cell rows to the blocked layer; returns the sorted flat ids of cells
         whose own inputs changed (blocked or relabelled)."""
         c = cs.cells
-        bsel = c.attribute == "blocked"
+        bsel = c.where("blocked")
         ids = c.ids["cell_id"][bsel].astype(np.int64)
         if ids.size:
             self.inputs.blocked.reshape(-1)[ids] = c.new[bsel] != 0
-        relabelled = c.ids["cell_id"][c.attribute == "landcover"].astype(np.int64)
-        cells = np.concatenate([ids, relabelled]) if relabelled.size else ids
-        cells = np.sort(cells)
+        relabelled = c.ids["cell_id"][c.where("landcover")].astype(np.int64)
+        if relabelled.size == 0 and _strictly_increasing(ids):
+            return ids  # canonical rows of one attribute: sorted and distinct already
+        cells = np.concatenate([ids, relabelled])
+        cells.sort(kind="stable")  # two sorted runs: a linear merge
         return cells[np.r_[True, cells[1:] != cells[:-1]]] if cells.size else cells
 
     # -- queries -------------------------------------------------------------------------------
@@ -569,12 +571,16 @@ def _changed_cell_count(h: Any, friction_nodes: np.ndarray, cells: np.ndarray) -
     return int(h.node_area[friction_nodes].sum()) + int((~inside).sum())
 
 
+def _strictly_increasing(a: np.ndarray) -> bool:
+    return bool(a.size < 2 or (a[1:] > a[:-1]).all())
+
+
 def _may_lower_costs(cs: "ChangeSet") -> bool:
     """True when a change set raises a friction factor, unblocks a cell or reopens a node: a
     cost may then fall below what tables built on the previous state assumed."""
     n, c = cs.nodes, cs.cells
-    fr = n.attribute == "friction_factor"
-    bl = c.attribute == "blocked"
+    fr = n.where("friction_factor")
+    bl = c.where("blocked")
     return bool((n.new[fr] > n.old[fr]).any() or (c.new[bl] < c.old[bl]).any())
 
 

@@ -121,11 +121,12 @@ CREATE TABLE agents (
     description       VARCHAR NOT NULL
 );
 
--- Cells currently blocked (the blockage operator's state).
-CREATE TABLE blocked_cells (
-    cell_id     BIGINT NOT NULL,
-    node_id     INTEGER NOT NULL,
-    seq         BIGINT NOT NULL            -- changelog seq that blocked it
+-- Cells currently blocked (the blockage operator's state), as runs of consecutive cell ids
+-- [cell_lo, cell_hi); the view blocked_cells (002_indexes.sql) lists them one per row.
+CREATE TABLE blocked_runs (
+    cell_lo     BIGINT NOT NULL,
+    cell_hi     BIGINT NOT NULL,           -- exclusive
+    seq         BIGINT NOT NULL            -- changelog seq that blocked them
 );
 
 -- One row per committed update operator; seq 0 is the build.
@@ -159,9 +160,12 @@ CREATE TABLE change_edges (
     new_value   DOUBLE
 );
 
-CREATE TABLE change_cells (
+-- Cell changes as runs of consecutive cell ids [cell_lo, cell_hi) sharing attribute, old and
+-- new value; the view change_cells (002_indexes.sql) lists them one per cell.
+CREATE TABLE change_cell_runs (
     seq         BIGINT NOT NULL,
-    cell_id     BIGINT NOT NULL,
+    cell_lo     BIGINT NOT NULL,
+    cell_hi     BIGINT NOT NULL,           -- exclusive
     attribute   VARCHAR NOT NULL,
     old_value   DOUBLE,
     new_value   DOUBLE

@@ -8,3 +8,14 @@ CREATE INDEX memberships_hyperedge ON memberships (hyperedge_id);
 CREATE VIEW gsnodes_named AS
 SELECT n.*, c.name AS landcover_name
 FROM gsnodes n JOIN landcover_classes c USING (landcover);
+
+-- One row per blocked cell, with its GSNode (blocked_runs holds the state).
+CREATE VIEW blocked_cells AS
+SELECT b.cell_id, l.gsnode_id AS node_id, b.seq
+FROM (SELECT unnest(range(cell_lo, cell_hi)) AS cell_id, seq FROM blocked_runs) b
+JOIN layers l ON l.cell_id = b.cell_id;
+
+-- One row per changed cell (change_cell_runs holds the rows).
+CREATE VIEW change_cells AS
+SELECT seq, unnest(range(cell_lo, cell_hi)) AS cell_id, attribute, old_value, new_value
+FROM change_cell_runs;

@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from shapely.geometry import box
 
-from hophy_store.changes import (ChangeSet, apply_to_labels, cell_changes, concat,
-                                 distinct_count, edge_changes, node_changes, NODE_IDS)
+from hophy_store.changes import (ChangeSet, ChangeTable, apply_to_labels, cell_changes,
+                                 cell_runs, concat, distinct_count, edge_changes, expand_runs,
+                                 node_changes, NODE_IDS)
 from hophy_store.errors import InputError
 from hophy_store.snapshot import NodeState, from_store
 from hophy_store.store import open_store
@@ -54,7 +55,7 @@ def test_bytes_round_trip_and_malformed_input():
     empty = ChangeSet(9, "clear", "feasibility", {}, "t")
     assert ChangeSet.from_bytes(empty.to_bytes()) == empty
     for bad in (b"", b"nonsense", data[:20], data[:-3], data + b"x",
-                b"HOPHYCHG" + b"\x02\x00\x00\x00" + data[12:]):
+                b"HOPHYCHG" + b"\x03\x00\x00\x00" + data[12:]):
         with pytest.raises(InputError):
             ChangeSet.from_bytes(bad)
 
@@ -145,3 +146,53 @@ def test_weather_rows_apply_to_many_nodes_at_once():
     assert state.weather == ["dry"] * n  # the input is not modified
     with pytest.raises(InputError, match="out of step"):
         cs.apply_to_state(new, np.zeros(0, np.int64))
+
+
+@settings(max_examples=120, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 60), st.sampled_from(["blocked", "label", "landcover"]),
+                          st.sampled_from([0.0, 1.0, 3.0, float("nan")]),
+                          st.sampled_from([0.0, 1.0, 7.0])), max_size=80, unique_by=lambda r: r[:2]))
+def test_cell_runs_round_trip_against_rows(rows):
+    """Run encoding of canonical cell rows decodes to the same rows, and no two neighbouring
+    runs could have been one (every run is maximal)."""
+    t = cell_changes(np.array([r[0] for r in rows], dtype=np.int64),
+                     np.array([r[1] for r in rows], dtype=str) if rows else "blocked",
+                     [r[2] for r in rows], [r[3] for r in rows]).canonical(("blocked", "landcover",
+                                                                           "label"))
+    runs = t.to_runs()
+    assert ChangeTable.from_runs(runs).equals(t)
+    lo, hi = runs["cell_lo"].to_numpy(), runs["cell_hi"].to_numpy()
+    assert (hi > lo).all() and int((hi - lo).sum()) == len(t)
+    attr = np.asarray(runs["attribute"].to_pylist(), dtype=object)
+    old, new = runs["old"].to_numpy(), runs["new"].to_numpy()
+    same = ((hi[:-1] == lo[1:]) & (attr[:-1] == attr[1:])
+            & ((old[:-1] == old[1:]) | (np.isnan(old[:-1]) & np.isnan(old[1:])))
+            & (new[:-1] == new[1:]))
+    assert not same.any()
+
+
+def test_expand_runs_and_cell_runs_invert_each_other():
+    ids = np.array([3, 4, 5, 9, 10, 11, 12, 40], dtype=np.int64)
+    seq = np.array([1, 1, 2, 2, 2, 2, 2, 5])
+    lo, hi, s = cell_runs(ids, seq)
+    assert lo.tolist() == [3, 5, 9, 40] and hi.tolist() == [5, 6, 13, 41]
+    assert s.tolist() == [1, 2, 2, 5]
+    back, run = expand_runs(lo, hi)
+    assert np.array_equal(back, ids) and np.array_equal(s[run], seq)
+    with pytest.raises(InputError, match="non-empty"):
+        expand_runs(np.array([4]), np.array([4]))
+
+
+def test_wire_encoding_of_a_blockage_is_small(tmp_path, gardiner_store_path):
+    path = tmp_path / "g.duckdb"
+    shutil.copy(gardiner_store_path, path)
+    with open_store(path, write=True) as s:
+        x0, y0, x1, y1 = s.grid.bounds()
+        cs = Updater(s).apply(Block(box(x0 + 0.2 * (x1 - x0), y0 + 0.2 * (y1 - y0),
+                                        x0 + 0.6 * (x1 - x0), y0 + 0.6 * (y1 - y0))))
+    assert len(cs.cells) > 10_000
+    data = cs.to_bytes()
+    no_cells = ChangeSet(cs.seq, cs.operator, cs.kind, cs.params, cs.applied_at, cs.nodes,
+                         cs.edges, elapsed_ms=cs.elapsed_ms).to_bytes()
+    assert len(data) - len(no_cells) < len(cs.cells) / 4  # runs: well under a byte per cell
+    assert ChangeSet.from_bytes(data) == cs

@@ -220,3 +220,31 @@ def test_node_corridor_matches_brute_force():
     np.testing.assert_array_equal(mask, d2 <= 9)
     empty_bbox, empty = C.node_corridor(node_of_cell, np.array([99]), 3.0)
     assert empty_bbox == (0, 0, 0, 0) and empty.size == 0
+
+
+def _tiles_near_reference(cells, h, w, t, ntx, nty):
+    r, c = np.divmod(cells, w)
+    ref = np.zeros(ntx * nty, dtype=bool)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            rr = np.clip(r + dr, 0, h - 1)
+            cc = np.clip(c + dc, 0, w - 1)
+            ref[(rr // t) * ntx + cc // t] = True
+    return ref
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_mark_tiles_near_matches_a_dilation(seed):
+    """Tiles within one cell of the cells, against a brute-force 3 x 3 dilation; sorted runs
+    (the fast path along rows), shuffled ids and tiles of one cell."""
+    from planner.kernels.layers import mark_tiles_near
+
+    rng = np.random.default_rng(seed)
+    for _ in range(60):
+        h, w, t = (int(rng.integers(1, 40)), int(rng.integers(1, 40)), int(rng.integers(1, 9)))
+        ntx, nty = (w + t - 1) // t, (h + t - 1) // t
+        cells = np.sort(rng.choice(h * w, int(rng.integers(0, h * w + 1)), replace=False))
+        for ids in (cells, rng.permutation(cells)):
+            hit = np.zeros(ntx * nty, dtype=bool)
+            mark_tiles_near(ids.astype(np.int64), h, w, t, ntx, hit)
+            assert np.array_equal(hit, _tiles_near_reference(ids, h, w, t, ntx, nty))

@@ -172,6 +172,32 @@ def test_tile_invalidation_matches_a_dilated_mask(store_copy):
         assert dropped == int(expect.sum())
 
 
+def test_rates_touched_by_cells_match_a_scan_of_every_sample(store_copy):
+    """The nodes whose sampled moves read a changed cell, by both lookups (a few cells: binary
+    search; many: the box prefilter and a mark), against a scan of every sample
+    neighbourhood."""
+    from agents.costmodel import MLPCostModel
+    from planner import Planner
+
+    p = Planner(store_copy, MLPCostModel(), "jackal", landmarks=None)
+    rates = p.abstract.rates
+    nb = rates._all_neighbourhoods
+    rng = np.random.default_rng(3)
+    h, w = p.grid.shape
+    for k in (1, 7, 300, 5000, 40000):
+        if k < 1000:
+            cells = np.sort(rng.choice(h * w, k, replace=False))
+        else:  # a block of rows, as a blockage gives
+            r0 = int(rng.integers(0, h - k // w - 1))
+            cells = np.arange(r0 * w, r0 * w + k)
+        mark = np.zeros(h * w + 1, dtype=bool)
+        mark[cells] = True
+        want = np.flatnonzero(mark[nb].any(axis=1))
+        assert np.array_equal(rates._owners_sparse(cells), want), k
+        assert np.array_equal(rates._owners_dense(cells), want), k
+        assert np.array_equal(rates.affected_by_cells(cells), want), k
+
+
 @settings(max_examples=60, deadline=None)
 @given(hst.lists(hst.lists(hst.one_of(hst.floats(-1e6, 1e6), hst.just(float("inf")),
                                    hst.just(float("nan"))), min_size=1, max_size=9),

@@ -12,7 +12,7 @@ from hophy_store.errors import (InputError, ReadOnlyError, SchemaVersionError, S
 from hophy_store.grid import Grid
 from hophy_store.hyperedges import GRADE_BIN_LOWER_PCT
 from hophy_store.snapshot import Snapshot, from_store
-from hophy_store.store import SCHEMA_VERSION, create_store, open_store
+from hophy_store.store import SCHEMA_VERSION, create_store, open_store, stored_schema_version
 from hophy_store.terrain import HOPHY_CLASSES
 
 
@@ -185,6 +185,59 @@ def test_newer_schema_version_refused(tmp_path, gardiner_store_path):
     con.close()
     with pytest.raises(SchemaVersionError, match="newer"):
         open_store(path)
+
+
+def _as_schema_1(path) -> None:
+    """Rewrite a store the way schema 1 laid out its cell tables (one row per cell)."""
+    con = duckdb.connect(str(path))
+    con.execute("CREATE TABLE b1 AS SELECT cell_id, node_id, seq FROM blocked_cells")
+    con.execute("CREATE TABLE c1 AS SELECT seq, cell_id, attribute, old_value, new_value "
+                "FROM change_cells")
+    con.execute("DROP VIEW blocked_cells")
+    con.execute("DROP VIEW change_cells")
+    con.execute("DROP TABLE blocked_runs")
+    con.execute("DROP TABLE change_cell_runs")
+    con.execute("ALTER TABLE b1 RENAME TO blocked_cells")
+    con.execute("ALTER TABLE c1 RENAME TO change_cells")
+    con.execute("DELETE FROM schema_version")
+    con.execute("INSERT INTO schema_version VALUES (1, 'hophy 0.1.0', now()::TIMESTAMP)")
+    con.close()
+
+
+def test_schema_1_store_is_upgraded_in_place_losing_nothing(tmp_path, gardiner_store_path):
+    from click.testing import CliRunner
+    from shapely.geometry import box
+
+    from agents.cli import main
+    from hophy_store.updates import Block, Clear, Relabel, Updater, changes_since
+
+    path = tmp_path / "old.duckdb"
+    shutil.copy(gardiner_store_path, path)
+    with open_store(path, write=True) as s:
+        up = Updater(s)
+        x0, y0, x1, y1 = s.grid.bounds()
+        w, h = x1 - x0, y1 - y0
+        up.apply(Block(box(x0 + 0.1 * w, y0 + 0.1 * h, x0 + 0.5 * w, y0 + 0.5 * h)))
+        up.apply(Relabel("barren", area=box(x0 + 0.4 * w, y0 + 0.2 * h, x0 + 0.6 * w, y0 + 0.3 * h)))
+        up.apply(Clear("block", area=box(x0 + 0.2 * w, y0 + 0.2 * h, x0 + 0.3 * w, y0 + 0.6 * h)))
+        want_log = changes_since(s, 0)
+        want_blocked = s.blocked_cell_ids()
+        want_view = s.con.execute("SELECT * FROM blocked_cells ORDER BY cell_id").fetchall()
+    assert len(want_blocked) > 1000
+    _as_schema_1(path)
+    assert stored_schema_version(path) == 1
+    with pytest.raises(SchemaVersionError, match="hophy migrate"):
+        open_store(path)
+    res = CliRunner().invoke(main, ["migrate", str(path), "--json"])
+    assert res.exit_code == 0, res.output
+    assert '"from": 1' in res.output and f'"to": {SCHEMA_VERSION}' in res.output
+    assert stored_schema_version(path) == SCHEMA_VERSION
+    with open_store(path) as s:
+        assert changes_since(s, 0) == want_log
+        assert np.array_equal(s.blocked_cell_ids(), want_blocked)
+        assert s.con.execute("SELECT * FROM blocked_cells ORDER BY cell_id").fetchall() == want_view
+    res = CliRunner().invoke(main, ["migrate", str(path)])
+    assert res.exit_code == 0 and "already at schema" in res.output
 
 
 def test_store_opens_read_only_by_default(gardiner_store_path):

@@ -17,7 +17,7 @@ from hophy_store.errors import InputError, NotFoundError, ReadOnlyError, StoreEr
 from hophy_store.store import open_store
 from hophy_store.terrain import CLASS_CODE, HOPHY_CLASSES
 from hophy_store.updates import (Block, Clear, Inverse, Rain, Relabel, SetAgentFeasibility,
-                                 Updater)
+                                 Updater, changes_since)
 from hophy_store.weather import RAIN_FRICTION_REDUCTION
 
 
@@ -256,6 +256,56 @@ def test_clear_in_area_only_touches_that_area(store, up):
     up.apply(Clear("block", area=a2))
     up.apply(Clear("rain", area=a2))
     assert_same_state(read_state(store), keep)
+
+
+def blocked_run_rows(s) -> np.ndarray:
+    return np.array(s.con.execute("SELECT cell_lo, cell_hi, seq FROM blocked_runs "
+                                  "ORDER BY cell_lo").fetchall(), dtype=np.int64).reshape(-1, 3)
+
+
+def test_blocked_runs_keep_each_cells_seq_through_partial_clears(store, up, gardiner_grid):
+    """The run table against a per-cell reference: overlapping blocks at two seqs, then a clear
+    of an area cutting across both; runs stay disjoint and non-empty, each cell keeps the seq
+    that blocked it."""
+    n = gardiner_grid.height * gardiner_grid.width
+    ref = np.zeros(n, dtype=np.int64)  # 0: not blocked, else the seq that blocked it
+    for frac in ((0.1, 0.1, 0.5, 0.5), (0.3, 0.3, 0.7, 0.7)):
+        cs = up.apply(Block(an_area(store, frac)))
+        on = cs.cells.ids["cell_id"][cs.cells.new == 1]
+        assert (ref[on] == 0).all()  # a block changes only cells not blocked before
+        ref[on] = cs.seq
+    cs = up.apply(Clear("block", area=an_area(store, (0.2, 0.4, 0.6, 0.45))))
+    assert len(cs.cells) > 0
+    ref[cs.cells.ids["cell_id"]] = 0
+    runs = blocked_run_rows(store)
+    assert (runs[:, 1] > runs[:, 0]).all() and (runs[1:, 0] >= runs[:-1, 1]).all()
+    got = np.zeros(n, dtype=np.int64)
+    for lo, hi, seq in runs:
+        got[lo:hi] = seq
+    assert np.array_equal(got, ref)
+    view = store.con.execute("SELECT cell_id, node_id, seq FROM blocked_cells ORDER BY cell_id"
+                             ).fetchnumpy()
+    assert np.array_equal(view["cell_id"], np.flatnonzero(ref))
+    assert np.array_equal(view["seq"], ref[ref > 0])
+    assert np.array_equal(view["node_id"], up._mirror.node_of_cell[np.flatnonzero(ref)])
+    assert np.array_equal(store.blocked_cell_ids(), np.flatnonzero(ref))
+
+
+def test_cell_changes_are_stored_as_runs_and_read_back_exactly(store, up):
+    css = [up.apply(Block(an_area(store, (0.1, 0.1, 0.5, 0.5)))),
+           up.apply(Relabel("barren", area=an_area(store, (0.4, 0.2, 0.6, 0.3)))),
+           up.apply(Clear("block", area=an_area(store, (0.2, 0.2, 0.3, 0.6))))]
+    n_cells = sum(len(cs.cells) for cs in css)
+    n_runs = store.con.execute("SELECT count(*) FROM change_cell_runs").fetchall()[0][0]
+    assert 0 < n_runs < n_cells / 10  # polygons make long runs
+    assert changes_since(store, 0) == css
+    rows = store.con.execute("SELECT seq, cell_id, attribute, old_value, new_value FROM "
+                             "change_cells ORDER BY seq, attribute, cell_id").fetchall()
+    want = sorted(((cs.seq, int(i), str(a), float(o), float(n)) for cs in css
+                   for i, a, o, n in zip(cs.cells.ids["cell_id"], cs.cells.attribute,
+                                         cs.cells.old, cs.cells.new)),
+                  key=lambda r: (r[0], r[2], r[1]))
+    assert [tuple(r) for r in rows] == want
 
 
 # -- inverses, commutation, relabel, agents ---------------------------------------------------

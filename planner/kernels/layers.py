@@ -33,3 +33,46 @@ def _fill_serial(values, node_of_cell, out, lo, hi, missing):
     for i in range(lo, hi):
         k = node_of_cell[i]
         out[i] = values[k] if k >= 0 else missing
+
+
+@nb.njit(cache=True)
+def mark_tiles_near(cells, h, w, tile, ntx, hit):
+    """``hit[ty * ntx + tx] = True`` for every tile holding a cell within one cell (8-way) of a
+    flat cell id in ``cells``.  Consecutive ids step along a row without divisions (blockages
+    and relabels come as long runs)."""
+    r = -1
+    c = 0
+    tr = 0
+    ir = 0
+    tc = 0
+    ic = 0
+    prev = -2
+    for i in range(cells.shape[0]):
+        v = cells[i]
+        if v == prev + 1 and c + 1 < w:
+            c += 1
+            ic += 1
+            if ic == tile:
+                ic = 0
+                tc += 1
+        else:
+            r = v // w
+            c = v - r * w
+            tr = r // tile
+            ir = r - tr * tile
+            tc = c // tile
+            ic = c - tc * tile
+        prev = v
+        if 0 < ir < tile - 1 and 0 < ic < tile - 1:  # the 3 x 3 block stays in one tile
+            hit[tr * ntx + tc] = True
+            continue
+        for ty in range(max(r - 1, 0) // tile, min(r + 1, h - 1) // tile + 1):
+            for tx in range(max(c - 1, 0) // tile, min(c + 1, w - 1) // tile + 1):
+                hit[ty * ntx + tx] = True
+
+
+@nb.njit(cache=True)
+def set_cells(layer, cells, values):
+    """``layer[cells[i]] = values[i]`` (a scatter without numpy's fancy-index temporaries)."""
+    for i in range(cells.shape[0]):
+        layer[cells[i]] = values[i]
