@@ -143,6 +143,18 @@ class TiledCosts:
                 self._compute(ty, tx, key)
         return len(todo)
 
+    def restore_seen(self, limit: int) -> int:
+        """Bring back, without scoring, the not-ready tiles whose inputs' context was seen
+        before, when at most ``limit`` tiles are not ready (a local change such as a
+        blockage undone and applied again); returns how many were brought back."""
+        todo = np.argwhere(~self.ready)
+        if len(todo) == 0 or len(todo) > limit:
+            return 0
+        before = self.tiles_reused
+        for ty, tx in todo:
+            self._reuse(int(ty), int(tx))
+        return self.tiles_reused - before
+
     def _compute_strip(self, ty: int, tx0: int, tx1: int,
                        keys: dict[tuple[int, int], bytes]) -> None:
         t = self.tile

@@ -60,6 +60,7 @@ class PlannerConfig:
     # (equal expansions on every benchmark pair), so once the tiles are scored the mask only costs
     grid_search_fraction_alt: float = 0.0
     context_tables: int = 2  # refreshed landmark table sets kept per context (LRU; 0: none)
+    restore_tiles: int = 64  # at most this many dropped cost tiles are restored eagerly
     # whole-grid queries with landmark tables search from both ends at once, the backward
     # side on a second thread (exact; about 42 + 64 bytes per cell more memory; only when the
     # process may use two cores or more)
@@ -72,6 +73,8 @@ class PlannerConfig:
             raise InputError(f"widen_factor must be > 1, got {self.widen_factor}")
         if self.landmarks < 0:
             raise InputError(f"landmarks must be >= 0, got {self.landmarks}")
+        if self.restore_tiles < 0:
+            raise InputError(f"restore_tiles must be >= 0, got {self.restore_tiles}")
         if self.context_tables < 0:
             raise InputError(f"context_tables must be >= 0, got {self.context_tables}")
         if not 0.0 < self.grid_search_fraction:
@@ -281,6 +284,10 @@ class Planner:
         cells = self._write_cells(cs)
         dropped = (self.costs.invalidate_nodes(h.node_of_cell, fnodes)
                    + self.costs.invalidate_cells(cells))
+        if dropped:
+            # a local change in a context seen before: its tiles come back as copies now, so
+            # the next queries may search the whole grid instead of corridors
+            self.costs.restore_seen(self.config.restore_tiles)
         rate_nodes = self.abstract.mark_changed(fnodes, cells, relabel=relabel)
         self.abstract.refresh()
         n_cells = _changed_cell_count(h, fnodes, cells)

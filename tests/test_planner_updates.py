@@ -341,8 +341,8 @@ def test_cost_tiles_of_a_context_seen_before_are_reused(store_copy):
     with open_store(store_copy, write=True) as st:
         up = Updater(st)
         for op in ops:
+            before = p.costs.tiles_reused  # apply may bring tiles back already (local changes)
             p.apply(up.apply(op))
-            before = p.costs.tiles_reused
             p.costs.ensure_all()
             reused.append(p.costs.tiles_reused - before)
             fresh = TiledCosts(p.inputs, model, p.agent)
@@ -359,6 +359,49 @@ def test_cost_tiles_of_a_context_seen_before_are_reused(store_copy):
     q.costs.invalidate_cells(np.array([h // 2 * w + w // 2]))
     q.costs.ensure_all()
     assert q.costs.tiles_reused >= 1  # same inputs: its own values were still right
+
+
+def test_a_blockage_seen_before_restores_its_tiles_at_apply(store_copy):
+    """Blocking an area again (a context seen before) brings the dropped cost tiles back
+    inside ``apply``: every tile is ready, so the next query searches the whole grid
+    bidirectionally, with the same cost as a planner built fresh at that seq; with
+    ``restore_tiles=0`` the tiles wait for the queries."""
+    from agents.costmodel import MLPCostModel
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Clear, Updater
+    from planner import Planner, PlannerConfig
+    from planner.planner import _usable_cores
+
+    model = MLPCostModel()
+    h, w = (400, 400)
+    for restore in (64, 0):
+        p = Planner(store_copy, model, "jackal", landmarks=None,
+                    config=PlannerConfig(restore_tiles=restore))
+        p.build_landmarks(4)
+        h, w = p.grid.shape
+        block = Block(area=_area(p.grid, h // 3, w // 3, h // 3 + 30, w // 3 + 30))
+        p.costs.ensure_all()
+        with open_store(store_copy, write=True) as st:
+            up = Updater(st)
+            p.apply(up.apply(block))
+            assert not p.costs.ready.all()  # a new context: its tiles are scored on demand
+            p.costs.ensure_all()
+            p.apply(up.apply(Clear("block")))
+            p.costs.ensure_all()
+            before = p.costs.tiles_reused
+            p.apply(up.apply(block))
+            assert p.costs.ready.all() == (restore > 0)
+            assert (p.costs.tiles_reused > before) == (restore > 0)
+        s, g = (h // 3 - 5, w // 3 - 5), (h // 3 + 35, w // 3 + 35)
+        q = p.query(s, g)
+        fresh = Planner(store_copy, model, "jackal", landmarks=None)
+        ref = fresh.query(s, g, method="astar")
+        assert q.status == "EXACT" and abs(q.cost - ref.cost) <= 1e-9 * ref.cost
+        if restore and _usable_cores() >= 2:
+            assert q.stats["search"] == "bidirectional"
+        p.close()
+        with open_store(store_copy, write=True) as st:
+            Updater(st).apply(Clear("block"))
 
 
 def test_bidirectional_queries_stay_exact_as_the_planner_follows_updates(store_copy):
