@@ -195,7 +195,9 @@ class ChangeTable:
         runs = cls.from_arrow(tab.rename_columns(
             ["cell_id" if c == "cell_lo" else c for c in tab.column_names]), CELL_IDS)
         ids, run = expand_runs(runs.ids["cell_id"], tab["cell_hi"].to_numpy())
-        return cls({"cell_id": ids}, runs.attribute[run], runs.old[run], runs.new[run])
+        one = len(runs) > 0 and (runs.attribute == runs.attribute[0]).all()
+        attr = np.broadcast_to(runs.attribute[:1], (ids.size,)) if one else runs.attribute[run]
+        return cls({"cell_id": ids}, attr, runs.old[run], runs.new[run])
 
     def to_arrow(self) -> pa.Table:
         cols: dict[str, Any] = dict(self.ids)
