@@ -159,11 +159,6 @@ class ChangeTable:
                 mask[idx] = True
         return mask
 
-    def rows(self, attribute: str) -> np.ndarray:
-        """Row indices (ascending) of ``attribute``'s rows."""
-        got = [idx for attr, idx in self.groups() if attr == attribute]
-        return got[0] if len(got) == 1 else np.zeros(0, dtype=np.int64)
-
     def where_any(self, attributes: tuple[str, ...] | list[str]) -> np.ndarray:
         """Bool mask of the rows for any of ``attributes``."""
         mask = np.zeros(len(self), dtype=bool)

@@ -110,10 +110,7 @@ class Area:
     def cell_mask(self, grid: Grid) -> np.ndarray:
         """Bool (H, W): cells whose centre lies in the area (all touched cells for areas smaller
         than a cell).  Raises ``InputError`` when the area misses the map."""
-        (r0, c0, r1, c1), inside = self.cell_window(grid)
-        mask = np.zeros(grid.shape, dtype=bool)
-        mask[r0:r1, c0:c1] = inside
-        return mask
+        return _full_mask(grid.shape, *self.cell_window(grid))
 
     def cell_window(self, grid: Grid) -> tuple[tuple[int, int, int, int], np.ndarray]:
         """``((r0, c0, r1, c1), inside)``: :meth:`cell_mask` on the window of the grid that
@@ -150,6 +147,14 @@ class Area:
                 raise InputError("area covers no cell of the map; enlarge it or check its CRS")
             inside[rows[hit], cols[hit]] = True
         return win, inside
+
+
+def _full_mask(shape: tuple[int, int], win: tuple[int, int, int, int],
+               inside: np.ndarray) -> np.ndarray:
+    """A window's mask placed on a grid of ``shape`` (False outside the window)."""
+    mask = np.zeros(shape, dtype=bool)
+    mask[win[0]:win[2], win[1]:win[3]] = inside
+    return mask
 
 
 def _raster_candidates(geom: Any, grid: Grid) -> tuple[tuple[int, int, int, int], np.ndarray,
@@ -802,10 +807,7 @@ class _Context:
     def area_mask(self, area: Area) -> np.ndarray:
         key = id(area)
         if key not in self._masks:
-            (r0, c0, r1, c1), inside = self._area_window(area)
-            mask = np.zeros(self.mirror.grid.shape, dtype=bool)
-            mask[r0:r1, c0:c1] = inside
-            self._masks[key] = mask
+            self._masks[key] = _full_mask(self.mirror.grid.shape, *self._area_window(area))
         return self._masks[key]
 
     def _area_window(self, area: Area) -> tuple[tuple[int, int, int, int], np.ndarray]:

@@ -70,9 +70,3 @@ def mark_tiles_near(cells, h, w, tile, ntx, hit):
             for tx in range(max(c - 1, 0) // tile, min(c + 1, w - 1) // tile + 1):
                 hit[ty * ntx + tx] = True
 
-
-@nb.njit(cache=True)
-def set_cells(layer, cells, values):
-    """``layer[cells[i]] = values[i]`` (a scatter without numpy's fancy-index temporaries)."""
-    for i in range(cells.shape[0]):
-        layer[cells[i]] = values[i]
