@@ -65,7 +65,7 @@ def _log(quiet: bool) -> Callable[[str], None]:
 @click.option("--store", "store_path", required=True, type=click.Path(dir_okay=False),
               help="Output store file (.duckdb).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing store file.")
-@click.option("--landmarks", "n_landmarks", default=16, show_default=True,
+@click.option("--landmarks", "n_landmarks", default=32, show_default=True,
               help="ALT landmark tables per agent (0: none; queries then use a weaker bound).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", is_flag=True, help="No progress output.")
@@ -152,7 +152,7 @@ def _prepare(store: str, agents: list[str] | None, n: int, *, progress: bool
 @main.command()
 @click.argument("store", type=click.Path(dir_okay=False))
 @click.option("--agent", "agents", multiple=True, help="Agent(s) to prepare (default: all).")
-@click.option("--landmarks", "n_landmarks", default=16, show_default=True,
+@click.option("--landmarks", "n_landmarks", default=32, show_default=True,
               help="Landmarks per agent.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, as_json: bool) -> None:

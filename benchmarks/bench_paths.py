@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=90)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--agent", default="jackal")
-    ap.add_argument("--landmarks", type=int, default=16)
+    ap.add_argument("--landmarks", type=int, default=32)
     ap.add_argument("--cache", default=str(ROOT / "results" / "stores"),
                     help="folder for the stores built for the benchmark")
     ap.add_argument("--out", default=str(ROOT / "results" / "paths.json"))

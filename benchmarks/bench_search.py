@@ -177,7 +177,8 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
     exact = {p: r.cost for p, r in {**oct_c, **oct_s}.items()}
 
     t0, c0 = time.perf_counter(), time.process_time()
-    lm = Landmarks.build(costs, shape, n_landmarks, threads=2, progress=False)
+    lm = Landmarks.build(costs, shape, n_landmarks, placement="border", threads=2,
+                         progress=False)
     alt_build_s = time.perf_counter() - t0
     alt_build_cpu_s = time.process_time() - c0
     print(f"  ALT {n_landmarks} border landmarks: build {alt_build_s:.1f} s, "

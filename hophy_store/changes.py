@@ -76,6 +76,7 @@ class ChangeTable:
     new: np.ndarray  # float64 (M,)
     #: (attribute, row indices) per attribute, computed once (tables are immutable)
     _groups: list[tuple[str, np.ndarray]] | None = field(default=None, repr=False, compare=False)
+    _runs: pa.Table | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def empty(cls, id_cols: dict[str, type]) -> "ChangeTable":
@@ -159,6 +160,19 @@ class ChangeTable:
                 mask[idx] = True
         return mask
 
+    def part(self, attribute: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(first id column, old, new)`` of ``attribute``'s rows: views when the rows are
+        contiguous (always in canonical order), copies otherwise."""
+        for attr, idx in self.groups():
+            if attr == attribute:
+                ids = next(iter(self.ids.values()))
+                if idx.size and idx[-1] - idx[0] + 1 == idx.size:
+                    sl = slice(int(idx[0]), int(idx[-1]) + 1)
+                    return ids[sl], self.old[sl], self.new[sl]
+                return ids[idx], self.old[idx], self.new[idx]
+        first = next(iter(self.ids.values()))
+        return first[:0], self.old[:0], self.new[:0]
+
     def where_any(self, attributes: tuple[str, ...] | list[str]) -> np.ndarray:
         """Bool mask of the rows for any of ``attributes``."""
         mask = np.zeros(len(self), dtype=bool)
@@ -172,6 +186,11 @@ class ChangeTable:
         ``old``, ``new`` (a blockage of a polygon is a few runs per raster row)."""
         if list(self.ids) != ["cell_id"]:
             raise InputError(f"only cell change tables encode as runs, not {list(self.ids)}")
+        if self._runs is None:
+            object.__setattr__(self, "_runs", self._encode_runs())
+        return self._runs  # type: ignore[return-value]
+
+    def _encode_runs(self) -> pa.Table:
         codes = self.attribute_arrow()
         lo, hi, code, old, new = cell_runs(self.ids["cell_id"],
                                            codes.indices.to_numpy(zero_copy_only=False),
@@ -193,6 +212,25 @@ class ChangeTable:
         one = len(runs) > 0 and (runs.attribute == runs.attribute[0]).all()
         attr = np.broadcast_to(runs.attribute[:1], (ids.size,)) if one else runs.attribute[run]
         return cls({"cell_id": ids}, attr, runs.old[run], runs.new[run])
+
+    def assign_cells(self, attribute: str, layer: np.ndarray) -> None:
+        """Write the new values of ``attribute``'s cell rows into the flat ``layer`` in place,
+        run by run when the rows form long runs (a blockage), cell by cell otherwise."""
+        sel = self.where(attribute)
+        if not sel.any():
+            return
+        runs = self.to_runs()
+        attr = runs["attribute"].combine_chunks()
+        names = attr.dictionary.to_pylist()
+        mine = attr.indices.to_numpy(zero_copy_only=False) == names.index(attribute)
+        if 16 * int(mine.sum()) <= int(sel.sum()):
+            lo = runs["cell_lo"].to_numpy()[mine]
+            hi = runs["cell_hi"].to_numpy()[mine]
+            new = runs["new"].to_numpy()[mine].astype(layer.dtype)
+            for a, b, v in zip(lo.tolist(), hi.tolist(), new):
+                layer[a:b] = v
+        else:
+            layer[self.ids["cell_id"][sel]] = self.new[sel].astype(layer.dtype)
 
     def to_arrow(self) -> pa.Table:
         cols: dict[str, Any] = dict(self.ids)
@@ -370,7 +408,11 @@ class ChangeSet:
         n = distinct_count(self.nodes.ids["node_id"])
         e = distinct_count(self.edges.ids["src"].astype(np.int64) * (1 << 32)
                            + self.edges.ids["dst"].astype(np.int64))
-        c = distinct_count(self.cells.ids["cell_id"])
+        cells = self.cells.ids["cell_id"]
+        if len(self.cells.groups()) == 1 and (cells.size < 2 or (cells[1:] > cells[:-1]).all()):
+            c = int(cells.size)  # one attribute, ids increasing: all distinct
+        else:
+            c = distinct_count(cells)
         return n, e, c
 
     def summary(self) -> dict[str, Any]:
@@ -518,18 +560,19 @@ def _agent_bit(attr: str, bits: Mapping[str, int]) -> int:
 def _apply_blocked(cs: ChangeSet, blocked: np.ndarray, check: bool) -> np.ndarray:
     """The sorted blocked cell ids after the change set's ``blocked`` rows (merges of sorted
     arrays: blockages can hold hundreds of thousands of cells)."""
-    c = cs.cells
-    sel = c.where("blocked")
-    if not sel.any():
-        return blocked if _sorted(blocked) else np.sort(blocked)
+    ids, old, new_v = cs.cells.part("blocked")
     blocked = blocked if _sorted(blocked) else np.sort(blocked)
-    ids = c.ids["cell_id"][sel].astype(np.int64)
-    new = c.new[sel] != 0
+    if ids.size == 0:
+        return blocked
+    ids = ids.astype(np.int64, copy=False)
+    new = new_v != 0
     if check:
         was = _members(ids, blocked)
-        if not np.array_equal(was, c.old[sel] != 0):
+        if not np.array_equal(was, old != 0):
             raise InputError(f"change set {cs.seq}: blocked cells differ from the change's old "
                              "values; resync from a snapshot")
+    if blocked.size == 0 and new.all() and (ids.size < 2 or (ids[1:] > ids[:-1]).all()):
+        return ids.copy()  # a first blockage: its sorted cells are the blocked set
     off = ids[~new]
     if not _sorted(off):
         off = np.sort(off)

@@ -149,6 +149,21 @@ class Area:
         return win, inside
 
 
+def _cells_digest(cells: np.ndarray, n_cells: int) -> str:
+    """SHA-1 (hex) of the packed bit mask of ``cells`` over all ``n_cells`` cells, packing only
+    the bytes the cells span (the zero bytes around them are hashed as such)."""
+    if cells.size == 0:
+        return hashlib.sha1(bytes((n_cells + 7) // 8)).hexdigest()
+    lo = int(cells.min()) // 8
+    hi = int(cells.max()) // 8 + 1
+    bits = np.zeros(8 * (hi - lo), dtype=bool)
+    bits[cells - 8 * lo] = True
+    digest = hashlib.sha1(bytes(lo))
+    digest.update(np.packbits(bits).tobytes())
+    digest.update(bytes((n_cells + 7) // 8 - hi))
+    return digest.hexdigest()
+
+
 def _full_mask(shape: tuple[int, int], win: tuple[int, int, int, int],
                inside: np.ndarray) -> np.ndarray:
     """A window's mask placed on a grid of ``shape`` (False outside the window)."""
@@ -760,11 +775,9 @@ class _Mirror:
         e = cs.edges
         if len(e):
             self.edge_feasible[self.edge_index(e.ids["src"], e.ids["dst"])] = e.new != 0
-        c = cs.cells
         for attr, arr in (("blocked", self.cell_blocked), ("landcover", self.cell_landcover),
                           ("label", self.cell_label)):
-            s = c.where(attr)
-            arr[c.ids["cell_id"][s]] = c.new[s].astype(arr.dtype)
+            cs.cells.assign_cells(attr, arr)
 
 
 def _ptr(sorted_keys: np.ndarray, n: int) -> np.ndarray:
@@ -833,10 +846,7 @@ class _Context:
 
     def area_hyperedge(self, type_: str, cells: np.ndarray) -> int:
         """Id of the ``type_`` hyperedge of the nodes touching ``cells``; created if new."""
-        bits = np.zeros(self.mirror.node_of_cell.size, dtype=bool)
-        bits[cells] = True
-        digest = hashlib.sha1(np.packbits(bits).tobytes()).hexdigest()
-        key = f"{type_}:area={digest[:16]}"
+        key = f"{type_}:area={_cells_digest(cells, self.mirror.node_of_cell.size)[:16]}"
         he = self.mirror.hyperedge_ids.get(key)
         if he is not None:
             return he
@@ -1204,17 +1214,19 @@ def _move_memberships(ctx: _Context, ids: np.ndarray, he: np.ndarray, on: np.nda
 
 def _write_cells(ctx: _Context, cs: ChangeSet) -> None:
     con, c = ctx.con, cs.cells
-    sel = c.where("blocked")
-    if sel.any():
-        ids = c.ids["cell_id"][sel]
-        on = c.new[sel] != 0
+    if len(c) and any(a == "blocked" for a, _ in c.groups()):
+        runs = c.to_runs()  # canonical rows: one attribute's runs ascend and are disjoint
+        attr = runs["attribute"].combine_chunks()
+        names = attr.dictionary.to_pylist()
+        blocked = (attr.indices.to_numpy(zero_copy_only=False)
+                   == names.index("blocked"))
+        lo, hi = runs["cell_lo"].to_numpy()[blocked], runs["cell_hi"].to_numpy()[blocked]
+        on = runs["new"].to_numpy()[blocked] != 0
         if (~on).any():
-            off = ids[~on]
+            off, _ = expand_runs(lo[~on], hi[~on])
             _unblock_runs(ctx, off if _ascending(off) else np.sort(off))
         if on.any():
-            on_ids = ids[on]
-            lo, hi = cell_runs(on_ids if _ascending(on_ids) else np.sort(on_ids))
-            name = ctx.register({"cell_lo": lo, "cell_hi": hi})
+            name = ctx.register({"cell_lo": lo[on], "cell_hi": hi[on]})
             con.execute(f"INSERT INTO blocked_runs SELECT cell_lo, cell_hi, ? FROM {name}",
                         [cs.seq])
     for attr in ("landcover", "label"):

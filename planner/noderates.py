@@ -157,6 +157,7 @@ class NodeRates:
         self._build_context(nb)
         self._build_sample_index()
         self._build_sample_box()
+        self._mark: np.ndarray | None = None  # a cell mark, all False between uses
         blocked = self.inputs.blocked.reshape(-1)
         self.blocked_near = (self._blocked_count(np.arange(self.n_nodes)) if blocked.any()
                              else np.zeros(self.n_nodes, dtype=np.int64))
@@ -246,16 +247,21 @@ class NodeRates:
         """Owners of the samples within one cell of many ``cells``: the neighbourhoods of the
         nodes whose sample box meets the cells' box, tested against a mark of the cells."""
         w = self.shape[1]
-        rows = cells // w
-        cols = cells - rows * w
+        cols = cells % w
+        r0, r1 = int(cells.min()) // w, int(cells.max()) // w
         box = self._sample_box
-        near = np.flatnonzero((box[:, 0] <= rows.max()) & (box[:, 2] >= rows.min())
+        near = np.flatnonzero((box[:, 0] <= r1) & (box[:, 2] >= r0)
                               & (box[:, 1] <= cols.max()) & (box[:, 3] >= cols.min()))
         if near.size == 0:
             return near.astype(np.int64)
-        mark = np.zeros(self.shape[0] * w + 1, dtype=bool)  # [-1]: no cell
+        if self._mark is None:
+            self._mark = np.zeros(self.shape[0] * w + 1, dtype=bool)  # [-1]: no cell
+        mark = self._mark
         mark[cells] = True
-        return near[mark[self._all_neighbourhoods[near]].any(axis=1)].astype(np.int64)
+        try:
+            return near[mark[self._all_neighbourhoods[near]].any(axis=1)].astype(np.int64)
+        finally:
+            mark[cells] = False  # all False between calls
 
     def _build_sample_box(self) -> None:
         """Per node ``(r0, c0, r1, c1)``, inclusive: the box of its samples' neighbourhoods

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
+from hophy_store.changes import cell_runs
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import DIRS, Grid
 from hophy_store.snapshot import Snapshot
@@ -34,7 +35,7 @@ from .costs import CellInputs, CostModel
 from .kernels.corridor import polyline_corridor
 from .kernels.layers import fill_from_nodes
 from .path import Path
-from .search import Landmarks, astar
+from .search import DEFAULT_LANDMARKS, Landmarks, astar
 
 #: hophy: the hierarchical planner; astar: the full-grid oracle; the rest are the baselines
 #: of ``planner.baselines`` (scored with the same directed costs).
@@ -52,7 +53,7 @@ class PlannerConfig:
     radius_per_extent: float = 0.6  # corridor radius at least this fraction of the trip extent
     max_widenings: int = 0  # corridor retries before the whole grid
     region_widen_steps: int = 1  # neighbour rings added to the region corridor on failure
-    landmarks: int = 16  # ALT landmarks (0: octile heuristic only)
+    landmarks: int = DEFAULT_LANDMARKS  # ALT landmarks, half border, half interior (0: none)
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
@@ -175,8 +176,8 @@ class Planner:
             costs = self.costs.costs
         else:
             costs = self.model.directed_costs(dry, self.agent).reshape(8, -1)
-        lm = Landmarks.build(costs, self.grid.shape, n=n or self.config.landmarks or 16,
-                             progress=progress)
+        lm = Landmarks.build(costs, self.grid.shape,
+                             n=n or self.config.landmarks or DEFAULT_LANDMARKS, progress=progress)
         self.landmarks = self._base_landmarks = lm
         if save:
             if self.store_path is None:
@@ -208,7 +209,7 @@ class Planner:
         started_at = self._lowered
         context = self._context_key()
         count = n or (self._base_landmarks.n_landmarks if self._base_landmarks is not None
-                      else self.config.landmarks or 16)
+                      else self.config.landmarks or DEFAULT_LANDMARKS)
 
         def work() -> None:
             lm = Landmarks.build(costs, self.grid.shape, n=count, threads=1, progress=False)
@@ -232,7 +233,11 @@ class Planner:
         snap = self.snapshot
         d = hashlib.blake2b(digest_size=16)
         d.update(np.ascontiguousarray(snap.state.friction_factor, dtype=np.float32).tobytes())
-        d.update(np.sort(np.asarray(snap.blocked_cell_ids, dtype=np.int64)).tobytes())
+        ids = np.asarray(snap.blocked_cell_ids, dtype=np.int64)
+        if not _strictly_increasing(ids):
+            ids = np.unique(ids)
+        for part in cell_runs(ids):  # a blockage is a few runs per raster row
+            d.update(part.tobytes())
         return d.digest()
 
     def _remember_context_tables(self, context: bytes, lm: Landmarks) -> None:
@@ -331,11 +336,10 @@ class Planner:
         """Apply blocked-cell rows to the blocked layer; returns the sorted flat ids of cells
         whose own inputs changed (blocked or relabelled)."""
         c = cs.cells
-        bsel = c.where("blocked")
-        ids = c.ids["cell_id"][bsel].astype(np.int64)
+        ids = c.part("blocked")[0].astype(np.int64, copy=False)
         if ids.size:
-            self.inputs.blocked.reshape(-1)[ids] = c.new[bsel] != 0
-        relabelled = c.ids["cell_id"][c.where("landcover")].astype(np.int64)
+            c.assign_cells("blocked", self.inputs.blocked.reshape(-1))
+        relabelled = c.part("landcover")[0].astype(np.int64, copy=False)
         if relabelled.size == 0 and _strictly_increasing(ids):
             return ids  # canonical rows of one attribute: sorted and distinct already
         cells = np.concatenate([ids, relabelled])
@@ -585,10 +589,9 @@ def _strictly_increasing(a: np.ndarray) -> bool:
 def _may_lower_costs(cs: "ChangeSet") -> bool:
     """True when a change set raises a friction factor, unblocks a cell or reopens a node: a
     cost may then fall below what tables built on the previous state assumed."""
-    n, c = cs.nodes, cs.cells
-    fr = n.where("friction_factor")
-    bl = c.where("blocked")
-    return bool((n.new[fr] > n.old[fr]).any() or (c.new[bl] < c.old[bl]).any())
+    _, f_old, f_new = cs.nodes.part("friction_factor")
+    _, b_old, b_new = cs.cells.part("blocked")
+    return bool((f_new > f_old).any() or (b_new < b_old).any())
 
 
 def _usable_cores() -> int:

@@ -36,6 +36,8 @@ __all__ = [
     "SearchWorkspace",
     "astar",
     "border_landmark_cells",
+    "landmark_cells",
+    "DEFAULT_LANDMARKS",
     "dijkstra",
     "valid_cells",
 ]
@@ -382,6 +384,39 @@ def border_landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
     return np.array(chosen, dtype=np.int64)
 
 
+def _interior_targets(shape: tuple[int, int], n: int) -> list[tuple[float, float]]:
+    """``n`` points of an ``a x a`` lattice over the map (cell centres of an even split),
+    ``a = ceil(sqrt(n))``, spread evenly over the lattice when ``n < a * a``."""
+    h, w = shape
+    a = int(np.ceil(np.sqrt(n)))
+    pts = [((i + 0.5) / a * (h - 1), (j + 0.5) / a * (w - 1)) for i in range(a) for j in range(a)]
+    pick = np.unique(np.linspace(0, len(pts) - 1, n).round().astype(int))
+    return [pts[k] for k in pick]
+
+
+def landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
+    """Up to ``n`` distinct flat cell indices: half near the border
+    (:func:`border_landmark_cells`) and, from 8 landmarks on, half at the valid cells nearest
+    to an interior lattice.  Border landmarks bound long trips well; interior ones bound the
+    trips between them that detour, where border ones are loose (on zion-fine, 16 + 16
+    expand 35 % fewer cells than 16 on the border, median per query)."""
+    n_in = n // 2 if n >= 8 else 0
+    chosen = [int(c) for c in border_landmark_cells(valid, n - n_in)]
+    if n_in:
+        h, w = valid.shape
+        vr, vc = np.nonzero(valid)
+        for tr, tc in _interior_targets((h, w), n_in):
+            i = int(np.argmin((vr - tr) ** 2 + (vc - tc) ** 2))
+            cell = int(vr[i]) * w + int(vc[i])
+            if cell not in chosen:
+                chosen.append(cell)
+    return np.array(chosen, dtype=np.int64)
+
+
+#: Landmarks per agent unless told otherwise.
+DEFAULT_LANDMARKS = 32
+
+
 @dataclass(frozen=True, eq=False)
 class Landmarks:
     """Landmark distance tables for ALT lower bounds on one grid.
@@ -441,17 +476,19 @@ class Landmarks:
         cls,
         costs: np.ndarray,
         shape: tuple[int, int],
-        n: int = 16,
+        n: int = DEFAULT_LANDMARKS,
         *,
         cells: np.ndarray | None = None,
+        placement: str = "mixed",
         mask: np.ndarray | None = None,
         threads: int = 2,
         progress: bool = True,
         meta: dict[str, str] | None = None,
     ) -> Landmarks:
-        """Run ``2 * n`` one-to-all Dijkstras (forward and reverse) from border landmarks.
+        """Run ``2 * n`` one-to-all Dijkstras (forward and reverse) from ``n`` landmarks.
 
-        ``cells`` overrides the placement (flat indices).  With ``mask``, distances are those
+        ``placement`` is ``"mixed"`` (:func:`landmark_cells`: half on the border, half inside)
+        or ``"border"`` (:func:`border_landmark_cells`); ``cells`` overrides it (flat indices).  With ``mask``, distances are those
         of the masked subgraph, so the tables bound only queries inside that mask (or a
         smaller one).  ``threads`` Dijkstras run at once
         (the kernel releases the GIL); memory is the tables (8 bytes per cell per landmark)
@@ -463,13 +500,16 @@ class Landmarks:
         nc = h * w
         flat = _flat_costs(costs, shape)
         m = _flat_mask(mask, nc)
+        if placement not in ("mixed", "border"):
+            raise InputError(f"placement must be 'mixed' or 'border', got {placement!r}")
         if cells is None:
             if n < 1:
                 raise InputError(f"need at least one landmark, got n={n}")
             valid = valid_cells(flat, shape)
             if m.size:
                 valid &= m.reshape(shape).astype(bool)
-            cells = border_landmark_cells(valid, n)
+            place = landmark_cells if placement == "mixed" else border_landmark_cells
+            cells = place(valid, n)
         cells = np.asarray(cells, dtype=np.int64).ravel()
         if cells.size == 0 or cells.min() < 0 or cells.max() >= nc:
             raise InputError(f"landmark cells must be flat indices in [0, {nc}), got {cells!r}")

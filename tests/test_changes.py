@@ -11,7 +11,7 @@ from shapely.geometry import box
 
 from hophy_store.changes import (ChangeSet, ChangeTable, apply_to_labels, cell_changes,
                                  cell_runs, concat, distinct_count, edge_changes, expand_runs,
-                                 node_changes, NODE_IDS)
+                                 node_changes, CELL_IDS, NODE_IDS)
 from hophy_store.errors import InputError
 from hophy_store.snapshot import NodeState, from_store
 from hophy_store.store import open_store
@@ -196,3 +196,29 @@ def test_wire_encoding_of_a_blockage_is_small(tmp_path, gardiner_store_path):
                          cs.edges, elapsed_ms=cs.elapsed_ms).to_bytes()
     assert len(data) - len(no_cells) < len(cs.cells) / 4  # runs: well under a byte per cell
     assert ChangeSet.from_bytes(data) == cs
+
+
+@pytest.mark.parametrize("scattered", [False, True])
+def test_assign_cells_equals_a_scatter(scattered):
+    """Run-by-run writes of cell rows (long runs) and cell-by-cell ones (scattered rows) both
+    equal numpy's scatter of the new values."""
+    rng = np.random.default_rng(11)
+    n = 5000
+    if scattered:
+        ids = np.sort(rng.choice(n, 400, replace=False))
+    else:
+        ids = np.concatenate([np.arange(100, 900), np.arange(2000, 3500), np.arange(4000, 4010)])
+    lab = rng.integers(0, 5, ids.size).astype(float)
+    t = concat([cell_changes(ids, "blocked", np.zeros(ids.size), np.ones(ids.size)),
+                cell_changes(ids, "label", np.zeros(ids.size), lab)], CELL_IDS).canonical(
+        ("blocked", "landcover", "label"))
+    for attr, dtype, vals in (("blocked", bool, np.ones(ids.size, dtype=bool)),
+                              ("label", np.uint8, lab.astype(np.uint8))):
+        got = np.zeros(n, dtype=dtype)
+        t.assign_cells(attr, got)
+        want = np.zeros(n, dtype=dtype)
+        want[ids] = vals
+        assert np.array_equal(got, want), attr
+    untouched = np.full(n, 7, dtype=np.uint8)
+    t.assign_cells("landcover", untouched)
+    assert (untouched == 7).all()

@@ -21,6 +21,7 @@ from planner.search import (
     SearchWorkspace,
     astar,
     border_landmark_cells,
+    landmark_cells,
     dijkstra,
     valid_cells,
 )
@@ -292,6 +293,28 @@ def test_border_landmarks_corners_then_midpoints_on_valid_cells():
     valid[:, 0] = False
     rc = [divmod(int(c), 13) for c in border_landmark_cells(valid, 4)]
     assert (1, 1) in rc and all(valid[r, c] for r, c in rc)
+
+
+def test_mixed_landmarks_half_on_the_border_half_on_an_interior_lattice():
+    valid = np.ones((40, 60), dtype=bool)
+    valid[18:22, 28:32] = False  # the lattice point at the centre is not valid
+    cells = landmark_cells(valid, 32)
+    rc = np.array([divmod(int(c), 60) for c in cells])
+    assert len(set(cells.tolist())) == 32 and all(valid[r, c] for r, c in rc)
+    border = (rc[:, 0] == 0) | (rc[:, 0] == 39) | (rc[:, 1] == 0) | (rc[:, 1] == 59)
+    assert border[:16].all() and not border[16:].any()
+    assert np.array_equal(cells[:16], border_landmark_cells(valid, 16))
+    # the interior ones spread over the 4 x 4 lattice: one per lattice block
+    blocks = {(r * 4 // 40, c * 4 // 60) for r, c in rc[16:]}
+    assert len(blocks) == 16
+    assert np.array_equal(landmark_cells(valid, 6), border_landmark_cells(valid, 6))
+    assert len(landmark_cells(valid, 9)) == 9
+
+
+def test_landmark_placement_is_checked():
+    costs = np.ones((8, 5, 5), dtype=np.float32)
+    with pytest.raises(InputError, match="placement"):
+        Landmarks.build(costs, (5, 5), 2, placement="random", progress=False)
 
 
 def test_valid_cells():

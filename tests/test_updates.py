@@ -619,3 +619,20 @@ def test_area_cells_equal_a_centre_scan_of_every_cell(gardiner_grid, seed, parts
         return
     got = area.cell_mask(g).ravel()
     assert np.array_equal(got, want)
+
+
+def test_area_digest_equals_the_packed_whole_grid_mask():
+    """The span-limited digest names an area exactly as hashing the whole packed mask does
+    (hyperedge keys of stores written before stay valid)."""
+    import hashlib
+
+    from hophy_store.updates import _cells_digest
+
+    rng = np.random.default_rng(5)
+    for n in (1, 7, 8, 9, 64, 1001):
+        for k in (0, 1, 3, n):
+            cells = np.sort(rng.choice(n, min(k, n), replace=False)).astype(np.int64)
+            bits = np.zeros(n, dtype=bool)
+            bits[cells] = True
+            want = hashlib.sha1(np.packbits(bits).tobytes()).hexdigest()
+            assert _cells_digest(cells, n) == want, (n, k)
