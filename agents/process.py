@@ -337,11 +337,14 @@ class AgentProcess:
             raise InputError(f"change set says seq {cs.seq} but arrived as {seq}")
         with self._cond:
             assert self.planner is not None
-            self.planner.apply(cs)
+            self.planner.apply(cs, restore_tiles=False)
             self._record("apply", seq)
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
             self._cond.notify_all()
         self.publish_status()
+        with self._cond:  # after the status: tile copies need not delay the new seq's report
+            if self.planner is not None and self.planner.seq == seq:
+                self.planner.restore_tiles()
         for callback in list(self.on_change):
             try:
                 callback(cs)

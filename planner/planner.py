@@ -263,7 +263,7 @@ class Planner:
         """Changelog seq of the state this planner answers for."""
         return self.snapshot.seq
 
-    def apply(self, cs: "ChangeSet") -> dict[str, int]:
+    def apply(self, cs: "ChangeSet", *, restore_tiles: bool = True) -> dict[str, int]:
         """Apply a committed change set (the next seq) and invalidate exactly what it touches:
         the cost tiles around changed cells, the rates of GSNodes whose sampled moves read a
         changed cell (from a per-context cache, else estimated on the next query), the
@@ -289,10 +289,8 @@ class Planner:
         cells = self._write_cells(cs)
         dropped = (self.costs.invalidate_nodes(h.node_of_cell, fnodes)
                    + self.costs.invalidate_cells(cells))
-        if dropped:
-            # a local change in a context seen before: its tiles come back as copies now, so
-            # the next queries may search the whole grid instead of corridors
-            self.costs.restore_seen(self.config.restore_tiles)
+        if dropped and restore_tiles:
+            self.restore_tiles()
         rate_nodes = self.abstract.mark_changed(fnodes, cells, relabel=relabel)
         self.abstract.refresh()
         n_cells = _changed_cell_count(h, fnodes, cells)
@@ -319,6 +317,14 @@ class Planner:
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
                 "nodes_reweighted": int(rate_nodes.size)}
+
+    def restore_tiles(self) -> int:
+        """Bring back, as copies, the dropped cost tiles of contexts seen before, when few
+        tiles are not ready (``PlannerConfig.restore_tiles``): after a local change the next
+        queries may then search the whole grid instead of corridors.  ``apply`` does it unless
+        told not to (an agent process first reports the new seq, then restores).  Returns
+        how many tiles came back."""
+        return self.costs.restore_seen(self.config.restore_tiles)
 
     def _write_friction(self, nodes: np.ndarray, friction_factor: np.ndarray) -> None:
         """Copy the new friction factors of ``nodes`` into the friction layer, over the rows

@@ -392,6 +392,11 @@ def test_a_blockage_seen_before_restores_its_tiles_at_apply(store_copy):
             p.apply(up.apply(block))
             assert p.costs.ready.all() == (restore > 0)
             assert (p.costs.tiles_reused > before) == (restore > 0)
+            if restore:  # deferred, as agent processes do: apply first, restore after
+                p.apply(up.apply(Clear("block")), restore_tiles=False)
+                assert not p.costs.ready.all()
+                assert p.restore_tiles() > 0 and p.costs.ready.all()
+                p.apply(up.apply(block))
         s, g = (h // 3 - 5, w // 3 - 5), (h // 3 + 35, w // 3 + 35)
         q = p.query(s, g)
         fresh = Planner(store_copy, model, "jackal", landmarks=None)
