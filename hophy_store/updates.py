@@ -837,8 +837,12 @@ class _Context:
         (r0, c0, r1, c1), inside = self._area_window(area)
         w = self.mirror.grid.width
         inside = inside & valid.reshape(-1, w)[r0:r1, c0:c1]
-        rows, cols = np.nonzero(inside)
-        cells = (rows.astype(np.int64) + r0) * w + (cols + c0)
+        # flat window index + each window row's offset onto the grid (no 2-D index arrays)
+        ww = c1 - c0
+        rows = np.arange(r1 - r0, dtype=np.int64)
+        offset = (r0 + rows) * w + c0 - rows * ww
+        cells = (np.flatnonzero(inside)
+                 + np.repeat(offset, np.count_nonzero(inside, axis=1)))
         if cells.size == 0:
             raise InputError("area covers only invalid (nodata) cells of the map; move it onto "
                              "the terrain")
