@@ -57,6 +57,11 @@ def _sorted(a: np.ndarray) -> bool:
     return bool(a.size < 2 or (a[1:] >= a[:-1]).all())
 
 
+def strictly_increasing(a: np.ndarray) -> bool:
+    """True when the ids ascend with no repeats (sorted and distinct)."""
+    return bool(a.size < 2 or (a[1:] > a[:-1]).all())
+
+
 def _attr_rank(attribute: str, order: tuple[str, ...]) -> int:
     if attribute.startswith(AGENT_PREFIX) and AGENT_PREFIX in order:
         return order.index(AGENT_PREFIX)
@@ -219,18 +224,25 @@ class ChangeTable:
         sel = self.where(attribute)
         if not sel.any():
             return
-        runs = self.to_runs()
-        attr = runs["attribute"].combine_chunks()
-        names = attr.dictionary.to_pylist()
-        mine = attr.indices.to_numpy(zero_copy_only=False) == names.index(attribute)
-        if 16 * int(mine.sum()) <= int(sel.sum()):
-            lo = runs["cell_lo"].to_numpy()[mine]
-            hi = runs["cell_hi"].to_numpy()[mine]
-            new = runs["new"].to_numpy()[mine].astype(layer.dtype)
-            for a, b, v in zip(lo.tolist(), hi.tolist(), new):
+        lo, hi, new = self.runs_of(attribute)
+        if 16 * lo.size <= int(sel.sum()):
+            for a, b, v in zip(lo.tolist(), hi.tolist(), new.astype(layer.dtype)):
                 layer[a:b] = v
         else:
             layer[self.ids["cell_id"][sel]] = self.new[sel].astype(layer.dtype)
+
+    def runs_of(self, attribute: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(cell_lo, cell_hi, new)`` of ``attribute``'s runs (see :meth:`to_runs`); in
+        canonical order they ascend and are disjoint."""
+        runs = self.to_runs()
+        attr = runs["attribute"].combine_chunks()
+        names = attr.dictionary.to_pylist()
+        if attribute not in names:
+            empty = np.zeros(0, dtype=np.int64)
+            return empty, empty, np.zeros(0)
+        mine = attr.indices.to_numpy(zero_copy_only=False) == names.index(attribute)
+        return (runs["cell_lo"].to_numpy()[mine], runs["cell_hi"].to_numpy()[mine],
+                runs["new"].to_numpy()[mine])
 
     def to_arrow(self) -> pa.Table:
         cols: dict[str, Any] = dict(self.ids)
@@ -409,7 +421,7 @@ class ChangeSet:
         e = distinct_count(self.edges.ids["src"].astype(np.int64) * (1 << 32)
                            + self.edges.ids["dst"].astype(np.int64))
         cells = self.cells.ids["cell_id"]
-        if len(self.cells.groups()) == 1 and (cells.size < 2 or (cells[1:] > cells[:-1]).all()):
+        if len(self.cells.groups()) == 1 and strictly_increasing(cells):
             c = int(cells.size)  # one attribute, ids increasing: all distinct
         else:
             c = distinct_count(cells)
@@ -571,7 +583,7 @@ def _apply_blocked(cs: ChangeSet, blocked: np.ndarray, check: bool) -> np.ndarra
         if not np.array_equal(was, old != 0):
             raise InputError(f"change set {cs.seq}: blocked cells differ from the change's old "
                              "values; resync from a snapshot")
-    if blocked.size == 0 and new.all() and (ids.size < 2 or (ids[1:] > ids[:-1]).all()):
+    if blocked.size == 0 and new.all() and strictly_increasing(ids):
         return ids.copy()  # a first blockage: its sorted cells are the blocked set
     off = ids[~new]
     if not _sorted(off):

@@ -1219,16 +1219,11 @@ def _move_memberships(ctx: _Context, ids: np.ndarray, he: np.ndarray, on: np.nda
 def _write_cells(ctx: _Context, cs: ChangeSet) -> None:
     con, c = ctx.con, cs.cells
     if len(c) and any(a == "blocked" for a, _ in c.groups()):
-        runs = c.to_runs()  # canonical rows: one attribute's runs ascend and are disjoint
-        attr = runs["attribute"].combine_chunks()
-        names = attr.dictionary.to_pylist()
-        blocked = (attr.indices.to_numpy(zero_copy_only=False)
-                   == names.index("blocked"))
-        lo, hi = runs["cell_lo"].to_numpy()[blocked], runs["cell_hi"].to_numpy()[blocked]
-        on = runs["new"].to_numpy()[blocked] != 0
+        lo, hi, new = c.runs_of("blocked")
+        on = new != 0
         if (~on).any():
             off, _ = expand_runs(lo[~on], hi[~on])
-            _unblock_runs(ctx, off if _ascending(off) else np.sort(off))
+            _unblock_runs(ctx, np.sort(off, kind="stable"))  # linear when already ascending
         if on.any():
             name = ctx.register({"cell_lo": lo[on], "cell_hi": hi[on]})
             con.execute(f"INSERT INTO blocked_runs SELECT cell_lo, cell_hi, ? FROM {name}",
@@ -1240,10 +1235,6 @@ def _write_cells(ctx: _Context, cs: ChangeSet) -> None:
                                  "v": c.new[sel].astype(np.uint8)})
             con.execute(f"UPDATE layers SET {attr} = c.v FROM {name} c "
                         "WHERE layers.cell_id = c.cell_id")
-
-
-def _ascending(a: np.ndarray) -> bool:
-    return bool(a.size < 2 or (a[1:] >= a[:-1]).all())
 
 
 def _unblock_runs(ctx: _Context, off: np.ndarray) -> None:

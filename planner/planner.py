@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
-from hophy_store.changes import cell_runs
+from hophy_store.changes import cell_runs, strictly_increasing
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import DIRS, Grid
 from hophy_store.snapshot import Snapshot
@@ -234,7 +234,7 @@ class Planner:
         d = hashlib.blake2b(digest_size=16)
         d.update(np.ascontiguousarray(snap.state.friction_factor, dtype=np.float32).tobytes())
         ids = np.asarray(snap.blocked_cell_ids, dtype=np.int64)
-        if not _strictly_increasing(ids):
+        if not strictly_increasing(ids):
             ids = np.unique(ids)
         for part in cell_runs(ids):  # a blockage is a few runs per raster row
             d.update(part.tobytes())
@@ -346,7 +346,7 @@ class Planner:
         if ids.size:
             c.assign_cells("blocked", self.inputs.blocked.reshape(-1))
         relabelled = c.part("landcover")[0].astype(np.int64, copy=False)
-        if relabelled.size == 0 and _strictly_increasing(ids):
+        if relabelled.size == 0 and strictly_increasing(ids):
             return ids  # canonical rows of one attribute: sorted and distinct already
         cells = np.concatenate([ids, relabelled])
         cells.sort(kind="stable")  # two sorted runs: a linear merge
@@ -586,10 +586,6 @@ def _changed_cell_count(h: Any, friction_nodes: np.ndarray, cells: np.ndarray) -
     """Cells whose cost inputs changed: those of the friction nodes plus the other cells."""
     inside = np.isin(h.node_of_cell.reshape(-1)[cells], friction_nodes)
     return int(h.node_area[friction_nodes].sum()) + int((~inside).sum())
-
-
-def _strictly_increasing(a: np.ndarray) -> bool:
-    return bool(a.size < 2 or (a[1:] > a[:-1]).all())
 
 
 def _may_lower_costs(cs: "ChangeSet") -> bool:

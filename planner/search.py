@@ -399,7 +399,7 @@ def landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
     (:func:`border_landmark_cells`) and, from 8 landmarks on, half at the valid cells nearest
     to an interior lattice.  Border landmarks bound long trips well; interior ones bound the
     trips between them that detour, where border ones are loose (on zion-fine, 16 + 16
-    expand 35 % fewer cells than 16 on the border, median per query)."""
+    expand 19–35 % fewer cells than 16 on the border, median per query, on two pair sets)."""
     n_in = n // 2 if n >= 8 else 0
     chosen = [int(c) for c in border_landmark_cells(valid, n - n_in)]
     if n_in:
