@@ -244,6 +244,45 @@ class ChangeTable:
         return (runs["cell_lo"].to_numpy()[mine], runs["cell_hi"].to_numpy()[mine],
                 runs["new"].to_numpy()[mine])
 
+    def to_groups(self) -> pa.Table:
+        """The rows grouped by (attribute, old, new): ``attribute``, ``old``, ``new`` and one
+        list column per id column (``node_id`` → ``node_ids``, ``src`` → ``src_ids``), ids
+        ascending within a group.  The store keeps node and edge changes this way: a rain
+        over a map is a group per land-cover class, not a row per node."""
+        n = len(self)
+        codes = self.attribute_arrow()
+        code = codes.indices.to_numpy(zero_copy_only=False)
+        keys = [self.ids[k] for k in reversed(list(self.ids))]
+        order = np.lexsort((*keys, self.new, self.old, code)) if n else np.zeros(0, np.int64)
+        c, o, w = code[order], self.old[order], self.new[order]
+        cut = (c[1:] != c[:-1]) | ~_same(o[1:], o[:-1]) | ~_same(w[1:], w[:-1])
+        heads = np.concatenate([[0], np.flatnonzero(cut) + 1, [n]]) if n else np.zeros(1, int)
+        first = heads[:-1]
+        offsets = pa.array(heads.astype(np.int32))
+        cols: dict[str, Any] = {
+            "attribute": pa.DictionaryArray.from_arrays(pa.array(c[first].astype(np.int32)),
+                                                        codes.dictionary),
+            "old": o[first], "new": w[first]}
+        for k, v in self.ids.items():
+            cols[_list_name(k)] = pa.ListArray.from_arrays(offsets, pa.array(v[order]))
+        return pa.table(cols)
+
+    @classmethod
+    def from_groups(cls, tab: pa.Table, id_cols: dict[str, type]) -> "ChangeTable":
+        """Inverse of :meth:`to_groups` (rows in group order)."""
+        lists = [_list_name(k) for k in id_cols]
+        missing = [c for c in ("attribute", "old", "new", *lists) if c not in tab.column_names]
+        if missing:
+            raise InputError(f"change group table lacks columns {missing}")
+        if tab.num_rows == 0:
+            return cls.empty(id_cols)
+        sizes = np.diff(tab[lists[0]].combine_chunks().offsets.to_numpy())
+        g = np.repeat(np.arange(tab.num_rows), sizes)
+        ids = {k: tab[name].combine_chunks().flatten().to_numpy(zero_copy_only=False).astype(t)
+               for (k, t), name in zip(id_cols.items(), lists)}
+        return cls(ids, _attribute_column(tab)[g], _float_column(tab, "old")[g],
+                   _float_column(tab, "new")[g])
+
     def to_arrow(self) -> pa.Table:
         cols: dict[str, Any] = dict(self.ids)
         cols["attribute"] = self.attribute_arrow()
@@ -256,18 +295,33 @@ class ChangeTable:
         missing = [c for c in (*id_cols, "attribute", "old", "new") if c not in tab.column_names]
         if missing:
             raise InputError(f"change table lacks columns {missing}")
-        if tab.num_rows == 0:  # no dictionary to decode (and no pyarrow.compute import)
-            attr = np.zeros(0, dtype=str)
-        else:
-            col = tab["attribute"].combine_chunks()
-            if not pa.types.is_dictionary(col.type):
-                col = col.dictionary_encode()
-            names = np.array(col.dictionary.to_pylist() or [""], dtype=str)
-            attr = names[col.indices.to_numpy(zero_copy_only=False).astype(np.int64)]
         return cls({k: tab[k].to_numpy().astype(t) for k, t in id_cols.items()},
-                   attr.reshape(-1),
-                   tab["old"].to_numpy(zero_copy_only=False).astype(np.float64),
-                   tab["new"].to_numpy(zero_copy_only=False).astype(np.float64))
+                   _attribute_column(tab), _float_column(tab, "old"), _float_column(tab, "new"))
+
+
+def _attribute_column(tab: pa.Table) -> np.ndarray:
+    """The ``attribute`` column as a str array (decoded through its dictionary)."""
+    if tab.num_rows == 0:  # no dictionary to decode (and no pyarrow.compute import)
+        return np.zeros(0, dtype=str)
+    col = tab["attribute"].combine_chunks()
+    if not pa.types.is_dictionary(col.type):
+        col = col.dictionary_encode()
+    names = np.array(col.dictionary.to_pylist() or [""], dtype=str)
+    return names[col.indices.to_numpy(zero_copy_only=False).astype(np.int64)].reshape(-1)
+
+
+def _float_column(tab: pa.Table, name: str) -> np.ndarray:
+    return tab[name].to_numpy(zero_copy_only=False).astype(np.float64)
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Elementwise equality that counts two NaNs as equal."""
+    return (a == b) | (np.isnan(a) & np.isnan(b))
+
+
+def _list_name(id_column: str) -> str:
+    """The list column of an id column in a group table: ``node_id`` → ``node_ids``."""
+    return id_column + "s" if id_column.endswith("_id") else id_column + "_ids"
 
 
 def cell_runs(ids: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:

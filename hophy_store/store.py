@@ -30,7 +30,7 @@ from .terrain import HOPHY_CLASSES, Terrain
 
 #: Schema version this library reads and writes (2: cell state and cell change rows as runs;
 #: a version-1 store is upgraded in place when opened for writing).
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 LIBRARY_VERSION = "0.1.0"
 
 #: Statement types the read-only SQL interface runs.
@@ -639,16 +639,16 @@ def _check_schema(con: duckdb.DuckDBPyConnection, path: Path, *, upgrade: bool) 
         raise SchemaVersionError(
             f"{path} uses store schema version {version}, newer than this library's "
             f"{SCHEMA_VERSION}; upgrade hophy to read it")
-    if int(version) == 1 and upgrade:
+    version = int(version)
+    if version < SCHEMA_VERSION and not upgrade:
+        raise SchemaVersionError(
+            f"{path} uses store schema version {version}; open it for writing once to upgrade "
+            f"it in place to version {SCHEMA_VERSION} (`hophy migrate {path}`)")
+    if version == 1:
         _upgrade_v1(con)
-    elif int(version) == 1:
-        raise SchemaVersionError(
-            f"{path} uses store schema version 1; open it for writing once to upgrade it in "
-            f"place to version {SCHEMA_VERSION} (`hophy migrate {path}`)")
-    elif int(version) < SCHEMA_VERSION:
-        raise SchemaVersionError(
-            f"{path} uses store schema version {version}, older than this library's "
-            f"{SCHEMA_VERSION}; rebuild it with `hophy build --overwrite`")
+        version = 2
+    if version == 2:
+        _upgrade_v2(con)
 
 
 def _statements(text: str) -> list[str]:
@@ -691,13 +691,47 @@ def _upgrade_v1(con: duckdb.DuckDBPyConnection) -> None:
         con.execute("DROP TABLE change_cells")
         for blk in views:
             con.execute(blk)
-        con.execute("INSERT INTO schema_version VALUES (?, ?, ?)",
-                    [SCHEMA_VERSION, f"hophy {LIBRARY_VERSION} (upgraded from 1)",
-                     datetime.now(timezone.utc).replace(tzinfo=None)])
+        _record_upgrade(con, 2)
         con.execute("COMMIT")
     except BaseException:
         con.execute("ROLLBACK")
         raise
+
+
+def _upgrade_v2(con: duckdb.DuckDBPyConnection) -> None:
+    """Schema 2 → 3 in one transaction: the per-row ``change_nodes`` and ``change_edges``
+    tables become group tables (one row per seq, attribute, old and new value, the ids as
+    lists) with views of the same names and columns; nothing is lost."""
+    ddl = {name: _statements(text) for name, text in schema_sql()}
+    tables = [st for st in ddl["001_core.sql"] if st.startswith(
+        ("CREATE TABLE change_node_groups", "CREATE TABLE change_edge_groups"))]
+    views = [st for st in ddl["002_indexes.sql"]
+             if st.startswith(("CREATE VIEW change_nodes", "CREATE VIEW change_edges"))]
+    assert len(tables) == 2 and len(views) == 2, "schema files lack the schema-3 objects"
+    con.execute("BEGIN TRANSACTION")
+    try:
+        for st in tables:
+            con.execute(st)
+        con.execute("INSERT INTO change_node_groups SELECT seq, attribute, old_value, new_value, "
+                    "list(node_id ORDER BY node_id) FROM change_nodes GROUP BY ALL")
+        con.execute("INSERT INTO change_edge_groups SELECT seq, attribute, old_value, new_value, "
+                    "list(src ORDER BY src, dst), list(dst ORDER BY src, dst) FROM change_edges "
+                    "GROUP BY ALL")
+        con.execute("DROP TABLE change_nodes")
+        con.execute("DROP TABLE change_edges")
+        for st in views:
+            con.execute(st)
+        _record_upgrade(con, 3)
+        con.execute("COMMIT")
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise
+
+
+def _record_upgrade(con: duckdb.DuckDBPyConnection, version: int) -> None:
+    con.execute("INSERT INTO schema_version VALUES (?, ?, ?)",
+                [version, f"hophy {LIBRARY_VERSION} (upgraded from {version - 1})",
+                 datetime.now(timezone.utc).replace(tzinfo=None)])
 
 
 def _read_map_info(con: duckdb.DuckDBPyConnection) -> MapInfo:

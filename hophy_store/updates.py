@@ -1259,14 +1259,13 @@ def _unblock_runs(ctx: _Context, off: np.ndarray) -> None:
 
 def _write_log(ctx: _Context, cs: ChangeSet, applied: datetime) -> None:
     con = ctx.con
-    for table, t in (("change_nodes", cs.nodes), ("change_edges", cs.edges)):
+    for table, t in (("change_node_groups", cs.nodes), ("change_edge_groups", cs.edges)):
         if len(t) == 0:
             continue
-        cols = {**t.ids, "attribute": t.attribute_arrow(), "old": t.old, "new": t.new}
-        name = ctx.register(cols)
-        id_list = ", ".join(t.ids)
-        con.execute(f"INSERT INTO {table} SELECT ?, {id_list}, attribute, old, new FROM {name}",
-                    [cs.seq])
+        groups = t.to_groups()
+        name = ctx.register(groups)
+        con.execute(f"INSERT INTO {table} SELECT ?, attribute, old, new, "
+                    f"{', '.join(groups.column_names[3:])} FROM {name}", [cs.seq])
     if len(cs.cells):
         name = ctx.register(cs.cells.to_runs())
         con.execute(f"INSERT INTO change_cell_runs SELECT ?, cell_lo, cell_hi, attribute, old, new"
@@ -1411,15 +1410,17 @@ def changes_since(store: Store, seq: int) -> list[ChangeSet]:
         log = con.execute("SELECT seq, applied_at, operator, kind, params, elapsed_ms FROM changelog"
                           " WHERE seq > ? AND seq > 0 ORDER BY seq", [int(seq)]).fetchall()
         tabs = {}
-        for table, ids in (("change_nodes", NODE_IDS), ("change_edges", EDGE_IDS),
-                           ("change_cell_runs", {"cell_lo": np.int64, "cell_hi": np.int64})):
-            id_list = ", ".join(ids)
+        for table, lists in (("change_node_groups", "node_ids"),
+                             ("change_edge_groups", "src_ids, dst_ids"),
+                             ("change_cell_runs", "cell_lo, cell_hi")):
             tabs[table] = con.sql(
-                f"SELECT seq, {id_list}, attribute, old_value AS old, new_value AS new FROM {table}"
+                f"SELECT seq, {lists}, attribute, old_value AS old, new_value AS new FROM {table}"
                 f" WHERE seq > {int(seq)}").to_arrow_table()
-    split = {"change_nodes": _split_by_seq(tabs["change_nodes"], NODE_IDS),
-             "change_edges": _split_by_seq(tabs["change_edges"], EDGE_IDS),
-             "change_cells": _split_runs_by_seq(tabs["change_cell_runs"])}
+    split = {"change_nodes": _split_by_seq(tabs["change_node_groups"],
+                                           lambda t: ChangeTable.from_groups(t, NODE_IDS)),
+             "change_edges": _split_by_seq(tabs["change_edge_groups"],
+                                           lambda t: ChangeTable.from_groups(t, EDGE_IDS)),
+             "change_cells": _split_by_seq(tabs["change_cell_runs"], ChangeTable.from_runs)}
     out = []
     for s, applied, operator, kind, params, elapsed in log:
         parts = [split[t].get(int(s), ChangeTable.empty(ids)) for t, ids in
@@ -1430,26 +1431,14 @@ def changes_since(store: Store, seq: int) -> list[ChangeSet]:
     return out
 
 
-def _split_runs_by_seq(tab: pa.Table) -> dict[int, ChangeTable]:
+def _split_by_seq(tab: pa.Table, decode: Callable[[pa.Table], ChangeTable]
+                  ) -> dict[int, ChangeTable]:
+    """The rows of a change table read back from the store, decoded per seq."""
     if tab.num_rows == 0:
         return {}
     order = np.argsort(tab["seq"].to_numpy(), kind="stable")
     tab = tab.take(pa.array(order))
     seqs = tab["seq"].to_numpy()
     heads = np.concatenate([[0], np.flatnonzero(np.diff(seqs)) + 1, [seqs.size]])
-    return {int(seqs[a]): ChangeTable.from_runs(tab.slice(a, b - a))
-            for a, b in zip(heads[:-1], heads[1:])}
+    return {int(seqs[a]): decode(tab.slice(a, b - a)) for a, b in zip(heads[:-1], heads[1:])}
 
-
-def _split_by_seq(tab: pa.Table, ids: dict[str, type]) -> dict[int, ChangeTable]:
-    if tab.num_rows == 0:
-        return {}
-    t = ChangeTable.from_arrow(tab, ids)
-    seqs = tab["seq"].to_numpy()
-    order = np.argsort(seqs, kind="stable")
-    seqs = seqs[order]
-    t = t.take(order)
-    bounds = np.flatnonzero(np.diff(seqs)) + 1
-    starts = np.concatenate([[0], bounds])
-    ends = np.concatenate([bounds, [seqs.size]])
-    return {int(seqs[a]): t.take(np.arange(a, b)) for a, b in zip(starts, ends)}

@@ -142,22 +142,25 @@ CREATE TABLE changelog (
     elapsed_ms  DOUBLE NOT NULL
 );
 
--- The change rows each operator produced (old and new values, so every change set inverts).
-CREATE TABLE change_nodes (
+-- The change rows each operator produced (old and new values, so every change set inverts),
+-- grouped by (attribute, old, new): one row per group with its ids as lists (a whole-map rain
+-- is one group per land-cover class).  The views change_nodes and change_edges
+-- (002_indexes.sql) list them one per node or edge.
+CREATE TABLE change_node_groups (
     seq         BIGINT NOT NULL,
-    node_id     INTEGER NOT NULL,
     attribute   VARCHAR NOT NULL,
     old_value   DOUBLE,
-    new_value   DOUBLE
+    new_value   DOUBLE,
+    node_ids    INTEGER[] NOT NULL         -- ascending
 );
 
-CREATE TABLE change_edges (
+CREATE TABLE change_edge_groups (
     seq         BIGINT NOT NULL,
-    src         INTEGER NOT NULL,
-    dst         INTEGER NOT NULL,
     attribute   VARCHAR NOT NULL,
     old_value   DOUBLE,
-    new_value   DOUBLE
+    new_value   DOUBLE,
+    src_ids     INTEGER[] NOT NULL,        -- edge i is (src_ids[i], dst_ids[i]), ascending
+    dst_ids     INTEGER[] NOT NULL
 );
 
 -- Cell changes as runs of consecutive cell ids [cell_lo, cell_hi) sharing attribute, old and

@@ -19,3 +19,13 @@ JOIN layers l ON l.cell_id = b.cell_id;
 CREATE VIEW change_cells AS
 SELECT seq, unnest(range(cell_lo, cell_hi)) AS cell_id, attribute, old_value, new_value
 FROM change_cell_runs;
+
+-- One row per changed GSNode or directed edge (change_node_groups / change_edge_groups hold
+-- the rows; the lists of one group unnest side by side).
+CREATE VIEW change_nodes AS
+SELECT seq, unnest(node_ids) AS node_id, attribute, old_value, new_value
+FROM change_node_groups;
+
+CREATE VIEW change_edges AS
+SELECT seq, unnest(src_ids) AS src, unnest(dst_ids) AS dst, attribute, old_value, new_value
+FROM change_edge_groups;

@@ -11,7 +11,7 @@ from shapely.geometry import box
 
 from hophy_store.changes import (ChangeSet, ChangeTable, apply_to_labels, cell_changes,
                                  cell_runs, concat, distinct_count, edge_changes, expand_runs,
-                                 node_changes, CELL_IDS, NODE_IDS)
+                                 node_changes, CELL_IDS, EDGE_IDS, NODE_IDS)
 from hophy_store.errors import InputError
 from hophy_store.snapshot import NodeState, from_store
 from hophy_store.store import open_store
@@ -169,6 +169,38 @@ def test_cell_runs_round_trip_against_rows(rows):
             & ((old[:-1] == old[1:]) | (np.isnan(old[:-1]) & np.isnan(old[1:])))
             & (new[:-1] == new[1:]))
     assert not same.any()
+
+
+@settings(max_examples=120, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 30), st.integers(0, 30),
+                          st.sampled_from(["feasible", "friction_factor", "agent:jackal"]),
+                          st.sampled_from([0.0, 1.0, 0.9, float("nan")]),
+                          st.sampled_from([0.0, 1.0, 0.8])), max_size=80,
+                unique_by=lambda r: (r[0], r[1], r[2])))
+def test_change_groups_round_trip_against_rows(rows):
+    """Grouped node and edge rows (the store's change tables) decode to the same rows up to
+    order, every group is one (attribute, old, new) and no two groups share one."""
+    attr = np.array([r[2] for r in rows], dtype=str)
+    old = np.array([r[3] for r in rows], dtype=np.float64)
+    new = np.array([r[4] for r in rows], dtype=np.float64)
+    edges = ChangeTable({"src": np.array([r[0] for r in rows], dtype=np.int32),
+                         "dst": np.array([r[1] for r in rows], dtype=np.int32)}, attr, old, new)
+    g = edges.to_groups()
+    assert g.column_names == ["attribute", "old", "new", "src_ids", "dst_ids"]
+    back = ChangeTable.from_groups(g, EDGE_IDS)
+
+    def key(t: ChangeTable) -> list:
+        return sorted(zip(t.ids["src"].tolist(), t.ids["dst"].tolist(), t.attribute.tolist(),
+                          np.nan_to_num(t.old, nan=-1).tolist(), t.new.tolist()))
+
+    assert key(back) == key(edges)
+    heads = [(a, -1.0 if np.isnan(o) else o, n) for a, o, n in
+             zip(g["attribute"].to_pylist(), g["old"].to_pylist(), g["new"].to_pylist())]
+    assert len(set(heads)) == len(heads) == len(set(zip(attr.tolist(),
+                                                        np.nan_to_num(old, nan=-1).tolist(),
+                                                        new.tolist())))
+    for src, dst in zip(g["src_ids"].to_pylist(), g["dst_ids"].to_pylist()):
+        assert list(zip(src, dst)) == sorted(zip(src, dst))
 
 
 def test_expand_runs_and_cell_runs_invert_each_other():

@@ -187,8 +187,25 @@ def test_newer_schema_version_refused(tmp_path, gardiner_store_path):
         open_store(path)
 
 
+def _as_schema_2(path) -> None:
+    """Rewrite a store the way schemas 1 and 2 laid out node and edge changes (one row each)."""
+    con = duckdb.connect(str(path))
+    con.execute("CREATE TABLE n1 AS SELECT * FROM change_nodes")
+    con.execute("CREATE TABLE e1 AS SELECT * FROM change_edges")
+    con.execute("DROP VIEW change_nodes")
+    con.execute("DROP VIEW change_edges")
+    con.execute("DROP TABLE change_node_groups")
+    con.execute("DROP TABLE change_edge_groups")
+    con.execute("ALTER TABLE n1 RENAME TO change_nodes")
+    con.execute("ALTER TABLE e1 RENAME TO change_edges")
+    con.execute("DELETE FROM schema_version")
+    con.execute("INSERT INTO schema_version VALUES (2, 'hophy 0.1.0', now()::TIMESTAMP)")
+    con.close()
+
+
 def _as_schema_1(path) -> None:
-    """Rewrite a store the way schema 1 laid out its cell tables (one row per cell)."""
+    """Rewrite a store the way schema 1 laid out its tables (one row per cell too)."""
+    _as_schema_2(path)
     con = duckdb.connect(str(path))
     con.execute("CREATE TABLE b1 AS SELECT cell_id, node_id, seq FROM blocked_cells")
     con.execute("CREATE TABLE c1 AS SELECT seq, cell_id, attribute, old_value, new_value "
@@ -204,7 +221,8 @@ def _as_schema_1(path) -> None:
     con.close()
 
 
-def test_schema_1_store_is_upgraded_in_place_losing_nothing(tmp_path, gardiner_store_path):
+@pytest.mark.parametrize("version", [1, 2])
+def test_old_store_is_upgraded_in_place_losing_nothing(tmp_path, gardiner_store_path, version):
     from click.testing import CliRunner
     from shapely.geometry import box
 
@@ -223,19 +241,26 @@ def test_schema_1_store_is_upgraded_in_place_losing_nothing(tmp_path, gardiner_s
         want_log = changes_since(s, 0)
         want_blocked = s.blocked_cell_ids()
         want_view = s.con.execute("SELECT * FROM blocked_cells ORDER BY cell_id").fetchall()
-    assert len(want_blocked) > 1000
-    _as_schema_1(path)
-    assert stored_schema_version(path) == 1
+        want_nodes = s.con.execute("SELECT * FROM change_nodes ORDER BY ALL").fetchall()
+        want_edges = s.con.execute("SELECT * FROM change_edges ORDER BY ALL").fetchall()
+    assert len(want_blocked) > 1000 and len(want_nodes) > 100 and len(want_edges) > 100
+    (_as_schema_1 if version == 1 else _as_schema_2)(path)
+    assert stored_schema_version(path) == version
+    with duckdb.connect(str(path), read_only=True) as con:  # the old per-row layout
+        assert con.execute("SELECT count(*) FROM duckdb_tables() WHERE table_name = "
+                           "'change_nodes'").fetchall() == [(1,)]
     with pytest.raises(SchemaVersionError, match="hophy migrate"):
         open_store(path)
     res = CliRunner().invoke(main, ["migrate", str(path), "--json"])
     assert res.exit_code == 0, res.output
-    assert '"from": 1' in res.output and f'"to": {SCHEMA_VERSION}' in res.output
+    assert f'"from": {version}' in res.output and f'"to": {SCHEMA_VERSION}' in res.output
     assert stored_schema_version(path) == SCHEMA_VERSION
     with open_store(path) as s:
         assert changes_since(s, 0) == want_log
         assert np.array_equal(s.blocked_cell_ids(), want_blocked)
         assert s.con.execute("SELECT * FROM blocked_cells ORDER BY cell_id").fetchall() == want_view
+        assert s.con.execute("SELECT * FROM change_nodes ORDER BY ALL").fetchall() == want_nodes
+        assert s.con.execute("SELECT * FROM change_edges ORDER BY ALL").fetchall() == want_edges
     res = CliRunner().invoke(main, ["migrate", str(path)])
     assert res.exit_code == 0 and "already at schema" in res.output
 
