@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import duckdb
 import numpy as np
@@ -658,70 +658,69 @@ def _statements(text: str) -> list[str]:
 
 
 def _upgrade_v1(con: duckdb.DuckDBPyConnection) -> None:
-    """Schema 1 → 2 in one transaction: per-cell ``blocked_cells`` and ``change_cells`` tables
-    become run tables with views of the same names and columns; nothing is lost."""
-    ddl = {name: _statements(text) for name, text in schema_sql()}
-    run_tables = [st for st in ddl["001_core.sql"]
-                  if st.startswith(("CREATE TABLE blocked_runs", "CREATE TABLE change_cell_runs"))]
-    views = [st for st in ddl["002_indexes.sql"]
-             if st.startswith(("CREATE VIEW blocked_cells", "CREATE VIEW change_cells"))]
-    assert len(run_tables) == 2 and len(views) == 2, "schema files lack the schema-2 objects"
-    con.execute("BEGIN TRANSACTION")
-    try:
-        for blk in run_tables:
-            con.execute(blk)
-        b = con.sql("SELECT cell_id, seq FROM blocked_cells ORDER BY seq, cell_id"
-                    ).to_arrow_table()
-        lo, hi, seq = cell_runs(b["cell_id"].to_numpy(), b["seq"].to_numpy())
-        _insert_arrow(con, "blocked_runs", pa.table({"cell_lo": lo, "cell_hi": hi, "seq": seq}))
-        c = con.sql("SELECT seq, cell_id, attribute, old_value, new_value FROM change_cells "
-                    "ORDER BY seq, attribute, cell_id").to_arrow_table()
-        attr = c["attribute"].combine_chunks().dictionary_encode()
-        lo, hi, seq, code, old, new = cell_runs(
-            c["cell_id"].to_numpy(), c["seq"].to_numpy(),
-            attr.indices.to_numpy(zero_copy_only=False),
-            c["old_value"].to_numpy(zero_copy_only=False).astype(np.float64),
-            c["new_value"].to_numpy(zero_copy_only=False).astype(np.float64))
-        names = np.array(attr.dictionary.to_pylist() or [""], dtype=object)
-        _insert_arrow(con, "change_cell_runs", pa.table({
-            "seq": seq, "cell_lo": lo, "cell_hi": hi, "attribute": pa.array(names[code],
-                                                                             type=pa.string()),
-            "old_value": old, "new_value": new}))
-        con.execute("DROP TABLE blocked_cells")
-        con.execute("DROP TABLE change_cells")
-        for blk in views:
-            con.execute(blk)
-        _record_upgrade(con, 2)
-        con.execute("COMMIT")
-    except BaseException:
-        con.execute("ROLLBACK")
-        raise
+    """Schema 1 → 2: per-cell ``blocked_cells`` and ``change_cells`` tables become run tables
+    with views of the same names and columns; nothing is lost."""
+    _upgrade(con, 2, ("blocked_runs", "change_cell_runs"), ("blocked_cells", "change_cells"),
+             _cells_to_runs)
+
+
+def _cells_to_runs(con: duckdb.DuckDBPyConnection) -> None:
+    b = con.sql("SELECT cell_id, seq FROM blocked_cells ORDER BY seq, cell_id").to_arrow_table()
+    lo, hi, seq = cell_runs(b["cell_id"].to_numpy(), b["seq"].to_numpy())
+    _insert_arrow(con, "blocked_runs", pa.table({"cell_lo": lo, "cell_hi": hi, "seq": seq}))
+    c = con.sql("SELECT seq, cell_id, attribute, old_value, new_value FROM change_cells "
+                "ORDER BY seq, attribute, cell_id").to_arrow_table()
+    attr = c["attribute"].combine_chunks().dictionary_encode()
+    lo, hi, seq, code, old, new = cell_runs(
+        c["cell_id"].to_numpy(), c["seq"].to_numpy(),
+        attr.indices.to_numpy(zero_copy_only=False),
+        c["old_value"].to_numpy(zero_copy_only=False).astype(np.float64),
+        c["new_value"].to_numpy(zero_copy_only=False).astype(np.float64))
+    names = np.array(attr.dictionary.to_pylist() or [""], dtype=object)
+    _insert_arrow(con, "change_cell_runs", pa.table({
+        "seq": seq, "cell_lo": lo, "cell_hi": hi,
+        "attribute": pa.array(names[code], type=pa.string()),
+        "old_value": old, "new_value": new}))
 
 
 def _upgrade_v2(con: duckdb.DuckDBPyConnection) -> None:
-    """Schema 2 → 3 in one transaction: the per-row ``change_nodes`` and ``change_edges``
-    tables become group tables (one row per seq, attribute, old and new value, the ids as
-    lists) with views of the same names and columns; nothing is lost."""
+    """Schema 2 → 3: the per-row ``change_nodes`` and ``change_edges`` tables become group
+    tables (one row per seq, attribute, old and new value, the ids as lists) with views of the
+    same names and columns; nothing is lost."""
+    _upgrade(con, 3, ("change_node_groups", "change_edge_groups"),
+             ("change_nodes", "change_edges"), _group_changes)
+
+
+def _group_changes(con: duckdb.DuckDBPyConnection) -> None:
+    con.execute("INSERT INTO change_node_groups SELECT seq, attribute, old_value, new_value, "
+                "list(node_id ORDER BY node_id) FROM change_nodes GROUP BY ALL")
+    con.execute("INSERT INTO change_edge_groups SELECT seq, attribute, old_value, new_value, "
+                "list(src ORDER BY src, dst), list(dst ORDER BY src, dst) FROM change_edges "
+                "GROUP BY ALL")
+
+
+def _upgrade(con: duckdb.DuckDBPyConnection, version: int, new_tables: tuple[str, ...],
+             replaced: tuple[str, ...], move: Callable[[duckdb.DuckDBPyConnection], None]) -> None:
+    """One schema step in one transaction: create ``new_tables`` (from the schema files),
+    ``move`` the rows over, drop the ``replaced`` tables and create the views of the same
+    names, record ``version``."""
     ddl = {name: _statements(text) for name, text in schema_sql()}
-    tables = [st for st in ddl["001_core.sql"] if st.startswith(
-        ("CREATE TABLE change_node_groups", "CREATE TABLE change_edge_groups"))]
+    creates = [st for st in ddl["001_core.sql"]
+               if st.startswith(tuple(f"CREATE TABLE {t} " for t in new_tables))]
     views = [st for st in ddl["002_indexes.sql"]
-             if st.startswith(("CREATE VIEW change_nodes", "CREATE VIEW change_edges"))]
-    assert len(tables) == 2 and len(views) == 2, "schema files lack the schema-3 objects"
+             if st.startswith(tuple(f"CREATE VIEW {v} " for v in replaced))]
+    assert len(creates) == len(new_tables) and len(views) == len(replaced), \
+        f"schema files lack the schema-{version} objects"
     con.execute("BEGIN TRANSACTION")
     try:
-        for st in tables:
+        for st in creates:
             con.execute(st)
-        con.execute("INSERT INTO change_node_groups SELECT seq, attribute, old_value, new_value, "
-                    "list(node_id ORDER BY node_id) FROM change_nodes GROUP BY ALL")
-        con.execute("INSERT INTO change_edge_groups SELECT seq, attribute, old_value, new_value, "
-                    "list(src ORDER BY src, dst), list(dst ORDER BY src, dst) FROM change_edges "
-                    "GROUP BY ALL")
-        con.execute("DROP TABLE change_nodes")
-        con.execute("DROP TABLE change_edges")
+        move(con)
+        for t in replaced:
+            con.execute(f"DROP TABLE {t}")
         for st in views:
             con.execute(st)
-        _record_upgrade(con, 3)
+        _record_upgrade(con, version)
         con.execute("COMMIT")
     except BaseException:
         con.execute("ROLLBACK")
