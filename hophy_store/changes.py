@@ -337,7 +337,7 @@ def cell_runs(ids: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
     for v in values:
         v = np.asarray(v)
         if v.dtype.kind == "f":
-            brk |= ~((v[1:] == v[:-1]) | (np.isnan(v[1:]) & np.isnan(v[:-1])))
+            brk |= ~_same(v[1:], v[:-1])
         else:
             brk |= v[1:] != v[:-1]
     heads = np.concatenate([[0], np.flatnonzero(brk) + 1])
