@@ -248,7 +248,8 @@ class ChangeTable:
         """The rows grouped by (attribute, old, new): ``attribute``, ``old``, ``new`` and one
         list column per id column (``node_id`` → ``node_ids``, ``src`` → ``src_ids``), ids
         ascending within a group.  The store keeps node and edge changes this way: a rain
-        over a map is a group per land-cover class, not a row per node."""
+        over a map is a group per land-cover class plus one for the weather, not a row per
+        node."""
         n = len(self)
         codes = self.attribute_arrow()
         code = codes.indices.to_numpy(zero_copy_only=False)

@@ -144,7 +144,7 @@ CREATE TABLE changelog (
 
 -- The change rows each operator produced (old and new values, so every change set inverts),
 -- grouped by (attribute, old, new): one row per group with its ids as lists (a whole-map rain
--- is one group per land-cover class).  The views change_nodes and change_edges
+-- is a group per land-cover class plus one for the weather).  The views change_nodes and change_edges
 -- (002_indexes.sql) list them one per node or edge.
 CREATE TABLE change_node_groups (
     seq         BIGINT NOT NULL,
