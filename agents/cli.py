@@ -378,7 +378,8 @@ def _path_text(d: dict[str, Any]) -> str:
 @click.option("--agent", default="jackal", show_default=True, help="Agent name in the store.")
 @click.option("--weather", type=click.Choice(["current", "dry", "light", "medium"]),
               default="current", show_default=True,
-              help="current: the store's context state; dry/light/medium: that rain everywhere.")
+              help="current: the store's context state; dry/light/medium: that rain everywhere. "
+                   "Blocked cells and GSNodes closed for the agent are +inf to enter either way.")
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Output GeoTIFF (8 bands N, NE, E, SE, S, SW, W, NW; +inf infeasible).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
@@ -399,7 +400,7 @@ def costs(store: str, agent: str, weather: str, out_path: str, as_json: bool) ->
     with open_store(store) as s:
         spec = s.agent(agent)
         snap = from_store(s)
-    inputs = cell_inputs(snap)
+    inputs = cell_inputs(snap, spec)  # blocked cells and GSNodes closed for the agent: +inf
     if weather != "current":
         friction = rain_friction_factor(snap.terrain.landcover, weather)
         inputs = replace(inputs, friction=np.ascontiguousarray(friction, dtype=np.float32))

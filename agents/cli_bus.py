@@ -238,9 +238,16 @@ def apply_request(store: str, request: dict[str, Any], *, connect: Sequence[str]
 
 
 def _print_summary(out: dict[str, Any], as_json: bool) -> None:
-    _emit(out, as_json, lambda o: (
-        f"seq {o['seq']}: {o['operator']} ({o['kind']}) changed {o['nodes']} node, {o['edges']} "
-        f"edge and {o['cells']} cell rows in {o['elapsed_ms']:.1f} ms (via {o['via']})"))
+    def text(o: dict[str, Any]) -> str:
+        line = (f"seq {o['seq']}: {o['operator']} ({o['kind']}) changed {o['nodes']} node, "
+                f"{o['edges']} edge and {o['cells']} cell rows in {o['elapsed_ms']:.1f} ms "
+                f"(via {o['via']})")
+        for agent, n in (o.get("agent_cells") or {}).items():
+            line += (f"\n  agent {agent}: {n['impassable']} cells became impassable, "
+                     f"{n['passable']} passable")
+        return line
+
+    _emit(out, as_json, text)
 
 
 @click.group()
@@ -330,7 +337,12 @@ def agent_feasibility(ctx: click.Context, agent_name: str, feasible: bool,
                       area_file: str | None, within: tuple[str, ...], connect: tuple[str, ...],
                       map_name: str | None, config_file: str | None, timeout_s: float,
                       as_json: bool) -> None:
-    """Set an agent's feasibility on the GSNodes of an area and/or hyperedges."""
+    """Close (--infeasible) or reopen (--feasible) GSNodes for one agent.
+
+    The agent's routes then stay out of the cells of closed GSNodes; other agents are
+    unaffected.  Reopening never opens a class the agent may not enter.  Select the GSNodes
+    touching --area and/or the members of --within hyperedges.
+    """
     req: dict[str, Any] = {"op": "agent", "agent": agent_name, "feasible": feasible}
     if area_file:
         req["area"] = _area(area_file)

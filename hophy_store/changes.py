@@ -483,12 +483,17 @@ class ChangeSet:
         return n, e, c
 
     def summary(self) -> dict[str, Any]:
-        """seq, operator, kind, distinct nodes / edges / cells changed and change rows."""
+        """seq, operator, kind, distinct nodes / edges / cells changed and change rows; for a
+        change of agent feasibility also ``agent_cells``: per agent, how many cells became
+        ``impassable`` and ``passable`` for it."""
         n, e, c = self.counts()
-        return {"seq": self.seq, "operator": self.operator, "kind": self.kind,
-                "nodes": n, "edges": e, "cells": c,
-                "rows": len(self.nodes) + len(self.edges) + len(self.cells),
-                "elapsed_ms": self.elapsed_ms}
+        out = {"seq": self.seq, "operator": self.operator, "kind": self.kind,
+               "nodes": n, "edges": e, "cells": c,
+               "rows": len(self.nodes) + len(self.edges) + len(self.cells),
+               "elapsed_ms": self.elapsed_ms}
+        if "agent_cells" in self.params:
+            out["agent_cells"] = self.params["agent_cells"]
+        return out
 
     # -- encoding ------------------------------------------------------------------------------
     def to_bytes(self) -> bytes:

@@ -35,15 +35,24 @@ class HyperedgeSet:
 
 
 def agent_feasible_nodes(h: Hierarchy, agent: AgentSpec) -> np.ndarray:
-    """Bool (N,): nodes whose class the agent may enter and whose grade bin starts below its limit.
+    """Bool (N,): the as-built agent hyperedge, the nodes whose land-cover class the agent may
+    enter.
 
-    A node is kept when *some* of its cells may be feasible (a bin that straddles the limit
-    stays in), so the abstract search never excludes terrain the pixel planner could cross.
+    This is the agent's feasible set before any update: ``SetAgentFeasibility`` closes nodes
+    of it and reopens them, never past it.  Grade is not part of it: the grade limit applies
+    per move (a contour move on a steep slope may be feasible), in the cost model, which also
+    forbids every move into a class the agent may not enter.
     """
     allowed = np.zeros(len(HOPHY_CLASSES) + 1, dtype=bool)
     allowed[list(agent.allowed_codes)] = True
-    lower = np.asarray(GRADE_BIN_LOWER_PCT)[h.node_grade_bin]
-    return allowed[h.node_landcover] & (lower < agent.max_grade_pct)
+    return allowed[h.node_landcover]
+
+
+def steep_nodes(node_grade_bin: np.ndarray, agent: AgentSpec) -> np.ndarray:
+    """Bool (N,): nodes whose grade bin starts at or above the agent's grade limit (every
+    cell steeper than the limit; only moves across the slope can be feasible there)."""
+    lower = np.asarray(GRADE_BIN_LOWER_PCT)[np.asarray(node_grade_bin, dtype=np.int64)]
+    return lower >= agent.max_grade_pct
 
 
 def agent_mask(h: Hierarchy, agents: Sequence[AgentSpec]) -> np.ndarray:

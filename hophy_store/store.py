@@ -30,7 +30,7 @@ from .terrain import HOPHY_CLASSES, Terrain
 
 #: Schema version this library reads and writes (2: cell state and cell change rows as runs;
 #: a version-1 store is upgraded in place when opened for writing).
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 LIBRARY_VERSION = "0.1.0"
 
 #: Statement types the read-only SQL interface runs.
@@ -649,6 +649,9 @@ def _check_schema(con: duckdb.DuckDBPyConnection, path: Path, *, upgrade: bool) 
         version = 2
     if version == 2:
         _upgrade_v2(con)
+        version = 3
+    if version == 3:
+        _upgrade_v3(con)
 
 
 def _statements(text: str) -> list[str]:
@@ -697,6 +700,41 @@ def _group_changes(con: duckdb.DuckDBPyConnection) -> None:
     con.execute("INSERT INTO change_edge_groups SELECT seq, attribute, old_value, new_value, "
                 "list(src ORDER BY src, dst), list(dst ORDER BY src, dst) FROM change_edges "
                 "GROUP BY ALL")
+
+
+def _upgrade_v3(con: duckdb.DuckDBPyConnection) -> None:
+    """Schema 3 → 4: an agent's hyperedge is the nodes of the classes it may enter, grade
+    aside (the grade limit applies per move, in the cost model), because its bit now decides
+    which cells the agent may enter.  Nodes schema 3 left out for their grade bin join their
+    agents' bits and hyperedges, except where a committed update changed that agent's
+    feasibility on the node (the user's choice stands)."""
+    from .terrain import CLASS_CODE
+
+    con.execute("BEGIN TRANSACTION")
+    try:
+        for name, bit, classes in con.execute(
+                "SELECT name, bit, allowed_classes FROM agents ORDER BY bit").fetchall():
+            codes = [CLASS_CODE[c] for c in classes if c in CLASS_CODE]
+            if not codes:
+                continue
+            flag = 1 << int(bit)
+            joins = ("SELECT node_id FROM gsnodes WHERE (agent_mask & ?::UBIGINT) = 0 "
+                     f"AND landcover IN ({', '.join(str(int(c)) for c in codes)}) "
+                     "AND node_id NOT IN (SELECT unnest(node_ids) FROM change_node_groups "
+                     "WHERE attribute = ?)")
+            params = [flag, "agent:" + name]
+            he = con.execute("SELECT hyperedge_id FROM hyperedges WHERE type = 'agent' AND key = ?",
+                             ["agent=" + name]).fetchall()
+            if he:
+                con.execute(f"INSERT INTO memberships SELECT ?, node_id FROM ({joins})",
+                            [int(he[0][0]), *params])
+            con.execute(f"UPDATE gsnodes SET agent_mask = agent_mask | ?::UBIGINT "
+                        f"WHERE node_id IN ({joins})", [flag, *params])
+        _record_upgrade(con, 4)
+        con.execute("COMMIT")
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise
 
 
 def _upgrade(con: duckdb.DuckDBPyConnection, version: int, new_tables: tuple[str, ...],

@@ -38,9 +38,9 @@ import pyarrow as pa
 from .changes import (AGENT_PREFIX, CELL_IDS, EDGE_IDS, KINDS, NODE_IDS, ChangeSet, ChangeTable,
                       cell_changes, cell_runs, concat, edge_changes, expand_runs,
                       node_changes)
+from .agentspec import AgentSpec
 from .errors import InputError, NotFoundError, StoreError
 from .grid import Grid
-from .hyperedges import GRADE_BIN_LOWER_PCT
 from .store import Store
 from .terrain import CLASS_CODE, HOPHY_CLASSES, STEEP_LABEL, grade_bin
 from .weather import WEATHER_CODE, check_level, friction_factor
@@ -493,8 +493,15 @@ class Clear(Operator):
 
 @dataclass(frozen=True)
 class SetAgentFeasibility(Operator):
-    """Set ``agent``'s feasibility bit (``agent_mask``, agent hyperedge) on the given GSNodes
-    (``nodes``), the nodes touching ``area``, or — with neither — every node in ``within``."""
+    """Close (``feasible=False``) or reopen (``True``) GSNodes for one agent: the given
+    ``nodes``, the nodes touching ``area``, or — with neither — every node in ``within``.
+
+    The agent's bit in ``agent_mask`` and its agent hyperedge follow.  Every search for that
+    agent then treats the cells of a closed node as impassable; other agents are unaffected.
+    Reopening restores the as-built set and never goes past it: a node of a class the agent
+    may not enter (water for a wheeled agent) stays out.  The change set's
+    ``params["agent_cells"]`` counts the cells that became impassable or passable.
+    """
 
     agent: str
     feasible: bool
@@ -523,10 +530,14 @@ class SetAgentFeasibility(Operator):
 
     def _plan(self, ctx: "_Context") -> "_Rows":
         bit = ctx.mirror.agent_bit(self.agent)
-        rows = ctx.support(("agent_mask",), ctx.selection_filters(self))
+        spec = ctx.mirror.agent_spec(self.agent)
+        rows = ctx.support(("agent_mask", "landcover"), ctx.selection_filters(self))
         ids = rows["node_id"]
         old = ((rows["agent_mask"] >> np.uint64(bit)) & np.uint64(1)).astype(np.float64)
-        new = np.full(ids.shape, 1.0 if self.feasible else 0.0)
+        if self.feasible:  # reopen, never past the as-built set (a class the agent may enter)
+            new = np.isin(rows["landcover"], spec.allowed_codes).astype(np.float64)
+        else:
+            new = np.zeros(ids.shape)
         return _Rows(nodes=[_changed(ids, AGENT_PREFIX + self.agent, old, new)],
                      agent_bits={self.agent: bit})
 
@@ -583,11 +594,14 @@ class Relabel(Operator):
         out = _Rows(nodes=[_changed(ids, "landcover", rows["landcover"], np.full(ids.shape, code)),
                            _changed(ids, "label", rows["label"], new_label),
                            _changed(ids, "friction_factor", rows["friction_factor"], new_f)])
-        lower = np.asarray(GRADE_BIN_LOWER_PCT)[gb]
         for name, bit, spec in m.agents:
+            # the new class decides, except that a node closed for the agent stays closed
             old = ((rows["agent_mask"] >> np.uint64(bit)) & np.uint64(1)).astype(np.float64)
-            new = float(code in spec.allowed_codes) * (lower < spec.max_grade_pct)
-            out.nodes.append(_changed(ids, AGENT_PREFIX + name, old, new.astype(np.float64)))
+            was_open_class = np.isin(rows["landcover"], spec.allowed_codes)
+            closed = was_open_class & (old == 0)
+            new = np.full(ids.shape, float(code in spec.allowed_codes))
+            new[closed] = 0.0
+            out.nodes.append(_changed(ids, AGENT_PREFIX + name, old, new))
             out.agent_bits[name] = bit
         cells = m.cells_of(ids)
         cells = cells[m.cell_valid[cells]]
@@ -724,11 +738,22 @@ class _Mirror:
         self.hyperedge_ids = {str(k): int(i) for i, _, k in rows}
 
     def agent_bit(self, name: str) -> int:
-        for n, bit, _ in self.agents:
-            if n == name:
-                return bit
+        return self._agent(name)[1]
+
+    def agent_spec(self, name: str) -> AgentSpec:
+        return self._agent(name)[2]
+
+    def _agent(self, name: str) -> tuple[str, int, AgentSpec]:
+        for entry in self.agents:
+            if entry[0] == name:
+                return entry
         raise NotFoundError(f"agent {name!r} is not in this store; known agents: "
                             f"{[a[0] for a in self.agents]}")
+
+    def passable_cells(self, nodes: np.ndarray) -> int:
+        """Cells of ``nodes`` that are not blocked (what opening or closing them changes)."""
+        cells = self.cells_of(nodes)
+        return int(cells.size - np.count_nonzero(self.cell_blocked[cells]))
 
     def touched_nodes(self, cells: np.ndarray) -> np.ndarray:
         n = self.node_of_cell[cells]
@@ -1325,6 +1350,9 @@ class Updater:
                 rows = op._plan(ctx)
                 if rows.agent_bits:
                     params["agent_bits"] = dict(sorted(rows.agent_bits.items()))
+                agent_cells = _agent_cell_counts(self._mirror, rows.nodes)
+                if agent_cells:
+                    params["agent_cells"] = agent_cells
                 cs = ChangeSet(seq, op.operator, op.kind, params, _iso(applied),
                                concat(rows.nodes, NODE_IDS), concat(rows.edges, EDGE_IDS),
                                concat(rows.cells, CELL_IDS)).canonical()
@@ -1374,6 +1402,23 @@ class Updater:
         hid = define_hyperedge(self.store, type_, key, node_ids, params)
         self._mirror.reload_hyperedges(self.store._require_open())
         return hid
+
+
+def _agent_cell_counts(mirror: _Mirror, tables: Sequence[ChangeTable]
+                       ) -> dict[str, dict[str, int]]:
+    """Per agent whose feasibility rows change: the unblocked cells of the nodes it loses
+    (``impassable``) and of those it regains (``passable``)."""
+    out: dict[str, dict[str, int]] = {}
+    for t in tables:
+        for a, sel in t.groups():
+            if not a.startswith(AGENT_PREFIX):
+                continue
+            ids = t.ids["node_id"][sel].astype(np.int64)
+            closing = t.new[sel] == 0
+            d = out.setdefault(a[len(AGENT_PREFIX):], {"impassable": 0, "passable": 0})
+            d["impassable"] += mirror.passable_cells(ids[closing])
+            d["passable"] += mirror.passable_cells(ids[~closing])
+    return dict(sorted(out.items()))
 
 
 def _with_elapsed(cs: ChangeSet, ms: float) -> ChangeSet:

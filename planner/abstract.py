@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
+from hophy_store.hyperedges import steep_nodes
 from hophy_store.snapshot import Snapshot
 
 from .costs import CellInputs, CostModel
@@ -45,6 +46,7 @@ class AbstractGraph:
         width = snap.grid.width
         flat_nodes = h.node_of_cell.ravel()
         self.rep_cell = node_representatives(flat_nodes, h.node_centroid_rc, width)
+        self._steep = steep_nodes(h.node_grade_bin, agent)
         self.rates = NodeRates(h.node_of_cell, h.n_nodes, model, agent, inputs)
         self.rate = self.rates.rate  # updated in place
         self._stale = np.zeros(h.n_nodes, dtype=bool)  # rates to estimate before the next use
@@ -111,9 +113,11 @@ class AbstractGraph:
 
     # -- weights -----------------------------------------------------------------------------
     def filter(self) -> np.ndarray:
-        """Nodes the abstract search may use: in the agent's hyperedge and feasible now."""
+        """Nodes the abstract search may use: in the agent's hyperedge, feasible now, and not
+        steeper everywhere than the agent's grade limit (the pixel search may still cross
+        those along the slope; the corridor just does not aim through them)."""
         st = self.snap.state
-        ok = st.feasible.copy() & np.isfinite(self.rate)
+        ok = st.feasible & np.isfinite(self.rate) & ~self._steep
         if self.agent_bit is not None:
             bit = np.uint64(1) << np.uint64(self.agent_bit)
             ok &= (st.agent_mask & bit) != 0

@@ -29,6 +29,7 @@ if TYPE_CHECKING:
 
 from .abstract import AbstractGraph
 from .bidirectional import BidirectionalSearch, bidirectional_astar
+from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
 from .costcache import TiledCosts
 from .costs import CellInputs, CostModel
@@ -88,19 +89,32 @@ class PlannerConfig:
             raise InputError(f"time_limit_s must be positive, got {self.time_limit_s}")
 
 
-def cell_inputs(snap: Snapshot) -> CellInputs:
-    """Per-cell cost-model inputs for the snapshot's context state."""
+def cell_inputs(snap: Snapshot, agent: str | AgentSpec | None = None) -> CellInputs:
+    """Per-cell cost-model inputs for the snapshot's context state, for ``agent`` (a name in
+    the snapshot or a spec): its ``blocked`` layer holds the blocked cells and the cells of
+    the GSNodes closed for that agent (see :mod:`planner.closures`).  Without an agent, only
+    the blocked cells."""
     t = snap.terrain
     node = snap.hierarchy.node_of_cell
     ff = snap.state.friction_factor.astype(np.float32)
     friction = np.ones(t.grid.shape, dtype=np.float32)
     ok = node >= 0
     friction[ok] = ff[node[ok]]
-    blocked = np.zeros(t.grid.n_cells, dtype=bool)
-    blocked[snap.blocked_cell_ids] = True
+    closed = np.zeros(snap.hierarchy.n_nodes, dtype=bool)
+    if agent is not None:
+        spec, bit = _agent_of(snap, agent)
+        closed = closed_nodes(snap, spec, bit)
     return CellInputs(grid=t.grid, elevation_m=t.elevation_m, landcover=t.landcover,
                       roughness=t.roughness, valid=t.valid, friction=friction,
-                      blocked=blocked.reshape(t.grid.shape))
+                      blocked=impassable_layer(snap, closed))
+
+
+def _agent_of(snap: Snapshot, agent: str | AgentSpec) -> tuple[AgentSpec, int | None]:
+    """(spec, agent_mask bit or None when the snapshot does not know the agent)."""
+    if isinstance(agent, AgentSpec):
+        names = [a.name for a in snap.agents]
+        return agent, (snap.agent_bit(agent.name) if agent.name in names else None)
+    return snap.agent(agent), snap.agent_bit(agent)
 
 
 class Planner:
@@ -117,15 +131,10 @@ class Planner:
         self.model = cost_model
         self.config = config or PlannerConfig()
         snap = self.snapshot
-        if isinstance(agent, AgentSpec):
-            self.agent = agent
-            names = [a.name for a in snap.agents]
-            self.agent_bit = snap.agent_bit(agent.name) if agent.name in names else None
-        else:
-            self.agent = snap.agent(agent)
-            self.agent_bit = snap.agent_bit(agent)
+        self.agent, self.agent_bit = _agent_of(snap, agent)
         self.grid: Grid = snap.grid
-        self.inputs = cell_inputs(snap)
+        self.inputs = cell_inputs(snap, self.agent)
+        self._closed = closed_nodes(snap, self.agent, self.agent_bit)  # GSNodes closed for it
         self.costs = TiledCosts(self.inputs, cost_model, self.agent)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self.abstract = AbstractGraph(snap, self.agent, self.agent_bit, cost_model, self.inputs)
@@ -233,6 +242,7 @@ class Planner:
         snap = self.snapshot
         d = hashlib.blake2b(digest_size=16)
         d.update(np.ascontiguousarray(snap.state.friction_factor, dtype=np.float32).tobytes())
+        d.update(np.packbits(self._closed).tobytes())
         ids = np.asarray(snap.blocked_cell_ids, dtype=np.int64)
         if not strictly_increasing(ids):
             ids = np.unique(ids)
@@ -287,6 +297,11 @@ class Planner:
         fnodes = cs.nodes.ids["node_id"][cs.nodes.where("friction_factor")].astype(np.int64)
         self._write_friction(fnodes, state.friction_factor)
         cells = self._write_cells(cs)
+        reopened = False
+        if relabel or self._agent_rows(cs).any():
+            reopened, closure_cells = self._write_closures()
+            if closure_cells.size:
+                cells = np.union1d(cells, closure_cells)
         dropped = (self.costs.invalidate_nodes(h.node_of_cell, fnodes)
                    + self.costs.invalidate_cells(cells))
         if dropped and restore_tiles:
@@ -302,7 +317,7 @@ class Planner:
         seen = None
         if self._context_tables and not self._relabelled:
             seen = self._context_tables.get(self._context_key())
-        lowers = relabel or _may_lower_costs(cs)
+        lowers = relabel or reopened or _may_lower_costs(cs)
         if lowers:
             with self._lm_lock:
                 self._lowered += 1
@@ -338,13 +353,36 @@ class Planner:
         fill_from_nodes(friction_factor.astype(np.float32), h.node_of_cell.reshape(-1),
                         self.inputs.friction.reshape(-1), lo, hi, 1.0)
 
+    def _agent_rows(self, cs: "ChangeSet") -> np.ndarray:
+        """Bool mask of ``cs``'s node rows that change this agent's feasibility bit."""
+        from hophy_store.changes import AGENT_PREFIX
+
+        return cs.nodes.where(AGENT_PREFIX + self.agent.name)
+
+    def _write_closures(self) -> tuple[bool, np.ndarray]:
+        """Recompute which GSNodes are closed for this agent and rewrite the blocked layer on
+        the cells of those whose state changed.  Returns (whether a node was reopened, the
+        sorted cells whose layer value changed)."""
+        closed = closed_nodes(self.snapshot, self.agent, self.agent_bit)
+        changed = np.flatnonzero(closed != self._closed)
+        reopened = bool((self._closed[changed] & ~closed[changed]).any())
+        self._closed = closed
+        cells = rewrite_closed_cells(self.snapshot, changed, closed,
+                                     self.inputs.blocked.reshape(-1))
+        return reopened, cells
+
     def _write_cells(self, cs: "ChangeSet") -> np.ndarray:
-        """Apply blocked-cell rows to the blocked layer; returns the sorted flat ids of cells
-        whose own inputs changed (blocked or relabelled)."""
+        """Apply blocked-cell rows to the blocked layer (an unblocked cell of a GSNode closed
+        for this agent stays impassable); returns the sorted flat ids of cells whose own
+        inputs changed (blocked or relabelled)."""
         c = cs.cells
         ids = c.part("blocked")[0].astype(np.int64, copy=False)
         if ids.size:
-            c.assign_cells("blocked", self.inputs.blocked.reshape(-1))
+            layer = self.inputs.blocked.reshape(-1)
+            c.assign_cells("blocked", layer)
+            if self._closed.any():
+                node = self.snapshot.hierarchy.node_of_cell.reshape(-1)[ids]
+                layer[ids] |= (node >= 0) & self._closed[np.maximum(node, 0)]
         relabelled = c.part("landcover")[0].astype(np.int64, copy=False)
         if relabelled.size == 0 and strictly_increasing(ids):
             return ids  # canonical rows of one attribute: sorted and distinct already
@@ -375,7 +413,7 @@ class Planner:
         limit = time_limit_s if time_limit_s is not None else self.config.time_limit_s
         s_rc = parse_point(start, crs, self.grid, what="start")
         g_rc = parse_point(goal, crs, self.grid, what="goal")
-        bad = self._check_endpoint(s_rc, "start") or self._check_endpoint(g_rc, "goal")
+        bad = self.check_endpoint(s_rc, "start") or self.check_endpoint(g_rc, "goal")
         if bad is not None:
             return replace(bad, query_ms=_ms(t0), method=method, agent=self.agent.name)
         if method in _BASELINES:
@@ -390,7 +428,11 @@ class Planner:
         self.queries += 1
         return self._finish(res, stats, method, t0)
 
-    def _check_endpoint(self, rc: tuple[int, int], what: str) -> Path | None:
+    def check_endpoint(self, rc: tuple[int, int], what: str = "goal") -> Path | None:
+        """None when this agent may start or end at cell ``rc`` (row, col) in the current
+        context, else a ``Path`` with status INVALID_START or INVALID_GOAL (``what``) and a
+        message naming the reason: outside the map, no data, a class the agent may not
+        enter, blocked, or a GSNode closed for the agent."""
         status = "INVALID_START" if what == "start" else "INVALID_GOAL"
         r, c = rc
         if not self.grid.contains(r, c):
@@ -405,6 +447,12 @@ class Planner:
             return Path(status=status, message=f"{what} cell {rc} is {HOPHY_CLASSES[lc - 1]}, "
                         f"which agent {self.agent.name!r} cannot enter")
         if self.inputs.blocked[r, c]:
+            node = int(self.snapshot.hierarchy.node_of_cell[r, c])
+            if node >= 0 and self._closed[node]:
+                return Path(status=status, message=(
+                    f"{what} cell {rc} lies in GSNode {node}, which is closed for agent "
+                    f"{self.agent.name!r} (reopen it with SetAgentFeasibility(feasible=True) "
+                    "or `hophy update STORE agent --feasible`)"))
             return Path(status=status, message=f"{what} cell {rc} is blocked")
         return None
 

@@ -72,7 +72,8 @@ CREATE TABLE gsnodes (
     bbox_row1       INTEGER NOT NULL,      -- exclusive
     bbox_col1       INTEGER NOT NULL,      -- exclusive
     geometry        BLOB,                  -- WKB polygon in the store CRS
-    agent_mask      UBIGINT NOT NULL,      -- bit agents.bit set: node in that agent's hyperedge
+    agent_mask      UBIGINT NOT NULL,      -- bit agents.bit set: node in that agent's feasible set
+                                           -- (its hyperedge); clear: the agent may not enter its cells
     -- context state (changed only through update operators, recorded in the changelog)
     friction_factor DOUBLE NOT NULL DEFAULT 1.0,   -- multiplier on base friction; 1.0 dry
     weather         VARCHAR NOT NULL DEFAULT 'dry',

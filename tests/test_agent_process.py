@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from agents.process import AgentClient, AgentProcess, StatusWatcher, parse_query_request
@@ -380,3 +381,64 @@ def test_agent_process_refreshes_landmarks_after_rain(store_path, model, gardine
     want = _fresh_answers(store_path, "jackal", model, pairs)
     _assert_same(during, want)
     _assert_same(after, want)
+
+
+def test_closure_through_the_bus_reroutes_only_the_named_agent(store_path, model,
+                                                              gardiner_terrain, tmp_path):
+    """`hophy update --connect … agent --infeasible` through the service: once each agent
+    process reports the closure's seq, jackal routes around the closed GSNodes (as a fresh
+    planner on the file does) and warthog answers as before."""
+    from agents.cli_bus import apply_request
+    from planner import Planner
+
+    start, goal = (30, 20), (340, 300)
+    route = Planner(str(store_path), model, "jackal").query(start, goal)
+    r, c = (int(v) for v in route.cells[len(route.cells) // 2])
+    x, y = gardiner_terrain.grid.cell_to_map(np.array([r - 15, r + 15]), np.array([c - 15, c + 15]))
+    area = _area_of_box(gardiner_terrain.grid, x, y)
+    svc, cfg = _serve(store_path)
+    ep = cfg.connect[0]
+    procs: list[subprocess.Popen] = []
+    try:
+        a = _spawn_agent(ep, "jackal", "alpha")
+        b = _spawn_agent(ep, "warthog", "bravo")
+        procs += [a, b]
+        assert _ready(a, 90)["seq"] == 0 and _ready(b, 90)["seq"] == 0
+        before_b = _remote_path(cfg, "bravo", start, goal, 0)
+        with StatusWatcher(cfg, "gardiner") as watch:
+            out = apply_request(str(store_path), {"op": "agent", "agent": "jackal",
+                                                  "feasible": False, "area": area},
+                                connect=[ep])
+            assert out["via"] == "service" and out["agent_cells"]["jackal"]["impassable"] > 0
+            watch.wait_for(["alpha", "bravo"], out["seq"], timeout_s=60)
+            got_a = _remote_path(cfg, "alpha", start, goal, out["seq"])
+            got_b = _remote_path(cfg, "bravo", start, goal, out["seq"])
+    finally:
+        for p in procs:
+            _stop(p, kill=True)
+        svc.close()
+    fresh = Planner(str(store_path), model, "jackal")
+    want = fresh.query(start, goal)
+    closed = fresh._closed[fresh.snapshot.hierarchy.node_of_cell]
+    cells = np.asarray(got_a["path_cells"])
+    assert got_a["status"] == "EXACT" and not closed[cells[:, 0], cells[:, 1]].any()
+    assert abs(got_a["cost"] - want.cost) <= REL_TOL * want.cost
+    assert got_a["cost"] > route.cost * (1 + 1e-6)  # it did go around
+    assert got_b["cost"] == before_b["cost"] and got_b["path_cells"] == before_b["path_cells"]
+
+
+def _area_of_box(grid, xs, ys) -> dict:
+    from rasterio.warp import transform
+
+    x0, x1 = sorted(float(v) for v in xs)
+    y0, y1 = sorted(float(v) for v in ys)
+    lon, lat = transform(grid.crs, "EPSG:4326", [x0, x1, x1, x0], [y0, y0, y1, y1])
+    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
+    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+
+
+def _remote_path(cfg: BusConfig, name: str, start, goal, min_seq: int) -> dict:
+    with AgentClient(cfg, "gardiner", timeout_s=60) as c:
+        r = c.query(name, start, goal, min_seq=min_seq, with_path=True)
+    assert r["seq"] == min_seq
+    return r["path"]

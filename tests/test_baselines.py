@@ -77,7 +77,7 @@ def _independent_cost(costs: np.ndarray, width: int, cells: np.ndarray) -> float
 
 
 def _usable(planner, rc) -> bool:
-    return planner._check_endpoint(rc, "start") is None
+    return planner.check_endpoint(rc, "start") is None
 
 
 def test_segments_are_scored_cell_by_cell(planner):

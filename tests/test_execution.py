@@ -174,6 +174,37 @@ def test_a_block_ahead_makes_the_agent_replan_around_it(bus, model, gardiner_ter
             events.close()
 
 
+def test_a_closure_ahead_reroutes_the_named_agent_only(bus, model, gardiner_terrain):
+    """Closing the GSNodes ahead for jackal: its executor replans around them as soon as its
+    process has the closure's seq; warthog's executor on the same route keeps it."""
+    grid = gardiner_terrain.grid
+    with AgentProcess(bus, "gardiner", "jackal", cost_model=model, name="alpha") as ag, \
+            AgentProcess(bus, "gardiner", "warthog", cost_model=model, name="bravo") as bg, \
+            RouteExecutor(ag) as ex, RouteExecutor(bg) as bx:
+        events = _Events(bus, progress_key(ag))
+        try:
+            route = _start_route(bus, ag, ex, grid.shape)
+            other = bg.with_planner(lambda p: p.query(tuple(route[0]), tuple(route[-1]))).cells
+            assert send_route(bus, "gardiner", bg.name, {"cells": other.tolist()})["ok"]
+            goal = tuple(int(x) for x in route[-1])
+            r, c = (int(x) for x in route[len(route) // 2])
+            seq = _update(bus, {"op": "agent", "agent": "jackal", "feasible": False,
+                                "area": _box_lonlat(grid, r, c, 4)})
+            assert ag.wait_for_seq(seq, timeout_s=20) and bg.wait_for_seq(seq, timeout_s=20)
+            msg = events.wait_for("replanned", 10)
+            closed = ag.with_planner(lambda p: p._closed[p.snapshot.hierarchy.node_of_cell])
+            new = ex.remaining
+            assert closed[r, c] and not closed[new[:, 0], new[:, 1]].any()
+            assert msg["change_seq"] == seq and msg["blocked_ahead"] > 0
+            fresh = ag.with_planner(lambda p: p.query(tuple(route[0]), goal))
+            assert abs(msg["new_remaining_cost"] - fresh.cost) <= REL_TOL * fresh.cost
+            assert closed[other[:, 0], other[:, 1]].any()  # through jackal's closure
+            assert np.array_equal(bx.route, other) and not bx.stopped  # warthog keeps it
+            assert [m["event"] for m in bx.events] == ["route"]
+        finally:
+            events.close()
+
+
 def test_changes_that_do_not_block_the_route_ahead_do_not_replan(bus, model, gardiner_terrain):
     grid = gardiner_terrain.grid
     with AgentProcess(bus, "gardiner", "jackal", cost_model=model, name="bravo") as ag, \

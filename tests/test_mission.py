@@ -205,7 +205,7 @@ def test_unreachable_task_is_inf_and_reported(planners):
     agents = [MissionAgent("j1", "jackal", depot), MissionAgent("w1", "warthog", depot)]
     warthog_ok = np.isin(lc[tuple(bad[0])], planners["warthog"].agent.allowed_codes)
     if not warthog_ok:
-        with pytest.raises(InputError, match="cannot be reached"):
+        with pytest.raises(InputError, match="cannot be served"):
             allocate(planners, agents, tasks, config=GAConfig(runs=1))
         return
     plan = allocate(planners, agents, tasks, config=GAConfig(runs=1))

@@ -10,7 +10,6 @@ import pytest
 
 from hophy_store.errors import (InputError, ReadOnlyError, SchemaVersionError, StoreError)
 from hophy_store.grid import Grid
-from hophy_store.hyperedges import GRADE_BIN_LOWER_PCT
 from hophy_store.snapshot import Snapshot, from_store
 from hophy_store.store import SCHEMA_VERSION, create_store, open_store, stored_schema_version
 from hophy_store.terrain import HOPHY_CLASSES
@@ -73,9 +72,8 @@ def test_terrain_hyperedges_equal_node_attributes(gardiner_store_path, gardiner_
             want = np.flatnonzero(h.node_grade_bin == int(value))
         else:
             agent = next(a for a in test_agents if a.name == value)
-            allowed = np.isin(h.node_landcover, agent.allowed_codes)
-            lower = np.asarray(GRADE_BIN_LOWER_PCT)[h.node_grade_bin]
-            want = np.flatnonzero(allowed & (lower < agent.max_grade_pct))
+            # the classes the agent may enter, grade aside (a per-move limit)
+            want = np.flatnonzero(np.isin(h.node_landcover, agent.allowed_codes))
         assert got == set(want.tolist()), e["key"]
         seen.add(kind)
     assert seen == {"landcover", "grade_bin", "agent"}

@@ -332,6 +332,7 @@ def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_
     matrices = dict(matrices)
     t1 = time.perf_counter()
     arrays = problem_arrays(matrices, agents, service, return_to_depot=return_to_depot)
+    _check_servable(planners, agents, tasks_rc, arrays[3])
     ga = solve_ga(*arrays, config)
     t2 = time.perf_counter()
     A = len(agents)
@@ -373,6 +374,26 @@ def allocate(planners: Mapping[str, Any], agents: Sequence[MissionAgent], tasks_
                        paths=paths, ga=ga, matrix_s=(t1 - t0) + (t3 - t2) - ls_s,
                        optimise_s=(t2 - t1) + ls_s, infeasible=infeasible,
                        exact_rounds=rounds)
+
+
+def _check_servable(planners: Mapping[str, Any], agents: Sequence[MissionAgent],
+                    tasks_rc: np.ndarray, feasible: np.ndarray) -> None:
+    """Raise ``InputError`` naming, for each task no agent can serve, why each agent type
+    cannot (the endpoint's status message, or no path from its depots)."""
+    orphans = np.flatnonzero(~feasible.any(axis=0))
+    if orphans.size == 0:
+        return
+    lines = []
+    for j in orphans.tolist():
+        rc = (int(tasks_rc[j, 0]), int(tasks_rc[j, 1]))
+        why = []
+        for t in sorted({ag.agent_type for ag in agents}):
+            bad = planners[t].check_endpoint(rc, "goal")
+            why.append(f"{t}: {bad.message}" if bad is not None
+                       else f"{t}: no path from its depots")
+        lines.append(f"task {j} at cell {rc} cannot be served ({'; '.join(why)})")
+    raise InputError("; ".join(lines) + "; move those tasks or add an agent type that can "
+                     "reach them")
 
 
 def _routes(assign: np.ndarray, order: np.ndarray, n_agents: int) -> list[np.ndarray]:

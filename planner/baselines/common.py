@@ -93,7 +93,7 @@ def check_endpoints(planner: "Planner", start_rc: Any, goal_rc: Any, method: str
     """Parse ``(row, col)`` endpoints; a Path with status INVALID_* when one is unusable."""
     s = parse_point(start_rc, "cell", planner.grid, what="start")
     g = parse_point(goal_rc, "cell", planner.grid, what="goal")
-    bad = planner._check_endpoint(s, "start") or planner._check_endpoint(g, "goal")
+    bad = planner.check_endpoint(s, "start") or planner.check_endpoint(g, "goal")
     if bad is not None:
         bad = replace(bad, method=method, agent=planner.agent.name)
     return s, g, bad

@@ -70,3 +70,34 @@ def mark_tiles_near(cells, h, w, tile, ntx, hit):
             for tx in range(max(c - 1, 0) // tile, min(c + 1, w - 1) // tile + 1):
                 hit[ty * ntx + tx] = True
 
+
+
+@nb.njit(cache=True)
+def rewrite_closed(changed, closed, node_of_cell, blocked_ids, layer, lo, hi):
+    """For flat cells ``lo <= i < hi`` of the nodes marked ``changed``: ``layer[i]`` becomes
+    ``closed[node] or i in blocked_ids`` (sorted ids).  Returns the cells whose value changed,
+    ascending."""
+    n = 0
+    for i in range(lo, hi):
+        k = node_of_cell[i]
+        if k >= 0 and changed[k] and layer[i] != _closed_value(closed[k], blocked_ids, i):
+            n += 1
+    out = np.empty(n, dtype=np.int64)
+    j = 0
+    for i in range(lo, hi):
+        k = node_of_cell[i]
+        if k >= 0 and changed[k]:
+            v = _closed_value(closed[k], blocked_ids, i)
+            if layer[i] != v:
+                layer[i] = v
+                out[j] = i
+                j += 1
+    return out
+
+
+@nb.njit(cache=True, inline="always")
+def _closed_value(closed, blocked_ids, i):
+    if closed:
+        return True
+    p = np.searchsorted(blocked_ids, i)
+    return p < blocked_ids.shape[0] and blocked_ids[p] == i
