@@ -24,10 +24,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _ensure_store(name: str, cache: Path, landmarks: int) -> Path:
-    from agents.cli import _prepare
+    from agents.costmodel import MLPCostModel
     from agents.vehicles import load_catalog
     from hophy_store.pipeline import build
     from planner.landmarks import tables_dir
+    from planner.prepare import prepare_landmarks
 
     path = cache / f"{name}.duckdb"
     if not path.exists():
@@ -36,7 +37,7 @@ def _ensure_store(name: str, cache: Path, landmarks: int) -> Path:
     if landmarks and not (tables_dir(path) / "jackal.json").exists():
         print(f"[{name}] landmark tables …", file=sys.stderr, flush=True)
         t = time.perf_counter()
-        _prepare(str(path), ["jackal"], landmarks, progress=True)
+        prepare_landmarks(str(path), MLPCostModel(), ["jackal"], landmarks, progress=True)
         print(f"[{name}] landmarks in {time.perf_counter() - t:.1f} s", file=sys.stderr)
     return path
 

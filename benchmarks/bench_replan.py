@@ -87,15 +87,17 @@ def ensure_store(name: str, store_dir: Path, landmarks: int) -> Path:
         print(f"building {name} ...", file=sys.stderr)
         build(path, map_name=name, agents=list(load_catalog().values()))
     if landmarks:
-        from agents.cli import _prepare
+        from agents.costmodel import MLPCostModel
+        from planner.prepare import prepare_landmarks
 
-        _prepare(str(path), [a for a, _ in AGENTS], landmarks, progress=False)
+        prepare_landmarks(str(path), MLPCostModel(), [a for a, _ in AGENTS], landmarks,
+                          progress=False)
     return path
 
 
 def spawn_agent(ep: str, map_name: str, agent: str, name: str, tables: Path | None
                 ) -> subprocess.Popen:
-    args = [sys.executable, "-m", "agents.cli", "agent", "--connect", ep, "--map", map_name,
+    args = [sys.executable, "-m", "hophy.cli", "agent", "--connect", ep, "--map", map_name,
             "--agent", agent, "--name", name, "--status-interval", "5", "--json"]
     if tables is not None:
         args += ["--tables", str(tables)]

@@ -95,10 +95,11 @@ def open_map(name: str, cache: Path, n_pairs: int, seed: int, agent: str, out: P
     load_s = time.perf_counter() - t
     if planner.landmarks is None and planner.config.landmarks:
         # tables missing or made for another store/cost model: rebuild them (timed in init)
-        from agents.cli import _prepare
+        from planner.prepare import prepare_landmarks
 
         log(f"[{name}] landmark tables do not match the store: rebuilding")
-        _prepare(str(store), [agent], planner.config.landmarks, progress=False)
+        prepare_landmarks(str(store), MLPCostModel(), [agent], planner.config.landmarks,
+                          progress=False)
         t = time.perf_counter()
         planner = Planner(store, MLPCostModel(), agent)
         load_s = time.perf_counter() - t

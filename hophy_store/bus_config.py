@@ -21,7 +21,7 @@ import os
 import re
 import socket
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Sequence
 
 import zenoh
 
@@ -61,6 +61,10 @@ def _check_endpoints(name: str, endpoints: tuple[str, ...]) -> None:
             )
 
 
+#: Environment variable naming a Zenoh JSON5 config for commands given no ``--config``.
+CONFIG_ENV = "HOPHY_ZENOH_CONFIG"
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """Where and how a HOPHY process connects to Zenoh.
@@ -95,6 +99,14 @@ class BusConfig:
             )
         if not (self.connect_timeout_s > 0):
             raise InputError(f"BusConfig.connect_timeout_s must be positive, got {self.connect_timeout_s}")
+
+    @classmethod
+    def from_env(cls, *, mode: Mode = "client", listen: Sequence[str] = (),
+                 connect: Sequence[str] = (), config_file: str | None = None) -> "BusConfig":
+        """A config for a command-line process: ``config_file`` if given, else the Zenoh JSON5
+        file named by ``$HOPHY_ZENOH_CONFIG`` (authentication, TLS), if set."""
+        return cls(mode=mode, listen=tuple(listen), connect=tuple(connect),
+                   config_file=config_file or os.environ.get(CONFIG_ENV) or None)
 
     def describe(self) -> str:
         """Short human text naming the endpoints, for error messages."""

@@ -28,9 +28,9 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
-from .bus import BusServer, Frame, FrameKind, Keys, encode_frame, validate_name
+from .bus import BusClient, BusServer, Frame, FrameKind, Keys, encode_frame, validate_name
 from .bus_config import BusConfig
 from .changes import ChangeSet
 from .errors import InputError, StoreError
@@ -38,7 +38,7 @@ from .snapshot import from_store
 from .store import Store, open_store
 from .updates import Block, Clear, Operator, Rain, Relabel, SetAgentFeasibility, Updater
 
-__all__ = ["StoreService", "parse_update_request", "parse_sql_request", "info_key",
+__all__ = ["StoreService", "apply_request", "parse_update_request", "parse_sql_request", "info_key",
            "find_services", "resolve_map",
            "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES", "MAX_SQL_REPLY_BYTES"]
 
@@ -489,3 +489,22 @@ def resolve_map(bus_config: BusConfig, store: str | None, *, timeout_s: float = 
             return str(s["map"])
     served = ", ".join(f"{s.get('map')} ({s.get('store')})" for s in services)
     raise StoreError(f"no service at {bus_config.describe()} serves {store}; served: {served}")
+
+
+def apply_request(store: str | os.PathLike, request: dict[str, Any], *,
+                  connect: Sequence[str] = (), map_name: str | None = None,
+                  config_file: str | None = None, timeout_s: float = 10.0) -> dict[str, Any]:
+    """Apply one update request (the JSON object :func:`parse_update_request` reads) to the
+    store file, or through the service at ``connect`` (``store`` then names the served store
+    or map; ``map_name`` skips asking).  Returns the change set summary plus ``via`` and
+    ``map``.  The request is validated here either way, so bad input never reaches the bus."""
+    op = parse_update_request(request)
+    if connect:
+        cfg = BusConfig.from_env(connect=connect, config_file=config_file)
+        name = map_name or resolve_map(cfg, str(store), timeout_s=timeout_s)
+        with BusClient(cfg, name, timeout_s=timeout_s) as client:
+            out = json.loads(client.update(json.dumps(request).encode()))
+        return {**out, "via": "service", "map": name}
+    with open_store(store, write=True) as s:
+        cs = Updater(s).apply(op)
+    return {**cs.summary(), "via": "file", "map": s.map_name}

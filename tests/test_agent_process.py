@@ -225,7 +225,7 @@ def test_unknown_agent_and_bad_query_are_clear_errors(store_path, model):
 # -- real agent processes -------------------------------------------------------------------------
 
 def _spawn_agent(ep: str, agent: str, name: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "--connect", ep,
+    return subprocess.Popen([sys.executable, "-m", "hophy.cli", "agent", "--connect", ep,
                              "--map", "gardiner", "--agent", agent, "--name", name,
                              "--status-interval", "0.5", "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -355,7 +355,7 @@ def test_agent_process_refreshes_landmarks_after_rain(store_path, model, gardine
     pairs = _pairs(gardiner_terrain.grid.shape)[:3]
     svc, cfg = _serve(store_path)
     ep = cfg.connect[0]
-    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "--connect", ep,
+    proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", "agent", "--connect", ep,
                              "--map", "gardiner", "--agent", "jackal", "--tables", str(store_path),
                              "--refresh-landmarks", "--status-interval", "0.3", "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -388,7 +388,7 @@ def test_closure_through_the_bus_reroutes_only_the_named_agent(store_path, model
     """`hophy update --connect … agent --infeasible` through the service: once each agent
     process reports the closure's seq, jackal routes around the closed GSNodes (as a fresh
     planner on the file does) and warthog answers as before."""
-    from agents.cli_bus import apply_request
+    from hophy_store.service import apply_request
     from planner import Planner
 
     start, goal = (30, 20), (340, 300)

@@ -14,7 +14,7 @@ from hophy_store.grid import DIRS
 
 
 def hophy(*args: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", "agents.cli", *args], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "hophy.cli", *args], capture_output=True,
                           text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"hophy {' '.join(args)} failed ({proc.returncode}):\n"

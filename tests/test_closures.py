@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
 
-from agents.cli import main
+from hophy.cli import main
 from hophy_store.store import create_store, open_store
 from hophy_store.updates import Relabel, SetAgentFeasibility, Updater
 from planner import Planner, PlannerConfig

@@ -12,7 +12,7 @@ from PIL import Image
 
 def test_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "agents.cli", "demo", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "hophy.cli", "demo", "--out", str(out),
                            "--pairs", "6", "--json"], capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout)
@@ -45,7 +45,7 @@ def test_ctrl_c_stops_the_service_and_agents(tmp_path):
     import time
 
     out = tmp_path / "demo"
-    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "demo", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", "demo", "--out", str(out),
                              "--pairs", "4"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     children: list[int] = []

@@ -360,7 +360,7 @@ def test_hophy_agent_process_drives_its_route_and_replans_after_a_block(
     route_file = tmp_path / "route.json"
     route_file.write_text(json.dumps({"cells": route.tolist()}))
     events = _Events(bus, "hophy/gardiner/agents/delta/progress")
-    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "--connect",
+    proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", "agent", "--connect",
                              bus.connect[0], "--map", "gardiner", "--agent", "jackal", "--name",
                              "delta", "--route", str(route_file), "--sim-rate", "100", "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -177,7 +177,7 @@ def _service(store: Path, ep: str, die_at: int = 0) -> tuple[subprocess.Popen, i
 
 
 def _spawn_agent(ep: str, agent: str, name: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "--connect", ep,
+    return subprocess.Popen([sys.executable, "-m", "hophy.cli", "agent", "--connect", ep,
                              "--map", MAP, "--agent", agent, "--name", name,
                              "--status-interval", "0.3", "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -307,7 +307,7 @@ def test_hophy_serve_sigkilled_at_random_moments_during_updates(store_path, gard
     rng = np.random.default_rng(0)
     committed = 0
     for level in levels:
-        proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "serve", str(store_path),
+        proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", "serve", str(store_path),
                                  "--listen", ep, "--json"], cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         try:

@@ -312,7 +312,7 @@ def test_mission_cli_end_to_end(tmp_path, catalog_store, planners):
     tasks = tmp_path / "tasks.geojson"
     _tasks_geojson(tasks, planners, 6, seed=4)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "agents.cli", "mission", str(catalog_store), "--agents",
+    cmd = [sys.executable, "-m", "hophy.cli", "mission", str(catalog_store), "--agents",
            "jackal:2,warthog:1", "--tasks", str(tasks), "--seed", "3", "--runs", "3",
            "--json", "--out", str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
@@ -346,7 +346,7 @@ def test_mission_cli_end_to_end(tmp_path, catalog_store, planners):
         if a["tasks"]:
             assert len(wps) >= len(a["tasks"])
     assert (out / "plan.png").stat().st_size > 10_000
-    bad = subprocess.run([sys.executable, "-m", "agents.cli", "mission", str(catalog_store),
+    bad = subprocess.run([sys.executable, "-m", "hophy.cli", "mission", str(catalog_store),
                           "--agents", "jackal:1", "--random", "3", "--agents", "nobody:1"],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert bad.returncode != 0 and "nobody" in bad.stderr
@@ -398,7 +398,7 @@ def test_bench_mission_cli_with_oracle_nearest_and_baseline(tmp_path):
     """``hophy bench mission`` end to end on gardiner: with every oracle pair computed, the
     GA on pixel-A* matrices gives HOPHY's makespan; nearest-K and a baseline's matrices run."""
     out = tmp_path / "m.json"
-    cmd = [sys.executable, "-m", "agents.cli", "bench", "mission", "--maps", "gardiner",
+    cmd = [sys.executable, "-m", "hophy.cli", "bench", "mission", "--maps", "gardiner",
            "--cases", "2x5", "--runs", "2", "--oracle-pairs", "0", "--coarsen", "",
            "--nearest", "3", "--baseline", "prm", "--cache", str(tmp_path / "stores"),
            "--out", str(out)]

@@ -48,7 +48,7 @@ def plane(h: int, w: int, grade: float = 0.05) -> np.ndarray:
 
 
 def hophy(*args: str, timeout: float = 120, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "hophy.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, **(env or {})})
 
@@ -57,7 +57,7 @@ def cli(*args: str) -> subprocess.CompletedProcess:
     """``hophy ARGS`` in this process (click's runner): same code path, no interpreter start."""
     from click.testing import CliRunner
 
-    from agents.cli import main
+    from hophy.cli import main
 
     r = CliRunner().invoke(main, list(args))
     if r.exception is not None and not isinstance(r.exception, SystemExit):
@@ -606,7 +606,7 @@ def test_service_with_usrpwd_keeps_out_peers_without_credentials(tmp_path, catal
     (tmp_path / "good.json5").write_text(usrpwd_config_json5("planner", "pl4nner"))
     (tmp_path / "wrong.json5").write_text(usrpwd_config_json5("planner", "guess"))
     ep = free_tcp_endpoint()
-    serve = subprocess.Popen([sys.executable, "-m", "agents.cli", "serve", str(store), "--listen",
+    serve = subprocess.Popen([sys.executable, "-m", "hophy.cli", "serve", str(store), "--listen",
                               ep, "--config", str(tmp_path / "svc.json5"), "--json"], cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     good = BusConfig(mode="client", connect=(ep,), config_file=str(tmp_path / "good.json5"))

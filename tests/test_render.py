@@ -306,7 +306,7 @@ def test_large_map_is_downsampled(layers, tmp_path):
 # -- CLI --------------------------------------------------------------------------------------------
 
 def _hophy(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "hophy.cli", *args], capture_output=True,
                           text=True, timeout=120)
 
 

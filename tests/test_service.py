@@ -224,7 +224,7 @@ def test_second_service_on_the_same_file_refuses(service, store_path):
 # -- CLI (real processes) -------------------------------------------------------------------------
 
 def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "hophy.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -246,7 +246,7 @@ def test_cli_update_on_the_file_without_a_service(store_path, gardiner_terrain, 
 
 
 def _spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "agents.cli", *args], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "hophy.cli", *args], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -308,7 +308,7 @@ def test_cli_serve_refuses_a_served_file_and_stops_on_sigterm(store_path, gardin
 def test_cli_help_for_every_bus_command():
     from click.testing import CliRunner
 
-    from agents.cli import main
+    from hophy.cli import main
 
     runner = CliRunner()
     for args in (("serve", "--help"), ("agent", "--help"), ("update", "--help"),

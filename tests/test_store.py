@@ -224,7 +224,7 @@ def test_old_store_is_upgraded_in_place_losing_nothing(tmp_path, gardiner_store_
     from click.testing import CliRunner
     from shapely.geometry import box
 
-    from agents.cli import main
+    from hophy.cli import main
     from hophy_store.updates import Block, Clear, Relabel, Updater, changes_since
 
     path = tmp_path / "old.duckdb"

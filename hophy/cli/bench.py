@@ -15,13 +15,13 @@ import click
 
 from hophy_store.errors import InputError
 
-from .cli import main
+from .mission import bench_mission
 
 _EXPERIMENTS = ("paths", "replan", "init", "ablation", "scaling")
 
 
 def _harness() -> ModuleType:
-    folder = Path(__file__).resolve().parents[1] / "benchmarks"
+    folder = Path(__file__).resolve().parents[2] / "benchmarks"
     if not (folder / "harness.py").is_file():
         raise InputError(f"the benchmark harness is not at {folder / 'harness.py'}; `hophy bench` "
                          "runs from a HOPHY source checkout")
@@ -30,7 +30,7 @@ def _harness() -> ModuleType:
     return importlib.import_module("harness")
 
 
-@main.group()
+@click.group()
 def bench() -> None:
     """Benchmarks of the paper's §V: HOPHY against A*, CLEAR, PRM+A*, RRT*, RRT-Connect."""
 
@@ -78,3 +78,4 @@ _command("init", "Initialization time per method and map, and init ÷ mean HOPHY
 _command("ablation", "Coarse routing on/off (GSNode search ms); indexed dispatch vs full scan.")
 _command("scaling", "Update time vs affected GSNodes 16 … 4096 (log-log slope, R²).")
 _command("all", "Every experiment above, in one run.")
+bench.add_command(bench_mission)

@@ -47,7 +47,7 @@ class _Child:
     def __init__(self, args: list[str], log_path: Path, timeout_s: float = 60.0) -> None:
         self.args = args
         self.log = open(log_path, "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "agents.cli", *args],
+        self.proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", *args],
                                      stdout=subprocess.PIPE, stderr=self.log, text=True,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         try:  # an interrupt while it starts must not leave it running
@@ -107,12 +107,12 @@ def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
     from planner import Planner
     from planner.pairs import stratified_pairs
 
-    from .cli import _prepare
-    from .cli_bus import apply_request
-    from .cli_mission import run_mission
-    from .costmodel import MLPCostModel
-    from .process import AgentClient, StatusWatcher
-    from .vehicles import load_catalog
+    from agents.costmodel import MLPCostModel
+    from agents.mission.run import run_mission
+    from agents.process import AgentClient, StatusWatcher
+    from agents.vehicles import load_catalog
+    from hophy_store.service import apply_request
+    from planner.prepare import prepare_landmarks
 
     out_dir.mkdir(parents=True, exist_ok=True)
     store = out_dir / f"{map_name}.duckdb"
@@ -120,7 +120,7 @@ def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
     rep = build(store, map_name=map_name, agents=list(load_catalog().values()), overwrite=True,
                 log=log)
     log("landmark tables for each agent …")
-    lm_s = _prepare(str(store), None, 16, progress=False)
+    lm_s = prepare_landmarks(store, MLPCostModel(), None, 16)
     model = MLPCostModel()
     planner = Planner(store, model, "jackal")
     ok = planner.inputs.valid & np.isin(planner.inputs.landcover, planner.agent.allowed_codes)
@@ -205,7 +205,7 @@ def _pictures(store: Path, out_dir: Path, dry_rows, before: dict, after: dict, p
     """routes.geojson and two PNGs: the dry routes, and the blockage with the replan."""
     from hophy_store.store import open_store
 
-    from .render import change_highlight, map_layers, render_map, routes_from_geojson
+    from agents.render import change_highlight, map_layers, render_map, routes_from_geojson
 
     features = []
     for o, q in dry_rows[:6]:

@@ -1,4 +1,4 @@
-"""``hophy render``: a map picture (PNG) of a store — a thin wrapper over ``agents.render``."""
+"""``hophy render``: a map picture (PNG) of a store — a thin wrapper over :mod:`agents.render`."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ import click
 
 from hophy_store.errors import InputError
 
-from .cli import _emit, main
-from .render import LAYERS, MAX_DISPLAY_CELLS
+from agents.render import LAYERS, MAX_DISPLAY_CELLS
+
+from .common import emit
 
 
-@main.command()
+@click.command()
 @click.argument("store", type=click.Path(dir_okay=False))
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Output PNG file.")
@@ -34,7 +35,7 @@ def render(store: str, out_path: str, layer: str, paths_file: str | None, seq: i
     routes and the GSNodes a change set touched."""
     from hophy_store.store import open_store
 
-    from .render import change_highlight, load_routes, map_layers, render_map
+    from agents.render import change_highlight, load_routes, map_layers, render_map
 
     if layer not in LAYERS:  # fail before loading anything
         raise InputError(f"unknown layer {layer!r}; choose one of {', '.join(LAYERS)}")
@@ -47,7 +48,7 @@ def render(store: str, out_path: str, layer: str, paths_file: str | None, seq: i
     routes = load_routes(paths_file, layers.grid) if paths_file else ()
     report = render_map(layers, out_path, layer=layer, routes=routes, highlight=highlight,
                         title=title, max_display_cells=max_cells, palette=palette)
-    _emit(report.to_dict(), as_json, lambda o: (
+    emit(report.to_dict(), as_json, lambda o: (
         f"wrote {o['out']} ({o['width_px']} x {o['height_px']} px, layer {o['layer']}, "
         f"{o['routes']} routes{', ' + '; '.join(o['notes']) if o['notes'] else ''}) "
         f"in {o['seconds']:.1f} s"))

@@ -1,8 +1,8 @@
 """``hophy serve``, ``hophy agent``, ``hophy update`` and the ``--connect`` paths of query/sql.
 
 Thin wrappers: :class:`hophy_store.service.StoreService`, :class:`agents.process.AgentProcess`,
-:func:`hophy_store.service.parse_update_request` (the one schema for updates, whether applied to
-the file here or sent to a service).  ``register(group)`` attaches the commands to ``hophy``.
+:func:`hophy_store.service.apply_request` (the one schema for updates, whether applied to the
+file or sent to a service).
 
 Topology: ``hophy serve`` runs a Zenoh *router* session by default, so agents and one-shot
 commands connect to it as *clients* and hear each other through it (two peers joined only by a
@@ -20,23 +20,22 @@ from typing import Any, Callable, Sequence
 
 import click
 
-from .cli_common import emit as _emit
-
 from hophy_store.errors import InputError
 
-__all__ = ["register", "query_remote", "sql_remote", "bus_config"]
+from .common import emit
+
+__all__ = ["serve", "agent", "update", "query_remote", "sql_remote", "bus_config"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-CONFIG_ENV = "HOPHY_ZENOH_CONFIG"
 
 
 def bus_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "client",
-               config_file: str | None = None):
-    """A ``BusConfig`` for a CLI command (config file: the option, else ``$HOPHY_ZENOH_CONFIG``)."""
+               config_file: str | None = None) -> Any:
+    """A ``BusConfig`` for a command (config file: the option, else ``$HOPHY_ZENOH_CONFIG``)."""
     from hophy_store.bus_config import BusConfig
 
-    return BusConfig(mode=mode,  # type: ignore[arg-type]
-                     listen=tuple(listen), connect=tuple(connect), config_file=config_file or os.environ.get(CONFIG_ENV) or None)
+    return BusConfig.from_env(mode=mode, listen=listen, connect=connect,  # type: ignore[arg-type]
+                              config_file=config_file)
 
 
 def _logging() -> None:
@@ -87,7 +86,7 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
     def ready() -> None:
         out = {"ready": True, "map": svc.map_name, "store": store, "seq": svc.seq,
                "listen": list(cfg.listen), "pid": os.getpid()}
-        _emit(out, as_json, lambda o: (f"serving {o['map']} ({o['store']}) at seq {o['seq']} on "
+        emit(out, as_json, lambda o: (f"serving {o['map']} ({o['store']}) at seq {o['seq']} on "
                                        f"{', '.join(o['listen'])}; Ctrl-C to stop"))
 
     svc.serve_forever(ready=ready)
@@ -135,7 +134,7 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     With --route or --executor it also drives a route (progress and replanning after a
     blockage on hophy/MAP/agents/NAME/progress; new routes on hophy/MAP/agents/NAME/route).
     """
-    from .process import AgentProcess
+    from agents.process import AgentProcess
 
     _logging()
     cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file)
@@ -147,7 +146,7 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
 
     route = None
     if route_file is not None:
-        from .execution import parse_route_request
+        from agents.execution import parse_route_request
 
         route = parse_route_request(Path(route_file).read_bytes()).get("cells")
         if route is None:
@@ -157,7 +156,7 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     def ready() -> None:
         nonlocal drive
         if route is not None or executor:
-            from .execution import RouteExecutor
+            from agents.execution import RouteExecutor
 
             drive = RouteExecutor(proc)
             drive.start()
@@ -165,7 +164,7 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
                 drive.set_route(route)
             drive.drive(rate=sim_rate)
         st = proc.stats()
-        _emit({"ready": True, **st, "executor": drive is not None}, as_json, lambda o: (
+        emit({"ready": True, **st, "executor": drive is not None}, as_json, lambda o: (
             f"agent {o['agent']} ({o['vehicle']}) following {o['map']} at seq {o['seq']}"
             f"{' with landmark tables' if o['landmarks'] else ''}"
             f"{' driving a route' if o['executor'] else ''}; Ctrl-C to stop"))
@@ -213,30 +212,6 @@ def _area(path: str | None) -> dict[str, Any] | None:
     return obj
 
 
-def apply_request(store: str, request: dict[str, Any], *, connect: Sequence[str] = (),
-                  map_name: str | None = None, config_file: str | None = None,
-                  timeout_s: float = 10.0) -> dict[str, Any]:
-    """Apply one typed update request to the file, or through a service with ``connect``;
-    returns the change set summary (plus ``via``)."""
-    from hophy_store.service import parse_update_request
-
-    op = parse_update_request(request)  # validate here too: bad input never reaches the bus
-    if connect:
-        from hophy_store.bus import BusClient
-
-        cfg = bus_config(connect=connect, config_file=config_file)
-        name = _map_for(cfg, store, map_name, timeout_s)
-        with BusClient(cfg, name, timeout_s=timeout_s) as client:
-            out = json.loads(client.update(json.dumps(request).encode()))
-        return {**out, "via": "service", "map": name}
-    from hophy_store.store import open_store
-    from hophy_store.updates import Updater
-
-    with open_store(store, write=True) as s:
-        cs = Updater(s).apply(op)
-    return {**cs.summary(), "via": "file", "map": s.map_name}
-
-
 def _print_summary(out: dict[str, Any], as_json: bool) -> None:
     def text(o: dict[str, Any]) -> str:
         line = (f"seq {o['seq']}: {o['operator']} ({o['kind']}) changed {o['nodes']} node, "
@@ -247,7 +222,7 @@ def _print_summary(out: dict[str, Any], as_json: bool) -> None:
                      f"{n['passable']} passable")
         return line
 
-    _emit(out, as_json, text)
+    emit(out, as_json, text)
 
 
 @click.group()
@@ -264,6 +239,8 @@ def update(ctx: click.Context, store: str) -> None:
 
 def _run(ctx: click.Context, request: dict[str, Any], connect: tuple[str, ...],
          map_name: str | None, config_file: str | None, timeout_s: float, as_json: bool) -> None:
+    from hophy_store.service import apply_request
+
     out = apply_request(ctx.obj["store"], request, connect=connect, map_name=map_name,
                         config_file=config_file, timeout_s=timeout_s)
     _print_summary(out, as_json)
@@ -358,7 +335,7 @@ def query_remote(connect: Sequence[str], store: str, pairs: Sequence[tuple[Any, 
                  timeout_s: float = 30.0) -> list[dict[str, Any]]:
     """Ask the agent process ``agent`` (through the service at ``connect``) for each pair;
     returns ``Path.to_dict()`` results with the agent's ``seq`` added."""
-    from .process import AgentClient
+    from agents.process import AgentClient
 
     cfg = bus_config(connect=connect)
     name = _map_for(cfg, store, None, min(timeout_s, 10.0))
@@ -380,9 +357,3 @@ def sql_remote(connect: Sequence[str], store: str, query: str, *, max_rows: int,
     body = json.dumps({"sql": query, "max_rows": max_rows, "timeout_s": timeout_s}).encode()
     with BusClient(cfg, name, timeout_s=timeout_s + 10.0) as client:
         return json.loads(client.sql(body))
-
-
-def register(group: click.Group) -> None:
-    """Attach serve, agent and update to the ``hophy`` group."""
-    for cmd in (serve, agent, update):
-        group.add_command(cmd)

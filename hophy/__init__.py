@@ -1,0 +1,1 @@
+"""HOPHY: hierarchical off-road path and mission planning over real terrain."""

@@ -1,0 +1,5 @@
+"""``python -m hophy.cli``: the ``hophy`` command."""
+
+from . import main
+
+main()
