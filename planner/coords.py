@@ -2,17 +2,44 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from hophy_store.errors import InputError
 from hophy_store.grid import Grid
 
+__all__ = ["CRS_CHOICES", "Cell", "parse_pair", "parse_point", "to_lonlat", "from_lonlat"]
+
 CRS_CHOICES = ("cell", "map", "lonlat")
 
 
-def _pair(value: Any, what: str) -> tuple[float, float]:
+class Cell(NamedTuple):
+    """A grid cell by ``row`` (from the top) and ``col`` (from the left).
+
+    Python takes cells as ``(row, col)``, as numpy and rasterio index rasters; a ``Cell``
+    names the two.  The command line writes cells as ``X,Y``, column first, like any other
+    coordinate pair: ``--start 20,30`` is ``Cell(row=30, col=20)``.
+    """
+
+    row: int
+    col: int
+
+    @classmethod
+    def from_xy(cls, x: float, y: float, what: str = "cell") -> "Cell":
+        """The cell at column ``x`` and row ``y`` (integers)."""
+        if x != int(x) or y != int(y):
+            raise InputError(f"{what} ({x:g}, {y:g}): cell coordinates must be integers")
+        return cls(int(y), int(x))
+
+    @classmethod
+    def parse_xy(cls, text: str, what: str = "cell") -> "Cell":
+        """The cell of ``"X,Y"`` text (column,row), as the command line writes it."""
+        return cls.from_xy(*parse_pair(text, what), what=what)
+
+
+def parse_pair(value: Any, what: str) -> tuple[float, float]:
+    """Two finite numbers from ``"a,b"`` text or a pair (tuple, list, array)."""
     if isinstance(value, str):
         parts = value.replace(";", ",").split(",")
         if len(parts) != 2:
@@ -39,7 +66,7 @@ def parse_point(value: Any, crs: str, grid: Grid, *, what: str = "point") -> tup
     store CRS (``"map"``) or ``(lon, lat)`` (``"lonlat"``).  The cell may lie outside the grid."""
     if crs not in CRS_CHOICES:
         raise InputError(f"unknown crs {crs!r}; choose one of {list(CRS_CHOICES)}")
-    a, b = _pair(value, what)
+    a, b = parse_pair(value, what)
     if crs == "cell":
         if a != int(a) or b != int(b):
             raise InputError(f"{what} {value!r}: cell coordinates must be integers (row, col)")
@@ -69,3 +96,6 @@ def from_lonlat(grid: Grid, lonlat: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
     xs, ys = transform("EPSG:4326", grid.crs, lonlat[:, 0].tolist(), lonlat[:, 1].tolist())
     return np.asarray(xs), np.asarray(ys)
+
+
+_pair = parse_pair  # the former private name
