@@ -1,7 +1,7 @@
 """The learned traversal cost as a :class:`planner.costs.CostModel`, run by compiled kernels.
 
 ``MLPCostModel`` loads each agent's MLP weights from ``<data>/cost_model/<agent>.npz`` (see
-:func:`data_dir`), packs them with the agent's constants and calls
+:func:`hophy_store.data.data_dir`), packs them with the agent's constants and calls
 ``planner.kernels.cost``.  No torch here: training lives in ``agents.train``.
 
 Objective per directed move (paper weights)::
@@ -16,13 +16,13 @@ exceeds ``agent.max_grade_pct``, or the teacher's traction rule fails.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
+from hophy_store.data import data_dir
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import DIR_LEN, DIRS
 from planner.costs import CellInputs, MoveTerms, Window
@@ -45,14 +45,9 @@ OBJECTIVE_WEIGHTS: tuple[float, float, float, float] = (8.0, 4.0, 0.02, 1.0)
 _WEIGHT_KEYS = ("w1", "b1", "w2", "b2", "w3", "b3", "x_lo", "x_hi", "y_mean", "y_std")
 
 
-def data_dir() -> Path:
-    """The data directory: ``$HOPHY_DATA`` if set, else the repository's ``data/``."""
-    env = os.environ.get("HOPHY_DATA")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "data"
-
-
 def weights_dir() -> Path:
-    """Where cost-model weights live: ``<data_dir>/cost_model``."""
+    """Where cost-model weights live: ``<data_dir>/cost_model`` (``data_dir`` is
+    :func:`hophy_store.data.data_dir`: ``$HOPHY_DATA`` if set, else the shipped data)."""
     return data_dir() / "cost_model"
 
 

@@ -10,8 +10,11 @@ touches the GSNodes ahead) attach through :attr:`AgentProcess.on_change`.
 :class:`AgentClient` sends path queries to running agents; :class:`StatusWatcher` follows their
 status.  Query request (JSON)::
 
-    {"start": [x, y], "goal": [x, y], "crs": "cell"|"map"|"lonlat", "method": "hophy"|"astar",
+    {"start": [x, y], "goal": [x, y], "crs": "cell"|"map"|"lonlat", "method": "hophy",
      "time_limit_s": 5.0, "min_seq": 12, "with_path": true}
+
+``method`` is any name of ``planner.methods.METHODS`` (hophy, the astar oracle, or a
+baseline, whose structure the process builds on first use and keeps for its planner).
 
 ``min_seq`` makes the agent wait (up to ``wait_s``, default 10 s) until it has applied that
 change set, so a caller can read its own update.  The reply is ``{"seq", "agent", "path"}`` with
@@ -40,6 +43,7 @@ from hophy_store.errors import HophyError, InputError
 from hophy_store.service import info_key
 from hophy_store.snapshot import Snapshot
 from planner import Planner
+from planner.methods import MethodRunner, get_method
 from planner.planner import PlannerConfig
 from planner.search import Landmarks
 
@@ -103,6 +107,7 @@ def parse_query_request(data: bytes) -> QueryRequest:
         raise InputError(f"query crs must be cell, map or lonlat, got {crs!r:.40}")
     if not isinstance(method, str):
         raise InputError(f"query method must be a string, got {method!r:.40}")
+    get_method(method)  # InputError naming the registered methods
     limit = obj.get("time_limit_s")
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float))
                               or not limit > 0):
@@ -164,6 +169,7 @@ class AgentProcess:
         #: ("reset", seq) and ("apply", seq) in the order they happened.
         self.history: list[tuple[str, int]] = []
         self.planner: Planner | None = None
+        self._methods: MethodRunner | None = None  # answers queries; made for self.planner
         self.queries = 0
         self.last_update_ms = 0.0
         self.reset_seq: int | None = None  # seq of the last snapshot loaded
@@ -317,6 +323,7 @@ class AgentProcess:
                           landmarks=self._landmarks_for(snap))
         with self._cond:
             replaced, self.planner = self.planner, planner
+            self._methods = None  # its baselines go with the replaced planner
             self.reset_seq = seq
             self._record("reset", seq)
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
@@ -437,8 +444,10 @@ class AgentProcess:
                     raise HophyError(f"agent {self.name} is at seq {self.seq}, not yet at "
                                      f"{req.min_seq} after {req.wait_s:g} s")
                 self._cond.wait(remaining)
-            path = self.planner.query(req.start, req.goal, crs=req.crs, method=req.method,
-                                      time_limit_s=req.time_limit_s)
+            if self._methods is None or self._methods.planner is not self.planner:
+                self._methods = MethodRunner(self.planner)  # baselines follow the planner
+            path = self._methods.query(req.method, req.start, req.goal, crs=req.crs,
+                                       time_limit_s=req.time_limit_s)
             self.queries += 1
             seq = self.planner.seq
         return {"seq": seq, "agent": self.name, "path": path.to_dict(with_path=req.with_path)}

@@ -1,8 +1,9 @@
 """Agent catalog and vehicle parameters.
 
 An agent is an :class:`~hophy_store.agentspec.AgentSpec` (plain data).  The shipped catalog is
-``agents/catalog/agents.toml``; users add agents from their own TOML files of the same form (one
-table per agent, keys = ``AgentSpec`` field names)::
+``hophy_store/catalog/agents.toml``, read by :func:`hophy_store.agentspec.shipped_agents`; users
+add agents from their own TOML files of the same form (one table per agent, keys =
+``AgentSpec`` field names)::
 
     [mybot]
     vehicle_class = "wheeled"
@@ -16,15 +17,13 @@ rain friction reductions) are kept here too, as data.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable
 
 import numpy as np
 
-from hophy_store.agentspec import AgentSpec
+from hophy_store.agentspec import AgentSpec, read_agent_file, shipped_agents
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.terrain import CLASS_CODE, HOPHY_CLASSES
 from hophy_store.weather import RAIN_FRICTION_REDUCTION, WEATHER_CODE, friction_table
@@ -129,44 +128,18 @@ def physics_signature(agent: AgentSpec) -> dict[str, object]:
     }
 
 
-def _parse_agents(doc: Mapping[str, object], origin: str) -> dict[str, AgentSpec]:
-    out: dict[str, AgentSpec] = {}
-    for name, table in doc.items():
-        if not isinstance(table, dict):
-            raise InputError(
-                f"{origin}: top-level key {name!r} must be a table [{name}] of agent fields"
-            )
-        if "name" in table and table["name"] != name:
-            raise InputError(f"{origin}: table [{name}] has name = {table['name']!r}; drop it")
-        row = dict(table, name=name)
-        try:
-            spec = AgentSpec.from_row(row)
-        except InputError as exc:
-            raise InputError(f"{origin}: {exc}") from None
-        except TypeError as exc:  # wrong value types reach the dataclass comparisons
-            raise InputError(f"{origin}: agent {name!r} has a field of the wrong type: {exc}") from None
-        vehicle_params(spec.vehicle_class)  # unknown classes fail at load, not at query
-        out[name] = spec
-    return out
+def _check_vehicle(spec: AgentSpec) -> None:
+    """Unknown vehicle classes fail when an agent is loaded, not at query time."""
+    vehicle_params(spec.vehicle_class)
 
 
 def load_agent_file(path: str | Path) -> dict[str, AgentSpec]:
     """Agents defined in a user TOML file (one table per agent)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot read agent file {p}: {exc.strerror or exc}") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"agent file {p} is not valid TOML: {exc}") from None
-    return _parse_agents(doc, str(p))
+    return read_agent_file(path, check=_check_vehicle)
 
 
 def _shipped() -> dict[str, AgentSpec]:
-    text = resources.files("agents.catalog").joinpath("agents.toml").read_text(encoding="utf-8")
-    return _parse_agents(tomllib.loads(text), "agents/catalog/agents.toml")
+    return shipped_agents(check=_check_vehicle)
 
 
 def load_catalog(extra_files: Iterable[str | Path] = ()) -> dict[str, AgentSpec]:

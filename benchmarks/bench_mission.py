@@ -132,10 +132,11 @@ def _nearest_row(used: dict, agents: list, tasks: np.ndarray, plan: Any, k: int,
 
 
 def _baseline_row(used: dict, agents: list, plan: Any, method: str, runs: int,
-                  seed: int) -> dict[str, Any]:
+                  seed: int, runners: dict | None = None) -> dict[str, Any]:
     """Travel-time matrices from per-pair queries of a baseline planner (``method``), the GA
     on them, and that allocation re-timed on the exact matrices (the routes the agents would
-    drive if they then planned each leg exactly)."""
+    drive if they then planned each leg exactly).  ``runners`` (agent type ->
+    ``MethodRunner`` of that type's planner) keep the baseline's structure between cases."""
     from dataclasses import replace
 
     from agents.mission import GAConfig, makespan_from_matrices
@@ -143,14 +144,15 @@ def _baseline_row(used: dict, agents: list, plan: Any, method: str, runs: int,
     from agents.mission.plan import problem_arrays
     from hophy_store.errors import InputError
 
+    runners = _runners(used, runners)
     t0 = time.perf_counter()
     mats, failed, pairs = {}, 0, 0
     for t, m in plan.matrices.items():
         T = np.full_like(m.time_s, np.nan)
         np.fill_diagonal(T, 0.0)
         for i, j in np.argwhere(~np.isnan(m.time_s) & ~np.eye(m.n_points, dtype=bool)):
-            q = used[t].query(tuple(m.points_rc[i]), tuple(m.points_rc[j]), method=method,
-                              seed=seed)
+            q = runners[t].query(method, tuple(m.points_rc[i]), tuple(m.points_rc[j]),
+                                 seed=seed)
             T[i, j] = q.time_s if q.feasible else np.inf
             failed += not q.feasible and np.isfinite(m.time_s[i, j])
             pairs += 1
@@ -168,10 +170,24 @@ def _baseline_row(used: dict, agents: list, plan: Any, method: str, runs: int,
     return out
 
 
+def _runners(planners: dict, runners: dict | None) -> dict:
+    """A ``MethodRunner`` per agent type for these planners (reusing ``runners``' ones made
+    for the same planner objects)."""
+    from planner.methods import MethodRunner
+
+    have = runners if runners is not None else {}
+    for t, p in planners.items():
+        if t not in have or have[t].planner is not p:
+            have[t] = MethodRunner(p)
+    return have
+
+
 def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
              oracle_pairs: int, seed: int, coarsen: tuple[int, ...] = (),
              nearest: tuple[int, ...] = (), baseline: str | None = None,
-             baseline_max_tasks: int = 20) -> dict[str, Any]:
+             baseline_max_tasks: int = 20, runners: dict | None = None) -> dict[str, Any]:
+    """One case; ``runners`` (agent type -> ``MethodRunner``, filled as needed) keep the
+    baseline's structures between cases on the same planners."""
     from dataclasses import replace
 
     from agents.mission import GAConfig, allocate, random_tasks
@@ -203,7 +219,7 @@ def run_case(name: str, planners: dict, n_agents: int, n_tasks: int, runs: int,
     row["coarse"] = [_coarse_row(used, agents, tasks, plan, k, runs, seed) for k in coarsen]
     row["nearest"] = [_nearest_row(used, agents, tasks, plan, k, runs, seed) for k in nearest]
     if baseline and n_tasks <= baseline_max_tasks:
-        row["baseline"] = _baseline_row(used, agents, plan, baseline, runs, seed)
+        row["baseline"] = _baseline_row(used, agents, plan, baseline, runs, seed, runners)
     orc = _oracle(used, plan.matrices, oracle_pairs, seed)
     tm = orc.pop("time_matrices")
     row["oracle"] = orc
@@ -230,11 +246,12 @@ def run(maps: list[str], cases: list[tuple[int, int]], runs: int = 10, oracle_pa
         store = _store(name, Path(cache))
         model = MLPCostModel()
         planners = {t: Planner(store, model, t, landmarks=None) for t in TYPES}
+        runners: dict = {}  # made on the first baseline case, kept for the map's cases
         grid = planners["jackal"].grid
         for n_agents, n_tasks in cases:
             print(f"[{name}] {n_agents} agents / {n_tasks} tasks …", file=sys.stderr, flush=True)
             r = run_case(name, planners, n_agents, n_tasks, runs, oracle_pairs, seed, coarsen,
-                         nearest, baseline, baseline_max_tasks)
+                         nearest, baseline, baseline_max_tasks, runners)
             r["cells"] = grid.n_cells
             rows.append(r)
     return {"rows": rows, "seed": seed, "oracle_pairs": oracle_pairs,
@@ -287,6 +304,12 @@ def table(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _baseline_names() -> list[str]:
+    from planner.methods import BASELINES
+
+    return list(BASELINES)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", nargs="+", default=["zion", "zion-fine"])
@@ -299,7 +322,7 @@ def main() -> None:
                     help="also run the case with these coarse-matrix factors")
     ap.add_argument("--nearest", type=int, nargs="*", default=[10],
                     help="also run the case with matrices exact to each point's K nearest")
-    ap.add_argument("--baseline", choices=["prm", "clear", "rrtstar", "rrtconnect"], default=None,
+    ap.add_argument("--baseline", choices=_baseline_names(), default=None,
                     help="also plan on travel times from this baseline's per-pair queries")
     ap.add_argument("--baseline-max-tasks", type=int, default=20,
                     help="run the baseline only on cases with at most this many tasks "

@@ -36,16 +36,22 @@ from typing import Any, Callable
 
 import numpy as np
 
+from planner.methods import BASELINES, METHODS, MethodRunner
+from planner.path import Status
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
 DEFAULT_MAPS = ("gardiner", "zion", "rainier", "zion-fine")
-PATH_METHODS = ("hophy", "astar", "clear", "prm", "rrtstar", "rrtconnect")
+#: Every registered method (``planner.methods.METHODS``), in its order.
+PATH_METHODS = tuple(METHODS)
 REPLAN_METHODS = ("astar", "clear", "prm", "hophy")
-LABELS = {"hophy": "HOPHY", "astar": "A*", "clear": "CLEAR", "prm": "PRM+A*",
-          "rrtstar": "RRT*", "rrtconnect": "RRT-Connect"}
+LABELS = {name: m.label for name, m in METHODS.items()}
+#: Per-method query options: the oracle is the paper's plain pixel A* (octile bound only,
+#: no landmark tables).
+QUERY_OPTIONS: dict[str, dict[str, Any]] = {"astar": {"heuristic": "octile"}}
 EXPERIMENTS = ("paths", "replan", "init", "ablation", "scaling")
 
 
@@ -72,13 +78,19 @@ def _pct(a: float, b: float) -> float | None:
 
 @dataclass
 class MapBench:
-    """One map's store, HOPHY planner (ALT tables loaded), pairs and measured set-up times."""
+    """One map's store, HOPHY planner (ALT tables loaded), pairs and measured set-up times;
+    ``runner`` answers every method on that planner (keeping the baselines it built)."""
 
     name: str
     store: Path
     planner: Any
     pairs: np.ndarray
     times_s: dict[str, float] = field(default_factory=dict)
+    runner: Any = None
+
+    def __post_init__(self) -> None:
+        if self.runner is None:
+            self.runner = MethodRunner(self.planner)
 
 
 def open_map(name: str, cache: Path, n_pairs: int, seed: int, agent: str, out: Path
@@ -116,41 +128,24 @@ def open_map(name: str, cache: Path, n_pairs: int, seed: int, agent: str, out: P
                     {"planner_load_s": load_s, "cost_map_s": costs_s})
 
 
-def plain_astar(planner: Any, s: tuple[int, int], g: tuple[int, int]) -> Any:
-    """The paper's pixel A*: exact full-grid search with the octile-style bound only (no
-    landmarks), on the planner's whole-grid costs; a ``planner.Path``."""
-    from planner.baselines import common as C
-    from planner.search import astar
-
-    t0 = time.perf_counter()
-    costs = C.full_costs(planner)
-    res = astar(costs, planner.grid.shape, s, g, cell_size_m=planner.grid.cell_size_m,
-                lower_bound=planner.lower_bound)
-    if res.status != "EXACT":
-        return C.no_path(planner, "astar", t0, res.status, {}, res.expansions)
-    return C.path_from_cells(planner, res.cells, "astar", t0, {"optimal": True}, res.expansions)
-
-
-def run_method(planner: Any, method: str, s: tuple[int, int], g: tuple[int, int],
+def run_method(runner: MethodRunner, method: str, s: tuple[int, int], g: tuple[int, int],
                seed: int = 0) -> Any:
-    from planner import baselines
-
-    if method == "hophy":
-        return planner.query(s, g)
-    if method == "astar":
-        return plain_astar(planner, s, g)
-    return baselines.plan(planner, method, s, g, seed=seed)
+    """One query with a registered method (the oracle: plain pixel A*, see QUERY_OPTIONS);
+    a ``planner.Path``."""
+    return runner.query(method, s, g, seed=seed, **QUERY_OPTIONS.get(method, {}))
 
 
-def _warm(planner: Any, pairs: np.ndarray, methods: tuple[str, ...]) -> None:
+def _warm(runner: MethodRunner, pairs: np.ndarray, methods: tuple[str, ...]) -> None:
     """Compile (from the numba cache) and build structures outside the timings."""
-    from planner import baselines
-
     s, g = tuple(int(x) for x in pairs[0, :2]), tuple(int(x) for x in pairs[0, 2:])
     for m in methods:
-        if m in baselines.METHODS:
-            baselines.prepare(planner, m)
-        run_method(planner, m, s, g)
+        runner.prepare(m)
+        run_method(runner, m, s, g)
+
+
+def _has_path(status: str) -> bool:
+    """EXACT or FEASIBLE (a status as the rows store it)."""
+    return Status(status).feasible
 
 
 # ----------------------------------------------------------------------------- paths
@@ -158,14 +153,14 @@ def _warm(planner: Any, pairs: np.ndarray, methods: tuple[str, ...]) -> None:
 
 def exp_paths(mb: MapBench, methods: tuple[str, ...] = PATH_METHODS, seed: int = 0) -> dict:
     """Table II: every method on every pair, against the plain A* oracle."""
-    _warm(mb.planner, mb.pairs, methods)
+    _warm(mb.runner, mb.pairs, methods)
     rows = []
     for i, (sr, sc, gr, gc) in enumerate(mb.pairs):
         s, g = (int(sr), int(sc)), (int(gr), int(gc))
         row: dict[str, Any] = {"pair": i, "start": s, "goal": g}
         for m in ("astar",) + tuple(x for x in methods if x != "astar"):
-            p = run_method(mb.planner, m, s, g, seed=seed + i)
-            row[m] = {"status": p.status, "cost": p.cost if p.feasible else None,
+            p = run_method(mb.runner, m, s, g, seed=seed + i)
+            row[m] = {"status": p.status.value, "cost": p.cost if p.feasible else None,
                       "length_m": p.length_m if p.feasible else None, "ms": p.query_ms}
         rows.append(row)
         if (i + 1) % 10 == 0:
@@ -176,10 +171,10 @@ def exp_paths(mb: MapBench, methods: tuple[str, ...] = PATH_METHODS, seed: int =
 
 def summarize(rows: list[dict], methods: tuple[str, ...], ref: str = "astar") -> dict:
     """Per method: success %, Δcost %, Δlength % (vs ``ref``), query ms, HOPHY speed-up."""
-    have = [r for r in rows if r[ref]["status"] == "EXACT"]
+    have = [r for r in rows if _has_path(r[ref]["status"])]
     out: dict[str, Any] = {}
     for m in methods:
-        ok = [r for r in have if r[m]["status"] == "EXACT"]
+        ok = [r for r in have if _has_path(r[m]["status"])]
         ms = [r[m]["ms"] for r in have]
         out[m] = {
             "success": len(ok), "with_path": len(have),
@@ -226,7 +221,7 @@ def fig_time_vs_length(res: dict, path: Path) -> None:
     for m in res["methods"]:
         xs, ys = [], []
         for r in res["rows"]:
-            if r["astar"]["status"] == "EXACT":
+            if _has_path(r["astar"]["status"]):
                 xs.append(r["astar"]["length_m"] / 1000.0)
                 ys.append(max(r[m]["ms"], 1e-3))
         ax.scatter(xs, ys, s=10, label=LABELS[m], alpha=0.75)
@@ -275,7 +270,7 @@ def exp_replan(mb: MapBench, n_pairs: int, seed: int = 0,
     from agents.costmodel import MLPCostModel
     from hophy_store.store import open_store
     from hophy_store.updates import Clear, Updater
-    from planner import Planner, baselines
+    from planner import Planner
 
     # spread over the distance strata (pairs come stratum by stratum)
     pick = np.unique(np.linspace(0, len(mb.pairs) - 1, n_pairs).round().astype(np.int64))
@@ -290,7 +285,8 @@ def exp_replan(mb: MapBench, n_pairs: int, seed: int = 0,
             # the ALT tables live beside the original store: share the loaded ones
             planner.landmarks = mb.planner.landmarks
             planner.costs.ensure_all()
-            _warm(planner, pairs, methods)
+            runner = MethodRunner(planner)
+            _warm(runner, pairs, methods)
             for name, op in scenarios(planner.grid):
                 if name == "blocked":
                     planner.apply(up.apply(Clear("rain")))
@@ -311,13 +307,12 @@ def exp_replan(mb: MapBench, n_pairs: int, seed: int = 0,
                         planner.costs.invalidate_all()
                         planner.costs.ensure_all()
                         upd["cost_map_ms"] = 1000 * (time.perf_counter() - t)
-                    elif m in ("clear", "prm"):
-                        baselines.prepare(planner, m)
-                        upd[f"{m}_reweight_ms"] = 1000 * baselines.common.state(
-                            planner)[m].reweight(planner)
+                    elif m in BASELINES:
+                        # the baseline re-prepares for the new context (re-scores its edges)
+                        upd[f"{m}_reweight_ms"] = 1000 * runner.prepare(m)
                     for r in rows:
-                        p = run_method(planner, m, r["start"], r["goal"], seed=seed + r["pair"])
-                        r[m] = {"status": p.status, "cost": p.cost if p.feasible else None,
+                        p = run_method(runner, m, r["start"], r["goal"], seed=seed + r["pair"])
+                        r[m] = {"status": p.status.value, "cost": p.cost if p.feasible else None,
                                 "length_m": p.length_m if p.feasible else None,
                                 "ms": p.query_ms}
                 base = upd["store_ms"] + upd["planner_apply_ms"]
@@ -388,9 +383,6 @@ def fig_speed_quality(res: dict, path: Path) -> None:
 def exp_init(mb: MapBench, hophy_query_ms: float | None = None) -> dict:
     """Table I: seconds to get each method ready on the map, and ÷ mean HOPHY query."""
     from hophy_store.store import open_store
-    from planner import baselines
-    from planner.baselines.clear import ClearGraph
-    from planner.baselines.prm import PRMRoadmap
     from planner.landmarks import tables_dir
 
     planner = mb.planner
@@ -402,13 +394,10 @@ def exp_init(mb: MapBench, hophy_query_ms: float | None = None) -> dict:
     planner.costs.invalidate_all()
     planner.costs.ensure_all()
     cost_s = time.perf_counter() - t
-    t = time.perf_counter()
-    ClearGraph(planner)
-    clear_s = time.perf_counter() - t
-    t = time.perf_counter()
-    PRMRoadmap(planner)
-    prm_s = time.perf_counter() - t
-    baselines.prepare(planner, "rrtstar")
+    # fresh structures, built as the runner builds them (its free cells: once per context)
+    clear_s = METHODS["clear"].baseline(planner, free=mb.runner.free).prepare()
+    prm_s = METHODS["prm"].baseline(planner, free=mb.runner.free).prepare()
+    mb.runner.prepare("rrtstar")
     if hophy_query_ms is None:
         qs = [planner.query(tuple(map(int, p[:2])), tuple(map(int, p[2:]))).query_ms
               for p in mb.pairs[: min(len(mb.pairs), 10)]]

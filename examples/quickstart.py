@@ -7,29 +7,24 @@ import sys
 import tempfile
 from pathlib import Path
 
-import hophy_store
-from agents.costmodel import MLPCostModel
-from agents.vehicles import load_catalog
-from hophy_store.updates import Rain, Updater
-from planner import Planner
+import hophy
+from planner.methods import query_with
 
 
 def main(out_dir: Path) -> None:
     store = out_dir / "gardiner.duckdb"
-    report = hophy_store.build(store, map_name="gardiner", agents=list(load_catalog().values()),
-                               overwrite=True)
-    print(f"built {report.summary['gsnodes']} GSNodes in {report.build_s:.1f} s")
+    built = hophy.build(store, "gardiner", overwrite=True)
+    print(f"built {built.report.summary['gsnodes']} GSNodes in {built.report.build_s:.1f} s, "
+          f"landmark tables in {sum(built.landmarks_s.values()):.1f} s")
 
-    with hophy_store.open(store) as st:
-        planner = Planner(st, MLPCostModel(), "jackal")
-    start, goal = (30, 20), (340, 380)  # (row, col) cells
+    planner = hophy.planner(store, "jackal")
+    start, goal = hophy.Cell(row=30, col=20), hophy.Cell(row=340, col=380)
     dry = planner.query(start, goal)
-    oracle = planner.query(start, goal, method="astar", heuristic="octile")
+    oracle = query_with(planner, "astar", start, goal, heuristic="octile")
     print(f"dry: {dry.status}, cost {dry.cost:.2f} (pixel A*: {oracle.cost:.2f}), "
           f"{dry.length_m:.0f} m, {dry.time_s / 60:.0f} min, {dry.query_ms:.1f} ms")
 
-    with hophy_store.open(store, write=True) as st:
-        change = Updater(st).apply(Rain("medium"))
+    change = hophy.update(store, hophy.Rain("medium"))
     print(f"rain: change set {change.seq} touched {change.summary()['nodes']} GSNodes")
     info = planner.apply(change)
     wet = planner.query(start, goal)

@@ -1,16 +1,35 @@
-"""Agent specifications as plain data.
+"""Agent specifications as plain data, and the agent catalog files they are read from.
 
 The store keeps one row per agent (``agents`` table) and one agent-feasibility hyperedge per
 agent; the vehicle model that turns a spec into costs lives in ``agents``.  Keeping the spec
 here, as data, lets the store build memberships without importing any vehicle code.
+
+A catalog is a TOML file with one table per agent, keys = ``AgentSpec`` field names::
+
+    [mybot]
+    vehicle_class = "wheeled"
+    max_grade_pct = 30.0
+    target_speed_mps = 0.8
+
+The shipped one is ``hophy_store/catalog/agents.toml`` (:func:`shipped_agents`).
 """
 
 from __future__ import annotations
 
+import os
+import tomllib
 from dataclasses import dataclass, fields
+from importlib import resources
+from pathlib import Path
+from typing import Callable, Mapping
 
 from .errors import InputError
 from .terrain import HOPHY_CLASSES, CLASS_CODE
+
+__all__ = ["AgentSpec", "SHIPPED_CATALOG", "parse_agents", "read_agent_file", "shipped_agents"]
+
+#: Where the shipped catalog lives, as named in error messages.
+SHIPPED_CATALOG = "hophy_store/catalog/agents.toml"
 
 
 @dataclass(frozen=True)
@@ -82,3 +101,56 @@ class AgentSpec:
         if "allowed_classes" in kw:
             kw["allowed_classes"] = tuple(kw["allowed_classes"])  # type: ignore[arg-type]
         return cls(**kw)  # type: ignore[arg-type]
+
+
+#: A check run on each parsed spec (e.g. that its vehicle class has a vehicle model); it
+#: raises to reject the spec.
+SpecCheck = Callable[[AgentSpec], None]
+
+
+def parse_agents(doc: Mapping[str, object], origin: str,
+                 check: SpecCheck | None = None) -> dict[str, AgentSpec]:
+    """The agents of a parsed catalog document (one table per agent), in file order.
+
+    ``origin`` names the file in error messages; ``check`` runs on each spec as it is read.
+    """
+    out: dict[str, AgentSpec] = {}
+    for name, table in doc.items():
+        if not isinstance(table, dict):
+            raise InputError(
+                f"{origin}: top-level key {name!r} must be a table [{name}] of agent fields"
+            )
+        if "name" in table and table["name"] != name:
+            raise InputError(f"{origin}: table [{name}] has name = {table['name']!r}; drop it")
+        row = dict(table, name=name)
+        try:
+            spec = AgentSpec.from_row(row)
+        except InputError as exc:
+            raise InputError(f"{origin}: {exc}") from None
+        except TypeError as exc:  # wrong value types reach the dataclass comparisons
+            raise InputError(f"{origin}: agent {name!r} has a field of the wrong type: {exc}") from None
+        if check is not None:
+            check(spec)
+        out[name] = spec
+    return out
+
+
+def read_agent_file(path: str | os.PathLike[str],
+                    check: SpecCheck | None = None) -> dict[str, AgentSpec]:
+    """The agents of a catalog file; InputError if it cannot be read or is not valid TOML."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot read agent file {p}: {exc.strerror or exc}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"agent file {p} is not valid TOML: {exc}") from None
+    return parse_agents(doc, str(p), check)
+
+
+def shipped_agents(check: SpecCheck | None = None) -> dict[str, AgentSpec]:
+    """The shipped agent catalog (package data ``hophy_store.catalog/agents.toml``), by name."""
+    text = resources.files("hophy_store.catalog").joinpath("agents.toml").read_text(encoding="utf-8")
+    return parse_agents(tomllib.loads(text), SHIPPED_CATALOG, check)

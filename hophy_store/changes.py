@@ -26,6 +26,7 @@ import pyarrow as pa
 import pyarrow.ipc as ipc
 
 from .errors import InputError
+from .runs import cell_runs, expand_runs, nan_equal
 from .snapshot import NodeState
 from .weather import WEATHER_CODE, WEATHER_LEVELS
 
@@ -256,7 +257,7 @@ class ChangeTable:
         keys = [self.ids[k] for k in reversed(list(self.ids))]
         order = np.lexsort((*keys, self.new, self.old, code)) if n else np.zeros(0, np.int64)
         c, o, w = code[order], self.old[order], self.new[order]
-        cut = (c[1:] != c[:-1]) | ~_same(o[1:], o[:-1]) | ~_same(w[1:], w[:-1])
+        cut = (c[1:] != c[:-1]) | ~nan_equal(o[1:], o[:-1]) | ~nan_equal(w[1:], w[:-1])
         heads = np.concatenate([[0], np.flatnonzero(cut) + 1, [n]]) if n else np.zeros(1, int)
         first = heads[:-1]
         offsets = pa.array(heads.astype(np.int32))
@@ -315,47 +316,9 @@ def _float_column(tab: pa.Table, name: str) -> np.ndarray:
     return tab[name].to_numpy(zero_copy_only=False).astype(np.float64)
 
 
-def _same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Elementwise equality that counts two NaNs as equal."""
-    return (a == b) | (np.isnan(a) & np.isnan(b))
-
-
 def _list_name(id_column: str) -> str:
     """The list column of an id column in a group table: ``node_id`` → ``node_ids``."""
     return id_column + "s" if id_column.endswith("_id") else id_column + "_ids"
-
-
-def cell_runs(ids: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Run-length encode cell rows: ``(lo, hi, *run_values)``, each run the half-open id range
-    ``[lo, hi)`` of consecutive rows whose ids step by one and whose ``values`` agree.
-
-    Rows are taken in the order given (canonical change rows and sorted cell ids make the
-    fewest runs); :func:`expand_runs` inverts it exactly."""
-    ids = np.asarray(ids, dtype=np.int64)
-    if ids.size == 0:
-        return (np.zeros(0, np.int64), np.zeros(0, np.int64), *(np.asarray(v)[:0] for v in values))
-    brk = ids[1:] != ids[:-1] + 1
-    for v in values:
-        v = np.asarray(v)
-        if v.dtype.kind == "f":
-            brk |= ~_same(v[1:], v[:-1])
-        else:
-            brk |= v[1:] != v[:-1]
-    heads = np.concatenate([[0], np.flatnonzero(brk) + 1])
-    ends = np.concatenate([heads[1:], [ids.size]])
-    return (ids[heads], ids[ends - 1] + 1, *(np.asarray(v)[heads] for v in values))
-
-
-def expand_runs(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(cell ids, run index of each)`` for half-open runs ``[lo, hi)``, in run order."""
-    lo = np.asarray(lo, dtype=np.int64)
-    n = np.asarray(hi, dtype=np.int64) - lo
-    if n.size and n.min() < 1:
-        raise InputError("cell runs must be non-empty (hi > lo)")
-    run = np.repeat(np.arange(n.size), n)
-    start = np.cumsum(n) - n
-    ids = lo[run] + (np.arange(run.size) - start[run])
-    return ids, run
 
 
 NODE_IDS: dict[str, type] = {"node_id": np.int32}

@@ -1,7 +1,7 @@
 """Named maps shipped with HOPHY (``data/maps.toml``): look them up and load them as Terrain.
 
-The data directory is ``$HOPHY_DATA`` if set, else the repository's ``data/`` folder next to
-the package (editable installs and source checkouts).
+The data folder is ``$HOPHY_DATA`` if set, else the data shipped with the package
+(``hophy_store.data``, found through importlib.resources): see :mod:`hophy_store.data`.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from . import data as _data
 from .errors import InputError, NotFoundError
 from .hierarchy import PRESETS
 from .terrain import HOPHY_CLASSES, Terrain
@@ -35,26 +36,24 @@ _KEYS = {
 
 
 def data_dir() -> Path:
-    """The HOPHY data directory (holds ``maps.toml`` and ``raw/``).
+    """The HOPHY data folder (:func:`hophy_store.data.data_dir`), checked to hold ``maps.toml``.
 
-    Raises InputError if ``$HOPHY_DATA`` is set but holds no ``maps.toml``, or if it is unset
-    and the package does not sit in a source checkout with a ``data/`` folder.
+    Raises InputError if ``$HOPHY_DATA`` is set but holds no ``maps.toml``, or if the shipped
+    data lacks it (a broken install).
     """
-    env = os.environ.get("HOPHY_DATA")
+    root = _data.data_dir()
+    if (root / MAPS_FILE).is_file():
+        return root
+    env = os.environ.get(_data.ENV_VAR)
     if env:
-        path = Path(env).expanduser()
-        if not (path / MAPS_FILE).is_file():
-            raise InputError(
-                f"HOPHY_DATA={env} holds no {MAPS_FILE}; point it at HOPHY's data/ folder"
-            )
-        return path
-    path = Path(__file__).resolve().parent.parent / "data"
-    if not (path / MAPS_FILE).is_file():
         raise InputError(
-            f"HOPHY data directory not found (looked for {path / MAPS_FILE}); set HOPHY_DATA to "
-            "the data/ folder of a HOPHY source checkout"
+            f"{_data.ENV_VAR}={env} holds no {MAPS_FILE}; point it at a HOPHY data folder "
+            "(a copy of the shipped one: maps.toml, raw/, cost_model/), or unset it"
         )
-    return path
+    raise InputError(
+        f"HOPHY data directory not found (looked for {root / MAPS_FILE}): the installed package "
+        f"lacks its shipped data; reinstall hophy, or set {_data.ENV_VAR} to a HOPHY data folder"
+    )
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from .agentspec import AgentSpec
+from .agentspec import AgentSpec, shipped_agents
 from .construct import build_hierarchy
 from .errors import StoreError
 from .hierarchy import BuildParams, Hierarchy
@@ -36,16 +36,20 @@ class BuildReport:
 
 def build(store: str | os.PathLike, *, map_name: str | None = None,
           terrain: Terrain | None = None, params: BuildParams | None = None,
-          agents: Sequence[AgentSpec] = (), overwrite: bool = False,
+          agents: Sequence[AgentSpec] | None = None, overwrite: bool = False,
           progress: bool = False, log: Callable[[str], None] | None = None) -> BuildReport:
     """Build a store from a shipped map (``map_name``) or a loaded ``Terrain``.
 
     ``params`` default to the map's preset (shipped maps) or the paper's preset for the grid
-    size.  The store is written atomically: on any error nothing is left at ``store``.
+    size.  ``agents`` default to the shipped catalog (:func:`~hophy_store.agentspec.shipped_agents`);
+    pass ``agents=()`` for a store with no agents.  The store is written atomically: on any
+    error nothing is left at ``store``.
     """
     say = log or (lambda _msg: None)
     store = Path(store)
     _check_target(store, overwrite)  # fail before the expensive part
+    if agents is None:
+        agents = list(shipped_agents().values())
     t0 = time.perf_counter()
     if terrain is None:
         if map_name is None:

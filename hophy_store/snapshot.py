@@ -207,23 +207,24 @@ def _assemble(meta: dict, tabs: dict[str, pa.Table]) -> Snapshot:
 
 
 def from_store(store: "Store") -> Snapshot:
-    """Read a consistent snapshot from an open store (one read transaction)."""
-    con = store._require_open()
-    con.execute("BEGIN TRANSACTION")
-    try:
-        seq = store.seq()
-        terrain = store.load_terrain()
-        h = store.load_hierarchy()
-        st = store.node_state()
-        state = NodeState(
-            friction_factor=st["friction_factor"].to_numpy().astype(np.float64),
-            feasible=st["feasible"].to_numpy(zero_copy_only=False).astype(bool),
-            blocked_cells=st["blocked_cells"].to_numpy().astype(np.int32),
-            agent_mask=st["agent_mask"].to_numpy().astype(np.uint64),
-            weather=st["weather"].to_pylist())
-        blocked = store.blocked_cell_ids()
-        agents = tuple(store.agents())
-    finally:
-        con.execute("COMMIT")
+    """Read a consistent snapshot from an open store (one read transaction, with the store
+    lock held: ``store.read()``)."""
+    with store.read() as con:
+        con.execute("BEGIN TRANSACTION")
+        try:
+            seq = store.seq()
+            terrain = store.load_terrain()
+            h = store.load_hierarchy()
+            st = store.node_state()
+            state = NodeState(
+                friction_factor=st["friction_factor"].to_numpy().astype(np.float64),
+                feasible=st["feasible"].to_numpy(zero_copy_only=False).astype(bool),
+                blocked_cells=st["blocked_cells"].to_numpy().astype(np.int32),
+                agent_mask=st["agent_mask"].to_numpy().astype(np.uint64),
+                weather=st["weather"].to_pylist())
+            blocked = store.blocked_cell_ids()
+            agents = tuple(store.agents())
+        finally:
+            con.execute("COMMIT")
     return Snapshot(map_name=store.map_name, seq=seq, terrain=terrain, hierarchy=h, state=state,
                     blocked_cell_ids=blocked, agents=agents)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import threading
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -21,11 +22,11 @@ import numpy as np
 import pyarrow as pa
 
 from .agentspec import AgentSpec
-from .changes import cell_runs, expand_runs
 from .errors import InputError, NotFoundError, ReadOnlyError, SchemaVersionError, StoreError
 from .grid import Grid
 from .hierarchy import BuildParams, Hierarchy
 from .hyperedges import agent_mask, build_hyperedges
+from .runs import cell_runs, expand_runs
 from .terrain import HOPHY_CLASSES, Terrain
 
 #: Schema version this library reads and writes (2: cell state and cell change rows as runs;
@@ -58,7 +59,15 @@ class MapInfo:
 
 
 class Store:
-    """An open HOPHY store.  Use as a context manager; one writer process at a time."""
+    """An open HOPHY store.  Use as a context manager; one writer process at a time.
+
+    Reads: the read methods (:meth:`seq`, :meth:`load_terrain`, :meth:`node_state`, …),
+    :meth:`sql` (one read-only SELECT) and :meth:`read` (the connection, with the store lock
+    held, for reads of your own).  Writes (``write=True``): :meth:`write`, the transaction
+    update operators write in (one DuckDB thread, commit or roll back), and
+    :meth:`transaction` (commit or roll back, threads as they are).  One lock per store
+    serialises the threads sharing it.
+    """
 
     def __init__(self, path: Path, con: duckdb.DuckDBPyConnection, *, writable: bool) -> None:
         self.path = path
@@ -286,10 +295,37 @@ class Store:
             raise ReadOnlyError(f"store {self.path} is open read-only; open it with write=True")
         return _Transaction(self)
 
+    # -- the write and read contract ---------------------------------------------------------
+    def write(self) -> "_Transaction":
+        """``with store.write() as con:`` — the transaction an update writes in.
+
+        On entry: takes the store lock (held until the block ends, so no other thread uses
+        the connection meanwhile), begins a transaction and runs DuckDB on one thread (an
+        update's statements touch thousands of rows, where a thread pool costs more than it
+        saves; the setting stays for back-to-back updates and the store's next other use —
+        :meth:`read`, :meth:`sql`, any read method — restores it).  Yields the connection.
+        On exit: commits when the block ends normally, rolls back on any exception (which
+        propagates), then releases the lock.
+
+        Raises ``ReadOnlyError`` on a store opened read-only and ``StoreError`` on a closed
+        one.  The store file has one writer of its context state, the
+        :class:`~hophy_store.updates.Updater`.
+        """
+        if not self.writable:
+            raise ReadOnlyError(f"store {self.path} is open read-only; open it with write=True")
+        return _Transaction(self, single_threaded=True)
+
+    def read(self) -> "_Reading":
+        """``with store.read() as con:`` — the open connection for reads, with the store lock
+        held for the block (several reads no other thread's write interleaves with) and
+        DuckDB back on all its threads.  Raises ``StoreError`` on a closed store."""
+        return _Reading(self)
+
 
 class _Transaction:
-    def __init__(self, store: Store) -> None:
+    def __init__(self, store: Store, *, single_threaded: bool = False) -> None:
         self.store = store
+        self.single_threaded = single_threaded
 
     def __enter__(self) -> duckdb.DuckDBPyConnection:
         self.store._lock.acquire()
@@ -299,6 +335,12 @@ class _Transaction:
         except BaseException:
             self.store._lock.release()
             raise
+        if self.single_threaded:
+            try:
+                self.store._single_threaded()
+            except BaseException:
+                self.__exit__(*sys.exc_info())
+                raise
         return con
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
@@ -310,6 +352,22 @@ class _Transaction:
                 con.execute("ROLLBACK")
         finally:
             self.store._lock.release()
+
+
+class _Reading:
+    def __init__(self, store: Store) -> None:
+        self.store = store
+
+    def __enter__(self) -> duckdb.DuckDBPyConnection:
+        self.store._lock.acquire()
+        try:
+            return self.store._require_open()
+        except BaseException:
+            self.store._lock.release()
+            raise
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        self.store._lock.release()
 
 
 def run_read_only(con: duckdb.DuckDBPyConnection, query: str, params: Sequence[Any] | None = None,

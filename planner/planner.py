@@ -1,5 +1,9 @@
 """The in-memory HOPHY planner (paper Alg. 2) and the full-grid oracle.
 
+The planner knows nothing of other methods: the baselines (``planner.baselines``) are planners
+of their own built over a ``Planner``'s costs, and ``planner.methods`` maps every method name
+to how it answers.
+
 query: locate the endpoints' GSNodes and Coarse Regions -> hyperedge filter for the agent and
 context -> coarse route on the bridge graph -> GSNode route inside that corridor of regions
 (widened to neighbours if it fails) -> raster corridor around the GSNode route -> exact
@@ -35,13 +39,12 @@ from .costcache import TiledCosts
 from .costs import CellInputs, CostModel
 from .kernels.corridor import polyline_corridor
 from .kernels.layers import fill_from_nodes
-from .path import Path
+from .path import Path, Status
 from .search import DEFAULT_LANDMARKS, Landmarks, astar
 
-#: hophy: the hierarchical planner; astar: the full-grid oracle; the rest are the baselines
-#: of ``planner.baselines`` (scored with the same directed costs).
-METHODS = ("hophy", "astar", "clear", "prm", "rrtstar", "rrtconnect")
-_BASELINES = ("clear", "prm", "rrtstar", "rrtconnect")
+#: What ``Planner.query`` answers with: hophy, the hierarchical planner; astar, the full-grid
+#: oracle.  Every method name (these and the baselines) is registered in ``planner.methods``.
+_QUERY_METHODS = ("hophy", "astar")
 
 
 @dataclass(frozen=True)
@@ -392,21 +395,22 @@ class Planner:
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",
-              time_limit_s: float | None = None, heuristic: str = "auto", seed: int = 0
-              ) -> Path:
-        """Plan from ``start`` to ``goal``.
+              time_limit_s: float | None = None, heuristic: str = "auto") -> Path:
+        """Plan from ``start`` to ``goal``; the answer is certified optimal (status EXACT).
 
         Points are ``(row, col)`` for ``crs="cell"``, ``(x, y)`` in the store CRS for ``"map"``,
         ``(lon, lat)`` for ``"lonlat"`` (tuples, arrays or ``"x,y"`` strings).  Expected
         outcomes (no path, invalid endpoint, timeout) are a ``status``; malformed input raises
-        ``InputError``.  ``heuristic="octile"`` ignores the landmark tables (the paper's plain
-        pixel A* oracle); ``"auto"`` uses them when loaded.  Both are exact.  ``method`` picks
-        HOPHY, the oracle, or a baseline (``clear``, ``prm``, ``rrtstar``, ``rrtconnect``; the
-        sampling ones are deterministic for ``seed``).
+        ``InputError``.  ``method`` is ``"hophy"`` (the hierarchical planner) or ``"astar"``
+        (the full-grid oracle); other methods answer through ``planner.methods``.
+        ``heuristic="octile"`` ignores the landmark tables (the paper's plain pixel A*
+        oracle); ``"auto"`` uses them when loaded.  Both are exact.
         """
         t0 = time.perf_counter()
-        if method not in METHODS:
-            raise InputError(f"unknown method {method!r}; choose one of {list(METHODS)}")
+        if method not in _QUERY_METHODS:
+            raise InputError(f"unknown method {method!r} for Planner.query; choose one of "
+                             f"{list(_QUERY_METHODS)} (every registered method: "
+                             "planner.methods.METHODS)")
         if heuristic not in ("auto", "octile"):
             raise InputError(f"heuristic must be 'auto' or 'octile', got {heuristic!r}")
         self._use_landmarks = heuristic == "auto"
@@ -416,11 +420,6 @@ class Planner:
         bad = self.check_endpoint(s_rc, "start") or self.check_endpoint(g_rc, "goal")
         if bad is not None:
             return replace(bad, query_ms=_ms(t0), method=method, agent=self.agent.name)
-        if method in _BASELINES:
-            from .baselines import plan
-
-            self.queries += 1
-            return plan(self, method, s_rc, g_rc, seed=seed)
         if method == "astar":
             res, stats = self._oracle(s_rc, g_rc, limit, t0)
         else:
@@ -433,7 +432,7 @@ class Planner:
         context, else a ``Path`` with status INVALID_START or INVALID_GOAL (``what``) and a
         message naming the reason: outside the map, no data, a class the agent may not
         enter, blocked, or a GSNode closed for the agent."""
-        status = "INVALID_START" if what == "start" else "INVALID_GOAL"
+        status = Status.INVALID_START if what == "start" else Status.INVALID_GOAL
         r, c = rc
         if not self.grid.contains(r, c):
             return Path(status=status, message=f"{what} cell {rc} is outside the map "
@@ -560,8 +559,9 @@ class Planner:
                 break
             res = self._search(s_rc, g_rc, self._set_mask(bbox, sub), limit, t0, bbox=bbox)
             expansions += res.expansions
-            certified = res.status in ("EXACT", "NO_PATH") and res.exit_bound >= res.cost
-            if certified or res.status == "TIMEOUT":
+            certified = (res.status in (Status.EXACT, Status.NO_PATH)
+                         and res.exit_bound >= res.cost)
+            if certified or res.status == Status.TIMEOUT:
                 # certified: no path leaving the corridor can be cheaper (or, with no path
                 # inside and no move out of the reached set, none exists at all)
                 stats.update(corridor_cells=int(np.count_nonzero(sub)), certified=certified,
@@ -585,22 +585,25 @@ class Planner:
         else:
             stats["search"] = "bidirectional"
         stats.update(strategy="corridor, then grid" if widenings else "grid",
-                     corridor_cells=self.grid.n_cells, certified=res.status == "EXACT",
+                     corridor_cells=self.grid.n_cells, certified=res.status == Status.EXACT,
                      widenings=widenings, corridor_radius=radius,
                      expansions_total=expansions + res.expansions)
         return res, stats
 
     def _finish(self, res, stats: dict[str, Any], method: str, t0: float) -> Path:
-        if res.status != "EXACT":
-            msg = {"NO_PATH": "no path exists between start and goal for this agent and context",
-                   "TIMEOUT": "the time limit ran out before a path was found"}.get(res.status, "")
-            return Path(status=res.status, query_ms=_ms(t0), expansions=int(res.expansions),
+        status = Status(res.status)
+        if status is not Status.EXACT:
+            msg = {Status.NO_PATH: "no path exists between start and goal for this agent and "
+                                   "context",
+                   Status.TIMEOUT: "the time limit ran out before a path was found"
+                   }.get(status, "")
+            return Path(status=status, query_ms=_ms(t0), expansions=int(res.expansions),
                         method=method, agent=self.agent.name, message=msg, stats=stats)
         cells = np.asarray(res.cells, dtype=np.int64).reshape(-1, 2)
         figures = self.path_figures(cells)
         xs, ys = self.grid.cell_to_map(cells[:, 0], cells[:, 1])
         xy = np.stack([xs, ys], axis=1)
-        return Path(status="EXACT", cost=figures["cost"], length_m=figures["length_m"],
+        return Path(status=Status.EXACT, cost=figures["cost"], length_m=figures["length_m"],
                     time_s=figures["time_s"], energy=figures["energy"], risk=figures["risk"],
                     cells=cells, xy=xy, crs=self.grid.crs, query_ms=_ms(t0),
                     expansions=int(res.expansions), method=method, agent=self.agent.name,
@@ -676,4 +679,4 @@ def _as_snapshot(source: Any) -> tuple[Snapshot, str | None, str | None, bool]:
     raise InputError(f"Planner needs a Snapshot, a Store or a store path, got {type(source).__name__}")
 
 
-__all__ = ["Planner", "PlannerConfig", "METHODS", "cell_inputs", "NotFoundError"]
+__all__ = ["Planner", "PlannerConfig", "cell_inputs", "NotFoundError"]

@@ -215,6 +215,15 @@ def test_expand_runs_and_cell_runs_invert_each_other():
         expand_runs(np.array([4]), np.array([4]))
 
 
+def test_run_helpers_live_in_runs_and_stay_importable_from_changes():
+    from hophy_store import changes, runs, store
+
+    assert changes.cell_runs is runs.cell_runs and changes.expand_runs is runs.expand_runs
+    assert store.cell_runs is runs.cell_runs  # the store needs only these, not change sets
+    lo, hi, v = runs.cell_runs(np.array([0, 1, 2, 3]), np.array([np.nan, np.nan, 1.0, 1.0]))
+    assert lo.tolist() == [0, 2] and hi.tolist() == [2, 4]  # NaNs agree with each other
+
+
 def test_wire_encoding_of_a_blockage_is_small(tmp_path, gardiner_store_path):
     path = tmp_path / "g.duckdb"
     shutil.copy(gardiner_store_path, path)

@@ -19,6 +19,7 @@ from hophy.cli import main
 from hophy_store.store import create_store, open_store
 from hophy_store.updates import Relabel, SetAgentFeasibility, Updater
 from planner import Planner, PlannerConfig
+from planner.methods import MethodRunner
 from test_kernels import directed_csr
 
 START, GOAL = (30, 20), (340, 300)  # (row, col): the issue's gardiner route
@@ -195,8 +196,9 @@ def test_endpoint_in_a_closed_gsnode_is_a_clear_status(store, model):
     assert "closed for agent 'jackal'" in r.message
     r = p.query(GOAL, START)
     assert r.status == "INVALID_GOAL" and "closed for agent 'jackal'" in r.message
+    runner = MethodRunner(p)
     for method in ("clear", "prm"):
-        assert p.query(START, GOAL, method=method).status == "INVALID_START"
+        assert runner.query(method, START, GOAL).status == "INVALID_START"
     assert Planner(str(store), model, "warthog").query(START, GOAL).status == "EXACT"
 
 
@@ -205,9 +207,9 @@ def test_baselines_stay_out_of_closed_gsnodes(store, tmp_path, model):
     before = p.query(START, GOAL)
     _close_middle(store, tmp_path, before.cells, feasible=False)
     closed = _closed_cells(store, "jackal")
-    q = Planner(str(store), model, "jackal")
+    runner = MethodRunner(Planner(str(store), model, "jackal"))
     for method in ("clear", "prm", "rrtconnect"):
-        r = q.query(START, GOAL, method=method, seed=1)
+        r = runner.query(method, START, GOAL, seed=1)
         if r.status == "NO_PATH":
             continue
         assert len(r.cells) and not closed[r.cells[:, 0], r.cells[:, 1]].any(), method
@@ -262,35 +264,51 @@ def test_mission_task_in_a_closed_gsnode_goes_to_another_type_or_says_why(store,
         allocate({"jackal": planners["jackal"]}, team[:1], tasks, config=GAConfig(runs=1))
 
 
-def test_schema_3_store_gains_the_steep_nodes_of_its_agents(store):
+def test_schema_3_store_gains_the_steep_nodes_of_its_agents(tmp_path):
     """Schema 3 left nodes steeper than an agent's limit out of its bit; schema 4 puts them
-    in, except where the user changed that agent's feasibility on the node."""
+    in, except where the user changed that agent's feasibility on the node.
+
+    The schema-3 store is the committed one in tests/data/stores (make_old_stores.py made
+    it); its history closed one steep node for jackal."""
     import duckdb
 
     from hophy_store.store import SCHEMA_VERSION, stored_schema_version
 
-    with open_store(store, write=True) as s:
-        bit = s.agent_bit("jackal")
-        kept = s.sql("SELECT node_id FROM gsnodes WHERE grade_bin = 3 AND landcover <> 8 "
-                     "ORDER BY node_id LIMIT 1").to_pylist()[0]["node_id"]
-        Updater(s).apply(SetAgentFeasibility("jackal", False, nodes=[kept]))
-        want = s.con.execute("SELECT node_id, agent_mask FROM gsnodes ORDER BY node_id").fetchall()
-        he = s.sql("SELECT hyperedge_id FROM hyperedges WHERE key = 'agent=jackal'"
-                   ).to_pylist()[0]["hyperedge_id"]
-        want_members = s.con.execute(f"SELECT node_id FROM memberships WHERE hyperedge_id = {he} "
-                                     "ORDER BY node_id").fetchall()
-    con = duckdb.connect(str(store))  # the schema-3 layout: steep nodes out of jackal's bit
-    steep = ("SELECT node_id FROM gsnodes WHERE grade_bin = 3")
-    con.execute(f"UPDATE gsnodes SET agent_mask = agent_mask & ~(1::UBIGINT << {bit}) "
-                f"WHERE node_id IN ({steep})")
-    con.execute(f"DELETE FROM memberships WHERE hyperedge_id = {he} AND node_id IN ({steep})")
-    con.execute("UPDATE schema_version SET version = 3")
-    n_steep = con.execute(f"SELECT count(*) FROM ({steep})").fetchall()[0][0]
-    con.close()
-    assert stored_schema_version(store) == 3 and n_steep > 10
+    data = Path(__file__).parent / "data" / "stores"
+    want = json.loads((data / "expected.json").read_text())
+    closed = want["about"]["closed_steep_node"]
+    assert closed["agent"] == "jackal"
+    store = tmp_path / "schema3.duckdb"
+    shutil.copy(data / "schema3.duckdb", store)
+
+    def read(con) -> dict:
+        bits = dict(con.execute("SELECT name, bit FROM agents").fetchall())
+        masks = con.execute("SELECT node_id, agent_mask FROM gsnodes ORDER BY node_id").fetchall()
+        members = con.execute(
+            "SELECT m.node_id FROM memberships m JOIN hyperedges e USING (hyperedge_id) "
+            "WHERE e.key = 'agent=jackal' ORDER BY m.node_id").fetchall()
+        return {"masks": [[n, m] for n, m in masks], "members": [r[0] for r in members],
+                **{a: {n for n, m in masks if (m >> b) & 1} for a, b in bits.items()},
+                "steep": {r[0] for r in con.execute(  # of classes both agents may enter
+                    "SELECT node_id FROM gsnodes WHERE grade_bin = 3 AND landcover <> 8"
+                ).fetchall()}}
+
+    with duckdb.connect(str(store), read_only=True) as con:  # the schema-3 layout
+        before = read(con)
+    steep = before["steep"]
+    assert stored_schema_version(store) == 3
+    assert len(steep) > 5 and closed["node_id"] in steep
+    assert not steep & before["jackal"]  # limit 35 %: every steep node out, the closed one too
+    assert steep <= before["warthog"]  # limit 50 %: none out
     _cli("migrate", str(store))
     assert stored_schema_version(store) == SCHEMA_VERSION
-    with open_store(store) as s:
-        assert s.con.execute("SELECT node_id, agent_mask FROM gsnodes ORDER BY node_id").fetchall() == want
-        assert s.con.execute(f"SELECT node_id FROM memberships WHERE hyperedge_id = {he} "
-                             "ORDER BY node_id").fetchall() == want_members
+    open_store(store).close()  # a current store now
+    with duckdb.connect(str(store), read_only=True) as con:
+        after = read(con)
+    cols = want["gsnodes"]["columns"]
+    i, j = cols.index("node_id"), cols.index("agent_mask")
+    assert after["masks"] == [[r[i], r[j]] for r in want["gsnodes"]["rows"]]
+    assert after["members"] == want["agent_members"]["jackal"] == sorted(after["jackal"])
+    # the steep nodes join jackal's set, but the one it closed stays out; warthog unchanged
+    assert after["jackal"] == before["jackal"] | (steep - {closed["node_id"]})
+    assert after["warthog"] == before["warthog"]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import shutil
+from pathlib import Path
 
 import duckdb
 import numpy as np
@@ -185,80 +187,94 @@ def test_newer_schema_version_refused(tmp_path, gardiner_store_path):
         open_store(path)
 
 
-def _as_schema_2(path) -> None:
-    """Rewrite a store the way schemas 1 and 2 laid out node and edge changes (one row each)."""
-    con = duckdb.connect(str(path))
-    con.execute("CREATE TABLE n1 AS SELECT * FROM change_nodes")
-    con.execute("CREATE TABLE e1 AS SELECT * FROM change_edges")
-    con.execute("DROP VIEW change_nodes")
-    con.execute("DROP VIEW change_edges")
-    con.execute("DROP TABLE change_node_groups")
-    con.execute("DROP TABLE change_edge_groups")
-    con.execute("ALTER TABLE n1 RENAME TO change_nodes")
-    con.execute("ALTER TABLE e1 RENAME TO change_edges")
-    con.execute("DELETE FROM schema_version")
-    con.execute("INSERT INTO schema_version VALUES (2, 'hophy 0.1.0', now()::TIMESTAMP)")
-    con.close()
+#: Small stores written in the layouts of schemas 1, 2 and 3, with a short update history, and
+#: what they must hold once upgraded (tests/data/make_old_stores.py made them; see there).
+OLD_STORES = Path(__file__).parent / "data" / "stores"
 
 
-def _as_schema_1(path) -> None:
-    """Rewrite a store the way schema 1 laid out its tables (one row per cell too)."""
-    _as_schema_2(path)
-    con = duckdb.connect(str(path))
-    con.execute("CREATE TABLE b1 AS SELECT cell_id, node_id, seq FROM blocked_cells")
-    con.execute("CREATE TABLE c1 AS SELECT seq, cell_id, attribute, old_value, new_value "
-                "FROM change_cells")
-    con.execute("DROP VIEW blocked_cells")
-    con.execute("DROP VIEW change_cells")
-    con.execute("DROP TABLE blocked_runs")
-    con.execute("DROP TABLE change_cell_runs")
-    con.execute("ALTER TABLE b1 RENAME TO blocked_cells")
-    con.execute("ALTER TABLE c1 RENAME TO change_cells")
-    con.execute("DELETE FROM schema_version")
-    con.execute("INSERT INTO schema_version VALUES (1, 'hophy 0.1.0', now()::TIMESTAMP)")
-    con.close()
+@pytest.fixture(scope="module")
+def old_store_expected() -> dict:
+    return json.loads((OLD_STORES / "expected.json").read_text())
 
 
-@pytest.mark.parametrize("version", [1, 2])
-def test_old_store_is_upgraded_in_place_losing_nothing(tmp_path, gardiner_store_path, version):
+def _expected_changesets(log: list[dict]) -> list:
+    """The change sets expected.json records (node and edge rows grouped, cells as runs)."""
+    import pyarrow as pa
+
+    from hophy_store.changes import CELL_IDS, EDGE_IDS, NODE_IDS, ChangeSet, ChangeTable
+
+    def groups(rows: list[dict], ids: dict) -> ChangeTable:
+        return ChangeTable.from_groups(pa.Table.from_pylist(rows), ids) if rows \
+            else ChangeTable.empty(ids)
+
+    return [ChangeSet(c["seq"], c["operator"], c["kind"], c["params"], c["applied_at"],
+                      groups(c["nodes"], NODE_IDS), groups(c["edges"], EDGE_IDS),
+                      ChangeTable.from_runs(pa.Table.from_pylist(c["cells"])) if c["cells"]
+                      else ChangeTable.empty(CELL_IDS),
+                      elapsed_ms=c["elapsed_ms"]).canonical() for c in log]
+
+
+def _rows(store, query: str) -> list[list]:
+    return [list(r.values()) for r in store.sql(query).to_pylist()]
+
+
+#: Tables that schemas 1 and 2 kept one row per cell / node / edge and schema 3 as runs or
+#: groups with views of these names.
+_PER_ROW = {1: {"blocked_cells", "change_cells", "change_nodes", "change_edges"},
+            2: {"change_nodes", "change_edges"}, 3: set()}
+
+
+@pytest.mark.parametrize("version", [1, 2, 3])
+def test_old_store_is_upgraded_in_place_losing_nothing(tmp_path, old_store_expected, version):
     from click.testing import CliRunner
-    from shapely.geometry import box
 
     from hophy.cli import main
-    from hophy_store.updates import Block, Clear, Relabel, Updater, changes_since
+    from hophy_store.updates import changes_since
 
+    want = old_store_expected
     path = tmp_path / "old.duckdb"
-    shutil.copy(gardiner_store_path, path)
-    with open_store(path, write=True) as s:
-        up = Updater(s)
-        x0, y0, x1, y1 = s.grid.bounds()
-        w, h = x1 - x0, y1 - y0
-        up.apply(Block(box(x0 + 0.1 * w, y0 + 0.1 * h, x0 + 0.5 * w, y0 + 0.5 * h)))
-        up.apply(Relabel("barren", area=box(x0 + 0.4 * w, y0 + 0.2 * h, x0 + 0.6 * w, y0 + 0.3 * h)))
-        up.apply(Clear("block", area=box(x0 + 0.2 * w, y0 + 0.2 * h, x0 + 0.3 * w, y0 + 0.6 * h)))
-        want_log = changes_since(s, 0)
-        want_blocked = s.blocked_cell_ids()
-        want_view = s.con.execute("SELECT * FROM blocked_cells ORDER BY cell_id").fetchall()
-        want_nodes = s.con.execute("SELECT * FROM change_nodes ORDER BY ALL").fetchall()
-        want_edges = s.con.execute("SELECT * FROM change_edges ORDER BY ALL").fetchall()
-    assert len(want_blocked) > 1000 and len(want_nodes) > 100 and len(want_edges) > 100
-    (_as_schema_1 if version == 1 else _as_schema_2)(path)
+    shutil.copy(OLD_STORES / f"schema{version}.duckdb", path)
     assert stored_schema_version(path) == version
-    with duckdb.connect(str(path), read_only=True) as con:  # the old per-row layout
-        assert con.execute("SELECT count(*) FROM duckdb_tables() WHERE table_name = "
-                           "'change_nodes'").fetchall() == [(1,)]
+    with duckdb.connect(str(path), read_only=True) as con:  # the old layout
+        tables = {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables()").fetchall()}
+    assert tables & _PER_ROW[1] == _PER_ROW[version]
     with pytest.raises(SchemaVersionError, match="hophy migrate"):
         open_store(path)
+
     res = CliRunner().invoke(main, ["migrate", str(path), "--json"])
     assert res.exit_code == 0, res.output
-    assert f'"from": {version}' in res.output and f'"to": {SCHEMA_VERSION}' in res.output
+    out = json.loads(res.output.strip().splitlines()[-1])
+    assert (out["from"], out["to"]) == (version, SCHEMA_VERSION)
     assert stored_schema_version(path) == SCHEMA_VERSION
     with open_store(path) as s:
-        assert changes_since(s, 0) == want_log
-        assert np.array_equal(s.blocked_cell_ids(), want_blocked)
-        assert s.con.execute("SELECT * FROM blocked_cells ORDER BY cell_id").fetchall() == want_view
-        assert s.con.execute("SELECT * FROM change_nodes ORDER BY ALL").fetchall() == want_nodes
-        assert s.con.execute("SELECT * FROM change_edges ORDER BY ALL").fetchall() == want_edges
+        # one row per upgrade step after the old store's own
+        assert [r[0] for r in _rows(s, "SELECT version FROM schema_version ORDER BY version")] \
+            == list(range(version, SCHEMA_VERSION + 1))
+        got_log, want_log = changes_since(s, 0), _expected_changesets(want["changelog"])
+        assert [c.seq for c in got_log] == [c.seq for c in want_log] == [1, 2, 3, 4, 5]
+        for got, exp in zip(got_log, want_log):
+            assert got == exp, f"change set {exp.seq} ({exp.operator})"
+        assert s.blocked_cell_ids().tolist() == want["blocked_cell_ids"]
+        assert _rows(s, "SELECT cell_id, node_id, seq FROM blocked_cells ORDER BY ALL") \
+            == want["views"]["blocked_cells"]
+        assert _rows(s, "SELECT seq, node_id, attribute, old_value, new_value FROM change_nodes "
+                        "ORDER BY ALL") == want["views"]["change_nodes"]
+        assert _rows(s, "SELECT seq, src, dst, attribute, old_value, new_value FROM change_edges "
+                        "ORDER BY ALL") == want["views"]["change_edges"]
+        assert _rows(s, "SELECT seq, cell_id, attribute, old_value, new_value FROM change_cells "
+                        "ORDER BY ALL") == want["views"]["change_cells"]
+        cols = ", ".join(want["gsnodes"]["columns"])  # agent masks and context state
+        assert _rows(s, f"SELECT {cols} FROM gsnodes ORDER BY node_id") == want["gsnodes"]["rows"]
+        for agent, members in want["agent_members"].items():
+            assert [r[0] for r in _rows(
+                s, "SELECT m.node_id FROM memberships m JOIN hyperedges e USING (hyperedge_id) "
+                   f"WHERE e.type = 'agent' AND e.key = 'agent={agent}' ORDER BY m.node_id")
+            ] == members, agent
+        names = [r[0] for r in _rows(s, "SELECT table_name FROM duckdb_tables() UNION ALL "
+                                        "SELECT view_name FROM duckdb_views() WHERE NOT internal")]
+        assert sorted(names) == sorted([*want["table_rows"], "schema_version"])
+        assert {t: _rows(s, f"SELECT count(*) FROM {t}")[0][0] for t in want["table_rows"]} \
+            == want["table_rows"]
     res = CliRunner().invoke(main, ["migrate", str(path)])
     assert res.exit_code == 0 and "already at schema" in res.output
 

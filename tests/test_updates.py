@@ -1,9 +1,13 @@
 """Update operators on a real gardiner store: change sets against brute-force recomputation,
-inverses, commutation, the outbox transaction, change-set read-back and parameter checks."""
+inverses, commutation, the outbox transaction, change-set read-back, parameter checks, the
+store's write contract and operators written outside the library."""
 
 from __future__ import annotations
 
 import shutil
+import threading
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -12,12 +16,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as hst
 from shapely.geometry import Polygon, box
 
-from hophy_store.changes import ChangeSet
+from hophy_store.changes import AGENT_PREFIX, ChangeSet
 from hophy_store.errors import InputError, NotFoundError, ReadOnlyError, StoreError
 from hophy_store.store import open_store
 from hophy_store.terrain import CLASS_CODE, HOPHY_CLASSES
-from hophy_store.updates import (Block, Clear, Inverse, Rain, Relabel, SetAgentFeasibility,
-                                 Updater, changes_since)
+from hophy_store.updates import (Block, ChangeRows, Clear, Inverse, Operator, Rain, Relabel,
+                                 SetAgentFeasibility, UpdateContext, Updater, changed_nodes,
+                                 changes_since)
 from hophy_store.weather import RAIN_FRICTION_REDUCTION
 
 
@@ -287,7 +292,7 @@ def test_blocked_runs_keep_each_cells_seq_through_partial_clears(store, up, gard
                              ).fetchnumpy()
     assert np.array_equal(view["cell_id"], np.flatnonzero(ref))
     assert np.array_equal(view["seq"], ref[ref > 0])
-    assert np.array_equal(view["node_id"], up._mirror.node_of_cell[np.flatnonzero(ref)])
+    assert np.array_equal(view["node_id"], up.mirror.node_of_cell[np.flatnonzero(ref)])
     assert np.array_equal(store.blocked_cell_ids(), np.flatnonzero(ref))
 
 
@@ -626,7 +631,7 @@ def test_area_digest_equals_the_packed_whole_grid_mask():
     (hyperedge keys of stores written before stay valid)."""
     import hashlib
 
-    from hophy_store.updates import _cells_digest
+    from hophy_store.updates.areas import cells_digest
 
     rng = np.random.default_rng(5)
     for n in (1, 7, 8, 9, 64, 1001):
@@ -635,4 +640,234 @@ def test_area_digest_equals_the_packed_whole_grid_mask():
             bits = np.zeros(n, dtype=bool)
             bits[cells] = True
             want = hashlib.sha1(np.packbits(bits).tobytes()).hexdigest()
-            assert _cells_digest(cells, n) == want, (n, k)
+            assert cells_digest(cells, n) == want, (n, k)
+
+
+# -- the package layout and the store's write contract ----------------------------------------
+
+def test_every_name_code_imports_from_the_updates_package_still_imports():
+    import hophy_store.updates as updates
+    from hophy_store.updates import areas, context, mirror, operators, rows, updater, writer
+
+    for name in ("Rain", "Block", "Clear", "SetAgentFeasibility", "Relabel", "Inverse", "Area",
+                 "Updater", "changes_since", "define_hyperedge", "Operator",
+                 "UpdateContext", "ChangeRows", "changed_nodes", "changed_cells", "Mirror"):
+        assert hasattr(updates, name), name
+    assert updates.Rain is operators.Rain and updates.Area is areas.Area
+    assert updates.Updater is updater.Updater and updates.Mirror is mirror.Mirror
+    assert updates.UpdateContext is context.UpdateContext and updates.ChangeRows is rows.ChangeRows
+    assert writer.write_state.__module__ == "hophy_store.updates.writer"
+
+
+def _held_by_this_thread(store) -> bool:
+    """Whether another thread finds the store lock taken."""
+    got: list[bool] = []
+
+    def try_lock() -> None:
+        got.append(store._lock.acquire(blocking=False))
+        if got[0]:
+            store._lock.release()
+
+    t = threading.Thread(target=try_lock)
+    t.start()
+    t.join()
+    return not got[0]
+
+
+def test_store_write_commits_or_rolls_back_and_runs_on_one_thread(store):
+    store.con.execute("SET threads = 2")
+    with store.write() as con:
+        assert _held_by_this_thread(store)
+        assert con.execute("SELECT current_setting('threads')").fetchall()[0][0] == 1
+        con.execute("UPDATE gsnodes SET friction_factor = 0.5 WHERE node_id = 3")
+    assert not _held_by_this_thread(store)
+    with pytest.raises(RuntimeError, match="boom"):
+        with store.write() as con:
+            con.execute("UPDATE gsnodes SET friction_factor = 0.25 WHERE node_id = 3")
+            raise RuntimeError("boom")
+    assert not _held_by_this_thread(store)
+    with store.read() as con:
+        assert _held_by_this_thread(store)
+        assert con.execute("SELECT current_setting('threads')").fetchall()[0][0] == 2
+        got = con.execute("SELECT friction_factor FROM gsnodes WHERE node_id = 3").fetchall()
+    assert got == [(0.5,)]
+    store.close()
+    with pytest.raises(StoreError, match="closed"):
+        store.write().__enter__()
+    with pytest.raises(StoreError, match="closed"):
+        store.read().__enter__()
+    assert not _held_by_this_thread(store)
+
+
+def test_store_write_is_refused_on_a_read_only_store(gardiner_store_path):
+    with open_store(gardiner_store_path) as s:
+        with pytest.raises(ReadOnlyError, match="write=True"):
+            s.write()
+        with s.read() as con:  # reading is fine
+            assert con.execute("SELECT count(*) FROM gsnodes").fetchall()[0][0] > 0
+
+
+# -- operators written outside the library ------------------------------------------------------
+
+@dataclass(frozen=True)
+class SetFriction(Operator):
+    """Every GSNode of one land-cover class takes the friction factor ``factor``."""
+
+    landcover: str
+    factor: float
+    operator: ClassVar[str] = "set_friction"
+
+    @property
+    def kind(self) -> str:
+        return "cost"
+
+    def params(self) -> dict[str, Any]:
+        return {"landcover": self.landcover, "factor": self.factor}
+
+    def plan(self, ctx: UpdateContext) -> ChangeRows:
+        rows = ctx.support(("friction_factor",),
+                           ctx.within_filters((f"landcover={self.landcover}",)))
+        ids = rows["node_id"]
+        return ChangeRows(nodes=[changed_nodes(ids, "friction_factor", rows["friction_factor"],
+                                               np.full(ids.shape, self.factor))])
+
+
+@dataclass(frozen=True)
+class CloseAround(Operator):
+    """Close for ``agent`` every GSNode with a cell within ``radius`` cells of (row, col)."""
+
+    agent: str
+    row: int
+    col: int
+    radius: int
+    operator: ClassVar[str] = "close_around"
+
+    @property
+    def kind(self) -> str:
+        return "feasibility"
+
+    def params(self) -> dict[str, Any]:
+        return {"agent": self.agent, "cell": [self.row, self.col], "radius": self.radius}
+
+    def plan(self, ctx: UpdateContext) -> ChangeRows:
+        g, r = ctx.grid, self.radius
+        rr, cc = np.mgrid[max(self.row - r, 0):min(self.row + r + 1, g.height),
+                          max(self.col - r, 0):min(self.col + r + 1, g.width)]
+        near = (rr - self.row) ** 2 + (cc - self.col) ** 2 <= r * r
+        nodes = ctx.mirror.touched_nodes((rr * g.width + cc)[near])
+        bit = ctx.agent_bit(self.agent)
+        rows = ctx.support(("agent_mask",), [("nodes", nodes), ("agent", bit)])
+        ids = rows["node_id"]
+        return ChangeRows(nodes=[changed_nodes(ids, AGENT_PREFIX + self.agent,
+                                               np.ones(ids.size), np.zeros(ids.size))],
+                          agent_bits={self.agent: bit})
+
+
+@pytest.mark.parametrize("dispatch", ["indexed", "scan"])
+def test_a_user_operator_sets_friction_as_a_scan_of_gsnodes_says(store, dispatch):
+    up = Updater(store, dispatch=dispatch)
+    up.apply(Rain("light", an_area(store)))  # some shrub nodes already have the new factor
+    factor = 1.0 - RAIN_FRICTION_REDUCTION["shrub"][0]
+    scan = store.con.execute("SELECT node_id, landcover, friction_factor FROM gsnodes "
+                             "ORDER BY node_id").fetchnumpy()
+    shrub = scan["landcover"] == CLASS_CODE["shrub"]
+    want = {int(i): (float(f), factor) for i, f in
+            zip(scan["node_id"][shrub], scan["friction_factor"][shrub]) if f != factor}
+    assert want and (shrub & (scan["friction_factor"] == factor)).any()
+
+    cs = up.apply(SetFriction("shrub", factor))
+    assert (cs.seq, cs.operator, cs.kind) == (2, "set_friction", "cost")
+    assert cs.params == {"landcover": "shrub", "factor": factor}
+    assert node_rows(cs, "friction_factor") == want
+    assert set(cs.nodes.attribute.tolist()) == {"friction_factor"}
+    assert len(cs.edges) == 0 and len(cs.cells) == 0
+    after = store.con.execute("SELECT friction_factor FROM gsnodes ORDER BY node_id").fetchnumpy()
+    expect = scan["friction_factor"].copy()
+    expect[shrub] = factor
+    assert np.array_equal(after["friction_factor"], expect)
+    assert changes_since(store, 1) == [cs]
+    assert up.changes_since(0)[-1] == cs
+    inv = up.apply(Inverse(cs))  # the inverse works on a user operator's change set too
+    assert node_rows(inv, "friction_factor") == {i: (n, o) for i, (o, n) in want.items()}
+
+
+def test_a_user_operator_closes_nodes_near_a_point_for_one_agent(store, up):
+    g = store.grid
+    row, col, radius = g.height // 2, g.width // 3, 12
+    # brute force, before: every cell of the layers table, every GSNode of the gsnodes table
+    cells = store.con.execute("SELECT cell_row, cell_col, gsnode_id FROM layers "
+                              "ORDER BY cell_id").fetchnumpy()
+    near = ((cells["cell_row"].astype(np.int64) - row) ** 2
+            + (cells["cell_col"].astype(np.int64) - col) ** 2 <= radius ** 2)
+    touched = np.unique(cells["gsnode_id"][near & (cells["gsnode_id"] >= 0)])
+    was = store.con.execute("SELECT agent_mask FROM gsnodes ORDER BY node_id").fetchnumpy()
+    was = was["agent_mask"].astype(np.uint64)
+    bit, other = store.agent_bit("jackal"), store.agent_bit("husky")
+
+    def has(masks, b):
+        return ((masks >> np.uint64(b)) & np.uint64(1)) == 1
+
+    want_ids = touched[has(was[touched], bit)]
+    assert want_ids.size > 1
+
+    cs = up.apply(CloseAround("jackal", row, col, radius))
+    assert (cs.operator, cs.kind) == ("close_around", "feasibility")
+    assert cs.nodes.ids["node_id"].tolist() == want_ids.tolist()
+    assert set(cs.nodes.attribute.tolist()) == {"agent:jackal"}
+    assert (cs.nodes.old == 1).all() and (cs.nodes.new == 0).all()
+    assert len(cs.edges) == 0 and len(cs.cells) == 0
+    assert cs.params["agent_bits"] == {"jackal": bit}
+    # the updater counts the cells that became impassable (none was blocked)
+    n_cells = int(np.isin(cells["gsnode_id"], want_ids).sum())
+    assert cs.params["agent_cells"] == {"jackal": {"impassable": n_cells, "passable": 0}}
+
+    after = read_state(store)
+    now = after["node_agent_mask"].astype(np.uint64)
+    expect = was.copy()
+    expect[want_ids] &= ~(np.uint64(1) << np.uint64(bit))
+    assert np.array_equal(now, expect)  # only jackal's bit, only on those nodes
+    assert np.array_equal(has(now, other), has(was, other))
+    he = dict(store.con.execute("SELECT key, hyperedge_id FROM hyperedges").fetchall())
+    members = after["member_node_id"][after["member_hyperedge_id"] == he["agent=jackal"]]
+    assert np.array_equal(np.sort(members), np.flatnonzero(has(now, bit)))
+    assert changes_since(store, 0) == [cs]
+
+
+def test_a_user_operator_that_breaks_the_contract_commits_nothing(store, up):
+    @dataclass(frozen=True)
+    class NoRows(SetFriction):
+        def plan(self, ctx: UpdateContext) -> ChangeRows:
+            return None  # type: ignore[return-value]
+
+    @dataclass(frozen=True)
+    class NoBit(CloseAround):
+        def plan(self, ctx: UpdateContext) -> ChangeRows:
+            rows = super().plan(ctx)
+            return ChangeRows(nodes=rows.nodes)
+
+    @dataclass(frozen=True)
+    class BadColumn(SetFriction):
+        def plan(self, ctx: UpdateContext) -> ChangeRows:
+            ctx.support(("mean_elev_m",), [])
+            raise AssertionError("unreachable")
+
+    @dataclass(frozen=True)
+    class BadAttribute(SetFriction):
+        def plan(self, ctx: UpdateContext) -> ChangeRows:
+            return ChangeRows(nodes=[changed_nodes(np.array([1]), "speed", [1.0], [2.0])])
+
+    initial = read_state(store)
+    g = store.grid
+    with pytest.raises(InputError, match="unknown change attribute"):
+        up.apply(BadAttribute("shrub", 0.5))
+    with pytest.raises(InputError, match="must return ChangeRows"):
+        up.apply(NoRows("shrub", 0.5))
+    with pytest.raises(InputError, match="agent_bits"):
+        up.apply(NoBit("jackal", g.height // 2, g.width // 3, 12))
+    with pytest.raises(InputError, match="support column"):
+        up.apply(BadColumn("shrub", 0.5))
+    with pytest.raises(NotImplementedError, match="plan"):
+        up.apply(type("Bare", (Operator,), {"kind": "cost", "params": lambda self: {}})())
+    assert_same_state(read_state(store), initial)
+    assert store.seq() == 0
+    assert up.apply(SetFriction("shrub", 0.5)).seq == 1  # the updater goes on

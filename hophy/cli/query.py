@@ -14,6 +14,22 @@ from .common import emit, json_default
 
 # -- query -------------------------------------------------------------------------------------
 
+class MethodChoice(click.Choice):
+    """``click.Choice`` over the registered method names (``planner.methods.METHODS``; with
+    ``baselines_only``, the baselines), read on first use so that starting the CLI does not
+    import the planner."""
+
+    def __init__(self, *, baselines_only: bool = False) -> None:
+        self.baselines_only = baselines_only
+        self.case_sensitive = True
+
+    @property
+    def choices(self) -> tuple[str, ...]:  # type: ignore[override]
+        from planner.methods import BASELINES, METHODS
+
+        return BASELINES if self.baselines_only else tuple(METHODS)
+
+
 def _cli_point(text: str, crs: str, what: str) -> tuple[float, float]:
     """CLI points are X,Y; with --crs cell, X is the column and Y the row."""
     from planner.coords import _pair
@@ -58,9 +74,9 @@ def _read_pairs(path: str, crs: str) -> list[tuple[tuple[float, float], tuple[fl
 @click.option("--crs", type=click.Choice(["cell", "map", "lonlat"]), default="cell",
               show_default=True, help="Coordinate system of the points.")
 @click.option("--agent", default="jackal", show_default=True, help="Agent name in the store.")
-@click.option("--method", type=click.Choice(["hophy", "astar", "clear", "prm", "rrtstar",
-                                             "rrtconnect"]), default="hophy", show_default=True,
-              help="hophy (hierarchical), astar (full-grid oracle) or a baseline.")
+@click.option("--method", type=MethodChoice(), default="hophy", show_default=True,
+              help="hophy (hierarchical, EXACT), astar (full-grid oracle, EXACT) or a baseline "
+                   "(FEASIBLE: a path, not certified optimal).")
 @click.option("--time-limit", "time_limit_s", type=float, help="Seconds per query (TIMEOUT status).")
 @click.option("--geojson", "geojson_out", type=click.Path(dir_okay=False),
               help="Write the path(s) as a GeoJSON FeatureCollection.")
@@ -72,6 +88,7 @@ def query(store: str, start: str | None, goal: str | None, pairs_file: str | Non
           as_json: bool, connect: tuple[str, ...]) -> None:
     """Plan a path (or many with --pairs) and print cost, length, time and energy."""
     from planner import Planner
+    from planner.methods import MethodRunner
 
     from agents.costmodel import MLPCostModel
 
@@ -91,10 +108,10 @@ def query(store: str, start: str | None, goal: str | None, pairs_file: str | Non
             click.echo(json.dumps(d, default=json_default) if as_json or pairs_file
                        else _path_text(d))
         return
-    planner = Planner(store, MLPCostModel(), agent)
+    runner = MethodRunner(Planner(store, MLPCostModel(), agent))
     features = []
     for s, g in pairs:
-        path = planner.query(s, g, crs=crs, method=method, time_limit_s=time_limit_s)
+        path = runner.query(method, s, g, crs=crs, time_limit_s=time_limit_s)
         features.append(path.to_geojson())
         d = path.to_dict(with_path=True)
         if as_json or pairs_file:

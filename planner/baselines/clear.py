@@ -9,6 +9,9 @@ directed edges weighted by the cost along the straight raster segment between th
 to the seeds of its own and the adjacent regions (and those seeds to the goal), takes the
 graph's shortest path and returns the seed sequence joined by straight segments, with no pixel
 refinement: the cost and length deviation the flat abstraction has.
+
+:class:`ClearPlanner` is the baseline (prepare / query / clear); :class:`ClearGraph` the region
+graph it prepares (re-scored, seeds and regions kept, when the planner's context changes).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from hophy_store.errors import InputError
 from ..kernels import baselines as K
 from ..path import Path
 from . import common as C
+from .base import BaselinePlanner
 
 if TYPE_CHECKING:
     from ..planner import Planner
@@ -46,18 +50,20 @@ class ClearConfig:
 
 
 class ClearGraph:
-    """The region graph of one planner's map; :meth:`reweight` after the costs change."""
+    """The region graph of one planner's map (seeded on the cells ``free`` lists, by default
+    the planner's current free cells); :meth:`reweight` after the costs change."""
 
-    def __init__(self, planner: "Planner", config: ClearConfig | None = None) -> None:
+    def __init__(self, planner: "Planner", config: ClearConfig | None = None,
+                 free: C.FreeCells | None = None) -> None:
         t0 = time.perf_counter()
         self.config = config or ClearConfig()
         self.shape = planner.grid.shape
         self.width = planner.grid.width
-        free = np.zeros(planner.grid.n_cells, dtype=bool)
-        free[C.free_cells(planner)] = True
-        free = free.reshape(self.shape)
+        free_mask = np.zeros(planner.grid.n_cells, dtype=bool)
+        free_mask[(free if free is not None else C.FreeCells(planner)).get()] = True
         terrain = planner.snapshot.terrain
-        self.seeds = _seed_cells(free, terrain.grade_pct, terrain.landcover, self.config)
+        self.seeds = _seed_cells(free_mask.reshape(self.shape), terrain.grade_pct,
+                                 terrain.landcover, self.config)
         if len(self.seeds) == 0:
             raise InputError("no free cell to seed CLEAR regions on: the agent can enter no cell")
         costs = C.full_costs(planner)
@@ -87,7 +93,6 @@ class ClearGraph:
         self.indptr, self.indices, self.weights = C.csr(
             len(self.seeds), self._edge_src[ok], self._edge_dst[ok], w[ok])
         self.n_edges = int(ok.sum())
-        self.stamp = C.cost_stamp(planner)
         return time.perf_counter() - t0
 
     def _near_seeds(self, rc: tuple[int, int]) -> np.ndarray:
@@ -100,8 +105,8 @@ class ClearGraph:
 
     def plan(self, planner: "Planner", s: tuple[int, int], g: tuple[int, int], t0: float
              ) -> Path:
-        if self.stamp != C.cost_stamp(planner):
-            self.reweight(planner)
+        """Route from ``s`` to ``g`` on the graph as last weighted (callers re-weight it
+        after the planner's costs changed)."""
         costs = C.full_costs(planner)
         src = self._near_seeds(s)
         dst = self._near_seeds(g)
@@ -122,6 +127,33 @@ class ClearGraph:
             wp = np.concatenate([[s], self.seeds[route], [g]]).astype(np.int64)
         stats["waypoints"] = int(len(wp))
         return C.path_from_cells(planner, C.waypoint_cells(wp), METHOD, t0, stats)
+
+
+class ClearPlanner(BaselinePlanner):
+    """CLEAR as a planner of its own: ``prepare`` builds the region graph (re-scores its
+    edges after a context change), ``query`` routes on it, ``clear`` drops it."""
+
+    method = METHOD
+    config_type = ClearConfig
+
+    def __init__(self, planner: "Planner", config: ClearConfig | None = None, *,
+                 free: C.FreeCells | None = None) -> None:
+        super().__init__(planner, config, free=free)
+        self.graph: ClearGraph | None = None
+
+    def _build(self) -> None:
+        self.graph = ClearGraph(self.planner, self.config, self.free)
+
+    def _refresh(self) -> None:
+        assert self.graph is not None
+        self.graph.reweight(self.planner)
+
+    def _drop(self) -> None:
+        self.graph = None
+
+    def _plan(self, s: tuple[int, int], g: tuple[int, int], t0: float, seed: int) -> Path:
+        assert self.graph is not None
+        return self.graph.plan(self.planner, s, g, t0)
 
 
 # ----------------------------------------------------------------------------- construction

@@ -4,7 +4,6 @@ turning waypoints into a scored 8-connected cell path (a ``planner.Path``)."""
 from __future__ import annotations
 
 import time
-import weakref
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -14,7 +13,7 @@ from hophy_store.errors import InputError
 
 from ..coords import parse_point
 from ..kernels import baselines as K
-from ..path import Path
+from ..path import Path, Status
 from ..search import valid_cells
 
 if TYPE_CHECKING:
@@ -22,17 +21,6 @@ if TYPE_CHECKING:
 
 #: Segment batches at least this large are scored on all cores.
 _PARALLEL_MIN = 4096
-#: Per-planner state: built baselines and the cost stamp they were weighted for.
-_STATE: "weakref.WeakKeyDictionary[Planner, dict[str, Any]]" = weakref.WeakKeyDictionary()
-
-
-def state(planner: "Planner") -> dict[str, Any]:
-    """The baselines' scratch dict attached to ``planner`` (dropped with the planner)."""
-    d = _STATE.get(planner)
-    if d is None:
-        d = {}
-        _STATE[planner] = d
-    return d
 
 
 def cost_stamp(planner: "Planner") -> tuple[int, int]:
@@ -46,16 +34,26 @@ def full_costs(planner: "Planner") -> np.ndarray:
     return planner.costs.costs
 
 
-def free_cells(planner: "Planner") -> np.ndarray:
-    """Sorted flat ids of cells with a feasible move out and one in (current costs)."""
-    st = state(planner)
-    stamp = cost_stamp(planner)
-    got = st.get("free")
-    if got is None or got[0] != stamp:
-        ok = valid_cells(full_costs(planner), planner.grid.shape)
-        got = (stamp, np.flatnonzero(ok.ravel()).astype(np.int64))
-        st["free"] = got
-    return got[1]
+class FreeCells:
+    """Sorted flat ids of a planner's cells with a feasible move out and one in, on its
+    current costs (recomputed when its cost stamp changed).  Baselines of one planner may
+    share one (``MethodRunner`` does), so the whole-grid pass runs once per context."""
+
+    def __init__(self, planner: "Planner") -> None:
+        self.planner = planner
+        self._stamp: tuple[int, int] | None = None
+        self._ids: np.ndarray | None = None
+
+    def get(self) -> np.ndarray:
+        stamp = cost_stamp(self.planner)
+        if self._ids is None or self._stamp != stamp:
+            ok = valid_cells(full_costs(self.planner), self.planner.grid.shape)
+            self._ids = np.flatnonzero(ok.ravel()).astype(np.int64)
+            self._stamp = stamp
+        return self._ids
+
+    def clear(self) -> None:
+        self._stamp = self._ids = None
 
 
 def segment_cost(costs: np.ndarray, width: int, a_rc: Any, b_rc: Any) -> float:
@@ -88,11 +86,12 @@ def waypoint_cells(waypoints: np.ndarray) -> np.ndarray:
     return K.chain_cells(wp)
 
 
-def check_endpoints(planner: "Planner", start_rc: Any, goal_rc: Any, method: str
+def check_endpoints(planner: "Planner", start: Any, goal: Any, method: str, crs: str = "cell"
                     ) -> tuple[tuple[int, int], tuple[int, int], Path | None]:
-    """Parse ``(row, col)`` endpoints; a Path with status INVALID_* when one is unusable."""
-    s = parse_point(start_rc, "cell", planner.grid, what="start")
-    g = parse_point(goal_rc, "cell", planner.grid, what="goal")
+    """Parse the endpoints (``(row, col)`` for ``crs="cell"``, as ``Planner.query`` reads
+    them otherwise) to cells; a Path with status INVALID_* when one is unusable."""
+    s = parse_point(start, crs, planner.grid, what="start")
+    g = parse_point(goal, crs, planner.grid, what="goal")
     bad = planner.check_endpoint(s, "start") or planner.check_endpoint(g, "goal")
     if bad is not None:
         bad = replace(bad, method=method, agent=planner.agent.name)
@@ -103,7 +102,7 @@ def path_from_cells(planner: "Planner", cells: np.ndarray, method: str, t0: floa
                     stats: dict[str, Any], expansions: int = 0) -> Path:
     """A found path scored on the planner's costs (cost = sum of directed moves along it).
 
-    Status EXACT says the path is valid and its figures exact for these cells; baselines do
+    Status FEASIBLE: the path is valid and its figures exact for these cells; baselines do
     not claim optimality (``stats["optimal"]`` is False).
     """
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
@@ -111,7 +110,7 @@ def path_from_cells(planner: "Planner", cells: np.ndarray, method: str, t0: floa
     if not np.isfinite(fig["cost"]):
         raise AssertionError(f"{method}: emitted a path through an infeasible move")  # a bug
     xs, ys = planner.grid.cell_to_map(cells[:, 0], cells[:, 1])
-    return Path(status="EXACT", cost=fig["cost"], length_m=fig["length_m"],
+    return Path(status=Status.FEASIBLE, cost=fig["cost"], length_m=fig["length_m"],
                 time_s=fig["time_s"], energy=fig["energy"], risk=fig["risk"], cells=cells,
                 xy=np.stack([xs, ys], axis=1), crs=planner.grid.crs, query_ms=ms_since(t0),
                 expansions=int(expansions), method=method, agent=planner.agent.name,
@@ -121,7 +120,7 @@ def path_from_cells(planner: "Planner", cells: np.ndarray, method: str, t0: floa
 def no_path(planner: "Planner", method: str, t0: float, message: str,
             stats: dict[str, Any], expansions: int = 0) -> Path:
     """Status NO_PATH: the baseline found no path (``message`` says whether one may exist)."""
-    return Path(status="NO_PATH", query_ms=ms_since(t0), expansions=int(expansions),
+    return Path(status=Status.NO_PATH, query_ms=ms_since(t0), expansions=int(expansions),
                 method=method, agent=planner.agent.name, message=message, stats=stats)
 
 

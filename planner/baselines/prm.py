@@ -10,6 +10,9 @@ samples, those of the goal to the goal, and takes the roadmap's shortest path.  
 roadmap path is dilated into a corridor of ``corridor_radius`` cells and exact directed pixel
 A* (:func:`planner.search.astar`, octile bound) runs inside it; no feasible path inside the
 corridor is a failure (NO_PATH), as in the two-stage method.
+
+:class:`PRMPlanner` is the baseline (prepare / query / clear); :class:`PRMRoadmap` the roadmap
+it prepares (re-scored, samples kept, when the planner's context changes).
 """
 
 from __future__ import annotations
@@ -19,15 +22,15 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from hophy_store.errors import InputError
 
 from ..kernels import baselines as K
 from ..kernels.corridor import polyline_corridor
-from ..path import Path
+from ..path import Path, Status
 from ..search import astar
 from . import common as C
+from .base import BaselinePlanner
 
 if TYPE_CHECKING:
     from ..planner import Planner
@@ -69,14 +72,19 @@ class PRMConfig:
 
 
 class PRMRoadmap:
-    """The roadmap of one planner's map; :meth:`reweight` after the costs change."""
+    """The roadmap of one planner's map (sampled on the cells ``free`` lists, by default the
+    planner's current free cells); :meth:`reweight` after the costs change."""
 
-    def __init__(self, planner: "Planner", config: PRMConfig | None = None) -> None:
+    def __init__(self, planner: "Planner", config: PRMConfig | None = None,
+                 free: C.FreeCells | None = None) -> None:
+        from scipy.spatial import cKDTree  # here: importing scipy.spatial takes ~0.1 s
+
         t0 = time.perf_counter()
         self.config = cfg = config or PRMConfig()
         self.shape = planner.grid.shape
         self.width = planner.grid.width
-        free = C.free_cells(planner)
+        self._free_cells = free if free is not None else C.FreeCells(planner)
+        free = self._free_cells.get()
         if free.size == 0:
             raise InputError("no free cell to sample a roadmap on: the agent can enter no cell")
         rng = np.random.default_rng(cfg.seed)
@@ -111,7 +119,7 @@ class PRMRoadmap:
         t0 = time.perf_counter()
         costs = C.full_costs(planner)
         self._free = np.zeros(planner.grid.n_cells, dtype=np.uint8)
-        self._free[C.free_cells(planner)] = 1
+        self._free[self._free_cells.get()] = 1
         finite = costs[np.isfinite(costs)]
         step = max(1, finite.size // 200_000)
         self.penalty = float(self.config.infeasible_factor * np.median(finite[::step]))
@@ -120,7 +128,6 @@ class PRMRoadmap:
         self.indptr, self.indices, self.weights = C.csr(
             len(self.nodes), self._edge_src[ok], self._edge_dst[ok], w[ok])
         self.n_edges = int(ok.sum())
-        self.stamp = C.cost_stamp(planner)
         return time.perf_counter() - t0
 
     def _guide(self, costs: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -143,10 +150,8 @@ class PRMRoadmap:
 
     def roadmap_route(self, planner: "Planner", s: tuple[int, int], g: tuple[int, int]
                       ) -> tuple[float, np.ndarray]:
-        """Stage 1: (guide cost, waypoints start..goal) on the roadmap; (+inf, empty) if
-        none."""
-        if self.stamp != C.cost_stamp(planner):
-            self.reweight(planner)
+        """Stage 1: (guide cost, waypoints start..goal) on the roadmap as last weighted
+        (callers re-weight it after the planner's costs changed); (+inf, empty) if none."""
         costs = C.full_costs(planner)
         src, src_cost = self._links(costs, s, out=True)
         dst, dst_cost = self._links(costs, g, out=False)
@@ -192,12 +197,40 @@ class PRMRoadmap:
         roadmap_true = _true_cost(C.full_costs(planner), self.width, self._last_cells)
         stats["roadmap_feasible"] = bool(np.isfinite(roadmap_true))
         stats["roadmap_true_cost"] = roadmap_true if np.isfinite(roadmap_true) else None
-        if res.status != "EXACT":
+        if res.status != Status.EXACT:
             stats["refine_status"] = res.status
             return C.no_path(planner, METHOD, t0, "no feasible path inside the corridor around "
                              "the roadmap route (a pixel path may still exist)", stats,
                              res.expansions)
         return C.path_from_cells(planner, res.cells, METHOD, t0, stats, res.expansions)
+
+
+class PRMPlanner(BaselinePlanner):
+    """PRM + A* as a planner of its own: ``prepare`` samples and scores the roadmap (re-scores
+    its edges after a context change), ``query`` routes on it and refines in a corridor,
+    ``clear`` drops it."""
+
+    method = METHOD
+    config_type = PRMConfig
+
+    def __init__(self, planner: "Planner", config: PRMConfig | None = None, *,
+                 free: C.FreeCells | None = None) -> None:
+        super().__init__(planner, config, free=free)
+        self.roadmap: PRMRoadmap | None = None
+
+    def _build(self) -> None:
+        self.roadmap = PRMRoadmap(self.planner, self.config, self.free)
+
+    def _refresh(self) -> None:
+        assert self.roadmap is not None
+        self.roadmap.reweight(self.planner)
+
+    def _drop(self) -> None:
+        self.roadmap = None
+
+    def _plan(self, s: tuple[int, int], g: tuple[int, int], t0: float, seed: int) -> Path:
+        assert self.roadmap is not None
+        return self.roadmap.plan(self.planner, s, g, t0)
 
 
 def _true_cost(costs: np.ndarray, width: int, cells: np.ndarray) -> float:

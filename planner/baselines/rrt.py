@@ -8,12 +8,16 @@ feasible one; the time is the sum over all attempts.  Paper settings: RRT* 3000 
 RRT-Connect 10000, three attempts each.  The step grows with the map (1/50 of its diagonal,
 5..20 cells), so on the largest maps a fixed iteration budget covers less of the map, which
 is where the paper reports RRT* failing most.
+
+:class:`RRTStarPlanner` and :class:`RRTConnectPlanner` are the baselines (prepare / query /
+clear); what they prepare is the set of free cells they sample (re-read when the planner's
+context changes); the trees are grown per query.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -22,6 +26,7 @@ from hophy_store.errors import InputError
 from ..kernels import baselines as K
 from ..path import Path
 from . import common as C
+from .base import BaselinePlanner
 
 if TYPE_CHECKING:
     from ..planner import Planner
@@ -79,10 +84,12 @@ def _run_once(costs: np.ndarray, width: int, free: np.ndarray, s: tuple[int, int
 
 
 def plan_rrt(planner: "Planner", s: tuple[int, int], g: tuple[int, int], t0: float,
-             cfg: RRTConfig, seed: int = 0) -> Path:
-    """Best of ``cfg.attempts`` runs; NO_PATH when none reached the goal."""
+             cfg: RRTConfig, seed: int = 0, free: np.ndarray | None = None) -> Path:
+    """Best of ``cfg.attempts`` runs; NO_PATH when none reached the goal.  ``free``: the
+    sorted flat ids of the cells to sample (default: the planner's current free cells)."""
     costs = C.full_costs(planner)
-    free = C.free_cells(planner)
+    if free is None:
+        free = C.FreeCells(planner).get()
     width = planner.grid.width
     step = cfg.step_for(planner.grid.shape)
     # RRT* rewiring radius constant for a 2-D free space of |free| cells
@@ -103,3 +110,53 @@ def plan_rrt(planner: "Planner", s: tuple[int, int], g: tuple[int, int], t0: flo
                          f"in {cfg.iterations} iterations (a path may still exist)", stats)
     stats["waypoints"] = int(len(best_wp))
     return C.path_from_cells(planner, C.waypoint_cells(best_wp), cfg.method, t0, stats)
+
+
+class RRTPlanner(BaselinePlanner):
+    """An RRT variant as a planner of its own (``config.variant``): ``prepare`` reads the
+    free cells it samples, ``query`` grows ``config.attempts`` seeded trees and keeps the
+    cheapest path, ``clear`` drops the cells."""
+
+    config_type = RRTConfig
+    #: The variant this class plans with.
+    variant: ClassVar[str] = ""
+
+    def __init__(self, planner: "Planner", config: RRTConfig | None = None, *,
+                 free: C.FreeCells | None = None) -> None:
+        super().__init__(planner, config, free=free)
+        if self.config.variant != self.variant:
+            raise InputError(f"{type(self).__name__} plans RRT variant {self.variant!r}, "
+                             f"got a config for {self.config.variant!r}")
+        self.cells: np.ndarray | None = None
+
+    def _build(self) -> None:
+        self.cells = self.free.get()
+
+    def _drop(self) -> None:
+        self.cells = None
+
+    def _plan(self, s: tuple[int, int], g: tuple[int, int], t0: float, seed: int) -> Path:
+        assert self.cells is not None
+        return plan_rrt(self.planner, s, g, t0, self.config, seed, self.cells)
+
+
+class RRTStarPlanner(RRTPlanner):
+    """RRT* (paper settings: 3000 iterations, best of three attempts)."""
+
+    method = RRT_STAR.method
+    variant = RRT_STAR.variant
+
+    @classmethod
+    def default_config(cls) -> RRTConfig:
+        return RRT_STAR
+
+
+class RRTConnectPlanner(RRTPlanner):
+    """RRT-Connect (paper settings: 10000 iterations, best of three attempts)."""
+
+    method = RRT_CONNECT.method
+    variant = RRT_CONNECT.variant
+
+    @classmethod
+    def default_config(cls) -> RRTConfig:
+        return RRT_CONNECT

@@ -1,0 +1,398 @@
+"""The moments users meet the planner in: a cold process, the first queries after a start, and
+each context right after its change, for a context the planner has never seen.
+
+Measured on one map and agent (default zion-fine, jackal), each part in a fresh process:
+
+- **cold**: a new process imports HOPHY, opens the store, makes a planner and answers one
+  corner-to-corner query (imports timed apart); ``hophy query`` for the same pair (wall
+  time of the whole command); an agent process, from its start to its first answer over
+  the bus.
+- **contexts**: one process makes a planner and, with no warm-up, asks the same seeded pairs
+  (a third each short, medium, long, in the largest strongly connected component) in the
+  dry state, then right after each change is applied: light rain, clear, medium rain,
+  clear, medium rain over the west half, clear, a blockage wall across the middle, clear.
+  Every change is new to that planner.  Every answer is checked against the plain octile
+  full-grid oracle on the same costs (run after, untimed), and the oracle's own times are
+  the baseline of the ratio.
+- **warm**: the same process after every tile is scored, dry again, the pairs asked twice
+  (the best case: a context it has seen, every cost ready).
+
+Prints a table and writes JSON with medians, p95, worst cases, the ratio to the oracle and
+the memory (resident, peak, bytes per cell of each structure)::
+
+    python benchmarks/bench_contexts.py --map zion-fine --pairs 21 --out results/contexts.json
+    hophy bench contexts --map gardiner --pairs 21
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import selectors
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The issue's goals, quoted beside the figures (ms unless named otherwise).
+GOALS = {"cold_first_answer_s": 1.5, "cli_query_wall_s": 3.0, "agent_first_answer_s": 3.0,
+         "every_query_ms": 150.0, "warm_median_ms": 10.0, "warm_p95_ms": 60.0,
+         "context_median_ms": 15.0, "context_p95_ms": 80.0}
+
+
+# -- shared helpers ------------------------------------------------------------------------------
+
+def stats(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms, dtype=np.float64)
+    if a.size == 0:
+        return {}
+    return {"n": int(a.size), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max()), "mean": float(a.mean())}
+
+
+def rss_mb() -> dict[str, float]:
+    """Resident and peak resident memory of this process (MB), from /proc."""
+    out = {}
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                out["rss_mb" if line.startswith("VmRSS") else "peak_rss_mb"] = \
+                    int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return out
+
+
+def ensure_store(map_name: str, store_dir: Path, landmarks: int) -> Path:
+    """The benchmark store (built once with the default `hophy build` steps)."""
+    path = store_dir / f"{map_name}.duckdb"
+    if not path.exists():
+        print(f"[{map_name}] building the store (hophy build) …", file=sys.stderr, flush=True)
+        subprocess.run([sys.executable, "-m", "hophy.cli", "build", "--map", map_name,
+                        "--store", str(path), "--landmarks", str(landmarks), "--quiet"],
+                       check=True, cwd=ROOT)
+    return path
+
+
+def _area(grid: Any, box: tuple[float, float, float, float]) -> dict:
+    """A lon/lat polygon over the fraction box (x0, y0, x1, y1) of the map's extent."""
+    from rasterio.warp import transform
+
+    gx0, gy0, gx1, gy1 = grid.bounds()
+    fx0, fy0, fx1, fy1 = box
+    xs = [gx0 + fx0 * (gx1 - gx0), gx0 + fx1 * (gx1 - gx0)]
+    ys = [gy0 + fy0 * (gy1 - gy0), gy0 + fy1 * (gy1 - gy0)]
+    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
+                         [ys[0], ys[0], ys[1], ys[1]])
+    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
+    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+
+
+def context_script(grid: Any) -> list[tuple[str, dict]]:
+    """(name, update request) in the order they are applied."""
+    wall = _area(grid, (0.2, 0.49, 0.8, 0.51))  # a band across the middle, open at both ends
+    return [("light rain", {"op": "rain", "level": "light"}),
+            ("clear (light)", {"op": "clear", "what": "rain"}),
+            ("medium rain", {"op": "rain", "level": "medium"}),
+            ("clear (medium)", {"op": "clear", "what": "rain"}),
+            ("medium rain, west half", {"op": "rain", "level": "medium",
+                                        "area": _area(grid, (0.0, 0.0, 0.5, 1.0))}),
+            ("clear (west half)", {"op": "clear", "what": "rain"}),
+            ("blockage wall", {"op": "block", "area": wall}),
+            ("clear (blockage)", {"op": "clear", "what": "block"})]
+
+
+def pairs_in_largest_scc(planner: Any, n: int, seed: int) -> tuple[np.ndarray, tuple, tuple]:
+    """``n`` stratified pairs inside the strongly connected component of the map's most
+    central usable cell (on the planner's current costs), and the component's two cells
+    nearest opposite corners (the corner-to-corner pair)."""
+    from planner.kernels.matrix import reachable
+    from planner.pairs import stratified_pairs
+
+    planner.costs.ensure_all()
+    h, w = planner.grid.shape
+    ok = planner.inputs.valid & ~planner.inputs.blocked
+    rr, cc = np.nonzero(ok)
+    i = int(np.argmin((rr - h / 2) ** 2 + (cc - w / 2) ** 2))
+    s = int(rr[i]) * w + int(cc[i])
+    costs = planner.costs.costs
+    scc = (reachable(costs, h, w, s, False) & reachable(costs, h, w, s, True)).reshape(h, w)
+    pairs = stratified_pairs(scc, n, seed)
+    rr, cc = np.nonzero(scc)
+    a, b = int(np.argmin(rr + cc)), int(np.argmax(rr + cc))
+    return pairs, (int(rr[a]), int(cc[a])), (int(rr[b]), int(cc[b]))
+
+
+# -- child processes -----------------------------------------------------------------------------
+
+def child_cold(store: str, agent: str, start: list[int], goal: list[int]) -> dict:
+    """A new process: imports, store + planner, one query (the caller spawned us)."""
+    t0 = time.perf_counter()
+    from agents.costmodel import MLPCostModel
+    from planner import Planner
+    t1 = time.perf_counter()
+    planner = Planner(store, MLPCostModel(), agent)
+    t2 = time.perf_counter()
+    r = planner.query(tuple(start), tuple(goal))
+    t3 = time.perf_counter()
+    return {"imports_s": t1 - t0, "planner_s": t2 - t1, "query_s": t3 - t2,
+            "first_answer_s": t3 - t1, "status": str(r.status), "cost": r.cost,
+            "strategy": r.stats.get("strategy"), **rss_mb()}
+
+
+def child_contexts(store: str, agent: str, n_pairs: int, seed: int) -> dict:
+    """One process: the pairs from start, after each change, then warm; with the oracle."""
+    from agents.costmodel import MLPCostModel
+    from hophy_store.service import parse_update_request
+    from hophy_store.store import open_store
+    from hophy_store.updates import Updater
+    from planner import Planner
+
+    model = MLPCostModel()
+    t = time.perf_counter()
+    planner = Planner(store, model, agent)
+    start_s = time.perf_counter() - t
+    # the pairs come from a second planner, so the measured one starts cold
+    probe = Planner(store, model, agent, landmarks=None)
+    pairs, _, _ = pairs_in_largest_scc(probe, n_pairs, seed)
+    oracle = probe  # octile full-grid A*, on its own copy of the same costs
+
+    def ask(label: str) -> dict:
+        rows = []
+        for sr, sc, gr, gc in pairs:
+            s, g = (int(sr), int(sc)), (int(gr), int(gc))
+            r = planner.query(s, g)
+            rows.append({"ms": r.query_ms, "status": str(r.status), "cost": r.cost,
+                         "strategy": r.stats.get("strategy")})
+        for row, (sr, sc, gr, gc) in zip(rows, pairs):
+            o = oracle.query((int(sr), int(sc)), (int(gr), int(gc)), method="astar",
+                             heuristic="octile")
+            row["oracle_ms"] = o.query_ms
+            row["oracle_cost"] = o.cost
+            row["oracle_status"] = str(o.status)
+        exact = all(r["status"] == r["oracle_status"] and
+                    (r["cost"] is None or r["oracle_cost"] is None or
+                     abs(r["cost"] - r["oracle_cost"]) <= 1e-9 * max(r["oracle_cost"], 1.0))
+                    for r in rows)
+        have = [r for r in rows if r["oracle_cost"] is not None and r["cost"] is not None]
+        ratio = [r["oracle_ms"] / max(r["ms"], 1e-6) for r in have]
+        out = {"context": label, "ms": stats([r["ms"] for r in rows]),
+               "first_ms": rows[0]["ms"], "oracle_ms": stats([r["oracle_ms"] for r in rows]),
+               "ratio_median": float(np.median(ratio)) if ratio else None,
+               "exact": bool(exact), "with_path": len(have), "rows": rows, **rss_mb()}
+        print(f"  {label:<24} median {out['ms']['median']:8.1f}  p95 {out['ms']['p95']:8.1f}  "
+              f"max {out['ms']['max']:8.1f} ms  exact={exact}", file=sys.stderr, flush=True)
+        return out
+
+    results = [ask("dry, from start")]
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        for label, request in context_script(planner.grid):
+            cs = up.apply(parse_update_request(request))
+            t = time.perf_counter()
+            planner.apply(cs)
+            apply_ms = 1000 * (time.perf_counter() - t)
+            oracle.apply(cs)
+            res = ask(label)
+            res["apply_ms"] = apply_ms
+            results.append(res)
+    planner.costs.ensure_all()  # the best case: every tile scored, a context seen
+    ask("warm dry (pre-scored)")
+    warm = ask("warm dry (pre-scored), again")
+    warm["context"] = "warm dry"
+    results.append(warm)
+    return {"planner_start_s": start_s, "contexts": results, "memory": memory(planner, store),
+            **rss_mb()}
+
+
+def memory(planner: Any, store: str) -> dict:
+    """Bytes per cell of each structure the planner holds or reads."""
+    n = planner.grid.n_cells
+    out: dict[str, float] = {"cells": n}
+    out["store_file_b_per_cell"] = os.path.getsize(store) / n
+    from planner.landmarks import tables_dir
+
+    d = tables_dir(store)
+    if d.is_dir():
+        out["tables_on_disk_b_per_cell"] = sum(p.stat().st_size for p in d.iterdir()) / n
+    out["costs_b_per_cell"] = planner.costs.costs.nbytes / n
+    cm = [a for a in (getattr(planner.costs, "_out_cm", None), getattr(planner.costs, "_in_cm", None))
+          if a is not None]
+    out["layouts_b_per_cell"] = sum(a.nbytes for a in cm) / n
+    ws = getattr(planner, "_bidir", None)
+    if ws is not None:
+        out["bidir_workspace_b_per_cell"] = sum(
+            v.nbytes for v in vars(ws).values() if isinstance(v, np.ndarray)) / n
+    return out
+
+
+def child_agent(store: str, agent: str, start: list[int], goal: list[int]) -> dict:
+    """A store service, then an agent process timed from its start to its first answer."""
+    from agents.process import AgentClient
+    from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+    from hophy_store.service import StoreService
+
+    ep = free_tcp_endpoint()
+    svc = StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.5)
+    svc.open()
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", "agent", "--connect", ep,
+                             "--map", svc.map_name, "--agent", agent, "--json"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        ready = _read_json_line(proc, 120)
+        ready_s = time.perf_counter() - t0
+        with AgentClient(BusConfig(mode="client", connect=(ep,)), svc.map_name,
+                         timeout_s=120) as c:
+            r = c.query(agent, tuple(start), tuple(goal), with_path=False, wait_s=120)
+        first_s = time.perf_counter() - t0
+        with AgentClient(BusConfig(mode="client", connect=(ep,)), svc.map_name,
+                         timeout_s=120) as c:
+            t = time.perf_counter()
+            c.query(agent, tuple(start), tuple(goal), with_path=False)
+            second_ms = 1000 * (time.perf_counter() - t)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        svc.close()
+    return {"ready_s": ready_s, "first_answer_s": first_s, "second_query_ms": second_ms,
+            "status": r["path"]["status"], "seq": ready.get("seq")}
+
+
+def _read_json_line(proc: subprocess.Popen, timeout_s: float) -> dict:
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if sel.select(timeout=0.2):
+                line = proc.stdout.readline()
+                if line:
+                    return json.loads(line)
+            if proc.poll() is not None:
+                raise RuntimeError(f"process exited with {proc.returncode}")
+    finally:
+        sel.close()
+    raise RuntimeError(f"no line within {timeout_s} s")
+
+
+def _spawn_child(kind: str, payload: dict) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", kind, json.dumps(payload)],
+                         cwd=ROOT, capture_output=True, text=True)
+    sys.stderr.write(out.stderr)
+    if out.returncode != 0:
+        raise RuntimeError(f"{kind} child failed ({out.returncode})")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+# -- the run -------------------------------------------------------------------------------------
+
+def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
+        landmarks: int, skip_agent: bool = False) -> dict:
+    import shutil
+
+    from agents.costmodel import MLPCostModel
+    from planner import Planner
+
+    store = ensure_store(map_name, store_dir, landmarks)
+    probe = Planner(str(store), MLPCostModel(), agent, landmarks=None)
+    _, corner_a, corner_b = pairs_in_largest_scc(probe, 3, seed)
+    del probe
+    pair = {"store": str(store), "agent": agent, "start": list(corner_a), "goal": list(corner_b)}
+    print(f"[{map_name}] cold process, corner to corner {corner_a} -> {corner_b}",
+          file=sys.stderr, flush=True)
+    cold = _spawn_child("cold", pair)
+    t = time.perf_counter()
+    q = subprocess.run([sys.executable, "-m", "hophy.cli", "query", str(store), "--agent", agent,
+                        "--start", f"{corner_a[1]},{corner_a[0]}",
+                        "--goal", f"{corner_b[1]},{corner_b[0]}", "--json"],
+                       cwd=ROOT, capture_output=True, text=True)
+    cli_wall = time.perf_counter() - t
+    cli = json.loads(q.stdout.strip().splitlines()[-1]) if q.returncode == 0 else {}
+    agent_res = None if skip_agent else _spawn_child("agent", pair)
+    work = store_dir / f"{map_name}.contexts.duckdb"
+    shutil.copy(store, work)
+    alt = Path(str(store) + ".alt")
+    work_alt = Path(str(work) + ".alt")
+    if alt.is_dir() and not work_alt.exists():
+        work_alt.symlink_to(alt.resolve(), target_is_directory=True)
+    print(f"[{map_name}] contexts, {n_pairs} pairs after each change", file=sys.stderr,
+          flush=True)
+    try:
+        ctx = _spawn_child("contexts", {"store": str(work), "agent": agent, "n_pairs": n_pairs,
+                                        "seed": seed})
+    finally:
+        work.unlink(missing_ok=True)
+        Path(str(work) + ".wal").unlink(missing_ok=True)
+    return {"map": map_name, "agent": agent, "pairs": n_pairs, "seed": seed,
+            "corner_pair": [list(corner_a), list(corner_b)], "cold": cold,
+            "cli_query": {"wall_s": cli_wall, "query_ms": cli.get("query_ms"),
+                          "status": cli.get("status")},
+            "agent_process": agent_res, **ctx}
+
+
+def table(r: dict) -> str:
+    lines = [f"{r['map']} / {r['agent']}: {r['pairs']} pairs",
+             f"  cold process: imports {r['cold']['imports_s']:.2f} s, then planner "
+             f"{r['cold']['planner_s']:.2f} s + corner-to-corner query {r['cold']['query_s']:.2f} s "
+             f"= {r['cold']['first_answer_s']:.2f} s (goal <= {GOALS['cold_first_answer_s']} s)",
+             f"  hophy query, one pair: {r['cli_query']['wall_s']:.2f} s wall "
+             f"(goal <= {GOALS['cli_query_wall_s']} s)"]
+    if r.get("agent_process"):
+        a = r["agent_process"]
+        lines.append(f"  agent process: ready {a['ready_s']:.2f} s, first answer "
+                     f"{a['first_answer_s']:.2f} s after its start, second query "
+                     f"{a['second_query_ms']:.1f} ms (goal <= {GOALS['agent_first_answer_s']} s)")
+    lines.append(f"  {'context':<26} {'median':>8} {'p95':>8} {'max':>8} {'first':>8} "
+                 f"{'oracle med':>10} {'x oracle':>8} {'apply':>8}  exact")
+    for c in r["contexts"]:
+        lines.append(f"  {c['context']:<26} {c['ms']['median']:8.1f} {c['ms']['p95']:8.1f} "
+                     f"{c['ms']['max']:8.1f} {c['first_ms']:8.1f} {c['oracle_ms']['median']:10.1f} "
+                     f"{(c['ratio_median'] or 0):8.1f} {c.get('apply_ms', 0):8.1f}  {c['exact']}")
+    m = r["memory"]
+    lines.append("  memory: " + ", ".join(f"{k} {v:.1f}" for k, v in m.items() if k != "cells")
+                 + f"; resident {r.get('rss_mb', 0):.0f} MB (peak {r.get('peak_rss_mb', 0):.0f} MB)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--child", nargs=2, metavar=("KIND", "JSON"), help=argparse.SUPPRESS)
+    ap.add_argument("--map", default="zion-fine")
+    ap.add_argument("--agent", default="jackal")
+    ap.add_argument("--pairs", type=int, default=21)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--landmarks", type=int, default=32)
+    ap.add_argument("--no-agent", action="store_true", help="skip the agent-process part")
+    ap.add_argument("--store-dir", default=str(ROOT / "results" / "stores"))
+    ap.add_argument("--out", default=str(ROOT / "results" / "contexts.json"))
+    a = ap.parse_args(argv)
+    if a.child:
+        kind, payload = a.child
+        p = json.loads(payload)
+        fn = {"cold": child_cold, "contexts": child_contexts, "agent": child_agent}[kind]
+        print(json.dumps(fn(**p), default=float))
+        return 0
+    store_dir = Path(a.store_dir)
+    store_dir.mkdir(parents=True, exist_ok=True)
+    res = run(a.map, a.agent, a.pairs, a.seed, store_dir, a.landmarks, skip_agent=a.no_agent)
+    res["meta"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_1min": os.getloadavg()[0],
+                   "command": " ".join(sys.argv), "goals": GOALS}
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1, default=float))
+    print(table(res))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
