@@ -128,6 +128,17 @@ def pairs_in_largest_scc(planner: Any, n: int, seed: int) -> tuple[np.ndarray, t
     return pairs, (int(rr[a]), int(cc[a])), (int(rr[b]), int(cc[b]))
 
 
+def _finite(x: float | None) -> bool:
+    return x is not None and bool(np.isfinite(x))
+
+
+def _same_cost(a: float | None, b: float | None) -> bool:
+    """Equal optimal costs (summation order aside); no path on both sides counts as equal."""
+    if not (_finite(a) and _finite(b)):
+        return _finite(a) == _finite(b)
+    return abs(a - b) <= 1e-9 * max(b, 1.0)
+
+
 # -- child processes -----------------------------------------------------------------------------
 
 def child_cold(store: str, agent: str, start: list[int], goal: list[int]) -> dict:
@@ -175,11 +186,9 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int) -> dict:
             row["oracle_ms"] = o.query_ms
             row["oracle_cost"] = o.cost
             row["oracle_status"] = str(o.status)
-        exact = all(r["status"] == r["oracle_status"] and
-                    (r["cost"] is None or r["oracle_cost"] is None or
-                     abs(r["cost"] - r["oracle_cost"]) <= 1e-9 * max(r["oracle_cost"], 1.0))
+        exact = all(r["status"] == r["oracle_status"] and _same_cost(r["cost"], r["oracle_cost"])
                     for r in rows)
-        have = [r for r in rows if r["oracle_cost"] is not None and r["cost"] is not None]
+        have = [r for r in rows if _finite(r["oracle_cost"]) and _finite(r["cost"])]
         ratio = [r["oracle_ms"] / max(r["ms"], 1e-6) for r in have]
         out = {"context": label, "ms": stats([r["ms"] for r in rows]),
                "first_ms": rows[0]["ms"], "oracle_ms": stats([r["oracle_ms"] for r in rows]),
