@@ -8,13 +8,32 @@ The two entry points::
         print(store.info())
 """
 
-from .agentspec import AgentSpec, shipped_agents
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 from .errors import (HophyError, InputError, NotFoundError, RasterError, ReadOnlyError,
                      SchemaVersionError, StoreError)
-from .pipeline import BuildReport, build
-from .store import Store, open_store
 
-open = open_store  # noqa: A001  (hophy_store.open(path) mirrors the design's API)
+#: Public name -> submodule, imported on first use: ``import hophy_store`` (and so every
+#: subpackage import and the command line) does not pay for ingest and the hierarchy build
+#: (rasterio, scipy.sparse.csgraph) when it only opens a store.
+_LAZY = {"AgentSpec": "agentspec", "shipped_agents": "agentspec", "BuildReport": "pipeline",
+         "build": "pipeline", "Store": "store", "open_store": "store"}
+
+
+def __getattr__(name: str) -> Any:
+    if name == "open":
+        name_in_module, module = "open_store", "store"
+    elif name in _LAZY:
+        name_in_module, module = name, _LAZY[name]
+    else:
+        raise AttributeError(f"module 'hophy_store' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name_in_module)
+    globals()[name] = value
+    return value
+
 
 __all__ = ["AgentSpec", "BuildReport", "HophyError", "InputError", "NotFoundError",
            "RasterError", "ReadOnlyError", "SchemaVersionError", "Store", "StoreError", "build",
