@@ -58,18 +58,22 @@ def __getattr__(name: str) -> Any:
 
 class Build:
     """What :func:`build` made: the store's ``report`` (a ``hophy_store.BuildReport``) and
-    the seconds each agent's landmark tables took (``landmarks_s``)."""
+    the seconds each agent's landmark tables (``landmarks_s``) and cost bank
+    (``cost_bank_s``) took."""
 
-    def __init__(self, report: "BuildReport", landmarks_s: dict[str, float]) -> None:
+    def __init__(self, report: "BuildReport", landmarks_s: dict[str, float],
+                 cost_bank_s: dict[str, float] | None = None) -> None:
         self.report = report
         self.landmarks_s = landmarks_s
+        self.cost_bank_s = cost_bank_s or {}
 
     @property
     def store(self) -> os.PathLike:
         return self.report.store
 
     def to_dict(self) -> dict[str, Any]:
-        return {**self.report.to_dict(), "landmarks": self.landmarks_s}
+        return {**self.report.to_dict(), "landmarks": self.landmarks_s,
+                "cost_bank": self.cost_bank_s}
 
     def __repr__(self) -> str:
         return f"<hophy.Build {self.report.store} ({self.report.map_name})>"
@@ -78,17 +82,18 @@ class Build:
 def build(store: str | os.PathLike, map_name: str, *, landmarks: int | None = None,
           overwrite: bool = False, progress: bool = False) -> Build:
     """Build a query-ready store from the shipped map ``map_name``, as ``hophy build`` does:
-    the hierarchy and the store with the shipped agents, then ``landmarks`` landmark tables
-    per agent on the shipped cost model (default 32; 0 for none: queries then use the octile
-    bound).  ``hophy_store.build`` makes the store alone."""
+    the hierarchy and the store with the shipped agents, then per agent on the shipped cost
+    model its cost bank (pre-scored dry / light / medium costs) and ``landmarks`` landmark
+    tables (default 32; 0 for none: queries then use the octile bound).  ``hophy_store.build`` makes the store alone."""
     import hophy_store
     from agents.costmodel import MLPCostModel
-    from planner.prepare import prepare_landmarks
+    from planner.prepare import prepare_store
     from planner.search import DEFAULT_LANDMARKS
 
     report = hophy_store.build(store, map_name=map_name, overwrite=overwrite, progress=progress)
     n = DEFAULT_LANDMARKS if landmarks is None else landmarks
-    return Build(report, prepare_landmarks(store, MLPCostModel(), None, n, progress=progress))
+    prep = prepare_store(store, MLPCostModel(), None, landmarks=n, progress=progress)
+    return Build(report, prep["landmarks"], prep["cost_bank"])
 
 
 def planner(store: Any, agent: str, cost_model: Any = None, **options: Any) -> "Planner":

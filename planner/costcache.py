@@ -11,6 +11,11 @@ inputs they read (friction, blockage, land cover on the tile and its one-cell ha
 about to be re-scored is first looked up by its current digest, so a context seen before
 (rain that stops, a blockage that is cleared, the same rain level again) costs a copy instead
 of a cost-model evaluation.  The remembered tiles live in an LRU under a byte budget.
+
+With a :class:`~planner.costbank.CostBank` (pre-scored dry, light-rain and medium-rain costs
+beside the store) the costs start as the bank's dry level, copy-on-write, with every tile
+ready, and a tile whose surface inputs match a banked level is copied from the bank instead
+of scored; its blocked cells are then written in as ``+inf`` moves onto them.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import numpy as np
 
 from hophy_store.agentspec import AgentSpec
 
+from .costbank import KEY_BYTES, CostBank, block_moves_onto, surface_key
 from .costs import CellInputs, CostModel
 from .kernels.bidir import fill_cell_major
 from .kernels.layers import mark_tiles_near
@@ -35,20 +41,26 @@ class TiledCosts:
     """A full ``(8, H*W)`` float32 cost array whose tiles are filled on demand."""
 
     def __init__(self, inputs: CellInputs, model: CostModel, agent: AgentSpec,
-                 tile: int = TILE, stash_bytes: int = STASH_BYTES) -> None:
+                 tile: int = TILE, stash_bytes: int = STASH_BYTES,
+                 bank: CostBank | None = None) -> None:
         self.model = model
         self.agent = agent
         self.tile = tile
         self.inputs = inputs
         h, w = inputs.grid.shape
         self.shape = (h, w)
-        self.costs = np.full((8, h * w), np.inf, dtype=np.float32)
+        self.bank = bank if bank is not None and bank.tile == tile else None
+        if self.bank is not None:
+            self.costs = self.bank.start_costs()
+        else:
+            self.costs = np.full((8, h * w), np.inf, dtype=np.float32)
         self._view = self.costs.reshape(8, h, w)
         self.nty = (h + tile - 1) // tile
         self.ntx = (w + tile - 1) // tile
         self.ready = np.zeros((self.nty, self.ntx), dtype=bool)
         self.tiles_computed = 0
         self.tiles_reused = 0  # tiles brought back for a context seen before
+        self.tiles_banked = 0  # tiles copied from the cost bank
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
         # digest of the inputs each tile's current cost values were scored from (None: none)
         self._keys: list[list[bytes | None]] = [[None] * self.ntx for _ in range(self.nty)]
@@ -60,17 +72,34 @@ class TiledCosts:
         self._out_cm: np.ndarray | None = None
         self._in_cm: np.ndarray | None = None
         self._layout_stale = np.ones((self.nty, self.ntx), dtype=bool)
+        if self.bank is not None:
+            self._start_from_bank()
+
+    def _start_from_bank(self) -> None:
+        """Mark ready every tile whose surface inputs are the bank's dry level (the live costs
+        are that level's pages), writing in its blocked cells."""
+        dry = self.bank.keys["dry"]
+        t = self.tile
+        for ty in range(self.nty):
+            for tx in range(self.ntx):
+                key = self._inputs_key(ty, tx)
+                if np.array_equal(dry[ty, tx], np.frombuffer(key[:KEY_BYTES], np.uint8)):
+                    block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked, ty * t, tx * t)
+                    self._keys[ty][tx] = key
+                    self.ready[ty, tx] = True
+                    self.tiles_banked += 1
 
     def _inputs_key(self, ty: int, tx: int) -> bytes:
-        """Digest of the changeable inputs a tile's costs read (the tile and its halo)."""
+        """Digest of the changeable inputs a tile's costs read (the tile and its halo): the
+        surface digest (:func:`~planner.costbank.surface_key`: friction, land cover), then
+        the blocked cells'."""
         t = self.tile
         h, w = self.shape
         r0, c0 = ty * t, tx * t
         sl = (slice(max(r0 - 1, 0), min(r0 + t + 1, h)), slice(max(c0 - 1, 0), min(c0 + t + 1, w)))
-        d = hashlib.blake2b(digest_size=16)
-        for arr in (self.inputs.friction, self.inputs.blocked, self.inputs.landcover):
-            d.update(np.ascontiguousarray(arr[sl]).tobytes())
-        return d.digest()
+        d = hashlib.blake2b(np.ascontiguousarray(self.inputs.blocked[sl]).tobytes(),
+                            digest_size=16)
+        return surface_key(self.inputs.friction, self.inputs.landcover, t, ty, tx) + d.digest()
 
     def _tile_view(self, ty: int, tx: int) -> np.ndarray:
         t = self.tile
@@ -88,11 +117,22 @@ class TiledCosts:
             self.tiles_reused += 1
             return None
         view = self._tile_view(ty, tx)
-        if old is not None and self.stash_bytes > 0:
+        banked_old = self.bank is not None and old is not None and \
+            self.bank.level_of(ty, tx, old[:KEY_BYTES]) is not None
+        if old is not None and self.stash_bytes > 0 and not banked_old:
             self._remember(ty, tx, old, view)
         hit = self._stash.pop((ty, tx, key), None)
         if hit is None:
-            return key
+            banked = None if self.bank is None else self.bank.lookup(ty, tx, key[:KEY_BYTES])
+            if banked is None:
+                return key
+            view[:] = banked
+            block_moves_onto(view, self.inputs.blocked, ty * self.tile, tx * self.tile)
+            self._layout_stale[ty, tx] = True
+            self._keys[ty][tx] = key
+            self.ready[ty, tx] = True
+            self.tiles_banked += 1
+            return None
         self._stash_nbytes -= hit.nbytes
         view[:] = hit
         self._layout_stale[ty, tx] = True
@@ -184,7 +224,8 @@ class TiledCosts:
     def ensure_all(self) -> int:
         """Make every cell's costs ready (one whole-grid evaluation when none was ever
         scored)."""
-        if not self.ready.any() and all(k is None for row in self._keys for k in row):
+        if self.bank is None and not self.ready.any() and \
+                all(k is None for row in self._keys for k in row):
             self._view[:] = self.model.directed_costs(self.inputs, self.agent, None)
             self._layout_stale[:] = True
             self._keys = [[self._inputs_key(ty, tx) for tx in range(self.ntx)]

@@ -35,7 +35,8 @@ from .abstract import AbstractGraph
 from .bidirectional import BidirectionalSearch, bidirectional_astar
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
-from .costcache import TiledCosts
+from .costbank import CostBank, build_cost_bank
+from .costcache import TILE, TiledCosts
 from .costs import CellInputs, CostModel
 from .kernels.corridor import polyline_corridor
 from .kernels.layers import fill_from_nodes
@@ -70,6 +71,9 @@ class PlannerConfig:
     # side on a second thread (exact; about 42 + 64 bytes per cell more memory; only when the
     # process may use two cores or more)
     bidirectional: bool = True
+    # start from, and copy tiles out of, the pre-scored costs beside the store when they were
+    # made for this cost model and agent (planner.costbank; `hophy build` writes them)
+    cost_bank: bool = True
 
     def __post_init__(self) -> None:
         if self.corridor_radius < 1:
@@ -138,7 +142,9 @@ class Planner:
         self.grid: Grid = snap.grid
         self.inputs = cell_inputs(snap, self.agent)
         self._closed = closed_nodes(snap, self.agent, self.agent_bit)  # GSNodes closed for it
-        self.costs = TiledCosts(self.inputs, cost_model, self.agent)
+        bank = (CostBank.open(self.store_path, self.agent.name, self._stamp(), self.grid.shape,
+                              TILE) if self.config.cost_bank else None)
+        self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=bank)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self.abstract = AbstractGraph(snap, self.agent, self.agent_bit, cost_model, self.inputs)
         if isinstance(landmarks, str):
@@ -198,6 +204,16 @@ class Planner:
 
             save_landmarks(self.store_path, self.agent.name, lm, self._stamp())
         return lm
+
+    def build_cost_bank(self, *, progress: bool = False) -> float:
+        """Score the whole grid dry, in light and in medium rain for this agent and write the
+        cost bank beside the store (:mod:`planner.costbank`); later planners on the store start
+        from it.  Returns the seconds spent."""
+        if self.store_path is None:
+            raise InputError("a cost bank is written beside a store: make the planner from a "
+                             "store file")
+        return build_cost_bank(self.store_path, self.snapshot, self.inputs, self.model,
+                               self.agent, TILE, self._stamp(), progress=progress)
 
     @property
     def landmark_contexts(self) -> int:

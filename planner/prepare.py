@@ -1,4 +1,5 @@
-"""Prepare a store for fast exact queries: the per-agent landmark tables beside it."""
+"""Prepare a store for fast exact queries: the per-agent cost bank and landmark tables beside
+it (``<store>.alt/``)."""
 
 from __future__ import annotations
 
@@ -10,10 +11,38 @@ from hophy_store.errors import InputError
 from hophy_store.store import open_store
 
 from .costs import CostModel
-from .planner import Planner
+from .planner import Planner, PlannerConfig
 from .search import DEFAULT_LANDMARKS
 
-__all__ = ["prepare_landmarks"]
+__all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_store"]
+
+
+def prepare_store(store: str | os.PathLike, cost_model: CostModel,
+                  agents: Sequence[str] | None = None, *, landmarks: int = DEFAULT_LANDMARKS,
+                  cost_bank: bool = True, progress: bool = False) -> dict[str, dict[str, float]]:
+    """What ``hophy build`` does after the store: each agent's cost bank (unless
+    ``cost_bank=False``), then its ``landmarks`` landmark tables (computed on the bank's dry
+    costs).  Returns ``{"cost_bank": seconds per agent, "landmarks": seconds per agent}``."""
+    bank = prepare_cost_bank(store, cost_model, agents, progress=progress) if cost_bank else {}
+    return {"cost_bank": bank,
+            "landmarks": prepare_landmarks(store, cost_model, agents, landmarks,
+                                           progress=progress)}
+
+
+def prepare_cost_bank(store: str | os.PathLike, cost_model: CostModel,
+                      agents: Sequence[str] | None = None, *,
+                      progress: bool = False) -> dict[str, float]:
+    """Write the cost bank (the whole grid's directed costs dry, in light and in medium rain;
+    :mod:`planner.costbank`) of each of ``agents`` (default: every agent in the store);
+    returns the seconds each agent took."""
+    out: dict[str, float] = {}
+    with open_store(store) as s:
+        names = list(agents) if agents else [a.name for a in s.agents()]
+        for name in names:
+            planner = Planner(s, cost_model, name, landmarks=None,
+                              config=PlannerConfig(cost_bank=False))
+            out[name] = round(planner.build_cost_bank(progress=progress), 2)
+    return out
 
 
 def prepare_landmarks(store: str | os.PathLike, cost_model: CostModel,

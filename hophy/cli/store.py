@@ -35,13 +35,17 @@ from .common import emit, log
 @click.option("--overwrite", is_flag=True, help="Replace an existing store file.")
 @click.option("--landmarks", "n_landmarks", default=32, show_default=True,
               help="ALT landmark tables per agent (0: none; queries then use a weaker bound).")
+@click.option("--cost-bank/--no-cost-bank", default=True, show_default=True,
+              help="Pre-score each agent's costs dry, in light and in medium rain beside the store "
+                   "(about 100 B per cell per agent on disk), so first queries and weather "
+                   "changes score nothing.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", is_flag=True, help="No progress output.")
 def build(map_name: str | None, dem: str | None, landcover: str | None, legend: str,
           default_class: str | None, cell_size: float | None, crs: str | None,
           grid_from: str, bbox: str | None, preset: str | None, a_fine: int | None, alpha_f: int | None, alpha_c: int | None,
           a_min: int | None, name: str | None, store_path: str, overwrite: bool,
-          n_landmarks: int, as_json: bool, quiet: bool) -> None:
+          n_landmarks: int, cost_bank: bool, as_json: bool, quiet: bool) -> None:
     """Build a store from a shipped map or a DEM + land-cover pair."""
     from hophy_store.hierarchy import BuildParams
     from hophy_store.ingest import load_terrain
@@ -77,11 +81,11 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
                          progress=not (quiet or as_json),
                          log=log(quiet or as_json))
     from agents.costmodel import MLPCostModel
-    from planner.prepare import prepare_landmarks
+    from planner.prepare import prepare_store
 
-    prep = prepare_landmarks(store_path, MLPCostModel(), None, n_landmarks,
-                             progress=not (quiet or as_json))
-    out = {**report.to_dict(), "landmarks": prep, "total_s": round(time.perf_counter() - t0, 3)}
+    prep = prepare_store(store_path, MLPCostModel(), None, landmarks=n_landmarks,
+                         cost_bank=cost_bank, progress=not (quiet or as_json))
+    out = {**report.to_dict(), **prep, "total_s": round(time.perf_counter() - t0, 3)}
     emit(out, as_json, lambda o: (
         f"built {o['store']} ({o['map']}): {o['gsnodes']} GSNodes, {o['coarse_regions']} coarse "
         f"regions, {o['gsnode_edges']} directed edges in {o['total_s']:.1f} s"))
@@ -104,18 +108,25 @@ def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
 @click.option("--agent", "agents", multiple=True, help="Agent(s) to prepare (default: all).")
 @click.option("--landmarks", "n_landmarks", default=32, show_default=True,
               help="Landmarks per agent.")
+@click.option("--cost-bank/--no-cost-bank", default=True, show_default=True,
+              help="Also write the pre-scored dry / light / medium costs (see hophy build).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, as_json: bool) -> None:
-    """Compute the per-agent landmark tables that make exact queries fast."""
+def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bool,
+            as_json: bool) -> None:
+    """Compute the per-agent cost bank and landmark tables that make exact queries fast."""
     if n_landmarks < 1:
         raise click.BadParameter("need at least 1 landmark", param_hint="--landmarks")
     from agents.costmodel import MLPCostModel
-    from planner.prepare import prepare_landmarks
+    from planner.prepare import prepare_store
 
-    out = {"store": store, "landmarks": n_landmarks,
-           "seconds": prepare_landmarks(store, MLPCostModel(), list(agents) or None, n_landmarks,
-                                        progress=not as_json)}
-    emit(out, as_json, lambda o: "\n".join(f"{a}: {t:.1f} s" for a, t in o["seconds"].items()))
+    prep = prepare_store(store, MLPCostModel(), list(agents) or None, landmarks=n_landmarks,
+                         cost_bank=cost_bank, progress=not as_json)
+    out = {"store": store, "landmarks": n_landmarks, "seconds": prep["landmarks"],
+           "cost_bank_s": prep["cost_bank"]}
+    emit(out, as_json, lambda o: "\n".join(
+        f"{a}: landmark tables {t:.1f} s" + (f", cost bank {o['cost_bank_s'][a]:.1f} s"
+                                             if a in o["cost_bank_s"] else "")
+        for a, t in o["seconds"].items()))
 
 
 @click.command()

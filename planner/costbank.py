@@ -1,0 +1,233 @@
+"""Pre-scored directed costs beside the store: the cost bank.
+
+Scoring a tile with the cost model is what makes the first queries after a start, or after
+rain begins, slow.  The bank scores the whole grid once per agent and weather level — dry,
+and a light and a medium rain over the whole map — when the store is prepared, and keeps each
+as an ``(8, H*W)`` float32 ``.npy`` file beside the store (``<store>.alt/``, with the
+landmark tables).  Planners memory-map them:
+
+- a planner starts on the dry level, copy-on-write: no tile is scored before the first query,
+  and processes on one machine share the file's pages;
+- a tile whose inputs change (rain, its end, a blockage, a closure) is looked up by the digest
+  of its *surface* inputs — friction and land cover on the tile and its one-cell halo — in
+  every level; a hit is a copy, and only tiles that match no level (the edge of an area of
+  rain, a relabel) are scored.
+
+Blocked cells never enter the bank: the cost model reads the ``blocked`` layer only as "a move
+onto a blocked cell is infeasible" (:class:`planner.costs.CellInputs`), so a banked tile is
+made current by setting the moves onto its blocked neighbours to ``+inf``
+(:func:`block_moves_onto`).  The bank is keyed by the cost model's fingerprint for the agent,
+the grid and the tile size; a bank that does not match is not used (queries stay exact, they
+just score tiles again).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from hophy_store.errors import InputError
+from hophy_store.grid import DIRS
+from hophy_store.weather import WEATHER_CODE, WEATHER_LEVELS, friction_factor
+
+from .costs import CellInputs, CostModel
+from .landmarks import tables_dir
+
+if TYPE_CHECKING:
+    from hophy_store.agentspec import AgentSpec
+    from hophy_store.snapshot import Snapshot
+
+__all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "block_moves_onto",
+           "build_cost_bank", "level_inputs", "surface_key", "tile_surface_keys"]
+
+BANK_VERSION = 1
+#: The weather levels a bank holds: each is that weather over the whole map.
+LEVELS: tuple[str, ...] = tuple(WEATHER_LEVELS)
+KEY_BYTES = 16
+
+
+def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, dict[str, Path],
+                                                                    dict[str, Path]]:
+    """(metadata, level -> costs file, level -> tile keys file) of ``agent``'s bank."""
+    d = tables_dir(store_path)
+    return (d / f"{agent}.costs.json",
+            {lv: d / f"{agent}.costs.{lv}.npy" for lv in LEVELS},
+            {lv: d / f"{agent}.costs.{lv}.keys.npy" for lv in LEVELS})
+
+
+def surface_key(friction: np.ndarray, landcover: np.ndarray, tile: int, ty: int, tx: int
+                ) -> bytes:
+    """Digest of the surface inputs a tile's costs read: friction and land cover on the tile
+    and its one-cell halo (the cost model's other inputs never change in a store)."""
+    h, w = friction.shape
+    r0, c0 = ty * tile, tx * tile
+    sl = (slice(max(r0 - 1, 0), min(r0 + tile + 1, h)),
+          slice(max(c0 - 1, 0), min(c0 + tile + 1, w)))
+    d = hashlib.blake2b(digest_size=KEY_BYTES)
+    d.update(np.ascontiguousarray(friction[sl], dtype=np.float32).tobytes())
+    d.update(np.ascontiguousarray(landcover[sl], dtype=np.uint8).tobytes())
+    return d.digest()
+
+
+def tile_surface_keys(friction: np.ndarray, landcover: np.ndarray, tile: int) -> np.ndarray:
+    """uint8 ``(nty, ntx, 16)``: :func:`surface_key` of every tile."""
+    h, w = friction.shape
+    nty, ntx = (h + tile - 1) // tile, (w + tile - 1) // tile
+    out = np.zeros((nty, ntx, KEY_BYTES), dtype=np.uint8)
+    for ty in range(nty):
+        for tx in range(ntx):
+            out[ty, tx] = np.frombuffer(surface_key(friction, landcover, tile, ty, tx), np.uint8)
+    return out
+
+
+def block_moves_onto(view: np.ndarray, blocked: np.ndarray, r0: int, c0: int) -> int:
+    """Set to ``+inf`` the moves of the ``(8, th, tw)`` cost ``view`` (cells from ``(r0, c0)``)
+    that end on a ``blocked`` cell (bool (H, W)); returns how many cells of the view have a
+    blocked neighbour."""
+    h, w = blocked.shape
+    th, tw = view.shape[1], view.shape[2]
+    r1, c1 = r0 + th, c0 + tw
+    halo = blocked[max(r0 - 1, 0):min(r1 + 1, h), max(c0 - 1, 0):min(c1 + 1, w)]
+    if not halo.any():
+        return 0
+    pad = np.zeros((th + 2, tw + 2), dtype=bool)  # rows r0-1..r1, cols c0-1..c1
+    pr0, pc0 = max(r0 - 1, 0) - (r0 - 1), max(c0 - 1, 0) - (c0 - 1)
+    pad[pr0:pr0 + halo.shape[0], pc0:pc0 + halo.shape[1]] = halo
+    hit = np.zeros((th, tw), dtype=bool)
+    for k, (dr, dc) in enumerate(DIRS):
+        onto = pad[1 + dr:1 + dr + th, 1 + dc:1 + dc + tw]
+        view[k][onto] = np.inf
+        hit |= onto
+    return int(hit.sum())
+
+
+def level_inputs(snap: "Snapshot", inputs: CellInputs, level: str) -> CellInputs:
+    """``inputs`` with ``level`` weather over the whole map and nothing blocked: the friction
+    a ``Rain(level)`` over every GSNode gives (``Clear`` for dry), cell by cell as
+    :func:`planner.planner.cell_inputs` lays it out."""
+    if level not in WEATHER_CODE:
+        raise InputError(f"unknown weather level {level!r}; choose one of {list(WEATHER_CODE)}")
+    h = snap.hierarchy
+    ff = friction_factor(h.node_landcover, WEATHER_CODE[level]).astype(np.float32)
+    friction = np.ones(inputs.grid.shape, dtype=np.float32)
+    ok = h.node_of_cell >= 0
+    friction[ok] = ff[h.node_of_cell[ok]]
+    return replace(inputs, friction=friction, blocked=np.zeros(inputs.grid.shape, dtype=bool))
+
+
+def _meta(stamp: dict, tile: int) -> dict:
+    """What a bank is valid for: the planner's stamp (map, the store's build time, grid shape,
+    the cost model's fingerprint for the agent), the tile size, the levels, the format."""
+    return {"version": BANK_VERSION, "stamp": json.loads(json.dumps(stamp)), "tile": int(tile),
+            "levels": list(LEVELS)}
+
+
+def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: CellInputs,
+                    model: CostModel, agent: "AgentSpec", tile: int, stamp: dict,
+                    progress: bool = False) -> float:
+    """Score the whole grid for every level and write ``agent``'s bank beside the store
+    (temporary names, then renames, the metadata last).  Returns the seconds spent."""
+    t0 = time.perf_counter()
+    meta_path, cost_paths, key_paths = bank_paths(store_path, agent.name)
+    meta_path.parent.mkdir(parents=True, exist_ok=True)
+    meta_path.unlink(missing_ok=True)  # a half-written bank is never used
+    shape = inputs.grid.shape
+    levels = LEVELS
+    if progress:
+        from tqdm import tqdm
+
+        levels = tqdm(LEVELS, desc=f"cost bank {agent.name}", unit="level")
+    for level in levels:
+        lv = level_inputs(snap, inputs, level)
+        tmp = cost_paths[level].with_suffix(".tmp.npy")
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
+                                        shape=(8, shape[0] * shape[1]))
+        out[:] = model.directed_costs(lv, agent, None).reshape(8, -1)
+        out.flush()
+        del out
+        os.replace(tmp, cost_paths[level])
+        keys = tile_surface_keys(lv.friction, lv.landcover, tile)
+        tmp = key_paths[level].with_suffix(".tmp.npy")
+        np.save(tmp, keys)
+        os.replace(tmp, key_paths[level])
+    tmp = meta_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(_meta(stamp, tile)))
+    os.replace(tmp, meta_path)
+    return time.perf_counter() - t0
+
+
+class CostBank:
+    """One agent's bank, memory-mapped: per level the ``(8, H*W)`` costs (read-only) and the
+    tile surface keys.  :meth:`open` returns None where no usable bank exists."""
+
+    def __init__(self, costs: dict[str, np.ndarray], keys: dict[str, np.ndarray],
+                 tile: int, paths: dict[str, Path]) -> None:
+        self.costs = costs
+        self.keys = keys
+        self.tile = tile
+        self.paths = paths
+        self.shape = None
+        self.hits = 0  # tiles copied from the bank
+
+    @classmethod
+    def open(cls, store_path: str | os.PathLike | None, agent: str, stamp: dict,
+             shape: tuple[int, int], tile: int) -> "CostBank | None":
+        """The bank of ``agent`` beside ``store_path`` when it was made for ``stamp`` (this
+        build of the store, this cost model) and tile size; None otherwise (no store path,
+        never prepared, or stale)."""
+        if store_path is None:
+            return None
+        meta_path, cost_paths, key_paths = bank_paths(store_path, agent)
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError):
+            return None
+        if meta != _meta(stamp, tile):
+            return None
+        try:
+            costs = {lv: np.load(cost_paths[lv], mmap_mode="r") for lv in LEVELS}
+            keys = {lv: np.load(key_paths[lv]) for lv in LEVELS}
+        except (OSError, ValueError):
+            return None
+        n = shape[0] * shape[1]
+        if any(c.shape != (8, n) or c.dtype != np.float32 for c in costs.values()):
+            return None
+        bank = cls(costs, keys, tile, cost_paths)
+        bank.shape = shape
+        return bank
+
+    def start_costs(self) -> np.ndarray:
+        """The dry level as a private copy-on-write ``(8, H*W)`` array: the planner's live
+        costs start as these pages, shared with every process reading the same file until a
+        tile is written."""
+        return np.asarray(np.load(self.paths["dry"], mmap_mode="c"))
+
+    def level_of(self, ty: int, tx: int, key: bytes) -> str | None:
+        """The first level whose tile ``(ty, tx)`` has surface ``key``; None when none has."""
+        want = np.frombuffer(key, dtype=np.uint8)
+        for lv in LEVELS:
+            if np.array_equal(self.keys[lv][ty, tx], want):
+                return lv
+        return None
+
+    def lookup(self, ty: int, tx: int, key: bytes) -> np.ndarray | None:
+        """The ``(8, th, tw)`` banked costs of tile ``(ty, tx)`` for surface ``key``; None
+        when no level has it."""
+        lv = self.level_of(ty, tx, key)
+        if lv is None:
+            return None
+        h, w = self.shape
+        t = self.tile
+        r0, c0 = ty * t, tx * t
+        self.hits += 1
+        return self.costs[lv].reshape(8, h, w)[:, r0:min(r0 + t, h), c0:min(c0 + t, w)]
+
+    def nbytes_on_disk(self) -> int:
+        return sum(p.stat().st_size for p in self.paths.values() if p.exists())

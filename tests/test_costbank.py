@@ -1,0 +1,160 @@
+"""The cost bank: pre-scored dry / light / medium costs beside the store.
+
+A planner that starts from the bank and copies tiles out of it must hold, in every context,
+exactly the costs the cost model scores for that context (checked against a planner without a
+bank, which scores every tile), and its answers must equal the full-grid oracle's."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hophy_store.store import create_store, open_store
+from hophy_store.updates import Area, Block, Clear, Rain, Relabel, SetAgentFeasibility, Updater
+from planner import Planner, PlannerConfig
+from planner.costbank import CostBank, bank_paths, block_moves_onto
+from planner.methods import query_with
+from planner.prepare import prepare_cost_bank
+
+PAIRS = (((30, 20), (340, 380)), ((100, 100), (110, 120)), ((300, 60), (60, 300)))
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
+    from agents.costmodel import MLPCostModel
+    from agents.vehicles import load_catalog
+
+    path = tmp_path_factory.mktemp("bank") / "gardiner.duckdb"
+    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
+                 map_name="gardiner")
+    prepare_cost_bank(path, MLPCostModel())
+    return path
+
+
+@pytest.fixture()
+def store(template, tmp_path) -> Path:
+    dst = tmp_path / "gardiner.duckdb"
+    shutil.copy(template, dst)
+    shutil.copytree(str(template) + ".alt", str(dst) + ".alt")
+    return dst
+
+
+@pytest.fixture(scope="module")
+def model():
+    from agents.costmodel import MLPCostModel
+
+    return MLPCostModel()
+
+
+def _box(grid, r0: int, c0: int, r1: int, c1: int) -> Area:
+    """An area over cells rows r0..r1, cols c0..c1 (centres, inclusive), in the store CRS."""
+    from shapely.geometry import box
+
+    xs, ys = grid.cell_to_map(np.array([r0, r1]), np.array([c0, c1]))
+    return Area(box(min(xs), min(ys), max(xs), max(ys)))
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.array_equal(a, b))  # inf == inf; no NaN in costs
+
+
+def _pair(store: Path, model, agent: str = "jackal") -> tuple[Planner, Planner]:
+    banked = Planner(str(store), model, agent, landmarks=None)
+    scored = Planner(str(store), model, agent, landmarks=None,
+                     config=PlannerConfig(cost_bank=False))
+    assert banked.costs.bank is not None and scored.costs.bank is None
+    return banked, scored
+
+
+def test_a_planner_starts_ready_on_exactly_the_scored_dry_costs(store, model) -> None:
+    banked, scored = _pair(store, model)
+    assert banked.costs.ready.all() and banked.costs.tiles_computed == 0
+    scored.costs.ensure_all()
+    assert _same(banked.costs.costs, scored.costs.costs)
+    assert np.isfinite(banked.costs.costs).mean() > 0.3
+    meta, costs, keys = bank_paths(store, "jackal")
+    assert meta.is_file() and all(p.is_file() for p in (*costs.values(), *keys.values()))
+
+
+def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, model) -> None:
+    banked, scored = _pair(store, model)
+    grid = banked.grid
+    west = _box(grid, 0, 0, grid.height - 1, grid.width // 2)
+    script = [("light rain", Rain("light")), ("clear", Clear("rain")),
+              ("medium rain", Rain("medium")), ("clear", Clear("rain")),
+              ("blockage", Block(_box(grid, 150, 40, 160, 360))),
+              ("clear", Clear("block")),
+              ("closure", SetAgentFeasibility("jackal", False,
+                                              area=_box(grid, 200, 100, 230, 140))),
+              ("reopen", SetAgentFeasibility("jackal", True,
+                                             area=_box(grid, 200, 100, 230, 140)))]
+    script[4:4] = [("rain west half", Rain("medium", area=west)), ("clear", Clear("rain"))]
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        for label, op in script:
+            cs = up.apply(op)
+            banked.apply(cs)
+            scored.apply(cs)
+            computed = banked.costs.tiles_computed
+            banked.costs.ensure_all()
+            scored.costs.ensure_all()
+            assert _same(banked.costs.costs, scored.costs.costs), label
+            if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
+                # whole-map levels and overlays come from the bank: nothing is scored
+                assert banked.costs.tiles_computed == computed, label
+            for s, g in PAIRS:
+                got = banked.query(s, g)
+                want = query_with(scored, "astar", s, g, heuristic="octile")
+                assert got.status == want.status, label
+                if np.isfinite(want.cost):
+                    assert got.cost == pytest.approx(want.cost, rel=1e-9), label
+
+
+def test_relabelled_tiles_are_scored_and_still_exact(store, model) -> None:
+    banked, scored = _pair(store, model)
+    grid = banked.grid
+    with open_store(store, write=True) as st:
+        cs = Updater(st).apply(Relabel("barren", area=_box(grid, 100, 100, 140, 160)))
+    banked.apply(cs)
+    scored.apply(cs)
+    before = banked.costs.tiles_computed
+    banked.costs.ensure_all()
+    scored.costs.ensure_all()
+    assert banked.costs.tiles_computed > before  # no level has the new land cover
+    assert _same(banked.costs.costs, scored.costs.costs)
+
+
+def test_a_bank_for_another_build_or_model_is_not_used(store, model, gardiner_terrain,
+                                                       gardiner_hierarchy, tmp_path) -> None:
+    p = Planner(str(store), model, "jackal", landmarks=None)
+    stamp = p._stamp()
+    assert CostBank.open(store, "jackal", stamp, p.grid.shape, 128) is not None
+    assert CostBank.open(store, "jackal", {**stamp, "built_at": "other"}, p.grid.shape,
+                         128) is None
+    assert CostBank.open(store, "jackal", {**stamp, "cost_model": "retrained"}, p.grid.shape,
+                         128) is None
+    assert CostBank.open(store, "warthog-x", stamp, p.grid.shape, 128) is None
+    # the store rebuilt in place: the old bank beside it no longer matches
+    from agents.vehicles import load_catalog
+
+    create_store(store, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
+                 map_name="gardiner", overwrite=True)
+    q = Planner(str(store), model, "jackal", landmarks=None)
+    assert q.costs.bank is None
+
+
+def test_blocking_moves_onto_cells_matches_the_cost_model(store, model) -> None:
+    from dataclasses import replace
+
+    p = Planner(str(store), model, "warthog", landmarks=None, config=PlannerConfig(cost_bank=False))
+    rng = np.random.default_rng(3)
+    blocked = rng.random(p.grid.shape) < 0.05
+    base = model.directed_costs(replace(p.inputs, blocked=np.zeros_like(blocked)), p.agent,
+                                (60, 70, 190, 200))
+    want = model.directed_costs(replace(p.inputs, blocked=blocked), p.agent, (60, 70, 190, 200))
+    got = base.copy()
+    assert block_moves_onto(got, blocked, 60, 70) > 0
+    assert _same(got, want)
