@@ -7,7 +7,9 @@ as an ``(8, H*W)`` float32 ``.npy`` file beside the store (``<store>.alt/``, wit
 landmark tables).  Planners memory-map them:
 
 - a planner starts on the dry level, copy-on-write: no tile is scored before the first query,
-  and processes on one machine share the file's pages;
+  and processes on one machine share the file's pages; the dry level's cell-major layouts
+  (what the bidirectional search reads) are banked too, so the first whole-grid query copies
+  nothing either;
 - a tile whose inputs change (rain, its end, a blockage, a closure) is looked up by the digest
   of its *surface* inputs — friction and land cover on the tile and its one-cell halo — in
   every level; a hit is a copy, and only tiles that match no level (the edge of an area of
@@ -60,6 +62,12 @@ def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, dict[st
     return (d / f"{agent}.costs.json",
             {lv: d / f"{agent}.costs.{lv}.npy" for lv in LEVELS},
             {lv: d / f"{agent}.costs.{lv}.keys.npy" for lv in LEVELS})
+
+
+def layout_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path]:
+    """The dry level's cell-major ``(H*W, 8)`` layouts: outgoing and incoming moves."""
+    d = tables_dir(store_path)
+    return d / f"{agent}.costs.dry.out_cm.npy", d / f"{agent}.costs.dry.in_cm.npy"
 
 
 def surface_key(friction: np.ndarray, landcover: np.ndarray, tile: int, ty: int, tx: int
@@ -157,10 +165,30 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
         tmp = key_paths[level].with_suffix(".tmp.npy")
         np.save(tmp, keys)
         os.replace(tmp, key_paths[level])
+        if level == "dry":
+            _write_layouts(store_path, agent.name, np.load(cost_paths[level], mmap_mode="r"),
+                           shape)
     tmp = meta_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(_meta(stamp, tile)))
     os.replace(tmp, meta_path)
     return time.perf_counter() - t0
+
+
+def _write_layouts(store_path: str | os.PathLike, agent: str, costs: np.ndarray,
+                   shape: tuple[int, int]) -> None:
+    from .kernels.bidir import fill_cell_major
+
+    h, w = shape
+    paths = layout_paths(store_path, agent)
+    tmps = [p.with_suffix(".tmp.npy") for p in paths]
+    out_cm, in_cm = (np.lib.format.open_memmap(t, mode="w+", dtype=np.float32, shape=(h * w, 8))
+                     for t in tmps)
+    fill_cell_major(np.ascontiguousarray(costs), h, w, 0, h, 0, w, out_cm, in_cm)
+    out_cm.flush()
+    in_cm.flush()
+    del out_cm, in_cm
+    for t, p in zip(tmps, paths):
+        os.replace(t, p)
 
 
 class CostBank:
@@ -175,6 +203,7 @@ class CostBank:
         self.paths = paths
         self.shape = None
         self.hits = 0  # tiles copied from the bank
+        self.layouts: tuple[Path, ...] = ()
 
     @classmethod
     def open(cls, store_path: str | os.PathLike | None, agent: str, stamp: dict,
@@ -201,7 +230,22 @@ class CostBank:
             return None
         bank = cls(costs, keys, tile, cost_paths)
         bank.shape = shape
+        bank.layouts = tuple(p for p in layout_paths(store_path, agent) if p.is_file())
         return bank
+
+    def start_layouts(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The dry level's ``(out_cm, in_cm)`` as private copy-on-write arrays, or None when
+        the bank has none (a bank written before they were)."""
+        if len(self.layouts) != 2:
+            return None
+        n = self.shape[0] * self.shape[1]
+        try:
+            arrays = [np.asarray(np.load(p, mmap_mode="c")) for p in self.layouts]
+        except (OSError, ValueError):
+            return None
+        if any(a.shape != (n, 8) or a.dtype != np.float32 for a in arrays):
+            return None
+        return arrays[0], arrays[1]
 
     def start_costs(self) -> np.ndarray:
         """The dry level as a private copy-on-write ``(8, H*W)`` array: the planner's live
@@ -230,4 +274,5 @@ class CostBank:
         return self.costs[lv].reshape(8, h, w)[:, r0:min(r0 + t, h), c0:min(c0 + t, w)]
 
     def nbytes_on_disk(self) -> int:
-        return sum(p.stat().st_size for p in self.paths.values() if p.exists())
+        files = (*self.paths.values(), *self.layouts)
+        return sum(p.stat().st_size for p in files if p.exists())

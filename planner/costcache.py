@@ -79,14 +79,19 @@ class TiledCosts:
         """Mark ready every tile whose surface inputs are the bank's dry level (the live costs
         are that level's pages), writing in its blocked cells."""
         dry = self.bank.keys["dry"]
+        layouts = self.bank.start_layouts()
+        if layouts is not None:  # the dry level's, current where a tile is the dry level as is
+            self._out_cm, self._in_cm = layouts
         t = self.tile
         for ty in range(self.nty):
             for tx in range(self.ntx):
                 key = self._inputs_key(ty, tx)
                 if np.array_equal(dry[ty, tx], np.frombuffer(key[:KEY_BYTES], np.uint8)):
-                    block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked, ty * t, tx * t)
+                    overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
+                                                ty * t, tx * t)
                     self._keys[ty][tx] = key
                     self.ready[ty, tx] = True
+                    self._layout_stale[ty, tx] = layouts is None or overlaid > 0
                     self.tiles_banked += 1
 
     def _inputs_key(self, ty: int, tx: int) -> bytes:

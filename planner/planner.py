@@ -146,7 +146,7 @@ class Planner:
                               TILE) if self.config.cost_bank else None)
         self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=bank)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
-        self.abstract = AbstractGraph(snap, self.agent, self.agent_bit, cost_model, self.inputs)
+        self._abstract: AbstractGraph | None = None  # built on first use (see `abstract`)
         if isinstance(landmarks, str):
             if landmarks != "auto":
                 raise InputError(f"landmarks must be 'auto', None or a Landmarks object, "
@@ -167,6 +167,15 @@ class Planner:
         self.queries = 0
 
     # -- landmarks -----------------------------------------------------------------------------
+    @property
+    def abstract(self) -> AbstractGraph:
+        """The GSNode and coarse graphs the corridor search routes over, built on first use:
+        a whole-grid query (landmark tables in use) never needs them."""
+        if self._abstract is None:
+            self._abstract = AbstractGraph(self.snapshot, self.agent, self.agent_bit,
+                                           self.model, self.inputs)
+        return self._abstract
+
     def _stamp(self) -> dict[str, object]:
         return {"map": self.snapshot.map_name, "built_at": self._built_at,
                 "shape": list(self.grid.shape), "cost_model": self.model.fingerprint(self.agent)}
@@ -312,7 +321,8 @@ class Planner:
             apply_to_labels(cs, h.node_landcover, h.node_label, h.node_grade_bin,
                             snap.terrain.landcover, h.label)
         self.snapshot = replace(snap, seq=cs.seq, state=state, blocked_cell_ids=blocked)
-        self.abstract.snap = self.snapshot
+        if self._abstract is not None:
+            self._abstract.snap = self.snapshot
         fnodes = cs.nodes.ids["node_id"][cs.nodes.where("friction_factor")].astype(np.int64)
         self._write_friction(fnodes, state.friction_factor)
         cells = self._write_cells(cs)
@@ -325,8 +335,10 @@ class Planner:
                    + self.costs.invalidate_cells(cells))
         if dropped and restore_tiles:
             self.restore_tiles()
-        rate_nodes = self.abstract.mark_changed(fnodes, cells, relabel=relabel)
-        self.abstract.refresh()
+        rate_nodes = np.zeros(0, dtype=np.int64)
+        if self._abstract is not None:  # one built later starts from the current state
+            rate_nodes = self._abstract.mark_changed(fnodes, cells, relabel=relabel)
+            self._abstract.refresh()
         n_cells = _changed_cell_count(h, fnodes, cells)
         if relabel:
             self.landmarks = None  # relabels can lower costs below the tables' context

@@ -72,8 +72,11 @@ def _pair(store: Path, model, agent: str = "jackal") -> tuple[Planner, Planner]:
 def test_a_planner_starts_ready_on_exactly_the_scored_dry_costs(store, model) -> None:
     banked, scored = _pair(store, model)
     assert banked.costs.ready.all() and banked.costs.tiles_computed == 0
+    assert not banked.costs._layout_stale.all(), "the dry layouts come from the bank"
     scored.costs.ensure_all()
     assert _same(banked.costs.costs, scored.costs.costs)
+    for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
+        assert _same(a, b)
     assert np.isfinite(banked.costs.costs).mean() > 0.3
     meta, costs, keys = bank_paths(store, "jackal")
     assert meta.is_file() and all(p.is_file() for p in (*costs.values(), *keys.values()))
@@ -102,6 +105,8 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             banked.costs.ensure_all()
             scored.costs.ensure_all()
             assert _same(banked.costs.costs, scored.costs.costs), label
+            for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
+                assert _same(a, b), label  # what the bidirectional search reads
             if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
                 # whole-map levels and overlays come from the bank: nothing is scored
                 assert banked.costs.tiles_computed == computed, label
@@ -158,3 +163,25 @@ def test_blocking_moves_onto_cells_matches_the_cost_model(store, model) -> None:
     got = base.copy()
     assert block_moves_onto(got, blocked, 60, 70) > 0
     assert _same(got, want)
+
+
+def test_a_planner_started_after_changes_holds_the_scored_costs(store, model) -> None:
+    """Started on a store with a blockage, a closure and rain over an area: the dry tiles come
+    from the bank with the blocked and closed cells written in, the rest from other levels or
+    scored."""
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        grid = st.grid
+        up.apply(Block(_box(grid, 150, 40, 160, 360)))
+        up.apply(SetAgentFeasibility("jackal", False, area=_box(grid, 200, 100, 230, 140)))
+        up.apply(Rain("light", area=_box(grid, 0, 0, 120, 397)))
+    banked, scored = _pair(store, model)
+    assert 0 < banked.costs.tiles_banked < banked.costs.ready.size
+    banked.costs.ensure_all()
+    scored.costs.ensure_all()
+    assert _same(banked.costs.costs, scored.costs.costs)
+    for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
+        assert _same(a, b)
+    got = banked.query(*PAIRS[0])
+    want = query_with(scored, "astar", *PAIRS[0], heuristic="octile")
+    assert got.status == want.status and got.cost == pytest.approx(want.cost, rel=1e-9)
