@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
+from .arrays import distinct_count, drop_repeats
 from .errors import InputError
 from .runs import cell_runs, expand_runs, nan_equal
 from .snapshot import NodeState
@@ -39,19 +40,6 @@ AGENT_PREFIX = "agent:"
 
 _MAGIC = b"HOPHYCHG"
 _VERSION = 2  # 2: cell rows as runs
-
-
-def distinct_count(ids: np.ndarray) -> int:
-    """Number of distinct integers in ``ids`` (a mark-and-count over their span when it is
-    small, a sort otherwise)."""
-    if ids.size == 0:
-        return 0
-    lo, hi = int(ids.min()), int(ids.max())
-    if hi - lo < 8 * ids.size:
-        mark = np.zeros(hi - lo + 1, dtype=bool)
-        mark[ids - lo] = True
-        return int(np.count_nonzero(mark))
-    return int(np.unique(ids).size)
 
 
 def _sorted(a: np.ndarray) -> bool:
@@ -616,7 +604,7 @@ def _apply_blocked(cs: ChangeSet, blocked: np.ndarray, check: bool) -> np.ndarra
         on = np.sort(on)
     out = np.concatenate([blocked[~_members(blocked, off)] if off.size else blocked, on])
     out.sort(kind="stable")  # two sorted runs: a linear merge
-    return out[np.r_[True, out[1:] != out[:-1]]] if out.size else out
+    return drop_repeats(out)
 
 
 def _members(values: np.ndarray, sorted_set: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .arrays import ranges
 from .errors import InputError
 
 __all__ = ["cell_runs", "expand_runs", "nan_equal"]
@@ -46,7 +47,4 @@ def expand_runs(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     n = np.asarray(hi, dtype=np.int64) - lo
     if n.size and n.min() < 1:
         raise InputError("cell runs must be non-empty (hi > lo)")
-    run = np.repeat(np.arange(n.size), n)
-    start = np.cumsum(n) - n
-    ids = lo[run] + (np.arange(run.size) - start[run])
-    return ids, run
+    return ranges(lo, lo + n), np.repeat(np.arange(n.size), n)

@@ -8,12 +8,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
+from hophy_store.arrays import sorted_distinct
 from hophy_store.hyperedges import steep_nodes
 from hophy_store.snapshot import Snapshot
 
 from .costs import CellInputs, CostModel
 from .kernels.graph import csr_astar, node_representatives, to_csr
-from .noderates import SAMPLES_PER_NODE, NodeRates, unique_ids
+from .noderates import SAMPLES_PER_NODE, NodeRates
 
 __all__ = ["AbstractGraph", "AbstractRoute", "SAMPLES_PER_NODE", "SOFT_PENALTY"]
 
@@ -66,9 +67,8 @@ class AbstractGraph:
         are estimated on the next use.  Returns the sorted nodes whose rates may change."""
         if relabel:
             self.rates.clear_cache()
-        nodes = unique_ids(np.concatenate([self.rates.affected_by_nodes(friction_nodes),
-                                           self.rates.affected_by_cells(cells)]),
-                           self.h.n_nodes)
+        nodes = sorted_distinct(np.concatenate([self.rates.affected_by_nodes(friction_nodes),
+                                                self.rates.affected_by_cells(cells)]))
         if nodes.size == 0:
             return nodes
         hit, miss = self.rates.lookup(nodes, self.snap.state.friction_factor)

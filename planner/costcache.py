@@ -21,6 +21,7 @@ from collections import OrderedDict
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
+from hophy_store.arrays import csr, csr_gather
 
 from .costs import CellInputs, CostModel
 from .kernels.bidir import fill_cell_major
@@ -232,14 +233,8 @@ class TiledCosts:
             return 0
         if self._node_tiles is None:
             self._node_tiles = node_tile_index(node_of_cell, self.tile)
-        ptr, tiles = self._node_tiles
-        starts, ends = ptr[nodes], ptr[nodes + 1]
-        lens = ends - starts
-        total = int(lens.sum())
-        if total == 0:
-            return 0
-        offs = np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(total)
-        return self._drop(tiles[offs])
+        hit = csr_gather(*self._node_tiles, nodes)
+        return self._drop(hit) if hit.size else 0
 
     def invalidate_cells(self, cells: np.ndarray) -> int:
         """Drop the tiles within one cell of ``cells`` (flat ids); returns how many ready
@@ -292,6 +287,5 @@ def node_tile_index(node_of_cell: np.ndarray, tile: int) -> tuple[np.ndarray, np
     owner = np.concatenate(owners)
     tile_ids = np.concatenate(tiles)
     n = int(node_of_cell.max()) + 1 if node_of_cell.size else 0
-    order = np.argsort(owner, kind="stable")
-    ptr = np.searchsorted(owner[order], np.arange(n + 1)).astype(np.int64)
+    ptr, order = csr(owner, n)
     return ptr, tile_ids[order]

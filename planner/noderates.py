@@ -26,6 +26,7 @@ from dataclasses import replace
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
+from hophy_store.arrays import csr, csr_gather, csr_ptr, drop_repeats, ranges, sorted_distinct
 from hophy_store.grid import DIR_LEN, Grid
 
 from .costs import CellInputs, CostModel
@@ -55,37 +56,8 @@ def _gather_csr(ptr: np.ndarray, values: np.ndarray, rows: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
     """(values of the CSR rows ``rows`` concatenated, the row position of each value)."""
     rows = np.asarray(rows, dtype=np.int64)
-    starts, ends = ptr[rows], ptr[rows + 1]
-    which = np.repeat(np.arange(rows.size, dtype=np.int64), ends - starts)
-    return values[_ranges(starts, ends)], which
-
-
-def unique_ids(ids: np.ndarray, n: int) -> np.ndarray:
-    """Sorted distinct values (int64) of ``ids`` in 0..n-1: a mark-and-scan when the ids are
-    many (no sort), ``np.unique`` when they are few."""
-    ids = np.asarray(ids)
-    if ids.size * 16 < n:
-        out = np.sort(ids).astype(np.int64)  # a sort beats numpy's hashing unique here
-        return out[np.r_[True, out[1:] != out[:-1]]] if out.size else out
-    mark = np.zeros(n, dtype=bool)
-    mark[ids] = True
-    return np.flatnonzero(mark)
-
-
-def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The integers of the half-open ranges [lo[i], hi[i]) concatenated."""
-    lens = (hi - lo).astype(np.int64)
-    total = int(lens.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    return np.repeat(lo - np.cumsum(lens) + lens, lens) + np.arange(total, dtype=np.int64)
-
-
-def _csr(keys: np.ndarray, values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """CSR (ptr, values) grouping ``values`` by ``keys`` in 0..n-1."""
-    order = np.argsort(keys, kind="stable")
-    ptr = np.searchsorted(keys[order], np.arange(n + 1)).astype(np.int64)
-    return ptr, values[order]
+    which = np.repeat(np.arange(rows.size, dtype=np.int64), ptr[rows + 1] - ptr[rows])
+    return csr_gather(ptr, values, rows), which
 
 
 def median_finite(values: np.ndarray) -> np.ndarray:
@@ -190,9 +162,10 @@ class NodeRates:
         keep[:, 1:] &= ctx[:, 1:] != ctx[:, :-1]
         owner = np.broadcast_to(np.arange(self.n_nodes)[:, None], ctx.shape)[keep]
         members = ctx[keep].astype(np.int64)
-        self.ctx_ptr = np.searchsorted(owner, np.arange(self.n_nodes + 1)).astype(np.int64)
+        self.ctx_ptr = csr_ptr(owner, self.n_nodes)
         self.ctx_nodes = members
-        self.dep_ptr, self.dep_nodes = _csr(members, owner.astype(np.int64), self.n_nodes)
+        self.dep_ptr, order = csr(members, self.n_nodes)
+        self.dep_nodes = owner.astype(np.int64)[order]
 
     def _build_sample_index(self) -> None:
         flat = self.samples.reshape(-1)
@@ -210,8 +183,7 @@ class NodeRates:
     # -- which rates a change touches ------------------------------------------------------------
     def affected_by_nodes(self, nodes: np.ndarray) -> np.ndarray:
         """Sorted nodes whose samples' neighbourhoods touch a cell of ``nodes``."""
-        deps, _ = _gather_csr(self.dep_ptr, self.dep_nodes, nodes)
-        return unique_ids(deps, self.n_nodes)
+        return sorted_distinct(csr_gather(self.dep_ptr, self.dep_nodes, nodes))
 
     def affected_by_cells(self, cells: np.ndarray) -> np.ndarray:
         """Sorted nodes with a sample within one cell of ``cells`` (flat ids); refreshes their
@@ -234,14 +206,14 @@ class NodeRates:
         cc = (c[:, None] + _OFF_C).ravel()
         ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
         q = np.sort(rr[ok] * w + cc[ok])
-        q = q[np.r_[True, q[1:] != q[:-1]]] if q.size else q
+        q = drop_repeats(q)
         pos = np.searchsorted(self._sample_sorted, q)
         pos = np.minimum(pos, max(self._sample_sorted.size - 1, 0))
         hit = self._sample_sorted.size > 0
         found = q[self._sample_sorted[pos] == q] if hit else q[:0]
         lo = np.searchsorted(self._sample_sorted, found, side="left")
         hi = np.searchsorted(self._sample_sorted, found, side="right")
-        return unique_ids(self._sample_owner[_ranges(lo, hi)], self.n_nodes)
+        return sorted_distinct(self._sample_owner[ranges(lo, hi)])
 
     def _owners_dense(self, cells: np.ndarray) -> np.ndarray:
         """Owners of the samples within one cell of many ``cells``: the neighbourhoods of the

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
+from hophy_store.arrays import drop_repeats
 from hophy_store.changes import cell_runs, strictly_increasing
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import DIRS, Grid
@@ -391,7 +392,7 @@ class Planner:
             return ids  # canonical rows of one attribute: sorted and distinct already
         cells = np.concatenate([ids, relabelled])
         cells.sort(kind="stable")  # two sorted runs: a linear merge
-        return cells[np.r_[True, cells[1:] != cells[:-1]]] if cells.size else cells
+        return drop_repeats(cells)
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, start: Any, goal: Any, *, crs: str = "cell", method: str = "hophy",

@@ -23,6 +23,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from hophy_store.arrays import lengths_ptr
 from hophy_store.errors import InputError
 from planner.kernels import matrix as KM
 from planner.kernels import search as KS
@@ -222,7 +223,7 @@ def refine_pairs(planner: Any, m: TravelMatrices, pairs: Sequence[tuple[int, int
         c = int(flat_pts[i])
         indptr, cells, _, _ = res[c]
         pos = np.searchsorted(order[c], tg)
-        sub_ptr = np.concatenate([[0], np.cumsum(indptr[pos + 1] - indptr[pos])]).astype(np.int64)
+        sub_ptr = lengths_ptr(indptr[pos + 1] - indptr[pos])
         sub = np.concatenate([cells[indptr[p]:indptr[p + 1]] for p in pos])
         entries.append((i, tg, sub_ptr, sub, None))
     exp = sum(r[2] for r in res.values())
@@ -245,7 +246,7 @@ def _merge(m: TravelMatrices, fresh: TravelMatrices, pairs: list[tuple[int, int]
         for k in out:
             out[k][i, j] = getattr(fresh, k)[i, j]
     lens = np.where(use_fresh, np.diff(fresh.route_indptr), np.diff(m.route_indptr))
-    indptr = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    indptr = lengths_ptr(lens)
     cells = np.empty(int(indptr[-1]), dtype=m.route_cells.dtype)
     for key in np.flatnonzero(lens):
         src = fresh if use_fresh[key] else m
@@ -424,7 +425,7 @@ def _coarse_results(planner: Any, flat_pts: np.ndarray, sources: np.ndarray,
                 parts.append(np.array([c], dtype=np.int64))
                 lens[j] = 1
         # parts were appended in target order (unreached targets skipped)
-        indptr = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+        indptr = lengths_ptr(lens)
         cells = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
         results[c] = (indptr, cells, exp, lens > 0)
     return results
@@ -454,7 +455,7 @@ def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int,
     lens = np.concatenate(seg_len) if seg_len else np.zeros(0, np.int64)
     keys = np.concatenate(seg_keys) if seg_keys else np.zeros(0, np.int64)
     known = np.concatenate(seg_known) if seg_known else np.zeros(0, bool)
-    indptr = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    indptr = lengths_ptr(lens)
     rows, cols, dirs, mptr = KM.path_moves(all_cells, indptr, w)
     terms = planner.model.move_terms(planner.inputs, planner.agent, rows, cols, dirs)
 
@@ -475,7 +476,7 @@ def _assemble(planner: Any, points_rc: np.ndarray, n_depots: int,
     # flat route store over all P*P pairs (empty for pairs not computed)
     per_pair = np.zeros(P * P, dtype=np.int64)
     per_pair[keys] = lens
-    r_indptr = np.concatenate([[0], np.cumsum(per_pair)]).astype(np.int64)
+    r_indptr = lengths_ptr(per_pair)
     r_cells = np.empty(int(r_indptr[-1]),
                        dtype=np.int32 if planner.grid.n_cells < 2**31 else np.int64)
     for n, k in enumerate(keys):

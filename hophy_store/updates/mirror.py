@@ -11,6 +11,7 @@ import duckdb
 import numpy as np
 
 from ..agentspec import AgentSpec
+from ..arrays import csr, csr_gather, csr_ptr
 from ..changes import ChangeSet, ChangeTable
 from ..errors import InputError, NotFoundError, StoreError
 from ..terrain import grade_bin
@@ -60,9 +61,8 @@ class Mirror:
         self.edge_dst = edges["dst"].to_numpy().astype(np.int32)
         self.edge_feasible = edges["feasible"].to_numpy(zero_copy_only=False).astype(bool)
         self.edge_key = self.edge_src.astype(np.int64) * self.n_nodes + self.edge_dst
-        self.out_ptr = _ptr(self.edge_src, self.n_nodes)
-        self.in_order = np.argsort(self.edge_dst, kind="stable").astype(np.int64)
-        self.in_ptr = _ptr(self.edge_dst[self.in_order], self.n_nodes)
+        self.out_ptr = csr_ptr(self.edge_src, self.n_nodes)
+        self.in_ptr, self.in_order = csr(self.edge_dst, self.n_nodes)
         self.cell_blocked = np.zeros(self.node_of_cell.size, dtype=bool)
         self.cell_blocked[store.blocked_cell_ids()] = True
         self.agents = [(a.name, store.agent_bit(a.name), a) for a in store.agents()]
@@ -70,9 +70,8 @@ class Mirror:
 
     def _node_cells(self, node_of_cell: np.ndarray) -> None:
         valid = np.flatnonzero(node_of_cell >= 0)
-        order = np.argsort(node_of_cell[valid], kind="stable")
+        self.cell_ptr, order = csr(node_of_cell[valid], self.n_nodes)
         self.cell_order = valid[order].astype(np.int64)
-        self.cell_ptr = _ptr(node_of_cell[self.cell_order], self.n_nodes)
 
     def reload_hyperedges(self, con: duckdb.DuckDBPyConnection) -> None:
         """Read ``hyperedge_ids`` again (after hyperedges were added or rolled back)."""
@@ -106,12 +105,12 @@ class Mirror:
 
     def cells_of(self, nodes: np.ndarray) -> np.ndarray:
         """The cell ids (int64) of ``nodes``, node by node, ascending within a node."""
-        return _gather(self.cell_ptr, self.cell_order, nodes)
+        return csr_gather(self.cell_ptr, self.cell_order, nodes)
 
     def incident_edges(self, nodes: np.ndarray) -> np.ndarray:
         """Sorted unique edge indices with ``src`` or ``dst`` in ``nodes`` (CSR, no scan)."""
-        out_e = _gather(self.out_ptr, np.arange(self.edge_src.size, dtype=np.int64), nodes)
-        in_e = _gather(self.in_ptr, self.in_order, nodes)
+        out_e = csr_gather(self.out_ptr, np.arange(self.edge_src.size, dtype=np.int64), nodes)
+        in_e = csr_gather(self.in_ptr, self.in_order, nodes)
         return np.unique(np.concatenate([out_e, in_e]))
 
     def edge_index(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -154,19 +153,3 @@ class Mirror:
                           ("label", self.cell_label)):
             cs.cells.assign_cells(attr, arr)
 
-
-def _ptr(sorted_keys: np.ndarray, n: int) -> np.ndarray:
-    return np.searchsorted(sorted_keys, np.arange(n + 1)).astype(np.int64)
-
-
-def _gather(ptr: np.ndarray, values: np.ndarray, nodes: np.ndarray) -> np.ndarray:
-    nodes = np.asarray(nodes, dtype=np.int64)
-    if nodes.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    starts, ends = ptr[nodes], ptr[nodes + 1]
-    lens = ends - starts
-    total = int(lens.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    offs = np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(total)
-    return values[offs]

@@ -15,6 +15,7 @@ import numpy as np
 import pyarrow as pa
 
 from ..changes import AGENT_PREFIX, ChangeSet, ChangeTable, cell_runs, expand_runs
+from ..arrays import sorted_distinct
 from ..errors import InputError
 from ..terrain import HOPHY_CLASSES
 
@@ -144,7 +145,7 @@ def write_state(tx: Transaction, cs: ChangeSet, bits: dict[str, int]) -> None:
 def _write_wide(tx: Transaction, n: ChangeTable, plain: list[tuple[str, np.ndarray]]) -> None:
     """One ``UPDATE`` for several attributes: a row per node touched, a nullable column per
     attribute (null: that node's value stays)."""
-    ids = _distinct(np.concatenate([n.ids["node_id"][sel] for _, sel in plain]))
+    ids = sorted_distinct(np.concatenate([n.ids["node_id"][sel] for _, sel in plain]))
     cols: dict[str, Any] = {"node_id": ids}
     sets = []
     for a, sel in plain:
@@ -158,16 +159,6 @@ def _write_wide(tx: Transaction, n: ChangeTable, plain: list[tuple[str, np.ndarr
     name = tx.register(cols)
     tx.con.execute(f"UPDATE gsnodes SET {', '.join(sets)} FROM {name} c "
                    "WHERE gsnodes.node_id = c.node_id")
-
-
-def _distinct(ids: np.ndarray) -> np.ndarray:
-    """Sorted distinct node ids (a mark over their span: node ids are dense)."""
-    if ids.size == 0:
-        return ids
-    lo = int(ids.min())
-    mark = np.zeros(int(ids.max()) - lo + 1, dtype=bool)
-    mark[ids - lo] = True
-    return (np.flatnonzero(mark) + lo).astype(ids.dtype)
 
 
 def _write_agent_bits(tx: Transaction, n: ChangeTable, attrs: list[str],

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hophy_store.arrays import csr as csr_order
 from hophy_store.errors import InputError
 
 from ..coords import parse_point
@@ -137,8 +138,6 @@ def rc_array(flat_ids: np.ndarray, width: int) -> np.ndarray:
 def csr(n: int, src: np.ndarray, dst: np.ndarray, weight: np.ndarray
         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Directed CSR ``(indptr, indices, weights)`` of ``n`` nodes from edge lists."""
-    order = np.argsort(src, kind="stable")
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
+    indptr, order = csr_order(src, n)
     return (indptr, np.ascontiguousarray(dst[order], dtype=np.int64),
             np.ascontiguousarray(weight[order], dtype=np.float64))

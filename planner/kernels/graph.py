@@ -5,6 +5,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from hophy_store.arrays import csr
+
 from .heap import heap_pop as _heap_pop
 from .heap import heap_push as _heap_push
 
@@ -73,13 +75,8 @@ def csr_astar(indptr: np.ndarray, indices: np.ndarray, weights: np.ndarray,
 def to_csr(n: int, src: np.ndarray, dst: np.ndarray, w: np.ndarray
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """CSR arrays (indptr, indices, weights, edge order) from edge lists."""
-    order = np.lexsort((dst, src))
-    s = src[order]
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    np.add.at(indptr, s.astype(np.int64) + 1, 1)
-    np.cumsum(indptr, out=indptr)
-    return (indptr, dst[order].astype(np.int64), w[order].astype(np.float64),
-            order.astype(np.int64))
+    indptr, order = csr(src, n, minor=dst)
+    return indptr, dst[order].astype(np.int64), w[order].astype(np.float64), order
 
 
 @nb.njit(cache=True)
