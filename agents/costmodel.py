@@ -24,7 +24,7 @@ import numpy as np
 from hophy_store.agentspec import AgentSpec
 from hophy_store.data import data_dir
 from hophy_store.errors import InputError, NotFoundError
-from hophy_store.grid import DIR_LEN, DIRS
+from hophy_store.grid import DIR_DC, DIR_DR, DIR_LEN
 from planner.costs import CellInputs, MoveTerms, Window
 from planner.kernels import cost as K
 
@@ -109,8 +109,6 @@ class _Packed:
                 self.b2, self.w3, self.b3, self.xn, self.yn)
 
 
-DR_ARR = np.array([d[0] for d in DIRS], dtype=np.int64)
-DC_ARR = np.array([d[1] for d in DIRS], dtype=np.int64)
 _LAYER_DTYPES = (("elevation_m", np.float32), ("landcover", np.uint8), ("roughness", np.float32),
                  ("valid", np.bool_), ("friction", np.float32), ("blocked", np.bool_))
 
@@ -128,8 +126,8 @@ def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: n
             return None
         arrs.append(arr.reshape(-1))
     H, W = shape
-    nr = np.clip(rows + DR_ARR[dirs], 0, H - 1)
-    nc = np.clip(cols + DC_ARR[dirs], 0, W - 1)
+    nr = np.clip(rows + DIR_DR[dirs], 0, H - 1)
+    nc = np.clip(cols + DIR_DC[dirs], 0, W - 1)
     inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
     ends = np.concatenate([rows[inside] * W + cols[inside], (nr * W + nc)[inside]])
     elev, lc, rough, valid, fric, _ = arrs

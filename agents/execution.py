@@ -45,7 +45,7 @@ import zenoh
 from hophy_store.bus import BusConfig, BusTimeoutError, Keys, RemoteError
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
-from hophy_store.grid import DIRS
+from hophy_store.grid import step_dirs
 
 from .mission.plan import replan_route
 from .process import AgentProcess
@@ -127,9 +127,7 @@ def _move_dirs(cells: np.ndarray) -> np.ndarray:
     d = np.diff(cells, axis=0)
     if len(d) and (np.abs(d).max() > 1 or (np.abs(d).sum(axis=1) == 0).any()):
         raise InputError("route has a step that is not an 8-neighbour move; pass path cells")
-    lut = np.full(9, -1, dtype=np.int64)
-    lut[(DIRS[:, 0] + 1) * 3 + (DIRS[:, 1] + 1)] = np.arange(len(DIRS))
-    return lut[(d[:, 0] + 1) * 3 + (d[:, 1] + 1)]
+    return step_dirs(d)
 
 
 def _finite(msg: dict[str, Any]) -> dict[str, Any]:

@@ -22,6 +22,20 @@ DIR_NAMES: tuple[str, ...] = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
 DIR_LEN: np.ndarray = np.sqrt((DIRS**2).sum(axis=1)).astype(np.float64)
 #: Index of the opposite direction.
 DIR_OPPOSITE: np.ndarray = np.array([4, 5, 6, 7, 0, 1, 2, 3], dtype=np.int64)
+#: Row and column offsets of the directions, each a contiguous int64 array (numba kernels
+#: read them as module constants).
+DIR_DR: np.ndarray = np.ascontiguousarray(DIRS[:, 0])
+DIR_DC: np.ndarray = np.ascontiguousarray(DIRS[:, 1])
+#: Direction k of a step (dr, dc) in -1..1, at index (dr + 1) * 3 + (dc + 1); -1 for (0, 0).
+DIR_OF_STEP: np.ndarray = np.full(9, -1, dtype=np.int64)
+DIR_OF_STEP[(DIRS[:, 0] + 1) * 3 + (DIRS[:, 1] + 1)] = np.arange(len(DIRS))
+
+
+def step_dirs(steps: np.ndarray) -> np.ndarray:
+    """Direction k (int64) of each row ``(dr, dc)`` of an ``(n, 2)`` array of 8-neighbour steps
+    (-1 for a ``(0, 0)`` step; the caller checks that each part is in -1..1)."""
+    steps = np.asarray(steps, dtype=np.int64)
+    return DIR_OF_STEP[(steps[:, 0] + 1) * 3 + (steps[:, 1] + 1)]
 
 
 @dataclass(frozen=True)

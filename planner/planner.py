@@ -26,7 +26,7 @@ from hophy_store.agentspec import AgentSpec
 from hophy_store.arrays import drop_repeats
 from hophy_store.changes import cell_runs, strictly_increasing
 from hophy_store.errors import InputError, NotFoundError
-from hophy_store.grid import DIRS, Grid
+from hophy_store.grid import Grid, step_dirs
 from hophy_store.snapshot import Snapshot
 
 if TYPE_CHECKING:
@@ -617,7 +617,7 @@ class Planner:
         d = np.diff(cells, axis=0)
         if np.abs(d).max() > 1 or (np.abs(d).sum(axis=1) == 0).any():
             raise InputError("path has a step that is not an 8-neighbour move")
-        dirs = _DIR_OF_STEP[(d[:, 0] + 1) * 3 + (d[:, 1] + 1)]
+        dirs = step_dirs(d)
         r, c = cells[:-1, 0], cells[:-1, 1]
         flat = r * self.grid.width + c
         cost = self.costs.costs[dirs, flat].astype(np.float64)
@@ -626,12 +626,6 @@ class Planner:
                 "time_s": float(np.sum(terms.time_s)), "energy": float(np.sum(terms.energy)),
                 "risk": float(np.sum(terms.risk))}
 
-
-
-#: Direction number k of a step (dr, dc), indexed by (dr + 1) * 3 + (dc + 1).
-_DIR_OF_STEP = np.full(9, -1, dtype=np.int64)
-for _k, (_dr, _dc) in enumerate(DIRS):
-    _DIR_OF_STEP[(_dr + 1) * 3 + (_dc + 1)] = _k
 
 
 def _changed_cell_count(h: Any, friction_nodes: np.ndarray, cells: np.ndarray) -> int:

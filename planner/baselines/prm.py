@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hophy_store.errors import InputError
+from hophy_store.grid import step_dirs
 
 from ..kernels import baselines as K
 from ..kernels.corridor import polyline_corridor
@@ -238,8 +239,6 @@ def _true_cost(costs: np.ndarray, width: int, cells: np.ndarray) -> float:
     if len(cells) < 2:
         return 0.0
     d = np.diff(cells, axis=0)
-    k = _DIR_OF_STEP[(d[:, 0] + 1) * 3 + (d[:, 1] + 1)]
+    k = step_dirs(d)
     return float(costs[k, cells[:-1, 0] * width + cells[:-1, 1]].astype(np.float64).sum())
 
-
-_DIR_OF_STEP = K._DIR_OF_STEP

@@ -15,11 +15,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from hophy_store.grid import DIR_OF_STEP as _DIR_OF_STEP
+
 from .heap import heap_pop as _pop
 from .heap import heap_push as _push
-
-#: Direction number k of a step (dr, dc), indexed by (dr + 1) * 3 + (dc + 1); -1 = no move.
-_DIR_OF_STEP = np.array([7, 0, 1, 6, -1, 2, 5, 4, 3], dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------- segments

@@ -26,9 +26,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
-#: Direction offsets, N, NE, E, SE, S, SW, W, NW (must match ``hophy_store.grid.DIRS``).
-DR = np.array([-1, -1, 0, 1, 1, 1, 0, -1], dtype=np.int64)
-DC = np.array([0, 1, 1, 1, 0, -1, -1, -1], dtype=np.int64)
+from hophy_store.grid import DIR_DC as DC
+from hophy_store.grid import DIR_DR as DR
 
 # phys vector layout
 P_MAX_GRADE, P_CELL, P_ROLL, P_TRACT, P_ROUGH_REF = 0, 1, 2, 3, 4

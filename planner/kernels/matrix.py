@@ -28,8 +28,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_DR = np.array([-1, -1, 0, 1, 1, 1, 0, -1], dtype=np.int64)
-_DC = np.array([0, 1, 1, 1, 0, -1, -1, -1], dtype=np.int64)
+from hophy_store.grid import DIR_DC as _DC
+from hophy_store.grid import DIR_DR as _DR
 #: added to every stored distance (see :func:`dijkstra_targets`)
 BIAS = 1.0
 

@@ -28,6 +28,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hophy_store.grid import DIR_DC as _DC
+from hophy_store.grid import DIR_DR as _DR
+
 #: Run status codes returned by :func:`astar_run`.
 RUNNING = 0
 FOUND = 1
@@ -44,8 +47,6 @@ ST_LEN = 4
 #: entries (each at most 2**-24 relative) with room to spare.
 ALT_MARGIN = 2.0**-21
 
-_DR = np.array([-1, -1, 0, 1, 1, 1, 0, -1], dtype=np.int64)
-_DC = np.array([0, 1, 1, 1, 0, -1, -1, -1], dtype=np.int64)
 _LOW32 = np.uint64(0xFFFFFFFF)
 
 
