@@ -38,7 +38,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from hophy_store.errors import InputError, NotFoundError
-from hophy_store.grid import Grid
+from hophy_store.grid import Grid, from_lonlat
 from hophy_store.terrain import GRADE_BIN_EDGES_PCT, HOPHY_CLASSES
 
 __all__ = [
@@ -209,16 +209,13 @@ def load_routes(path: str | os.PathLike, grid: Grid) -> list[Route]:
 
 def routes_from_geojson(doc: Any, grid: Grid, *, origin: str = "GeoJSON") -> list[Route]:
     """Routes from a parsed GeoJSON FeatureCollection (or one Feature); see ``load_routes``."""
-    from rasterio.warp import transform
-
     features = _features(doc, origin)
     out = []
     for i, feat in enumerate(features):
         lonlat = _linestring(feat, i, origin)
         if len(lonlat) == 0:
             continue
-        xs, ys = transform("EPSG:4326", grid.crs, lonlat[:, 0].tolist(), lonlat[:, 1].tolist())
-        xy = np.stack([np.asarray(xs), np.asarray(ys)], axis=1)
+        xy = from_lonlat(grid.crs, lonlat)
         row, col = grid.map_to_rc(xy[:, 0], xy[:, 1])
         props = feat.get("properties") or {}
         method = str(props.get("method") or "route")

@@ -21,6 +21,7 @@ from typing import Any, Callable
 import numpy as np
 
 from hophy_store.errors import HophyError
+from hophy_store.grid import to_lonlat
 
 
 class DemoError(HophyError, RuntimeError):
@@ -29,15 +30,12 @@ class DemoError(HophyError, RuntimeError):
 
 def _box_lonlat(grid, r: int, c: int, half: int) -> dict[str, Any]:
     """A GeoJSON polygon (lon/lat) around cell (r, c)."""
-    from rasterio.warp import transform
-
     r0, r1 = max(r - half, 0), min(r + half + 1, grid.height)
     c0, c1 = max(c - half, 0), min(c + half + 1, grid.width)
     a, b, cc, d, e, f = grid.transform
     xs = [a * c0 + cc, a * c1 + cc, a * c1 + cc, a * c0 + cc]
     ys = [e * r0 + f, e * r0 + f, e * r1 + f, e * r1 + f]
-    lon, lat = transform(grid.crs, "EPSG:4326", xs, ys)
-    ring = [[float(x), float(y)] for x, y in zip(lon, lat)]
+    ring = to_lonlat(grid.crs, np.stack([xs, ys], axis=1)).tolist()
     return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
 
 
@@ -216,8 +214,6 @@ def _pictures(store: Path, out_dir: Path, dry_rows, before: dict, after: dict, p
                                                        "features": features}))
 
     def feature(d: dict, context: str) -> dict:
-        from planner.coords import to_lonlat
-
         cells = np.asarray(d["path_cells"])
         xs, ys = planner.grid.cell_to_map(cells[:, 0], cells[:, 1])
         lonlat = to_lonlat(planner.grid.crs, np.stack([xs, ys], axis=1))

@@ -13,6 +13,9 @@ import numpy as np
 
 from .errors import InputError
 
+#: The CRS of longitude/latitude in degrees (WGS84).
+LONLAT: str = "EPSG:4326"
+
 #: (dr, dc) per direction k: N, NE, E, SE, S, SW, W, NW.
 DIRS: np.ndarray = np.array(
     [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)], dtype=np.int64
@@ -100,3 +103,23 @@ class Grid:
         xs = [c, c + a * self.width, c + b * self.height, c + a * self.width + b * self.height]
         ys = [f, f + d * self.width, f + e * self.height, f + d * self.width + e * self.height]
         return (min(xs), min(ys), max(xs), max(ys))
+
+
+def to_lonlat(crs: str, xy: np.ndarray) -> np.ndarray:
+    """``(n, 2)`` lon/lat (degrees, float64) of ``(n, 2)`` coordinates in ``crs``."""
+    return _transform_points(crs, LONLAT, xy)
+
+
+def from_lonlat(crs: str, lonlat: np.ndarray) -> np.ndarray:
+    """``(n, 2)`` coordinates in ``crs`` (float64) of ``(n, 2)`` lon/lat in degrees."""
+    return _transform_points(LONLAT, crs, lonlat)
+
+
+def _transform_points(src: str, dst: str, pts: np.ndarray) -> np.ndarray:
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    from rasterio.warp import transform  # rasterio loads GDAL: only when a point is moved
+
+    a, b = transform(src, dst, pts[:, 0].tolist(), pts[:, 1].tolist())
+    return np.stack([np.asarray(a), np.asarray(b)], axis=1)

@@ -38,7 +38,7 @@ from rasterio.crs import CRS
 from rasterio.warp import Resampling, reproject, transform_bounds
 
 from .errors import InputError, RasterError
-from .grid import Grid
+from .grid import LONLAT, Grid
 from .legends import Legend, apply_legend, class_code, load_legend
 from .terrain import HOPHY_CLASSES, Terrain
 
@@ -111,7 +111,7 @@ class _Raster:
         return (min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1))
 
     def lonlat_bounds(self) -> tuple[float, float, float, float]:
-        return transform_bounds(self.crs, "EPSG:4326", *self.bounds, densify_pts=21)
+        return transform_bounds(self.crs, LONLAT, *self.bounds, densify_pts=21)
 
 
 def _apply(t: Affine, x: float, y: float) -> tuple[float, float]:
@@ -329,7 +329,7 @@ def _plan_grid(
             )
         cs, how_cs = float(cell_size_m), "given"
     if grid_from == "auto" or bbox_lonlat is not None:
-        box = transform_bounds("EPSG:4326", target, *extent_ll, densify_pts=21)
+        box = transform_bounds(LONLAT, target, *extent_ll, densify_pts=21)
     else:
         box = transform_bounds(ref.crs, target, *ref.bounds, densify_pts=21)
     x0, y0 = math.floor(box[0] / cs) * cs, math.floor(box[1] / cs) * cs
@@ -388,7 +388,7 @@ def _exact_grid(ref: _Raster, bbox_lonlat: tuple[float, float, float, float] | N
     h, w = ref.shape
     r0, r1, c0, c1 = 0, h, 0, w
     if bbox_lonlat is not None:
-        box = transform_bounds("EPSG:4326", ref.crs, *bbox_lonlat, densify_pts=21)
+        box = transform_bounds(LONLAT, ref.crs, *bbox_lonlat, densify_pts=21)
         inv = ~ref.transform
         cols, rows = zip(*(_apply(inv, x, y) for x in (box[0], box[2]) for y in (box[1], box[3])))
         c0, c1 = max(0, math.floor(min(cols))), min(w, math.ceil(max(cols)))

@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from hophy_store.errors import InputError
-from hophy_store.grid import Grid
+from hophy_store.grid import Grid, from_lonlat, to_lonlat
 
 __all__ = ["CRS_CHOICES", "Cell", "parse_pair", "parse_point", "to_lonlat", "from_lonlat"]
 
@@ -75,27 +75,12 @@ def parse_point(value: Any, crs: str, grid: Grid, *, what: str = "point") -> tup
         if not (-180.0 <= a <= 180.0 and -90.0 <= b <= 90.0):
             raise InputError(f"{what} {value!r} is not a lon,lat pair (lon in [-180,180], "
                              "lat in [-90,90])")
-        xs, ys = from_lonlat(grid, np.array([[a, b]]))
-        a, b = float(xs[0]), float(ys[0])
+        xy = from_lonlat(grid.crs, np.array([[a, b]]))
+        a, b = float(xy[0, 0]), float(xy[0, 1])
     r, c = grid.map_to_cell(np.array([a]), np.array([b]))
     return int(r[0]), int(c[0])
 
 
-def to_lonlat(crs: str, xy: np.ndarray) -> np.ndarray:
-    """(n, 2) lon/lat of (n, 2) coordinates in ``crs``."""
-    if len(xy) == 0:
-        return np.zeros((0, 2))
-    from rasterio.warp import transform
-
-    lon, lat = transform(crs, "EPSG:4326", xy[:, 0].tolist(), xy[:, 1].tolist())
-    return np.stack([np.asarray(lon), np.asarray(lat)], axis=1)
-
-
-def from_lonlat(grid: Grid, lonlat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from rasterio.warp import transform
-
-    xs, ys = transform("EPSG:4326", grid.crs, lonlat[:, 0].tolist(), lonlat[:, 1].tolist())
-    return np.asarray(xs), np.asarray(ys)
 
 
 _pair = parse_pair  # the former private name

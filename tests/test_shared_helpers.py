@@ -1,12 +1,15 @@
 """Shared helpers of hophy_store.grid against independent references: the direction tables
-and the step -> direction lookup."""
+and the step -> direction lookup, and the lon/lat transforms."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
-from hophy_store.grid import DIR_DC, DIR_DR, DIR_OF_STEP, DIRS, step_dirs
+from hophy_store.grid import (DIR_DC, DIR_DR, DIR_OF_STEP, DIRS, LONLAT, from_lonlat, step_dirs,
+                              to_lonlat)
 
 
 # -- directions -----------------------------------------------------------------------------------
@@ -27,3 +30,20 @@ def test_direction_tables_agree_with_dirs():
 def test_step_dirs_of_a_path():
     cells = np.array([[5, 5], [4, 5], [4, 6], [5, 7], [5, 6]])
     assert step_dirs(np.diff(cells, axis=0)).tolist() == [0, 2, 3, 6]
+
+
+# -- lon/lat --------------------------------------------------------------------------------------
+
+def test_lonlat_round_trip_in_utm():
+    # UTM zone 12N: the central meridian -111 deg maps to easting 500 000 m exactly
+    xy = to_lonlat("EPSG:32612", np.array([[500000.0, 0.0]]))
+    assert xy.shape == (1, 2) and xy[0, 0] == pytest.approx(-111.0)
+    assert xy[0, 1] == pytest.approx(0.0, abs=1e-9)
+    pts = np.array([[-110.7, 45.03], [-110.65, 45.1]])
+    back = to_lonlat("EPSG:32612", from_lonlat("EPSG:32612", pts))
+    np.testing.assert_allclose(back, pts, atol=1e-9)
+    # one degree of latitude near 45 N is about 111.1 km
+    a, b = from_lonlat("EPSG:32612", np.array([[-111.0, 45.0], [-111.0, 46.0]]))
+    assert math.isclose(b[1] - a[1], 111_100, rel_tol=5e-3)
+    assert to_lonlat(LONLAT, np.zeros((0, 2))).shape == (0, 2)
+    assert from_lonlat(LONLAT, np.zeros((0, 2))).shape == (0, 2)

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from hophy_store.grid import to_lonlat
+
 from .plan import MissionPlan
 
 __all__ = ["write_outputs", "routes_geojson", "nav2_waypoints_yaml", "save_matrices",
@@ -33,14 +35,9 @@ __all__ = ["write_outputs", "routes_geojson", "nav2_waypoints_yaml", "save_matri
 
 def cells_lonlat(grid: Any, cells: np.ndarray) -> np.ndarray:
     """``(n, 2)`` lon/lat of cell centres."""
-    from rasterio.warp import transform
-
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-    if len(cells) == 0:
-        return np.zeros((0, 2))
     xs, ys = grid.cell_to_map(cells[:, 0], cells[:, 1])
-    lon, lat = transform(grid.crs, "EPSG:4326", np.asarray(xs).tolist(), np.asarray(ys).tolist())
-    return np.stack([np.asarray(lon), np.asarray(lat)], axis=1)
+    return to_lonlat(grid.crs, np.stack([xs, ys], axis=1))
 
 
 def routes_geojson(plan: MissionPlan, grid: Any) -> dict[str, Any]:

@@ -18,11 +18,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..grid import Grid
+from ..grid import LONLAT, Grid
 
 __all__ = ["LONLAT", "Area", "cells_digest", "full_mask", "parse_area"]
-
-LONLAT = "EPSG:4326"
 
 
 @dataclass(frozen=True, eq=False)
