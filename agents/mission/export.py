@@ -148,16 +148,6 @@ def load_matrices(path: str | Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-def _hillshade(elev: np.ndarray, cell_m: float) -> np.ndarray:
-    z = np.where(np.isfinite(elev), elev, np.nanmin(elev) if np.isfinite(elev).any() else 0.0)
-    gy, gx = np.gradient(z, cell_m)
-    slope = np.arctan(np.hypot(gx, gy))
-    aspect = np.arctan2(-gx, gy)
-    az, alt = np.radians(315.0), np.radians(45.0)
-    shade = np.sin(alt) * np.cos(slope) + np.cos(alt) * np.sin(slope) * np.cos(az - aspect)
-    return np.clip(shade, 0, 1)
-
-
 def render_plan(plan: MissionPlan, inputs: Any, path: str | Path, *, title: str = "") -> None:
     """PNG of the plan over hillshaded elevation (matplotlib, no display needed)."""
     import matplotlib
@@ -165,13 +155,15 @@ def render_plan(plan: MissionPlan, inputs: Any, path: str | Path, *, title: str 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ..render import hillshade
+
     elev = inputs.elevation_m
     H, W = elev.shape
     stride = max(1, int(math.ceil(max(H, W) / 1600)))
     sub = elev[::stride, ::stride]
     fig, ax = plt.subplots(figsize=(10, 10 * H / max(W, 1)), dpi=120)
     ax.imshow(sub, cmap="gist_earth", extent=(0, W, H, 0), interpolation="nearest")
-    ax.imshow(_hillshade(sub, inputs.grid.cell_size_m * stride), cmap="gray", alpha=0.45,
+    ax.imshow(hillshade(sub, inputs.grid.cell_size_m * stride), cmap="gray", alpha=0.45,
               extent=(0, W, H, 0), interpolation="bilinear")
     colours = plt.get_cmap("tab10")
     for a, ag in enumerate(plan.agents):
