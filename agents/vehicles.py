@@ -26,7 +26,7 @@ import numpy as np
 from hophy_store.agentspec import AgentSpec, read_agent_file, shipped_agents
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.terrain import CLASS_CODE, HOPHY_CLASSES
-from hophy_store.weather import RAIN_FRICTION_REDUCTION, WEATHER_CODE, friction_table
+from hophy_store.weather import RAIN_FRICTION_REDUCTION, WEATHER_CODE, check_level, friction_factor
 
 __all__ = [
     "BASE_FRICTION",
@@ -57,9 +57,6 @@ BASE_FRICTION: dict[str, float] = {
     "water_snow": 0.25,
 }
 
-_RAIN_LEVELS = {"dry": None, "light": 0, "medium": 1}
-
-
 def base_friction_table() -> np.ndarray:
     """Base friction indexed by class code (float64, length 9; index 0 = invalid -> 0)."""
     table = np.zeros(len(HOPHY_CLASSES) + 1, dtype=np.float64)
@@ -69,11 +66,10 @@ def base_friction_table() -> np.ndarray:
 
 
 def rain_friction_factor(landcover: np.ndarray, level: str) -> np.ndarray:
-    """Context friction multiplier per cell (float32) for ``level`` in dry | light | medium."""
-    if level not in _RAIN_LEVELS:
-        raise InputError(f"unknown weather {level!r}; use one of {list(_RAIN_LEVELS)}")
-    table = friction_table()[WEATHER_CODE[level]].astype(np.float32)
-    return table[np.asarray(landcover, dtype=np.intp)]
+    """Context friction multiplier per cell (float32) for ``level`` in dry | light | medium:
+    :func:`hophy_store.weather.friction_factor` of the level's code."""
+    code = WEATHER_CODE[check_level(level, allow_dry=True)]
+    return friction_factor(landcover, code).astype(np.float32)
 
 
 @dataclass(frozen=True)

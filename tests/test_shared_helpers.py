@@ -1,5 +1,6 @@
-"""Shared helpers of hophy_store.grid against independent references: the direction tables
-and the step -> direction lookup, and the lon/lat transforms."""
+"""Shared helpers of hophy_store.grid and hophy_store.weather against independent references:
+the direction tables and step -> direction lookup, the lon/lat transforms, and the one
+rain-friction rule that agents.vehicles calls."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from hophy_store.errors import InputError
 from hophy_store.grid import (DIR_DC, DIR_DR, DIR_OF_STEP, DIRS, LONLAT, from_lonlat, step_dirs,
                               to_lonlat)
 
@@ -47,3 +49,25 @@ def test_lonlat_round_trip_in_utm():
     assert math.isclose(b[1] - a[1], 111_100, rel_tol=5e-3)
     assert to_lonlat(LONLAT, np.zeros((0, 2))).shape == (0, 2)
     assert from_lonlat(LONLAT, np.zeros((0, 2))).shape == (0, 2)
+
+
+# -- rain friction --------------------------------------------------------------------------------
+
+def test_rain_friction_by_level_is_the_store_rule():
+    from agents.vehicles import rain_friction_factor
+    from hophy_store.weather import RAIN_FRICTION_REDUCTION, WEATHER_CODE, friction_factor
+    from hophy_store.terrain import CLASS_CODE
+
+    lc = np.arange(0, 9, dtype=np.uint8).reshape(3, 3)
+    for level in ("dry", "light", "medium"):
+        got = rain_friction_factor(lc, level)
+        assert got.dtype == np.float32 and got.shape == lc.shape
+        want = friction_factor(lc, WEATHER_CODE[level]).astype(np.float32)
+        np.testing.assert_array_equal(got, want)
+    wet = rain_friction_factor(lc, "medium").reshape(-1)
+    for name, (_, medium) in RAIN_FRICTION_REDUCTION.items():
+        assert wet[CLASS_CODE[name]] == np.float32(1.0 - medium)
+    with pytest.raises(InputError, match="weather level"):
+        rain_friction_factor(lc, "hail")
+    with pytest.raises(InputError, match="land-cover codes"):
+        rain_friction_factor(np.array([9]), "light")

@@ -91,7 +91,7 @@ def test_rain_friction_table_matches_the_paper() -> None:
     np.testing.assert_allclose(light[1], 0.92, rtol=1e-6)  # forest
     np.testing.assert_allclose(medium[3], 0.75, rtol=1e-6)  # herbaceous
     assert light[8] == medium[8] == 1.0  # water/snow unchanged
-    with pytest.raises(InputError, match="unknown weather"):
+    with pytest.raises(InputError, match="weather level .hail. is not one of"):
         rain_friction_factor(lc, "hail")
     with pytest.raises(NotFoundError):
         vehicle_params("hover")
