@@ -13,6 +13,9 @@ import numpy as np
 
 from .errors import InputError
 
+#: The CRS of longitude/latitude in degrees (WGS84).
+LONLAT: str = "EPSG:4326"
+
 #: (dr, dc) per direction k: N, NE, E, SE, S, SW, W, NW.
 DIRS: np.ndarray = np.array(
     [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)], dtype=np.int64
@@ -22,6 +25,20 @@ DIR_NAMES: tuple[str, ...] = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
 DIR_LEN: np.ndarray = np.sqrt((DIRS**2).sum(axis=1)).astype(np.float64)
 #: Index of the opposite direction.
 DIR_OPPOSITE: np.ndarray = np.array([4, 5, 6, 7, 0, 1, 2, 3], dtype=np.int64)
+#: Row and column offsets of the directions, each a contiguous int64 array (numba kernels
+#: read them as module constants).
+DIR_DR: np.ndarray = np.ascontiguousarray(DIRS[:, 0])
+DIR_DC: np.ndarray = np.ascontiguousarray(DIRS[:, 1])
+#: Direction k of a step (dr, dc) in -1..1, at index (dr + 1) * 3 + (dc + 1); -1 for (0, 0).
+DIR_OF_STEP: np.ndarray = np.full(9, -1, dtype=np.int64)
+DIR_OF_STEP[(DIRS[:, 0] + 1) * 3 + (DIRS[:, 1] + 1)] = np.arange(len(DIRS))
+
+
+def step_dirs(steps: np.ndarray) -> np.ndarray:
+    """Direction k (int64) of each row ``(dr, dc)`` of an ``(n, 2)`` array of 8-neighbour steps
+    (-1 for a ``(0, 0)`` step; the caller checks that each part is in -1..1)."""
+    steps = np.asarray(steps, dtype=np.int64)
+    return DIR_OF_STEP[(steps[:, 0] + 1) * 3 + (steps[:, 1] + 1)]
 
 
 @dataclass(frozen=True)
@@ -86,3 +103,23 @@ class Grid:
         xs = [c, c + a * self.width, c + b * self.height, c + a * self.width + b * self.height]
         ys = [f, f + d * self.width, f + e * self.height, f + d * self.width + e * self.height]
         return (min(xs), min(ys), max(xs), max(ys))
+
+
+def to_lonlat(crs: str, xy: np.ndarray) -> np.ndarray:
+    """``(n, 2)`` lon/lat (degrees, float64) of ``(n, 2)`` coordinates in ``crs``."""
+    return _transform_points(crs, LONLAT, xy)
+
+
+def from_lonlat(crs: str, lonlat: np.ndarray) -> np.ndarray:
+    """``(n, 2)`` coordinates in ``crs`` (float64) of ``(n, 2)`` lon/lat in degrees."""
+    return _transform_points(LONLAT, crs, lonlat)
+
+
+def _transform_points(src: str, dst: str, pts: np.ndarray) -> np.ndarray:
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    from rasterio.warp import transform  # rasterio loads GDAL: only when a point is moved
+
+    a, b = transform(src, dst, pts[:, 0].tolist(), pts[:, 1].tolist())
+    return np.stack([np.asarray(a), np.asarray(b)], axis=1)
