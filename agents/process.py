@@ -32,6 +32,7 @@ import signal
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path as FilePath
 from typing import Any, Callable
 
 import zenoh
@@ -136,9 +137,11 @@ class AgentProcess:
     """A planner for ``agent_name`` on ``map_name`` that follows the store service.
 
     ``name`` (default ``agent_name``) names the process on the bus, so two processes can
-    plan for the same vehicle.  ``tables`` is a store path whose landmark sidecar tables
-    (``hophy prepare``) this process may read; they are used when made for this map and no
-    relabel has been committed (else queries run on the octile bound, still exact).  ``cost_model`` defaults to
+    plan for the same vehicle.  ``tables`` is a store path whose landmark tables and cost bank
+    (``hophy prepare``) this process may read; by default (``find_tables``) the service's own
+    store file when this machine can read it.  They are used when made for this build of the
+    map (the landmark tables only while no relabel has been committed); without them queries
+    run on the octile bound and score tiles as they need them, still exact.  ``cost_model`` defaults to
     :class:`agents.costmodel.MLPCostModel`.  ``drop_filter`` is the follower's test hook.
     Use as a context manager; :meth:`run_forever` serves until SIGINT/SIGTERM.
 
@@ -148,7 +151,8 @@ class AgentProcess:
     """
 
     def __init__(self, bus_config: BusConfig, map_name: str, agent_name: str, *,
-                 tables: str | os.PathLike | None = None, cost_model: Any = None,
+                 tables: str | os.PathLike | None = None, find_tables: bool = True,
+                 cost_model: Any = None,
                  planner_config: PlannerConfig | None = None, status_interval_s: float = 1.0,
                  drop_filter: Callable[[int], bool] | None = None,
                  start_timeout_s: float = 30.0, request_timeout_s: float = 10.0,
@@ -159,6 +163,7 @@ class AgentProcess:
         #: the process's name on the bus (its query and status keys); default: the agent's
         self.name = validate_name("agent", name or agent_name)
         self.tables = None if tables is None else str(tables)
+        self.find_tables = bool(find_tables)
         self._model = cost_model
         self.planner_config = planner_config
         self.status_interval_s = float(status_interval_s)
@@ -284,6 +289,7 @@ class AgentProcess:
                 "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,
                 "dropped": fs.dropped, "landmarks": bool(self.planner and self.planner.landmarks),
                 "landmark_contexts": self.planner.landmark_contexts if self.planner else 0,
+                "cost_bank": bool(self.planner and self.planner.costs.bank is not None),
                 "pid": os.getpid()}
 
     def wait_for_seq(self, seq: int, timeout_s: float) -> bool:
@@ -319,8 +325,10 @@ class AgentProcess:
         snap = Snapshot.from_bytes(payload)
         if snap.seq != seq:
             raise InputError(f"snapshot says seq {snap.seq} but arrived as {seq}")
+        info = self._service_info() if self._tables_wanted() else None
         planner = Planner(snap, self._model, self.agent_name, self.planner_config,
-                          landmarks=self._landmarks_for(snap))
+                          landmarks=self._landmarks_for(snap, info),
+                          cost_bank=self._bank_for(snap, info))
         with self._cond:
             replaced, self.planner = self.planner, planner
             self._methods = None  # its baselines go with the replaced planner
@@ -362,11 +370,42 @@ class AgentProcess:
         if len(self.history) < _HISTORY_MAX:
             self.history.append((what, seq))
 
-    def _landmarks_for(self, snap: Snapshot) -> Landmarks | None:
-        """The sidecar tables for this agent if they fit this map and no relabel happened."""
-        if self.tables is None:
+    def _tables_wanted(self) -> bool:
+        return self.tables is not None or self.find_tables
+
+    def _tables_path(self, info: dict[str, Any] | None) -> str | None:
+        """Where this agent reads landmark tables and the cost bank: ``tables`` if given,
+        else the service's own store file when this machine can read it (a service on the
+        same host or a shared disk; the stamps check it is the same build)."""
+        if self.tables is not None:
+            return self.tables
+        path = (info or {}).get("store") if self.find_tables else None
+        if path and FilePath(path).is_file():
+            return str(path)
+        return None
+
+    def _bank_for(self, snap: Snapshot, info: dict[str, Any] | None) -> Any:
+        """The cost bank beside the tables' store for this agent and build, or None."""
+        path = self._tables_path(info)
+        if path is None or info is None:
             return None
-        info = self._service_info()
+        from planner.costbank import CostBank
+        from planner.costcache import TILE
+
+        stamp = {"map": snap.map_name, "built_at": info.get("built_at"),
+                 "shape": list(snap.grid.shape),
+                 "cost_model": self._model.fingerprint(snap.agent(self.agent_name))}
+        bank = CostBank.open(path, self.agent_name, stamp, snap.grid.shape, TILE)
+        if bank is None:
+            logger.info("no cost bank for %s beside %s; tiles are scored as queries need them "
+                        "(run `hophy prepare`)", self.agent_name, path)
+        return bank
+
+    def _landmarks_for(self, snap: Snapshot, info: dict[str, Any] | None) -> Landmarks | None:
+        """The sidecar tables for this agent if they fit this map and no relabel happened."""
+        path = self._tables_path(info)
+        if path is None:
+            return None
         if info is None or int(info.get("relabels", 1)) > 0:
             return None  # tables made on as-built costs may overestimate after a relabel
         stamp = {"map": snap.map_name, "built_at": info.get("built_at"),
@@ -375,10 +414,10 @@ class AgentProcess:
         if self._landmarks is None or self._landmarks[0] != key:
             from planner.landmarks import load_landmarks
 
-            lm = load_landmarks(self.tables, self.agent_name, stamp)
+            lm = load_landmarks(path, self.agent_name, stamp)
             if lm is None:
                 logger.warning("no landmark tables for %s beside %s; queries use the octile "
-                               "bound (run `hophy prepare`)", self.agent_name, self.tables)
+                               "bound (run `hophy prepare`)", self.agent_name, path)
             self._landmarks = (key, lm)
         return self._landmarks[1]
 

@@ -134,7 +134,8 @@ class Planner:
 
     def __init__(self, source: Any, cost_model: CostModel, agent: str | AgentSpec,
                  config: PlannerConfig | None = None, *,
-                 landmarks: Landmarks | str | None = "auto") -> None:
+                 landmarks: Landmarks | str | None = "auto",
+                 cost_bank: CostBank | str | None = "auto") -> None:
         self.snapshot, self.store_path, self._built_at, self._relabelled = _as_snapshot(source)
         self.model = cost_model
         self.config = config or PlannerConfig()
@@ -143,8 +144,12 @@ class Planner:
         self.grid: Grid = snap.grid
         self.inputs = cell_inputs(snap, self.agent)
         self._closed = closed_nodes(snap, self.agent, self.agent_bit)  # GSNodes closed for it
-        bank = (CostBank.open(self.store_path, self.agent.name, self._stamp(), self.grid.shape,
-                              TILE) if self.config.cost_bank else None)
+        if isinstance(cost_bank, str):
+            if cost_bank != "auto":
+                raise InputError(f"cost_bank must be 'auto', None or a CostBank, got {cost_bank!r}")
+            cost_bank = (CostBank.open(self.store_path, self.agent.name, self._stamp(),
+                                       self.grid.shape, TILE) if self.config.cost_bank else None)
+        bank = cost_bank
         self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=bank)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self._abstract: AbstractGraph | None = None  # built on first use (see `abstract`)

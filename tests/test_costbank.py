@@ -185,3 +185,46 @@ def test_a_planner_started_after_changes_holds_the_scored_costs(store, model) ->
     got = banked.query(*PAIRS[0])
     want = query_with(scored, "astar", *PAIRS[0], heuristic="octile")
     assert got.status == want.status and got.cost == pytest.approx(want.cost, rel=1e-9)
+
+
+def test_an_agent_process_beside_the_service_uses_its_bank_and_tables(store, model) -> None:
+    """A real service and a real `hophy agent` process on this host, started with no
+    --tables: the agent finds the store's cost bank and landmark tables itself and answers
+    exactly after rain; with --no-tables it uses neither and still answers the same."""
+    import json
+    import subprocess
+    import sys
+
+    from agents.process import AgentClient
+    from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+    from hophy_store.service import StoreService
+    from planner.prepare import prepare_landmarks
+
+    prepare_landmarks(store, model, ["jackal"], 4)
+    want = Planner(str(store), model, "jackal", config=PlannerConfig(cost_bank=False))
+    ep = free_tcp_endpoint()
+    root = Path(__file__).resolve().parents[1]
+    with StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.5) as svc:
+        procs = {flag: subprocess.Popen(
+            [sys.executable, "-m", "hophy.cli", "agent", "--connect", ep, "--map", svc.map_name,
+             "--agent", "jackal", "--name", name, "--json", *([flag] if flag else [])],
+            cwd=root, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            for flag, name in ((None, "near"), ("--no-tables", "bare"))}
+        try:
+            ready = {flag: json.loads(p.stdout.readline()) for flag, p in procs.items()}
+            assert ready[None]["landmarks"] and ready[None]["cost_bank"]
+            assert not ready["--no-tables"]["landmarks"] and not ready["--no-tables"]["cost_bank"]
+            want.apply(svc.apply(Rain("light")))
+            with AgentClient(BusConfig(mode="client", connect=(ep,)), svc.map_name,
+                             timeout_s=60) as c:
+                for name in ("near", "bare"):
+                    for s, g in PAIRS:
+                        got = c.query(name, s, g, with_path=False, wait_s=60, min_seq=1)["path"]
+                        ref = query_with(want, "astar", s, g, heuristic="octile")
+                        assert got["status"] == ref.status
+                        assert got["cost"] == pytest.approx(ref.cost, rel=1e-9)
+        finally:
+            for p in procs.values():
+                p.terminate()
+                p.wait(timeout=20)
+                p.stdout.close()

@@ -103,7 +103,10 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
 @click.option("--agent", "agent_name", required=True, help="Agent (vehicle) name in the store.")
 @click.option("--name", help="Name of this process on the bus (default: the agent name).")
 @click.option("--tables", type=click.Path(dir_okay=False),
-              help="Store path whose landmark tables (hophy prepare) this machine can read.")
+              help="Store path whose landmark tables and cost bank (hophy prepare) this machine "
+                   "can read (default: the service's store file, when this machine can read it).")
+@click.option("--no-tables", is_flag=True,
+              help="Use no landmark tables or cost bank from disk (queries stay exact, slower).")
 @click.option("--listen", "listen", multiple=True, help="Endpoint to listen on too (optional).")
 @click.option("--mode", type=click.Choice(["client", "peer"]), default="client",
               show_default=True, help="Zenoh session mode (client of the service's router).")
@@ -125,7 +128,8 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
                    "(one core; seconds to minutes by map size), and keep them for when the same "
                    "context comes back. Queries stay exact meanwhile.")
 def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | None,
-          tables: str | None, listen: tuple[str, ...], mode: str, config_file: str | None,
+          tables: str | None, no_tables: bool, listen: tuple[str, ...], mode: str,
+          config_file: str | None,
           status_s: float, start_timeout_s: float, as_json: bool, route_file: str | None,
           executor: bool, sim_rate: float, refresh_landmarks: bool) -> None:
     """Run a planner process that follows the store service and answers path queries.
@@ -140,7 +144,10 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file)
     from planner.planner import PlannerConfig
 
+    if no_tables and tables:
+        raise click.UsageError("--tables and --no-tables exclude each other")
     proc = AgentProcess(cfg, map_name, agent_name, name=name, tables=tables,
+                        find_tables=not no_tables,
                         planner_config=PlannerConfig(refresh_landmarks=refresh_landmarks),
                         status_interval_s=status_s, start_timeout_s=start_timeout_s)
 
