@@ -38,6 +38,7 @@ from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
 from .costbank import CostBank, build_cost_bank
 from .costcache import TILE, TiledCosts
+from .kernels import warm_in_background
 from .costs import CellInputs, CostModel
 from .kernels.corridor import polyline_corridor
 from .kernels.layers import fill_from_nodes
@@ -136,6 +137,7 @@ class Planner:
                  config: PlannerConfig | None = None, *,
                  landmarks: Landmarks | str | None = "auto",
                  cost_bank: CostBank | str | None = "auto") -> None:
+        warm_in_background()  # numba's set-up overlaps reading the store
         self.snapshot, self.store_path, self._built_at, self._relabelled = _as_snapshot(source)
         self.model = cost_model
         self.config = config or PlannerConfig()
