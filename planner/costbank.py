@@ -7,9 +7,9 @@ as an ``(8, H*W)`` float32 ``.npy`` file beside the store (``<store>.alt/``, wit
 landmark tables).  Planners memory-map them:
 
 - a planner starts on the dry level, copy-on-write: no tile is scored before the first query,
-  and processes on one machine share the file's pages; the dry level's cell-major layouts
-  (what the bidirectional search reads) are banked too, so the first whole-grid query copies
-  nothing either;
+  and processes on one machine share the file's pages; each level's cell-major layouts
+  (what the bidirectional search reads) are banked too, so neither the first whole-grid query
+  nor the first one after a whole-map rain or its clearing copies the grid's layouts;
 - a tile whose inputs change (rain, its end, a blockage, a closure) is looked up by the digest
   of its *surface* inputs — friction and land cover on the tile and its one-cell halo — in
   every level; a hit is a copy, and only tiles that match no level (the edge of an area of
@@ -64,10 +64,10 @@ def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, dict[st
             {lv: d / f"{agent}.costs.{lv}.keys.npy" for lv in LEVELS})
 
 
-def layout_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path]:
-    """The dry level's cell-major ``(H*W, 8)`` layouts: outgoing and incoming moves."""
+def layout_paths(store_path: str | os.PathLike, agent: str, level: str) -> tuple[Path, Path]:
+    """A level's cell-major ``(H*W, 8)`` layouts: outgoing and incoming moves."""
     d = tables_dir(store_path)
-    return d / f"{agent}.costs.dry.out_cm.npy", d / f"{agent}.costs.dry.in_cm.npy"
+    return d / f"{agent}.costs.{level}.out_cm.npy", d / f"{agent}.costs.{level}.in_cm.npy"
 
 
 def surface_key(friction: np.ndarray, landcover: np.ndarray, tile: int, ty: int, tx: int
@@ -165,21 +165,18 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
         tmp = key_paths[level].with_suffix(".tmp.npy")
         np.save(tmp, keys)
         os.replace(tmp, key_paths[level])
-        if level == "dry":
-            _write_layouts(store_path, agent.name, np.load(cost_paths[level], mmap_mode="r"),
-                           shape)
+        _write_layouts(layout_paths(store_path, agent.name, level),
+                       np.load(cost_paths[level], mmap_mode="r"), shape)
     tmp = meta_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(_meta(stamp, tile)))
     os.replace(tmp, meta_path)
     return time.perf_counter() - t0
 
 
-def _write_layouts(store_path: str | os.PathLike, agent: str, costs: np.ndarray,
-                   shape: tuple[int, int]) -> None:
+def _write_layouts(paths: tuple[Path, Path], costs: np.ndarray, shape: tuple[int, int]) -> None:
     from .kernels.bidir import fill_cell_major
 
     h, w = shape
-    paths = layout_paths(store_path, agent)
     tmps = [p.with_suffix(".tmp.npy") for p in paths]
     out_cm, in_cm = (np.lib.format.open_memmap(t, mode="w+", dtype=np.float32, shape=(h * w, 8))
                      for t in tmps)
@@ -203,7 +200,7 @@ class CostBank:
         self.paths = paths
         self.shape = None
         self.hits = 0  # tiles copied from the bank
-        self.layouts: tuple[Path, ...] = ()
+        self.layouts: dict[str, tuple[Path, Path]] = {}
 
     @classmethod
     def open(cls, store_path: str | os.PathLike | None, agent: str, stamp: dict,
@@ -230,17 +227,18 @@ class CostBank:
             return None
         bank = cls(costs, keys, tile, cost_paths)
         bank.shape = shape
-        bank.layouts = tuple(p for p in layout_paths(store_path, agent) if p.is_file())
+        bank.layouts = {lv: layout_paths(store_path, agent, lv) for lv in LEVELS
+                        if all(p.is_file() for p in layout_paths(store_path, agent, lv))}
         return bank
 
-    def start_layouts(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The dry level's ``(out_cm, in_cm)`` as private copy-on-write arrays, or None when
-        the bank has none (a bank written before they were)."""
-        if len(self.layouts) != 2:
+    def start_layouts(self, level: str = "dry") -> tuple[np.ndarray, np.ndarray] | None:
+        """A level's ``(out_cm, in_cm)`` as private copy-on-write arrays, or None when the
+        bank has none for it."""
+        if level not in self.layouts:
             return None
         n = self.shape[0] * self.shape[1]
         try:
-            arrays = [np.asarray(np.load(p, mmap_mode="c")) for p in self.layouts]
+            arrays = [np.asarray(np.load(p, mmap_mode="c")) for p in self.layouts[level]]
         except (OSError, ValueError):
             return None
         if any(a.shape != (n, 8) or a.dtype != np.float32 for a in arrays):
@@ -261,18 +259,14 @@ class CostBank:
                 return lv
         return None
 
-    def lookup(self, ty: int, tx: int, key: bytes) -> np.ndarray | None:
-        """The ``(8, th, tw)`` banked costs of tile ``(ty, tx)`` for surface ``key``; None
-        when no level has it."""
-        lv = self.level_of(ty, tx, key)
-        if lv is None:
-            return None
+    def tile_costs(self, level: str, ty: int, tx: int) -> np.ndarray:
+        """The ``(8, th, tw)`` banked costs of tile ``(ty, tx)`` at ``level``."""
         h, w = self.shape
         t = self.tile
         r0, c0 = ty * t, tx * t
         self.hits += 1
-        return self.costs[lv].reshape(8, h, w)[:, r0:min(r0 + t, h), c0:min(c0 + t, w)]
+        return self.costs[level].reshape(8, h, w)[:, r0:min(r0 + t, h), c0:min(c0 + t, w)]
 
     def nbytes_on_disk(self) -> int:
-        files = (*self.paths.values(), *self.layouts)
+        files = (*self.paths.values(), *(p for pair in self.layouts.values() for p in pair))
         return sum(p.stat().st_size for p in files if p.exists())

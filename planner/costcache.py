@@ -28,7 +28,7 @@ import numpy as np
 from hophy_store.agentspec import AgentSpec
 from hophy_store.arrays import csr, csr_gather
 
-from .costbank import KEY_BYTES, CostBank, block_moves_onto, surface_key
+from .costbank import KEY_BYTES, LEVELS, CostBank, block_moves_onto, surface_key
 from .costs import CellInputs, CostModel
 from .kernels.bidir import fill_cell_major
 from .kernels.layers import mark_tiles_near
@@ -62,6 +62,7 @@ class TiledCosts:
         self.tiles_computed = 0
         self.tiles_reused = 0  # tiles brought back for a context seen before
         self.tiles_banked = 0  # tiles copied from the cost bank
+        self.layouts_banked = 0  # times the search layouts were taken from a bank level
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
         # digest of the inputs each tile's current cost values were scored from (None: none)
         self._keys: list[list[bytes | None]] = [[None] * self.ntx for _ in range(self.nty)]
@@ -73,6 +74,9 @@ class TiledCosts:
         self._out_cm: np.ndarray | None = None
         self._in_cm: np.ndarray | None = None
         self._layout_stale = np.ones((self.nty, self.ntx), dtype=bool)
+        # index into LEVELS of the bank level a tile's values are, as is (no blocked cell
+        # written in); -1 for scored, restored or overlaid tiles
+        self._source = np.full((self.nty, self.ntx), -1, dtype=np.int8)
         if self.bank is not None:
             self._start_from_bank()
 
@@ -93,6 +97,7 @@ class TiledCosts:
                     self._keys[ty][tx] = key
                     self.ready[ty, tx] = True
                     self._layout_stale[ty, tx] = layouts is None or overlaid > 0
+                    self._source[ty, tx] = 0 if overlaid == 0 else -1
                     self.tiles_banked += 1
 
     def _inputs_key(self, ty: int, tx: int) -> bytes:
@@ -129,11 +134,12 @@ class TiledCosts:
             self._remember(ty, tx, old, view)
         hit = self._stash.pop((ty, tx, key), None)
         if hit is None:
-            banked = None if self.bank is None else self.bank.lookup(ty, tx, key[:KEY_BYTES])
-            if banked is None:
+            level = None if self.bank is None else self.bank.level_of(ty, tx, key[:KEY_BYTES])
+            if level is None:
                 return key
-            view[:] = banked
-            block_moves_onto(view, self.inputs.blocked, ty * self.tile, tx * self.tile)
+            view[:] = self.bank.tile_costs(level, ty, tx)
+            overlaid = block_moves_onto(view, self.inputs.blocked, ty * self.tile, tx * self.tile)
+            self._source[ty, tx] = LEVELS.index(level) if overlaid == 0 else -1
             self._layout_stale[ty, tx] = True
             self._keys[ty][tx] = key
             self.ready[ty, tx] = True
@@ -141,6 +147,7 @@ class TiledCosts:
             return None
         self._stash_nbytes -= hit.nbytes
         view[:] = hit
+        self._source[ty, tx] = -1
         self._layout_stale[ty, tx] = True
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
@@ -165,6 +172,7 @@ class TiledCosts:
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self.inputs, self.agent, (r0, c0, r1, c1))
         self._layout_stale[ty, tx] = True
+        self._source[ty, tx] = -1
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
         self.tiles_computed += 1
@@ -210,6 +218,7 @@ class TiledCosts:
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self.inputs, self.agent, (r0, c0, r1, c1))
         self._layout_stale[ty, tx0:tx1] = True
+        self._source[ty, tx0:tx1] = -1
         for tx in range(tx0, tx1):
             if (ty, tx) in keys:
                 self._keys[ty][tx] = keys[ty, tx]
@@ -253,6 +262,8 @@ class TiledCosts:
             self._in_cm = np.empty((h * w, 8), dtype=np.float32)
             self._layout_stale[:] = True
         t = self.tile
+        if self._layout_stale.mean() > 0.25:
+            self._layouts_from_bank()
         if self._layout_stale.mean() > 0.25:  # one parallel pass beats many tile copies
             fill_cell_major(self.costs, h, w, 0, h, 0, w, self._out_cm, self._in_cm)
         else:
@@ -262,6 +273,23 @@ class TiledCosts:
                                 self._out_cm, self._in_cm)
         self._layout_stale[:] = False
         return self._out_cm, self._in_cm
+
+    def _layouts_from_bank(self) -> None:
+        """When many tiles' layouts are stale and most tiles are one bank level as is (after
+        a whole-map rain or its clearing), take that level's banked layouts (copy-on-write)
+        and leave stale only the tiles that are not that level."""
+        if self.bank is None or not self.bank.layouts:
+            return
+        counts = np.bincount(self._source[self._source >= 0].ravel(), minlength=len(LEVELS))
+        best = int(np.argmax(counts))
+        if counts[best] < 0.75 * self._source.size:
+            return
+        layouts = self.bank.start_layouts(LEVELS[best])
+        if layouts is None:
+            return
+        self._out_cm, self._in_cm = layouts
+        self._layout_stale = self._source != best
+        self.layouts_banked += 1
 
     def tiles_of(self, mask: np.ndarray) -> np.ndarray:
         h, w = self.shape
@@ -308,6 +336,7 @@ class TiledCosts:
         """Forget every score, remembered contexts included (the next use re-scores)."""
         self.ready[:] = False
         self._layout_stale[:] = True
+        self._source[:] = -1
         self._keys = [[None] * self.ntx for _ in range(self.nty)]
         self._stash.clear()
         self._stash_nbytes = 0

@@ -102,11 +102,14 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             banked.apply(cs)
             scored.apply(cs)
             computed = banked.costs.tiles_computed
+            swaps = banked.costs.layouts_banked
             banked.costs.ensure_all()
             scored.costs.ensure_all()
             assert _same(banked.costs.costs, scored.costs.costs), label
             for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
                 assert _same(a, b), label  # what the bidirectional search reads
+            if label in ("light rain", "medium rain"):
+                assert banked.costs.layouts_banked == swaps + 1, label  # the level's layouts
             if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
                 # whole-map levels and overlays come from the bank: nothing is scored
                 assert banked.costs.tiles_computed == computed, label
