@@ -43,6 +43,7 @@ import numpy as np
 import zenoh
 
 from hophy_store.bus import BusConfig, BusTimeoutError, Keys, RemoteError
+from hophy_store.endpoint import Lifecycle, Reply, WorkerQueryable, release
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
 from hophy_store.grid import DIRS
@@ -149,13 +150,21 @@ def _check_route(planner: Any, cells: Any) -> np.ndarray:
     return arr.copy()
 
 
-class RouteExecutor:
+def _refusal(exc: BaseException) -> Reply:
+    """The reply refusing a route request: ``{"ok": false, "error", "message"}``."""
+    return Reply(json.dumps({"ok": False, "error": type(exc).__name__,
+                             "message": str(exc)}).encode())
+
+
+class RouteExecutor(Lifecycle):
     """Drives one agent process along a route and replans it when a block lies ahead.
 
     Use as a context manager (opens its own Zenoh session for the progress publisher and
     registers on ``process.on_change``).  :meth:`step` is called by the owner (a test, a
     simulation loop); change sets arrive on the follower thread, so the state is locked.
     """
+
+    opens_with = "start"
 
     def __init__(self, process: AgentProcess) -> None:
         self.process = process
@@ -171,20 +180,13 @@ class RouteExecutor:
         self._stopped = False  # no path remains
         self._session: zenoh.Session | None = None
         self._publisher: zenoh.Publisher | None = None
-        self._queryable: zenoh.Queryable | None = None
+        self._queryable: WorkerQueryable | None = None
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._driver: threading.Thread | None = None
         self._halt = threading.Event()
         self._seq = 0
 
     # -- lifecycle --------------------------------------------------------------------------
-    def __enter__(self) -> "RouteExecutor":
-        self.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
     def start(self) -> None:
         """Open the progress publisher and follow the process's change sets."""
         if self._session is not None:
@@ -194,9 +196,10 @@ class RouteExecutor:
             self.key, reliability=zenoh.Reliability.RELIABLE)
         self._pool = concurrent.futures.ThreadPoolExecutor(
             max_workers=1, thread_name_prefix=f"hophy-route-{self.process.name}")
-        self._queryable = self._session.declare_queryable(
-            route_key(self.process.keys.map_name, self.process.name), self._on_route,
-            complete=True)
+        self._queryable = WorkerQueryable(
+            self._session, route_key(self.process.keys.map_name, self.process.name),
+            self._serve_route, executor=self._pool, refuse=_refusal,
+            shutdown_error=HophyError("the route executor is shutting down"))
         self.process.on_change.append(self.on_change)
         self.process.on_resync.append(self.on_resync)
 
@@ -210,19 +213,13 @@ class RouteExecutor:
             self.process.on_change.remove(self.on_change)
         if self.on_resync in self.process.on_resync:
             self.process.on_resync.remove(self.on_resync)
-        if self._queryable is not None:
-            self._queryable.undeclare()
-            self._queryable = None
+        self._queryable = release(self._queryable)
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
         with self._lock:
-            if self._publisher is not None:
-                self._publisher.undeclare()
-                self._publisher = None
-            if self._session is not None:
-                self._session.close()
-                self._session = None
+            self._publisher = release(self._publisher)
+            self._session = release(self._session)
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -344,38 +341,16 @@ class RouteExecutor:
         self._driver.start()
 
     # -- routes over the bus (Zenoh thread, then the pool) -------------------------------------
-    def _on_route(self, query: zenoh.Query) -> None:
-        pool = self._pool
-        try:
-            if pool is None:
-                raise RuntimeError("closing")
-            pool.submit(self._serve_route, query)
-        except RuntimeError:
-            self._reply(query, {"ok": False, "error": "HophyError",
-                                "message": "the route executor is shutting down"})
-
-    def _serve_route(self, query: zenoh.Query) -> None:
-        try:
-            req = parse_route_request(query.payload.to_bytes() if query.payload else b"")
-            if "cells" in req:
-                self.set_route(req["cells"], req.get("waypoints", ()))
-            elif not self.route_to((int(req["goal"][0]), int(req["goal"][1]))):
-                raise InputError(f"no path from {self.cell} to {req['goal'].tolist()}")
-            with self._lock:
-                reply = {"ok": True, "agent": self.process.name, **self._figures()}
-        except (HophyError, ValueError) as exc:
-            logger.warning("route for %s refused: %s", self.process.name, exc)
-            reply = {"ok": False, "error": type(exc).__name__, "message": str(exc)}
-        self._reply(query, reply)
-
-    def _reply(self, query: zenoh.Query, reply: dict[str, Any]) -> None:
-        try:
-            query.reply(route_key(self.process.keys.map_name, self.process.name),
-                        json.dumps(_finite(reply)).encode())
-        except zenoh.ZError as exc:
-            logger.warning("route reply not sent: %s", exc)
-        finally:
-            query.drop()
+    def _serve_route(self, request: bytes) -> bytes:
+        """A route request -> the JSON reply (pool thread; a failure becomes :func:`_refusal`)."""
+        req = parse_route_request(request)
+        if "cells" in req:
+            self.set_route(req["cells"], req.get("waypoints", ()))
+        elif not self.route_to((int(req["goal"][0]), int(req["goal"][1]))):
+            raise InputError(f"no path from {self.cell} to {req['goal'].tolist()}")
+        with self._lock:
+            reply = {"ok": True, "agent": self.process.name, **self._figures()}
+        return json.dumps(_finite(reply)).encode()
 
     # -- change sets (follower thread) ----------------------------------------------------------
     def on_change(self, cs: ChangeSet) -> None:

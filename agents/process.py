@@ -36,8 +36,10 @@ from typing import Any, Callable
 
 import zenoh
 
-from hophy_store.bus import (BusClient, BusConfig, BusFollower, BusTimeoutError, FrameError,
-                             FrameKind, Keys, decode_frame, encode_frame, validate_name)
+from hophy_store.bus import (BusClient, BusConfig, BusFollower, BusTimeoutError, Frame,
+                             FrameError, FrameKind, Keys, declare_framed_queryable, decode_frame,
+                             encode_frame, validate_name)
+from hophy_store.endpoint import Lifecycle, WorkerQueryable, release
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
 from hophy_store.service import info_key
@@ -125,14 +127,9 @@ def parse_query_request(data: bytes) -> QueryRequest:
                         with_path)
 
 
-def _error_reply(exc: BaseException) -> bytes:
-    body = json.dumps({"error": type(exc).__name__, "message": str(exc)}).encode()
-    return encode_frame(FrameKind.ERROR, 0, body)
-
-
 # -- the agent process -----------------------------------------------------------------------------
 
-class AgentProcess:
+class AgentProcess(Lifecycle):
     """A planner for ``agent_name`` on ``map_name`` that follows the store service.
 
     ``name`` (default ``agent_name``) names the process on the bus, so two processes can
@@ -146,6 +143,8 @@ class AgentProcess:
     arrives meanwhile is applied right after the query (never under it); a new snapshot's
     planner is built beside the old one, which keeps answering until the swap.
     """
+
+    opens_with = "start"
 
     def __init__(self, bus_config: BusConfig, map_name: str, agent_name: str, *,
                  tables: str | os.PathLike | None = None, cost_model: Any = None,
@@ -181,19 +180,12 @@ class AgentProcess:
                                      drop_filter=drop_filter, start_timeout_s=start_timeout_s,
                                      request_timeout_s=request_timeout_s)
         self._session: zenoh.Session | None = None
-        self._queryable: zenoh.Queryable | None = None
+        self._queryable: WorkerQueryable | None = None
         self._publisher: zenoh.Publisher | None = None
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._status_thread: threading.Thread | None = None
 
     # -- lifecycle ------------------------------------------------------------------------------
-    def __enter__(self) -> "AgentProcess":
-        self.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
     def start(self) -> None:
         """Open the endpoint session, load the first snapshot, serve queries and status."""
         if self._session is not None:
@@ -210,8 +202,11 @@ class AgentProcess:
             self._follower.start()
             self._executor = concurrent.futures.ThreadPoolExecutor(
                 max_workers=1, thread_name_prefix=f"hophy-agent-{self.name}")
-            self._queryable = self._session.declare_queryable(
-                self.keys.agent_query(self.name), self._on_query, complete=True)
+            self._queryable = declare_framed_queryable(
+                self._session, self.keys.agent_query(self.name), FrameKind.AGENT_QUERY_REQUEST,
+                self._serve_query, executor=self._executor, closing=self._stop,
+                shutdown_error=InputError("the agent process is shutting down"),
+                max_request_bytes=MAX_QUERY_REQUEST_BYTES)
             self._status_thread = threading.Thread(target=self._status_loop, daemon=True,
                                                    name=f"hophy-status-{self.name}")
             self._status_thread.start()
@@ -228,9 +223,7 @@ class AgentProcess:
         if self._status_thread is not None:
             self._status_thread.join()
             self._status_thread = None
-        if self._queryable is not None:
-            self._queryable.undeclare()
-            self._queryable = None
+        self._queryable = release(self._queryable)
         if self._executor is not None:
             self._executor.shutdown(wait=True)
             self._executor = None
@@ -238,12 +231,8 @@ class AgentProcess:
         if self.planner is not None:
             self.planner.close()
         with self._status_lock:
-            if self._publisher is not None:
-                self._publisher.undeclare()
-                self._publisher = None
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+            self._publisher = release(self._publisher)
+        self._session = release(self._session)
 
     def run_forever(self, *, ready: Callable[[], None] | None = None) -> None:
         """Serve until SIGINT/SIGTERM (main thread) or :meth:`stop`; then close cleanly."""
@@ -400,39 +389,10 @@ class AgentProcess:
         return None
 
     # -- queries ------------------------------------------------------------------------------
-    def _on_query(self, query: zenoh.Query) -> None:
-        # Zenoh thread: hand over at once
-        executor = self._executor
-        try:
-            if executor is None or self._stop.is_set():
-                raise RuntimeError("closing")
-            executor.submit(self._serve_query, query)
-        except RuntimeError:
-            self._reply(query, None, InputError("the agent process is shutting down"))
-
-    def _serve_query(self, query: zenoh.Query) -> None:
-        try:
-            raw = query.payload.to_bytes() if query.payload is not None else b""
-            frame = decode_frame(raw, expect=FrameKind.AGENT_QUERY_REQUEST,
-                                 max_payload_bytes=MAX_QUERY_REQUEST_BYTES)
-            reply = self.answer(parse_query_request(frame.payload))
-            self._reply(query, encode_frame(FrameKind.AGENT_QUERY_REPLY, frame.seq,
-                                            json.dumps(reply).encode()), None)
-        except Exception as exc:  # noqa: BLE001 - every failure becomes an error reply
-            logger.warning("query to %s refused: %s", self.name, exc)
-            self._reply(query, None, exc)
-
-    def _reply(self, query: zenoh.Query, ok: bytes | None, err: BaseException | None) -> None:
-        key = self.keys.agent_query(self.name)
-        try:
-            if ok is not None:
-                query.reply(key, ok)
-            else:
-                query.reply_err(_error_reply(err or RuntimeError("unknown")))
-        except zenoh.ZError as exc:
-            logger.warning("reply on %s not sent: %s", key, exc)
-        finally:
-            query.drop()
+    def _serve_query(self, request: Frame) -> bytes:
+        """A path query frame -> its reply frame (executor thread; errors become ERROR replies)."""
+        reply = self.answer(parse_query_request(request.payload))
+        return encode_frame(FrameKind.AGENT_QUERY_REPLY, request.seq, json.dumps(reply).encode())
 
     def answer(self, req: QueryRequest) -> dict[str, Any]:
         """Plan ``req`` on the current state (after waiting for ``req.min_seq``)."""
@@ -494,7 +454,7 @@ class AgentClient:
         return json.loads(frame.payload)
 
 
-class StatusWatcher:
+class StatusWatcher(Lifecycle):
     """Keep the latest status of every agent of a map; wait for one to reach a seq."""
 
     def __init__(self, bus_config: BusConfig, map_name: str) -> None:
@@ -507,25 +467,18 @@ class StatusWatcher:
         self._session: zenoh.Session | None = None
         self._sub: zenoh.Subscriber | None = None
 
-    def __enter__(self) -> "StatusWatcher":
+    def open(self) -> None:
+        """Open the session and subscribe to every agent's status (done by ``with``)."""
         self._session = self.bus_config.open_session()
         try:
             self._sub = self._session.declare_subscriber(self.keys.all_agent_status, self._on)
         except BaseException:
             self.close()
             raise
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
 
     def close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._sub = None
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+        self._sub = release(self._sub)
+        self._session = release(self._session)
 
     def _on(self, sample: zenoh.Sample) -> None:
         t = time.perf_counter()

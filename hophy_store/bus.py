@@ -33,6 +33,7 @@ from typing import Callable, NamedTuple
 import zenoh
 
 from .bus_config import BusConfig, BusError, BusTimeoutError, free_tcp_endpoint
+from .endpoint import Lifecycle, Reply, WorkerQueryable, release
 from .errors import HophyError, InputError
 
 __all__ = [
@@ -51,8 +52,10 @@ __all__ = [
     "Keys",
     "RemoteError",
     "decode_batch",
+    "declare_framed_queryable",
     "decode_frame",
     "encode_batch",
+    "error_reply",
     "encode_frame",
     "free_tcp_endpoint",
     "validate_name",
@@ -97,6 +100,15 @@ def validate_name(what: str, name: str) -> str:
     return name
 
 
+def _under_root(leaf: str, doc: str) -> property:
+    """A :class:`Keys` property: the key ``<root>/<leaf>``."""
+
+    def key(self: Keys) -> str:
+        return f"{self.root}/{leaf}"
+
+    return property(key, doc=doc)
+
+
 @dataclass(frozen=True)
 class Keys:
     """The Zenoh key expressions of one map, all under ``hophy/<map>/``."""
@@ -113,30 +125,11 @@ class Keys:
         """``hophy/<map>``."""
         return f"{self.prefix}/{self.map_name}"
 
-    @property
-    def changes(self) -> str:
-        """Published change sets and heartbeats."""
-        return f"{self.root}/changes"
-
-    @property
-    def changelog(self) -> str:
-        """Queryable: change sets after a sequence number."""
-        return f"{self.root}/changelog"
-
-    @property
-    def snapshot(self) -> str:
-        """Queryable: the full state at one sequence number."""
-        return f"{self.root}/snapshot"
-
-    @property
-    def update(self) -> str:
-        """Queryable: typed update requests."""
-        return f"{self.root}/update"
-
-    @property
-    def sql(self) -> str:
-        """Queryable: read-only SQL requests."""
-        return f"{self.root}/sql"
+    changes = _under_root("changes", "Published change sets and heartbeats.")
+    changelog = _under_root("changelog", "Queryable: change sets after a sequence number.")
+    snapshot = _under_root("snapshot", "Queryable: the full state at one sequence number.")
+    update = _under_root("update", "Queryable: typed update requests.")
+    sql = _under_root("sql", "Queryable: read-only SQL requests.")
 
     @property
     def all_agent_status(self) -> str:
@@ -188,6 +181,7 @@ DEFAULT_MAX_PAYLOAD_BYTES = 512 * 1024 * 1024
 #: Default ceiling on a request's payload arriving at a server.
 DEFAULT_MAX_REQUEST_BYTES = 16 * 1024 * 1024
 _KINDS = frozenset(int(k) for k in FrameKind)
+_SHUTTING_DOWN = "the HOPHY service is shutting down"
 
 
 class Frame(NamedTuple):
@@ -299,9 +293,33 @@ def decode_batch(data: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BY
     return entries
 
 
-def _error_frame(exc: BaseException) -> bytes:
+def error_reply(exc: BaseException) -> Reply:
+    """The error reply telling a requester why its request failed (an ERROR frame)."""
     body = json.dumps({"error": type(exc).__name__, "message": str(exc)}).encode()
-    return encode_frame(FrameKind.ERROR, 0, body)
+    return Reply(encode_frame(FrameKind.ERROR, 0, body), error=True)
+
+
+def declare_framed_queryable(
+    session: zenoh.Session,
+    key: str,
+    request_kind: FrameKind,
+    answer: Callable[[Frame], bytes],
+    *,
+    executor: concurrent.futures.Executor,
+    shutdown_error: BaseException,
+    closing: threading.Event | None = None,
+    max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
+) -> WorkerQueryable:
+    """Serve framed requests on ``key``: each request frame (of ``request_kind``, at most
+    ``max_request_bytes``) goes to ``answer`` on ``executor``, which returns the encoded reply
+    frame.  Malformed requests, failures and queries while shutting down get an
+    :func:`error_reply` (see :class:`~hophy_store.endpoint.WorkerQueryable`)."""
+
+    def on_request(raw: bytes) -> bytes:
+        return answer(decode_frame(raw, expect=request_kind, max_payload_bytes=max_request_bytes))
+
+    return WorkerQueryable(session, key, on_request, executor=executor, refuse=error_reply,
+                           shutdown_error=shutdown_error, closing=closing)
 
 
 # --------------------------------------------------------------------------------------------
@@ -422,7 +440,7 @@ SnapshotHandler = Callable[[], tuple[int, bytes]]
 BytesHandler = Callable[[bytes], bytes]
 
 
-class BusServer:
+class BusServer(Lifecycle):
     """The store side of the bus: publishes change sets and answers queries.
 
     Handlers run one at a time on the server's single worker thread (DuckDB connections are
@@ -462,20 +480,13 @@ class BusServer:
         self._publish_lock = threading.Lock()
         self._session: zenoh.Session | None = None
         self._publisher: zenoh.Publisher | None = None
-        self._queryables: list[zenoh.Queryable] = []
+        self._queryables: list[WorkerQueryable] = []
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._worker_ident: int | None = None
         self._closing = threading.Event()
         self._heartbeat: threading.Thread | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
-
-    def __enter__(self) -> BusServer:
-        self.open()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
 
     def open(self) -> None:
         """Open the session, declare the publisher and queryables, start the worker."""
@@ -516,12 +527,8 @@ class BusServer:
             self._executor.shutdown(wait=True)
             self._executor = None
         with self._publish_lock:
-            if self._publisher is not None:
-                self._publisher.undeclare()
-                self._publisher = None
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+            self._publisher = release(self._publisher)
+        self._session = release(self._session)
 
     # -- publishing --------------------------------------------------------------------------
 
@@ -588,48 +595,18 @@ class BusServer:
         ``answer`` returns the encoded reply frame; if it raises, the requester gets an error
         reply.  Used for the store endpoints, available for others (an agent's query key).
         """
-        if self._session is None:
+        if self._session is None or self._executor is None:
             raise BusError("add_queryable on a closed BusServer: open it first")
 
-        def on_query(query: zenoh.Query) -> None:
-            # Runs on a Zenoh thread: hand over at once, never block the runtime here.
-            executor = self._executor
-            if executor is None or self._closing.is_set():
-                self._reply_error(key, query, BusError("the HOPHY service is shutting down"))
-                return
-            try:
-                executor.submit(self._serve, key, request_kind, answer, query)
-            except RuntimeError:  # executor shut down between the check and the submit
-                self._reply_error(key, query, BusError("the HOPHY service is shutting down"))
-
-        self._queryables.append(self._session.declare_queryable(key, on_query, complete=True))
-
-    def _serve(self, key: str, request_kind: FrameKind, answer: Callable[[Frame], bytes], query: zenoh.Query) -> None:
-        try:
+        def answer_unless_closing(request: Frame) -> bytes:
             if self._closing.is_set():
-                raise BusError("the HOPHY service is shutting down")
-            raw = query.payload.to_bytes() if query.payload is not None else b""
-            request = decode_frame(raw, expect=request_kind, max_payload_bytes=self._max_request_bytes)
-            reply = answer(request)
-        except Exception as exc:  # noqa: BLE001 - every failure becomes an error reply
-            logger.warning("request on %s refused: %s: %s", key, type(exc).__name__, exc)
-            self._reply_error(key, query, exc)
-            return
-        try:
-            query.reply(key, reply)
-        except zenoh.ZError as exc:
-            logger.warning("reply on %s not sent: %s", key, exc)
-        finally:
-            query.drop()
+                raise BusError(_SHUTTING_DOWN)
+            return answer(request)
 
-    @staticmethod
-    def _reply_error(key: str, query: zenoh.Query, exc: BaseException) -> None:
-        try:
-            query.reply_err(_error_frame(exc))
-        except zenoh.ZError as err:
-            logger.warning("error reply on %s not sent: %s", key, err)
-        finally:
-            query.drop()
+        self._queryables.append(declare_framed_queryable(
+            self._session, key, request_kind, answer_unless_closing, executor=self._executor,
+            shutdown_error=BusError(_SHUTTING_DOWN), closing=self._closing,
+            max_request_bytes=self._max_request_bytes))
 
     def _answer_changelog(self, request: Frame) -> bytes:
         since = request.seq
@@ -663,7 +640,7 @@ class BusServer:
 # --------------------------------------------------------------------------------------------
 
 
-class BusClient:
+class BusClient(Lifecycle):
     """One-shot requests to a running store service (``hophy update/sql --connect``)."""
 
     def __init__(
@@ -682,13 +659,6 @@ class BusClient:
         self._requester: _Requester | None = None
         self._request_id = 0
 
-    def __enter__(self) -> BusClient:
-        self.open()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
     def open(self) -> None:
         """Open the session (done by ``with``)."""
         if self._session is None:
@@ -697,12 +667,8 @@ class BusClient:
 
     def close(self) -> None:
         """Undeclare queriers and close the session.  Idempotent."""
-        if self._requester is not None:
-            self._requester.close()
-            self._requester = None
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+        self._requester = release(self._requester)
+        self._session = release(self._session)
 
     def request(
         self,
@@ -794,7 +760,7 @@ class _FollowState:
     backoff_until_s: float = 0.0
 
 
-class BusFollower:
+class BusFollower(Lifecycle):
     """Follow a map's change sets in strict sequence order.
 
     Protocol: subscribe first, then fetch a snapshot and call ``reset(seq, payload)``; change
@@ -809,6 +775,7 @@ class BusFollower:
     """
 
     _IDLE_S = 0.1
+    opens_with = "start"
 
     def __init__(
         self,
@@ -845,13 +812,6 @@ class BusFollower:
 
     # -- lifecycle ---------------------------------------------------------------------------
 
-    def __enter__(self) -> BusFollower:
-        self.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
     def start(self) -> None:
         """Subscribe, load the first snapshot, and start following.
 
@@ -876,19 +836,13 @@ class BusFollower:
 
     def close(self) -> None:
         """Stop following, undeclare the subscriber, close the session.  Idempotent."""
-        if self._subscriber is not None:
-            self._subscriber.undeclare()
-            self._subscriber = None
+        self._subscriber = release(self._subscriber)
         if self._thread is not None:
             self._inbox.put(_STOP)
             self._thread.join(timeout=self._request_timeout_s + 5.0)
             self._thread = None
-        if self._requester is not None:
-            self._requester.close()
-            self._requester = None
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+        self._requester = release(self._requester)
+        self._session = release(self._session)
 
     # -- public state ------------------------------------------------------------------------
 
@@ -1086,7 +1040,7 @@ class BusFollower:
 # --------------------------------------------------------------------------------------------
 
 
-class BusRouter:
+class BusRouter(Lifecycle):
     """A router-mode Zenoh session: relays between clients connected to it and other routers.
 
     Across machines run one per site (``listen`` for local processes, ``connect`` to the other
@@ -1097,13 +1051,6 @@ class BusRouter:
         self.config = replace(config, mode="router")
         self._session: zenoh.Session | None = None
 
-    def __enter__(self) -> BusRouter:
-        self.open()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
     def open(self) -> None:
         """Open the router session."""
         if self._session is None:
@@ -1111,6 +1058,4 @@ class BusRouter:
 
     def close(self) -> None:
         """Close the router session.  Idempotent."""
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+        self._session = release(self._session)

@@ -14,17 +14,14 @@ same state.  ``apply_to_state`` is the pure function a planner uses to mirror th
 
 from __future__ import annotations
 
-import io
-import json
-import struct
 from operator import itemgetter
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.ipc as ipc
 
+from .container import ContainerFormat, decode_container, encode_container
 from .errors import InputError
 from .runs import cell_runs, expand_runs, nan_equal
 from .snapshot import NodeState
@@ -37,8 +34,12 @@ EDGE_ATTRIBUTES: tuple[str, ...] = ("feasible",)
 CELL_ATTRIBUTES: tuple[str, ...] = ("blocked", "landcover", "label")
 AGENT_PREFIX = "agent:"
 
-_MAGIC = b"HOPHYCHG"
-_VERSION = 2  # 2: cell rows as runs
+#: The change-set payload: node rows, edge rows, cell rows as runs (version 2: cell runs).
+CHANGE_SET_FORMAT = ContainerFormat(magic=b"HOPHYCHG", version=2, what="change set", named=False,
+                                    version_words="change set encoding version",
+                                    upgrade="upgrade hophy on both ends",
+                                    magic_words="bad magic bytes", tables_words="change rows",
+                                    sort_keys=True)
 
 
 def distinct_count(ids: np.ndarray) -> int:
@@ -465,53 +466,22 @@ class ChangeSet:
         meta = {"seq": self.seq, "operator": self.operator, "kind": self.kind,
                 "params": self.params, "applied_at": self.applied_at,
                 "elapsed_ms": self.elapsed_ms}
-        mj = json.dumps(meta, sort_keys=True).encode()
-        out = io.BytesIO()
-        out.write(_MAGIC + struct.pack("<II", _VERSION, len(mj)) + mj)
-        for tab in (self.nodes.to_arrow(), self.edges.to_arrow(), self.cells.to_runs()):
-            sink = pa.BufferOutputStream()
-            with ipc.new_stream(sink, tab.schema) as w:
-                w.write_table(tab)
-            buf = sink.getvalue()
-            out.write(struct.pack("<Q", buf.size))
-            out.write(buf)
-        return out.getvalue()
+        tables = (self.nodes.to_arrow(), self.edges.to_arrow(), self.cells.to_runs())
+        return encode_container(CHANGE_SET_FORMAT, meta, tables)
 
     @classmethod
     def from_bytes(cls, data: bytes) -> "ChangeSet":
         """Decode :meth:`to_bytes` output; raises ``InputError`` when the bytes are malformed."""
+        meta, tabs = decode_container(CHANGE_SET_FORMAT, data, count=3)
         try:
-            mv = memoryview(data)
-            if bytes(mv[:8]) != _MAGIC:
-                raise InputError("not a HOPHY change set (bad magic bytes)")
-            version, mlen = struct.unpack_from("<II", mv, 8)
-            if version != _VERSION:
-                raise InputError(f"change set encoding version {version} is not {_VERSION}; "
-                                 "upgrade hophy on both ends")
-            pos = 16
-            if pos + mlen > len(mv):
-                raise InputError("change set is truncated (metadata)")
-            meta = json.loads(bytes(mv[pos:pos + mlen]))
-            pos += mlen
-            tables = []
-            for id_cols in (NODE_IDS, EDGE_IDS, None):
-                (blen,) = struct.unpack_from("<Q", mv, pos)
-                pos += 8
-                if pos + blen > len(mv):
-                    raise InputError("change set is truncated (change rows)")
-                tab = ipc.open_stream(pa.py_buffer(mv[pos:pos + blen])).read_all()
-                tables.append(ChangeTable.from_runs(tab) if id_cols is None
-                              else ChangeTable.from_arrow(tab, id_cols))
-                pos += blen
-            if pos != len(mv):
-                raise InputError(f"change set has {len(mv) - pos} trailing bytes")
+            tables = [ChangeTable.from_arrow(tabs[0], NODE_IDS),
+                      ChangeTable.from_arrow(tabs[1], EDGE_IDS), ChangeTable.from_runs(tabs[2])]
             return cls(int(meta["seq"]), str(meta["operator"]), str(meta["kind"]),
                        dict(meta["params"]), str(meta["applied_at"]), *tables,
                        elapsed_ms=float(meta["elapsed_ms"]))
         except InputError:
             raise
-        except (struct.error, ValueError, KeyError, TypeError, pa.ArrowException,
-                UnicodeDecodeError) as exc:
+        except (ValueError, KeyError, TypeError, pa.ArrowException) as exc:
             raise InputError(f"malformed change set: {exc}") from None
 
     # -- mirroring -------------------------------------------------------------------------------

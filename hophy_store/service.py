@@ -33,6 +33,7 @@ from typing import Any, Callable, Sequence
 from .bus import BusClient, BusServer, Frame, FrameKind, Keys, encode_frame, validate_name
 from .bus_config import BusConfig
 from .changes import ChangeSet
+from .endpoint import Lifecycle
 from .errors import InputError, StoreError
 from .snapshot import from_store
 from .store import Store, open_store
@@ -249,7 +250,7 @@ class _ServeLock:
 
 # -- the service -----------------------------------------------------------------------------------
 
-class StoreService:
+class StoreService(Lifecycle):
     """Serve one store file over the bus (see the module docstring).  Use as a context manager.
 
     ``map_name`` overrides the key prefix (default: the store's map name).  ``sql_max_rows``
@@ -284,13 +285,6 @@ class StoreService:
         if self._map_name is None:
             raise StoreError("StoreService is not open")
         return self._map_name
-
-    def __enter__(self) -> "StoreService":
-        self.open()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
 
     def open(self) -> None:
         """Lock, open the store for writing, start serving."""

@@ -7,17 +7,14 @@ table, framed in a small container so the bytes can be memory-mapped or sent as 
 
 from __future__ import annotations
 
-import io
-import json
-import struct
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.ipc as ipc
 
 from .agentspec import AgentSpec
+from .container import ContainerFormat, decode_container, encode_container
 from .errors import InputError
 from .grid import Grid
 from .hierarchy import BuildParams, Hierarchy
@@ -26,8 +23,9 @@ from .terrain import Terrain
 if TYPE_CHECKING:
     from .store import Store
 
-_MAGIC = b"HOPHYSNP"
-_VERSION = 1
+#: The snapshot payload: named tables (cells, nodes, edges, coarse, cedges, blocked).
+SNAPSHOT_FORMAT = ContainerFormat(magic=b"HOPHYSNP", version=1, what="snapshot", named=True,
+                                  version_words="snapshot version")
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,41 +115,13 @@ class Snapshot:
                                 "b": h.coarse_edge_boundary}),
             "blocked": pa.table({"cell": self.blocked_cell_ids.astype(np.int64)}),
         }
-        out = io.BytesIO()
-        mj = json.dumps(meta).encode()
-        out.write(_MAGIC + struct.pack("<II", _VERSION, len(mj)) + mj)
-        for name, tab in tables.items():
-            sink = pa.BufferOutputStream()
-            with ipc.new_stream(sink, tab.schema) as w:
-                w.write_table(tab)
-            buf = sink.getvalue().to_pybytes()
-            nb = name.encode()
-            out.write(struct.pack("<IQ", len(nb), len(buf)) + nb + buf)
-        return out.getvalue()
+        return encode_container(SNAPSHOT_FORMAT, meta, tables)
 
     @classmethod
     def from_bytes(cls, data: bytes) -> "Snapshot":
         """Decode bytes written by :meth:`to_bytes`; raises ``InputError`` when malformed."""
-        mv = memoryview(data)
-        try:
-            if bytes(mv[:8]) != _MAGIC:
-                raise InputError("not a HOPHY snapshot (bad magic)")
-            version, mlen = struct.unpack_from("<II", mv, 8)
-            if version != _VERSION:
-                raise InputError(f"snapshot version {version} is not {_VERSION}; upgrade hophy")
-            pos = 16
-            meta = json.loads(bytes(mv[pos:pos + mlen]))
-            pos += mlen
-            tabs: dict[str, pa.Table] = {}
-            while pos < len(mv):
-                nlen, blen = struct.unpack_from("<IQ", mv, pos)
-                pos += 12
-                name = bytes(mv[pos:pos + nlen]).decode()
-                pos += nlen
-                tabs[name] = ipc.open_stream(pa.py_buffer(mv[pos:pos + blen])).read_all()
-                pos += blen
-        except (struct.error, ValueError, pa.ArrowInvalid, UnicodeDecodeError) as exc:
-            raise InputError(f"malformed snapshot: {exc}") from None
+        meta, tabs = decode_container(SNAPSHOT_FORMAT, data)
+        assert isinstance(tabs, dict)
         return _assemble(meta, tabs)
 
 

@@ -1,0 +1,123 @@
+"""Plumbing shared by every process on the bus: lifecycle, releasing, queryables on a worker.
+
+- :class:`Lifecycle` — ``with x:`` opens ``x`` and closes it on the way out.
+- :func:`release` — undeclare a Zenoh entity or close a session, if there is one.
+- :class:`Reply` / :func:`send_reply` — answer a query exactly once, then drop it.
+- :class:`WorkerQueryable` — a queryable whose queries are answered off the Zenoh thread on a
+  caller's executor, with a refusal for every failure and while shutting down.
+
+Nothing here knows the HOPHY framing: payloads are bytes (``hophy_store.bus`` adds frames).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import threading
+from typing import Any, Callable, NamedTuple, TypeVar
+
+import zenoh
+
+__all__ = ["Lifecycle", "Reply", "WorkerQueryable", "release", "send_reply"]
+
+logger = logging.getLogger(__name__)
+
+_L = TypeVar("_L", bound="Lifecycle")
+
+
+class Lifecycle:
+    """Context-manager plumbing: ``__enter__`` calls the method named by :attr:`opens_with`
+    (``open`` unless a subclass says ``start``) and returns ``self``; ``__exit__`` calls
+    ``close``.  Subclasses define both methods."""
+
+    #: the name of the method ``with`` calls on entry
+    opens_with = "open"
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self: _L) -> _L:
+        getattr(self, self.opens_with)()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+def release(entity: Any) -> None:
+    """Undeclare ``entity`` (a publisher, subscriber, queryable, querier) or close it (a
+    session) unless it is None; returns None, so
+    ``self._publisher = release(self._publisher)`` forgets it too."""
+    if entity is None:
+        return None
+    if isinstance(entity, zenoh.Session) or not hasattr(entity, "undeclare"):
+        entity.close()
+    else:
+        entity.undeclare()
+    return None
+
+
+class Reply(NamedTuple):
+    """What is sent back to one query: ``payload`` as an ok reply, or an error reply."""
+
+    payload: bytes
+    error: bool = False
+
+
+def send_reply(query: zenoh.Query, key: str, reply: Reply) -> None:
+    """Send ``reply`` to ``query`` and drop the query; a reply the session can no longer send
+    (closing) is logged, not raised."""
+    try:
+        if reply.error:
+            query.reply_err(reply.payload)
+        else:
+            query.reply(key, reply.payload)
+    except zenoh.ZError as exc:
+        logger.warning("%s on %s not sent: %s", "error reply" if reply.error else "reply", key, exc)
+    finally:
+        query.drop()
+
+
+class WorkerQueryable:
+    """A queryable on ``key`` whose queries run ``answer(payload) -> bytes`` on ``executor``.
+
+    The Zenoh thread only hands each query over.  A query that arrives while ``closing`` is
+    set, or after the executor shut down, gets ``refuse(shutdown_error)``; an ``answer`` that
+    raises is logged and gets ``refuse(exc)``.  Every query is answered exactly once.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, answer: Callable[[bytes], bytes], *,
+                 executor: concurrent.futures.Executor,
+                 refuse: Callable[[BaseException], Reply], shutdown_error: BaseException,
+                 closing: threading.Event | None = None) -> None:
+        self.key = key
+        self._answer = answer
+        self._executor = executor
+        self._refuse = refuse
+        self._shutdown_error = shutdown_error
+        self._closing = closing
+        self._queryable: zenoh.Queryable | None = session.declare_queryable(
+            key, self._on_query, complete=True)
+
+    def undeclare(self) -> None:
+        """Stop receiving queries.  Idempotent."""
+        self._queryable = release(self._queryable)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        # Runs on a Zenoh thread: hand over at once, never block the runtime here.
+        if self._closing is not None and self._closing.is_set():
+            send_reply(query, self.key, self._refuse(self._shutdown_error))
+            return
+        try:
+            self._executor.submit(self._serve, query)
+        except RuntimeError:  # the executor shut down
+            send_reply(query, self.key, self._refuse(self._shutdown_error))
+
+    def _serve(self, query: zenoh.Query) -> None:
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            reply = Reply(self._answer(raw))
+        except Exception as exc:  # noqa: BLE001 - every failure becomes a refusal
+            logger.warning("request on %s refused: %s: %s", self.key, type(exc).__name__, exc)
+            reply = self._refuse(exc)
+        send_reply(query, self.key, reply)
