@@ -28,7 +28,6 @@ import json
 import logging
 import math
 import os
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -39,7 +38,7 @@ import zenoh
 from hophy_store.bus import (BusClient, BusConfig, BusFollower, BusTimeoutError, Frame,
                              FrameError, FrameKind, Keys, declare_framed_queryable, decode_frame,
                              encode_frame, validate_name)
-from hophy_store.endpoint import Lifecycle, WorkerQueryable, release
+from hophy_store.endpoint import Lifecycle, WorkerQueryable, release, run_until_stopped
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
 from hophy_store.service import info_key
@@ -237,20 +236,14 @@ class AgentProcess(Lifecycle):
     def run_forever(self, *, ready: Callable[[], None] | None = None) -> None:
         """Serve until SIGINT/SIGTERM (main thread) or :meth:`stop`; then close cleanly."""
         self.start()
-        previous: dict[int, Any] = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, lambda *_a: self._stop.set())
         try:
-            if ready is not None:
-                ready()
-            while not self._stop.wait(0.2):
-                if self._follower.error is not None:
-                    raise self._follower.error
+            run_until_stopped(self._stop, ready=ready, check=self._raise_follower_error)
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
             self.close()
+
+    def _raise_follower_error(self) -> None:
+        if self._follower.error is not None:
+            raise self._follower.error
 
     def stop(self) -> None:
         """Make :meth:`run_forever` return."""

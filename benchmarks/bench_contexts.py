@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import selectors
 import subprocess
 import sys
 import time
@@ -37,6 +36,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from harness import area_lonlat, read_json_line, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The issue's goals, quoted beside the figures (ms unless named otherwise).
@@ -79,29 +80,15 @@ def ensure_store(map_name: str, store_dir: Path, landmarks: int) -> Path:
     return path
 
 
-def _area(grid: Any, box: tuple[float, float, float, float]) -> dict:
-    """A lon/lat polygon over the fraction box (x0, y0, x1, y1) of the map's extent."""
-    from rasterio.warp import transform
-
-    gx0, gy0, gx1, gy1 = grid.bounds()
-    fx0, fy0, fx1, fy1 = box
-    xs = [gx0 + fx0 * (gx1 - gx0), gx0 + fx1 * (gx1 - gx0)]
-    ys = [gy0 + fy0 * (gy1 - gy0), gy0 + fy1 * (gy1 - gy0)]
-    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
-                         [ys[0], ys[0], ys[1], ys[1]])
-    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
-    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
-
-
 def context_script(grid: Any) -> list[tuple[str, dict]]:
     """(name, update request) in the order they are applied."""
-    wall = _area(grid, (0.2, 0.49, 0.8, 0.51))  # a band across the middle, open at both ends
+    wall = area_lonlat(grid, (0.2, 0.49, 0.8, 0.51))  # a band across the middle, open at both ends
     return [("light rain", {"op": "rain", "level": "light"}),
             ("clear (light)", {"op": "clear", "what": "rain"}),
             ("medium rain", {"op": "rain", "level": "medium"}),
             ("clear (medium)", {"op": "clear", "what": "rain"}),
             ("medium rain, west half", {"op": "rain", "level": "medium",
-                                        "area": _area(grid, (0.0, 0.0, 0.5, 1.0))}),
+                                        "area": area_lonlat(grid, (0.0, 0.0, 0.5, 1.0))}),
             ("clear (west half)", {"op": "clear", "what": "rain"}),
             ("blockage wall", {"op": "block", "area": wall}),
             ("clear (blockage)", {"op": "clear", "what": "block"})]
@@ -245,7 +232,7 @@ def child_agent(store: str, agent: str, start: list[int], goal: list[int]) -> di
                              "--map", svc.map_name, "--agent", agent, "--json"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
-        ready = _read_json_line(proc, 120)
+        ready = read_json_line(proc, 120)
         ready_s = time.perf_counter() - t0
         with AgentClient(BusConfig(mode="client", connect=(ep,)), svc.map_name,
                          timeout_s=120) as c:
@@ -257,31 +244,10 @@ def child_agent(store: str, agent: str, start: list[int], goal: list[int]) -> di
             c.query(agent, tuple(start), tuple(goal), with_path=False)
             second_ms = 1000 * (time.perf_counter() - t)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)
         svc.close()
     return {"ready_s": ready_s, "first_answer_s": first_s, "second_query_ms": second_ms,
             "status": r["path"]["status"], "seq": ready.get("seq")}
-
-
-def _read_json_line(proc: subprocess.Popen, timeout_s: float) -> dict:
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < deadline:
-            if sel.select(timeout=0.2):
-                line = proc.stdout.readline()
-                if line:
-                    return json.loads(line)
-            if proc.poll() is not None:
-                raise RuntimeError(f"process exited with {proc.returncode}")
-    finally:
-        sel.close()
-    raise RuntimeError(f"no line within {timeout_s} s")
 
 
 def _spawn_child(kind: str, payload: dict) -> dict:

@@ -36,7 +36,6 @@ import argparse
 import json
 import os
 import platform
-import selectors
 import statistics
 import subprocess
 import sys
@@ -44,21 +43,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from harness import area_lonlat, read_json_line, stop_process
+
 ROOT = Path(__file__).resolve().parents[1]
 GOALS = {"store_ms_light_rain_gardiner": 15.0, "visible_ms_light_rain_gardiner": 25.0}
 AGENTS = (("jackal", "bench-jackal"), ("warthog", "bench-warthog"))
-
-
-def _area(grid, f0: float, f1: float) -> dict:
-    from rasterio.warp import transform
-
-    x0, y0, x1, y1 = grid.bounds()
-    xs = [x0 + f0 * (x1 - x0), x0 + f1 * (x1 - x0)]
-    ys = [y0 + f0 * (y1 - y0), y0 + f1 * (y1 - y0)]
-    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
-                         [ys[0], ys[0], ys[1], ys[1]])
-    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
-    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
 
 
 SCENARIOS = ("light rain", "medium rain", "light rain (area)", "light rain (small)", "blockage")
@@ -66,13 +55,13 @@ SCENARIOS = ("light rain", "medium rain", "light rain (area)", "light rain (smal
 
 def scenarios(grid) -> dict[str, tuple[dict, dict]]:
     """name -> (update request, the request that undoes it)."""
-    centre = _area(grid, 0.4, 0.6)
+    centre = area_lonlat(grid, (0.4, 0.4, 0.6, 0.6))
     return {
         "light rain": ({"op": "rain", "level": "light"}, {"op": "clear", "what": "rain"}),
         "medium rain": ({"op": "rain", "level": "medium"}, {"op": "clear", "what": "rain"}),
-        "light rain (area)": ({"op": "rain", "level": "light", "area": _area(grid, 0.3, 0.7)},
+        "light rain (area)": ({"op": "rain", "level": "light", "area": area_lonlat(grid, (0.3, 0.3, 0.7, 0.7))},
                               {"op": "clear", "what": "rain"}),
-        "light rain (small)": ({"op": "rain", "level": "light", "area": _area(grid, 0.45, 0.55)},
+        "light rain (small)": ({"op": "rain", "level": "light", "area": area_lonlat(grid, (0.45, 0.45, 0.55, 0.55))},
                                {"op": "clear", "what": "rain"}),
         "blockage": ({"op": "block", "area": centre}, {"op": "clear", "what": "block"}),
     }
@@ -105,35 +94,6 @@ def spawn_agent(ep: str, map_name: str, agent: str, name: str, tables: Path | No
                             text=True)
 
 
-def wait_ready(proc: subprocess.Popen, timeout_s: float) -> dict:
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < deadline:
-            if sel.select(timeout=0.5):
-                line = proc.stdout.readline()
-                if line:
-                    return json.loads(line)
-            if proc.poll() is not None:
-                raise RuntimeError(f"agent process exited with {proc.returncode}")
-    finally:
-        sel.close()
-    raise RuntimeError(f"agent process not ready within {timeout_s} s")
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=10)
-    if proc.stdout is not None:
-        proc.stdout.close()
-
-
 def _pair(shape: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
     h, w = shape
     return (h // 4, w // 4), (3 * h // 4, 3 * w // 4)
@@ -157,7 +117,7 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
         try:
             t0 = time.perf_counter()
             procs = [spawn_agent(ep, name, a, n, tables) for a, n in AGENTS]
-            ready = [wait_ready(p, 600) for p in procs]
+            ready = [read_json_line(p, 600, poll_s=0.5) for p in procs]
             start_s = time.perf_counter() - t0
             with StatusWatcher(cfg, name) as watch, AgentClient(cfg, name, timeout_s=120) as client:
                 start, goal = _pair(grid.shape)
@@ -202,7 +162,7 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
                     print(_line(row), file=sys.stderr)
         finally:
             for p in procs:
-                stop(p)
+                stop_process(p)
     return {"map": name, "grid": list(grid.shape), "agents_start_s": round(start_s, 2),
             "landmarks": [bool(r.get("landmarks")) for r in ready], "rows": rows}
 

@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -697,3 +698,54 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# -- shared by the bus benchmarks (bench_replan, bench_contexts) ---------------------------------
+
+def area_lonlat(grid: Any, box: tuple[float, float, float, float]) -> dict:
+    """A lon/lat GeoJSON polygon over the fraction box (x0, y0, x1, y1) of the map's extent."""
+    from rasterio.warp import transform
+
+    gx0, gy0, gx1, gy1 = grid.bounds()
+    fx0, fy0, fx1, fy1 = box
+    xs = [gx0 + fx0 * (gx1 - gx0), gx0 + fx1 * (gx1 - gx0)]
+    ys = [gy0 + fy0 * (gy1 - gy0), gy0 + fy1 * (gy1 - gy0)]
+    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
+                         [ys[0], ys[0], ys[1], ys[1]])
+    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
+    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+
+
+def read_json_line(proc: subprocess.Popen, timeout_s: float, *, poll_s: float = 0.2) -> dict:
+    """The next stdout line of a ``--json`` child (its ready line), decoded; RuntimeError if
+    it exits first or writes nothing within ``timeout_s``."""
+    import selectors
+
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if sel.select(timeout=poll_s):
+                line = proc.stdout.readline()
+                if line:
+                    return json.loads(line)
+            if proc.poll() is not None:
+                raise RuntimeError(f"process exited with {proc.returncode}")
+    finally:
+        sel.close()
+    raise RuntimeError(f"no line within {timeout_s} s")
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    """Terminate a child if it still runs (kill it after 20 s) and close its pipes."""
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+    for f in (proc.stdout, proc.stderr):
+        if f is not None:
+            f.close()

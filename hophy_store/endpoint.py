@@ -3,6 +3,7 @@
 - :class:`Lifecycle` — ``with x:`` opens ``x`` and closes it on the way out.
 - :func:`release` — undeclare a Zenoh entity or close a session, if there is one.
 - :class:`Reply` / :func:`send_reply` — answer a query exactly once, then drop it.
+- :func:`run_until_stopped` — block a serving process until SIGINT/SIGTERM or a stop event.
 - :class:`WorkerQueryable` — a queryable whose queries are answered off the Zenoh thread on a
   caller's executor, with a refusal for every failure and while shutting down.
 
@@ -13,12 +14,13 @@ from __future__ import annotations
 
 import concurrent.futures
 import logging
+import signal
 import threading
 from typing import Any, Callable, NamedTuple, TypeVar
 
 import zenoh
 
-__all__ = ["Lifecycle", "Reply", "WorkerQueryable", "release", "send_reply"]
+__all__ = ["Lifecycle", "Reply", "WorkerQueryable", "release", "run_until_stopped", "send_reply"]
 
 logger = logging.getLogger(__name__)
 
@@ -121,3 +123,23 @@ class WorkerQueryable:
             logger.warning("request on %s refused: %s: %s", self.key, type(exc).__name__, exc)
             reply = self._refuse(exc)
         send_reply(query, self.key, reply)
+
+
+def run_until_stopped(stop: threading.Event, *, ready: Callable[[], None] | None = None,
+                      check: Callable[[], None] | None = None) -> None:
+    """Block until ``stop`` is set; on the main thread SIGINT and SIGTERM set it too (the
+    previous handlers are restored on return).  ``ready()`` runs once first; ``check()``
+    every 0.2 s (raise from it to stop with an error)."""
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_a: stop.set())
+    try:
+        if ready is not None:
+            ready()
+        while not stop.wait(0.2):
+            if check is not None:
+                check()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

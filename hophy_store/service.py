@@ -24,7 +24,6 @@ import json
 import logging
 import math
 import os
-import signal
 import threading
 import time
 from pathlib import Path
@@ -33,7 +32,7 @@ from typing import Any, Callable, Sequence
 from .bus import BusClient, BusServer, Frame, FrameKind, Keys, encode_frame, validate_name
 from .bus_config import BusConfig
 from .changes import ChangeSet
-from .endpoint import Lifecycle
+from .endpoint import Lifecycle, run_until_stopped
 from .errors import InputError, StoreError
 from .snapshot import from_store
 from .store import Store, open_store
@@ -342,18 +341,9 @@ class StoreService(Lifecycle):
     def serve_forever(self, *, ready: Callable[[], None] | None = None) -> None:
         """Serve until SIGINT/SIGTERM (main thread) or :meth:`stop`; then close cleanly."""
         self.open()
-        previous: dict[int, Any] = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, lambda *_a: self._stop.set())
         try:
-            if ready is not None:
-                ready()
-            while not self._stop.wait(0.2):
-                pass
+            run_until_stopped(self._stop, ready=ready)
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
             self.close()
 
     # -- in-process use --------------------------------------------------------------------------

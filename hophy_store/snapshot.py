@@ -15,7 +15,6 @@ import pyarrow as pa
 
 from .agentspec import AgentSpec
 from .container import ContainerFormat, decode_container, encode_container
-from .errors import InputError
 from .grid import Grid
 from .hierarchy import BuildParams, Hierarchy
 from .terrain import Terrain

@@ -45,3 +45,34 @@ def gardiner_store_path(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) 
 @pytest.fixture(scope="session")
 def test_agents():
     return TEST_AGENTS
+
+
+@pytest.fixture(scope="module")
+def catalog_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
+    """gardiner with the shipped agent catalog (the cost model knows those agents), built
+    once per test module; open it read-only, or write to a copy (``store_path``)."""
+    from agents.vehicles import load_catalog
+    from hophy_store.store import create_store
+
+    path = tmp_path_factory.mktemp("catalog") / "gardiner.duckdb"
+    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
+                 map_name="gardiner")
+    return path
+
+
+@pytest.fixture()
+def store_path(catalog_store, tmp_path) -> Path:
+    """A fresh writable copy of ``catalog_store`` for one test."""
+    import shutil
+
+    dst = tmp_path / "gardiner.duckdb"
+    shutil.copy(catalog_store, dst)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def model():
+    """The shipped MLP cost model, loaded once per test module."""
+    from agents.costmodel import MLPCostModel
+
+    return MLPCostModel()

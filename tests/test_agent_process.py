@@ -7,9 +7,6 @@ every change set once and in order, resync after lost messages, and catch up aft
 
 from __future__ import annotations
 
-import json
-import selectors
-import shutil
 import subprocess
 import sys
 import time
@@ -23,7 +20,7 @@ from hophy_store.bus import RemoteError
 from hophy_store.bus_config import BusConfig, free_tcp_endpoint
 from hophy_store.errors import InputError
 from hophy_store.service import StoreService, parse_update_request
-from hophy_store.store import create_store
+from helpers import area_lonlat, read_json_line, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 REL_TOL = 1e-9
@@ -31,51 +28,15 @@ REL_TOL = 1e-9
 
 # -- fixtures and helpers -------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def template_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
-    from agents.vehicles import load_catalog
-
-    path = tmp_path_factory.mktemp("agents") / "template.duckdb"
-    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
-                 map_name="gardiner")
-    return path
-
-
-@pytest.fixture()
-def store_path(template_store, tmp_path) -> Path:
-    dst = tmp_path / "gardiner.duckdb"
-    shutil.copy(template_store, dst)
-    return dst
-
-
-@pytest.fixture(scope="module")
-def model():
-    from agents.costmodel import MLPCostModel
-
-    return MLPCostModel()
-
-
 def _pairs(shape: tuple[int, int]) -> list[tuple[tuple[int, int], tuple[int, int]]]:
     h, w = shape
     return [((8, 8), (h - 9, w - 9)), ((h // 2, 6), (h // 2 + 20, w - 8)),
             ((h - 12, w // 3), (10, w // 2)), ((h // 3, w // 3), (h // 3 + 40, w // 3 + 60))]
 
 
-def _area(grid, f0: float, f1: float, g0: float, g1: float) -> dict:
-    from rasterio.warp import transform
-
-    x0, y0, x1, y1 = grid.bounds()
-    xs = [x0 + f0 * (x1 - x0), x0 + f1 * (x1 - x0)]
-    ys = [y0 + g0 * (y1 - y0), y0 + g1 * (y1 - y0)]
-    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
-                         [ys[0], ys[0], ys[1], ys[1]])
-    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
-    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
-
-
 def _script(grid, n: int) -> list[dict]:
     """``n`` update requests: rain in areas (both levels), blockages, clears of each kind."""
-    areas = [_area(grid, a, a + 0.25, b, b + 0.25) for a, b in
+    areas = [area_lonlat(grid, a, a + 0.25, b, b + 0.25) for a, b in
              ((0.1, 0.1), (0.4, 0.3), (0.6, 0.6), (0.2, 0.55), (0.5, 0.05), (0.05, 0.7))]
     cycle = []
     for i, area in enumerate(areas):
@@ -231,40 +192,6 @@ def _spawn_agent(ep: str, agent: str, name: str) -> subprocess.Popen:
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _ready(proc: subprocess.Popen, timeout_s: float) -> dict:
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < deadline:
-            if sel.select(timeout=0.2):
-                line = proc.stdout.readline()
-                if line:
-                    return json.loads(line)
-            if proc.poll() is not None:
-                raise AssertionError(f"agent exited {proc.returncode}: {proc.stderr.read()}")
-    finally:
-        sel.close()
-    raise AssertionError(f"agent not ready within {timeout_s} s")
-
-
-def _stop(proc: subprocess.Popen, *, kill: bool = False) -> int:
-    if proc.poll() is None:
-        if kill:
-            proc.kill()
-        else:
-            proc.terminate()
-    try:
-        rc = proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        rc = proc.wait(timeout=10)
-    for f in (proc.stdout, proc.stderr):
-        if f is not None:
-            f.close()
-    return rc
-
-
 @pytest.mark.slow
 def test_two_agent_processes_after_50_updates_with_a_kill_and_restart(store_path, model,
                                                                       gardiner_terrain):
@@ -281,15 +208,15 @@ def test_two_agent_processes_after_50_updates_with_a_kill_and_restart(store_path
         a = _spawn_agent(ep, "jackal", "alpha")
         b = _spawn_agent(ep, "warthog", "bravo")
         procs += [a, b]
-        assert _ready(a, 90)["seq"] == 0 and _ready(b, 90)["seq"] == 0
+        assert read_json_line(a, 90)["seq"] == 0 and read_json_line(b, 90)["seq"] == 0
         with StatusWatcher(cfg, "gardiner") as watch:
             _apply_all(svc, script[:20])
             watch.wait_for(["alpha", "bravo"], 20, timeout_s=60)
-            assert _stop(b, kill=True) != 0  # killed mid-stream
+            assert stop_process(b, kill=True) != 0  # killed mid-stream
             _apply_all(svc, script[20:35])
             b = _spawn_agent(ep, "warthog", "bravo")
             procs.append(b)
-            assert _ready(b, 90)["seq"] >= 35  # caught up from the snapshot
+            assert read_json_line(b, 90)["seq"] >= 35  # caught up from the snapshot
             _apply_all(svc, script[35:])
             final = svc.seq
             assert final == len(script)
@@ -306,10 +233,10 @@ def test_two_agent_processes_after_50_updates_with_a_kill_and_restart(store_path
         assert st_b["seq"] == final and st_b["snapshots"] == 1 and st_b["reset_seq"] >= 35
         assert st_b["applied"] == final - st_b["reset_seq"] and st_b["duplicates"] == 0
         for p in (a, b):
-            assert _stop(p) == 0  # SIGTERM: clean exit, sessions closed
+            assert stop_process(p) == 0  # SIGTERM: clean exit, sessions closed
     finally:
         for p in procs:
-            _stop(p, kill=True)
+            stop_process(p, kill=True)
         svc.close()
     want_a = _fresh_answers(store_path, "jackal", model, pairs)
     want_b = _fresh_answers(store_path, "warthog", model, pairs)
@@ -360,7 +287,7 @@ def test_agent_process_refreshes_landmarks_after_rain(store_path, model, gardine
                              "--refresh-landmarks", "--status-interval", "0.3", "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        ready = _ready(proc, 60)
+        ready = read_json_line(proc, 60)
         assert ready["landmarks"] and ready["landmark_contexts"] == 0
         with StatusWatcher(cfg, "gardiner") as watch:
             _apply_all(svc, [{"op": "rain", "level": "medium"}])
@@ -376,7 +303,7 @@ def test_agent_process_refreshes_landmarks_after_rain(store_path, model, gardine
                 raise AssertionError(f"no refreshed tables reported: {watch.latest}")
         after = _remote_answers(cfg, "jackal", pairs, final)
     finally:
-        assert _stop(proc) in (0, -15)
+        assert stop_process(proc) in (0, -15)
         svc.close()
     want = _fresh_answers(store_path, "jackal", model, pairs)
     _assert_same(during, want)
@@ -403,7 +330,7 @@ def test_closure_through_the_bus_reroutes_only_the_named_agent(store_path, model
         a = _spawn_agent(ep, "jackal", "alpha")
         b = _spawn_agent(ep, "warthog", "bravo")
         procs += [a, b]
-        assert _ready(a, 90)["seq"] == 0 and _ready(b, 90)["seq"] == 0
+        assert read_json_line(a, 90)["seq"] == 0 and read_json_line(b, 90)["seq"] == 0
         before_b = _remote_path(cfg, "bravo", start, goal, 0)
         with StatusWatcher(cfg, "gardiner") as watch:
             out = apply_request(str(store_path), {"op": "agent", "agent": "jackal",
@@ -415,7 +342,7 @@ def test_closure_through_the_bus_reroutes_only_the_named_agent(store_path, model
             got_b = _remote_path(cfg, "bravo", start, goal, out["seq"])
     finally:
         for p in procs:
-            _stop(p, kill=True)
+            stop_process(p, kill=True)
         svc.close()
     fresh = Planner(str(store_path), model, "jackal")
     want = fresh.query(start, goal)

@@ -36,17 +36,6 @@ def cost_model():
 
 
 @pytest.fixture(scope="module")
-def catalog_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy):
-    from agents.vehicles import load_catalog
-    from hophy_store.store import create_store
-
-    path = tmp_path_factory.mktemp("baselines") / "gardiner.duckdb"
-    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
-                 map_name="gardiner")
-    return path
-
-
-@pytest.fixture(scope="module")
 def planner(catalog_store, cost_model):
     from planner import Planner
 

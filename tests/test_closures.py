@@ -16,7 +16,7 @@ from click.testing import CliRunner
 from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
 
 from hophy.cli import main
-from hophy_store.store import create_store, open_store
+from hophy_store.store import open_store
 from hophy_store.updates import Relabel, SetAgentFeasibility, Updater
 from planner import Planner, PlannerConfig
 from planner.methods import MethodRunner
@@ -25,28 +25,10 @@ from test_kernels import directed_csr
 START, GOAL = (30, 20), (340, 300)  # (row, col): the issue's gardiner route
 
 
-@pytest.fixture(scope="module")
-def template(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
-    from agents.vehicles import load_catalog
-
-    path = tmp_path_factory.mktemp("closures") / "gardiner.duckdb"
-    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
-                 map_name="gardiner")
-    return path
-
-
 @pytest.fixture()
-def store(template, tmp_path) -> Path:
-    dst = tmp_path / "gardiner.duckdb"
-    shutil.copy(template, dst)
-    return dst
-
-
-@pytest.fixture(scope="module")
-def model():
-    from agents.costmodel import MLPCostModel
-
-    return MLPCostModel()
+def store(store_path) -> Path:
+    """A writable copy of the catalog store (conftest's ``store_path``)."""
+    return store_path
 
 
 def _box_geojson(grid, r0: int, c0: int, r1: int, c1: int) -> dict:

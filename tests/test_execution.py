@@ -25,26 +25,15 @@ from hophy_store.bus import BusClient, RemoteError
 from hophy_store.bus_config import BusConfig, free_tcp_endpoint
 from hophy_store.errors import InputError
 from hophy_store.service import StoreService
-from hophy_store.store import create_store
 
 REL_TOL = 1e-9
 
 
-@pytest.fixture(scope="module")
-def template_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
-    from agents.vehicles import load_catalog
-
-    path = tmp_path_factory.mktemp("execution") / "template.duckdb"
-    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
-                 map_name="gardiner")
-    return path
-
-
 @pytest.fixture()
-def served(template_store, tmp_path):
+def served(catalog_store, tmp_path):
     """A store service on a free loopback port: ``(service, client config, store path)``."""
     store = tmp_path / "gardiner.duckdb"
-    shutil.copy(template_store, store)
+    shutil.copy(catalog_store, store)
     ep = free_tcp_endpoint()
     svc = StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.2)
     svc.open()
@@ -57,13 +46,6 @@ def served(template_store, tmp_path):
 @pytest.fixture()
 def bus(served) -> BusConfig:
     return served[1]
-
-
-@pytest.fixture(scope="module")
-def model():
-    from agents.costmodel import MLPCostModel
-
-    return MLPCostModel()
 
 
 def _box_lonlat(grid, r: int, c: int, half: int) -> dict:
@@ -344,7 +326,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_hophy_agent_process_drives_its_route_and_replans_after_a_block(
-        template_store, served, model, gardiner_terrain, tmp_path):
+        catalog_store, served, model, gardiner_terrain, tmp_path):
     import selectors
     import subprocess
     import sys
@@ -355,7 +337,7 @@ def test_hophy_agent_process_drives_its_route_and_replans_after_a_block(
     svc, bus, store = served
     grid = gardiner_terrain.grid
     h, w = grid.shape
-    route = Planner(str(template_store), model, "jackal").query((8, 8), (h - 9, w - 9)).cells
+    route = Planner(str(catalog_store), model, "jackal").query((8, 8), (h - 9, w - 9)).cells
     goal = [int(x) for x in route[-1]]
     route_file = tmp_path / "route.json"
     route_file.write_text(json.dumps({"cells": route.tolist()}))

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import selectors
-import shutil
 import signal
 import subprocess
 import sys
@@ -25,7 +23,8 @@ import pytest
 
 from hophy_store.bus import BusClient, BusError, RemoteError
 from hophy_store.bus_config import BusConfig, free_tcp_endpoint
-from hophy_store.store import create_store, open_store
+from hophy_store.store import open_store
+from helpers import area_lonlat, read_line, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 MAP = "gardiner"
@@ -33,45 +32,9 @@ MAP = "gardiner"
 
 # -- fixtures and helpers -------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def template_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
-    from agents.vehicles import load_catalog
-
-    path = tmp_path_factory.mktemp("faults") / "template.duckdb"
-    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
-                 map_name=MAP)
-    return path
-
-
-@pytest.fixture()
-def store_path(template_store, tmp_path) -> Path:
-    dst = tmp_path / "gardiner.duckdb"
-    shutil.copy(template_store, dst)
-    return dst
-
-
-@pytest.fixture(scope="module")
-def model():
-    from agents.costmodel import MLPCostModel
-
-    return MLPCostModel()
-
-
-def _area(grid, f0: float, f1: float, g0: float, g1: float) -> dict:
-    from rasterio.warp import transform
-
-    x0, y0, x1, y1 = grid.bounds()
-    xs = [x0 + f0 * (x1 - x0), x0 + f1 * (x1 - x0)]
-    ys = [y0 + g0 * (y1 - y0), y0 + g1 * (y1 - y0)]
-    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
-                         [ys[0], ys[0], ys[1], ys[1]])
-    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
-    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
-
-
 def _script(grid, n: int) -> list[dict]:
     """``n`` small update requests cycling rain, blockage and clears over 8 areas."""
-    areas = [_area(grid, a, a + 0.08, b, b + 0.08)
+    areas = [area_lonlat(grid, a, a + 0.08, b, b + 0.08)
              for a, b in ((0.1, 0.1), (0.5, 0.2), (0.3, 0.6), (0.7, 0.7), (0.2, 0.4),
                           (0.6, 0.45), (0.4, 0.85), (0.85, 0.1))]
     cycle: list[dict] = []
@@ -116,34 +79,6 @@ def _clean_history(history: list[tuple[str, int]], final: int) -> None:
     assert last == final, history[-5:]
 
 
-def _read_line(proc: subprocess.Popen, timeout_s: float) -> str:
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if sel.select(timeout=0.2):
-                line = proc.stdout.readline()
-                if line:
-                    return line
-            if proc.poll() is not None:
-                raise AssertionError(f"child exited {proc.returncode}: {proc.stderr.read()}")
-    finally:
-        sel.close()
-    raise AssertionError(f"no line from the child within {timeout_s} s")
-
-
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.kill()
-    try:
-        proc.wait(timeout=20)
-    finally:
-        for f in (proc.stdout, proc.stderr):
-            if f is not None:
-                f.close()
-
-
 #: A store service that SIGKILLs itself when asked to publish change set ``die_at``: the change
 #: set is committed, never published.  ``die_at`` 0: a plain service.
 _SERVICE = textwrap.dedent("""
@@ -170,9 +105,9 @@ def _service(store: Path, ep: str, die_at: int = 0) -> tuple[subprocess.Popen, i
     proc = subprocess.Popen([sys.executable, "-c", _SERVICE, str(store), ep, str(die_at)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        return proc, int(_read_line(proc, 60))
+        return proc, int(read_line(proc, 60))
     except BaseException:
-        _kill(proc)
+        stop_process(proc, kill=True)
         raise
 
 
@@ -254,14 +189,14 @@ def test_service_killed_after_commit_agents_converge_after_restart(store_path, m
         procs.append(bravo)
         with AgentProcess(cfg, MAP, "jackal", cost_model=model, name="alpha") as alpha, \
                 BusClient(cfg, MAP, timeout_s=20) as client:
-            assert json.loads(_read_line(bravo, 90))["ready"]
+            assert json.loads(read_line(bravo, 90))["ready"]
             for req in script[:2]:
                 client.update(json.dumps(req).encode())
             assert alpha.wait_for_seq(2, 20)
             with pytest.raises((RemoteError, BusError)):  # the service dies on this one
                 client.update(json.dumps(script[2]).encode())
             assert svc.wait(timeout=20) == -signal.SIGKILL
-            _kill(bravo)  # an agent process dies too while the service is down
+            stop_process(bravo, kill=True)  # an agent process dies too while the service is down
             assert alpha.seq == 2  # change set 3 was committed but never published
             svc, seq_after = _service(store_path, ep)
             procs.append(svc)
@@ -269,7 +204,7 @@ def test_service_killed_after_commit_agents_converge_after_restart(store_path, m
             assert alpha.wait_for_seq(3, 30), alpha.stats()
             bravo = _spawn_agent(ep, "warthog", "bravo")
             procs.append(bravo)
-            assert json.loads(_read_line(bravo, 90))["seq"] >= 3
+            assert json.loads(read_line(bravo, 90))["seq"] >= 3
             with StatusWatcher(cfg, MAP) as watch:
                 for req in script[3:]:
                     client.update(json.dumps(req).encode())
@@ -287,7 +222,7 @@ def test_service_killed_after_commit_agents_converge_after_restart(store_path, m
                               for s, g in pairs)]
     finally:
         for p in procs:
-            _kill(p)
+            stop_process(p, kill=True)
     _same(got_alpha, _fresh(store_path, "jackal", model, pairs))
     _same(got_bravo, _fresh(store_path, "warthog", model, pairs))
 
@@ -311,7 +246,7 @@ def test_hophy_serve_sigkilled_at_random_moments_during_updates(store_path, gard
                                  "--listen", ep, "--json"], cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         try:
-            assert json.loads(_read_line(proc, 60))["seq"] == committed
+            assert json.loads(read_line(proc, 60))["seq"] == committed
             with BusClient(cfg, MAP, timeout_s=5) as client:
                 import threading
 
@@ -321,7 +256,7 @@ def test_hophy_serve_sigkilled_at_random_moments_during_updates(store_path, gard
                 os.kill(proc.pid, signal.SIGKILL)
                 t.join(timeout=10)
         finally:
-            _kill(proc)
+            stop_process(proc, kill=True)
         st = _state(store_path)
         assert st["seq"] in (committed, committed + 1)
         log = dict(zip(st["log"]["seq"], st["log"]["n_nodes"]))

@@ -23,18 +23,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def catalog_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
-    """gardiner with the shipped catalog (jackal, warthog); open read-only or copy."""
-    from agents.vehicles import load_catalog
-    from hophy_store.store import create_store
-
-    path = tmp_path_factory.mktemp("mission") / "gardiner.duckdb"
-    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
-                 map_name="gardiner")
-    return path
-
-
-@pytest.fixture(scope="module")
 def planners(catalog_store):
     from agents.costmodel import MLPCostModel
     from planner import Planner

@@ -178,17 +178,6 @@ def test_float_landcover_with_fractional_codes_is_refused(tmp_path):
 
 # -- input: store files --------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def catalog_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
-    from agents.vehicles import load_catalog
-    from hophy_store.store import create_store
-
-    path = tmp_path_factory.mktemp("rel") / "gardiner.duckdb"
-    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
-                 map_name="gardiner")
-    return path
-
-
 def test_bad_store_files_through_the_cli_and_serve(tmp_path, catalog_store):
     from hophy_store.bus_config import free_tcp_endpoint
     from hophy_store.store import SCHEMA_VERSION
@@ -313,13 +302,6 @@ def test_update_on_a_full_disk_rolls_back_and_the_store_stays_whole(tmp_path, ca
 
 
 # -- queries -------------------------------------------------------------------------------------
-
-@pytest.fixture(scope="module")
-def model():
-    from agents.costmodel import MLPCostModel
-
-    return MLPCostModel()
-
 
 def _store_poly(grid, r0: float, c0: float, r1: float, c1: float):
     """A shapely box in the store CRS over cell rows [r0, r1) and cols [c0, c1)."""

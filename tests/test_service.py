@@ -13,7 +13,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -24,41 +23,12 @@ from hophy_store.changes import ChangeSet
 from hophy_store.errors import InputError, StoreError
 from hophy_store.service import StoreService, find_services, parse_update_request
 from hophy_store.snapshot import Snapshot
-from hophy_store.store import create_store, open_store
+from hophy_store.store import open_store
 from hophy_store.updates import Block, Clear, Rain, SetAgentFeasibility
+from helpers import area_lonlat, read_json_line, stop_process
 
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _area_lonlat(grid, f0: float, f1: float, g0: float, g1: float) -> dict:
-    """A GeoJSON polygon (lon/lat) over the fractions [f0, f1] x [g0, g1] of the map bounds."""
-    from rasterio.warp import transform
-
-    x0, y0, x1, y1 = grid.bounds()
-    xs = [x0 + f0 * (x1 - x0), x0 + f1 * (x1 - x0)]
-    ys = [y0 + g0 * (y1 - y0), y0 + g1 * (y1 - y0)]
-    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
-                         [ys[0], ys[0], ys[1], ys[1]])
-    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
-    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
-
-
-@pytest.fixture(scope="module")
-def template_store(tmp_path_factory, gardiner_terrain, gardiner_hierarchy) -> Path:
-    from agents.vehicles import load_catalog
-
-    path = tmp_path_factory.mktemp("svc") / "template.duckdb"
-    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
-                 map_name="gardiner")
-    return path
-
-
-@pytest.fixture()
-def store_path(template_store, tmp_path) -> Path:
-    dst = tmp_path / "gardiner.duckdb"
-    shutil.copy(template_store, dst)
-    return dst
 
 
 @pytest.fixture()
@@ -70,10 +40,10 @@ def service(store_path):
 
 
 @pytest.fixture(scope="module")
-def sql_service(template_store, tmp_path_factory):
+def sql_service(catalog_store, tmp_path_factory):
     """One service for the read-only SQL tests (they never change the store)."""
     path = tmp_path_factory.mktemp("sql") / "gardiner.duckdb"
-    shutil.copy(template_store, path)
+    shutil.copy(catalog_store, path)
     ep = free_tcp_endpoint()
     with StoreService(path, BusConfig(mode="router", listen=(ep,)),
                       sql_max_rows=1000, sql_timeout_s=5.0) as svc:
@@ -134,7 +104,7 @@ def test_parse_update_request_refuses_oversized():
 
 def test_update_snapshot_changelog_through_the_service(service, gardiner_terrain):
     svc, cfg = service
-    area = _area_lonlat(gardiner_terrain.grid, 0.2, 0.5, 0.2, 0.5)
+    area = area_lonlat(gardiner_terrain.grid, 0.2, 0.5, 0.2, 0.5)
     with BusClient(cfg, "gardiner", timeout_s=10) as c:
         rain = {"op": "rain", "level": "light", "area": area}
         r1 = json.loads(c.update(json.dumps(rain).encode()))
@@ -230,7 +200,7 @@ def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 
 def test_cli_update_on_the_file_without_a_service(store_path, gardiner_terrain, tmp_path):
     area = tmp_path / "area.geojson"
-    area.write_text(json.dumps(_area_lonlat(gardiner_terrain.grid, 0.4, 0.6, 0.4, 0.6)))
+    area.write_text(json.dumps(area_lonlat(gardiner_terrain.grid, 0.4, 0.6, 0.4, 0.6)))
     r = _cli("update", str(store_path), "rain", "--level", "light", "--area", str(area), "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
@@ -250,38 +220,12 @@ def _spawn(*args: str) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    """Kill a child that is still running and close its pipes."""
-    if proc.poll() is None:
-        proc.kill()
-    proc.wait(timeout=10)
-    for f in (proc.stdout, proc.stderr):
-        if f is not None:
-            f.close()
-
-
-def _ready_line(proc: subprocess.Popen, timeout_s: float) -> dict:
-    import selectors
-
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if sel.select(timeout=0.2):
-            line = proc.stdout.readline()
-            if line:
-                return json.loads(line)
-        if proc.poll() is not None:
-            raise AssertionError(f"process exited {proc.returncode}: {proc.stderr.read()}")
-    raise AssertionError(f"no ready line within {timeout_s} s")
-
-
 def test_cli_serve_refuses_a_served_file_and_stops_on_sigterm(store_path, gardiner_terrain,
                                                               tmp_path):
     ep = free_tcp_endpoint()
     proc = _spawn("serve", str(store_path), "--listen", ep, "--json")
     try:
-        ready = _ready_line(proc, 60)
+        ready = read_json_line(proc, 60)
         assert ready["map"] == "gardiner" and ready["seq"] == 0
         second = _cli("serve", str(store_path), "--listen", free_tcp_endpoint())
         assert second.returncode == 2
@@ -301,7 +245,7 @@ def test_cli_serve_refuses_a_served_file_and_stops_on_sigterm(store_path, gardin
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
     finally:
-        _stop(proc)
+        stop_process(proc, kill=True)
     assert _seq_of(store_path) == 1  # committed, and the file is free again
 
 

@@ -1,0 +1,66 @@
+"""Helpers shared by test modules (``from helpers import ...``): GeoJSON areas and child
+processes read line by line."""
+
+from __future__ import annotations
+
+import json
+import selectors
+import subprocess
+import time
+from typing import Any
+
+
+def area_lonlat(grid: Any, f0: float, f1: float, g0: float, g1: float) -> dict:
+    """A GeoJSON polygon (lon/lat) over the fractions [f0, f1] x [g0, g1] of the map bounds."""
+    from rasterio.warp import transform
+
+    x0, y0, x1, y1 = grid.bounds()
+    xs = [x0 + f0 * (x1 - x0), x0 + f1 * (x1 - x0)]
+    ys = [y0 + g0 * (y1 - y0), y0 + g1 * (y1 - y0)]
+    lon, lat = transform(grid.crs, "EPSG:4326", [xs[0], xs[1], xs[1], xs[0]],
+                         [ys[0], ys[0], ys[1], ys[1]])
+    ring = [[float(a), float(b)] for a, b in zip(lon, lat)]
+    return {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+
+
+def read_line(proc: subprocess.Popen, timeout_s: float) -> str:
+    """The next line ``proc`` writes on stdout; AssertionError (with its stderr) if it exits
+    first or writes nothing within ``timeout_s``."""
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if sel.select(timeout=0.2):
+                line = proc.stdout.readline()
+                if line:
+                    return line
+            if proc.poll() is not None:
+                raise AssertionError(f"child exited {proc.returncode}: {proc.stderr.read()}")
+    finally:
+        sel.close()
+    raise AssertionError(f"no line from the child within {timeout_s} s")
+
+
+def read_json_line(proc: subprocess.Popen, timeout_s: float) -> dict:
+    """:func:`read_line`, decoded as JSON (a ``--json`` command's ready line)."""
+    return json.loads(read_line(proc, timeout_s))
+
+
+def stop_process(proc: subprocess.Popen, *, kill: bool = False) -> int:
+    """Terminate (or kill) ``proc`` if it still runs, wait for it (killing it after 20 s),
+    close its pipes; its exit code."""
+    if proc.poll() is None:
+        if kill:
+            proc.kill()
+        else:
+            proc.terminate()
+    try:
+        rc = proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        rc = proc.wait(timeout=10)
+    for f in (proc.stdout, proc.stderr):
+        if f is not None:
+            f.close()
+    return rc
