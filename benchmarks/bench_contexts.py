@@ -356,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
         fn = {"cold": child_cold, "contexts": child_contexts, "agent": child_agent}[kind]
         print(json.dumps(fn(**p), default=float))
         return 0
-    store_dir = Path(a.store_dir)
+    store_dir = Path(a.store_dir).resolve()  # children run in the repository root
     store_dir.mkdir(parents=True, exist_ok=True)
     res = run(a.map, a.agent, a.pairs, a.seed, store_dir, a.landmarks, skip_agent=a.no_agent)
     res["meta"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_1min": os.getloadavg()[0],

@@ -79,3 +79,26 @@ _command("ablation", "Coarse routing on/off (GSNode search ms); indexed dispatch
 _command("scaling", "Update time vs affected GSNodes 16 … 4096 (log-log slope, R²).")
 _command("all", "Every experiment above, in one run.")
 bench.add_command(bench_mission)
+
+
+@bench.command("contexts")
+@click.option("--map", "map_name", default="zion-fine", show_default=True, help="Shipped map.")
+@click.option("--agent", default="jackal", show_default=True, help="Agent name.")
+@click.option("--pairs", default=21, show_default=True, type=click.IntRange(min=3),
+              help="Seeded pairs asked after each change (a third short, medium, long).")
+@click.option("--seed", default=0, show_default=True, help="Pair seed.")
+@click.option("--no-agent", is_flag=True, help="Skip the agent-process part.")
+@click.option("--cache", "cache_dir", default="results/stores", show_default=True,
+              type=click.Path(file_okay=False), help="Folder for the benchmark's store.")
+@click.option("--out", default="results/contexts.json", show_default=True,
+              type=click.Path(dir_okay=False), help="JSON results file.")
+def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: bool,
+                   cache_dir: str, out: str) -> None:
+    """The moments users meet: a cold process, `hophy query`, an agent's first answer, and
+    every context right after its change (rain, area rain, a blockage, each clear), checked
+    against the full-grid oracle."""
+    _harness()  # the benchmarks folder on sys.path, or a clear error
+    script = importlib.import_module("bench_contexts")
+    argv = ["--map", map_name, "--agent", agent, "--pairs", str(pairs), "--seed", str(seed),
+            "--store-dir", cache_dir, "--out", out] + (["--no-agent"] if no_agent else [])
+    raise SystemExit(script.main(argv))
