@@ -3,14 +3,13 @@ tasks (a GeoJSON file or seeded random cells), the depots, the allocation, the o
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hophy_store.errors import InputError
+from hophy_store.geojson import read_geojson_file
 
 __all__ = ["run_mission", "read_tasks_geojson"]
 
@@ -20,13 +19,7 @@ def read_tasks_geojson(path: str, grid: Any) -> tuple[np.ndarray, np.ndarray | N
     ``service_s`` when every feature has that property (else None)."""
     from planner.coords import parse_point
 
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"tasks file {path} does not exist; give a GeoJSON of Points in lon/lat")
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"tasks file {path} is not GeoJSON: {exc}") from None
+    doc = read_geojson_file(path, "tasks file", "a GeoJSON of Points in lon/lat")
     feats = doc.get("features", [doc]) if isinstance(doc, dict) else []
     cells, service = [], []
     for i, f in enumerate(feats):

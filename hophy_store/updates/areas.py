@@ -12,12 +12,12 @@ import hashlib
 import json
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..errors import InputError
+from ..geojson import read_geojson_file
 from ..grid import LONLAT, Grid
 
 __all__ = ["LONLAT", "Area", "cells_digest", "full_mask", "parse_area"]
@@ -42,13 +42,7 @@ class Area:
         if isinstance(value, BaseGeometry):
             return cls(_check_polygon(value, "area"), None)
         if isinstance(value, (str, os.PathLike)):
-            path = Path(value)
-            if not path.is_file():
-                raise InputError(f"area file {path} does not exist; pass a GeoJSON file in lon/lat")
-            try:
-                value = json.loads(path.read_text(encoding="utf-8"))
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise InputError(f"area file {path} is not GeoJSON: {exc}") from None
+            value = read_geojson_file(value, "area file", "a GeoJSON file in lon/lat")
         if isinstance(value, dict):
             geom = _geojson_geometry(value)
             try:
