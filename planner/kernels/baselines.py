@@ -17,11 +17,28 @@ from numba import njit, prange
 
 from hophy_store.grid import DIR_OF_STEP as _DIR_OF_STEP
 
+from .graph import pred_chain
 from .heap import heap_pop as _pop
 from .heap import heap_push as _push
 
 
 # ----------------------------------------------------------------------------- segments
+
+
+@njit(cache=True, inline="always")
+def _line_step(err: int, dr: int, dc: int, sr: int, sc: int) -> tuple[int, int, int, int]:
+    """One step of a Bresenham line with ``|dr|, |dc|`` and signs ``sr, sc``: the updated
+    error term, the row and column move (each -1, 0 or 1) and that move's direction index."""
+    e2 = 2 * err
+    mr = 0
+    mc = 0
+    if e2 > -dr:
+        err -= dr
+        mc = sc
+    if e2 < dc:
+        err += dc
+        mr = sr
+    return err, mr, mc, _DIR_OF_STEP[(mr + 1) * 3 + (mc + 1)]
 
 
 @njit(cache=True)
@@ -37,16 +54,7 @@ def segment_cost(costs: np.ndarray, w: int, r0: int, c0: int, r1: int, c1: int) 
     c = c0
     total = 0.0
     while r != r1 or c != c1:
-        e2 = 2 * err
-        mr = 0
-        mc = 0
-        if e2 > -dr:
-            err -= dr
-            mc = sc
-        if e2 < dc:
-            err += dc
-            mr = sr
-        k = _DIR_OF_STEP[(mr + 1) * 3 + (mc + 1)]
+        err, mr, mc, k = _line_step(err, dr, dc, sr, sc)
         v = costs[k, r * w + c]
         if not v < np.inf:
             return np.inf
@@ -73,16 +81,7 @@ def segment_guide_cost(costs: np.ndarray, w: int, free: np.ndarray, r0: int, c0:
         return np.inf
     total = 0.0
     while r != r1 or c != c1:
-        e2 = 2 * err
-        mr = 0
-        mc = 0
-        if e2 > -dr:
-            err -= dr
-            mc = sc
-        if e2 < dc:
-            err += dc
-            mr = sr
-        k = _DIR_OF_STEP[(mr + 1) * 3 + (mc + 1)]
+        err, mr, mc, k = _line_step(err, dr, dc, sr, sc)
         v = costs[k, r * w + c]
         total += v if v < np.inf else penalty
         r += mr
@@ -133,13 +132,9 @@ def segment_cells(r0: int, c0: int, r1: int, c1: int) -> np.ndarray:
     out[0, 1] = c
     i = 1
     while r != r1 or c != c1:
-        e2 = 2 * err
-        if e2 > -dr:
-            err -= dr
-            c += sc
-        if e2 < dc:
-            err += dc
-            r += sr
+        err, mr, mc, _k = _line_step(err, dr, dc, sr, sc)
+        r += mr
+        c += mc
         out[i, 0] = r
         out[i, 1] = c
         i += 1
@@ -245,17 +240,7 @@ def graph_route(indptr: np.ndarray, indices: np.ndarray, weights: np.ndarray,
                 size = _push(keys, vals, size, nd, v)
     if best_node < 0:
         return np.inf, np.empty(0, dtype=np.int64)
-    k = 0
-    v = best_node
-    while v >= 0:
-        k += 1
-        v = pred[v]
-    route = np.empty(k, dtype=np.int64)
-    v = best_node
-    for i in range(k - 1, -1, -1):
-        route[i] = v
-        v = pred[v]
-    return best, route
+    return best, pred_chain(pred, best_node)
 
 
 # ----------------------------------------------------------------------------- RRT family
@@ -305,16 +290,7 @@ def _advance(costs: np.ndarray, w: int, r0: int, c0: int, r1: int, c1: int, forw
     r = r0
     c = c0
     while r != r1 or c != c1:
-        e2 = 2 * err
-        mr = 0
-        mc = 0
-        if e2 > -dr:
-            err -= dr
-            mc = sc
-        if e2 < dc:
-            err += dc
-            mr = sr
-        k = _DIR_OF_STEP[(mr + 1) * 3 + (mc + 1)]
+        err, mr, mc, k = _line_step(err, dr, dc, sr, sc)
         if forward:
             v = costs[k, r * w + c]
         else:

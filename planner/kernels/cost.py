@@ -192,6 +192,28 @@ def _flush(n, slots, out, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, yn, phy
         out[slots[s]] = y[0, s]
 
 
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _queue_move(n, slot, src, r, c, k, height, width, elev, lc, rough, valid, fric, blocked,
+                phys, base_mu, allowed, xn, out, slots, fg, fr, fm, fd, ft):
+    """Buffer the move from ``src`` = (r, c) in direction ``k`` as entry ``n`` for the MLP, to
+    be written to ``out[slot]``; a move that leaves the grid or is infeasible gets +inf there
+    at once.  Returns the new number of buffered moves."""
+    nr = r + DR[k]
+    nc = c + DC[k]
+    if nr < 0 or nr >= height or nc < 0 or nc >= width:
+        out[slot] = np.inf
+        return n
+    diag = k & 1
+    ok, tan, r_m, mu = _features(src, nr * width + nc, diag, elev, lc, rough, valid, fric,
+                                 blocked, phys, base_mu, allowed)
+    if not ok:
+        out[slot] = np.inf
+        return n
+    _store(n, diag, tan, r_m, mu, xn, fg, fr, fm, fd, ft)
+    slots[n] = slot
+    return n + 1
+
+
 @njit(cache=True, parallel=True, fastmath=_FM, error_model="numpy")
 def window_costs(
     r0, r1, c0, c1, width, elev, lc, rough, valid, fric, blocked,
@@ -219,21 +241,9 @@ def window_costs(
             c = c0 + cc
             src = r * width + c
             for k in range(8):
-                slot = (k * wh + rr) * ww + cc
-                nr = r + DR[k]
-                nc = c + DC[k]
-                if nr < 0 or nr >= height or nc < 0 or nc >= width:
-                    flat[slot] = np.inf
-                    continue
-                diag = k & 1
-                ok, tan, r_m, mu = _features(src, nr * width + nc, diag, elev, lc, rough, valid,
-                                             fric, blocked, phys, base_mu, allowed)
-                if not ok:
-                    flat[slot] = np.inf
-                    continue
-                _store(n, diag, tan, r_m, mu, xn, fg, fr, fm, fd, ft)
-                slots[n] = slot
-                n += 1
+                n = _queue_move(n, (k * wh + rr) * ww + cc, src, r, c, k, height, width, elev, lc,
+                                rough, valid, fric, blocked, phys, base_mu, allowed, xn, flat,
+                                slots, fg, fr, fm, fd, ft)
                 if n == CHUNK:
                     _flush(n, slots, flat, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, yn, phys, h1, tmp, y)
                     n = 0
@@ -270,21 +280,9 @@ def cell_costs(
             r = src // width
             c = src - r * width
             for k in range(8):
-                slot = k * n_cells + i
-                nr = r + DR[k]
-                nc = c + DC[k]
-                if nr < 0 or nr >= height or nc < 0 or nc >= width:
-                    flat[slot] = np.inf
-                    continue
-                diag = k & 1
-                ok, tan, r_m, mu = _features(src, nr * width + nc, diag, elev, lc, rough, valid,
-                                             fric, blocked, phys, base_mu, allowed)
-                if not ok:
-                    flat[slot] = np.inf
-                    continue
-                _store(n, diag, tan, r_m, mu, xn, fg, fr, fm, fd, ft)
-                slots[n] = slot
-                n += 1
+                n = _queue_move(n, k * n_cells + i, src, r, c, k, height, width, elev, lc, rough,
+                                valid, fric, blocked, phys, base_mu, allowed, xn, flat, slots,
+                                fg, fr, fm, fd, ft)
         if n > 0:
             _flush(n, slots, flat, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, yn, phys, h1, tmp, y)
     return out

@@ -59,17 +59,23 @@ def csr_astar(indptr: np.ndarray, indices: np.ndarray, weights: np.ndarray,
                 size = _heap_push(keys, vals, size, nv + h[v], v)
     if found < 0:
         return np.inf, np.empty(0, dtype=np.int64)
+    return g[found], pred_chain(pred, found)
+
+
+@nb.njit(cache=True)
+def pred_chain(pred: np.ndarray, last: int) -> np.ndarray:
+    """Nodes of the predecessor chain ending at ``last`` (``pred[root] == -1``), root first."""
     length = 0
-    v = found
+    v = last
     while v >= 0:
         length += 1
         v = pred[v]
     path = np.empty(length, dtype=np.int64)
-    v = found
+    v = last
     for i in range(length - 1, -1, -1):
         path[i] = v
         v = pred[v]
-    return g[found], path
+    return path
 
 
 def to_csr(n: int, src: np.ndarray, dst: np.ndarray, w: np.ndarray

@@ -30,6 +30,9 @@ from numba import njit
 
 from hophy_store.grid import DIR_DC as _DC
 from hophy_store.grid import DIR_DR as _DR
+
+from .search import _neighbour
+
 #: added to every stored distance (see :func:`dijkstra_targets`)
 BIAS = 1.0
 
@@ -360,16 +363,8 @@ def reachable(costs: np.ndarray, h: int, w: int, seed: int, reverse: bool) -> np
         ur = u // w
         uc = u % w
         for k in range(8):
-            if reverse:
-                vr = ur - _DR[k]
-                vc = uc - _DC[k]
-            else:
-                vr = ur + _DR[k]
-                vc = uc + _DC[k]
-            if vr < 0 or vr >= h or vc < 0 or vc >= w:
-                continue
-            v = vr * w + vc
-            if seen[v]:
+            v = _neighbour(ur, uc, k, h, w, reverse)
+            if v < 0 or seen[v]:
                 continue
             c = costs[k, v] if reverse else costs[k, u]
             if c < np.inf:

@@ -117,6 +117,28 @@ def _heap_pop(heap: np.ndarray, size: int) -> np.uint64:
     return top
 
 
+@njit(cache=True, inline="always")
+def _pop_cell(heap: np.ndarray, size: int) -> tuple[np.uint64, np.int64]:
+    """:func:`_heap_pop` of a heap of ``size`` >= 1 keys: ``(key, cell)`` (caller decrements)."""
+    key = _heap_pop(heap, size)
+    return key, np.int64(key & _LOW32)
+
+
+@njit(cache=True, inline="always")
+def _neighbour(ur: int, uc: int, k: int, h: int, w: int, reverse: bool) -> int:
+    """Flat index of the cell one move of direction ``k`` from (ur, uc) (``reverse``: the cell
+    that move comes from), or -1 off the grid."""
+    if reverse:
+        vr = ur - _DR[k]
+        vc = uc - _DC[k]
+    else:
+        vr = ur + _DR[k]
+        vc = uc + _DC[k]
+    if vr < 0 or vr >= h or vc < 0 or vc >= w:
+        return -1
+    return vr * w + vc
+
+
 # ----------------------------------------------------------------------------- heuristic
 
 
@@ -255,9 +277,8 @@ def astar_run(
         if stamp[goal] >= open_tag and _key_value(heap[0], buf32, bits) >= gh[2 * goal]:
             status = FOUND
             break
-        key = _heap_pop(heap, size)
+        key, u = _pop_cell(heap, size)
         size -= 1
-        u = np.int64(key & _LOW32)
         if stamp[u] == closed_tag:
             continue
         if u == goal:
@@ -453,16 +474,8 @@ def _dijkstra_buckets(
         ur = u // w
         uc = u % w
         for k in range(8):
-            if reverse:
-                vr = ur - _DR[k]
-                vc = uc - _DC[k]
-            else:
-                vr = ur + _DR[k]
-                vc = uc + _DC[k]
-            if vr < 0 or vr >= h or vc < 0 or vc >= w:
-                continue
-            v = vr * w + vc
-            if use_mask and mask[v] == 0:
+            v = _neighbour(ur, uc, k, h, w, reverse)
+            if v < 0 or (use_mask and mask[v] == 0):
                 continue
             c = costs[k, v] if reverse else costs[k, u]
             if not (c < np.inf):
@@ -512,6 +525,7 @@ def _dijkstra_heap(
             dist[s] = 0.0
             heap = _heap_push(heap, size, _key(0.0, s, buf32, bits))
             size += 1
+    # kept written out: shared _pop_cell/_neighbour 1.04-1.06x slower on gardiner (benchmarks/bench_kernel_variants.py, 2026-12-23)
     while size > 0:
         key = _heap_pop(heap, size)
         size -= 1
