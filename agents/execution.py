@@ -43,7 +43,7 @@ import numpy as np
 import zenoh
 
 from hophy_store.bus import BusConfig, BusTimeoutError, Keys, RemoteError
-from hophy_store.endpoint import Lifecycle, Reply, WorkerQueryable, release
+from hophy_store.endpoint import Lifecycle, Reply, WorkerQueryable, decode_json_request, release
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
 from hophy_store.grid import step_dirs
@@ -97,12 +97,7 @@ def send_route(bus_config: BusConfig, map_name: str, name: str, request: dict[st
 def parse_route_request(data: bytes) -> dict[str, np.ndarray]:
     """``{"cells": (n, 2)}`` (plus ``"waypoints": (k,)`` when given) or ``{"goal": (2,)}``
     int64 arrays from a route request."""
-    if len(data) > MAX_ROUTE_REQUEST_BYTES:
-        raise InputError(f"route request of {len(data)} bytes is over {MAX_ROUTE_REQUEST_BYTES}")
-    try:
-        obj = json.loads(bytes(data).decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InputError(f"route request is not JSON ({exc})") from None
+    obj = decode_json_request(data, MAX_ROUTE_REQUEST_BYTES, "route request")
     shapes = ({"cells"}, {"goal"}, {"cells", "waypoints"})
     if not isinstance(obj, dict) or set(obj) not in shapes:
         raise InputError('a route request is {"cells": [[r, c], ...]} (optionally with '

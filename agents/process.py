@@ -39,7 +39,8 @@ import zenoh
 from hophy_store.bus import (BusClient, BusConfig, BusFollower, BusTimeoutError, Frame,
                              FrameError, FrameKind, Keys, declare_framed_queryable, decode_frame,
                              encode_frame, validate_name)
-from hophy_store.endpoint import Lifecycle, WorkerQueryable, release, run_until_stopped
+from hophy_store.endpoint import (Lifecycle, WorkerQueryable, decode_json_request, release,
+                                  run_until_stopped)
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
 from hophy_store.service import info_key
@@ -92,12 +93,7 @@ def _point(v: Any, what: str) -> tuple[float, float]:
 
 def parse_query_request(data: bytes) -> QueryRequest:
     """Decode and validate a query request; raises :class:`InputError` naming the problem."""
-    if len(data) > MAX_QUERY_REQUEST_BYTES:
-        raise InputError(f"query request of {len(data)} bytes is over {MAX_QUERY_REQUEST_BYTES}")
-    try:
-        obj = json.loads(bytes(data).decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InputError(f"query request is not JSON ({exc})") from None
+    obj = decode_json_request(data, MAX_QUERY_REQUEST_BYTES, "query request")
     if not isinstance(obj, dict):
         raise InputError("query request must be a JSON object with start and goal")
     unknown = sorted(set(obj) - _QUERY_KEYS)

@@ -6,6 +6,7 @@
 - :func:`run_until_stopped` — block a serving process until SIGINT/SIGTERM or a stop event.
 - :class:`WorkerQueryable` — a queryable whose queries are answered off the Zenoh thread on a
   caller's executor, with a refusal for every failure and while shutting down.
+- :func:`decode_json_request` — a request payload's JSON, refused when too large or malformed.
 
 Nothing here knows the HOPHY framing: payloads are bytes (``hophy_store.bus`` adds frames).
 """
@@ -13,6 +14,7 @@ Nothing here knows the HOPHY framing: payloads are bytes (``hophy_store.bus`` ad
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import logging
 import signal
 import threading
@@ -20,7 +22,8 @@ from typing import Any, Callable, NamedTuple, TypeVar
 
 import zenoh
 
-__all__ = ["Lifecycle", "Reply", "WorkerQueryable", "release", "run_until_stopped", "send_reply"]
+__all__ = ["Lifecycle", "Reply", "WorkerQueryable", "decode_json_request", "release",
+           "run_until_stopped", "send_reply"]
 
 logger = logging.getLogger(__name__)
 
@@ -143,3 +146,17 @@ def run_until_stopped(stop: threading.Event, *, ready: Callable[[], None] | None
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def decode_json_request(data: bytes, max_bytes: int, what: str, hint: str = "") -> Any:
+    """The JSON value of a request payload, refused with ``InputError`` when it is over
+    ``max_bytes`` or not UTF-8 JSON; ``what`` names the request ("query request") and
+    ``hint`` (optional) says what to send instead."""
+    from .errors import InputError
+
+    if len(data) > max_bytes:
+        raise InputError(f"{what} of {len(data)} bytes is over the limit of {max_bytes}")
+    try:
+        return json.loads(bytes(data).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"{what} is not JSON ({exc}){'; ' + hint if hint else ''}") from None

@@ -32,7 +32,7 @@ from typing import Any, Callable, Sequence
 from .bus import BusClient, BusServer, Frame, FrameKind, Keys, encode_frame, validate_name
 from .bus_config import BusConfig
 from .changes import ChangeSet
-from .endpoint import Lifecycle, run_until_stopped
+from .endpoint import Lifecycle, decode_json_request, run_until_stopped
 from .errors import InputError, StoreError
 from .snapshot import from_store
 from .store import Store, open_store
@@ -176,13 +176,7 @@ def parse_sql_request(data: bytes, *, max_bytes: int = MAX_SQL_REQUEST_BYTES,
 
     The client may lower the service's row and time limits, never raise them.
     """
-    if len(data) > max_bytes:
-        raise InputError(f"SQL request of {len(data)} bytes is over the limit of {max_bytes}")
-    try:
-        obj = json.loads(bytes(data).decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InputError(f"SQL request is not JSON ({exc}); send "
-                         "{\"sql\": \"SELECT …\"}") from None
+    obj = decode_json_request(data, max_bytes, "SQL request", 'send {"sql": "SELECT …"}')
     if not isinstance(obj, dict) or not isinstance(obj.get("sql"), str):
         raise InputError("SQL request must be a JSON object with a string 'sql'")
     unknown = sorted(set(obj) - {"sql", "max_rows", "timeout_s"})
