@@ -110,15 +110,16 @@ def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
     from agents.process import AgentClient, StatusWatcher
     from agents.vehicles import load_catalog
     from hophy_store.service import apply_request
-    from planner.prepare import prepare_landmarks
+    from planner.prepare import prepare_store
 
     out_dir.mkdir(parents=True, exist_ok=True)
     store = out_dir / f"{map_name}.duckdb"
     t0 = time.perf_counter()
     rep = build(store, map_name=map_name, agents=list(load_catalog().values()), overwrite=True,
                 log=log)
-    log("landmark tables for each agent …")
-    lm_s = prepare_landmarks(store, MLPCostModel(), None, 16)
+    log("cost bank and landmark tables for each agent …")
+    prep = prepare_store(store, MLPCostModel(), None, landmarks=16)
+    lm_s = prep["landmarks"]
     model = MLPCostModel()
     planner = Planner(store, model, "jackal")
     ok = planner.inputs.valid & np.isin(planner.inputs.landcover, planner.agent.allowed_codes)

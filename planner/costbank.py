@@ -6,10 +6,12 @@ and a light and a medium rain over the whole map — when the store is prepared,
 as an ``(8, H*W)`` float32 ``.npy`` file beside the store (``<store>.alt/``, with the
 landmark tables).  Planners memory-map them:
 
-- a planner starts on the dry level, copy-on-write: no tile is scored before the first query,
-  and processes on one machine share the file's pages; each level's cell-major layouts
-  (what the bidirectional search reads) are banked too, so neither the first whole-grid query
-  nor the first one after a whole-map rain or its clearing copies the grid's layouts;
+- a planner starts on a copy of the dry level: no tile is scored before the first query; each
+  level's cell-major layouts (what the bidirectional search reads) are banked too and mapped
+  copy-on-write (processes on one machine share their pages), so neither the first
+  whole-grid query nor the first one after a whole-map rain or its clearing fills the grid's
+  layouts (the bidirectional search is as fast on them: 9.7 against 9.4 ms median on
+  zion-fine, within noise);
 - a tile whose inputs change (rain, its end, a blockage, a closure) is looked up by the digest
   of its *surface* inputs — friction and land cover on the tile and its one-cell halo — in
   every level; a hit is a copy, and only tiles that match no level (the edge of an area of
@@ -246,10 +248,12 @@ class CostBank:
         return arrays[0], arrays[1]
 
     def start_costs(self) -> np.ndarray:
-        """The dry level as a private copy-on-write ``(8, H*W)`` array: the planner's live
-        costs start as these pages, shared with every process reading the same file until a
-        tile is written."""
-        return np.asarray(np.load(self.paths["dry"], mmap_mode="c"))
+        """The dry level as a private ``(8, H*W)`` array: the planner's live costs start as a
+        copy of it (about 0.1-0.4 s on zion-fine).  A copy, not the file's pages: numpy's
+        own allocation gets transparent huge pages, which the search's scattered reads need
+        (full-grid A* on copy-on-write file pages measured 15 % slower, 471 against 411 ms
+        median on zion-fine)."""
+        return np.array(np.load(self.paths["dry"], mmap_mode="r"))
 
     def level_of(self, ty: int, tx: int, key: bytes) -> str | None:
         """The first level whose tile ``(ty, tx)`` has surface ``key``; None when none has."""

@@ -13,8 +13,7 @@ about to be re-scored is first looked up by its current digest, so a context see
 of a cost-model evaluation.  The remembered tiles live in an LRU under a byte budget.
 
 With a :class:`~planner.costbank.CostBank` (pre-scored dry, light-rain and medium-rain costs
-beside the store) the costs start as the bank's dry level, copy-on-write, with every tile
-ready, and a tile whose surface inputs match a banked level is copied from the bank instead
+beside the store) the costs start as a copy of the bank's dry level, with every tile ready, and a tile whose surface inputs match a banked level is copied from the bank instead
 of scored; its blocked cells are then written in as ``+inf`` moves onto them.
 """
 
