@@ -377,7 +377,13 @@ class Planner:
         tiles are not ready (``PlannerConfig.restore_tiles``): after a local change the next
         queries may then search the whole grid instead of corridors.  ``apply`` does it unless
         told not to (an agent process first reports the new seq, then restores).  Returns
-        how many tiles came back."""
+        how many tiles came back.  With a cost bank every dropped tile that a banked level
+        (or a context seen before) holds comes back, however many (a copy each: about 0.2 s
+        for every tile of zion-fine after a whole-map rain), so the next queries search the
+        whole grid at once; only tiles no level holds (the edge of an area of rain, a
+        relabel) wait to be scored by the queries that need them."""
+        if self.costs.bank is not None:
+            return self.costs.restore_seen(self.costs.ready.size)
         return self.costs.restore_seen(self.config.restore_tiles)
 
     def _write_friction(self, nodes: np.ndarray, friction_factor: np.ndarray) -> None:

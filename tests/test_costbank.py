@@ -101,6 +101,9 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             cs = up.apply(op)
             banked.apply(cs)
             scored.apply(cs)
+            if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
+                # apply brought every dropped tile back from the bank: whole-grid queries at once
+                assert banked.costs.ready.all(), label
             computed = banked.costs.tiles_computed
             swaps = banked.costs.layouts_banked
             banked.costs.ensure_all()
