@@ -109,7 +109,8 @@ def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
     from agents.mission.run import run_mission
     from agents.process import AgentClient, StatusWatcher
     from agents.vehicles import load_catalog
-    from hophy_store.service import apply_request
+    from hophy_store.bus import BusClient
+    from hophy_store.service import parse_update_request
     from planner.prepare import prepare_store
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -152,6 +153,7 @@ def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
             stack.callback(child.stop)
         watcher = stack.enter_context(StatusWatcher(cfg, map_name))
         client = stack.enter_context(AgentClient(cfg, map_name))
+        updates = stack.enter_context(BusClient(cfg, map_name))  # one session for every update
         current = {a: client.query(a, s, g)["path"] for a in ("jackal", "warthog")}
         live["dry"] = {"cost": {a: current[a]["cost"] for a in current}}
         for label in ("light rain", "blockage"):
@@ -161,15 +163,21 @@ def run_demo(map_name: str, out_dir: Path, *, n_pairs: int = 24, seed: int = 0,
                 before = current["jackal"]
                 mid = before["path_cells"][len(before["path_cells"]) // 2]
                 request = {"op": "block", "area": _box_lonlat(planner.grid, mid[0], mid[1], 5)}
+            parse_update_request(request)  # refuse bad input before the bus
             t = time.perf_counter()
-            summary = apply_request(str(store), request, connect=[endpoint])
+            summary = json.loads(updates.update(json.dumps(request).encode()))
+            reply_ms = 1000 * (time.perf_counter() - t)
             seen = watcher.wait_for(["jackal", "warthog"], summary["seq"], timeout_s=60)
             visible_ms = 1000 * (max(seen.values()) - t)
             after = {a: client.query(a, s, g)["path"] for a in ("jackal", "warthog")}
-            live[label] = {"change_set": summary, "visible_in_both_agents_ms": round(visible_ms, 1),
+            live[label] = {"change_set": summary, "update_reply_ms": round(reply_ms, 1),
+                           "visible_in_both_agents_ms": round(visible_ms, 1),
                            "cost": {a: after[a]["cost"] for a in after}}
-            log(f"  {label:<12} seq {summary['seq']}: {summary['nodes']} GSNodes changed, "
-                f"visible in both agents after {visible_ms:.0f} ms; jackal cost "
+            log(f"  {label:<12} seq {summary['seq']}: {summary['nodes']} GSNodes changed; "
+                f"committed in {summary['elapsed_ms']:.0f} ms (the store transaction), reply "
+                f"after {reply_ms:.0f} ms (request sent -> service replied), both agents "
+                f"reported applying it {visible_ms:.0f} ms after the request was sent (each "
+                f"agent's status report after it applied the change set); jackal cost "
                 f"{current['jackal']['cost']:.1f} -> {after['jackal']['cost']:.1f}, warthog "
                 f"{current['warthog']['cost']:.1f} -> {after['warthog']['cost']:.1f}")
             current = after

@@ -190,6 +190,42 @@ def _write_layouts(paths: tuple[Path, Path], costs: np.ndarray, shape: tuple[int
         os.replace(t, p)
 
 
+class DryPreload:
+    """A copy of an agent's banked dry level read on a daemon thread (numpy's copy releases
+    the GIL), so it overlaps reading the store; :meth:`result` waits for it.  The file is
+    read before the bank is validated: :meth:`CostBank.start_costs` takes the copy only
+    when the bank turns out to match."""
+
+    def __init__(self, store_path: str | os.PathLike, agent: str) -> None:
+        import threading
+
+        self.path = bank_paths(store_path, agent)[1]["dry"]
+        self._out: np.ndarray | None = None
+        self._thread = threading.Thread(target=self._read, name="hophy-bank-preload",
+                                        daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            self._out = np.array(np.load(self.path, mmap_mode="r"))
+        except (OSError, ValueError):
+            self._out = None
+
+    def result(self) -> np.ndarray | None:
+        self._thread.join()
+        return self._out
+
+
+def preload_dry(source: object, agent: object) -> DryPreload | None:
+    """Start :class:`DryPreload` when ``source`` is a store path whose bank has a dry level
+    for ``agent`` (a name); None otherwise."""
+    if not isinstance(source, (str, os.PathLike)) or not isinstance(agent, str):
+        return None
+    if not bank_paths(source, agent)[1]["dry"].is_file():
+        return None
+    return DryPreload(source, agent)
+
+
 class CostBank:
     """One agent's bank, memory-mapped: per level the ``(8, H*W)`` costs (read-only) and the
     tile surface keys.  :meth:`open` returns None where no usable bank exists."""
@@ -202,6 +238,7 @@ class CostBank:
         self.paths = paths
         self.shape = None
         self.hits = 0  # tiles copied from the bank
+        self.preload: DryPreload | None = None  # a copy of the dry level read ahead
         self.layouts: dict[str, tuple[Path, Path]] = {}
 
     @classmethod
@@ -253,6 +290,11 @@ class CostBank:
         own allocation gets transparent huge pages, which the search's scattered reads need
         (full-grid A* on copy-on-write file pages measured 15 % slower, 471 against 411 ms
         median on zion-fine)."""
+        if self.preload is not None and self.preload.path == self.paths["dry"]:
+            got = self.preload.result()
+            self.preload = None
+            if got is not None and got.shape == self.costs["dry"].shape:
+                return got
         return np.array(np.load(self.paths["dry"], mmap_mode="r"))
 
     def level_of(self, ty: int, tx: int, key: bytes) -> str | None:

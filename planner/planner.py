@@ -36,7 +36,7 @@ from .abstract import AbstractGraph
 from .bidirectional import BidirectionalSearch, bidirectional_astar
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
-from .costbank import CostBank, build_cost_bank
+from .costbank import CostBank, build_cost_bank, preload_dry
 from .costcache import TILE, TiledCosts
 from .kernels import warm_in_background
 from .costs import CellInputs, CostModel
@@ -138,6 +138,8 @@ class Planner:
                  landmarks: Landmarks | str | None = "auto",
                  cost_bank: CostBank | str | None = "auto") -> None:
         warm_in_background()  # numba's set-up overlaps reading the store
+        preload = preload_dry(source, agent) if (config or PlannerConfig()).cost_bank and \
+            isinstance(cost_bank, str) else None  # so does reading the banked dry costs
         self.snapshot, self.store_path, self._built_at, self._relabelled = _as_snapshot(source)
         self.model = cost_model
         self.config = config or PlannerConfig()
@@ -152,6 +154,8 @@ class Planner:
             cost_bank = (CostBank.open(self.store_path, self.agent.name, self._stamp(),
                                        self.grid.shape, TILE) if self.config.cost_bank else None)
         bank = cost_bank
+        if bank is not None and preload is not None:
+            bank.preload = preload
         self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=bank)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self._abstract: AbstractGraph | None = None  # built on first use (see `abstract`)

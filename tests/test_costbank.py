@@ -234,3 +234,27 @@ def test_an_agent_process_beside_the_service_uses_its_bank_and_tables(store, mod
                 p.terminate()
                 p.wait(timeout=20)
                 p.stdout.close()
+
+
+def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
+    """An older format version, a missing level file or metadata that is not JSON: the
+    planner runs without the bank (and stays exact) instead of reading it."""
+    import json
+
+    p = Planner(str(store), model, "jackal", landmarks=None)
+    stamp, shape = p._stamp(), p.grid.shape
+    meta_path, costs, _ = bank_paths(store, "jackal")
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "version": meta["version"] - 1}))
+    assert CostBank.open(store, "jackal", stamp, shape, 128) is None
+    meta_path.write_text("{not json")
+    assert CostBank.open(store, "jackal", stamp, shape, 128) is None
+    meta_path.write_text(json.dumps(meta))
+    assert CostBank.open(store, "jackal", stamp, shape, 128) is not None
+    costs["medium"].unlink()
+    assert CostBank.open(store, "jackal", stamp, shape, 128) is None
+    q = Planner(str(store), model, "jackal", landmarks=None)
+    assert q.costs.bank is None
+    got = q.query(*PAIRS[0])
+    want = query_with(q, "astar", *PAIRS[0], heuristic="octile")
+    assert got.cost == pytest.approx(want.cost, rel=1e-9)
