@@ -39,8 +39,8 @@ import numpy as np
 from numba import njit, prange, types
 from numba.extending import intrinsic
 
-from .search import (_DC, _DR, ALT_MARGIN, _base_h, _heap_push, _key, _key_value, _pop_cell,
-                     trace_path)
+from .search import (_DC, _DR, _LOW32, ALT_MARGIN, _base_h, _heap_pop, _heap_push, _key,
+                     _key_value, trace_path)
 
 #: Slots of the shared float64 array, one cache line (8 doubles) apart.
 SH_MU_F = 0
@@ -218,8 +218,9 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, other_s
             sh[SH_RESULT] = 1.0
             sh[SH_DONE] = 1.0
             break
-        key, u = _pop_cell(heap, size)
+        key = _heap_pop(heap, size)
         size -= 1
+        u = np.int64(key & _LOW32)
         if stamp[u] == closed_tag:
             continue
         stamp[u] = closed_tag
