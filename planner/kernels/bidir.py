@@ -218,6 +218,8 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, other_s
             sh[SH_RESULT] = 1.0
             sh[SH_DONE] = 1.0
             break
+        # kept written out (not search._pop_cell): shared 1.16x in 1 of 4 gardiner runs
+        # (bench_kernel_variants.py), zion A/B p95 0.88 written-out/shared, within noise
         key = _heap_pop(heap, size)
         size -= 1
         u = np.int64(key & _LOW32)
