@@ -370,14 +370,20 @@ class AgentProcess(Lifecycle):
         from planner.costbank import CostBank
         from planner.costcache import TILE
 
-        stamp = {"map": snap.map_name, "built_at": info.get("built_at"),
-                 "shape": list(snap.grid.shape),
-                 "cost_model": self._model.fingerprint(snap.agent(self.agent_name))}
-        bank = CostBank.open(path, self.agent_name, stamp, snap.grid.shape, TILE)
+        bank = CostBank.open(path, self.agent_name, self._stamp(snap, info), snap.grid.shape,
+                             TILE)
         if bank is None:
             logger.info("no cost bank for %s beside %s; tiles are scored as queries need them "
                         "(run `hophy prepare`)", self.agent_name, path)
         return bank
+
+    def _stamp(self, snap: Snapshot, info: dict[str, Any]) -> dict[str, object]:
+        """The build this process's tables and bank must have been made for: the service's
+        store build and this process's cost model."""
+        from planner.landmarks import build_stamp
+
+        return build_stamp(snap.map_name, info.get("built_at"), snap.grid.shape,
+                           self._model.fingerprint(snap.agent(self.agent_name)))
 
     def _landmarks_for(self, snap: Snapshot, info: dict[str, Any] | None) -> Landmarks | None:
         """The sidecar tables for this agent if they fit this map and no relabel happened."""
@@ -386,8 +392,7 @@ class AgentProcess(Lifecycle):
             return None
         if info is None or int(info.get("relabels", 1)) > 0:
             return None  # tables made on as-built costs may overestimate after a relabel
-        stamp = {"map": snap.map_name, "built_at": info.get("built_at"),
-                 "shape": list(snap.grid.shape)}
+        stamp = self._stamp(snap, info)
         key = tuple(json.dumps(stamp, sort_keys=True))
         if self._landmarks is None or self._landmarks[0] != key:
             from planner.landmarks import load_landmarks

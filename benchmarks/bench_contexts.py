@@ -37,7 +37,6 @@ from typing import Any
 
 import numpy as np
 
-from harness import area_lonlat, read_json_line, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The issue's goals, quoted beside the figures (ms unless named otherwise).
@@ -82,6 +81,8 @@ def ensure_store(map_name: str, store_dir: Path, landmarks: int) -> Path:
 
 def context_script(grid: Any) -> list[tuple[str, dict]]:
     """(name, update request) in the order they are applied."""
+    from harness import area_lonlat  # imports the planner: not at module level (cold timing)
+
     wall = area_lonlat(grid, (0.2, 0.49, 0.8, 0.51))  # a band across the middle, open at both ends
     return [("light rain", {"op": "rain", "level": "light"}),
             ("clear (light)", {"op": "clear", "what": "rain"}),
@@ -221,9 +222,10 @@ def memory(planner: Any, store: str) -> dict:
           if a is not None]
     out["layouts_b_per_cell"] = sum(a.nbytes for a in cm) / n
     ws = getattr(planner, "_bidir", None)
-    if ws is not None:
-        out["bidir_workspace_b_per_cell"] = sum(
-            v.nbytes for v in vars(ws).values() if isinstance(v, np.ndarray)) / n
+    if ws is not None:  # per side: lists of one array each
+        arrays = [a for v in vars(ws).values() for a in (v if isinstance(v, list) else [v])
+                  if isinstance(a, np.ndarray)]
+        out["bidir_workspace_b_per_cell"] = sum(a.nbytes for a in arrays) / n
     return out
 
 
@@ -232,6 +234,8 @@ def child_agent(store: str, agent: str, start: list[int], goal: list[int]) -> di
     from agents.process import AgentClient
     from hophy_store.bus_config import BusConfig, free_tcp_endpoint
     from hophy_store.service import StoreService
+
+    from harness import read_json_line, stop_process
 
     ep = free_tcp_endpoint()
     svc = StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.5)

@@ -22,6 +22,8 @@ from typing import Any, Callable, NamedTuple, TypeVar
 
 import zenoh
 
+from .errors import InputError
+
 __all__ = ["Lifecycle", "Reply", "WorkerQueryable", "decode_json_request", "release",
            "run_until_stopped", "send_reply"]
 
@@ -152,8 +154,6 @@ def decode_json_request(data: bytes, max_bytes: int, what: str, hint: str = "") 
     """The JSON value of a request payload, refused with ``InputError`` when it is over
     ``max_bytes`` or not UTF-8 JSON; ``what`` names the request ("query request") and
     ``hint`` (optional) says what to send instead."""
-    from .errors import InputError
-
     if len(data) > max_bytes:
         raise InputError(f"{what} of {len(data)} bytes is over the limit of {max_bytes}")
     try:

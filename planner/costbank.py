@@ -20,9 +20,10 @@ landmark tables).  Planners memory-map them:
 Blocked cells never enter the bank: the cost model reads the ``blocked`` layer only as "a move
 onto a blocked cell is infeasible" (:class:`planner.costs.CellInputs`), so a banked tile is
 made current by setting the moves onto its blocked neighbours to ``+inf``
-(:func:`block_moves_onto`).  The bank is keyed by the cost model's fingerprint for the agent,
-the grid and the tile size; a bank that does not match is not used (queries stay exact, they
-just score tiles again).
+(:func:`block_moves_onto`).  The bank is keyed by the store's build, the grid, the cost
+model's fingerprint for the agent (:func:`planner.landmarks.build_stamp`), the tile size and
+the format version; a bank that does not match is not used (queries stay exact, they just
+score tiles again).
 """
 
 from __future__ import annotations
@@ -231,15 +232,15 @@ class CostBank:
     tile surface keys.  :meth:`open` returns None where no usable bank exists."""
 
     def __init__(self, costs: dict[str, np.ndarray], keys: dict[str, np.ndarray],
-                 tile: int, paths: dict[str, Path]) -> None:
+                 tile: int, shape: tuple[int, int], paths: dict[str, Path],
+                 layouts: dict[str, tuple[Path, Path]]) -> None:
         self.costs = costs
         self.keys = keys
         self.tile = tile
+        self.shape = shape
         self.paths = paths
-        self.shape = None
-        self.hits = 0  # tiles copied from the bank
+        self.layouts = layouts  # level -> (out_cm, in_cm) files, for the levels that have them
         self.preload: DryPreload | None = None  # a copy of the dry level read ahead
-        self.layouts: dict[str, tuple[Path, Path]] = {}
 
     @classmethod
     def open(cls, store_path: str | os.PathLike | None, agent: str, stamp: dict,
@@ -264,11 +265,9 @@ class CostBank:
         n = shape[0] * shape[1]
         if any(c.shape != (8, n) or c.dtype != np.float32 for c in costs.values()):
             return None
-        bank = cls(costs, keys, tile, cost_paths)
-        bank.shape = shape
-        bank.layouts = {lv: layout_paths(store_path, agent, lv) for lv in LEVELS
-                        if all(p.is_file() for p in layout_paths(store_path, agent, lv))}
-        return bank
+        layouts = {lv: layout_paths(store_path, agent, lv) for lv in LEVELS
+                   if all(p.is_file() for p in layout_paths(store_path, agent, lv))}
+        return cls(costs, keys, tile, shape, cost_paths, layouts)
 
     def start_layouts(self, level: str = "dry") -> tuple[np.ndarray, np.ndarray] | None:
         """A level's ``(out_cm, in_cm)`` as private copy-on-write arrays, or None when the
@@ -310,9 +309,4 @@ class CostBank:
         h, w = self.shape
         t = self.tile
         r0, c0 = ty * t, tx * t
-        self.hits += 1
         return self.costs[level].reshape(8, h, w)[:, r0:min(r0 + t, h), c0:min(c0 + t, w)]
-
-    def nbytes_on_disk(self) -> int:
-        files = (*self.paths.values(), *(p for pair in self.layouts.values() for p in pair))
-        return sum(p.stat().st_size for p in files if p.exists())

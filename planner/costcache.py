@@ -13,8 +13,9 @@ about to be re-scored is first looked up by its current digest, so a context see
 of a cost-model evaluation.  The remembered tiles live in an LRU under a byte budget.
 
 With a :class:`~planner.costbank.CostBank` (pre-scored dry, light-rain and medium-rain costs
-beside the store) the costs start as a copy of the bank's dry level, with every tile ready, and a tile whose surface inputs match a banked level is copied from the bank instead
-of scored; its blocked cells are then written in as ``+inf`` moves onto them.
+beside the store) the costs start as a copy of the bank's dry level, with every tile ready,
+and a tile whose surface inputs match a banked level is copied from the bank instead of
+scored; its blocked cells are then written in as ``+inf`` moves onto them.
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ class TiledCosts:
 
     def _start_from_bank(self) -> None:
         """Mark ready every tile whose surface inputs are the bank's dry level (the live costs
-        are that level's pages), writing in its blocked cells."""
+        start as a copy of it), writing in its blocked cells."""
         dry = self.bank.keys["dry"]
         layouts = self.bank.start_layouts()
         if layouts is not None:  # the dry level's, current where a tile is the dry level as is

@@ -23,6 +23,14 @@ from .search import Landmarks
 FORMAT = 1
 
 
+def build_stamp(map_name: str, built_at: str | None, shape: tuple[int, int],
+                cost_model_fingerprint: str) -> dict[str, object]:
+    """What the tables and the cost bank beside a store were made for: the map, the store's
+    build time, the grid shape and the cost model's fingerprint for the agent."""
+    return {"map": map_name, "built_at": built_at, "shape": [int(shape[0]), int(shape[1])],
+            "cost_model": cost_model_fingerprint}
+
+
 def tables_dir(store_path: str | os.PathLike) -> Path:
     p = Path(store_path)
     return p.with_name(p.name + ".alt")

@@ -42,6 +42,7 @@ from .kernels import warm_in_background
 from .costs import CellInputs, CostModel
 from .kernels.corridor import polyline_corridor
 from .kernels.layers import fill_from_nodes
+from .landmarks import build_stamp
 from .path import Path, Status
 from .search import DEFAULT_LANDMARKS, Landmarks, astar
 
@@ -137,12 +138,12 @@ class Planner:
                  config: PlannerConfig | None = None, *,
                  landmarks: Landmarks | str | None = "auto",
                  cost_bank: CostBank | str | None = "auto") -> None:
+        self.config = config or PlannerConfig()
         warm_in_background()  # numba's set-up overlaps reading the store
-        preload = preload_dry(source, agent) if (config or PlannerConfig()).cost_bank and \
-            isinstance(cost_bank, str) else None  # so does reading the banked dry costs
+        preload = (preload_dry(source, agent) if self.config.cost_bank and cost_bank == "auto"
+                   else None)  # so does reading the banked dry costs
         self.snapshot, self.store_path, self._built_at, self._relabelled = _as_snapshot(source)
         self.model = cost_model
-        self.config = config or PlannerConfig()
         snap = self.snapshot
         self.agent, self.agent_bit = _agent_of(snap, agent)
         self.grid: Grid = snap.grid
@@ -153,10 +154,9 @@ class Planner:
                 raise InputError(f"cost_bank must be 'auto', None or a CostBank, got {cost_bank!r}")
             cost_bank = (CostBank.open(self.store_path, self.agent.name, self._stamp(),
                                        self.grid.shape, TILE) if self.config.cost_bank else None)
-        bank = cost_bank
-        if bank is not None and preload is not None:
-            bank.preload = preload
-        self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=bank)
+        if cost_bank is not None and preload is not None:
+            cost_bank.preload = preload
+        self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=cost_bank)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self._abstract: AbstractGraph | None = None  # built on first use (see `abstract`)
         if isinstance(landmarks, str):
@@ -189,8 +189,8 @@ class Planner:
         return self._abstract
 
     def _stamp(self) -> dict[str, object]:
-        return {"map": self.snapshot.map_name, "built_at": self._built_at,
-                "shape": list(self.grid.shape), "cost_model": self.model.fingerprint(self.agent)}
+        return build_stamp(self.snapshot.map_name, self._built_at, self.grid.shape,
+                           self.model.fingerprint(self.agent))
 
     def _load_landmarks(self) -> Landmarks | None:
         if self.store_path is None or self._relabelled:

@@ -139,7 +139,7 @@ def test_relabelled_tiles_are_scored_and_still_exact(store, model) -> None:
 
 
 def test_a_bank_for_another_build_or_model_is_not_used(store, model, gardiner_terrain,
-                                                       gardiner_hierarchy, tmp_path) -> None:
+                                                       gardiner_hierarchy) -> None:
     p = Planner(str(store), model, "jackal", landmarks=None)
     stamp = p._stamp()
     assert CostBank.open(store, "jackal", stamp, p.grid.shape, 128) is not None
