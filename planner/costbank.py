@@ -14,8 +14,13 @@ landmark tables).  Planners memory-map them:
   zion-fine, within noise);
 - a tile whose inputs change (rain, its end, a blockage, a closure) is looked up by the digest
   of its *surface* inputs — friction and land cover on the tile and its one-cell halo — in
-  every level; a hit is a copy, and only tiles that match no level (the edge of an area of
-  rain, a relabel) are scored.
+  every level; a hit is a copy;
+- a tile that matches no level as a whole (the edge of an area of rain) is composed move by
+  move: a move's cost reads only the surface of its two cells, so a move whose two cells both
+  have a level's surface takes that level's banked cost, and only the moves that straddle the
+  edge are scored (:func:`compose_tile`; the bank keeps the land cover it was scored on and
+  the friction class of each cell for this).  Only tiles whose land cover changed (a relabel)
+  are scored whole.
 
 Blocked cells never enter the bank: the cost model reads the ``blocked`` layer only as "a move
 onto a blocked cell is infeasible" (:class:`planner.costs.CellInputs`), so a banked tile is
@@ -50,12 +55,19 @@ if TYPE_CHECKING:
     from hophy_store.snapshot import Snapshot
 
 __all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "block_moves_onto",
-           "build_cost_bank", "level_inputs", "surface_key", "tile_surface_keys"]
+           "build_cost_bank", "compose_tile", "level_inputs", "surface_key",
+           "tile_surface_keys"]
 
-BANK_VERSION = 1
+BANK_VERSION = 2
 #: The weather levels a bank holds: each is that weather over the whole map.
 LEVELS: tuple[str, ...] = tuple(WEATHER_LEVELS)
 KEY_BYTES = 16
+#: float32 (levels, classes + 1): the friction a level gives a cell of each friction class
+#: (class 0, cells outside every GSNode, keeps 1.0), as :func:`level_inputs` writes it.
+LEVEL_FRICTION = np.stack([friction_factor(np.arange(9), WEATHER_CODE[lv]) for lv in LEVELS]
+                          ).astype(np.float32)
+#: Compose a tile from the levels only when at most this share of its cells needs scoring.
+COMPOSE_MAX_SCORED = 0.5
 
 
 def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, dict[str, Path],
@@ -65,6 +77,12 @@ def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, dict[st
     return (d / f"{agent}.costs.json",
             {lv: d / f"{agent}.costs.{lv}.npy" for lv in LEVELS},
             {lv: d / f"{agent}.costs.{lv}.keys.npy" for lv in LEVELS})
+
+
+def surface_path(store_path: str | os.PathLike, agent: str) -> Path:
+    """``(2, H, W)`` uint8: the land cover the bank was scored on, and each cell's friction
+    class (the land cover of its GSNode; 0 outside every GSNode)."""
+    return tables_dir(store_path) / f"{agent}.costs.surface.npy"
 
 
 def layout_paths(store_path: str | os.PathLike, agent: str, level: str) -> tuple[Path, Path]:
@@ -119,17 +137,56 @@ def block_moves_onto(view: np.ndarray, blocked: np.ndarray, r0: int, c0: int) ->
     return int(hit.sum())
 
 
+def friction_class(snap: "Snapshot") -> np.ndarray:
+    """uint8 (H, W): the land cover of each cell's GSNode (0 outside every GSNode), the class
+    whose friction factor a whole-map weather level gives the cell."""
+    h = snap.hierarchy
+    out = np.zeros(h.node_of_cell.shape, dtype=np.uint8)
+    ok = h.node_of_cell >= 0
+    out[ok] = h.node_landcover[h.node_of_cell[ok]]
+    return out
+
+
+def compose_tile(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
+                 ty: int, tx: int, view: np.ndarray) -> np.ndarray:
+    """Write into ``view`` (the tile's ``(8, th, tw)`` costs) each move's banked cost from a
+    level that scored both its cells' current surface, dry first; returns the bool
+    ``(th, tw)`` mask of the cells with a move no level holds (their costs in ``view`` are
+    then stale and must be scored).  Blocked cells are not written in (see
+    :func:`block_moves_onto`)."""
+    h, w = bank.shape
+    t = bank.tile
+    th, tw = view.shape[1], view.shape[2]
+    r0, c0 = ty * t, tx * t
+    rows = slice(max(r0 - 1, 0), min(r0 + th + 1, h))
+    cols = slice(max(c0 - 1, 0), min(c0 + tw + 1, w))
+    # off the grid every level agrees (+inf): all bits set there
+    pad = np.full((th + 2, tw + 2), (1 << len(LEVELS)) - 1, dtype=np.uint8)
+    pr0, pc0 = rows.start - (r0 - 1), cols.start - (c0 - 1)
+    m = bank.level_mask(friction, landcover, rows, cols)
+    pad[pr0:pr0 + m.shape[0], pc0:pc0 + m.shape[1]] = m
+    own = pad[1:1 + th, 1:1 + tw]
+    levels = [bank.tile_costs(lv, ty, tx) for lv in LEVELS]
+    unheld = np.zeros((th, tw), dtype=bool)
+    for k, (dr, dc) in enumerate(DIRS):
+        common = own & pad[1 + dr:1 + dr + th, 1 + dc:1 + dc + tw]
+        out = view[k]
+        taken = np.zeros((th, tw), dtype=bool)
+        for i, costs in enumerate(levels):
+            sel = ((common >> i) & 1).astype(bool) & ~taken
+            out[sel] = costs[k][sel]
+            taken |= sel
+        unheld |= ~taken
+    return unheld
+
+
 def level_inputs(snap: "Snapshot", inputs: CellInputs, level: str) -> CellInputs:
     """``inputs`` with ``level`` weather over the whole map and nothing blocked: the friction
     a ``Rain(level)`` over every GSNode gives (``Clear`` for dry), cell by cell as
     :func:`planner.planner.cell_inputs` lays it out."""
     if level not in WEATHER_CODE:
         raise InputError(f"unknown weather level {level!r}; choose one of {list(WEATHER_CODE)}")
-    h = snap.hierarchy
-    ff = friction_factor(h.node_landcover, WEATHER_CODE[level]).astype(np.float32)
-    friction = np.ones(inputs.grid.shape, dtype=np.float32)
-    ok = h.node_of_cell >= 0
-    friction[ok] = ff[h.node_of_cell[ok]]
+    friction = LEVEL_FRICTION[LEVELS.index(level)][friction_class(snap)]
     return replace(inputs, friction=friction, blocked=np.zeros(inputs.grid.shape, dtype=bool))
 
 
@@ -150,6 +207,10 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     meta_path.unlink(missing_ok=True)  # a half-written bank is never used
     shape = inputs.grid.shape
+    surface = np.stack([np.asarray(inputs.landcover, dtype=np.uint8), friction_class(snap)])
+    tmp = surface_path(store_path, agent.name).with_suffix(".tmp.npy")
+    np.save(tmp, surface)
+    os.replace(tmp, surface_path(store_path, agent.name))
     levels = LEVELS
     if progress:
         from tqdm import tqdm
@@ -233,9 +294,10 @@ class CostBank:
 
     def __init__(self, costs: dict[str, np.ndarray], keys: dict[str, np.ndarray],
                  tile: int, shape: tuple[int, int], paths: dict[str, Path],
-                 layouts: dict[str, tuple[Path, Path]]) -> None:
+                 layouts: dict[str, tuple[Path, Path]], surface: np.ndarray) -> None:
         self.costs = costs
         self.keys = keys
+        self.surface = surface  # (2, H, W) uint8: scored land cover, friction class
         self.tile = tile
         self.shape = shape
         self.paths = paths
@@ -260,14 +322,17 @@ class CostBank:
         try:
             costs = {lv: np.load(cost_paths[lv], mmap_mode="r") for lv in LEVELS}
             keys = {lv: np.load(key_paths[lv]) for lv in LEVELS}
+            surface = np.load(surface_path(store_path, agent))
         except (OSError, ValueError):
             return None
         n = shape[0] * shape[1]
         if any(c.shape != (8, n) or c.dtype != np.float32 for c in costs.values()):
             return None
+        if surface.shape != (2, *shape) or surface.dtype != np.uint8:
+            return None
         layouts = {lv: layout_paths(store_path, agent, lv) for lv in LEVELS
                    if all(p.is_file() for p in layout_paths(store_path, agent, lv))}
-        return cls(costs, keys, tile, shape, cost_paths, layouts)
+        return cls(costs, keys, tile, shape, cost_paths, layouts, surface)
 
     def start_layouts(self, level: str = "dry") -> tuple[np.ndarray, np.ndarray] | None:
         """A level's ``(out_cm, in_cm)`` as private copy-on-write arrays, or None when the
@@ -303,6 +368,19 @@ class CostBank:
             if np.array_equal(self.keys[lv][ty, tx], want):
                 return lv
         return None
+
+    def level_mask(self, friction: np.ndarray, landcover: np.ndarray,
+                   rows: slice, cols: slice) -> np.ndarray:
+        """uint8 mask over ``[rows, cols]``: bit ``i`` set where the cell's current surface
+        (``friction``, ``landcover``, full (H, W) layers) is what level ``LEVELS[i]`` scored
+        it on, so the moves between two such cells cost what that level banked."""
+        scored_lc, fclass = self.surface[0][rows, cols], self.surface[1][rows, cols]
+        same_lc = np.asarray(landcover[rows, cols], dtype=np.uint8) == scored_lc
+        fr = np.asarray(friction[rows, cols], dtype=np.float32)
+        mask = np.zeros(scored_lc.shape, dtype=np.uint8)
+        for i in range(len(LEVELS)):
+            mask |= ((fr == LEVEL_FRICTION[i][fclass]) & same_lc).astype(np.uint8) << i
+        return mask
 
     def tile_costs(self, level: str, ty: int, tx: int) -> np.ndarray:
         """The ``(8, th, tw)`` banked costs of tile ``(ty, tx)`` at ``level``."""

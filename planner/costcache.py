@@ -15,7 +15,9 @@ of a cost-model evaluation.  The remembered tiles live in an LRU under a byte bu
 With a :class:`~planner.costbank.CostBank` (pre-scored dry, light-rain and medium-rain costs
 beside the store) the costs start as a copy of the bank's dry level, with every tile ready,
 and a tile whose surface inputs match a banked level is copied from the bank instead of
-scored; its blocked cells are then written in as ``+inf`` moves onto them.
+scored; its blocked cells are then written in as ``+inf`` moves onto them.  A tile that no
+level holds as a whole (the edge of an area of rain) is composed from the levels move by move,
+and only its cells with a move across the edge are scored.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ import numpy as np
 from hophy_store.agentspec import AgentSpec
 from hophy_store.arrays import csr, csr_gather
 
-from .costbank import KEY_BYTES, LEVELS, CostBank, block_moves_onto, surface_key
+from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVELS, CostBank, block_moves_onto,
+                       compose_tile, surface_key)
 from .costs import CellInputs, CostModel
 from .kernels.bidir import fill_cell_major
 from .kernels.layers import mark_tiles_near
@@ -62,6 +65,8 @@ class TiledCosts:
         self.tiles_computed = 0
         self.tiles_reused = 0  # tiles brought back for a context seen before
         self.tiles_banked = 0  # tiles copied from the cost bank
+        self.tiles_composed = 0  # tiles composed from several bank levels move by move
+        self.cells_scored = 0  # cells scored for composed tiles
         self.layouts_banked = 0  # times the search layouts were taken from a bank level
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
         # digest of the inputs each tile's current cost values were scored from (None: none)
@@ -82,7 +87,8 @@ class TiledCosts:
 
     def _start_from_bank(self) -> None:
         """Mark ready every tile whose surface inputs are the bank's dry level (the live costs
-        start as a copy of it), writing in its blocked cells."""
+        start as a copy of it), writing in its blocked cells; then every other tile a level
+        holds, or that can be composed from the levels."""
         dry = self.bank.keys["dry"]
         layouts = self.bank.start_layouts()
         if layouts is not None:  # the dry level's, current where a tile is the dry level as is
@@ -99,6 +105,8 @@ class TiledCosts:
                     self._layout_stale[ty, tx] = layouts is None or overlaid > 0
                     self._source[ty, tx] = 0 if overlaid == 0 else -1
                     self.tiles_banked += 1
+        for ty, tx in np.argwhere(~self.ready):  # another level, or composed from levels
+            self._reuse(int(ty), int(tx))
 
     def _inputs_key(self, ty: int, tx: int) -> bytes:
         """Digest of the changeable inputs a tile's costs read (the tile and its halo): the
@@ -136,7 +144,7 @@ class TiledCosts:
         if hit is None:
             level = None if self.bank is None else self.bank.level_of(ty, tx, key[:KEY_BYTES])
             if level is None:
-                return key
+                return None if self._compose(ty, tx, key) else key
             view[:] = self.bank.tile_costs(level, ty, tx)
             overlaid = block_moves_onto(view, self.inputs.blocked, ty * self.tile, tx * self.tile)
             self._source[ty, tx] = LEVELS.index(level) if overlaid == 0 else -1
@@ -153,6 +161,35 @@ class TiledCosts:
         self.ready[ty, tx] = True
         self.tiles_reused += 1
         return None
+
+    def _compose(self, ty: int, tx: int, key: bytes) -> bool:
+        """Make a tile no level holds as a whole ready from the levels move by move, scoring
+        only the cells with a move between surfaces of two levels (the edge of an area of
+        rain); False, leaving the tile as it was, when most cells would need scoring."""
+        if self.bank is None:
+            return False
+        t = self.tile
+        view = self._tile_view(ty, tx)
+        fresh = np.empty_like(view)
+        unheld = compose_tile(self.bank, self.inputs.friction, self.inputs.landcover, ty, tx,
+                              fresh)
+        n = int(unheld.sum())
+        if n > COMPOSE_MAX_SCORED * unheld.size:
+            return False
+        r0, c0 = ty * t, tx * t
+        block_moves_onto(fresh, self.inputs.blocked, r0, c0)
+        if n:
+            rr, cc = np.nonzero(unheld)
+            cells = (rr + r0).astype(np.int64) * self.shape[1] + (cc + c0)
+            fresh[:, rr, cc] = self.model.cell_costs(self.inputs, self.agent, cells)
+        view[:] = fresh
+        self._source[ty, tx] = -1
+        self._layout_stale[ty, tx] = True
+        self._keys[ty][tx] = key
+        self.ready[ty, tx] = True
+        self.tiles_composed += 1
+        self.cells_scored += n
+        return True
 
     def _remember(self, ty: int, tx: int, key: bytes, values: np.ndarray) -> None:
         entry = (ty, tx, key)

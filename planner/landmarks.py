@@ -20,7 +20,8 @@ from hophy_store.errors import InputError
 
 from .search import Landmarks
 
-FORMAT = 1
+#: 2: quantized uint16 tables with per-column scales (1 held float32 tables).
+FORMAT = 2
 
 
 def build_stamp(map_name: str, built_at: str | None, shape: tuple[int, int],
@@ -53,7 +54,7 @@ def save_landmarks(store_path: str | os.PathLike, agent: str, lm: Landmarks,
         os.replace(tmp, dst)
     meta = {"format": FORMAT, "agent": agent, "shape": list(lm.shape),
             "cells": lm.cells.astype(int).tolist(), "build_s": lm.build_s,
-            "finite_max": lm.finite_max(), **stamp}
+            "finite_max": lm.finite_max(), "scales": lm.scales.tolist(), **stamp}
     tmp = meta_p.with_name(meta_p.name + f".tmp-{os.getpid()}")
     tmp.write_text(json.dumps(meta, indent=1))
     os.replace(tmp, meta_p)
@@ -89,10 +90,9 @@ def load_landmarks(store_path: str | os.PathLike, agent: str,
         for m in maps:
             _read_ahead(m)
         fwd, rev = (np.asarray(m) for m in maps)
-        extra = {"source": str(meta_p)}
-        if isinstance(meta.get("finite_max"), (int, float)):
-            extra["finite_max"] = repr(float(meta["finite_max"]))
+        extra = {"source": str(meta_p), "finite_max": repr(float(meta["finite_max"]))}
         return Landmarks(tuple(meta["shape"]), np.asarray(meta["cells"], dtype=np.int64), fwd,
-                         rev, float(meta.get("build_s", 0.0)), extra)
-    except (OSError, ValueError, InputError):
+                         rev, np.asarray(meta["scales"], dtype=np.float64),
+                         float(meta.get("build_s", 0.0)), extra)
+    except (OSError, ValueError, KeyError, TypeError, InputError):
         return None

@@ -28,7 +28,6 @@ from hophy_store.errors import InputError
 from hophy_store.grid import DIRS
 
 from .kernels import search as K
-from .kernels.bidir import finite_max
 
 __all__ = [
     "Landmarks",
@@ -205,9 +204,12 @@ def _check_budgets(max_expansions: int | None, time_limit_s: float | None) -> in
 def _no_tables(n: int) -> np.ndarray:
     tab = _NO_TABLE_CACHE.get(n)
     if tab is None:
-        tab = np.empty((n, 0), dtype=np.float32)
+        tab = np.empty((n, 0), dtype=np.uint16)
         _NO_TABLE_CACHE[n] = tab
     return tab
+
+
+_NO_SCALES = np.ones((2, 0), dtype=np.float64)
 
 
 # ----------------------------------------------------------------------------- A*
@@ -254,9 +256,10 @@ def astar(
             raise InputError(f"landmarks must be a Landmarks object, got {type(landmarks).__name__}")
         if landmarks.shape != shape:
             raise InputError(f"landmarks were built for a {landmarks.shape} grid, not {shape}")
-        fwd, rev = landmarks.fwd_cells, landmarks.rev_cells
+        fwd, rev, scales = landmarks.fwd_cells, landmarks.rev_cells, landmarks.scales
     else:
         fwd = rev = _no_tables(n)
+        scales = _NO_SCALES
     budget = _check_budgets(max_expansions, time_limit_s)
 
     exit_best = np.full(1, np.inf)
@@ -278,7 +281,7 @@ def astar(
     if ws.n_cells != n:
         raise InputError(f"workspace is for {ws.n_cells} cells, the grid has {n}")
     gen = ws.next_generation()
-    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, ws.stamp, ws.gh, ws.parent,
+    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, scales, ws.stamp, ws.gh, ws.parent,
                            ws.heap, ws.state, gen)
     remaining = budget if budget is not None else np.iinfo(np.int64).max // 2
     deadline = None if time_limit_s is None else t0 + float(time_limit_s)
@@ -286,8 +289,9 @@ def astar(
     while status == K.RUNNING:
         chunk = remaining if deadline is None else min(remaining, _TIME_CHUNK)
         before = int(ws.state[K.ST_EXPANSIONS])
-        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, ws.stamp, ws.gh,
-                                      ws.parent, ws.heap, ws.state, gen, chunk, exit_best)
+        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, scales, ws.stamp,
+                                      ws.gh, ws.parent, ws.heap, ws.state, gen, chunk,
+                                      exit_best)
         remaining -= int(ws.state[K.ST_EXPANSIONS]) - before
         out_of_time = deadline is not None and time.perf_counter() >= deadline
         if status == K.RUNNING and (remaining <= 0 or out_of_time):
@@ -415,23 +419,30 @@ def landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
 
 #: Landmarks per agent unless told otherwise.
 DEFAULT_LANDMARKS = 32
+#: Format of :meth:`Landmarks.save` files (2: quantized uint16 tables with scales).
+NPZ_FORMAT = 2
 
 
 @dataclass(frozen=True, eq=False)
 class Landmarks:
     """Landmark distance tables for ALT lower bounds on one grid.
 
-    ``cells`` (L,) flat indices; ``fwd_cells[v, l] = d(landmark l, v)`` and
-    ``rev_cells[v, l] = d(v, landmark l)`` (float32, cell-major ``(H*W, L)`` so one query
-    reads one cache line per cell).  ``fwd``/``rev`` give the ``(L, H*W)`` views.
-    Tables built on some costs stay valid lower bounds for any costs that are pointwise
-    greater or equal (rain, blockage), and for any mask.
+    ``cells`` (L,) flat indices; ``fwd_cells[v, l]`` holds d(landmark l, v) and
+    ``rev_cells[v, l]`` d(v, landmark l), quantized: uint16 counts of the column's quantum
+    ``scales[0, l]`` (forward) or ``scales[1, l]`` (reverse), rounded down, ``Q_UNREACHED``
+    for +inf (see :mod:`planner.kernels.search`).  Cell-major ``(H*W, L)``, so one query reads
+    one cache line per cell, 4 bytes per cell per landmark.  ``fwd``/``rev`` give the
+    distances' lower ends, :meth:`distance_range` both ends.  Tables built on some costs stay
+    valid lower bounds for any costs that are pointwise greater or equal (rain, blockage), and
+    for any mask.  ``meta["finite_max"]`` is the largest finite distance (the bidirectional
+    search's margin).
     """
 
     shape: tuple[int, int]
     cells: np.ndarray
     fwd_cells: np.ndarray
     rev_cells: np.ndarray
+    scales: np.ndarray
     build_s: float = 0.0
     meta: dict[str, str] = field(default_factory=dict)
 
@@ -440,28 +451,42 @@ class Landmarks:
         L = self.cells.shape[0]
         for name in ("fwd_cells", "rev_cells"):
             tab = getattr(self, name)
-            if tab.dtype != np.float32 or tab.shape != (n, L) or not tab.flags.c_contiguous:
-                raise InputError(f"Landmarks.{name} must be C-contiguous float32 ({n}, {L}), "
+            if tab.dtype != np.uint16 or tab.shape != (n, L) or not tab.flags.c_contiguous:
+                raise InputError(f"Landmarks.{name} must be C-contiguous uint16 ({n}, {L}), "
                                  f"got {tab.dtype} {tab.shape}")
+        sc = self.scales
+        if sc.dtype != np.float64 or sc.shape != (2, L) or not (sc > 0).all():
+            raise InputError(f"Landmarks.scales must be positive float64 (2, {L}), "
+                             f"got {sc.dtype} {sc.shape}")
+        if "finite_max" not in self.meta:
+            raise InputError("Landmarks.meta must record 'finite_max', the largest finite "
+                             "distance in the tables")
+
+    def distance_range(self, reverse: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """float64 ``(L, H*W)`` lower and upper ends of the distances from (``reverse``: to)
+        each landmark; +inf where unreachable.  Materialises the whole table (for checks)."""
+        tab = self.rev_cells if reverse else self.fwd_cells
+        scale = self.scales[1 if reverse else 0][:, None]
+        q = tab.T.astype(np.float64)
+        unreached = tab.T == K.Q_UNREACHED
+        lo, hi = q * scale, (q + 1.0) * scale
+        lo[unreached] = np.inf
+        hi[unreached] = np.inf
+        return lo, hi
 
     @property
     def fwd(self) -> np.ndarray:
-        """``(L, H*W)`` view: ``fwd[l, v] = d(landmark l, v)``."""
-        return self.fwd_cells.T
+        """``(L, H*W)`` float64: ``fwd[l, v]``, the lower end of d(landmark l, v)."""
+        return self.distance_range()[0]
 
     @property
     def rev(self) -> np.ndarray:
-        """``(L, H*W)`` view: ``rev[l, v] = d(v, landmark l)``."""
-        return self.rev_cells.T
+        """``(L, H*W)`` float64: ``rev[l, v]``, the lower end of d(v, landmark l)."""
+        return self.distance_range(reverse=True)[0]
 
     def finite_max(self) -> float:
-        """The largest finite table entry (recorded when the tables were built; scanned and
-        remembered for tables that predate the record)."""
-        got = self.meta.get("finite_max")
-        if got is None:
-            got = repr(max(finite_max(self.fwd_cells), finite_max(self.rev_cells)))
-            self.meta["finite_max"] = got
-        return float(got)
+        """The largest finite distance in the tables (recorded when they were built)."""
+        return float(self.meta["finite_max"])
 
     @property
     def n_landmarks(self) -> int:
@@ -514,27 +539,29 @@ class Landmarks:
         if cells.size == 0 or cells.min() < 0 or cells.max() >= nc:
             raise InputError(f"landmark cells must be flat indices in [0, {nc}), got {cells!r}")
         L = cells.size
-        fwd = np.empty((nc, L), dtype=np.float32)
-        rev = np.empty((nc, L), dtype=np.float32)
+        fwd = np.empty((nc, L), dtype=np.uint16)
+        rev = np.empty((nc, L), dtype=np.uint16)
+        scales = np.ones((2, L), dtype=np.float64)
+        dmax = np.zeros((2, L), dtype=np.float64)
         jobs = [(l, rv) for l in range(L) for rv in (False, True)]
 
         def run(job: tuple[int, bool]) -> None:
             l, rv = job
             dist = K.dijkstra(flat, h, w, cells[l : l + 1], m, rv)
-            K.store_column(rev if rv else fwd, l, dist)
+            scales[int(rv), l], dmax[int(rv), l] = K.store_column(rev if rv else fwd, l, dist)
 
         _run_jobs(run, jobs, threads, progress, "landmark tables")
-        lm = cls(shape, cells, fwd, rev, time.perf_counter() - t0, dict(meta or {}))
-        lm.finite_max()  # recorded with the tables (the bidirectional search's margin)
-        return lm
+        meta = {**(meta or {}), "finite_max": repr(float(dmax.max()))}
+        return cls(shape, cells, fwd, rev, scales, time.perf_counter() - t0, meta)
 
     def save(self, path: str | Path) -> None:
-        """Write an uncompressed ``.npz`` (tables as stored, ~8 bytes per cell per landmark)."""
+        """Write an uncompressed ``.npz`` (tables as stored, 4 bytes per cell per landmark)."""
         meta_keys = np.array(list(self.meta.keys()), dtype=str)
         meta_vals = np.array(list(self.meta.values()), dtype=str)
-        np.savez(path, format=np.array(1), shape=np.array(self.shape, dtype=np.int64),
+        np.savez(path, format=np.array(NPZ_FORMAT), shape=np.array(self.shape, dtype=np.int64),
                  cells=self.cells, fwd_cells=self.fwd_cells, rev_cells=self.rev_cells,
-                 build_s=np.array(self.build_s), meta_keys=meta_keys, meta_vals=meta_vals)
+                 scales=self.scales, build_s=np.array(self.build_s), meta_keys=meta_keys,
+                 meta_vals=meta_vals)
 
     @classmethod
     def load(cls, path: str | Path, shape: tuple[int, int] | None = None) -> Landmarks:
@@ -544,13 +571,15 @@ class Landmarks:
         except (OSError, ValueError) as exc:
             raise InputError(f"cannot read landmark tables from {path}: {exc}") from exc
         with z:
-            if "format" not in z or int(z["format"]) != 1:
-                raise InputError(f"{path} is not a HOPHY landmark file (format 1)")
+            if "format" not in z or int(z["format"]) != NPZ_FORMAT:
+                raise InputError(f"{path} is not a HOPHY landmark file of format {NPZ_FORMAT} "
+                                 "(quantized tables); rebuild it with Landmarks.build(...).save")
             got = tuple(int(x) for x in z["shape"])
             if shape is not None and got != tuple(shape):
                 raise InputError(f"{path} holds tables for a {got} grid, expected {tuple(shape)}")
             meta = dict(zip(z["meta_keys"].tolist(), z["meta_vals"].tolist(), strict=True))
-            return cls(got, z["cells"], z["fwd_cells"], z["rev_cells"], float(z["build_s"]), meta)
+            return cls(got, z["cells"], z["fwd_cells"], z["rev_cells"], z["scales"],
+                       float(z["build_s"]), meta)
 
 
 def _run_jobs(fn: Callable, jobs: list, threads: int, progress: bool, what: str) -> None:

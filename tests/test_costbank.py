@@ -61,6 +61,31 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.array_equal(a, b))  # inf == inf; no NaN in costs
 
 
+def _cells_across_levels(p: Planner) -> int:
+    """Brute force: the cells with an in-grid neighbour such that no weather level gives
+    both cells their current friction (the moves no banked level holds)."""
+    from planner.costbank import LEVEL_FRICTION, friction_class
+
+    fclass = friction_class(p.snapshot)
+    fits = [p.inputs.friction == LEVEL_FRICTION[i][fclass] for i in range(3)]
+    h, w = fclass.shape
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            mine = {i for i in range(3) if fits[i][r, c]}
+            for dr in (-1, 0, 1):
+                for dc in (-1, 0, 1):
+                    rr, cc = r + dr, c + dc
+                    if (dr or dc) and 0 <= rr < h and 0 <= cc < w and \
+                            not mine & {i for i in range(3) if fits[i][rr, cc]}:
+                        n += 1
+                        break
+                else:
+                    continue
+                break
+    return n
+
+
 def _pair(store: Path, model, agent: str = "jackal") -> tuple[Planner, Planner]:
     banked = Planner(str(store), model, agent, landmarks=None)
     scored = Planner(str(store), model, agent, landmarks=None,
@@ -101,9 +126,13 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             cs = up.apply(op)
             banked.apply(cs)
             scored.apply(cs)
-            if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
-                # apply brought every dropped tile back from the bank: whole-grid queries at once
-                assert banked.costs.ready.all(), label
+            # apply brought every dropped tile back from the bank (the edge of an area of rain
+            # composed from two levels): whole-grid queries at once
+            assert banked.costs.ready.all(), label
+            if label == "rain west half":
+                assert banked.costs.tiles_composed > 0 and banked.costs.tiles_computed == 0
+                # only the cells with a move across the edge of the rain are scored
+                assert banked.costs.cells_scored == _cells_across_levels(banked) > 0
             computed = banked.costs.tiles_computed
             swaps = banked.costs.layouts_banked
             banked.costs.ensure_all()
@@ -129,13 +158,16 @@ def test_relabelled_tiles_are_scored_and_still_exact(store, model) -> None:
     grid = banked.grid
     with open_store(store, write=True) as st:
         cs = Updater(st).apply(Relabel("barren", area=_box(grid, 100, 100, 140, 160)))
+    before = banked.costs.cells_scored + banked.costs.tiles_computed * 128 * 128
     banked.apply(cs)
     scored.apply(cs)
-    before = banked.costs.tiles_computed
     banked.costs.ensure_all()
     scored.costs.ensure_all()
-    assert banked.costs.tiles_computed > before  # no level has the new land cover
+    # no level has the new land cover: its cells (at least) are scored
+    assert banked.costs.cells_scored + banked.costs.tiles_computed * 128 * 128 >= before + 41 * 61
     assert _same(banked.costs.costs, scored.costs.costs)
+    for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
+        assert _same(a, b)
 
 
 def test_a_bank_for_another_build_or_model_is_not_used(store, model, gardiner_terrain,

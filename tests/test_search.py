@@ -333,14 +333,25 @@ def test_landmark_tables_equal_scipy_and_bounds_are_admissible():
     g = directed_csr(costs)
     fwd_ref = scipy_dijkstra(g, indices=lm.cells)
     rev_ref = scipy_dijkstra(g.T.tocsr(), indices=lm.cells)
-    assert lm.fwd.shape == (6, h * w) and lm.nbytes == 2 * 6 * h * w * 4
-    np.testing.assert_allclose(lm.fwd, fwd_ref.astype(np.float32), rtol=1e-6)
-    np.testing.assert_allclose(lm.rev, rev_ref.astype(np.float32), rtol=1e-6)
+    assert lm.fwd.shape == (6, h * w) and lm.nbytes == 2 * 6 * h * w * 2
+    assert lm.finite_max() == max(float(r[np.isfinite(r)].max()) for r in (fwd_ref, rev_ref))
+    for reverse, ref in ((False, fwd_ref), (True, rev_ref)):
+        lo, hi = lm.distance_range(reverse)
+        # every quantized entry brackets scipy's distance, one quantum wide; +inf alike
+        assert np.array_equal(np.isinf(lo), np.isinf(ref))
+        assert np.array_equal(np.isinf(hi), np.isinf(ref))
+        fin = np.isfinite(ref)
+        assert np.all(lo[fin] <= ref[fin]) and np.all(ref[fin] <= hi[fin])
+        quantum = lm.scales[int(reverse)][:, None] * np.ones_like(ref)
+        np.testing.assert_allclose(hi[fin] - lo[fin], quantum[fin], rtol=1e-9)
+        assert np.all(lm.scales[int(reverse)] <= lm.finite_max() / K.QMAX * (1 + 1e-12))
     # h(v) <= d(v, t) for every v and several t, with +inf only where t is unreachable
     dist = scipy_dijkstra(g)
     for t in rng.integers(0, h * w, 6):
-        ft, rt = lm.fwd_cells[t].copy(), lm.rev_cells[t].copy()
-        hv = np.array([K._alt_h(v, lm.fwd_cells, lm.rev_cells, ft, rt) for v in range(h * w)])
+        ft = K.table_row(lm.fwd_cells, t, lm.scales[0], False)
+        rt = K.table_row(lm.rev_cells, t, lm.scales[1], True)
+        hv = np.array([K._alt_h(v, lm.fwd_cells, lm.rev_cells, lm.scales, ft, rt)
+                       for v in range(h * w)])
         assert np.all(hv <= dist[:, t] + 1e-12)
         assert np.any((hv > 0) & np.isfinite(hv))
 
@@ -403,9 +414,10 @@ def test_landmarks_save_load_roundtrip(tmp_path):
     np.testing.assert_array_equal(back.cells, lm.cells)
     np.testing.assert_array_equal(back.fwd_cells, lm.fwd_cells)
     np.testing.assert_array_equal(back.rev_cells, lm.rev_cells)
+    np.testing.assert_array_equal(back.scales, lm.scales)
     assert back.meta == lm.meta and back.meta["agent"] == "jackal" and back.shape == (12, 16)
-    finite = np.concatenate([lm.fwd_cells.ravel(), lm.rev_cells.ravel()])
-    assert back.finite_max() == float(finite[np.isfinite(finite)].max())
+    finite = np.concatenate([lm.fwd.ravel(), lm.rev.ravel()])
+    assert back.finite_max() == lm.finite_max() >= float(finite[np.isfinite(finite)].max())
     with pytest.raises(InputError, match="expected"):
         Landmarks.load(path, (16, 12))
     (tmp_path / "junk.npz").write_bytes(b"not a zip")

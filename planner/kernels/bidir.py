@@ -6,10 +6,11 @@ goal over incoming moves; both order their queues by the *average* landmark pote
 ``d(start, v)``), forward key ``g_f + p``, backward key ``g_b - p``.  ``mu`` is the cheapest
 ``g_f(v) + g_b(v)`` seen so far, i.e. the best start-goal path found.
 
-Why the answer is exact although the float32 tables make ``p`` consistent only up to rounding:
-for any two cells ``x``, ``y`` the tables give ``p(x) - p(y) <= d(x, y) + slack`` with
-``slack = m * mu + 2 u (1 + m) D`` (``m`` the ALT safety margin, ``u`` the table rounding,
-``D`` the largest finite table entry; see :func:`_slack`), directly and not edge by edge.
+Why the answer is exact although the quantized tables make ``p`` consistent only up to one
+quantum: for any two cells ``x``, ``y`` the tables give ``p(x) - p(y) <= d(x, y) + slack`` with
+``slack = m * mu + 2 u (1 + m) D`` (``m`` the ALT safety margin, ``u D`` the largest quantum,
+``D`` the largest finite distance in the tables; see :func:`_slack`), directly and not edge
+by edge.
 Both searches are label-correcting (a cell whose ``g`` improves is queued again), so while a
 path ``P`` cheaper than ``mu`` exists, the forward side holds a queued cell ``x`` of ``P`` with
 ``g_f(x)`` at most its prefix along ``P`` and the backward side such a cell ``y``, with ``x``
@@ -39,8 +40,8 @@ import numpy as np
 from numba import njit, prange, types
 from numba.extending import intrinsic
 
-from .search import (_DC, _DR, _LOW32, ALT_MARGIN, _base_h, _heap_pop, _heap_push, _key,
-                     _key_value, trace_path)
+from .search import (_DC, _DR, _LOW32, ALT_MARGIN, QMAX, _base_h, _heap_pop, _heap_push,
+                     _key, _key_value, entry_hi, entry_lo, trace_path)
 
 #: Slots of the shared float64 array, one cache line (8 doubles) apart.
 SH_MU_F = 0
@@ -54,9 +55,9 @@ SH_LEN = 48
 #: Iterations between reads of the other side's shared values.
 SYNC_EVERY = 32
 
-#: Relative rounding of a table entry: float32 of a float64 distance (2**-24) plus the float64
-#: Dijkstra's own error, doubled for room.
-TABLE_ROUND = 2.0**-23
+#: A table entry's quantum relative to the tables' largest finite distance (``1 / QMAX``), plus
+#: the float64 Dijkstra's own error, with room.
+TABLE_ROUND = 1.0 / QMAX + 2.0**-23
 
 
 @intrinsic
@@ -77,7 +78,7 @@ BIG = 1e30
 
 
 @njit(cache=True, fastmath={"nnan", "nsz", "reassoc", "contract"})
-def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, fs, rs, ft, rt):
+def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales, fs, rs, ft, rt):
     """The bounds of :func:`_bounds` on entries clamped to ``BIG`` (``fs``..``rt`` are the
     endpoints' rows, already clamped).  With every operand finite no NaN can occur, which is
     what the fast-math flags promise the compiler; infinities are not assumed away."""
@@ -88,25 +89,30 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, fs, rs, 
     lo = 1.0 - ALT_MARGIN
     hi = 1.0 + ALT_MARGIN
     for l in range(fwd.shape[1]):
-        fv = min(np.float64(fwd[v, l]), BIG)
-        rv = min(np.float64(rev[v, l]), BIG)
-        ht = max(ht, ft[l] * lo - fv * hi)  # d(L,t) - d(L,v)
-        ht = max(ht, rv * lo - rt[l] * hi)  # d(v,L) - d(t,L)
-        hs = max(hs, fv * lo - fs[l] * hi)  # d(L,v) - d(L,s)
-        hs = max(hs, rs[l] * lo - rv * hi)  # d(s,L) - d(v,L)
+        f_lo = min(entry_lo(fwd[v, l], scales[0, l]), BIG)
+        f_hi = min(entry_hi(fwd[v, l], scales[0, l]), BIG)
+        r_lo = min(entry_lo(rev[v, l], scales[1, l]), BIG)
+        r_hi = min(entry_hi(rev[v, l], scales[1, l]), BIG)
+        ht = max(ht, ft[l] * lo - f_hi * hi)  # d(L,t) - d(L,v)
+        ht = max(ht, r_lo * lo - rt[l] * hi)  # d(v,L) - d(t,L)
+        hs = max(hs, f_lo * lo - fs[l] * hi)  # d(L,v) - d(L,s)
+        hs = max(hs, rs[l] * lo - r_hi * hi)  # d(s,L) - d(v,L)
     return ht, hs
 
 
 @njit(cache=True, inline="always")
-def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, fs, rs, ft, rt):
+def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales, fs, rs, ft, rt):
     """(lower bound on d(v, t), lower bound on d(s, v)): the octile bound and the landmark
-    bounds, +inf when the tables prove the pair unreachable.
+    bounds, +inf when the tables prove the pair unreachable.  ``fs`` and ``rt`` are the
+    endpoints' rows as upper ends, ``rs`` and ``ft`` as lower ends (each bound adds a lower
+    end and subtracts an upper one).
 
     Clamping +inf entries to ``BIG`` keeps every case right: a reachable entry against a
     clamped one gives about ``+BIG`` exactly when the infinite bound is sound (e.g. L reaches
     v but not t, so v cannot reach t) and a large negative number (no bound) otherwise; two
     clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN."""
-    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, fs, rs, ft, rt)
+    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales,
+                             fs, rs, ft, rt)
     if ht >= 0.5 * BIG:
         ht = np.inf
     if hs >= 0.5 * BIG:
@@ -115,12 +121,12 @@ def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, fs, rs, ft, rt):
 
 
 @njit(cache=True, inline="always")
-def _row(table, v):
-    """A table row as float64, +inf clamped to ``BIG``."""
-    out = table[v].astype(np.float64)
+def _row(table, v, scale, upper):
+    """A table row as float64 distances (lower or ``upper`` ends), +inf clamped to ``BIG``."""
+    out = np.empty(table.shape[1], dtype=np.float64)
     for l in range(out.shape[0]):
-        if out[l] > BIG:
-            out[l] = BIG
+        d = entry_hi(table[v, l], scale[l]) if upper else entry_lo(table[v, l], scale[l])
+        out[l] = min(d, BIG)
     return out
 
 
@@ -132,9 +138,11 @@ def _slack(mu, dmax):
 
 
 @njit(cache=True, inline="always")
-def _endpoint_rows(fwd, rev, s, t):
-    """The start's and the goal's table rows ``(fs, rs, ft, rt)``, clamped."""
-    return _row(fwd, s), _row(rev, s), _row(fwd, t), _row(rev, t)
+def _endpoint_rows(fwd, rev, scales, s, t):
+    """The start's and the goal's table rows ``(fs, rs, ft, rt)``, clamped: ``fs``, ``rt``
+    as upper ends, ``rs``, ``ft`` as lower ends."""
+    return (_row(fwd, s, scales[0], True), _row(rev, s, scales[1], False),
+            _row(fwd, t, scales[0], False), _row(rev, t, scales[1], True))
 
 
 @njit(cache=True, inline="always")
@@ -147,14 +155,14 @@ def _side_potential(side, ht, hs):
 
 
 @njit(cache=True)
-def bidir_init(side, src, s, t, w, params, fwd, rev, stamp, gp, parent, heap, sh, gen):
+def bidir_init(side, src, s, t, w, params, fwd, rev, scales, stamp, gp, parent, heap, sh, gen):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
     the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
-    fs, rs, ft, rt = _endpoint_rows(fwd, rev, s, t)
+    fs, rs, ft, rt = _endpoint_rows(fwd, rev, scales, s, t)
     ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], fwd, rev,
-                     fs, rs, ft, rt)
+                     scales, fs, rs, ft, rt)
     q = _side_potential(side, ht, hs)
     stamp[src] = 2 * gen
     gp[2 * src] = 0.0
@@ -168,7 +176,7 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, stamp, gp, parent, heap, sh
 
 
 @njit(cache=True, nogil=True)
-def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, other_stamp,
+def bidir_run(side, cm, h, w, s, t, params, fwd, rev, scales, stamp, gp, parent, other_stamp,
               other_gp, heap, touched, sh, meet, gen, max_exp):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table entry]``.
@@ -176,7 +184,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, other_s
     side's best ``mu`` (``sh[SH_MU_F + 8 * side]``) was found."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
-    fs, rs, ft, rt = _endpoint_rows(fwd, rev, s, t)
+    fs, rs, ft, rt = _endpoint_rows(fwd, rev, scales, s, t)
     sr = s // w
     sc = s % w
     tr = t // w
@@ -244,7 +252,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, stamp, gp, parent, other_s
             sv = stamp[v]
             if sv < open_tag:
                 ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev,
-                                 fs, rs, ft, rt)
+                                 scales, fs, rs, ft, rt)
                 q = _side_potential(side, ht, hs)
                 stamp[v] = open_tag
                 gp[2 * v + 1] = q
@@ -365,15 +373,3 @@ def _fill_parallel(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
         _fill_out_row(costs, w, r, c0, c1, out_cm)
     for r in prange(max(r0 - 1, 0), min(r1 + 1, h)):
         _fill_in_row(costs, h, w, r, c0, c1, in_cm)
-
-
-@njit(cache=True, nogil=True)
-def finite_max(a):
-    """Largest finite entry of a float32 array (0.0 when none)."""
-    flat = a.reshape(-1)
-    best = 0.0
-    for i in range(flat.shape[0]):
-        x = np.float64(flat[i])
-        if x < np.inf and x > best:
-            best = x
-    return best

@@ -15,7 +15,14 @@ exact anyway:
   so every queued entry then has a true ``f >= g(goal)`` and no better path can remain.
 
 This is exact for any admissible heuristic, which matters because the landmark (ALT) bounds
-read float32 tables and are consistent only up to rounding.
+read quantized tables and are consistent only up to one quantum.
+
+Landmark tables are cell-major ``(H*W, L)`` uint16: column ``l`` holds ``floor(d / s_l)`` for
+the distance ``d`` to or from landmark ``l``, with the column's own scale ``s_l`` (its largest
+finite distance over ``QMAX``), and ``Q_UNREACHED`` where ``d`` is infinite.  So
+``q s_l <= d < (q + 1) s_l``: a bound takes the lower end of the entry it adds and the upper end
+of the one it subtracts, and stays admissible (half the bytes of float32 entries, and about
+``1 / QMAX`` of the largest distance looser).
 
 Workspaces (``stamp``, ``gh`` = g and h interleaved, ``parent``) are sized to the grid and reused across
 queries: a per-query generation number ``gen`` marks which entries are current, so a query
@@ -43,9 +50,13 @@ ST_REOPENED = 2
 ST_STATUS = 3
 ST_LEN = 4
 
-#: Relative safety margin on landmark bounds: covers the float32 rounding of both table
-#: entries (each at most 2**-24 relative) with room to spare.
+#: Relative safety margin on landmark bounds: covers the float64 rounding of a dequantized
+#: entry (``q * s``) and of the distances the tables were built from, with room to spare.
 ALT_MARGIN = 2.0**-21
+
+#: Largest quantum count of a finite table entry, and the entry of an unreachable cell.
+QMAX = 65534
+Q_UNREACHED = 65535
 
 _LOW32 = np.uint64(0xFFFFFFFF)
 
@@ -153,22 +164,48 @@ def _base_h(r: int, c: int, goal_r: int, goal_c: int, per_move: float, per_cell:
 
 
 @njit(cache=True, inline="always")
-def _alt_h(v: int, fwd: np.ndarray, rev: np.ndarray, fwd_t: np.ndarray, rev_t: np.ndarray) -> float:
-    """Landmark lower bound on d(v, t); tables are cell-major ``(N, L)``.
+def entry_lo(q, s: float) -> float:
+    """The lower end ``q s`` of a table entry's distance range; +inf when unreachable."""
+    return np.inf if q == Q_UNREACHED else np.float64(q) * s
 
-    ``fwd[v, l] = d(L, v)`` and ``rev[v, l] = d(v, L)``.  Each bound is
-    ``a (1 - m) - b (1 + m)`` with the safety margin ``m`` (float32 table rounding), written so
-    that unreachable entries (+inf) fall out of the arithmetic without branches: ``inf - finite``
-    is +inf (v provably cannot reach t), ``finite - inf`` is -inf (no bound) and ``inf - inf``
-    is NaN, which no comparison keeps (no bound).
+
+@njit(cache=True, inline="always")
+def entry_hi(q, s: float) -> float:
+    """The upper end ``(q + 1) s`` of a table entry's distance range; +inf when unreachable."""
+    return np.inf if q == Q_UNREACHED else (np.float64(q) + 1.0) * s
+
+
+@njit(cache=True)
+def table_row(table: np.ndarray, v: int, scale: np.ndarray, upper: bool) -> np.ndarray:
+    """Row ``v`` of a quantized table as float64 distances: each entry's lower end, or its
+    upper end with ``upper``; +inf where unreachable."""
+    n_l = table.shape[1]
+    out = np.empty(n_l, dtype=np.float64)
+    for l in range(n_l):
+        out[l] = entry_hi(table[v, l], scale[l]) if upper else entry_lo(table[v, l], scale[l])
+    return out
+
+
+@njit(cache=True, inline="always")
+def _alt_h(v: int, fwd: np.ndarray, rev: np.ndarray, scales: np.ndarray, ft_lo: np.ndarray,
+           rt_hi: np.ndarray) -> float:
+    """Landmark lower bound on d(v, t); tables are cell-major quantized ``(N, L)``.
+
+    ``fwd[v, l]`` holds d(L, v) and ``rev[v, l]`` d(v, L) (scales ``scales[0]``, ``[1]``);
+    ``ft_lo`` is the goal's forward row (lower ends), ``rt_hi`` its reverse row (upper ends).
+    Each bound is ``a (1 - m) - b (1 + m)`` with the lower end ``a`` of the distance it adds,
+    the upper end ``b`` of the one it subtracts and the safety margin ``m``, written so that
+    unreachable entries (+inf) fall out of the arithmetic: ``inf - finite`` is +inf (v provably
+    cannot reach t), ``finite - inf`` is -inf (no bound) and ``inf - inf`` is NaN, which no
+    comparison keeps (no bound).
     """
     lo = 1.0 - ALT_MARGIN
     hi = 1.0 + ALT_MARGIN
     best = 0.0
     n_l = fwd.shape[1]
     for l in range(n_l):
-        x = np.float64(fwd_t[l]) * lo - np.float64(fwd[v, l]) * hi  # d(L,t) - d(L,v)
-        y = np.float64(rev[v, l]) * lo - np.float64(rev_t[l]) * hi  # d(v,L) - d(t,L)
+        x = ft_lo[l] * lo - entry_hi(fwd[v, l], scales[0, l]) * hi  # d(L,t) - d(L,v)
+        y = entry_lo(rev[v, l], scales[1, l]) * lo - rt_hi[l] * hi  # d(v,L) - d(t,L)
         if x > best:
             best = x
         if y > best:
@@ -192,6 +229,7 @@ def astar_init(
     h_params: np.ndarray,
     fwd: np.ndarray,
     rev: np.ndarray,
+    scales: np.ndarray,
     stamp: np.ndarray,
     gh: np.ndarray,
     parent: np.ndarray,
@@ -204,11 +242,11 @@ def astar_init(
     bits = buf32.view(np.uint32)
     for j in range(ST_LEN):
         state[j] = 0
-    fwd_t = fwd[goal].copy()
-    rev_t = rev[goal].copy()
+    ft_lo = table_row(fwd, goal, scales[0], False)
+    rt_hi = table_row(rev, goal, scales[1], True)
     hs = _base_h(start // w, start % w, goal // w, goal % w, h_params[0], h_params[1])
     if fwd.shape[1] > 0:
-        hs = max(hs, _alt_h(start, fwd, rev, fwd_t, rev_t))
+        hs = max(hs, _alt_h(start, fwd, rev, scales, ft_lo, rt_hi))
     stamp[start] = 2 * gen
     gh[2 * start] = 0.0
     gh[2 * start + 1] = hs
@@ -231,6 +269,7 @@ def astar_run(
     h_params: np.ndarray,
     fwd: np.ndarray,
     rev: np.ndarray,
+    scales: np.ndarray,
     stamp: np.ndarray,
     gh: np.ndarray,
     parent: np.ndarray,
@@ -247,8 +286,8 @@ def astar_run(
     leaves the mask, so a masked optimum no larger than it is optimal on the whole grid.
 
     ``mask`` is a uint8 flat array (length H*W; only nonzero cells may be entered) or an
-    empty array for no mask.  ``fwd``/``rev`` are cell-major ``(N, L)`` float32 landmark
-    tables, ``L = 0`` for none.  ``h_params = [per_move, per_cell]``.
+    empty array for no mask.  ``fwd``/``rev`` are cell-major ``(N, L)`` quantized landmark
+    tables with ``scales`` ``(2, L)``, ``L = 0`` for none.  ``h_params = [per_move, per_cell]``.
     Returns ``(status, heap)``: RUNNING (budget spent), FOUND or NO_PATH.
     """
     buf32 = np.zeros(1, dtype=np.float32)
@@ -261,8 +300,8 @@ def astar_run(
     goal_c = goal % w
     per_move = h_params[0]
     per_cell = h_params[1]
-    fwd_t = fwd[goal].copy()
-    rev_t = rev[goal].copy()
+    ft_lo = table_row(fwd, goal, scales[0], False)
+    rt_hi = table_row(rev, goal, scales[1], True)
     open_tag = 2 * gen
     closed_tag = 2 * gen + 1
     size = state[ST_HEAP_SIZE]
@@ -307,7 +346,7 @@ def astar_run(
                 if fe < exit_best[0]:
                     he = _base_h(vr, vc, goal_r, goal_c, per_move, per_cell)
                     if use_alt:
-                        he = max(he, _alt_h(v, fwd, rev, fwd_t, rev_t))
+                        he = max(he, _alt_h(v, fwd, rev, scales, ft_lo, rt_hi))
                     if fe + he < exit_best[0]:
                         exit_best[0] = fe + he
                 continue
@@ -316,7 +355,7 @@ def astar_run(
             if sv < open_tag:
                 hv = _base_h(vr, vc, goal_r, goal_c, per_move, per_cell)
                 if use_alt:
-                    hv = max(hv, _alt_h(v, fwd, rev, fwd_t, rev_t))
+                    hv = max(hv, _alt_h(v, fwd, rev, scales, ft_lo, rt_hi))
                 stamp[v] = open_tag
                 gh[2 * v + 1] = hv
                 gh[2 * v] = np.inf
@@ -561,7 +600,28 @@ def _dijkstra_heap(
 
 
 @njit(cache=True, nogil=True)
-def store_column(table: np.ndarray, col: int, dist: np.ndarray) -> None:
-    """``table[:, col] = float32(dist)`` (a landmark column of a cell-major table)."""
+def store_column(table: np.ndarray, col: int, dist: np.ndarray) -> tuple[float, float]:
+    """Quantize the float64 distances ``dist`` into column ``col`` of a cell-major uint16
+    table; returns ``(scale, largest finite distance)`` (scale 1.0 when nothing is finite
+    or every distance is 0)."""
+    dmax = 0.0
     for i in range(dist.shape[0]):
-        table[i, col] = np.float32(dist[i])
+        d = dist[i]
+        if d < np.inf and d > dmax:
+            dmax = d
+    scale = dmax / QMAX if dmax > 0.0 else 1.0
+    inv = 1.0 / scale
+    for i in range(dist.shape[0]):
+        d = dist[i]
+        if d < np.inf:
+            q = np.floor(d * inv)
+            # q s <= d <= (q + 1) s as entry_lo / entry_hi compute them, whatever the
+            # rounding of d / s
+            while q > 0.0 and q * scale > d:
+                q -= 1.0
+            while q < QMAX and (q + 1.0) * scale < d:
+                q += 1.0
+            table[i, col] = np.uint16(min(q, QMAX))
+        else:
+            table[i, col] = Q_UNREACHED
+    return scale, dmax
