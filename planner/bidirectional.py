@@ -102,15 +102,16 @@ class BidirectionalSearch:
         """Kernel driver on validated inputs: ``(status, mu, flat path or None, expansions)``
         with status FOUND, NO_PATH or TIMEOUT.  Call with ``lock`` held."""
         h, w = shape
-        fwd, rev, scales = landmarks.fwd_cells, landmarks.rev_cells, landmarks.scales
-        params = np.array([h_params[0], h_params[1], landmarks.finite_max()])
+        fwd, rev, quant = landmarks.fwd_cells, landmarks.rev_cells, landmarks.quant
+        params = np.array([h_params[0], h_params[1], landmarks.finite_max(),
+                           landmarks.quantum_max()])
         gen = self._next_generation()
         sh = np.zeros(KB.SH_LEN)
         sh[KB.SH_MU_F] = sh[KB.SH_MU_B] = np.inf
         meet = np.full(2, -1, dtype=np.int64)
         reachable = True
         for side, src in ((0, s), (1, t)):
-            self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, fwd, rev, scales,
+            self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, fwd, rev, quant,
                                                 self.stamp[side], self.gp[side],
                                                 self.parent[side], self.heap[side], sh, gen)
             reachable = reachable and ok
@@ -122,7 +123,7 @@ class BidirectionalSearch:
 
             def side_args(side: int) -> tuple:
                 return (side, out_cm if side == 0 else in_cm, h, w, s, t, params, fwd, rev,
-                        scales, self.stamp[side], self.gp[side], self.parent[side],
+                        quant, self.stamp[side], self.gp[side], self.parent[side],
                         self.stamp[1 - side], self.gp[1 - side], self.heap[side],
                         self.touched[side], sh, meet, gen, per_side)
 

@@ -348,6 +348,20 @@ class CostBank:
             return None
         return arrays[0], arrays[1]
 
+    def level_layouts(self, level: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """A level's ``(out_cm, in_cm)`` read-only memory maps (to copy tiles out of), or
+        None when the bank has none for it."""
+        if level not in self.layouts:
+            return None
+        n = self.shape[0] * self.shape[1]
+        try:
+            arrays = [np.load(p, mmap_mode="r") for p in self.layouts[level]]
+        except (OSError, ValueError):
+            return None
+        if any(a.shape != (n, 8) or a.dtype != np.float32 for a in arrays):
+            return None
+        return arrays[0], arrays[1]
+
     def start_costs(self) -> np.ndarray:
         """The dry level as a private ``(8, H*W)`` array: the planner's live costs start as a
         copy of it (about 0.1-0.4 s on zion-fine).  A copy, not the file's pages: numpy's

@@ -37,6 +37,9 @@ from .kernels.bidir import fill_cell_major
 from .kernels.layers import mark_tiles_near
 
 TILE = 128
+#: Above this share of tiles with stale search layouts, one parallel pass fills the whole grid
+#: (tile by tile is serial: about the same time at 40 % on two cores).
+FILL_ALL_SHARE = 0.4
 #: Default memory for tiles of other contexts (about two contexts of an 8.6 M-cell map).
 STASH_BYTES = 512 << 20
 
@@ -299,34 +302,61 @@ class TiledCosts:
             self._in_cm = np.empty((h * w, 8), dtype=np.float32)
             self._layout_stale[:] = True
         t = self.tile
-        if self._layout_stale.mean() > 0.25:
-            self._layouts_from_bank()
-        if self._layout_stale.mean() > 0.25:  # one parallel pass beats many tile copies
+        stale = self._layout_stale.mean() > FILL_ALL_SHARE
+        copied = self._layouts_from_bank() if stale else []
+        if self._layout_stale.mean() > FILL_ALL_SHARE:  # one parallel pass beats tile by tile
             fill_cell_major(self.costs, h, w, 0, h, 0, w, self._out_cm, self._in_cm)
         else:
             for ty, tx in np.argwhere(self._layout_stale):
                 r0, c0 = int(ty) * t, int(tx) * t
                 fill_cell_major(self.costs, h, w, r0, min(r0 + t, h), c0, min(c0 + t, w),
                                 self._out_cm, self._in_cm)
+            for ty, tx in copied:  # moves into their edge cells start in other tiles
+                r0, c0 = ty * t, tx * t
+                r1, c1 = min(r0 + t, h), min(c0 + t, w)
+                for box in ((r0, r0 + 1, c0, c1), (r1 - 1, r1, c0, c1),
+                            (r0, r1, c0, c0 + 1), (r0, r1, c1 - 1, c1)):
+                    fill_cell_major(self.costs, h, w, *box, self._out_cm, self._in_cm)
         self._layout_stale[:] = False
         return self._out_cm, self._in_cm
 
-    def _layouts_from_bank(self) -> None:
-        """When many tiles' layouts are stale and most tiles are one bank level as is (after
-        a whole-map rain or its clearing), take that level's banked layouts (copy-on-write)
-        and leave stale only the tiles that are not that level."""
+    def _layouts_from_bank(self) -> list[tuple[int, int]]:
+        """When many tiles' layouts are stale and many tiles are bank levels as is (after a
+        whole-map rain, its clearing, or rain over an area), take the commonest level's
+        banked layouts (copy-on-write), copy in the tiles of the other levels from theirs,
+        and leave stale only the tiles that are no level as is.  Returns the copied tiles:
+        their edge cells still need the moves from their neighbours written in."""
         if self.bank is None or not self.bank.layouts:
-            return
-        counts = np.bincount(self._source[self._source >= 0].ravel(), minlength=len(LEVELS))
-        best = int(np.argmax(counts))
-        if counts[best] < 0.75 * self._source.size:
-            return
+            return []
+        banked = np.array([lv in self.bank.layouts for lv in LEVELS])
+        held = (self._source >= 0) & banked[np.maximum(self._source, 0)]
+        if held.mean() < 1.0 - FILL_ALL_SHARE:  # one pass over the grid would be cheaper
+            return []
+        best = int(np.argmax(np.bincount(self._source[held], minlength=len(LEVELS))))
         layouts = self.bank.start_layouts(LEVELS[best])
         if layouts is None:
-            return
+            return []
         self._out_cm, self._in_cm = layouts
         self._layout_stale = self._source != best
         self.layouts_banked += 1
+        h, w = self.shape
+        t = self.tile
+        cells = (self._out_cm.reshape(h, w, 8), self._in_cm.reshape(h, w, 8))
+        copied: list[tuple[int, int]] = []
+        for i, level in enumerate(LEVELS):
+            tiles = np.argwhere(self._source == i) if i != best else ()
+            src = self.bank.level_layouts(level) if len(tiles) else None
+            if src is None:
+                continue
+            src_cells = [a.reshape(h, w, 8) for a in src]
+            for ty, tx in tiles:
+                sl = (slice(int(ty) * t, min((int(ty) + 1) * t, h)),
+                      slice(int(tx) * t, min((int(tx) + 1) * t, w)))
+                for dst, got in zip(cells, src_cells):
+                    dst[sl] = got[sl]
+                self._layout_stale[ty, tx] = False
+                copied.append((int(ty), int(tx)))
+        return copied
 
     def tiles_of(self, mask: np.ndarray) -> np.ndarray:
         h, w = self.shape

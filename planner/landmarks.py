@@ -1,6 +1,7 @@
 """Per-agent landmark (ALT) tables kept beside a store file, memory-mapped on load.
 
-Tables are derived data: ``<store>.alt/<agent>.fwd.npy``, ``.rev.npy`` and ``.json``.  They
+Tables are derived data: ``<store>.alt/<agent>.fwd.npy``, ``.rev.npy``, ``.quant.npy`` and
+``.json`` (uint16 entries quantized per block of cells, see :class:`planner.search.Landmarks`).  They
 are computed once per agent on the store's as-built (dry, unblocked) costs; rain and blockage
 only raise costs, so the bounds stay admissible after those updates.  Memory-mapping lets
 every planner process on a machine share one copy in the page cache and start instantly.
@@ -20,7 +21,8 @@ from hophy_store.errors import InputError
 
 from .search import Landmarks
 
-#: 2: quantized uint16 tables with per-column scales (1 held float32 tables).
+#: 2: uint16 tables quantized per block of cells, ``<agent>.quant.npy`` beside them (1 held
+#: float32 tables).
 FORMAT = 2
 
 
@@ -37,24 +39,26 @@ def tables_dir(store_path: str | os.PathLike) -> Path:
     return p.with_name(p.name + ".alt")
 
 
-def _paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path, Path]:
+def _paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path, Path, Path]:
     d = tables_dir(store_path)
-    return d / f"{agent}.fwd.npy", d / f"{agent}.rev.npy", d / f"{agent}.json"
+    return (d / f"{agent}.fwd.npy", d / f"{agent}.rev.npy", d / f"{agent}.quant.npy",
+            d / f"{agent}.json")
 
 
 def save_landmarks(store_path: str | os.PathLike, agent: str, lm: Landmarks,
                    stamp: dict[str, object]) -> Path:
     """Write the tables atomically (temporary names, then rename; metadata last)."""
-    fwd_p, rev_p, meta_p = _paths(store_path, agent)
+    fwd_p, rev_p, quant_p, meta_p = _paths(store_path, agent)
     fwd_p.parent.mkdir(parents=True, exist_ok=True)
-    for arr, dst in ((lm.fwd_cells, fwd_p), (lm.rev_cells, rev_p)):
+    meta_p.unlink(missing_ok=True)  # half-written tables are never used
+    for arr, dst in ((lm.fwd_cells, fwd_p), (lm.rev_cells, rev_p), (lm.quant, quant_p)):
         tmp = dst.with_name(dst.name + f".tmp-{os.getpid()}")
         with open(tmp, "wb") as f:
             np.save(f, arr)
         os.replace(tmp, dst)
     meta = {"format": FORMAT, "agent": agent, "shape": list(lm.shape),
             "cells": lm.cells.astype(int).tolist(), "build_s": lm.build_s,
-            "finite_max": lm.finite_max(), "scales": lm.scales.tolist(), **stamp}
+            "finite_max": lm.finite_max(), "quantum_max": lm.quantum_max(), **stamp}
     tmp = meta_p.with_name(meta_p.name + f".tmp-{os.getpid()}")
     tmp.write_text(json.dumps(meta, indent=1))
     os.replace(tmp, meta_p)
@@ -76,8 +80,8 @@ def _read_ahead(m: np.memmap) -> None:
 def load_landmarks(store_path: str | os.PathLike, agent: str,
                    stamp: dict[str, object]) -> Landmarks | None:
     """Memory-mapped tables for ``agent`` if present and made for this store, else None."""
-    fwd_p, rev_p, meta_p = _paths(store_path, agent)
-    if not (meta_p.is_file() and fwd_p.is_file() and rev_p.is_file()):
+    fwd_p, rev_p, quant_p, meta_p = _paths(store_path, agent)
+    if not all(p.is_file() for p in (meta_p, fwd_p, rev_p, quant_p)):
         return None
     try:
         meta = json.loads(meta_p.read_text())
@@ -90,9 +94,9 @@ def load_landmarks(store_path: str | os.PathLike, agent: str,
         for m in maps:
             _read_ahead(m)
         fwd, rev = (np.asarray(m) for m in maps)
-        extra = {"source": str(meta_p), "finite_max": repr(float(meta["finite_max"]))}
+        extra = {"source": str(meta_p), "finite_max": repr(float(meta["finite_max"])),
+                 "quantum_max": repr(float(meta["quantum_max"]))}
         return Landmarks(tuple(meta["shape"]), np.asarray(meta["cells"], dtype=np.int64), fwd,
-                         rev, np.asarray(meta["scales"], dtype=np.float64),
-                         float(meta.get("build_s", 0.0)), extra)
+                         rev, np.load(quant_p), float(meta.get("build_s", 0.0)), extra)
     except (OSError, ValueError, KeyError, TypeError, InputError):
         return None

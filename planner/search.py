@@ -209,7 +209,7 @@ def _no_tables(n: int) -> np.ndarray:
     return tab
 
 
-_NO_SCALES = np.ones((2, 0), dtype=np.float64)
+_NO_QUANT = np.ones((2, 1, 0, 2), dtype=np.float64)
 
 
 # ----------------------------------------------------------------------------- A*
@@ -256,10 +256,10 @@ def astar(
             raise InputError(f"landmarks must be a Landmarks object, got {type(landmarks).__name__}")
         if landmarks.shape != shape:
             raise InputError(f"landmarks were built for a {landmarks.shape} grid, not {shape}")
-        fwd, rev, scales = landmarks.fwd_cells, landmarks.rev_cells, landmarks.scales
+        fwd, rev, quant = landmarks.fwd_cells, landmarks.rev_cells, landmarks.quant
     else:
         fwd = rev = _no_tables(n)
-        scales = _NO_SCALES
+        quant = _NO_QUANT
     budget = _check_budgets(max_expansions, time_limit_s)
 
     exit_best = np.full(1, np.inf)
@@ -281,7 +281,7 @@ def astar(
     if ws.n_cells != n:
         raise InputError(f"workspace is for {ws.n_cells} cells, the grid has {n}")
     gen = ws.next_generation()
-    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, scales, ws.stamp, ws.gh, ws.parent,
+    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, quant, ws.stamp, ws.gh, ws.parent,
                            ws.heap, ws.state, gen)
     remaining = budget if budget is not None else np.iinfo(np.int64).max // 2
     deadline = None if time_limit_s is None else t0 + float(time_limit_s)
@@ -289,7 +289,7 @@ def astar(
     while status == K.RUNNING:
         chunk = remaining if deadline is None else min(remaining, _TIME_CHUNK)
         before = int(ws.state[K.ST_EXPANSIONS])
-        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, scales, ws.stamp,
+        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, quant, ws.stamp,
                                       ws.gh, ws.parent, ws.heap, ws.state, gen, chunk,
                                       exit_best)
         remaining -= int(ws.state[K.ST_EXPANSIONS]) - before
@@ -417,9 +417,15 @@ def landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
     return np.array(chosen, dtype=np.int64)
 
 
+def n_qblocks(shape: tuple[int, int]) -> int:
+    """How many quantization blocks of landmark tables cover a grid of ``shape``."""
+    q = K.QBLOCK
+    return ((shape[0] + q - 1) // q) * ((shape[1] + q - 1) // q)
+
+
 #: Landmarks per agent unless told otherwise.
 DEFAULT_LANDMARKS = 32
-#: Format of :meth:`Landmarks.save` files (2: quantized uint16 tables with scales).
+#: Format of :meth:`Landmarks.save` files (2: uint16 tables quantized per block of cells).
 NPZ_FORMAT = 2
 
 
@@ -428,21 +434,23 @@ class Landmarks:
     """Landmark distance tables for ALT lower bounds on one grid.
 
     ``cells`` (L,) flat indices; ``fwd_cells[v, l]`` holds d(landmark l, v) and
-    ``rev_cells[v, l]`` d(v, landmark l), quantized: uint16 counts of the column's quantum
-    ``scales[0, l]`` (forward) or ``scales[1, l]`` (reverse), rounded down, ``Q_UNREACHED``
-    for +inf (see :mod:`planner.kernels.search`).  Cell-major ``(H*W, L)``, so one query reads
-    one cache line per cell, 4 bytes per cell per landmark.  ``fwd``/``rev`` give the
-    distances' lower ends, :meth:`distance_range` both ends.  Tables built on some costs stay
-    valid lower bounds for any costs that are pointwise greater or equal (rain, blockage), and
-    for any mask.  ``meta["finite_max"]`` is the largest finite distance (the bidirectional
-    search's margin).
+    ``rev_cells[v, l]`` d(v, landmark l), quantized: uint16 counts of a quantum above a base,
+    both per block of ``QBLOCK x QBLOCK`` cells and landmark (``quant[0]`` forward,
+    ``quant[1]`` reverse, each ``(blocks, L, 2)`` of ``(base, step)``), rounded down, and
+    ``Q_UNREACHED`` for +inf (see :mod:`planner.kernels.search`).  Cell-major ``(H*W, L)``, so
+    one query reads one cache line per cell: 4 bytes per cell per landmark, plus 32 bytes per
+    block per landmark.  ``fwd``/``rev`` give the distances' lower ends,
+    :meth:`distance_range` both ends.  Tables built on some costs stay valid lower bounds for
+    any costs that are pointwise greater or equal (rain, blockage), and for any mask.
+    ``meta`` records ``finite_max``, the largest finite distance, and ``quantum_max``, the
+    largest step (the bidirectional search's margin).
     """
 
     shape: tuple[int, int]
     cells: np.ndarray
     fwd_cells: np.ndarray
     rev_cells: np.ndarray
-    scales: np.ndarray
+    quant: np.ndarray
     build_s: float = 0.0
     meta: dict[str, str] = field(default_factory=dict)
 
@@ -454,22 +462,29 @@ class Landmarks:
             if tab.dtype != np.uint16 or tab.shape != (n, L) or not tab.flags.c_contiguous:
                 raise InputError(f"Landmarks.{name} must be C-contiguous uint16 ({n}, {L}), "
                                  f"got {tab.dtype} {tab.shape}")
-        sc = self.scales
-        if sc.dtype != np.float64 or sc.shape != (2, L) or not (sc > 0).all():
-            raise InputError(f"Landmarks.scales must be positive float64 (2, {L}), "
-                             f"got {sc.dtype} {sc.shape}")
-        if "finite_max" not in self.meta:
-            raise InputError("Landmarks.meta must record 'finite_max', the largest finite "
-                             "distance in the tables")
+        nb = n_qblocks(self.shape)
+        qt = self.quant
+        if qt.dtype != np.float64 or qt.shape != (2, nb, L, 2) or not qt.flags.c_contiguous \
+                or not (qt[..., 1] > 0).all():
+            raise InputError(f"Landmarks.quant must be C-contiguous float64 (2, {nb}, {L}, 2) "
+                             f"with positive steps, got {qt.dtype} {qt.shape}")
+        for key in ("finite_max", "quantum_max"):
+            if key not in self.meta:
+                raise InputError(f"Landmarks.meta must record {key!r} (set when the tables "
+                                 "are built)")
 
     def distance_range(self, reverse: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """float64 ``(L, H*W)`` lower and upper ends of the distances from (``reverse``: to)
         each landmark; +inf where unreachable.  Materialises the whole table (for checks)."""
         tab = self.rev_cells if reverse else self.fwd_cells
-        scale = self.scales[1 if reverse else 0][:, None]
+        h, w = self.shape
+        rr, cc = np.divmod(np.arange(h * w), w)
+        blocks = (rr // K.QBLOCK) * ((w + K.QBLOCK - 1) // K.QBLOCK) + cc // K.QBLOCK
+        qt = self.quant[1 if reverse else 0][blocks]  # (H*W, L, 2)
+        base, step = qt[..., 0].T, qt[..., 1].T
         q = tab.T.astype(np.float64)
         unreached = tab.T == K.Q_UNREACHED
-        lo, hi = q * scale, (q + 1.0) * scale
+        lo, hi = base + q * step, base + (q + 1.0) * step
         lo[unreached] = np.inf
         hi[unreached] = np.inf
         return lo, hi
@@ -488,13 +503,17 @@ class Landmarks:
         """The largest finite distance in the tables (recorded when they were built)."""
         return float(self.meta["finite_max"])
 
+    def quantum_max(self) -> float:
+        """The largest quantization step of the tables (recorded when they were built)."""
+        return float(self.meta["quantum_max"])
+
     @property
     def n_landmarks(self) -> int:
         return int(self.cells.shape[0])
 
     @property
     def nbytes(self) -> int:
-        return int(self.fwd_cells.nbytes + self.rev_cells.nbytes)
+        return int(self.fwd_cells.nbytes + self.rev_cells.nbytes + self.quant.nbytes)
 
     @classmethod
     def build(
@@ -541,18 +560,21 @@ class Landmarks:
         L = cells.size
         fwd = np.empty((nc, L), dtype=np.uint16)
         rev = np.empty((nc, L), dtype=np.uint16)
-        scales = np.ones((2, L), dtype=np.float64)
+        quant = np.ones((2, n_qblocks(shape), L, 2), dtype=np.float64)
         dmax = np.zeros((2, L), dtype=np.float64)
+        step = np.zeros((2, L), dtype=np.float64)
         jobs = [(l, rv) for l in range(L) for rv in (False, True)]
 
         def run(job: tuple[int, bool]) -> None:
             l, rv = job
             dist = K.dijkstra(flat, h, w, cells[l : l + 1], m, rv)
-            scales[int(rv), l], dmax[int(rv), l] = K.store_column(rev if rv else fwd, l, dist)
+            dmax[int(rv), l], step[int(rv), l] = K.store_column(rev if rv else fwd, l, dist, w,
+                                                                quant, int(rv))
 
         _run_jobs(run, jobs, threads, progress, "landmark tables")
-        meta = {**(meta or {}), "finite_max": repr(float(dmax.max()))}
-        return cls(shape, cells, fwd, rev, scales, time.perf_counter() - t0, meta)
+        meta = {**(meta or {}), "finite_max": repr(float(dmax.max())),
+                "quantum_max": repr(float(step.max()))}
+        return cls(shape, cells, fwd, rev, quant, time.perf_counter() - t0, meta)
 
     def save(self, path: str | Path) -> None:
         """Write an uncompressed ``.npz`` (tables as stored, 4 bytes per cell per landmark)."""
@@ -560,7 +582,7 @@ class Landmarks:
         meta_vals = np.array(list(self.meta.values()), dtype=str)
         np.savez(path, format=np.array(NPZ_FORMAT), shape=np.array(self.shape, dtype=np.int64),
                  cells=self.cells, fwd_cells=self.fwd_cells, rev_cells=self.rev_cells,
-                 scales=self.scales, build_s=np.array(self.build_s), meta_keys=meta_keys,
+                 quant=self.quant, build_s=np.array(self.build_s), meta_keys=meta_keys,
                  meta_vals=meta_vals)
 
     @classmethod
@@ -578,7 +600,7 @@ class Landmarks:
             if shape is not None and got != tuple(shape):
                 raise InputError(f"{path} holds tables for a {got} grid, expected {tuple(shape)}")
             meta = dict(zip(z["meta_keys"].tolist(), z["meta_vals"].tolist(), strict=True))
-            return cls(got, z["cells"], z["fwd_cells"], z["rev_cells"], z["scales"],
+            return cls(got, z["cells"], z["fwd_cells"], z["rev_cells"], z["quant"],
                        float(z["build_s"]), meta)
 
 

@@ -290,3 +290,35 @@ def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
     got = q.query(*PAIRS[0])
     want = query_with(q, "astar", *PAIRS[0], heuristic="octile")
     assert got.cost == pytest.approx(want.cost, rel=1e-9)
+
+
+def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model) -> None:
+    """Rain over a corner, on 32-cell tiles: most tiles are the dry or the medium level as
+    is, so the search layouts start from the dry level's, the wet tiles' are copied from the
+    medium level's, and only the tiles at the edge of the rain are filled: the result equals
+    the layouts filled from scored costs, cell for cell."""
+    from planner.costbank import build_cost_bank
+    from planner.costcache import TiledCosts
+
+    with open_store(store, write=True) as st:
+        grid = st.grid
+        Updater(st).apply(Rain("medium", area=_box(grid, 0, 0, 90, 110)))
+    p = Planner(str(store), model, "jackal", landmarks=None, config=PlannerConfig(cost_bank=False))
+    dry = Planner(str(store), model, "jackal", landmarks=None,
+                  config=PlannerConfig(cost_bank=False))
+    dry_inputs = dry._dry_inputs()
+    build_cost_bank(store, p.snapshot, dry_inputs, model, p.agent, 32, p._stamp())
+    bank = CostBank.open(store, "jackal", p._stamp(), p.grid.shape, 32)
+    assert bank is not None
+    banked = TiledCosts(p.inputs, model, p.agent, tile=32, bank=bank)
+    scored = TiledCosts(p.inputs, model, p.agent, tile=32)
+    assert banked.tiles_composed > 0 and banked.tiles_computed == 0
+    banked.ensure_all()  # a tile mostly at the edge is scored whole
+    assert banked.tiles_computed < 0.1 * banked.ready.size
+    banked._layout_stale[:] = True  # as after the rain reached a planner's layouts
+    got = banked.search_layouts()
+    assert banked.layouts_banked == 1
+    assert (banked._source == 2).sum() > 0, "some tiles are the medium level as is"
+    for a, b in zip(got, scored.search_layouts()):
+        assert _same(a, b)
+    assert _same(banked.costs, scored.costs)

@@ -272,7 +272,7 @@ def test_saved_landmarks_are_reused_only_for_the_same_cost_model(tmp_path, catal
     assert np.array_equal(again.landmarks.fwd_cells, first.landmarks.fwd_cells)
     # the largest finite entry (the bidirectional search's rounding margin) is saved with them
     assert again.landmarks.meta["finite_max"] == first.landmarks.meta["finite_max"]
-    assert np.array_equal(again.landmarks.scales, first.landmarks.scales)
+    assert np.array_equal(again.landmarks.quant, first.landmarks.quant)
     assert again.landmarks.finite_max() >= max(
         float(t[np.isfinite(t)].max()) for t in (first.landmarks.fwd, first.landmarks.rev))
 

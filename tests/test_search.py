@@ -333,7 +333,7 @@ def test_landmark_tables_equal_scipy_and_bounds_are_admissible():
     g = directed_csr(costs)
     fwd_ref = scipy_dijkstra(g, indices=lm.cells)
     rev_ref = scipy_dijkstra(g.T.tocsr(), indices=lm.cells)
-    assert lm.fwd.shape == (6, h * w) and lm.nbytes == 2 * 6 * h * w * 2
+    assert lm.fwd.shape == (6, h * w) and lm.nbytes == 2 * 6 * h * w * 2 + lm.quant.nbytes
     assert lm.finite_max() == max(float(r[np.isfinite(r)].max()) for r in (fwd_ref, rev_ref))
     for reverse, ref in ((False, fwd_ref), (True, rev_ref)):
         lo, hi = lm.distance_range(reverse)
@@ -342,15 +342,15 @@ def test_landmark_tables_equal_scipy_and_bounds_are_admissible():
         assert np.array_equal(np.isinf(hi), np.isinf(ref))
         fin = np.isfinite(ref)
         assert np.all(lo[fin] <= ref[fin]) and np.all(ref[fin] <= hi[fin])
-        quantum = lm.scales[int(reverse)][:, None] * np.ones_like(ref)
-        np.testing.assert_allclose(hi[fin] - lo[fin], quantum[fin], rtol=1e-9)
-        assert np.all(lm.scales[int(reverse)] <= lm.finite_max() / K.QMAX * (1 + 1e-12))
+        # one quantum wide, and no wider than the largest step the tables record
+        assert np.all(hi[fin] - lo[fin] <= lm.quantum_max() * (1 + 1e-9))
+        assert lm.quantum_max() <= lm.finite_max() / K.QMAX
     # h(v) <= d(v, t) for every v and several t, with +inf only where t is unreachable
     dist = scipy_dijkstra(g)
     for t in rng.integers(0, h * w, 6):
-        ft = K.table_row(lm.fwd_cells, t, lm.scales[0], False)
-        rt = K.table_row(lm.rev_cells, t, lm.scales[1], True)
-        hv = np.array([K._alt_h(v, lm.fwd_cells, lm.rev_cells, lm.scales, ft, rt)
+        ft = K.table_row(lm.fwd_cells, t, w, lm.quant, 0, False)
+        rt = K.table_row(lm.rev_cells, t, w, lm.quant, 1, True)
+        hv = np.array([K._alt_h(v, w, lm.fwd_cells, lm.rev_cells, lm.quant, ft, rt)
                        for v in range(h * w)])
         assert np.all(hv <= dist[:, t] + 1e-12)
         assert np.any((hv > 0) & np.isfinite(hv))
@@ -414,7 +414,7 @@ def test_landmarks_save_load_roundtrip(tmp_path):
     np.testing.assert_array_equal(back.cells, lm.cells)
     np.testing.assert_array_equal(back.fwd_cells, lm.fwd_cells)
     np.testing.assert_array_equal(back.rev_cells, lm.rev_cells)
-    np.testing.assert_array_equal(back.scales, lm.scales)
+    np.testing.assert_array_equal(back.quant, lm.quant)
     assert back.meta == lm.meta and back.meta["agent"] == "jackal" and back.shape == (12, 16)
     finite = np.concatenate([lm.fwd.ravel(), lm.rev.ravel()])
     assert back.finite_max() == lm.finite_max() >= float(finite[np.isfinite(finite)].max())

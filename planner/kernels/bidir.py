@@ -8,9 +8,9 @@ goal over incoming moves; both order their queues by the *average* landmark pote
 
 Why the answer is exact although the quantized tables make ``p`` consistent only up to one
 quantum: for any two cells ``x``, ``y`` the tables give ``p(x) - p(y) <= d(x, y) + slack`` with
-``slack = m * mu + 2 u (1 + m) D`` (``m`` the ALT safety margin, ``u D`` the largest quantum,
-``D`` the largest finite distance in the tables; see :func:`_slack`), directly and not edge
-by edge.
+``slack = m * mu + 2 (1 + m) (u D + Q)`` (``m`` the ALT safety margin, ``u`` the float
+rounding of the distances the tables were built from, ``D`` their largest finite distance,
+``Q`` the largest quantum of the tables; see :func:`_slack`), directly and not edge by edge.
 Both searches are label-correcting (a cell whose ``g`` improves is queued again), so while a
 path ``P`` cheaper than ``mu`` exists, the forward side holds a queued cell ``x`` of ``P`` with
 ``g_f(x)`` at most its prefix along ``P`` and the backward side such a cell ``y``, with ``x``
@@ -40,8 +40,8 @@ import numpy as np
 from numba import njit, prange, types
 from numba.extending import intrinsic
 
-from .search import (_DC, _DR, _LOW32, ALT_MARGIN, QMAX, _base_h, _heap_pop, _heap_push,
-                     _key, _key_value, entry_hi, entry_lo, trace_path)
+from .search import (_DC, _DR, _LOW32, ALT_MARGIN, _base_h, _heap_pop, _heap_push, _key,
+                     _key_value, entry_hi, entry_lo, qblock, trace_path)
 
 #: Slots of the shared float64 array, one cache line (8 doubles) apart.
 SH_MU_F = 0
@@ -55,9 +55,9 @@ SH_LEN = 48
 #: Iterations between reads of the other side's shared values.
 SYNC_EVERY = 32
 
-#: A table entry's quantum relative to the tables' largest finite distance (``1 / QMAX``), plus
-#: the float64 Dijkstra's own error, with room.
-TABLE_ROUND = 1.0 / QMAX + 2.0**-23
+#: Relative rounding of the distances the tables were built from (the float64 Dijkstra's own
+#: error), with room; the quantum of the tables is added on top (:func:`_slack`).
+TABLE_ROUND = 2.0**-23
 
 
 @intrinsic
@@ -78,7 +78,7 @@ BIG = 1e30
 
 
 @njit(cache=True, fastmath={"nnan", "nsz", "reassoc", "contract"})
-def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales, fs, rs, ft, rt):
+def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, fs, rs, ft, rt):
     """The bounds of :func:`_bounds` on entries clamped to ``BIG`` (``fs``..``rt`` are the
     endpoints' rows, already clamped).  With every operand finite no NaN can occur, which is
     what the fast-math flags promise the compiler; infinities are not assumed away."""
@@ -88,11 +88,12 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales, 
     hs = _base_h(vr, vc, sr, sc, per_move, per_cell)
     lo = 1.0 - ALT_MARGIN
     hi = 1.0 + ALT_MARGIN
+    b = qblock(vr, vc, w)
     for l in range(fwd.shape[1]):
-        f_lo = min(entry_lo(fwd[v, l], scales[0, l]), BIG)
-        f_hi = min(entry_hi(fwd[v, l], scales[0, l]), BIG)
-        r_lo = min(entry_lo(rev[v, l], scales[1, l]), BIG)
-        r_hi = min(entry_hi(rev[v, l], scales[1, l]), BIG)
+        f_lo = min(entry_lo(fwd[v, l], quant, 0, b, l), BIG)
+        f_hi = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
+        r_lo = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
+        r_hi = min(entry_hi(rev[v, l], quant, 1, b, l), BIG)
         ht = max(ht, ft[l] * lo - f_hi * hi)  # d(L,t) - d(L,v)
         ht = max(ht, r_lo * lo - rt[l] * hi)  # d(v,L) - d(t,L)
         hs = max(hs, f_lo * lo - fs[l] * hi)  # d(L,v) - d(L,s)
@@ -101,7 +102,7 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales, 
 
 
 @njit(cache=True, inline="always")
-def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales, fs, rs, ft, rt):
+def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, fs, rs, ft, rt):
     """(lower bound on d(v, t), lower bound on d(s, v)): the octile bound and the landmark
     bounds, +inf when the tables prove the pair unreachable.  ``fs`` and ``rt`` are the
     endpoints' rows as upper ends, ``rs`` and ``ft`` as lower ends (each bound adds a lower
@@ -111,7 +112,7 @@ def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales, fs, rs, 
     clamped one gives about ``+BIG`` exactly when the infinite bound is sound (e.g. L reaches
     v but not t, so v cannot reach t) and a large negative number (no bound) otherwise; two
     clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN."""
-    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales,
+    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant,
                              fs, rs, ft, rt)
     if ht >= 0.5 * BIG:
         ht = np.inf
@@ -121,28 +122,32 @@ def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, scales, fs, rs, 
 
 
 @njit(cache=True, inline="always")
-def _row(table, v, scale, upper):
-    """A table row as float64 distances (lower or ``upper`` ends), +inf clamped to ``BIG``."""
+def _row(table, v, w, quant, d, upper):
+    """A table row (direction ``d``) as float64 distances (lower or ``upper`` ends), +inf
+    clamped to ``BIG``."""
     out = np.empty(table.shape[1], dtype=np.float64)
+    b = qblock(v // w, v % w, w)
     for l in range(out.shape[0]):
-        d = entry_hi(table[v, l], scale[l]) if upper else entry_lo(table[v, l], scale[l])
-        out[l] = min(d, BIG)
+        q = table[v, l]
+        x = entry_hi(q, quant, d, b, l) if upper else entry_lo(q, quant, d, b, l)
+        out[l] = min(x, BIG)
     return out
 
 
 @njit(cache=True, inline="always")
-def _slack(mu, dmax):
+def _slack(mu, dmax, quantum):
     """Bound on ``p(x) - p(y) - d(x, y)`` for cells of any path cheaper than ``mu``, with room
     for the float64 arithmetic of labels and keys."""
-    return ALT_MARGIN * mu + 2.0 * TABLE_ROUND * (1.0 + ALT_MARGIN) * dmax + 1e-9 * mu + 1e-12
+    return (ALT_MARGIN * mu + 2.0 * (1.0 + ALT_MARGIN) * (TABLE_ROUND * dmax + quantum)
+            + 1e-9 * mu + 1e-12)
 
 
 @njit(cache=True, inline="always")
-def _endpoint_rows(fwd, rev, scales, s, t):
+def _endpoint_rows(fwd, rev, quant, w, s, t):
     """The start's and the goal's table rows ``(fs, rs, ft, rt)``, clamped: ``fs``, ``rt``
     as upper ends, ``rs``, ``ft`` as lower ends."""
-    return (_row(fwd, s, scales[0], True), _row(rev, s, scales[1], False),
-            _row(fwd, t, scales[0], False), _row(rev, t, scales[1], True))
+    return (_row(fwd, s, w, quant, 0, True), _row(rev, s, w, quant, 1, False),
+            _row(fwd, t, w, quant, 0, False), _row(rev, t, w, quant, 1, True))
 
 
 @njit(cache=True, inline="always")
@@ -155,14 +160,14 @@ def _side_potential(side, ht, hs):
 
 
 @njit(cache=True)
-def bidir_init(side, src, s, t, w, params, fwd, rev, scales, stamp, gp, parent, heap, sh, gen):
+def bidir_init(side, src, s, t, w, params, fwd, rev, quant, stamp, gp, parent, heap, sh, gen):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
     the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
-    fs, rs, ft, rt = _endpoint_rows(fwd, rev, scales, s, t)
+    fs, rs, ft, rt = _endpoint_rows(fwd, rev, quant, w, s, t)
     ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], fwd, rev,
-                     scales, fs, rs, ft, rt)
+                     quant, fs, rs, ft, rt)
     q = _side_potential(side, ht, hs)
     stamp[src] = 2 * gen
     gp[2 * src] = 0.0
@@ -176,15 +181,16 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, scales, stamp, gp, parent, 
 
 
 @njit(cache=True, nogil=True)
-def bidir_run(side, cm, h, w, s, t, params, fwd, rev, scales, stamp, gp, parent, other_stamp,
+def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, stamp, gp, parent, other_stamp,
               other_gp, heap, touched, sh, meet, gen, max_exp):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
-    expansions.  ``params = [per_move, per_cell, largest finite table entry]``.
+    expansions.  ``params = [per_move, per_cell, largest finite table distance, largest
+    table quantum]``.
     Returns ``(heap, touched, n_touched, expansions)``; ``meet[side]`` is the cell where this
     side's best ``mu`` (``sh[SH_MU_F + 8 * side]``) was found."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
-    fs, rs, ft, rt = _endpoint_rows(fwd, rev, scales, s, t)
+    fs, rs, ft, rt = _endpoint_rows(fwd, rev, quant, w, s, t)
     sr = s // w
     sc = s % w
     tr = t // w
@@ -192,6 +198,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, scales, stamp, gp, parent,
     per_move = params[0]
     per_cell = params[1]
     dmax = params[2]
+    quantum = params[3]
     open_tag = 2 * gen
     closed_tag = 2 * gen + 1
     sgn = 1 if side == 0 else -1
@@ -219,7 +226,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, scales, stamp, gp, parent,
             sh[SH_TOP_F + 8 * side] = top
             other_top = sh[SH_TOP_B - 8 * side]
             mu = min(sh[SH_MU_F], sh[SH_MU_B], mu_own)
-            limit = mu + 2.0 * _slack(mu, dmax) - other_top
+            limit = mu + 2.0 * _slack(mu, dmax, quantum) - other_top
             tick = SYNC_EVERY
         tick -= 1
         if top >= limit:
@@ -252,7 +259,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, scales, stamp, gp, parent,
             sv = stamp[v]
             if sv < open_tag:
                 ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev,
-                                 scales, fs, rs, ft, rt)
+                                 quant, fs, rs, ft, rt)
                 q = _side_potential(side, ht, hs)
                 stamp[v] = open_tag
                 gp[2 * v + 1] = q
@@ -291,7 +298,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, scales, stamp, gp, parent,
                         mu_own = cand
                         meet[side] = v
                         sh[SH_MU_F + 8 * side] = cand
-                        lim = cand + 2.0 * _slack(cand, dmax) - other_top
+                        lim = cand + 2.0 * _slack(cand, dmax, quantum) - other_top
                         if lim < limit:
                             limit = lim
     return heap, touched, n_touched, exp

@@ -17,17 +17,15 @@ exact anyway:
 This is exact for any admissible heuristic, which matters because the landmark (ALT) bounds
 read quantized tables and are consistent only up to one quantum.
 
-Landmark tables are cell-major ``(H*W, L)`` uint16: column ``l`` holds ``floor(d / s_l)`` for
-the distance ``d`` to or from landmark ``l``, with the column's own scale ``s_l`` (its largest
-finite distance over ``QMAX``), and ``Q_UNREACHED`` where ``d`` is infinite.  So
-``q s_l <= d < (q + 1) s_l``: a bound takes the lower end of the entry it adds and the upper end
-of the one it subtracts, and stays admissible (half the bytes of float32 entries, and about
-``1 / QMAX`` of the largest distance looser).
-
-Workspaces (``stamp``, ``gh`` = g and h interleaved, ``parent``) are sized to the grid and reused across
-queries: a per-query generation number ``gen`` marks which entries are current, so a query
-costs what it touches, not ``O(H*W)``.  ``stamp[i] == 2*gen`` means touched (``g``/``h``
-valid), ``2*gen + 1`` means closed; ``gh[2*i]`` is g and ``gh[2*i + 1]`` the cached h.
+Landmark tables are cell-major ``(H*W, L)`` uint16, quantized per block of
+``QBLOCK x QBLOCK`` cells: an entry holds ``q = floor((d - base) / step)`` for the distance
+``d`` to or from landmark ``l``, where ``base`` and ``step`` belong to the cell's block and the
+landmark (``quant[direction, block, l] = (base, step)``: the smallest finite distance in the
+block and its range over ``QMAX``), and ``Q_UNREACHED`` where ``d`` is infinite.  So
+``base + q step <= d <= base + (q + 1) step``: a bound takes the lower end of the entry it adds
+and the upper end of the one it subtracts, and stays admissible.  Distances vary little inside
+a block, so the quantum is tiny (about 1e-3 of a move on the shipped maps) and the tables take
+half the bytes of float32 ones.
 """
 
 from __future__ import annotations
@@ -57,6 +55,8 @@ ALT_MARGIN = 2.0**-21
 #: Largest quantum count of a finite table entry, and the entry of an unreachable cell.
 QMAX = 65534
 Q_UNREACHED = 65535
+#: Side of the square blocks of cells that share a landmark table's quantization.
+QBLOCK = 16
 
 _LOW32 = np.uint64(0xFFFFFFFF)
 
@@ -164,34 +164,50 @@ def _base_h(r: int, c: int, goal_r: int, goal_c: int, per_move: float, per_cell:
 
 
 @njit(cache=True, inline="always")
-def entry_lo(q, s: float) -> float:
-    """The lower end ``q s`` of a table entry's distance range; +inf when unreachable."""
-    return np.inf if q == Q_UNREACHED else np.float64(q) * s
+def qblock(r: int, c: int, w: int) -> int:
+    """The quantization block of cell ``(r, c)`` on a grid ``w`` cells wide."""
+    return (r // QBLOCK) * ((w + QBLOCK - 1) // QBLOCK) + c // QBLOCK
 
 
 @njit(cache=True, inline="always")
-def entry_hi(q, s: float) -> float:
-    """The upper end ``(q + 1) s`` of a table entry's distance range; +inf when unreachable."""
-    return np.inf if q == Q_UNREACHED else (np.float64(q) + 1.0) * s
+def entry_lo(q, quant: np.ndarray, d: int, b: int, l: int) -> float:
+    """The lower end ``base + q step`` of a table entry's distance range (direction ``d``,
+    block ``b``, landmark ``l``); +inf when unreachable."""
+    if q == Q_UNREACHED:
+        return np.inf
+    return quant[d, b, l, 0] + np.float64(q) * quant[d, b, l, 1]
+
+
+@njit(cache=True, inline="always")
+def entry_hi(q, quant: np.ndarray, d: int, b: int, l: int) -> float:
+    """The upper end ``base + (q + 1) step`` of a table entry's distance range; +inf when
+    unreachable."""
+    if q == Q_UNREACHED:
+        return np.inf
+    return quant[d, b, l, 0] + (np.float64(q) + 1.0) * quant[d, b, l, 1]
 
 
 @njit(cache=True)
-def table_row(table: np.ndarray, v: int, scale: np.ndarray, upper: bool) -> np.ndarray:
-    """Row ``v`` of a quantized table as float64 distances: each entry's lower end, or its
-    upper end with ``upper``; +inf where unreachable."""
+def table_row(table: np.ndarray, v: int, w: int, quant: np.ndarray, d: int,
+              upper: bool) -> np.ndarray:
+    """Row ``v`` of a quantized table (direction ``d``: 0 forward, 1 reverse) as float64
+    distances: each entry's lower end, or its upper end with ``upper``; +inf where
+    unreachable."""
     n_l = table.shape[1]
+    b = qblock(v // w, v % w, w)
     out = np.empty(n_l, dtype=np.float64)
     for l in range(n_l):
-        out[l] = entry_hi(table[v, l], scale[l]) if upper else entry_lo(table[v, l], scale[l])
+        q = table[v, l]
+        out[l] = entry_hi(q, quant, d, b, l) if upper else entry_lo(q, quant, d, b, l)
     return out
 
 
 @njit(cache=True, inline="always")
-def _alt_h(v: int, fwd: np.ndarray, rev: np.ndarray, scales: np.ndarray, ft_lo: np.ndarray,
-           rt_hi: np.ndarray) -> float:
+def _alt_h(v: int, w: int, fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray,
+           ft_lo: np.ndarray, rt_hi: np.ndarray) -> float:
     """Landmark lower bound on d(v, t); tables are cell-major quantized ``(N, L)``.
 
-    ``fwd[v, l]`` holds d(L, v) and ``rev[v, l]`` d(v, L) (scales ``scales[0]``, ``[1]``);
+    ``fwd[v, l]`` holds d(L, v) and ``rev[v, l]`` d(v, L) (quantized by ``quant``);
     ``ft_lo`` is the goal's forward row (lower ends), ``rt_hi`` its reverse row (upper ends).
     Each bound is ``a (1 - m) - b (1 + m)`` with the lower end ``a`` of the distance it adds,
     the upper end ``b`` of the one it subtracts and the safety margin ``m``, written so that
@@ -203,9 +219,10 @@ def _alt_h(v: int, fwd: np.ndarray, rev: np.ndarray, scales: np.ndarray, ft_lo: 
     hi = 1.0 + ALT_MARGIN
     best = 0.0
     n_l = fwd.shape[1]
+    b = qblock(v // w, v % w, w)
     for l in range(n_l):
-        x = ft_lo[l] * lo - entry_hi(fwd[v, l], scales[0, l]) * hi  # d(L,t) - d(L,v)
-        y = entry_lo(rev[v, l], scales[1, l]) * lo - rt_hi[l] * hi  # d(v,L) - d(t,L)
+        x = ft_lo[l] * lo - entry_hi(fwd[v, l], quant, 0, b, l) * hi  # d(L,t) - d(L,v)
+        y = entry_lo(rev[v, l], quant, 1, b, l) * lo - rt_hi[l] * hi  # d(v,L) - d(t,L)
         if x > best:
             best = x
         if y > best:
@@ -229,7 +246,7 @@ def astar_init(
     h_params: np.ndarray,
     fwd: np.ndarray,
     rev: np.ndarray,
-    scales: np.ndarray,
+    quant: np.ndarray,
     stamp: np.ndarray,
     gh: np.ndarray,
     parent: np.ndarray,
@@ -242,11 +259,11 @@ def astar_init(
     bits = buf32.view(np.uint32)
     for j in range(ST_LEN):
         state[j] = 0
-    ft_lo = table_row(fwd, goal, scales[0], False)
-    rt_hi = table_row(rev, goal, scales[1], True)
+    ft_lo = table_row(fwd, goal, w, quant, 0, False)
+    rt_hi = table_row(rev, goal, w, quant, 1, True)
     hs = _base_h(start // w, start % w, goal // w, goal % w, h_params[0], h_params[1])
     if fwd.shape[1] > 0:
-        hs = max(hs, _alt_h(start, fwd, rev, scales, ft_lo, rt_hi))
+        hs = max(hs, _alt_h(start, w, fwd, rev, quant, ft_lo, rt_hi))
     stamp[start] = 2 * gen
     gh[2 * start] = 0.0
     gh[2 * start + 1] = hs
@@ -269,7 +286,7 @@ def astar_run(
     h_params: np.ndarray,
     fwd: np.ndarray,
     rev: np.ndarray,
-    scales: np.ndarray,
+    quant: np.ndarray,
     stamp: np.ndarray,
     gh: np.ndarray,
     parent: np.ndarray,
@@ -287,7 +304,7 @@ def astar_run(
 
     ``mask`` is a uint8 flat array (length H*W; only nonzero cells may be entered) or an
     empty array for no mask.  ``fwd``/``rev`` are cell-major ``(N, L)`` quantized landmark
-    tables with ``scales`` ``(2, L)``, ``L = 0`` for none.  ``h_params = [per_move, per_cell]``.
+    tables with their ``quant`` ``(2, blocks, L, 2)``, ``L = 0`` for none.  ``h_params = [per_move, per_cell]``.
     Returns ``(status, heap)``: RUNNING (budget spent), FOUND or NO_PATH.
     """
     buf32 = np.zeros(1, dtype=np.float32)
@@ -300,8 +317,8 @@ def astar_run(
     goal_c = goal % w
     per_move = h_params[0]
     per_cell = h_params[1]
-    ft_lo = table_row(fwd, goal, scales[0], False)
-    rt_hi = table_row(rev, goal, scales[1], True)
+    ft_lo = table_row(fwd, goal, w, quant, 0, False)
+    rt_hi = table_row(rev, goal, w, quant, 1, True)
     open_tag = 2 * gen
     closed_tag = 2 * gen + 1
     size = state[ST_HEAP_SIZE]
@@ -346,7 +363,7 @@ def astar_run(
                 if fe < exit_best[0]:
                     he = _base_h(vr, vc, goal_r, goal_c, per_move, per_cell)
                     if use_alt:
-                        he = max(he, _alt_h(v, fwd, rev, scales, ft_lo, rt_hi))
+                        he = max(he, _alt_h(v, w, fwd, rev, quant, ft_lo, rt_hi))
                     if fe + he < exit_best[0]:
                         exit_best[0] = fe + he
                 continue
@@ -355,7 +372,7 @@ def astar_run(
             if sv < open_tag:
                 hv = _base_h(vr, vc, goal_r, goal_c, per_move, per_cell)
                 if use_alt:
-                    hv = max(hv, _alt_h(v, fwd, rev, scales, ft_lo, rt_hi))
+                    hv = max(hv, _alt_h(v, w, fwd, rev, quant, ft_lo, rt_hi))
                 stamp[v] = open_tag
                 gh[2 * v + 1] = hv
                 gh[2 * v] = np.inf
@@ -600,28 +617,49 @@ def _dijkstra_heap(
 
 
 @njit(cache=True, nogil=True)
-def store_column(table: np.ndarray, col: int, dist: np.ndarray) -> tuple[float, float]:
-    """Quantize the float64 distances ``dist`` into column ``col`` of a cell-major uint16
-    table; returns ``(scale, largest finite distance)`` (scale 1.0 when nothing is finite
-    or every distance is 0)."""
+def store_column(table: np.ndarray, col: int, dist: np.ndarray, w: int, quant: np.ndarray,
+                 d: int) -> tuple[float, float]:
+    """Quantize the float64 distances ``dist`` (one per cell of a grid ``w`` wide) into column
+    ``col`` of a cell-major uint16 table, writing each block's ``(base, step)`` to
+    ``quant[d, :, col]``; returns the largest finite distance and the largest step of a block
+    with a finite distance (0.0 when none)."""
+    n = dist.shape[0]
+    nb = quant.shape[1]
+    bmin = np.full(nb, np.inf)
+    bmax = np.full(nb, -np.inf)
     dmax = 0.0
-    for i in range(dist.shape[0]):
-        d = dist[i]
-        if d < np.inf and d > dmax:
-            dmax = d
-    scale = dmax / QMAX if dmax > 0.0 else 1.0
-    inv = 1.0 / scale
-    for i in range(dist.shape[0]):
-        d = dist[i]
-        if d < np.inf:
-            q = np.floor(d * inv)
-            # q s <= d <= (q + 1) s as entry_lo / entry_hi compute them, whatever the
-            # rounding of d / s
-            while q > 0.0 and q * scale > d:
-                q -= 1.0
-            while q < QMAX and (q + 1.0) * scale < d:
-                q += 1.0
-            table[i, col] = np.uint16(min(q, QMAX))
-        else:
+    for i in range(n):
+        x = dist[i]
+        if x < np.inf:
+            b = qblock(i // w, i % w, w)
+            bmin[b] = min(bmin[b], x)
+            bmax[b] = max(bmax[b], x)
+            dmax = max(dmax, x)
+    step_max = 0.0
+    for b in range(nb):
+        if bmin[b] < np.inf:
+            quant[d, b, col, 0] = bmin[b]
+            # a block of equal distances still gets a (tiny) positive step
+            step = max((bmax[b] - bmin[b]) / QMAX, 2.0**-30 * max(bmin[b], 1.0))
+            quant[d, b, col, 1] = step
+            step_max = max(step_max, step)
+        else:  # nothing finite: every entry is Q_UNREACHED, the step is never read
+            quant[d, b, col, 0] = 0.0
+            quant[d, b, col, 1] = 1.0
+    for i in range(n):
+        x = dist[i]
+        if not x < np.inf:
             table[i, col] = Q_UNREACHED
-    return scale, dmax
+            continue
+        b = qblock(i // w, i % w, w)
+        base = quant[d, b, col, 0]
+        step = quant[d, b, col, 1]
+        q = np.floor((x - base) / step)
+        # base + q step <= x <= base + (q + 1) step exactly as entry_lo / entry_hi compute
+        # them, whatever the rounding of the division
+        while q > 0.0 and base + q * step > x:
+            q -= 1.0
+        while q < QMAX and base + (q + 1.0) * step < x:
+            q += 1.0
+        table[i, col] = np.uint16(max(min(q, QMAX), 0.0))
+    return dmax, step_max
