@@ -229,11 +229,36 @@ def memory(planner: Any, store: str) -> dict:
     return out
 
 
-def child_agent(store: str, agent: str, start: list[int], goal: list[int]) -> dict:
-    """A store service, then an agent process timed from its start to its first answer."""
+def process_memory_mb(pid: int) -> dict[str, float]:
+    """Resident memory of process ``pid`` (MB): RSS, PSS (shared file pages split among the
+    processes mapping them), anonymous and file-backed resident, and the peak RSS."""
+    out: dict[str, float] = {}
+    keys = {"Rss:": "rss_mb", "Pss:": "pss_mb", "Anonymous:": "anon_mb"}
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            k = line.split()[0] if line.strip() else ""
+            if k in keys:
+                out[keys[k]] = int(line.split()[1]) / 1024.0
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                out["peak_rss_mb"] = int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    if "rss_mb" in out and "anon_mb" in out:
+        out["file_mb"] = out["rss_mb"] - out["anon_mb"]
+    return out
+
+
+def child_agent(store: str, agent: str, start: list[int], goal: list[int],
+                pairs: list[list[int]] | None = None, script: list | None = None,
+                queries: int = 100) -> dict:
+    """A store service, then an agent process timed from its start to its first answer; then
+    ``queries`` queries over the bus across the first contexts of the script (each change sent
+    through the service, the pairs asked once the agent has applied it), and the agent's
+    resident memory after them."""
     from agents.process import AgentClient
     from hophy_store.bus_config import BusConfig, free_tcp_endpoint
-    from hophy_store.service import StoreService
+    from hophy_store.service import StoreService, parse_update_request
 
     from harness import read_json_line, stop_process
 
@@ -256,11 +281,53 @@ def child_agent(store: str, agent: str, start: list[int], goal: list[int]) -> di
             t = time.perf_counter()
             c.query(agent, tuple(start), tuple(goal), with_path=False)
             second_ms = 1000 * (time.perf_counter() - t)
+            after = _queries_across_contexts(c, svc, agent, pairs or [], script or [],
+                                             queries, parse_update_request)
+        after.update(process_memory_mb(proc.pid))
     finally:
         stop_process(proc)
         svc.close()
     return {"ready_s": ready_s, "first_answer_s": first_s, "second_query_ms": second_ms,
-            "status": r["path"]["status"], "seq": ready.get("seq")}
+            "status": r["path"]["status"], "seq": ready.get("seq"), "after_queries": after}
+
+
+def _queries_across_contexts(client: Any, svc: Any, agent: str, pairs: list[list[int]],
+                             script: list, n: int, parse: Any) -> dict:
+    """Ask ``n`` queries of the agent, moving to the ``script``'s next context (sent through
+    the service) every ``len(pairs)`` queries; returns their count, times (ms, client side)
+    and contexts."""
+    if not pairs or not script or n <= 0:
+        return {"queries": 0}
+    ms, used = [], []
+    i = 0
+    while i < n:
+        label, request = script[len(used) % len(script)]
+        seq = svc.apply(parse(request)).seq
+        used.append(label)
+        for sr, sc, gr, gc in pairs:
+            if i >= n:
+                break
+            t = time.perf_counter()
+            got = client.query(agent, (int(sr), int(sc)), (int(gr), int(gc)), with_path=False,
+                               wait_s=120, min_seq=seq)
+            ms.append(1000 * (time.perf_counter() - t))
+            if got["path"]["status"] not in ("EXACT", "NO_PATH"):
+                raise RuntimeError(f"agent answered {got['path']['status']} in {label}")
+            i += 1
+    return {"queries": len(ms), "ms": stats(ms), "contexts": used}
+
+
+def _work_copy(store: Path, work: Path) -> Path:
+    """A copy of the store file that updates may change, beside the same tables and bank (a
+    symlink to the store's ``.alt`` folder)."""
+    import shutil
+
+    shutil.copy(store, work)
+    alt = Path(str(store) + ".alt")
+    work_alt = Path(str(work) + ".alt")
+    if alt.is_dir() and not work_alt.exists():
+        work_alt.symlink_to(alt.resolve(), target_is_directory=True)
+    return work
 
 
 def _spawn_child(kind: str, payload: dict) -> dict:
@@ -276,14 +343,13 @@ def _spawn_child(kind: str, payload: dict) -> dict:
 
 def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
         landmarks: int, skip_agent: bool = False) -> dict:
-    import shutil
-
     from agents.costmodel import MLPCostModel
     from planner import Planner
 
     store = ensure_store(map_name, store_dir, landmarks)
     probe = Planner(str(store), MLPCostModel(), agent, landmarks=None)
-    _, corner_a, corner_b = pairs_in_largest_scc(probe, 3, seed)
+    pairs, corner_a, corner_b = pairs_in_largest_scc(probe, 20, seed)
+    script = context_script(probe.grid)
     del probe
     pair = {"store": str(store), "agent": agent, "start": list(corner_a), "goal": list(corner_b)}
     print(f"[{map_name}] cold process, corner to corner {corner_a} -> {corner_b}",
@@ -296,13 +362,18 @@ def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
                        cwd=ROOT, capture_output=True, text=True)
     cli_wall = time.perf_counter() - t
     cli = json.loads(q.stdout.strip().splitlines()[-1]) if q.returncode == 0 else {}
-    agent_res = None if skip_agent else _spawn_child("agent", pair)
-    work = store_dir / f"{map_name}.contexts.duckdb"
-    shutil.copy(store, work)
-    alt = Path(str(store) + ".alt")
-    work_alt = Path(str(work) + ".alt")
-    if alt.is_dir() and not work_alt.exists():
-        work_alt.symlink_to(alt.resolve(), target_is_directory=True)
+    agent_res = None
+    if not skip_agent:
+        print(f"[{map_name}] agent process: first answer, then 100 queries across contexts",
+              file=sys.stderr, flush=True)
+        agent_store = _work_copy(store, store_dir / f"{map_name}.agent.duckdb")
+        try:
+            agent_res = _spawn_child("agent", {**pair, "store": str(agent_store),
+                                               "pairs": pairs.tolist(), "script": script})
+        finally:
+            agent_store.unlink(missing_ok=True)
+            Path(str(agent_store) + ".wal").unlink(missing_ok=True)
+    work = _work_copy(store, store_dir / f"{map_name}.contexts.duckdb")
     print(f"[{map_name}] contexts, {n_pairs} pairs after each change", file=sys.stderr,
           flush=True)
     try:
@@ -330,6 +401,13 @@ def table(r: dict) -> str:
         lines.append(f"  agent process: ready {a['ready_s']:.2f} s, first answer "
                      f"{a['first_answer_s']:.2f} s after its start, second query "
                      f"{a['second_query_ms']:.1f} ms (goal <= {GOALS['agent_first_answer_s']} s)")
+        q = a.get("after_queries") or {}
+        if q.get("queries"):
+            lines.append(f"  agent after {q['queries']} queries across {len(q['contexts'])} "
+                         f"contexts: median {q['ms']['median']:.1f} ms, p95 {q['ms']['p95']:.1f} "
+                         f"ms (over the bus); resident {q.get('rss_mb', 0):.0f} MB, PSS "
+                         f"{q.get('pss_mb', 0):.0f} MB, anonymous {q.get('anon_mb', 0):.0f} MB, "
+                         f"peak {q.get('peak_rss_mb', 0):.0f} MB (goal <= 2700 MB)")
     lines.append(f"  {'context':<26} {'median':>8} {'p95':>8} {'max':>8} {'first':>8} "
                  f"{'oracle med':>10} {'x oracle':>8} {'apply':>8}  exact")
     for c in r["contexts"]:

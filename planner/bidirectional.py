@@ -3,7 +3,7 @@
 :func:`bidirectional_astar` answers the same query as :func:`planner.search.astar` with
 landmarks and no mask, with the same optimum, by growing a forward search from the start and
 a backward search from the goal at once (:mod:`planner.kernels.bidir` explains the stopping
-rule and why it stays exact with float32 tables).  On the shipped maps its two sides together
+rule and why it stays exact with quantized tables).  On the shipped maps its two sides together
 expand 20–45 % fewer cells than the one-directional search (median per pair), and they run in
 parallel.
 

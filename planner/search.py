@@ -535,7 +535,7 @@ class Landmarks:
         or ``"border"`` (:func:`border_landmark_cells`); ``cells`` overrides it (flat indices).  With ``mask``, distances are those
         of the masked subgraph, so the tables bound only queries inside that mask (or a
         smaller one).  ``threads`` Dijkstras run at once
-        (the kernel releases the GIL); memory is the tables (8 bytes per cell per landmark)
+        (the kernel releases the GIL); memory is the tables (4 bytes per cell per landmark)
         plus ~9 bytes per cell per thread.  ``progress`` shows a tqdm bar on stderr.
         """
         t0 = time.perf_counter()
