@@ -3,8 +3,10 @@
 Scoring a tile with the cost model is what makes the first queries after a start, or after
 rain begins, slow.  The bank scores the whole grid once per agent and weather level — dry,
 and a light and a medium rain over the whole map — when the store is prepared, and keeps each
-as an ``(8, H*W)`` float32 ``.npy`` file beside the store (``<store>.alt/``, with the
-landmark tables).  Planners memory-map them:
+level's cell-major layouts (``(H*W, 8)`` float32: the moves out of each cell and the moves
+into it, what the bidirectional search reads) beside the store (``<store>.alt/``, with the
+landmark tables), and the dry level once more as ``(8, H*W)`` (what a planner's live costs
+start as): 160 bytes per cell.  Planners memory-map them:
 
 - a planner starts on a copy of the dry level: no tile is scored before the first query; each
   level's cell-major layouts (what the bidirectional search reads) are banked too and mapped
@@ -58,7 +60,7 @@ __all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "block_moves_onto
            "build_cost_bank", "compose_tile", "level_inputs", "surface_key",
            "tile_surface_keys"]
 
-BANK_VERSION = 2
+BANK_VERSION = 3
 #: The weather levels a bank holds: each is that weather over the whole map.
 LEVELS: tuple[str, ...] = tuple(WEATHER_LEVELS)
 KEY_BYTES = 16
@@ -70,12 +72,12 @@ LEVEL_FRICTION = np.stack([friction_factor(np.arange(9), WEATHER_CODE[lv]) for l
 COMPOSE_MAX_SCORED = 0.5
 
 
-def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, dict[str, Path],
+def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path,
                                                                     dict[str, Path]]:
-    """(metadata, level -> costs file, level -> tile keys file) of ``agent``'s bank."""
+    """(metadata, the dry level's ``(8, H*W)`` costs, level -> tile keys file) of
+    ``agent``'s bank (:func:`layout_paths` names each level's layouts)."""
     d = tables_dir(store_path)
-    return (d / f"{agent}.costs.json",
-            {lv: d / f"{agent}.costs.{lv}.npy" for lv in LEVELS},
+    return (d / f"{agent}.costs.json", d / f"{agent}.costs.dry.npy",
             {lv: d / f"{agent}.costs.{lv}.keys.npy" for lv in LEVELS})
 
 
@@ -203,7 +205,7 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
     """Score the whole grid for every level and write ``agent``'s bank beside the store
     (temporary names, then renames, the metadata last).  Returns the seconds spent."""
     t0 = time.perf_counter()
-    meta_path, cost_paths, key_paths = bank_paths(store_path, agent.name)
+    meta_path, dry_path, key_paths = bank_paths(store_path, agent.name)
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     meta_path.unlink(missing_ok=True)  # a half-written bank is never used
     shape = inputs.grid.shape
@@ -218,19 +220,17 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
         levels = tqdm(LEVELS, desc=f"cost bank {agent.name}", unit="level")
     for level in levels:
         lv = level_inputs(snap, inputs, level)
-        tmp = cost_paths[level].with_suffix(".tmp.npy")
-        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
-                                        shape=(8, shape[0] * shape[1]))
-        out[:] = model.directed_costs(lv, agent, None).reshape(8, -1)
-        out.flush()
-        del out
-        os.replace(tmp, cost_paths[level])
+        costs = np.ascontiguousarray(model.directed_costs(lv, agent, None).reshape(8, -1))
+        if level == "dry":
+            tmp = dry_path.with_suffix(".tmp.npy")
+            np.save(tmp, costs)
+            os.replace(tmp, dry_path)
         keys = tile_surface_keys(lv.friction, lv.landcover, tile)
         tmp = key_paths[level].with_suffix(".tmp.npy")
         np.save(tmp, keys)
         os.replace(tmp, key_paths[level])
-        _write_layouts(layout_paths(store_path, agent.name, level),
-                       np.load(cost_paths[level], mmap_mode="r"), shape)
+        _write_layouts(layout_paths(store_path, agent.name, level), costs, shape)
+        del costs
     tmp = meta_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(_meta(stamp, tile)))
     os.replace(tmp, meta_path)
@@ -244,7 +244,7 @@ def _write_layouts(paths: tuple[Path, Path], costs: np.ndarray, shape: tuple[int
     tmps = [p.with_suffix(".tmp.npy") for p in paths]
     out_cm, in_cm = (np.lib.format.open_memmap(t, mode="w+", dtype=np.float32, shape=(h * w, 8))
                      for t in tmps)
-    fill_cell_major(np.ascontiguousarray(costs), h, w, 0, h, 0, w, out_cm, in_cm)
+    fill_cell_major(costs, h, w, 0, h, 0, w, out_cm, in_cm)
     out_cm.flush()
     in_cm.flush()
     del out_cm, in_cm
@@ -261,7 +261,7 @@ class DryPreload:
     def __init__(self, store_path: str | os.PathLike, agent: str) -> None:
         import threading
 
-        self.path = bank_paths(store_path, agent)[1]["dry"]
+        self.path = bank_paths(store_path, agent)[1]
         self._out: np.ndarray | None = None
         self._thread = threading.Thread(target=self._read, name="hophy-bank-preload",
                                         daemon=True)
@@ -283,25 +283,26 @@ def preload_dry(source: object, agent: object) -> DryPreload | None:
     for ``agent`` (a name); None otherwise."""
     if not isinstance(source, (str, os.PathLike)) or not isinstance(agent, str):
         return None
-    if not bank_paths(source, agent)[1]["dry"].is_file():
+    if not bank_paths(source, agent)[1].is_file():
         return None
     return DryPreload(source, agent)
 
 
 class CostBank:
-    """One agent's bank, memory-mapped: per level the ``(8, H*W)`` costs (read-only) and the
-    tile surface keys.  :meth:`open` returns None where no usable bank exists."""
+    """One agent's bank, memory-mapped: per level the outgoing cell-major layout (read-only,
+    what tiles are copied from) and the tile surface keys.  :meth:`open` returns None where no
+    usable bank exists."""
 
-    def __init__(self, costs: dict[str, np.ndarray], keys: dict[str, np.ndarray],
-                 tile: int, shape: tuple[int, int], paths: dict[str, Path],
+    def __init__(self, outs: dict[str, np.ndarray], keys: dict[str, np.ndarray],
+                 tile: int, shape: tuple[int, int], dry_path: Path,
                  layouts: dict[str, tuple[Path, Path]], surface: np.ndarray) -> None:
-        self.costs = costs
+        self.outs = outs  # level -> (H*W, 8) float32 moves out of each cell
         self.keys = keys
         self.surface = surface  # (2, H, W) uint8: scored land cover, friction class
         self.tile = tile
         self.shape = shape
-        self.paths = paths
-        self.layouts = layouts  # level -> (out_cm, in_cm) files, for the levels that have them
+        self.dry_path = dry_path
+        self.layouts = layouts  # level -> (out_cm, in_cm) files
         self.preload: DryPreload | None = None  # a copy of the dry level read ahead
 
     @classmethod
@@ -312,33 +313,34 @@ class CostBank:
         never prepared, or stale)."""
         if store_path is None:
             return None
-        meta_path, cost_paths, key_paths = bank_paths(store_path, agent)
+        meta_path, dry_path, key_paths = bank_paths(store_path, agent)
         try:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError):
             return None
         if meta != _meta(stamp, tile):
             return None
+        layouts = {lv: layout_paths(store_path, agent, lv) for lv in LEVELS}
+        n = shape[0] * shape[1]
         try:
-            costs = {lv: np.load(cost_paths[lv], mmap_mode="r") for lv in LEVELS}
+            dry = np.load(dry_path, mmap_mode="r")
+            outs = {lv: np.load(layouts[lv][0], mmap_mode="r") for lv in LEVELS}
+            ins = [np.load(layouts[lv][1], mmap_mode="r") for lv in LEVELS]
             keys = {lv: np.load(key_paths[lv]) for lv in LEVELS}
             surface = np.load(surface_path(store_path, agent))
         except (OSError, ValueError):
             return None
-        n = shape[0] * shape[1]
-        if any(c.shape != (8, n) or c.dtype != np.float32 for c in costs.values()):
+        if dry.shape != (8, n) or dry.dtype != np.float32:
+            return None
+        if any(a.shape != (n, 8) or a.dtype != np.float32 for a in (*outs.values(), *ins)):
             return None
         if surface.shape != (2, *shape) or surface.dtype != np.uint8:
             return None
-        layouts = {lv: layout_paths(store_path, agent, lv) for lv in LEVELS
-                   if all(p.is_file() for p in layout_paths(store_path, agent, lv))}
-        return cls(costs, keys, tile, shape, cost_paths, layouts, surface)
+        return cls(outs, keys, tile, shape, dry_path, layouts, surface)
 
     def start_layouts(self, level: str = "dry") -> tuple[np.ndarray, np.ndarray] | None:
-        """A level's ``(out_cm, in_cm)`` as private copy-on-write arrays, or None when the
-        bank has none for it."""
-        if level not in self.layouts:
-            return None
+        """A level's ``(out_cm, in_cm)`` as private copy-on-write arrays (None if the files
+        went away)."""
         n = self.shape[0] * self.shape[1]
         try:
             arrays = [np.asarray(np.load(p, mmap_mode="c")) for p in self.layouts[level]]
@@ -349,10 +351,8 @@ class CostBank:
         return arrays[0], arrays[1]
 
     def level_layouts(self, level: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """A level's ``(out_cm, in_cm)`` read-only memory maps (to copy tiles out of), or
-        None when the bank has none for it."""
-        if level not in self.layouts:
-            return None
+        """A level's ``(out_cm, in_cm)`` read-only memory maps (to copy tiles out of; None if
+        the files went away)."""
         n = self.shape[0] * self.shape[1]
         try:
             arrays = [np.load(p, mmap_mode="r") for p in self.layouts[level]]
@@ -368,12 +368,12 @@ class CostBank:
         own allocation gets transparent huge pages, which the search's scattered reads need
         (full-grid A* on copy-on-write file pages measured 15 % slower, 471 against 411 ms
         median on zion-fine)."""
-        if self.preload is not None and self.preload.path == self.paths["dry"]:
+        if self.preload is not None and self.preload.path == self.dry_path:
             got = self.preload.result()
             self.preload = None
-            if got is not None and got.shape == self.costs["dry"].shape:
+            if got is not None and got.shape == (8, self.shape[0] * self.shape[1]):
                 return got
-        return np.array(np.load(self.paths["dry"], mmap_mode="r"))
+        return np.array(np.load(self.dry_path, mmap_mode="r"))
 
     def level_of(self, ty: int, tx: int, key: bytes) -> str | None:
         """The first level whose tile ``(ty, tx)`` has surface ``key``; None when none has."""
@@ -397,8 +397,10 @@ class CostBank:
         return mask
 
     def tile_costs(self, level: str, ty: int, tx: int) -> np.ndarray:
-        """The ``(8, th, tw)`` banked costs of tile ``(ty, tx)`` at ``level``."""
+        """The ``(8, th, tw)`` banked costs of tile ``(ty, tx)`` at ``level`` (a view of the
+        level's outgoing layout)."""
         h, w = self.shape
         t = self.tile
         r0, c0 = ty * t, tx * t
-        return self.costs[level].reshape(8, h, w)[:, r0:min(r0 + t, h), c0:min(c0 + t, w)]
+        cells = self.outs[level].reshape(h, w, 8)[r0:min(r0 + t, h), c0:min(c0 + t, w)]
+        return cells.transpose(2, 0, 1)

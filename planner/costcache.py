@@ -326,10 +326,9 @@ class TiledCosts:
         banked layouts (copy-on-write), copy in the tiles of the other levels from theirs,
         and leave stale only the tiles that are no level as is.  Returns the copied tiles:
         their edge cells still need the moves from their neighbours written in."""
-        if self.bank is None or not self.bank.layouts:
+        if self.bank is None:
             return []
-        banked = np.array([lv in self.bank.layouts for lv in LEVELS])
-        held = (self._source >= 0) & banked[np.maximum(self._source, 0)]
+        held = self._source >= 0
         if held.mean() < 1.0 - FILL_ALL_SHARE:  # one pass over the grid would be cheaper
             return []
         best = int(np.argmax(np.bincount(self._source[held], minlength=len(LEVELS))))

@@ -15,7 +15,7 @@ import pytest
 from hophy_store.store import create_store, open_store
 from hophy_store.updates import Area, Block, Clear, Rain, Relabel, SetAgentFeasibility, Updater
 from planner import Planner, PlannerConfig
-from planner.costbank import CostBank, bank_paths, block_moves_onto
+from planner.costbank import CostBank, bank_paths, block_moves_onto, layout_paths
 from planner.methods import query_with
 from planner.prepare import prepare_cost_bank
 
@@ -103,8 +103,10 @@ def test_a_planner_starts_ready_on_exactly_the_scored_dry_costs(store, model) ->
     for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
         assert _same(a, b)
     assert np.isfinite(banked.costs.costs).mean() > 0.3
-    meta, costs, keys = bank_paths(store, "jackal")
-    assert meta.is_file() and all(p.is_file() for p in (*costs.values(), *keys.values()))
+    meta, dry, keys = bank_paths(store, "jackal")
+    assert meta.is_file() and dry.is_file() and all(p.is_file() for p in keys.values())
+    for level in ("dry", "light", "medium"):
+        assert all(p.is_file() for p in layout_paths(store, "jackal", level))
 
 
 def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, model) -> None:
@@ -275,7 +277,7 @@ def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
 
     p = Planner(str(store), model, "jackal", landmarks=None)
     stamp, shape = p._stamp(), p.grid.shape
-    meta_path, costs, _ = bank_paths(store, "jackal")
+    meta_path, _, _ = bank_paths(store, "jackal")
     meta = json.loads(meta_path.read_text())
     meta_path.write_text(json.dumps({**meta, "version": meta["version"] - 1}))
     assert CostBank.open(store, "jackal", stamp, shape, 128) is None
@@ -283,7 +285,7 @@ def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
     assert CostBank.open(store, "jackal", stamp, shape, 128) is None
     meta_path.write_text(json.dumps(meta))
     assert CostBank.open(store, "jackal", stamp, shape, 128) is not None
-    costs["medium"].unlink()
+    layout_paths(store, "jackal", "medium")[1].unlink()
     assert CostBank.open(store, "jackal", stamp, shape, 128) is None
     q = Planner(str(store), model, "jackal", landmarks=None)
     assert q.costs.bank is None
