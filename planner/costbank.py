@@ -231,6 +231,8 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
         os.replace(tmp, key_paths[level])
         _write_layouts(layout_paths(store_path, agent.name, level), costs, shape)
         del costs
+        if level != "dry":  # a rain level's own costs file, from an older format
+            (dry_path.parent / f"{agent.name}.costs.{level}.npy").unlink(missing_ok=True)
     tmp = meta_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(_meta(stamp, tile)))
     os.replace(tmp, meta_path)
