@@ -14,7 +14,7 @@ from .costs import CostModel
 from .planner import Planner, PlannerConfig
 from .search import DEFAULT_LANDMARKS
 
-__all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_store"]
+__all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_store", "warm_kernels"]
 
 
 def prepare_store(store: str | os.PathLike, cost_model: CostModel,
@@ -22,11 +22,41 @@ def prepare_store(store: str | os.PathLike, cost_model: CostModel,
                   cost_bank: bool = True, progress: bool = False) -> dict[str, dict[str, float]]:
     """What ``hophy build`` does after the store: each agent's cost bank (unless
     ``cost_bank=False``), then its ``landmarks`` landmark tables (computed on the bank's dry
-    costs).  Returns ``{"cost_bank": seconds per agent, "landmarks": seconds per agent}``."""
+    costs), then :func:`warm_kernels`.  Returns ``{"cost_bank": seconds per agent,
+    "landmarks": seconds per agent, "warm_kernels": {"s": seconds}}``."""
     bank = prepare_cost_bank(store, cost_model, agents, progress=progress) if cost_bank else {}
-    return {"cost_bank": bank,
-            "landmarks": prepare_landmarks(store, cost_model, agents, landmarks,
-                                           progress=progress)}
+    out = {"cost_bank": bank,
+           "landmarks": prepare_landmarks(store, cost_model, agents, landmarks,
+                                          progress=progress)}
+    out["warm_kernels"] = {"s": warm_kernels(store, cost_model)}
+    return out
+
+
+def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
+    """Compile (into numba's on-disk cache) the search and cost kernels a planner on this
+    store runs, with the argument types it runs them with, so the first query of the first
+    process after an install does not compile them: one whole-grid query, one forward A*,
+    the cost model on a few cells.  Returns the seconds spent (mostly compiling, once)."""
+    import numpy as np
+
+    t = time.perf_counter()
+    with open_store(store) as s:
+        agents = [a.name for a in s.agents()]
+    if not agents:
+        return 0.0
+    planner = Planner(str(store), cost_model, agents[0])
+    free = planner.inputs.valid & ~planner.inputs.blocked
+    rows = np.flatnonzero(free.any(axis=1))
+    if rows.size:
+        r = int(rows[rows.size // 2])  # two nearby cells of one row: a short query still
+        cols = np.flatnonzero(free[r])  # runs every kernel
+        a, b = (r, int(cols[0])), (r, int(cols[min(5, cols.size - 1)]))
+        planner.query(a, b)
+        planner.query(a, b, method="astar", heuristic="octile")
+        flat = (r * planner.grid.width + cols[:4]).astype(np.int64)
+        cost_model.cell_costs(planner.inputs, planner.agent, flat)
+    planner.close()
+    return round(time.perf_counter() - t, 2)
 
 
 def prepare_cost_bank(store: str | os.PathLike, cost_model: CostModel,
