@@ -46,6 +46,7 @@ __all__ = [
     "ChangeHighlight", "RenderReport", "map_layers", "load_routes", "routes_from_geojson",
     "change_highlight", "hillshade", "shade_colours", "landcover_rgb", "grade_rgb",
     "boundary_mask", "boundary_segments", "display_stride", "block_mean", "render_map",
+    "layer_image",
 ]
 
 #: One fixed colour per HOPHY class (code = index + 1), see the module docstring.
@@ -531,6 +532,18 @@ def render_map(layers: MapLayers, out: str | os.PathLike, *, layer: str = "landc
     return RenderReport(out=str(out), layer=layer, width_px=w_px, height_px=h_px, stride=s,
                         axes_px=axes_px, extent=view.extent, n_routes=len(routes),
                         seconds=time.perf_counter() - t0, title=full_title, notes=notes)
+
+
+def layer_image(layers: MapLayers, layer: str = "landcover", *,
+                max_display_cells: int = MAX_DISPLAY_CELLS) -> tuple[np.ndarray, int]:
+    """The base raster ``render_map`` draws for ``layer``, without axes, legend or lines:
+    ``(rgba, stride)`` with ``rgba`` float32 ``(ceil(H / stride), ceil(W / stride), 4)`` in
+    0..1 (alpha 0 on invalid cells), one pixel per ``stride`` x ``stride`` cells, row 0 north.
+    Raises ``InputError`` for an unknown layer."""
+    if layer not in LAYERS:
+        raise InputError(f"unknown layer {layer!r}; choose one of {', '.join(LAYERS)}")
+    s = display_stride(layers.grid.shape, max_display_cells)
+    return _base_image(layers, layer, s, []), s
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,7 @@ from .store import Store, open_store
 from .updates import Block, Clear, Operator, Rain, Relabel, SetAgentFeasibility, Updater
 
 __all__ = ["StoreService", "apply_request", "parse_update_request", "parse_sql_request", "info_key",
+           "sql_reply", "json_value",
            "find_services", "resolve_map",
            "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES", "MAX_SQL_REPLY_BYTES"]
 
@@ -191,7 +192,9 @@ def parse_sql_request(data: bytes, *, max_bytes: int = MAX_SQL_REQUEST_BYTES,
     return obj["sql"], min(rows, max_rows), min(float(secs), timeout_s)
 
 
-def _json_value(v: Any) -> Any:
+def json_value(v: Any) -> Any:
+    """``v`` made JSON-safe the way service replies carry it: bytes as hex, NaN as null,
+    infinities as ``"inf"`` / ``"-inf"``, other objects as ``str``."""
     if isinstance(v, (bytes, bytearray)):
         return v.hex()
     if isinstance(v, float) and not math.isfinite(v):
@@ -199,10 +202,22 @@ def _json_value(v: Any) -> Any:
     if isinstance(v, (str, int, float, bool)) or v is None:
         return v
     if isinstance(v, (list, tuple)):
-        return [_json_value(x) for x in v]
+        return [json_value(x) for x in v]
     if isinstance(v, dict):
-        return {str(k): _json_value(x) for k, x in v.items()}
+        return {str(k): json_value(x) for k, x in v.items()}
     return str(v)
+
+
+def sql_reply(store: Store, request: bytes, *, max_rows: int = 10_000,
+              timeout_s: float = 10.0) -> bytes:
+    """Answer one SQL request (:func:`parse_sql_request`) on an open store: the JSON reply
+    ``{"columns": [...], "rows": [[...], ...]}`` the service sends, under the same refusals
+    and row, time and byte limits (:data:`MAX_SQL_REPLY_BYTES`)."""
+    query, rows, secs = parse_sql_request(request, max_rows=max_rows, timeout_s=timeout_s)
+    tab = store.sql(query, max_rows=rows, timeout_s=secs, max_bytes=MAX_SQL_REPLY_BYTES)
+    out = {"columns": tab.column_names,
+           "rows": [json_value(list(r.values())) for r in tab.to_pylist()]}
+    return json.dumps(out).encode()
 
 
 # -- the lock file -------------------------------------------------------------------------------
@@ -390,16 +405,12 @@ class StoreService(Lifecycle):
     def _update(self, request: bytes) -> bytes:
         op = parse_update_request(request, max_bytes=self.max_update_bytes)
         cs = self._apply_and_publish(op)
-        return json.dumps(_json_value(cs.summary())).encode()
+        return json.dumps(json_value(cs.summary())).encode()
 
     def _sql(self, request: bytes) -> bytes:
         assert self.store is not None
-        query, rows, secs = parse_sql_request(request, max_rows=self.sql_max_rows,
-                                              timeout_s=self.sql_timeout_s)
-        tab = self.store.sql(query, max_rows=rows, timeout_s=secs, max_bytes=MAX_SQL_REPLY_BYTES)
-        out = {"columns": tab.column_names,
-               "rows": [_json_value(list(r.values())) for r in tab.to_pylist()]}
-        return json.dumps(out).encode()
+        return sql_reply(self.store, request, max_rows=self.sql_max_rows,
+                         timeout_s=self.sql_timeout_s)
 
     def info(self) -> dict[str, Any]:
         """What this service serves (map, store, seq, build time, relabels so far)."""

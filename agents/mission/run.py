@@ -58,13 +58,16 @@ def _depots(text: tuple[str, ...], n_agents: int, planners: dict, seed: int) -> 
     return cells
 
 
-def run_mission(store: str, team: str, *, tasks: str | None, n_random: int | None, seed: int,
+def run_mission(store: Any, team: str, *, tasks: str | None, n_random: int | None, seed: int,
                 service_s: float, return_to_depot: bool, depots: tuple[str, ...] = (),
                 runs: int = 10, local_search: bool = True, threads: int = 2, coarsen: int = 1,
                 nearest: int = 0,
-                progress: bool = False, out_dir: str | None = None) -> dict[str, Any]:
-    """Plan a mission on ``store`` for ``team`` (``"jackal:3,warthog:2"``) with the shipped
-    cost model; returns the summary (and writes the plan's files under ``out_dir``).
+                progress: bool = False, out_dir: str | None = None,
+                with_paths: bool = False) -> dict[str, Any]:
+    """Plan a mission on ``store`` (a store path, or a ``hophy_store.snapshot.Snapshot``) for
+    ``team`` (``"jackal:3,warthog:2"``) with the shipped cost model; returns the summary (and
+    writes the plan's files under ``out_dir``).  ``with_paths`` adds ``paths_rc``: each
+    agent's route cells ``[[row, col], ...]``, in the order of ``agents``.
 
     Tasks come from ``tasks`` (a GeoJSON file of lon/lat Points, optional ``service_s``
     property) or are ``n_random`` seeded random cells every type can reach; ``depots`` are
@@ -103,12 +106,15 @@ def run_mission(store: str, team: str, *, tasks: str | None, n_random: int | Non
     plan = allocate(planners, agents, tasks_rc, service_s=svc, return_to_depot=return_to_depot,
                     config=cfg, threads=threads, coarsen=coarsen, nearest=nearest,
                     progress=progress)
-    out = {"store": store, "seed": seed, "coarsen": coarsen, **plan.summary(), "load_s": round(load_s, 3),
+    label = store if isinstance(store, str) else getattr(store, "map_name", str(store))
+    out = {"store": label, "seed": seed, "coarsen": coarsen, **plan.summary(), "load_s": round(load_s, 3),
            "total_s": round(time.perf_counter() - t0, 3),
            "tasks_rc": plan.tasks_rc.astype(int).tolist()}
+    if with_paths:
+        out["paths_rc"] = [p.astype(int).tolist() for p in plan.paths]
     if out_dir:
         from .export import write_outputs
 
         out["files"] = write_outputs(plan, planners[agents[0].agent_type], out_dir,
-                                     extra={"store": store, "seed": seed})
+                                     extra={"store": label, "seed": seed})
     return out

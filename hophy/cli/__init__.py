@@ -20,11 +20,11 @@ def main() -> None:
 
 
 def _attach() -> None:
-    from . import bench, bus, demo, mission, model, query, render, store
+    from . import bench, bus, demo, mission, model, query, render, store, web
 
     for cmd in (store.build, store.prepare, store.info, store.migrate, store.sql, store.maps_cmd,
                 query.query, query.costs, model.train_cost, demo.demo, render.render,
-                bus.serve, bus.agent, bus.update, mission.mission, bench.bench):
+                bus.serve, bus.agent, bus.update, mission.mission, bench.bench, web.web):
         main.add_command(cmd)
 
 
