@@ -84,7 +84,8 @@ def _static(name: str) -> bytes:
 def _error(exc: BaseException) -> JSONResponse:
     from hophy_store.bus import BusTimeoutError, RemoteError
 
-    if isinstance(exc, ReadOnlyError):
+    remote = getattr(exc, "remote_type", "") if isinstance(exc, RemoteError) else ""
+    if isinstance(exc, ReadOnlyError) or remote == "ReadOnlyError":
         status = 403
     elif isinstance(exc, NotFoundError):
         status = 404
@@ -97,7 +98,8 @@ def _error(exc: BaseException) -> JSONResponse:
     message = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
     if isinstance(exc, RemoteError) and getattr(exc, "remote_message", ""):
         message = exc.remote_message
-    return JSONResponse({"error": type(exc).__name__, "message": message}, status_code=status)
+    return JSONResponse({"error": remote or type(exc).__name__, "message": message},
+                        status_code=status)
 
 
 def _json(obj: Any, status: int = 200) -> Response:

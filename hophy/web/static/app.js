@@ -1,5 +1,5 @@
 // HOPHY operator view.  Plain JavaScript, nothing loaded from elsewhere.
-// Everything shown from the store or the bus goes in through textContent (never innerHTML)
+// Everything shown from the store or the bus goes in through textContent (never as HTML)
 // or is drawn on the canvas, so names, SQL results and messages cannot inject markup.
 "use strict";
 
