@@ -111,6 +111,23 @@ def same_route(a: dict, b: dict) -> None:
     assert a["stats"].get("certified") == b["stats"].get("certified")
 
 
+def test_the_page_files_ship_as_package_data():
+    import fnmatch
+    import tomllib
+
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]
+    assert "hophy.web" in cfg["packages"]
+    globs = cfg["package-data"]["hophy.web"]
+    files = sorted(p.relative_to(ROOT / "hophy" / "web").as_posix()
+                   for p in (ROOT / "hophy" / "web" / "static").iterdir())
+    assert {"static/index.html", "static/app.js", "static/style.css"} <= set(files)
+    for f in files:
+        assert any(fnmatch.fnmatch(f, g) for g in globs), f"{f} is not in package-data"
+    from hophy.web.app import STATIC_FILES
+
+    assert {f"static/{n}" for n in STATIC_FILES} | {"static/index.html"} == set(files)
+
+
 # -- the command ------------------------------------------------------------------------------------
 
 def test_help_and_refusals_say_what_to_do(tmp_path, catalog_store):
@@ -357,6 +374,7 @@ def open_page(d: Any, url: str) -> None:
     wait(lambda: d.execute_script("return document.body.dataset.ready") == "1", 30, "the page")
     wait(lambda: d.execute_script("return !!(window.hophy.state.images.landcover)"), 30,
          "the land-cover image")
+    d.execute_script("for (const x of document.querySelectorAll('details')) x.open = true;")
 
 
 def click_cell(d: Any, col: float, row: float) -> None:
@@ -444,8 +462,7 @@ def test_browser_escapes_names_sql_results_and_errors(browser, tmp_path, gardine
         assert text(d, "#map-name") == MARKUP  # shown as text
         sql = d.find_element(By.ID, "sql")
         sql.clear()
-        sql.send_keys(f"SELECT '{MARKUP}' AS \"<b id=col>c</b>\", map_name FROM map")
-        d.find_element(By.CSS_SELECTOR, "details:last-of-type summary").click()
+        sql.send_keys(f"SELECT '{MARKUP}' AS \"<b id=col>c</b>\", map_name FROM maps")
         d.find_element(By.ID, "sql-run").click()
         wait(lambda: "row" in text(d, "#sql-msg"), 30, "the SQL result")
         assert text(d, "#sql-table th") .startswith("<b id=col>c</b>")
@@ -503,7 +520,6 @@ def test_browser_live_feed_shows_a_change_set_of_hophy_update_and_the_bus_banner
             assert "back" in text(d, "#banner")
 
 
-@pytest.mark.slow
 def test_browser_blockage_drawn_on_the_page_changes_the_agents_route(browser, store_path):
     from selenium.webdriver.common.by import By
 
@@ -550,14 +566,13 @@ def test_browser_blockage_drawn_on_the_page_changes_the_agents_route(browser, st
             stop_process(agent)
 
 
+@pytest.mark.slow
 def test_browser_plans_a_mission(browser, catalog_store):
     from selenium.webdriver.common.by import By
 
     d = browser
     with web_server(catalog_store) as w:
         open_page(d, w["url"])
-        for s in d.find_elements(By.CSS_SELECTOR, "details:not([open]) summary"):
-            s.click()
         d.find_element(By.ID, "m-plan").click()
         wait(lambda: d.execute_script(
             "return document.getElementById('mission-msg').dataset.makespan"), 120, "the plan")

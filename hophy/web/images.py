@@ -112,7 +112,7 @@ def highlight_png(layers: MapLayers, hl: ChangeHighlight) -> bytes:
     ids = _stride_ids(layers.node_of_cell, s)
     out = np.zeros(ids.shape + (4,), dtype=np.uint8)
     rgb = tuple(int(255 * v) for v in to_rgb(HIGHLIGHT_COLOUR))
-    out[np.isin(ids, hl.node_ids) & (ids >= 0)] = (*rgb, 90)
+    out[np.isin(ids, hl.node_ids) & (ids >= 0)] = (*rgb, 75)
     out[np.isin(ids, hl.closed_node_ids) & (ids >= 0)] = (*rgb, 170)
     if hl.cell_ids.size:
         m = np.zeros(g.n_cells, dtype=bool)

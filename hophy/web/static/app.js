@@ -211,6 +211,11 @@
       if (a.route) drawPath(a.route, colour, 2);
       if (a.progress && a.progress.cell) marker(a.progress.cell[1], a.progress.cell[0], colour, name, false);
     }
+    if (state.previous) {
+      ctx.setLineDash([7, 5]);
+      drawPath(state.previous.cells, "#555555", 2);
+      ctx.setLineDash([]);
+    }
     for (const r of state.routes) drawPath(r.cells, r.colour, 3);
     if (state.start) marker(state.start[0], state.start[1], "#ffffff", "start", false);
     if (state.goal) marker(state.goal[0], state.goal[1], "#333333", "goal", true);
@@ -280,7 +285,10 @@
       areaInfo();
     } else {
       const cell = [Math.floor(x), Math.floor(y)];
-      if (!state.start || state.goal) { state.start = cell; state.goal = null; state.routes = []; clear($("route-rows")); }
+      if (!state.start || state.goal) {
+        state.start = cell; state.goal = null; state.routes = []; state.previous = null;
+        clear($("route-rows"));
+      }
       else { state.goal = cell; queryRoute(); }
       $("start-pt").textContent = state.start ? state.start.join(",") : "click the map";
       $("goal-pt").textContent = state.goal ? state.goal.join(",") : "–";
@@ -360,7 +368,7 @@
     redraw();
   }
   $("route-clear").addEventListener("click", () => {
-    state.start = state.goal = null; state.routes = []; clear($("route-rows"));
+    state.start = state.goal = null; state.routes = []; state.previous = null; clear($("route-rows"));
     $("start-pt").textContent = "click the map"; $("goal-pt").textContent = "–"; say("route-msg", ""); redraw();
   });
   $("baseline").addEventListener("change", () => queryRoute());
@@ -383,7 +391,11 @@
       say("action-msg", summaryText(o), "ok");
       $("action-msg").dataset.seq = String(o.seq);
       noteSeq(o.seq);
-      if (state.start && state.goal) await queryRoute(o.seq);
+      if (needsArea) { state.area = []; areaInfo(); }
+      if (state.start && state.goal) {
+        state.previous = state.routes.find((r) => r.label === "hophy") || null;
+        await queryRoute(o.seq);
+      }
     } catch (e) {
       say("action-msg", "refused: " + e.message, "error");
     }
@@ -595,7 +607,7 @@
     }
     $("map-name").textContent = state.info.map;
     document.title = "HOPHY: " + state.info.map;
-    $("mode").textContent = state.info.mode === "bus" ? "following " + state.info.bus : "read-only file";
+    $("mode").textContent = state.info.mode === "bus" ? "following the service via " + state.info.bus : "read-only file";
     state.seq = state.info.seq;
     $("seq").textContent = String(state.info.seq);
     for (const m of state.info.methods) {
