@@ -145,6 +145,11 @@ def test_help_and_refusals_say_what_to_do(tmp_path, catalog_store):
     assert r.exit_code == 2 and "need --connect" in r.output
     r = CliRunner().invoke(main, ["web", str(catalog_store), "--host", "no.such.host.invalid"])
     assert r.exit_code == 2 and "not an address of this machine" in r.output
+    from hophy_store.bus_config import free_tcp_endpoint
+
+    r = CliRunner().invoke(main, ["web", str(catalog_store), "--port", "0", "--connect",
+                                  free_tcp_endpoint(), "--timeout", "1"])
+    assert r.exit_code == 2 and "hophy serve" in r.output, r.output
 
 
 def test_route_api_is_the_object_hophy_query_prints(catalog_store):
@@ -520,22 +525,30 @@ def test_browser_live_feed_shows_a_change_set_of_hophy_update_and_the_bus_banner
             assert "back" in text(d, "#banner")
 
 
-def test_browser_blockage_drawn_on_the_page_changes_the_agents_route(browser, store_path):
+def test_browser_blockage_drawn_on_the_page_changes_the_agents_route(browser, store_path,
+                                                                     tmp_path):
     from selenium.webdriver.common.by import By
 
     from hophy_store.bus_config import free_tcp_endpoint
 
     d = browser
     ep = free_tcp_endpoint()
+    (sx, sy), (gx, gy) = PAIRS[0]
+    # the agent drives this route (an executor), publishing its progress
+    drive = cli_json("query", str(store_path), "--start", f"{sx},{sy}", "--goal", f"{gx},{gy}")
+    route_file = tmp_path / "route.json"
+    route_file.write_text(json.dumps({"cells": drive["path_cells"]}))
     with service(store_path, ep):
         agent = _spawn("agent", "--connect", ep, "--map", "gardiner", "--agent", "jackal",
-                       "--json")
+                       "--route", str(route_file), "--sim-rate", "20", "--json")
         try:
             read_json_line(agent, 120)
             with web_server(store_path, "--connect", ep) as w:
                 open_page(d, w["url"])
                 wait(lambda: "jackal" in text(d, "#agents"), 30, "the agent's status")
-                (sx, sy), (gx, gy) = PAIRS[0]
+                wait(lambda: "m to go" in text(d, "#agents"), 30, "the agent's progress")
+                cell = d.execute_script("return window.hophy.state.agents.jackal.progress.cell")
+                assert cell in drive["path_cells"]
                 click_cell(d, sx, sy)
                 click_cell(d, gx, gy)
                 shown, before = route_cost_shown(d)
@@ -561,6 +574,10 @@ def test_browser_blockage_drawn_on_the_page_changes_the_agents_route(browser, st
                 assert want["seq"] == seq and want["cost"] == after["cost"]
                 assert shown == f"{after['cost']:.3f}"
                 wait(lambda: text(d, f'#changes li[data-seq="{seq}"]'), 30, "the change set")
+                # the executor replanned the rest of its drive around the blockage too
+                wait(lambda: list(mid) not in (d.execute_script(
+                    "return window.hophy.state.agents.jackal.route") or [list(mid)]), 60,
+                     "the agent's replanned route")
                 screenshot(d, "blockage_replanned")
         finally:
             stop_process(agent)
