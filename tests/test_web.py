@@ -319,6 +319,8 @@ def test_mission_from_the_api_matches_hophy_mission(catalog_store):
         for a, path in zip(out["agents"], out["paths_rc"]):
             assert path[0] == a["depot_rc"] and len(path) == a["route_cells"]
         assert get_json(f"{w['base']}api/mission")[1]["mission"]["makespan_s"] == out["makespan_s"]
+        status, refused = get_json(f"{w['base']}api/mission/drive", body={})
+        assert status == 403 and "--connect" in refused["message"]
         status, bad = get_json(f"{w['base']}api/mission", body={"team": "jackal:9", "tasks": 4})
         assert status == 400 and "at most" in bad["message"]
         status, bad = get_json(f"{w['base']}api/mission", body={"tasks": 500})
@@ -405,6 +407,15 @@ def route_cost_shown(d: Any, after: str | None = None) -> tuple[str, dict]:
          not in (None, after), 120, "the route")
     return text(d, "#route-rows tr[data-method=hophy] td[data-field=cost]"), \
         d.execute_script("return window.hophy.state.lastRoute")
+
+
+def _blocked_cells(base: str) -> np.ndarray:
+    """(row, col) of the blocked cells, read back through the view's SQL."""
+    status, out = get_json(f"{base}api/sql", body={"sql": "SELECT cell_id FROM blocked_cells"})
+    assert status == 200, out
+    ids = np.array([r[0] for r in out["rows"]], dtype=np.int64)
+    width = get_json(f"{base}api/info")[1]["width"]
+    return np.stack(np.divmod(ids, width), axis=1)
 
 
 def screenshot(d: Any, name: str) -> Path:
@@ -579,6 +590,29 @@ def test_browser_blockage_drawn_on_the_page_changes_the_agents_route(browser, st
                     "return window.hophy.state.agents.jackal.route") or [list(mid)]), 60,
                      "the agent's replanned route")
                 screenshot(d, "blockage_replanned")
+                # a small mission planned on the page and handed to the agent's executor
+                team = d.find_element(By.ID, "m-team")
+                team.clear()
+                team.send_keys("jackal:1")
+                tasks = d.find_element(By.ID, "m-tasks")
+                tasks.clear()
+                tasks.send_keys("2")
+                d.find_element(By.ID, "m-plan").click()
+                wait(lambda: d.execute_script(
+                    "return document.getElementById('mission-msg').dataset.makespan"), 120,
+                     "the mission plan")
+                plan = d.execute_script("return window.hophy.state.mission")
+                assert plan["seq"] == seq and len(plan["paths_rc"]) == 1
+                blocked = set(map(tuple, _blocked_cells(w["base"])))
+                assert not blocked & set(map(tuple, plan["paths_rc"][0]))
+                d.find_element(By.ID, "m-drive").click()
+                wait(lambda: d.execute_script(
+                    "return document.getElementById('mission-msg').dataset.driven") == "1", 60,
+                     "the routes handed over")
+                assert "jackal1 → jackal: driving" in text(d, "#mission-msg")
+                wait(lambda: d.execute_script("return window.hophy.state.agents.jackal.route")
+                     == plan["paths_rc"][0], 30, "the agent driving the mission route")
+                screenshot(d, "mission_driven")
         finally:
             stop_process(agent)
 

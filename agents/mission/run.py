@@ -67,7 +67,8 @@ def run_mission(store: Any, team: str, *, tasks: str | None, n_random: int | Non
     """Plan a mission on ``store`` (a store path, or a ``hophy_store.snapshot.Snapshot``) for
     ``team`` (``"jackal:3,warthog:2"``) with the shipped cost model; returns the summary (and
     writes the plan's files under ``out_dir``).  ``with_paths`` adds ``paths_rc``: each
-    agent's route cells ``[[row, col], ...]``, in the order of ``agents``.
+    agent's route cells ``[[row, col], ...]``, in the order of ``agents``, and ``waypoints``:
+    the indices of its task cells in that route (what a route executor keeps on a replan).
 
     Tasks come from ``tasks`` (a GeoJSON file of lon/lat Points, optional ``service_s``
     property) or are ``n_random`` seeded random cells every type can reach; ``depots`` are
@@ -111,7 +112,11 @@ def run_mission(store: Any, team: str, *, tasks: str | None, n_random: int | Non
            "total_s": round(time.perf_counter() - t0, 3),
            "tasks_rc": plan.tasks_rc.astype(int).tolist()}
     if with_paths:
+        from .plan import task_waypoints
+
         out["paths_rc"] = [p.astype(int).tolist() for p in plan.paths]
+        out["waypoints"] = [task_waypoints(plan, a).astype(int).tolist()
+                            for a in range(len(plan.agents))]
     if out_dir:
         from .export import write_outputs
 

@@ -16,6 +16,7 @@ Endpoints (all JSON unless said; errors are ``{"error": "<class>", "message": "�
 ``POST /api/sql``          ``{"sql": "SELECT …"}``: ``{"columns", "rows"}``
 ``POST /api/mission``      ``{"team": "jackal:1,warthog:1", "tasks": 4, "seed": 0}``: a plan
 ``GET /api/mission``       ``{"mission": …}``: the last plan made here (null before one)
+``POST /api/mission/drive`` ``{}``: hand its routes to the agents' route executors (bus)
 ``GET /api/events``        the live feed (server-sent events, see ``docs/web.md``)
 =========================  ==================================================================
 
@@ -308,9 +309,7 @@ class _Web:
 
     async def update(self, request: Request) -> Response:
         body = await self._body(request)
-        if not self.source.writable:
-            self.source.update(body)  # raises the read-only refusal
-        out = await run_in_threadpool(self.source.update, body)
+        out = await run_in_threadpool(self.source.update, body)  # a file source refuses
         return _json(out)
 
     async def sql(self, request: Request) -> Response:
@@ -337,6 +336,15 @@ class _Web:
         self.mission = out
         self.source.events.publish("mission", {"makespan_s": out["makespan_s"],
                                                "n_tasks": out["n_tasks"], "team": team})
+        return _json(out)
+
+    async def mission_drive(self, request: Request) -> Response:
+        body = await self._body(request)
+        if body != {}:
+            raise InputError("send {} to drive the last mission planned here")
+        if self.mission is None:
+            raise NotFoundError("no mission planned yet: plan one first")
+        out = await run_in_threadpool(self.source.drive, self.mission)
         return _json(out)
 
     def _plan(self, team: str, n: int, seed: int) -> dict[str, Any]:
@@ -425,6 +433,7 @@ def create_app(source: Source, *, token: str | None = None,
         Route("/api/sql", g(web.sql, post=True), methods=["POST"]),
         Route("/api/mission", g(web.mission_get), methods=["GET"]),
         Route("/api/mission", g(web.mission_post, post=True), methods=["POST"]),
+        Route("/api/mission/drive", g(web.mission_drive, post=True), methods=["POST"]),
         Route("/api/events", g(web.events), methods=["GET"]),
     ]
     app = Starlette(routes=routes)

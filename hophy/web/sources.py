@@ -282,6 +282,12 @@ class Source:
     def mission_source(self) -> Any:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def drive(self, plan: dict[str, Any]) -> dict[str, Any]:
+        """Hand a mission plan's routes to running route executors (bus only)."""
+        raise ReadOnlyError("driving a mission needs agent processes: open this view with "
+                            "`hophy web STORE --connect ENDPOINT` on a running `hophy serve`, "
+                            "with `hophy agent ... --executor` for each robot")
+
     def __enter__(self) -> "Source":
         self.open()
         return self
@@ -589,6 +595,37 @@ class BusSource(Source):
         with self._client_lock:
             out = json.loads(self._client.update(json.dumps(req).encode()))
         return {**out, "via": "service", "map": self.map_name}
+
+    def drive(self, plan: dict[str, Any]) -> dict[str, Any]:
+        """Send each mission agent's route (with its task waypoints) to a distinct agent
+        process of its vehicle type heard on the bus, in name order; its executor starts
+        driving it.  Returns ``{"sent": [...], "refused": [...]}``, one entry per agent."""
+        from hophy_store.bus import BusTimeoutError, RemoteError
+
+        from agents.execution import send_route
+
+        free: dict[str, list[str]] = collections.defaultdict(list)
+        for name, st in sorted(self.events.status.items()):
+            free[str(st.get("vehicle"))].append(name)
+        sent, refused = [], []
+        for a, path, wp in zip(plan["agents"], plan["paths_rc"], plan["waypoints"]):
+            if not free[a["type"]]:
+                refused.append({"agent": a["name"], "message":
+                                f"no agent process of type {a['type']} is free on the bus; "
+                                f"start `hophy agent --connect ENDPOINT --map {self.map_name} "
+                                f"--agent {a['type']} --name NAME --executor`"})
+                continue
+            name = free[a["type"]].pop(0)
+            try:
+                reply = send_route(self.bus_config, self.map_name, name,
+                                   {"cells": path, "waypoints": wp}, timeout_s=self.timeout_s)
+            except (BusTimeoutError, RemoteError) as exc:
+                refused.append({"agent": a["name"], "process": name, "message": str(exc)})
+                continue
+            sent.append({"agent": a["name"], "process": name,
+                         "remaining_cells": reply.get("remaining_cells"),
+                         "remaining_m": reply.get("remaining_m")})
+        return {"sent": sent, "refused": refused}
 
     def highlight(self, seq: int) -> ChangeHighlight:
         with self._lock:

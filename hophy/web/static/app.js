@@ -593,6 +593,18 @@
     } catch (e) { say("mission-msg", "refused: " + e.message, "error"); }
   });
 
+  $("m-drive").addEventListener("click", async () => {
+    if (!state.mission) { say("mission-msg", "plan a mission first", "error"); return; }
+    say("mission-msg", "sending the routes…");
+    try {
+      const o = await api("/api/mission/drive", { method: "POST", body: {} });
+      const lines = o.sent.map((x) => x.agent + " → " + x.process + ": driving, " + fmt(x.remaining_m, 0) + " m")
+        .concat(o.refused.map((x) => x.agent + ": " + x.message));
+      say("mission-msg", lines.join("\n"), o.refused.length ? "error" : "ok");
+      $("mission-msg").dataset.driven = String(o.sent.length);
+    } catch (e) { say("mission-msg", "refused: " + e.message, "error"); }
+  });
+
   // -- start ----------------------------------------------------------------------------------
   $("login-form").addEventListener("submit", (ev) => {
     ev.preventDefault();
