@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 import sys
 
 import click
@@ -83,6 +84,9 @@ def web(store: str, connect: tuple[str, ...], map_name: str | None, config_file:
         emit(out, as_json, lambda o: (
             f"hophy web: {o['map']} ({'following the service' if o['mode'] == 'bus' else 'read-only file'}"
             f", seq {o['seq']}) at {o['url']}"
+            + (f"\n  listening on every address: from other machines use this machine's name "
+               f"or address in place of 127.0.0.1 ({socket.gethostname()})"
+               if host in ("0.0.0.0", "::") else "")
             + ("\n  the secret above was generated for this run; give --token to choose one"
                if o["generated_secret"] else "") + "\n  Ctrl-C to stop"))
         sys.stdout.flush()

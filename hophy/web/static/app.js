@@ -19,7 +19,7 @@
     area: [],            // [[x, y], ...] cell coordinates
     agents: {},          // name -> {status, progress, route}
     mission: null,
-    lastRouteQuery: null,
+    seen: new Set(),     // change-set seqs already listed (a reconnect replays them)
     drag: null,
   };
   const ROUTE_COLOURS = { hophy: "#ff1493", astar: "#111111", clear: "#ff8c00", prm: "#7b2ff7",
@@ -513,7 +513,11 @@
       if (reload) loadAll();
       renderAgents();
     });
-    on("change", (d) => onChange(d, d.seq > (state.feedSeq || 0) && state.feedReady));
+    on("change", (d) => {
+      const fresh = state.feedReady && !state.seen.has(d.seq);
+      state.seen.add(d.seq);
+      onChange(d, fresh);
+    });
     on("status", (d) => { agent(d.agent).status = d; renderAgents(); });
     on("progress", (d) => {
       const a = agent(d.agent);
@@ -533,7 +537,7 @@
     on("mission", () => {});
     on("closing", (d) => { banner(d.message, "lost"); });
     // change sets replayed on connect are listed, not flashed; later ones are live
-    setTimeout(() => { state.feedReady = true; state.feedSeq = state.seq; }, 300);
+    setTimeout(() => { state.feedReady = true; }, 300);
   }
 
   // -- SQL ----------------------------------------------------------------------------------
@@ -634,7 +638,7 @@
     loadAll();
     try {
       const c = await api("/api/changes");
-      for (const x of c.changes) onChange(x, false);
+      for (const x of c.changes) { state.seen.add(x.seq); onChange(x, false); }
     } catch (e) { /* the feed replays them too */ }
     try {
       const m = await api("/api/mission");
