@@ -327,6 +327,52 @@ def test_mission_from_the_api_matches_hophy_mission(catalog_store):
         assert status == 400 and "hophy mission" in bad["message"]
 
 
+def test_actions_through_the_service_and_a_relabel_redraws_the_map(store_path):
+    from PIL import Image
+
+    from agents.render import layer_image, map_layers
+    from hophy_store.bus_config import free_tcp_endpoint
+    from hophy_store.store import open_store
+
+    ep = free_tcp_endpoint()
+    box = [[100, 100], [160, 100], [160, 150], [100, 150]]  # x, y = column, row
+    with service(store_path, ep), web_server(store_path, "--connect", ep) as w:
+        base = w["base"]
+        status, info = get_json(f"{base}api/info")
+        assert info["mode"] == "bus" and info["writable"] and info["connected"]
+        version = info["version"]
+        for body, words in (({"op": "block"}, "needs ['area']"),
+                            ({"op": "rain", "level": "heavy"}, "heavy"),
+                            ({"op": "paint"}, "'op' must be one of"),
+                            ({"op": "block", "area_cells": [[1, 2], [3, 4]]}, "at least three"),
+                            ({"op": "block", "area_cells": box, "colour": "red"}, "unknown key")):
+            status, out = get_json(f"{base}api/update", body=body)
+            assert status == 400 and words in out["message"], (body, out)
+        status, out = get_json(f"{base}api/update", body={"op": "block", "area_cells": box})
+        assert status == 200 and out["seq"] == 1 and out["via"] == "service", out
+        assert out["cells"] == 60 * 50  # the drawn box, cell for cell
+        status, out = get_json(f"{base}api/update", body={"op": "relabel", "landcover": "barren",
+                                                          "area_cells": box})
+        assert status == 200 and out["seq"] == 2 and out["kind"] == "relabel", out
+        assert out["cells"] > 1000  # most of the box was not barren before
+        wait(lambda: get_json(f"{base}api/info")[1]["seq"] == 2, 30, "the view at seq 2")
+        assert get_json(f"{base}api/info")[1]["version"] > version
+        status, out = get_json(f"{base}api/sql", body={"sql": "SELECT seq, operator FROM changelog "
+                                                               "ORDER BY seq"})
+        assert out["rows"] == [[0, "build"], [1, "block"], [2, "relabel"]]
+        status, out = get_json(f"{base}api/sql", body={"sql": "DROP TABLE changelog"})
+        assert status == 403 and "only SELECT" in out["message"]
+        _s, _h, shown = http(f"{base}api/layer/landcover.png")
+        _s, _h, blocked = http(f"{base}api/layer/blocked.png")
+    with open_store(store_path) as s:  # the file the service wrote, read afresh
+        want, _ = layer_image(map_layers(s), "landcover")
+        ids = s.blocked_cell_ids()
+    img = np.asarray(Image.open(io.BytesIO(shown)).convert("RGBA")).astype(int)
+    assert np.abs(img - np.round(want * 255)).max() <= 1
+    b = np.asarray(Image.open(io.BytesIO(blocked)).convert("RGBA"))[..., 3].reshape(-1) > 0
+    assert np.array_equal(np.flatnonzero(b), ids) and ids.size == 60 * 50
+
+
 # -- the browser ------------------------------------------------------------------------------------
 
 def _browser_or_skip() -> tuple[str, str]:

@@ -508,12 +508,22 @@ class BusSource(Source):
             self._state, self._blocked = cs.apply_to_state(self._state, self._blocked,
                                                            check=False)
             self._seq = int(cs.seq)
+            sel = cs.cells.where("landcover")
+            if sel.any():  # a relabel: the land-cover picture changes too
+                from dataclasses import replace
+
+                lc = self.layers.landcover.copy()
+                lc.reshape(-1)[cs.cells.ids["cell_id"][sel]] = cs.cells.new[sel].astype(lc.dtype)
+                self._layers = replace(self.layers, landcover=lc)
+                self.version += 1
             hl = highlight_of(cs)
             self._highlights[hl.seq] = hl
             while len(self._highlights) > _RECENT_CHANGES:
                 self._highlights.popitem(last=False)
             layers = self.layers
-        self.events.publish("change", change_message(cs.summary(), hl, layers, cs.applied_at))
+        msg = change_message(cs.summary(), hl, layers, cs.applied_at)
+        msg["version"] = self.version
+        self.events.publish("change", msg)
 
     # -- subscriptions (Zenoh's threads) -------------------------------------------------------
     def _on_status(self, sample: Any) -> None:

@@ -435,7 +435,12 @@
     list.insertBefore(li, list.firstChild);
     noteSeq(c.seq);
     if (!live) return;
-    loadLayer("blocked", state.info.version + "-" + c.seq);
+    if (c.version !== undefined && c.version !== state.info.version) {
+      state.info.version = c.version;  // a relabel: the land cover changed
+      loadAll();
+    } else {
+      loadLayer("blocked", state.info.version + "-" + c.seq);
+    }
     try {
       const img = await loadImage("/api/change/" + c.seq + ".png");
       state.highlights.push({ seq: c.seq, img: img, until: Date.now() + 8000 });
