@@ -64,8 +64,10 @@ def base_png(layers: MapLayers, layer: str) -> bytes:
     return png(rgba)
 
 
-def boundary_png(ids: np.ndarray, k: int, colour: tuple[int, int, int, int]) -> bytes:
-    """Lines one pixel wide on every cell edge between different ids, ``k`` pixels a cell."""
+def boundary_png(ids: np.ndarray, k: int, colour: tuple[int, int, int, int],
+                 width: int = 1) -> bytes:
+    """Lines ``width`` pixels wide (at most ``k``) on every cell edge between different ids,
+    ``k`` pixels a cell; each line runs along the left or top edge of the cell it borders."""
     ids = np.asarray(ids)
     h, w = ids.shape
     mask = np.zeros((h * k, w * k), dtype=bool)
@@ -73,8 +75,10 @@ def boundary_png(ids: np.ndarray, k: int, colour: tuple[int, int, int, int]) -> 
     vert[:, 1:] = ids[:, 1:] != ids[:, :-1]  # the left edge of cell (r, c)
     hori = np.zeros((h, w), dtype=bool)
     hori[1:, :] = ids[1:, :] != ids[:-1, :]  # the top edge of cell (r, c)
-    mask[:, ::k] |= np.repeat(vert, k, axis=0)
-    mask[::k, :] |= np.repeat(hori, k, axis=1)
+    v, hz = np.repeat(vert, k, axis=0), np.repeat(hori, k, axis=1)
+    for t in range(max(1, min(int(width), k))):
+        mask[:, t::k] |= v
+        mask[t::k, :] |= hz
     out = np.zeros((h * k, w * k, 4), dtype=np.uint8)
     out[mask] = colour
     return png(out)
@@ -155,11 +159,9 @@ def overlay(layers: MapLayers, layer: str) -> bytes:
     """The ``gsnodes`` or ``coarse`` boundary overlay."""
     s = display_stride(layers.grid.shape)
     if layer == "gsnodes":
-        ids = _stride_ids(layers.node_of_cell, s)
-        colour = (20, 20, 20, 170)
+        ids, colour, width = _stride_ids(layers.node_of_cell, s), (30, 30, 30, 150), 1
     elif layer == "coarse":
-        ids = _stride_ids(layers.coarse_of_cell(), s)
-        colour = (0, 0, 0, 255)
+        ids, colour, width = _stride_ids(layers.coarse_of_cell(), s), (0, 0, 0, 255), 2
     else:
         raise InputError(f"unknown overlay {layer!r}; choose gsnodes or coarse")
-    return boundary_png(ids, overlay_scale(ids.shape), colour)
+    return boundary_png(ids, overlay_scale(ids.shape), colour, width)

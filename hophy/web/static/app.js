@@ -124,8 +124,12 @@
     const shownW = Math.ceil(state.info.width / s);
     const cellsPerPx = s * shownW / img.naturalWidth;
     const [x0, y0] = toScreen(0, 0);
+    // shrunk images (thin lines) are averaged, enlarged ones keep sharp cells
+    ctx.imageSmoothingEnabled = cellsPerPx * state.view.scale < 1;
+    ctx.imageSmoothingQuality = "high";
     ctx.drawImage(img, x0, y0, img.naturalWidth * cellsPerPx * state.view.scale,
                   img.naturalHeight * cellsPerPx * state.view.scale);
+    ctx.imageSmoothingEnabled = false;
   }
   function drawPath(cells, colour, width) {
     if (!cells || cells.length === 0) return;
