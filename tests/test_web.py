@@ -485,20 +485,30 @@ def test_browser_click_two_points_and_see_the_route_of_hophy_query(browser, cata
         assert route["cost"] == want["cost"] and route["path_cells"] == want["path_cells"]
         assert shown == f"{want['cost']:.3f}"
         assert text(d, "#start-pt") == f"{sx},{sy}" and text(d, "#goal-pt") == f"{gx},{gy}"
-        # the cursor's lon/lat: the lattice the page interpolates in, against the grid's own
-        from hophy_store.grid import to_lonlat
+        # lon/lat under the cursor, against the grid's own transform of that cell's centre
+        from selenium.webdriver.common.action_chains import ActionChains
+        from selenium.webdriver.common.by import By
+
+        from hophy_store.grid import from_lonlat
         from hophy_store.store import open_store
 
         with open_store(catalog_store) as s:
             g = s.grid
-        lon, lat = d.execute_script("return (function(){ const s = window.hophy.state;"
-                                    "const L = s.info.lonlat_lattice; return [L.lon[0], L.lat[0]];})()")
-        a, b, c, dd, e, f = g.transform
-        want_ll = to_lonlat(g.crs, np.array([[c, f]]))[0]
-        assert abs(lon - want_ll[0]) < 1e-6 and abs(lat - want_ll[1]) < 1e-6
+        canvas = d.find_element(By.ID, "map")
+        for col, row in ((137, 211), (5, 360), (390, 3)):
+            _x, _y, px, py, cw, ch = d.execute_script(
+                "return window.hophy.cellToClient(arguments[0], arguments[1])", col, row)
+            ActionChains(d).move_to_element_with_offset(canvas, px - cw / 2, py - ch / 2).perform()
+            shown = wait(lambda: text(d, "#cursor"), 10, "the cursor read-out").split()
+            assert shown[0] == "lon" and shown[2] == "lat" and shown[4] == "cell", shown
+            c, r = (int(v) for v in shown[5].split(","))
+            assert abs(c - col) <= 1 and abs(r - row) <= 1  # where the pointer landed
+            # the lon/lat shown lies in the cell shown (to the read-out's 5 decimals)
+            xy = from_lonlat(g.crs, np.array([[float(shown[1]), float(shown[3])]]))
+            fr, fc = g.map_to_rc(xy[:, 0], xy[:, 1])
+            assert r - 0.1 <= fr[0] <= r + 1.1 and c - 0.1 <= fc[0] <= c + 1.1, (fr, fc, r, c)
         # a baseline drawn beside it
         from selenium.webdriver.support.ui import Select
-        from selenium.webdriver.common.by import By
 
         done = d.execute_script("return document.getElementById('route-msg').dataset.done")
         Select(d.find_element(By.ID, "baseline")).select_by_value("prm")
