@@ -514,6 +514,10 @@ def test_browser_click_two_points_and_see_the_route_of_hophy_query(browser, cata
         Select(d.find_element(By.ID, "baseline")).select_by_value("prm")
         route_cost_shown(d, after=done)
         assert "prm" in text(d, "#route-rows tr[data-method=prm]")
+        # an action on a read-only file is refused, with what to do
+        d.find_element(By.ID, "act-clear-all").click()
+        wait(lambda: "refused" in text(d, "#action-msg"), 30, "the refusal")
+        assert "hophy serve" in text(d, "#action-msg") and "--connect" in text(d, "#action-msg")
         d.find_element(By.ID, "show-gsnodes").click()
         time.sleep(0.5)
         screenshot(d, "route_file_mode")
