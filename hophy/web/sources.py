@@ -319,6 +319,7 @@ class FileSource(Source):
         self._runner_locks: dict[str, threading.Lock] = collections.defaultdict(threading.Lock)
 
     def open(self) -> None:
+        """Read the map, its state and the recent changelog; the file is closed again."""
         from hophy_store.snapshot import from_store
         from hophy_store.store import open_store
 
@@ -344,6 +345,7 @@ class FileSource(Source):
                                         "image": f"/api/change/{int(r['seq'])}.png"})
 
     def close(self) -> None:
+        """End the live feeds and close the planners."""
         self.events.close()
         for runner in self._runners.values():
             runner.planner.close()
@@ -382,6 +384,7 @@ class FileSource(Source):
             return json.loads(sql_reply(s, body, max_rows=SQL_MAX_ROWS, timeout_s=SQL_TIMEOUT_S))
 
     def update(self, body: Any) -> dict[str, Any]:
+        """Refused: a file is shown read-only (``ReadOnlyError`` saying what to run)."""
         raise ReadOnlyError(
             f"{self.store_path} is shown read-only: operator actions go through a store "
             f"service. Start one with `hophy serve {self.store_path} --listen "
@@ -389,6 +392,7 @@ class FileSource(Source):
             "--connect tcp/127.0.0.1:7447`")
 
     def highlight(self, seq: int) -> ChangeHighlight:
+        """What change set ``seq`` touched, from the file's change rows."""
         from agents.render import change_highlight
         from hophy_store.store import open_store
 
@@ -396,6 +400,7 @@ class FileSource(Source):
             return change_highlight(s, seq)
 
     def mission_source(self) -> Any:
+        """The store path (missions plan on the file as ``hophy mission`` does)."""
         return str(self.store_path)
 
 
@@ -432,6 +437,10 @@ class BusSource(Source):
 
     # -- lifecycle ------------------------------------------------------------------------------
     def open(self) -> None:
+        """Find the map, follow it from a snapshot, open the clients and subscriptions.
+
+        Raises ``StoreError`` / ``BusTimeoutError`` naming the endpoint when no service
+        answers."""
         from hophy_store.bus import BusClient, BusFollower, Keys
         from hophy_store.service import resolve_map
 
@@ -461,6 +470,7 @@ class BusSource(Source):
             raise
 
     def close(self) -> None:
+        """End the live feeds, undeclare the subscriptions, close every session.  Idempotent."""
         self._stop.set()
         self.events.close()
         if self._watch is not None:
@@ -638,6 +648,7 @@ class BusSource(Source):
         return {"sent": sent, "refused": refused}
 
     def highlight(self, seq: int) -> ChangeHighlight:
+        """What change set ``seq`` touched (one of the recent ones followed)."""
         with self._lock:
             hl = self._highlights.get(int(seq))
         if hl is None:
