@@ -433,8 +433,8 @@ def block_mean(a: np.ndarray, s: int) -> np.ndarray:
         return np.where(n > 0, total / np.maximum(n, 1), np.nan).astype(np.float32)
 
 
-def _stride(a: np.ndarray, s: int) -> np.ndarray:
-    """Every ``s``-th cell, taken at the block centre (categorical layers)."""
+def stride_sample(a: np.ndarray, s: int) -> np.ndarray:
+    """Every ``s``-th cell of ``a``, taken at the block centre (categorical layers)."""
     if s == 1:
         return a
     o = s // 2
@@ -501,12 +501,12 @@ def render_map(layers: MapLayers, out: str | os.PathLike, *, layer: str = "landc
     ax.imshow(base, extent=view.image_extent, origin="upper", interpolation="nearest",
               zorder=1)
     if layer in ("gsnodes", "coarse"):
-        _draw_boundaries(ax, view, _stride(layers.node_of_cell, s),
+        _draw_boundaries(ax, view, stride_sample(layers.node_of_cell, s),
                          colour="#1a1a1a" if layer == "gsnodes" else "#3a3a3a",
                          width=0.35 if layer == "gsnodes" else 0.2,
                          alpha=0.9 if layer == "gsnodes" else 0.55, zorder=3)
     if layer == "coarse":
-        _draw_boundaries(ax, view, _stride(layers.coarse_of_cell(), s), colour="#000000",
+        _draw_boundaries(ax, view, stride_sample(layers.coarse_of_cell(), s), colour="#000000",
                          width=1.3, alpha=1.0, zorder=4)
     if highlight is not None:
         _draw_highlight(ax, view, layers, highlight, handles)
@@ -600,8 +600,8 @@ def _base_image(layers: MapLayers, layer: str, s: int, handles: list[Any]) -> np
     grid = layers.grid
     elev = block_mean(np.where(layers.valid, layers.elevation_m, np.nan), s)
     shade = hillshade(elev, grid.cell_size_m * s)
-    valid = _stride(layers.valid, s)
-    lc = _stride(layers.landcover, s)
+    valid = stride_sample(layers.valid, s)
+    lc = stride_sample(layers.landcover, s)
     present = np.unique(lc[valid])
     if layer == "landcover":
         rgb = shade_colours(landcover_rgb(lc), shade)
@@ -625,7 +625,7 @@ def _base_image(layers: MapLayers, layer: str, s: int, handles: list[Any]) -> np
                           label=HOPHY_CLASSES[c - 1].replace("_", "/"))
                     for c in present if 1 <= c <= len(HOPHY_CLASSES)]
     else:
-        coarse = _stride(layers.coarse_of_cell(), s)
+        coarse = stride_sample(layers.coarse_of_cell(), s)
         tints = _hex_rgb(_REGION_TINTS)
         rgb = tints[np.maximum(coarse, 0) % len(tints)]
         rgb = shade_colours(0.6 * rgb + 0.4, shade, strength=0.65)
@@ -666,7 +666,7 @@ def _draw_highlight(ax: Any, view: _View, layers: MapLayers, hl: ChangeHighlight
     touched[hl.node_ids[(hl.node_ids >= 0) & (hl.node_ids < n_nodes)]] = True
     closed = np.zeros(n_nodes + 1, dtype=bool)
     closed[hl.closed_node_ids[(hl.closed_node_ids >= 0) & (hl.closed_node_ids < n_nodes)]] = True
-    ids = _stride(layers.node_of_cell, s)  # -1 indexes the extra False slot
+    ids = stride_sample(layers.node_of_cell, s)  # -1 indexes the extra False slot
     t_mask, c_mask = touched[ids], closed[ids]
     over = np.zeros(ids.shape + (4,), dtype=np.float32)
     over[..., :3] = to_rgb(HIGHLIGHT_COLOUR)

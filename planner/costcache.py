@@ -150,20 +150,22 @@ class TiledCosts:
                 return None if self._compose(ty, tx, key) else key
             view[:] = self.bank.tile_costs(level, ty, tx)
             overlaid = block_moves_onto(view, self.inputs.blocked, ty * self.tile, tx * self.tile)
-            self._source[ty, tx] = LEVELS.index(level) if overlaid == 0 else -1
-            self._layout_stale[ty, tx] = True
-            self._keys[ty][tx] = key
-            self.ready[ty, tx] = True
+            self._now_holds(ty, tx, key, LEVELS.index(level) if overlaid == 0 else -1)
             self.tiles_banked += 1
             return None
         self._stash_nbytes -= hit.nbytes
         view[:] = hit
-        self._source[ty, tx] = -1
+        self._now_holds(ty, tx, key)
+        self.tiles_reused += 1
+        return None
+
+    def _now_holds(self, ty: int, tx: int, key: bytes, source: int = -1) -> None:
+        """Record that tile ``(ty, tx)`` now holds fresh values for inputs ``key``: ready, its
+        layouts stale, and ``source`` the bank level it is as is (-1: none)."""
+        self._source[ty, tx] = source
         self._layout_stale[ty, tx] = True
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
-        self.tiles_reused += 1
-        return None
 
     def _compose(self, ty: int, tx: int, key: bytes) -> bool:
         """Make a tile no level holds as a whole ready from the levels move by move, scoring
@@ -186,10 +188,7 @@ class TiledCosts:
             cells = (rr + r0).astype(np.int64) * self.shape[1] + (cc + c0)
             fresh[:, rr, cc] = self.model.cell_costs(self.inputs, self.agent, cells)
         view[:] = fresh
-        self._source[ty, tx] = -1
-        self._layout_stale[ty, tx] = True
-        self._keys[ty][tx] = key
-        self.ready[ty, tx] = True
+        self._now_holds(ty, tx, key)
         self.tiles_composed += 1
         self.cells_scored += n
         return True
@@ -211,10 +210,7 @@ class TiledCosts:
         r1, c1 = min(r0 + t, self.shape[0]), min(c0 + t, self.shape[1])
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self.inputs, self.agent, (r0, c0, r1, c1))
-        self._layout_stale[ty, tx] = True
-        self._source[ty, tx] = -1
-        self._keys[ty][tx] = key
-        self.ready[ty, tx] = True
+        self._now_holds(ty, tx, key)
         self.tiles_computed += 1
 
     def ensure_tiles(self, need: np.ndarray) -> int:

@@ -17,7 +17,7 @@ from typing import Any, Callable
 import numpy as np
 
 from agents.render import (HIGHLIGHT_COLOUR, ChangeHighlight, MapLayers, display_stride,
-                           layer_image)
+                           layer_image, stride_sample)
 from hophy_store.errors import InputError
 
 __all__ = ["BASE_LAYERS", "OVERLAYS", "png", "base_png", "boundary_png", "blocked_png",
@@ -39,16 +39,6 @@ def png(rgba: np.ndarray) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(a), mode="RGBA").save(buf, format="PNG", optimize=False)
     return buf.getvalue()
-
-
-def _stride_ids(a: np.ndarray, s: int) -> np.ndarray:
-    if s == 1:
-        return a
-    o = s // 2
-    h, w = a.shape
-    rows = np.minimum(np.arange(o, -(-h // s) * s, s), h - 1)
-    cols = np.minimum(np.arange(o, -(-w // s) * s, s), w - 1)
-    return a[np.ix_(rows, cols)]
 
 
 def overlay_scale(shape: tuple[int, int]) -> int:
@@ -113,7 +103,7 @@ def highlight_png(layers: MapLayers, hl: ChangeHighlight) -> bytes:
 
     g = layers.grid
     s = display_stride(g.shape)
-    ids = _stride_ids(layers.node_of_cell, s)
+    ids = stride_sample(layers.node_of_cell, s)
     out = np.zeros(ids.shape + (4,), dtype=np.uint8)
     rgb = tuple(int(255 * v) for v in to_rgb(HIGHLIGHT_COLOUR))
     out[np.isin(ids, hl.node_ids) & (ids >= 0)] = (*rgb, 75)
@@ -159,9 +149,9 @@ def overlay(layers: MapLayers, layer: str) -> bytes:
     """The ``gsnodes`` or ``coarse`` boundary overlay."""
     s = display_stride(layers.grid.shape)
     if layer == "gsnodes":
-        ids, colour, width = _stride_ids(layers.node_of_cell, s), (30, 30, 30, 150), 1
+        ids, colour, width = stride_sample(layers.node_of_cell, s), (30, 30, 30, 150), 1
     elif layer == "coarse":
-        ids, colour, width = _stride_ids(layers.coarse_of_cell(), s), (0, 0, 0, 255), 2
+        ids, colour, width = stride_sample(layers.coarse_of_cell(), s), (0, 0, 0, 255), 2
     else:
         raise InputError(f"unknown overlay {layer!r}; choose gsnodes or coarse")
     return boundary_png(ids, overlay_scale(ids.shape), colour, width)
