@@ -156,29 +156,17 @@ def compose_tile(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
     ``(th, tw)`` mask of the cells with a move no level holds (their costs in ``view`` are
     then stale and must be scored).  Blocked cells are not written in (see
     :func:`block_moves_onto`)."""
+    from .kernels.layers import compose_moves
+
     h, w = bank.shape
     t = bank.tile
     th, tw = view.shape[1], view.shape[2]
     r0, c0 = ty * t, tx * t
-    rows = slice(max(r0 - 1, 0), min(r0 + th + 1, h))
-    cols = slice(max(c0 - 1, 0), min(c0 + tw + 1, w))
-    # off the grid every level agrees (+inf): all bits set there
-    pad = np.full((th + 2, tw + 2), (1 << len(LEVELS)) - 1, dtype=np.uint8)
-    pr0, pc0 = rows.start - (r0 - 1), cols.start - (c0 - 1)
-    m = bank.level_mask(friction, landcover, rows, cols)
-    pad[pr0:pr0 + m.shape[0], pc0:pc0 + m.shape[1]] = m
-    own = pad[1:1 + th, 1:1 + tw]
-    levels = [bank.tile_costs(lv, ty, tx) for lv in LEVELS]
-    unheld = np.zeros((th, tw), dtype=bool)
-    for k, (dr, dc) in enumerate(DIRS):
-        common = own & pad[1 + dr:1 + dr + th, 1 + dc:1 + dc + tw]
-        out = view[k]
-        taken = np.zeros((th, tw), dtype=bool)
-        for i, costs in enumerate(levels):
-            sel = ((common >> i) & 1).astype(bool) & ~taken
-            out[sel] = costs[k][sel]
-            taken |= sel
-        unheld |= ~taken
+    unheld = np.zeros((th, tw), dtype=np.bool_)
+    compose_moves(tuple(bank.outs[lv] for lv in LEVELS), friction.reshape(-1),
+                  landcover.reshape(-1), bank.surface[0].reshape(-1),
+                  bank.surface[1].reshape(-1), LEVEL_FRICTION, h, w, r0, r0 + th, c0, c0 + tw,
+                  view, unheld)
     return unheld
 
 
@@ -326,7 +314,7 @@ class CostBank:
         n = shape[0] * shape[1]
         try:
             dry = np.load(dry_path, mmap_mode="r")
-            outs = {lv: np.load(layouts[lv][0], mmap_mode="r") for lv in LEVELS}
+            outs = {lv: np.asarray(np.load(layouts[lv][0], mmap_mode="r")) for lv in LEVELS}
             ins = [np.load(layouts[lv][1], mmap_mode="r") for lv in LEVELS]
             keys = {lv: np.load(key_paths[lv]) for lv in LEVELS}
             surface = np.load(surface_path(store_path, agent))
@@ -384,19 +372,6 @@ class CostBank:
             if np.array_equal(self.keys[lv][ty, tx], want):
                 return lv
         return None
-
-    def level_mask(self, friction: np.ndarray, landcover: np.ndarray,
-                   rows: slice, cols: slice) -> np.ndarray:
-        """uint8 mask over ``[rows, cols]``: bit ``i`` set where the cell's current surface
-        (``friction``, ``landcover``, full (H, W) layers) is what level ``LEVELS[i]`` scored
-        it on, so the moves between two such cells cost what that level banked."""
-        scored_lc, fclass = self.surface[0][rows, cols], self.surface[1][rows, cols]
-        same_lc = np.asarray(landcover[rows, cols], dtype=np.uint8) == scored_lc
-        fr = np.asarray(friction[rows, cols], dtype=np.float32)
-        mask = np.zeros(scored_lc.shape, dtype=np.uint8)
-        for i in range(len(LEVELS)):
-            mask |= ((fr == LEVEL_FRICTION[i][fclass]) & same_lc).astype(np.uint8) << i
-        return mask
 
     def tile_costs(self, level: str, ty: int, tx: int) -> np.ndarray:
         """The ``(8, th, tw)`` banked costs of tile ``(ty, tx)`` at ``level`` (a view of the

@@ -70,6 +70,7 @@ class TiledCosts:
         self.tiles_banked = 0  # tiles copied from the cost bank
         self.tiles_composed = 0  # tiles composed from several bank levels move by move
         self.cells_scored = 0  # cells scored for composed tiles
+        self._unscored: list[np.ndarray] = []  # flat cells of composed tiles still to score
         self.layouts_banked = 0  # times the search layouts were taken from a bank level
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
         # digest of the inputs each tile's current cost values were scored from (None: none)
@@ -110,6 +111,7 @@ class TiledCosts:
                     self.tiles_banked += 1
         for ty, tx in np.argwhere(~self.ready):  # another level, or composed from levels
             self._reuse(int(ty), int(tx))
+        self._score_composed()
 
     def _inputs_key(self, ty: int, tx: int) -> bytes:
         """Digest of the changeable inputs a tile's costs read (the tile and its halo): the
@@ -183,15 +185,25 @@ class TiledCosts:
             return False
         r0, c0 = ty * t, tx * t
         block_moves_onto(fresh, self.inputs.blocked, r0, c0)
-        if n:
-            rr, cc = np.nonzero(unheld)
-            cells = (rr + r0).astype(np.int64) * self.shape[1] + (cc + c0)
-            fresh[:, rr, cc] = self.model.cell_costs(self.inputs, self.agent, cells)
         view[:] = fresh
+        if n:  # scored with the other composed tiles' cells, in one call
+            rr, cc = np.nonzero(unheld)
+            self._unscored.append((rr + r0).astype(np.int64) * self.shape[1] + (cc + c0))
         self._now_holds(ty, tx, key)
         self.tiles_composed += 1
         self.cells_scored += n
         return True
+
+    def _score_composed(self) -> None:
+        """Score the cells composed tiles left for scoring (every caller of :meth:`_reuse`
+        runs this before a search can read the tiles)."""
+        if not self._unscored:
+            return
+        cells = np.concatenate(self._unscored)
+        self._unscored.clear()
+        got = self.model.cell_costs(self.inputs, self.agent, cells)
+        for k in range(8):
+            self.costs[k, cells] = got[k]
 
     def _remember(self, ty: int, tx: int, key: bytes, values: np.ndarray) -> None:
         entry = (ty, tx, key)
@@ -222,6 +234,7 @@ class TiledCosts:
             key = self._reuse(int(ty), int(tx))
             if key is not None:
                 keys[int(ty), int(tx)] = key
+        self._score_composed()
         if len(keys) > 16:
             # many tiles: score their bounding rows in strips (fewer calls, parallel kernel)
             rows = np.array(sorted(keys), dtype=np.int64).reshape(-1, 2)
@@ -243,6 +256,7 @@ class TiledCosts:
         before = self.tiles_reused
         for ty, tx in todo:
             self._reuse(int(ty), int(tx))
+        self._score_composed()
         return self.tiles_reused - before
 
     def _compute_strip(self, ty: int, tx0: int, tx1: int,

@@ -1,9 +1,13 @@
-"""Per-cell layer writes driven by per-node values (context changes applied to a planner)."""
+"""Per-cell layer writes: per-node values (context changes applied to a planner), tiles near
+cells, and cost tiles composed from the cost bank's levels."""
 
 from __future__ import annotations
 
 import numba as nb
 import numpy as np
+
+from hophy_store.grid import DIR_DC as _DC
+from hophy_store.grid import DIR_DR as _DR
 
 
 #: Below this many cells one thread is faster than waking the pool (and a busy machine's
@@ -101,3 +105,63 @@ def _closed_value(closed, blocked_ids, i):
         return True
     p = np.searchsorted(blocked_ids, i)
     return p < blocked_ids.shape[0] and blocked_ids[p] == i
+
+
+@nb.njit(cache=True, inline="always")
+def _level_bits(i, fric, lc, scored_lc, fclass, level_fric):
+    """Bit ``l`` set when cell ``i``'s friction and land cover are what level ``l`` scored."""
+    if lc[i] != scored_lc[i]:
+        return 0
+    bits = 0
+    f = fric[i]
+    c = fclass[i]
+    for lv in range(level_fric.shape[0]):
+        if f == level_fric[lv, c]:
+            bits |= 1 << lv
+    return bits
+
+
+@nb.njit(cache=True)
+def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c0, c1,
+                  view, unheld):
+    """Fill ``view`` (``(8, r1 - r0, c1 - c0)`` costs of the cells' outgoing moves) from the
+    banked levels' outgoing layouts ``outs`` (a tuple of ``(H*W, 8)``): each move takes the first
+    level whose surface both its cells have now (``level_fric[l, class]`` the friction level
+    ``l`` gives a class, ``scored_lc`` the land cover it scored).  ``unheld[rr, cc]`` is set
+    for the cells with a move no level holds (left as +inf in ``view``); returns how many.
+    Moves off the grid take any level's value (+inf in all)."""
+    n = 0
+    nl = len(outs)
+    # the level bits of the block and its one-cell ring, once each (off the grid: all levels)
+    hh = r1 - r0 + 2
+    hw = c1 - c0 + 2
+    bits = np.empty((hh, hw), dtype=np.int64)
+    for rr in range(hh):
+        r = r0 - 1 + rr
+        for cc in range(hw):
+            c = c0 - 1 + cc
+            if 0 <= r < h and 0 <= c < w:
+                bits[rr, cc] = _level_bits(r * w + c, fric, lc, scored_lc, fclass, level_fric)
+            else:
+                bits[rr, cc] = (1 << nl) - 1
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            i = r * w + c
+            own = bits[r - r0 + 1, c - c0 + 1]
+            miss = False
+            for k in range(8):
+                common = own & bits[r - r0 + 1 + _DR[k], c - c0 + 1 + _DC[k]]
+                x = np.inf
+                found = False
+                for lv in range(nl):
+                    if common & (1 << lv):
+                        x = outs[lv][i, k]
+                        found = True
+                        break
+                view[k, r - r0, c - c0] = x
+                if not found:
+                    miss = True
+            unheld[r - r0, c - c0] = miss
+            if miss:
+                n += 1
+    return n
