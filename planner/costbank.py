@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 import os
 import time
 from dataclasses import replace
@@ -294,6 +295,19 @@ class CostBank:
         self.dry_path = dry_path
         self.layouts = layouts  # level -> (out_cm, in_cm) files
         self.preload: DryPreload | None = None  # a copy of the dry level read ahead
+        self._maps: list[np.memmap] = []  # the memory maps under ``outs``
+
+    def release_pages(self) -> None:
+        """Drop this process's mappings of the pages tiles were copied from (they stay in the
+        page cache, so the next copy costs a minor fault): a planner's resident memory then
+        holds its own costs, not the levels it copied them out of."""
+        for m in self._maps:
+            mm = getattr(m, "_mmap", None)
+            if mm is not None and hasattr(mmap, "MADV_DONTNEED"):
+                try:
+                    mm.madvise(mmap.MADV_DONTNEED)
+                except (OSError, ValueError):
+                    pass  # advisory only
 
     @classmethod
     def open(cls, store_path: str | os.PathLike | None, agent: str, stamp: dict,
@@ -314,7 +328,8 @@ class CostBank:
         n = shape[0] * shape[1]
         try:
             dry = np.load(dry_path, mmap_mode="r")
-            outs = {lv: np.asarray(np.load(layouts[lv][0], mmap_mode="r")) for lv in LEVELS}
+            maps = {lv: np.load(layouts[lv][0], mmap_mode="r") for lv in LEVELS}
+            outs = {lv: np.asarray(m) for lv, m in maps.items()}  # plain arrays over the maps
             ins = [np.load(layouts[lv][1], mmap_mode="r") for lv in LEVELS]
             keys = {lv: np.load(key_paths[lv]) for lv in LEVELS}
             surface = np.load(surface_path(store_path, agent))
@@ -326,7 +341,9 @@ class CostBank:
             return None
         if surface.shape != (2, *shape) or surface.dtype != np.uint8:
             return None
-        return cls(outs, keys, tile, shape, dry_path, layouts, surface)
+        bank = cls(outs, keys, tile, shape, dry_path, layouts, surface)
+        bank._maps = list(maps.values())
+        return bank
 
     def start_layouts(self, level: str = "dry") -> tuple[np.ndarray, np.ndarray] | None:
         """A level's ``(out_cm, in_cm)`` as private copy-on-write arrays (None if the files

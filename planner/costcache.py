@@ -112,6 +112,7 @@ class TiledCosts:
         for ty, tx in np.argwhere(~self.ready):  # another level, or composed from levels
             self._reuse(int(ty), int(tx))
         self._score_composed()
+        self.bank.release_pages()
 
     def _inputs_key(self, ty: int, tx: int) -> bytes:
         """Digest of the changeable inputs a tile's costs read (the tile and its halo): the
@@ -257,6 +258,8 @@ class TiledCosts:
         for ty, tx in todo:
             self._reuse(int(ty), int(tx))
         self._score_composed()
+        if self.bank is not None:
+            self.bank.release_pages()
         return self.tiles_reused - before
 
     def _compute_strip(self, ty: int, tx0: int, tx1: int,
