@@ -204,8 +204,11 @@ def _cases(d: Data) -> dict[str, tuple[str, Callable[[dict[str, Any]], Any]]]:
     def dijkstra_heap(k):
         empty = np.empty(0, np.uint8)
         src = np.array([d.centre])
-        return (k["search"]._dijkstra_heap(d.costs, h, w, src, empty, False),
-                k["search"]._dijkstra_heap(d.costs, h, w, src, empty, True))
+        ks = k["search"]
+        return (ks._dijkstra_heap(ks.search_layout(d.costs, h, w, False), h, w, src, empty,
+                                  False),
+                ks._dijkstra_heap(ks.search_layout(d.costs, h, w, True), h, w, src, empty,
+                                  True))
 
     def reachable(k):
         return (k["matrix"].reachable(d.costs, h, w, d.centre, False),

@@ -325,7 +325,8 @@ def dijkstra(
     src = np.asarray(sources_rc, dtype=np.int64).reshape(-1, 2)
     idx = np.array([_cell_index(rc, shape, "source") for rc in src], dtype=np.int64)
     m = _flat_mask(mask, shape[0] * shape[1])
-    return K.dijkstra(flat, shape[0], shape[1], idx, m, bool(reverse)).reshape(shape)
+    layout = K.search_layout(flat, shape[0], shape[1], bool(reverse))
+    return K.dijkstra(layout, shape[0], shape[1], idx, m, bool(reverse)).reshape(shape)
 
 
 # ----------------------------------------------------------------------------- landmarks
@@ -535,7 +536,8 @@ class Landmarks:
         or ``"border"`` (:func:`border_landmark_cells`); ``cells`` overrides it (flat indices).  With ``mask``, distances are those
         of the masked subgraph, so the tables bound only queries inside that mask (or a
         smaller one).  ``threads`` Dijkstras run at once
-        (the kernel releases the GIL); memory is the tables (4 bytes per cell per landmark)
+        (the kernel releases the GIL, and reads the costs cell-major: 64 bytes per cell for
+        the two directions); memory is the tables (4 bytes per cell per landmark)
         plus ~9 bytes per cell per thread.  ``progress`` shows a tqdm bar on stderr.
         """
         t0 = time.perf_counter()
@@ -564,10 +566,11 @@ class Landmarks:
         dmax = np.zeros((2, L), dtype=np.float64)
         step = np.zeros((2, L), dtype=np.float64)
         jobs = [(l, rv) for l in range(L) for rv in (False, True)]
+        layouts = {rv: K.search_layout(flat, h, w, rv) for rv in (False, True)}
 
         def run(job: tuple[int, bool]) -> None:
             l, rv = job
-            dist = K.dijkstra(flat, h, w, cells[l : l + 1], m, rv)
+            dist = K.dijkstra(layouts[rv], h, w, cells[l : l + 1], m, rv)
             dmax[int(rv), l], step[int(rv), l] = K.store_column(rev if rv else fwd, l, dist, w,
                                                                 quant, int(rv))
 

@@ -69,9 +69,9 @@ def test_key_rounds_down_and_orders():
 # ----------------------------------------------------------------------------- Dijkstra
 
 
-def _buckets(costs, h, w, src, mask, reverse):
-    lo, hi = K.finite_cost_range(costs)
-    return K._dijkstra_buckets(costs, h, w, src, mask, reverse, lo, hi)
+def _buckets(layout, h, w, src, mask, reverse):
+    lo, hi = K.finite_cost_range(layout)
+    return K._dijkstra_buckets(layout, h, w, src, mask, reverse, lo, hi)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -82,7 +82,8 @@ def test_dijkstra_matches_scipy(seed, reverse, kernel):
     h, w = 23, 31
     costs = random_costs(rng, h, w)
     src = int(rng.integers(0, h * w))
-    got = kernel(costs.reshape(8, -1), h, w, np.array([src]), NO_MASK, reverse)
+    layout = K.search_layout(costs.reshape(8, -1), h, w, reverse)
+    got = kernel(layout, h, w, np.array([src]), NO_MASK, reverse)
     g = directed_csr(costs)
     ref = scipy_dijkstra(g.T.tocsr() if reverse else g, indices=src)
     np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
@@ -96,7 +97,8 @@ def test_dijkstra_masked_and_multi_source():
     costs = random_costs(rng, h, w, 0.05)
     mask = rng.random((h, w)) < 0.7
     srcs = np.flatnonzero(mask.ravel())[:3]
-    got = K.dijkstra(costs.reshape(8, -1), h, w, srcs, mask.ravel().view(np.uint8), False)
+    got = K.dijkstra(K.search_layout(costs.reshape(8, -1), h, w, False), h, w, srcs,
+                     mask.ravel().view(np.uint8), False)
     ref = scipy_dijkstra(directed_csr(costs, mask), indices=srcs, min_only=True)
     np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
     fin = np.isfinite(ref)
@@ -111,7 +113,8 @@ def test_dijkstra_wide_cost_range_uses_the_heap_and_stays_exact():
     costs[0, :5, :5] = 1e-4  # max / min far above MAX_BUCKETS
     lo, hi = K.finite_cost_range(costs.reshape(8, -1))
     assert hi / lo > K.MAX_BUCKETS
-    got = K.dijkstra(costs.reshape(8, -1), h, w, np.array([0]), NO_MASK, False)
+    got = K.dijkstra(K.search_layout(costs.reshape(8, -1), h, w, False), h, w, np.array([0]),
+                     NO_MASK, False)
     ref = scipy_dijkstra(directed_csr(costs), indices=0)
     np.testing.assert_allclose(got, ref, rtol=1e-12)
 
@@ -124,7 +127,8 @@ def test_dijkstra_exact_with_near_ties():
     base = np.float32(10.0)
     steps = rng.integers(0, 4, (8, h, w)).astype(np.float32)
     costs = (base + steps * np.spacing(base)).astype(np.float32)
-    got = K.dijkstra(costs.reshape(8, -1), h, w, np.array([0]), NO_MASK, False)
+    got = K.dijkstra(K.search_layout(costs.reshape(8, -1), h, w, False), h, w, np.array([0]),
+                     NO_MASK, False)
     ref = scipy_dijkstra(directed_csr(costs), indices=0)
     np.testing.assert_allclose(got, ref, rtol=1e-13)
 

@@ -461,14 +461,36 @@ def finite_cost_range(costs: np.ndarray) -> tuple[float, float]:
 
 
 @njit(cache=True, nogil=True)
+def search_layout(costs: np.ndarray, h: int, w: int, reverse: bool) -> np.ndarray:
+    """The cell-major ``(H*W, 8)`` costs a one-to-all search reads: ``[u, k]`` is the cost of
+    the move from ``u`` in direction ``k`` (``reverse``: of the move into ``u`` in direction
+    ``k``, from ``u - DIRS[k]``; +inf when that cell is off the grid).  One 32-byte row per
+    expansion instead of eight scattered reads of ``costs`` (``(8, H*W)``)."""
+    n = h * w
+    out = np.empty((n, 8), dtype=np.float32)
+    for u in range(n):
+        ur = u // w
+        uc = u - ur * w
+        for k in range(8):
+            if not reverse:
+                out[u, k] = costs[k, u]
+            else:
+                v = _neighbour(ur, uc, k, h, w, True)
+                out[u, k] = costs[k, v] if v >= 0 else np.inf
+    return out
+
+
+@njit(cache=True, nogil=True)
 def dijkstra(
-    costs: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool
+    layout: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool
 ) -> np.ndarray:
-    """One-to-all distances (float64, +inf unreachable) from the cells in ``sources``.
+    """One-to-all distances (float64, +inf unreachable) from the cells in ``sources``, on the
+    :func:`search_layout` of the direction (``layout[u, k]`` the move the search takes from
+    ``u`` in direction ``k``).
 
     ``reverse=False``: ``d[v] = d(sources, v)`` along forward moves.  ``reverse=True``:
     ``d[v] = d(v, sources)``, i.e. Dijkstra on the reversed graph, where the move into ``v``
-    in direction ``k`` comes from ``u = v - DIRS[k]`` and costs ``costs[k, u]``.
+    in direction ``k`` comes from ``u = v - DIRS[k]``.
     ``mask`` as in :func:`astar_run` (sources are used even if masked out).
 
     With a positive smallest cost ``m`` and ``max / m <= MAX_BUCKETS`` this is Dial's bucket
@@ -476,15 +498,15 @@ def dijkstra(
     bucket, so the order is exact); otherwise a 4-ary heap.  Both reopen a cell whose
     distance improves, so float rounding at bucket edges cannot make them inexact.
     """
-    lo, hi = finite_cost_range(costs)
+    lo, hi = finite_cost_range(layout)
     if lo > 0.0 and lo < np.inf and hi / lo < MAX_BUCKETS - 2:
-        return _dijkstra_buckets(costs, h, w, sources, mask, reverse, lo, hi)
-    return _dijkstra_heap(costs, h, w, sources, mask, reverse)
+        return _dijkstra_buckets(layout, h, w, sources, mask, reverse, lo, hi)
+    return _dijkstra_heap(layout, h, w, sources, mask, reverse)
 
 
 @njit(cache=True, nogil=True)
 def _dijkstra_buckets(
-    costs: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool,
+    layout: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool,
     width: float, max_cost: float,
 ) -> np.ndarray:
     """Dial's algorithm: circular buckets of ``width`` holding singly linked entry lists."""
@@ -533,7 +555,7 @@ def _dijkstra_buckets(
             v = _neighbour(ur, uc, k, h, w, reverse)
             if v < 0 or (use_mask and mask[v] == 0):
                 continue
-            c = costs[k, v] if reverse else costs[k, u]
+            c = layout[u, k]
             if not (c < np.inf):
                 continue
             dv = du + np.float64(c)
@@ -565,7 +587,7 @@ def _dijkstra_buckets(
 
 @njit(cache=True, nogil=True)
 def _dijkstra_heap(
-    costs: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool
+    layout: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool
 ) -> np.ndarray:
     """Dijkstra with the uint64-key 4-ary heap (any non-negative costs)."""
     n = h * w
@@ -604,7 +626,7 @@ def _dijkstra_heap(
             v = vr * w + vc
             if use_mask and mask[v] == 0:
                 continue
-            c = costs[k, v] if reverse else costs[k, u]
+            c = layout[u, k]
             if not (c < np.inf):
                 continue
             dv = du + np.float64(c)
