@@ -5,10 +5,10 @@ rain begins, slow.  The bank scores the whole grid once per agent and weather le
 and a light and a medium rain over the whole map — when the store is prepared, and keeps each
 level's cell-major layouts (``(H*W, 8)`` float32: the moves out of each cell and the moves
 into it, what the bidirectional search reads) beside the store (``<store>.alt/``, with the
-landmark tables), and the dry level once more as ``(8, H*W)`` (what a planner's live costs
-start as): 160 bytes per cell.  Planners memory-map them:
+landmark tables): 192 bytes per cell.  Planners memory-map them:
 
-- a planner starts on a copy of the dry level: no tile is scored before the first query; each
+- a planner starts on a copy of the dry level (its outgoing layout transposed into the
+  planner's ``(8, H*W)``): no tile is scored before the first query; each
   level's cell-major layouts (what the bidirectional search reads) are banked too and mapped
   copy-on-write (processes on one machine share their pages), so neither the first
   whole-grid query nor the first one after a whole-map rain or its clearing fills the grid's
@@ -61,7 +61,7 @@ __all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "block_moves_onto
            "build_cost_bank", "compose_tile", "level_inputs", "surface_key",
            "tile_surface_keys"]
 
-BANK_VERSION = 3
+BANK_VERSION = 4
 #: The weather levels a bank holds: each is that weather over the whole map.
 LEVELS: tuple[str, ...] = tuple(WEATHER_LEVELS)
 KEY_BYTES = 16
@@ -73,13 +73,11 @@ LEVEL_FRICTION = np.stack([friction_factor(np.arange(9), WEATHER_CODE[lv]) for l
 COMPOSE_MAX_SCORED = 0.5
 
 
-def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path,
-                                                                    dict[str, Path]]:
-    """(metadata, the dry level's ``(8, H*W)`` costs, level -> tile keys file) of
-    ``agent``'s bank (:func:`layout_paths` names each level's layouts)."""
+def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, dict[str, Path]]:
+    """(metadata, level -> tile keys file) of ``agent``'s bank (:func:`layout_paths` names
+    each level's layouts)."""
     d = tables_dir(store_path)
-    return (d / f"{agent}.costs.json", d / f"{agent}.costs.dry.npy",
-            {lv: d / f"{agent}.costs.{lv}.keys.npy" for lv in LEVELS})
+    return d / f"{agent}.costs.json", {lv: d / f"{agent}.costs.{lv}.keys.npy" for lv in LEVELS}
 
 
 def surface_path(store_path: str | os.PathLike, agent: str) -> Path:
@@ -194,7 +192,7 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
     """Score the whole grid for every level and write ``agent``'s bank beside the store
     (temporary names, then renames, the metadata last).  Returns the seconds spent."""
     t0 = time.perf_counter()
-    meta_path, dry_path, key_paths = bank_paths(store_path, agent.name)
+    meta_path, key_paths = bank_paths(store_path, agent.name)
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     meta_path.unlink(missing_ok=True)  # a half-written bank is never used
     shape = inputs.grid.shape
@@ -210,18 +208,14 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
     for level in levels:
         lv = level_inputs(snap, inputs, level)
         costs = np.ascontiguousarray(model.directed_costs(lv, agent, None).reshape(8, -1))
-        if level == "dry":
-            tmp = dry_path.with_suffix(".tmp.npy")
-            np.save(tmp, costs)
-            os.replace(tmp, dry_path)
         keys = tile_surface_keys(lv.friction, lv.landcover, tile)
         tmp = key_paths[level].with_suffix(".tmp.npy")
         np.save(tmp, keys)
         os.replace(tmp, key_paths[level])
         _write_layouts(layout_paths(store_path, agent.name, level), costs, shape)
         del costs
-        if level != "dry":  # a rain level's own costs file, from an older format
-            (dry_path.parent / f"{agent.name}.costs.{level}.npy").unlink(missing_ok=True)
+        # a level's (8, H*W) costs file, from an older format
+        (meta_path.parent / f"{agent.name}.costs.{level}.npy").unlink(missing_ok=True)
     tmp = meta_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(_meta(stamp, tile)))
     os.replace(tmp, meta_path)
@@ -243,6 +237,12 @@ def _write_layouts(paths: tuple[Path, Path], costs: np.ndarray, shape: tuple[int
         os.replace(t, p)
 
 
+def read_direction_major(out_cm_path: Path) -> np.ndarray:
+    """A level's ``(8, H*W)`` costs from its outgoing cell-major layout file (a transposed
+    copy; numpy's copy releases the GIL)."""
+    return np.ascontiguousarray(np.load(out_cm_path, mmap_mode="r").T)
+
+
 class DryPreload:
     """A copy of an agent's banked dry level read on a daemon thread (numpy's copy releases
     the GIL), so it overlaps reading the store; :meth:`result` waits for it.  The file is
@@ -252,7 +252,7 @@ class DryPreload:
     def __init__(self, store_path: str | os.PathLike, agent: str) -> None:
         import threading
 
-        self.path = bank_paths(store_path, agent)[1]
+        self.path = layout_paths(store_path, agent, "dry")[0]
         self._out: np.ndarray | None = None
         self._thread = threading.Thread(target=self._read, name="hophy-bank-preload",
                                         daemon=True)
@@ -260,7 +260,7 @@ class DryPreload:
 
     def _read(self) -> None:
         try:
-            self._out = np.array(np.load(self.path, mmap_mode="r"))
+            self._out = read_direction_major(self.path)
         except (OSError, ValueError):
             self._out = None
 
@@ -274,7 +274,7 @@ def preload_dry(source: object, agent: object) -> DryPreload | None:
     for ``agent`` (a name); None otherwise."""
     if not isinstance(source, (str, os.PathLike)) or not isinstance(agent, str):
         return None
-    if not bank_paths(source, agent)[1].is_file():
+    if not layout_paths(source, agent, "dry")[0].is_file():
         return None
     return DryPreload(source, agent)
 
@@ -285,14 +285,13 @@ class CostBank:
     usable bank exists."""
 
     def __init__(self, outs: dict[str, np.ndarray], keys: dict[str, np.ndarray],
-                 tile: int, shape: tuple[int, int], dry_path: Path,
+                 tile: int, shape: tuple[int, int],
                  layouts: dict[str, tuple[Path, Path]], surface: np.ndarray) -> None:
         self.outs = outs  # level -> (H*W, 8) float32 moves out of each cell
         self.keys = keys
         self.surface = surface  # (2, H, W) uint8: scored land cover, friction class
         self.tile = tile
         self.shape = shape
-        self.dry_path = dry_path
         self.layouts = layouts  # level -> (out_cm, in_cm) files
         self.preload: DryPreload | None = None  # a copy of the dry level read ahead
         self._maps: list[np.memmap] = []  # the memory maps under ``outs``
@@ -317,7 +316,7 @@ class CostBank:
         never prepared, or stale)."""
         if store_path is None:
             return None
-        meta_path, dry_path, key_paths = bank_paths(store_path, agent)
+        meta_path, key_paths = bank_paths(store_path, agent)
         try:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError):
@@ -327,7 +326,6 @@ class CostBank:
         layouts = {lv: layout_paths(store_path, agent, lv) for lv in LEVELS}
         n = shape[0] * shape[1]
         try:
-            dry = np.load(dry_path, mmap_mode="r")
             maps = {lv: np.load(layouts[lv][0], mmap_mode="r") for lv in LEVELS}
             outs = {lv: np.asarray(m) for lv, m in maps.items()}  # plain arrays over the maps
             ins = [np.load(layouts[lv][1], mmap_mode="r") for lv in LEVELS]
@@ -335,13 +333,11 @@ class CostBank:
             surface = np.load(surface_path(store_path, agent))
         except (OSError, ValueError):
             return None
-        if dry.shape != (8, n) or dry.dtype != np.float32:
-            return None
         if any(a.shape != (n, 8) or a.dtype != np.float32 for a in (*outs.values(), *ins)):
             return None
         if surface.shape != (2, *shape) or surface.dtype != np.uint8:
             return None
-        bank = cls(outs, keys, tile, shape, dry_path, layouts, surface)
+        bank = cls(outs, keys, tile, shape, layouts, surface)
         bank._maps = list(maps.values())
         return bank
 
@@ -370,17 +366,18 @@ class CostBank:
         return arrays[0], arrays[1]
 
     def start_costs(self) -> np.ndarray:
-        """The dry level as a private ``(8, H*W)`` array: the planner's live costs start as a
-        copy of it (about 0.1-0.4 s on zion-fine).  A copy, not the file's pages: numpy's
-        own allocation gets transparent huge pages, which the search's scattered reads need
-        (full-grid A* on copy-on-write file pages measured 15 % slower, 471 against 411 ms
-        median on zion-fine)."""
-        if self.preload is not None and self.preload.path == self.dry_path:
+        """The dry level as a private ``(8, H*W)`` array: the planner's live costs start as
+        its outgoing layout transposed (about 0.2-0.6 s on zion-fine).  A copy, not the
+        file's pages: numpy's own allocation gets transparent huge pages, which the search's
+        scattered reads need (full-grid A* on copy-on-write file pages measured 15 % slower,
+        471 against 411 ms median on zion-fine)."""
+        dry = self.layouts["dry"][0]
+        if self.preload is not None and self.preload.path == dry:
             got = self.preload.result()
             self.preload = None
             if got is not None and got.shape == (8, self.shape[0] * self.shape[1]):
                 return got
-        return np.array(np.load(self.dry_path, mmap_mode="r"))
+        return read_direction_major(dry)
 
     def level_of(self, ty: int, tx: int, key: bytes) -> str | None:
         """The first level whose tile ``(ty, tx)`` has surface ``key``; None when none has."""

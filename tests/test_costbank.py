@@ -103,8 +103,8 @@ def test_a_planner_starts_ready_on_exactly_the_scored_dry_costs(store, model) ->
     for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
         assert _same(a, b)
     assert np.isfinite(banked.costs.costs).mean() > 0.3
-    meta, dry, keys = bank_paths(store, "jackal")
-    assert meta.is_file() and dry.is_file() and all(p.is_file() for p in keys.values())
+    meta, keys = bank_paths(store, "jackal")
+    assert meta.is_file() and all(p.is_file() for p in keys.values())
     for level in ("dry", "light", "medium"):
         assert all(p.is_file() for p in layout_paths(store, "jackal", level))
 
@@ -277,7 +277,7 @@ def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
 
     p = Planner(str(store), model, "jackal", landmarks=None)
     stamp, shape = p._stamp(), p.grid.shape
-    meta_path, _, _ = bank_paths(store, "jackal")
+    meta_path, _ = bank_paths(store, "jackal")
     meta = json.loads(meta_path.read_text())
     meta_path.write_text(json.dumps({**meta, "version": meta["version"] - 1}))
     assert CostBank.open(store, "jackal", stamp, shape, 128) is None
