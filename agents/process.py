@@ -258,10 +258,17 @@ class AgentProcess(Lifecycle):
         return None if p is None else p.seq
 
     def stats(self) -> dict[str, Any]:
-        """Status fields: seq, queries answered, last update ms, follower counters."""
+        """Status fields: seq, the newest seq heard of (``head_seq``; more than ``seq`` while
+        catching up), seconds since the service was last heard (``silent_s``: growing when
+        cut off), queries answered, last update ms, follower counters, and the wall-clock
+        ``time`` the status was made."""
         fs = self._follower.stats()
+        silent = self._follower.silent_s
         return {"agent": self.name, "vehicle": self.agent_name, "map": self.keys.map_name,
                 "seq": self.seq, "reset_seq": self.reset_seq,
+                "head_seq": max(self._follower.head_seq, self.seq or 0),
+                "silent_s": None if silent is None else round(silent, 3),
+                "time": time.time(),
                 "queries": self.queries, "last_update_ms": round(self.last_update_ms, 3),
                 "applied": fs.applied, "snapshots": fs.snapshots, "gaps": fs.gaps,
                 "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,

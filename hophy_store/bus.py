@@ -756,6 +756,8 @@ class _FollowState:
     applied_seq: int | None = None
     head_seen: int = 0
     pending: dict[int, bytes] = field(default_factory=dict)
+    # time.monotonic() of the last well-formed frame from the service (change or heartbeat)
+    heard_at: float | None = None
     # After a resync that left the gap open, wait until then before the next attempt.
     backoff_until_s: float = 0.0
 
@@ -857,6 +859,21 @@ class BusFollower(Lifecycle):
         """The exception that stopped the follower, if any."""
         return self._error
 
+    @property
+    def head_seq(self) -> int:
+        """The newest seq heard of (a change set or a heartbeat), applied or not."""
+        with self._cond:
+            return max(self._state.head_seen, self._state.applied_seq or 0)
+
+    @property
+    def silent_s(self) -> float | None:
+        """Seconds since the last change set or heartbeat arrived (``None``: none yet).  With
+        the service's heartbeat on, more than a few heartbeat intervals means this follower is
+        cut off and may be behind."""
+        with self._cond:
+            heard = self._state.heard_at
+        return None if heard is None else time.monotonic() - heard
+
     def stats(self) -> FollowerStats:
         """A copy of the counters."""
         with self._cond:
@@ -930,6 +947,8 @@ class BusFollower(Lifecycle):
             logger.warning("ignored a malformed message on %s: %s", self.keys.changes, exc)
             self._count("malformed")
             return
+        with self._cond:
+            self._state.heard_at = time.monotonic()
         if frame.kind == FrameKind.HEARTBEAT:
             self._count("heartbeats")
             self._note_head(frame.seq)

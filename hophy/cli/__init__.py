@@ -24,7 +24,7 @@ def _attach() -> None:
 
     for cmd in (store.build, store.prepare, store.info, store.migrate, store.sql, store.maps_cmd,
                 query.query, query.costs, model.train_cost, demo.demo, render.render,
-                bus.serve, bus.agent, bus.update, mission.mission, bench.bench):
+                bus.serve, bus.agent, bus.router, bus.update, mission.mission, bench.bench):
         main.add_command(cmd)
 
 

@@ -1,4 +1,4 @@
-"""``hophy serve``, ``hophy agent``, ``hophy update`` and the ``--connect`` paths of query/sql.
+"""``hophy serve``, ``hophy agent``, ``hophy router``, ``hophy update`` and the ``--connect`` paths of query/sql.
 
 Thin wrappers: :class:`hophy_store.service.StoreService`, :class:`agents.process.AgentProcess`,
 :func:`hophy_store.service.apply_request` (the one schema for updates, whether applied to the
@@ -24,7 +24,7 @@ from hophy_store.errors import InputError
 
 from .common import emit
 
-__all__ = ["serve", "agent", "update", "query_remote", "sql_remote", "bus_config"]
+__all__ = ["serve", "agent", "router", "update", "query_remote", "sql_remote", "bus_config"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -181,6 +181,44 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     finally:
         if drive is not None:
             drive.close()
+
+
+# -- router --------------------------------------------------------------------------------------
+
+@click.command()
+@click.option("--listen", "listen", multiple=True, required=True,
+              help="Endpoint to accept services, agents and clients on (repeatable), "
+                   "e.g. tcp/0.0.0.0:7447 or tls/0.0.0.0:7448.")
+@click.option("--connect", "connect", multiple=True,
+              help="Another router or a store service to join (repeatable).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True),
+              help="Zenoh JSON5 config (authentication, TLS); the options above apply on top.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
+def router(listen: tuple[str, ...], connect: tuple[str, ...], config_file: str | None,
+           as_json: bool) -> None:
+    """Relay the bus between hosts: a Zenoh router that agents and services connect to.
+
+    Carries every HOPHY key for every map without knowing them (no store, no planner): put
+    one where the hosts can reach it, start `hophy serve --connect` and `hophy agent
+    --connect` against it.  Stops cleanly on Ctrl-C or SIGTERM.
+    """
+    import threading
+
+    from hophy_store.bus import BusRouter
+    from hophy_store.endpoint import run_until_stopped
+
+    _logging()
+    cfg = bus_config(listen=listen, connect=connect, mode="router", config_file=config_file)
+    with BusRouter(cfg):
+        def ready() -> None:
+            out = {"ready": True, "listen": list(cfg.listen), "connect": list(cfg.connect),
+                   "pid": os.getpid()}
+            emit(out, as_json, lambda o: (
+                f"relaying on {', '.join(o['listen'])}"
+                f"{' joined to ' + ', '.join(o['connect']) if o['connect'] else ''}; "
+                "Ctrl-C to stop"))
+
+        run_until_stopped(threading.Event(), ready=ready)
 
 
 # -- update --------------------------------------------------------------------------------------
