@@ -170,6 +170,11 @@ class AgentProcess(Lifecycle):
         self.planner: Planner | None = None
         self._methods: MethodRunner | None = None  # answers queries; made for self.planner
         self.queries = 0
+        #: change sets applied and snapshots loaded by this planner; ``in_order`` stays True
+        #: while every apply was the seq right after the last apply or snapshot
+        self.applies = 0
+        self.resets = 0
+        self.in_order = True
         self.last_update_ms = 0.0
         self.reset_seq: int | None = None  # seq of the last snapshot loaded
         self._cond = threading.Condition()
@@ -270,7 +275,8 @@ class AgentProcess(Lifecycle):
                 "silent_s": None if silent is None else round(silent, 3),
                 "time": time.time(),
                 "queries": self.queries, "last_update_ms": round(self.last_update_ms, 3),
-                "applied": fs.applied, "snapshots": fs.snapshots, "gaps": fs.gaps,
+                "applied": self.applies, "snapshots": self.resets, "in_order": self.in_order,
+                "gaps": fs.gaps,
                 "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,
                 "dropped": fs.dropped, "landmarks": bool(self.planner and self.planner.landmarks),
                 "landmark_contexts": self.planner.landmark_contexts if self.planner else 0,
@@ -318,6 +324,7 @@ class AgentProcess(Lifecycle):
             replaced, self.planner = self.planner, planner
             self._methods = None  # its baselines go with the replaced planner
             self.reset_seq = seq
+            self.resets += 1
             self._record("reset", seq)
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
             self._cond.notify_all()
@@ -337,7 +344,10 @@ class AgentProcess(Lifecycle):
             raise InputError(f"change set says seq {cs.seq} but arrived as {seq}")
         with self._cond:
             assert self.planner is not None
+            if seq != self.planner.seq + 1:
+                self.in_order = False
             self.planner.apply(cs, restore_tiles=False)
+            self.applies += 1
             self._record("apply", seq)
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
             self._cond.notify_all()
@@ -503,6 +513,8 @@ class StatusWatcher(Lifecycle):
         self.latest: dict[str, dict[str, Any]] = {}
         #: (monotonic time received, agent, seq) of every status seen
         self.events: list[tuple[float, str, int]] = []
+        #: every status seen, in arrival order (the most recent 100,000)
+        self.history: list[dict[str, Any]] = []
         self._cond = threading.Condition()
         self._session: zenoh.Session | None = None
         self._sub: zenoh.Subscriber | None = None
@@ -530,6 +542,9 @@ class StatusWatcher(Lifecycle):
         with self._cond:
             self.latest[str(st.get("agent"))] = st
             self.events.append((t, str(st.get("agent")), int(st.get("seq") or 0)))
+            self.history.append(st)
+            if len(self.history) > _HISTORY_MAX:
+                del self.history[: len(self.history) - _HISTORY_MAX]
             self._cond.notify_all()
 
     def wait_for(self, agents: list[str], seq: int, timeout_s: float) -> dict[str, float]:

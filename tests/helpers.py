@@ -64,3 +64,42 @@ def stop_process(proc: subprocess.Popen, *, kill: bool = False) -> int:
         if f is not None:
             f.close()
     return rc
+
+
+def update_script(grid: Any, n: int) -> list[dict]:
+    """``n`` small update requests cycling rain, blockage and clears over 8 areas."""
+    areas = [area_lonlat(grid, a, a + 0.08, b, b + 0.08)
+             for a, b in ((0.1, 0.1), (0.5, 0.2), (0.3, 0.6), (0.7, 0.7), (0.2, 0.4),
+                          (0.6, 0.45), (0.4, 0.85), (0.85, 0.1))]
+    cycle: list[dict] = []
+    for i, area in enumerate(areas):
+        cycle.append({"op": "rain", "level": ("light", "medium")[i % 2], "area": area})
+        cycle.append({"op": "block", "area": areas[(i + 3) % len(areas)]})
+        cycle.append({"op": "clear", "what": ("rain", "block", "all")[i % 3], "area": area})
+    return [cycle[i % len(cycle)] for i in range(n)]
+
+
+def query_pairs(shape: tuple[int, int]) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """Two long queries across the map (cells, row/col)."""
+    h, w = shape
+    return [((8, 8), (h - 9, w - 9)), ((h // 2, 6), (h // 2 + 20, w - 8))]
+
+
+def planner_answers(planner: Any, pairs: Any) -> list[tuple[str, float | None]]:
+    """(status, cost or None) of each pair on ``planner``."""
+    return [(r.status, r.cost if r.feasible else None)
+            for r in (planner.query(s, g) for s, g in pairs)]
+
+
+def fresh_answers(store: Any, agent: str, model: Any, pairs: Any) -> list[tuple[str, float | None]]:
+    """:func:`planner_answers` of a planner built fresh from the store file (no landmarks)."""
+    from planner import Planner
+
+    return planner_answers(Planner(str(store), model, agent, landmarks=None), pairs)
+
+
+def same_answers(got: Any, want: Any) -> None:
+    """Equal statuses and costs equal to 1e-9 relative."""
+    assert [s for s, _ in got] == [s for s, _ in want]
+    for (_, a), (_, b) in zip(got, want):
+        assert (a is None) == (b is None) and (b is None or abs(a - b) <= 1e-9 * abs(b)), (a, b)

@@ -24,49 +24,15 @@ import pytest
 from hophy_store.bus import BusClient, BusError, RemoteError
 from hophy_store.bus_config import BusConfig, free_tcp_endpoint
 from hophy_store.store import open_store
-from helpers import area_lonlat, read_line, stop_process
+from helpers import (fresh_answers as _fresh, planner_answers as _answers,
+                     query_pairs as _pairs, read_line, same_answers as _same,
+                     stop_process, update_script as _script)
 
 ROOT = Path(__file__).resolve().parents[1]
 MAP = "gardiner"
 
 
 # -- fixtures and helpers -------------------------------------------------------------------------
-
-def _script(grid, n: int) -> list[dict]:
-    """``n`` small update requests cycling rain, blockage and clears over 8 areas."""
-    areas = [area_lonlat(grid, a, a + 0.08, b, b + 0.08)
-             for a, b in ((0.1, 0.1), (0.5, 0.2), (0.3, 0.6), (0.7, 0.7), (0.2, 0.4),
-                          (0.6, 0.45), (0.4, 0.85), (0.85, 0.1))]
-    cycle: list[dict] = []
-    for i, area in enumerate(areas):
-        cycle.append({"op": "rain", "level": ("light", "medium")[i % 2], "area": area})
-        cycle.append({"op": "block", "area": areas[(i + 3) % len(areas)]})
-        cycle.append({"op": "clear", "what": ("rain", "block", "all")[i % 3], "area": area})
-    return [cycle[i % len(cycle)] for i in range(n)]
-
-
-def _pairs(shape) -> list[tuple[tuple[int, int], tuple[int, int]]]:
-    h, w = shape
-    return [((8, 8), (h - 9, w - 9)), ((h // 2, 6), (h // 2 + 20, w - 8))]
-
-
-def _fresh(store: Path, agent: str, model, pairs) -> list[tuple[str, float | None]]:
-    from planner import Planner
-
-    p = Planner(str(store), model, agent, landmarks=None)
-    return [(r.status, r.cost if r.feasible else None) for r in (p.query(s, g) for s, g in pairs)]
-
-
-def _answers(planner, pairs) -> list[tuple[str, float | None]]:
-    return [(r.status, r.cost if r.feasible else None)
-            for r in (planner.query(s, g) for s, g in pairs)]
-
-
-def _same(got, want) -> None:
-    assert [s for s, _ in got] == [s for s, _ in want]
-    for (_, a), (_, b) in zip(got, want):
-        assert (a is None) == (b is None) and (b is None or abs(a - b) <= 1e-9 * abs(b)), (a, b)
-
 
 def _clean_history(history: list[tuple[str, int]], final: int) -> None:
     """Each apply is the seq right after the last apply or reset: none lost, none twice."""
