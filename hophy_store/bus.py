@@ -589,8 +589,11 @@ class BusServer(Lifecycle):
             if self._handlers[name] is not None:
                 self.add_queryable(key, kind, answer)
 
-    def add_queryable(self, key: str, request_kind: FrameKind, answer: Callable[[Frame], bytes]) -> None:
-        """Serve ``key``: each request frame of ``request_kind`` goes to ``answer`` on the worker.
+    def add_queryable(self, key: str, request_kind: FrameKind, answer: Callable[[Frame], bytes],
+                      *, executor: concurrent.futures.Executor | None = None) -> None:
+        """Serve ``key``: each request frame of ``request_kind`` goes to ``answer`` on the worker
+        (or on ``executor``, for answers that must not hold up the store's work; they reach the
+        store through :meth:`call`).
 
         ``answer`` returns the encoded reply frame; if it raises, the requester gets an error
         reply.  Used for the store endpoints, available for others (an agent's query key).
@@ -604,7 +607,8 @@ class BusServer(Lifecycle):
             return answer(request)
 
         self._queryables.append(declare_framed_queryable(
-            self._session, key, request_kind, answer_unless_closing, executor=self._executor,
+            self._session, key, request_kind, answer_unless_closing,
+            executor=executor if executor is not None else self._executor,
             shutdown_error=BusError(_SHUTTING_DOWN), closing=self._closing,
             max_request_bytes=self._max_request_bytes))
 

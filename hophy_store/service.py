@@ -19,11 +19,14 @@ a second service on the same file fail at once with a clear message.
 
 from __future__ import annotations
 
+import concurrent.futures
 import fcntl
 import json
 import logging
 import math
 import os
+import shutil
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -35,6 +38,8 @@ from .changes import ChangeSet
 from .endpoint import Lifecycle, decode_json_request, run_until_stopped
 from .errors import InputError, StoreError
 from .snapshot import from_store
+from .sqlworker import DEFAULT_SQL_MEMORY_MB, SqlWorker
+from .sqlworker import json_value as _json_value
 from .store import Store, open_store
 from .updates import Block, Clear, Operator, Rain, Relabel, SetAgentFeasibility, Updater
 
@@ -191,20 +196,6 @@ def parse_sql_request(data: bytes, *, max_bytes: int = MAX_SQL_REQUEST_BYTES,
     return obj["sql"], min(rows, max_rows), min(float(secs), timeout_s)
 
 
-def _json_value(v: Any) -> Any:
-    if isinstance(v, (bytes, bytearray)):
-        return v.hex()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    if isinstance(v, (str, int, float, bool)) or v is None:
-        return v
-    if isinstance(v, (list, tuple)):
-        return [_json_value(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): _json_value(x) for k, x in v.items()}
-    return str(v)
-
-
 # -- the lock file -------------------------------------------------------------------------------
 
 class _ServeLock:
@@ -247,19 +238,29 @@ class StoreService(Lifecycle):
     """Serve one store file over the bus (see the module docstring).  Use as a context manager.
 
     ``map_name`` overrides the key prefix (default: the store's map name).  ``sql_max_rows``
-    and ``sql_timeout_s`` cap every SQL request; ``max_update_bytes`` caps update requests.
+    and ``sql_timeout_s`` cap every SQL request; ``sql_memory_mb`` is the memory one SQL
+    request may take: SQL runs in a child process capped at that much address space
+    (:class:`~hophy_store.sqlworker.SqlWorker`), on a copy of the store at the current seq,
+    off the worker thread, so updates go on meanwhile.  ``max_update_bytes`` caps update
+    requests.
     Raises :class:`StoreError` when another process serves or writes the file.
     """
 
     def __init__(self, store_path: str | os.PathLike, bus_config: BusConfig, *,
                  map_name: str | None = None, sql_max_rows: int = 10_000,
-                 sql_timeout_s: float = 10.0, max_update_bytes: int = MAX_UPDATE_REQUEST_BYTES,
+                 sql_timeout_s: float = 10.0, sql_memory_mb: int = DEFAULT_SQL_MEMORY_MB,
+                 max_update_bytes: int = MAX_UPDATE_REQUEST_BYTES,
                  heartbeat_s: float = 1.0) -> None:
         self.store_path = Path(store_path)
         self.bus_config = bus_config
         self._map_name = None if map_name is None else validate_name("map", map_name)
         self.sql_max_rows = int(sql_max_rows)
         self.sql_timeout_s = float(sql_timeout_s)
+        self.sql_memory_mb = int(sql_memory_mb)
+        self._sql_worker = SqlWorker(self.sql_memory_mb)  # checks the budget
+        self._sql_executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._replica_dir: str | None = None
+        self._replica: tuple[int, str] | None = None
         self.max_update_bytes = int(max_update_bytes)
         self.heartbeat_s = float(heartbeat_s)
         self.store: Store | None = None
@@ -297,11 +298,15 @@ class StoreService(Lifecycle):
             self.server = BusServer(
                 self.bus_config, self._map_name, head_seq=self.store.seq(),
                 changelog=self._changelog, snapshot=self._snapshot_bytes,
-                update=self._update, sql=self._sql, heartbeat_s=self.heartbeat_s,
+                update=self._update, heartbeat_s=self.heartbeat_s,
                 max_request_bytes=max(self.max_update_bytes, MAX_SQL_REQUEST_BYTES) + 1024)
             self.server.open()
             self.server.add_queryable(info_key(self._map_name), FrameKind.SQL_REQUEST,
                                       self._answer_info)
+            self._sql_executor = concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix=f"hophy-sql-{self._map_name}")
+            self.server.add_queryable(Keys(self._map_name).sql, FrameKind.SQL_REQUEST,
+                                      self._answer_sql, executor=self._sql_executor)
         except BaseException:
             self.close()
             raise
@@ -321,6 +326,13 @@ class StoreService(Lifecycle):
         if self.server is not None:
             self.server.close()
             self.server = None
+        if self._sql_executor is not None:
+            self._sql_executor.shutdown(wait=True)
+            self._sql_executor = None
+        self._sql_worker.close()
+        if self._replica_dir is not None:
+            shutil.rmtree(self._replica_dir, ignore_errors=True)
+            self._replica_dir, self._replica = None, None
         if self.store is not None:
             self.store.close()
             self.store = None
@@ -392,14 +404,35 @@ class StoreService(Lifecycle):
         cs = self._apply_and_publish(op)
         return json.dumps(_json_value(cs.summary())).encode()
 
-    def _sql(self, request: bytes) -> bytes:
-        assert self.store is not None
-        query, rows, secs = parse_sql_request(request, max_rows=self.sql_max_rows,
+    def _answer_sql(self, request: Frame) -> bytes:
+        """An SQL request (SQL thread): the store copy at the current seq (made on the worker
+        thread, between updates), the query in the SQL worker process, its JSON reply."""
+        query, rows, secs = parse_sql_request(request.payload, max_rows=self.sql_max_rows,
                                               timeout_s=self.sql_timeout_s)
-        tab = self.store.sql(query, max_rows=rows, timeout_s=secs, max_bytes=MAX_SQL_REPLY_BYTES)
-        out = {"columns": tab.column_names,
-               "rows": [_json_value(list(r.values())) for r in tab.to_pylist()]}
-        return json.dumps(out).encode()
+        path = self._server().call(self._replica_path)
+        body = self._sql_worker.run(str(path), query, max_rows=rows, timeout_s=secs,
+                                    max_bytes=MAX_SQL_REPLY_BYTES)
+        return encode_frame(FrameKind.SQL_REPLY, request.seq, body)
+
+    def _replica_path(self) -> str:
+        """A read-only copy of the store at the current seq for the SQL worker (worker
+        thread): after a CHECKPOINT the file holds every commit, so a byte copy is whole."""
+        assert self.store is not None
+        seq = self.store.seq()
+        if self._replica is not None and self._replica[0] == seq:
+            return self._replica[1]
+        if self._replica_dir is None:
+            self._replica_dir = tempfile.mkdtemp(prefix="hophy-sql-")
+        self.store.con.execute("CHECKPOINT")
+        path = os.path.join(self._replica_dir, f"seq-{seq}.duckdb")
+        shutil.copyfile(self.store_path, path)
+        old, self._replica = self._replica, (seq, path)
+        if old is not None and old[1] != path:
+            try:
+                os.unlink(old[1])  # the worker may still hold it open: that is fine on POSIX
+            except OSError:
+                pass
+        return path
 
     def info(self) -> dict[str, Any]:
         """What this service serves (map, store, seq, build time, relabels so far)."""

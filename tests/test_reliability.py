@@ -499,7 +499,7 @@ def test_raw_bytes_and_wrong_frames_on_the_update_and_sql_keys(service):
     ("SELECT * FROM glob('/etc/*')", "disabled by configuration"),
     ("SELECT * FROM read_blob('/etc/passwd')", "disabled by configuration"),
     ("SELECT * FROM duckdb_secrets()", "disabled by configuration"),
-    ("SELECT repeat('x', 20000000) AS s FROM range(5)", "over the limit"),
+    ("SELECT repeat('x', 20000000) AS s FROM range(5)", "over the limit|memory budget"),
     ("SELECT count(*) FROM range(100000000000)", "time limit"),
     ("WITH x AS (SELECT 1) DELETE FROM gsnodes", "only SELECT"),
     ("SET enable_external_access = true", "only SELECT"),

@@ -67,10 +67,14 @@ def _map_for(config: Any, store: str | None, map_name: str | None, timeout_s: fl
               help="Row limit per SQL request.")
 @click.option("--sql-timeout", "sql_timeout_s", default=10.0, show_default=True,
               help="Seconds per SQL request.")
+@click.option("--sql-memory-mb", "sql_memory_mb", default=512, show_default=True,
+              type=click.IntRange(min=64),
+              help="Memory one SQL request may take (MiB); SQL runs in a child process held "
+                   "to it, so a heavy SELECT is refused instead of growing the service.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
 def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: str,
           config_file: str | None, map_name: str | None, sql_max_rows: int,
-          sql_timeout_s: float, as_json: bool) -> None:
+          sql_timeout_s: float, sql_memory_mb: int, as_json: bool) -> None:
     """Serve a store over Zenoh: changes, changelog, snapshot, updates, read-only SQL.
 
     The one process that writes the file; stops cleanly on Ctrl-C or SIGTERM.
@@ -81,7 +85,7 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
     cfg = bus_config(listen=listen or (DEFAULT_LISTEN,), connect=connect, mode=mode,
                      config_file=config_file)
     svc = StoreService(store, cfg, map_name=map_name, sql_max_rows=sql_max_rows,
-                       sql_timeout_s=sql_timeout_s)
+                       sql_timeout_s=sql_timeout_s, sql_memory_mb=sql_memory_mb)
 
     def ready() -> None:
         out = {"ready": True, "map": svc.map_name, "store": store, "seq": svc.seq,
