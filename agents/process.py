@@ -30,7 +30,7 @@ import math
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path as FilePath
 from typing import Any, Callable
 
@@ -181,7 +181,10 @@ class AgentProcess(Lifecycle):
         self._status_lock = threading.Lock()
         self._stop = threading.Event()
         self._landmarks: tuple[tuple, Landmarks | None] | None = None
-        self._follower = BusFollower(bus_config, map_name, self._apply, self._reset,
+        # the follower has a session of its own; only the endpoint session listens (two
+        # sessions cannot bind one endpoint)
+        self._follower = BusFollower(replace(bus_config, listen=()), map_name, self._apply,
+                                     self._reset,
                                      drop_filter=drop_filter, start_timeout_s=start_timeout_s,
                                      request_timeout_s=request_timeout_s)
         self._session: zenoh.Session | None = None

@@ -242,7 +242,8 @@ class StoreService(Lifecycle):
     request may take: SQL runs in a child process capped at that much address space
     (:class:`~hophy_store.sqlworker.SqlWorker`), on a copy of the store at the current seq,
     off the worker thread, so updates go on meanwhile.  ``max_update_bytes`` caps update
-    requests.
+    requests; ``max_changelog_entries`` is the longest changelog reply (a follower further
+    behind loads a snapshot).
     Raises :class:`StoreError` when another process serves or writes the file.
     """
 
@@ -250,7 +251,8 @@ class StoreService(Lifecycle):
                  map_name: str | None = None, sql_max_rows: int = 10_000,
                  sql_timeout_s: float = 10.0, sql_memory_mb: int = DEFAULT_SQL_MEMORY_MB,
                  max_update_bytes: int = MAX_UPDATE_REQUEST_BYTES,
-                 heartbeat_s: float = 1.0) -> None:
+                 heartbeat_s: float = 1.0,
+                 max_changelog_entries: int = MAX_CHANGELOG_ENTRIES) -> None:
         self.store_path = Path(store_path)
         self.bus_config = bus_config
         self._map_name = None if map_name is None else validate_name("map", map_name)
@@ -263,6 +265,11 @@ class StoreService(Lifecycle):
         self._replica: tuple[int, str] | None = None
         self.max_update_bytes = int(max_update_bytes)
         self.heartbeat_s = float(heartbeat_s)
+        if isinstance(max_changelog_entries, bool) or not isinstance(max_changelog_entries, int) \
+                or max_changelog_entries < 1:
+            raise InputError(f"max_changelog_entries must be a positive integer, got "
+                             f"{max_changelog_entries!r}")
+        self.max_changelog_entries = max_changelog_entries
         self.store: Store | None = None
         self.updater: Updater | None = None
         self.server: BusServer | None = None
@@ -394,9 +401,9 @@ class StoreService(Lifecycle):
     def _changelog(self, since: int) -> list[tuple[int, bytes]]:
         assert self.updater is not None and self.store is not None
         head = self.store.seq()
-        if head - since > MAX_CHANGELOG_ENTRIES:
+        if head - since > self.max_changelog_entries:
             raise InputError(f"changelog since {since} holds {head - since} change sets, over "
-                             f"{MAX_CHANGELOG_ENTRIES}; load a snapshot instead")
+                             f"{self.max_changelog_entries}; load a snapshot instead")
         return [(cs.seq, cs.to_bytes()) for cs in self.updater.changes_since(since)]
 
     def _update(self, request: bytes) -> bytes:

@@ -8,7 +8,8 @@ library's public clients (:class:`~hophy_store.bus.BusClient`,
   seq when it was sent, committed and visible in every agent, then query the agents;
 - ``watch``   — print every agent status as it arrives;
 - ``queries`` — N concurrent query clients on one agent for D seconds;
-- ``sql``     — N concurrent SQL clients on the service for D seconds.
+- ``sql``     — N concurrent SQL clients on the service for D seconds;
+- ``denied``  — what a session without the right CA, certificate or credentials receives.
 
 Times are wall-clock (``time.time()``): every host here shares the machine's clock, so a
 time stamped by an agent and one stamped by this process compare directly.
@@ -31,7 +32,7 @@ from hophy_store.bus_config import BusConfig, BusError  # noqa: E402
 
 
 def _config(a: argparse.Namespace) -> BusConfig:
-    return BusConfig(mode="client", connect=tuple(a.connect), config_file=a.config,
+    return BusConfig(mode=a.mode, connect=tuple(a.connect), config_file=a.config,
                      connect_timeout_s=10.0)
 
 
@@ -57,6 +58,7 @@ def cmd_stream(a: argparse.Namespace) -> None:
     sent: dict[int, float] = {}
     replied: dict[int, float] = {}
     errors: list[str] = []
+    retries = 0
     with StatusWatcher(cfg, a.map) as watch, BusClient(cfg, a.map, timeout_s=a.timeout) as client:
         if agents:
             watch.wait_for(agents, 0, timeout_s=60)
@@ -67,11 +69,19 @@ def cmd_stream(a: argparse.Namespace) -> None:
             if pause > 0:
                 time.sleep(pause)
             ts = time.time()
-            try:
-                reply = json.loads(client.update(json.dumps(req).encode()))
-            except (BusError, RemoteError) as exc:
-                errors.append(f"update {i}: {type(exc).__name__}: {exc}")
-                _out({"event": "error", "i": i, "error": str(exc)})
+            while True:
+                try:
+                    reply = json.loads(client.update(json.dumps(req).encode()))
+                    break
+                except (BusError, RemoteError) as exc:
+                    _out({"event": "error", "i": i, "error": str(exc)})
+                    if time.time() - ts > a.retry_s:
+                        errors.append(f"update {i}: {type(exc).__name__}: {exc}")
+                        reply = None
+                        break
+                    retries += 1
+                    time.sleep(0.3)
+            if reply is None:
                 continue
             seq = int(reply["seq"])
             sent[seq], replied[seq] = ts, time.time()
@@ -96,7 +106,9 @@ def cmd_stream(a: argparse.Namespace) -> None:
                         errors.append(f"query {agent}: {exc}")
                 answers[agent] = got
     _out({"event": "done", "sent": sent, "replied": replied, "errors": errors,
-          "latest": latest, "answers": answers, "visible": _visible(watch, agents, sent)})
+          "retries": retries, "latest": latest, "answers": answers,
+          "visible": _visible(watch, agents, sent),
+          "visible_each": {ag: _visible(watch, [ag], sent) for ag in agents}})
 
 
 def _visible(watch: StatusWatcher, agents: list[str], sent: dict[int, float]) -> dict:
@@ -164,7 +176,7 @@ def _load(n: int, seconds: float, make, call) -> dict:
         t.join()
     elapsed = time.monotonic() - t0
     return {"clients": n, "seconds": elapsed, "ok": len(lat), "errors": len(errors),
-            "error_samples": errors[:5], "per_s": len(lat) / elapsed,
+            "error_samples": errors[:5], "per_s": len(lat) / elapsed if elapsed else 0.0,
             "latency_ms": _percentiles(lat)}
 
 
@@ -195,12 +207,45 @@ def cmd_sql(a: argparse.Namespace) -> None:
                                    lambda: BusClient(cfg, a.map, timeout_s=a.timeout), call)})
 
 
+def cmd_denied(a: argparse.Namespace) -> None:
+    """What a session without the right CA, certificate or credentials gets: it listens to
+    every HOPHY key and asks for a snapshot, the changelog, SQL and an update."""
+    cfg = _config(a)
+    got: list[str] = []
+    outcome: dict[str, str] = {}
+    try:
+        session = cfg.open_session()
+    except BusError as exc:
+        _out({"event": "done", "session": f"refused: {exc}", "samples": 0, "requests": {}})
+        return
+    try:
+        sub = session.declare_subscriber("hophy/**", lambda s: got.append(str(s.key_expr)))
+        with BusClient(cfg, a.map, timeout_s=a.timeout) as client:
+            calls = {"snapshot": client.snapshot, "changelog": lambda: client.changelog(0),
+                     "sql": lambda: client.sql(json.dumps({"sql": "SELECT 1"}).encode()),
+                     "update": lambda: client.update(json.dumps(
+                         {"op": "rain", "level": "light"}).encode())}
+            for name, call in calls.items():
+                try:
+                    call()
+                    outcome[name] = "answered"
+                except (BusError, RemoteError) as exc:
+                    outcome[name] = f"{type(exc).__name__}: {str(exc)[:160]}"
+        time.sleep(a.listen_s)
+        sub.undeclare()
+    finally:
+        session.close()
+    _out({"event": "done", "session": "opened", "samples": len(got), "keys": sorted(set(got)),
+          "requests": outcome})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--connect", action="append", required=True)
     ap.add_argument("--config")
     ap.add_argument("--map", default="gardiner")
     ap.add_argument("--timeout", type=float, default=30.0)
+    ap.add_argument("--mode", choices=["client", "peer"], default="client")
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("stream")
     s.add_argument("--script", required=True)
@@ -208,6 +253,8 @@ def main() -> None:
     s.add_argument("--agents", required=True)
     s.add_argument("--pairs", default="")
     s.add_argument("--settle", type=float, default=120.0)
+    s.add_argument("--retry-s", type=float, default=0.0,
+                   help="keep resending a failed update this long (a service restarting)")
     sub.add_parser("watch")
     q = sub.add_parser("queries")
     q.add_argument("--agent", required=True)
@@ -218,8 +265,11 @@ def main() -> None:
     sq.add_argument("--query", required=True)
     sq.add_argument("--clients", type=int, default=8)
     sq.add_argument("--seconds", type=float, default=60.0)
+    d = sub.add_parser("denied")
+    d.add_argument("--listen-s", type=float, default=3.0)
     a = ap.parse_args()
-    {"stream": cmd_stream, "watch": cmd_watch, "queries": cmd_queries, "sql": cmd_sql}[a.cmd](a)
+    {"stream": cmd_stream, "watch": cmd_watch, "queries": cmd_queries, "sql": cmd_sql,
+     "denied": cmd_denied}[a.cmd](a)
 
 
 if __name__ == "__main__":

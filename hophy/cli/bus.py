@@ -71,10 +71,14 @@ def _map_for(config: Any, store: str | None, map_name: str | None, timeout_s: fl
               type=click.IntRange(min=64),
               help="Memory one SQL request may take (MiB); SQL runs in a child process held "
                    "to it, so a heavy SELECT is refused instead of growing the service.")
+@click.option("--changelog-max", "changelog_max", default=2000, show_default=True,
+              type=click.IntRange(min=1),
+              help="Most change sets one changelog reply carries; an agent further behind "
+                   "(after a long partition) loads a snapshot instead.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
 def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: str,
           config_file: str | None, map_name: str | None, sql_max_rows: int,
-          sql_timeout_s: float, sql_memory_mb: int, as_json: bool) -> None:
+          sql_timeout_s: float, sql_memory_mb: int, changelog_max: int, as_json: bool) -> None:
     """Serve a store over Zenoh: changes, changelog, snapshot, updates, read-only SQL.
 
     The one process that writes the file; stops cleanly on Ctrl-C or SIGTERM.
@@ -85,7 +89,8 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
     cfg = bus_config(listen=listen or (DEFAULT_LISTEN,), connect=connect, mode=mode,
                      config_file=config_file)
     svc = StoreService(store, cfg, map_name=map_name, sql_max_rows=sql_max_rows,
-                       sql_timeout_s=sql_timeout_s, sql_memory_mb=sql_memory_mb)
+                       sql_timeout_s=sql_timeout_s, sql_memory_mb=sql_memory_mb,
+                       max_changelog_entries=changelog_max)
 
     def ready() -> None:
         out = {"ready": True, "map": svc.map_name, "store": store, "seq": svc.seq,
