@@ -20,7 +20,7 @@ import json
 import os
 import re
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, Sequence
 
 import zenoh
@@ -139,16 +139,35 @@ class BusConfig:
         return conf
 
     def open_session(self) -> zenoh.Session:
-        """Open a Zenoh session; the caller closes it (``with`` or ``try/finally``)."""
-        try:
-            return zenoh.open(self.to_zenoh())
-        except zenoh.ZError as exc:
-            raise BusError(
-                f"cannot open a Zenoh session as {self.describe()}: {exc}. "
-                "Check that the endpoints are reachable (is `hophy serve` or a router running?) "
-                "that listen ports are free, and that the credentials are right if the service "
-                "requires authentication (--config)"
-            ) from exc
+        """Open a Zenoh session; the caller closes it (``with`` or ``try/finally``).
+
+        A client given several ``connect`` endpoints tries them in turn, each first once
+        (sharing ``connect_timeout_s``): Zenoh 1.10's client keeps retrying the first
+        endpoint until the timeout, so a dead first address (a service that moved to its
+        second address) would otherwise fail the open while the second one answers.
+        """
+        attempts = [self]
+        if self.mode == "client" and len(self.connect) > 1:
+            n = len(self.connect)
+            share = max(0.5, self.connect_timeout_s / n)
+            attempts = [replace(self, connect=self.connect[i:] + self.connect[:i],
+                                connect_timeout_s=share) for i in range(n)]
+        failure: zenoh.ZError | None = None
+        for cfg in attempts:
+            try:
+                return zenoh.open(cfg.to_zenoh())
+            except zenoh.ZError as exc:
+                failure = exc
+        raise self._open_failed(failure)
+
+    def _open_failed(self, exc: BaseException | None) -> BusError:
+        err = BusError(
+            f"cannot open a Zenoh session as {self.describe()}: {exc}. "
+            "Check that the endpoints are reachable (is `hophy serve` or a router running?) "
+            "that listen ports are free, and that the credentials are right if the service "
+            "requires authentication (--config)")
+        err.__cause__ = exc
+        return err
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

@@ -184,14 +184,18 @@ def cmd_queries(a: argparse.Namespace) -> None:
     cfg = _config(a)
     pairs = json.loads(a.pairs)
 
+    statuses: dict[str, int] = {}
+
     def call(c: AgentClient, k: int, i: int) -> None:
         s, g = pairs[(k + i) % len(pairs)]
         r = c.query(a.agent, s, g, with_path=False)
-        if r["path"]["status"] not in ("EXACT", "NO_PATH"):
-            raise RemoteError(f"query answered {r['path']['status']}")
+        # any answer counts (a blockage may cover an endpoint: INVALID_GOAL is an answer)
+        status = r["path"]["status"]
+        statuses[status] = statuses.get(status, 0) + 1
 
-    _out({"event": "done", **_load(a.clients, a.seconds,
-                                   lambda: AgentClient(cfg, a.map, timeout_s=a.timeout), call)})
+    result = _load(a.clients, a.seconds, lambda: AgentClient(cfg, a.map, timeout_s=a.timeout),
+                   call)
+    _out({"event": "done", **result, "statuses": statuses})
 
 
 def cmd_sql(a: argparse.Namespace) -> None:

@@ -549,7 +549,8 @@ def test_service_killed_and_restarted_on_the_same_and_a_second_address(store_pat
         with open_store(store_path) as s:
             log = [r["seq"] for r in s.sql("SELECT seq FROM changelog ORDER BY seq").to_pylist()]
         head = log[-1]
-        assert log == list(range(1, head + 1))  # contiguous: nothing committed went missing
+        # contiguous from the build's row 0: nothing committed went missing
+        assert log == list(range(0, head + 1)), log
         assert set(acked) <= set(log) and len(acked) == n
         for host, _ in AGENTS:
             st = done["latest"][host]
@@ -564,3 +565,50 @@ def test_service_killed_and_restarted_on_the_same_and_a_second_address(store_pat
                  outages=recover,
                  agents={h: {k: done["latest"][h][k] for k in ("snapshots", "changelog_fetches",
                                                                "gaps")} for h, _ in AGENTS})
+
+
+# -- slow: sustained load ---------------------------------------------------------------------------
+
+LOAD_SQL = ("SELECT weather, count(*) AS n, avg(friction_factor) AS f, sum(blocked_cells) AS b "
+            "FROM gsnodes GROUP BY weather ORDER BY weather")
+
+
+@pytest.mark.slow
+def test_sixteen_query_clients_on_an_agent_and_eight_sql_clients_while_updates_flow(
+        net, store_path, model, gardiner_terrain, tmp_path):
+    """From another host, through the router: 16 concurrent query clients on agent a1 for
+    60 s, then 8 concurrent SQL clients on the service for 30 s, while 2 updates per second
+    flow the whole time.  Every query and SELECT is answered (zero errors), the agents apply
+    every update in order, and throughput and p50/p99 are reported."""
+    bus = Bus(net, store_path, delay_ms=0)
+    bus.start_router()
+    bus.start_links()
+    bus.start_service()
+    bus.start_agents()
+    h, w = gardiner_terrain.grid.shape
+    pairs = query_pairs((h, w)) + [((h // 3, w // 3), (h // 3 + 40, w // 3 + 60)),
+                                   ((h - 12, w // 3), (10, w // 2))]
+    n = 2 * 100
+    stream = Lines(bus.stream(update_script(gardiner_terrain.grid, n), tmp_path, rate=2,
+                              pairs=pairs, settle_s=120))
+    stream.wait(lambda o: o.get("event") == "committed", 60)
+    q = Lines(net.python("a2", CLIENTS, "--connect", bus.router_ep, "--timeout", "30",
+                         "queries", "--agent", "a1", "--pairs", json.dumps(pairs),
+                         "--clients", "16", "--seconds", "60"))
+    queries = q.wait(lambda o: o.get("event") == "done", 180)
+    sq = Lines(net.python("a2", CLIENTS, "--connect", bus.router_ep, "--timeout", "30",
+                          "sql", "--query", LOAD_SQL, "--clients", "8", "--seconds", "30"))
+    sql = sq.wait(lambda o: o.get("event") == "done", 120)
+    done = stream.wait(lambda o: o.get("event") == "done", 300)
+    assert queries["errors"] == 0 and queries["ok"] > 0, queries["error_samples"]
+    assert sql["errors"] == 0 and sql["ok"] > 0, sql["error_samples"]
+    assert not done["errors"], done["errors"]
+    for host, _ in AGENTS:
+        st = done["latest"][host]
+        assert (st["seq"], st["applied"], st["in_order"]) == (n, n, True), st
+    _stop_service(bus)
+    _check_answers(done, store_path, model, pairs, n)
+    _figures("load", queries={k: queries[k] for k in ("clients", "seconds", "ok", "errors", "per_s",
+                                                     "latency_ms", "statuses")},
+             sql={k: sql[k] for k in ("clients", "seconds", "ok", "errors", "per_s", "latency_ms")},
+             updates=n, update_rate_per_s=2)
