@@ -198,7 +198,9 @@ def _vm_mb() -> int:
 
 
 def _child(memory_mb: int, threads: int) -> None:
-    from .store import open_store  # imported before the limit: it belongs to the idle size
+    from .store import (
+        open_store,  # imported before the limit: it belongs to the idle size
+    )
 
     out = sys.stdout.buffer
     inp = sys.stdin.buffer

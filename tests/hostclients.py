@@ -26,9 +26,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.process import AgentClient, StatusWatcher  # noqa: E402
-from hophy_store.bus import BusClient, RemoteError  # noqa: E402
-from hophy_store.bus_config import BusConfig, BusError  # noqa: E402
+from agents.process import AgentClient, StatusWatcher
+from hophy_store.bus import BusClient, RemoteError
+from hophy_store.bus_config import BusConfig, BusError
 
 
 def _config(a: argparse.Namespace) -> BusConfig:
@@ -46,7 +46,7 @@ def _percentiles(xs: list[float]) -> dict[str, float | None]:
     s = sorted(xs)
 
     def q(f: float) -> float:
-        return s[min(len(s) - 1, int(round(f * (len(s) - 1))))]
+        return s[min(len(s) - 1, round(f * (len(s) - 1)))]
     return {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": s[-1]}
 
 

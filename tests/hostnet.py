@@ -32,8 +32,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 __all__ = ["Hosts", "can_make_hosts", "nft_available"]
 
@@ -42,7 +42,7 @@ _SUBNET = "10.231.0"
 
 
 def _ip(*args: str, check: bool = True, tool: str = "ip") -> subprocess.CompletedProcess:
-    r = subprocess.run([tool, *args], capture_output=True, text=True, timeout=30)
+    r = subprocess.run([tool, *args], capture_output=True, text=True, timeout=30, check=False)
     if check and r.returncode != 0:
         raise RuntimeError(f"`{tool} {' '.join(args)}` failed: {r.stderr.strip()}")
     return r
@@ -92,7 +92,7 @@ class Hosts:
         self._shaping: dict[str, dict[str, object]] = {n: {} for n in self.names}
 
     # -- set-up and teardown -------------------------------------------------------------------
-    def __enter__(self) -> "Hosts":
+    def __enter__(self) -> Hosts:
         try:
             self._make()
         except BaseException:
@@ -179,7 +179,7 @@ class Hosts:
     def run(self, host: str, argv: Sequence[str], timeout_s: float = 60) -> subprocess.CompletedProcess:
         """Run ``argv`` in ``host``'s namespace to completion (raises on a non-zero exit)."""
         r = subprocess.run(["ip", "netns", "exec", self.ns(host), *argv], cwd=ROOT,
-                           capture_output=True, text=True, timeout=timeout_s)
+                           capture_output=True, text=True, timeout=timeout_s, check=False)
         if r.returncode != 0:
             raise RuntimeError(f"{' '.join(argv)} in {host} exited {r.returncode}: "
                                f"{r.stderr.strip()}")
@@ -188,7 +188,7 @@ class Hosts:
     # -- shaping -------------------------------------------------------------------------------
     def _nft(self, host: str, script: str) -> None:
         r = subprocess.run(["ip", "netns", "exec", self.ns(host), "nft", "-f", "-"], input=script,
-                           capture_output=True, text=True, timeout=30)
+                           capture_output=True, text=True, timeout=30, check=False)
         if r.returncode != 0:
             raise RuntimeError(f"nft in {host} refused:\n{script}\n{r.stderr.strip()}")
 
@@ -396,7 +396,7 @@ def _probe_loss(target: str, port: int, count: int) -> dict:
         while not done.is_set():
             try:
                 data, _ = s.recvfrom(2048)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             got.add(int.from_bytes(data[:4], "little"))
 

@@ -41,7 +41,7 @@ from hophy_store.bus import (
     encode_frame,
     free_tcp_endpoint,
 )
-from hophy_store.bus_config import usrpwd_config_json5
+from hophy_store.bus_config import BusError, usrpwd_config_json5
 from hophy_store.errors import InputError, NotFoundError
 
 MAP = "testmap"
@@ -632,3 +632,18 @@ def test_routers_relay_changes_and_queries(topology: str) -> None:
             r.close()
     applied = assert_in_order_exactly_once(result, 40, store.state.hex())
     assert 25 in applied and result["stats"]["dropped"] == 1
+
+
+def test_client_whose_first_endpoint_is_dead_opens_on_the_second():
+    """A service that came back on its second address: a client listing both still opens
+    (Zenoh's client alone keeps retrying the first endpoint until the connect timeout)."""
+    dead, live = free_tcp_endpoint(), free_tcp_endpoint()
+    with BusServer(BusConfig(mode="router", listen=(live,)), "moved", head_seq=0,
+                   snapshot=lambda: (0, b"state")):
+        t0 = time.monotonic()
+        with BusClient(BusConfig(mode="client", connect=(dead, live)), "moved", timeout_s=5) as c:
+            assert c.snapshot() == (0, b"state")
+        assert time.monotonic() - t0 < 5.0
+        with pytest.raises(BusError, match="cannot open a Zenoh session"):
+            BusClient(BusConfig(mode="client", connect=(dead, free_tcp_endpoint())), "moved",
+                      timeout_s=2).open()

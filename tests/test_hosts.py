@@ -15,6 +15,7 @@ store file after the stream.  Figures are printed as ``HOSTS {...}`` lines (run 
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 import signal
@@ -25,9 +26,15 @@ import time
 from pathlib import Path
 
 import pytest
-
-from helpers import (fresh_answers, query_pairs, read_json_line, read_line, same_answers,
-                     stop_process, update_script)
+from helpers import (
+    fresh_answers,
+    query_pairs,
+    read_json_line,
+    read_line,
+    same_answers,
+    stop_process,
+    update_script,
+)
 from hostnet import Hosts, can_make_hosts, nft_available
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -262,8 +269,8 @@ def test_agents_on_other_hosts_follow_through_the_router_over_shaped_links(
     links = [bus.shape(h, i, loss_pct=loss, rate_mbit=RATE_MBIT) for i, (h, _) in enumerate(AGENTS)]
     # the service's own endpoint exists only on its host: an agent host cannot reach it
     with pytest.raises(RuntimeError):
-        net.run("a1", [sys.executable, "-c", "import socket; socket.create_connection("
-                       f"('{net.addr('svc')}', {SERVICE_PORT}), timeout=2)"])
+        net.run("a1", [sys.executable, "-c", ("import socket; socket.create_connection("
+                                              f"('{net.addr('svc')}', {SERVICE_PORT}), timeout=2)")])
     area = tmp_path / "area.geojson"
     script = update_script(gardiner_terrain.grid, 11)
     area.write_text(json.dumps(script[0]["area"]))
@@ -377,7 +384,7 @@ def test_tls_with_credentials_between_hosts_keeps_out_hosts_without_them(net, st
     cli = subprocess.run(["ip", "netns", "exec", net.ns("a2"), sys.executable, "-m", "hophy.cli",
                           "update", MAP, "rain", "--level", "light", "--connect", tls_ep,
                           "--map", MAP, "--config", denied["wrong password"], "--timeout", "5"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+                         cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
     outcomes = {why: pr.wait(lambda o: o.get("event") == "done", 120) for why, pr in probes.items()}
     done = stream.wait(lambda o: o.get("event") == "done", 180)
     assert not done["errors"], done["errors"]
@@ -487,7 +494,7 @@ def test_partitioned_agent_host_catches_up_and_the_rest_carries_on(catch_up, net
     assert head_at_heal >= max(frozen) + 60  # the service went on: a2 was that far behind
     # the service committed at its pace through the cut
     commits = [t for t, o in stream.lines if o.get("event") == "committed" and t_cut <= t <= t_heal]
-    assert len(commits) >= 0.8 * 5 * cut_s and max(b - a for a, b in zip(commits, commits[1:])) < 1.0
+    assert len(commits) >= 0.8 * 5 * cut_s and max(b - a for a, b in itertools.pairwise(commits)) < 1.0
     # a1 saw the updates made during the cut as fast as before it
     seq_cut = {s for s, ts in done["sent"].items() if t_cut <= ts <= t_heal}
     a1_during = [v for s, v in done["visible_each"]["a1"].items() if s in seq_cut]
@@ -550,7 +557,7 @@ def test_service_killed_and_restarted_on_the_same_and_a_second_address(store_pat
             log = [r["seq"] for r in s.sql("SELECT seq FROM changelog ORDER BY seq").to_pylist()]
         head = log[-1]
         # contiguous from the build's row 0: nothing committed went missing
-        assert log == list(range(0, head + 1)), log
+        assert log == list(range(head + 1)), log
         assert set(acked) <= set(log) and len(acked) == n
         for host, _ in AGENTS:
             st = done["latest"][host]

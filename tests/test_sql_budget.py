@@ -18,10 +18,10 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import read_json_line, stop_process
 
 from hophy_store.bus import BusClient, RemoteError
 from hophy_store.bus_config import BusConfig, free_tcp_endpoint
-from helpers import read_json_line, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 BUDGET_MB = 256
