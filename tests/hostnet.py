@@ -16,7 +16,8 @@ measured through it.
 
 Every process a test starts through :meth:`Hosts.spawn` is killed, by its pid, on close, and
 every namespace is deleted (which deletes its links), also after a failure.  Names carry the
-test process's pid and a random tag, so parallel runs do not collide.
+test process's pid and a random tag, so parallel runs do not collide, and a run that was
+killed outright is cleaned up by the next (:meth:`Hosts.remove_stale`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import argparse
 import asyncio
 import json
 import os
+import re
 import secrets
 import shutil
 import socket
@@ -71,6 +73,16 @@ def can_make_hosts() -> str | None:
     return None
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def nft_available() -> str | None:
     """None when ``nft`` is installed; else the reason (random loss needs it)."""
     return None if shutil.which("nft") else "nftables (`nft`) is not installed: apt-get install nftables"
@@ -85,7 +97,7 @@ class Hosts:
 
     def __init__(self, names: Sequence[str]) -> None:
         self.names = list(names)
-        self.tag = f"hx{os.getpid() % 100000}{secrets.token_hex(2)}"
+        self.tag = f"hx{os.getpid()}-{secrets.token_hex(2)}"
         self._switch = f"{self.tag}-sw"
         self._procs: list[subprocess.Popen] = []
         self._made: list[str] = []
@@ -113,7 +125,27 @@ class Hosts:
         """``host``'s address on the bridge (reachable only from the other hosts)."""
         return f"{_SUBNET}.{self.names.index(host) + 2}"
 
+    @staticmethod
+    def remove_stale() -> list[str]:
+        """Delete the namespaces of a harness whose process died without tearing down (a
+        SIGKILLed test run): their names carry its pid.  Returns the names removed."""
+        gone = []
+        for line in _ip("netns", "list", check=False).stdout.splitlines():
+            name = line.split()[0] if line.strip() else ""
+            m = re.match(r"^hx(\d+)-[0-9a-f]{4}-", name)
+            if not m or _alive(int(m.group(1))):
+                continue
+            for pid in _ip("netns", "pids", name, check=False).stdout.split():
+                try:
+                    os.kill(int(pid), 9)
+                except (ProcessLookupError, ValueError):
+                    pass
+            _ip("netns", "del", name, check=False)
+            gone.append(name)
+        return gone
+
     def _make(self) -> None:
+        self.remove_stale()
         _ip("netns", "add", self._switch)
         self._made.append(self._switch)
         _ip("-n", self._switch, "link", "add", "br0", "type", "bridge")
