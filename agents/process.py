@@ -56,6 +56,8 @@ __all__ = ["AgentProcess", "AgentClient", "StatusWatcher", "parse_query_request"
 logger = logging.getLogger(__name__)
 
 MAX_QUERY_REQUEST_BYTES = 64 * 1024
+#: Path queries waiting or running at once; more are refused at once ("busy"), never dropped.
+MAX_PENDING_QUERIES = 64
 _QUERY_KEYS = {"start", "goal", "crs", "method", "time_limit_s", "min_seq", "wait_s", "with_path"}
 _HISTORY_MAX = 100_000
 
@@ -133,7 +135,9 @@ class AgentProcess(Lifecycle):
     (``hophy prepare``) this process may read; by default (``find_tables``) the service's own
     store file when this machine can read it.  They are used when made for this build of the
     map (the landmark tables only while no relabel has been committed); without them queries
-    run on the octile bound and score tiles as they need them, still exact.  ``cost_model`` defaults to
+    run on the octile bound and score tiles as they need them, still exact.  Past
+    ``max_pending_queries`` queries waiting, more are refused at once with a ``BusyError``
+    reply.  ``cost_model`` defaults to
     :class:`agents.costmodel.MLPCostModel`.  ``drop_filter`` is the follower's test hook.
     Use as a context manager; :meth:`run_forever` serves until SIGINT/SIGTERM.
 
@@ -150,13 +154,15 @@ class AgentProcess(Lifecycle):
                  planner_config: PlannerConfig | None = None, status_interval_s: float = 1.0,
                  drop_filter: Callable[[int], bool] | None = None,
                  start_timeout_s: float = 30.0, request_timeout_s: float = 10.0,
-                 name: str | None = None) -> None:
+                 name: str | None = None,
+                 max_pending_queries: int = MAX_PENDING_QUERIES) -> None:
         self.bus_config = bus_config
         self.keys = Keys(map_name)
         self.agent_name = validate_name("agent", agent_name)
         #: the process's name on the bus (its query and status keys); default: the agent's
         self.name = validate_name("agent", name or agent_name)
         self.tables = None if tables is None else str(tables)
+        self.max_pending_queries = int(max_pending_queries)
         self.find_tables = bool(find_tables)
         self._model = cost_model
         self.planner_config = planner_config
@@ -214,7 +220,8 @@ class AgentProcess(Lifecycle):
                 self._session, self.keys.agent_query(self.name), FrameKind.AGENT_QUERY_REQUEST,
                 self._serve_query, executor=self._executor, closing=self._stop,
                 shutdown_error=InputError("the agent process is shutting down"),
-                max_request_bytes=MAX_QUERY_REQUEST_BYTES)
+                max_request_bytes=MAX_QUERY_REQUEST_BYTES,
+                max_pending=self.max_pending_queries)
             self._status_thread = threading.Thread(target=self._status_loop, daemon=True,
                                                    name=f"hophy-status-{self.name}")
             self._status_thread.start()

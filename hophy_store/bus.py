@@ -309,17 +309,19 @@ def declare_framed_queryable(
     shutdown_error: BaseException,
     closing: threading.Event | None = None,
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
+    max_pending: int | None = None,
 ) -> WorkerQueryable:
     """Serve framed requests on ``key``: each request frame (of ``request_kind``, at most
     ``max_request_bytes``) goes to ``answer`` on ``executor``, which returns the encoded reply
-    frame.  Malformed requests, failures and queries while shutting down get an
-    :func:`error_reply` (see :class:`~hophy_store.endpoint.WorkerQueryable`)."""
+    frame.  Malformed requests, failures, queries while shutting down and (with
+    ``max_pending``) queries that find that many waiting get an :func:`error_reply` (see
+    :class:`~hophy_store.endpoint.WorkerQueryable`)."""
 
     def on_request(raw: bytes) -> bytes:
         return answer(decode_frame(raw, expect=request_kind, max_payload_bytes=max_request_bytes))
 
     return WorkerQueryable(session, key, on_request, executor=executor, refuse=error_reply,
-                           shutdown_error=shutdown_error, closing=closing)
+                           shutdown_error=shutdown_error, closing=closing, max_pending=max_pending)
 
 
 # --------------------------------------------------------------------------------------------
@@ -590,10 +592,12 @@ class BusServer(Lifecycle):
                 self.add_queryable(key, kind, answer)
 
     def add_queryable(self, key: str, request_kind: FrameKind, answer: Callable[[Frame], bytes],
-                      *, executor: concurrent.futures.Executor | None = None) -> None:
+                      *, executor: concurrent.futures.Executor | None = None,
+                      max_pending: int | None = None) -> WorkerQueryable:
         """Serve ``key``: each request frame of ``request_kind`` goes to ``answer`` on the worker
         (or on ``executor``, for answers that must not hold up the store's work; they reach the
-        store through :meth:`call`).
+        store through :meth:`call`).  With ``max_pending``, a request that finds that many
+        waiting is refused at once with a ``BusyError`` reply.
 
         ``answer`` returns the encoded reply frame; if it raises, the requester gets an error
         reply.  Used for the store endpoints, available for others (an agent's query key).
@@ -606,11 +610,13 @@ class BusServer(Lifecycle):
                 raise BusError(_SHUTTING_DOWN)
             return answer(request)
 
-        self._queryables.append(declare_framed_queryable(
+        q = declare_framed_queryable(
             self._session, key, request_kind, answer_unless_closing,
             executor=executor if executor is not None else self._executor,
             shutdown_error=BusError(_SHUTTING_DOWN), closing=self._closing,
-            max_request_bytes=self._max_request_bytes))
+            max_request_bytes=self._max_request_bytes, max_pending=max_pending)
+        self._queryables.append(q)
+        return q
 
     def _answer_changelog(self, request: Frame) -> bytes:
         since = request.seq

@@ -5,7 +5,8 @@
 - :class:`Reply` / :func:`send_reply` — answer a query exactly once, then drop it.
 - :func:`run_until_stopped` — block a serving process until SIGINT/SIGTERM or a stop event.
 - :class:`WorkerQueryable` — a queryable whose queries are answered off the Zenoh thread on a
-  caller's executor, with a refusal for every failure and while shutting down.
+  caller's executor, with a refusal for every failure, while shutting down, and (optionally)
+  when too many are waiting (:class:`BusyError`).
 - :func:`decode_json_request` — a request payload's JSON, refused when too large or malformed.
 
 Nothing here knows the HOPHY framing: payloads are bytes (``hophy_store.bus`` adds frames).
@@ -22,10 +23,10 @@ from typing import Any, Callable, NamedTuple, TypeVar
 
 import zenoh
 
-from .errors import InputError
+from .errors import HophyError, InputError
 
-__all__ = ["Lifecycle", "Reply", "WorkerQueryable", "decode_json_request", "release",
-           "run_until_stopped", "send_reply"]
+__all__ = ["BusyError", "Lifecycle", "Reply", "WorkerQueryable", "decode_json_request",
+           "release", "run_until_stopped", "send_reply"]
 
 logger = logging.getLogger(__name__)
 
@@ -85,24 +86,35 @@ def send_reply(query: zenoh.Query, key: str, reply: Reply) -> None:
         query.drop()
 
 
+class BusyError(HophyError, RuntimeError):
+    """An endpoint refused a request because too many are already waiting (retry later)."""
+
+
 class WorkerQueryable:
     """A queryable on ``key`` whose queries run ``answer(payload) -> bytes`` on ``executor``.
 
     The Zenoh thread only hands each query over.  A query that arrives while ``closing`` is
     set, or after the executor shut down, gets ``refuse(shutdown_error)``; an ``answer`` that
-    raises is logged and gets ``refuse(exc)``.  Every query is answered exactly once.
+    raises is logged and gets ``refuse(exc)``; with ``max_pending`` set, a query that finds
+    that many still waiting or running gets ``refuse(BusyError(…))`` at once.  Every query is
+    answered exactly once: none is dropped.
     """
 
     def __init__(self, session: zenoh.Session, key: str, answer: Callable[[bytes], bytes], *,
                  executor: concurrent.futures.Executor,
                  refuse: Callable[[BaseException], Reply], shutdown_error: BaseException,
-                 closing: threading.Event | None = None) -> None:
+                 closing: threading.Event | None = None, max_pending: int | None = None) -> None:
         self.key = key
         self._answer = answer
         self._executor = executor
         self._refuse = refuse
         self._shutdown_error = shutdown_error
         self._closing = closing
+        self._max_pending = max_pending
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        #: queries refused because ``max_pending`` were waiting
+        self.refused_busy = 0
         self._queryable: zenoh.Queryable | None = session.declare_queryable(
             key, self._on_query, complete=True)
 
@@ -115,10 +127,26 @@ class WorkerQueryable:
         if self._closing is not None and self._closing.is_set():
             send_reply(query, self.key, self._refuse(self._shutdown_error))
             return
+        with self._pending_lock:
+            busy = self._max_pending is not None and self._pending >= self._max_pending
+            if busy:
+                self.refused_busy += 1
+            else:
+                self._pending += 1
+        if busy:
+            send_reply(query, self.key, self._refuse(BusyError(
+                f"{self.key} is busy: {self._max_pending} requests are already waiting; "
+                "retry in a moment")))
+            return
         try:
             self._executor.submit(self._serve, query)
         except RuntimeError:  # the executor shut down
+            self._done()
             send_reply(query, self.key, self._refuse(self._shutdown_error))
+
+    def _done(self) -> None:
+        with self._pending_lock:
+            self._pending -= 1
 
     def _serve(self, query: zenoh.Query) -> None:
         try:
@@ -127,6 +155,8 @@ class WorkerQueryable:
         except Exception as exc:  # noqa: BLE001 - every failure becomes a refusal
             logger.warning("request on %s refused: %s: %s", self.key, type(exc).__name__, exc)
             reply = self._refuse(exc)
+        finally:
+            self._done()
         send_reply(query, self.key, reply)
 
 

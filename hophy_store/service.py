@@ -45,7 +45,8 @@ from .updates import Block, Clear, Operator, Rain, Relabel, SetAgentFeasibility,
 
 __all__ = ["StoreService", "apply_request", "parse_update_request", "parse_sql_request", "info_key",
            "find_services", "resolve_map",
-           "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES", "MAX_SQL_REPLY_BYTES"]
+           "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES", "MAX_SQL_REPLY_BYTES",
+           "MAX_SQL_PENDING"]
 
 logger = logging.getLogger(__name__)
 
@@ -55,6 +56,8 @@ MAX_UPDATE_REQUEST_BYTES = 1024 * 1024
 MAX_SQL_REQUEST_BYTES = 64 * 1024
 #: Ceiling on the result of one SQL request (Arrow bytes, checked before it is encoded).
 MAX_SQL_REPLY_BYTES = 64 * 1024 * 1024
+#: SQL requests waiting or running at once; more are refused at once with a BusyError reply.
+MAX_SQL_PENDING = 32
 #: Most change sets one changelog reply carries; older followers load a snapshot instead.
 MAX_CHANGELOG_ENTRIES = 2000
 
@@ -243,7 +246,8 @@ class StoreService(Lifecycle):
     (:class:`~hophy_store.sqlworker.SqlWorker`), on a copy of the store at the current seq,
     off the worker thread, so updates go on meanwhile.  ``max_update_bytes`` caps update
     requests; ``max_changelog_entries`` is the longest changelog reply (a follower further
-    behind loads a snapshot).
+    behind loads a snapshot); past ``sql_max_pending`` SQL requests waiting, more are refused
+    at once ("busy", a ``BusyError`` reply), never dropped.
     Raises :class:`StoreError` when another process serves or writes the file.
     """
 
@@ -252,13 +256,15 @@ class StoreService(Lifecycle):
                  sql_timeout_s: float = 10.0, sql_memory_mb: int = DEFAULT_SQL_MEMORY_MB,
                  max_update_bytes: int = MAX_UPDATE_REQUEST_BYTES,
                  heartbeat_s: float = 1.0,
-                 max_changelog_entries: int = MAX_CHANGELOG_ENTRIES) -> None:
+                 max_changelog_entries: int = MAX_CHANGELOG_ENTRIES,
+                 sql_max_pending: int = MAX_SQL_PENDING) -> None:
         self.store_path = Path(store_path)
         self.bus_config = bus_config
         self._map_name = None if map_name is None else validate_name("map", map_name)
         self.sql_max_rows = int(sql_max_rows)
         self.sql_timeout_s = float(sql_timeout_s)
         self.sql_memory_mb = int(sql_memory_mb)
+        self.sql_max_pending = int(sql_max_pending)
         self._sql_worker = SqlWorker(self.sql_memory_mb)  # checks the budget
         self._sql_executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._replica_dir: str | None = None
@@ -313,7 +319,8 @@ class StoreService(Lifecycle):
             self._sql_executor = concurrent.futures.ThreadPoolExecutor(
                 max_workers=1, thread_name_prefix=f"hophy-sql-{self._map_name}")
             self.server.add_queryable(Keys(self._map_name).sql, FrameKind.SQL_REQUEST,
-                                      self._answer_sql, executor=self._sql_executor)
+                                      self._answer_sql, executor=self._sql_executor,
+                                      max_pending=self.sql_max_pending)
         except BaseException:
             self.close()
             raise

@@ -144,3 +144,47 @@ def test_sql_bombs_stay_within_the_memory_budget_while_updates_continue(store_pa
                                      "updates_during_bombs": len(during),
                                      "update_max_s_during_bombs": round(max(during), 3),
                                      "refused": refused}))
+
+
+def test_sql_past_the_pending_limit_is_refused_as_busy_never_dropped(store_path):
+    """With room for 2 SQL requests, 8 clients each sending a slow SELECT at once: every
+    request is answered or refused at once with a "busy" error naming the key, none is lost,
+    and the service answers normally afterwards."""
+    from hophy_store.service import StoreService
+
+    ep = free_tcp_endpoint()
+    slow = json.dumps({"sql": "SELECT count(*) AS n FROM range(400000000)"}).encode()
+    results: list[str] = []
+    lock = threading.Lock()
+    with StoreService(store_path, BusConfig(mode="router", listen=(ep,)),
+                      sql_max_pending=2) as svc:
+        cfg = BusConfig(mode="client", connect=(ep,))
+        with BusClient(cfg, "gardiner", timeout_s=30) as c:  # start the worker first
+            c.sql(json.dumps({"sql": "SELECT 1 AS one"}).encode())
+        start = threading.Barrier(8)
+
+        def one() -> None:
+            with BusClient(cfg, "gardiner", timeout_s=60) as c:
+                start.wait()
+                try:
+                    out = json.loads(c.sql(slow))
+                    got = f"rows {out['rows']}"
+                except RemoteError as exc:
+                    got = str(exc)
+            with lock:
+                results.append(got)
+
+        threads = [threading.Thread(target=one) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        with BusClient(cfg, "gardiner", timeout_s=30) as c:
+            after = json.loads(c.sql(json.dumps({"sql": "SELECT 2 AS two"}).encode()))
+        assert svc.seq == 0
+    assert len(results) == 8
+    answered = [r for r in results if r.startswith("rows")]
+    busy = [r for r in results if "BusyError" in r and "hophy/gardiner/sql is busy" in r]
+    assert answered and busy and len(answered) + len(busy) == 8, results
+    assert all(r == "rows [[400000000]]" for r in answered)
+    assert after["rows"] == [[2]]
