@@ -102,11 +102,13 @@ class BusConfig:
 
     @classmethod
     def from_env(cls, *, mode: Mode = "client", listen: Sequence[str] = (),
-                 connect: Sequence[str] = (), config_file: str | None = None) -> "BusConfig":
+                 connect: Sequence[str] = (), config_file: str | None = None,
+                 connect_timeout_s: float = 2.0) -> "BusConfig":
         """A config for a command-line process: ``config_file`` if given, else the Zenoh JSON5
         file named by ``$HOPHY_ZENOH_CONFIG`` (authentication, TLS), if set."""
         return cls(mode=mode, listen=tuple(listen), connect=tuple(connect),
-                   config_file=config_file or os.environ.get(CONFIG_ENV) or None)
+                   config_file=config_file or os.environ.get(CONFIG_ENV) or None,
+                   connect_timeout_s=connect_timeout_s)
 
     def describe(self) -> str:
         """Short human text naming the endpoints, for error messages."""

@@ -525,7 +525,9 @@ def apply_request(store: str | os.PathLike, request: dict[str, Any], *,
     ``map``.  The request is validated here either way, so bad input never reaches the bus."""
     op = parse_update_request(request)
     if connect:
-        cfg = BusConfig.from_env(connect=connect, config_file=config_file)
+        # a lossy link can take seconds to connect: opening shares the command's timeout
+        cfg = BusConfig.from_env(connect=connect, config_file=config_file,
+                                 connect_timeout_s=max(2.0, timeout_s / 2))
         name = map_name or resolve_map(cfg, str(store), timeout_s=timeout_s)
         with BusClient(cfg, name, timeout_s=timeout_s) as client:
             out = json.loads(client.update(json.dumps(request).encode()))

@@ -30,12 +30,12 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def bus_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "client",
-               config_file: str | None = None) -> Any:
+               config_file: str | None = None, connect_timeout_s: float = 2.0) -> Any:
     """A ``BusConfig`` for a command (config file: the option, else ``$HOPHY_ZENOH_CONFIG``)."""
     from hophy_store.bus_config import BusConfig
 
     return BusConfig.from_env(mode=mode, listen=listen, connect=connect,  # type: ignore[arg-type]
-                              config_file=config_file)
+                              config_file=config_file, connect_timeout_s=connect_timeout_s)
 
 
 def _logging() -> None:
@@ -150,7 +150,8 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     from agents.process import AgentProcess
 
     _logging()
-    cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file)
+    cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file,
+                     connect_timeout_s=max(2.0, min(10.0, start_timeout_s / 3)))
     from planner.planner import PlannerConfig
 
     if no_tables and tables:
@@ -391,7 +392,7 @@ def query_remote(connect: Sequence[str], store: str, pairs: Sequence[tuple[Any, 
     returns ``Path.to_dict()`` results with the agent's ``seq`` added."""
     from agents.process import AgentClient
 
-    cfg = bus_config(connect=connect)
+    cfg = bus_config(connect=connect, connect_timeout_s=5.0)
     name = _map_for(cfg, store, None, min(timeout_s, 10.0))
     out = []
     with AgentClient(cfg, name, timeout_s=timeout_s) as client:
@@ -406,7 +407,7 @@ def sql_remote(connect: Sequence[str], store: str, query: str, *, max_rows: int,
     """Run one read-only SELECT through the service; ``{"columns", "rows"}``."""
     from hophy_store.bus import BusClient
 
-    cfg = bus_config(connect=connect)
+    cfg = bus_config(connect=connect, connect_timeout_s=5.0)
     name = _map_for(cfg, store, None, 10.0)
     body = json.dumps({"sql": query, "max_rows": max_rows, "timeout_s": timeout_s}).encode()
     with BusClient(cfg, name, timeout_s=timeout_s + 10.0) as client:
