@@ -199,6 +199,24 @@ def parse_sql_request(data: bytes, *, max_bytes: int = MAX_SQL_REQUEST_BYTES,
     return obj["sql"], min(rows, max_rows), min(float(secs), timeout_s)
 
 
+# -- SQL store copies ----------------------------------------------------------------------------
+
+def _remove_stale_replicas() -> None:
+    """Delete the SQL store copies of services that died without closing (SIGKILL): their
+    folders in the temp directory carry the pid."""
+    root = Path(tempfile.gettempdir())
+    for d in root.glob("hophy-sql-*-*"):
+        pid = d.name.split("-")[2]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except PermissionError:
+            pass
+
+
 # -- the lock file -------------------------------------------------------------------------------
 
 class _ServeLock:
@@ -436,7 +454,8 @@ class StoreService(Lifecycle):
         if self._replica is not None and self._replica[0] == seq:
             return self._replica[1]
         if self._replica_dir is None:
-            self._replica_dir = tempfile.mkdtemp(prefix="hophy-sql-")
+            _remove_stale_replicas()
+            self._replica_dir = tempfile.mkdtemp(prefix=f"hophy-sql-{os.getpid()}-")
         self.store.con.execute("CHECKPOINT")
         path = os.path.join(self._replica_dir, f"seq-{seq}.duckdb")
         shutil.copyfile(self.store_path, path)
