@@ -30,7 +30,7 @@ import math
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path as FilePath
 from typing import Any, Callable
 
@@ -56,6 +56,8 @@ __all__ = ["AgentProcess", "AgentClient", "StatusWatcher", "parse_query_request"
 logger = logging.getLogger(__name__)
 
 MAX_QUERY_REQUEST_BYTES = 64 * 1024
+#: Path queries waiting or running at once; more are refused at once ("busy"), never dropped.
+MAX_PENDING_QUERIES = 64
 _QUERY_KEYS = {"start", "goal", "crs", "method", "time_limit_s", "min_seq", "wait_s", "with_path"}
 _HISTORY_MAX = 100_000
 
@@ -133,7 +135,9 @@ class AgentProcess(Lifecycle):
     (``hophy prepare``) this process may read; by default (``find_tables``) the service's own
     store file when this machine can read it.  They are used when made for this build of the
     map (the landmark tables only while no relabel has been committed); without them queries
-    run on the octile bound and score tiles as they need them, still exact.  ``cost_model`` defaults to
+    run on the octile bound and score tiles as they need them, still exact.  Past
+    ``max_pending_queries`` queries waiting, more are refused at once with a ``BusyError``
+    reply.  ``cost_model`` defaults to
     :class:`agents.costmodel.MLPCostModel`.  ``drop_filter`` is the follower's test hook.
     Use as a context manager; :meth:`run_forever` serves until SIGINT/SIGTERM.
 
@@ -150,13 +154,15 @@ class AgentProcess(Lifecycle):
                  planner_config: PlannerConfig | None = None, status_interval_s: float = 1.0,
                  drop_filter: Callable[[int], bool] | None = None,
                  start_timeout_s: float = 30.0, request_timeout_s: float = 10.0,
-                 name: str | None = None) -> None:
+                 name: str | None = None,
+                 max_pending_queries: int = MAX_PENDING_QUERIES) -> None:
         self.bus_config = bus_config
         self.keys = Keys(map_name)
         self.agent_name = validate_name("agent", agent_name)
         #: the process's name on the bus (its query and status keys); default: the agent's
         self.name = validate_name("agent", name or agent_name)
         self.tables = None if tables is None else str(tables)
+        self.max_pending_queries = int(max_pending_queries)
         self.find_tables = bool(find_tables)
         self._model = cost_model
         self.planner_config = planner_config
@@ -170,13 +176,21 @@ class AgentProcess(Lifecycle):
         self.planner: Planner | None = None
         self._methods: MethodRunner | None = None  # answers queries; made for self.planner
         self.queries = 0
+        #: change sets applied and snapshots loaded by this planner; ``in_order`` stays True
+        #: while every apply was the seq right after the last apply or snapshot
+        self.applies = 0
+        self.resets = 0
+        self.in_order = True
         self.last_update_ms = 0.0
         self.reset_seq: int | None = None  # seq of the last snapshot loaded
         self._cond = threading.Condition()
         self._status_lock = threading.Lock()
         self._stop = threading.Event()
         self._landmarks: tuple[tuple, Landmarks | None] | None = None
-        self._follower = BusFollower(bus_config, map_name, self._apply, self._reset,
+        # the follower has a session of its own; only the endpoint session listens (two
+        # sessions cannot bind one endpoint)
+        self._follower = BusFollower(replace(bus_config, listen=()), map_name, self._apply,
+                                     self._reset,
                                      drop_filter=drop_filter, start_timeout_s=start_timeout_s,
                                      request_timeout_s=request_timeout_s)
         self._session: zenoh.Session | None = None
@@ -206,7 +220,8 @@ class AgentProcess(Lifecycle):
                 self._session, self.keys.agent_query(self.name), FrameKind.AGENT_QUERY_REQUEST,
                 self._serve_query, executor=self._executor, closing=self._stop,
                 shutdown_error=InputError("the agent process is shutting down"),
-                max_request_bytes=MAX_QUERY_REQUEST_BYTES)
+                max_request_bytes=MAX_QUERY_REQUEST_BYTES,
+                max_pending=self.max_pending_queries)
             self._status_thread = threading.Thread(target=self._status_loop, daemon=True,
                                                    name=f"hophy-status-{self.name}")
             self._status_thread.start()
@@ -258,12 +273,20 @@ class AgentProcess(Lifecycle):
         return None if p is None else p.seq
 
     def stats(self) -> dict[str, Any]:
-        """Status fields: seq, queries answered, last update ms, follower counters."""
+        """Status fields: seq, the newest seq heard of (``head_seq``; more than ``seq`` while
+        catching up), seconds since the service was last heard (``silent_s``: growing when
+        cut off), queries answered, last update ms, follower counters, and the wall-clock
+        ``time`` the status was made."""
         fs = self._follower.stats()
+        silent = self._follower.silent_s
         return {"agent": self.name, "vehicle": self.agent_name, "map": self.keys.map_name,
                 "seq": self.seq, "reset_seq": self.reset_seq,
+                "head_seq": max(self._follower.head_seq, self.seq or 0),
+                "silent_s": None if silent is None else round(silent, 3),
+                "time": time.time(),
                 "queries": self.queries, "last_update_ms": round(self.last_update_ms, 3),
-                "applied": fs.applied, "snapshots": fs.snapshots, "gaps": fs.gaps,
+                "applied": self.applies, "snapshots": self.resets, "in_order": self.in_order,
+                "gaps": fs.gaps,
                 "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,
                 "dropped": fs.dropped, "landmarks": bool(self.planner and self.planner.landmarks),
                 "landmark_contexts": self.planner.landmark_contexts if self.planner else 0,
@@ -311,6 +334,7 @@ class AgentProcess(Lifecycle):
             replaced, self.planner = self.planner, planner
             self._methods = None  # its baselines go with the replaced planner
             self.reset_seq = seq
+            self.resets += 1
             self._record("reset", seq)
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
             self._cond.notify_all()
@@ -330,7 +354,10 @@ class AgentProcess(Lifecycle):
             raise InputError(f"change set says seq {cs.seq} but arrived as {seq}")
         with self._cond:
             assert self.planner is not None
+            if seq != self.planner.seq + 1:
+                self.in_order = False
             self.planner.apply(cs, restore_tiles=False)
+            self.applies += 1
             self._record("apply", seq)
             self.last_update_ms = 1000.0 * (time.perf_counter() - t0)
             self._cond.notify_all()
@@ -496,6 +523,8 @@ class StatusWatcher(Lifecycle):
         self.latest: dict[str, dict[str, Any]] = {}
         #: (monotonic time received, agent, seq) of every status seen
         self.events: list[tuple[float, str, int]] = []
+        #: every status seen, in arrival order (the most recent 100,000)
+        self.history: list[dict[str, Any]] = []
         self._cond = threading.Condition()
         self._session: zenoh.Session | None = None
         self._sub: zenoh.Subscriber | None = None
@@ -523,6 +552,9 @@ class StatusWatcher(Lifecycle):
         with self._cond:
             self.latest[str(st.get("agent"))] = st
             self.events.append((t, str(st.get("agent")), int(st.get("seq") or 0)))
+            self.history.append(st)
+            if len(self.history) > _HISTORY_MAX:
+                del self.history[: len(self.history) - _HISTORY_MAX]
             self._cond.notify_all()
 
     def wait_for(self, agents: list[str], seq: int, timeout_s: float) -> dict[str, float]:

@@ -309,17 +309,19 @@ def declare_framed_queryable(
     shutdown_error: BaseException,
     closing: threading.Event | None = None,
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
+    max_pending: int | None = None,
 ) -> WorkerQueryable:
     """Serve framed requests on ``key``: each request frame (of ``request_kind``, at most
     ``max_request_bytes``) goes to ``answer`` on ``executor``, which returns the encoded reply
-    frame.  Malformed requests, failures and queries while shutting down get an
-    :func:`error_reply` (see :class:`~hophy_store.endpoint.WorkerQueryable`)."""
+    frame.  Malformed requests, failures, queries while shutting down and (with
+    ``max_pending``) queries that find that many waiting get an :func:`error_reply` (see
+    :class:`~hophy_store.endpoint.WorkerQueryable`)."""
 
     def on_request(raw: bytes) -> bytes:
         return answer(decode_frame(raw, expect=request_kind, max_payload_bytes=max_request_bytes))
 
     return WorkerQueryable(session, key, on_request, executor=executor, refuse=error_reply,
-                           shutdown_error=shutdown_error, closing=closing)
+                           shutdown_error=shutdown_error, closing=closing, max_pending=max_pending)
 
 
 # --------------------------------------------------------------------------------------------
@@ -589,8 +591,13 @@ class BusServer(Lifecycle):
             if self._handlers[name] is not None:
                 self.add_queryable(key, kind, answer)
 
-    def add_queryable(self, key: str, request_kind: FrameKind, answer: Callable[[Frame], bytes]) -> None:
-        """Serve ``key``: each request frame of ``request_kind`` goes to ``answer`` on the worker.
+    def add_queryable(self, key: str, request_kind: FrameKind, answer: Callable[[Frame], bytes],
+                      *, executor: concurrent.futures.Executor | None = None,
+                      max_pending: int | None = None) -> WorkerQueryable:
+        """Serve ``key``: each request frame of ``request_kind`` goes to ``answer`` on the worker
+        (or on ``executor``, for answers that must not hold up the store's work; they reach the
+        store through :meth:`call`).  With ``max_pending``, a request that finds that many
+        waiting is refused at once with a ``BusyError`` reply.
 
         ``answer`` returns the encoded reply frame; if it raises, the requester gets an error
         reply.  Used for the store endpoints, available for others (an agent's query key).
@@ -603,10 +610,13 @@ class BusServer(Lifecycle):
                 raise BusError(_SHUTTING_DOWN)
             return answer(request)
 
-        self._queryables.append(declare_framed_queryable(
-            self._session, key, request_kind, answer_unless_closing, executor=self._executor,
+        q = declare_framed_queryable(
+            self._session, key, request_kind, answer_unless_closing,
+            executor=executor if executor is not None else self._executor,
             shutdown_error=BusError(_SHUTTING_DOWN), closing=self._closing,
-            max_request_bytes=self._max_request_bytes))
+            max_request_bytes=self._max_request_bytes, max_pending=max_pending)
+        self._queryables.append(q)
+        return q
 
     def _answer_changelog(self, request: Frame) -> bytes:
         since = request.seq
@@ -756,6 +766,8 @@ class _FollowState:
     applied_seq: int | None = None
     head_seen: int = 0
     pending: dict[int, bytes] = field(default_factory=dict)
+    # time.monotonic() of the last well-formed frame from the service (change or heartbeat)
+    heard_at: float | None = None
     # After a resync that left the gap open, wait until then before the next attempt.
     backoff_until_s: float = 0.0
 
@@ -857,6 +869,21 @@ class BusFollower(Lifecycle):
         """The exception that stopped the follower, if any."""
         return self._error
 
+    @property
+    def head_seq(self) -> int:
+        """The newest seq heard of (a change set or a heartbeat), applied or not."""
+        with self._cond:
+            return max(self._state.head_seen, self._state.applied_seq or 0)
+
+    @property
+    def silent_s(self) -> float | None:
+        """Seconds since the last change set or heartbeat arrived (``None``: none yet).  With
+        the service's heartbeat on, more than a few heartbeat intervals means this follower is
+        cut off and may be behind."""
+        with self._cond:
+            heard = self._state.heard_at
+        return None if heard is None else time.monotonic() - heard
+
     def stats(self) -> FollowerStats:
         """A copy of the counters."""
         with self._cond:
@@ -930,6 +957,8 @@ class BusFollower(Lifecycle):
             logger.warning("ignored a malformed message on %s: %s", self.keys.changes, exc)
             self._count("malformed")
             return
+        with self._cond:
+            self._state.heard_at = time.monotonic()
         if frame.kind == FrameKind.HEARTBEAT:
             self._count("heartbeats")
             self._note_head(frame.seq)

@@ -19,11 +19,14 @@ a second service on the same file fail at once with a clear message.
 
 from __future__ import annotations
 
+import concurrent.futures
 import fcntl
 import json
 import logging
 import math
 import os
+import shutil
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -35,13 +38,16 @@ from .changes import ChangeSet
 from .endpoint import Lifecycle, decode_json_request, run_until_stopped
 from .errors import InputError, StoreError
 from .snapshot import from_store
+from .sqlworker import DEFAULT_SQL_MEMORY_MB, SqlWorker, json_value
+from .sqlworker import sql_reply as encode_sql_reply
 from .store import Store, open_store
 from .updates import Block, Clear, Operator, Rain, Relabel, SetAgentFeasibility, Updater
 
 __all__ = ["StoreService", "apply_request", "parse_update_request", "parse_sql_request", "info_key",
            "sql_reply", "json_value",
            "find_services", "resolve_map",
-           "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES", "MAX_SQL_REPLY_BYTES"]
+           "MAX_UPDATE_REQUEST_BYTES", "MAX_SQL_REQUEST_BYTES", "MAX_SQL_REPLY_BYTES",
+           "MAX_SQL_PENDING"]
 
 logger = logging.getLogger(__name__)
 
@@ -51,6 +57,8 @@ MAX_UPDATE_REQUEST_BYTES = 1024 * 1024
 MAX_SQL_REQUEST_BYTES = 64 * 1024
 #: Ceiling on the result of one SQL request (Arrow bytes, checked before it is encoded).
 MAX_SQL_REPLY_BYTES = 64 * 1024 * 1024
+#: SQL requests waiting or running at once; more are refused at once with a BusyError reply.
+MAX_SQL_PENDING = 32
 #: Most change sets one changelog reply carries; older followers load a snapshot instead.
 MAX_CHANGELOG_ENTRIES = 2000
 
@@ -192,32 +200,33 @@ def parse_sql_request(data: bytes, *, max_bytes: int = MAX_SQL_REQUEST_BYTES,
     return obj["sql"], min(rows, max_rows), min(float(secs), timeout_s)
 
 
-def json_value(v: Any) -> Any:
-    """``v`` made JSON-safe the way service replies carry it: bytes as hex, NaN as null,
-    infinities as ``"inf"`` / ``"-inf"``, other objects as ``str``."""
-    if isinstance(v, (bytes, bytearray)):
-        return v.hex()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    if isinstance(v, (str, int, float, bool)) or v is None:
-        return v
-    if isinstance(v, (list, tuple)):
-        return [json_value(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): json_value(x) for k, x in v.items()}
-    return str(v)
+# -- SQL store copies ----------------------------------------------------------------------------
+
+def _remove_stale_replicas() -> None:
+    """Delete the SQL store copies of services that died without closing (SIGKILL): their
+    folders in the temp directory carry the pid."""
+    root = Path(tempfile.gettempdir())
+    for d in root.glob("hophy-sql-*-*"):
+        pid = d.name.split("-")[2]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except PermissionError:
+            pass
 
 
 def sql_reply(store: Store, request: bytes, *, max_rows: int = 10_000,
               timeout_s: float = 10.0) -> bytes:
-    """Answer one SQL request (:func:`parse_sql_request`) on an open store: the JSON reply
-    ``{"columns": [...], "rows": [[...], ...]}`` the service sends, under the same refusals
-    and row, time and byte limits (:data:`MAX_SQL_REPLY_BYTES`)."""
+    """Answer one SQL request (:func:`parse_sql_request`) on an open store, in this process:
+    the JSON reply ``{"columns": [...], "rows": [[...], ...]}`` the service sends, under the
+    same refusals and row, time and byte limits (:data:`MAX_SQL_REPLY_BYTES`; the service
+    itself runs requests in its SQL worker process, under a memory budget)."""
     query, rows, secs = parse_sql_request(request, max_rows=max_rows, timeout_s=timeout_s)
     tab = store.sql(query, max_rows=rows, timeout_s=secs, max_bytes=MAX_SQL_REPLY_BYTES)
-    out = {"columns": tab.column_names,
-           "rows": [json_value(list(r.values())) for r in tab.to_pylist()]}
-    return json.dumps(out).encode()
+    return encode_sql_reply(tab, MAX_SQL_REPLY_BYTES)
 
 
 # -- the lock file -------------------------------------------------------------------------------
@@ -262,21 +271,41 @@ class StoreService(Lifecycle):
     """Serve one store file over the bus (see the module docstring).  Use as a context manager.
 
     ``map_name`` overrides the key prefix (default: the store's map name).  ``sql_max_rows``
-    and ``sql_timeout_s`` cap every SQL request; ``max_update_bytes`` caps update requests.
+    and ``sql_timeout_s`` cap every SQL request; ``sql_memory_mb`` is the memory one SQL
+    request may take: SQL runs in a child process capped at that much address space
+    (:class:`~hophy_store.sqlworker.SqlWorker`), on a copy of the store at the current seq,
+    off the worker thread, so updates go on meanwhile.  ``max_update_bytes`` caps update
+    requests; ``max_changelog_entries`` is the longest changelog reply (a follower further
+    behind loads a snapshot); past ``sql_max_pending`` SQL requests waiting, more are refused
+    at once ("busy", a ``BusyError`` reply), never dropped.
     Raises :class:`StoreError` when another process serves or writes the file.
     """
 
     def __init__(self, store_path: str | os.PathLike, bus_config: BusConfig, *,
                  map_name: str | None = None, sql_max_rows: int = 10_000,
-                 sql_timeout_s: float = 10.0, max_update_bytes: int = MAX_UPDATE_REQUEST_BYTES,
-                 heartbeat_s: float = 1.0) -> None:
+                 sql_timeout_s: float = 10.0, sql_memory_mb: int = DEFAULT_SQL_MEMORY_MB,
+                 max_update_bytes: int = MAX_UPDATE_REQUEST_BYTES,
+                 heartbeat_s: float = 1.0,
+                 max_changelog_entries: int = MAX_CHANGELOG_ENTRIES,
+                 sql_max_pending: int = MAX_SQL_PENDING) -> None:
         self.store_path = Path(store_path)
         self.bus_config = bus_config
         self._map_name = None if map_name is None else validate_name("map", map_name)
         self.sql_max_rows = int(sql_max_rows)
         self.sql_timeout_s = float(sql_timeout_s)
+        self.sql_memory_mb = int(sql_memory_mb)
+        self.sql_max_pending = int(sql_max_pending)
+        self._sql_worker = SqlWorker(self.sql_memory_mb)  # checks the budget
+        self._sql_executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._replica_dir: str | None = None
+        self._replica: tuple[int, str] | None = None
         self.max_update_bytes = int(max_update_bytes)
         self.heartbeat_s = float(heartbeat_s)
+        if isinstance(max_changelog_entries, bool) or not isinstance(max_changelog_entries, int) \
+                or max_changelog_entries < 1:
+            raise InputError(f"max_changelog_entries must be a positive integer, got "
+                             f"{max_changelog_entries!r}")
+        self.max_changelog_entries = max_changelog_entries
         self.store: Store | None = None
         self.updater: Updater | None = None
         self.server: BusServer | None = None
@@ -312,11 +341,16 @@ class StoreService(Lifecycle):
             self.server = BusServer(
                 self.bus_config, self._map_name, head_seq=self.store.seq(),
                 changelog=self._changelog, snapshot=self._snapshot_bytes,
-                update=self._update, sql=self._sql, heartbeat_s=self.heartbeat_s,
+                update=self._update, heartbeat_s=self.heartbeat_s,
                 max_request_bytes=max(self.max_update_bytes, MAX_SQL_REQUEST_BYTES) + 1024)
             self.server.open()
             self.server.add_queryable(info_key(self._map_name), FrameKind.SQL_REQUEST,
                                       self._answer_info)
+            self._sql_executor = concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix=f"hophy-sql-{self._map_name}")
+            self.server.add_queryable(Keys(self._map_name).sql, FrameKind.SQL_REQUEST,
+                                      self._answer_sql, executor=self._sql_executor,
+                                      max_pending=self.sql_max_pending)
         except BaseException:
             self.close()
             raise
@@ -336,6 +370,13 @@ class StoreService(Lifecycle):
         if self.server is not None:
             self.server.close()
             self.server = None
+        if self._sql_executor is not None:
+            self._sql_executor.shutdown(wait=True)
+            self._sql_executor = None
+        self._sql_worker.close()
+        if self._replica_dir is not None:
+            shutil.rmtree(self._replica_dir, ignore_errors=True)
+            self._replica_dir, self._replica = None, None
         if self.store is not None:
             self.store.close()
             self.store = None
@@ -397,9 +438,9 @@ class StoreService(Lifecycle):
     def _changelog(self, since: int) -> list[tuple[int, bytes]]:
         assert self.updater is not None and self.store is not None
         head = self.store.seq()
-        if head - since > MAX_CHANGELOG_ENTRIES:
+        if head - since > self.max_changelog_entries:
             raise InputError(f"changelog since {since} holds {head - since} change sets, over "
-                             f"{MAX_CHANGELOG_ENTRIES}; load a snapshot instead")
+                             f"{self.max_changelog_entries}; load a snapshot instead")
         return [(cs.seq, cs.to_bytes()) for cs in self.updater.changes_since(since)]
 
     def _update(self, request: bytes) -> bytes:
@@ -407,10 +448,36 @@ class StoreService(Lifecycle):
         cs = self._apply_and_publish(op)
         return json.dumps(json_value(cs.summary())).encode()
 
-    def _sql(self, request: bytes) -> bytes:
+    def _answer_sql(self, request: Frame) -> bytes:
+        """An SQL request (SQL thread): the store copy at the current seq (made on the worker
+        thread, between updates), the query in the SQL worker process, its JSON reply."""
+        query, rows, secs = parse_sql_request(request.payload, max_rows=self.sql_max_rows,
+                                              timeout_s=self.sql_timeout_s)
+        path = self._server().call(self._replica_path)
+        body = self._sql_worker.run(str(path), query, max_rows=rows, timeout_s=secs,
+                                    max_bytes=MAX_SQL_REPLY_BYTES)
+        return encode_frame(FrameKind.SQL_REPLY, request.seq, body)
+
+    def _replica_path(self) -> str:
+        """A read-only copy of the store at the current seq for the SQL worker (worker
+        thread): after a CHECKPOINT the file holds every commit, so a byte copy is whole."""
         assert self.store is not None
-        return sql_reply(self.store, request, max_rows=self.sql_max_rows,
-                         timeout_s=self.sql_timeout_s)
+        seq = self.store.seq()
+        if self._replica is not None and self._replica[0] == seq:
+            return self._replica[1]
+        if self._replica_dir is None:
+            _remove_stale_replicas()
+            self._replica_dir = tempfile.mkdtemp(prefix=f"hophy-sql-{os.getpid()}-")
+        self.store.con.execute("CHECKPOINT")
+        path = os.path.join(self._replica_dir, f"seq-{seq}.duckdb")
+        shutil.copyfile(self.store_path, path)
+        old, self._replica = self._replica, (seq, path)
+        if old is not None and old[1] != path:
+            try:
+                os.unlink(old[1])  # the worker may still hold it open: that is fine on POSIX
+            except OSError:
+                pass
+        return path
 
     def info(self) -> dict[str, Any]:
         """What this service serves (map, store, seq, build time, relabels so far)."""
@@ -489,7 +556,9 @@ def apply_request(store: str | os.PathLike, request: dict[str, Any], *,
     ``map``.  The request is validated here either way, so bad input never reaches the bus."""
     op = parse_update_request(request)
     if connect:
-        cfg = BusConfig.from_env(connect=connect, config_file=config_file)
+        # a lossy link can take seconds to connect: opening shares the command's timeout
+        cfg = BusConfig.from_env(connect=connect, config_file=config_file,
+                                 connect_timeout_s=max(2.0, timeout_s / 2))
         name = map_name or resolve_map(cfg, str(store), timeout_s=timeout_s)
         with BusClient(cfg, name, timeout_s=timeout_s) as client:
             out = json.loads(client.update(json.dumps(request).encode()))

@@ -24,7 +24,8 @@ def _attach() -> None:
 
     for cmd in (store.build, store.prepare, store.info, store.migrate, store.sql, store.maps_cmd,
                 query.query, query.costs, model.train_cost, demo.demo, render.render,
-                bus.serve, bus.agent, bus.update, mission.mission, bench.bench, web.web):
+                bus.serve, bus.agent, bus.router, bus.update, mission.mission, bench.bench,
+                web.web):
         main.add_command(cmd)
 
 

@@ -1,4 +1,4 @@
-"""``hophy serve``, ``hophy agent``, ``hophy update`` and the ``--connect`` paths of query/sql.
+"""``hophy serve``, ``hophy agent``, ``hophy router``, ``hophy update`` and the ``--connect`` paths of query/sql.
 
 Thin wrappers: :class:`hophy_store.service.StoreService`, :class:`agents.process.AgentProcess`,
 :func:`hophy_store.service.apply_request` (the one schema for updates, whether applied to the
@@ -24,18 +24,18 @@ from hophy_store.errors import InputError
 
 from .common import emit
 
-__all__ = ["serve", "agent", "update", "query_remote", "sql_remote", "bus_config"]
+__all__ = ["serve", "agent", "router", "update", "query_remote", "sql_remote", "bus_config"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def bus_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "client",
-               config_file: str | None = None) -> Any:
+               config_file: str | None = None, connect_timeout_s: float = 2.0) -> Any:
     """A ``BusConfig`` for a command (config file: the option, else ``$HOPHY_ZENOH_CONFIG``)."""
     from hophy_store.bus_config import BusConfig
 
     return BusConfig.from_env(mode=mode, listen=listen, connect=connect,  # type: ignore[arg-type]
-                              config_file=config_file)
+                              config_file=config_file, connect_timeout_s=connect_timeout_s)
 
 
 def _logging() -> None:
@@ -67,10 +67,18 @@ def _map_for(config: Any, store: str | None, map_name: str | None, timeout_s: fl
               help="Row limit per SQL request.")
 @click.option("--sql-timeout", "sql_timeout_s", default=10.0, show_default=True,
               help="Seconds per SQL request.")
+@click.option("--sql-memory-mb", "sql_memory_mb", default=512, show_default=True,
+              type=click.IntRange(min=64),
+              help="Memory one SQL request may take (MiB); SQL runs in a child process held "
+                   "to it, so a heavy SELECT is refused instead of growing the service.")
+@click.option("--changelog-max", "changelog_max", default=2000, show_default=True,
+              type=click.IntRange(min=1),
+              help="Most change sets one changelog reply carries; an agent further behind "
+                   "(after a long partition) loads a snapshot instead.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
 def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: str,
           config_file: str | None, map_name: str | None, sql_max_rows: int,
-          sql_timeout_s: float, as_json: bool) -> None:
+          sql_timeout_s: float, sql_memory_mb: int, changelog_max: int, as_json: bool) -> None:
     """Serve a store over Zenoh: changes, changelog, snapshot, updates, read-only SQL.
 
     The one process that writes the file; stops cleanly on Ctrl-C or SIGTERM.
@@ -81,7 +89,8 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
     cfg = bus_config(listen=listen or (DEFAULT_LISTEN,), connect=connect, mode=mode,
                      config_file=config_file)
     svc = StoreService(store, cfg, map_name=map_name, sql_max_rows=sql_max_rows,
-                       sql_timeout_s=sql_timeout_s)
+                       sql_timeout_s=sql_timeout_s, sql_memory_mb=sql_memory_mb,
+                       max_changelog_entries=changelog_max)
 
     def ready() -> None:
         out = {"ready": True, "map": svc.map_name, "store": store, "seq": svc.seq,
@@ -141,7 +150,8 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     from agents.process import AgentProcess
 
     _logging()
-    cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file)
+    cfg = bus_config(listen=listen, connect=connect, mode=mode, config_file=config_file,
+                     connect_timeout_s=max(2.0, min(10.0, start_timeout_s / 3)))
     from planner.planner import PlannerConfig
 
     if no_tables and tables:
@@ -181,6 +191,44 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     finally:
         if drive is not None:
             drive.close()
+
+
+# -- router --------------------------------------------------------------------------------------
+
+@click.command()
+@click.option("--listen", "listen", multiple=True, required=True,
+              help="Endpoint to accept services, agents and clients on (repeatable), "
+                   "e.g. tcp/0.0.0.0:7447 or tls/0.0.0.0:7448.")
+@click.option("--connect", "connect", multiple=True,
+              help="Another router or a store service to join (repeatable).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True),
+              help="Zenoh JSON5 config (authentication, TLS); the options above apply on top.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON line when ready.")
+def router(listen: tuple[str, ...], connect: tuple[str, ...], config_file: str | None,
+           as_json: bool) -> None:
+    """Relay the bus between hosts: a Zenoh router that agents and services connect to.
+
+    Carries every HOPHY key for every map without knowing them (no store, no planner): put
+    one where the hosts can reach it, start `hophy serve --connect` and `hophy agent
+    --connect` against it.  Stops cleanly on Ctrl-C or SIGTERM.
+    """
+    import threading
+
+    from hophy_store.bus import BusRouter
+    from hophy_store.endpoint import run_until_stopped
+
+    _logging()
+    cfg = bus_config(listen=listen, connect=connect, mode="router", config_file=config_file)
+    with BusRouter(cfg):
+        def ready() -> None:
+            out = {"ready": True, "listen": list(cfg.listen), "connect": list(cfg.connect),
+                   "pid": os.getpid()}
+            emit(out, as_json, lambda o: (
+                f"relaying on {', '.join(o['listen'])}"
+                f"{' joined to ' + ', '.join(o['connect']) if o['connect'] else ''}; "
+                "Ctrl-C to stop"))
+
+        run_until_stopped(threading.Event(), ready=ready)
 
 
 # -- update --------------------------------------------------------------------------------------
@@ -344,7 +392,7 @@ def query_remote(connect: Sequence[str], store: str, pairs: Sequence[tuple[Any, 
     returns ``Path.to_dict()`` results with the agent's ``seq`` added."""
     from agents.process import AgentClient
 
-    cfg = bus_config(connect=connect)
+    cfg = bus_config(connect=connect, connect_timeout_s=5.0)
     name = _map_for(cfg, store, None, min(timeout_s, 10.0))
     out = []
     with AgentClient(cfg, name, timeout_s=timeout_s) as client:
@@ -359,7 +407,7 @@ def sql_remote(connect: Sequence[str], store: str, query: str, *, max_rows: int,
     """Run one read-only SELECT through the service; ``{"columns", "rows"}``."""
     from hophy_store.bus import BusClient
 
-    cfg = bus_config(connect=connect)
+    cfg = bus_config(connect=connect, connect_timeout_s=5.0)
     name = _map_for(cfg, store, None, 10.0)
     body = json.dumps({"sql": query, "max_rows": max_rows, "timeout_s": timeout_s}).encode()
     with BusClient(cfg, name, timeout_s=timeout_s + 10.0) as client:
