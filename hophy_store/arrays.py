@@ -74,3 +74,19 @@ def sorted_distinct(ids: np.ndarray) -> np.ndarray:
 def distinct_count(ids: np.ndarray) -> int:
     """Number of distinct integers in ``ids``."""
     return int(sorted_distinct(ids).size)
+
+
+def advise(m: np.ndarray, advice: str) -> None:
+    """Give the kernel ``advice`` (``"MADV_WILLNEED"``, ``"MADV_DONTNEED"``, ...) about the
+    memory map under ``m`` (an ``np.memmap``); a no-op for other arrays or where the platform
+    lacks it (advice only)."""
+    import mmap
+
+    mm = getattr(m, "_mmap", None)
+    flag = getattr(mmap, advice, None)
+    if mm is None or flag is None:
+        return
+    try:
+        mm.madvise(flag)
+    except (OSError, ValueError):
+        pass

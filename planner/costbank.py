@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import mmap
 import os
 import time
 from dataclasses import replace
@@ -46,6 +45,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hophy_store.arrays import advise
 from hophy_store.errors import InputError
 from hophy_store.grid import DIRS
 from hophy_store.weather import WEATHER_CODE, WEATHER_LEVELS, friction_factor
@@ -301,12 +301,7 @@ class CostBank:
         page cache, so the next copy costs a minor fault): a planner's resident memory then
         holds its own costs, not the levels it copied them out of."""
         for m in self._maps:
-            mm = getattr(m, "_mmap", None)
-            if mm is not None and hasattr(mmap, "MADV_DONTNEED"):
-                try:
-                    mm.madvise(mmap.MADV_DONTNEED)
-                except (OSError, ValueError):
-                    pass  # advisory only
+            advise(m, "MADV_DONTNEED")
 
     @classmethod
     def open(cls, store_path: str | os.PathLike | None, agent: str, stamp: dict,

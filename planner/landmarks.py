@@ -11,12 +11,12 @@ A table set whose metadata does not match the store (rebuilt map, other grid) is
 from __future__ import annotations
 
 import json
-import mmap
 import os
 from pathlib import Path
 
 import numpy as np
 
+from hophy_store.arrays import advise
 from hophy_store.errors import InputError
 
 from .search import Landmarks
@@ -69,12 +69,7 @@ def _read_ahead(m: np.memmap) -> None:
     """Ask the kernel to read the mapped file in the background, so that the first queries
     do not stall on page faults in tables they happen to touch first (the call itself does
     not wait)."""
-    mm = getattr(m, "_mmap", None)
-    if mm is not None and hasattr(mmap, "MADV_WILLNEED"):
-        try:
-            mm.madvise(mmap.MADV_WILLNEED)
-        except (OSError, ValueError):
-            pass  # advisory only
+    advise(m, "MADV_WILLNEED")
 
 
 def load_landmarks(store_path: str | os.PathLike, agent: str,

@@ -269,10 +269,10 @@ def _width(costs: np.ndarray) -> tuple[float, float, float]:
 
 def search_costs(planner: Any) -> np.ndarray:
     """The planner's current costs as the guarded cell-major array the matrix kernels read
-    (:func:`planner.kernels.matrix.cell_major`)."""
+    (:func:`planner.kernels.search.search_layout`)."""
     planner.costs.ensure_all()
     h, w = planner.grid.shape
-    return KM.cell_major(planner.costs.costs, h, w)
+    return KS.search_layout(planner.costs.costs, h, w, False)
 
 
 #: one search result: traced paths to the search's targets, expansions, settled target cells

@@ -1,7 +1,7 @@
 """One-to-many exact directed search for travel matrices (numba, ``cache=True``, ``nogil``).
 
 Same graph as :mod:`planner.kernels.search`, but costs are *cell-major* and *guarded*:
-``costs[i, k]`` (float32, shape ``(H*W, 8)``, made by :func:`cell_major`) is the cost of the
+``costs[i, k]`` (float32, shape ``(H*W, 8)``, made by :func:`planner.kernels.search.search_layout`) is the cost of the
 move from cell ``i = r * W + c`` in direction ``k`` (N, NE, E, SE, S, SW, W, NW), ``+inf``
 where infeasible **and for every move that would leave the grid**.  An expansion then reads
 one cache line of costs and finds its neighbours as ``i + offset[k]`` with no division or
@@ -38,25 +38,6 @@ BIAS = 1.0
 
 
 @njit(cache=True, nogil=True)
-def cell_major(costs: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Guarded cell-major ``(H*W, 8)`` float32 copy of direction-major ``(8, H*W)`` costs:
-    moves leaving the grid become ``+inf``."""
-    n = h * w
-    out = np.empty((n, 8), dtype=np.float32)
-    for i in range(n):
-        r = i // w
-        c = i - r * w
-        for k in range(8):
-            r2 = r + _DR[k]
-            c2 = c + _DC[k]
-            if r2 < 0 or r2 >= h or c2 < 0 or c2 >= w:
-                out[i, k] = np.inf
-            else:
-                out[i, k] = costs[k, i]
-    return out
-
-
-@njit(cache=True, nogil=True)
 def reset_workspace(dist: np.ndarray, touched: np.ndarray, n_touched: int) -> None:
     """Set ``dist`` back to ``+inf`` on the cells a previous search touched."""
     for i in range(n_touched):
@@ -81,7 +62,7 @@ def dijkstra_targets(
     """Dijkstra from ``source`` until ``need`` distinct targets are settled (``need`` >= the
     number of distinct targets: all of them).
 
-    ``costs`` guarded cell-major (:func:`cell_major`); ``dist`` all ``+inf`` on entry (see
+    ``costs`` guarded cell-major (:func:`~planner.kernels.search.search_layout`); ``dist`` all ``+inf`` on entry (see
     :func:`reset_workspace`), ``is_target`` all zeros (restored on return); ``touched`` int32
     receives the cells whose ``dist`` was written.  After the call a cell ``v`` with
     ``dist[v] < 0`` is settled at distance ``-dist[v] - BIAS`` and ``parent[v]`` is the

@@ -462,21 +462,21 @@ def finite_cost_range(costs: np.ndarray) -> tuple[float, float]:
 
 @njit(cache=True, nogil=True)
 def search_layout(costs: np.ndarray, h: int, w: int, reverse: bool) -> np.ndarray:
-    """The cell-major ``(H*W, 8)`` costs a one-to-all search reads: ``[u, k]`` is the cost of
-    the move from ``u`` in direction ``k`` (``reverse``: of the move into ``u`` in direction
-    ``k``, from ``u - DIRS[k]``; +inf when that cell is off the grid).  One 32-byte row per
-    expansion instead of eight scattered reads of ``costs`` (``(8, H*W)``)."""
+    """The guarded cell-major ``(H*W, 8)`` costs a one-to-all search reads: ``[u, k]`` is the
+    cost of the move from ``u`` in direction ``k`` (``reverse``: of the move into ``u`` in
+    direction ``k``, from ``u - DIRS[k]``), +inf where that move would leave the grid.  One
+    32-byte row per expansion instead of eight scattered reads of ``costs`` (``(8, H*W)``)."""
     n = h * w
     out = np.empty((n, 8), dtype=np.float32)
     for u in range(n):
         ur = u // w
         uc = u - ur * w
         for k in range(8):
-            if not reverse:
-                out[u, k] = costs[k, u]
+            v = _neighbour(ur, uc, k, h, w, reverse)
+            if v < 0:
+                out[u, k] = np.inf
             else:
-                v = _neighbour(ur, uc, k, h, w, True)
-                out[u, k] = costs[k, v] if v >= 0 else np.inf
+                out[u, k] = costs[k, v] if reverse else costs[k, u]
     return out
 
 
