@@ -45,9 +45,12 @@ def test_ctrl_c_stops_the_service_and_agents(tmp_path):
     import time
 
     out = tmp_path / "demo"
+    # Ctrl-C as at a terminal: a test run started in the background inherits SIGINT ignored,
+    # and a Python started that way keeps ignoring it
     proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", "demo", "--out", str(out),
                              "--pairs", "4"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     children: list[int] = []
     try:
         deadline = time.monotonic() + 300
