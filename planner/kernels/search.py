@@ -24,8 +24,8 @@ landmark (``quant[direction, block, l] = (base, step)``: the smallest finite dis
 block and its range over ``QMAX``), and ``Q_UNREACHED`` where ``d`` is infinite.  So
 ``base + q step <= d <= base + (q + 1) step``: a bound takes the lower end of the entry it adds
 and the upper end of the one it subtracts, and stays admissible.  Distances vary little inside
-a block, so the quantum is tiny (about 1e-3 of a move on the shipped maps) and the tables take
-half the bytes of float32 ones.
+a block, so the quantum is small (zion-fine: at most 0.026, median 0.0004, against distances
+up to 6,839) and the tables take half the bytes of float32 ones.
 """
 
 from __future__ import annotations
