@@ -22,6 +22,7 @@ import numpy as np
 import pyarrow as pa
 
 from .agentspec import AgentSpec
+from .derived import LAYER_COLUMNS, layers_seq, load_layer_cache, save_layer_cache
 from .errors import InputError, NotFoundError, ReadOnlyError, SchemaVersionError, StoreError
 from .grid import Grid
 from .hierarchy import BuildParams, Hierarchy
@@ -197,11 +198,17 @@ class Store:
 
     # -- bulk reads ------------------------------------------------------------------------
     def load_terrain(self) -> Terrain:
-        """The cell layers as a ``Terrain`` (bit-identical to what was stored)."""
+        """The cell layers as a ``Terrain`` (bit-identical to what was stored), from the layer
+        cache beside the store when it matches (:mod:`hophy_store.derived`)."""
         mi = self.map_info
+        shape = mi.grid.shape
+        cached = self._cached_layers()
+        if cached is not None:
+            return Terrain(grid=mi.grid, source=mi.source.get("terrain", {}),
+                           **{k: np.asarray(cached[k]).reshape(shape) for k in
+                              ("valid", "elevation_m", "landcover", "grade_pct", "roughness")})
         tab = self._require_open().sql(
             "SELECT valid, elevation_m, landcover, grade_pct, roughness FROM layers").to_arrow_table()
-        shape = mi.grid.shape
         return Terrain(
             grid=mi.grid,
             elevation_m=_f32(tab["elevation_m"], shape),
@@ -212,17 +219,47 @@ class Store:
             source=mi.source.get("terrain", {}),
         )
 
+    def _cached_layers(self) -> dict[str, np.ndarray] | None:
+        mi = self.map_info
+        return load_layer_cache(self.path, mi.built_at, mi.grid, layers_seq(self._require_open()))
+
+    def ensure_layer_cache(self) -> bool:
+        """Write the layer cache unless a current one is beside the store; True if written."""
+        if self._cached_layers() is not None:
+            return False
+        self.write_layer_cache()
+        return True
+
+    def write_layer_cache(self) -> Path:
+        """Write the layer cache beside the store from the ``layers`` table as it is now (what
+        ``hophy prepare`` does when the cache is missing or stale).  Returns its metadata
+        path."""
+        con = self._require_open()
+        mi = self.map_info
+        with self.read():
+            seq = layers_seq(con)
+            tab = con.sql("SELECT valid, elevation_m, landcover, grade_pct, roughness, label, "
+                          "gsnode_id FROM layers ORDER BY cell_id").to_arrow_table()
+        cols = {c: tab[c].to_numpy(zero_copy_only=False) for c in LAYER_COLUMNS}
+        return save_layer_cache(self.path, cols, mi.built_at, mi.grid, seq)
+
     def load_hierarchy(self, *, geometry: bool = False) -> Hierarchy:
         """The hierarchy arrays (as built; context state is in :meth:`node_state`)."""
         con = self._require_open()
         mi = self.map_info
         shape = mi.grid.shape
-        cells = con.sql("SELECT cell_id, label, gsnode_id FROM layers").to_arrow_table()
-        cell_id = cells["cell_id"].to_numpy()
-        if cell_id.shape[0] != mi.grid.n_cells or (
-            cell_id.shape[0] and (cell_id[0] != 0 or cell_id[-1] != cell_id.shape[0] - 1)
-        ):
-            raise StoreError(f"layers table of {self.path} is not a full row-major raster")
+        cached = self._cached_layers()
+        if cached is not None:
+            label, node_of_cell = np.asarray(cached["label"]), np.asarray(cached["gsnode_id"])
+        else:
+            cells = con.sql("SELECT cell_id, label, gsnode_id FROM layers").to_arrow_table()
+            cell_id = cells["cell_id"].to_numpy()
+            if cell_id.shape[0] != mi.grid.n_cells or (
+                cell_id.shape[0] and (cell_id[0] != 0 or cell_id[-1] != cell_id.shape[0] - 1)
+            ):
+                raise StoreError(f"layers table of {self.path} is not a full row-major raster")
+            label = cells["label"].to_numpy().astype(np.uint8)
+            node_of_cell = cells["gsnode_id"].to_numpy().astype(np.int32)
         geom_col = ", geometry" if geometry else ""
         n = con.sql(
             "SELECT coarse_id, label, landcover, grade_bin, area_cells, mean_elev_m, centroid_x,"
@@ -237,8 +274,8 @@ class Store:
         grid = mi.grid
         return Hierarchy(
             params=mi.params,
-            label=cells["label"].to_numpy().astype(np.uint8).reshape(shape),
-            node_of_cell=cells["gsnode_id"].to_numpy().astype(np.int32).reshape(shape),
+            label=label.reshape(shape),
+            node_of_cell=node_of_cell.reshape(shape),
             node_coarse=n["coarse_id"].to_numpy().astype(np.int32),
             node_label=n["label"].to_numpy().astype(np.uint8),
             node_landcover=n["landcover"].to_numpy().astype(np.uint8),
@@ -435,6 +472,7 @@ def create_store(path: str | os.PathLike, terrain: Terrain, hierarchy: Hierarchy
         finally:
             con.close()
         os.replace(tmp, path)
+        _write_layer_cache(path, terrain, hierarchy)
     except duckdb.Error as exc:
         _remove_db(tmp)
         raise StoreError(f"could not write store {path}: {exc}; check free disk space and "
@@ -447,6 +485,28 @@ def create_store(path: str | os.PathLike, terrain: Terrain, hierarchy: Hierarchy
         _remove_db(tmp)
         raise
     return path
+
+
+def _write_layer_cache(path: Path, terrain: Terrain, h: Hierarchy) -> None:
+    """The layer cache of a new store, from the arrays just written (invalid cells' floats
+    are NULL in the table, so NaN here, as a read of the table gives them)."""
+    valid = terrain.valid.ravel()
+    cols = {"valid": valid, "landcover": terrain.landcover, "label": h.label,
+            "gsnode_id": h.node_of_cell}
+    for name in ("elevation_m", "grade_pct", "roughness"):
+        cols[name] = np.where(valid, getattr(terrain, name).ravel(), np.float32(np.nan))
+    con = duckdb.connect(str(path), read_only=True)
+    try:
+        mi = _read_map_info(con)
+        seq = layers_seq(con)
+    finally:
+        con.close()
+    try:
+        save_layer_cache(path, cols, mi.built_at, mi.grid, seq)
+    except OSError as exc:  # the store is complete without it: its planners read the table
+        print(f"warning: could not write the layer cache beside {path} ({exc}); planners "
+              "will read the cell layers from the store (slower start); `hophy prepare` "
+              "retries", file=sys.stderr)
 
 
 def _check_target(path: Path, overwrite: bool) -> None:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hophy_store.arrays import advise
+from hophy_store.derived import derived_dir
 from hophy_store.errors import InputError
 
 from .search import Landmarks
@@ -34,9 +35,8 @@ def build_stamp(map_name: str, built_at: str | None, shape: tuple[int, int],
             "cost_model": cost_model_fingerprint}
 
 
-def tables_dir(store_path: str | os.PathLike) -> Path:
-    p = Path(store_path)
-    return p.with_name(p.name + ".alt")
+#: The folder beside a store that holds the tables (the store's derived-data folder).
+tables_dir = derived_dir
 
 
 def _paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path, Path, Path]:

@@ -22,13 +22,20 @@ def prepare_store(store: str | os.PathLike, cost_model: CostModel,
                   cost_bank: bool = True, progress: bool = False) -> dict[str, dict[str, float]]:
     """What ``hophy build`` does after the store: each agent's cost bank (unless
     ``cost_bank=False``), then its ``landmarks`` landmark tables (computed on the bank's dry
-    costs), then :func:`warm_kernels`.  Returns ``{"cost_bank": seconds per agent,
-    "landmarks": seconds per agent, "warm_kernels": {"s": seconds}}``."""
+    costs), then :func:`warm_kernels`; first the store's layer cache
+    (:mod:`hophy_store.derived`) when it is missing or stale.  Returns ``{"cost_bank": seconds
+    per agent, "landmarks": seconds per agent, "warm_kernels": {"s": seconds},
+    "layer_cache": {"s": seconds}}``."""
+    t = time.perf_counter()
+    with open_store(store) as s:
+        s.ensure_layer_cache()
+    layer_s = round(time.perf_counter() - t, 2)
     bank = prepare_cost_bank(store, cost_model, agents, progress=progress) if cost_bank else {}
     out = {"cost_bank": bank,
            "landmarks": prepare_landmarks(store, cost_model, agents, landmarks,
                                           progress=progress)}
     out["warm_kernels"] = {"s": warm_kernels(store, cost_model)}
+    out["layer_cache"] = {"s": layer_s}
     return out
 
 
