@@ -70,13 +70,24 @@ class BidirectionalSearch:
         n = int(n_cells)
         self.n_cells = n
         self.stamp = [np.zeros(n, dtype=np.int32) for _ in range(2)]
-        self.gp = [np.full(2 * n, np.inf) for _ in range(2)]
         self.parent = [np.empty(n, dtype=np.int8) for _ in range(2)]
         self.heap = [np.empty(1 << 16, dtype=np.uint64) for _ in range(2)]
         self.touched = [np.empty(1 << 16, dtype=np.int64) for _ in range(2)]
         self._gen = 0
         self._pool: ThreadPoolExecutor | None = None
         self.lock = threading.Lock()
+        # the labels (16 bytes per cell per side, +inf) are written on the worker thread, so
+        # that a workspace made ahead of the first query costs that query nothing
+        self._gp: list[np.ndarray] | None = None
+        self._gp_future = self._pool_get().submit(_infinite_labels, n)
+
+    @property
+    def gp(self) -> list[np.ndarray]:
+        """Each side's interleaved ``(g, parent potential)`` labels, ``2 * n`` float64, +inf
+        for every cell not touched by a running query."""
+        if self._gp is None:
+            self._gp = self._gp_future.result()
+        return self._gp
 
     def _next_generation(self) -> int:
         self._gen += 1
@@ -162,6 +173,10 @@ class BidirectionalSearch:
             for side in (0, 1):
                 self.touched[side][0] = s if side == 0 else t  # the source, even if unrun
                 KB.bidir_reset(self.gp[side], self.touched[side], n_touched[side])
+
+
+def _infinite_labels(n: int) -> list[np.ndarray]:
+    return [np.full(2 * n, np.inf) for _ in range(2)]
 
 
 def bidirectional_astar(

@@ -75,6 +75,7 @@ class TiledCosts:
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
         # digest of the inputs each tile's current cost values were scored from (None: none)
         self._keys: list[list[bytes | None]] = [[None] * self.ntx for _ in range(self.nty)]
+        self._clear_digests: dict[tuple[int, ...], bytes] = {}  # halo shape -> its digest
         self._stash: OrderedDict[tuple[int, int, bytes], np.ndarray] = OrderedDict()
         self._stash_nbytes = 0
         self.stash_bytes = int(stash_bytes)
@@ -98,9 +99,14 @@ class TiledCosts:
         if layouts is not None:  # the dry level's, current where a tile is the dry level as is
             self._out_cm, self._in_cm = layouts
         t = self.tile
+        # a store in its as-built surface (no rain, the land cover the bank scored): every
+        # tile's surface digest is the dry level's, so only the blocked cells are hashed
+        as_built = bool((self.inputs.friction == 1.0).all()) and \
+            np.array_equal(self.inputs.landcover, self.bank.surface[0])
         for ty in range(self.nty):
             for tx in range(self.ntx):
-                key = self._inputs_key(ty, tx)
+                key = (dry[ty, tx].tobytes() + self._blocked_digest(ty, tx) if as_built
+                       else self._inputs_key(ty, tx))
                 if np.array_equal(dry[ty, tx], np.frombuffer(key[:KEY_BYTES], np.uint8)):
                     overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
                                                 ty * t, tx * t)
@@ -118,13 +124,24 @@ class TiledCosts:
         """Digest of the changeable inputs a tile's costs read (the tile and its halo): the
         surface digest (:func:`~planner.costbank.surface_key`: friction, land cover), then
         the blocked cells'."""
+        return (surface_key(self.inputs.friction, self.inputs.landcover, self.tile, ty, tx)
+                + self._blocked_digest(ty, tx))
+
+    def _blocked_digest(self, ty: int, tx: int) -> bytes:
+        """Digest of the blocked layer on a tile and its halo (a halo with no blocked cell
+        takes the digest of its shape's all-clear bytes, hashed once per shape)."""
         t = self.tile
         h, w = self.shape
         r0, c0 = ty * t, tx * t
         sl = (slice(max(r0 - 1, 0), min(r0 + t + 1, h)), slice(max(c0 - 1, 0), min(c0 + t + 1, w)))
-        d = hashlib.blake2b(np.ascontiguousarray(self.inputs.blocked[sl]).tobytes(),
-                            digest_size=16)
-        return surface_key(self.inputs.friction, self.inputs.landcover, t, ty, tx) + d.digest()
+        halo = self.inputs.blocked[sl]
+        if not halo.any():
+            got = self._clear_digests.get(halo.shape)
+            if got is None:
+                got = self._clear_digests[halo.shape] = hashlib.blake2b(
+                    np.zeros(halo.shape, dtype=np.bool_).tobytes(), digest_size=16).digest()
+            return got
+        return hashlib.blake2b(np.ascontiguousarray(halo).tobytes(), digest_size=16).digest()
 
     def _tile_view(self, ty: int, tx: int) -> np.ndarray:
         t = self.tile

@@ -149,6 +149,15 @@ class Planner:
         self.grid: Grid = snap.grid
         self.inputs = cell_inputs(snap, self.agent)
         self._closed = closed_nodes(snap, self.agent, self.agent_bit)  # GSNodes closed for it
+        if isinstance(landmarks, str):
+            if landmarks != "auto":
+                raise InputError(f"landmarks must be 'auto', None or a Landmarks object, "
+                                 f"got {landmarks!r}")
+            landmarks = self._load_landmarks() if self.config.landmarks else None
+        self._bidir: BidirectionalSearch | None = None
+        if landmarks is not None and self.config.bidirectional and _usable_cores() >= 2:
+            # whole-grid queries will run: its workspace is written meanwhile, on its thread
+            self._bidir = BidirectionalSearch(self.grid.n_cells)
         if isinstance(cost_bank, str):
             if cost_bank != "auto":
                 raise InputError(f"cost_bank must be 'auto', None or a CostBank, got {cost_bank!r}")
@@ -159,11 +168,6 @@ class Planner:
         self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=cost_bank)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self._abstract: AbstractGraph | None = None  # built on first use (see `abstract`)
-        if isinstance(landmarks, str):
-            if landmarks != "auto":
-                raise InputError(f"landmarks must be 'auto', None or a Landmarks object, "
-                                 f"got {landmarks!r}")
-            landmarks = self._load_landmarks() if self.config.landmarks else None
         self.landmarks = landmarks
         self._base_landmarks = landmarks  # as-built tables: admissible in every context
         self._lowered = 0  # count of applied changes that may have lowered some cost
@@ -175,7 +179,6 @@ class Planner:
         self._mask_bbox = None
         self.applied = 0
         self._use_landmarks = True
-        self._bidir: BidirectionalSearch | None = None
         self.queries = 0
 
     # -- landmarks -----------------------------------------------------------------------------
