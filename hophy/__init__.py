@@ -80,11 +80,13 @@ class Build:
 
 
 def build(store: str | os.PathLike, map_name: str, *, landmarks: int | None = None,
-          overwrite: bool = False, progress: bool = False) -> Build:
+          rain_tables: bool = False, overwrite: bool = False, progress: bool = False) -> Build:
     """Build a query-ready store from the shipped map ``map_name``, as ``hophy build`` does:
     the hierarchy and the store with the shipped agents, then per agent on the shipped cost
     model its cost bank (pre-scored dry / light / medium costs) and ``landmarks`` landmark
-    tables (default 32; 0 for none: queries then use the octile bound).  ``hophy_store.build`` makes the store alone."""
+    tables (default 32; 0 for none: queries then use the octile bound), with
+    ``rain_tables`` also on a light and a medium rain over the whole map (``--rain-tables``).
+    ``hophy_store.build`` makes the store alone."""
     import hophy_store
     from agents.costmodel import MLPCostModel
     from planner.prepare import prepare_store
@@ -92,7 +94,8 @@ def build(store: str | os.PathLike, map_name: str, *, landmarks: int | None = No
 
     report = hophy_store.build(store, map_name=map_name, overwrite=overwrite, progress=progress)
     n = DEFAULT_LANDMARKS if landmarks is None else landmarks
-    prep = prepare_store(store, MLPCostModel(), None, landmarks=n, progress=progress)
+    prep = prepare_store(store, MLPCostModel(), None, landmarks=n, rain_tables=rain_tables,
+                         progress=progress)
     return Build(report, prep["landmarks"], prep["cost_bank"])
 
 

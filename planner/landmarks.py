@@ -1,11 +1,15 @@
 """Per-agent landmark (ALT) tables kept beside a store file, memory-mapped on load.
 
 Tables are derived data: ``<store>.alt/<agent>.fwd.npy``, ``.rev.npy``, ``.quant.npy`` and
-``.json`` (uint16 entries quantized per block of cells, see :class:`planner.search.Landmarks`).  They
-are computed once per agent on the store's as-built (dry, unblocked) costs; rain and blockage
-only raise costs, so the bounds stay admissible after those updates.  Memory-mapping lets
-every planner process on a machine share one copy in the page cache and start instantly.
-A table set whose metadata does not match the store (rebuilt map, other grid) is ignored.
+``.json`` (uint16 entries quantized per block of cells, see :class:`planner.search.Landmarks`).
+They are computed once per agent on the store's as-built (dry, unblocked) costs; rain and
+blockage only raise costs, so the bounds stay admissible after those updates.  Optional
+*rain tables* (``<agent>.light.*``, ``<agent>.medium.*``, ``hophy prepare --rain-tables``) are
+computed the same way on the as-built costs under a light or a medium rain over the whole
+map; they bound every context in which no cell is drier than that level (the planner picks
+the wettest such set, :meth:`planner.Planner.landmark_level`).  Memory-mapping lets every
+planner process on a machine share one copy in the page cache and start instantly.  A table
+set whose metadata does not match the store (rebuilt map, other grid) is ignored.
 """
 
 from __future__ import annotations
@@ -39,16 +43,20 @@ def build_stamp(map_name: str, built_at: str | None, shape: tuple[int, int],
 tables_dir = derived_dir
 
 
-def _paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, Path, Path, Path]:
+def _paths(store_path: str | os.PathLike, agent: str, level: str = "dry"
+           ) -> tuple[Path, Path, Path, Path]:
     d = tables_dir(store_path)
-    return (d / f"{agent}.fwd.npy", d / f"{agent}.rev.npy", d / f"{agent}.quant.npy",
-            d / f"{agent}.json")
+    stem = agent if level == "dry" else f"{agent}.{level}"
+    return (d / f"{stem}.fwd.npy", d / f"{stem}.rev.npy", d / f"{stem}.quant.npy",
+            d / f"{stem}.json")
 
 
 def save_landmarks(store_path: str | os.PathLike, agent: str, lm: Landmarks,
-                   stamp: dict[str, object]) -> Path:
-    """Write the tables atomically (temporary names, then rename; metadata last)."""
-    fwd_p, rev_p, quant_p, meta_p = _paths(store_path, agent)
+                   stamp: dict[str, object], level: str = "dry") -> Path:
+    """Write the tables atomically (temporary names, then rename; metadata last).  ``level``
+    names the weather over the whole map whose as-built costs they were computed on
+    (``<agent>.<level>.*`` beside the store; the dry tables are ``<agent>.*``)."""
+    fwd_p, rev_p, quant_p, meta_p = _paths(store_path, agent, level)
     fwd_p.parent.mkdir(parents=True, exist_ok=True)
     meta_p.unlink(missing_ok=True)  # half-written tables are never used
     for arr, dst in ((lm.fwd_cells, fwd_p), (lm.rev_cells, rev_p), (lm.quant, quant_p)):
@@ -58,36 +66,53 @@ def save_landmarks(store_path: str | os.PathLike, agent: str, lm: Landmarks,
         os.replace(tmp, dst)
     meta = {"format": FORMAT, "agent": agent, "shape": list(lm.shape),
             "cells": lm.cells.astype(int).tolist(), "build_s": lm.build_s,
-            "finite_max": lm.finite_max(), "quantum_max": lm.quantum_max(), **stamp}
+            "finite_max": lm.finite_max(), "quantum_max": lm.quantum_max(), "level": level,
+            **stamp}
     tmp = meta_p.with_name(meta_p.name + f".tmp-{os.getpid()}")
     tmp.write_text(json.dumps(meta, indent=1))
     os.replace(tmp, meta_p)
     return meta_p
 
 
-def _read_ahead(m: np.memmap) -> None:
+def _read_ahead(m: np.ndarray) -> None:
     """Ask the kernel to read the mapped file in the background, so that the first queries
     do not stall on page faults in tables they happen to touch first (the call itself does
     not wait)."""
     advise(m, "MADV_WILLNEED")
 
 
-def load_landmarks(store_path: str | os.PathLike, agent: str,
-                   stamp: dict[str, object]) -> Landmarks | None:
-    """Memory-mapped tables for ``agent`` if present and made for this store, else None."""
-    fwd_p, rev_p, quant_p, meta_p = _paths(store_path, agent)
+def page_in(lm: Landmarks) -> None:
+    """Read memory-mapped tables ahead (tables about to be searched with)."""
+    for tab in (lm.fwd_cells, lm.rev_cells):
+        _read_ahead(tab)
+
+
+def page_out(lm: Landmarks) -> None:
+    """Drop this process's mappings of memory-mapped tables no longer searched with (their
+    pages stay in the page cache; tables in memory are left alone)."""
+    for tab in (lm.fwd_cells, lm.rev_cells):
+        advise(tab, "MADV_DONTNEED")
+
+
+def load_landmarks(store_path: str | os.PathLike, agent: str, stamp: dict[str, object],
+                   level: str = "dry", *, read_ahead: bool = True) -> Landmarks | None:
+    """Memory-mapped tables for ``agent`` (on ``level``'s costs) if present and made for this
+    store, else None.  ``read_ahead`` asks the kernel to read them in the background."""
+    fwd_p, rev_p, quant_p, meta_p = _paths(store_path, agent, level)
     if not all(p.is_file() for p in (meta_p, fwd_p, rev_p, quant_p)):
         return None
     try:
         meta = json.loads(meta_p.read_text())
     except (OSError, ValueError):
         return None
-    if meta.get("format") != FORMAT or any(meta.get(k) != v for k, v in stamp.items()):
+    if meta.get("format") != FORMAT or meta.get("level", "dry") != level \
+            or any(meta.get(k) != v for k, v in stamp.items()):
         return None
     try:
         maps = [np.load(fwd_p, mmap_mode="c"), np.load(rev_p, mmap_mode="c")]
-        for m in maps:
-            _read_ahead(m)
+        if read_ahead:
+            for m in maps:
+                _read_ahead(m)
         fwd, rev = (np.asarray(m) for m in maps)
         extra = {"source": str(meta_p), "finite_max": repr(float(meta["finite_max"])),
                  "quantum_max": repr(float(meta["quantum_max"]))}

@@ -36,13 +36,13 @@ from .abstract import AbstractGraph
 from .bidirectional import BidirectionalSearch, bidirectional_astar
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
-from .costbank import CostBank, build_cost_bank, preload_dry
+from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_inputs, preload_dry
 from .costcache import TILE, TiledCosts
 from .kernels import warm_in_background
 from .costs import CellInputs, CostModel
 from .kernels.corridor import polyline_corridor
 from .kernels.layers import fill_from_nodes
-from .landmarks import build_stamp
+from .landmarks import build_stamp, page_in, page_out
 from .path import Path, Status
 from .search import DEFAULT_LANDMARKS, Landmarks, astar
 
@@ -149,11 +149,15 @@ class Planner:
         self.grid: Grid = snap.grid
         self.inputs = cell_inputs(snap, self.agent)
         self._closed = closed_nodes(snap, self.agent, self.agent_bit)  # GSNodes closed for it
-        if isinstance(landmarks, str):
+        from_store = isinstance(landmarks, str)
+        if from_store:
             if landmarks != "auto":
                 raise InputError(f"landmarks must be 'auto', None or a Landmarks object, "
                                  f"got {landmarks!r}")
             landmarks = self._load_landmarks() if self.config.landmarks else None
+        # as-built tables on a whole-map rain, by level (``hophy prepare --rain-tables``)
+        self._rain_tables: dict[str, Landmarks] = (
+            self._load_rain_tables() if from_store and landmarks is not None else {})
         self._bidir: BidirectionalSearch | None = None
         if landmarks is not None and self.config.bidirectional and _usable_cores() >= 2:
             # whole-grid queries will run: its workspace is written meanwhile, on its thread
@@ -170,6 +174,8 @@ class Planner:
         self._abstract: AbstractGraph | None = None  # built on first use (see `abstract`)
         self.landmarks = landmarks
         self._base_landmarks = landmarks  # as-built tables: admissible in every context
+        if self._rain_tables:
+            self._use_tables(self._as_built_tables())  # a store in rain starts with its level
         self._lowered = 0  # count of applied changes that may have lowered some cost
         self._refresh_thread: threading.Thread | None = None
         self._lm_lock = threading.Lock()  # installs of refreshed tables vs. cost decreases
@@ -202,6 +208,75 @@ class Planner:
 
         return load_landmarks(self.store_path, self.agent.name, self._stamp())
 
+    def _load_rain_tables(self) -> dict[str, Landmarks]:
+        if self.store_path is None or self._relabelled:
+            return {}
+        from .landmarks import load_landmarks
+
+        out = {}
+        for level in LEVELS[1:]:
+            lm = load_landmarks(self.store_path, self.agent.name, self._stamp(), level,
+                                read_ahead=False)
+            if lm is not None:
+                out[level] = lm
+        return out
+
+    @property
+    def landmark_level(self) -> str | None:
+        """Which landmark tables bound the whole-grid searches now: ``"dry"``, ``"light"`` or
+        ``"medium"`` (as-built tables of that weather over the whole map), ``"context"``
+        (tables refreshed on a context's own costs), or None (octile bounds only)."""
+        lm = self.landmarks
+        if lm is None:
+            return None
+        if lm is self._base_landmarks:
+            return "dry"
+        for level, tables in self._rain_tables.items():
+            if lm is tables:
+                return level
+        return "context"
+
+    def wettest_bounded_level(self) -> str:
+        """The wettest weather level whose whole-map as-built costs no move of the current
+        context undercuts: every GSNode's friction is at most that level's for its land
+        cover (rain only lowers friction, and a move's cost only rises as friction falls;
+        blockages and closures only raise costs).  Tables built on that level's costs are
+        then admissible lower bounds here."""
+        h = self.snapshot.hierarchy
+        live = self.snapshot.state.friction_factor.astype(np.float32)
+        level_f = LEVEL_FRICTION[:, h.node_landcover]  # (levels, nodes)
+        for i in range(len(LEVELS) - 1, 0, -1):
+            if bool((live <= level_f[i]).all()):
+                return LEVELS[i]
+        return LEVELS[0]
+
+    def _as_built_tables(self) -> Landmarks | None:
+        """The as-built tables that bound the current context most tightly: the rain tables
+        of :meth:`wettest_bounded_level` when kept (else of a drier level), else the dry
+        ones."""
+        if not self._rain_tables:
+            return self._base_landmarks
+        i = LEVELS.index(self.wettest_bounded_level())
+        for level in LEVELS[i:0:-1]:
+            if level in self._rain_tables:
+                return self._rain_tables[level]
+        return self._base_landmarks
+
+    def _is_as_built(self, lm: Landmarks | None) -> bool:
+        return lm is self._base_landmarks or any(lm is t for t in self._rain_tables.values())
+
+    def _use_tables(self, lm: Landmarks | None) -> None:
+        """Search with ``lm`` from now on; memory-mapped as-built tables left are paged out of
+        this process (they stay in the page cache), the new ones read ahead."""
+        old = self.landmarks
+        if lm is old:
+            return
+        if lm is not None:
+            page_in(lm)
+        self.landmarks = lm
+        if old is not None and self._is_as_built(old):
+            page_out(old)
+
     def build_landmarks(self, n: int | None = None, *, progress: bool = False,
                         save: bool = False) -> Landmarks:
         """Compute ALT landmark tables on the as-built (dry, unblocked) costs of the whole grid.
@@ -228,6 +303,42 @@ class Planner:
 
             save_landmarks(self.store_path, self.agent.name, lm, self._stamp())
         return lm
+
+    def build_rain_landmarks(self, levels: tuple[str, ...] = ("light", "medium"),
+                             n: int | None = None, *, progress: bool = False,
+                             save: bool = False) -> dict[str, Landmarks]:
+        """Compute landmark tables on the as-built costs under each of ``levels`` of rain over
+        the whole map (``n`` landmarks, as many as the dry tables by default).  The planner
+        searches with the wettest set that bounds its context (:meth:`landmark_level`):
+        after a whole-map rain the bounds are then as tight as dry ones on a dry map.
+        ``save`` writes them beside the store (``<agent>.<level>.*``)."""
+        if self._relabelled:
+            raise InputError("this store has committed relabels: landmark tables from its "
+                             "as-built costs could overestimate; rebuild the store to use them")
+        if save and self.store_path is None:
+            raise InputError("save=True needs a planner built from a store file")
+        bad = [lv for lv in levels if lv not in LEVELS[1:]]
+        if bad:
+            raise InputError(f"rain tables are made for {list(LEVELS[1:])}, got {bad}")
+        count = n or (self._base_landmarks.n_landmarks if self._base_landmarks is not None
+                      else self.config.landmarks or DEFAULT_LANDMARKS)
+        out: dict[str, Landmarks] = {}
+        for level in levels:
+            costs = self.model.directed_costs(level_inputs(self.snapshot, self.inputs, level),
+                                              self.agent).reshape(8, -1)
+            lm = Landmarks.build(costs, self.grid.shape, n=count, progress=progress,
+                                 meta={"level": level})
+            del costs
+            if save:
+                from .landmarks import save_landmarks
+
+                save_landmarks(self.store_path, self.agent.name, lm, self._stamp(), level)
+            out[level] = lm
+        with self._lm_lock:
+            self._rain_tables.update(out)
+            if self._is_as_built(self.landmarks) or self.landmarks is None:
+                self._use_tables(self._as_built_tables())
+        return out
 
     def build_cost_bank(self, *, progress: bool = False) -> float:
         """Score the whole grid dry, in light and in medium rain for this agent and write the
@@ -358,6 +469,7 @@ class Planner:
         if relabel:
             self.landmarks = None  # relabels can lower costs below the tables' context
             self._base_landmarks = None
+            self._rain_tables.clear()
             self._relabelled = True
             self._context_tables.clear()
         seen = None
@@ -367,11 +479,14 @@ class Planner:
         if lowers:
             with self._lm_lock:
                 self._lowered += 1
-                if self.landmarks is not self._base_landmarks:
-                    self.landmarks = self._base_landmarks  # context tables may overestimate
+                # context tables, or wetter rain tables, may overestimate now
+                self._use_tables(self._as_built_tables())
+        elif self._rain_tables and self._is_as_built(self.landmarks):
+            with self._lm_lock:  # rain over the whole map: that level's tables bound it
+                self._use_tables(self._as_built_tables())
         if seen is not None:
             with self._lm_lock:  # tables refreshed on exactly these costs before
-                self.landmarks = seen
+                self._use_tables(seen)
         elif (not lowers and self.config.refresh_landmarks and self.landmarks is not None
               and n_cells):
             self.refresh_landmarks()

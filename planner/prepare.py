@@ -19,10 +19,13 @@ __all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_store", "warm_kern
 
 def prepare_store(store: str | os.PathLike, cost_model: CostModel,
                   agents: Sequence[str] | None = None, *, landmarks: int = DEFAULT_LANDMARKS,
-                  cost_bank: bool = True, progress: bool = False) -> dict[str, dict[str, float]]:
+                  cost_bank: bool = True, rain_tables: bool = False,
+                  progress: bool = False) -> dict[str, dict[str, float]]:
     """What ``hophy build`` does after the store: each agent's cost bank (unless
     ``cost_bank=False``), then its ``landmarks`` landmark tables (computed on the bank's dry
-    costs), then :func:`warm_kernels`; first the store's layer cache
+    costs; with ``rain_tables`` also on a light and a medium rain over the whole map, see
+    :meth:`planner.Planner.build_rain_landmarks`), then :func:`warm_kernels`; first the
+    store's layer cache
     (:mod:`hophy_store.derived`) when it is missing or stale.  Returns ``{"cost_bank": seconds
     per agent, "landmarks": seconds per agent, "warm_kernels": {"s": seconds},
     "layer_cache": {"s": seconds}}``."""
@@ -33,7 +36,7 @@ def prepare_store(store: str | os.PathLike, cost_model: CostModel,
     bank = prepare_cost_bank(store, cost_model, agents, progress=progress) if cost_bank else {}
     out = {"cost_bank": bank,
            "landmarks": prepare_landmarks(store, cost_model, agents, landmarks,
-                                          progress=progress)}
+                                          rain_tables=rain_tables, progress=progress)}
     out["warm_kernels"] = {"s": warm_kernels(store, cost_model)}
     out["layer_cache"] = {"s": layer_s}
     return out
@@ -84,10 +87,11 @@ def prepare_cost_bank(store: str | os.PathLike, cost_model: CostModel,
 
 def prepare_landmarks(store: str | os.PathLike, cost_model: CostModel,
                       agents: Sequence[str] | None = None, n: int = DEFAULT_LANDMARKS, *,
-                      progress: bool = False) -> dict[str, float]:
+                      rain_tables: bool = False, progress: bool = False) -> dict[str, float]:
     """Compute and save ``n`` landmark tables for each of ``agents`` (default: every agent in
-    the store) on its as-built costs; returns the seconds each agent took.  ``n = 0`` does
-    nothing (queries then use the octile bound)."""
+    the store) on its as-built costs, and with ``rain_tables`` on them under a light and a
+    medium rain over the whole map (three times the disk and the time); returns the seconds
+    each agent took.  ``n = 0`` does nothing (queries then use the octile bound)."""
     if isinstance(n, bool) or not isinstance(n, int) or n < 0:
         raise InputError(f"landmarks must be an integer >= 0, got {n!r}")
     if n == 0:
@@ -99,5 +103,7 @@ def prepare_landmarks(store: str | os.PathLike, cost_model: CostModel,
             t = time.perf_counter()
             planner = Planner(s, cost_model, name, landmarks=None)
             planner.build_landmarks(n, progress=progress, save=True)
+            if rain_tables:
+                planner.build_rain_landmarks(n=n, progress=progress, save=True)
             out[name] = round(time.perf_counter() - t, 2)
     return out

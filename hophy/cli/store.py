@@ -37,15 +37,20 @@ from .common import emit, log
               help="ALT landmark tables per agent (0: none; queries then use a weaker bound).")
 @click.option("--cost-bank/--no-cost-bank", default=True, show_default=True,
               help="Pre-score each agent's costs dry, in light and in medium rain beside the store "
-                   "(about 100 B per cell per agent on disk), so first queries and weather "
+                   "(192 B per cell per agent on disk), so first queries and weather "
                    "changes score nothing.")
+@click.option("--rain-tables", is_flag=True,
+              help="Also landmark tables on a light and a medium rain over the whole map "
+                   "(twice the tables' disk and build time again): queries after a whole-map "
+                   "rain are then about as fast as dry ones.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", is_flag=True, help="No progress output.")
 def build(map_name: str | None, dem: str | None, landcover: str | None, legend: str,
           default_class: str | None, cell_size: float | None, crs: str | None,
           grid_from: str, bbox: str | None, preset: str | None, a_fine: int | None, alpha_f: int | None, alpha_c: int | None,
           a_min: int | None, name: str | None, store_path: str, overwrite: bool,
-          n_landmarks: int, cost_bank: bool, as_json: bool, quiet: bool) -> None:
+          n_landmarks: int, cost_bank: bool, rain_tables: bool, as_json: bool,
+          quiet: bool) -> None:
     """Build a store from a shipped map or a DEM + land-cover pair."""
     from hophy_store.hierarchy import BuildParams
     from hophy_store.ingest import load_terrain
@@ -84,7 +89,8 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
     from planner.prepare import prepare_store
 
     prep = prepare_store(store_path, MLPCostModel(), None, landmarks=n_landmarks,
-                         cost_bank=cost_bank, progress=not (quiet or as_json))
+                         cost_bank=cost_bank, rain_tables=rain_tables,
+                         progress=not (quiet or as_json))
     out = {**report.to_dict(), **prep, "total_s": round(time.perf_counter() - t0, 3)}
     emit(out, as_json, lambda o: (
         f"built {o['store']} ({o['map']}): {o['gsnodes']} GSNodes, {o['coarse_regions']} coarse "
@@ -110,9 +116,12 @@ def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
               help="Landmarks per agent.")
 @click.option("--cost-bank/--no-cost-bank", default=True, show_default=True,
               help="Also write the pre-scored dry / light / medium costs (see hophy build).")
+@click.option("--rain-tables", is_flag=True,
+              help="Also landmark tables on a light and a medium rain over the whole map "
+                   "(see hophy build).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bool,
-            as_json: bool) -> None:
+            rain_tables: bool, as_json: bool) -> None:
     """Compute the per-agent cost bank and landmark tables that make exact queries fast."""
     if n_landmarks < 1:
         raise click.BadParameter("need at least 1 landmark", param_hint="--landmarks")
@@ -120,7 +129,7 @@ def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bo
     from planner.prepare import prepare_store
 
     prep = prepare_store(store, MLPCostModel(), list(agents) or None, landmarks=n_landmarks,
-                         cost_bank=cost_bank, progress=not as_json)
+                         cost_bank=cost_bank, rain_tables=rain_tables, progress=not as_json)
     out = {"store": store, "landmarks": n_landmarks, "seconds": prep["landmarks"],
            "cost_bank_s": prep["cost_bank"]}
     emit(out, as_json, lambda o: "\n".join(

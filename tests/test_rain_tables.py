@@ -1,0 +1,180 @@
+"""Rain tables: landmark tables on a whole-map light or medium rain, used only where they
+bound the context (no cell drier than their level), and exact answers in every context.
+
+References: scipy's Dijkstra on the planner's own directed costs (the bounds must not exceed
+the true distances), the full-grid octile oracle (answers), and a cell-by-cell scan of the
+friction layer (which level bounds the context)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
+
+from hophy_store.store import create_store, open_store
+from hophy_store.updates import Clear, Rain, Relabel, Updater
+from planner import Planner
+from planner.costbank import LEVEL_FRICTION, LEVELS, friction_class
+from planner.landmarks import tables_dir
+from planner.prepare import prepare_store
+
+from helpers import area_lonlat
+from test_kernels import directed_csr
+
+N_LANDMARKS = 8
+PAIRS = (((30, 20), (340, 380)), ((100, 100), (110, 120)), ((300, 60), (60, 300)),
+         ((380, 380), (20, 30)), ((200, 10), (210, 390)))
+
+
+@pytest.fixture(scope="module")
+def model():
+    from agents.costmodel import MLPCostModel
+
+    return MLPCostModel()
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory, gardiner_terrain, gardiner_hierarchy, model) -> Path:
+    from agents.vehicles import load_catalog
+
+    path = tmp_path_factory.mktemp("rain") / "gardiner.duckdb"
+    create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
+                 map_name="gardiner")
+    prepare_store(path, model, ["jackal"], landmarks=N_LANDMARKS, rain_tables=True)
+    return path
+
+
+@pytest.fixture()
+def store(template, tmp_path) -> Path:
+    dst = tmp_path / "gardiner.duckdb"
+    shutil.copy(template, dst)
+    shutil.copytree(tables_dir(template), tables_dir(dst))
+    return dst
+
+
+def _check_exact(p: Planner) -> None:
+    """Every pair's answer equals the full-grid octile oracle's on the same costs."""
+    for s, g in PAIRS:
+        got = p.query(s, g)
+        want = p.query(s, g, method="astar", heuristic="octile")
+        assert got.status == want.status, (s, g)
+        if np.isfinite(want.cost):
+            assert got.cost == pytest.approx(want.cost, rel=1e-9, abs=1e-9), (s, g)
+
+
+def _bound_to(lm, t: int) -> np.ndarray:
+    """The tables' lower bound on d(v, t) for every cell v (float64, -inf where none)."""
+    f_lo, f_hi = lm.distance_range()
+    r_lo, r_hi = lm.distance_range(reverse=True)
+    with np.errstate(invalid="ignore"):
+        a = f_lo[:, t][:, None] - f_hi  # d(L, t) - d(L, v)
+        b = r_lo - r_hi[:, t][:, None]  # d(v, L) - d(t, L)
+    a[~np.isfinite(a)] = -np.inf
+    b[~np.isfinite(b)] = -np.inf
+    return np.maximum(a, b).max(axis=0)
+
+
+def _true_to(p: Planner, t: int) -> np.ndarray:
+    p.costs.ensure_all()
+    h, w = p.grid.shape
+    graph = directed_csr(p.costs.costs.reshape(8, h, w))
+    return scipy_dijkstra(graph.T.tocsr(), indices=t)  # d(v, t) for every v
+
+
+def _overestimates(p: Planner, lm, targets: list[int]) -> int:
+    """Cells whose bound towards a target exceeds the true distance (by more than rounding)."""
+    n = 0
+    for t in targets:
+        true = _true_to(p, t)
+        ok = np.isfinite(true)
+        n += int((_bound_to(lm, t)[ok] > true[ok] * (1 + 1e-6) + 1e-6).sum())
+    return n
+
+
+def _brute_wettest(p: Planner) -> str:
+    """Cell by cell: the wettest level whose friction no cell's current friction exceeds."""
+    fclass = friction_class(p.snapshot)
+    for i in range(len(LEVELS) - 1, 0, -1):
+        if (p.inputs.friction <= LEVEL_FRICTION[i][fclass]).all():
+            return LEVELS[i]
+    return LEVELS[0]
+
+
+def _targets(p: Planner) -> list[int]:
+    w = p.grid.width
+    return [g[0] * w + g[1] for _, g in PAIRS[:3]]
+
+
+def test_prepare_writes_rain_tables_and_a_planner_loads_them(store, model):
+    d = tables_dir(store)
+    for level in ("light", "medium"):
+        meta = json.loads((d / f"jackal.{level}.json").read_text())
+        assert meta["level"] == level and len(meta["cells"]) == N_LANDMARKS
+    p = Planner(store, model, "jackal")
+    assert p.landmark_level == "dry"
+    _check_exact(p)
+
+
+def test_whole_map_rain_switches_tables_and_stays_exact(store, model):
+    p = Planner(store, model, "jackal")
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        for op, level in ((Rain("light"), "light"), (Rain("medium"), "medium"),
+                          (Clear("rain"), "dry")):
+            p.apply(up.apply(op))
+            assert p.wettest_bounded_level() == _brute_wettest(p) == level
+            assert p.landmark_level == level
+            _check_exact(p)
+            assert _overestimates(p, p.landmarks, _targets(p)) == 0
+
+
+def test_rain_over_an_area_keeps_the_drier_tables(store, model):
+    """Rain over half the map: the light tables would overestimate in the dry half, so the
+    planner keeps the dry ones; with light rain everywhere under it, the light ones."""
+    p = Planner(store, model, "jackal")
+    half = area_lonlat(p.grid, 0.0, 0.5, 0.0, 1.0)
+    from hophy_store.service import parse_update_request
+
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(parse_update_request({"op": "rain", "level": "light", "area": half})))
+        assert p.wettest_bounded_level() == _brute_wettest(p) == "dry"
+        assert p.landmark_level == "dry"
+        _check_exact(p)
+        # the rule matters: these light tables overestimate somewhere in this context
+        assert _overestimates(p, p._rain_tables["light"], _targets(p)) > 0
+        p.apply(up.apply(Rain("light")))
+        p.apply(up.apply(parse_update_request({"op": "rain", "level": "medium", "area": half})))
+        assert p.wettest_bounded_level() == _brute_wettest(p) == "light"
+        assert p.landmark_level == "light"
+        _check_exact(p)
+        assert _overestimates(p, p.landmarks, _targets(p)) == 0
+
+
+def test_a_planner_started_in_rain_starts_with_its_tables(store, model):
+    with open_store(store, write=True) as st:
+        Updater(st).apply(Rain("medium"))
+    p = Planner(store, model, "jackal")
+    assert p.landmark_level == "medium"
+    _check_exact(p)
+
+
+def test_rain_tables_of_another_model_or_a_relabelled_store_are_not_used(store, model):
+    meta_p = tables_dir(store) / "jackal.light.json"
+    meta = json.loads(meta_p.read_text())
+    meta["cost_model"] = "another"
+    meta_p.write_text(json.dumps(meta))
+    p = Planner(store, model, "jackal")
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Rain("light")))
+        assert p.landmark_level == "dry"  # stale light tables ignored; medium ones too wet
+        _check_exact(p)
+        node = int(np.argmax(p.snapshot.hierarchy.node_area))
+        p.apply(up.apply(Relabel("barren", nodes=[node])))
+        assert p.landmark_level is None
+        _check_exact(p)
