@@ -187,6 +187,7 @@ class AgentProcess(Lifecycle):
         self._status_lock = threading.Lock()
         self._stop = threading.Event()
         self._landmarks: tuple[tuple, Landmarks | None] | None = None
+        self._rain_landmarks: tuple[tuple, dict[str, Landmarks]] | None = None
         # the follower has a session of its own; only the endpoint session listens (two
         # sessions cannot bind one endpoint)
         self._follower = BusFollower(replace(bus_config, listen=()), map_name, self._apply,
@@ -327,9 +328,11 @@ class AgentProcess(Lifecycle):
         if snap.seq != seq:
             raise InputError(f"snapshot says seq {snap.seq} but arrived as {seq}")
         info = self._service_info() if self._tables_wanted() else None
+        landmarks = self._landmarks_for(snap, info)
         planner = Planner(snap, self._model, self.agent_name, self.planner_config,
-                          landmarks=self._landmarks_for(snap, info),
-                          cost_bank=self._bank_for(snap, info))
+                          landmarks=landmarks, cost_bank=self._bank_for(snap, info),
+                          rain_landmarks=self._rain_landmarks_for(snap, info)
+                          if landmarks is not None else None)
         with self._cond:
             replaced, self.planner = self.planner, planner
             self._methods = None  # its baselines go with the replaced planner
@@ -430,6 +433,27 @@ class AgentProcess(Lifecycle):
                                "bound (run `hophy prepare`)", self.agent_name, path)
             self._landmarks = (key, lm)
         return self._landmarks[1]
+
+    def _rain_landmarks_for(self, snap: Snapshot, info: dict[str, Any] | None
+                            ) -> dict[str, Landmarks]:
+        """The rain tables beside the tables' store (``hophy prepare --rain-tables``) for
+        this build, by level; empty when there are none (call after :meth:`_landmarks_for`
+        found the dry ones)."""
+        path = self._tables_path(info)
+        if path is None or info is None:
+            return {}
+        stamp = self._stamp(snap, info)
+        key = tuple(json.dumps(stamp, sort_keys=True))
+        if self._rain_landmarks is None or self._rain_landmarks[0] != key:
+            from planner.landmarks import load_landmarks
+
+            found = {}
+            for level in ("light", "medium"):
+                lm = load_landmarks(path, self.agent_name, stamp, level, read_ahead=False)
+                if lm is not None:
+                    found[level] = lm
+            self._rain_landmarks = (key, found)
+        return self._rain_landmarks[1]
 
     def _service_info(self) -> dict[str, Any] | None:
         assert self._session is not None

@@ -137,7 +137,8 @@ class Planner:
     def __init__(self, source: Any, cost_model: CostModel, agent: str | AgentSpec,
                  config: PlannerConfig | None = None, *,
                  landmarks: Landmarks | str | None = "auto",
-                 cost_bank: CostBank | str | None = "auto") -> None:
+                 cost_bank: CostBank | str | None = "auto",
+                 rain_landmarks: dict[str, Landmarks] | str | None = "auto") -> None:
         self.config = config or PlannerConfig()
         warm_in_background()  # numba's set-up overlaps reading the store
         preload = (preload_dry(source, agent) if self.config.cost_bank and cost_bank == "auto"
@@ -156,8 +157,16 @@ class Planner:
                                  f"got {landmarks!r}")
             landmarks = self._load_landmarks() if self.config.landmarks else None
         # as-built tables on a whole-map rain, by level (``hophy prepare --rain-tables``)
-        self._rain_tables: dict[str, Landmarks] = (
-            self._load_rain_tables() if from_store and landmarks is not None else {})
+        self._rain_tables: dict[str, Landmarks] = {}
+        if landmarks is not None and rain_landmarks is not None:
+            if isinstance(rain_landmarks, str):
+                if rain_landmarks != "auto":
+                    raise InputError(f"rain_landmarks must be 'auto', None or a dict of "
+                                     f"Landmarks by level, got {rain_landmarks!r}")
+                if from_store:
+                    self._rain_tables = self._load_rain_tables()
+            else:
+                self._rain_tables = self._checked_rain_tables(rain_landmarks, landmarks)
         self._bidir: BidirectionalSearch | None = None
         if landmarks is not None and self.config.bidirectional and _usable_cores() >= 2:
             # whole-grid queries will run: its workspace is written meanwhile, on its thread
@@ -219,6 +228,21 @@ class Planner:
                                 read_ahead=False)
             if lm is not None:
                 out[level] = lm
+        return out
+
+    def _checked_rain_tables(self, given: dict[str, Landmarks], dry: Landmarks
+                             ) -> dict[str, Landmarks]:
+        if self._relabelled:
+            return {}
+        out = {}
+        for level, lm in dict(given).items():
+            if level not in LEVELS[1:]:
+                raise InputError(f"rain_landmarks are keyed by {list(LEVELS[1:])}, got "
+                                 f"{level!r}")
+            if not isinstance(lm, Landmarks) or lm.shape != dry.shape:
+                raise InputError(f"rain_landmarks[{level!r}] must be Landmarks for a "
+                                 f"{dry.shape} grid")
+            out[level] = lm
         return out
 
     @property
@@ -646,7 +670,8 @@ class Planner:
         """Whole-grid bidirectional ALT, or None when it does not apply (configured off, no
         tables in use, a single usable core, or another thread is using this planner's
         workspace)."""
-        if not (self.config.bidirectional and self._use_landmarks and self.landmarks is not None
+        landmarks = self.landmarks  # one set for the whole search, whatever installs next
+        if not (self.config.bidirectional and self._use_landmarks and landmarks is not None
                 and _usable_cores() >= 2):
             return None
         if self._bidir is None:
@@ -658,7 +683,7 @@ class Planner:
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
             return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
                                        cell_size_m=self.grid.cell_size_m,
-                                       lower_bound=self.lower_bound, landmarks=self.landmarks,
+                                       lower_bound=self.lower_bound, landmarks=landmarks,
                                        time_limit_s=remaining, search=self._bidir,
                                        locked=True)
         finally:
@@ -702,7 +727,7 @@ class Planner:
                 min(h, max(s_rc[0], g_rc[0]) + r + 1), min(w, max(s_rc[1], g_rc[1]) + r + 1))
 
     def _hophy(self, s_rc, g_rc, limit, t0):
-        stats: dict[str, Any] = {"strategy": "corridor"}
+        stats: dict[str, Any] = {"strategy": "corridor", "landmarks": self.landmark_level}
         if self._covers_grid(self._endpoint_bbox(s_rc, g_rc)):
             return self._grid_search(s_rc, g_rc, limit, t0, stats, 0, self.grid.n_cells, 0)
         snap = self.snapshot

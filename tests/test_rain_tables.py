@@ -178,3 +178,44 @@ def test_rain_tables_of_another_model_or_a_relabelled_store_are_not_used(store, 
         p.apply(up.apply(Relabel("barren", nodes=[node])))
         assert p.landmark_level is None
         _check_exact(p)
+
+
+def test_an_agent_process_beside_the_service_uses_the_rain_tables(store, model):
+    """A real service and a real `hophy agent` process: after a whole-map light rain the
+    agent searches with the light tables it found beside the store, and answers exactly."""
+    import subprocess
+    import sys
+
+    from agents.process import AgentClient
+    from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+    from hophy_store.service import StoreService
+    from planner import PlannerConfig
+    from planner.methods import query_with
+
+    want = Planner(str(store), model, "jackal", config=PlannerConfig(cost_bank=False),
+                   landmarks=None)
+    ep = free_tcp_endpoint()
+    root = Path(__file__).resolve().parents[1]
+    with StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.5) as svc:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "hophy.cli", "agent", "--connect", ep, "--map", svc.map_name,
+             "--agent", "jackal", "--name", "near", "--json"],
+            cwd=root, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        try:
+            assert json.loads(proc.stdout.readline())["landmarks"]
+            want.apply(svc.apply(Rain("light")))
+            with AgentClient(BusConfig(mode="client", connect=(ep,)), svc.map_name,
+                             timeout_s=60) as c:
+                for s, g in PAIRS:
+                    got = c.query("near", s, g, with_path=False, wait_s=60, min_seq=1)["path"]
+                    ref = query_with(want, "astar", s, g, heuristic="octile")
+                    assert got["status"] == ref.status
+                    if np.isfinite(ref.cost):
+                        assert got["cost"] == pytest.approx(ref.cost, rel=1e-9)
+                        assert got["stats"]["landmarks"] == "light"
+                    else:
+                        assert got["cost"] is None
+        finally:
+            proc.terminate()
+            proc.wait(timeout=20)
+            proc.stdout.close()
