@@ -181,9 +181,11 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int) -> dict:
         out = {"context": label, "ms": stats([r["ms"] for r in rows]),
                "first_ms": rows[0]["ms"], "oracle_ms": stats([r["oracle_ms"] for r in rows]),
                "ratio_median": float(np.median(ratio)) if ratio else None,
-               "exact": bool(exact), "with_path": len(have), "rows": rows, **rss_mb()}
+               "exact": bool(exact), "with_path": len(have), "rows": rows,
+               "landmarks": planner.landmark_level, **rss_mb()}
         print(f"  {label:<24} median {out['ms']['median']:8.1f}  p95 {out['ms']['p95']:8.1f}  "
-              f"max {out['ms']['max']:8.1f} ms  exact={exact}", file=sys.stderr, flush=True)
+              f"max {out['ms']['max']:8.1f} ms  exact={exact}  tables={out['landmarks']}",
+              file=sys.stderr, flush=True)
         return out
 
     results = [ask("dry, from start")]
@@ -409,11 +411,12 @@ def table(r: dict) -> str:
                          f"{q.get('pss_mb', 0):.0f} MB, anonymous {q.get('anon_mb', 0):.0f} MB, "
                          f"peak {q.get('peak_rss_mb', 0):.0f} MB (goal <= 2700 MB)")
     lines.append(f"  {'context':<26} {'median':>8} {'p95':>8} {'max':>8} {'first':>8} "
-                 f"{'oracle med':>10} {'x oracle':>8} {'apply':>8}  exact")
+                 f"{'oracle med':>10} {'x oracle':>8} {'apply':>8}  exact  tables")
     for c in r["contexts"]:
         lines.append(f"  {c['context']:<26} {c['ms']['median']:8.1f} {c['ms']['p95']:8.1f} "
                      f"{c['ms']['max']:8.1f} {c['first_ms']:8.1f} {c['oracle_ms']['median']:10.1f} "
-                     f"{(c['ratio_median'] or 0):8.1f} {c.get('apply_ms', 0):8.1f}  {c['exact']}")
+                     f"{(c['ratio_median'] or 0):8.1f} {c.get('apply_ms', 0):8.1f}  {c['exact']}"
+                     f"  {c.get('landmarks')}")
     m = r["memory"]
     lines.append("  memory: " + ", ".join(f"{k} {v:.1f}" for k, v in m.items() if k != "cells")
                  + f"; resident {r.get('rss_mb', 0):.0f} MB (peak {r.get('peak_rss_mb', 0):.0f} MB)")
