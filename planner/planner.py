@@ -274,6 +274,18 @@ class Planner:
                 return LEVELS[i]
         return LEVELS[0]
 
+    def _tables_exact(self) -> bool:
+        """True when the as-built tables in use were computed on exactly the current costs
+        (their level's weather on every GSNode, nothing blocked or closed): a refresh would
+        compute them again."""
+        level = self.landmark_level
+        if level not in LEVELS:
+            return False
+        h = self.snapshot.hierarchy
+        live = self.snapshot.state.friction_factor.astype(np.float32)
+        want = LEVEL_FRICTION[LEVELS.index(level)][h.node_landcover]
+        return bool((live == want).all()) and not self.inputs.blocked.any()
+
     def _as_built_tables(self) -> Landmarks | None:
         """The as-built tables that bound the current context most tightly: the rain tables
         of :meth:`wettest_bounded_level` when kept (else of a drier level), else the dry
@@ -512,7 +524,7 @@ class Planner:
             with self._lm_lock:  # tables refreshed on exactly these costs before
                 self._use_tables(seen)
         elif (not lowers and self.config.refresh_landmarks and self.landmarks is not None
-              and n_cells):
+              and n_cells and not self._tables_exact()):
             self.refresh_landmarks()
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,

@@ -219,3 +219,23 @@ def test_an_agent_process_beside_the_service_uses_the_rain_tables(store, model):
             proc.terminate()
             proc.wait(timeout=20)
             proc.stdout.close()
+
+
+def test_no_refresh_when_the_rain_tables_are_exact_for_the_context(store, model):
+    """With `refresh_landmarks`, a whole-map rain whose tables exist starts no rebuild (they
+    were computed on exactly these costs); a blockage on top of it does."""
+    from planner import PlannerConfig
+
+    p = Planner(store, model, "jackal", config=PlannerConfig(refresh_landmarks=True))
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Rain("light")))
+        assert p.landmark_level == "light" and p._refresh_thread is None
+        from hophy_store.service import parse_update_request
+
+        p.apply(up.apply(parse_update_request(
+            {"op": "block", "area": area_lonlat(p.grid, 0.4, 0.6, 0.4, 0.6)})))
+        assert p._refresh_thread is not None
+        p.refresh_landmarks(wait=True)
+        assert p.landmark_level == "context"
+        _check_exact(p)
