@@ -32,7 +32,7 @@ from hophy_store.errors import InputError
 
 from .kernels import bidir as KB
 from .kernels import search as K
-from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
+from .search import (Landmarks, n_qblocks, SearchResult, _cell_index, _check_budgets, _check_shape,
                      _flat_costs, _has_in_move, _has_out_move, _lower_bound)
 
 __all__ = ["BidirectionalSearch", "bidirectional_astar", "cell_major_layouts"]
@@ -176,7 +176,27 @@ class BidirectionalSearch:
 
 
 def _infinite_labels(n: int) -> list[np.ndarray]:
-    return [np.full(2 * n, np.inf) for _ in range(2)]
+    labels = [np.full(2 * n, np.inf) for _ in range(2)]
+    if n > 4096:
+        warm_bidirectional()  # a real grid's first query: its kernels are loaded by then
+    return labels
+
+
+def warm_bidirectional() -> None:
+    """Search a 4 x 4 grid once, so that numba loads the search's kernels (from its on-disk
+    cache: about 0.15 s) now rather than in the first real query.  The arrays have the
+    types a planner's searches pass, which is what numba's cache is keyed by."""
+    shape = (4, 4)
+    n = shape[0] * shape[1]
+    quant = np.zeros((2, n_qblocks(shape), 1, 2))
+    quant[..., 1] = 1.0
+    flat = np.zeros((n, 1), dtype=np.uint16)  # every bound 0: admissible, and nothing to build
+    lm = Landmarks(shape, np.zeros(1, dtype=np.int64), flat, flat.copy(), quant,
+                   meta={"finite_max": "16.0", "quantum_max": "1.0"})
+    out_cm = np.ones((n, 8), dtype=np.float32)  # the kernels keep to the grid themselves
+    in_cm = out_cm.copy()
+    bidirectional_astar(out_cm, in_cm, shape, (0, 0), (3, 3), cell_size_m=1.0,
+                        lower_bound=(0.0, 0.0), landmarks=lm)
 
 
 def bidirectional_astar(
