@@ -12,6 +12,8 @@ Per map, each stage runs in a fresh child process, so each peak is that stage's 
   peak resident memory read after each step (so the hierarchy's peak includes the ingest's);
 - **bank**: the agent's cost bank (``prepare_cost_bank``);
 - **tables**: its landmark tables (``prepare_landmarks``);
+- **service**: a store service on the store, its resident memory (with its SQL worker) after
+  it opens and after one follower's snapshot request;
 - **query**: one planner (as an agent process holds it), its resident memory after start,
   then seeded pairs in the largest strongly connected component (``pairs_in_largest_scc``)
   asked once to warm up and once timed; every cost is checked against the plain octile
@@ -46,7 +48,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 DEFAULT_MAPS = ("gardiner", "zion", "zion-fine", "zion-xl")
-STAGES = ("store", "bank", "tables", "query")
+STAGES = ("store", "bank", "tables", "query", "service")
 
 
 # -- memory of a process -----------------------------------------------------------------------
@@ -156,8 +158,48 @@ def child_query(store: str, agent: str, pairs: int, seed: int) -> dict:
             "rows": rows}
 
 
+def child_service(store: str) -> dict:
+    """A store service on ``store`` (router mode, a free local endpoint): its resident memory
+    with its SQL worker after it opens, then after a follower's snapshot request (fetched by a
+    separate client process, as an agent joining does)."""
+    from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+    from hophy_store.service import StoreService
+
+    ep = free_tcp_endpoint()
+    svc = StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.5)
+    t = time.perf_counter()
+    svc.open()
+    open_s = time.perf_counter() - t
+    worker = getattr(getattr(svc, "_sql_worker", None), "_proc", None)
+
+    def tree_mb() -> float:
+        own = rss_mb()
+        return own + ((_status_mb(worker.pid, "VmRSS") or 0.0) if worker is not None else 0.0)
+
+    opened = tree_mb()
+    code = ("import json,sys;from hophy_store.bus import BusClient;"
+            "from hophy_store.bus_config import BusConfig;"
+            "c=BusClient(BusConfig(mode='client',connect=(sys.argv[1],)),sys.argv[2],"
+            "timeout_s=600,max_reply_bytes=1<<33);c.open();seq,p=c.snapshot(timeout_s=600);"
+            "print(json.dumps({'snapshot_bytes':len(p)}));c.close()")
+    t = time.perf_counter()
+    res = subprocess.run([sys.executable, "-c", code, ep, svc.map_name], capture_output=True,
+                         text=True, check=False, cwd=ROOT)
+    snap_s = time.perf_counter() - t
+    out: dict[str, Any] = {"service_open_s": open_s, "service_rss_mb": opened,
+                           "snapshot_s": snap_s, "service_rss_after_snapshot_mb": tree_mb(),
+                           "service_peak_mb": peak_mb()}
+    if res.returncode == 0:
+        out.update(json.loads(res.stdout.strip().splitlines()[-1]))
+    else:
+        out["snapshot_failed"] = " | ".join((res.stderr or "").strip().splitlines()[-2:])
+    svc.close()
+    return out
+
+
 CHILDREN: dict[str, Callable[..., dict]] = {"store": child_store, "bank": child_bank,
-                                            "tables": child_tables, "query": child_query}
+                                            "tables": child_tables, "query": child_query,
+                                            "service": child_service}
 
 
 def run_child(kind: str, args: dict, cap_mb: float, poll_s: float = 0.25) -> dict:
@@ -257,6 +299,10 @@ def bench_map(name: str, store_dir: Path, agent: str, landmarks: int, pairs: int
                                        "seed": seed}, cap_mb)
     if "failed" in row["query"]:
         row["failed"] = f"query: {row['query']['failed']}"
+    step(f"{name}: service")
+    row["service"] = run_child("service", {"store": str(store)}, cap_mb)
+    if "failed" in row["service"]:
+        row["failed"] = f"service: {row['service']['failed']}"
     row["load_avg_1min"] = os.getloadavg()[0]
     return row
 
@@ -290,6 +336,7 @@ def series(row: dict) -> dict[str, float | None]:
         "query_ms_median": q.get("query_ms_median"),
         "query_ms_p95": q.get("query_ms_p95"),
         "oracle_ms_median": q.get("oracle_ms_median"),
+        "service_rss_mb": row.get("service", {}).get("service_rss_after_snapshot_mb"),
     }
 
 
@@ -322,7 +369,7 @@ def table(rows: list[dict], fit: dict[str, float | None]) -> str:
         return "–" if v is None else format(v, fmt)
 
     head = (f"{'map':<10}{'cells':>11}{'src':>8}{'store s':>9}{'bank s':>8}{'tables s':>9}"
-            f"{'peak MB':>9}{'plan MB':>9}{'B/c store':>10}{'B/c tab':>8}{'B/c bank':>9}"
+            f"{'peak MB':>9}{'plan MB':>9}{'svc MB':>8}{'B/c store':>10}{'B/c tab':>8}{'B/c bank':>9}"
             f"{'q med ms':>9}{'q p95 ms':>9}{'oracle':>8}{'exact':>6}")
     lines = [head]
     for r in rows:
@@ -336,6 +383,7 @@ def table(rows: list[dict], fit: dict[str, float | None]) -> str:
             f"{r['map']:<10}{r['cells']:>11,}{'reused' if r['reused'] else 'built':>8}"
             f"{f(s['store_s'], '.1f'):>9}{f(s['bank_s'], '.1f'):>8}{f(s['tables_s'], '.1f'):>9}"
             f"{f(s['build_peak_mb'], '.0f'):>9}{f(s['planner_rss_mb'], '.0f'):>9}"
+            f"{f(s['service_rss_mb'], '.0f'):>8}"
             f"{d['store_file']:>10.1f}{d['landmark_tables']:>8.1f}{d['cost_bank']:>9.1f}"
             f"{f(s['query_ms_median'], '.1f'):>9}{f(s['query_ms_p95'], '.1f'):>9}"
             f"{f(s['oracle_ms_median'], '.0f'):>8}{str(q.get('exact', '–')):>6}")

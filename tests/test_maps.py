@@ -22,6 +22,7 @@ EXPECTED = {
     "gardiner": "wharton",
     "zion": "humphrey",
     "zion-fine": "rainier",
+    "zion-xl": "rainier",
     "rainier": "rainier",
 }
 

@@ -57,7 +57,8 @@ def test_wheel_in_a_fresh_venv_builds_and_answers_exactly(tmp_path) -> None:
     assert not where["checkout"] and "--out" in where["refused"]
 
     maps = json.loads(_run([bindir / "hophy", "maps", "--json"], work, env))
-    assert [m["name"] for m in maps["maps"]] == ["gardiner", "zion", "zion-fine", "rainier"]
+    assert [m["name"] for m in maps["maps"]] == ["gardiner", "zion", "zion-fine", "zion-xl",
+                                                   "rainier"]
 
     store = work / "g.duckdb"
     built = json.loads(_run([bindir / "hophy", "build", "--map", "gardiner", "--store", store,
