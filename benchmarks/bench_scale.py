@@ -122,11 +122,11 @@ def child_tables(store: str, agent: str, landmarks: int) -> dict:
     return {"tables_s": time.perf_counter() - t, "tables_peak_mb": peak_mb()}
 
 
-def child_query(store: str, agent: str, pairs: int, seed: int) -> dict:
+def child_query(store: str, agent: str, pairs: int, seed: int, repeat: int = 2) -> dict:
     """One planner: start, resident memory, the pairs warm and timed, the oracle's costs."""
     sys.path.insert(0, str(HERE))
     from agents.costmodel import MLPCostModel
-    from bench_contexts import _same_cost, pairs_in_largest_scc
+    from bench_contexts import _same_cost, pairs_in_largest_scc, process_memory_mb
     from planner import Planner
 
     t = time.perf_counter()
@@ -138,10 +138,11 @@ def child_query(store: str, agent: str, pairs: int, seed: int) -> dict:
     for s, g in cells:  # warm-up: kernels loaded, pages read
         planner.query(s, g)
     rows = []
-    for s, g in cells:
-        r = planner.query(s, g)
-        rows.append({"ms": r.query_ms, "cost": r.cost, "status": str(r.status)})
+    for s, g in cells:  # each pair's best of `repeat` (the machine may be shared)
+        best = min((planner.query(s, g) for _ in range(repeat)), key=lambda r: r.query_ms)
+        rows.append({"ms": best.query_ms, "cost": best.cost, "status": str(best.status)})
     queried_rss = rss_mb()
+    split = process_memory_mb(os.getpid())
     for row, (s, g) in zip(rows, cells):
         o = planner.query(s, g, method="astar", heuristic="octile")
         row["oracle_ms"], row["oracle_cost"] = o.query_ms, o.cost
@@ -152,6 +153,7 @@ def child_query(store: str, agent: str, pairs: int, seed: int) -> dict:
     oms = np.array([r["oracle_ms"] for r in rows])
     return {"planner_start_s": start_s, "planner_rss_mb": planner_rss,
             "queried_rss_mb": queried_rss, "query_peak_mb": peak_mb(),
+            "queried_anon_mb": split.get("anon_mb"), "queried_file_mb": split.get("file_mb"),
             "query_ms_median": float(np.median(ms)), "query_ms_p95": float(np.percentile(ms, 95)),
             "oracle_ms_median": float(np.median(oms)), "pairs": len(rows), "exact": bool(exact),
             "mismatches": sum(1 for r in rows if not _same_cost(r["cost"], r["oracle_cost"])),

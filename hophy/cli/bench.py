@@ -102,3 +102,33 @@ def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: b
     argv = ["--map", map_name, "--agent", agent, "--pairs", str(pairs), "--seed", str(seed),
             "--store-dir", cache_dir, "--out", out] + (["--no-agent"] if no_agent else [])
     raise SystemExit(script.main(argv))
+
+
+@bench.command("scale")
+@click.option("--maps", default="gardiner,zion,zion-fine,zion-xl", show_default=True,
+              help="Comma-separated shipped maps.")
+@click.option("--agent", default="jackal", show_default=True, help="Agent name.")
+@click.option("--landmarks", default=32, show_default=True, type=click.IntRange(min=1),
+              help="Landmark tables per agent.")
+@click.option("--pairs", default=21, show_default=True, type=click.IntRange(min=3),
+              help="Seeded query pairs per map (a third short, medium, long).")
+@click.option("--seed", default=0, show_default=True, help="Pair seed.")
+@click.option("--mem-cap-gb", default=12.0, show_default=True, type=click.FloatRange(min=1.0),
+              help="Stop a stage whose process grows past this resident size.")
+@click.option("--store-dir", default="results/stores", show_default=True,
+              type=click.Path(file_okay=False),
+              help="Folder of the stores; one already there (with the agent's bank and tables) "
+                   "is reused and its build figures read from its earlier build record.")
+@click.option("--out", default="results/scale.json", show_default=True,
+              type=click.Path(dir_okay=False), help="JSON results file (the figure beside it).")
+def bench_scale(maps: str, agent: str, landmarks: int, pairs: int, seed: int,
+                mem_cap_gb: float, store_dir: str, out: str) -> None:
+    """Build time, peak memory per stage, bytes per cell on disk, a service's and a planner's
+    memory and query time against cell count, with log-log slopes; every query checked
+    against the full-grid oracle."""
+    _harness()  # the benchmarks folder on sys.path, or a clear error
+    script = importlib.import_module("bench_scale")
+    argv = ["--maps", maps, "--agent", agent, "--landmarks", str(landmarks), "--pairs",
+            str(pairs), "--seed", str(seed), "--mem-cap-gb", str(mem_cap_gb), "--store-dir",
+            store_dir, "--out", out]
+    raise SystemExit(script.main(argv))
