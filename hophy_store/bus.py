@@ -35,6 +35,7 @@ import zenoh
 from .bus_config import BusConfig, BusError, BusTimeoutError, free_tcp_endpoint
 from .endpoint import Lifecycle, Reply, WorkerQueryable, release
 from .errors import HophyError, InputError
+from .limits import largest_snapshot_bytes
 
 __all__ = [
     "BusClient",
@@ -176,8 +177,9 @@ _HEADER = struct.Struct("<4sBBHQQI")
 HEADER_BYTES = _HEADER.size  # 28
 _CRC_OFFSET = HEADER_BYTES - 4
 MAX_SEQ = 2**64 - 1
-#: Default ceiling on one frame's payload (changes, snapshots, replies).
-DEFAULT_MAX_PAYLOAD_BYTES = 512 * 1024 * 1024
+#: Default ceiling on one frame's payload (changes, snapshots, replies): 512 MiB, or more when
+#: the snapshot of the largest grid ingest accepts needs it (:mod:`hophy_store.limits`).
+DEFAULT_MAX_PAYLOAD_BYTES = max(512 * 1024 * 1024, -(-largest_snapshot_bytes() // (1 << 20)) << 20)
 #: Default ceiling on a request's payload arriving at a server.
 DEFAULT_MAX_REQUEST_BYTES = 16 * 1024 * 1024
 _KINDS = frozenset(int(k) for k in FrameKind)

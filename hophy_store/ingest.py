@@ -40,6 +40,7 @@ from rasterio.warp import Resampling, reproject, transform_bounds
 from .errors import InputError, RasterError
 from .grid import LONLAT, Grid
 from .legends import Legend, apply_legend, class_code, load_legend
+from .limits import check_grid, max_grid_cells
 from .terrain import HOPHY_CLASSES, Terrain
 
 __all__ = [
@@ -66,9 +67,10 @@ ELEVATION_RANGE_M: tuple[float, float] = (-1000.0, 9000.0)
 #: read: 10,000 x 10,000.  A bigger file (or a header-only 60,000 x 60,000 one) is refused
 #: instead of allocating gigabytes; crop or downsample it first.
 MAX_SOURCE_CELLS: int = 100_000_000
-#: Largest target grid: ~2.3x the paper's largest map (3198 x 2613); building the hierarchy
-#: needs roughly 0.5 kB per cell at its peak.
-MAX_GRID_CELLS: int = 20_000_000
+#: Largest target grid this machine can build and serve, derived from the measured bytes per
+#: cell in :mod:`hophy_store.limits` (at import, for ``$HOPHY_MEMORY_GB`` or the 24 GB
+#: reference machine; :func:`hophy_store.limits.check_grid` re-reads the budget per call).
+MAX_GRID_CELLS: int = max_grid_cells()
 #: Largest relative difference between a reference grid's x and y pixel size it is reused with.
 MAX_ANISOTROPY: float = 0.01
 _EARTH_RADIUS_M: float = 6_371_008.8
@@ -172,12 +174,7 @@ def _check_source_size(path: Path, role: str, height: int, width: int) -> None:
 
 
 def _check_grid_size(plan: "GridPlan") -> None:
-    if plan.height * plan.width > MAX_GRID_CELLS:
-        raise InputError(
-            f"the target grid would be {plan.height} x {plan.width} cells "
-            f"({plan.cell_size_m:g} m), over the limit of {MAX_GRID_CELLS:,} cells; use a larger "
-            "cell_size_m or a smaller bbox_lonlat"
-        )
+    check_grid(plan.height, plan.width, plan.cell_size_m)
 
 
 def _dem_as_float(dem: _Raster) -> tuple[np.ndarray, int]:
@@ -587,7 +584,8 @@ def load_terrain(
     :data:`MIN_OVERLAP_FRACTION` of the smaller footprint, unknown class codes, all nodata,
     fewer than 8x8 valid cells, implausible elevations, a source raster over
     :data:`MAX_SOURCE_CELLS`) and InputError for bad parameters (or a target grid over
-    :data:`MAX_GRID_CELLS`).
+    :data:`MAX_GRID_CELLS`, the measured memory limit of :mod:`hophy_store.limits`; the
+    message names the memory it would need and a cell size that fits).
     """
     t0 = time.perf_counter()
     if grid_from not in ("auto", "dem", "landcover"):
