@@ -49,6 +49,8 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 DEFAULT_MAPS = ("gardiner", "zion", "zion-fine", "zion-xl")
 STAGES = ("store", "bank", "tables", "query", "service")
+#: Maps at least this large get slopes of their own (below it the fixed costs dominate).
+LARGE = 1_000_000
 
 
 # -- memory of a process -----------------------------------------------------------------------
@@ -334,11 +336,15 @@ def series(row: dict) -> dict[str, float | None]:
         "tables_peak_mb": tb.get("tables_peak_mb"),
         "build_peak_mb": max(peaks) if len(peaks) == 3 else None,
         "planner_rss_mb": q.get("planner_rss_mb"),
+        "queried_rss_mb": q.get("queried_rss_mb"),
+        "queried_anon_mb": q.get("queried_anon_mb"),
+        "queried_file_mb": q.get("queried_file_mb"),
         "query_peak_mb": q.get("query_peak_mb"),
         "query_ms_median": q.get("query_ms_median"),
         "query_ms_p95": q.get("query_ms_p95"),
         "oracle_ms_median": q.get("oracle_ms_median"),
         "service_rss_mb": row.get("service", {}).get("service_rss_after_snapshot_mb"),
+        "service_peak_mb": row.get("service", {}).get("service_peak_mb"),
     }
 
 
@@ -351,8 +357,9 @@ def loglog_slope(x: list[float], y: list[float]) -> float | None:
     return float(np.polyfit(lx, ly, 1)[0])
 
 
-def slopes(rows: list[dict]) -> dict[str, float | None]:
-    ok = [r for r in rows if "cells" in r]
+def slopes(rows: list[dict], min_cells: int = 0) -> dict[str, float | None]:
+    """Log-log slope of every figure against cells, over the maps of at least ``min_cells``."""
+    ok = [r for r in rows if "cells" in r and r["cells"] >= min_cells]
     out = {}
     keys = list(series(ok[0]).keys()) if ok else []
     for k in keys + [f"disk_{d}" for d in ("store_file", "landmark_tables", "cost_bank")]:
@@ -367,11 +374,14 @@ def slopes(rows: list[dict]) -> dict[str, float | None]:
 
 
 def table(rows: list[dict], fit: dict[str, float | None]) -> str:
+    """The printed table: per map the build seconds per stage, the build's peak (its largest
+    stage), a queried planner's anonymous and file-backed resident MB, the service's peak,
+    bytes per cell on disk, query median / p95 and the oracle's median (ms)."""
     def f(v: Any, fmt: str) -> str:
         return "–" if v is None else format(v, fmt)
 
     head = (f"{'map':<10}{'cells':>11}{'src':>8}{'store s':>9}{'bank s':>8}{'tables s':>9}"
-            f"{'peak MB':>9}{'plan MB':>9}{'svc MB':>8}{'B/c store':>10}{'B/c tab':>8}{'B/c bank':>9}"
+            f"{'peak MB':>9}{'anon MB':>8}{'file MB':>8}{'svc MB':>8}{'B/c store':>10}{'B/c tab':>8}{'B/c bank':>9}"
             f"{'q med ms':>9}{'q p95 ms':>9}{'oracle':>8}{'exact':>6}")
     lines = [head]
     for r in rows:
@@ -384,15 +394,16 @@ def table(rows: list[dict], fit: dict[str, float | None]) -> str:
         lines.append(
             f"{r['map']:<10}{r['cells']:>11,}{'reused' if r['reused'] else 'built':>8}"
             f"{f(s['store_s'], '.1f'):>9}{f(s['bank_s'], '.1f'):>8}{f(s['tables_s'], '.1f'):>9}"
-            f"{f(s['build_peak_mb'], '.0f'):>9}{f(s['planner_rss_mb'], '.0f'):>9}"
-            f"{f(s['service_rss_mb'], '.0f'):>8}"
+            f"{f(s['build_peak_mb'], '.0f'):>9}{f(s['queried_anon_mb'], '.0f'):>8}"
+            f"{f(s['queried_file_mb'], '.0f'):>8}{f(s['service_peak_mb'], '.0f'):>8}"
             f"{d['store_file']:>10.1f}{d['landmark_tables']:>8.1f}{d['cost_bank']:>9.1f}"
             f"{f(s['query_ms_median'], '.1f'):>9}{f(s['query_ms_p95'], '.1f'):>9}"
             f"{f(s['oracle_ms_median'], '.0f'):>8}{str(q.get('exact', '–')):>6}")
         if r.get("failed"):
             lines.append(f"{'':<10} failed: {r['failed']}")
-    lines.append("log-log slopes against cells: " + ", ".join(
-        f"{k} {v:.2f}" for k, v in fit.items() if v is not None))
+    for label, f_ in (("all maps", fit), (f"maps of >= {LARGE:,} cells", slopes(rows, LARGE))):
+        lines.append(f"log-log slopes against cells, {label}: " + ", ".join(
+            f"{k} {v:.2f}" for k, v in f_.items() if v is not None))
     reused = [r["map"] for r in rows if r.get("reused")]
     if reused:
         lines.append("reused stores (build figures from their earlier build record): "
@@ -410,7 +421,7 @@ def figure(rows: list[dict], path: Path) -> None:
     ok = [r for r in rows if "cells" in r]
     panels = (("build time (s)", ("store_s", "bank_s", "tables_s")),
               ("peak resident (MB)", ("hierarchy_peak_mb", "bank_peak_mb", "tables_peak_mb",
-                                      "planner_rss_mb")),
+                                      "queried_anon_mb", "queried_file_mb", "service_peak_mb")),
               ("query (ms)", ("query_ms_median", "query_ms_p95", "oracle_ms_median")))
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
     for ax, (title, keys) in zip(axes, panels):
@@ -443,8 +454,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="stop a stage whose process grows past this resident size")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "scale.json")
     ap.add_argument("--figure", type=Path, default=None, help="PNG (default: OUT with .png)")
+    ap.add_argument("--from-json", type=Path, default=None,
+                    help="print the table and draw the figure of an earlier run's JSON")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+
+    if args.from_json:
+        rows = json.loads(args.from_json.read_text())["results"]
+        print(table(rows, slopes(rows)))
+        fig_path = args.figure or args.from_json.with_suffix(".png")
+        figure(rows, fig_path)
+        print(f"wrote {fig_path}")
+        return 0
 
     if args.child:
         kind, payload = args.child
@@ -475,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
     fit = slopes(rows)
     print(table(rows, fit))
-    payload = {"benchmark": "scale", "agent": args.agent, "landmarks": args.landmarks,
+    payload = {"slopes_large": slopes(rows, LARGE), "benchmark": "scale", "agent": args.agent, "landmarks": args.landmarks,
                "pairs": args.pairs, "seed": args.seed, "mem_cap_gb": args.mem_cap_gb,
                "load_avg_1min": os.getloadavg()[0], "cpus": os.cpu_count(),
                "date": time.strftime("%Y-%m-%d %H:%M:%S"), "results": rows, "slopes": fit}
