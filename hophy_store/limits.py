@@ -146,13 +146,17 @@ def check_grid(height: int, width: int, cell_size_m: float) -> None:
         return
     need = grid_memory(cells)
     budget = memory_budget_bytes()
+    if os.environ.get(ENV_MEMORY_GB):
+        machine = f"{ENV_MEMORY_GB}={os.environ[ENV_MEMORY_GB]} GiB"
+    else:
+        machine = (f"the {MACHINE_BYTES / _GB:.1f} GiB reference machine; on a larger one set "
+                   f"{ENV_MEMORY_GB} to its memory in GiB")
     raise InputError(
         f"the target grid would be {height} x {width} = {cells:,} cells ({cell_size_m:g} m), "
         f"over the limit of {limit:,} cells for this machine: it would need about "
         f"{need['build'] / _GB:.1f} GiB to build and {need['serve'] / _GB:.1f} GiB to serve "
         f"(a store service and {SERVED_AGENTS} agents), against a budget of "
-        f"{budget / _GB:.1f} GiB ({USABLE_FRACTION:.0%} of the machine; set {ENV_MEMORY_GB} "
-        f"to its memory in GiB if it has more than {MACHINE_BYTES / _GB:.1f}); use a cell "
+        f"{budget / _GB:.1f} GiB ({USABLE_FRACTION:.0%} of {machine}); use a cell "
         f"size of at least {fitting_cell_size(height, width, cell_size_m, limit):g} m "
         f"(cell_size_m / --cell-size) or a bbox_lonlat covering at most {limit:,} cells"
     )

@@ -126,3 +126,21 @@ def test_the_bus_carries_the_snapshot_of_the_largest_accepted_grid(catalog_store
         cells = st.grid.n_cells
         payload = from_store(st).to_bytes()
     assert abs(len(payload) / limits.SNAPSHOT_PAYLOAD.bytes(cells) - 1) < 0.1
+
+
+def test_the_cli_refuses_in_one_line_and_writes_nothing(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    store = tmp_path / "xl.duckdb"
+    env = {**os.environ, limits.ENV_MEMORY_GB: "12"}
+    r = subprocess.run([sys.executable, "-m", "hophy.cli", "build", "--map", "zion-xl",
+                        "--store", str(store), "--quiet"], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 2
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in r.stderr
+    assert "GiB to build" in errors[0] and "cell size of at least" in errors[0]
+    assert "HOPHY_MEMORY_GIB=12 GiB" in errors[0]
+    assert not store.exists()
