@@ -238,7 +238,8 @@ def run_child(kind: str, args: dict, cap_mb: float, poll_s: float = 0.25) -> dic
 # -- disk --------------------------------------------------------------------------------------
 
 def disk_bytes(store: Path, agent: str) -> dict[str, int]:
-    """Bytes on disk of the store file and of the agent's tables and bank beside it."""
+    """Bytes on disk of the store file and of the agent's (dry) landmark tables and cost bank
+    beside it."""
     from planner.landmarks import tables_dir
 
     d = tables_dir(store)
@@ -248,7 +249,10 @@ def disk_bytes(store: Path, agent: str) -> dict[str, int]:
     bank = [p for p in files if p.name.startswith(f"{agent}.costs.")]
     return {"store_file": store.stat().st_size,
             "landmark_tables": sum(p.stat().st_size for p in tables),
-            "cost_bank": sum(p.stat().st_size for p in bank)}
+            "cost_bank": sum(p.stat().st_size for p in bank),
+            # everything beside the store: every agent's tables and bank, and any other
+            # derived files (not fitted: it depends on how many agents were prepared)
+            "derived_folder_total": sum(p.stat().st_size for p in files if p.is_file())}
 
 
 def has_prepared(store: Path, agent: str) -> bool:
