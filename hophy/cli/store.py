@@ -122,7 +122,8 @@ def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bool,
             rain_tables: bool, as_json: bool) -> None:
-    """Compute the per-agent cost bank and landmark tables that make exact queries fast."""
+    """Compute the per-agent cost bank and landmark tables that make exact queries fast
+    (and the store's layer cache when it is missing or stale)."""
     if n_landmarks < 1:
         raise click.BadParameter("need at least 1 landmark", param_hint="--landmarks")
     from agents.costmodel import MLPCostModel
