@@ -22,6 +22,7 @@ It reads the costs in two cell-major layouts (:func:`cell_major_layouts`):
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -32,10 +33,12 @@ from hophy_store.errors import InputError
 
 from .kernels import bidir as KB
 from .kernels import search as K
-from .search import (Landmarks, n_qblocks, SearchResult, _cell_index, _check_budgets, _check_shape,
-                     _flat_costs, _has_in_move, _has_out_move, _lower_bound)
+from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
+                     _flat_costs, _has_in_move, _has_out_move, _lower_bound, n_qblocks)
 
-__all__ = ["BidirectionalSearch", "bidirectional_astar", "cell_major_layouts"]
+logger = logging.getLogger(__name__)
+
+__all__ = ["BidirectionalSearch", "bidirectional_astar", "cell_major_layouts", "warm_bidirectional"]
 
 
 def cell_major_layouts(costs: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -177,8 +180,11 @@ class BidirectionalSearch:
 
 def _infinite_labels(n: int) -> list[np.ndarray]:
     labels = [np.full(2 * n, np.inf) for _ in range(2)]
-    if n > 4096:
-        warm_bidirectional()  # a real grid's first query: its kernels are loaded by then
+    if n > 4096:  # a real grid: load its first query's kernels meanwhile
+        try:
+            warm_bidirectional()
+        except Exception:  # noqa: BLE001 - only a head start: the query loads them anyway
+            logger.debug("warming the bidirectional kernels failed", exc_info=True)
     return labels
 
 
