@@ -291,6 +291,7 @@ class AgentProcess(Lifecycle):
                 "changelog_fetches": fs.changelog_fetches, "duplicates": fs.duplicates,
                 "dropped": fs.dropped, "landmarks": bool(self.planner and self.planner.landmarks),
                 "landmark_contexts": self.planner.landmark_contexts if self.planner else 0,
+                "landmark_level": self.planner.landmark_level if self.planner else None,
                 "cost_bank": bool(self.planner and self.planner.costs.bank is not None),
                 "pid": os.getpid()}
 

@@ -215,6 +215,11 @@ def test_an_agent_process_beside_the_service_uses_the_rain_tables(store, model):
                         assert got["stats"]["landmarks"] == "light"
                     else:
                         assert got["cost"] is None
+            from agents.process import StatusWatcher
+
+            with StatusWatcher(BusConfig(mode="client", connect=(ep,)), svc.map_name) as w:
+                w.wait_for(["near"], 1, timeout_s=30)
+                assert w.latest["near"]["landmark_level"] == "light"
         finally:
             proc.terminate()
             proc.wait(timeout=20)
