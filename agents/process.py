@@ -186,8 +186,8 @@ class AgentProcess(Lifecycle):
         self._cond = threading.Condition()
         self._status_lock = threading.Lock()
         self._stop = threading.Event()
-        self._landmarks: tuple[tuple, Landmarks | None] | None = None
-        self._rain_landmarks: tuple[tuple, dict[str, Landmarks]] | None = None
+        # (stamp key, dry tables, rain tables by level) last loaded
+        self._landmarks: tuple[tuple, Landmarks | None, dict[str, Landmarks]] | None = None
         # the follower has a session of its own; only the endpoint session listens (two
         # sessions cannot bind one endpoint)
         self._follower = BusFollower(replace(bus_config, listen=()), map_name, self._apply,
@@ -329,11 +329,10 @@ class AgentProcess(Lifecycle):
         if snap.seq != seq:
             raise InputError(f"snapshot says seq {snap.seq} but arrived as {seq}")
         info = self._service_info() if self._tables_wanted() else None
-        landmarks = self._landmarks_for(snap, info)
+        landmarks, rain = self._landmarks_for(snap, info)
         planner = Planner(snap, self._model, self.agent_name, self.planner_config,
                           landmarks=landmarks, cost_bank=self._bank_for(snap, info),
-                          rain_landmarks=self._rain_landmarks_for(snap, info)
-                          if landmarks is not None else None)
+                          rain_landmarks=rain)
         with self._cond:
             replaced, self.planner = self.planner, planner
             self._methods = None  # its baselines go with the replaced planner
@@ -416,45 +415,28 @@ class AgentProcess(Lifecycle):
         return build_stamp(snap.map_name, info.get("built_at"), snap.grid.shape,
                            self._model.fingerprint(snap.agent(self.agent_name)))
 
-    def _landmarks_for(self, snap: Snapshot, info: dict[str, Any] | None) -> Landmarks | None:
-        """The sidecar tables for this agent if they fit this map and no relabel happened."""
+    def _landmarks_for(self, snap: Snapshot, info: dict[str, Any] | None
+                       ) -> tuple[Landmarks | None, dict[str, Landmarks]]:
+        """The sidecar tables for this agent if they fit this map and no relabel happened:
+        the dry ones (None without) and the rain tables by level (``hophy prepare
+        --rain-tables``; empty without)."""
         path = self._tables_path(info)
         if path is None:
-            return None
+            return None, {}
         if info is None or int(info.get("relabels", 1)) > 0:
-            return None  # tables made on as-built costs may overestimate after a relabel
+            return None, {}  # tables made on as-built costs may overestimate after a relabel
         stamp = self._stamp(snap, info)
         key = tuple(json.dumps(stamp, sort_keys=True))
         if self._landmarks is None or self._landmarks[0] != key:
-            from planner.landmarks import load_landmarks
+            from planner.landmarks import load_landmarks, load_rain_landmarks
 
             lm = load_landmarks(path, self.agent_name, stamp)
             if lm is None:
                 logger.warning("no landmark tables for %s beside %s; queries use the octile "
                                "bound (run `hophy prepare`)", self.agent_name, path)
-            self._landmarks = (key, lm)
-        return self._landmarks[1]
-
-    def _rain_landmarks_for(self, snap: Snapshot, info: dict[str, Any] | None
-                            ) -> dict[str, Landmarks]:
-        """The rain tables beside the tables' store (``hophy prepare --rain-tables``) for
-        this build, by level; empty when there are none (call after :meth:`_landmarks_for`
-        found the dry ones)."""
-        path = self._tables_path(info)
-        if path is None or info is None:
-            return {}
-        stamp = self._stamp(snap, info)
-        key = tuple(json.dumps(stamp, sort_keys=True))
-        if self._rain_landmarks is None or self._rain_landmarks[0] != key:
-            from planner.landmarks import load_landmarks
-
-            found = {}
-            for level in ("light", "medium"):
-                lm = load_landmarks(path, self.agent_name, stamp, level, read_ahead=False)
-                if lm is not None:
-                    found[level] = lm
-            self._rain_landmarks = (key, found)
-        return self._rain_landmarks[1]
+            rain = load_rain_landmarks(path, self.agent_name, stamp) if lm is not None else {}
+            self._landmarks = (key, lm, rain)
+        return self._landmarks[1], self._landmarks[2]
 
     def _service_info(self) -> dict[str, Any] | None:
         assert self._session is not None

@@ -8,6 +8,7 @@ atomically (a temporary file renamed into place, so a failed build leaves nothin
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import threading
@@ -37,6 +38,8 @@ LIBRARY_VERSION = "0.1.0"
 
 #: Statement types the read-only SQL interface runs.
 _READ_ONLY_TYPES = {duckdb.StatementType.SELECT}
+
+logger = logging.getLogger(__name__)
 
 
 def schema_sql() -> list[tuple[str, str]]:
@@ -504,9 +507,9 @@ def _write_layer_cache(path: Path, terrain: Terrain, h: Hierarchy) -> None:
     try:
         save_layer_cache(path, cols, mi.built_at, mi.grid, seq)
     except OSError as exc:  # the store is complete without it: its planners read the table
-        print(f"warning: could not write the layer cache beside {path} ({exc}); planners "
-              "will read the cell layers from the store (slower start); `hophy prepare` "
-              "retries", file=sys.stderr)
+        logger.warning("could not write the layer cache beside %s (%s); planners will read "
+                       "the cell layers from the store (slower start); `hophy prepare` "
+                       "retries", path, exc)
 
 
 def _check_target(path: Path, overwrite: bool) -> None:

@@ -23,6 +23,7 @@ import numpy as np
 from hophy_store.arrays import advise
 from hophy_store.derived import derived_dir
 from hophy_store.errors import InputError
+from hophy_store.weather import WEATHER_LEVELS
 
 from .search import Landmarks
 
@@ -120,3 +121,16 @@ def load_landmarks(store_path: str | os.PathLike, agent: str, stamp: dict[str, o
                          rev, np.load(quant_p), float(meta.get("build_s", 0.0)), extra)
     except (OSError, ValueError, KeyError, TypeError, InputError):
         return None
+
+
+def load_rain_landmarks(store_path: str | os.PathLike, agent: str,
+                        stamp: dict[str, object]) -> dict[str, Landmarks]:
+    """The rain tables for ``agent`` beside ``store_path`` made for this store, by level
+    (empty when none were prepared); mapped without read-ahead until searched with
+    (:func:`page_in`)."""
+    out = {}
+    for level in WEATHER_LEVELS[1:]:
+        lm = load_landmarks(store_path, agent, stamp, level, read_ahead=False)
+        if lm is not None:
+            out[level] = lm
+    return out

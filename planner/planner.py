@@ -163,8 +163,11 @@ class Planner:
                 if rain_landmarks != "auto":
                     raise InputError(f"rain_landmarks must be 'auto', None or a dict of "
                                      f"Landmarks by level, got {rain_landmarks!r}")
-                if from_store:
-                    self._rain_tables = self._load_rain_tables()
+                if from_store:  # the dry tables came from the store: so may these
+                    from .landmarks import load_rain_landmarks
+
+                    self._rain_tables = load_rain_landmarks(self.store_path, self.agent.name,
+                                                            self._stamp())
             else:
                 self._rain_tables = self._checked_rain_tables(rain_landmarks, landmarks)
         self._bidir: BidirectionalSearch | None = None
@@ -217,19 +220,6 @@ class Planner:
 
         return load_landmarks(self.store_path, self.agent.name, self._stamp())
 
-    def _load_rain_tables(self) -> dict[str, Landmarks]:
-        if self.store_path is None or self._relabelled:
-            return {}
-        from .landmarks import load_landmarks
-
-        out = {}
-        for level in LEVELS[1:]:
-            lm = load_landmarks(self.store_path, self.agent.name, self._stamp(), level,
-                                read_ahead=False)
-            if lm is not None:
-                out[level] = lm
-        return out
-
     def _checked_rain_tables(self, given: dict[str, Landmarks], dry: Landmarks
                              ) -> dict[str, Landmarks]:
         if self._relabelled:
@@ -266,13 +256,17 @@ class Planner:
         cover (rain only lowers friction, and a move's cost only rises as friction falls;
         blockages and closures only raise costs).  Tables built on that level's costs are
         then admissible lower bounds here."""
-        h = self.snapshot.hierarchy
-        live = self.snapshot.state.friction_factor.astype(np.float32)
-        level_f = LEVEL_FRICTION[:, h.node_landcover]  # (levels, nodes)
+        live, level_f = self._node_friction_by_level()
         for i in range(len(LEVELS) - 1, 0, -1):
             if bool((live <= level_f[i]).all()):
                 return LEVELS[i]
         return LEVELS[0]
+
+    def _node_friction_by_level(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each GSNode's current friction factor, as the cost inputs hold it (float32), and
+        ``(levels, nodes)``: the factor each whole-map weather level gives it."""
+        live = self.snapshot.state.friction_factor.astype(np.float32)
+        return live, LEVEL_FRICTION[:, self.snapshot.hierarchy.node_landcover]
 
     def _tables_exact(self) -> bool:
         """True when the as-built tables in use were computed on exactly the current costs
@@ -281,10 +275,9 @@ class Planner:
         level = self.landmark_level
         if level not in LEVELS:
             return False
-        h = self.snapshot.hierarchy
-        live = self.snapshot.state.friction_factor.astype(np.float32)
-        want = LEVEL_FRICTION[LEVELS.index(level)][h.node_landcover]
-        return bool((live == want).all()) and not self.inputs.blocked.any()
+        live, level_f = self._node_friction_by_level()
+        return bool((live == level_f[LEVELS.index(level)]).all()) and \
+            not self.inputs.blocked.any()
 
     def _as_built_tables(self) -> Landmarks | None:
         """The as-built tables that bound the current context most tightly: the rain tables

@@ -25,10 +25,9 @@ def prepare_store(store: str | os.PathLike, cost_model: CostModel,
     ``cost_bank=False``), then its ``landmarks`` landmark tables (computed on the bank's dry
     costs; with ``rain_tables`` also on a light and a medium rain over the whole map, see
     :meth:`planner.Planner.build_rain_landmarks`), then :func:`warm_kernels`; first the
-    store's layer cache
-    (:mod:`hophy_store.derived`) when it is missing or stale.  Returns ``{"cost_bank": seconds
-    per agent, "landmarks": seconds per agent, "warm_kernels": {"s": seconds},
-    "layer_cache": {"s": seconds}}``."""
+    store's layer cache (:mod:`hophy_store.derived`) when it is missing or stale.  Returns
+    ``{"cost_bank": seconds per agent, "landmarks": seconds per agent, "warm_kernels":
+    {"s": seconds}, "layer_cache": {"s": seconds}}``."""
     t = time.perf_counter()
     with open_store(store) as s:
         s.ensure_layer_cache()
