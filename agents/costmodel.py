@@ -167,7 +167,17 @@ def _prepare_layers(inputs: CellInputs, r0: int, r1: int, c0: int, c1: int) -> t
         if bad.any():
             need = "finite" if lo is None else f"finite and >= {lo}"
             raise InputError(f"CellInputs.{name} must be {need} on valid cells; {int(bad.sum())} are not")
-    return elev.ravel(), lc.ravel(), rough.ravel(), valid.ravel(), fric.ravel(), blocked.ravel()
+    return tuple(_read_only(a.ravel()) for a in (elev, lc, rough, valid, fric, blocked))
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """A read-only view of ``a``.  The kernels only read the layers, and numba compiles one
+    version per writable or read-only argument: planners whose layers come from a snapshot
+    over the bus (read-only Arrow buffers) and from the store's layer cache (writable maps)
+    then share one compiled version, the one ``hophy prepare`` warms."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
 
 
 class MLPCostModel:

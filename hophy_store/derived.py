@@ -28,7 +28,7 @@ if TYPE_CHECKING:
 
     from .grid import Grid
 
-__all__ = ["LAYER_COLUMNS", "LAYER_CACHE_FORMAT", "derived_dir", "layers_seq",
+__all__ = ["LAYER_COLUMNS", "LAYER_CACHE_FORMAT", "WRITABLE_COLUMNS", "derived_dir", "layers_seq",
            "load_layer_cache", "save_layer_cache"]
 
 #: Format of the layer cache files (bump when a column or its dtype changes).
@@ -41,6 +41,13 @@ LAYER_COLUMNS: dict[str, np.dtype] = {
     "roughness": np.dtype(np.float32), "label": np.dtype(np.uint8),
     "gsnode_id": np.dtype(np.int32),
 }
+
+
+#: Columns mapped copy-on-write (writable in the process, the file untouched): the labels a
+#: planner updates in place on a relabel, and ``valid``; the others are mapped read-only.  A
+#: snapshot decoded from the bus has the same writable and read-only arrays, so the kernels
+#: see one argument type whichever way a planner got its snapshot.
+WRITABLE_COLUMNS = frozenset({"landcover", "label", "valid"})
 
 
 def derived_dir(store_path: str | os.PathLike) -> Path:
@@ -91,8 +98,9 @@ def save_layer_cache(store_path: str | os.PathLike, columns: dict[str, np.ndarra
 
 def load_layer_cache(store_path: str | os.PathLike, built_at: str, grid: "Grid", seq: int
                      ) -> dict[str, np.ndarray] | None:
-    """The cached layers (flat, memory-mapped copy-on-write: writes stay in the process) if
-    they were saved for this store's build, grid and layers seq, else None."""
+    """The cached layers (flat, memory-mapped: :data:`WRITABLE_COLUMNS` copy-on-write, so
+    writes stay in the process, the others read-only) if they were saved for this store's
+    build, grid and layers seq, else None."""
     cols, meta_p = _paths(store_path)
     try:
         meta = json.loads(meta_p.read_text())
@@ -103,7 +111,7 @@ def load_layer_cache(store_path: str | os.PathLike, built_at: str, grid: "Grid",
     out: dict[str, np.ndarray] = {}
     try:
         for name, dtype in LAYER_COLUMNS.items():
-            arr = np.load(cols[name], mmap_mode="c")
+            arr = np.load(cols[name], mmap_mode="c" if name in WRITABLE_COLUMNS else "r")
             if arr.dtype != dtype or arr.shape != (grid.n_cells,):
                 return None
             out[name] = arr

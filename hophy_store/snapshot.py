@@ -125,7 +125,14 @@ class Snapshot:
 
 
 def _np(tab: pa.Table, col: str, dtype: type) -> np.ndarray:
+    """A column as an array over the payload's buffer (read-only)."""
     return tab[col].to_numpy().astype(dtype, copy=False)
+
+
+def _owned(tab: pa.Table, col: str, dtype: type) -> np.ndarray:
+    """A column as a writable array of its own: the label arrays a planner updates in place
+    when it applies a relabel (:func:`hophy_store.changes.apply_to_labels`)."""
+    return np.array(tab[col].to_numpy(), dtype=dtype)
 
 
 def _assemble(meta: dict, tabs: dict[str, pa.Table]) -> Snapshot:
@@ -136,7 +143,7 @@ def _assemble(meta: dict, tabs: dict[str, pa.Table]) -> Snapshot:
     c = tabs["cells"]
     terrain = Terrain(grid=grid,
                       elevation_m=_np(c, "elevation_m", np.float32).reshape(shape),
-                      landcover=_np(c, "landcover", np.uint8).reshape(shape),
+                      landcover=_owned(c, "landcover", np.uint8).reshape(shape),
                       grade_pct=_np(c, "grade_pct", np.float32).reshape(shape),
                       roughness=_np(c, "roughness", np.float32).reshape(shape),
                       valid=c["valid"].to_numpy(zero_copy_only=False).astype(bool).reshape(shape),
@@ -146,10 +153,10 @@ def _assemble(meta: dict, tabs: dict[str, pa.Table]) -> Snapshot:
     p = meta["params"]
     h = Hierarchy(
         params=BuildParams(p["a_fine"], p["alpha_f"], p["alpha_c"], p["a_min"], preset=p["preset"]),
-        label=_np(c, "label", np.uint8).reshape(shape),
+        label=_owned(c, "label", np.uint8).reshape(shape),
         node_of_cell=_np(c, "node", np.int32).reshape(shape),
-        node_coarse=_np(n, "coarse", np.int32), node_label=_np(n, "label", np.uint8),
-        node_landcover=_np(n, "landcover", np.uint8), node_grade_bin=_np(n, "grade_bin", np.uint8),
+        node_coarse=_np(n, "coarse", np.int32), node_label=_owned(n, "label", np.uint8),
+        node_landcover=_owned(n, "landcover", np.uint8), node_grade_bin=_owned(n, "grade_bin", np.uint8),
         node_area=_np(n, "area", np.int32), node_mean_elev=_np(n, "elev", np.float32),
         node_centroid_rc=np.stack([_np(n, "cr", np.float64), _np(n, "cc", np.float64)], 1),
         node_bbox=np.stack([_np(n, k, np.int32) for k in ("b0", "b1", "b2", "b3")], 1),

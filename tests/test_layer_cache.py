@@ -127,3 +127,42 @@ def test_damaged_or_older_cache_is_ignored(built, damage):
         mi = st.map_info
         assert load_layer_cache(built, mi.built_at, mi.grid, 0) is None
     _assert_same(_snapshot_layers(built), _layers_from_table(built))
+
+
+def test_snapshots_from_the_cache_and_from_the_bus_hold_the_same_kinds_of_array(built):
+    """Writable where a planner updates labels in place, read-only elsewhere, whichever way the
+    snapshot came (the kernels are compiled per argument type)."""
+    from hophy_store.snapshot import Snapshot
+
+    with open_store(built) as st:
+        cached = from_store(st)
+    decoded = Snapshot.from_bytes(cached.to_bytes())
+    for snap in (cached, decoded):
+        t, h = snap.terrain, snap.hierarchy
+        assert [a.flags.writeable for a in (t.landcover, h.label, t.valid, h.node_landcover,
+                                            h.node_label, h.node_grade_bin)] == [True] * 6
+        assert [a.flags.writeable for a in (t.elevation_m, t.grade_pct, t.roughness,
+                                            h.node_of_cell)] == [False] * 4
+
+
+def test_a_planner_on_a_snapshot_from_the_bus_applies_a_relabel(store_path):
+    """A planner that joined with a decoded snapshot (an agent process) follows a relabel and
+    answers like the full-grid oracle on the new costs."""
+    from agents.costmodel import MLPCostModel
+    from hophy_store.snapshot import Snapshot
+    from hophy_store.terrain import CLASS_CODE
+    from planner import Planner
+
+    with open_store(store_path) as st:
+        snap = Snapshot.from_bytes(from_store(st).to_bytes())
+    p = Planner(snap, MLPCostModel(), "jackal")
+    with open_store(store_path, write=True) as st:
+        node = int(np.argmax(snap.hierarchy.node_area))
+        p.apply(Updater(st).apply(Relabel("barren", nodes=[node])))
+    assert (p.snapshot.terrain.landcover.ravel()[p.snapshot.hierarchy.node_of_cell.ravel() == node]
+            == CLASS_CODE["barren"]).all()
+    for s, g in (((30, 20), (340, 380)), ((300, 60), (60, 300))):
+        got, want = p.query(s, g), p.query(s, g, method="astar", heuristic="octile")
+        assert got.status == want.status
+        if np.isfinite(want.cost):
+            assert got.cost == pytest.approx(want.cost, rel=1e-9)
