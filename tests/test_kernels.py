@@ -119,6 +119,33 @@ def test_dijkstra_wide_cost_range_uses_the_heap_and_stays_exact():
     np.testing.assert_allclose(got, ref, rtol=1e-12)
 
 
+@pytest.mark.parametrize("reverse", [False, True])
+def test_dijkstra_buckets_grow_past_their_first_size(reverse):
+    """A 600 x 600 grid where every move costs about the same, diagonals too: a bucket then
+    holds a whole square ring of cells (8 r of them at r moves), far more than a bucket's
+    first allocation, and the distances stay exact."""
+    rng = np.random.default_rng(11)
+    h, w = 600, 600
+    costs = rng.uniform(1.0, 1.001, (8, h, w)).astype(np.float32)
+    costs[:, 200:400, 450] = np.inf  # a wall to go around
+    src = (h // 2) * w + w // 2
+    layout = K.search_layout(costs.reshape(8, -1), h, w, reverse)
+    got = _buckets(layout, h, w, np.array([src]), NO_MASK, reverse)
+    g = directed_csr(costs)
+    ref = scipy_dijkstra(g.T.tocsr() if reverse else g, indices=src)
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(got[fin], ref[fin], rtol=1e-12)
+
+
+def test_dijkstra_refuses_a_layout_with_moves_off_the_grid():
+    h, w = 6, 7
+    costs = np.ones((8, h, w), dtype=np.float32)
+    unguarded = np.ascontiguousarray(costs.reshape(8, -1).T)  # (H*W, 8), every move finite
+    with pytest.raises(ValueError, match="search_layout"):
+        K.dijkstra(unguarded, h, w, np.array([0]), NO_MASK, False)
+
+
 def test_dijkstra_exact_with_near_ties():
     """Costs a few float32 ulps apart: the float32 heap keys cannot order them, the
     float64 distances (with reopening) must still be exact."""

@@ -37,9 +37,9 @@ each expansion reads one 32-byte row.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange, types
-from numba.extending import intrinsic
+from numba import njit, prange
 
+from .intrinsics import fence
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, _base_h, _heap_pop, _heap_push, _key,
                      _key_value, entry_hi, entry_lo, qblock, trace_path)
 
@@ -58,18 +58,6 @@ SYNC_EVERY = 32
 #: Relative rounding of the distances the tables were built from (the float64 Dijkstra's own
 #: error), with room; the quantum of the tables is added on top (:func:`_slack`).
 TABLE_ROUND = 2.0**-23
-
-
-@intrinsic
-def _fence(typingctx):
-    """A sequentially consistent memory fence (also a compiler barrier)."""
-    sig = types.void()
-
-    def codegen(context, builder, signature, args):
-        builder.fence("seq_cst")
-        return context.get_dummy_value()
-
-    return sig, codegen
 
 
 #: Table entries are clamped to this before use, so that no NaN can arise (``inf - inf``) and
@@ -286,7 +274,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, stamp, gp, parent, 
             upd[n_up] = v
             n_up += 1
         if n_up > 0:
-            _fence()
+            fence()
             for i in range(n_up):
                 v = upd[i]
                 if other_stamp[v] < open_tag:  # not touched by the other side in this query
