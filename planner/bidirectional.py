@@ -38,6 +38,12 @@ from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _chec
 
 logger = logging.getLogger(__name__)
 
+#: Landmarks that bound the cells of one query by default: the 8 of 32 that bound its
+#: start-goal distance best expand 6 % more cells than all 32 and answer sooner (zion-fine,
+#: jackal, 21 pairs, warm: 2.33 M against 2.20 M expansions, median 18-24 ms against 32 ms,
+#: p95 159-181 against 242 ms; 4 and 6 expanded 2.91 M and 2.51 M).
+ACTIVE_LANDMARKS = 8
+
 __all__ = ["BidirectionalSearch", "bidirectional_astar", "cell_major_layouts", "warm_bidirectional"]
 
 
@@ -65,13 +71,18 @@ class BidirectionalSearch:
     """Workspaces for both directions on one grid (about 42 bytes per cell) and the worker
     thread that runs the backward side.  Reuse one per grid; queries on one object are
     serialised by ``lock`` (a caller may try it without blocking and search otherwise).
-    ``close`` stops the worker thread."""
+    ``close`` stops the worker thread.  ``active`` is how many landmarks bound the cells of
+    one query (those that bound its start-goal distance best,
+    :func:`planner.kernels.bidir.active_landmarks`)."""
 
-    def __init__(self, n_cells: int) -> None:
+    def __init__(self, n_cells: int, active: int = ACTIVE_LANDMARKS) -> None:
         if n_cells >= 2**32:
             raise InputError(f"grid of {n_cells} cells is too large: at most 2**32 - 1 cells")
+        if isinstance(active, bool) or not isinstance(active, int) or active < 1:
+            raise InputError(f"active landmarks must be an integer >= 1, got {active!r}")
         n = int(n_cells)
         self.n_cells = n
+        self.active = active
         self.stamp = [np.zeros(n, dtype=np.int32) for _ in range(2)]
         self.parent = [np.empty(n, dtype=np.int8) for _ in range(2)]
         self.heap = [np.empty(1 << 16, dtype=np.uint64) for _ in range(2)]
@@ -119,6 +130,7 @@ class BidirectionalSearch:
         fwd, rev, quant = landmarks.fwd_cells, landmarks.rev_cells, landmarks.quant
         params = np.array([h_params[0], h_params[1], landmarks.finite_max(),
                            landmarks.quantum_max()])
+        act = KB.active_landmarks(fwd, rev, quant, w, s, t, self.active)
         gen = self._next_generation()
         sh = np.zeros(KB.SH_LEN)
         sh[KB.SH_MU_F] = sh[KB.SH_MU_B] = np.inf
@@ -126,7 +138,7 @@ class BidirectionalSearch:
         reachable = True
         for side, src in ((0, s), (1, t)):
             self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, fwd, rev, quant,
-                                                self.stamp[side], self.gp[side],
+                                                act, self.stamp[side], self.gp[side],
                                                 self.parent[side], self.heap[side], sh, gen)
             reachable = reachable and ok
         n_touched = [1, 1]
@@ -137,7 +149,7 @@ class BidirectionalSearch:
 
             def side_args(side: int) -> tuple:
                 return (side, out_cm if side == 0 else in_cm, h, w, s, t, params, fwd, rev,
-                        quant, self.stamp[side], self.gp[side], self.parent[side],
+                        quant, act, self.stamp[side], self.gp[side], self.parent[side],
                         self.stamp[1 - side], self.gp[1 - side], self.heap[side],
                         self.touched[side], sh, meet, gen, per_side)
 

@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from hophy_store.changes import ChangeSet
 
 from .abstract import AbstractGraph
-from .bidirectional import BidirectionalSearch, bidirectional_astar
+from .bidirectional import ACTIVE_LANDMARKS, BidirectionalSearch, bidirectional_astar
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
 from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_inputs, preload_dry
@@ -74,6 +74,9 @@ class PlannerConfig:
     # side on a second thread (exact; about 42 + 64 bytes per cell more memory; only when the
     # process may use two cores or more)
     bidirectional: bool = True
+    # landmarks that bound the cells of one bidirectional search: those that bound its
+    # start-goal distance best (exact with any number; all of them: at least `landmarks`)
+    active_landmarks: int = ACTIVE_LANDMARKS
     # start from, and copy tiles out of, the pre-scored costs beside the store when they were
     # made for this cost model and agent (planner.costbank; `hophy build` writes them)
     cost_bank: bool = True
@@ -85,6 +88,8 @@ class PlannerConfig:
             raise InputError(f"widen_factor must be > 1, got {self.widen_factor}")
         if self.landmarks < 0:
             raise InputError(f"landmarks must be >= 0, got {self.landmarks}")
+        if self.active_landmarks < 1:
+            raise InputError(f"active_landmarks must be >= 1, got {self.active_landmarks}")
         if self.restore_tiles < 0:
             raise InputError(f"restore_tiles must be >= 0, got {self.restore_tiles}")
         if self.context_tables < 0:
@@ -173,7 +178,7 @@ class Planner:
         self._bidir: BidirectionalSearch | None = None
         if landmarks is not None and self.config.bidirectional and _usable_cores() >= 2:
             # whole-grid queries will run: its workspace is written meanwhile, on its thread
-            self._bidir = BidirectionalSearch(self.grid.n_cells)
+            self._bidir = BidirectionalSearch(self.grid.n_cells, self.config.active_landmarks)
         if isinstance(cost_bank, str):
             if cost_bank != "auto":
                 raise InputError(f"cost_bank must be 'auto', None or a CostBank, got {cost_bank!r}")
@@ -680,7 +685,7 @@ class Planner:
                 and _usable_cores() >= 2):
             return None
         if self._bidir is None:
-            self._bidir = BidirectionalSearch(self.grid.n_cells)
+            self._bidir = BidirectionalSearch(self.grid.n_cells, self.config.active_landmarks)
         if not self._bidir.lock.acquire(blocking=False):
             return None
         try:

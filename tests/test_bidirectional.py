@@ -48,17 +48,19 @@ def test_cell_major_layouts_hold_outgoing_and_incoming_moves():
             assert in_cm[v, k] == want or (np.isinf(want) and np.isinf(in_cm[v, k]))
 
 
+@pytest.mark.parametrize("active", [1, 3, 8])
 @pytest.mark.parametrize("seed", range(4))
-def test_equals_scipy_on_random_grids_and_reuses_its_workspace(seed):
+def test_equals_scipy_on_random_grids_and_reuses_its_workspace(seed, active):
     """Random directed costs with infeasible moves, a leaky wall and a sealed box: every
     status occurs; the search object is reused across all queries (stale labels of earlier
-    queries must never leak into later ones)."""
+    queries must never leak into later ones).  Bounding the cells with 1 or 3 of the 6
+    landmarks, or with all, changes nothing in the answers."""
     rng = np.random.default_rng(seed)
     h, w = 25, 34
     costs = random_costs(rng, h, w)
     lm = tables(costs)
     dist = scipy_dijkstra(directed_csr(costs))
-    ws = BidirectionalSearch(h * w)
+    ws = BidirectionalSearch(h * w, active)
     seen = set()
     try:
         for start, goal in random_queries(rng, costs, 80):
@@ -78,6 +80,30 @@ def test_equals_scipy_on_random_grids_and_reuses_its_workspace(seed):
     assert "EXACT" in seen and "NO_PATH" in seen
 
 
+def test_active_landmarks_are_those_that_bound_the_trip_best():
+    """Against a brute-force ranking of every landmark's bound on d(s, t), from the tables'
+    lower and upper ends as numpy reads them."""
+    from planner.kernels import bidir as KB
+
+    rng = np.random.default_rng(3)
+    h, w = 30, 40
+    costs = random_costs(rng, h, w, 0.05)
+    lm = tables(costs, 10)
+    f_lo, f_hi = lm.distance_range()
+    r_lo, r_hi = lm.distance_range(reverse=True)
+    big = KB.BIG
+    for s, t in rng.integers(0, h * w, (30, 2)):
+        fs, ft = np.minimum(f_hi[:, s], big), np.minimum(f_lo[:, t], big)
+        rs, rt = np.minimum(r_lo[:, s], big), np.minimum(r_hi[:, t], big)
+        score = np.maximum(ft - fs, rs - rt)
+        for k in (1, 4, 10, 12):
+            got = KB.active_landmarks(lm.fwd_cells, lm.rev_cells, lm.quant, w, int(s), int(t), k)
+            want = np.sort(np.argsort(-score, kind="stable")[:k])
+            np.testing.assert_array_equal(got, want)
+    with pytest.raises(InputError, match="active landmarks"):
+        BidirectionalSearch(100, 0)
+
+
 def test_equals_forward_astar_on_real_dem_with_fresh_and_stale_tables(dem_crop):
     """Uphill-biased costs from the Zion DEM; tables built on these costs, and on costs 30 %
     lower on one half (stale but admissible, as after rain)."""
@@ -86,7 +112,7 @@ def test_equals_forward_astar_on_real_dem_with_fresh_and_stale_tables(dem_crop):
     lower = costs.copy()
     lower[:, :, : w // 2] *= np.float32(0.7)
     rng = np.random.default_rng(5)
-    ws = BidirectionalSearch(h * w)
+    ws = BidirectionalSearch(h * w, 3)  # 3 of the 8 landmarks bound the cells
     n_exact = 0
     try:
         for lm in (tables(costs, 8), tables(lower, 8)):

@@ -66,10 +66,12 @@ BIG = 1e30
 
 
 @njit(cache=True, fastmath={"nnan", "nsz", "reassoc", "contract"})
-def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, fs, rs, ft, rt):
+def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, act, fs, rs, ft,
+                    rt):
     """The bounds of :func:`_bounds` on entries clamped to ``BIG`` (``fs``..``rt`` are the
-    endpoints' rows, already clamped).  With every operand finite no NaN can occur, which is
-    what the fast-math flags promise the compiler; infinities are not assumed away."""
+    endpoints' rows, already clamped), over the landmarks in ``act``.  With every operand
+    finite no NaN can occur, which is what the fast-math flags promise the compiler;
+    infinities are not assumed away."""
     vr = v // w
     vc = v % w
     ht = _base_h(vr, vc, tr, tc, per_move, per_cell)
@@ -77,7 +79,8 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, f
     lo = 1.0 - ALT_MARGIN
     hi = 1.0 + ALT_MARGIN
     b = qblock(vr, vc, w)
-    for l in range(fwd.shape[1]):
+    for i in range(act.shape[0]):
+        l = act[i]
         f_lo = min(entry_lo(fwd[v, l], quant, 0, b, l), BIG)
         f_hi = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
         r_lo = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
@@ -90,9 +93,9 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, f
 
 
 @njit(cache=True, inline="always")
-def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, fs, rs, ft, rt):
-    """(lower bound on d(v, t), lower bound on d(s, v)): the octile bound and the landmark
-    bounds, +inf when the tables prove the pair unreachable.  ``fs`` and ``rt`` are the
+def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, act, fs, rs, ft, rt):
+    """(lower bound on d(v, t), lower bound on d(s, v)): the octile bound and the bounds of
+    the landmarks in ``act``, +inf when the tables prove the pair unreachable.  ``fs`` and ``rt`` are the
     endpoints' rows as upper ends, ``rs`` and ``ft`` as lower ends (each bound adds a lower
     end and subtracts an upper one).
 
@@ -100,7 +103,7 @@ def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, fs, rs, f
     clamped one gives about ``+BIG`` exactly when the infinite bound is sound (e.g. L reaches
     v but not t, so v cannot reach t) and a large negative number (no bound) otherwise; two
     clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN."""
-    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant,
+    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, act,
                              fs, rs, ft, rt)
     if ht >= 0.5 * BIG:
         ht = np.inf
@@ -138,6 +141,27 @@ def _endpoint_rows(fwd, rev, quant, w, s, t):
             _row(fwd, t, w, quant, 0, False), _row(rev, t, w, quant, 1, True))
 
 
+@njit(cache=True)
+def active_landmarks(fwd, rev, quant, w, s, t, k):
+    """The ``k`` landmarks whose tables give the largest lower bounds on ``d(s, t)``, in
+    column order (all of them when ``k`` is at least their number).
+
+    A search bounds every cell with only these: each landmark's bound is admissible and
+    consistent up to the tables' quantum on its own, so any subset keeps the search exact,
+    and the landmarks that bound the whole trip best bound its cells about as well as all
+    of them do (Goldberg and Harrelson's active landmarks), for a fraction of the work per
+    cell.  A landmark that proves ``t`` unreachable from ``s`` ranks first."""
+    n_l = fwd.shape[1]
+    if k >= n_l:
+        return np.arange(n_l)
+    fs, rs, ft, rt = _endpoint_rows(fwd, rev, quant, w, s, t)
+    score = np.empty(n_l)
+    for l in range(n_l):
+        score[l] = max(ft[l] - fs[l], rs[l] - rt[l])  # clamped rows: no NaN
+    order = np.argsort(-score, kind="mergesort")  # ties: the lower column first
+    return np.sort(order[:k])
+
+
 @njit(cache=True, inline="always")
 def _side_potential(side, ht, hs):
     """The key offset of a cell for one side: ``p`` forward, ``-p`` backward, with
@@ -148,14 +172,15 @@ def _side_potential(side, ht, hs):
 
 
 @njit(cache=True)
-def bidir_init(side, src, s, t, w, params, fwd, rev, quant, stamp, gp, parent, heap, sh, gen):
+def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, stamp, gp, parent, heap, sh,
+               gen):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
     the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
     fs, rs, ft, rt = _endpoint_rows(fwd, rev, quant, w, s, t)
     ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], fwd, rev,
-                     quant, fs, rs, ft, rt)
+                     quant, act, fs, rs, ft, rt)
     q = _side_potential(side, ht, hs)
     stamp[src] = 2 * gen
     gp[2 * src] = 0.0
@@ -169,11 +194,12 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, quant, stamp, gp, parent, h
 
 
 @njit(cache=True, nogil=True)
-def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, stamp, gp, parent, other_stamp,
-              other_gp, heap, touched, sh, meet, gen, max_exp):
+def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, parent,
+              other_stamp, other_gp, heap, touched, sh, meet, gen, max_exp):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table distance, largest
-    table quantum]``.
+    table quantum]``; cells are bounded with the landmarks in ``act`` (both sides the same:
+    see :func:`active_landmarks`).
     Returns ``(heap, touched, n_touched, expansions)``; ``meet[side]`` is the cell where this
     side's best ``mu`` (``sh[SH_MU_F + 8 * side]``) was found."""
     buf32 = np.zeros(1, dtype=np.float32)
@@ -247,7 +273,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, stamp, gp, parent, 
             sv = stamp[v]
             if sv < open_tag:
                 ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev,
-                                 quant, fs, rs, ft, rt)
+                                 quant, act, fs, rs, ft, rt)
                 q = _side_potential(side, ht, hs)
                 stamp[v] = open_tag
                 gp[2 * v + 1] = q
