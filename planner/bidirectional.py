@@ -87,6 +87,9 @@ class BidirectionalSearch:
         self.parent = [np.empty(n, dtype=np.int8) for _ in range(2)]
         self.heap = [np.empty(1 << 16, dtype=np.uint64) for _ in range(2)]
         self.touched = [np.empty(1 << 16, dtype=np.int64) for _ in range(2)]
+        # per side, the generation of the last query that labelled a cell in each block of
+        # cells (made for the grid's shape on the first query)
+        self.blocks: list[np.ndarray] = []
         self._gen = 0
         self._pool: ThreadPoolExecutor | None = None
         self.lock = threading.Lock()
@@ -106,7 +109,7 @@ class BidirectionalSearch:
     def _next_generation(self) -> int:
         self._gen += 1
         if self._gen >= 2**30 - 1:
-            for st in self.stamp:
+            for st in self.stamp + self.blocks:
                 st[:] = 0
             self._gen = 1
         return self._gen
@@ -131,6 +134,9 @@ class BidirectionalSearch:
         params = np.array([h_params[0], h_params[1], landmarks.finite_max(),
                            landmarks.quantum_max()])
         act = KB.active_landmarks(fwd, rev, quant, w, s, t, self.active)
+        nb = n_qblocks(shape)
+        if not self.blocks or self.blocks[0].shape[0] != nb:
+            self.blocks = [np.zeros(nb, dtype=np.int32) for _ in range(2)]
         gen = self._next_generation()
         sh = np.zeros(KB.SH_LEN)
         sh[KB.SH_MU_F] = sh[KB.SH_MU_B] = np.inf
@@ -139,7 +145,8 @@ class BidirectionalSearch:
         for side, src in ((0, s), (1, t)):
             self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, fwd, rev, quant,
                                                 act, self.stamp[side], self.gp[side],
-                                                self.parent[side], self.heap[side], sh, gen)
+                                                self.parent[side], self.heap[side], sh, gen,
+                                                self.blocks[side])
             reachable = reachable and ok
         n_touched = [1, 1]
         try:
@@ -151,7 +158,8 @@ class BidirectionalSearch:
                 return (side, out_cm if side == 0 else in_cm, h, w, s, t, params, fwd, rev,
                         quant, act, self.stamp[side], self.gp[side], self.parent[side],
                         self.stamp[1 - side], self.gp[1 - side], self.heap[side],
-                        self.touched[side], sh, meet, gen, per_side)
+                        self.touched[side], sh, meet, gen, per_side, self.blocks[side],
+                        self.blocks[1 - side])
 
             timer = None
             if time_limit_s is not None:

@@ -22,9 +22,14 @@ top minus ``slack`` stays below every later key, by the same inequality).
 
 Threads share only: ``mu`` of each side and the published queue tops (one writer each, on
 separate cache lines; a stale read only delays stopping), a stop flag, and each side's ``g``
-and stamp arrays, read by the other when it labels a cell to detect meetings.  A label write,
-a fence, then the read of the other side's stamp and label makes sure that of two sides
-labelling the same cell at once at least one sees the other (the store-buffer pattern).
+and stamp arrays, read by the other when it labels a cell to detect meetings, and each side's
+marks of the blocks of cells it has labelled in (one int32 per 16 x 16 block, small enough to
+stay in cache).  A side marks the block, writes the label, fences, then reads the other side's
+mark of that block and, if set, its stamp and label of the cell: of two sides labelling the
+same cell at once at least one sees the other's mark and label (the store-buffer pattern: if
+one side misses the other's mark, the other's load came after this side's stores were
+visible).  Most labels are written far from the other side's search, where its arrays are
+not in cache; the marks spare those reads.
 Stamps carry the query's generation, and labels of cells not touched in this query are +inf
 (reset from the touched lists after each query), so nothing stale from an earlier query can
 be read, whatever order the two loads happen in.
@@ -40,7 +45,7 @@ import numpy as np
 from numba import njit, prange
 
 from .intrinsics import fence
-from .search import (_DC, _DR, _LOW32, ALT_MARGIN, _base_h, _heap_pop, _heap_push, _key,
+from .search import (_DC, _DR, _LOW32, ALT_MARGIN, QBLOCK, _base_h, _heap_pop, _heap_push, _key,
                      _key_value, entry_hi, entry_lo, qblock, trace_path)
 
 #: Slots of the shared float64 array, one cache line (8 doubles) apart.
@@ -173,7 +178,7 @@ def _side_potential(side, ht, hs):
 
 @njit(cache=True)
 def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, stamp, gp, parent, heap, sh,
-               gen):
+               gen, blocks):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
     the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
@@ -182,6 +187,7 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, stamp, gp, pare
     ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], fwd, rev,
                      quant, act, fs, rs, ft, rt)
     q = _side_potential(side, ht, hs)
+    blocks[qblock(src // w, src % w, w)] = gen
     stamp[src] = 2 * gen
     gp[2 * src] = 0.0
     gp[2 * src + 1] = q
@@ -195,11 +201,15 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, stamp, gp, pare
 
 @njit(cache=True, nogil=True)
 def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, parent,
-              other_stamp, other_gp, heap, touched, sh, meet, gen, max_exp):
+              other_stamp, other_gp, heap, touched, sh, meet, gen, max_exp, blocks,
+              other_blocks):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table distance, largest
     table quantum]``; cells are bounded with the landmarks in ``act`` (both sides the same:
-    see :func:`active_landmarks`).
+    see :func:`active_landmarks`).  ``blocks[b] == gen`` marks the quantization blocks in
+    which this side has labelled a cell in this query (``other_blocks`` the other side's):
+    a meeting is looked for only in a block both sides have entered, so the other side's
+    labels are read only where they can be set.
     Returns ``(heap, touched, n_touched, expansions)``; ``meet[side]`` is the cell where this
     side's best ``mu`` (``sh[SH_MU_F + 8 * side]``) was found."""
     buf32 = np.zeros(1, dtype=np.float32)
@@ -225,6 +235,8 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
     tick = 0
     exp = 0
     upd = np.empty(8, dtype=np.int64)
+    upd_b = np.empty(8, dtype=np.int64)
+    nbw = (w + QBLOCK - 1) // QBLOCK
     while True:
         if size == 0:  # this side is exhausted: mu is the optimum (+inf: no path)
             sh[SH_RESULT] = 1.0
@@ -290,6 +302,9 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
             q = gp[2 * v + 1]
             if q == np.inf or gv >= gp[2 * v]:
                 continue
+            bv = (vr // QBLOCK) * nbw + vc // QBLOCK
+            if blocks[bv] != gen:
+                blocks[bv] = gen  # before the label: see the meeting check below
             gp[2 * v] = gv
             parent[v] = k
             kv = gv + q
@@ -298,10 +313,13 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
             heap = _heap_push(heap, size, _key(kv, v, buf32, bits))
             size += 1
             upd[n_up] = v
+            upd_b[n_up] = bv
             n_up += 1
         if n_up > 0:
             fence()
             for i in range(n_up):
+                if other_blocks[upd_b[i]] != gen:
+                    continue  # the other side has labelled nothing in this block
                 v = upd[i]
                 if other_stamp[v] < open_tag:  # not touched by the other side in this query
                     continue
