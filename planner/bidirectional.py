@@ -73,7 +73,7 @@ class BidirectionalSearch:
     serialised by ``lock`` (a caller may try it without blocking and search otherwise).
     ``close`` stops the worker thread.  ``active`` is how many landmarks bound the cells of
     one query (those that bound its start-goal distance best,
-    :func:`planner.kernels.bidir.active_landmarks`)."""
+    :func:`planner.kernels.search.active_landmarks`)."""
 
     def __init__(self, n_cells: int, active: int = ACTIVE_LANDMARKS) -> None:
         if n_cells >= 2**32:
@@ -133,7 +133,7 @@ class BidirectionalSearch:
         fwd, rev, quant = landmarks.fwd_cells, landmarks.rev_cells, landmarks.quant
         params = np.array([h_params[0], h_params[1], landmarks.finite_max(),
                            landmarks.quantum_max()])
-        act = KB.active_landmarks(fwd, rev, quant, w, s, t, self.active)
+        act = K.active_landmarks(fwd, rev, quant, w, s, t, self.active)
         nb = n_qblocks(shape)
         if not self.blocks or self.blocks[0].shape[0] != nb:
             self.blocks = [np.zeros(nb, dtype=np.int32) for _ in range(2)]

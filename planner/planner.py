@@ -74,8 +74,8 @@ class PlannerConfig:
     # side on a second thread (exact; about 42 + 64 bytes per cell more memory; only when the
     # process may use two cores or more)
     bidirectional: bool = True
-    # landmarks that bound the cells of one bidirectional search: those that bound its
-    # start-goal distance best (exact with any number; all of them: at least `landmarks`)
+    # landmarks that bound the cells of one search: those that bound its start-goal distance
+    # best (exact with any number; all of them: at least `landmarks`)
     active_landmarks: int = ACTIVE_LANDMARKS
     # start from, and copy tiles out of, the pre-scored costs beside the store when they were
     # made for this cost model and agent (planner.costbank; `hophy build` writes them)
@@ -674,7 +674,7 @@ class Planner:
         return astar(self.costs.costs, self.grid.shape, s_rc, g_rc,
                      cell_size_m=self.grid.cell_size_m, lower_bound=self.lower_bound,
                      mask=mask, landmarks=self.landmarks if self._use_landmarks else None,
-                     time_limit_s=remaining)
+                     active_landmarks=self.config.active_landmarks, time_limit_s=remaining)
 
     def _search_bidirectional(self, s_rc, g_rc, limit: float | None, t0: float):
         """Whole-grid bidirectional ALT, or None when it does not apply (configured off, no

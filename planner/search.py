@@ -225,6 +225,7 @@ def astar(
     lower_bound: tuple[float, float],
     mask: np.ndarray | None = None,
     landmarks: Landmarks | None = None,
+    active_landmarks: int | None = None,
     max_expansions: int | None = None,
     time_limit_s: float | None = None,
     workspace: SearchWorkspace | None = None,
@@ -234,7 +235,9 @@ def astar(
     ``lower_bound = (per_move, per_m)`` (``CostModel.lower_bound``) must bound every move's
     cost from below as ``per_move + per_m * length_m``; the heuristic is
     ``per_move * chebyshev + per_m * cell_size_m * octile`` (cells), max'ed with the landmark
-    bounds when ``landmarks`` is given (tables built on these costs or on lower ones).
+    bounds when ``landmarks`` is given (tables built on these costs or on lower ones): with
+    ``active_landmarks = k``, of the ``k`` that bound ``d(start, goal)`` best
+    (:func:`planner.kernels.search.active_landmarks`), otherwise of all.
     ``mask`` (bool/uint8, ``(H, W)`` or ``(H*W,)``): only cells where it is true are entered.
     Budgets (``max_expansions``, ``time_limit_s``) end the search with status TIMEOUT.
 
@@ -260,6 +263,11 @@ def astar(
     else:
         fwd = rev = _no_tables(n)
         quant = _NO_QUANT
+    if active_landmarks is not None and (isinstance(active_landmarks, bool)
+                                         or not isinstance(active_landmarks, int)
+                                         or active_landmarks < 1):
+        raise InputError(f"active_landmarks must be an integer >= 1 or None, got "
+                         f"{active_landmarks!r}")
     budget = _check_budgets(max_expansions, time_limit_s)
 
     exit_best = np.full(1, np.inf)
@@ -280,8 +288,10 @@ def astar(
     ws = workspace if workspace is not None else _workspace(n)
     if ws.n_cells != n:
         raise InputError(f"workspace is for {ws.n_cells} cells, the grid has {n}")
+    act = K.active_landmarks(fwd, rev, quant, w, s, t,
+                             fwd.shape[1] if active_landmarks is None else active_landmarks)
     gen = ws.next_generation()
-    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, quant, ws.stamp, ws.gh, ws.parent,
+    ws.heap = K.astar_init(s, t, w, h_params, fwd, rev, quant, act, ws.stamp, ws.gh, ws.parent,
                            ws.heap, ws.state, gen)
     remaining = budget if budget is not None else np.iinfo(np.int64).max // 2
     deadline = None if time_limit_s is None else t0 + float(time_limit_s)
@@ -289,8 +299,8 @@ def astar(
     while status == K.RUNNING:
         chunk = remaining if deadline is None else min(remaining, _TIME_CHUNK)
         before = int(ws.state[K.ST_EXPANSIONS])
-        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, quant, ws.stamp,
-                                      ws.gh, ws.parent, ws.heap, ws.state, gen, chunk,
+        status, ws.heap = K.astar_run(flat, h, w, t, m, h_params, fwd, rev, quant, act,
+                                      ws.stamp, ws.gh, ws.parent, ws.heap, ws.state, gen, chunk,
                                       exit_best)
         remaining -= int(ws.state[K.ST_EXPANSIONS]) - before
         out_of_time = deadline is not None and time.perf_counter() >= deadline

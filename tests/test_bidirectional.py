@@ -82,8 +82,8 @@ def test_equals_scipy_on_random_grids_and_reuses_its_workspace(seed, active):
 
 def test_active_landmarks_are_those_that_bound_the_trip_best():
     """Against a brute-force ranking of every landmark's bound on d(s, t), from the tables'
-    lower and upper ends as numpy reads them."""
-    from planner.kernels import bidir as KB
+    lower and upper ends as numpy reads them (inf - inf: no bound)."""
+    from planner.kernels import search as K
 
     rng = np.random.default_rng(3)
     h, w = 30, 40
@@ -91,13 +91,12 @@ def test_active_landmarks_are_those_that_bound_the_trip_best():
     lm = tables(costs, 10)
     f_lo, f_hi = lm.distance_range()
     r_lo, r_hi = lm.distance_range(reverse=True)
-    big = KB.BIG
     for s, t in rng.integers(0, h * w, (30, 2)):
-        fs, ft = np.minimum(f_hi[:, s], big), np.minimum(f_lo[:, t], big)
-        rs, rt = np.minimum(r_lo[:, s], big), np.minimum(r_hi[:, t], big)
-        score = np.maximum(ft - fs, rs - rt)
+        with np.errstate(invalid="ignore"):
+            a, b = f_lo[:, t] - f_hi[:, s], r_lo[:, s] - r_hi[:, t]
+        score = np.maximum(np.where(np.isnan(a), -np.inf, a), np.where(np.isnan(b), -np.inf, b))
         for k in (1, 4, 10, 12):
-            got = KB.active_landmarks(lm.fwd_cells, lm.rev_cells, lm.quant, w, int(s), int(t), k)
+            got = K.active_landmarks(lm.fwd_cells, lm.rev_cells, lm.quant, w, int(s), int(t), k)
             want = np.sort(np.argsort(-score, kind="stable")[:k])
             np.testing.assert_array_equal(got, want)
     with pytest.raises(InputError, match="active landmarks"):

@@ -277,6 +277,8 @@ def test_bad_inputs_raise_input_error():
     with pytest.raises(InputError, match="landmarks were built"):
         lm = Landmarks.build(np.ones((8, 3, 3), np.float32), (3, 3), 2, progress=False)
         astar(costs, (4, 5), (0, 0), (1, 1), landmarks=lm, **kw)
+    with pytest.raises(InputError, match="active_landmarks"):
+        astar(costs, (4, 5), (0, 0), (1, 1), active_landmarks=0, **kw)
     assert issubclass(InputError, ValueError)
 
 
@@ -348,15 +350,18 @@ def test_landmark_tables_equal_scipy_and_bounds_are_admissible():
     # h(v) <= d(v, t) for every v and several t, with +inf only where t is unreachable
     dist = scipy_dijkstra(g)
     for t in rng.integers(0, h * w, 6):
+        every = np.arange(lm.n_landmarks)
         ft = K.table_row(lm.fwd_cells, t, w, lm.quant, 0, False)
         rt = K.table_row(lm.rev_cells, t, w, lm.quant, 1, True)
-        hv = np.array([K._alt_h(v, w, lm.fwd_cells, lm.rev_cells, lm.quant, ft, rt)
+        hv = np.array([K._alt_h(v, w, lm.fwd_cells, lm.rev_cells, lm.quant, every, ft, rt)
                        for v in range(h * w)])
         assert np.all(hv <= dist[:, t] + 1e-12)
         assert np.any((hv > 0) & np.isfinite(hv))
 
 
-def test_alt_is_exact_and_expands_less(dem_crop):
+@pytest.mark.parametrize("active", [None, 2])
+def test_alt_is_exact_and_expands_less(dem_crop, active):
+    """With all 8 landmarks, and with the 2 that bound each query's trip best."""
     costs, lb = dem_crop
     h, w = costs.shape[1:]
     lm = Landmarks.build(costs, (h, w), 8, progress=False)
@@ -365,7 +370,7 @@ def test_alt_is_exact_and_expands_less(dem_crop):
     fewer = 0
     for start, goal in random_queries(rng, costs, 20):
         plain = astar(costs, (h, w), start, goal, **lb)
-        alt = astar(costs, (h, w), start, goal, landmarks=lm, **lb)
+        alt = astar(costs, (h, w), start, goal, landmarks=lm, active_landmarks=active, **lb)
         ref = scipy_dijkstra(g, indices=start[0] * w + start[1])[goal[0] * w + goal[1]]
         assert alt.status == plain.status
         if alt.status == "EXACT":

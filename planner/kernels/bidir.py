@@ -146,27 +146,6 @@ def _endpoint_rows(fwd, rev, quant, w, s, t):
             _row(fwd, t, w, quant, 0, False), _row(rev, t, w, quant, 1, True))
 
 
-@njit(cache=True)
-def active_landmarks(fwd, rev, quant, w, s, t, k):
-    """The ``k`` landmarks whose tables give the largest lower bounds on ``d(s, t)``, in
-    column order (all of them when ``k`` is at least their number).
-
-    A search bounds every cell with only these: each landmark's bound is admissible and
-    consistent up to the tables' quantum on its own, so any subset keeps the search exact,
-    and the landmarks that bound the whole trip best bound its cells about as well as all
-    of them do (Goldberg and Harrelson's active landmarks), for a fraction of the work per
-    cell.  A landmark that proves ``t`` unreachable from ``s`` ranks first."""
-    n_l = fwd.shape[1]
-    if k >= n_l:
-        return np.arange(n_l)
-    fs, rs, ft, rt = _endpoint_rows(fwd, rev, quant, w, s, t)
-    score = np.empty(n_l)
-    for l in range(n_l):
-        score[l] = max(ft[l] - fs[l], rs[l] - rt[l])  # clamped rows: no NaN
-    order = np.argsort(-score, kind="mergesort")  # ties: the lower column first
-    return np.sort(order[:k])
-
-
 @njit(cache=True, inline="always")
 def _side_potential(side, ht, hs):
     """The key offset of a cell for one side: ``p`` forward, ``-p`` backward, with
@@ -206,7 +185,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table distance, largest
     table quantum]``; cells are bounded with the landmarks in ``act`` (both sides the same:
-    see :func:`active_landmarks`).  ``blocks[b] == gen`` marks the quantization blocks in
+    see :func:`planner.kernels.search.active_landmarks`).  ``blocks[b] == gen`` marks the quantization blocks in
     which this side has labelled a cell in this query (``other_blocks`` the other side's):
     a meeting is looked for only in a block both sides have entered, so the other side's
     labels are read only where they can be set.

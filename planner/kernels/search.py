@@ -206,8 +206,9 @@ def table_row(table: np.ndarray, v: int, w: int, quant: np.ndarray, d: int,
 
 @njit(cache=True, inline="always")
 def _alt_h(v: int, w: int, fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray,
-           ft_lo: np.ndarray, rt_hi: np.ndarray) -> float:
-    """Landmark lower bound on d(v, t); tables are cell-major quantized ``(N, L)``.
+           act: np.ndarray, ft_lo: np.ndarray, rt_hi: np.ndarray) -> float:
+    """Landmark lower bound on d(v, t) from the landmarks in ``act`` (column indices); tables
+    are cell-major quantized ``(N, L)``.
 
     ``fwd[v, l]`` holds d(L, v) and ``rev[v, l]`` d(v, L) (quantized by ``quant``);
     ``ft_lo`` is the goal's forward row (lower ends), ``rt_hi`` its reverse row (upper ends).
@@ -220,9 +221,9 @@ def _alt_h(v: int, w: int, fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray,
     lo = 1.0 - ALT_MARGIN
     hi = 1.0 + ALT_MARGIN
     best = 0.0
-    n_l = fwd.shape[1]
     b = qblock(v // w, v % w, w)
-    for l in range(n_l):
+    for i in range(act.shape[0]):
+        l = act[i]
         x = ft_lo[l] * lo - entry_hi(fwd[v, l], quant, 0, b, l) * hi  # d(L,t) - d(L,v)
         y = entry_lo(rev[v, l], quant, 1, b, l) * lo - rt_hi[l] * hi  # d(v,L) - d(t,L)
         if x > best:
@@ -230,6 +231,36 @@ def _alt_h(v: int, w: int, fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray,
         if y > best:
             best = y
     return best
+
+
+@njit(cache=True)
+def active_landmarks(fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray, w: int, s: int,
+                     t: int, k: int) -> np.ndarray:
+    """The ``k`` landmarks whose tables give the largest lower bounds on ``d(s, t)``, as
+    column indices in increasing order (all of them when ``k`` is at least their number).
+
+    A search may bound every cell with only these: each landmark's bound is admissible and
+    consistent up to the tables' quantum on its own, so any subset keeps a search exact, and
+    the landmarks that bound the whole trip best bound its cells about as well as all of them
+    (Goldberg and Harrelson's active landmarks), for a fraction of the work per cell.  A
+    landmark that proves ``t`` unreachable from ``s`` ranks first; one whose entries are both
+    unreachable gives no bound and ranks last."""
+    n_l = fwd.shape[1]
+    if k >= n_l:
+        return np.arange(n_l)
+    fs = table_row(fwd, s, w, quant, 0, True)
+    ft = table_row(fwd, t, w, quant, 0, False)
+    rs = table_row(rev, s, w, quant, 1, False)
+    rt = table_row(rev, t, w, quant, 1, True)
+    neg_score = np.empty(n_l)
+    for l in range(n_l):
+        a = ft[l] - fs[l]  # d(L,t) - d(L,s)
+        b = rs[l] - rt[l]  # d(s,L) - d(t,L)
+        a = a if a == a else -np.inf  # inf - inf: no bound
+        b = b if b == b else -np.inf
+        neg_score[l] = -max(a, b)
+    order = np.argsort(neg_score, kind="mergesort")  # ties: the lower column first
+    return np.sort(order[:k])
 
 
 #: Public names for the bounds, for other kernels that combine them (e.g. certificates).
@@ -249,6 +280,7 @@ def astar_init(
     fwd: np.ndarray,
     rev: np.ndarray,
     quant: np.ndarray,
+    act: np.ndarray,
     stamp: np.ndarray,
     gh: np.ndarray,
     parent: np.ndarray,
@@ -265,7 +297,7 @@ def astar_init(
     rt_hi = table_row(rev, goal, w, quant, 1, True)
     hs = _base_h(start // w, start % w, goal // w, goal % w, h_params[0], h_params[1])
     if fwd.shape[1] > 0:
-        hs = max(hs, _alt_h(start, w, fwd, rev, quant, ft_lo, rt_hi))
+        hs = max(hs, _alt_h(start, w, fwd, rev, quant, act, ft_lo, rt_hi))
     stamp[start] = 2 * gen
     gh[2 * start] = 0.0
     gh[2 * start + 1] = hs
@@ -289,6 +321,7 @@ def astar_run(
     fwd: np.ndarray,
     rev: np.ndarray,
     quant: np.ndarray,
+    act: np.ndarray,
     stamp: np.ndarray,
     gh: np.ndarray,
     parent: np.ndarray,
@@ -306,7 +339,8 @@ def astar_run(
 
     ``mask`` is a uint8 flat array (length H*W; only nonzero cells may be entered) or an
     empty array for no mask.  ``fwd``/``rev`` are cell-major ``(N, L)`` quantized landmark
-    tables with their ``quant`` ``(2, blocks, L, 2)``, ``L = 0`` for none.  ``h_params = [per_move, per_cell]``.
+    tables with their ``quant`` ``(2, blocks, L, 2)``, ``L = 0`` for none; ``act`` the
+    columns that bound the cells (:func:`active_landmarks`).  ``h_params = [per_move, per_cell]``.
     Returns ``(status, heap)``: RUNNING (budget spent), FOUND or NO_PATH.
     """
     buf32 = np.zeros(1, dtype=np.float32)
@@ -365,7 +399,7 @@ def astar_run(
                 if fe < exit_best[0]:
                     he = _base_h(vr, vc, goal_r, goal_c, per_move, per_cell)
                     if use_alt:
-                        he = max(he, _alt_h(v, w, fwd, rev, quant, ft_lo, rt_hi))
+                        he = max(he, _alt_h(v, w, fwd, rev, quant, act, ft_lo, rt_hi))
                     if fe + he < exit_best[0]:
                         exit_best[0] = fe + he
                 continue
@@ -374,7 +408,7 @@ def astar_run(
             if sv < open_tag:
                 hv = _base_h(vr, vc, goal_r, goal_c, per_move, per_cell)
                 if use_alt:
-                    hv = max(hv, _alt_h(v, w, fwd, rev, quant, ft_lo, rt_hi))
+                    hv = max(hv, _alt_h(v, w, fwd, rev, quant, act, ft_lo, rt_hi))
                 stamp[v] = open_tag
                 gh[2 * v + 1] = hv
                 gh[2 * v] = np.inf
