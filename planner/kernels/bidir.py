@@ -70,13 +70,15 @@ TABLE_ROUND = 2.0**-23
 BIG = 1e30
 
 
-@njit(cache=True, fastmath={"nnan", "nsz", "reassoc", "contract"})
+@njit(cache=True, inline="always")
 def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, act, fs, rs, ft,
                     rt):
     """The bounds of :func:`_bounds` on entries clamped to ``BIG`` (``fs``..``rt`` are the
-    endpoints' rows, already clamped), over the landmarks in ``act``.  With every operand
-    finite no NaN can occur, which is what the fast-math flags promise the compiler;
-    infinities are not assumed away."""
+    endpoints' rows, already clamped), over the landmarks in ``act``; with every operand
+    finite no NaN can occur.  Inlined into the search loop: as a call (with fast-math flags,
+    for a vectorised loop over all landmarks) it cost 13-17 % of the search's time over a
+    few active landmarks, passing eight arrays per call (zion-fine, 21 pairs, interleaved
+    runs, best of 5)."""
     vr = v // w
     vc = v % w
     ht = _base_h(vr, vc, tr, tc, per_move, per_cell)
