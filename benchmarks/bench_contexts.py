@@ -144,17 +144,24 @@ def child_cold(store: str, agent: str, start: list[int], goal: list[int]) -> dic
             "strategy": r.stats.get("strategy"), **rss_mb()}
 
 
-def child_contexts(store: str, agent: str, n_pairs: int, seed: int) -> dict:
-    """One process: the pairs from start, after each change, then warm; with the oracle."""
+def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
+                   active_landmarks: int | None = None) -> dict:
+    """One process: the pairs from start, after each change, then warm; with the oracle.
+    ``active_landmarks``: the planner's ``PlannerConfig.active_landmarks`` (its default when
+    None)."""
     from agents.costmodel import MLPCostModel
     from hophy_store.service import parse_update_request
     from hophy_store.store import open_store
     from hophy_store.updates import Updater
     from planner import Planner
 
+    from planner import PlannerConfig
+
     model = MLPCostModel()
+    config = (PlannerConfig() if active_landmarks is None
+              else PlannerConfig(active_landmarks=active_landmarks))
     t = time.perf_counter()
-    planner = Planner(store, model, agent)
+    planner = Planner(store, model, agent, config=config)
     start_s = time.perf_counter() - t
     # the pairs come from a second planner, so the measured one starts cold
     probe = Planner(store, model, agent, landmarks=None)
@@ -344,7 +351,7 @@ def _spawn_child(kind: str, payload: dict) -> dict:
 # -- the run -------------------------------------------------------------------------------------
 
 def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
-        landmarks: int, skip_agent: bool = False) -> dict:
+        landmarks: int, skip_agent: bool = False, active_landmarks: int | None = None) -> dict:
     from agents.costmodel import MLPCostModel
     from planner import Planner
 
@@ -380,7 +387,7 @@ def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
           flush=True)
     try:
         ctx = _spawn_child("contexts", {"store": str(work), "agent": agent, "n_pairs": n_pairs,
-                                        "seed": seed})
+                                        "seed": seed, "active_landmarks": active_landmarks})
     finally:
         work.unlink(missing_ok=True)
         Path(str(work) + ".wal").unlink(missing_ok=True)
@@ -426,14 +433,20 @@ def table(r: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--child", nargs=2, metavar=("KIND", "JSON"), help=argparse.SUPPRESS)
-    ap.add_argument("--map", default="zion-fine")
-    ap.add_argument("--agent", default="jackal")
-    ap.add_argument("--pairs", type=int, default=21)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--landmarks", type=int, default=32)
+    ap.add_argument("--map", default="zion-fine", help="shipped map (default: zion-fine)")
+    ap.add_argument("--agent", default="jackal", help="agent type (default: jackal)")
+    ap.add_argument("--pairs", type=int, default=21, help="query pairs per context (default: 21)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the pairs (default: 0)")
+    ap.add_argument("--landmarks", type=int, default=32,
+                    help="landmark tables of a store this builds (default: 32)")
+    ap.add_argument("--active-landmarks", type=int, default=None, metavar="K",
+                    help="landmarks that bound each query's cells in the contexts part "
+                         "(default: the planner's, PlannerConfig.active_landmarks)")
     ap.add_argument("--no-agent", action="store_true", help="skip the agent-process part")
-    ap.add_argument("--store-dir", default=str(ROOT / "results" / "stores"))
-    ap.add_argument("--out", default=str(ROOT / "results" / "contexts.json"))
+    ap.add_argument("--store-dir", default=str(ROOT / "results" / "stores"),
+                    help="where the store is built or found (default: results/stores)")
+    ap.add_argument("--out", default=str(ROOT / "results" / "contexts.json"),
+                    help="JSON output (default: results/contexts.json)")
     a = ap.parse_args(argv)
     if a.child:
         kind, payload = a.child
@@ -443,7 +456,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     store_dir = Path(a.store_dir).resolve()  # children run in the repository root
     store_dir.mkdir(parents=True, exist_ok=True)
-    res = run(a.map, a.agent, a.pairs, a.seed, store_dir, a.landmarks, skip_agent=a.no_agent)
+    if a.active_landmarks is not None and a.active_landmarks < 1:
+        ap.error(f"--active-landmarks must be >= 1, got {a.active_landmarks}")
+    res = run(a.map, a.agent, a.pairs, a.seed, store_dir, a.landmarks, skip_agent=a.no_agent,
+              active_landmarks=a.active_landmarks)
     res["meta"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_1min": os.getloadavg()[0],
                    "command": " ".join(sys.argv), "goals": GOALS}
     out = Path(a.out)

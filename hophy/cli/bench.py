@@ -92,8 +92,10 @@ bench.add_command(bench_mission)
               type=click.Path(file_okay=False), help="Folder for the benchmark's store.")
 @click.option("--out", default="results/contexts.json", show_default=True,
               type=click.Path(dir_okay=False), help="JSON results file.")
+@click.option("--active-landmarks", type=click.IntRange(min=1), default=None,
+              help="Landmarks that bound each query's cells (default: the planner's).")
 def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: bool,
-                   cache_dir: str, out: str) -> None:
+                   cache_dir: str, out: str, active_landmarks: int | None) -> None:
     """The moments users meet: a cold process, `hophy query`, an agent's first answer, and
     every context right after its change (rain, area rain, a blockage, each clear), checked
     against the full-grid oracle."""
@@ -101,6 +103,8 @@ def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: b
     script = importlib.import_module("bench_contexts")
     argv = ["--map", map_name, "--agent", agent, "--pairs", str(pairs), "--seed", str(seed),
             "--store-dir", cache_dir, "--out", out] + (["--no-agent"] if no_agent else [])
+    if active_landmarks is not None:
+        argv += ["--active-landmarks", str(active_landmarks)]
     raise SystemExit(script.main(argv))
 
 
