@@ -74,14 +74,10 @@ def _buckets(layout, h, w, src, mask, reverse):
     return K._dijkstra_buckets(layout, h, w, src, mask, reverse, lo, hi)
 
 
-@pytest.mark.parametrize("seed", range(4))
-@pytest.mark.parametrize("reverse", [False, True])
-@pytest.mark.parametrize("kernel", [K.dijkstra, K._dijkstra_heap, _buckets])
-def test_dijkstra_matches_scipy(seed, reverse, kernel):
-    rng = np.random.default_rng(seed)
-    h, w = 23, 31
-    costs = random_costs(rng, h, w)
-    src = int(rng.integers(0, h * w))
+def assert_one_to_all_like_scipy(kernel, costs: np.ndarray, src: int, reverse: bool) -> None:
+    """``kernel`` (a one-to-all search on a search layout) from ``src`` equals scipy's
+    Dijkstra on the same directed graph (reversed for ``reverse``)."""
+    _, h, w = costs.shape
     layout = K.search_layout(costs.reshape(8, -1), h, w, reverse)
     got = kernel(layout, h, w, np.array([src]), NO_MASK, reverse)
     g = directed_csr(costs)
@@ -89,6 +85,16 @@ def test_dijkstra_matches_scipy(seed, reverse, kernel):
     np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
     fin = np.isfinite(ref)
     np.testing.assert_allclose(got[fin], ref[fin], rtol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("kernel", [K.dijkstra, K._dijkstra_heap, _buckets])
+def test_dijkstra_matches_scipy(seed, reverse, kernel):
+    rng = np.random.default_rng(seed)
+    h, w = 23, 31
+    costs = random_costs(rng, h, w)
+    assert_one_to_all_like_scipy(kernel, costs, int(rng.integers(0, h * w)), reverse)
 
 
 def test_dijkstra_masked_and_multi_source():
@@ -128,14 +134,7 @@ def test_dijkstra_buckets_grow_past_their_first_size(reverse):
     h, w = 600, 600
     costs = rng.uniform(1.0, 1.001, (8, h, w)).astype(np.float32)
     costs[:, 200:400, 450] = np.inf  # a wall to go around
-    src = (h // 2) * w + w // 2
-    layout = K.search_layout(costs.reshape(8, -1), h, w, reverse)
-    got = _buckets(layout, h, w, np.array([src]), NO_MASK, reverse)
-    g = directed_csr(costs)
-    ref = scipy_dijkstra(g.T.tocsr() if reverse else g, indices=src)
-    np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
-    fin = np.isfinite(ref)
-    np.testing.assert_allclose(got[fin], ref[fin], rtol=1e-12)
+    assert_one_to_all_like_scipy(_buckets, costs, (h // 2) * w + w // 2, reverse)
 
 
 def test_dijkstra_refuses_a_layout_with_moves_off_the_grid():
