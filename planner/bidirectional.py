@@ -34,7 +34,8 @@ from hophy_store.errors import InputError
 from .kernels import bidir as KB
 from .kernels import search as K
 from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
-                     _flat_costs, _has_in_move, _has_out_move, _lower_bound, n_qblocks)
+                     _flat_costs, _has_in_move, _has_out_move, _lower_bound,
+                     check_active_landmarks, n_qblocks)
 
 logger = logging.getLogger(__name__)
 
@@ -78,8 +79,7 @@ class BidirectionalSearch:
     def __init__(self, n_cells: int, active: int = ACTIVE_LANDMARKS) -> None:
         if n_cells >= 2**32:
             raise InputError(f"grid of {n_cells} cells is too large: at most 2**32 - 1 cells")
-        if isinstance(active, bool) or not isinstance(active, int) or active < 1:
-            raise InputError(f"active landmarks must be an integer >= 1, got {active!r}")
+        check_active_landmarks(active)
         n = int(n_cells)
         self.n_cells = n
         self.active = active

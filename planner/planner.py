@@ -44,7 +44,7 @@ from .kernels.corridor import polyline_corridor
 from .kernels.layers import fill_from_nodes
 from .landmarks import build_stamp, page_in, page_out
 from .path import Path, Status
-from .search import DEFAULT_LANDMARKS, Landmarks, astar
+from .search import DEFAULT_LANDMARKS, Landmarks, astar, check_active_landmarks
 
 #: What ``Planner.query`` answers with: hophy, the hierarchical planner; astar, the full-grid
 #: oracle.  Every method name (these and the baselines) is registered in ``planner.methods``.
@@ -88,8 +88,7 @@ class PlannerConfig:
             raise InputError(f"widen_factor must be > 1, got {self.widen_factor}")
         if self.landmarks < 0:
             raise InputError(f"landmarks must be >= 0, got {self.landmarks}")
-        if self.active_landmarks < 1:
-            raise InputError(f"active_landmarks must be >= 1, got {self.active_landmarks}")
+        check_active_landmarks(self.active_landmarks)
         if self.restore_tiles < 0:
             raise InputError(f"restore_tiles must be >= 0, got {self.restore_tiles}")
         if self.context_tables < 0:

@@ -124,6 +124,13 @@ def _check_shape(shape: tuple[int, int]) -> tuple[int, int]:
     return h, w
 
 
+def check_active_landmarks(k: object) -> None:
+    """Raise InputError unless ``k`` is a usable count of active landmarks (an int >= 1)."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise InputError(f"active landmarks (active_landmarks) must be an integer >= 1, "
+                         f"got {k!r}")
+
+
 def _flat_costs(costs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """The (8, H*W) float32 C-contiguous view of ``costs``; raises InputError otherwise."""
     h, w = shape
@@ -263,11 +270,8 @@ def astar(
     else:
         fwd = rev = _no_tables(n)
         quant = _NO_QUANT
-    if active_landmarks is not None and (isinstance(active_landmarks, bool)
-                                         or not isinstance(active_landmarks, int)
-                                         or active_landmarks < 1):
-        raise InputError(f"active_landmarks must be an integer >= 1 or None, got "
-                         f"{active_landmarks!r}")
+    if active_landmarks is not None:
+        check_active_landmarks(active_landmarks)
     budget = _check_budgets(max_expansions, time_limit_s)
 
     exit_best = np.full(1, np.inf)

@@ -65,8 +65,8 @@ SYNC_EVERY = 32
 TABLE_ROUND = 2.0**-23
 
 
-#: Table entries are clamped to this before use, so that no NaN can arise (``inf - inf``) and
-#: the bound loop vectorises; a bound at or above ``BIG / 2`` means "provably unreachable".
+#: Table entries are clamped to this before use, so that no NaN can arise (``inf - inf``); a
+#: bound at or above ``BIG / 2`` means "provably unreachable".
 BIG = 1e30
 
 

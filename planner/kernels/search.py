@@ -585,8 +585,8 @@ def _dijkstra_buckets(
     the guarded layout is +inf wherever a move would leave the grid (checked on the border;
     a layout that is not guarded raises).  As the entries of a bucket are known before they
     are expanded, the costs and labels of the cell ``PREFETCH_AHEAD`` entries on are
-    prefetched.  On zion-fine one one-to-all search takes 0.54 s against 1.85 s with singly
-    linked bucket lists and no prefetch (one thread, median of 6)."""
+    prefetched.  On zion-fine one one-to-all search takes 0.64 s against 1.77 s with singly
+    linked bucket lists and no prefetch (one thread, medians of 6 interleaved runs)."""
     if not _layout_guarded(layout, h, w, reverse):
         raise ValueError("layout has a finite move off the grid: build it with search_layout")
     n = h * w
@@ -608,12 +608,7 @@ def _dijkstra_buckets(
     for s in sources:
         if dist[s] > 0.0:
             dist[s] = 0.0
-            if size[0] == b_cell[0].shape[0]:
-                b_cell[0] = _grown(b_cell[0], size[0])
-                b_dist[0] = _grown(b_dist[0], size[0])
-            b_cell[0][size[0]] = s
-            b_dist[0][size[0]] = 0.0
-            size[0] += 1
+            _bucket_append(b_cell, b_dist, size, 0, s, 0.0)
             queued += 1
     cur = 0  # absolute bucket number being drained
     while queued > 0:
@@ -654,6 +649,7 @@ def _dijkstra_buckets(
                     b = np.int64(dv * inv_width)
                     if b < cur:
                         b = cur
+                    # written out, not _bucket_append: inlined here it measured up to 20 % slower
                     sl = b & bmask
                     sz = size[sl]
                     if sz == b_cell[sl].shape[0]:
@@ -666,6 +662,18 @@ def _dijkstra_buckets(
         spare_cell = cells
         spare_dist = dists
     return dist
+
+
+@njit(cache=True, nogil=True)
+def _bucket_append(b_cell, b_dist, size: np.ndarray, sl: int, v: int, d: float) -> None:
+    """Append ``(v, d)`` to bucket slot ``sl``, doubling its arrays when full."""
+    sz = size[sl]
+    if sz == b_cell[sl].shape[0]:
+        b_cell[sl] = _grown(b_cell[sl], sz)
+        b_dist[sl] = _grown(b_dist[sl], sz)
+    b_cell[sl][sz] = v
+    b_dist[sl][sz] = d
+    size[sl] = sz + 1
 
 
 @njit(cache=True, nogil=True)
