@@ -7,13 +7,11 @@ level's cell-major layouts (``(H*W, 8)`` float32: the moves out of each cell and
 into it, what the bidirectional search reads) beside the store (``<store>.alt/``, with the
 landmark tables): 192 bytes per cell.  Planners memory-map them:
 
-- a planner starts on a copy of the dry level (its outgoing layout transposed into the
-  planner's ``(8, H*W)``): no tile is scored before the first query; each
-  level's cell-major layouts (what the bidirectional search reads) are banked too and mapped
-  copy-on-write (processes on one machine share their pages), so neither the first
-  whole-grid query nor the first one after a whole-map rain or its clearing fills the grid's
-  layouts (the bidirectional search is as fast on them: 9.7 against 9.4 ms median on
-  zion-fine, within noise);
+- a planner's costs start as the dry level's layouts mapped copy-on-write (processes on one
+  machine share the pages none of them wrote): no tile is scored and nothing is copied before
+  the first query; after a whole-map rain or its clearing the planner switches to that
+  level's layouts the same way (:meth:`CostBank.start_layouts`), so neither the first
+  whole-grid query nor the first one after such a change fills the grid's layouts;
 - a tile whose inputs change (rain, its end, a blockage, a closure) is looked up by the digest
   of its *surface* inputs — friction and land cover on the tile and its one-cell halo — in
   every level; a hit is a copy;
@@ -237,48 +235,6 @@ def _write_layouts(paths: tuple[Path, Path], costs: np.ndarray, shape: tuple[int
         os.replace(t, p)
 
 
-def read_direction_major(out_cm_path: Path) -> np.ndarray:
-    """A level's ``(8, H*W)`` costs from its outgoing cell-major layout file (a transposed
-    copy; numpy's copy releases the GIL)."""
-    return np.ascontiguousarray(np.load(out_cm_path, mmap_mode="r").T)
-
-
-class DryPreload:
-    """A copy of an agent's banked dry level read on a daemon thread (numpy's copy releases
-    the GIL), so it overlaps reading the store; :meth:`result` waits for it.  The file is
-    read before the bank is validated: :meth:`CostBank.start_costs` takes the copy only
-    when the bank turns out to match."""
-
-    def __init__(self, store_path: str | os.PathLike, agent: str) -> None:
-        import threading
-
-        self.path = layout_paths(store_path, agent, "dry")[0]
-        self._out: np.ndarray | None = None
-        self._thread = threading.Thread(target=self._read, name="hophy-bank-preload",
-                                        daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        try:
-            self._out = read_direction_major(self.path)
-        except (OSError, ValueError):
-            self._out = None
-
-    def result(self) -> np.ndarray | None:
-        self._thread.join()
-        return self._out
-
-
-def preload_dry(source: object, agent: object) -> DryPreload | None:
-    """Start :class:`DryPreload` when ``source`` is a store path whose bank has a dry level
-    for ``agent`` (a name); None otherwise."""
-    if not isinstance(source, (str, os.PathLike)) or not isinstance(agent, str):
-        return None
-    if not layout_paths(source, agent, "dry")[0].is_file():
-        return None
-    return DryPreload(source, agent)
-
-
 class CostBank:
     """One agent's bank, memory-mapped: per level the outgoing cell-major layout (read-only,
     what tiles are copied from) and the tile surface keys.  :meth:`open` returns None where no
@@ -293,7 +249,6 @@ class CostBank:
         self.tile = tile
         self.shape = shape
         self.layouts = layouts  # level -> (out_cm, in_cm) files
-        self.preload: DryPreload | None = None  # a copy of the dry level read ahead
         self._maps: list[np.memmap] = []  # the memory maps under ``outs``
 
     def release_pages(self) -> None:
@@ -359,20 +314,6 @@ class CostBank:
         if any(a.shape != (n, 8) or a.dtype != np.float32 for a in arrays):
             return None
         return arrays[0], arrays[1]
-
-    def start_costs(self) -> np.ndarray:
-        """The dry level as a private ``(8, H*W)`` array: the planner's live costs start as
-        its outgoing layout transposed (about 0.2-0.6 s on zion-fine).  A copy, not the
-        file's pages: numpy's own allocation gets transparent huge pages, which the search's
-        scattered reads need (full-grid A* on copy-on-write file pages measured 15 % slower,
-        471 against 411 ms median on zion-fine)."""
-        dry = self.layouts["dry"][0]
-        if self.preload is not None and self.preload.path == dry:
-            got = self.preload.result()
-            self.preload = None
-            if got is not None and got.shape == (8, self.shape[0] * self.shape[1]):
-                return got
-        return read_direction_major(dry)
 
     def level_of(self, ty: int, tx: int, key: bytes) -> str | None:
         """The first level whose tile ``(ty, tx)`` has surface ``key``; None when none has."""

@@ -12,8 +12,14 @@ about to be re-scored is first looked up by its current digest, so a context see
 (rain that stops, a blockage that is cleared, the same rain level again) costs a copy instead
 of a cost-model evaluation.  The remembered tiles live in an LRU under a byte budget.
 
+The costs live in one array, cell-major: ``out_cm[u, k]`` is the cost of the move from cell
+``u`` in direction ``k`` (:attr:`TiledCosts.costs` is its ``(8, H*W)`` transposed view, what
+the forward searches index as ``costs[k, u]``).  The bidirectional search also reads the
+incoming moves, ``in_cm``, kept from the outgoing ones tile by tile.
+
 With a :class:`~planner.costbank.CostBank` (pre-scored dry, light-rain and medium-rain costs
-beside the store) the costs start as a copy of the bank's dry level, with every tile ready,
+beside the store) both layouts start as the bank's dry level mapped copy-on-write (processes on
+one machine share the pages they do not write), with every tile ready,
 and a tile whose surface inputs match a banked level is copied from the bank instead of
 scored; its blocked cells are then written in as ``+inf`` moves onto them.  A tile that no
 level holds as a whole (the edge of an area of rain) is composed from the levels move by move,
@@ -33,7 +39,7 @@ from hophy_store.arrays import csr, csr_gather
 from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVELS, CostBank, block_moves_onto,
                        compose_tile, surface_key)
 from .costs import CellInputs, CostModel
-from .kernels.bidir import fill_cell_major
+from .kernels.bidir import fill_incoming
 from .kernels.layers import mark_tiles_near
 
 TILE = 128
@@ -45,7 +51,12 @@ STASH_BYTES = 512 << 20
 
 
 class TiledCosts:
-    """A full ``(8, H*W)`` float32 cost array whose tiles are filled on demand."""
+    """The whole grid's directed float32 costs, whose tiles are filled on demand.
+
+    ``costs`` is the ``(8, H*W)`` view of the outgoing cell-major layout (``costs[k, u]``:
+    the move from ``u`` in direction ``k``).  The array under it is replaced when the
+    layouts switch to a banked level's, so read ``costs`` again after a change instead of
+    keeping it."""
 
     def __init__(self, inputs: CellInputs, model: CostModel, agent: AgentSpec,
                  tile: int = TILE, stash_bytes: int = STASH_BYTES,
@@ -57,11 +68,11 @@ class TiledCosts:
         h, w = inputs.grid.shape
         self.shape = (h, w)
         self.bank = bank if bank is not None and bank.tile == tile else None
-        if self.bank is not None:
-            self.costs = self.bank.start_costs()
-        else:
-            self.costs = np.full((8, h * w), np.inf, dtype=np.float32)
-        self._view = self.costs.reshape(8, h, w)
+        layouts = self.bank.start_layouts() if self.bank is not None else None
+        if layouts is None:  # no bank, or its files went away since it was opened
+            self.bank = None
+            layouts = (np.full((h * w, 8), np.inf, dtype=np.float32), None)
+        self._hold(*layouts)
         self.nty = (h + tile - 1) // tile
         self.ntx = (w + tile - 1) // tile
         self.ready = np.zeros((self.nty, self.ntx), dtype=bool)
@@ -79,10 +90,7 @@ class TiledCosts:
         self._stash: OrderedDict[tuple[int, int, bytes], np.ndarray] = OrderedDict()
         self._stash_nbytes = 0
         self.stash_bytes = int(stash_bytes)
-        # cell-major copies for the bidirectional search, made on first use; tiles whose
-        # values changed since they were last copied are flagged here
-        self._out_cm: np.ndarray | None = None
-        self._in_cm: np.ndarray | None = None
+        # tiles whose values changed since the incoming moves were last taken from them
         self._layout_stale = np.ones((self.nty, self.ntx), dtype=bool)
         # index into LEVELS of the bank level a tile's values are, as is (no blocked cell
         # written in); -1 for scored, restored or overlaid tiles
@@ -90,14 +98,20 @@ class TiledCosts:
         if self.bank is not None:
             self._start_from_bank()
 
+    def _hold(self, out_cm: np.ndarray, in_cm: np.ndarray | None) -> None:
+        """Make ``out_cm`` (``(H*W, 8)``) the live costs and ``in_cm`` their incoming moves
+        (None: allocated when a search first asks for them)."""
+        h, w = self.shape
+        self._out_cm = out_cm
+        self._in_cm = in_cm
+        self.costs = out_cm.T
+        self._view = out_cm.reshape(h, w, 8).transpose(2, 0, 1)
+
     def _start_from_bank(self) -> None:
-        """Mark ready every tile whose surface inputs are the bank's dry level (the live costs
-        start as a copy of it), writing in its blocked cells; then every other tile a level
+        """Mark ready every tile whose surface inputs are the bank's dry level (the layouts
+        start as its pages), writing in its blocked cells; then every other tile a level
         holds, or that can be composed from the levels."""
         dry = self.bank.keys["dry"]
-        layouts = self.bank.start_layouts()
-        if layouts is not None:  # the dry level's, current where a tile is the dry level as is
-            self._out_cm, self._in_cm = layouts
         t = self.tile
         # a store in its as-built surface (no rain, the land cover the bank scored): every
         # tile's surface digest is the dry level's, so only the blocked cells are hashed
@@ -112,7 +126,7 @@ class TiledCosts:
                                                 ty * t, tx * t)
                     self._keys[ty][tx] = key
                     self.ready[ty, tx] = True
-                    self._layout_stale[ty, tx] = layouts is None or overlaid > 0
+                    self._layout_stale[ty, tx] = overlaid > 0
                     self._source[ty, tx] = 0 if overlaid == 0 else -1
                     self.tiles_banked += 1
         for ty, tx in np.argwhere(~self.ready):  # another level, or composed from levels
@@ -144,9 +158,8 @@ class TiledCosts:
         return hashlib.blake2b(np.ascontiguousarray(halo).tobytes(), digest_size=16).digest()
 
     def _tile_view(self, ty: int, tx: int) -> np.ndarray:
-        t = self.tile
-        return self._view[:, ty * t:min((ty + 1) * t, self.shape[0]),
-                          tx * t:min((tx + 1) * t, self.shape[1])]
+        """The ``(8, th, tw)`` live costs of tile ``(ty, tx)`` (a view)."""
+        return self._view[(slice(None), *_tile_slices(ty, tx, self.tile, *self.shape))]
 
     def _reuse(self, ty: int, tx: int) -> bytes | None:
         """Make a not-ready tile ready without scoring it when its inputs' context was seen
@@ -321,41 +334,42 @@ class TiledCosts:
         return self.ensure_tiles(np.ones_like(self.ready))
 
     def search_layouts(self) -> tuple[np.ndarray, np.ndarray]:
-        """Cell-major ``(out_cm, in_cm)`` copies of the whole grid's costs (see
+        """Cell-major ``(out_cm, in_cm)`` of the whole grid (see
         :func:`planner.bidirectional.cell_major_layouts`), for a search that reads one row per
-        cell.  Every tile is made ready first; only tiles whose values changed since the last
-        call are copied again (64 bytes per cell, allocated on first use)."""
+        cell.  Every tile is made ready first; ``out_cm`` is the live costs, and ``in_cm`` is
+        refreshed only around the tiles whose values changed since the last call (32 bytes
+        per cell, allocated on first use)."""
         self.ensure_all()
         h, w = self.shape
-        if self._out_cm is None or self._in_cm is None:
-            self._out_cm = np.empty((h * w, 8), dtype=np.float32)
+        if self._in_cm is None:
             self._in_cm = np.empty((h * w, 8), dtype=np.float32)
             self._layout_stale[:] = True
         t = self.tile
         stale = self._layout_stale.mean() > FILL_ALL_SHARE
         copied = self._layouts_from_bank() if stale else []
         if self._layout_stale.mean() > FILL_ALL_SHARE:  # one parallel pass beats tile by tile
-            fill_cell_major(self.costs, h, w, 0, h, 0, w, self._out_cm, self._in_cm)
+            fill_incoming(self._out_cm, h, w, 0, h, 0, w, self._in_cm)
         else:
             for ty, tx in np.argwhere(self._layout_stale):
                 r0, c0 = int(ty) * t, int(tx) * t
-                fill_cell_major(self.costs, h, w, r0, min(r0 + t, h), c0, min(c0 + t, w),
-                                self._out_cm, self._in_cm)
+                fill_incoming(self._out_cm, h, w, r0, min(r0 + t, h), c0, min(c0 + t, w),
+                              self._in_cm)
             for ty, tx in copied:  # moves into their edge cells start in other tiles
                 r0, c0 = ty * t, tx * t
                 r1, c1 = min(r0 + t, h), min(c0 + t, w)
                 for box in ((r0, r0 + 1, c0, c1), (r1 - 1, r1, c0, c1),
                             (r0, r1, c0, c0 + 1), (r0, r1, c1 - 1, c1)):
-                    fill_cell_major(self.costs, h, w, *box, self._out_cm, self._in_cm)
+                    fill_incoming(self._out_cm, h, w, *box, self._in_cm)
         self._layout_stale[:] = False
         return self._out_cm, self._in_cm
 
     def _layouts_from_bank(self) -> list[tuple[int, int]]:
-        """When many tiles' layouts are stale and many tiles are bank levels as is (after a
-        whole-map rain, its clearing, or rain over an area), take the commonest level's
-        banked layouts (copy-on-write), copy in the tiles of the other levels from theirs,
-        and leave stale only the tiles that are no level as is.  Returns the copied tiles:
-        their edge cells still need the moves from their neighbours written in."""
+        """When many tiles' incoming moves are stale and many tiles are bank levels as is
+        (after a whole-map rain, its clearing, or rain over an area), switch to the
+        commonest level's banked layouts (copy-on-write): copy in the live values of every
+        other tile, and the incoming moves of the other levels' tiles from theirs, and leave
+        stale only the tiles that are no level as is.  Returns the tiles whose incoming moves
+        were copied: their edge cells still need the moves from their neighbours."""
         if self.bank is None:
             return []
         held = self._source >= 0
@@ -365,24 +379,26 @@ class TiledCosts:
         layouts = self.bank.start_layouts(LEVELS[best])
         if layouts is None:
             return []
-        self._out_cm, self._in_cm = layouts
-        self._layout_stale = self._source != best
-        self.layouts_banked += 1
         h, w = self.shape
         t = self.tile
-        cells = (self._out_cm.reshape(h, w, 8), self._in_cm.reshape(h, w, 8))
+        live = self._out_cm.reshape(h, w, 8)
+        out_cells, in_cells = (a.reshape(h, w, 8) for a in layouts)
+        for ty, tx in np.argwhere(self._source != best):  # the live values of other tiles
+            sl = _tile_slices(int(ty), int(tx), t, h, w)
+            out_cells[sl] = live[sl]
+        self._hold(*layouts)
+        self._layout_stale = self._source != best
+        self.layouts_banked += 1
         copied: list[tuple[int, int]] = []
         for i, level in enumerate(LEVELS):
             tiles = np.argwhere(self._source == i) if i != best else ()
             src = self.bank.level_layouts(level) if len(tiles) else None
             if src is None:
                 continue
-            src_cells = [a.reshape(h, w, 8) for a in src]
+            src_in = src[1].reshape(h, w, 8)
             for ty, tx in tiles:
-                sl = (slice(int(ty) * t, min((int(ty) + 1) * t, h)),
-                      slice(int(tx) * t, min((int(tx) + 1) * t, w)))
-                for dst, got in zip(cells, src_cells):
-                    dst[sl] = got[sl]
+                sl = _tile_slices(int(ty), int(tx), t, h, w)
+                in_cells[sl] = src_in[sl]
                 self._layout_stale[ty, tx] = False
                 copied.append((int(ty), int(tx)))
         return copied
@@ -436,6 +452,11 @@ class TiledCosts:
         self._keys = [[None] * self.ntx for _ in range(self.nty)]
         self._stash.clear()
         self._stash_nbytes = 0
+
+
+def _tile_slices(ty: int, tx: int, tile: int, h: int, w: int) -> tuple[slice, slice]:
+    """Row and column slices of tile ``(ty, tx)`` on an ``(h, w)`` grid."""
+    return (slice(ty * tile, min((ty + 1) * tile, h)), slice(tx * tile, min((tx + 1) * tile, w)))
 
 
 def node_tile_index(node_of_cell: np.ndarray, tile: int) -> tuple[np.ndarray, np.ndarray]:

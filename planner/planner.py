@@ -36,7 +36,7 @@ from .abstract import AbstractGraph
 from .bidirectional import ACTIVE_LANDMARKS, BidirectionalSearch, bidirectional_astar
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
-from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_inputs, preload_dry
+from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_inputs
 from .costcache import TILE, TiledCosts
 from .kernels import warm_in_background
 from .costs import CellInputs, CostModel
@@ -145,8 +145,6 @@ class Planner:
                  rain_landmarks: dict[str, Landmarks] | str | None = "auto") -> None:
         self.config = config or PlannerConfig()
         warm_in_background()  # numba's set-up overlaps reading the store
-        preload = (preload_dry(source, agent) if self.config.cost_bank and cost_bank == "auto"
-                   else None)  # so does reading the banked dry costs
         self.snapshot, self.store_path, self._built_at, self._relabelled = _as_snapshot(source)
         self.model = cost_model
         snap = self.snapshot
@@ -183,8 +181,6 @@ class Planner:
                 raise InputError(f"cost_bank must be 'auto', None or a CostBank, got {cost_bank!r}")
             cost_bank = (CostBank.open(self.store_path, self.agent.name, self._stamp(),
                                        self.grid.shape, TILE) if self.config.cost_bank else None)
-        if cost_bank is not None and preload is not None:
-            cost_bank.preload = preload
         self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=cost_bank)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self._abstract: AbstractGraph | None = None  # built on first use (see `abstract`)

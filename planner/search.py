@@ -132,7 +132,9 @@ def check_active_landmarks(k: object) -> None:
 
 
 def _flat_costs(costs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """The (8, H*W) float32 C-contiguous view of ``costs``; raises InputError otherwise."""
+    """The (8, H*W) float32 view of ``costs``, direction-major (C-contiguous) or the transposed
+    view of a cell-major ``(H*W, 8)`` array (a planner's live costs); raises InputError
+    otherwise."""
     h, w = shape
     if not isinstance(costs, np.ndarray):
         raise InputError(f"costs must be a numpy array, got {type(costs).__name__}")
@@ -142,9 +144,12 @@ def _flat_costs(costs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         )
     if costs.shape not in ((8, h * w), (8, h, w)):
         raise InputError(f"costs must have shape (8, {h * w}) or (8, {h}, {w}), got {costs.shape}")
-    if not costs.flags.c_contiguous:
-        raise InputError("costs must be C-contiguous; convert once with np.ascontiguousarray(costs)")
-    return costs.reshape(8, h * w)
+    flat = costs.reshape(8, h * w)
+    if not (flat.flags.c_contiguous or flat.T.flags.c_contiguous) or \
+            not np.may_share_memory(flat, costs):
+        raise InputError("costs must be C-contiguous or the transposed view of a C-contiguous "
+                         "(H*W, 8) array; convert once with np.ascontiguousarray(costs)")
+    return flat
 
 
 def _flat_mask(mask: np.ndarray | None, n: int) -> np.ndarray:

@@ -242,6 +242,9 @@ class Hosts:
         (0: no loss)."""
         if not 0 <= percent < 100:
             raise ValueError(f"loss must be 0..99 %, got {percent}")
+        if percent == 0 and not self._shaping[host].get("loss_pct"):
+            self._shaping[host]["loss_pct"] = 0  # no loss was set: no table to remove (nor nft)
+            return
         self._nft_table(host, "hxloss", f"numgen random mod 100 < {percent} drop"
                         if percent else None)
         self._shaping[host]["loss_pct"] = percent

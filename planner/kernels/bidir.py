@@ -349,12 +349,19 @@ PARALLEL_FILL_CELLS = 1 << 20
 
 def fill_cell_major(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
     """Refresh the cell-major layouts of ``costs`` (``(8, H*W)``) for rows ``r0:r1`` and
-    columns ``c0:c1``: ``out_cm`` for those cells, ``in_cm`` for them and the one-cell ring
-    around (their incoming moves start inside).  Moves that would start off the grid get +inf
-    in ``in_cm`` (``out_cm`` copies ``costs`` as is; searches never take a move off the
-    grid).  Large boxes use both cores."""
+    columns ``c0:c1``: ``out_cm`` for those cells, then ``in_cm`` from it as
+    :func:`fill_incoming` does.  Large boxes use both cores."""
     big = (r1 - r0) * (c1 - c0) >= PARALLEL_FILL_CELLS
     (_fill_parallel if big else _fill_serial)(costs, h, w, r0, r1, c0, c1, out_cm, in_cm)
+
+
+def fill_incoming(out_cm, h, w, r0, r1, c0, c1, in_cm):
+    """Refresh ``in_cm`` from ``out_cm`` for the cells of rows ``r0:r1`` and columns
+    ``c0:c1`` and the one-cell ring around them (their incoming moves start inside the box).
+    Moves that would start off the grid get +inf (searches never take a move off the grid).
+    Large boxes use both cores."""
+    big = (r1 - r0) * (c1 - c0) >= PARALLEL_FILL_CELLS
+    (_fill_in_parallel if big else _fill_in_serial)(out_cm, h, w, r0, r1, c0, c1, in_cm)
 
 
 @njit(cache=True, inline="always")
@@ -366,7 +373,7 @@ def _fill_out_row(costs, w, r, c0, c1, out_cm):
 
 
 @njit(cache=True, inline="always")
-def _fill_in_row(costs, h, w, r, c0, c1, in_cm):
+def _fill_in_row(out_cm, h, w, r, c0, c1, in_cm):
     base = r * w
     for k in range(8):
         ur = r - _DR[k]
@@ -376,15 +383,14 @@ def _fill_in_row(costs, h, w, r, c0, c1, in_cm):
             if ur < 0 or ur >= h or uc < 0 or uc >= w:
                 in_cm[base + c, k] = np.inf
             else:
-                in_cm[base + c, k] = costs[k, ur * w + uc]
+                in_cm[base + c, k] = out_cm[ur * w + uc, k]
 
 
 @njit(cache=True, nogil=True)
 def _fill_serial(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
     for r in range(r0, r1):
         _fill_out_row(costs, w, r, c0, c1, out_cm)
-    for r in range(max(r0 - 1, 0), min(r1 + 1, h)):
-        _fill_in_row(costs, h, w, r, c0, c1, in_cm)
+    _fill_in_serial(out_cm, h, w, r0, r1, c0, c1, in_cm)
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -392,4 +398,16 @@ def _fill_parallel(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
     for r in prange(r0, r1):
         _fill_out_row(costs, w, r, c0, c1, out_cm)
     for r in prange(max(r0 - 1, 0), min(r1 + 1, h)):
-        _fill_in_row(costs, h, w, r, c0, c1, in_cm)
+        _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
+
+
+@njit(cache=True, nogil=True)
+def _fill_in_serial(out_cm, h, w, r0, r1, c0, c1, in_cm):
+    for r in range(max(r0 - 1, 0), min(r1 + 1, h)):
+        _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _fill_in_parallel(out_cm, h, w, r0, r1, c0, c1, in_cm):
+    for r in prange(max(r0 - 1, 0), min(r1 + 1, h)):
+        _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
