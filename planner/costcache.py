@@ -161,11 +161,12 @@ class TiledCosts:
         """The ``(8, th, tw)`` live costs of tile ``(ty, tx)`` (a view)."""
         return self._view[(slice(None), *_tile_slices(ty, tx, self.tile, *self.shape))]
 
-    def _reuse(self, ty: int, tx: int) -> bytes | None:
+    def _reuse(self, ty: int, tx: int, key: bytes | None = None) -> bytes | None:
         """Make a not-ready tile ready without scoring it when its inputs' context was seen
         (its own values still match, or a remembered copy does); otherwise remember the
-        values it holds and return the digest the fresh scores will have."""
-        key = self._inputs_key(ty, tx)
+        values it holds and return the digest the fresh scores will have.  ``key``: the
+        tile's :meth:`_inputs_key` when the caller has it."""
+        key = self._inputs_key(ty, tx) if key is None else key
         old = self._keys[ty][tx]
         if old == key:  # the change was undone before the tile was needed again
             self.ready[ty, tx] = True
@@ -285,12 +286,67 @@ class TiledCosts:
         if len(todo) == 0 or len(todo) > limit:
             return 0
         before = self.tiles_reused
-        for ty, tx in todo:
-            self._reuse(int(ty), int(tx))
+        keys = {(int(ty), int(tx)): self._inputs_key(int(ty), int(tx)) for ty, tx in todo}
+        self._switch_level(keys)
+        for (ty, tx), key in keys.items():
+            if not self.ready[ty, tx]:
+                self._reuse(ty, tx, key)
         self._score_composed()
         if self.bank is not None:
             self.bank.release_pages()
         return self.tiles_reused - before
+
+    def _switch_level(self, keys: dict[tuple[int, int], bytes]) -> bool:
+        """When a change makes most tiles one bank level as is (a whole-map rain, its
+        clearing), switch the live layouts to that level's files (copy-on-write) instead of
+        copying the level into every such tile: the not-ready tiles (``keys``: their
+        :meth:`_inputs_key`) that are the level become ready as they are, every other ready
+        tile's values are copied across, and the rest stay for :meth:`_reuse`.  Worth it when
+        it copies a quarter of the grid's tiles fewer; returns whether it switched."""
+        if self.bank is None or not keys:
+            return False
+        levels = {tk: self.bank.level_of(*tk, key[:KEY_BYTES]) for tk, key in keys.items()}
+        tally = np.bincount([LEVELS.index(lv) for lv in levels.values() if lv is not None],
+                            minlength=len(LEVELS))
+        best = int(np.argmax(tally))
+        keep = self.ready & (self._source != best)  # ready tiles copied across
+        for (ty, tx), key in keys.items():  # a change undone: the values there still hold
+            if self._keys[ty][tx] == key and self._source[ty, tx] != best:
+                keep[ty, tx] = True
+        if tally[best] - int(keep.sum()) <= 0.25 * self.ready.size:
+            return False
+        layouts = self.bank.start_layouts(LEVELS[best])
+        if layouts is None:
+            return False
+        h, w = self.shape
+        t = self.tile
+        old = self._out_cm.reshape(h, w, 8)
+        new = layouts[0].reshape(h, w, 8)
+        for ty, tx in np.argwhere(keep):
+            sl = _tile_slices(int(ty), int(tx), t, h, w)
+            new[sl] = old[sl]
+        for (ty, tx), key in keys.items():  # remember what _reuse would have remembered
+            prev = self._keys[ty][tx]
+            if prev is not None and prev != key and self.stash_bytes > 0 and \
+                    self.bank.level_of(ty, tx, prev[:KEY_BYTES]) is None:
+                self._remember(ty, tx, prev, self._tile_view(ty, tx))
+        self._hold(*layouts)
+        self._layout_stale = keep.copy()
+        self.layouts_banked += 1
+        for (ty, tx), key in keys.items():
+            if keep[ty, tx]:  # copied across
+                self.ready[ty, tx] = True
+                self.tiles_reused += 1
+                continue
+            if levels[ty, tx] != LEVELS[best]:
+                self._keys[ty][tx] = None  # its old values are gone with the old layouts
+                continue
+            overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
+                                        ty * t, tx * t)
+            self._now_holds(ty, tx, key, best if overlaid == 0 else -1)
+            self._layout_stale[ty, tx] = overlaid > 0
+            self.tiles_banked += 1
+        return True
 
     def _compute_strip(self, ty: int, tx0: int, tx1: int,
                        keys: dict[tuple[int, int], bytes]) -> None:

@@ -529,9 +529,10 @@ class Planner:
         queries may then search the whole grid instead of corridors.  ``apply`` does it unless
         told not to (an agent process first reports the new seq, then restores).  Returns
         how many tiles came back.  With a cost bank every dropped tile that a banked level
-        (or a context seen before) holds comes back, however many (a copy each: about 0.2 s
-        for every tile of zion-fine after a whole-map rain), so the next queries search the
-        whole grid at once; only tiles no level holds (the edge of an area of rain, a
+        (or a context seen before) holds comes back, however many (when most are one level
+        as is, after a whole-map rain or its clearing, the costs switch to that level's
+        files instead of copying it into them: about 55 ms on zion-fine, most of it hashing
+        the tiles' inputs), so the next queries search the whole grid at once; only tiles no level holds (the edge of an area of rain, a
         relabel) wait to be scored by the queries that need them."""
         if self.costs.bank is not None:
             return self.costs.restore_seen(self.costs.ready.size)

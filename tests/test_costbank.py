@@ -124,9 +124,18 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
     script[4:4] = [("rain west half", Rain("medium", area=west)), ("clear", Clear("rain"))]
     with open_store(store, write=True) as st:
         up = Updater(st)
+        rained = False  # the last change was rain (over the whole map or its west half)
         for label, op in script:
             cs = up.apply(op)
+            swaps = banked.costs.layouts_banked
             banked.apply(cs)
+            if label in ("light rain", "medium rain") or (label == "clear" and rained):
+                # most dropped tiles are one level as is: the planner switched to the level's
+                # files instead of copying the level into each of them
+                assert banked.costs.layouts_banked == swaps + 1, label
+            elif label == "blockage" or (label == "clear" and not rained):
+                assert banked.costs.layouts_banked == swaps, label  # a few tiles: copies
+            rained = "rain" in label
             scored.apply(cs)
             # apply brought every dropped tile back from the bank (the edge of an area of rain
             # composed from two levels): whole-grid queries at once
@@ -142,8 +151,8 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             assert _same(banked.costs.costs, scored.costs.costs), label
             for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
                 assert _same(a, b), label  # what the bidirectional search reads
-            if label in ("light rain", "medium rain"):
-                assert banked.costs.layouts_banked == swaps + 1, label  # the level's layouts
+            if label != "rain west half":  # no switch left for the search's layouts
+                assert banked.costs.layouts_banked == swaps, label
             if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
                 # whole-map levels and overlays come from the bank: nothing is scored
                 assert banked.costs.tiles_computed == computed, label
