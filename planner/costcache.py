@@ -36,11 +36,11 @@ import numpy as np
 from hophy_store.agentspec import AgentSpec
 from hophy_store.arrays import csr, csr_gather
 
-from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVELS, CostBank, block_moves_onto,
-                       compose_tile, surface_key)
+from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, CostBank,
+                       block_moves_onto, compose_tile, surface_key)
 from .costs import CellInputs, CostModel
 from .kernels.bidir import fill_incoming
-from .kernels.layers import mark_tiles_near
+from .kernels.layers import mark_tiles_near, surface_is_level
 
 TILE = 128
 #: Above this share of tiles with stale search layouts, one parallel pass fills the whole grid
@@ -286,8 +286,14 @@ class TiledCosts:
         if len(todo) == 0 or len(todo) > limit:
             return 0
         before = self.tiles_reused
-        keys = {(int(ty), int(tx)): self._inputs_key(int(ty), int(tx)) for ty, tx in todo}
-        self._switch_level(keys)
+        level = self._whole_map_level() if len(todo) > 1 else None
+        if level is None:
+            keys = {(int(ty), int(tx)): self._inputs_key(int(ty), int(tx)) for ty, tx in todo}
+        else:  # every tile's surface is the level's as banked: no tile needs hashing
+            banked = self.bank.keys[level]
+            keys = {(int(ty), int(tx)): banked[ty, tx].tobytes() + self._blocked_digest(ty, tx)
+                    for ty, tx in todo}
+        self._switch_level(keys, level)
         for (ty, tx), key in keys.items():
             if not self.ready[ty, tx]:
                 self._reuse(ty, tx, key)
@@ -296,16 +302,33 @@ class TiledCosts:
             self.bank.release_pages()
         return self.tiles_reused - before
 
-    def _switch_level(self, keys: dict[tuple[int, int], bytes]) -> bool:
+    def _whole_map_level(self) -> str | None:
+        """The bank level whose surface every cell has now (one weather over the whole map,
+        the land cover the bank scored), or None.  One pass over the grid, stopping at the
+        first cell that differs."""
+        if self.bank is None:
+            return None
+        scored_lc, fclass = (a.reshape(-1) for a in self.bank.surface)
+        fric = np.ascontiguousarray(self.inputs.friction, dtype=np.float32).reshape(-1)
+        lc = np.ascontiguousarray(self.inputs.landcover, dtype=np.uint8).reshape(-1)
+        for i, level in enumerate(LEVELS):
+            if surface_is_level(fric, lc, scored_lc, fclass, LEVEL_FRICTION[i]):
+                return level
+        return None
+
+    def _switch_level(self, keys: dict[tuple[int, int], bytes], level: str | None = None
+                      ) -> bool:
         """When a change makes most tiles one bank level as is (a whole-map rain, its
         clearing), switch the live layouts to that level's files (copy-on-write) instead of
         copying the level into every such tile: the not-ready tiles (``keys``: their
         :meth:`_inputs_key`) that are the level become ready as they are, every other ready
         tile's values are copied across, and the rest stay for :meth:`_reuse`.  Worth it when
-        it copies a quarter of the grid's tiles fewer; returns whether it switched."""
+        it copies a quarter of the grid's tiles fewer; returns whether it switched.  ``level``:
+        the level every tile's surface is known to be (:meth:`_whole_map_level`)."""
         if self.bank is None or not keys:
             return False
-        levels = {tk: self.bank.level_of(*tk, key[:KEY_BYTES]) for tk, key in keys.items()}
+        levels = ({tk: level for tk in keys} if level is not None else
+                  {tk: self.bank.level_of(*tk, key[:KEY_BYTES]) for tk, key in keys.items()})
         tally = np.bincount([LEVELS.index(lv) for lv in levels.values() if lv is not None],
                             minlength=len(LEVELS))
         best = int(np.argmax(tally))
@@ -326,8 +349,9 @@ class TiledCosts:
             sl = _tile_slices(int(ty), int(tx), t, h, w)
             new[sl] = old[sl]
         for (ty, tx), key in keys.items():  # remember what _reuse would have remembered
-            prev = self._keys[ty][tx]
+            prev = self._keys[ty][tx]  # a level as is (source >= 0) is banked: not kept
             if prev is not None and prev != key and self.stash_bytes > 0 and \
+                    self._source[ty, tx] < 0 and \
                     self.bank.level_of(ty, tx, prev[:KEY_BYTES]) is None:
                 self._remember(ty, tx, prev, self._tile_view(ty, tx))
         self._hold(*layouts)

@@ -136,6 +136,14 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             elif label == "blockage" or (label == "clear" and not rained):
                 assert banked.costs.layouts_banked == swaps, label  # a few tiles: copies
             rained = "rain" in label
+            # the surface (friction, land cover) is one level's over the whole map, blockage
+            # and closures aside
+            want_level = {"light rain": "light", "medium rain": "medium",
+                          "rain west half": None}.get(label, "dry")
+            assert banked.costs._whole_map_level() == want_level, label
+            for ty in range(banked.costs.nty):  # the keys taken from the bank are the digests
+                for tx in range(banked.costs.ntx):
+                    assert banked.costs._keys[ty][tx] == banked.costs._inputs_key(ty, tx), label
             scored.apply(cs)
             # apply brought every dropped tile back from the bank (the edge of an area of rain
             # composed from two levels): whole-grid queries at once

@@ -278,3 +278,24 @@ def test_mark_tiles_near_matches_a_dilation(seed):
             hit = np.zeros(ntx * nty, dtype=bool)
             mark_tiles_near(ids.astype(np.int64), h, w, t, ntx, hit)
             assert np.array_equal(hit, _tiles_near_reference(ids, h, w, t, ntx, nty))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_node_tile_index_matches_a_dilation(seed):
+    """Each node's tiles are the tiles a 3 x 3 dilation of its cells reaches (brute force per
+    node), on random label grids with cells outside every node (-1)."""
+    from scipy.ndimage import binary_dilation
+
+    from planner.costcache import node_tile_index
+
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        h, w, t = (int(rng.integers(1, 50)), int(rng.integers(1, 50)), int(rng.integers(1, 12)))
+        labels = rng.integers(-1, int(rng.integers(1, 12)), size=(h, w)).astype(np.int32)
+        ptr, tiles = node_tile_index(labels, t)
+        ntx = (w + t - 1) // t
+        for v in range(int(labels.max()) + 1):
+            near = binary_dilation(labels == v, structure=np.ones((3, 3), bool))
+            rr, cc = np.nonzero(near)
+            want = np.unique((rr // t) * ntx + cc // t)
+            assert np.array_equal(np.sort(tiles[ptr[v]:ptr[v + 1]]), want), (h, w, t, v)

@@ -165,3 +165,15 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
             if miss:
                 n += 1
     return n
+
+
+@nb.njit(cache=True, nogil=True)
+def surface_is_level(fric, lc, scored_lc, fclass, level_fric):
+    """True when every cell has the land cover the bank scored (``scored_lc``) and the
+    friction ``level_fric[fclass]`` of one weather level over the whole map (all arrays flat;
+    stops at the first cell that differs)."""
+    for i in range(fric.shape[0]):
+        if lc[i] != scored_lc[i] or fric[i] != level_fric[fclass[i]]:
+            return False
+    return True
+
