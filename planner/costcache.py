@@ -281,7 +281,9 @@ class TiledCosts:
     def restore_seen(self, limit: int) -> int:
         """Bring back, without scoring, the not-ready tiles whose inputs' context was seen
         before, when at most ``limit`` tiles are not ready (a local change such as a
-        blockage undone and applied again); returns how many were brought back."""
+        blockage undone and applied again), and those a bank level holds (counted in
+        ``tiles_banked``; most tiles one level as is: :meth:`_switch_level`); returns how
+        many came back from contexts seen before."""
         todo = np.argwhere(~self.ready)
         if len(todo) == 0 or len(todo) > limit:
             return 0
