@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hophy_store.arrays import advise
+from hophy_store.arrays import advise, csr
 from hophy_store.errors import InputError
 from hophy_store.grid import DIRS
 from hophy_store.weather import WEATHER_CODE, WEATHER_LEVELS, friction_factor
@@ -56,6 +56,7 @@ if TYPE_CHECKING:
     from hophy_store.snapshot import Snapshot
 
 __all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "block_moves_onto",
+           "node_tile_index", "node_tiles_path",
            "build_cost_bank", "compose_tile", "level_inputs", "surface_key",
            "tile_surface_keys"]
 
@@ -82,6 +83,55 @@ def surface_path(store_path: str | os.PathLike, agent: str) -> Path:
     """``(2, H, W)`` uint8: the land cover the bank was scored on, and each cell's friction
     class (the land cover of its GSNode; 0 outside every GSNode)."""
     return tables_dir(store_path) / f"{agent}.costs.surface.npy"
+
+
+def node_tiles_path(store_path: str | os.PathLike, agent: str) -> Path:
+    """int64 ``(2, P)``: the (node, flat tile) pairs of :func:`node_tile_index` on the bank's
+    tile size, sorted by node (the index a planner's first node-wide change needs)."""
+    return tables_dir(store_path) / f"{agent}.costs.node_tiles.npy"
+
+
+def node_tile_index(node_of_cell: np.ndarray, tile: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR (ptr, flat tile ids) per node: the tiles whose cells or one-cell halo hold a cell
+    of the node, i.e. the tiles whose directed costs read that node's cells."""
+    h, w = node_of_cell.shape
+    ntx = (w + tile - 1) // tile
+    owners, tiles = [], []
+    for r0 in range(0, h, tile):
+        for c0 in range(0, w, tile):
+            sub = node_of_cell[max(r0 - 1, 0):min(r0 + tile + 1, h),
+                               max(c0 - 1, 0):min(c0 + tile + 1, w)]
+            # runs along rows first: the node raster is piecewise constant
+            heads = np.ones(sub.shape, dtype=bool)
+            heads[:, 1:] = sub[:, 1:] != sub[:, :-1]
+            u = np.unique(sub[heads])
+            u = u[u >= 0]
+            owners.append(u.astype(np.int64))
+            tiles.append(np.full(u.size, (r0 // tile) * ntx + c0 // tile, dtype=np.int64))
+    owner = np.concatenate(owners)
+    tile_ids = np.concatenate(tiles)
+    n = int(node_of_cell.max()) + 1 if node_of_cell.size else 0
+    ptr, order = csr(owner, n)
+    return ptr, tile_ids[order]
+
+
+def _read_node_tiles(path: Path, n_nodes: int, n_tiles: int
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The banked node -> tiles CSR, or None when the file is missing (a bank written before
+    it was kept) or does not fit this grid."""
+    try:
+        pairs = np.load(path)
+    except (OSError, ValueError):
+        return None
+    if pairs.ndim != 2 or pairs.shape[0] != 2 or pairs.dtype != np.int64:
+        return None
+    owner, tiles = pairs
+    if owner.size and (owner.min() < 0 or owner.max() >= n_nodes or tiles.min() < 0
+                       or tiles.max() >= n_tiles or (np.diff(owner) < 0).any()):
+        return None
+    ptr = np.zeros(n_nodes + 1, dtype=np.int64)
+    np.cumsum(np.bincount(owner, minlength=n_nodes), out=ptr[1:])
+    return ptr, np.ascontiguousarray(tiles)
 
 
 def layout_paths(store_path: str | os.PathLike, agent: str, level: str) -> tuple[Path, Path]:
@@ -198,6 +248,11 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
     tmp = surface_path(store_path, agent.name).with_suffix(".tmp.npy")
     np.save(tmp, surface)
     os.replace(tmp, surface_path(store_path, agent.name))
+    ptr, tiles = node_tile_index(snap.hierarchy.node_of_cell, tile)
+    owner = np.repeat(np.arange(ptr.size - 1, dtype=np.int64), np.diff(ptr))
+    tmp = node_tiles_path(store_path, agent.name).with_suffix(".tmp.npy")
+    np.save(tmp, np.stack([owner, tiles]))
+    os.replace(tmp, node_tiles_path(store_path, agent.name))
     levels = LEVELS
     if progress:
         from tqdm import tqdm
@@ -249,7 +304,18 @@ class CostBank:
         self.tile = tile
         self.shape = shape
         self.layouts = layouts  # level -> (out_cm, in_cm) files
+        self.node_tiles_file: Path | None = None  # see node_tiles()
         self._maps: list[np.memmap] = []  # the memory maps under ``outs``
+
+    def node_tiles(self, n_nodes: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The node -> tiles CSR kept with the bank (:func:`node_tile_index` on its tile
+        size) for a hierarchy of ``n_nodes`` nodes; None when the bank has none or it does
+        not fit."""
+        if self.node_tiles_file is None:
+            return None
+        h, w = self.shape
+        n_tiles = ((h + self.tile - 1) // self.tile) * ((w + self.tile - 1) // self.tile)
+        return _read_node_tiles(self.node_tiles_file, n_nodes, n_tiles)
 
     def release_pages(self) -> None:
         """Drop this process's mappings of the pages tiles were copied from (they stay in the
@@ -289,6 +355,7 @@ class CostBank:
             return None
         bank = cls(outs, keys, tile, shape, layouts, surface)
         bank._maps = list(maps.values())
+        bank.node_tiles_file = node_tiles_path(store_path, agent)
         return bank
 
     def start_layouts(self, level: str = "dry") -> tuple[np.ndarray, np.ndarray] | None:

@@ -34,10 +34,10 @@ from collections import OrderedDict
 import numpy as np
 
 from hophy_store.agentspec import AgentSpec
-from hophy_store.arrays import csr, csr_gather
+from hophy_store.arrays import csr_gather
 
 from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, CostBank,
-                       block_moves_onto, compose_tile, surface_key)
+                       block_moves_onto, compose_tile, node_tile_index, surface_key)
 from .costs import CellInputs, CostModel
 from .kernels.bidir import fill_incoming
 from .kernels.layers import mark_tiles_near, surface_is_level
@@ -495,12 +495,16 @@ class TiledCosts:
     def invalidate_nodes(self, node_of_cell: np.ndarray, nodes: np.ndarray) -> int:
         """Drop the tiles whose costs read a cell of ``nodes`` (a cell of the node in the tile
         or in its one-cell halo); returns how many ready tiles were dropped.  The node ->
-        tiles index is built on first use (one pass over the grid)."""
+        tiles index comes from the bank when it keeps one, else it is built on first use
+        (one pass over the grid: about 0.1 s on 34 M cells)."""
         nodes = np.asarray(nodes, dtype=np.int64)
         if nodes.size == 0:
             return 0
         if self._node_tiles is None:
-            self._node_tiles = node_tile_index(node_of_cell, self.tile)
+            n = int(node_of_cell.max()) + 1 if node_of_cell.size else 0
+            banked = self.bank.node_tiles(n) if self.bank is not None else None
+            self._node_tiles = (banked if banked is not None
+                                else node_tile_index(node_of_cell, self.tile))
         hit = csr_gather(*self._node_tiles, nodes)
         return self._drop(hit) if hit.size else 0
 
@@ -539,27 +543,3 @@ class TiledCosts:
 def _tile_slices(ty: int, tx: int, tile: int, h: int, w: int) -> tuple[slice, slice]:
     """Row and column slices of tile ``(ty, tx)`` on an ``(h, w)`` grid."""
     return (slice(ty * tile, min((ty + 1) * tile, h)), slice(tx * tile, min((tx + 1) * tile, w)))
-
-
-def node_tile_index(node_of_cell: np.ndarray, tile: int) -> tuple[np.ndarray, np.ndarray]:
-    """CSR (ptr, flat tile ids) per node: the tiles whose cells or one-cell halo hold a cell
-    of the node, i.e. the tiles whose directed costs read that node's cells."""
-    h, w = node_of_cell.shape
-    ntx = (w + tile - 1) // tile
-    owners, tiles = [], []
-    for r0 in range(0, h, tile):
-        for c0 in range(0, w, tile):
-            sub = node_of_cell[max(r0 - 1, 0):min(r0 + tile + 1, h),
-                               max(c0 - 1, 0):min(c0 + tile + 1, w)]
-            # runs along rows first: the node raster is piecewise constant
-            heads = np.ones(sub.shape, dtype=bool)
-            heads[:, 1:] = sub[:, 1:] != sub[:, :-1]
-            u = np.unique(sub[heads])
-            u = u[u >= 0]
-            owners.append(u.astype(np.int64))
-            tiles.append(np.full(u.size, (r0 // tile) * ntx + c0 // tile, dtype=np.int64))
-    owner = np.concatenate(owners)
-    tile_ids = np.concatenate(tiles)
-    n = int(node_of_cell.max()) + 1 if node_of_cell.size else 0
-    ptr, order = csr(owner, n)
-    return ptr, tile_ids[order]

@@ -311,6 +311,33 @@ def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
     assert got.cost == pytest.approx(want.cost, rel=1e-9)
 
 
+def test_the_node_tiles_index_kept_with_the_bank_is_the_computed_one(store, model) -> None:
+    """The bank keeps the node -> tiles index a planner's first node-wide change needs; it
+    equals the one computed from the store's GSNodes, a planner uses it, and a missing or
+    mismatched file is not read (the planner computes the index instead)."""
+    from planner.costbank import node_tile_index, node_tiles_path
+
+    p = Planner(str(store), model, "jackal", landmarks=None)
+    node2d = p.snapshot.hierarchy.node_of_cell
+    n = int(node2d.max()) + 1
+    want = node_tile_index(node2d, p.costs.tile)
+    got = p.costs.bank.node_tiles(n)
+    assert got is not None
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    dropped = p.costs.invalidate_nodes(node2d, np.arange(n))
+    assert dropped == p.costs.ready.size and p.costs._node_tiles[1] is not want[1]
+    assert p.costs.bank.node_tiles(n - 1) is None  # a node out of range: another hierarchy
+    path = node_tiles_path(store, "jackal")
+    pairs = np.load(path)
+    np.save(path, pairs[::-1].copy())  # tiles where nodes belong: not sorted by node
+    assert p.costs.bank.node_tiles(n) is None
+    path.unlink()
+    q = Planner(str(store), model, "jackal", landmarks=None)
+    assert q.costs.bank is not None and q.costs.bank.node_tiles(n) is None
+    q.costs.invalidate_nodes(node2d, np.arange(3))
+    assert np.array_equal(q.costs._node_tiles[1], want[1])
+
+
 def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model) -> None:
     """Rain over a corner, on 32-cell tiles: most tiles are the dry or the medium level as
     is, so the search layouts start from the dry level's, the wet tiles' are copied from the

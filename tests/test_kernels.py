@@ -286,7 +286,7 @@ def test_node_tile_index_matches_a_dilation(seed):
     node), on random label grids with cells outside every node (-1)."""
     from scipy.ndimage import binary_dilation
 
-    from planner.costcache import node_tile_index
+    from planner.costbank import node_tile_index
 
     rng = np.random.default_rng(seed)
     for _ in range(20):
