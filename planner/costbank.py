@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hophy_store.arrays import advise, csr
+from hophy_store.arrays import advise, csr, csr_ptr
 from hophy_store.errors import InputError
 from hophy_store.grid import DIRS
 from hophy_store.weather import WEATHER_CODE, WEATHER_LEVELS, friction_factor
@@ -129,9 +129,7 @@ def _read_node_tiles(path: Path, n_nodes: int, n_tiles: int
     if owner.size and (owner.min() < 0 or owner.max() >= n_nodes or tiles.min() < 0
                        or tiles.max() >= n_tiles or (np.diff(owner) < 0).any()):
         return None
-    ptr = np.zeros(n_nodes + 1, dtype=np.int64)
-    np.cumsum(np.bincount(owner, minlength=n_nodes), out=ptr[1:])
-    return ptr, np.ascontiguousarray(tiles)
+    return csr_ptr(owner, n_nodes), np.ascontiguousarray(tiles)
 
 
 def layout_paths(store_path: str | os.PathLike, agent: str, level: str) -> tuple[Path, Path]:

@@ -46,6 +46,9 @@ TILE = 128
 #: Above this share of tiles with stale search layouts, one parallel pass fills the whole grid
 #: (tile by tile is serial: about the same time at 40 % on two cores).
 FILL_ALL_SHARE = 0.4
+#: Switch the live layouts to a banked level when that copies at least this share of the
+#: grid's tiles fewer than copying the level into them (:meth:`TiledCosts._switch_level`).
+SWITCH_SHARE = 0.25
 #: Default memory for tiles of other contexts (about two contexts of an 8.6 M-cell map).
 STASH_BYTES = 512 << 20
 
@@ -288,7 +291,8 @@ class TiledCosts:
         if len(todo) == 0 or len(todo) > limit:
             return 0
         before = self.tiles_reused
-        level = self._whole_map_level() if len(todo) > 1 else None
+        # only a change to many tiles can switch; a few are hashed sooner than the grid read
+        level = self.whole_map_level() if len(todo) > SWITCH_SHARE * self.ready.size else None
         if level is None:
             keys = {(int(ty), int(tx)): self._inputs_key(int(ty), int(tx)) for ty, tx in todo}
         else:  # every tile's surface is the level's as banked: no tile needs hashing
@@ -304,7 +308,7 @@ class TiledCosts:
             self.bank.release_pages()
         return self.tiles_reused - before
 
-    def _whole_map_level(self) -> str | None:
+    def whole_map_level(self) -> str | None:
         """The bank level whose surface every cell has now (one weather over the whole map,
         the land cover the bank scored), or None.  One pass over the grid, stopping at the
         first cell that differs."""
@@ -325,8 +329,8 @@ class TiledCosts:
         copying the level into every such tile: the not-ready tiles (``keys``: their
         :meth:`_inputs_key`) that are the level become ready as they are, every other ready
         tile's values are copied across, and the rest stay for :meth:`_reuse`.  Worth it when
-        it copies a quarter of the grid's tiles fewer; returns whether it switched.  ``level``:
-        the level every tile's surface is known to be (:meth:`_whole_map_level`)."""
+        it copies ``SWITCH_SHARE`` of the grid's tiles fewer; returns whether it switched.
+        ``level``: the level every tile's surface is known to be (:meth:`whole_map_level`)."""
         if self.bank is None or not keys:
             return False
         levels = ({tk: level for tk in keys} if level is not None else
@@ -338,27 +342,20 @@ class TiledCosts:
         for (ty, tx), key in keys.items():  # a change undone: the values there still hold
             if self._keys[ty][tx] == key and self._source[ty, tx] != best:
                 keep[ty, tx] = True
-        if tally[best] - int(keep.sum()) <= 0.25 * self.ready.size:
+        if tally[best] - int(keep.sum()) <= SWITCH_SHARE * self.ready.size:
             return False
-        layouts = self.bank.start_layouts(LEVELS[best])
-        if layouts is None:
-            return False
-        h, w = self.shape
-        t = self.tile
-        old = self._out_cm.reshape(h, w, 8)
-        new = layouts[0].reshape(h, w, 8)
-        for ty, tx in np.argwhere(keep):
-            sl = _tile_slices(int(ty), int(tx), t, h, w)
-            new[sl] = old[sl]
-        for (ty, tx), key in keys.items():  # remember what _reuse would have remembered
+        remember = []  # what _reuse would have remembered, read before the layouts go
+        for (ty, tx), key in keys.items():
             prev = self._keys[ty][tx]  # a level as is (source >= 0) is banked: not kept
             if prev is not None and prev != key and self.stash_bytes > 0 and \
                     self._source[ty, tx] < 0 and \
                     self.bank.level_of(ty, tx, prev[:KEY_BYTES]) is None:
-                self._remember(ty, tx, prev, self._tile_view(ty, tx))
-        self._hold(*layouts)
-        self._layout_stale = keep.copy()
-        self.layouts_banked += 1
+                remember.append((ty, tx, prev, self._tile_view(ty, tx)))  # keeps the old array
+        if not self._adopt_level(best, keep):
+            return False
+        for entry in remember:
+            self._remember(*entry)
+        t = self.tile
         for (ty, tx), key in keys.items():
             if keep[ty, tx]:  # copied across
                 self.ready[ty, tx] = True
@@ -372,6 +369,24 @@ class TiledCosts:
             self._now_holds(ty, tx, key, best if overlaid == 0 else -1)
             self._layout_stale[ty, tx] = overlaid > 0
             self.tiles_banked += 1
+        return True
+
+    def _adopt_level(self, best: int, keep: np.ndarray) -> bool:
+        """Make level ``LEVELS[best]``'s banked layouts (copy-on-write) the live ones, with
+        the live values of the tiles flagged in ``keep`` copied across; those tiles' incoming
+        moves are then stale.  False (nothing changed) if the level's files went away."""
+        layouts = self.bank.start_layouts(LEVELS[best])
+        if layouts is None:
+            return False
+        h, w = self.shape
+        live = self._out_cm.reshape(h, w, 8)
+        new = layouts[0].reshape(h, w, 8)
+        for ty, tx in np.argwhere(keep):
+            sl = _tile_slices(int(ty), int(tx), self.tile, h, w)
+            new[sl] = live[sl]
+        self._hold(*layouts)
+        self._layout_stale = keep.copy()
+        self.layouts_banked += 1
         return True
 
     def _compute_strip(self, ty: int, tx0: int, tx1: int,
@@ -458,19 +473,11 @@ class TiledCosts:
         if held.mean() < 1.0 - FILL_ALL_SHARE:  # one pass over the grid would be cheaper
             return []
         best = int(np.argmax(np.bincount(self._source[held], minlength=len(LEVELS))))
-        layouts = self.bank.start_layouts(LEVELS[best])
-        if layouts is None:
+        if not self._adopt_level(best, self._source != best):
             return []
         h, w = self.shape
         t = self.tile
-        live = self._out_cm.reshape(h, w, 8)
-        out_cells, in_cells = (a.reshape(h, w, 8) for a in layouts)
-        for ty, tx in np.argwhere(self._source != best):  # the live values of other tiles
-            sl = _tile_slices(int(ty), int(tx), t, h, w)
-            out_cells[sl] = live[sl]
-        self._hold(*layouts)
-        self._layout_stale = self._source != best
-        self.layouts_banked += 1
+        in_cells = self._in_cm.reshape(h, w, 8)
         copied: list[tuple[int, int]] = []
         for i, level in enumerate(LEVELS):
             tiles = np.argwhere(self._source == i) if i != best else ()

@@ -531,9 +531,9 @@ class Planner:
         how many tiles came back.  With a cost bank every dropped tile that a banked level
         (or a context seen before) holds comes back, however many (when most are one level
         as is, after a whole-map rain or its clearing, the costs switch to that level's
-        files instead of copying it into them: about 55 ms on zion-fine, most of it hashing
-        the tiles' inputs), so the next queries search the whole grid at once; only tiles no level holds (the edge of an area of rain, a
-        relabel) wait to be scored by the queries that need them."""
+        files instead of copying it into them), so the next queries search the whole grid
+        at once; only tiles no level holds (the edge of an area of rain, a relabel) wait to
+        be scored by the queries that need them."""
         if self.costs.bank is not None:
             return self.costs.restore_seen(self.costs.ready.size)
         return self.costs.restore_seen(self.config.restore_tiles)

@@ -64,7 +64,7 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         planner.query(a, b, method="astar", heuristic="octile")
         flat = (r * planner.grid.width + cols[:4]).astype(np.int64)
         cost_model.cell_costs(planner.inputs, planner.agent, flat)
-        planner.costs._whole_map_level()  # what applying a whole-map rain runs first
+        planner.costs.whole_map_level()  # what applying a whole-map rain runs first
     planner.close()
     return round(time.perf_counter() - t, 2)
 

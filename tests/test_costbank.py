@@ -140,7 +140,7 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             # and closures aside
             want_level = {"light rain": "light", "medium rain": "medium",
                           "rain west half": None}.get(label, "dry")
-            assert banked.costs._whole_map_level() == want_level, label
+            assert banked.costs.whole_map_level() == want_level, label
             for ty in range(banked.costs.nty):  # the keys taken from the bank are the digests
                 for tx in range(banked.costs.ntx):
                     assert banked.costs._keys[ty][tx] == banked.costs._inputs_key(ty, tx), label
@@ -311,7 +311,8 @@ def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
     assert got.cost == pytest.approx(want.cost, rel=1e-9)
 
 
-def test_the_node_tiles_index_kept_with_the_bank_is_the_computed_one(store, model) -> None:
+def test_the_node_tiles_index_kept_with_the_bank_is_the_computed_one(store, model,
+                                                                     monkeypatch) -> None:
     """The bank keeps the node -> tiles index a planner's first node-wide change needs; it
     equals the one computed from the store's GSNodes, a planner uses it, and a missing or
     mismatched file is not read (the planner computes the index instead)."""
@@ -324,8 +325,15 @@ def test_the_node_tiles_index_kept_with_the_bank_is_the_computed_one(store, mode
     got = p.costs.bank.node_tiles(n)
     assert got is not None
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
-    dropped = p.costs.invalidate_nodes(node2d, np.arange(n))
-    assert dropped == p.costs.ready.size and p.costs._node_tiles[1] is not want[1]
+    import planner.costcache as costcache
+
+    def not_built(*_args):
+        raise AssertionError("the planner built the index the bank keeps")
+
+    with monkeypatch.context() as m:  # the planner reads the bank's index, builds nothing
+        m.setattr(costcache, "node_tile_index", not_built)
+        assert p.costs.invalidate_nodes(node2d, np.arange(n)) == p.costs.ready.size
+    assert np.array_equal(p.costs._node_tiles[1], want[1])
     assert p.costs.bank.node_tiles(n - 1) is None  # a node out of range: another hierarchy
     path = node_tiles_path(store, "jackal")
     pairs = np.load(path)
