@@ -28,6 +28,12 @@ update + ``Planner.apply`` + queries on stratified pairs, for a context the plan
 
 The state is cleared after each repeat (not timed).  Medians over repeats; the first repeat is
 a warm-up and dropped.  ``--landmarks N`` prepares ALT tables so agents use them (``--tables``).
+
+``--queries N`` then asks each agent ``N`` queries over the bus (seeded stratified pairs on
+the cells its vehicle may enter, 20 per context) while the scenarios' changes are applied in
+turn, and reports the resident memory of this process (the service) and of each agent
+(RSS, PSS, anonymous, peak) after them: what a service and two agents of two types hold
+together on one machine (goal on zion-xl, issue 18: <= 16 GB).
 """
 
 from __future__ import annotations
@@ -43,6 +49,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from typing import Any
+
+from bench_contexts import process_memory_mb
 from harness import area_lonlat, read_json_line, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,8 +108,64 @@ def _pair(shape: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
     return (h // 4, w // 4), (3 * h // 4, 3 * w // 4)
 
 
+def agent_pairs(store: Path, n: int, seed: int = 0) -> dict[str, list[list[int]]]:
+    """Per agent type, ``n`` seeded stratified pairs on the cells its vehicle may enter."""
+    import numpy as np
+
+    from hophy_store.store import open_store
+    from planner.pairs import stratified_pairs
+
+    with open_store(store) as s:
+        terrain = s.load_terrain()
+        specs = {a: s.agent(a) for a, _ in AGENTS}
+    out = {}
+    for a, spec in specs.items():
+        ok = terrain.valid & np.isin(terrain.landcover, spec.allowed_codes)
+        out[a] = stratified_pairs(ok, n, seed).tolist()
+    return out
+
+
+def queries_each(client: Any, watch: Any, svc: Any, pairs: dict[str, list[list[int]]],
+                 script: list[tuple[dict, dict]], n: int) -> dict[str, dict]:
+    """Ask each agent ``n`` queries, moving to the next context of ``script`` (an update
+    request and its undo, sent through the service) after each round of pairs; per agent
+    the client-side times (ms) and the answers' statuses."""
+    from hophy_store.service import parse_update_request
+
+    names = [nm for _, nm in AGENTS]
+    ms: dict[str, list[float]] = {a: [] for a, _ in AGENTS}
+    status: dict[str, dict[str, int]] = {a: {} for a, _ in AGENTS}
+    k = 0
+    while min(len(v) for v in ms.values()) < n:
+        req, undo = script[k % len(script)]
+        k += 1
+        seq = svc.apply(parse_update_request(req)).seq
+        watch.wait_for(names, seq, timeout_s=300)
+        rounds = max(len(p) for p in pairs.values())
+        for i in range(rounds):
+            for (a, nm) in AGENTS:
+                if len(ms[a]) >= n or i >= len(pairs[a]):
+                    continue
+                sr, sc, gr, gc = pairs[a][i]
+                t = time.perf_counter()
+                got = client.query(nm, (sr, sc), (gr, gc), with_path=False, wait_s=300,
+                                   min_seq=seq)
+                ms[a].append(1000 * (time.perf_counter() - t))
+                st = got["path"]["status"]
+                status[a][st] = status[a].get(st, 0) + 1
+        watch.wait_for(names, svc.apply(parse_update_request(undo)).seq, timeout_s=300)
+    return {a: {"queries": len(ms[a]), "ms": _stats(ms[a]), "statuses": status[a],
+                "contexts": k} for a, _ in AGENTS}
+
+
+def _stats(ms: list[float]) -> dict[str, float]:
+    a = sorted(ms)
+    return {"median": statistics.median(a), "p95": a[min(len(a) - 1, int(0.95 * len(a)))],
+            "max": a[-1]}
+
+
 def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
-              only: list[str] | None = None) -> dict:
+              only: list[str] | None = None, queries: int = 0) -> dict:
     from agents.process import AgentClient, StatusWatcher
     from hophy_store.bus_config import BusConfig, free_tcp_endpoint
     from hophy_store.service import StoreService, parse_update_request
@@ -111,8 +176,10 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
     ep = free_tcp_endpoint()
     cfg = BusConfig(mode="client", connect=(ep,))
     names = [n for _, n in AGENTS]
+    pairs = agent_pairs(store, 20) if queries else {}
     procs: list[subprocess.Popen] = []
     rows = []
+    after: dict[str, Any] = {}
     with StoreService(store, BusConfig(mode="router", listen=(ep,))) as svc:
         try:
             t0 = time.perf_counter()
@@ -160,11 +227,34 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
                     row["cost"] = samples[0]["cost"]
                     rows.append(row)
                     print(_line(row), file=sys.stderr)
+                if queries:
+                    script = [v for k, v in scenarios(grid).items() if not only or k in only]
+                    after = queries_each(client, watch, svc, pairs, script, queries)
+                    for (a, _), p in zip(AGENTS, procs):
+                        after[a]["memory"] = process_memory_mb(p.pid)
+                    after["service"] = {"memory": process_memory_mb(os.getpid())}
+                    after["total_rss_mb"] = sum(v["memory"].get("rss_mb", 0.0)
+                                                for v in after.values())
+                    print(_memory_line(name, after), file=sys.stderr)
         finally:
             for p in procs:
                 stop_process(p)
     return {"map": name, "grid": list(grid.shape), "agents_start_s": round(start_s, 2),
-            "landmarks": [bool(r.get("landmarks")) for r in ready], "rows": rows}
+            "landmarks": [bool(r.get("landmarks")) for r in ready], "rows": rows,
+            "after_queries": after}
+
+
+def _memory_line(name: str, after: dict) -> str:
+    parts = []
+    for who, v in after.items():
+        if not isinstance(v, dict):
+            continue
+        m = v["memory"]
+        q = f"{v['queries']} queries, median {v['ms']['median']:.1f} ms, " if "queries" in v else ""
+        parts.append(f"{who}: {q}RSS {m.get('rss_mb', 0):.0f} MB (PSS {m.get('pss_mb', 0):.0f}, "
+                     f"anonymous {m.get('anon_mb', 0):.0f}, peak {m.get('peak_rss_mb', 0):.0f})")
+    return f"{name} after the queries: " + "; ".join(parts) + \
+        f"; total RSS {after['total_rss_mb']:.0f} MB"
 
 
 def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int,
@@ -281,6 +371,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="run only these scenarios (default: all)")
     ap.add_argument("--store-dir", type=Path, help="cache built stores here (default: temp)")
     ap.add_argument("--out", type=Path, help="write results as JSON here")
+    ap.add_argument("--queries", type=int, default=0, metavar="N",
+                    help="then ask each agent N queries across the scenarios' contexts and "
+                         "report the service's and agents' resident memory")
     ap.add_argument("--in-process", action="store_true",
                     help="update + query in one process (no bus), cold and warm contexts")
     ap.add_argument("--pairs", type=int, default=10, help="queries per update (--in-process)")
@@ -297,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.maps:
         store = ensure_store(name, store_dir, args.landmarks)
         results.append(bench_map(name, store, args.repeat, store if args.landmarks else None,
-                                 args.scenarios))
+                                 args.scenarios, args.queries))
     gates = {}
     for m in results:
         if m["map"] == "gardiner":
@@ -311,6 +404,9 @@ def main(argv: list[str] | None = None) -> int:
            "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
                        "load": os.getloadavg()}}
     print("\n".join([HEADER] + [_line(r) for m in results for r in m["rows"]]))
+    for m in results:
+        if m.get("after_queries"):
+            print(_memory_line(m["map"], m["after_queries"]))
     print(json.dumps({"measured": gates, "met": out["met"]}))
     if args.out:
         args.out.write_text(json.dumps(out, indent=2))

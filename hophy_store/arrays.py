@@ -74,22 +74,3 @@ def sorted_distinct(ids: np.ndarray) -> np.ndarray:
 def distinct_count(ids: np.ndarray) -> int:
     """Number of distinct integers in ``ids``."""
     return int(sorted_distinct(ids).size)
-
-
-def advise(m: np.ndarray, advice: str) -> None:
-    """Give the kernel ``advice`` (``"MADV_WILLNEED"``, ``"MADV_DONTNEED"``, ...) about the
-    memory map under ``m`` (an ``np.memmap``, or an array whose ``base`` chain reaches one); a
-    no-op for other arrays or where the platform lacks it (advice only)."""
-    import mmap
-
-    obj = m  # a plain array over a map (``np.asarray(memmap)``) reaches it through ``base``
-    while obj is not None and getattr(obj, "_mmap", None) is None:
-        obj = getattr(obj, "base", None)
-    mm = getattr(obj, "_mmap", None)
-    flag = getattr(mmap, advice, None)
-    if mm is None or flag is None:
-        return
-    try:
-        mm.madvise(flag)
-    except (OSError, ValueError):
-        pass

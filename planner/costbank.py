@@ -43,7 +43,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hophy_store.arrays import advise, csr, csr_ptr
+from hophy_store.arrays import csr, csr_ptr
+from hophy_store.mapped import advise
 from hophy_store.errors import InputError
 from hophy_store.grid import DIRS
 from hophy_store.weather import WEATHER_CODE, WEATHER_LEVELS, friction_factor

@@ -35,6 +35,7 @@ import numpy as np
 
 from hophy_store.agentspec import AgentSpec
 from hophy_store.arrays import csr_gather
+from hophy_store.mapped import FilePages
 
 from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, CostBank,
                        block_moves_onto, compose_tile, node_tile_index, surface_key)
@@ -49,6 +50,10 @@ FILL_ALL_SHARE = 0.4
 #: Switch the live layouts to a banked level when that copies at least this share of the
 #: grid's tiles fewer than copying the level into them (:meth:`TiledCosts._switch_level`).
 SWITCH_SHARE = 0.25
+#: Most file mappings (:func:`fill_tiles`) made into one pair of live layouts; past it
+#: level tiles are copied (each mapping counts against the process's ``vm.max_map_count``,
+#: 65,530 by default).
+MAP_BUDGET = 16384
 #: Default memory for tiles of other contexts (about two contexts of an 8.6 M-cell map).
 STASH_BYTES = 512 << 20
 
@@ -85,7 +90,8 @@ class TiledCosts:
         self.tiles_composed = 0  # tiles composed from several bank levels move by move
         self.cells_scored = 0  # cells scored for composed tiles
         self._unscored: list[np.ndarray] = []  # flat cells of composed tiles still to score
-        self.layouts_banked = 0  # times the search layouts were taken from a bank level
+        self.layouts_banked = 0  # times the live layouts switched to a bank level's files
+        self.incoming_banked = 0  # tiles whose incoming moves were taken from a bank level
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
         # digest of the inputs each tile's current cost values were scored from (None: none)
         self._keys: list[list[bytes | None]] = [[None] * self.ntx for _ in range(self.nty)]
@@ -107,6 +113,7 @@ class TiledCosts:
         h, w = self.shape
         self._out_cm = out_cm
         self._in_cm = in_cm
+        self._maps_left = MAP_BUDGET  # file mappings these layouts may still take
         self.costs = out_cm.T
         self._view = out_cm.reshape(h, w, 8).transpose(2, 0, 1)
 
@@ -373,18 +380,30 @@ class TiledCosts:
 
     def _adopt_level(self, best: int, keep: np.ndarray) -> bool:
         """Make level ``LEVELS[best]``'s banked layouts (copy-on-write) the live ones, with
-        the live values of the tiles flagged in ``keep`` copied across; those tiles' incoming
-        moves are then stale.  False (nothing changed) if the level's files went away."""
+        the live values of the tiles flagged in ``keep`` carried across (those that are
+        another level as is mapped from that level's file, :func:`fill_tiles`; the others
+        copied); those tiles' incoming moves are then stale.  False (nothing changed) if the
+        level's files went away."""
         layouts = self.bank.start_layouts(LEVELS[best])
         if layouts is None:
             return False
         h, w = self.shape
+        rest = keep.copy()
+        maps = 0
+        for i, level in enumerate(LEVELS):
+            tiles = keep & (self._source == i)
+            src = self.bank.level_layouts(level) if i != best and tiles.any() else None
+            if src is not None:
+                maps += fill_tiles(layouts[0], src[0], tiles, self.tile, self.shape,
+                                   MAP_BUDGET - maps)
+                rest &= ~tiles
         live = self._out_cm.reshape(h, w, 8)
         new = layouts[0].reshape(h, w, 8)
-        for ty, tx in np.argwhere(keep):
+        for ty, tx in np.argwhere(rest):
             sl = _tile_slices(int(ty), int(tx), self.tile, h, w)
             new[sl] = live[sl]
         self._hold(*layouts)
+        self._maps_left -= maps
         self._layout_stale = keep.copy()
         self.layouts_banked += 1
         return True
@@ -435,15 +454,16 @@ class TiledCosts:
         :func:`planner.bidirectional.cell_major_layouts`), for a search that reads one row per
         cell.  Every tile is made ready first; ``out_cm`` is the live costs, and ``in_cm`` is
         refreshed only around the tiles whose values changed since the last call (32 bytes
-        per cell, allocated on first use)."""
+        per cell, allocated on first use): those that are a bank level as is take that
+        level's incoming moves (:meth:`_incoming_from_bank`), the rest are filled from
+        ``out_cm``."""
         self.ensure_all()
         h, w = self.shape
         if self._in_cm is None:
             self._in_cm = np.empty((h * w, 8), dtype=np.float32)
             self._layout_stale[:] = True
         t = self.tile
-        stale = self._layout_stale.mean() > FILL_ALL_SHARE
-        copied = self._layouts_from_bank() if stale else []
+        edges = self._incoming_from_bank()
         if self._layout_stale.mean() > FILL_ALL_SHARE:  # one parallel pass beats tile by tile
             fill_incoming(self._out_cm, h, w, 0, h, 0, w, self._in_cm)
         else:
@@ -451,46 +471,47 @@ class TiledCosts:
                 r0, c0 = int(ty) * t, int(tx) * t
                 fill_incoming(self._out_cm, h, w, r0, min(r0 + t, h), c0, min(c0 + t, w),
                               self._in_cm)
-            for ty, tx in copied:  # moves into their edge cells start in other tiles
+            for ty, tx, sides in edges:  # moves across these sides start in other tiles
                 r0, c0 = ty * t, tx * t
                 r1, c1 = min(r0 + t, h), min(c0 + t, w)
-                for box in ((r0, r0 + 1, c0, c1), (r1 - 1, r1, c0, c1),
-                            (r0, r1, c0, c0 + 1), (r0, r1, c1 - 1, c1)):
-                    fill_incoming(self._out_cm, h, w, *box, self._in_cm)
+                boxes = ((r0, r0 + 1, c0, c1), (r1 - 1, r1, c0, c1),
+                         (r0, r1, c0, c0 + 1), (r0, r1, c1 - 1, c1))
+                for side, box in zip(sides, boxes):
+                    if side:
+                        fill_incoming(self._out_cm, h, w, *box, self._in_cm)
         self._layout_stale[:] = False
         return self._out_cm, self._in_cm
 
-    def _layouts_from_bank(self) -> list[tuple[int, int]]:
-        """When many tiles' incoming moves are stale and many tiles are bank levels as is
-        (after a whole-map rain, its clearing, or rain over an area), switch to the
-        commonest level's banked layouts (copy-on-write): copy in the live values of every
-        other tile, and the incoming moves of the other levels' tiles from theirs, and leave
-        stale only the tiles that are no level as is.  Returns the tiles whose incoming moves
-        were copied: their edge cells still need the moves from their neighbours."""
+    def _incoming_from_bank(self) -> list[tuple[int, int, np.ndarray]]:
+        """Give each tile with stale incoming moves that is a bank level as is that level's
+        incoming moves, mapped from the level's file where whole pages allow
+        (:func:`fill_tiles`: the pages stay shared with the page cache).  Moves into a tile's
+        edge cells start in its neighbours: returns ``(ty, tx, sides)`` for the tiles whose
+        top, bottom, left or right side (``sides``, four bools) borders a tile that did not
+        take the same level's moves in this call, so that side and the ring beyond it are
+        filled from the live costs."""
         if self.bank is None:
             return []
-        held = self._source >= 0
-        if held.mean() < 1.0 - FILL_ALL_SHARE:  # one pass over the grid would be cheaper
-            return []
-        best = int(np.argmax(np.bincount(self._source[held], minlength=len(LEVELS))))
-        if not self._adopt_level(best, self._source != best):
-            return []
-        h, w = self.shape
-        t = self.tile
-        in_cells = self._in_cm.reshape(h, w, 8)
-        copied: list[tuple[int, int]] = []
+        edges: list[tuple[int, int, np.ndarray]] = []
         for i, level in enumerate(LEVELS):
-            tiles = np.argwhere(self._source == i) if i != best else ()
-            src = self.bank.level_layouts(level) if len(tiles) else None
+            tiles = self._layout_stale & (self._source == i)
+            src = self.bank.level_layouts(level) if tiles.any() else None
             if src is None:
                 continue
-            src_in = src[1].reshape(h, w, 8)
-            for ty, tx in tiles:
-                sl = _tile_slices(int(ty), int(tx), t, h, w)
-                in_cells[sl] = src_in[sl]
-                self._layout_stale[ty, tx] = False
-                copied.append((int(ty), int(tx)))
-        return copied
+            self._maps_left -= fill_tiles(self._in_cm, src[1], tiles, self.tile, self.shape,
+                                          max(self._maps_left, 0))
+            self.incoming_banked += int(tiles.sum())
+            self._layout_stale &= ~tiles
+            same = np.pad(tiles, 1, constant_values=True)  # off the grid: nothing to fill
+            n_y, n_x = tiles.shape
+            sides = np.stack([  # every tile across the side (diagonals included) took them
+                ~(same[0:n_y, 0:n_x] & same[0:n_y, 1:n_x + 1] & same[0:n_y, 2:]),
+                ~(same[2:, 0:n_x] & same[2:, 1:n_x + 1] & same[2:, 2:]),
+                ~(same[0:n_y, 0:n_x] & same[1:n_y + 1, 0:n_x] & same[2:, 0:n_x]),
+                ~(same[0:n_y, 2:] & same[1:n_y + 1, 2:] & same[2:, 2:])], axis=-1)
+            for ty, tx in np.argwhere(tiles & sides.any(axis=-1)):
+                edges.append((int(ty), int(tx), sides[ty, tx]))
+        return edges
 
     def tiles_of(self, mask: np.ndarray) -> np.ndarray:
         h, w = self.shape
@@ -550,3 +571,33 @@ class TiledCosts:
 def _tile_slices(ty: int, tx: int, tile: int, h: int, w: int) -> tuple[slice, slice]:
     """Row and column slices of tile ``(ty, tx)`` on an ``(h, w)`` grid."""
     return (slice(ty * tile, min((ty + 1) * tile, h)), slice(tx * tile, min((tx + 1) * tile, w)))
+
+
+def fill_tiles(dst: np.ndarray, src: np.ndarray, tiles: np.ndarray, tile: int,
+               shape: tuple[int, int], max_maps: int | None = None) -> int:
+    """Copy the cells of the tiles flagged in ``tiles`` (bool ``(nty, ntx)``) from ``src``
+    into ``dst`` (both cell-major ``(H*W, 8)``), one range of cells per run of flagged tiles
+    on each row of cells (a whole band of rows when a tile row is flagged across), mapping
+    ``src``'s file pages in place where whole pages allow (:class:`~hophy_store.mapped.
+    FilePages`; at most ``max_maps`` mappings).  Returns the mappings made."""
+    h, w = shape
+    ranges: list[tuple[int, int]] = []
+    for ty in np.flatnonzero(tiles.any(axis=1)):
+        r0, r1 = int(ty) * tile, min((int(ty) + 1) * tile, h)
+        row = tiles[ty]
+        if row.all():
+            ranges.append((r0 * w, r1 * w))
+            continue
+        edge = np.diff(np.concatenate([[0], row.astype(np.int8), [0]]))
+        for a, b in zip(np.flatnonzero(edge == 1), np.flatnonzero(edge == -1)):
+            c0, c1 = int(a) * tile, min(int(b) * tile, w)
+            ranges.extend((r * w + c0, r * w + c1) for r in range(r0, r1))
+    merged: list[list[int]] = []
+    for lo, hi in ranges:  # consecutive bands of whole rows are one range
+        if merged and merged[-1][1] == lo:
+            merged[-1][1] = hi
+        else:
+            merged.append([lo, hi])
+    with FilePages(src) as pages:
+        pages.fill_ranges(dst, merged, max_maps)
+    return pages.maps

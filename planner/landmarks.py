@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hophy_store.arrays import advise
+from hophy_store.mapped import advise
 from hophy_store.derived import derived_dir
 from hophy_store.errors import InputError
 from hophy_store.weather import WEATHER_LEVELS

@@ -159,8 +159,8 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             assert _same(banked.costs.costs, scored.costs.costs), label
             for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
                 assert _same(a, b), label  # what the bidirectional search reads
-            if label != "rain west half":  # no switch left for the search's layouts
-                assert banked.costs.layouts_banked == swaps, label
+            # the search's incoming moves come from the levels' files: the layouts stay
+            assert banked.costs.layouts_banked == swaps, label
             if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
                 # whole-map levels and overlays come from the bank: nothing is scored
                 assert banked.costs.tiles_computed == computed, label
@@ -371,7 +371,8 @@ def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model) ->
     assert banked.tiles_computed < 0.1 * banked.ready.size
     banked._layout_stale[:] = True  # as after the rain reached a planner's layouts
     got = banked.search_layouts()
-    assert banked.layouts_banked == 1
+    assert banked.layouts_banked == 0  # the live layouts stay: each level's tiles are filled
+    assert banked.incoming_banked == int((banked._source >= 0).sum())
     assert (banked._source == 2).sum() > 0, "some tiles are the medium level as is"
     for a, b in zip(got, scored.search_layouts()):
         assert _same(a, b)
