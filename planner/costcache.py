@@ -307,6 +307,7 @@ class TiledCosts:
             keys = {(int(ty), int(tx)): banked[ty, tx].tobytes() + self._blocked_digest(ty, tx)
                     for ty, tx in todo}
         self._switch_level(keys, level)
+        self._fill_banked(keys)
         for (ty, tx), key in keys.items():
             if not self.ready[ty, tx]:
                 self._reuse(ty, tx, key)
@@ -314,6 +315,40 @@ class TiledCosts:
         if self.bank is not None:
             self.bank.release_pages()
         return self.tiles_reused - before
+
+    def _fill_banked(self, keys: dict[tuple[int, int], bytes]) -> int:
+        """Make ready, from the bank, the not-ready tiles of ``keys`` (their
+        :meth:`_inputs_key`) that a level holds as a whole and that neither still hold
+        their values nor have a remembered copy: what :meth:`_reuse` does tile by tile, but
+        each level's tiles filled at once (:func:`fill_tiles`: whole pages mapped from the
+        level's file rather than copied into private memory).  Returns how many."""
+        if self.bank is None:
+            return 0
+        by_level: dict[int, list[tuple[int, int, bytes]]] = {}
+        for (ty, tx), key in keys.items():
+            old = self._keys[ty][tx]
+            if self.ready[ty, tx] or old == key or (ty, tx, key) in self._stash:
+                continue
+            level = self.bank.level_of(ty, tx, key[:KEY_BYTES])
+            if level is None:
+                continue
+            if old is not None and self.stash_bytes > 0 and \
+                    self.bank.level_of(ty, tx, old[:KEY_BYTES]) is None:
+                self._remember(ty, tx, old, self._tile_view(ty, tx))
+            by_level.setdefault(LEVELS.index(level), []).append((ty, tx, key))
+        t = self.tile
+        for i, todo in by_level.items():
+            tiles = np.zeros_like(self.ready)
+            for ty, tx, _ in todo:
+                tiles[ty, tx] = True
+            self._maps_left -= fill_tiles(self._out_cm, self.bank.outs[LEVELS[i]], tiles, t,
+                                          self.shape, max(self._maps_left, 0))
+            for ty, tx, key in todo:
+                overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
+                                            ty * t, tx * t)
+                self._now_holds(ty, tx, key, i if overlaid == 0 else -1)
+                self.tiles_banked += 1
+        return sum(len(v) for v in by_level.values())
 
     def whole_map_level(self) -> str | None:
         """The bank level whose surface every cell has now (one weather over the whole map,
