@@ -109,7 +109,15 @@ def test_a_planner_starts_ready_on_exactly_the_scored_dry_costs(store, model) ->
         assert all(p.is_file() for p in layout_paths(store, "jackal", level))
 
 
-def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, model) -> None:
+@pytest.mark.parametrize("min_pages", [8, 1])
+def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, model, monkeypatch,
+                                                                     min_pages) -> None:
+    """Every context's costs and search layouts equal a planner's that scores every tile,
+    cell for cell, and so do the answers; with ``min_pages`` 1 even this small map's runs of
+    level tiles are mapped from the bank's files instead of copied."""
+    import hophy_store.mapped as mapped
+
+    monkeypatch.setattr(mapped, "MIN_MAP_PAGES", min_pages)
     banked, scored = _pair(store, model)
     grid = banked.grid
     west = _box(grid, 0, 0, grid.height - 1, grid.width // 2)
@@ -346,13 +354,19 @@ def test_the_node_tiles_index_kept_with_the_bank_is_the_computed_one(store, mode
     assert np.array_equal(q.costs._node_tiles[1], want[1])
 
 
-def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model) -> None:
+@pytest.mark.parametrize("min_pages", [8, 1])
+def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model, monkeypatch,
+                                                                  min_pages) -> None:
     """Rain over a corner, on 32-cell tiles: most tiles are the dry or the medium level as
-    is, so the search layouts start from the dry level's, the wet tiles' are copied from the
-    medium level's, and only the tiles at the edge of the rain are filled: the result equals
-    the layouts filled from scored costs, cell for cell."""
+    is, so each level's tiles take that level's incoming moves from its file (mapped where
+    runs of them hold whole pages: with ``min_pages`` 1 the runs of this small map are
+    mapped too), and only the tiles at the edge of the rain, and the sides between levels,
+    are filled: the result equals the layouts filled from scored costs, cell for cell."""
+    import hophy_store.mapped as mapped
     from planner.costbank import build_cost_bank
-    from planner.costcache import TiledCosts
+    from planner.costcache import MAP_BUDGET, TiledCosts
+
+    monkeypatch.setattr(mapped, "MIN_MAP_PAGES", min_pages)
 
     with open_store(store, write=True) as st:
         grid = st.grid
@@ -373,6 +387,8 @@ def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model) ->
     got = banked.search_layouts()
     assert banked.layouts_banked == 0  # the live layouts stay: each level's tiles are filled
     assert banked.incoming_banked == int((banked._source >= 0).sum())
+    if min_pages == 1:
+        assert banked._maps_left < MAP_BUDGET, "runs of level tiles were mapped"
     assert (banked._source == 2).sum() > 0, "some tiles are the medium level as is"
     for a, b in zip(got, scored.search_layouts()):
         assert _same(a, b)
