@@ -416,7 +416,8 @@ def table(rows: list[dict], fit: dict[str, float | None]) -> str:
 
 
 def figure(rows: list[dict], path: Path) -> None:
-    """Log-log panels of time, memory and query time against cells (matplotlib, PNG)."""
+    """Log-log panels of time, memory and query time against cells (matplotlib, PNG); each
+    legend gives the slope over the maps of at least ``LARGE`` cells."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -433,7 +434,9 @@ def figure(rows: list[dict], path: Path) -> None:
             pts = [(r["cells"], series(r)[k]) for r in ok if series(r).get(k)]
             if pts:
                 x, y = zip(*pts)
-                ax.plot(x, y, "o-", label=f"{k} (slope {loglog_slope(list(x), list(y)) or 0:.2f})")
+                big = [(a, b) for a, b in pts if a >= LARGE]  # the slope where cells dominate
+                slope = loglog_slope([a for a, _ in big], [b for _, b in big]) or 0.0
+                ax.plot(x, y, "o-", label=f"{k} (slope {slope:.2f})")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("cells")

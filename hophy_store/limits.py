@@ -45,25 +45,28 @@ class StageMemory:
 
 #: Measured peaks (see the module docstring): least-squares lines through zion (1.46 M cells),
 #: zion-fine (8.58 M) and zion-xl (34.3 M), from
-#: ``nice -n 10 python benchmarks/bench_scale.py --maps gardiner,zion,zion-fine,zion-xl
-#: --store-dir /work/xlstores`` (2026-12-23, 2 cores shared with other jobs; the table is in
-#: BENCHMARKS.md, "Scale").  Peak MB measured at zion / zion-fine / zion-xl in the comments.
+#: ``python benchmarks/bench_scale.py --maps gardiner,zion,zion-fine,zion-xl --store-dir <dir>``
+#: (2026-12-24, load about 1.5; the table is in BENCHMARKS.md, "Scale").  Peak MB measured at
+#: zion / zion-fine / zion-xl in the comments.
 STAGES: dict[str, StageMemory] = {
-    # load_map + build_hierarchy + create_store, peak after the write: 471 / 888 / 2,280
-    "store": StageMemory(fixed=403 * _MB, per_cell=57.5),
-    # prepare_cost_bank, one agent: 552 / 1,782 / 6,070
-    "cost_bank": StageMemory(fixed=324 * _MB, per_cell=175.7),
-    # prepare_landmarks, one agent, 32 landmarks: 683 / 2,740 / 9,964
-    "landmark_tables": StageMemory(fixed=293 * _MB, per_cell=295.7),
+    # load_map + build_hierarchy + create_store, peak after the write: 465 / 881 / 2,276
+    "store": StageMemory(fixed=396 * _MB, per_cell=57.5),
+    # prepare_cost_bank, one agent: 500 / 1,516 / 5,251
+    "cost_bank": StageMemory(fixed=282 * _MB, per_cell=151.8),
+    # prepare_landmarks, one agent, 32 landmarks: 623 / 2,388 / 8,669
+    "landmark_tables": StageMemory(fixed=276 * _MB, per_cell=256.5),
     # a store service with its SQL worker, peak through a follower's snapshot request (the
-    # snapshot built, encoded and sent): 420 / 1,412 / 5,127
-    "service": StageMemory(fixed=197 * _MB, per_cell=150.5),
-    # one agent process (a planner started from the bank, after 21 pairs asked three times),
-    # its anonymous memory: 259 / 1,062 / 3,892 ...
-    "planner_anon": StageMemory(fixed=105 * _MB, per_cell=115.8),
+    # snapshot built, encoded and sent): 368 / 1,354 / 4,232
+    "service": StageMemory(fixed=269 * _MB, per_cell=121.7),
+    # one agent process after 100 queries over the bus across five contexts (rain over the
+    # whole map and over part of it, a blockage, each cleared), its anonymous memory: the line
+    # through zion-fine's 1,264 MB (``bench_contexts.py``) and zion-xl's 4,072 MB
+    # (``bench_replan.py --queries 100``); a planner that has answered dry queries only holds
+    # about half (207 / 537 / 1,825 MB after 21 pairs asked three times) ...
+    "planner_anon": StageMemory(fixed=328 * _MB, per_cell=114.4),
     # ... and its file-backed resident pages (the memory-mapped landmark tables and banked
-    # layouts; processes mapping the same files share them): 424 / 1,597 / 6,139
-    "planner_mapped": StageMemory(fixed=139 * _MB, per_cell=183.1),
+    # layouts; processes mapping the same files share them): 443 / 1,810 / 6,629
+    "planner_mapped": StageMemory(fixed=181 * _MB, per_cell=197.1),
 }
 _BUILD_STAGES = ("store", "cost_bank", "landmark_tables")
 
