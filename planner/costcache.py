@@ -40,7 +40,7 @@ from hophy_store.mapped import FilePages
 from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, CostBank,
                        block_moves_onto, compose_tile, node_tile_index, surface_key)
 from .costs import CellInputs, CostModel
-from .kernels.bidir import fill_incoming
+from .kernels.bidir import fill_incoming, fill_incoming_boxes
 from .kernels.layers import mark_tiles_near, surface_is_level
 
 TILE = 128
@@ -501,19 +501,16 @@ class TiledCosts:
         edges = self._incoming_from_bank()
         if self._layout_stale.mean() > FILL_ALL_SHARE:  # one parallel pass beats tile by tile
             fill_incoming(self._out_cm, h, w, 0, h, 0, w, self._in_cm)
-        else:
-            for ty, tx in np.argwhere(self._layout_stale):
-                r0, c0 = int(ty) * t, int(tx) * t
-                fill_incoming(self._out_cm, h, w, r0, min(r0 + t, h), c0, min(c0 + t, w),
-                              self._in_cm)
+        else:  # the stale tiles, and the sides of level tiles toward other tiles, at once
+            boxes = [(r0, min(r0 + t, h), c0, min(c0 + t, w))
+                     for r0, c0 in (np.argwhere(self._layout_stale) * t).tolist()]
             for ty, tx, sides in edges:  # moves across these sides start in other tiles
                 r0, c0 = ty * t, tx * t
                 r1, c1 = min(r0 + t, h), min(c0 + t, w)
-                boxes = ((r0, r0 + 1, c0, c1), (r1 - 1, r1, c0, c1),
-                         (r0, r1, c0, c0 + 1), (r0, r1, c1 - 1, c1))
-                for side, box in zip(sides, boxes):
-                    if side:
-                        fill_incoming(self._out_cm, h, w, *box, self._in_cm)
+                boxes.extend(box for side, box in zip(sides, (
+                    (r0, r0 + 1, c0, c1), (r1 - 1, r1, c0, c1),
+                    (r0, r1, c0, c0 + 1), (r0, r1, c1 - 1, c1))) if side)
+            fill_incoming_boxes(self._out_cm, h, w, boxes, self._in_cm)
         self._layout_stale[:] = False
         return self._out_cm, self._in_cm
 

@@ -48,6 +48,8 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
     the cost model on a few cells.  Returns the seconds spent (mostly compiling, once)."""
     import numpy as np
 
+    from .kernels.bidir import fill_incoming_boxes
+
     t = time.perf_counter()
     with open_store(store) as s:
         agents = [a.name for a in s.agents()]
@@ -65,6 +67,8 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         flat = (r * planner.grid.width + cols[:4]).astype(np.int64)
         cost_model.cell_costs(planner.inputs, planner.agent, flat)
         planner.costs.whole_map_level()  # what applying a whole-map rain runs first
+        out_cm, in_cm = planner.costs.search_layouts()  # the refresh of changed tiles' moves
+        fill_incoming_boxes(out_cm, *planner.grid.shape, [(r, r + 1, 0, 1)], in_cm)
     planner.close()
     return round(time.perf_counter() - t, 2)
 

@@ -48,6 +48,28 @@ def test_cell_major_layouts_hold_outgoing_and_incoming_moves():
             assert in_cm[v, k] == want or (np.isinf(want) and np.isinf(in_cm[v, k]))
 
 
+def test_incoming_moves_of_many_boxes_at_once_equal_box_by_box():
+    """fill_incoming_boxes (rows on both cores) refreshes what fill_incoming does box by box,
+    overlapping boxes, rings at the grid's edge and one-cell sides included."""
+    from planner.kernels.bidir import fill_incoming, fill_incoming_boxes
+
+    rng = np.random.default_rng(3)
+    h, w = 37, 41
+    out_cm, want_in = cell_major_layouts(random_costs(rng, h, w, 0.2), (h, w))
+    boxes = [(0, 8, 0, 8), (5, 13, 4, 12), (36, 37, 0, 41), (10, 30, 40, 41), (20, 21, 20, 21),
+             (12, 20, 30, 38)]
+    got = np.full_like(want_in, -1.0)
+    one_by_one = got.copy()
+    fill_incoming_boxes(out_cm, h, w, boxes, got)
+    for box in boxes:
+        fill_incoming(out_cm, h, w, *box, one_by_one)
+    assert np.array_equal(got, one_by_one)
+    touched = got[:, 0] != -1.0
+    assert np.array_equal(got[touched], want_in[touched])  # what the full layout holds there
+    assert touched[0] and touched[-1] and not touched.all()
+    fill_incoming_boxes(out_cm, h, w, [], got)  # no box: nothing to do
+
+
 @pytest.mark.parametrize("active", [1, 3, 8])
 @pytest.mark.parametrize("seed", range(4))
 def test_equals_scipy_on_random_grids_and_reuses_its_workspace(seed, active):

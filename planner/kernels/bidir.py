@@ -44,6 +44,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from hophy_store.arrays import ranges
+
 from .intrinsics import fence
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, QBLOCK, _base_h, _heap_pop, _heap_push, _key,
                      _key_value, entry_hi, entry_lo, qblock, trace_path)
@@ -399,6 +401,34 @@ def _fill_parallel(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
         _fill_out_row(costs, w, r, c0, c1, out_cm)
     for r in prange(max(r0 - 1, 0), min(r1 + 1, h)):
         _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
+
+
+def fill_incoming_boxes(out_cm, h, w, boxes, in_cm):
+    """:func:`fill_incoming` for every box of ``boxes`` (``(n, 4)`` int64 rows ``r0, r1, c0,
+    c1``) in one call: the rows of the boxes and of their rings become segments grouped by
+    row, and the rows are filled on both cores (all of one row's segments on one thread, so
+    no two threads write one cell, however the boxes overlap)."""
+    boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 4)
+    if boxes.shape[0] == 0:
+        return
+    lo = np.maximum(boxes[:, 0] - 1, 0)
+    hi = np.minimum(boxes[:, 1] + 1, h)
+    rows = ranges(lo, hi)
+    owner = np.repeat(np.arange(boxes.shape[0]), np.maximum(hi - lo, 0))
+    order = np.argsort(rows, kind="stable")
+    rows, owner = rows[order], owner[order]
+    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    ptr = np.append(starts, rows.shape[0]).astype(np.int64)
+    c0 = np.ascontiguousarray(boxes[owner, 2])
+    c1 = np.ascontiguousarray(boxes[owner, 3])
+    _fill_in_segments(out_cm, h, w, np.ascontiguousarray(rows[starts]), ptr, c0, c1, in_cm)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _fill_in_segments(out_cm, h, w, rows, ptr, c0, c1, in_cm):
+    for i in prange(rows.shape[0]):
+        for j in range(ptr[i], ptr[i + 1]):
+            _fill_in_row(out_cm, h, w, rows[i], c0[j], c1[j], in_cm)
 
 
 @njit(cache=True, nogil=True)
