@@ -16,6 +16,11 @@ Measured on one map and agent (default zion-fine, jackal), each part in a fresh 
   the baseline of the ratio.
 - **warm**: the same process after every tile is scored, dry again, the pairs asked twice
   (the best case: a context it has seen, every cost ready).
+- **settled** (``--refresh``): the planner rebuilds its landmark tables on each context's
+  own costs in the background (``PlannerConfig(refresh_landmarks=True)``); right after the
+  change the pairs are asked while that runs, then again once it has finished, with the
+  seconds from the change to the new tables (a context with as-built tables exact for it,
+  the clears, rebuilds nothing).
 
 Prints a table and writes JSON with medians, p95, worst cases, the ratio to the oracle and
 the memory (resident, peak, bytes per cell of each structure)::
@@ -145,10 +150,11 @@ def child_cold(store: str, agent: str, start: list[int], goal: list[int]) -> dic
 
 
 def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
-                   active_landmarks: int | None = None) -> dict:
+                   active_landmarks: int | None = None, refresh: bool = False) -> dict:
     """One process: the pairs from start, after each change, then warm; with the oracle.
     ``active_landmarks``: the planner's ``PlannerConfig.active_landmarks`` (its default when
-    None)."""
+    None); ``refresh``: tables rebuilt on each context's costs in the background, and the
+    pairs asked again once they are in use (``settled``)."""
     from agents.costmodel import MLPCostModel
     from hophy_store.service import parse_update_request
     from hophy_store.store import open_store
@@ -158,8 +164,9 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
     from planner import PlannerConfig
 
     model = MLPCostModel()
-    config = (PlannerConfig() if active_landmarks is None
-              else PlannerConfig(active_landmarks=active_landmarks))
+    config = PlannerConfig(refresh_landmarks=refresh)
+    if active_landmarks is not None:
+        config = PlannerConfig(refresh_landmarks=refresh, active_landmarks=active_landmarks)
     t = time.perf_counter()
     planner = Planner(store, model, agent, config=config)
     start_s = time.perf_counter() - t
@@ -206,6 +213,14 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
             oracle.apply(cs)
             res = ask(label)
             res["apply_ms"] = apply_ms
+            if refresh:
+                worker = planner._refresh_thread
+                if worker is not None and worker.is_alive():
+                    worker.join()
+                    res["settle_s"] = time.perf_counter() - t
+                    settled = ask(f"{label}, settled")
+                    res["settled_ms"] = settled["ms"]
+                    res["settled_landmarks"] = settled["landmarks"]
             results.append(res)
     planner.costs.ensure_all()  # the best case: every tile scored, a context seen
     ask("warm dry (pre-scored)")
@@ -351,7 +366,8 @@ def _spawn_child(kind: str, payload: dict) -> dict:
 # -- the run -------------------------------------------------------------------------------------
 
 def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
-        landmarks: int, skip_agent: bool = False, active_landmarks: int | None = None) -> dict:
+        landmarks: int, skip_agent: bool = False, active_landmarks: int | None = None,
+        refresh: bool = False) -> dict:
     from agents.costmodel import MLPCostModel
     from planner import Planner
 
@@ -387,7 +403,8 @@ def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
           flush=True)
     try:
         ctx = _spawn_child("contexts", {"store": str(work), "agent": agent, "n_pairs": n_pairs,
-                                        "seed": seed, "active_landmarks": active_landmarks})
+                                        "seed": seed, "active_landmarks": active_landmarks,
+                                        "refresh": refresh})
     finally:
         work.unlink(missing_ok=True)
         Path(str(work) + ".wal").unlink(missing_ok=True)
@@ -424,6 +441,14 @@ def table(r: dict) -> str:
                      f"{c['ms']['max']:8.1f} {c['first_ms']:8.1f} {c['oracle_ms']['median']:10.1f} "
                      f"{(c['ratio_median'] or 0):8.1f} {c.get('apply_ms', 0):8.1f}  {c['exact']}"
                      f"  {c.get('landmarks')}")
+    settled = [c for c in r["contexts"] if "settle_s" in c]
+    if settled:
+        lines.append(f"  {'settled (background refresh)':<26} {'median':>8} {'p95':>8} "
+                     f"{'max':>8} {'after s':>8}")
+        for c in settled:
+            lines.append(f"  {c['context']:<26} {c['settled_ms']['median']:8.1f} "
+                         f"{c['settled_ms']['p95']:8.1f} {c['settled_ms']['max']:8.1f} "
+                         f"{c['settle_s']:8.1f}  {c.get('settled_landmarks')}")
     m = r["memory"]
     lines.append("  memory: " + ", ".join(f"{k} {v:.1f}" for k, v in m.items() if k != "cells")
                  + f"; resident {r.get('rss_mb', 0):.0f} MB (peak {r.get('peak_rss_mb', 0):.0f} MB)")
@@ -443,6 +468,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="landmarks that bound each query's cells in the contexts part "
                          "(default: the planner's, PlannerConfig.active_landmarks)")
     ap.add_argument("--no-agent", action="store_true", help="skip the agent-process part")
+    ap.add_argument("--refresh", action="store_true",
+                    help="contexts: rebuild the landmark tables on each context's costs in "
+                         "the background and ask the pairs again once they are in use")
     ap.add_argument("--store-dir", default=str(ROOT / "results" / "stores"),
                     help="where the store is built or found (default: results/stores)")
     ap.add_argument("--out", default=str(ROOT / "results" / "contexts.json"),
@@ -459,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.active_landmarks is not None and a.active_landmarks < 1:
         ap.error(f"--active-landmarks must be >= 1, got {a.active_landmarks}")
     res = run(a.map, a.agent, a.pairs, a.seed, store_dir, a.landmarks, skip_agent=a.no_agent,
-              active_landmarks=a.active_landmarks)
+              active_landmarks=a.active_landmarks, refresh=a.refresh)
     res["meta"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_1min": os.getloadavg()[0],
                    "command": " ".join(sys.argv), "goals": GOALS}
     out = Path(a.out)

@@ -1,0 +1,37 @@
+"""`hophy bench contexts` end to end on gardiner: every moment measured and checked exact, and
+with --refresh the settled figures after the background table rebuild."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path) -> None:
+    out = tmp_path / "contexts.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "hophy.cli", "bench", "contexts", "--map", "gardiner",
+         "--pairs", "3", "--no-agent", "--refresh", "--cache", str(tmp_path / "stores"),
+         "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["cold"]["status"] == "EXACT" and res["cli_query"]["status"] == "EXACT"
+    ctx = {c["context"]: c for c in res["contexts"]}
+    assert all(c["exact"] for c in res["contexts"])
+    assert {"dry, from start", "light rain", "blockage wall", "warm dry"} <= set(ctx)
+    # rain and a blockage raise costs: tables were rebuilt on them and then searched with
+    for name in ("light rain", "medium rain", "blockage wall"):
+        assert ctx[name]["settle_s"] > 0, name
+        assert ctx[name]["settled_landmarks"] == "context", name
+        assert ctx[name]["settled_ms"]["n"] == 3, name
+    # a clear may lower costs: nothing is rebuilt, the as-built tables bound it exactly
+    assert "settle_s" not in ctx["clear (light)"]
+    assert "settled (background refresh)" in proc.stdout
