@@ -397,7 +397,9 @@ class Planner:
                 self._refresh_thread.join()
             return False
         self.costs.ensure_all()
-        costs = self.costs.costs.copy()  # a consistent copy: later changes edit the live array
+        # a consistent copy (later changes edit the live array), made in the live array's
+        # own cell-major order: a straight copy, not a transpose
+        costs = self.costs.costs.T.copy().T
         started_at = self._lowered
         context = self._context_key()
         count = n or (self._base_landmarks.n_landmarks if self._base_landmarks is not None
