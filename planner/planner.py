@@ -386,7 +386,8 @@ class Planner:
 
     def refresh_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
         """Rebuild the landmark tables on the *current* costs in a background thread, so that
-        queries after rain or a blockage get bounds as tight as on a dry map.
+        queries after rain or a blockage get bounds as tight as on a dry map.  The thread runs
+        at the lowest CPU priority: queries keep the cores, the rebuild takes the idle time.
 
         Queries keep using the current tables meanwhile.  The new tables are installed only if
         no change that could lower a cost (clearing rain, unblocking, a relabel) was applied
@@ -406,6 +407,7 @@ class Planner:
                       else self.config.landmarks or DEFAULT_LANDMARKS)
 
         def work() -> None:
+            _yield_to_queries()
             lm = Landmarks.build(costs, self.grid.shape, n=count, threads=1, progress=False)
             with self._lm_lock:
                 if self._relabelled:
@@ -836,6 +838,16 @@ def _may_lower_costs(cs: "ChangeSet") -> bool:
     _, f_old, f_new = cs.nodes.part("friction_factor")
     _, b_old, b_new = cs.cells.part("blocked")
     return bool((f_new > f_old).any() or (b_new < b_old).any())
+
+
+def _yield_to_queries() -> None:
+    """Give the calling (background) thread the lowest CPU priority (Linux: nice 19 for this
+    thread alone), so that queries and change sets running beside it keep the cores and the
+    background work takes the idle time; a no-op where threads cannot be reniced."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):
+        pass
 
 
 def _usable_cores() -> int:

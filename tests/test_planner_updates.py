@@ -3,7 +3,9 @@ store at the same seq (real DuckDB file, real update operators)."""
 
 from __future__ import annotations
 
+import os
 import statistics
+import sys
 
 import numpy as np
 import pytest
@@ -318,6 +320,33 @@ def test_refreshed_landmarks_after_rain_and_revert_after_clear(store_copy):
         p.apply(up.apply(Rain("light")))  # light after medium: friction rises, costs fall
         assert p.landmarks is base, "costs fell: back to the as-built tables"
         check(st)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux's")
+def test_the_background_refresh_runs_at_the_lowest_priority(store_copy, monkeypatch):
+    """The rebuild takes idle time: its thread runs at nice 19 while the caller's stays."""
+    import threading
+
+    import planner.planner as planner_module
+    from agents.costmodel import MLPCostModel
+    from planner import Planner
+
+    seen = {}
+    real_build = planner_module.Landmarks.build
+
+    def build(*args, **kwargs):  # the real build, with the priority it ran at recorded
+        seen["nice"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        seen["thread"] = threading.current_thread().name
+        return real_build(*args, **kwargs)
+
+    p = Planner(store_copy, MLPCostModel(), "jackal", landmarks=None)
+    p.build_landmarks(2)
+    monkeypatch.setattr(planner_module.Landmarks, "build", build)
+    before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert p.refresh_landmarks(wait=True)
+    assert seen == {"nice": 19, "thread": "landmark-refresh"}
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
+    assert p.landmark_level == "context" and p.landmarks.n_landmarks == 2
 
 
 def test_cost_tiles_of_a_context_seen_before_are_reused(store_copy):
