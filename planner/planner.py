@@ -403,12 +403,17 @@ class Planner:
         costs = self.costs.costs.T.copy().T
         started_at = self._lowered
         context = self._context_key()
-        count = n or (self._base_landmarks.n_landmarks if self._base_landmarks is not None
+        base = self._base_landmarks
+        count = n or (base.n_landmarks if base is not None
                       else self.config.landmarks or DEFAULT_LANDMARKS)
+        # the as-built tables' landmark cells: placing them again costs more than a second
+        # of array work that would hold the interpreter beside the queries
+        cells = base.cells if base is not None and count == base.n_landmarks else None
 
         def work() -> None:
             _yield_to_queries()
-            lm = Landmarks.build(costs, self.grid.shape, n=count, threads=1, progress=False)
+            lm = Landmarks.build(costs, self.grid.shape, n=count, cells=cells, threads=1,
+                                 progress=False)
             with self._lm_lock:
                 if self._relabelled:
                     return
