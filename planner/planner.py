@@ -190,6 +190,8 @@ class Planner:
             self._use_tables(self._as_built_tables())  # a store in rain starts with its level
         self._lowered = 0  # count of applied changes that may have lowered some cost
         self._refresh_thread: threading.Thread | None = None
+        self._refresh_copied = threading.Event()  # set once a refresh has its copy of the costs
+        self._refresh_copied.set()
         self._lm_lock = threading.Lock()  # installs of refreshed tables vs. cost decreases
         # context digest -> tables refreshed on exactly that context's costs (LRU)
         self._context_tables: OrderedDict[bytes, Landmarks] = OrderedDict()
@@ -397,10 +399,9 @@ class Planner:
             if wait:
                 self._refresh_thread.join()
             return False
-        self.costs.ensure_all()
-        # a consistent copy (later changes edit the live array), made in the live array's
-        # own cell-major order: a straight copy, not a transpose
-        costs = self.costs.costs.T.copy().T
+        self.costs.ensure_all()  # every tile ready: queries read the costs, none writes them
+        live = self.costs.costs
+        copied = threading.Event()  # the next change waits for the copy (see `apply`)
         started_at = self._lowered
         context = self._context_key()
         base = self._base_landmarks
@@ -412,6 +413,10 @@ class Planner:
 
         def work() -> None:
             _yield_to_queries()
+            try:  # a consistent copy, in the live array's own cell-major order (a straight
+                costs = live.T.copy().T  # copy, not a transpose): its pages fault in here
+            finally:
+                copied.set()
             lm = Landmarks.build(costs, self.grid.shape, n=count, cells=cells, threads=1,
                                  progress=False)
             with self._lm_lock:
@@ -421,6 +426,7 @@ class Planner:
                 if self._lowered == started_at:
                     self.landmarks = lm
 
+        self._refresh_copied = copied
         self._refresh_thread = threading.Thread(target=work, name="landmark-refresh",
                                                 daemon=True)
         self._refresh_thread.start()
@@ -474,6 +480,7 @@ class Planner:
         from hophy_store.changes import apply_to_labels
 
         snap = self.snapshot
+        self._refresh_copied.wait()  # a background refresh copies the costs before they change
         if cs.seq != snap.seq + 1:
             raise InputError(f"change set {cs.seq} does not follow this planner's seq {snap.seq}; "
                              "apply change sets in order or resync from a snapshot")
@@ -543,6 +550,7 @@ class Planner:
         files instead of copying it into them), so the next queries search the whole grid
         at once; only tiles no level holds (the edge of an area of rain, a relabel) wait to
         be scored by the queries that need them."""
+        self._refresh_copied.wait()
         if self.costs.bank is not None:
             return self.costs.restore_seen(self.costs.ready.size)
         return self.costs.restore_seen(self.config.restore_tiles)

@@ -349,6 +349,40 @@ def test_the_background_refresh_runs_at_the_lowest_priority(store_copy, monkeypa
     assert p.landmark_level == "context" and p.landmarks.n_landmarks == 2
 
 
+def test_a_change_waits_for_the_refresh_to_copy_the_costs(store_copy, monkeypatch):
+    """A change applied while a refresh runs lands after the refresh copied the costs: the
+    rebuilt tables are those of the costs before the change, entry for entry (the refresh
+    thread is held back before its copy, so the change comes first unless it waits)."""
+    import time
+
+    import planner.planner as planner_module
+    from agents.costmodel import MLPCostModel
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Rain, Updater
+    from planner import Planner
+    from planner.search import Landmarks
+
+    monkeypatch.setattr(planner_module, "_yield_to_queries", lambda: time.sleep(0.3))
+    p = Planner(store_copy, MLPCostModel(), "jackal", landmarks=None)
+    p.build_landmarks(3)
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Rain("medium")))
+        block = up.apply(Block(_area(p.grid, 100, 100, 140, 300)))
+        p.costs.ensure_all()
+        before = p.costs.costs.copy()
+        assert p.refresh_landmarks()  # in the background, its copy 0.3 s away
+        p.apply(block)  # at once
+        p.costs.ensure_all()  # the blocked tiles' new costs written
+        p._refresh_thread.join()
+    want = Landmarks.build(before, p.grid.shape, cells=p._base_landmarks.cells, threads=1,
+                           progress=False)
+    got = next(reversed(p._context_tables.values()))
+    assert np.array_equal(got.fwd_cells, want.fwd_cells)
+    assert np.array_equal(got.rev_cells, want.rev_cells)
+    assert not np.array_equal(p.costs.costs, before), "the blockage changed the costs"
+
+
 def test_cost_tiles_of_a_context_seen_before_are_reused(store_copy):
     """Rain, clear, rain again: the second rain and the clear bring their tiles back instead
     of scoring them, and every state's costs equal a fresh scoring of the same inputs."""
