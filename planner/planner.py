@@ -44,7 +44,8 @@ from .kernels.corridor import polyline_corridor
 from .kernels.layers import fill_from_nodes
 from .landmarks import build_stamp, page_in, page_out
 from .path import Path, Status
-from .search import DEFAULT_LANDMARKS, Landmarks, astar, check_active_landmarks
+from .search import (DEFAULT_LANDMARKS, Landmarks, astar, check_active_landmarks,
+                     yield_to_queries)
 
 #: What ``Planner.query`` answers with: hophy, the hierarchical planner; astar, the full-grid
 #: oracle.  Every method name (these and the baselines) is registered in ``planner.methods``.
@@ -388,8 +389,9 @@ class Planner:
 
     def refresh_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
         """Rebuild the landmark tables on the *current* costs in a background thread, so that
-        queries after rain or a blockage get bounds as tight as on a dry map.  The thread runs
-        at the lowest CPU priority: queries keep the cores, the rebuild takes the idle time.
+        queries after rain or a blockage get bounds as tight as on a dry map.  The rebuild runs
+        on every usable core at the lowest CPU priority: queries keep the cores, the rebuild
+        takes the idle time.
 
         Queries keep using the current tables meanwhile.  The new tables are installed only if
         no change that could lower a cost (clearing rain, unblocking, a relabel) was applied
@@ -412,13 +414,13 @@ class Planner:
         cells = base.cells if base is not None and count == base.n_landmarks else None
 
         def work() -> None:
-            _yield_to_queries()
+            yield_to_queries()
             try:  # a consistent copy, in the live array's own cell-major order (a straight
                 costs = live.T.copy().T  # copy, not a transpose): its pages fault in here
             finally:
                 copied.set()
-            lm = Landmarks.build(costs, self.grid.shape, n=count, cells=cells, threads=1,
-                                 progress=False)
+            lm = Landmarks.build(costs, self.grid.shape, n=count, cells=cells,
+                                 threads=_usable_cores(), progress=False, background=True)
             with self._lm_lock:
                 if self._relabelled:
                     return
@@ -851,16 +853,6 @@ def _may_lower_costs(cs: "ChangeSet") -> bool:
     _, f_old, f_new = cs.nodes.part("friction_factor")
     _, b_old, b_new = cs.cells.part("blocked")
     return bool((f_new > f_old).any() or (b_new < b_old).any())
-
-
-def _yield_to_queries() -> None:
-    """Give the calling (background) thread the lowest CPU priority (Linux: nice 19 for this
-    thread alone), so that queries and change sets running beside it keep the cores and the
-    background work takes the idle time; a no-op where threads cannot be reniced."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
-    except (AttributeError, OSError):
-        pass
 
 
 def _usable_cores() -> int:

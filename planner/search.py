@@ -14,6 +14,7 @@ restricted to a cell mask (a corridor) and sped up by landmark lower bounds
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -548,6 +549,7 @@ class Landmarks:
         threads: int = 2,
         progress: bool = True,
         meta: dict[str, str] | None = None,
+        background: bool = False,
     ) -> Landmarks:
         """Run ``2 * n`` one-to-all Dijkstras (forward and reverse) from ``n`` landmarks.
 
@@ -558,6 +560,8 @@ class Landmarks:
         (the kernel releases the GIL, and reads the costs cell-major: 64 bytes per cell for
         the two directions); memory is the tables (4 bytes per cell per landmark)
         plus ~9 bytes per cell per thread.  ``progress`` shows a tqdm bar on stderr.
+        ``background`` runs the Dijkstras' threads at the lowest CPU priority
+        (:func:`yield_to_queries`; call it in the calling thread too, when it does one).
         """
         t0 = time.perf_counter()
         shape = _check_shape(shape)
@@ -593,7 +597,7 @@ class Landmarks:
             dmax[int(rv), l], step[int(rv), l] = K.store_column(rev if rv else fwd, l, dist, w,
                                                                 quant, int(rv))
 
-        _run_jobs(run, jobs, threads, progress, "landmark tables")
+        _run_jobs(run, jobs, threads, progress, "landmark tables", background)
         meta = {**(meta or {}), "finite_max": repr(float(dmax.max())),
                 "quantum_max": repr(float(step.max()))}
         return cls(shape, cells, fwd, rev, quant, time.perf_counter() - t0, meta)
@@ -626,7 +630,18 @@ class Landmarks:
                        float(z["build_s"]), meta)
 
 
-def _run_jobs(fn: Callable, jobs: list, threads: int, progress: bool, what: str) -> None:
+def yield_to_queries() -> None:
+    """Give the calling thread the lowest CPU priority (Linux: nice 19 for this thread
+    alone), so that queries and change sets running beside it keep the cores and background
+    work takes the idle time; a no-op where threads cannot be reniced."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):
+        pass
+
+
+def _run_jobs(fn: Callable, jobs: list, threads: int, progress: bool, what: str,
+              background: bool = False) -> None:
     bar = None
     if progress:
         from tqdm import tqdm
@@ -639,7 +654,8 @@ def _run_jobs(fn: Callable, jobs: list, threads: int, progress: bool, what: str)
                 if bar is not None:
                     bar.update(1)
         else:
-            with ThreadPoolExecutor(max_workers=threads) as pool:
+            with ThreadPoolExecutor(max_workers=threads,
+                                    initializer=yield_to_queries if background else None) as pool:
                 for _ in pool.map(fn, jobs):
                     if bar is not None:
                         bar.update(1)

@@ -324,27 +324,37 @@ def test_refreshed_landmarks_after_rain_and_revert_after_clear(store_copy):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux's")
 def test_the_background_refresh_runs_at_the_lowest_priority(store_copy, monkeypatch):
-    """The rebuild takes idle time: its thread runs at nice 19 while the caller's stays."""
+    """The rebuild takes idle time: its thread and its Dijkstras' threads run at nice 19
+    while the caller's stays."""
     import threading
 
     import planner.planner as planner_module
+    import planner.search as search_module
     from agents.costmodel import MLPCostModel
     from planner import Planner
 
     seen = {}
+    workers = set()
     real_build = planner_module.Landmarks.build
+    real_store = search_module.K.store_column
 
     def build(*args, **kwargs):  # the real build, with the priority it ran at recorded
         seen["nice"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
         seen["thread"] = threading.current_thread().name
         return real_build(*args, **kwargs)
 
+    def store_column(*args):  # the real kernel, with its worker thread's priority recorded
+        workers.add(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        return real_store(*args)
+
     p = Planner(store_copy, MLPCostModel(), "jackal", landmarks=None)
     p.build_landmarks(2)
     monkeypatch.setattr(planner_module.Landmarks, "build", build)
+    monkeypatch.setattr(search_module.K, "store_column", store_column)
     before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     assert p.refresh_landmarks(wait=True)
     assert seen == {"nice": 19, "thread": "landmark-refresh"}
+    assert workers == {19}, "every Dijkstra of the rebuild ran at the lowest priority"
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
     assert p.landmark_level == "context" and p.landmarks.n_landmarks == 2
 
@@ -362,7 +372,7 @@ def test_a_change_waits_for_the_refresh_to_copy_the_costs(store_copy, monkeypatc
     from planner import Planner
     from planner.search import Landmarks
 
-    monkeypatch.setattr(planner_module, "_yield_to_queries", lambda: time.sleep(0.3))
+    monkeypatch.setattr(planner_module, "yield_to_queries", lambda: time.sleep(0.3))
     p = Planner(store_copy, MLPCostModel(), "jackal", landmarks=None)
     p.build_landmarks(3)
     with open_store(store_copy, write=True) as st:
