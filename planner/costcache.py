@@ -20,8 +20,10 @@ incoming moves, ``in_cm``, kept from the outgoing ones tile by tile.
 With a :class:`~planner.costbank.CostBank` (pre-scored dry, light-rain and medium-rain costs
 beside the store) both layouts start as the bank's dry level mapped copy-on-write (processes on
 one machine share the pages they do not write), with every tile ready,
-and a tile whose surface inputs match a banked level is copied from the bank instead of
-scored; its blocked cells are then written in as ``+inf`` moves onto them.  A tile that no
+and a tile whose surface inputs match a banked level takes the bank's values instead of
+being scored (the level's file pages mapped over the live costs where a run of such tiles
+holds whole pages, :func:`fill_tiles`, copied elsewhere); its blocked cells are then written
+in as ``+inf`` moves onto them.  A tile that no
 level holds as a whole (the edge of an area of rain) is composed from the levels move by move,
 and only its cells with a move across the edge are scored.
 """
