@@ -51,7 +51,7 @@ from pathlib import Path
 
 from typing import Any
 
-from bench_contexts import process_memory_mb
+from bench_contexts import process_memory_mb, stats
 from harness import area_lonlat, read_json_line, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,14 +154,8 @@ def queries_each(client: Any, watch: Any, svc: Any, pairs: dict[str, list[list[i
                 st = got["path"]["status"]
                 status[a][st] = status[a].get(st, 0) + 1
         watch.wait_for(names, svc.apply(parse_update_request(undo)).seq, timeout_s=300)
-    return {a: {"queries": len(ms[a]), "ms": _stats(ms[a]), "statuses": status[a],
+    return {a: {"queries": len(ms[a]), "ms": stats(ms[a]), "statuses": status[a],
                 "contexts": k} for a, _ in AGENTS}
-
-
-def _stats(ms: list[float]) -> dict[str, float]:
-    a = sorted(ms)
-    return {"median": statistics.median(a), "p95": a[min(len(a) - 1, int(0.95 * len(a)))],
-            "max": a[-1]}
 
 
 def bench_map(name: str, store: Path, repeat: int, tables: Path | None,

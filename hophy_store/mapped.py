@@ -4,7 +4,7 @@ Derived data beside a store (cost banks, landmark tables) is read through ``np.l
 mmap_mode=...)``, so every process on a machine shares one copy in the page cache.  A
 planner's live costs start as such a private (copy-on-write) map.  When many cells of a live
 array must take the values another file holds at the same offsets (a banked weather level
-over part of the map), :func:`fill_rows` maps that file's pages over them instead of copying:
+over part of the map), :class:`FilePages` maps that file's pages over them instead of copying:
 the pages stay shared and file-backed, and only the partial pages at the ends of a range are
 copied into private memory.
 """
@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-__all__ = ["FilePages", "advise", "memmap_of", "src_mappable"]
+__all__ = ["FilePages", "advise", "memmap_of"]
 
 #: Linux's ``MAP_FIXED`` (Python's ``mmap`` module does not export it).
 _MAP_FIXED = 0x10
@@ -88,7 +88,7 @@ class FilePages:
         self.maps = 0  # mappings made
 
     def __enter__(self) -> "FilePages":
-        if self._path is not None and _MMAP is not None and src_mappable(self.src):
+        if self._path is not None and _MMAP is not None and _src_mappable(self.src):
             try:
                 self._fd = os.open(self._path, os.O_RDONLY)
             except OSError:
@@ -162,7 +162,7 @@ class FilePages:
         return mapped
 
 
-def src_mappable(src: np.ndarray) -> bool:
+def _src_mappable(src: np.ndarray) -> bool:
     """True when ``src``'s rows can be mapped from its file: C-contiguous rows over an
     ``np.memmap`` of a named file."""
     mm = memmap_of(src)

@@ -343,8 +343,7 @@ class TiledCosts:
             tiles = np.zeros_like(self.ready)
             for ty, tx, _ in todo:
                 tiles[ty, tx] = True
-            self._maps_left -= fill_tiles(self._out_cm, self.bank.outs[LEVELS[i]], tiles, t,
-                                          self.shape, max(self._maps_left, 0))
+            self._map_level(self._out_cm, self.bank.outs[LEVELS[i]], tiles)
             for ty, tx, key in todo:
                 overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
                                             ty * t, tx * t)
@@ -425,22 +424,18 @@ class TiledCosts:
         if layouts is None:
             return False
         h, w = self.shape
-        rest = keep.copy()
-        maps = 0
-        for i, level in enumerate(LEVELS):
-            tiles = keep & (self._source == i)
-            src = self.bank.level_layouts(level) if i != best and tiles.any() else None
-            if src is not None:
-                maps += fill_tiles(layouts[0], src[0], tiles, self.tile, self.shape,
-                                   MAP_BUDGET - maps)
-                rest &= ~tiles
+        banked = {i: self.bank.level_layouts(level) for i, level in enumerate(LEVELS)
+                  if i != best and (keep & (self._source == i)).any()}
+        banked = {i: src for i, src in banked.items() if src is not None}
+        rest = keep & ~np.isin(self._source, list(banked))  # copied from the live values
         live = self._out_cm.reshape(h, w, 8)
         new = layouts[0].reshape(h, w, 8)
         for ty, tx in np.argwhere(rest):
             sl = _tile_slices(int(ty), int(tx), self.tile, h, w)
             new[sl] = live[sl]
         self._hold(*layouts)
-        self._maps_left -= maps
+        for i, src in banked.items():  # other levels' tiles: their files' pages
+            self._map_level(self._out_cm, src[0], keep & (self._source == i))
         self._layout_stale = keep.copy()
         self.layouts_banked += 1
         return True
@@ -500,10 +495,11 @@ class TiledCosts:
             self._in_cm = np.empty((h * w, 8), dtype=np.float32)
             self._layout_stale[:] = True
         t = self.tile
-        edges = self._incoming_from_bank()
-        if self._layout_stale.mean() > FILL_ALL_SHARE:  # one parallel pass beats tile by tile
+        unheld = self._layout_stale & (self._source < 0)  # tiles no level holds as they are
+        if unheld.mean() > FILL_ALL_SHARE:  # one parallel pass beats tile by tile
             fill_incoming(self._out_cm, h, w, 0, h, 0, w, self._in_cm)
         else:  # the stale tiles, and the sides of level tiles toward other tiles, at once
+            edges = self._incoming_from_bank()
             boxes = [(r0, min(r0 + t, h), c0, min(c0 + t, w))
                      for r0, c0 in (np.argwhere(self._layout_stale) * t).tolist()]
             for ty, tx, sides in edges:  # moves across these sides start in other tiles
@@ -515,6 +511,11 @@ class TiledCosts:
             fill_incoming_boxes(self._out_cm, h, w, boxes, self._in_cm)
         self._layout_stale[:] = False
         return self._out_cm, self._in_cm
+
+    def _map_level(self, dst: np.ndarray, src: np.ndarray, tiles: np.ndarray) -> None:
+        """:func:`fill_tiles` into one of the live layouts, within their mapping budget."""
+        self._maps_left -= fill_tiles(dst, src, tiles, self.tile, self.shape,
+                                      max(self._maps_left, 0))
 
     def _incoming_from_bank(self) -> list[tuple[int, int, np.ndarray]]:
         """Give each tile with stale incoming moves that is a bank level as is that level's
@@ -532,8 +533,7 @@ class TiledCosts:
             src = self.bank.level_layouts(level) if tiles.any() else None
             if src is None:
                 continue
-            self._maps_left -= fill_tiles(self._in_cm, src[1], tiles, self.tile, self.shape,
-                                          max(self._maps_left, 0))
+            self._map_level(self._in_cm, src[1], tiles)
             self.incoming_banked += int(tiles.sum())
             self._layout_stale &= ~tiles
             same = np.pad(tiles, 1, constant_values=True)  # off the grid: nothing to fill
