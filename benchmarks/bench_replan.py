@@ -26,7 +26,9 @@ update + ``Planner.apply`` + queries on stratified pairs, for a context the plan
 (cold) and for one seen before (warm); goal (issue 5): mean update + query on zion-fine
 <= 80 ms.  The agent uses the landmark tables beside the store when they match.
 
-The state is cleared after each repeat (not timed).  Medians over repeats; the first repeat is
+The state is cleared after each repeat (not timed), and each timed update starts ``--rest``
+seconds (1 s) after that undo was visible in both agents: an agent reports a new seq before
+it restores tiles, so an update sent at once would share the cores with two restores.  Medians over repeats; the first repeat is
 a warm-up and dropped.  ``--landmarks N`` prepares ALT tables so agents use them (``--tables``).
 
 ``--queries N`` then asks each agent ``N`` queries over the bus (seeded stratified pairs on
@@ -159,7 +161,7 @@ def queries_each(client: Any, watch: Any, svc: Any, pairs: dict[str, list[list[i
 
 
 def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
-              only: list[str] | None = None, queries: int = 0) -> dict:
+              only: list[str] | None = None, queries: int = 0, rest_s: float = 1.0) -> dict:
     from agents.process import AgentClient, StatusWatcher
     from hophy_store.bus_config import BusConfig, free_tcp_endpoint
     from hophy_store.service import StoreService, parse_update_request
@@ -188,6 +190,7 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
                         continue
                     samples = []
                     for i in range(repeat + 1):
+                        time.sleep(rest_s)  # the agents' tile restores after the undo end
                         op = parse_update_request(req)
                         t_start = time.perf_counter()
                         cs = svc.apply(op)
@@ -368,6 +371,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--queries", type=int, default=0, metavar="N",
                     help="then ask each agent N queries across the scenarios' contexts and "
                          "report the service's and agents' resident memory")
+    ap.add_argument("--rest", type=float, default=1.0, metavar="S",
+                    help="seconds between an undo visible in both agents and the next timed "
+                         "update (the agents restore tiles after reporting a seq; 0: at once)")
     ap.add_argument("--in-process", action="store_true",
                     help="update + query in one process (no bus), cold and warm contexts")
     ap.add_argument("--pairs", type=int, default=10, help="queries per update (--in-process)")
@@ -384,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.maps:
         store = ensure_store(name, store_dir, args.landmarks)
         results.append(bench_map(name, store, args.repeat, store if args.landmarks else None,
-                                 args.scenarios, args.queries))
+                                 args.scenarios, args.queries, args.rest))
     gates = {}
     for m in results:
         if m["map"] == "gardiner":

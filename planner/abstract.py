@@ -3,6 +3,7 @@ edge weights, the agent/context filter, and the route that shapes the raster cor
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +38,8 @@ class AbstractGraph:
     weights, filter and components rebuilt, on the next route (or read of ``allowed``)."""
 
     def __init__(self, snap: Snapshot, agent: AgentSpec, agent_bit: int | None,
-                 model: CostModel, inputs: CellInputs) -> None:
+                 model: CostModel, inputs: CellInputs, *,
+                 sync_inputs: Callable[[], None] | None = None) -> None:
         h = snap.hierarchy
         self.h = h
         self.snap = snap
@@ -48,7 +50,8 @@ class AbstractGraph:
         flat_nodes = h.node_of_cell.ravel()
         self.rep_cell = node_representatives(flat_nodes, h.node_centroid_rc, width)
         self._steep = steep_nodes(h.node_grade_bin, agent)
-        self.rates = NodeRates(h.node_of_cell, h.n_nodes, model, agent, inputs)
+        self.rates = NodeRates(h.node_of_cell, h.n_nodes, model, agent, inputs,
+                               sync_inputs=sync_inputs)
         self.rate = self.rates.rate  # updated in place
         self._stale = np.zeros(h.n_nodes, dtype=bool)  # rates to estimate before the next use
         self.rates.compute(np.arange(h.n_nodes), snap.state.friction_factor)

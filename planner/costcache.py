@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from collections.abc import Callable
 
 import numpy as np
 
@@ -66,15 +67,24 @@ class TiledCosts:
     ``costs`` is the ``(8, H*W)`` view of the outgoing cell-major layout (``costs[k, u]``:
     the move from ``u`` in direction ``k``).  The array under it is replaced when the
     layouts switch to a banked level's, so read ``costs`` again after a change instead of
-    keeping it."""
+    keeping it.
+
+    ``sync_inputs`` is called before the inputs' friction layer is read (a planner writes
+    it only when read: :mod:`planner.friction`); ``surface_level`` tells, without reading
+    the cells, the bank level every cell's surface is now (``None``: no level), in place of
+    :meth:`whole_map_level`'s pass over the grid."""
 
     def __init__(self, inputs: CellInputs, model: CostModel, agent: AgentSpec,
                  tile: int = TILE, stash_bytes: int = STASH_BYTES,
-                 bank: CostBank | None = None) -> None:
+                 bank: CostBank | None = None, *,
+                 sync_inputs: Callable[[], None] | None = None,
+                 surface_level: Callable[[], str | None] | None = None) -> None:
         self.model = model
         self.agent = agent
         self.tile = tile
         self.inputs = inputs
+        self._sync = sync_inputs or _nothing
+        self._surface_level = surface_level
         h, w = inputs.grid.shape
         self.shape = (h, w)
         self.bank = bank if bank is not None and bank.tile == tile else None
@@ -127,7 +137,7 @@ class TiledCosts:
         t = self.tile
         # a store in its as-built surface (no rain, the land cover the bank scored): every
         # tile's surface digest is the dry level's, so only the blocked cells are hashed
-        as_built = bool((self.inputs.friction == 1.0).all()) and \
+        as_built = bool((self._current().friction == 1.0).all()) and \
             np.array_equal(self.inputs.landcover, self.bank.surface[0])
         for ty in range(self.nty):
             for tx in range(self.ntx):
@@ -150,8 +160,14 @@ class TiledCosts:
         """Digest of the changeable inputs a tile's costs read (the tile and its halo): the
         surface digest (:func:`~planner.costbank.surface_key`: friction, land cover), then
         the blocked cells'."""
-        return (surface_key(self.inputs.friction, self.inputs.landcover, self.tile, ty, tx)
+        inp = self._current()
+        return (surface_key(inp.friction, inp.landcover, self.tile, ty, tx)
                 + self._blocked_digest(ty, tx))
+
+    def _current(self) -> CellInputs:
+        """The inputs, their friction layer written (``sync_inputs``)."""
+        self._sync()
+        return self.inputs
 
     def _blocked_digest(self, ty: int, tx: int) -> bytes:
         """Digest of the blocked layer on a tile and its halo (a halo with no blocked cell
@@ -222,7 +238,8 @@ class TiledCosts:
         t = self.tile
         view = self._tile_view(ty, tx)
         fresh = np.empty_like(view)
-        unheld = compose_tile(self.bank, self.inputs.friction, self.inputs.landcover, ty, tx,
+        inp = self._current()
+        unheld = compose_tile(self.bank, inp.friction, inp.landcover, ty, tx,
                               fresh)
         n = int(unheld.sum())
         if n > COMPOSE_MAX_SCORED * unheld.size:
@@ -245,7 +262,7 @@ class TiledCosts:
             return
         cells = np.concatenate(self._unscored)
         self._unscored.clear()
-        got = self.model.cell_costs(self.inputs, self.agent, cells)
+        got = self.model.cell_costs(self._current(), self.agent, cells)
         for k in range(8):
             self.costs[k, cells] = got[k]
 
@@ -265,7 +282,7 @@ class TiledCosts:
         r0, c0 = ty * t, tx * t
         r1, c1 = min(r0 + t, self.shape[0]), min(c0 + t, self.shape[1])
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
-            self.inputs, self.agent, (r0, c0, r1, c1))
+            self._current(), self.agent, (r0, c0, r1, c1))
         self._now_holds(ty, tx, key)
         self.tiles_computed += 1
 
@@ -357,8 +374,10 @@ class TiledCosts:
         first cell that differs."""
         if self.bank is None:
             return None
+        if self._surface_level is not None:
+            return self._surface_level()
         scored_lc, fclass = (a.reshape(-1) for a in self.bank.surface)
-        fric = np.ascontiguousarray(self.inputs.friction, dtype=np.float32).reshape(-1)
+        fric = np.ascontiguousarray(self._current().friction, dtype=np.float32).reshape(-1)
         lc = np.ascontiguousarray(self.inputs.landcover, dtype=np.uint8).reshape(-1)
         for i, level in enumerate(LEVELS):
             if surface_is_level(fric, lc, scored_lc, fclass, LEVEL_FRICTION[i]):
@@ -447,7 +466,7 @@ class TiledCosts:
         r1, c1 = min(r0 + t, self.shape[0]), min(tx1 * t, self.shape[1])
         # ready tiles inside the strip are re-scored to the values they already hold
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
-            self.inputs, self.agent, (r0, c0, r1, c1))
+            self._current(), self.agent, (r0, c0, r1, c1))
         self._layout_stale[ty, tx0:tx1] = True
         self._source[ty, tx0:tx1] = -1
         for tx in range(tx0, tx1):
@@ -472,7 +491,7 @@ class TiledCosts:
         scored)."""
         if self.bank is None and not self.ready.any() and \
                 all(k is None for row in self._keys for k in row):
-            self._view[:] = self.model.directed_costs(self.inputs, self.agent, None)
+            self._view[:] = self.model.directed_costs(self._current(), self.agent, None)
             self._layout_stale[:] = True
             self._keys = [[self._inputs_key(ty, tx) for tx in range(self.ntx)]
                           for ty in range(self.nty)]
@@ -600,6 +619,10 @@ class TiledCosts:
         self._keys = [[None] * self.ntx for _ in range(self.nty)]
         self._stash.clear()
         self._stash_nbytes = 0
+
+
+def _nothing() -> None:
+    return None
 
 
 def _tile_slices(ty: int, tx: int, tile: int, h: int, w: int) -> tuple[slice, slice]:

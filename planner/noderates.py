@@ -21,6 +21,7 @@ weights of one built at the same seq.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -111,10 +112,12 @@ class NodeRates:
     """
 
     def __init__(self, node_of_cell: np.ndarray, n_nodes: int, model: CostModel,
-                 agent: AgentSpec, inputs: CellInputs) -> None:
+                 agent: AgentSpec, inputs: CellInputs, *,
+                 sync_inputs: Callable[[], None] | None = None) -> None:
         self.model = model
         self.agent = agent
         self.inputs = inputs
+        self._sync = sync_inputs  # called before the friction layer is read
         self.n_nodes = int(n_nodes)
         self.shape = inputs.grid.shape
         self.cell_size_m = inputs.grid.cell_size_m
@@ -312,6 +315,8 @@ class NodeRates:
         if ok.any():
             where = np.flatnonzero(ok)
             where = where[np.argsort(s[where], kind="stable")]  # row-major: cache-friendly
+            if self._sync is not None:
+                self._sync()
             patch, centre = patch_inputs(self.inputs, s[where])
             costs[:, where] = self.model.cell_costs(patch, self.agent, centre)
         per_m = costs / (DIR_LEN[:, None] * self.cell_size_m)

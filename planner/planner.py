@@ -40,8 +40,8 @@ from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_i
 from .costcache import TILE, TiledCosts
 from .kernels import warm_in_background
 from .costs import CellInputs, CostModel
+from .friction import FrictionLayer
 from .kernels.corridor import polyline_corridor
-from .kernels.layers import fill_from_nodes
 from .landmarks import build_stamp, page_in, page_out
 from .path import Path, Status
 from .search import (DEFAULT_LANDMARKS, Landmarks, astar, check_active_landmarks,
@@ -151,7 +151,10 @@ class Planner:
         snap = self.snapshot
         self.agent, self.agent_bit = _agent_of(snap, agent)
         self.grid: Grid = snap.grid
-        self.inputs = cell_inputs(snap, self.agent)
+        self._inputs = cell_inputs(snap, self.agent)
+        h = snap.hierarchy
+        self._friction = FrictionLayer(self._inputs.friction, h.node_of_cell, h.node_bbox)
+        self._landcover_as_scored: bool | None = None  # against the bank's; None: not known
         self._closed = closed_nodes(snap, self.agent, self.agent_bit)  # GSNodes closed for it
         from_store = isinstance(landmarks, str)
         if from_store:
@@ -182,7 +185,9 @@ class Planner:
                 raise InputError(f"cost_bank must be 'auto', None or a CostBank, got {cost_bank!r}")
             cost_bank = (CostBank.open(self.store_path, self.agent.name, self._stamp(),
                                        self.grid.shape, TILE) if self.config.cost_bank else None)
-        self.costs = TiledCosts(self.inputs, cost_model, self.agent, bank=cost_bank)
+        self.costs = TiledCosts(self._inputs, cost_model, self.agent, bank=cost_bank,
+                                sync_inputs=self._friction.sync,
+                                surface_level=self._whole_map_level)
         self.lower_bound = tuple(float(x) for x in cost_model.lower_bound(self.agent))
         self._abstract: AbstractGraph | None = None  # built on first use (see `abstract`)
         self.landmarks = landmarks
@@ -202,6 +207,32 @@ class Planner:
         self._use_landmarks = True
         self.queries = 0
 
+    # -- cost inputs ---------------------------------------------------------------------------
+    @property
+    def inputs(self) -> CellInputs:
+        """The per-cell cost-model inputs of the current context (the friction layer written
+        first if a change left it behind: :mod:`planner.friction`)."""
+        self._friction.sync()
+        return self._inputs
+
+    def _whole_map_level(self) -> str | None:
+        """The bank level whose surface every cell has now, decided from the GSNodes' friction
+        factors (a cell's friction is its node's) and the land cover the bank scored: what
+        ``TiledCosts.whole_map_level`` reads from the cells, without the friction layer."""
+        bank = self.costs.bank
+        if bank is None:
+            return None
+        if self._landcover_as_scored is None:
+            self._landcover_as_scored = bool(np.array_equal(self._inputs.landcover,
+                                                            bank.surface[0]))
+        if not self._landcover_as_scored:
+            return None
+        live, level_f = self._node_friction_by_level()
+        for i, level in enumerate(LEVELS):
+            if bool((live == level_f[i]).all()):
+                return level
+        return None
+
     # -- landmarks -----------------------------------------------------------------------------
     @property
     def abstract(self) -> AbstractGraph:
@@ -209,7 +240,8 @@ class Planner:
         a whole-grid query (landmark tables in use) never needs them."""
         if self._abstract is None:
             self._abstract = AbstractGraph(self.snapshot, self.agent, self.agent_bit,
-                                           self.model, self.inputs)
+                                           self.model, self.inputs,
+                                           sync_inputs=self._friction.sync)
         return self._abstract
 
     def _stamp(self) -> dict[str, object]:
@@ -280,7 +312,7 @@ class Planner:
             return False
         live, level_f = self._node_friction_by_level()
         return bool((live == level_f[LEVELS.index(level)]).all()) and \
-            not self.inputs.blocked.any()
+            not self._inputs.blocked.any()
 
     def _as_built_tables(self) -> Landmarks | None:
         """The as-built tables that bound the current context most tightly: the rain tables
@@ -493,11 +525,12 @@ class Planner:
         if relabel:
             apply_to_labels(cs, h.node_landcover, h.node_label, h.node_grade_bin,
                             snap.terrain.landcover, h.label)
+            self._landcover_as_scored = None
         self.snapshot = replace(snap, seq=cs.seq, state=state, blocked_cell_ids=blocked)
         if self._abstract is not None:
             self._abstract.snap = self.snapshot
         fnodes = cs.nodes.ids["node_id"][cs.nodes.where("friction_factor")].astype(np.int64)
-        self._write_friction(fnodes, state.friction_factor)
+        self._friction.defer(fnodes, state.friction_factor)  # cells written when next read
         cells = self._write_cells(cs)
         reopened = False
         if relabel or self._agent_rows(cs).any():
@@ -557,18 +590,6 @@ class Planner:
             return self.costs.restore_seen(self.costs.ready.size)
         return self.costs.restore_seen(self.config.restore_tiles)
 
-    def _write_friction(self, nodes: np.ndarray, friction_factor: np.ndarray) -> None:
-        """Copy the new friction factors of ``nodes`` into the friction layer, over the rows
-        their bounding boxes span (every cell there gets its node's current factor)."""
-        if nodes.size == 0:
-            return
-        h = self.snapshot.hierarchy
-        width = self.grid.width
-        boxes = h.node_bbox[nodes]
-        lo, hi = int(boxes[:, 0].min()) * width, int(boxes[:, 2].max()) * width
-        fill_from_nodes(friction_factor.astype(np.float32), h.node_of_cell.reshape(-1),
-                        self.inputs.friction.reshape(-1), lo, hi, 1.0)
-
     def _agent_rows(self, cs: "ChangeSet") -> np.ndarray:
         """Bool mask of ``cs``'s node rows that change this agent's feasibility bit."""
         from hophy_store.changes import AGENT_PREFIX
@@ -584,7 +605,7 @@ class Planner:
         reopened = bool((self._closed[changed] & ~closed[changed]).any())
         self._closed = closed
         cells = rewrite_closed_cells(self.snapshot, changed, closed,
-                                     self.inputs.blocked.reshape(-1))
+                                     self._inputs.blocked.reshape(-1))
         return reopened, cells
 
     def _write_cells(self, cs: "ChangeSet") -> np.ndarray:
@@ -594,7 +615,7 @@ class Planner:
         c = cs.cells
         ids = c.part("blocked")[0].astype(np.int64, copy=False)
         if ids.size:
-            layer = self.inputs.blocked.reshape(-1)
+            layer = self._inputs.blocked.reshape(-1)
             c.assign_cells("blocked", layer)
             if self._closed.any():
                 node = self.snapshot.hierarchy.node_of_cell.reshape(-1)[ids]
@@ -650,15 +671,15 @@ class Planner:
         if not self.grid.contains(r, c):
             return Path(status=status, message=f"{what} cell {rc} is outside the map "
                         f"({self.grid.height} rows x {self.grid.width} cols)")
-        if not self.inputs.valid[r, c]:
+        if not self._inputs.valid[r, c]:
             return Path(status=status, message=f"{what} cell {rc} has no data (invalid cell)")
-        lc = int(self.inputs.landcover[r, c])
+        lc = int(self._inputs.landcover[r, c])
         if lc not in self.agent.allowed_codes:
             from hophy_store.terrain import HOPHY_CLASSES
 
             return Path(status=status, message=f"{what} cell {rc} is {HOPHY_CLASSES[lc - 1]}, "
                         f"which agent {self.agent.name!r} cannot enter")
-        if self.inputs.blocked[r, c]:
+        if self._inputs.blocked[r, c]:
             node = int(self.snapshot.hierarchy.node_of_cell[r, c])
             if node >= 0 and self._closed[node]:
                 return Path(status=status, message=(
@@ -834,7 +855,8 @@ class Planner:
         r, c = cells[:-1, 0], cells[:-1, 1]
         flat = r * self.grid.width + c
         cost = self.costs.costs[dirs, flat].astype(np.float64)
-        terms = self.model.move_terms(self.inputs, self.agent, r, c, dirs)
+        self._friction.sync_near(r, c)  # the moves read their cells' 3 x 3 neighbourhoods
+        terms = self.model.move_terms(self._inputs, self.agent, r, c, dirs)
         return {"cost": float(cost.sum()), "length_m": float(np.sum(terms.length_m)),
                 "time_s": float(np.sum(terms.time_s)), "energy": float(np.sum(terms.energy)),
                 "risk": float(np.sum(terms.risk))}
