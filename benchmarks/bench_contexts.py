@@ -273,6 +273,35 @@ def process_memory_mb(pid: int) -> dict[str, float]:
     return out
 
 
+def resident_by_mapping(pid: int, top: int = 12) -> list[dict[str, Any]]:
+    """The ``top`` largest resident mappings of process ``pid`` (from ``/proc/PID/smaps``):
+    each file's name, or ``[anon <size>]`` for an anonymous mapping (a numpy array of that
+    many MB), with its size, resident and anonymous MB.  Mappings of one name are summed."""
+    rows: dict[str, list[float]] = {}
+    name = ""
+    try:
+        text = Path(f"/proc/{pid}/smaps").read_text()
+    except OSError:
+        return []
+    size = 0.0
+    for line in text.splitlines():
+        head = line.split()
+        if not head:
+            continue
+        if "-" in head[0] and not head[0].endswith(":"):  # a mapping's first line
+            lo, hi = (int(x, 16) for x in head[0].split("-"))
+            size = (hi - lo) / 2**20
+            name = Path(head[5]).name if len(head) > 5 else f"[anon {size:.0f} MB]"
+            rows.setdefault(name, [0.0, 0.0, 0.0])[0] += size
+        elif head[0] == "Rss:":
+            rows[name][1] += int(head[1]) / 1024.0
+        elif head[0] == "Anonymous:":
+            rows[name][2] += int(head[1]) / 1024.0
+    ranked = sorted(rows.items(), key=lambda kv: -kv[1][1])[:top]
+    return [{"mapping": k, "size_mb": round(v[0], 1), "rss_mb": round(v[1], 1),
+             "anon_mb": round(v[2], 1)} for k, v in ranked]
+
+
 def child_agent(store: str, agent: str, start: list[int], goal: list[int],
                 pairs: list[list[int]] | None = None, script: list | None = None,
                 queries: int = 100) -> dict:

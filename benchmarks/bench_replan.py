@@ -53,7 +53,7 @@ from pathlib import Path
 
 from typing import Any
 
-from bench_contexts import process_memory_mb, stats
+from bench_contexts import process_memory_mb, resident_by_mapping, stats
 from harness import area_lonlat, read_json_line, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -229,6 +229,7 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
                     after = queries_each(client, watch, svc, pairs, script, queries)
                     for (a, _), p in zip(AGENTS, procs):
                         after[a]["memory"] = process_memory_mb(p.pid)
+                        after[a]["resident_by_mapping"] = resident_by_mapping(p.pid)
                     after["service"] = {"memory": process_memory_mb(os.getpid())}
                     after["total_rss_mb"] = sum(v["memory"].get("rss_mb", 0.0)
                                                 for v in after.values())
