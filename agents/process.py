@@ -43,6 +43,7 @@ from hophy_store.endpoint import (Lifecycle, WorkerQueryable, decode_json_reques
                                   run_until_stopped)
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
+from hophy_store.malloc import release_free_memory
 from hophy_store.service import info_key
 from hophy_store.snapshot import Snapshot
 from planner import Planner
@@ -343,6 +344,7 @@ class AgentProcess(Lifecycle):
             self._cond.notify_all()
         if replaced is not None:
             replaced.close()  # its search worker thread; no query can hold it any more
+        release_free_memory()  # the snapshot's decoding and the build's temporaries
         self.publish_status()
         for callback in list(self.on_resync):
             try:

@@ -382,6 +382,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="--in-process: rebuild the landmark tables after each cold update "
                          "(timed), so warm updates reuse that context's tables")
     args = ap.parse_args(argv)
+    from hophy_store.malloc import tune_malloc
+
+    tune_malloc()  # the service runs in this process: set up as `hophy serve` sets itself
     if args.in_process:
         return _main_in_process(args)
     store_dir = args.store_dir or Path(tempfile.mkdtemp(prefix="hophy-replan-"))

@@ -416,6 +416,7 @@ class StoreService(Lifecycle):
         assert self.updater is not None and self.server is not None
         t0 = time.perf_counter()
         cs = self.updater.apply(op)
+        self._snapshot = None  # the encoded snapshot of the seq before: no join can use it
         t1 = time.perf_counter()
         payload = cs.to_bytes()
         t2 = time.perf_counter()

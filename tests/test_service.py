@@ -120,8 +120,10 @@ def test_update_snapshot_changelog_through_the_service(service, gardiner_terrain
         assert [ChangeSet.from_bytes(p).operator for _, p in entries] == ["rain", "block"]
         assert [s for s, _ in c.changelog(1)] == [2]
         assert c.changelog(2) == []
+    assert svc._snapshot is not None and svc._snapshot[0] == 2  # encoded once per seq
     cs = svc.apply(Clear())
     assert cs.seq == 3 and svc.seq == 3
+    assert svc._snapshot is None, "the encoded snapshot of an older seq is not kept"
     info = find_services(cfg, timeout_s=5)
     assert [i["map"] for i in info] == ["gardiner"] and info[0]["seq"] == 3
 

@@ -83,8 +83,10 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
 
     The one process that writes the file; stops cleanly on Ctrl-C or SIGTERM.
     """
+    from hophy_store.malloc import tune_malloc
     from hophy_store.service import StoreService
 
+    tune_malloc()  # a long-running process: freed arrays go back to the system
     _logging()
     cfg = bus_config(listen=listen or (DEFAULT_LISTEN,), connect=connect, mode=mode,
                      config_file=config_file)
@@ -147,6 +149,9 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
     With --route or --executor it also drives a route (progress and replanning after a
     blockage on hophy/MAP/agents/NAME/progress; new routes on hophy/MAP/agents/NAME/route).
     """
+    from hophy_store.malloc import tune_malloc
+
+    tune_malloc()  # before the imports below start threads
     from agents.process import AgentProcess
 
     _logging()
