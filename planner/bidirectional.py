@@ -69,7 +69,7 @@ def _check_layout(a: np.ndarray, n: int, name: str) -> None:
 
 
 class BidirectionalSearch:
-    """Workspaces for both directions on one grid (about 42 bytes per cell) and the worker
+    """Workspaces for both directions on one grid (about 34 bytes per cell) and the worker
     thread that runs the backward side.  Reuse one per grid; queries on one object are
     serialised by ``lock`` (a caller may try it without blocking and search otherwise).
     ``close`` stops the worker thread.  ``active`` is how many landmarks bound the cells of
@@ -83,7 +83,6 @@ class BidirectionalSearch:
         n = int(n_cells)
         self.n_cells = n
         self.active = active
-        self.stamp = [np.zeros(n, dtype=np.int32) for _ in range(2)]
         self.parent = [np.empty(n, dtype=np.int8) for _ in range(2)]
         self.heap = [np.empty(1 << 16, dtype=np.uint64) for _ in range(2)]
         self.touched = [np.empty(1 << 16, dtype=np.int64) for _ in range(2)]
@@ -109,7 +108,7 @@ class BidirectionalSearch:
     def _next_generation(self) -> int:
         self._gen += 1
         if self._gen >= 2**30 - 1:
-            for st in self.stamp + self.blocks:
+            for st in self.blocks:
                 st[:] = 0
             self._gen = 1
         return self._gen
@@ -144,9 +143,8 @@ class BidirectionalSearch:
         reachable = True
         for side, src in ((0, s), (1, t)):
             self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, fwd, rev, quant,
-                                                act, self.stamp[side], self.gp[side],
-                                                self.parent[side], self.heap[side], sh, gen,
-                                                self.blocks[side])
+                                                act, self.gp[side], self.parent[side],
+                                                self.heap[side], sh, gen, self.blocks[side])
             reachable = reachable and ok
         n_touched = [1, 1]
         try:
@@ -156,10 +154,9 @@ class BidirectionalSearch:
 
             def side_args(side: int) -> tuple:
                 return (side, out_cm if side == 0 else in_cm, h, w, s, t, params, fwd, rev,
-                        quant, act, self.stamp[side], self.gp[side], self.parent[side],
-                        self.stamp[1 - side], self.gp[1 - side], self.heap[side],
-                        self.touched[side], sh, meet, gen, per_side, self.blocks[side],
-                        self.blocks[1 - side])
+                        quant, act, self.gp[side], self.parent[side], self.gp[1 - side],
+                        self.heap[side], self.touched[side], sh, meet, gen, per_side,
+                        self.blocks[side], self.blocks[1 - side])
 
             timer = None
             if time_limit_s is not None:

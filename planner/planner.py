@@ -72,7 +72,7 @@ class PlannerConfig:
     context_tables: int = 2  # refreshed landmark table sets kept per context (LRU; 0: none)
     restore_tiles: int = 64  # at most this many dropped cost tiles are restored eagerly
     # whole-grid queries with landmark tables search from both ends at once, the backward
-    # side on a second thread (exact; about 42 + 64 bytes per cell more memory; only when the
+    # side on a second thread (exact; about 34 + 64 bytes per cell more memory; only when the
     # process may use two cores or more)
     bidirectional: bool = True
     # landmarks that bound the cells of one search: those that bound its start-goal distance

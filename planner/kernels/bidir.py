@@ -21,18 +21,21 @@ covers the rounding, the other lets each side read the other's queue top late (a
 top minus ``slack`` stays below every later key, by the same inequality).
 
 Threads share only: ``mu`` of each side and the published queue tops (one writer each, on
-separate cache lines; a stale read only delays stopping), a stop flag, and each side's ``g``
-and stamp arrays, read by the other when it labels a cell to detect meetings, and each side's
-marks of the blocks of cells it has labelled in (one int32 per 16 x 16 block, small enough to
-stay in cache).  A side marks the block, writes the label, fences, then reads the other side's
-mark of that block and, if set, its stamp and label of the cell: of two sides labelling the
-same cell at once at least one sees the other's mark and label (the store-buffer pattern: if
-one side misses the other's mark, the other's load came after this side's stores were
-visible).  Most labels are written far from the other side's search, where its arrays are
-not in cache; the marks spare those reads.
-Stamps carry the query's generation, and labels of cells not touched in this query are +inf
-(reset from the touched lists after each query), so nothing stale from an earlier query can
-be read, whatever order the two loads happen in.
+separate cache lines; a stale read only delays stopping), a stop flag, and each side's
+labels, read by the other when it labels a cell to detect meetings, and each side's marks of
+the blocks of cells it has labelled in (one int32 per 16 x 16 block, small enough to stay in
+cache).  A side marks the block, writes the label, fences, then reads the other side's mark
+of that block and, if set, its label of the cell: of two sides labelling the same cell at
+once at least one sees the other's mark and label (the store-buffer pattern: if one side
+misses the other's mark, the other's load came after this side's stores were visible).  Most
+labels are written far from the other side's search, where its arrays are not in cache; the
+marks spare those reads.
+Labels of cells not labelled in this query are +inf (reset from the touched lists after each
+query), so nothing stale from an earlier query can be read, whatever order the two loads
+happen in, and a +inf label is also how a side knows a cell is new to it (its bounds are then
+computed and kept beside the label).  No cell is marked closed: a queue entry is stale when
+its key is not the key of the cell's current label, and a cell whose label improves is queued
+again (the searches are label-correcting).
 
 Cost layouts are cell-major: ``out_cm[u, k]`` is the cost of the move from ``u`` in direction
 ``k``, ``in_cm[v, k]`` the cost of the move into ``v`` in direction ``k`` (from ``v - d_k``), so
@@ -46,7 +49,7 @@ from numba import njit, prange
 
 from hophy_store.arrays import ranges
 
-from .intrinsics import fence
+from .intrinsics import fence, prefetch
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, QBLOCK, _base_h, _heap_pop, _heap_push, _key,
                      _key_value, entry_hi, entry_lo, qblock, trace_path)
 
@@ -160,7 +163,7 @@ def _side_potential(side, ht, hs):
 
 
 @njit(cache=True)
-def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, stamp, gp, parent, heap, sh,
+def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, gp, parent, heap, sh,
                gen, blocks):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
     the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
@@ -171,7 +174,6 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, stamp, gp, pare
                      quant, act, fs, rs, ft, rt)
     q = _side_potential(side, ht, hs)
     blocks[qblock(src // w, src % w, w)] = gen
-    stamp[src] = 2 * gen
     gp[2 * src] = 0.0
     gp[2 * src + 1] = q
     parent[src] = -1
@@ -183,9 +185,8 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, stamp, gp, pare
 
 
 @njit(cache=True, nogil=True)
-def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, parent,
-              other_stamp, other_gp, heap, touched, sh, meet, gen, max_exp, blocks,
-              other_blocks):
+def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, gp, parent, other_gp, heap,
+              touched, sh, meet, gen, max_exp, blocks, other_blocks):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table distance, largest
     table quantum]``; cells are bounded with the landmarks in ``act`` (both sides the same:
@@ -206,8 +207,6 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
     per_cell = params[1]
     dmax = params[2]
     quantum = params[3]
-    open_tag = 2 * gen
-    closed_tag = 2 * gen + 1
     sgn = 1 if side == 0 else -1
     size = 1
     touched[0] = s if side == 0 else t
@@ -220,6 +219,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
     upd = np.empty(8, dtype=np.int64)
     upd_b = np.empty(8, dtype=np.int64)
     nbw = (w + QBLOCK - 1) // QBLOCK
+    last = h * w - 1
     while True:
         if size == 0:  # this side is exhausted: mu is the optimum (+inf: no path)
             sh[SH_RESULT] = 1.0
@@ -247,9 +247,20 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
         key = _heap_pop(heap, size)
         size -= 1
         u = np.int64(key & _LOW32)
-        if stamp[u] == closed_tag:
-            continue
-        stamp[u] = closed_tag
+        if size > 0:  # the next cell to expand, most likely: fetch its row and neighbours
+            nx = np.int64(heap[0] & _LOW32)
+            up = max(nx - w - 1, 0)
+            dn = min(nx + w - 1, last)
+            prefetch(cm, nx)
+            prefetch(gp, 2 * up)
+            prefetch(gp, 2 * dn)
+            prefetch(fwd, up)
+            prefetch(fwd, dn)
+            prefetch(rev, up)
+            prefetch(rev, dn)
+        ku = gp[2 * u] + gp[2 * u + 1]
+        if _key(ku if ku > 0.0 else 0.0, u, buf32, bits) != key:
+            continue  # queued again since with a lower key: this entry is stale
         exp += 1
         gu = gp[2 * u]
         ur = u // w
@@ -265,34 +276,33 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
                 continue
             v = vr * w + vc
             gv = gu + np.float64(c)
-            sv = stamp[v]
-            if sv < open_tag:
+            gold = gp[2 * v]
+            if gold == np.inf:  # not labelled in this query: bound it
                 ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev,
                                  quant, act, fs, rs, ft, rt)
                 q = _side_potential(side, ht, hs)
-                stamp[v] = open_tag
                 gp[2 * v + 1] = q
+                if q == np.inf:
+                    continue  # off every start-goal path (bounded again if reached again)
                 if n_touched >= touched.shape[0]:
                     bigger = np.empty(2 * touched.shape[0], dtype=np.int64)
                     bigger[:n_touched] = touched[:n_touched]
                     touched = bigger
                 touched[n_touched] = v
                 n_touched += 1
-            elif gv >= gp[2 * v]:
+            elif gv >= gold:
                 continue
-            elif sv == closed_tag:
-                stamp[v] = open_tag  # reopened: label-correcting
-            q = gp[2 * v + 1]
-            if q == np.inf or gv >= gp[2 * v]:
-                continue
+            else:
+                q = gp[2 * v + 1]
             bv = (vr // QBLOCK) * nbw + vc // QBLOCK
             if blocks[bv] != gen:
                 blocks[bv] = gen  # before the label: see the meeting check below
             gp[2 * v] = gv
             parent[v] = k
             kv = gv + q
-            if kv < 0.0:
-                kv = 0.0  # only by float noise: keys are >= g / 2 >= 0
+            if not kv > 0.0:
+                kv = 0.0  # only by float noise: keys are >= g / 2 >= 0 (the pop's check
+                # recomputes the key the same way)
             heap = _heap_push(heap, size, _key(kv, v, buf32, bits))
             size += 1
             upd[n_up] = v
@@ -304,9 +314,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, stamp, gp, par
                 if other_blocks[upd_b[i]] != gen:
                     continue  # the other side has labelled nothing in this block
                 v = upd[i]
-                if other_stamp[v] < open_tag:  # not touched by the other side in this query
-                    continue
-                go = other_gp[2 * v]
+                go = other_gp[2 * v]  # +inf where the other side has not labelled v
                 if go < np.inf:
                     cand = gp[2 * v] + go
                     if cand < mu_own:
