@@ -44,7 +44,8 @@ from hophy_store.endpoint import (Lifecycle, WorkerQueryable, decode_json_reques
 from hophy_store.changes import ChangeSet
 from hophy_store.errors import HophyError, InputError
 from hophy_store.malloc import release_free_memory
-from hophy_store.service import info_key
+from hophy_store.derived import LayerCache, read_layer_cache
+from hophy_store.service import info_key, snapshot_request
 from hophy_store.snapshot import Snapshot
 from planner import Planner
 from planner.methods import MethodRunner, get_method
@@ -128,6 +129,11 @@ def parse_query_request(data: bytes) -> QueryRequest:
 
 # -- the agent process -----------------------------------------------------------------------------
 
+#: How long an agent starting up waits for the service to say where its store is, before its
+#: first snapshot (it then maps the store's layer cache instead of receiving the cell layers).
+LAYER_CACHE_WAIT_S = 1.0
+
+
 class AgentProcess(Lifecycle):
     """A planner for ``agent_name`` on ``map_name`` that follows the store service.
 
@@ -184,6 +190,8 @@ class AgentProcess(Lifecycle):
         self.in_order = True
         self.last_update_ms = 0.0
         self.reset_seq: int | None = None  # seq of the last snapshot loaded
+        self.snapshot_bytes = 0  # size of the last snapshot loaded
+        self._layers: LayerCache | None = None  # the layer cache snapshots may leave layers to
         self._cond = threading.Condition()
         self._status_lock = threading.Lock()
         self._stop = threading.Event()
@@ -215,6 +223,7 @@ class AgentProcess(Lifecycle):
         try:
             self._publisher = self._session.declare_publisher(
                 self.keys.agent_status(self.name), reliability=zenoh.Reliability.RELIABLE)
+            self._find_layer_cache()
             self._follower.start()
             self._executor = concurrent.futures.ThreadPoolExecutor(
                 max_workers=1, thread_name_prefix=f"hophy-agent-{self.name}")
@@ -294,7 +303,8 @@ class AgentProcess(Lifecycle):
                 "landmark_contexts": self.planner.landmark_contexts if self.planner else 0,
                 "landmark_level": self.planner.landmark_level if self.planner else None,
                 "cost_bank": bool(self.planner and self.planner.costs.bank is not None),
-                "pid": os.getpid()}
+                "snapshot_bytes": self.snapshot_bytes,
+                "layers_mapped": self._layers is not None, "pid": os.getpid()}
 
     def wait_for_seq(self, seq: int, timeout_s: float) -> bool:
         """Block until the planner has applied ``seq``; False on timeout."""
@@ -324,12 +334,30 @@ class AgentProcess(Lifecycle):
             self.publish_status()
 
     # -- follower callbacks (follower thread) ---------------------------------------------------
+    def _find_layer_cache(self, info: dict[str, Any] | None = None) -> None:
+        """Map the layer cache beside the service's store when this machine can read it, and
+        ask for snapshots without the cell layers it holds (the service sends them whole
+        when its cache is not for its store as it is now).  Without ``info`` the service is
+        asked for it, briefly: one that is not up yet sends its first snapshot whole."""
+        if not self._tables_wanted():
+            return
+        if info is None:
+            info = self._service_info(LAYER_CACHE_WAIT_S, quiet=True)
+        path = self._tables_path(info)
+        cache = read_layer_cache(path) if path is not None else None
+        if cache is not None:
+            self._layers = cache
+            self._follower.snapshot_request = snapshot_request(cache.stamp)
+
     def _reset(self, seq: int, payload: bytes) -> None:
         t0 = time.perf_counter()
-        snap = Snapshot.from_bytes(payload)
+        snap = Snapshot.from_bytes(payload, layers=self._layers)
+        self.snapshot_bytes = len(payload)
         if snap.seq != seq:
             raise InputError(f"snapshot says seq {snap.seq} but arrived as {seq}")
         info = self._service_info() if self._tables_wanted() else None
+        if self._layers is None:
+            self._find_layer_cache(info)  # for the snapshots of later resyncs
         landmarks, rain = self._landmarks_for(snap, info)
         planner = Planner(snap, self._model, self.agent_name, self.planner_config,
                           landmarks=landmarks, cost_bank=self._bank_for(snap, info),
@@ -440,12 +468,14 @@ class AgentProcess(Lifecycle):
             self._landmarks = (key, lm, rain)
         return self._landmarks[1], self._landmarks[2]
 
-    def _service_info(self) -> dict[str, Any] | None:
+    def _service_info(self, timeout_s: float = 5.0, *, quiet: bool = False
+                      ) -> dict[str, Any] | None:
         assert self._session is not None
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + timeout_s
         body = encode_frame(FrameKind.SQL_REQUEST, 0, b"")
         while time.monotonic() < deadline:
-            for reply in self._session.get(info_key(self.keys.map_name), payload=body, timeout=2.0):
+            for reply in self._session.get(info_key(self.keys.map_name), payload=body,
+                                           timeout=min(2.0, timeout_s)):
                 if reply.ok is not None:
                     try:
                         frame = decode_frame(reply.ok.payload.to_bytes(),
@@ -454,7 +484,8 @@ class AgentProcess(Lifecycle):
                     except (FrameError, ValueError):
                         return None
             time.sleep(0.05)
-        logger.warning("the store service did not describe itself; running without landmarks")
+        if not quiet:
+            logger.warning("the store service did not describe itself; running without landmarks")
         return None
 
     # -- queries ------------------------------------------------------------------------------

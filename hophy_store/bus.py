@@ -440,7 +440,9 @@ def _check_timeout(name: str, value_s: float) -> float:
 # --------------------------------------------------------------------------------------------
 
 ChangelogHandler = Callable[[int], list[tuple[int, bytes]]]
-SnapshotHandler = Callable[[], tuple[int, bytes]]
+#: ``(request payload) -> (seq, snapshot bytes)``; the payload is empty for the whole state, or
+#: the JSON a follower sets in ``BusFollower.snapshot_request``.
+SnapshotHandler = Callable[[bytes], tuple[int, bytes]]
 BytesHandler = Callable[[bytes], bytes]
 
 
@@ -634,8 +636,8 @@ class BusServer(Lifecycle):
         body = encode_batch(entries, max_payload_bytes=self._max_payload_bytes)
         return encode_frame(FrameKind.CHANGELOG_REPLY, last, body, max_payload_bytes=self._max_payload_bytes)
 
-    def _answer_snapshot(self, _request: Frame) -> bytes:
-        seq, payload = self._handlers["snapshot"]()
+    def _answer_snapshot(self, request: Frame) -> bytes:
+        seq, payload = self._handlers["snapshot"](request.payload)
         return encode_frame(FrameKind.SNAPSHOT_REPLY, seq, payload, max_payload_bytes=self._max_payload_bytes)
 
     def _answer_update(self, request: Frame) -> bytes:
@@ -704,10 +706,12 @@ class BusClient(Lifecycle):
             key, kind, reply_kind, payload, seq=seq, timeout_s=timeout, idempotent=idempotent
         )
 
-    def snapshot(self, *, timeout_s: float | None = None) -> tuple[int, bytes]:
-        """The service's full state: ``(seq, payload)``."""
+    def snapshot(self, *, timeout_s: float | None = None, request: bytes = b""
+                 ) -> tuple[int, bytes]:
+        """The service's full state: ``(seq, payload)``; ``request`` as for
+        ``BusFollower.snapshot_request``."""
         frame = self.request(
-            self.keys.snapshot, FrameKind.SNAPSHOT_REQUEST, FrameKind.SNAPSHOT_REPLY,
+            self.keys.snapshot, FrameKind.SNAPSHOT_REQUEST, FrameKind.SNAPSHOT_REPLY, request,
             seq=0, timeout_s=timeout_s, idempotent=True,
         )
         return frame.seq, frame.payload
@@ -813,6 +817,9 @@ class BusFollower(Lifecycle):
         self._start_timeout_s = _check_timeout("start_timeout_s", start_timeout_s)
         self._retry_interval_s = _check_timeout("retry_interval_s", retry_interval_s)
         self._max_payload_bytes = max_payload_bytes
+        #: sent with every snapshot request (a store service reads ``{"layers": stamp}``: the
+        #: layer cache this follower can map, so the cell layers may be left out)
+        self.snapshot_request = b""
         self._state = _FollowState()
         self._stats = FollowerStats()
         self._cond = threading.Condition()
@@ -1054,7 +1061,7 @@ class BusFollower(Lifecycle):
         assert self._requester is not None
         frame = self._requester.request(
             self.keys.snapshot, FrameKind.SNAPSHOT_REQUEST, FrameKind.SNAPSHOT_REPLY,
-            seq=0, timeout_s=timeout_s, idempotent=True,
+            self.snapshot_request, seq=0, timeout_s=timeout_s, idempotent=True,
         )
         st = self._state
         self._reset(frame.seq, frame.payload)

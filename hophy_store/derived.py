@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -28,8 +29,9 @@ if TYPE_CHECKING:
 
     from .grid import Grid
 
-__all__ = ["LAYER_COLUMNS", "LAYER_CACHE_FORMAT", "WRITABLE_COLUMNS", "derived_dir", "layers_seq",
-           "load_layer_cache", "save_layer_cache"]
+__all__ = ["LAYER_COLUMNS", "LAYER_CACHE_FORMAT", "LayerCache", "WRITABLE_COLUMNS", "cache_stamp",
+           "derived_dir", "layer_cache_stamp", "layers_seq", "load_layer_cache",
+           "read_layer_cache", "save_layer_cache"]
 
 #: Format of the layer cache files (bump when a column or its dtype changes).
 LAYER_CACHE_FORMAT = 1
@@ -68,7 +70,8 @@ def layers_seq(con: "duckdb.DuckDBPyConnection") -> int:
     return int(rows[0][0])
 
 
-def _stamp(built_at: str, grid: "Grid", seq: int) -> dict[str, object]:
+def cache_stamp(built_at: str, grid: "Grid", seq: int) -> dict[str, object]:
+    """The stamp a layer cache saved for this store state (build, grid, layers seq) carries."""
     return {"format": LAYER_CACHE_FORMAT, "built_at": built_at,
             "shape": [int(grid.height), int(grid.width)], "layers_seq": int(seq)}
 
@@ -91,7 +94,7 @@ def save_layer_cache(store_path: str | os.PathLike, columns: dict[str, np.ndarra
             np.save(f, arr)
         os.replace(tmp, cols[name])
     tmp = meta_p.with_name(meta_p.name + f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(_stamp(built_at, grid, seq), indent=1))
+    tmp.write_text(json.dumps(cache_stamp(built_at, grid, seq), indent=1))
     os.replace(tmp, meta_p)
     return meta_p
 
@@ -101,20 +104,52 @@ def load_layer_cache(store_path: str | os.PathLike, built_at: str, grid: "Grid",
     """The cached layers (flat, memory-mapped: :data:`WRITABLE_COLUMNS` copy-on-write, so
     writes stay in the process, the others read-only) if they were saved for this store's
     build, grid and layers seq, else None."""
-    cols, meta_p = _paths(store_path)
+    got = read_layer_cache(store_path)
+    if got is None or got.stamp != cache_stamp(built_at, grid, seq):
+        return None
+    return got.columns
+
+
+@dataclass(frozen=True, eq=False)
+class LayerCache:
+    """A store's layer cache as found beside it: its stamp (format, build time, grid shape,
+    layers seq) and the columns, memory-mapped as :func:`load_layer_cache` maps them."""
+
+    stamp: dict[str, object]
+    columns: dict[str, np.ndarray]
+
+
+def layer_cache_stamp(store_path: str | os.PathLike) -> dict[str, object] | None:
+    """The stamp of the layer cache beside ``store_path`` (None: none there, or unreadable)."""
+    _, meta_p = _paths(store_path)
     try:
         meta = json.loads(meta_p.read_text())
     except (OSError, ValueError):
         return None
-    if meta != _stamp(built_at, grid, seq):
+    return meta if isinstance(meta, dict) else None
+
+
+def read_layer_cache(store_path: str | os.PathLike) -> LayerCache | None:
+    """The layer cache beside ``store_path`` whatever store state it was saved for (compare
+    its ``stamp`` with the state wanted), or None when missing, of another format or torn.
+    A process that cannot open the store (another holds it for writing) reads it this way."""
+    stamp = layer_cache_stamp(store_path)
+    if stamp is None or stamp.get("format") != LAYER_CACHE_FORMAT:
         return None
+    try:
+        h, w = (int(x) for x in stamp["shape"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    cols, _ = _paths(store_path)
     out: dict[str, np.ndarray] = {}
     try:
         for name, dtype in LAYER_COLUMNS.items():
             arr = np.load(cols[name], mmap_mode="c" if name in WRITABLE_COLUMNS else "r")
-            if arr.dtype != dtype or arr.shape != (grid.n_cells,):
+            if arr.dtype != dtype or arr.shape != (h * w,):
                 return None
             out[name] = arr
     except (OSError, ValueError):
         return None
-    return out
+    if layer_cache_stamp(store_path) != stamp:  # rewritten while it was being mapped
+        return None
+    return LayerCache(stamp, out)

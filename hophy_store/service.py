@@ -310,7 +310,7 @@ class StoreService(Lifecycle):
         self.updater: Updater | None = None
         self.server: BusServer | None = None
         self._lock = _ServeLock(self.store_path)
-        self._snapshot: tuple[int, bytes] | None = None
+        self._snapshot: tuple[int, bool, bytes] | None = None  # seq, without layers, bytes
         self._stop = threading.Event()
         self.updates_applied = 0
         #: apply (SQL + commit), encode and publish times of the last update, in ms
@@ -428,13 +428,19 @@ class StoreService(Lifecycle):
                                    "bytes": len(payload)}
         return cs
 
-    def _snapshot_bytes(self) -> tuple[int, bytes]:
+    def _snapshot_bytes(self, request: bytes = b"") -> tuple[int, bytes]:
+        """The snapshot at the head, encoded once per seq (and kind): without its cell layers
+        when the request names the stamp of the layer cache the requester maps and that cache
+        holds this store's layers as they are now (:func:`layers_wanted`), else whole."""
         assert self.store is not None
         seq = self.store.seq()
-        if self._snapshot is None or self._snapshot[0] != seq:
+        want = layers_wanted(request)
+        thin = want is not None and want == self.store.current_layer_cache()
+        if self._snapshot is None or self._snapshot[:2] != (seq, thin):
+            self._snapshot = None  # the older encoding goes before the new one is made
             snap = from_store(self.store)
-            self._snapshot = (snap.seq, snap.to_bytes())
-        return self._snapshot
+            self._snapshot = (snap.seq, thin, snap.to_bytes(layers_stamp=want if thin else None))
+        return self._snapshot[0], self._snapshot[2]
 
     def _changelog(self, since: int) -> list[tuple[int, bytes]]:
         assert self.updater is not None and self.store is not None
@@ -492,6 +498,25 @@ class StoreService(Lifecycle):
 
     def _answer_info(self, request: Frame) -> bytes:
         return encode_frame(FrameKind.SQL_REPLY, request.seq, json.dumps(self.info()).encode())
+
+
+def snapshot_request(layers_stamp: dict[str, Any] | None) -> bytes:
+    """The snapshot request payload of a follower that maps the layer cache stamped
+    ``layers_stamp`` (empty, for the whole snapshot, when None)."""
+    return b"" if layers_stamp is None else json.dumps({"layers": layers_stamp}).encode()
+
+
+def layers_wanted(request: bytes) -> dict[str, Any] | None:
+    """The layer cache stamp a snapshot request names (None: an empty or unreadable request,
+    which gets the whole snapshot)."""
+    if not request:
+        return None
+    try:
+        got = json.loads(request)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    stamp = got.get("layers") if isinstance(got, dict) else None
+    return stamp if isinstance(stamp, dict) else None
 
 
 # -- discovery ----------------------------------------------------------------------------------

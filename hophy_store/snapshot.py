@@ -3,6 +3,12 @@
 A ``Snapshot`` is read from a store (``from_store``) or decoded from bytes sent over the bus
 (``from_bytes``); planners never need the DuckDB file.  Encoding is one Arrow IPC stream per
 table, framed in a small container so the bytes can be memory-mapped or sent as one payload.
+
+A process on the store's machine can take the cell layers (most of the bytes: about 73 per
+cell) from the store's layer cache instead (:mod:`hophy_store.derived`): encoded with
+``layers_stamp``, a snapshot leaves them out and names the cache state they must come from,
+and ``from_bytes(..., layers=...)`` maps them from that cache, whose pages every process on
+the machine shares.
 """
 
 from __future__ import annotations
@@ -15,6 +21,8 @@ import pyarrow as pa
 
 from .agentspec import AgentSpec
 from .container import ContainerFormat, decode_container, encode_container
+from .derived import LayerCache
+from .errors import InputError
 from .grid import Grid
 from .hierarchy import BuildParams, Hierarchy
 from .terrain import Terrain
@@ -75,8 +83,10 @@ class Snapshot:
         raise AssertionError("unreachable")
 
     # -- encoding --------------------------------------------------------------------------
-    def to_bytes(self) -> bytes:
-        """Encode as a framed set of Arrow IPC streams."""
+    def to_bytes(self, *, layers_stamp: dict[str, object] | None = None) -> bytes:
+        """Encode as a framed set of Arrow IPC streams.  With ``layers_stamp`` (the stamp of
+        the layer cache that holds this snapshot's cell layers) the layers are left out, and
+        the receiver maps them from that cache (:meth:`from_bytes`)."""
         g = self.grid
         h = self.hierarchy
         t = self.terrain
@@ -91,12 +101,16 @@ class Snapshot:
             "source": t.source,
             "agents": [a.to_row() for a in self.agents],
         }
-        tables = {
-            "cells": pa.table({
+        tables = {}
+        if layers_stamp is not None:
+            meta["layers_from_cache"] = layers_stamp
+        else:
+            tables["cells"] = pa.table({
                 "elevation_m": t.elevation_m.ravel(), "landcover": t.landcover.ravel(),
                 "grade_pct": t.grade_pct.ravel(), "roughness": t.roughness.ravel(),
                 "valid": t.valid.ravel(), "label": h.label.ravel(),
-                "node": h.node_of_cell.ravel()}),
+                "node": h.node_of_cell.ravel()})
+        tables.update({
             "nodes": pa.table({
                 "coarse": h.node_coarse, "label": h.node_label, "landcover": h.node_landcover,
                 "grade_bin": h.node_grade_bin, "area": h.node_area, "elev": h.node_mean_elev,
@@ -113,15 +127,17 @@ class Snapshot:
             "cedges": pa.table({"src": h.coarse_edge_src, "dst": h.coarse_edge_dst,
                                 "b": h.coarse_edge_boundary}),
             "blocked": pa.table({"cell": self.blocked_cell_ids.astype(np.int64)}),
-        }
+        })
         return encode_container(SNAPSHOT_FORMAT, meta, tables)
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> "Snapshot":
-        """Decode bytes written by :meth:`to_bytes`; raises ``InputError`` when malformed."""
+    def from_bytes(cls, data: bytes, *, layers: LayerCache | None = None) -> "Snapshot":
+        """Decode bytes written by :meth:`to_bytes`; raises ``InputError`` when malformed, or
+        when they leave the cell layers to a layer cache and ``layers`` is not that cache
+        (another build, relabel or grid)."""
         meta, tabs = decode_container(SNAPSHOT_FORMAT, data)
         assert isinstance(tabs, dict)
-        return _assemble(meta, tabs)
+        return _assemble(meta, tabs, _cell_columns(meta, tabs, layers))
 
 
 def _np(tab: pa.Table, col: str, dtype: type) -> np.ndarray:
@@ -135,26 +151,53 @@ def _owned(tab: pa.Table, col: str, dtype: type) -> np.ndarray:
     return np.array(tab[col].to_numpy(), dtype=dtype)
 
 
-def _assemble(meta: dict, tabs: dict[str, pa.Table]) -> Snapshot:
+def _cell_columns(meta: dict, tabs: dict[str, pa.Table], layers: LayerCache | None
+                  ) -> dict[str, np.ndarray]:
+    """The cell layers, flat, by snapshot column name: from the payload's ``cells`` table, or
+    mapped from ``layers`` when the payload leaves them to that layer cache."""
+    want = meta.get("layers_from_cache")
+    if want is None:
+        c = tabs["cells"]
+        return {"elevation_m": _np(c, "elevation_m", np.float32),
+                "landcover": _owned(c, "landcover", np.uint8),
+                "grade_pct": _np(c, "grade_pct", np.float32),
+                "roughness": _np(c, "roughness", np.float32),
+                "valid": c["valid"].to_numpy(zero_copy_only=False).astype(bool),
+                "label": _owned(c, "label", np.uint8), "node": _np(c, "node", np.int32)}
+    if layers is None or layers.stamp != want:
+        got = "no layer cache" if layers is None else f"a layer cache stamped {layers.stamp}"
+        raise InputError(f"this snapshot leaves its cell layers to the store's layer cache "
+                         f"stamped {want}, and was given {got}: ask for the whole snapshot, "
+                         f"or run `hophy prepare` on the store")
+    cols = layers.columns
+    return {"elevation_m": cols["elevation_m"], "landcover": cols["landcover"],
+            "grade_pct": cols["grade_pct"], "roughness": cols["roughness"],
+            "valid": cols["valid"], "label": cols["label"], "node": cols["gsnode_id"]}
+
+
+def _assemble(meta: dict, tabs: dict[str, pa.Table], cells: dict[str, np.ndarray]) -> Snapshot:
     gm = meta["grid"]
     grid = Grid(int(gm["height"]), int(gm["width"]), tuple(gm["transform"]), gm["crs"],
                 float(gm["cell_size_m"]))
     shape = grid.shape
-    c = tabs["cells"]
+    for name, arr in cells.items():
+        if arr.shape != (grid.n_cells,):
+            raise InputError(f"snapshot cell layer {name} has {arr.shape[0]} cells, its grid "
+                             f"{grid.n_cells}")
     terrain = Terrain(grid=grid,
-                      elevation_m=_np(c, "elevation_m", np.float32).reshape(shape),
-                      landcover=_owned(c, "landcover", np.uint8).reshape(shape),
-                      grade_pct=_np(c, "grade_pct", np.float32).reshape(shape),
-                      roughness=_np(c, "roughness", np.float32).reshape(shape),
-                      valid=c["valid"].to_numpy(zero_copy_only=False).astype(bool).reshape(shape),
+                      elevation_m=cells["elevation_m"].reshape(shape),
+                      landcover=cells["landcover"].reshape(shape),
+                      grade_pct=cells["grade_pct"].reshape(shape),
+                      roughness=cells["roughness"].reshape(shape),
+                      valid=cells["valid"].reshape(shape),
                       source=meta.get("source", {}))
     n = tabs["nodes"]
     cc = tabs["coarse"]
     p = meta["params"]
     h = Hierarchy(
         params=BuildParams(p["a_fine"], p["alpha_f"], p["alpha_c"], p["a_min"], preset=p["preset"]),
-        label=_owned(c, "label", np.uint8).reshape(shape),
-        node_of_cell=_np(c, "node", np.int32).reshape(shape),
+        label=cells["label"].reshape(shape),
+        node_of_cell=cells["node"].reshape(shape),
         node_coarse=_np(n, "coarse", np.int32), node_label=_owned(n, "label", np.uint8),
         node_landcover=_owned(n, "landcover", np.uint8), node_grade_bin=_owned(n, "grade_bin", np.uint8),
         node_area=_np(n, "area", np.int32), node_mean_elev=_np(n, "elev", np.float32),

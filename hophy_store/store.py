@@ -23,7 +23,8 @@ import numpy as np
 import pyarrow as pa
 
 from .agentspec import AgentSpec
-from .derived import LAYER_COLUMNS, layers_seq, load_layer_cache, save_layer_cache
+from .derived import (LAYER_COLUMNS, cache_stamp, layer_cache_stamp, layers_seq, load_layer_cache,
+                      save_layer_cache)
 from .errors import InputError, NotFoundError, ReadOnlyError, SchemaVersionError, StoreError
 from .grid import Grid
 from .hierarchy import BuildParams, Hierarchy
@@ -225,6 +226,13 @@ class Store:
     def _cached_layers(self) -> dict[str, np.ndarray] | None:
         mi = self.map_info
         return load_layer_cache(self.path, mi.built_at, mi.grid, layers_seq(self._require_open()))
+
+    def current_layer_cache(self) -> dict[str, object] | None:
+        """The stamp of the layer cache beside the store when it holds the store's cell layers
+        as they are now (same build, grid and last relabel), else None."""
+        mi = self.map_info
+        want = cache_stamp(mi.built_at, mi.grid, layers_seq(self._require_open()))
+        return want if layer_cache_stamp(self.path) == want else None
 
     def ensure_layer_cache(self) -> bool:
         """Write the layer cache unless a current one is beside the store; True if written."""

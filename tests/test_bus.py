@@ -90,7 +90,7 @@ class LogStore:
             raise NotFoundError(f"changelog starts at {oldest}, cannot serve since {since}")
         return [(s, self.entries[s]) for s in range(since + 1, self.head + 1)]
 
-    def snapshot(self) -> tuple[int, bytes]:
+    def snapshot(self, _request: bytes = b"") -> tuple[int, bytes]:
         self.calls.append("snapshot")
         return self.head, self.state
 
@@ -639,7 +639,7 @@ def test_client_whose_first_endpoint_is_dead_opens_on_the_second():
     (Zenoh's client alone keeps retrying the first endpoint until the connect timeout)."""
     dead, live = free_tcp_endpoint(), free_tcp_endpoint()
     with BusServer(BusConfig(mode="router", listen=(live,)), "moved", head_seq=0,
-                   snapshot=lambda: (0, b"state")):
+                   snapshot=lambda _req: (0, b"state")):
         t0 = time.monotonic()
         with BusClient(BusConfig(mode="client", connect=(dead, live)), "moved", timeout_s=5) as c:
             assert c.snapshot() == (0, b"state")

@@ -279,6 +279,9 @@ def test_an_agent_process_beside_the_service_uses_its_bank_and_tables(store, mod
             ready = {flag: json.loads(p.stdout.readline()) for flag, p in procs.items()}
             assert ready[None]["landmarks"] and ready[None]["cost_bank"]
             assert not ready["--no-tables"]["landmarks"] and not ready["--no-tables"]["cost_bank"]
+            # the agent beside the store maps its layer cache: its snapshot left the layers out
+            assert ready[None]["layers_mapped"] and not ready["--no-tables"]["layers_mapped"]
+            assert 4 * ready[None]["snapshot_bytes"] < ready["--no-tables"]["snapshot_bytes"]
             want.apply(svc.apply(Rain("light")))
             with AgentClient(BusConfig(mode="client", connect=(ep,)), svc.map_name,
                              timeout_s=60) as c:

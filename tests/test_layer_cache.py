@@ -166,3 +166,69 @@ def test_a_planner_on_a_snapshot_from_the_bus_applies_a_relabel(store_path):
         assert got.status == want.status
         if np.isfinite(want.cost):
             assert got.cost == pytest.approx(want.cost, rel=1e-9)
+
+
+def _arrays(snap) -> dict[str, np.ndarray]:
+    t, h, s = snap.terrain, snap.hierarchy, snap.state
+    return {"valid": t.valid, "elevation_m": t.elevation_m, "landcover": t.landcover,
+            "grade_pct": t.grade_pct, "roughness": t.roughness, "label": h.label,
+            "node": h.node_of_cell, "node_label": h.node_label, "edge_src": h.edge_src,
+            "friction": s.friction_factor, "blocked": snap.blocked_cell_ids}
+
+
+def test_a_snapshot_without_its_layers_maps_them_from_the_cache(built):
+    """Encoded with the cache's stamp, a snapshot leaves the cell layers out (a fraction of
+    the bytes); decoded with that cache it equals the whole snapshot, array for array, with
+    the same writable and read-only arrays; without it, or with a cache of another state,
+    it is refused with what to do."""
+    from hophy_store.derived import read_layer_cache
+    from hophy_store.errors import InputError
+    from hophy_store.snapshot import Snapshot
+
+    with open_store(built) as st:
+        stamp = st.current_layer_cache()
+        snap = from_store(st)
+    assert stamp is not None
+    whole, thin = snap.to_bytes(), snap.to_bytes(layers_stamp=stamp)
+    assert len(thin) * 4 < len(whole)
+    cache = read_layer_cache(built)
+    assert cache is not None and cache.stamp == stamp
+    a, b = Snapshot.from_bytes(whole), Snapshot.from_bytes(thin, layers=cache)
+    for name, arr in _arrays(a).items():
+        assert np.array_equal(arr, _arrays(b)[name], equal_nan=arr.dtype.kind == "f"), name
+        assert arr.flags.writeable == _arrays(b)[name].flags.writeable, name
+    assert Snapshot.from_bytes(whole, layers=cache).seq == a.seq  # a whole one ignores it
+    with pytest.raises(InputError, match="layer cache"):
+        Snapshot.from_bytes(thin)
+    with open_store(built, write=True) as st:  # a relabel: the cache is of an older state
+        Updater(st).apply(Relabel("barren", nodes=[int(np.argmax(st.load_hierarchy().node_area))]))
+        assert st.current_layer_cache() is None
+        st.write_layer_cache()
+    newer = read_layer_cache(built)
+    assert newer is not None and newer.stamp != stamp
+    with pytest.raises(InputError, match="hophy prepare"):
+        Snapshot.from_bytes(thin, layers=newer)
+
+
+def test_the_service_leaves_the_layers_out_only_for_its_current_cache(built):
+    """Over the bus: a request naming the stamp of the service's current cache gets the thin
+    snapshot, an empty request or an older stamp the whole one."""
+    from hophy_store.bus import BusClient
+    from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+    from hophy_store.derived import read_layer_cache
+    from hophy_store.service import StoreService, snapshot_request
+    from hophy_store.snapshot import Snapshot
+
+    cache = read_layer_cache(built)
+    assert cache is not None
+    old = dict(cache.stamp, layers_seq=-1)
+    ep = free_tcp_endpoint()
+    with StoreService(built, BusConfig(mode="router", listen=(ep,))) as svc:
+        with BusClient(BusConfig(mode="client", connect=(ep,)), svc.map_name, timeout_s=20) as c:
+            _, whole = c.snapshot()
+            _, thin = c.snapshot(request=snapshot_request(cache.stamp))
+            _, stale = c.snapshot(request=snapshot_request(old))
+            _, junk = c.snapshot(request=b"not json")
+    assert len(thin) * 4 < len(whole) == len(stale) == len(junk)
+    a, b = Snapshot.from_bytes(whole), Snapshot.from_bytes(thin, layers=cache)
+    assert np.array_equal(a.hierarchy.node_of_cell, b.hierarchy.node_of_cell)
