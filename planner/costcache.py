@@ -33,6 +33,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -108,8 +109,11 @@ class TiledCosts:
         # digest of the inputs each tile's current cost values were scored from (None: none)
         self._keys: list[list[bytes | None]] = [[None] * self.ntx for _ in range(self.nty)]
         self._clear_digests: dict[tuple[int, ...], bytes] = {}  # halo shape -> its digest
-        self._stash: OrderedDict[tuple[int, int, bytes], np.ndarray] = OrderedDict()
+        self._stash: OrderedDict[tuple[int, int, bytes], np.ndarray | ScoredCells] = \
+            OrderedDict()
         self._stash_nbytes = 0
+        # composed tiles: (their inputs' key, the tile-local rows and columns scored)
+        self._composed: dict[tuple[int, int], tuple[bytes, np.ndarray, np.ndarray]] = {}
         self.stash_bytes = int(stash_bytes)
         # tiles whose values changed since the incoming moves were last taken from them
         self._layout_stale = np.ones((self.nty, self.ntx), dtype=bool)
@@ -216,8 +220,12 @@ class TiledCosts:
             self.tiles_banked += 1
             return None
         self._stash_nbytes -= hit.nbytes
-        view[:] = hit
-        self._now_holds(ty, tx, key)
+        if isinstance(hit, ScoredCells):
+            if not self._recompose(ty, tx, key, hit):
+                return None if self._compose(ty, tx, key) else key
+        else:
+            view[:] = hit
+            self._now_holds(ty, tx, key)
         self.tiles_reused += 1
         return None
 
@@ -228,6 +236,7 @@ class TiledCosts:
         self._layout_stale[ty, tx] = True
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
+        self._composed.pop((ty, tx), None)
 
     def _compose(self, ty: int, tx: int, key: bytes) -> bool:
         """Make a tile no level holds as a whole ready from the levels move by move, scoring
@@ -247,10 +256,11 @@ class TiledCosts:
         r0, c0 = ty * t, tx * t
         block_moves_onto(fresh, self.inputs.blocked, r0, c0)
         view[:] = fresh
+        rr, cc = np.nonzero(unheld)
         if n:  # scored with the other composed tiles' cells, in one call
-            rr, cc = np.nonzero(unheld)
             self._unscored.append((rr + r0).astype(np.int64) * self.shape[1] + (cc + c0))
         self._now_holds(ty, tx, key)
+        self._composed[ty, tx] = (key, rr.astype(np.int16), cc.astype(np.int16))
         self.tiles_composed += 1
         self.cells_scored += n
         return True
@@ -266,13 +276,39 @@ class TiledCosts:
         for k in range(8):
             self.costs[k, cells] = got[k]
 
+    def _recompose(self, ty: int, tx: int, key: bytes, hit: "ScoredCells") -> bool:
+        """Bring back a composed tile from the levels and its remembered scored cells; False
+        (nothing changed) if the levels leave other cells to score than it remembers."""
+        t = self.tile
+        view = self._tile_view(ty, tx)
+        fresh = np.empty_like(view)
+        inp = self._current()
+        unheld = compose_tile(self.bank, inp.friction, inp.landcover, ty, tx, fresh)
+        rr, cc = np.nonzero(unheld)
+        if not (np.array_equal(rr, hit.rows) and np.array_equal(cc, hit.cols)):
+            return False
+        block_moves_onto(fresh, self.inputs.blocked, ty * t, tx * t)
+        fresh[:, hit.rows, hit.cols] = hit.costs
+        view[:] = fresh
+        self._now_holds(ty, tx, key)
+        self._composed[ty, tx] = (key, hit.rows, hit.cols)
+        return True
+
     def _remember(self, ty: int, tx: int, key: bytes, values: np.ndarray) -> None:
+        """Keep the values a tile held for inputs ``key`` (least recently kept dropped past
+        ``stash_bytes``): a composed tile by its scored cells only, the rest as a copy."""
         entry = (ty, tx, key)
         if entry in self._stash:
             self._stash.move_to_end(entry)
             return
-        self._stash[entry] = values.copy()
-        self._stash_nbytes += values.nbytes
+        comp = self._composed.get((ty, tx))
+        if comp is not None and comp[0] == key and self.bank is not None:
+            item: np.ndarray | ScoredCells = ScoredCells(comp[1], comp[2],
+                                                          values[:, comp[1], comp[2]].copy())
+        else:
+            item = values.copy()
+        self._stash[entry] = item
+        self._stash_nbytes += item.nbytes
         while self._stash_nbytes > self.stash_bytes and self._stash:
             _, dropped = self._stash.popitem(last=False)
             self._stash_nbytes -= dropped.nbytes
@@ -619,6 +655,22 @@ class TiledCosts:
         self._keys = [[None] * self.ntx for _ in range(self.nty)]
         self._stash.clear()
         self._stash_nbytes = 0
+        self._composed.clear()
+
+
+@dataclass(frozen=True, eq=False)
+class ScoredCells:
+    """A composed tile as remembered: the bank's levels give every move but those of its
+    scored cells (tile-local ``rows``, ``cols``), whose ``(8, n)`` costs are kept; a tile at
+    the edge of an area of rain takes about 1 % of a whole copy."""
+
+    rows: np.ndarray
+    cols: np.ndarray
+    costs: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.rows.nbytes + self.cols.nbytes + self.costs.nbytes)
 
 
 def _nothing() -> None:

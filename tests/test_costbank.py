@@ -396,3 +396,40 @@ def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model, mo
     for a, b in zip(got, scored.search_layouts()):
         assert _same(a, b)
     assert _same(banked.costs, scored.costs)
+
+
+def test_a_composed_tile_is_remembered_by_its_scored_cells(store, model) -> None:
+    """Rain over the west half, cleared, then again: the tiles at its edge come back from
+    what was remembered of them, their scored cells only (the levels give the rest), and
+    hold the cost model's costs cell for cell; the remembered bytes are a small share of
+    the tiles' own."""
+    from planner.costcache import ScoredCells
+
+    banked, scored = _pair(store, model)
+    grid = banked.grid
+    west = _box(grid, 0, 0, grid.height - 1, grid.width // 2)
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        for op in (Rain("medium", area=west), Clear("rain")):
+            cs = up.apply(op)
+            banked.apply(cs)
+            scored.apply(cs)
+        composed = banked.costs.tiles_composed
+        kept = [v for v in banked.costs._stash.values() if isinstance(v, ScoredCells)]
+        assert composed > 0 and len(kept) == composed
+        tile_bytes = 8 * banked.costs.tile ** 2 * 4
+        assert banked.costs._stash_nbytes < 0.2 * tile_bytes * composed
+        cs = up.apply(Rain("medium", area=west))
+        reused = banked.costs.tiles_reused
+        banked.apply(cs)
+        scored.apply(cs)
+    assert banked.costs.tiles_reused - reused >= composed  # none composed and scored again
+    assert banked.costs.tiles_composed == composed
+    scored.costs.ensure_all()
+    assert _same(banked.costs.costs, scored.costs.costs)
+    for s, g in PAIRS:
+        got = banked.query(s, g)
+        want = query_with(scored, "astar", s, g, heuristic="octile")
+        assert got.status == want.status
+        if np.isfinite(want.cost):
+            assert got.cost == pytest.approx(want.cost, rel=1e-9)
