@@ -94,6 +94,16 @@ def _pair(store: Path, model, agent: str = "jackal") -> tuple[Planner, Planner]:
     return banked, scored
 
 
+def _exact(banked: Planner, scored: Planner, label: str) -> None:
+    """The banked planner's answers on ``PAIRS`` equal the scoring one's octile oracle."""
+    for s, g in PAIRS:
+        got = banked.query(s, g)
+        want = query_with(scored, "astar", s, g, heuristic="octile")
+        assert got.status == want.status, label
+        if np.isfinite(want.cost):
+            assert got.cost == pytest.approx(want.cost, rel=1e-9), label
+
+
 def test_a_planner_starts_ready_on_exactly_the_scored_dry_costs(store, model) -> None:
     banked, scored = _pair(store, model)
     assert banked.costs.ready.all() and banked.costs.tiles_computed == 0
@@ -172,12 +182,7 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
                 # whole-map levels and overlays come from the bank: nothing is scored
                 assert banked.costs.tiles_computed == computed, label
-            for s, g in PAIRS:
-                got = banked.query(s, g)
-                want = query_with(scored, "astar", s, g, heuristic="octile")
-                assert got.status == want.status, label
-                if np.isfinite(want.cost):
-                    assert got.cost == pytest.approx(want.cost, rel=1e-9), label
+            _exact(banked, scored, label)
 
 
 def test_relabelled_tiles_are_scored_and_still_exact(store, model) -> None:
@@ -427,9 +432,50 @@ def test_a_composed_tile_is_remembered_by_its_scored_cells(store, model) -> None
     assert banked.costs.tiles_composed == composed
     scored.costs.ensure_all()
     assert _same(banked.costs.costs, scored.costs.costs)
-    for s, g in PAIRS:
-        got = banked.query(s, g)
-        want = query_with(scored, "astar", s, g, heuristic="octile")
-        assert got.status == want.status
-        if np.isfinite(want.cost):
-            assert got.cost == pytest.approx(want.cost, rel=1e-9)
+    _exact(banked, scored, "the same area rain again")
+
+
+def test_a_whole_map_rain_writes_no_friction_and_later_readers_see_it(store, model) -> None:
+    """After a whole-map rain or its clearing a planner with a bank writes no cell's friction
+    (the level is decided from the GSNodes' factors); what reads the layer later (a tile
+    composed or scored after a local change, the abstract graph's rates, ``Planner.inputs``)
+    sees every cell's current factor, and costs and answers equal a scoring planner's."""
+    from planner.planner import cell_inputs
+
+    banked, scored = _pair(store, model)
+    grid = banked.grid
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        for label, op in [("light rain", Rain("light")), ("clear", Clear("rain")),
+                          ("medium rain", Rain("medium"))]:
+            cs = up.apply(op)
+            banked.apply(cs)
+            scored.apply(cs)
+            assert banked.costs.ready.all(), label
+            _exact(banked, scored, label)
+            # the level was decided from the nodes, the queries read the banked costs only
+            assert banked._friction.syncs == 0 and banked._friction.pending > 0, label
+            assert banked.costs.whole_map_level() == label.split()[0].replace("clear", "dry")
+        # a local change after the deferred ones: the tiles it scores or composes read the
+        # friction of the medium rain, the blockage's costs are the scored planner's
+        for label, op in [("west half dry", Clear("rain", area=_box(grid, 0, 0, grid.height - 1,
+                                                                    grid.width // 2))),
+                          ("blockage", Block(_box(grid, 150, 40, 160, 360)))]:
+            cs = up.apply(op)
+            banked.apply(cs)
+            scored.apply(cs)
+            _exact(banked, scored, label)
+        assert banked._friction.syncs >= 1
+        banked.costs.ensure_all()
+        scored.costs.ensure_all()
+        assert np.array_equal(banked.costs.costs, scored.costs.costs)
+        # the public inputs are the context's, and the abstract graph's rates are a fresh
+        # planner's on the same state
+        assert np.array_equal(banked.inputs.friction,
+                              cell_inputs(banked.snapshot, banked.agent).friction)
+        cs = up.apply(Rain("light"))
+        banked.apply(cs)
+    fresh = Planner(str(store), model, "jackal", landmarks=None)
+    assert banked._friction.pending > 0
+    assert np.array_equal(banked.abstract.rates.rate, fresh.abstract.rates.rate)
+    assert banked._friction.pending == 0
