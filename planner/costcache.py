@@ -277,19 +277,19 @@ class TiledCosts:
             self.costs[k, cells] = got[k]
 
     def _recompose(self, ty: int, tx: int, key: bytes, hit: "ScoredCells") -> bool:
-        """Bring back a composed tile from the levels and its remembered scored cells; False
-        (nothing changed) if the levels leave other cells to score than it remembers."""
+        """Bring back a composed tile from the levels and its remembered scored cells (composed
+        in place); False if the levels leave other cells to score than it remembers (the
+        tile's values are then spent: the caller composes or scores it afresh)."""
         t = self.tile
         view = self._tile_view(ty, tx)
-        fresh = np.empty_like(view)
         inp = self._current()
-        unheld = compose_tile(self.bank, inp.friction, inp.landcover, ty, tx, fresh)
+        unheld = compose_tile(self.bank, inp.friction, inp.landcover, ty, tx, view)
         rr, cc = np.nonzero(unheld)
         if not (np.array_equal(rr, hit.rows) and np.array_equal(cc, hit.cols)):
+            self._keys[ty][tx] = None  # its values are neither the old ones nor the new
             return False
-        block_moves_onto(fresh, self.inputs.blocked, ty * t, tx * t)
-        fresh[:, hit.rows, hit.cols] = hit.costs
-        view[:] = fresh
+        block_moves_onto(view, self.inputs.blocked, ty * t, tx * t)
+        view[:, hit.rows, hit.cols] = hit.costs
         self._now_holds(ty, tx, key)
         self._composed[ty, tx] = (key, hit.rows, hit.cols)
         return True
