@@ -216,6 +216,20 @@ def compose_tile(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
     return unheld
 
 
+def compose_boxes(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
+                  boxes: np.ndarray, live: np.ndarray, unheld: np.ndarray) -> None:
+    """:func:`compose_tile` for many tiles at once, on both cores: ``boxes`` ``(n, 4)`` int64
+    rows ``r0, r1, c0, c1``, written into ``live`` (the whole grid's ``(8, H, W)`` costs) in
+    place; ``unheld[i]`` (``(n, tile, tile)`` bool, zeros) gets box ``i``'s mask of cells
+    with a move no level holds."""
+    from .kernels.layers import compose_many
+
+    h, w = bank.shape
+    compose_many(tuple(bank.outs[lv] for lv in LEVELS), friction.reshape(-1),
+                 landcover.reshape(-1), bank.surface[0].reshape(-1),
+                 bank.surface[1].reshape(-1), LEVEL_FRICTION, h, w, boxes, live, unheld)
+
+
 def level_inputs(snap: "Snapshot", inputs: CellInputs, level: str) -> CellInputs:
     """``inputs`` with ``level`` weather over the whole map and nothing blocked: the friction
     a ``Rain(level)`` over every GSNode gives (``Clear`` for dry), cell by cell as

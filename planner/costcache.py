@@ -42,7 +42,8 @@ from hophy_store.arrays import csr_gather
 from hophy_store.mapped import FilePages
 
 from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, CostBank,
-                       block_moves_onto, compose_tile, node_tile_index, surface_key)
+                       block_moves_onto, compose_boxes, compose_tile, node_tile_index,
+                       surface_key)
 from .costs import CellInputs, CostModel
 from .kernels.bidir import fill_incoming, fill_incoming_boxes
 from .kernels.layers import mark_tiles_near, surface_is_level
@@ -294,6 +295,50 @@ class TiledCosts:
         self._composed[ty, tx] = (key, hit.rows, hit.cols)
         return True
 
+    def _recompose_remembered(self, keys: dict[tuple[int, int], bytes]) -> int:
+        """What :meth:`_recompose` does tile by tile, for every not-ready tile of ``keys``
+        remembered by its scored cells, composed on both cores at once
+        (:func:`~planner.kernels.layers.compose_boxes`); a tile whose levels leave other
+        cells to score stays not ready, its values spent.  Returns how many came back."""
+        todo = []
+        for (ty, tx), key in keys.items():
+            hit = self._stash.get((ty, tx, key))
+            if not self.ready[ty, tx] and self._keys[ty][tx] != key and \
+                    isinstance(hit, ScoredCells):
+                todo.append((ty, tx, key, hit))
+        if len(todo) < 2:
+            return 0  # one tile: _reuse brings it back
+        for ty, tx, key, hit in todo:
+            del self._stash[ty, tx, key]
+            self._stash_nbytes -= hit.nbytes
+        for ty, tx, _, _ in todo:  # what they hold now, kept as _reuse keeps it
+            old = self._keys[ty][tx]
+            if old is not None and self.stash_bytes > 0 and \
+                    self.bank.level_of(ty, tx, old[:KEY_BYTES]) is None:
+                self._remember(ty, tx, old, self._tile_view(ty, tx))
+        t = self.tile
+        h, w = self.shape
+        boxes = np.array([(ty * t, min(ty * t + t, h), tx * t, min(tx * t + t, w))
+                          for ty, tx, _, _ in todo], dtype=np.int64)
+        unheld = np.zeros((len(todo), t, t), dtype=np.bool_)
+        inp = self._current()
+        compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld)
+        back = 0
+        for i, (ty, tx, key, hit) in enumerate(todo):
+            r0, r1, c0, c1 = boxes[i]
+            rr, cc = np.nonzero(unheld[i, : r1 - r0, : c1 - c0])
+            if not (np.array_equal(rr, hit.rows) and np.array_equal(cc, hit.cols)):
+                self._keys[ty][tx] = None  # spent: composed or scored afresh by _reuse
+                continue
+            view = self._tile_view(ty, tx)
+            block_moves_onto(view, self.inputs.blocked, int(r0), int(c0))
+            view[:, hit.rows, hit.cols] = hit.costs
+            self._now_holds(ty, tx, key)
+            self._composed[ty, tx] = (key, hit.rows, hit.cols)
+            self.tiles_reused += 1
+            back += 1
+        return back
+
     def _remember(self, ty: int, tx: int, key: bytes, values: np.ndarray) -> None:
         """Keep the values a tile held for inputs ``key`` (least recently kept dropped past
         ``stash_bytes``): a composed tile by its scored cells only, the rest as a copy."""
@@ -363,6 +408,7 @@ class TiledCosts:
                     for ty, tx in todo}
         self._switch_level(keys, level)
         self._fill_banked(keys)
+        self._recompose_remembered(keys)
         for (ty, tx), key in keys.items():
             if not self.ready[ty, tx]:
                 self._reuse(ty, tx, key)

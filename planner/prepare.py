@@ -69,6 +69,17 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         planner.costs.whole_map_level()  # what applying a whole-map rain runs first
         out_cm, in_cm = planner.costs.search_layouts()  # the refresh of changed tiles' moves
         fill_incoming_boxes(out_cm, *planner.grid.shape, [(r, r + 1, 0, 1)], in_cm)
+        bank = planner.costs.bank
+        if bank is not None:  # composing tiles at the edge of an area of rain, one and many
+            from .costbank import compose_boxes, compose_tile
+
+            side = min(bank.tile, *planner.grid.shape)
+            scratch = np.empty((side, side, 8), dtype=np.float32).transpose(2, 0, 1)  # as live
+            inp = planner.inputs
+            compose_tile(bank, inp.friction, inp.landcover, 0, 0, scratch)
+            compose_boxes(bank, inp.friction, inp.landcover,
+                          np.array([[0, side, 0, side]], dtype=np.int64), scratch,
+                          np.zeros((1, side, side), dtype=np.bool_))
     planner.close()
     return round(time.perf_counter() - t, 2)
 

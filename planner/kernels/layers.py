@@ -167,6 +167,16 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
     return n
 
 
+@nb.njit(cache=True, nogil=True, parallel=True)
+def compose_many(outs, fric, lc, scored_lc, fclass, level_fric, h, w, boxes, live, unheld):
+    """:func:`compose_moves` for each box ``r0, r1, c0, c1`` of ``boxes`` (disjoint), into
+    ``live`` (``(8, H, W)``) and ``unheld[i]``, the boxes spread over the cores."""
+    for i in nb.prange(boxes.shape[0]):
+        r0, r1, c0, c1 = boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3]
+        compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c0, c1,
+                      live[:, r0:r1, c0:c1], unheld[i, : r1 - r0, : c1 - c0])
+
+
 @nb.njit(cache=True, nogil=True)
 def surface_is_level(fric, lc, scored_lc, fclass, level_fric):
     """True when every cell has the land cover the bank scored (``scored_lc``) and the
