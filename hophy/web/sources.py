@@ -503,11 +503,11 @@ class BusSource(Source):
         with self._lock:
             self._snap = snap
             self._layers = layers_of(snap)
-            self._seq = int(snap.seq)
             self._blocked = snap.blocked_cell_ids
             self._state = snap.state
             self._vehicles = [a.name for a in snap.agents]
             self.version += 1
+            self._seq = int(snap.seq)  # last, as in _apply
         self.events.publish("snapshot", {"seq": int(seq), "version": self.version})
 
     def _apply(self, seq: int, payload: bytes) -> None:
@@ -517,7 +517,6 @@ class BusSource(Source):
         with self._lock:
             self._state, self._blocked = cs.apply_to_state(self._state, self._blocked,
                                                            check=False)
-            self._seq = int(cs.seq)
             sel = cs.cells.where("landcover")
             if sel.any():  # a relabel: the land-cover picture changes too
                 from dataclasses import replace
@@ -531,6 +530,7 @@ class BusSource(Source):
             while len(self._highlights) > _RECENT_CHANGES:
                 self._highlights.popitem(last=False)
             layers = self.layers
+            self._seq = int(cs.seq)  # last: a reader of the new seq sees its layers' version
         msg = change_message(cs.summary(), hl, layers, cs.applied_at)
         msg["version"] = self.version
         self.events.publish("change", msg)
