@@ -48,7 +48,8 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
     the cost model on a few cells.  Returns the seconds spent (mostly compiling, once)."""
     import numpy as np
 
-    from .kernels.bidir import fill_incoming_boxes
+    from .kernels.bidir import fill_incoming_boxes, warm_fill_incoming
+    from .kernels.layers import mark_tiles_near, warm_fill_from_nodes
 
     t = time.perf_counter()
     with open_store(store) as s:
@@ -69,6 +70,15 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         planner.costs.whole_map_level()  # what applying a whole-map rain runs first
         out_cm, in_cm = planner.costs.search_layouts()  # the refresh of changed tiles' moves
         fill_incoming_boxes(out_cm, *planner.grid.shape, [(r, r + 1, 0, 1)], in_cm)
+        warm_fill_incoming(out_cm, *planner.grid.shape, in_cm)  # a changed tile's, one box
+        # what a change runs first: the tiles near changed cells, the friction layer's write
+        costs = planner.costs
+        mark_tiles_near(np.zeros(0, dtype=np.int64), *planner.grid.shape, costs.tile,
+                        costs.ntx, np.zeros(costs.ready.size, dtype=np.bool_))
+        snap = planner.snapshot
+        warm_fill_from_nodes(snap.state.friction_factor.astype(np.float32),
+                             snap.hierarchy.node_of_cell.reshape(-1),
+                             planner.inputs.friction.reshape(-1))
         bank = planner.costs.bank
         if bank is not None:  # composing tiles at the edge of an area of rain, one and many
             from .costbank import compose_boxes, compose_tile

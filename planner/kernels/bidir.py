@@ -411,6 +411,13 @@ def _fill_parallel(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
         _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
 
 
+def warm_fill_incoming(out_cm, h, w, in_cm):
+    """Compile both variants of :func:`fill_incoming` for these layouts' types (an empty
+    box below the grid: nothing is written)."""
+    _fill_in_serial(out_cm, h, w, h + 1, h + 1, 0, 0, in_cm)
+    _fill_in_parallel(out_cm, h, w, h + 1, h + 1, 0, 0, in_cm)
+
+
 def fill_incoming_boxes(out_cm, h, w, boxes, in_cm):
     """:func:`fill_incoming` for every box of ``boxes`` (``(n, 4)`` int64 rows ``r0, r1, c0,
     c1``) in one call: the rows of the boxes and of their rings become segments grouped by

@@ -25,6 +25,13 @@ def fill_from_nodes(values: np.ndarray, node_of_cell: np.ndarray, out: np.ndarra
         _fill_serial(values, node_of_cell, out, lo, hi, missing)
 
 
+def warm_fill_from_nodes(values: np.ndarray, node_of_cell: np.ndarray, out: np.ndarray) -> None:
+    """Compile both variants of :func:`fill_from_nodes` for these arrays' types (an empty
+    range: nothing is written), so the first write after a change compiles nothing."""
+    _fill_parallel(values, node_of_cell, out, 0, 0, 1.0)
+    _fill_serial(values, node_of_cell, out, 0, 0, 1.0)
+
+
 @nb.njit(cache=True, parallel=True)
 def _fill_parallel(values, node_of_cell, out, lo, hi, missing):
     for i in nb.prange(lo, hi):
