@@ -4,7 +4,8 @@ glibc's ``malloc`` gives every thread that allocates its own arena (up to eight 
 and raises its threshold for serving a block from ``mmap`` each time a large block is
 freed, up to 32 MB.  A process whose zenoh, numba and Python threads allocate and free
 arrays of a few MB each keeps those freed blocks inside 64 MB arenas, one per thread: on
-zion-xl an agent after 100 queries held 766 MB of such pages (23 arenas).  :func:`tune_malloc`
+zion-xl an agent after 100 queries had 766 MB resident in 23 arenas, and capping the arenas
+alone took about 600 MB off its anonymous memory.  :func:`tune_malloc`
 caps the arenas and fixes the threshold, so freed arrays of ``MMAP_THRESHOLD`` or more go
 back to the system at once.  It changes the whole process, so the command line calls it for
 ``hophy serve`` and ``hophy agent``; a library import never does.
