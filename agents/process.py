@@ -42,9 +42,9 @@ from hophy_store.bus import (BusClient, BusConfig, BusFollower, BusTimeoutError,
 from hophy_store.endpoint import (Lifecycle, WorkerQueryable, decode_json_request, release,
                                   run_until_stopped)
 from hophy_store.changes import ChangeSet
+from hophy_store.derived import LayerCache, read_layer_cache
 from hophy_store.errors import HophyError, InputError
 from hophy_store.malloc import release_free_memory
-from hophy_store.derived import LayerCache, read_layer_cache
 from hophy_store.service import info_key, snapshot_request
 from hophy_store.snapshot import Snapshot
 from planner import Planner

@@ -22,8 +22,9 @@ central blockage — and per repeat:
   (the query round trip included), and ``query_ms`` the agent's own planning time.
 
 ``--in-process`` measures what ``hophy bench all`` calls replanning, without the bus: store
-update + ``Planner.apply`` + queries on stratified pairs, for a context the planner never saw
-(cold) and for one seen before (warm); goal (issue 5): mean update + query on zion-fine
+update + ``Planner.apply`` + queries on stratified pairs (light and medium rain over the whole
+map, light rain over the central 40 % of each side, a central blockage), for a context the
+planner never saw (cold) and for one seen before (warm); goal (issue 5): mean update + query on zion-fine
 <= 80 ms.  The agent uses the landmark tables beside the store when they match.
 
 The state is cleared after each repeat (not timed), and each timed update starts ``--rest``
@@ -292,8 +293,11 @@ def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int,
                 planner.query(tuple(p[:2]), tuple(p[2:]))
             x0, y0, x1, y1 = st.grid.bounds()
             cx, cy, dx, dy = (x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 10, (y1 - y0) / 10
+            w40, h40 = 0.2 * (x1 - x0), 0.2 * (y1 - y0)  # 40 % of each side, centred
             scen = [("light rain", Rain("light"), Clear("rain")),
                     ("medium rain", Rain("medium"), Clear("rain")),
+                    ("area rain", Rain("light", area=box(cx - w40, cy - h40, cx + w40, cy + h40)),
+                     Clear("rain")),
                     ("blocked", Block(box(cx - dx, cy - dy, cx + dx, cy + dy)), Clear("block"))]
             for label, op, undo in scen:
                 for i in range(repeat + 1):

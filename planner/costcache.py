@@ -222,11 +222,11 @@ class TiledCosts:
             return None
         self._stash_nbytes -= hit.nbytes
         if isinstance(hit, ScoredCells):
-            if not self._recompose(ty, tx, key, hit):
+            if not self._recompose([(ty, tx, key, hit)]):
                 return None if self._compose(ty, tx, key) else key
-        else:
-            view[:] = hit
-            self._now_holds(ty, tx, key)
+            return None
+        view[:] = hit
+        self._now_holds(ty, tx, key)
         self.tiles_reused += 1
         return None
 
@@ -277,45 +277,32 @@ class TiledCosts:
         for k in range(8):
             self.costs[k, cells] = got[k]
 
-    def _recompose(self, ty: int, tx: int, key: bytes, hit: "ScoredCells") -> bool:
-        """Bring back a composed tile from the levels and its remembered scored cells (composed
-        in place); False if the levels leave other cells to score than it remembers (the
-        tile's values are then spent: the caller composes or scores it afresh)."""
-        t = self.tile
-        view = self._tile_view(ty, tx)
-        inp = self._current()
-        unheld = compose_tile(self.bank, inp.friction, inp.landcover, ty, tx, view)
-        rr, cc = np.nonzero(unheld)
-        if not (np.array_equal(rr, hit.rows) and np.array_equal(cc, hit.cols)):
-            self._keys[ty][tx] = None  # its values are neither the old ones nor the new
-            return False
-        block_moves_onto(view, self.inputs.blocked, ty * t, tx * t)
-        view[:, hit.rows, hit.cols] = hit.costs
-        self._now_holds(ty, tx, key)
-        self._composed[ty, tx] = (key, hit.rows, hit.cols)
-        return True
-
     def _recompose_remembered(self, keys: dict[tuple[int, int], bytes]) -> int:
-        """What :meth:`_recompose` does tile by tile, for every not-ready tile of ``keys``
-        remembered by its scored cells, composed on both cores at once
-        (:func:`~planner.kernels.layers.compose_boxes`); a tile whose levels leave other
-        cells to score stays not ready, its values spent.  Returns how many came back."""
+        """Bring back at once every not-ready tile of ``keys`` remembered by its scored cells
+        (what :meth:`_reuse` does for one, what they hold now remembered the same way);
+        returns how many came back (:meth:`_recompose`)."""
         todo = []
         for (ty, tx), key in keys.items():
             hit = self._stash.get((ty, tx, key))
             if not self.ready[ty, tx] and self._keys[ty][tx] != key and \
                     isinstance(hit, ScoredCells):
                 todo.append((ty, tx, key, hit))
-        if len(todo) < 2:
-            return 0  # one tile: _reuse brings it back
         for ty, tx, key, hit in todo:
             del self._stash[ty, tx, key]
             self._stash_nbytes -= hit.nbytes
-        for ty, tx, _, _ in todo:  # what they hold now, kept as _reuse keeps it
+        for ty, tx, _, _ in todo:
             old = self._keys[ty][tx]
             if old is not None and self.stash_bytes > 0 and \
                     self.bank.level_of(ty, tx, old[:KEY_BYTES]) is None:
                 self._remember(ty, tx, old, self._tile_view(ty, tx))
+        return self._recompose(todo) if todo else 0
+
+    def _recompose(self, todo: list[tuple[int, int, bytes, "ScoredCells"]]) -> int:
+        """Compose the tiles of ``todo`` (``(ty, tx, key, remembered)``) from the bank's levels
+        in place, all at once on both cores (:func:`~planner.costbank.compose_boxes`), and
+        write back their remembered scored cells.  A tile whose levels leave other cells to
+        score than it remembers stays not ready, its values spent (composed or scored afresh
+        by :meth:`_reuse`).  Returns how many came back."""
         t = self.tile
         h, w = self.shape
         boxes = np.array([(ty * t, min(ty * t + t, h), tx * t, min(tx * t + t, w))
@@ -328,7 +315,7 @@ class TiledCosts:
             r0, r1, c0, c1 = boxes[i]
             rr, cc = np.nonzero(unheld[i, : r1 - r0, : c1 - c0])
             if not (np.array_equal(rr, hit.rows) and np.array_equal(cc, hit.cols)):
-                self._keys[ty][tx] = None  # spent: composed or scored afresh by _reuse
+                self._keys[ty][tx] = None  # neither the old values nor the new
                 continue
             view = self._tile_view(ty, tx)
             block_moves_onto(view, self.inputs.blocked, int(r0), int(c0))
@@ -707,8 +694,8 @@ class TiledCosts:
 @dataclass(frozen=True, eq=False)
 class ScoredCells:
     """A composed tile as remembered: the bank's levels give every move but those of its
-    scored cells (tile-local ``rows``, ``cols``), whose ``(8, n)`` costs are kept; a tile at
-    the edge of an area of rain takes about 1 % of a whole copy."""
+    scored cells (tile-local ``rows``, ``cols``), whose ``(8, n)`` costs are kept: on zion-xl's
+    tiles at the edge of an area of rain, 32 KB on average against 512 KB for a copy."""
 
     rows: np.ndarray
     cols: np.ndarray

@@ -79,7 +79,7 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         warm_fill_from_nodes(snap.state.friction_factor.astype(np.float32),
                              snap.hierarchy.node_of_cell.reshape(-1),
                              planner.inputs.friction.reshape(-1))
-        bank = planner.costs.bank
+        bank = costs.bank
         if bank is not None:  # composing tiles at the edge of an area of rain, one and many
             from .costbank import compose_boxes, compose_tile
 
