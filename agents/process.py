@@ -302,6 +302,9 @@ class AgentProcess(Lifecycle):
                 "dropped": fs.dropped, "landmarks": bool(self.planner and self.planner.landmarks),
                 "landmark_contexts": self.planner.landmark_contexts if self.planner else 0,
                 "landmark_level": self.planner.landmark_level if self.planner else None,
+                "context_landmarks": (self.planner.context_set.n_landmarks
+                                      if self.planner and self.planner.context_set is not None
+                                      else 0),
                 "cost_bank": bool(self.planner and self.planner.costs.bank is not None),
                 "snapshot_bytes": self.snapshot_bytes,
                 "layers_mapped": self._layers is not None, "pid": os.getpid()}

@@ -16,11 +16,12 @@ Measured on one map and agent (default zion-fine, jackal), each part in a fresh 
   the baseline of the ratio.
 - **warm**: the same process after every tile is scored, dry again, the pairs asked twice
   (the best case: a context it has seen, every cost ready).
-- **settled** (``--refresh``): the planner rebuilds its landmark tables on each context's
-  own costs in the background (``PlannerConfig(refresh_landmarks=True)``); right after the
-  change the pairs are asked while that runs, then again once it has finished, with the
-  seconds from the change to the new tables (a context with as-built tables exact for it,
-  the clears, rebuilds nothing).
+- **settled**: after a change that raises costs the planner computes a few landmarks on the
+  new costs in the background (``PlannerConfig.context_landmarks``, on by default; with
+  ``--refresh`` it rebuilds every table instead, ``refresh_landmarks=True``).  Right after the
+  change the pairs are asked while that runs; then the benchmark waits for it and asks them
+  again, with the seconds from the change to the new bounds being in use (the clears, and a
+  context whose as-built tables are exact for it, compute nothing).
 
 Prints a table and writes JSON with medians, p95, worst cases, the ratio to the oracle and
 the memory (resident, peak, bytes per cell of each structure)::
@@ -150,11 +151,13 @@ def child_cold(store: str, agent: str, start: list[int], goal: list[int]) -> dic
 
 
 def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
-                   active_landmarks: int | None = None, refresh: bool = False) -> dict:
+                   active_landmarks: int | None = None, refresh: bool = False,
+                   context_landmarks: int | None = None) -> dict:
     """One process: the pairs from start, after each change, then warm; with the oracle.
-    ``active_landmarks``: the planner's ``PlannerConfig.active_landmarks`` (its default when
-    None); ``refresh``: tables rebuilt on each context's costs in the background, and the
-    pairs asked again once they are in use (``settled``)."""
+    ``active_landmarks`` and ``context_landmarks``: the planner's ``PlannerConfig`` values
+    (its defaults when None); ``refresh``: tables rebuilt on each context's costs in the
+    background.  Background work started by a change is waited for after the pairs, and the
+    pairs are asked again once its bounds are in use (``settled``)."""
     from agents.costmodel import MLPCostModel
     from hophy_store.service import parse_update_request
     from hophy_store.store import open_store
@@ -164,9 +167,12 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
     from planner import PlannerConfig
 
     model = MLPCostModel()
-    config = PlannerConfig(refresh_landmarks=refresh)
+    options: dict[str, Any] = {"refresh_landmarks": refresh}
     if active_landmarks is not None:
-        config = PlannerConfig(refresh_landmarks=refresh, active_landmarks=active_landmarks)
+        options["active_landmarks"] = active_landmarks
+    if context_landmarks is not None:
+        options["context_landmarks"] = context_landmarks
+    config = PlannerConfig(**options)
     t = time.perf_counter()
     planner = Planner(store, model, agent, config=config)
     start_s = time.perf_counter() - t
@@ -175,13 +181,21 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
     pairs, _, _ = pairs_in_largest_scc(probe, n_pairs, seed)
     oracle = probe  # octile full-grid A*, on its own copy of the same costs
 
-    def ask(label: str) -> dict:
+    def tables_in_use() -> str | None:
+        ctx = planner.context_set
+        level = planner.landmark_level
+        return level if ctx is None else f"{level}+{ctx.n_landmarks}"
+
+    def ask(label: str, after_queries: Any = None) -> dict:
         rows = []
         for sr, sc, gr, gc in pairs:
             s, g = (int(sr), int(sc)), (int(gr), int(gc))
             r = planner.query(s, g)
             rows.append({"ms": r.query_ms, "status": str(r.status), "cost": r.cost,
-                         "strategy": r.stats.get("strategy")})
+                         "strategy": r.stats.get("strategy"), "tables": tables_in_use()})
+        in_use = tables_in_use()
+        if after_queries is not None:
+            after_queries()  # before the oracle's untimed queries share the machine
         for row, (sr, sc, gr, gc) in zip(rows, pairs):
             o = oracle.query((int(sr), int(sc)), (int(gr), int(gc)), method="astar",
                              heuristic="octile")
@@ -196,7 +210,7 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
                "first_ms": rows[0]["ms"], "oracle_ms": stats([r["oracle_ms"] for r in rows]),
                "ratio_median": float(np.median(ratio)) if ratio else None,
                "exact": bool(exact), "with_path": len(have), "rows": rows,
-               "landmarks": planner.landmark_level, **rss_mb()}
+               "landmarks": in_use, **rss_mb()}
         print(f"  {label:<24} median {out['ms']['median']:8.1f}  p95 {out['ms']['p95']:8.1f}  "
               f"max {out['ms']['max']:8.1f} ms  exact={exact}  tables={out['landmarks']}",
               file=sys.stderr, flush=True)
@@ -211,16 +225,23 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
             planner.apply(cs)
             apply_ms = 1000 * (time.perf_counter() - t)
             oracle.apply(cs)
-            res = ask(label)
-            res["apply_ms"] = apply_ms
-            if refresh:
-                worker = planner._refresh_thread
-                if worker is not None and worker.is_alive():
+            worker = planner._refresh_thread
+            background = worker is not None and worker.is_alive()
+            settle: dict[str, float] = {}
+
+            def wait_for_background() -> None:
+                if background:
                     worker.join()
-                    res["settle_s"] = time.perf_counter() - t
-                    settled = ask(f"{label}, settled")
-                    res["settled_ms"] = settled["ms"]
-                    res["settled_landmarks"] = settled["landmarks"]
+                    settle["s"] = time.perf_counter() - t
+
+            res = ask(label, wait_for_background)
+            res["apply_ms"] = apply_ms
+            if settle:
+                res["settle_s"] = settle["s"]
+                settled = ask(f"{label}, settled")
+                res["settled_ms"] = settled["ms"]
+                res["settled_landmarks"] = settled["landmarks"]
+                res["settled_exact"] = settled["exact"]
             results.append(res)
     planner.costs.ensure_all()  # the best case: every tile scored, a context seen
     ask("warm dry (pre-scored)")
@@ -396,7 +417,7 @@ def _spawn_child(kind: str, payload: dict) -> dict:
 
 def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
         landmarks: int, skip_agent: bool = False, active_landmarks: int | None = None,
-        refresh: bool = False) -> dict:
+        refresh: bool = False, context_landmarks: int | None = None) -> dict:
     from agents.costmodel import MLPCostModel
     from planner import Planner
 
@@ -433,7 +454,8 @@ def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
     try:
         ctx = _spawn_child("contexts", {"store": str(work), "agent": agent, "n_pairs": n_pairs,
                                         "seed": seed, "active_landmarks": active_landmarks,
-                                        "refresh": refresh})
+                                        "refresh": refresh,
+                                        "context_landmarks": context_landmarks})
     finally:
         work.unlink(missing_ok=True)
         Path(str(work) + ".wal").unlink(missing_ok=True)
@@ -472,7 +494,7 @@ def table(r: dict) -> str:
                      f"  {c.get('landmarks')}")
     settled = [c for c in r["contexts"] if "settle_s" in c]
     if settled:
-        lines.append(f"  {'settled (background refresh)':<26} {'median':>8} {'p95':>8} "
+        lines.append(f"  {'settled (background bounds)':<26} {'median':>8} {'p95':>8} "
                      f"{'max':>8} {'after s':>8}")
         for c in settled:
             lines.append(f"  {c['context']:<26} {c['settled_ms']['median']:8.1f} "
@@ -497,6 +519,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="landmarks that bound each query's cells in the contexts part "
                          "(default: the planner's, PlannerConfig.active_landmarks)")
     ap.add_argument("--no-agent", action="store_true", help="skip the agent-process part")
+    ap.add_argument("--context-landmarks", type=int, default=None, metavar="N",
+                    help="landmarks computed on each context's costs in the background "
+                         "(default: the planner's, PlannerConfig.context_landmarks; 0: none)")
     ap.add_argument("--refresh", action="store_true",
                     help="contexts: rebuild the landmark tables on each context's costs in "
                          "the background and ask the pairs again once they are in use")
@@ -516,7 +541,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.active_landmarks is not None and a.active_landmarks < 1:
         ap.error(f"--active-landmarks must be >= 1, got {a.active_landmarks}")
     res = run(a.map, a.agent, a.pairs, a.seed, store_dir, a.landmarks, skip_agent=a.no_agent,
-              active_landmarks=a.active_landmarks, refresh=a.refresh)
+              active_landmarks=a.active_landmarks, refresh=a.refresh,
+              context_landmarks=a.context_landmarks)
     res["meta"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_1min": os.getloadavg()[0],
                    "command": " ".join(sys.argv), "goals": GOALS}
     out = Path(a.out)

@@ -125,14 +125,17 @@ class BidirectionalSearch:
 
     def run(self, out_cm: np.ndarray, in_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
             h_params: np.ndarray, landmarks: Landmarks, max_expansions: int,
-            time_limit_s: float | None) -> tuple[str, float, np.ndarray | None, int]:
+            time_limit_s: float | None, extra: Landmarks | None = None
+            ) -> tuple[str, float, np.ndarray | None, int]:
         """Kernel driver on validated inputs: ``(status, mu, flat path or None, expansions)``
-        with status FOUND, NO_PATH or TIMEOUT.  Call with ``lock`` held."""
+        with status FOUND, NO_PATH or TIMEOUT.  ``extra`` is a second table set searched
+        with beside ``landmarks`` (the active landmarks are chosen from both).  Call with
+        ``lock`` held."""
         h, w = shape
-        fwd, rev, quant = landmarks.fwd_cells, landmarks.rev_cells, landmarks.quant
-        params = np.array([h_params[0], h_params[1], landmarks.finite_max(),
-                           landmarks.quantum_max()])
-        act = K.active_landmarks(fwd, rev, quant, w, s, t, self.active)
+        sets = _table_sets(landmarks, extra, w, s, t, self.active)
+        used = (landmarks,) if extra is None else (landmarks, extra)
+        params = np.array([h_params[0], h_params[1], max(lm.finite_max() for lm in used),
+                           max(lm.quantum_max() for lm in used)])
         nb = n_qblocks(shape)
         if not self.blocks or self.blocks[0].shape[0] != nb:
             self.blocks = [np.zeros(nb, dtype=np.int32) for _ in range(2)]
@@ -142,8 +145,8 @@ class BidirectionalSearch:
         meet = np.full(2, -1, dtype=np.int64)
         reachable = True
         for side, src in ((0, s), (1, t)):
-            self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, fwd, rev, quant,
-                                                act, self.gp[side], self.parent[side],
+            self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, sets,
+                                                self.gp[side], self.parent[side],
                                                 self.heap[side], sh, gen, self.blocks[side])
             reachable = reachable and ok
         n_touched = [1, 1]
@@ -153,8 +156,8 @@ class BidirectionalSearch:
             per_side = max(1, max_expansions // 2)
 
             def side_args(side: int) -> tuple:
-                return (side, out_cm if side == 0 else in_cm, h, w, s, t, params, fwd, rev,
-                        quant, act, self.gp[side], self.parent[side], self.gp[1 - side],
+                return (side, out_cm if side == 0 else in_cm, h, w, s, t, params, sets,
+                        self.gp[side], self.parent[side], self.gp[1 - side],
                         self.heap[side], self.touched[side], sh, meet, gen, per_side,
                         self.blocks[side], self.blocks[1 - side])
 
@@ -195,6 +198,22 @@ class BidirectionalSearch:
                 KB.bidir_reset(self.gp[side], self.touched[side], n_touched[side])
 
 
+def _table_sets(landmarks: Landmarks, extra: Landmarks | None, w: int, s: int, t: int,
+                k: int) -> tuple:
+    """The kernels' ``sets``: each table set ``(fwd, rev, quant, active columns)``, with the
+    ``k`` landmarks of all of them that bound ``d(s, t)`` best active (see
+    :func:`planner.kernels.search.active_landmarks`).  One set compiles to the search of one."""
+    fwd, rev, quant = landmarks.fwd_cells, landmarks.rev_cells, landmarks.quant
+    if extra is None:
+        return ((fwd, rev, quant, K.active_landmarks(fwd, rev, quant, w, s, t, k)),)
+    fwd2, rev2, quant2 = extra.fwd_cells, extra.rev_cells, extra.quant
+    score = np.concatenate([K.landmark_scores(fwd, rev, quant, w, s, t),
+                            K.landmark_scores(fwd2, rev2, quant2, w, s, t)])
+    best = np.sort(np.argsort(-score, kind="stable")[:k])
+    n1 = fwd.shape[1]
+    return ((fwd, rev, quant, best[best < n1]), (fwd2, rev2, quant2, best[best >= n1] - n1))
+
+
 def _infinite_labels(n: int) -> list[np.ndarray]:
     labels = [np.full(2 * n, np.inf) for _ in range(2)]
     if n > 4096:  # a real grid: load its first query's kernels meanwhile
@@ -206,20 +225,26 @@ def _infinite_labels(n: int) -> list[np.ndarray]:
 
 
 def warm_bidirectional() -> None:
-    """Search a 4 x 4 grid once, so that numba loads the search's kernels (from its on-disk
-    cache: about 0.15 s) now rather than in the first real query.  The arrays have the
-    types a planner's searches pass, which is what numba's cache is keyed by."""
+    """Search a 4 x 4 grid with one table set and with two, so that numba loads the search's
+    kernels (from its on-disk cache: about 0.15 s) now rather than in the first real query
+    (or the first one after a change brings context landmarks).  The arrays have the types a
+    planner's searches pass, which is what numba's cache is keyed by."""
     shape = (4, 4)
     n = shape[0] * shape[1]
-    quant = np.zeros((2, n_qblocks(shape), 1, 2))
-    quant[..., 1] = 1.0
-    flat = np.zeros((n, 1), dtype=np.uint16)  # every bound 0: admissible, and nothing to build
-    lm = Landmarks(shape, np.zeros(1, dtype=np.int64), flat, flat.copy(), quant,
-                   meta={"finite_max": "16.0", "quantum_max": "1.0"})
+
+    def zero_tables() -> Landmarks:  # every bound 0: admissible, and nothing to build
+        quant = np.zeros((2, n_qblocks(shape), 1, 2))
+        quant[..., 1] = 1.0
+        flat = np.zeros((n, 1), dtype=np.uint16)
+        return Landmarks(shape, np.zeros(1, dtype=np.int64), flat, flat.copy(), quant,
+                         meta={"finite_max": "16.0", "quantum_max": "1.0"})
+
     out_cm = np.ones((n, 8), dtype=np.float32)  # the kernels keep to the grid themselves
     in_cm = out_cm.copy()
-    bidirectional_astar(out_cm, in_cm, shape, (0, 0), (3, 3), cell_size_m=1.0,
-                        lower_bound=(0.0, 0.0), landmarks=lm)
+    for extra in (None, zero_tables()):
+        bidirectional_astar(out_cm, in_cm, shape, (0, 0), (3, 3), cell_size_m=1.0,
+                            lower_bound=(0.0, 0.0), landmarks=zero_tables(),
+                            extra_landmarks=extra)
 
 
 def bidirectional_astar(
@@ -232,6 +257,7 @@ def bidirectional_astar(
     cell_size_m: float,
     lower_bound: tuple[float, float],
     landmarks: Landmarks,
+    extra_landmarks: Landmarks | None = None,
     max_expansions: int | None = None,
     time_limit_s: float | None = None,
     search: BidirectionalSearch | None = None,
@@ -240,7 +266,9 @@ def bidirectional_astar(
     """Exact shortest directed path on the whole grid, searched from both ends at once.
 
     ``out_cm``/``in_cm`` from :func:`cell_major_layouts` on the query's costs; ``landmarks``
-    are required (built on these costs or on pointwise lower ones) and whole-grid.  Statuses,
+    are required (built on these costs or on pointwise lower ones) and whole-grid;
+    ``extra_landmarks``, a second set under the same conditions (e.g. a few landmarks on the
+    current costs beside tables built on lower ones), bounds the cells beside them.  Statuses,
     ``lower_bound`` and budgets as for :func:`planner.search.astar`; ``expansions`` counts both
     sides.  ``search`` reuses workspaces (one is made per call otherwise); ``locked=True``
     says the caller already holds ``search.lock``.
@@ -254,8 +282,14 @@ def bidirectional_astar(
     if not isinstance(landmarks, Landmarks) or landmarks.n_landmarks == 0:
         raise InputError("bidirectional_astar needs landmark tables (planner.search.Landmarks); "
                          "use planner.search.astar without them")
-    if landmarks.shape != shape:
-        raise InputError(f"landmarks were built for a {landmarks.shape} grid, not {shape}")
+    for lm in (landmarks, extra_landmarks):
+        if lm is None:
+            continue
+        if not isinstance(lm, Landmarks):
+            raise InputError(f"landmark tables must be planner.search.Landmarks, got "
+                             f"{type(lm).__name__}")
+        if lm.shape != shape:
+            raise InputError(f"landmarks were built for a {lm.shape} grid, not {shape}")
     s = _cell_index(start_rc, shape, "start")
     t = _cell_index(goal_rc, shape, "goal")
     h_params = _lower_bound(lower_bound, cell_size_m)
@@ -283,11 +317,12 @@ def bidirectional_astar(
     try:
         if locked:
             status, _mu, path, exp = ws.run(out_cm, in_cm, shape, s, t, h_params, landmarks,
-                                            budget, time_limit_s)
+                                            budget, time_limit_s, extra_landmarks)
         else:
             with ws.lock:
                 status, _mu, path, exp = ws.run(out_cm, in_cm, shape, s, t, h_params,
-                                                landmarks, budget, time_limit_s)
+                                                landmarks, budget, time_limit_s,
+                                                extra_landmarks)
     finally:
         if search is None:
             ws.close()

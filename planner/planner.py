@@ -65,6 +65,11 @@ class PlannerConfig:
     landmarks: int = DEFAULT_LANDMARKS  # ALT landmarks, half border, half interior (0: none)
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
+    # after a change that raises costs, this many landmarks are computed on the new costs in
+    # the background (about 0.3 s of CPU each on zion-fine, at the lowest priority) and
+    # searched with beside the as-built tables: a blockage's detours and rain's dearer moves
+    # are then bounded too (0: none; with `refresh_landmarks` the full rebuild replaces them)
+    context_landmarks: int = 8
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
     # the same with landmark tables: ALT focuses the search as tightly as a certified corridor
     # (equal expansions on every benchmark pair), so once the tiles are scored the mask only costs
@@ -94,6 +99,8 @@ class PlannerConfig:
             raise InputError(f"restore_tiles must be >= 0, got {self.restore_tiles}")
         if self.context_tables < 0:
             raise InputError(f"context_tables must be >= 0, got {self.context_tables}")
+        if self.context_landmarks < 0:
+            raise InputError(f"context_landmarks must be >= 0, got {self.context_landmarks}")
         if not 0.0 < self.grid_search_fraction:
             raise InputError(f"grid_search_fraction must be > 0 (above 1: never), "
                              f"got {self.grid_search_fraction}")
@@ -201,6 +208,13 @@ class Planner:
         self._lm_lock = threading.Lock()  # installs of refreshed tables vs. cost decreases
         # context digest -> tables refreshed on exactly that context's costs (LRU)
         self._context_tables: OrderedDict[bytes, Landmarks] = OrderedDict()
+        # a few landmarks on the current context's costs, searched with beside the tables in
+        # use (None: none); kept per context like refreshed tables
+        self._context_set: Landmarks | None = None
+        self._context_sets: OrderedDict[bytes, Landmarks] = OrderedDict()
+        # a change raised costs: the next whole-grid search starts the context landmarks
+        # (once its layouts are current, so applying the change scores and fills nothing)
+        self._context_pending = False
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
         self.applied = 0
@@ -415,6 +429,12 @@ class Planner:
                                self.agent, TILE, self._stamp(), progress=progress)
 
     @property
+    def context_set(self) -> Landmarks | None:
+        """The landmarks computed on the current context's costs that bound the whole-grid
+        searches beside :attr:`landmarks` (:meth:`add_context_landmarks`), or None."""
+        return self._context_set
+
+    @property
     def landmark_contexts(self) -> int:
         """How many contexts have refreshed tables kept (see ``PlannerConfig.context_tables``)."""
         return len(self._context_tables)
@@ -428,11 +448,16 @@ class Planner:
         Queries keep using the current tables meanwhile.  The new tables are installed only if
         no change that could lower a cost (clearing rain, unblocking, a relabel) was applied
         while they were built; such a change also drops installed context tables back to the
-        as-built ones.  Returns False when a refresh is already running.  ``wait`` joins it."""
-        if self._refresh_thread is not None and self._refresh_thread.is_alive():
-            if wait:
-                self._refresh_thread.join()
-            return False
+        as-built ones.  Returns False when a refresh is already running.  ``wait`` joins it.
+        Context landmarks being computed (:meth:`add_context_landmarks`) are finished first."""
+        running = self._refresh_thread
+        if running is not None and running.is_alive():
+            if running.name == _CONTEXT_THREAD:
+                running.join()
+            else:
+                if wait:
+                    running.join()
+                return False
         self.costs.ensure_all()  # every tile ready: queries read the costs, none writes them
         live = self.costs.costs
         copied = threading.Event()  # the next change waits for the copy (see `apply`)
@@ -459,6 +484,7 @@ class Planner:
                 self._remember_context_tables(context, lm)
                 if self._lowered == started_at:
                     self.landmarks = lm
+                    self._context_set = None  # the rebuilt tables bound at least as well
 
         self._refresh_copied = copied
         self._refresh_thread = threading.Thread(target=work, name="landmark-refresh",
@@ -467,6 +493,61 @@ class Planner:
         if wait:
             self._refresh_thread.join()
         return True
+
+    def add_context_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
+        """Compute ``n`` landmarks (``PlannerConfig.context_landmarks`` by default) on the
+        *current* costs in a background thread and search with them beside the tables in use
+        (the active landmarks of a query are chosen from both): after a blockage or rain the
+        as-built tables bound the new costs loosely, and a few landmarks on them bound the
+        detours and the dearer moves.  Cheap where a full rebuild
+        (:meth:`refresh_landmarks`) is not: ``n`` Dijkstras each way, about 4 bytes per cell
+        per landmark kept.  Installed only if no change that could lower a cost was applied
+        meanwhile; such a change drops them.  Returns False when a refresh is already running;
+        ``wait`` joins it.  A change that raises costs starts this by itself at the next
+        whole-grid search, once that search has made the costs current
+        (``PlannerConfig.context_landmarks``)."""
+        if self._refresh_thread is not None and self._refresh_thread.is_alive():
+            if wait:
+                self._refresh_thread.join()
+            return False
+        count = self.config.context_landmarks if n is None else n
+        if count < 1:
+            raise InputError(f"need at least one context landmark, got n={count}")
+        out_cm, in_cm = self.costs.search_layouts()  # every tile ready, both layouts current
+        self._start_context_landmarks(out_cm, in_cm, count)
+        if wait:
+            self._refresh_thread.join()
+        return True
+
+    def _start_context_landmarks(self, out_cm: np.ndarray, in_cm: np.ndarray,
+                                 count: int) -> None:
+        """The thread of :meth:`add_context_landmarks`, on the current layouts."""
+        self._context_pending = False
+        copied = threading.Event()  # the next change waits for the copy (see `apply`)
+        started_at = self._lowered
+        context = self._context_key()
+        shape = self.grid.shape
+
+        def work() -> None:
+            yield_to_queries()
+            try:  # a consistent copy: the next change may rewrite the live layouts
+                layouts = (out_cm.copy(), in_cm.copy())
+            finally:
+                copied.set()
+            lm = Landmarks.from_layouts(layouts, shape, n=count, placement="border",
+                                        threads=_usable_cores(), progress=False,
+                                        background=True, meta={"context": "current"})
+            del layouts
+            with self._lm_lock:
+                if self._relabelled:
+                    return
+                self._remember_context_tables(context, lm, self._context_sets)
+                if self._lowered == started_at:
+                    self._context_set = lm
+
+        self._refresh_copied = copied
+        self._refresh_thread = threading.Thread(target=work, name=_CONTEXT_THREAD, daemon=True)
+        self._refresh_thread.start()
 
     def _context_key(self) -> bytes:
         """Digest of the context state the costs depend on (friction per GSNode, blocked
@@ -482,14 +563,17 @@ class Planner:
             d.update(part.tobytes())
         return d.digest()
 
-    def _remember_context_tables(self, context: bytes, lm: Landmarks) -> None:
-        """Keep refreshed tables for their context (caller holds ``_lm_lock``)."""
+    def _remember_context_tables(self, context: bytes, lm: Landmarks,
+                                 kept: OrderedDict[bytes, Landmarks] | None = None) -> None:
+        """Keep refreshed tables (or a context set, in ``kept``) for their context, the
+        ``PlannerConfig.context_tables`` most recent ones (caller holds ``_lm_lock``)."""
+        kept = self._context_tables if kept is None else kept
         if self.config.context_tables <= 0:
             return
-        self._context_tables[context] = lm
-        self._context_tables.move_to_end(context)
-        while len(self._context_tables) > self.config.context_tables:
-            self._context_tables.popitem(last=False)
+        kept[context] = lm
+        kept.move_to_end(context)
+        while len(kept) > self.config.context_tables:
+            kept.popitem(last=False)
 
     def _dry_inputs(self) -> CellInputs:
         """The cost inputs of the as-built context (the current ones when they are that)."""
@@ -552,24 +636,36 @@ class Planner:
             self._rain_tables.clear()
             self._relabelled = True
             self._context_tables.clear()
-        seen = None
-        if self._context_tables and not self._relabelled:
-            seen = self._context_tables.get(self._context_key())
+            self._context_sets.clear()
+            self._context_set = None
+        seen = seen_set = None
+        if (self._context_tables or self._context_sets) and not self._relabelled:
+            key = self._context_key()
+            seen, seen_set = self._context_tables.get(key), self._context_sets.get(key)
         lowers = relabel or reopened or _may_lower_costs(cs)
+        self._context_pending = False
         if lowers:
             with self._lm_lock:
                 self._lowered += 1
                 # context tables, or wetter rain tables, may overestimate now
                 self._use_tables(self._as_built_tables())
+                self._context_set = None
         elif self._rain_tables and self._is_as_built(self.landmarks):
             with self._lm_lock:  # rain over the whole map: that level's tables bound it
                 self._use_tables(self._as_built_tables())
         if seen is not None:
             with self._lm_lock:  # tables refreshed on exactly these costs before
                 self._use_tables(seen)
-        elif (not lowers and self.config.refresh_landmarks and self.landmarks is not None
-              and n_cells and not self._tables_exact()):
-            self.refresh_landmarks()
+                self._context_set = None
+        elif seen_set is not None:
+            with self._lm_lock:  # context landmarks of exactly these costs, computed before
+                self._context_set = seen_set
+        elif (not lowers and self.landmarks is not None and n_cells
+              and not self._tables_exact()):
+            if self.config.refresh_landmarks:
+                self.refresh_landmarks()
+            elif self.config.context_landmarks:
+                self._context_pending = True
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
                 "nodes_reweighted": int(rate_nodes.size)}
@@ -717,6 +813,7 @@ class Planner:
         tables in use, a single usable core, or another thread is using this planner's
         workspace)."""
         landmarks = self.landmarks  # one set for the whole search, whatever installs next
+        extra = self._context_set
         if not (self.config.bidirectional and self._use_landmarks and landmarks is not None
                 and _usable_cores() >= 2):
             return None
@@ -726,10 +823,14 @@ class Planner:
             return None
         try:
             out_cm, in_cm = self.costs.search_layouts()
+            if self._context_pending and not (self._refresh_thread is not None
+                                              and self._refresh_thread.is_alive()):
+                self._start_context_landmarks(out_cm, in_cm, self.config.context_landmarks)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
             return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
                                        cell_size_m=self.grid.cell_size_m,
                                        lower_bound=self.lower_bound, landmarks=landmarks,
+                                       extra_landmarks=extra,
                                        time_limit_s=remaining, search=self._bidir,
                                        locked=True)
         finally:
@@ -875,6 +976,10 @@ def _may_lower_costs(cs: "ChangeSet") -> bool:
     _, f_old, f_new = cs.nodes.part("friction_factor")
     _, b_old, b_new = cs.cells.part("blocked")
     return bool((f_new > f_old).any() or (b_new < b_old).any())
+
+
+#: The name of the thread that computes context landmarks.
+_CONTEXT_THREAD = "context-landmarks"
 
 
 def _usable_cores() -> int:

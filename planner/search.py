@@ -352,6 +352,20 @@ def dijkstra(
 # ----------------------------------------------------------------------------- landmarks
 
 
+def _valid_in_layouts(layouts: tuple[np.ndarray, np.ndarray],
+                      shape: tuple[int, int]) -> np.ndarray:
+    """:func:`valid_cells` read from the two cell-major layouts (moves off the grid are
+    already +inf there), a million cells at a time."""
+    out_cm, in_cm = layouts
+    n = out_cm.shape[0]
+    valid = np.empty(n, dtype=bool)
+    step = 1 << 20
+    for i in range(0, n, step):
+        j = min(i + step, n)
+        valid[i:j] = np.isfinite(out_cm[i:j]).any(axis=1) & np.isfinite(in_cm[i:j]).any(axis=1)
+    return valid.reshape(shape)
+
+
 def valid_cells(costs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Bool (H, W): cells with at least one feasible move out and one feasible move in."""
     shape = _check_shape(shape)
@@ -566,15 +580,48 @@ class Landmarks:
         t0 = time.perf_counter()
         shape = _check_shape(shape)
         h, w = shape
-        nc = h * w
         flat = _flat_costs(costs, shape)
+        layouts = (K.search_layout(flat, h, w, False), K.search_layout(flat, h, w, True))
+        return cls.from_layouts(layouts, shape, n, cells=cells, placement=placement, mask=mask,
+                                threads=threads, progress=progress, meta=meta,
+                                background=background, started=t0)
+
+    @classmethod
+    def from_layouts(
+        cls,
+        layouts: tuple[np.ndarray, np.ndarray],
+        shape: tuple[int, int],
+        n: int = DEFAULT_LANDMARKS,
+        *,
+        cells: np.ndarray | None = None,
+        placement: str = "mixed",
+        mask: np.ndarray | None = None,
+        threads: int = 2,
+        progress: bool = True,
+        meta: dict[str, str] | None = None,
+        background: bool = False,
+        started: float | None = None,
+    ) -> Landmarks:
+        """:meth:`build` on costs already in the two cell-major layouts a one-to-all search
+        reads (``(out_cm, in_cm)``, float32 ``(H*W, 8)``, as
+        :func:`planner.bidirectional.cell_major_layouts` makes them and a planner's
+        ``costs.search_layouts()`` holds them): no layout is made."""
+        t0 = time.perf_counter() if started is None else started
+        shape = _check_shape(shape)
+        h, w = shape
+        nc = h * w
+        for lay in layouts:
+            if not isinstance(lay, np.ndarray) or lay.dtype != np.float32 \
+                    or lay.shape != (nc, 8) or not lay.flags.c_contiguous:
+                raise InputError(f"layouts must be two C-contiguous float32 ({nc}, 8) arrays, "
+                                 "the moves out of and into each cell")
         m = _flat_mask(mask, nc)
         if placement not in ("mixed", "border"):
             raise InputError(f"placement must be 'mixed' or 'border', got {placement!r}")
         if cells is None:
             if n < 1:
                 raise InputError(f"need at least one landmark, got n={n}")
-            valid = valid_cells(flat, shape)
+            valid = _valid_in_layouts(layouts, shape)
             if m.size:
                 valid &= m.reshape(shape).astype(bool)
             place = landmark_cells if placement == "mixed" else border_landmark_cells
@@ -589,11 +636,10 @@ class Landmarks:
         dmax = np.zeros((2, L), dtype=np.float64)
         step = np.zeros((2, L), dtype=np.float64)
         jobs = [(l, rv) for l in range(L) for rv in (False, True)]
-        layouts = {rv: K.search_layout(flat, h, w, rv) for rv in (False, True)}
 
         def run(job: tuple[int, bool]) -> None:
             l, rv = job
-            dist = K.dijkstra(layouts[rv], h, w, cells[l : l + 1], m, rv)
+            dist = K.dijkstra(layouts[int(rv)], h, w, cells[l : l + 1], m, rv)
             dmax[int(rv), l], step[int(rv), l] = K.store_column(rev if rv else fwd, l, dist, w,
                                                                 quant, int(rv))
 

@@ -48,6 +48,24 @@ def test_cell_major_layouts_hold_outgoing_and_incoming_moves():
             assert in_cm[v, k] == want or (np.isinf(want) and np.isinf(in_cm[v, k]))
 
 
+def test_valid_cells_read_from_the_layouts_equal_those_of_the_costs():
+    """Landmarks.from_layouts places landmarks on the cells valid_cells finds, read from the
+    layouts (infeasible moves, a wall and a sealed box included)."""
+    from planner.search import _valid_in_layouts
+
+    rng = np.random.default_rng(9)
+    for p_inf in (0.2, 0.9):
+        costs = random_costs(rng, 23, 31, p_inf)
+        layouts = cell_major_layouts(costs, (23, 31))
+        np.testing.assert_array_equal(_valid_in_layouts(layouts, (23, 31)),
+                                      valid_cells(costs, (23, 31)))
+        a = Landmarks.build(costs, (23, 31), 3, progress=False, threads=1)
+        b = Landmarks.from_layouts(layouts, (23, 31), 3, progress=False, threads=1)
+        np.testing.assert_array_equal(a.cells, b.cells)
+        np.testing.assert_array_equal(a.fwd_cells, b.fwd_cells)
+        np.testing.assert_array_equal(a.rev_cells, b.rev_cells)
+
+
 def test_incoming_moves_of_many_boxes_at_once_equal_box_by_box():
     """fill_incoming_boxes (rows on both cores) refreshes what fill_incoming does box by box,
     overlapping boxes, rings at the grid's edge and one-cell sides included."""
@@ -100,6 +118,68 @@ def test_equals_scipy_on_random_grids_and_reuses_its_workspace(seed, active):
     finally:
         ws.close()
     assert "EXACT" in seen and "NO_PATH" in seen
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_a_second_table_set_on_the_live_costs_keeps_answers_exact(seed):
+    """Tables on costs up to 40 % lower (as-built tables after rain) and a second set of two
+    landmarks on the live costs (a planner's context landmarks): the answers equal scipy's
+    with every active count, whichever set the active landmarks come from, and the searches
+    with both sets expand fewer cells in all than with the stale tables alone."""
+    rng = np.random.default_rng(seed)
+    h, w = 28, 33
+    costs = random_costs(rng, h, w)
+    lower = (costs * rng.uniform(0.6, 1.0, costs.shape)).astype(np.float32)
+    stale = tables(lower, 6)
+    live = tables(costs, 2)
+    dist = scipy_dijkstra(directed_csr(costs))
+    out_cm, in_cm = cell_major_layouts(costs, (h, w))
+    exp_both = exp_alone = total = 0
+    for active in (1, 3, 8):
+        ws = BidirectionalSearch(h * w, active)
+        try:
+            for start, goal in random_queries(rng, costs, 50):
+                ref = dist[start[0] * w + start[1], goal[0] * w + goal[1]]
+                both = bidirectional_astar(out_cm, in_cm, (h, w), start, goal, landmarks=stale,
+                                           extra_landmarks=live, search=ws, **LB)
+                alone = bidirectional_astar(out_cm, in_cm, (h, w), start, goal,
+                                            landmarks=stale, search=ws, **LB)
+                assert both.status == alone.status
+                if both.status == "EXACT":
+                    assert both.cost == pytest.approx(ref, rel=1e-9)
+                    assert alone.cost == pytest.approx(ref, rel=1e-9)
+                    assert_valid_path(costs, both, start, goal)
+                    total += 1
+                    exp_both += both.expansions
+                    exp_alone += alone.expansions
+                elif both.status == "NO_PATH":
+                    assert ref == np.inf
+        finally:
+            ws.close()
+    assert total > 50 and exp_both < exp_alone
+    with pytest.raises(InputError, match="built for a"):
+        bidirectional_astar(out_cm, in_cm, (h, w), (0, 0), (1, 1), landmarks=stale,
+                            extra_landmarks=tables(random_costs(rng, 5, 5), 1), **LB)
+
+
+def test_active_landmarks_of_two_sets_are_those_that_bound_the_trip_best():
+    """The joint choice over two table sets ranks every landmark of both by its bound on
+    d(s, t), as one set's choice does (ties: the first set, then the lower column)."""
+    from planner.bidirectional import _table_sets
+    from planner.kernels import search as K
+
+    rng = np.random.default_rng(4)
+    h, w = 20, 24
+    costs = random_costs(rng, h, w, 0.05)
+    a, b = tables(costs, 5), tables((costs * 1.0).astype(np.float32), 3)
+    for s, t in rng.integers(0, h * w, (20, 2)):
+        score = np.concatenate([K.landmark_scores(x.fwd_cells, x.rev_cells, x.quant, w,
+                                                  int(s), int(t)) for x in (a, b)])
+        for k in (1, 3, 8):
+            sets = _table_sets(a, b, w, int(s), int(t), k)
+            got = np.concatenate([sets[0][3], sets[1][3] + 5])
+            want = np.sort(np.argsort(-score, kind="stable")[:k])
+            np.testing.assert_array_equal(np.sort(got), want)
 
 
 def test_active_landmarks_are_those_that_bound_the_trip_best():

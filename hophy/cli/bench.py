@@ -94,12 +94,15 @@ bench.add_command(bench_mission)
               type=click.Path(dir_okay=False), help="JSON results file.")
 @click.option("--active-landmarks", type=click.IntRange(min=1), default=None,
               help="Landmarks that bound each query's cells (default: the planner's).")
+@click.option("--context-landmarks", type=click.IntRange(min=0), default=None,
+              help="Landmarks computed on each context's costs in the background "
+                   "(default: the planner's; 0: none).")
 @click.option("--refresh", is_flag=True,
-              help="Also rebuild the landmark tables on each context's costs in the "
-                   "background, and time how long until the queries settle.")
+              help="Rebuild every landmark table on each context's costs in the background "
+                   "instead, and time how long until the queries settle.")
 def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: bool,
                    cache_dir: str, out: str, active_landmarks: int | None,
-                   refresh: bool) -> None:
+                   context_landmarks: int | None, refresh: bool) -> None:
     """The moments users meet: a cold process, `hophy query`, an agent's first answer, and
     every context right after its change (rain, area rain, a blockage, each clear), checked
     against the full-grid oracle."""
@@ -109,6 +112,8 @@ def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: b
             "--store-dir", cache_dir, "--out", out] + (["--no-agent"] if no_agent else [])
     if active_landmarks is not None:
         argv += ["--active-landmarks", str(active_landmarks)]
+    if context_landmarks is not None:
+        argv += ["--context-landmarks", str(context_landmarks)]
     if refresh:
         argv.append("--refresh")
     raise SystemExit(script.main(argv))

@@ -138,11 +138,16 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
               help="Rebuild the landmark tables in the background after rain or a blockage "
                    "(one core; seconds to minutes by map size), and keep them for when the same "
                    "context comes back. Queries stay exact meanwhile.")
+@click.option("--context-landmarks", type=click.IntRange(min=0), default=None,
+              help="Landmarks computed on the new costs in the background after rain or a "
+                   "blockage and searched with beside the tables (default: the planner's, "
+                   "PlannerConfig.context_landmarks; 0: none).")
 def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | None,
           tables: str | None, no_tables: bool, listen: tuple[str, ...], mode: str,
           config_file: str | None,
           status_s: float, start_timeout_s: float, as_json: bool, route_file: str | None,
-          executor: bool, sim_rate: float, refresh_landmarks: bool) -> None:
+          executor: bool, sim_rate: float, refresh_landmarks: bool,
+          context_landmarks: int | None) -> None:
     """Run a planner process that follows the store service and answers path queries.
 
     Queries arrive on hophy/MAP/agents/NAME/query; status goes to hophy/MAP/agents/NAME/status.
@@ -163,7 +168,10 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
         raise click.UsageError("--tables and --no-tables exclude each other")
     proc = AgentProcess(cfg, map_name, agent_name, name=name, tables=tables,
                         find_tables=not no_tables,
-                        planner_config=PlannerConfig(refresh_landmarks=refresh_landmarks),
+                        planner_config=PlannerConfig(
+                            refresh_landmarks=refresh_landmarks,
+                            **({} if context_landmarks is None
+                               else {"context_landmarks": context_landmarks})),
                         status_interval_s=status_s, start_timeout_s=start_timeout_s)
 
     route = None

@@ -11,6 +11,10 @@ quantum: for any two cells ``x``, ``y`` the tables give ``p(x) - p(y) <= d(x, y)
 ``slack = m * mu + 2 (1 + m) (u D + Q)`` (``m`` the ALT safety margin, ``u`` the float
 rounding of the distances the tables were built from, ``D`` their largest finite distance,
 ``Q`` the largest quantum of the tables; see :func:`_slack`), directly and not edge by edge.
+The same holds when the cells are bounded by the landmarks of two table sets at once (the
+as-built tables and a few landmarks on the current costs, each set built on these costs or on
+pointwise lower ones): the largest of bounds each consistent up to its set's quantum is
+consistent up to the larger quantum, so ``D`` and ``Q`` are the larger of the two sets'.
 Both searches are label-correcting (a cell whose ``g`` improves is queued again), so while a
 path ``P`` cheaper than ``mu`` exists, the forward side holds a queued cell ``x`` of ``P`` with
 ``g_f(x)`` at most its prefix along ``P`` and the backward side such a cell ``y``, with ``x``
@@ -76,14 +80,13 @@ BIG = 1e30
 
 
 @njit(cache=True, inline="always")
-def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, act, fs, rs, ft,
-                    rt):
-    """The bounds of :func:`_bounds` on entries clamped to ``BIG`` (``fs``..``rt`` are the
-    endpoints' rows, already clamped), over the landmarks in ``act``; with every operand
-    finite no NaN can occur.  Inlined into the search loop: as a call (with fast-math flags,
-    for a vectorised loop over all landmarks) it cost 13-17 % of the search's time over a
-    few active landmarks, passing eight arrays per call (zion-fine, 21 pairs, interleaved
-    runs, best of 5)."""
+def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows):
+    """The bounds of :func:`_bounds` on entries clamped to ``BIG`` (``rows`` are the
+    endpoints' rows, already clamped), over the active landmarks of every table set; with
+    every operand finite no NaN can occur.  Inlined into the search loop: as a call (with
+    fast-math flags, for a vectorised loop over all landmarks) it cost 13-17 % of the search's
+    time over a few active landmarks, passing eight arrays per call (zion-fine, 21 pairs,
+    interleaved runs, best of 5)."""
     vr = v // w
     vc = v % w
     ht = _base_h(vr, vc, tr, tc, per_move, per_cell)
@@ -91,32 +94,36 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, a
     lo = 1.0 - ALT_MARGIN
     hi = 1.0 + ALT_MARGIN
     b = qblock(vr, vc, w)
-    for i in range(act.shape[0]):
-        l = act[i]
-        f_lo = min(entry_lo(fwd[v, l], quant, 0, b, l), BIG)
-        f_hi = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
-        r_lo = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
-        r_hi = min(entry_hi(rev[v, l], quant, 1, b, l), BIG)
-        ht = max(ht, ft[l] * lo - f_hi * hi)  # d(L,t) - d(L,v)
-        ht = max(ht, r_lo * lo - rt[l] * hi)  # d(v,L) - d(t,L)
-        hs = max(hs, f_lo * lo - fs[l] * hi)  # d(L,v) - d(L,s)
-        hs = max(hs, rs[l] * lo - r_hi * hi)  # d(s,L) - d(v,L)
+    fs, rs, ft, rt = rows
+    for j in range(len(sets)):  # a tuple's length is known when compiling: unrolled
+        fwd, rev, quant, act = sets[j]
+        for i in range(act.shape[0]):
+            l = act[i]
+            f_lo = min(entry_lo(fwd[v, l], quant, 0, b, l), BIG)
+            f_hi = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
+            r_lo = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
+            r_hi = min(entry_hi(rev[v, l], quant, 1, b, l), BIG)
+            ht = max(ht, ft[j, l] * lo - f_hi * hi)  # d(L,t) - d(L,v)
+            ht = max(ht, r_lo * lo - rt[j, l] * hi)  # d(v,L) - d(t,L)
+            hs = max(hs, f_lo * lo - fs[j, l] * hi)  # d(L,v) - d(L,s)
+            hs = max(hs, rs[j, l] * lo - r_hi * hi)  # d(s,L) - d(v,L)
     return ht, hs
 
 
 @njit(cache=True, inline="always")
-def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, act, fs, rs, ft, rt):
+def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows):
     """(lower bound on d(v, t), lower bound on d(s, v)): the octile bound and the bounds of
-    the landmarks in ``act``, +inf when the tables prove the pair unreachable.  ``fs`` and ``rt`` are the
-    endpoints' rows as upper ends, ``rs`` and ``ft`` as lower ends (each bound adds a lower
-    end and subtracts an upper one).
+    the active landmarks of each table set (``sets``, a tuple of ``(fwd, rev, quant, act)``:
+    one set, or the as-built tables and a few landmarks on the current costs; ``rows`` their
+    endpoints' rows, :func:`_endpoint_rows`), +inf when the tables prove the pair
+    unreachable.  ``fs`` and ``rt`` are the endpoints' rows as upper ends, ``rs`` and ``ft``
+    as lower ends (each bound adds a lower end and subtracts an upper one).
 
     Clamping +inf entries to ``BIG`` keeps every case right: a reachable entry against a
     clamped one gives about ``+BIG`` exactly when the infinite bound is sound (e.g. L reaches
     v but not t, so v cannot reach t) and a large negative number (no bound) otherwise; two
     clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN."""
-    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev, quant, act,
-                             fs, rs, ft, rt)
+    ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows)
     if ht >= 0.5 * BIG:
         ht = np.inf
     if hs >= 0.5 * BIG:
@@ -146,11 +153,24 @@ def _slack(mu, dmax, quantum):
 
 
 @njit(cache=True, inline="always")
-def _endpoint_rows(fwd, rev, quant, w, s, t):
-    """The start's and the goal's table rows ``(fs, rs, ft, rt)``, clamped: ``fs``, ``rt``
-    as upper ends, ``rs``, ``ft`` as lower ends."""
-    return (_row(fwd, s, w, quant, 0, True), _row(rev, s, w, quant, 1, False),
-            _row(fwd, t, w, quant, 0, False), _row(rev, t, w, quant, 1, True))
+def _endpoint_rows(sets, w, s, t):
+    """The start's and the goal's rows of every table set, clamped: ``(fs, rs, ft, rt)``,
+    each ``(sets, widest set)`` float64; ``fs``, ``rt`` as upper ends, ``rs``, ``ft`` as lower
+    ends."""
+    n_l = 0
+    for j in range(len(sets)):
+        n_l = max(n_l, sets[j][0].shape[1])
+    fs = np.zeros((len(sets), n_l))
+    rs = np.zeros((len(sets), n_l))
+    ft = np.zeros((len(sets), n_l))
+    rt = np.zeros((len(sets), n_l))
+    for j in range(len(sets)):
+        fwd, rev, quant, act = sets[j]
+        fs[j, : fwd.shape[1]] = _row(fwd, s, w, quant, 0, True)
+        rs[j, : fwd.shape[1]] = _row(rev, s, w, quant, 1, False)
+        ft[j, : fwd.shape[1]] = _row(fwd, t, w, quant, 0, False)
+        rt[j, : fwd.shape[1]] = _row(rev, t, w, quant, 1, True)
+    return fs, rs, ft, rt
 
 
 @njit(cache=True, inline="always")
@@ -163,15 +183,14 @@ def _side_potential(side, ht, hs):
 
 
 @njit(cache=True)
-def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, gp, parent, heap, sh,
-               gen, blocks):
+def bidir_init(side, src, s, t, w, params, sets, gp, parent, heap, sh, gen, blocks):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
-    the other endpoint unreachable from it.  Returns ``(heap, reachable)``."""
+    the other endpoint unreachable from it.  ``sets`` as for :func:`_bounds`.  Returns
+    ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
-    fs, rs, ft, rt = _endpoint_rows(fwd, rev, quant, w, s, t)
-    ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], fwd, rev,
-                     quant, act, fs, rs, ft, rt)
+    rows = _endpoint_rows(sets, w, s, t)
+    ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], sets, rows)
     q = _side_potential(side, ht, hs)
     blocks[qblock(src // w, src % w, w)] = gen
     gp[2 * src] = 0.0
@@ -185,12 +204,13 @@ def bidir_init(side, src, s, t, w, params, fwd, rev, quant, act, gp, parent, hea
 
 
 @njit(cache=True, nogil=True)
-def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, gp, parent, other_gp, heap,
-              touched, sh, meet, gen, max_exp, blocks, other_blocks):
+def bidir_run(side, cm, h, w, s, t, params, sets, gp, parent, other_gp, heap, touched, sh,
+              meet, gen, max_exp, blocks, other_blocks):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table distance, largest
-    table quantum]``; cells are bounded with the landmarks in ``act`` (both sides the same:
-    see :func:`planner.kernels.search.active_landmarks`).  ``blocks[b] == gen`` marks the quantization blocks in
+    table quantum]`` (over every table set); cells are bounded with the active landmarks of
+    ``sets`` (see :func:`_bounds`; both sides the same: see
+    :func:`planner.kernels.search.active_landmarks`).  ``blocks[b] == gen`` marks the quantization blocks in
     which this side has labelled a cell in this query (``other_blocks`` the other side's):
     a meeting is looked for only in a block both sides have entered, so the other side's
     labels are read only where they can be set.
@@ -198,7 +218,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, gp, parent, ot
     side's best ``mu`` (``sh[SH_MU_F + 8 * side]``) was found."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
-    fs, rs, ft, rt = _endpoint_rows(fwd, rev, quant, w, s, t)
+    rows = _endpoint_rows(sets, w, s, t)
     sr = s // w
     sc = s % w
     tr = t // w
@@ -254,10 +274,11 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, gp, parent, ot
             prefetch(cm, nx)
             prefetch(gp, 2 * up)
             prefetch(gp, 2 * dn)
-            prefetch(fwd, up)
-            prefetch(fwd, dn)
-            prefetch(rev, up)
-            prefetch(rev, dn)
+            for j in range(len(sets)):
+                prefetch(sets[j][0], up)
+                prefetch(sets[j][0], dn)
+                prefetch(sets[j][1], up)
+                prefetch(sets[j][1], dn)
         ku = gp[2 * u] + gp[2 * u + 1]
         if _key(ku if ku > 0.0 else 0.0, u, buf32, bits) != key:
             continue  # queued again since with a lower key: this entry is stale
@@ -278,8 +299,7 @@ def bidir_run(side, cm, h, w, s, t, params, fwd, rev, quant, act, gp, parent, ot
             gv = gu + np.float64(c)
             gold = gp[2 * v]
             if gold == np.inf:  # not labelled in this query: bound it
-                ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, fwd, rev,
-                                 quant, act, fs, rs, ft, rt)
+                ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows)
                 q = _side_potential(side, ht, hs)
                 gp[2 * v + 1] = q
                 if q == np.inf:

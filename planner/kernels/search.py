@@ -248,19 +248,29 @@ def active_landmarks(fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray, w: int
     n_l = fwd.shape[1]
     if k >= n_l:
         return np.arange(n_l)
+    neg_score = -landmark_scores(fwd, rev, quant, w, s, t)
+    order = np.argsort(neg_score, kind="mergesort")  # ties: the lower column first
+    return np.sort(order[:k])
+
+
+@njit(cache=True)
+def landmark_scores(fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray, w: int, s: int,
+                    t: int) -> np.ndarray:
+    """Each landmark's lower bound on ``d(s, t)`` (+inf: it proves ``t`` unreachable;
+    -inf: no bound), what :func:`active_landmarks` ranks them by."""
+    n_l = fwd.shape[1]
     fs = table_row(fwd, s, w, quant, 0, True)
     ft = table_row(fwd, t, w, quant, 0, False)
     rs = table_row(rev, s, w, quant, 1, False)
     rt = table_row(rev, t, w, quant, 1, True)
-    neg_score = np.empty(n_l)
+    score = np.empty(n_l)
     for l in range(n_l):
         a = ft[l] - fs[l]  # d(L,t) - d(L,s)
         b = rs[l] - rt[l]  # d(s,L) - d(t,L)
         a = a if a == a else -np.inf  # inf - inf: no bound
         b = b if b == b else -np.inf
-        neg_score[l] = -max(a, b)
-    order = np.argsort(neg_score, kind="mergesort")  # ties: the lower column first
-    return np.sort(order[:k])
+        score[l] = max(a, b)
+    return score
 
 
 #: Public names for the bounds, for other kernels that combine them (e.g. certificates).

@@ -1,0 +1,130 @@
+"""Context landmarks: a few landmarks on a context's own costs, computed in the background
+after a change that raises costs and searched with beside the as-built tables.  Checked
+against scipy's Dijkstra on the planner's exported costs and against the context's rules
+(they go when costs fall, come back with their context, and never outlive a relabel)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
+
+from hophy_store.errors import InputError
+from test_planner_updates import _area, _pairs, store_copy  # noqa: F401  (a fixture)
+from test_search import directed_csr
+
+
+def _planner(store, **config):
+    from agents.costmodel import MLPCostModel
+    from planner import Planner, PlannerConfig
+
+    p = Planner(store, MLPCostModel(), "jackal", landmarks=None,
+                config=PlannerConfig(**config))
+    p.build_landmarks(4)
+    return p
+
+
+def _settle(p, pair=None) -> None:
+    """Every tile ready (as a cost bank has them), a query (a whole-grid search, which starts
+    the context landmarks after a change), then wait for them."""
+    s, g = pair or _pairs(p, 1, seed=2)[0]
+    p.costs.ensure_all()
+    assert p.query(s, g).stats.get("search") == "bidirectional"
+    worker = p._refresh_thread
+    if worker is not None:
+        worker.join()
+
+
+def _live_costs(p) -> np.ndarray:
+    p.costs.ensure_all()
+    h, w = p.grid.shape
+    return np.ascontiguousarray(p.costs.costs).reshape(8, h, w)
+
+
+def _wall(grid):
+    h, w = grid.shape
+    return _area(grid, h // 2 - 2, w // 5, h // 2 + 2, 4 * w // 5)
+
+
+def test_after_a_blockage_they_bound_the_new_costs_and_answers_stay_exact(store_copy):
+    """The set is computed once the next whole-grid search has the blocked costs; its
+    distances are those of a Dijkstra on them (each entry's range holds scipy's distance),
+    and every query equals scipy's shortest path on those costs."""
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Updater
+
+    p = _planner(store_copy, context_landmarks=3)
+    assert p.context_set is None
+    p.costs.ensure_all()
+    with open_store(store_copy, write=True) as st:
+        p.apply(Updater(st).apply(Block(_wall(p.grid))))
+    assert p._refresh_thread is None and not p.costs.ready.all(), \
+        "applying the change scores nothing and starts nothing: the next search does"
+    _settle(p)
+    ctx = p.context_set
+    assert ctx is not None and ctx.n_landmarks == 3
+    costs = _live_costs(p)
+    graph = directed_csr(costs)
+    for reverse in (False, True):
+        ref = scipy_dijkstra(graph.T if reverse else graph, indices=ctx.cells)
+        lo, hi = ctx.distance_range(reverse=reverse)
+        fin = np.isfinite(ref)
+        assert np.array_equal(fin, np.isfinite(lo)), "reachability as on the blocked costs"
+        assert (lo[fin] <= ref[fin] * (1 + 1e-6)).all() and (ref[fin] <= hi[fin] * (1 + 1e-6)).all()
+    pairs = _pairs(p, 12, seed=5)
+    h, w = p.grid.shape
+    dist = scipy_dijkstra(graph, indices=[s[0] * w + s[1] for s, _ in pairs])
+    for i, (s, g) in enumerate(pairs):
+        got = p.query(s, g)
+        want = dist[i, g[0] * w + g[1]]
+        if np.isfinite(want):
+            assert got.cost == pytest.approx(want, rel=1e-6), (s, g)
+        else:
+            assert not got.feasible
+
+
+def test_costs_that_fall_drop_them_and_their_context_brings_them_back(store_copy):
+    """Clearing the blockage drops the set (it could overestimate on lower costs); the same
+    blockage again reinstalls the kept set without computing it again; a relabel forgets
+    every kept set."""
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Clear, Rain, Relabel, Updater
+
+    p = _planner(store_copy, context_landmarks=2)
+    wall = _wall(p.grid)
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Block(wall)))
+        _settle(p)
+        first = p.context_set
+        assert first is not None
+        p.apply(up.apply(Clear("block")))
+        assert p.context_set is None, "costs fell: the blocked context's bounds could overestimate"
+        assert p._refresh_thread is None or not p._refresh_thread.is_alive()
+        worker = p._refresh_thread
+        p.apply(up.apply(Block(wall)))
+        assert p.context_set is first, "the same context again: its set comes back"
+        _settle(p)
+        assert p._refresh_thread is worker, "nothing computed again"
+        p.apply(up.apply(Rain("medium")))  # costs rise further: the set still bounds them
+        assert p.context_set is first
+        _settle(p)
+        assert p.context_set is not first and p.context_set is not None
+        h, w = p.grid.shape
+        p.apply(up.apply(Relabel("barren", area=_area(p.grid, 0, 0, 10, 10))))
+        assert p.context_set is None and not p._context_sets
+
+
+def test_none_when_configured_off_or_the_tables_are_exact(store_copy):
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Updater
+
+    p = _planner(store_copy, context_landmarks=0)
+    with open_store(store_copy, write=True) as st:
+        p.apply(Updater(st).apply(Block(_wall(p.grid))))
+    _settle(p)
+    assert p._refresh_thread is None and p.context_set is None
+    with pytest.raises(InputError, match="at least one context landmark"):
+        p.add_context_landmarks(0)
+    with pytest.raises(InputError, match="context_landmarks"):
+        _planner(store_copy, context_landmarks=-1)
