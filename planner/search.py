@@ -352,6 +352,26 @@ def dijkstra(
 # ----------------------------------------------------------------------------- landmarks
 
 
+def _guarded_layout(layout: np.ndarray, shape: tuple[int, int], reverse: bool) -> np.ndarray:
+    """``layout`` with every move that would leave the grid (``reverse``: start off it) at
+    +inf, as the one-to-all search requires; a copy only when one was finite."""
+    h, w = shape
+    grid = layout.reshape(h, w, 8)
+    edges = []
+    for k, (dr, dc) in enumerate(DIRS):
+        if reverse:
+            dr, dc = -dr, -dc
+        rows = [0] if dr < 0 else [h - 1] if dr > 0 else []
+        cols = [0] if dc < 0 else [w - 1] if dc > 0 else []
+        edges += [np.s_[r, :, k] for r in rows] + [np.s_[:, c, k] for c in cols]
+    if not any(np.isfinite(grid[e]).any() for e in edges):
+        return layout
+    grid = grid.copy()
+    for e in edges:
+        grid[e] = np.inf
+    return grid.reshape(h * w, 8)
+
+
 def _valid_in_layouts(layouts: tuple[np.ndarray, np.ndarray],
                       shape: tuple[int, int]) -> np.ndarray:
     """:func:`valid_cells` read from the two cell-major layouts (moves off the grid are
@@ -615,6 +635,8 @@ class Landmarks:
                     or lay.shape != (nc, 8) or not lay.flags.c_contiguous:
                 raise InputError(f"layouts must be two C-contiguous float32 ({nc}, 8) arrays, "
                                  "the moves out of and into each cell")
+        layouts = (_guarded_layout(layouts[0], shape, False),
+                   _guarded_layout(layouts[1], shape, True))
         m = _flat_mask(mask, nc)
         if placement not in ("mixed", "border"):
             raise InputError(f"placement must be 'mixed' or 'border', got {placement!r}")

@@ -50,14 +50,18 @@ def test_cell_major_layouts_hold_outgoing_and_incoming_moves():
 
 def test_valid_cells_read_from_the_layouts_equal_those_of_the_costs():
     """Landmarks.from_layouts places landmarks on the cells valid_cells finds, read from the
-    layouts (infeasible moves, a wall and a sealed box included)."""
-    from planner.search import _valid_in_layouts
+    layouts (infeasible moves, a wall and a sealed box included), and computes the tables
+    Landmarks.build does."""
+    from planner.search import _guarded_layout, _valid_in_layouts
 
     rng = np.random.default_rng(9)
     for p_inf in (0.2, 0.9):
         costs = random_costs(rng, 23, 31, p_inf)
-        layouts = cell_major_layouts(costs, (23, 31))
-        np.testing.assert_array_equal(_valid_in_layouts(layouts, (23, 31)),
+        layouts = cell_major_layouts(costs, (23, 31))  # moves off the grid keep their costs
+        guarded = (_guarded_layout(layouts[0], (23, 31), False),
+                   _guarded_layout(layouts[1], (23, 31), True))
+        assert guarded[0] is not layouts[0], "costs off the grid were set to +inf in a copy"
+        np.testing.assert_array_equal(_valid_in_layouts(guarded, (23, 31)),
                                       valid_cells(costs, (23, 31)))
         a = Landmarks.build(costs, (23, 31), 3, progress=False, threads=1)
         b = Landmarks.from_layouts(layouts, (23, 31), 3, progress=False, threads=1)
