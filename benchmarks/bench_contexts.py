@@ -225,12 +225,13 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
             planner.apply(cs)
             apply_ms = 1000 * (time.perf_counter() - t)
             oracle.apply(cs)
-            worker = planner._refresh_thread
-            background = worker is not None and worker.is_alive()
             settle: dict[str, float] = {}
 
             def wait_for_background() -> None:
-                if background:
+                """Background bounds started by the change or by the queries after it (the
+                first whole-grid search starts context landmarks): wait, and time them."""
+                worker = planner._refresh_thread
+                if worker is not None and worker.is_alive():
                     worker.join()
                     settle["s"] = time.perf_counter() - t
 

@@ -66,10 +66,12 @@ class PlannerConfig:
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
     # after a change that raises costs, this many landmarks are computed on the new costs in
-    # the background (about 0.3 s of CPU each on zion-fine, at the lowest priority) and
+    # the background (about 0.5 s of CPU each on zion-fine, at the lowest priority) and
     # searched with beside the as-built tables: a blockage's detours and rain's dearer moves
-    # are then bounded too (0: none; with `refresh_landmarks` the full rebuild replaces them)
-    context_landmarks: int = 8
+    # are then bounded too (0: none; None: DEFAULT_CONTEXT_LANDMARKS on grids of at most
+    # CONTEXT_LANDMARKS_MAX_CELLS cells; with `refresh_landmarks` the full rebuild replaces
+    # them)
+    context_landmarks: int | None = None
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
     # the same with landmark tables: ALT focuses the search as tightly as a certified corridor
     # (equal expansions on every benchmark pair), so once the tiles are scored the mask only costs
@@ -99,7 +101,7 @@ class PlannerConfig:
             raise InputError(f"restore_tiles must be >= 0, got {self.restore_tiles}")
         if self.context_tables < 0:
             raise InputError(f"context_tables must be >= 0, got {self.context_tables}")
-        if self.context_landmarks < 0:
+        if self.context_landmarks is not None and self.context_landmarks < 0:
             raise InputError(f"context_landmarks must be >= 0, got {self.context_landmarks}")
         if not 0.0 < self.grid_search_fraction:
             raise InputError(f"grid_search_fraction must be > 0 (above 1: never), "
@@ -215,6 +217,7 @@ class Planner:
         # a change raised costs: the next whole-grid search starts the context landmarks
         # (once its layouts are current, so applying the change scores and fills nothing)
         self._context_pending = False
+        self._changes_begun = self._changes_done = 0  # applies started and finished
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
         self.applied = 0
@@ -429,6 +432,17 @@ class Planner:
                                self.agent, TILE, self._stamp(), progress=progress)
 
     @property
+    def context_landmark_count(self) -> int:
+        """How many context landmarks a change that raises costs brings
+        (``PlannerConfig.context_landmarks``, or by default
+        ``DEFAULT_CONTEXT_LANDMARKS`` on grids of at most ``CONTEXT_LANDMARKS_MAX_CELLS``)."""
+        n = self.config.context_landmarks
+        if n is None:
+            return DEFAULT_CONTEXT_LANDMARKS if self.grid.n_cells <= CONTEXT_LANDMARKS_MAX_CELLS \
+                else 0
+        return n
+
+    @property
     def context_set(self) -> Landmarks | None:
         """The landmarks computed on the current context's costs that bound the whole-grid
         searches beside :attr:`landmarks` (:meth:`add_context_landmarks`), or None."""
@@ -510,7 +524,7 @@ class Planner:
             if wait:
                 self._refresh_thread.join()
             return False
-        count = self.config.context_landmarks if n is None else n
+        count = self.context_landmark_count if n is None else n
         if count < 1:
             raise InputError(f"need at least one context landmark, got n={count}")
         out_cm, in_cm = self.costs.search_layouts()  # every tile ready, both layouts current
@@ -521,31 +535,32 @@ class Planner:
 
     def _start_context_landmarks(self, out_cm: np.ndarray, in_cm: np.ndarray,
                                  count: int) -> None:
-        """The thread of :meth:`add_context_landmarks`, on the current layouts."""
+        """The thread of :meth:`add_context_landmarks`, on the live layouts themselves.
+
+        No copy is made, and changes applied meanwhile do not wait.  That stays sound while
+        they only raise costs: each move the Dijkstras read then costs at most what it costs
+        once they are done, and every move is read after its start cell's distance is final,
+        so each distance ``D`` they return satisfies ``D(y) <= D(x) + c(x, y)`` on the
+        costs at the end, the triangle inequality the bounds need.  The set is kept, and
+        searched with, for the context at the end; it is dropped when a change that may
+        lower a cost, or a relabel, was applied meanwhile or is being applied."""
         self._context_pending = False
-        copied = threading.Event()  # the next change waits for the copy (see `apply`)
         started_at = self._lowered
-        context = self._context_key()
         shape = self.grid.shape
 
         def work() -> None:
             yield_to_queries()
-            try:  # a consistent copy: the next change may rewrite the live layouts
-                layouts = (out_cm.copy(), in_cm.copy())
-            finally:
-                copied.set()
-            lm = Landmarks.from_layouts(layouts, shape, n=count, placement="border",
+            lm = Landmarks.from_layouts((out_cm, in_cm), shape, n=count, placement="border",
                                         threads=_usable_cores(), progress=False,
                                         background=True, meta={"context": "current"})
-            del layouts
-            with self._lm_lock:
-                if self._relabelled:
+            with self._lm_lock:  # no change can begin while this is held
+                if (self._relabelled or self._lowered != started_at
+                        or self._changes_begun != self._changes_done):
                     return
-                self._remember_context_tables(context, lm, self._context_sets)
-                if self._lowered == started_at:
-                    self._context_set = lm
+                self._remember_context_tables(self._context_key(), lm, self._context_sets,
+                                              CONTEXT_SETS_KEPT)
+                self._context_set = lm
 
-        self._refresh_copied = copied
         self._refresh_thread = threading.Thread(target=work, name=_CONTEXT_THREAD, daemon=True)
         self._refresh_thread.start()
 
@@ -564,15 +579,19 @@ class Planner:
         return d.digest()
 
     def _remember_context_tables(self, context: bytes, lm: Landmarks,
-                                 kept: OrderedDict[bytes, Landmarks] | None = None) -> None:
+                                 kept: OrderedDict[bytes, Landmarks] | None = None,
+                                 limit: int | None = None) -> None:
         """Keep refreshed tables (or a context set, in ``kept``) for their context, the
-        ``PlannerConfig.context_tables`` most recent ones (caller holds ``_lm_lock``)."""
+        ``limit`` (``PlannerConfig.context_tables``) most recent ones (caller holds
+        ``_lm_lock``)."""
         kept = self._context_tables if kept is None else kept
-        if self.config.context_tables <= 0:
+        limit = self.config.context_tables if limit is None else min(
+            limit, self.config.context_tables)
+        if limit <= 0:
             return
         kept[context] = lm
         kept.move_to_end(context)
-        while len(kept) > self.config.context_tables:
+        while len(kept) > limit:
             kept.popitem(last=False)
 
     def _dry_inputs(self) -> CellInputs:
@@ -595,13 +614,23 @@ class Planner:
         changed cell (from a per-context cache, else estimated on the next query), the
         abstract filter; landmark tables only after a relabel (which may lower costs).  The
         work is proportional to the change set: no whole-grid temporaries."""
-        from hophy_store.changes import apply_to_labels
-
         snap = self.snapshot
         self._refresh_copied.wait()  # a background refresh copies the costs before they change
         if cs.seq != snap.seq + 1:
             raise InputError(f"change set {cs.seq} does not follow this planner's seq {snap.seq}; "
                              "apply change sets in order or resync from a snapshot")
+        with self._lm_lock:  # context landmarks being computed see that a change is under way
+            self._changes_begun += 1
+        try:
+            return self._apply(cs, restore_tiles)
+        finally:
+            with self._lm_lock:
+                self._changes_done += 1
+
+    def _apply(self, cs: "ChangeSet", restore_tiles: bool) -> dict[str, int]:
+        from hophy_store.changes import apply_to_labels
+
+        snap = self.snapshot
         bits = {a.name: i for i, a in enumerate(snap.agents)}
         state, blocked = cs.apply_to_state(snap.state, snap.blocked_cell_ids, agent_bits=bits)
         h = snap.hierarchy
@@ -664,7 +693,7 @@ class Planner:
               and not self._tables_exact()):
             if self.config.refresh_landmarks:
                 self.refresh_landmarks()
-            elif self.config.context_landmarks:
+            elif self.context_landmark_count:
                 self._context_pending = True
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
@@ -825,7 +854,7 @@ class Planner:
             out_cm, in_cm = self.costs.search_layouts()
             if self._context_pending and not (self._refresh_thread is not None
                                               and self._refresh_thread.is_alive()):
-                self._start_context_landmarks(out_cm, in_cm, self.config.context_landmarks)
+                self._start_context_landmarks(out_cm, in_cm, self.context_landmark_count)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
             return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
                                        cell_size_m=self.grid.cell_size_m,
@@ -977,6 +1006,16 @@ def _may_lower_costs(cs: "ChangeSet") -> bool:
     _, b_old, b_new = cs.cells.part("blocked")
     return bool((f_new > f_old).any() or (b_new < b_old).any())
 
+
+#: Context landmarks a change that raises costs brings by default, on grids of at most
+#: CONTEXT_LANDMARKS_MAX_CELLS cells: each set keeps 4 bytes per cell per landmark, and while
+#: it is computed the costs' two layouts are copied (64 bytes per cell for a few seconds),
+#: which a larger grid's agents have no room for beside their costs (zion-xl, 34 M cells).
+DEFAULT_CONTEXT_LANDMARKS = 8
+CONTEXT_LANDMARKS_MAX_CELLS = 16_000_000
+
+#: Context landmark sets kept for contexts that may come back (the most recent ones).
+CONTEXT_SETS_KEPT = 1
 
 #: The name of the thread that computes context landmarks.
 _CONTEXT_THREAD = "context-landmarks"
