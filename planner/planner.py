@@ -27,6 +27,7 @@ from hophy_store.arrays import drop_repeats
 from hophy_store.changes import cell_runs, strictly_increasing
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import Grid, step_dirs
+from hophy_store.mapped import release_pages
 from hophy_store.snapshot import Snapshot
 
 if TYPE_CHECKING:
@@ -553,6 +554,8 @@ class Planner:
             lm = Landmarks.from_layouts((out_cm, in_cm), shape, n=count, placement="border",
                                         threads=_usable_cores(), progress=False,
                                         background=True, meta={"context": "current"})
+            for layout in (out_cm, in_cm):  # read through once: give the bank's pages back
+                release_pages(layout)
             with self._lm_lock:  # no change can begin while this is held
                 if (self._relabelled or self._lowered != started_at
                         or self._changes_begun != self._changes_done):

@@ -699,11 +699,18 @@ class Landmarks:
 
 
 def yield_to_queries() -> None:
-    """Give the calling thread the lowest CPU priority (Linux: nice 19 for this thread
-    alone), so that queries and change sets running beside it keep the cores and background
-    work takes the idle time; a no-op where threads cannot be reniced."""
+    """Give the calling thread the lowest CPU priority (Linux: nice 19 and the idle
+    scheduling class for this thread alone: it runs only on a core nothing else wants, and a
+    query waking up takes the core at once), so that queries and change sets running beside
+    it keep the cores and background work takes the idle time; a no-op where threads cannot
+    be reniced."""
+    tid = threading.get_native_id()
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        os.setpriority(os.PRIO_PROCESS, tid, 19)
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
     except (AttributeError, OSError):
         pass
 

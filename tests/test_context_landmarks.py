@@ -128,3 +128,53 @@ def test_none_when_configured_off_or_the_tables_are_exact(store_copy):
         p.add_context_landmarks(0)
     with pytest.raises(InputError, match="context_landmarks"):
         _planner(store_copy, context_landmarks=-1)
+
+
+def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(store_copy,
+                                                                           monkeypatch):
+    """The thread reads the live costs: a rain applied while it runs only raises them, so
+    the set bounds the rainy costs and is kept for the blocked-and-rainy context, never for
+    the blocked one it started in (whose costs are lower).  A change that lowers costs
+    while it runs discards it."""
+    import time
+
+    import planner.planner as planner_module
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Clear, Rain, Updater
+
+    monkeypatch.setattr(planner_module, "yield_to_queries", lambda: time.sleep(0.4))
+    p = _planner(store_copy, context_landmarks=2)
+    wall = _wall(p.grid)
+    pair = _pairs(p, 1, seed=2)[0]
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Block(wall)))
+        blocked = p._context_key()
+        p.costs.ensure_all()
+        p.query(*pair)  # starts the thread, which sleeps before its Dijkstras
+        worker = p._refresh_thread
+        assert worker is not None and worker.is_alive()
+        p.apply(up.apply(Rain("medium")))  # at once: the change does not wait
+        assert worker.is_alive(), "the change did not wait for the thread"
+        worker.join()
+        ctx = p.context_set
+        assert ctx is not None
+        assert list(p._context_sets) == [p._context_key()] and blocked not in p._context_sets
+        costs = _live_costs(p)
+        ref = scipy_dijkstra(directed_csr(costs), indices=ctx.cells)
+        lo, _ = ctx.distance_range()
+        fin = np.isfinite(ref)
+        assert (lo[fin] <= ref[fin] * (1 + 1e-6)).all(), "admissible on the rainy costs"
+        p.apply(up.apply(Clear("rain")))  # back to the blocked context: lower costs
+        assert p.context_set is None
+        p.apply(up.apply(Block(_area(p.grid, 5, 5, 12, 12))))  # costs rise: a new set
+        second = p._context_key()
+        p.costs.ensure_all()
+        p.query(*pair)
+        worker = p._refresh_thread
+        assert worker is not None and worker.is_alive()
+        p.apply(up.apply(Clear("block")))  # costs fall while it runs
+        worker.join()
+        assert p.context_set is None
+        assert second not in p._context_sets and blocked not in p._context_sets, \
+            "a set read across a fall in costs is not kept"
