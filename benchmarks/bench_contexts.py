@@ -16,9 +16,9 @@ Measured on one map and agent (default zion-fine, jackal), each part in a fresh 
   the baseline of the ratio.
 - **warm**: the same process after every tile is scored, dry again, the pairs asked twice
   (the best case: a context it has seen, every cost ready).
-- **settled**: after a change that raises costs the planner computes a few landmarks on the
-  new costs in the background (``PlannerConfig.context_landmarks``, on by default; with
-  ``--refresh`` it rebuilds every table instead, ``refresh_landmarks=True``).  Right after the
+- **settled** (``--context-landmarks N`` or ``--refresh``): after a change that raises costs
+  the planner computes N landmarks on the new costs in the background
+  (``PlannerConfig.context_landmarks``) or rebuilds every table (``refresh_landmarks=True``).  Right after the
   change the pairs are asked while that runs; then the benchmark waits for it and asks them
   again, with the seconds from the change to the new bounds being in use (the clears, and a
   context whose as-built tables are exact for it, compute nothing).
@@ -522,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-agent", action="store_true", help="skip the agent-process part")
     ap.add_argument("--context-landmarks", type=int, default=None, metavar="N",
                     help="landmarks computed on each context's costs in the background "
-                         "(default: the planner's, PlannerConfig.context_landmarks; 0: none)")
+                         "(PlannerConfig.context_landmarks; default: the planner's, none)")
     ap.add_argument("--refresh", action="store_true",
                     help="contexts: rebuild the landmark tables on each context's costs in "
                          "the background and ask the pairs again once they are in use")

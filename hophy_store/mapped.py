@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-__all__ = ["FilePages", "advise", "memmap_of", "release_pages"]
+__all__ = ["FilePages", "advise", "memmap_of"]
 
 #: Linux's ``MAP_FIXED`` (Python's ``mmap`` module does not export it).
 _MAP_FIXED = 0x10
@@ -49,42 +49,6 @@ def advise(m: np.ndarray, advice: str) -> None:
         mm._mmap.madvise(flag)
     except (OSError, ValueError):
         pass
-
-
-#: Linux's ``MADV_PAGEOUT`` (5.4+): reclaim the range's pages now; clean file-backed pages
-#: leave the process (they stay in the page cache), anonymous ones stay without swap.
-_MADV_PAGEOUT = 21
-
-
-def release_pages(a: np.ndarray) -> bool:
-    """Ask the kernel to take the whole pages under ``a``'s buffer out of this process now
-    (``MADV_PAGEOUT``): pages read from a file (a cost bank's level, mapped copy-on-write)
-    leave its resident memory and stay in the page cache, to be mapped again on the next
-    read; written and anonymous pages keep their data.  For a large array read through once
-    in the background.  False where the platform cannot (advice only: nothing changes)."""
-    if _MADVISE is None or not a.flags.c_contiguous or a.nbytes < _PAGE:
-        return False
-    start = a.ctypes.data
-    lo = (start + _PAGE - 1) // _PAGE * _PAGE
-    hi = (start + a.nbytes) // _PAGE * _PAGE
-    if hi <= lo:
-        return False
-    return _MADVISE(ctypes.c_void_p(lo), ctypes.c_size_t(hi - lo), _MADV_PAGEOUT) == 0
-
-
-def _libc_madvise():
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        fn = ctypes.CDLL(None, use_errno=True).madvise
-    except (OSError, AttributeError):
-        return None
-    fn.restype = ctypes.c_int
-    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-    return fn
-
-
-_MADVISE = _libc_madvise()
 
 
 def _libc_mmap():

@@ -27,7 +27,6 @@ from hophy_store.arrays import drop_repeats
 from hophy_store.changes import cell_runs, strictly_increasing
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import Grid, step_dirs
-from hophy_store.mapped import release_pages
 from hophy_store.snapshot import Snapshot
 
 if TYPE_CHECKING:
@@ -67,12 +66,12 @@ class PlannerConfig:
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
     # after a change that raises costs, this many landmarks are computed on the new costs in
-    # the background (about 0.5 s of CPU each on zion-fine, at the lowest priority) and
-    # searched with beside the as-built tables: a blockage's detours and rain's dearer moves
-    # are then bounded too (0: none; None: DEFAULT_CONTEXT_LANDMARKS on grids of at most
-    # CONTEXT_LANDMARKS_MAX_CELLS cells; with `refresh_landmarks` the full rebuild replaces
-    # them)
-    context_landmarks: int | None = None
+    # the background (about 0.6 s of idle CPU each on zion-fine) and searched with beside the
+    # as-built tables, so a blockage's detours and rain's dearer moves are bounded too: on
+    # zion-fine 8 settle each context in 5-6 s, for 4 bytes per cell per landmark kept and
+    # the costs' pages the Dijkstras read (0: none, the default; `refresh_landmarks` rebuilds
+    # every table instead)
+    context_landmarks: int = 0
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
     # the same with landmark tables: ALT focuses the search as tightly as a certified corridor
     # (equal expansions on every benchmark pair), so once the tiles are scored the mask only costs
@@ -102,7 +101,7 @@ class PlannerConfig:
             raise InputError(f"restore_tiles must be >= 0, got {self.restore_tiles}")
         if self.context_tables < 0:
             raise InputError(f"context_tables must be >= 0, got {self.context_tables}")
-        if self.context_landmarks is not None and self.context_landmarks < 0:
+        if self.context_landmarks < 0:
             raise InputError(f"context_landmarks must be >= 0, got {self.context_landmarks}")
         if not 0.0 < self.grid_search_fraction:
             raise InputError(f"grid_search_fraction must be > 0 (above 1: never), "
@@ -433,17 +432,6 @@ class Planner:
                                self.agent, TILE, self._stamp(), progress=progress)
 
     @property
-    def context_landmark_count(self) -> int:
-        """How many context landmarks a change that raises costs brings
-        (``PlannerConfig.context_landmarks``, or by default
-        ``DEFAULT_CONTEXT_LANDMARKS`` on grids of at most ``CONTEXT_LANDMARKS_MAX_CELLS``)."""
-        n = self.config.context_landmarks
-        if n is None:
-            return DEFAULT_CONTEXT_LANDMARKS if self.grid.n_cells <= CONTEXT_LANDMARKS_MAX_CELLS \
-                else 0
-        return n
-
-    @property
     def context_set(self) -> Landmarks | None:
         """The landmarks computed on the current context's costs that bound the whole-grid
         searches beside :attr:`landmarks` (:meth:`add_context_landmarks`), or None."""
@@ -510,7 +498,8 @@ class Planner:
         return True
 
     def add_context_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
-        """Compute ``n`` landmarks (``PlannerConfig.context_landmarks`` by default) on the
+        """Compute ``n`` landmarks (``PlannerConfig.context_landmarks``, else
+        ``DEFAULT_CONTEXT_LANDMARKS``) on the
         *current* costs in a background thread and search with them beside the tables in use
         (the active landmarks of a query are chosen from both): after a blockage or rain the
         as-built tables bound the new costs loosely, and a few landmarks on them bound the
@@ -518,14 +507,16 @@ class Planner:
         (:meth:`refresh_landmarks`) is not: ``n`` Dijkstras each way, about 4 bytes per cell
         per landmark kept.  Installed only if no change that could lower a cost was applied
         meanwhile; such a change drops them.  Returns False when a refresh is already running;
-        ``wait`` joins it.  A change that raises costs starts this by itself at the next
-        whole-grid search, once that search has made the costs current
-        (``PlannerConfig.context_landmarks``)."""
+        ``wait`` joins it.  With ``PlannerConfig.context_landmarks`` set, a change that
+        raises costs starts this by itself at the next whole-grid search, once that search
+        has made the costs current."""
         if self._refresh_thread is not None and self._refresh_thread.is_alive():
             if wait:
                 self._refresh_thread.join()
             return False
-        count = self.context_landmark_count if n is None else n
+        if n is None:
+            n = self.config.context_landmarks or DEFAULT_CONTEXT_LANDMARKS
+        count = n
         if count < 1:
             raise InputError(f"need at least one context landmark, got n={count}")
         out_cm, in_cm = self.costs.search_layouts()  # every tile ready, both layouts current
@@ -554,8 +545,6 @@ class Planner:
             lm = Landmarks.from_layouts((out_cm, in_cm), shape, n=count, placement="border",
                                         threads=_usable_cores(), progress=False,
                                         background=True, meta={"context": "current"})
-            for layout in (out_cm, in_cm):  # read through once: give the bank's pages back
-                release_pages(layout)
             with self._lm_lock:  # no change can begin while this is held
                 if (self._relabelled or self._lowered != started_at
                         or self._changes_begun != self._changes_done):
@@ -696,7 +685,7 @@ class Planner:
               and not self._tables_exact()):
             if self.config.refresh_landmarks:
                 self.refresh_landmarks()
-            elif self.context_landmark_count:
+            elif self.config.context_landmarks:
                 self._context_pending = True
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
@@ -857,7 +846,7 @@ class Planner:
             out_cm, in_cm = self.costs.search_layouts()
             if self._context_pending and not (self._refresh_thread is not None
                                               and self._refresh_thread.is_alive()):
-                self._start_context_landmarks(out_cm, in_cm, self.context_landmark_count)
+                self._start_context_landmarks(out_cm, in_cm, self.config.context_landmarks)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
             return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
                                        cell_size_m=self.grid.cell_size_m,
@@ -1010,12 +999,10 @@ def _may_lower_costs(cs: "ChangeSet") -> bool:
     return bool((f_new > f_old).any() or (b_new < b_old).any())
 
 
-#: Context landmarks a change that raises costs brings by default, on grids of at most
-#: CONTEXT_LANDMARKS_MAX_CELLS cells: each set keeps 4 bytes per cell per landmark, and while
-#: it is computed the costs' two layouts are copied (64 bytes per cell for a few seconds),
-#: which a larger grid's agents have no room for beside their costs (zion-xl, 34 M cells).
+#: Context landmarks :meth:`Planner.add_context_landmarks` computes when not told how many
+#: (and ``PlannerConfig.context_landmarks`` does not say): 8 settle every context of the
+#: zion-fine benchmark to a median of about 10 ms, where 4 leave medium rain at 17 ms.
 DEFAULT_CONTEXT_LANDMARKS = 8
-CONTEXT_LANDMARKS_MAX_CELLS = 16_000_000
 
 #: Context landmark sets kept for contexts that may come back (the most recent ones).
 CONTEXT_SETS_KEPT = 1

@@ -119,7 +119,7 @@ def test_none_when_configured_off_or_the_tables_are_exact(store_copy):
     from hophy_store.store import open_store
     from hophy_store.updates import Block, Updater
 
-    p = _planner(store_copy, context_landmarks=0)
+    p = _planner(store_copy)  # off by default
     with open_store(store_copy, write=True) as st:
         p.apply(Updater(st).apply(Block(_wall(p.grid))))
     _settle(p)

@@ -99,26 +99,3 @@ def test_small_ranges_and_ranges_past_the_budget_are_copied(files) -> None:
         want[lo:hi] = level[lo:hi]
     assert np.array_equal(dst, want)
 
-
-def _rss_kb() -> int:
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="MADV_PAGEOUT is Linux's")
-def test_released_pages_leave_the_process_and_keep_their_data(tmp_path) -> None:
-    """A copy-on-write map read through once: its file pages leave the resident set, a
-    written page keeps its value, and every value reads back as before."""
-    from hophy_store.mapped import release_pages
-
-    path = tmp_path / "level.npy"
-    np.save(path, np.arange(16_000_000, dtype=np.float32))  # 64 MB
-    live = np.asarray(np.load(path, mmap_mode="c"))
-    live[5] = -1.0
-    want = live.copy()
-    assert float(live[::1024].sum()) > 0  # every page read
-    before = _rss_kb()
-    assert release_pages(live)
-    assert before - _rss_kb() > 40_000, "the file's pages left the process"
-    np.testing.assert_array_equal(live, want)
-    assert not release_pages(np.zeros(10, dtype=np.float32)), "under a page: nothing to do"
