@@ -1,5 +1,6 @@
 """`hophy bench contexts` end to end on gardiner: every moment measured and checked exact, and
-with --refresh the settled figures after the background table rebuild."""
+the settled figures after the background table rebuild (--refresh) or context landmarks
+(--context-landmarks)."""
 
 from __future__ import annotations
 
@@ -14,11 +15,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path) -> None:
+@pytest.mark.parametrize("background", [["--refresh"], ["--context-landmarks", "2"]],
+                         ids=["refresh", "context-landmarks"])
+def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
+                                                                       background) -> None:
     out = tmp_path / "contexts.json"
     proc = subprocess.run(
         [sys.executable, "-m", "hophy.cli", "bench", "contexts", "--map", "gardiner",
-         "--pairs", "3", "--no-agent", "--refresh", "--cache", str(tmp_path / "stores"),
+         "--pairs", "3", "--no-agent", *background, "--cache", str(tmp_path / "stores"),
          "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -27,11 +31,14 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path)
     ctx = {c["context"]: c for c in res["contexts"]}
     assert all(c["exact"] for c in res["contexts"])
     assert {"dry, from start", "light rain", "blockage wall", "warm dry"} <= set(ctx)
-    # rain and a blockage raise costs: tables were rebuilt on them and then searched with
+    # rain and a blockage raise costs: tables were rebuilt on them (or landmarks computed on
+    # them) and then searched with
+    settled = "context" if background == ["--refresh"] else "dry+2"
     for name in ("light rain", "medium rain", "blockage wall"):
         assert ctx[name]["settle_s"] > 0, name
-        assert ctx[name]["settled_landmarks"] == "context", name
+        assert ctx[name]["settled_landmarks"] == settled, name
         assert ctx[name]["settled_ms"]["n"] == 3, name
+        assert ctx[name]["settled_exact"], name
     # a clear may lower costs: nothing is rebuilt, the as-built tables bound it exactly
     assert "settle_s" not in ctx["clear (light)"]
-    assert "settled (background refresh)" in proc.stdout
+    assert "settled (background bounds)" in proc.stdout
