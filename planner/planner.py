@@ -499,11 +499,10 @@ class Planner:
 
     def add_context_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
         """Compute ``n`` landmarks (``PlannerConfig.context_landmarks``, else
-        ``DEFAULT_CONTEXT_LANDMARKS``) on the
-        *current* costs in a background thread and search with them beside the tables in use
-        (the active landmarks of a query are chosen from both): after a blockage or rain the
-        as-built tables bound the new costs loosely, and a few landmarks on them bound the
-        detours and the dearer moves.  Cheap where a full rebuild
+        ``DEFAULT_CONTEXT_LANDMARKS``) on the *current* costs in a background thread and
+        search with them beside the tables in use (the active landmarks of a query are chosen
+        from both): after a blockage or rain the as-built tables bound the new costs loosely,
+        and a few landmarks on them bound the detours and the dearer moves.  Cheap where a full rebuild
         (:meth:`refresh_landmarks`) is not: ``n`` Dijkstras each way, about 4 bytes per cell
         per landmark kept.  Installed only if no change that could lower a cost was applied
         meanwhile; such a change drops them.  Returns False when a refresh is already running;
@@ -516,11 +515,10 @@ class Planner:
             return False
         if n is None:
             n = self.config.context_landmarks or DEFAULT_CONTEXT_LANDMARKS
-        count = n
-        if count < 1:
-            raise InputError(f"need at least one context landmark, got n={count}")
+        if n < 1:
+            raise InputError(f"need at least one context landmark, got n={n}")
         out_cm, in_cm = self.costs.search_layouts()  # every tile ready, both layouts current
-        self._start_context_landmarks(out_cm, in_cm, count)
+        self._start_context_landmarks(out_cm, in_cm, n)
         if wait:
             self._refresh_thread.join()
         return True
