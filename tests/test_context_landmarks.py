@@ -178,3 +178,69 @@ def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(st
         assert p.context_set is None
         assert second not in p._context_sets and blocked not in p._context_sets, \
             "a set read across a fall in costs is not kept"
+
+
+def test_an_agent_process_started_with_context_landmarks_reports_and_uses_them(tmp_path,
+                                                                             gardiner_terrain,
+                                                                             gardiner_hierarchy):
+    """A real service and a real `hophy agent --context-landmarks 2` on a prepared store (cost
+    bank and tables): after a blockage its first query starts them, its status reports them
+    once they are in use, and its answers equal the full-grid oracle's throughout."""
+    import json
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from agents.costmodel import MLPCostModel
+    from agents.process import AgentClient, StatusWatcher
+    from agents.vehicles import load_catalog
+    from hophy_store.bus_config import BusConfig, free_tcp_endpoint
+    from hophy_store.service import StoreService
+    from hophy_store.store import create_store
+    from hophy_store.updates import Block
+    from planner import Planner
+    from planner.prepare import prepare_store
+
+    store = tmp_path / "gardiner.duckdb"
+    create_store(store, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
+                 map_name="gardiner")
+    model = MLPCostModel()
+    prepare_store(store, model, ["jackal"], landmarks=4)
+    oracle = Planner(str(store), model, "jackal", landmarks=None)
+    pairs = _pairs(oracle, 4, seed=8)
+    ep = free_tcp_endpoint()
+    root = Path(__file__).resolve().parents[1]
+    with StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.5) as svc:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "hophy.cli", "agent", "--connect", ep, "--map", svc.map_name,
+             "--agent", "jackal", "--name", "a", "--context-landmarks", "2",
+             "--status-interval", "0.3", "--json"],
+            cwd=root, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        try:
+            assert json.loads(proc.stdout.readline())["landmarks"]
+            oracle.apply(svc.apply(Block(_wall(oracle.grid))))
+            cfg = BusConfig(mode="client", connect=(ep,))
+            with AgentClient(cfg, svc.map_name, timeout_s=60) as c, \
+                    StatusWatcher(cfg, svc.map_name) as w:
+                def ask() -> None:
+                    for s, g in pairs:
+                        got = c.query("a", s, g, with_path=False, wait_s=60, min_seq=1)["path"]
+                        ref = oracle.query(s, g, method="astar", heuristic="octile")
+                        assert got["status"] == ref.status
+                        if np.isfinite(ref.cost):
+                            assert got["cost"] == pytest.approx(ref.cost, rel=1e-9)
+
+                ask()  # the first whole-grid search starts the context landmarks
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < 60.0:
+                    w.wait_for(["a"], 1, timeout_s=30)
+                    if w.latest["a"].get("context_landmarks") == 2:
+                        break
+                    time.sleep(0.3)
+                assert w.latest["a"]["context_landmarks"] == 2
+                ask()
+        finally:
+            proc.terminate()
+            proc.wait(timeout=20)
+            proc.stdout.close()
