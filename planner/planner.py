@@ -66,11 +66,11 @@ class PlannerConfig:
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
     # after a change that raises costs, this many landmarks are computed on the new costs in
-    # the background (about 0.6 s of idle CPU each on zion-fine) and searched with beside the
-    # as-built tables, so a blockage's detours and rain's dearer moves are bounded too: on
-    # zion-fine 8 settle each context in 5-6 s, for 4 bytes per cell per landmark kept and
-    # the costs' pages the Dijkstras read (0: none, the default; `refresh_landmarks` rebuilds
-    # every table instead)
+    # the background (about 0.5 s each on zion-fine's two idle cores) and searched with
+    # beside the as-built tables, so a blockage's detours and rain's dearer moves are bounded
+    # too: on zion-fine 8 settle each context in 5-6 s, for 4 bytes per cell per landmark
+    # kept and the costs' pages the Dijkstras read (0: none, the default;
+    # `refresh_landmarks` rebuilds every table instead)
     context_landmarks: int = 0
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
     # the same with landmark tables: ALT focuses the search as tightly as a certified corridor
@@ -502,13 +502,13 @@ class Planner:
         ``DEFAULT_CONTEXT_LANDMARKS``) on the *current* costs in a background thread and
         search with them beside the tables in use (the active landmarks of a query are chosen
         from both): after a blockage or rain the as-built tables bound the new costs loosely,
-        and a few landmarks on them bound the detours and the dearer moves.  Cheap where a full rebuild
-        (:meth:`refresh_landmarks`) is not: ``n`` Dijkstras each way, about 4 bytes per cell
-        per landmark kept.  Installed only if no change that could lower a cost was applied
-        meanwhile; such a change drops them.  Returns False when a refresh is already running;
-        ``wait`` joins it.  With ``PlannerConfig.context_landmarks`` set, a change that
-        raises costs starts this by itself at the next whole-grid search, once that search
-        has made the costs current."""
+        and a few landmarks on them bound the detours and the dearer moves.  Cheap where a
+        full rebuild (:meth:`refresh_landmarks`) is not: ``n`` Dijkstras each way, about 4
+        bytes per cell per landmark kept.  Installed only if no change that could lower a cost
+        was applied meanwhile; such a change drops them.  Returns False when a refresh is
+        already running; ``wait`` joins it.  With ``PlannerConfig.context_landmarks`` set, a
+        change that raises costs starts this by itself at the next whole-grid search, once
+        that search has made the costs current."""
         if self._refresh_thread is not None and self._refresh_thread.is_alive():
             if wait:
                 self._refresh_thread.join()
