@@ -18,10 +18,11 @@ Measured on one map and agent (default zion-fine, jackal), each part in a fresh 
   (the best case: a context it has seen, every cost ready).
 - **settled** (``--context-landmarks N`` or ``--refresh``): after a change that raises costs
   the planner computes N landmarks on the new costs in the background
-  (``PlannerConfig.context_landmarks``) or rebuilds every table (``refresh_landmarks=True``).  Right after the
-  change the pairs are asked while that runs; then the benchmark waits for it and asks them
-  again, with the seconds from the change to the new bounds being in use (the clears, and a
-  context whose as-built tables are exact for it, compute nothing).
+  (``PlannerConfig.context_landmarks``; the agent process gets ``--context-landmarks N``
+  too) or rebuilds every table (``refresh_landmarks=True``).  Right after the change the
+  pairs are asked while that runs; then the benchmark waits for it and asks them again, with
+  the seconds from the change to the new bounds being in use (the clears, and a context
+  whose as-built tables are exact for it, compute nothing).
 
 Prints a table and writes JSON with medians, p95, worst cases, the ratio to the oracle and
 the memory (resident, peak, bytes per cell of each structure)::
@@ -326,11 +327,12 @@ def resident_by_mapping(pid: int, top: int = 12) -> list[dict[str, Any]]:
 
 def child_agent(store: str, agent: str, start: list[int], goal: list[int],
                 pairs: list[list[int]] | None = None, script: list | None = None,
-                queries: int = 100) -> dict:
+                queries: int = 100, context_landmarks: int | None = None) -> dict:
     """A store service, then an agent process timed from its start to its first answer; then
     ``queries`` queries over the bus across the first contexts of the script (each change sent
     through the service, the pairs asked once the agent has applied it), and the agent's
-    resident memory after them."""
+    resident memory after them.  ``context_landmarks``: ``hophy agent --context-landmarks``
+    (its default when None)."""
     from agents.process import AgentClient
     from hophy_store.bus_config import BusConfig, free_tcp_endpoint
     from hophy_store.service import StoreService, parse_update_request
@@ -341,8 +343,9 @@ def child_agent(store: str, agent: str, start: list[int], goal: list[int],
     svc = StoreService(store, BusConfig(mode="router", listen=(ep,)), heartbeat_s=0.5)
     svc.open()
     t0 = time.perf_counter()
+    extra = [] if context_landmarks is None else ["--context-landmarks", str(context_landmarks)]
     proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", "agent", "--connect", ep,
-                             "--map", svc.map_name, "--agent", agent, "--json"], cwd=ROOT,
+                             "--map", svc.map_name, "--agent", agent, "--json", *extra], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         ready = read_json_line(proc, 120)
@@ -445,7 +448,8 @@ def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
         agent_store = _work_copy(store, store_dir / f"{map_name}.agent.duckdb")
         try:
             agent_res = _spawn_child("agent", {**pair, "store": str(agent_store),
-                                               "pairs": pairs.tolist(), "script": script})
+                                               "pairs": pairs.tolist(), "script": script,
+                                               "context_landmarks": context_landmarks})
         finally:
             agent_store.unlink(missing_ok=True)
             Path(str(agent_store) + ".wal").unlink(missing_ok=True)
