@@ -167,18 +167,25 @@ def test_a_second_table_set_on_the_live_costs_keeps_answers_exact(seed):
 
 
 def test_active_landmarks_of_two_sets_are_those_that_bound_the_trip_best():
-    """The joint choice over two table sets ranks every landmark of both by its bound on
-    d(s, t), as one set's choice does (ties: the first set, then the lower column)."""
+    """The joint choice over two table sets: against a brute-force ranking of every landmark
+    of both by its bound on d(s, t), from the tables' lower and upper ends as numpy reads
+    them (ties: the first set, then the lower column)."""
     from planner.bidirectional import _table_sets
-    from planner.kernels import search as K
 
     rng = np.random.default_rng(4)
     h, w = 20, 24
     costs = random_costs(rng, h, w, 0.05)
-    a, b = tables(costs, 5), tables((costs * 1.0).astype(np.float32), 3)
+    a, b = tables(costs, 5), tables((costs * 1.3).astype(np.float32), 3)
+
+    def scores(lm, s, t):
+        f_lo, f_hi = lm.distance_range()
+        r_lo, r_hi = lm.distance_range(reverse=True)
+        with np.errstate(invalid="ignore"):
+            x, y = f_lo[:, t] - f_hi[:, s], r_lo[:, s] - r_hi[:, t]
+        return np.maximum(np.where(np.isnan(x), -np.inf, x), np.where(np.isnan(y), -np.inf, y))
+
     for s, t in rng.integers(0, h * w, (20, 2)):
-        score = np.concatenate([K.landmark_scores(x.fwd_cells, x.rev_cells, x.quant, w,
-                                                  int(s), int(t)) for x in (a, b)])
+        score = np.concatenate([scores(a, s, t), scores(b, s, t)])
         for k in (1, 3, 8):
             sets = _table_sets(a, b, w, int(s), int(t), k)
             got = np.concatenate([sets[0][3], sets[1][3] + 5])

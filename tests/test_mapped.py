@@ -98,4 +98,3 @@ def test_small_ranges_and_ranges_past_the_budget_are_copied(files) -> None:
     for lo, hi in spans:
         want[lo:hi] = level[lo:hi]
     assert np.array_equal(dst, want)
-
