@@ -13,6 +13,7 @@ directed pixel A* inside it, widened until the whole grid when the corridor hold
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import threading
 import time
@@ -40,6 +41,7 @@ from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_i
 from .costcache import TILE, TiledCosts
 from .kernels import warm_in_background
 from .costs import CellInputs, CostModel
+from .forked import FORK_AVAILABLE, ForkedLandmarks
 from .friction import FrictionLayer
 from .kernels.corridor import polyline_corridor
 from .landmarks import build_stamp, page_in, page_out
@@ -50,6 +52,13 @@ from .search import (DEFAULT_LANDMARKS, Landmarks, astar, check_active_landmarks
 #: What ``Planner.query`` answers with: hophy, the hierarchical planner; astar, the full-grid
 #: oracle.  Every method name (these and the baselines) is registered in ``planner.methods``.
 _QUERY_METHODS = ("hophy", "astar")
+
+_log = logging.getLogger(__name__)
+
+#: Context landmarks :meth:`Planner.add_context_landmarks` computes when not told how many
+#: (the default of ``PlannerConfig.context_landmarks``): 8 settle every context of the
+#: zion-fine benchmark to a median of about 10 ms, where 4 leave medium rain at 17 ms.
+DEFAULT_CONTEXT_LANDMARKS = 8
 
 
 @dataclass(frozen=True)
@@ -66,12 +75,15 @@ class PlannerConfig:
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
     # after a change that raises costs, this many landmarks are computed on the new costs in
-    # the background (about 0.5 s each on zion-fine's two idle cores) and searched with
-    # beside the as-built tables, so a blockage's detours and rain's dearer moves are bounded
-    # too: on zion-fine 8 settle each context in 5-6 s, for 4 bytes per cell per landmark
-    # kept and the costs' pages the Dijkstras read (0: none, the default;
-    # `refresh_landmarks` rebuilds every table instead)
-    context_landmarks: int = 0
+    # the background and searched with beside the as-built tables, so a blockage's detours
+    # and rain's dearer moves are bounded too: on zion-fine 8 settle each context in about
+    # 6 s, for 4 bytes per cell per landmark kept (0: none; `refresh_landmarks` rebuilds
+    # every table instead)
+    context_landmarks: int = DEFAULT_CONTEXT_LANDMARKS
+    # compute them in a forked child process (Linux), which reads a snapshot of the costs
+    # and leaves only the tables behind in this process; False (or no fork): in a thread
+    # here, whose reads of the cost bank's pages stay resident in this process
+    context_in_child: bool = True
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
     # the same with landmark tables: ALT focuses the search as tightly as a certified corridor
     # (equal expansions on every benchmark pair), so once the tiles are scored the mask only costs
@@ -218,6 +230,9 @@ class Planner:
         # (once its layouts are current, so applying the change scores and fills nothing)
         self._context_pending = False
         self._changes_begun = self._changes_done = 0  # applies started and finished
+        self._context_cancel = threading.Event()  # set: a context child is killed
+        self._context_error = ""
+        self._context_child: ForkedLandmarks | None = None  # the last child started
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
         self.applied = 0
@@ -499,16 +514,17 @@ class Planner:
 
     def add_context_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
         """Compute ``n`` landmarks (``PlannerConfig.context_landmarks``, else
-        ``DEFAULT_CONTEXT_LANDMARKS``) on the *current* costs in a background thread and
-        search with them beside the tables in use (the active landmarks of a query are chosen
-        from both): after a blockage or rain the as-built tables bound the new costs loosely,
-        and a few landmarks on them bound the detours and the dearer moves.  Cheap where a
-        full rebuild (:meth:`refresh_landmarks`) is not: ``n`` Dijkstras each way, about 4
-        bytes per cell per landmark kept.  Installed only if no change that could lower a cost
-        was applied meanwhile; such a change drops them.  Returns False when a refresh is
-        already running; ``wait`` joins it.  With ``PlannerConfig.context_landmarks`` set, a
-        change that raises costs starts this by itself at the next whole-grid search, once
-        that search has made the costs current."""
+        ``DEFAULT_CONTEXT_LANDMARKS``) on the *current* costs in the background and search
+        with them beside the tables in use (the active landmarks of a query are chosen from
+        both): after a blockage or rain the as-built tables bound the new costs loosely, and
+        a few landmarks on them bound the detours and the dearer moves.  Cheap where a full
+        rebuild (:meth:`refresh_landmarks`) is not: ``n`` Dijkstras each way, at the lowest
+        CPU priority, in a forked child process (``PlannerConfig.context_in_child``, Linux;
+        else a thread), and 4 bytes per cell per landmark kept.  Installed only if no change
+        that could lower a cost was applied meanwhile; such a change drops them.  Returns
+        False when a refresh is already running (or a change is being applied); ``wait``
+        joins it.  By default a change that raises costs starts this by itself at the next
+        whole-grid search, once that search has made the costs current."""
         if self._refresh_thread is not None and self._refresh_thread.is_alive():
             if wait:
                 self._refresh_thread.join()
@@ -517,42 +533,76 @@ class Planner:
             n = self.config.context_landmarks or DEFAULT_CONTEXT_LANDMARKS
         if n < 1:
             raise InputError(f"need at least one context landmark, got n={n}")
+        begun = self._changes_begun
         out_cm, in_cm = self.costs.search_layouts()  # every tile ready, both layouts current
-        self._start_context_landmarks(out_cm, in_cm, n)
+        if not self._start_context_landmarks(out_cm, in_cm, n, begun):
+            return False
         if wait:
             self._refresh_thread.join()
         return True
 
-    def _start_context_landmarks(self, out_cm: np.ndarray, in_cm: np.ndarray,
-                                 count: int) -> None:
-        """The thread of :meth:`add_context_landmarks`, on the live layouts themselves.
+    @property
+    def context_error(self) -> str:
+        """Why the last context landmarks computed in a child process were not had (it
+        failed, was killed or timed out), or ''."""
+        return self._context_error
 
-        No copy is made, and changes applied meanwhile do not wait.  That stays sound while
-        they only raise costs: each move the Dijkstras read then costs at most what it costs
-        once they are done, and every move is read after its start cell's distance is final,
-        so each distance ``D`` they return satisfies ``D(y) <= D(x) + c(x, y)`` on the
-        costs at the end, the triangle inequality the bounds need.  The set is kept, and
-        searched with, for the context at the end; it is dropped when a change that may
-        lower a cost, or a relabel, was applied meanwhile or is being applied."""
-        self._context_pending = False
-        started_at = self._lowered
+    def _start_context_landmarks(self, out_cm: np.ndarray, in_cm: np.ndarray,
+                                 count: int, begun: int) -> bool:
+        """Start the background work of :meth:`add_context_landmarks` on the layouts
+        ``search_layouts()`` returned after ``begun`` changes had begun; False (nothing
+        started) when a change began since, so that the layouts may not be this context's.
+
+        In a child process (:class:`planner.forked.ForkedLandmarks`) the Dijkstras read the
+        costs as they are at the fork; in a thread they read the live layouts, with no copy.
+        Either way changes applied meanwhile do not wait, and the result stays sound while
+        they only raise costs.  In a child, the distances are those of costs at most the
+        final ones, so they bound them.  In a thread, each move the Dijkstras read costs at
+        most what it costs once they are done, and every move is read after its start cell's
+        distance is final, so each distance ``D`` they return satisfies
+        ``D(y) <= D(x) + c(x, y)`` on the costs at the end, the triangle inequality the
+        bounds need.  The set is kept, and searched with, for the context at the end; it is
+        dropped when a change that may lower a cost, or a relabel, was applied meanwhile or
+        is being applied."""
+        with self._lm_lock:  # no change begins while this is held
+            if self._changes_begun != begun or self._changes_begun != self._changes_done:
+                return False  # the next whole-grid search tries again
+            self._context_pending = False
+            started_at = self._lowered
         shape = self.grid.shape
+        meta = {"context": "current"}
+        in_child = self.config.context_in_child and FORK_AVAILABLE
+        cancel = self._context_cancel = threading.Event()
 
         def work() -> None:
-            yield_to_queries()
-            lm = Landmarks.from_layouts((out_cm, in_cm), shape, n=count, placement="border",
-                                        threads=_usable_cores(), progress=False,
-                                        background=True, meta={"context": "current"})
+            if in_child:  # fork at normal priority (it holds the interpreter), then idle
+                child = self._context_child = ForkedLandmarks(
+                    (out_cm, in_cm), shape, count, placement="border", threads=_usable_cores(),
+                    meta=meta)
+                yield_to_queries()
+                lm = child.result(cancel=cancel, timeout_s=CONTEXT_CHILD_TIMEOUT_S)
+                if lm is None:
+                    self._context_error = child.error
+                    if child.error != "cancelled":
+                        _log.warning("context landmarks were not computed: %s", child.error)
+                    return
+            else:
+                yield_to_queries()
+                lm = Landmarks.from_layouts((out_cm, in_cm), shape, n=count,
+                                            placement="border", threads=_usable_cores(),
+                                            progress=False, background=True, meta=meta)
             with self._lm_lock:  # no change can begin while this is held
                 if (self._relabelled or self._lowered != started_at
                         or self._changes_begun != self._changes_done):
                     return
+                self._context_error = ""
                 self._remember_context_tables(self._context_key(), lm, self._context_sets,
                                               CONTEXT_SETS_KEPT)
                 self._context_set = lm
 
         self._refresh_thread = threading.Thread(target=work, name=_CONTEXT_THREAD, daemon=True)
         self._refresh_thread.start()
+        return True
 
     def _context_key(self) -> bytes:
         """Digest of the context state the costs depend on (friction per GSNode, blocked
@@ -841,10 +891,12 @@ class Planner:
         if not self._bidir.lock.acquire(blocking=False):
             return None
         try:
+            begun = self._changes_begun
             out_cm, in_cm = self.costs.search_layouts()
             if self._context_pending and not (self._refresh_thread is not None
                                               and self._refresh_thread.is_alive()):
-                self._start_context_landmarks(out_cm, in_cm, self.config.context_landmarks)
+                self._start_context_landmarks(out_cm, in_cm, self.config.context_landmarks,
+                                              begun)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
             return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
                                        cell_size_m=self.grid.cell_size_m,
@@ -858,7 +910,9 @@ class Planner:
     def close(self) -> None:
         """Stop the bidirectional search's worker thread (a running landmark refresh, a daemon
         thread, is left to finish or to end with the process).  The planner stays usable; the
-        worker restarts on the next whole-grid query."""
+        worker restarts on the next whole-grid query.  Context landmarks being computed in a
+        child process are stopped."""
+        self._context_cancel.set()
         if self._bidir is not None:
             self._bidir.close()
 
@@ -997,13 +1051,11 @@ def _may_lower_costs(cs: "ChangeSet") -> bool:
     return bool((f_new > f_old).any() or (b_new < b_old).any())
 
 
-#: Context landmarks :meth:`Planner.add_context_landmarks` computes when not told how many
-#: (and ``PlannerConfig.context_landmarks`` does not say): 8 settle every context of the
-#: zion-fine benchmark to a median of about 10 ms, where 4 leave medium rain at 17 ms.
-DEFAULT_CONTEXT_LANDMARKS = 8
-
 #: Context landmark sets kept for contexts that may come back (the most recent ones).
 CONTEXT_SETS_KEPT = 1
+
+#: Seconds a child computing context landmarks may take before it is killed (no set then).
+CONTEXT_CHILD_TIMEOUT_S = 600.0
 
 #: The name of the thread that computes context landmarks.
 _CONTEXT_THREAD = "context-landmarks"

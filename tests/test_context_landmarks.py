@@ -119,7 +119,7 @@ def test_none_when_configured_off_or_the_tables_are_exact(store_copy):
     from hophy_store.store import open_store
     from hophy_store.updates import Block, Updater
 
-    p = _planner(store_copy)  # off by default
+    p = _planner(store_copy, context_landmarks=0)  # configured off
     with open_store(store_copy, write=True) as st:
         p.apply(Updater(st).apply(Block(_wall(p.grid))))
     _settle(p)
@@ -130,20 +130,26 @@ def test_none_when_configured_off_or_the_tables_are_exact(store_copy):
         _planner(store_copy, context_landmarks=-1)
 
 
+@pytest.mark.parametrize("in_child", [True, False], ids=["child", "thread"])
 def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(store_copy,
-                                                                           monkeypatch):
-    """The thread reads the live costs: a rain applied while it runs only raises them, so
-    the set bounds the rainy costs and is kept for the blocked-and-rainy context, never for
-    the blocked one it started in (whose costs are lower).  A change that lowers costs
-    while it runs discards it."""
+                                                                           monkeypatch,
+                                                                           in_child):
+    """A rain applied while the set is computed only raises the costs, so the set bounds
+    the rainy costs and is kept for the blocked-and-rainy context, never for the blocked
+    one it started in (whose costs are lower).  A change that lowers costs while it runs
+    discards it.  Both ways: a child process (which reads the costs as at its fork) and a
+    thread (which reads the live costs)."""
     import time
 
+    import planner.forked as forked_module
     import planner.planner as planner_module
     from hophy_store.store import open_store
     from hophy_store.updates import Block, Clear, Rain, Updater
 
-    monkeypatch.setattr(planner_module, "yield_to_queries", lambda: time.sleep(0.4))
-    p = _planner(store_copy, context_landmarks=2)
+    # the child, or the thread, waits before its Dijkstras
+    module = forked_module if in_child else planner_module
+    monkeypatch.setattr(module, "yield_to_queries", lambda: time.sleep(0.4))
+    p = _planner(store_copy, context_landmarks=2, context_in_child=in_child)
     wall = _wall(p.grid)
     pair = _pairs(p, 1, seed=2)[0]
     with open_store(store_copy, write=True) as st:
@@ -244,3 +250,57 @@ def test_an_agent_process_started_with_context_landmarks_reports_and_uses_them(t
             proc.terminate()
             proc.wait(timeout=20)
             proc.stdout.close()
+
+
+def test_a_child_killed_while_it_computes_leaves_no_set_and_the_planner_carries_on(
+        store_copy, monkeypatch):
+    """Kill the child process mid-way: no set, the reason reported, answers still exact
+    against scipy on the blocked costs; the next change that raises costs starts a new
+    child, whose set is installed.  ``close`` stops a running child."""
+    import os
+    import signal
+    import time
+
+    import planner.forked as forked_module
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Rain, Updater
+
+    monkeypatch.setattr(forked_module, "yield_to_queries", lambda: time.sleep(5.0))
+    p = _planner(store_copy, context_landmarks=2)
+    pair = _pairs(p, 1, seed=2)[0]
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Block(_wall(p.grid))))
+        p.costs.ensure_all()
+        p.query(*pair)
+        worker, child = p._refresh_thread, p._context_child
+        assert worker.is_alive() and child is not None
+        os.kill(child.pid, signal.SIGKILL)
+        worker.join(timeout=10)
+        assert not worker.is_alive()
+        assert p.context_set is None and "killed by signal 9" in p.context_error
+        graph = directed_csr(_live_costs(p))
+        h, w = p.grid.shape
+        pairs = _pairs(p, 6, seed=9)
+        dist = scipy_dijkstra(graph, indices=[s[0] * w + s[1] for s, _ in pairs])
+        for i, (s, g) in enumerate(pairs):
+            want = dist[i, g[0] * w + g[1]]
+            got = p.query(s, g)
+            assert got.cost == pytest.approx(want, rel=1e-6) if np.isfinite(want) \
+                else not got.feasible
+        monkeypatch.setattr(forked_module, "yield_to_queries", lambda: None)
+        p.apply(up.apply(Rain("light")))
+        _settle(p, pair)
+        assert p.context_set is not None and p.context_error == ""
+        monkeypatch.setattr(forked_module, "yield_to_queries", lambda: time.sleep(5.0))
+        p.apply(up.apply(Rain("medium")))
+        p.costs.ensure_all()
+        p.query(*pair)
+        worker = p._refresh_thread
+        t0 = time.monotonic()
+        p.close()
+        worker.join(timeout=10)
+        assert not worker.is_alive() and time.monotonic() - t0 < 2.0
+        assert p.context_error == "cancelled"
+        with pytest.raises(ChildProcessError):
+            os.waitpid(p._context_child.pid, os.WNOHANG)  # collected, no zombie left

@@ -1,0 +1,125 @@
+"""Landmarks computed in a forked child (planner.forked): the child reads the costs as they
+were at the fork, its tables equal the in-process build entry for entry, and a child that
+fails, hangs or loses its process leaves no tables and no process behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import planner.forked as forked
+from hophy_store.errors import InputError
+from planner.search import Landmarks
+
+pytestmark = pytest.mark.skipif(not forked.FORK_AVAILABLE, reason="needs Linux fork")
+
+
+def _layouts(seed: int, shape=(60, 90)) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    nc = shape[0] * shape[1]
+    out = rng.uniform(1.0, 4.0, (nc, 8)).astype(np.float32)
+    out[rng.random((nc, 8)) < 0.05] = np.inf  # some impassable moves
+    return out, rng.uniform(1.0, 4.0, (nc, 8)).astype(np.float32)
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.waitpid(pid, os.WNOHANG)
+    except ChildProcessError:
+        return True
+    return False
+
+
+def test_the_child_reads_the_costs_as_at_the_fork(monkeypatch):
+    """The parent overwrites the costs right after the fork; the child's tables are those
+    of the costs before (equal to Landmarks.from_layouts on a copy of them), and they keep
+    the meta the caller gave."""
+    monkeypatch.setattr(forked, "yield_to_queries", lambda: time.sleep(0.3))
+    shape = (60, 90)
+    out, inn = _layouts(1, shape)
+    before = (out.copy(), inn.copy())
+    child = forked.ForkedLandmarks((out, inn), shape, 3, meta={"context": "x"})
+    out *= 5.0  # after the fork: the child does not see this
+    inn[:] = np.inf
+    got = child.result(timeout_s=60)
+    assert got is not None, child.error
+    want = Landmarks.from_layouts(before, shape, n=3, placement="border", progress=False)
+    for name in ("cells", "fwd_cells", "rev_cells", "quant"):
+        assert np.array_equal(getattr(got, name), getattr(want, name)), name
+    assert got.meta == {**want.meta, "context": "x"}
+    assert _gone(child.pid)
+
+
+def test_a_child_that_fails_reports_why_and_leaves_nothing(monkeypatch):
+    def boom() -> None:
+        raise RuntimeError("no cores today")
+
+    monkeypatch.setattr(forked, "yield_to_queries", boom)
+    shape = (60, 90)
+    child = forked.ForkedLandmarks(_layouts(2, shape), shape, 2)
+    assert child.result(timeout_s=60) is None
+    assert "RuntimeError: no cores today" in child.error
+    assert _gone(child.pid)
+
+
+def test_a_child_past_its_time_or_cancelled_is_killed(monkeypatch):
+    monkeypatch.setattr(forked, "yield_to_queries", lambda: time.sleep(30))
+    shape = (60, 90)
+    child = forked.ForkedLandmarks(_layouts(3, shape), shape, 2)
+    t0 = time.monotonic()
+    assert child.result(timeout_s=0.2) is None
+    assert time.monotonic() - t0 < 5 and "no tables after" in child.error
+    assert _gone(child.pid)
+    cancel = threading.Event()
+    child = forked.ForkedLandmarks(_layouts(3, shape), shape, 2)
+    threading.Timer(0.2, cancel.set).start()
+    assert child.result(cancel=cancel) is None and child.error == "cancelled"
+    assert _gone(child.pid)
+
+
+def _running(pid: int) -> bool:
+    """True while ``pid`` exists and is not a zombie (a grandchild is not ours to collect)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_the_child_dies_with_its_process(tmp_path):
+    """A real process starts a child that would compute for 30 s, then exits at once: the
+    child is killed with it, not left computing for nobody."""
+    import subprocess
+    import sys
+
+    script = (
+        "import os, time\n"
+        "import numpy as np\n"
+        "import planner.forked as forked\n"
+        "forked.yield_to_queries = lambda: time.sleep(30)\n"
+        "lay = np.ones((60 * 90, 8), dtype=np.float32)\n"
+        "child = forked.ForkedLandmarks((lay, lay.copy()), (60, 90), 2)\n"
+        "print(child.pid, flush=True)\n"
+        "time.sleep(0.5)\n"
+        "os._exit(0)\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    pid = int(out.stdout.split()[0])
+    deadline = time.monotonic() + 10
+    while _running(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if _running(pid):
+        os.kill(pid, signal.SIGKILL)
+        pytest.fail("the child outlived its process")
+
+
+def test_bad_input_is_refused():
+    with pytest.raises(InputError, match="at least one landmark"):
+        forked.ForkedLandmarks(_layouts(5), (60, 90), 0)
