@@ -278,21 +278,22 @@ def memory(planner: Any, store: str) -> dict:
 
 def process_memory_mb(pid: int) -> dict[str, float]:
     """Resident memory of process ``pid`` (MB): RSS, PSS (shared file pages split among the
-    processes mapping them), anonymous and file-backed resident, and the peak RSS."""
+    processes mapping them), anonymous, file-backed and shared-memory resident (context
+    landmarks a child process computed live in shared memory), and the peak RSS."""
     out: dict[str, float] = {}
     keys = {"Rss:": "rss_mb", "Pss:": "pss_mb", "Anonymous:": "anon_mb"}
+    status = {"VmHWM:": "peak_rss_mb", "RssFile:": "file_mb", "RssShmem:": "shmem_mb"}
     try:
         for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
             k = line.split()[0] if line.strip() else ""
             if k in keys:
                 out[keys[k]] = int(line.split()[1]) / 1024.0
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                out["peak_rss_mb"] = int(line.split()[1]) / 1024.0
+            k = line.split()[0] if line.strip() else ""
+            if k in status:
+                out[status[k]] = int(line.split()[1]) / 1024.0
     except OSError:
         pass
-    if "rss_mb" in out and "anon_mb" in out:
-        out["file_mb"] = out["rss_mb"] - out["anon_mb"]
     return out
 
 
@@ -489,7 +490,7 @@ def table(r: dict) -> str:
                          f"contexts: median {q['ms']['median']:.1f} ms, p95 {q['ms']['p95']:.1f} "
                          f"ms (over the bus); resident {q.get('rss_mb', 0):.0f} MB, PSS "
                          f"{q.get('pss_mb', 0):.0f} MB, anonymous {q.get('anon_mb', 0):.0f} MB, "
-                         f"peak {q.get('peak_rss_mb', 0):.0f} MB (goal <= 2700 MB)")
+                         f"shared memory {q.get('shmem_mb', 0):.0f} MB, peak {q.get('peak_rss_mb', 0):.0f} MB (goal <= 2700 MB)")
     lines.append(f"  {'context':<26} {'median':>8} {'p95':>8} {'max':>8} {'first':>8} "
                  f"{'oracle med':>10} {'x oracle':>8} {'apply':>8}  exact  tables")
     for c in r["contexts"]:

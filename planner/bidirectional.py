@@ -23,6 +23,7 @@ It reads the costs in two cell-major layouts (:func:`cell_major_layouts`):
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -31,6 +32,7 @@ import numpy as np
 
 from hophy_store.errors import InputError
 
+from .forked import unforked_empty
 from .kernels import bidir as KB
 from .kernels import search as K
 from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
@@ -83,7 +85,10 @@ class BidirectionalSearch:
         n = int(n_cells)
         self.n_cells = n
         self.active = active
-        self.parent = [np.empty(n, dtype=np.int8) for _ in range(2)]
+        self._pid = os.getpid()
+        # the labels and parents are written at every query: in pages a forked child does
+        # not share (so the parent copies none of them while a child lives)
+        self.parent = [unforked_empty(n, np.int8) for _ in range(2)]
         self.heap = [np.empty(1 << 16, dtype=np.uint64) for _ in range(2)]
         self.touched = [np.empty(1 << 16, dtype=np.int64) for _ in range(2)]
         # per side, the generation of the last query that labelled a cell in each block of
@@ -104,6 +109,17 @@ class BidirectionalSearch:
         if self._gp is None:
             self._gp = self._gp_future.result()
         return self._gp
+
+    def _own_process(self) -> None:
+        """In a forked copy of the process that made this workspace, make it again: the
+        labels and parents are not mapped there, and the worker thread does not run there."""
+        if self._pid == os.getpid():
+            return
+        self._pid = os.getpid()
+        self._pool = None
+        self.parent = [unforked_empty(self.n_cells, np.int8) for _ in range(2)]
+        self._gp = _infinite_labels(self.n_cells, warm=False)
+        self.blocks = []
 
     def _next_generation(self) -> int:
         self._gen += 1
@@ -131,6 +147,7 @@ class BidirectionalSearch:
         with status FOUND, NO_PATH or TIMEOUT.  ``extra`` is a second table set searched
         with beside ``landmarks`` (the active landmarks are chosen from both).  Call with
         ``lock`` held."""
+        self._own_process()
         h, w = shape
         sets = _table_sets(landmarks, extra, w, s, t, self.active)
         used = (landmarks,) if extra is None else (landmarks, extra)
@@ -214,9 +231,11 @@ def _table_sets(landmarks: Landmarks, extra: Landmarks | None, w: int, s: int, t
     return ((fwd, rev, quant, best[best < n1]), (fwd2, rev2, quant2, best[best >= n1] - n1))
 
 
-def _infinite_labels(n: int) -> list[np.ndarray]:
-    labels = [np.full(2 * n, np.inf) for _ in range(2)]
-    if n > 4096:  # a real grid: load its first query's kernels meanwhile
+def _infinite_labels(n: int, warm: bool = True) -> list[np.ndarray]:
+    labels = [unforked_empty(2 * n, np.float64) for _ in range(2)]
+    for lab in labels:
+        lab.fill(np.inf)
+    if warm and n > 4096:  # a real grid: load its first query's kernels meanwhile
         try:
             warm_bidirectional()
         except Exception:  # noqa: BLE001 - only a head start: the query loads them anyway

@@ -364,3 +364,45 @@ def test_doctest_example():
     import planner.bidirectional
 
     assert doctest.testmod(planner.bidirectional).failed == 0
+
+
+def test_a_workspace_used_in_a_forked_child_makes_its_own_and_stays_exact():
+    """The labels live in pages a fork does not copy and the backward side's worker thread
+    does not run in a child: a process forked after queries (as ``multiprocessing``'s fork
+    start does) answers exactly with the same workspace, and so does the parent after."""
+    import os
+
+    rng = np.random.default_rng(11)
+    h, w = 40, 50
+    costs = random_costs(rng, h, w)
+    lm = tables(costs)
+    dist = scipy_dijkstra(directed_csr(costs))
+    queries = [q for q in random_queries(rng, costs, 40) if q[0] != q[1]][:12]
+    ws = BidirectionalSearch(h * w, 3)
+    try:
+        bidir(costs, *queries[0], lm, search=ws)  # labels and worker made in the parent
+        read, write = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # pragma: no cover - the child
+            code = 1
+            try:
+                got = np.array([bidir(costs, s, g, lm, search=ws).cost for s, g in queries])
+                os.write(write, got.tobytes())
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(write)
+        raw = b""
+        while chunk := os.read(read, 1 << 16):
+            raw += chunk
+        os.close(read)
+        _, status = os.waitpid(pid, 0)
+        assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+        child = np.frombuffer(raw, dtype=np.float64)
+        want = np.array([dist[s[0] * w + s[1], g[0] * w + g[1]] for s, g in queries])
+        assert child.shape == want.shape
+        np.testing.assert_allclose(child, want, rtol=1e-9)
+        mine = np.array([bidir(costs, s, g, lm, search=ws).cost for s, g in queries])
+        np.testing.assert_allclose(mine, want, rtol=1e-9)
+    finally:
+        ws.close()

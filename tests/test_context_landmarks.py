@@ -245,6 +245,7 @@ def test_an_agent_process_started_with_context_landmarks_reports_and_uses_them(t
                         break
                     time.sleep(0.3)
                 assert w.latest["a"]["context_landmarks"] == 2
+                assert w.latest["a"]["context_error"] == ""
                 ask()
         finally:
             proc.terminate()
