@@ -573,12 +573,19 @@ class Planner:
         meta = {"context": "current"}
         in_child = self.config.context_in_child and FORK_AVAILABLE
         cancel = self._context_cancel = threading.Event()
+        # the layouts, let go of once the child has them: a change that switches the costs
+        # to another level's files must not find these kept alive (and resident) meanwhile
+        held = [out_cm, in_cm]
+        del out_cm, in_cm
 
         def work() -> None:
             if in_child:  # fork at normal priority (it holds the interpreter), then idle
-                child = self._context_child = ForkedLandmarks(
-                    (out_cm, in_cm), shape, count, placement="border", threads=_usable_cores(),
-                    meta=meta)
+                try:
+                    child = self._context_child = ForkedLandmarks(
+                        (held[0], held[1]), shape, count, placement="border",
+                        threads=_usable_cores(), meta=meta)
+                finally:
+                    held.clear()
                 yield_to_queries()
                 lm = child.result(cancel=cancel, timeout_s=CONTEXT_CHILD_TIMEOUT_S)
                 if lm is None:
@@ -588,9 +595,10 @@ class Planner:
                     return
             else:
                 yield_to_queries()
-                lm = Landmarks.from_layouts((out_cm, in_cm), shape, n=count,
+                lm = Landmarks.from_layouts((held[0], held[1]), shape, n=count,
                                             placement="border", threads=_usable_cores(),
                                             progress=False, background=True, meta=meta)
+                held.clear()
             with self._lm_lock:  # no change can begin while this is held
                 if (self._relabelled or self._lowered != started_at
                         or self._changes_begun != self._changes_done):
@@ -714,6 +722,7 @@ class Planner:
         lowers = relabel or reopened or _may_lower_costs(cs)
         self._context_pending = False
         if lowers:
+            self._context_cancel.set()  # a set being computed would be discarded: stop it
             with self._lm_lock:
                 self._lowered += 1
                 # context tables, or wetter rain tables, may overestimate now

@@ -182,6 +182,8 @@ def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(st
         p.apply(up.apply(Clear("block")))  # costs fall while it runs
         worker.join()
         assert p.context_set is None
+        if in_child:
+            assert p.context_error == "cancelled", "its set would be discarded: it is stopped"
         assert second not in p._context_sets and blocked not in p._context_sets, \
             "a set read across a fall in costs is not kept"
 
