@@ -362,12 +362,43 @@ def child_agent(store: str, agent: str, start: list[int], goal: list[int],
             second_ms = 1000 * (time.perf_counter() - t)
             after = _queries_across_contexts(c, svc, agent, pairs or [], script or [],
                                              queries, parse_update_request)
-        after.update(process_memory_mb(proc.pid))
+            after.update(process_memory_mb(proc.pid))
+            settled = _settled_agent(c, BusConfig(mode="client", connect=(ep,)), svc.map_name,
+                                     agent, pairs or [], proc.pid)
     finally:
         stop_process(proc)
         svc.close()
     return {"ready_s": ready_s, "first_answer_s": first_s, "second_query_ms": second_ms,
-            "status": r["path"]["status"], "seq": ready.get("seq"), "after_queries": after}
+            "status": r["path"]["status"], "seq": ready.get("seq"), "after_queries": after,
+            "settled": settled}
+
+
+def _settled_agent(client: Any, cfg: Any, map_name: str, agent: str,
+                   pairs: list[list[int]], pid: int, timeout_s: float = 120.0) -> dict:
+    """After the queries across contexts: wait until the agent reports context landmarks in
+    use for the last context (its status), ask the pairs once more, and measure its memory
+    with the set in use.  Empty when it reports none within ``timeout_s`` (configured off,
+    or tables exact for the context)."""
+    from agents.process import StatusWatcher
+
+    t = time.perf_counter()
+    with StatusWatcher(cfg, map_name) as w:
+        while time.perf_counter() - t < timeout_s:
+            w.wait_for([agent], 1, timeout_s=30)
+            status = w.latest.get(agent, {})
+            if status.get("context_landmarks"):
+                break
+            time.sleep(0.3)
+        else:
+            return {}
+    waited = time.perf_counter() - t
+    ms = []
+    for sr, sc, gr, gc in pairs:
+        t0 = time.perf_counter()
+        client.query(agent, (int(sr), int(sc)), (int(gr), int(gc)), with_path=False, wait_s=120)
+        ms.append(1000 * (time.perf_counter() - t0))
+    return {"waited_s": waited, "context_landmarks": status["context_landmarks"],
+            "ms": stats(ms), **process_memory_mb(pid)}
 
 
 def _queries_across_contexts(client: Any, svc: Any, agent: str, pairs: list[list[int]],
@@ -490,7 +521,15 @@ def table(r: dict) -> str:
                          f"contexts: median {q['ms']['median']:.1f} ms, p95 {q['ms']['p95']:.1f} "
                          f"ms (over the bus); resident {q.get('rss_mb', 0):.0f} MB, PSS "
                          f"{q.get('pss_mb', 0):.0f} MB, anonymous {q.get('anon_mb', 0):.0f} MB, "
-                         f"shared memory {q.get('shmem_mb', 0):.0f} MB, peak {q.get('peak_rss_mb', 0):.0f} MB (goal <= 2700 MB)")
+                         f"shared memory {q.get('shmem_mb', 0):.0f} MB, peak "
+                         f"{q.get('peak_rss_mb', 0):.0f} MB (goal <= 2700 MB)")
+        st = a.get("settled") or {}
+        if st:
+            lines.append(f"  agent with {st['context_landmarks']} context landmarks in use "
+                         f"({st['waited_s']:.1f} s later), the pairs again: median "
+                         f"{st['ms']['median']:.1f} ms, p95 {st['ms']['p95']:.1f} ms; resident "
+                         f"{st.get('rss_mb', 0):.0f} MB, anonymous {st.get('anon_mb', 0):.0f} "
+                         f"MB, shared memory {st.get('shmem_mb', 0):.0f} MB (goal <= 2700 MB)")
     lines.append(f"  {'context':<26} {'median':>8} {'p95':>8} {'max':>8} {'first':>8} "
                  f"{'oracle med':>10} {'x oracle':>8} {'apply':>8}  exact  tables")
     for c in r["contexts"]:

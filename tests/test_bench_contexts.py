@@ -1,6 +1,6 @@
 """`hophy bench contexts` end to end on gardiner: every moment measured and checked exact, and
 the settled figures after the background table rebuild (--refresh) or context landmarks
-(--context-landmarks)."""
+(--context-landmarks, with the agent process too: its memory once it searches with them)."""
 
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
     out = tmp_path / "contexts.json"
     proc = subprocess.run(
         [sys.executable, "-m", "hophy.cli", "bench", "contexts", "--map", "gardiner",
-         "--pairs", "3", "--no-agent", *background, "--cache", str(tmp_path / "stores"),
+         "--pairs", "3", *(["--no-agent"] if background == ["--refresh"] else []), *background,
+         "--cache", str(tmp_path / "stores"),
          "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -42,3 +43,8 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
     # a clear may lower costs: nothing is rebuilt, the as-built tables bound it exactly
     assert "settle_s" not in ctx["clear (light)"]
     assert "settled (background bounds)" in proc.stdout
+    if background != ["--refresh"]:  # the agent reported the set in use, then answered
+        agent = res["agent_process"]
+        assert agent["after_queries"]["queries"] == 100
+        assert agent["settled"]["context_landmarks"] == 2
+        assert agent["settled"]["ms"]["n"] == 20 and agent["settled"]["rss_mb"] > 0  # its pairs
