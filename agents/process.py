@@ -305,6 +305,8 @@ class AgentProcess(Lifecycle):
                 "context_landmarks": (self.planner.context_set.n_landmarks
                                       if self.planner and self.planner.context_set is not None
                                       else 0),
+                "context_landmark_count": (self.planner.context_landmark_count
+                                           if self.planner else 0),
                 "context_error": self.planner.context_error if self.planner else "",
                 "cost_bank": bool(self.planner and self.planner.costs.bank is not None),
                 "snapshot_bytes": self.snapshot_bytes,

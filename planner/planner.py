@@ -56,9 +56,22 @@ _QUERY_METHODS = ("hophy", "astar")
 _log = logging.getLogger(__name__)
 
 #: Context landmarks :meth:`Planner.add_context_landmarks` computes when not told how many
-#: (the default of ``PlannerConfig.context_landmarks``): 8 settle every context of the
-#: zion-fine benchmark to a median of about 10 ms, where 4 leave medium rain at 17 ms.
+#: (the most ``PlannerConfig.context_landmarks`` takes by default): 8 settle every context of
+#: the zion-fine benchmark to a median about 1.3 times the warm dry one, where 4 leave
+#: medium rain at about twice it.
 DEFAULT_CONTEXT_LANDMARKS = 8
+
+#: The memory a context set may take by default (4 bytes per cell per landmark): 8 landmarks
+#: on zion-fine's 8.6 M cells (275 MB), 2 on zion-xl's 34 M.
+CONTEXT_SET_BUDGET_BYTES = 300 * 2**20
+
+
+def default_context_landmarks(n_cells: int) -> int:
+    """How many context landmarks a planner on ``n_cells`` cells computes when
+    ``PlannerConfig.context_landmarks`` is None: ``DEFAULT_CONTEXT_LANDMARKS``, fewer where
+    they would take more than ``CONTEXT_SET_BUDGET_BYTES``."""
+    fit = CONTEXT_SET_BUDGET_BYTES // (4 * max(1, int(n_cells)))
+    return int(max(0, min(DEFAULT_CONTEXT_LANDMARKS, fit)))
 
 
 @dataclass(frozen=True)
@@ -76,10 +89,11 @@ class PlannerConfig:
     refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
     # after a change that raises costs, this many landmarks are computed on the new costs in
     # the background and searched with beside the as-built tables, so a blockage's detours
-    # and rain's dearer moves are bounded too: on zion-fine 8 settle each context in about
-    # 6 s, for 4 bytes per cell per landmark kept (0: none; `refresh_landmarks` rebuilds
-    # every table instead)
-    context_landmarks: int = DEFAULT_CONTEXT_LANDMARKS
+    # and rain's dearer moves are bounded too: on zion-fine 8 settle each context in 6-11 s,
+    # for 4 bytes per cell per landmark kept (None: `default_context_landmarks`, 8 but at
+    # most CONTEXT_SET_BUDGET_BYTES; 0: none; `refresh_landmarks` rebuilds every table
+    # instead)
+    context_landmarks: int | None = None
     # compute them in a forked child process (Linux), which reads a snapshot of the costs
     # and leaves only the tables behind in this process; False (or no fork): in a thread
     # here, whose reads of the cost bank's pages stay resident in this process
@@ -113,8 +127,9 @@ class PlannerConfig:
             raise InputError(f"restore_tiles must be >= 0, got {self.restore_tiles}")
         if self.context_tables < 0:
             raise InputError(f"context_tables must be >= 0, got {self.context_tables}")
-        if self.context_landmarks < 0:
-            raise InputError(f"context_landmarks must be >= 0, got {self.context_landmarks}")
+        if self.context_landmarks is not None and self.context_landmarks < 0:
+            raise InputError(f"context_landmarks must be >= 0 (or None: by the grid's size), "
+                             f"got {self.context_landmarks}")
         if not 0.0 < self.grid_search_fraction:
             raise InputError(f"grid_search_fraction must be > 0 (above 1: never), "
                              f"got {self.grid_search_fraction}")
@@ -513,7 +528,7 @@ class Planner:
         return True
 
     def add_context_landmarks(self, n: int | None = None, *, wait: bool = False) -> bool:
-        """Compute ``n`` landmarks (``PlannerConfig.context_landmarks``, else
+        """Compute ``n`` landmarks (:attr:`context_landmark_count`, else
         ``DEFAULT_CONTEXT_LANDMARKS``) on the *current* costs in the background and search
         with them beside the tables in use (the active landmarks of a query are chosen from
         both): after a blockage or rain the as-built tables bound the new costs loosely, and
@@ -530,7 +545,7 @@ class Planner:
                 self._refresh_thread.join()
             return False
         if n is None:
-            n = self.config.context_landmarks or DEFAULT_CONTEXT_LANDMARKS
+            n = self.context_landmark_count or DEFAULT_CONTEXT_LANDMARKS
         if n < 1:
             raise InputError(f"need at least one context landmark, got n={n}")
         begun = self._changes_begun
@@ -540,6 +555,14 @@ class Planner:
         if wait:
             self._refresh_thread.join()
         return True
+
+    @property
+    def context_landmark_count(self) -> int:
+        """How many context landmarks a change that raises costs starts
+        (``PlannerConfig.context_landmarks``, else :func:`default_context_landmarks` of this
+        grid; 0: none)."""
+        n = self.config.context_landmarks
+        return default_context_landmarks(self.grid.n_cells) if n is None else n
 
     @property
     def context_error(self) -> str:
@@ -742,7 +765,7 @@ class Planner:
               and not self._tables_exact()):
             if self.config.refresh_landmarks:
                 self.refresh_landmarks()
-            elif self.config.context_landmarks:
+            elif self.context_landmark_count:
                 self._context_pending = True
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
@@ -904,7 +927,7 @@ class Planner:
             out_cm, in_cm = self.costs.search_layouts()
             if self._context_pending and not (self._refresh_thread is not None
                                               and self._refresh_thread.is_alive()):
-                self._start_context_landmarks(out_cm, in_cm, self.config.context_landmarks,
+                self._start_context_landmarks(out_cm, in_cm, self.context_landmark_count,
                                               begun)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
             return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
