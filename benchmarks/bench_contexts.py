@@ -18,7 +18,7 @@ Measured on one map and agent (default zion-fine, jackal), each part in a fresh 
   (the best case: a context it has seen, every cost ready).
 - **settled** (by default, ``--context-landmarks N`` or ``--refresh``): after a change that
   raises costs the planner computes N landmarks on the new costs in the background
-  (``PlannerConfig.context_landmarks``, 8 by default, fewer on large grids; the agent
+  (``PlannerConfig.context_landmarks``, 8 by default, none on large grids; the agent
   gets ``--context-landmarks N`` too) or rebuilds every table (``refresh_landmarks=True``).
   Right after the change the pairs are asked while that runs; then the benchmark waits for it and asks them again, with
   the seconds from the change to the new bounds being in use (the clears, and a context
@@ -566,8 +566,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-agent", action="store_true", help="skip the agent-process part")
     ap.add_argument("--context-landmarks", type=int, default=None, metavar="N",
                     help="landmarks computed on each context's costs in the background "
-                         "(PlannerConfig.context_landmarks; default: the planner's, 8 but at "
-                         "most 300 MB; 0: none)")
+                         "(PlannerConfig.context_landmarks; default: the planner's, 8 where "
+                         "they take at most 300 MB; 0: none)")
     ap.add_argument("--refresh", action="store_true",
                     help="contexts: rebuild the landmark tables on each context's costs in "
                          "the background and ask the pairs again once they are in use")

@@ -96,10 +96,13 @@ def ensure_store(name: str, store_dir: Path, landmarks: int) -> Path:
     return path
 
 
-def spawn_agent(ep: str, map_name: str, agent: str, name: str, tables: Path | None
-                ) -> subprocess.Popen:
+def spawn_agent(ep: str, map_name: str, agent: str, name: str, tables: Path | None,
+                extra: list[str] | None = None) -> subprocess.Popen:
+    """A ``hophy agent`` process following the service at ``ep``; ``extra``: more of its
+    options (``--context-landmarks N``)."""
     args = [sys.executable, "-m", "hophy.cli", "agent", "--connect", ep, "--map", map_name,
-            "--agent", agent, "--name", name, "--status-interval", "5", "--json"]
+            "--agent", agent, "--name", name, "--status-interval", "5", "--json",
+            *(extra or [])]
     if tables is not None:
         args += ["--tables", str(tables)]
     return subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
@@ -162,7 +165,8 @@ def queries_each(client: Any, watch: Any, svc: Any, pairs: dict[str, list[list[i
 
 
 def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
-              only: list[str] | None = None, queries: int = 0, rest_s: float = 1.0) -> dict:
+              only: list[str] | None = None, queries: int = 0, rest_s: float = 1.0,
+              agent_args: list[str] | None = None) -> dict:
     from agents.process import AgentClient, StatusWatcher
     from hophy_store.bus_config import BusConfig, free_tcp_endpoint
     from hophy_store.service import StoreService, parse_update_request
@@ -180,7 +184,7 @@ def bench_map(name: str, store: Path, repeat: int, tables: Path | None,
     with StoreService(store, BusConfig(mode="router", listen=(ep,))) as svc:
         try:
             t0 = time.perf_counter()
-            procs = [spawn_agent(ep, name, a, n, tables) for a, n in AGENTS]
+            procs = [spawn_agent(ep, name, a, n, tables, agent_args) for a, n in AGENTS]
             ready = [read_json_line(p, 600, poll_s=0.5) for p in procs]
             start_s = time.perf_counter() - t0
             with StatusWatcher(cfg, name) as watch, AgentClient(cfg, name, timeout_s=120) as client:
@@ -379,6 +383,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rest", type=float, default=1.0, metavar="S",
                     help="seconds between an undo visible in both agents and the next timed "
                          "update (the agents restore tiles after reporting a seq; 0: at once)")
+    ap.add_argument("--context-landmarks", type=int, default=None, metavar="N",
+                    help="the agents' --context-landmarks (default: theirs, 8 where they "
+                         "take at most 300 MB; 0: none)")
     ap.add_argument("--in-process", action="store_true",
                     help="update + query in one process (no bus), cold and warm contexts")
     ap.add_argument("--pairs", type=int, default=10, help="queries per update (--in-process)")
@@ -398,7 +405,9 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.maps:
         store = ensure_store(name, store_dir, args.landmarks)
         results.append(bench_map(name, store, args.repeat, store if args.landmarks else None,
-                                 args.scenarios, args.queries, args.rest))
+                                 args.scenarios, args.queries, args.rest,
+                                 [] if args.context_landmarks is None
+                                 else ["--context-landmarks", str(args.context_landmarks)]))
     gates = {}
     for m in results:
         if m["map"] == "gardiner":
@@ -409,6 +418,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {"benchmark": "replan", "goals": GOALS, "measured": gates,
            "met": {k: gates[k] <= v for k, v in GOALS.items() if k in gates},
            "maps": results, "repeat": args.repeat, "landmarks": args.landmarks,
+           "context_landmarks": args.context_landmarks,
            "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
                        "load": os.getloadavg()}}
     print("\n".join([HEADER] + [_line(r) for m in results for r in m["rows"]]))

@@ -56,22 +56,25 @@ _QUERY_METHODS = ("hophy", "astar")
 _log = logging.getLogger(__name__)
 
 #: Context landmarks :meth:`Planner.add_context_landmarks` computes when not told how many
-#: (the most ``PlannerConfig.context_landmarks`` takes by default): 8 settle every context of
+#: (and ``PlannerConfig.context_landmarks``'s default where they fit): 8 settle every context of
 #: the zion-fine benchmark to a median about 1.3 times the warm dry one, where 4 leave
 #: medium rain at about twice it.
 DEFAULT_CONTEXT_LANDMARKS = 8
 
-#: The memory a context set may take by default (4 bytes per cell per landmark): 8 landmarks
-#: on zion-fine's 8.6 M cells (275 MB), 2 on zion-xl's 34 M.
+#: The most memory a default context set may take (4 bytes per cell per landmark): the 8
+#: landmarks fit zion-fine's 8.6 M cells (275 MB), not zion-xl's 34 M (1.1 GB).
 CONTEXT_SET_BUDGET_BYTES = 300 * 2**20
 
 
 def default_context_landmarks(n_cells: int) -> int:
     """How many context landmarks a planner on ``n_cells`` cells computes when
-    ``PlannerConfig.context_landmarks`` is None: ``DEFAULT_CONTEXT_LANDMARKS``, fewer where
-    they would take more than ``CONTEXT_SET_BUDGET_BYTES``."""
-    fit = CONTEXT_SET_BUDGET_BYTES // (4 * max(1, int(n_cells)))
-    return int(max(0, min(DEFAULT_CONTEXT_LANDMARKS, fit)))
+    ``PlannerConfig.context_landmarks`` is None: ``DEFAULT_CONTEXT_LANDMARKS`` where they take
+    at most ``CONTEXT_SET_BUDGET_BYTES``, else none.  Not fewer: 4 settle medium rain on
+    zion-fine to about twice the warm median only, and on zion-xl a service and two agents
+    computing 2 each held 16.3 GB after 100 queries, against 14.9 GB without, with light rain
+    visible in both agents after 52 ms against 23 ms."""
+    fits = 4 * DEFAULT_CONTEXT_LANDMARKS * max(1, int(n_cells)) <= CONTEXT_SET_BUDGET_BYTES
+    return DEFAULT_CONTEXT_LANDMARKS if fits else 0
 
 
 @dataclass(frozen=True)
@@ -90,9 +93,9 @@ class PlannerConfig:
     # after a change that raises costs, this many landmarks are computed on the new costs in
     # the background and searched with beside the as-built tables, so a blockage's detours
     # and rain's dearer moves are bounded too: on zion-fine 8 settle each context in 6-11 s,
-    # for 4 bytes per cell per landmark kept (None: `default_context_landmarks`, 8 but at
-    # most CONTEXT_SET_BUDGET_BYTES; 0: none; `refresh_landmarks` rebuilds every table
-    # instead)
+    # for 4 bytes per cell per landmark kept (None: `default_context_landmarks`, 8 where
+    # they take at most CONTEXT_SET_BUDGET_BYTES, else none; 0: none; `refresh_landmarks`
+    # rebuilds every table instead)
     context_landmarks: int | None = None
     # compute them in a forked child process (Linux), which reads a snapshot of the costs
     # and leaves only the tables behind in this process; False (or no fork): in a thread

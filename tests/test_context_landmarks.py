@@ -130,21 +130,19 @@ def test_none_when_configured_off_or_the_tables_are_exact(store_copy):
         _planner(store_copy, context_landmarks=-1)
 
 
-def test_by_default_as_many_as_fit_the_memory_budget(store_copy):
-    """None (the default): 8, fewer where 8 would take more than the budget at 4 bytes per
-    cell per landmark (zion-fine's 8.6 M cells: 8; zion-xl's 34 M: 2); an explicit count is
-    kept."""
+def test_by_default_eight_where_they_fit_the_memory_budget(store_copy):
+    """None (the default): 8 where 8 take at most the budget at 4 bytes per cell per
+    landmark (zion-fine's 8.6 M cells), none where they do not (zion-xl's 34 M); an explicit
+    count is kept."""
     from planner.planner import (CONTEXT_SET_BUDGET_BYTES, DEFAULT_CONTEXT_LANDMARKS,
                                  PlannerConfig, default_context_landmarks)
 
     assert PlannerConfig().context_landmarks is None
-    assert default_context_landmarks(3296 * 2604) == 8  # zion-fine
-    assert default_context_landmarks(6594 * 5206) == 2  # zion-xl
-    assert default_context_landmarks(10**9) == 0
+    assert default_context_landmarks(3296 * 2604) == DEFAULT_CONTEXT_LANDMARKS  # zion-fine
+    assert default_context_landmarks(6594 * 5206) == 0  # zion-xl
     for n in (10**6, 9 * 10**6, 2 * 10**7, 4 * 10**7):
-        k = default_context_landmarks(n)
-        assert k <= DEFAULT_CONTEXT_LANDMARKS and 4 * n * k <= CONTEXT_SET_BUDGET_BYTES
-        assert k == DEFAULT_CONTEXT_LANDMARKS or 4 * n * (k + 1) > CONTEXT_SET_BUDGET_BYTES
+        fits = 4 * n * DEFAULT_CONTEXT_LANDMARKS <= CONTEXT_SET_BUDGET_BYTES
+        assert default_context_landmarks(n) == (DEFAULT_CONTEXT_LANDMARKS if fits else 0)
     p = _planner(store_copy)
     assert p.context_landmark_count == default_context_landmarks(p.grid.n_cells) == 8
     assert _planner(store_copy, context_landmarks=3).context_landmark_count == 3

@@ -96,8 +96,8 @@ bench.add_command(bench_mission)
               help="Landmarks that bound each query's cells (default: the planner's).")
 @click.option("--context-landmarks", type=click.IntRange(min=0), default=None,
               help="Landmarks computed on each context's costs in the background, and time "
-                   "how long until the queries settle (default: the planner's, 8 but at most "
-                   "300 MB; 0: none).")
+                   "how long until the queries settle (default: the planner's, 8 where they "
+                   "take at most 300 MB; 0: none).")
 @click.option("--refresh", is_flag=True,
               help="Rebuild every landmark table on each context's costs in the background "
                    "instead, and time how long until the queries settle.")

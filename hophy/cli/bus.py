@@ -141,9 +141,9 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
 @click.option("--context-landmarks", type=click.IntRange(min=0), default=None,
               help="Landmarks computed on the new costs in the background after rain or a "
                    "blockage, in a child process, and searched with beside the tables "
-                   "(default: 8, fewer where they would take more than 300 MB, 2 on "
-                   "zion-xl; they settle zion-fine's contexts in 6-11 s, for 4 bytes per "
-                   "cell per landmark; 0: none).")
+                   "(default: 8 where they take at most 300 MB, as on zion-fine, where "
+                   "they settle each context in 6-11 s; none on larger grids such as "
+                   "zion-xl; 4 bytes per cell per landmark; 0: none).")
 def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | None,
           tables: str | None, no_tables: bool, listen: tuple[str, ...], mode: str,
           config_file: str | None,
