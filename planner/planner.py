@@ -101,6 +101,10 @@ class PlannerConfig:
     # and leaves only the tables behind in this process; False (or no fork): in a thread
     # here, whose reads of the cost bank's pages stay resident in this process
     context_in_child: bool = True
+    # seconds a context must last, no change applied, before its context landmarks start:
+    # changes in quick succession (a blockage and its undo) start none, and the first
+    # queries after a change have the cores to themselves
+    context_delay_s: float = 1.0
     grid_search_fraction: float = 0.5  # corridor bbox share of the grid above which to search it all
     # the same with landmark tables: ALT focuses the search as tightly as a certified corridor
     # (equal expansions on every benchmark pair), so once the tiles are scored the mask only costs
@@ -130,6 +134,8 @@ class PlannerConfig:
             raise InputError(f"restore_tiles must be >= 0, got {self.restore_tiles}")
         if self.context_tables < 0:
             raise InputError(f"context_tables must be >= 0, got {self.context_tables}")
+        if not self.context_delay_s >= 0.0:
+            raise InputError(f"context_delay_s must be >= 0 seconds, got {self.context_delay_s}")
         if self.context_landmarks is not None and self.context_landmarks < 0:
             raise InputError(f"context_landmarks must be >= 0 (or None: by the grid's size), "
                              f"got {self.context_landmarks}")
@@ -249,6 +255,7 @@ class Planner:
         self._context_pending = False
         self._changes_begun = self._changes_done = 0  # applies started and finished
         self._context_cancel = threading.Event()  # set: a context child is killed
+        self._context_changed = threading.Event()  # set: a change began since the last start
         self._context_error = ""
         self._context_child: ForkedLandmarks | None = None  # the last child started
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
@@ -553,7 +560,7 @@ class Planner:
             raise InputError(f"need at least one context landmark, got n={n}")
         begun = self._changes_begun
         out_cm, in_cm = self.costs.search_layouts()  # every tile ready, both layouts current
-        if not self._start_context_landmarks(out_cm, in_cm, n, begun):
+        if not self._start_context_landmarks(out_cm, in_cm, n, begun, delay_s=0.0):
             return False
         if wait:
             self._refresh_thread.join()
@@ -574,10 +581,12 @@ class Planner:
         return self._context_error
 
     def _start_context_landmarks(self, out_cm: np.ndarray, in_cm: np.ndarray,
-                                 count: int, begun: int) -> bool:
+                                 count: int, begun: int, delay_s: float | None = None) -> bool:
         """Start the background work of :meth:`add_context_landmarks` on the layouts
         ``search_layouts()`` returned after ``begun`` changes had begun; False (nothing
         started) when a change began since, so that the layouts may not be this context's.
+        The work waits ``delay_s`` (``PlannerConfig.context_delay_s``) first and ends, having
+        done nothing, when a change begins meanwhile (that change decides what comes next).
 
         In a child process (:class:`planner.forked.ForkedLandmarks`) the Dijkstras read the
         costs as they are at the fork; in a thread they read the live layouts, with no copy.
@@ -599,12 +608,17 @@ class Planner:
         meta = {"context": "current"}
         in_child = self.config.context_in_child and FORK_AVAILABLE
         cancel = self._context_cancel = threading.Event()
+        changed = self._context_changed = threading.Event()
+        delay_s = self.config.context_delay_s if delay_s is None else delay_s
         # the layouts, let go of once the child has them: a change that switches the costs
         # to another level's files must not find these kept alive (and resident) meanwhile
         held = [out_cm, in_cm]
         del out_cm, in_cm
 
         def work() -> None:
+            if delay_s > 0 and (changed.wait(delay_s) or cancel.is_set()):
+                held.clear()  # the context did not last
+                return
             if in_child:  # fork at normal priority (it holds the interpreter), then idle
                 try:
                     child = self._context_child = ForkedLandmarks(
@@ -695,6 +709,7 @@ class Planner:
                              "apply change sets in order or resync from a snapshot")
         with self._lm_lock:  # context landmarks being computed see that a change is under way
             self._changes_begun += 1
+        self._context_changed.set()  # context landmarks not yet started: this context ended
         try:
             return self._apply(cs, restore_tiles)
         finally:

@@ -167,7 +167,7 @@ def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(st
     # the child, or the thread, waits before its Dijkstras
     module = forked_module if in_child else planner_module
     monkeypatch.setattr(module, "yield_to_queries", lambda: time.sleep(0.4))
-    p = _planner(store_copy, context_landmarks=2, context_in_child=in_child)
+    p = _planner(store_copy, context_landmarks=2, context_in_child=in_child, context_delay_s=0)
     wall = _wall(p.grid)
     pair = _pairs(p, 1, seed=2)[0]
     with open_store(store_copy, write=True) as st:
@@ -287,7 +287,7 @@ def test_a_child_killed_while_it_computes_leaves_no_set_and_the_planner_carries_
     from hophy_store.updates import Block, Rain, Updater
 
     monkeypatch.setattr(forked_module, "yield_to_queries", lambda: time.sleep(5.0))
-    p = _planner(store_copy, context_landmarks=2)
+    p = _planner(store_copy, context_landmarks=2, context_delay_s=0)
     pair = _pairs(p, 1, seed=2)[0]
     with open_store(store_copy, write=True) as st:
         up = Updater(st)
@@ -325,3 +325,37 @@ def test_a_child_killed_while_it_computes_leaves_no_set_and_the_planner_carries_
         assert p.context_error == "cancelled"
         with pytest.raises(ChildProcessError):
             os.waitpid(p._context_child.pid, os.WNOHANG)  # collected, no zombie left
+
+
+def test_a_context_that_does_not_last_starts_none(store_copy):
+    """Context landmarks start ``context_delay_s`` after the search that asks for them, and
+    only if no change began meanwhile: a blockage undone at once forks no child, and one
+    that lasts gets its set after the delay."""
+    import time
+
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Clear, Updater
+
+    p = _planner(store_copy, context_landmarks=2, context_delay_s=0.5)
+    pair = _pairs(p, 1, seed=2)[0]
+    wall = _wall(p.grid)
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Block(wall)))
+        p.costs.ensure_all()
+        p.query(*pair)  # asks for them: they wait
+        worker = p._refresh_thread
+        assert worker is not None and worker.is_alive() and p._context_child is None
+        p.apply(up.apply(Clear("block")))  # at once
+        worker.join(timeout=5)
+        assert not worker.is_alive() and p._context_child is None, "no child was forked"
+        assert p.context_set is None
+        p.apply(up.apply(Block(wall)))
+        p.costs.ensure_all()
+        t0 = time.monotonic()
+        p.query(*pair)
+        p._refresh_thread.join(timeout=60)
+        assert p.context_set is not None and p._context_child is not None
+        assert time.monotonic() - t0 >= 0.5
+        with pytest.raises(InputError, match="context_delay_s"):
+            _planner(store_copy, context_delay_s=-1.0)
