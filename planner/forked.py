@@ -10,7 +10,7 @@ landmarks (:meth:`planner.Planner.add_context_landmarks`).
 
 Forking a process that runs other threads (the bus's, the search's second side) is safe
 here because the child touches nothing those threads own.  It runs only compiled kernels,
-which :func:`ForkedLandmarks` loads in the parent before forking (loading one in the child
+which :class:`ForkedLandmarks` loads in the parent before forking (loading one in the child
 could wait on a lock another thread held at the fork), it collects no garbage (a
 finalizer could reach a socket), prints nothing, and leaves with ``os._exit``.  It dies with
 its parent process (``PR_SET_PDEATHSIG``), and a child that fails or is killed leaves

@@ -57,7 +57,7 @@ _log = logging.getLogger(__name__)
 
 #: Context landmarks :meth:`Planner.add_context_landmarks` computes when not told how many
 #: (and ``PlannerConfig.context_landmarks``'s default where they fit): 8 settle every context of
-#: the zion-fine benchmark to a median about 1.3 times the warm dry one, where 4 leave
+#: the zion-fine benchmark to a median 0.9-1.4 times the warm dry one, where 4 leave
 #: medium rain at about twice it.
 DEFAULT_CONTEXT_LANDMARKS = 8
 
