@@ -577,7 +577,7 @@ class Planner:
     @property
     def context_error(self) -> str:
         """Why the last context landmarks computed in a child process were not had (it
-        failed, was killed or timed out), or ''."""
+        failed, was killed, timed out, or was cancelled), or ''."""
         return self._context_error
 
     def _start_context_landmarks(self, out_cm: np.ndarray, in_cm: np.ndarray,
@@ -604,11 +604,12 @@ class Planner:
                 return False  # the next whole-grid search tries again
             self._context_pending = False
             started_at = self._lowered
+            # made here, so that every change that begins after the check above sets them
+            cancel = self._context_cancel = threading.Event()
+            changed = self._context_changed = threading.Event()
         shape = self.grid.shape
         meta = {"context": "current"}
         in_child = self.config.context_in_child and FORK_AVAILABLE
-        cancel = self._context_cancel = threading.Event()
-        changed = self._context_changed = threading.Event()
         delay_s = self.config.context_delay_s if delay_s is None else delay_s
         # the layouts, let go of once the child has them: a change that switches the costs
         # to another level's files must not find these kept alive (and resident) meanwhile
@@ -709,7 +710,7 @@ class Planner:
                              "apply change sets in order or resync from a snapshot")
         with self._lm_lock:  # context landmarks being computed see that a change is under way
             self._changes_begun += 1
-        self._context_changed.set()  # context landmarks not yet started: this context ended
+            self._context_changed.set()  # context landmarks not yet started: this context ended
         try:
             return self._apply(cs, restore_tiles)
         finally:
