@@ -308,6 +308,7 @@ class AgentProcess(Lifecycle):
                 "context_landmark_count": (self.planner.context_landmark_count
                                            if self.planner else 0),
                 "context_error": self.planner.context_error if self.planner else "",
+                "background": bool(self.planner and self.planner.background_running),
                 "cost_bank": bool(self.planner and self.planner.costs.bank is not None),
                 "snapshot_bytes": self.snapshot_bytes,
                 "layers_mapped": self._layers is not None, "pid": os.getpid()}

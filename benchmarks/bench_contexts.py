@@ -152,12 +152,12 @@ def child_cold(store: str, agent: str, start: list[int], goal: list[int]) -> dic
 
 
 def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
-                   active_landmarks: int | None = None, refresh: bool = False,
+                   active_landmarks: int | None = None, refresh: bool | None = None,
                    context_landmarks: int | None = None) -> dict:
     """One process: the pairs from start, after each change, then warm; with the oracle.
     ``active_landmarks`` and ``context_landmarks``: the planner's ``PlannerConfig`` values
-    (its defaults when None); ``refresh``: tables rebuilt on each context's costs in the
-    background.  Background work started by a change is waited for after the pairs, and the
+    (its defaults when None); ``refresh``: ``PlannerConfig.refresh_landmarks`` (None: context
+    tables where they fit; True: every table rebuilt in a thread at each change; False: none).  Background work started by a change is waited for after the pairs, and the
     pairs are asked again once its bounds are in use (``settled``)."""
     from agents.costmodel import MLPCostModel
     from hophy_store.service import parse_update_request
@@ -328,12 +328,13 @@ def resident_by_mapping(pid: int, top: int = 12) -> list[dict[str, Any]]:
 
 def child_agent(store: str, agent: str, start: list[int], goal: list[int],
                 pairs: list[list[int]] | None = None, script: list | None = None,
-                queries: int = 100, context_landmarks: int | None = None) -> dict:
+                queries: int = 100, context_landmarks: int | None = None,
+                refresh: bool | None = None) -> dict:
     """A store service, then an agent process timed from its start to its first answer; then
     ``queries`` queries over the bus across the first contexts of the script (each change sent
     through the service, the pairs asked once the agent has applied it), and the agent's
     resident memory after them.  ``context_landmarks``: ``hophy agent --context-landmarks``
-    (its default when None)."""
+    (its default when None); ``refresh`` False: ``--no-refresh-landmarks``."""
     from agents.process import AgentClient
     from hophy_store.bus_config import BusConfig, free_tcp_endpoint
     from hophy_store.service import StoreService, parse_update_request
@@ -345,6 +346,8 @@ def child_agent(store: str, agent: str, start: list[int], goal: list[int],
     svc.open()
     t0 = time.perf_counter()
     extra = [] if context_landmarks is None else ["--context-landmarks", str(context_landmarks)]
+    if refresh is not None:
+        extra.append("--refresh-landmarks" if refresh else "--no-refresh-landmarks")
     proc = subprocess.Popen([sys.executable, "-m", "hophy.cli", "agent", "--connect", ep,
                              "--map", svc.map_name, "--agent", agent, "--json", *extra], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -386,7 +389,8 @@ def _settled_agent(client: Any, cfg: Any, map_name: str, agent: str,
         while time.perf_counter() - t < timeout_s:
             w.wait_for([agent], 1, timeout_s=30)
             status = w.latest.get(agent, {})
-            if status.get("context_landmarks"):
+            if (status.get("context_landmarks") or status.get("landmark_level") == "context") \
+                    and not status.get("background"):
                 break
             time.sleep(0.3)
         else:
@@ -398,6 +402,7 @@ def _settled_agent(client: Any, cfg: Any, map_name: str, agent: str,
         client.query(agent, (int(sr), int(sc)), (int(gr), int(gc)), with_path=False, wait_s=120)
         ms.append(1000 * (time.perf_counter() - t0))
     return {"waited_s": waited, "context_landmarks": status["context_landmarks"],
+            "landmark_level": status.get("landmark_level"),
             "ms": stats(ms), **process_memory_mb(pid)}
 
 
@@ -453,7 +458,7 @@ def _spawn_child(kind: str, payload: dict) -> dict:
 
 def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
         landmarks: int, skip_agent: bool = False, active_landmarks: int | None = None,
-        refresh: bool = False, context_landmarks: int | None = None) -> dict:
+        refresh: bool | None = None, context_landmarks: int | None = None) -> dict:
     from agents.costmodel import MLPCostModel
     from planner import Planner
 
@@ -481,7 +486,8 @@ def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
         try:
             agent_res = _spawn_child("agent", {**pair, "store": str(agent_store),
                                                "pairs": pairs.tolist(), "script": script,
-                                               "context_landmarks": context_landmarks})
+                                               "context_landmarks": context_landmarks,
+                                               "refresh": refresh})
         finally:
             agent_store.unlink(missing_ok=True)
             Path(str(agent_store) + ".wal").unlink(missing_ok=True)
@@ -525,7 +531,9 @@ def table(r: dict) -> str:
                          f"{q.get('peak_rss_mb', 0):.0f} MB (goal <= 2700 MB)")
         st = a.get("settled") or {}
         if st:
-            lines.append(f"  agent with {st['context_landmarks']} context landmarks in use "
+            bounds = (f"{st['context_landmarks']} context landmarks" if st["context_landmarks"]
+                      else f"{st.get('landmark_level')} tables")
+            lines.append(f"  agent with {bounds} in use "
                          f"({st['waited_s']:.1f} s later), the pairs again: median "
                          f"{st['ms']['median']:.1f} ms, p95 {st['ms']['p95']:.1f} ms; resident "
                          f"{st.get('rss_mb', 0):.0f} MB, anonymous {st.get('anon_mb', 0):.0f} "
@@ -569,8 +577,12 @@ def main(argv: list[str] | None = None) -> int:
                          "(PlannerConfig.context_landmarks; default: the planner's, 8 where "
                          "they take at most 300 MB; 0: none)")
     ap.add_argument("--refresh", action="store_true",
-                    help="contexts: rebuild the landmark tables on each context's costs in "
-                         "the background and ask the pairs again once they are in use")
+                    help="rebuild every landmark table on each context's costs at each change, "
+                         "in a thread (PlannerConfig.refresh_landmarks=True), and ask the "
+                         "pairs again once they are in use")
+    ap.add_argument("--no-context-tables", action="store_true",
+                    help="no context tables after the context landmarks "
+                         "(PlannerConfig.refresh_landmarks=False; default: where they fit)")
     ap.add_argument("--store-dir", default=str(ROOT / "results" / "stores"),
                     help="where the store is built or found (default: results/stores)")
     ap.add_argument("--out", default=str(ROOT / "results" / "contexts.json"),
@@ -587,7 +599,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.active_landmarks is not None and a.active_landmarks < 1:
         ap.error(f"--active-landmarks must be >= 1, got {a.active_landmarks}")
     res = run(a.map, a.agent, a.pairs, a.seed, store_dir, a.landmarks, skip_agent=a.no_agent,
-              active_landmarks=a.active_landmarks, refresh=a.refresh,
+              active_landmarks=a.active_landmarks,
+              refresh=True if a.refresh else False if a.no_context_tables else None,
               context_landmarks=a.context_landmarks)
     res["meta"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_1min": os.getloadavg()[0],
                    "command": " ".join(sys.argv), "goals": GOALS}

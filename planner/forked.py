@@ -36,7 +36,7 @@ import numpy as np
 
 from hophy_store.errors import InputError
 
-from .search import Landmarks, n_qblocks, yield_to_queries
+from .search import Landmarks, n_qblocks, place_landmarks, yield_to_queries
 
 #: Whether this platform can compute landmarks in a forked child (else a thread does).
 FORK_AVAILABLE = sys.platform.startswith("linux") and hasattr(os, "fork")
@@ -106,11 +106,14 @@ class ForkedLandmarks:
     construction (the fork).  :meth:`result` waits for it; :meth:`kill` stops it."""
 
     def __init__(self, layouts: tuple[np.ndarray, np.ndarray], shape: tuple[int, int],
-                 n: int, *, placement: str = "border", threads: int = 2,
-                 meta: dict[str, str] | None = None) -> None:
+                 n: int, *, placement: str = "border", cells: np.ndarray | None = None,
+                 threads: int = 2, meta: dict[str, str] | None = None) -> None:
         if not FORK_AVAILABLE:
             raise InputError("landmarks in a forked child need Linux (os.fork); "
                              "compute them in a thread (Landmarks.from_layouts) instead")
+        if cells is not None:
+            cells = np.asarray(cells, dtype=np.int64).ravel()
+            n = cells.size
         if n < 1:
             raise InputError(f"need at least one landmark, got n={n}")
         _warm_kernels()
@@ -129,7 +132,7 @@ class ForkedLandmarks:
             warnings.simplefilter("ignore", DeprecationWarning)
             pid = os.fork()
         if pid == 0:  # pragma: no cover - the child (its coverage is not collected)
-            self._child(parent, layouts, placement, threads, meta)
+            self._child(parent, layouts, placement, cells, threads, meta)
         self.pid = pid
         try:
             self._pidfd = os.pidfd_open(pid)
@@ -139,8 +142,9 @@ class ForkedLandmarks:
     def _view(self, name: str, dtype, count: int) -> np.ndarray:
         return np.frombuffer(self._mm, dtype=dtype, count=count, offset=self._off[name])
 
-    def _child(self, parent: int, layouts, placement: str, threads: int,
-               meta: dict[str, str] | None) -> None:  # pragma: no cover - runs in the child
+    def _child(self, parent: int, layouts, placement: str, cells: np.ndarray | None,
+               threads: int, meta: dict[str, str] | None
+               ) -> None:  # pragma: no cover - runs in the child
         code = 1
         try:
             gc.disable()
@@ -149,14 +153,19 @@ class ForkedLandmarks:
             if os.getppid() != parent:  # the parent went before the signal was armed
                 os._exit(1)
             yield_to_queries()
-            lm = Landmarks.from_layouts(layouts, self.shape, n=self.n, placement=placement,
-                                        threads=threads, progress=False, background=True,
-                                        meta=meta)
-            L, nc = lm.n_landmarks, self.shape[0] * self.shape[1]
+            if cells is None:
+                cells = place_landmarks(layouts, self.shape, self.n, placement)
+            L, nc = int(cells.size), self.shape[0] * self.shape[1]
+            if L > self.n:
+                raise RuntimeError(f"placement gave {L} landmarks for {self.n} places")
+            # written straight into the shared block: no second copy of the tables
+            out = (self._view("fwd", np.uint16, nc * L).reshape(nc, L),
+                   self._view("rev", np.uint16, nc * L).reshape(nc, L),
+                   self._view("quant", np.float64, 2 * self._nb * L * 2)
+                   .reshape(2, self._nb, L, 2))
+            lm = Landmarks.from_layouts(layouts, self.shape, cells=cells, threads=threads,
+                                        progress=False, background=True, meta=meta, out=out)
             self._view("cells", np.int64, L)[:] = lm.cells
-            self._view("quant", np.float64, lm.quant.size)[:] = lm.quant.ravel()
-            self._view("fwd", np.uint16, nc * L)[:] = lm.fwd_cells.ravel()
-            self._view("rev", np.uint16, nc * L)[:] = lm.rev_cells.ravel()
             head = self._view("header", np.float64, _HEADER)
             head[1:] = (L, float(lm.meta["finite_max"]), float(lm.meta["quantum_max"]))
             head[0] = _DONE
@@ -197,6 +206,9 @@ class ForkedLandmarks:
         """Wait for the child and return its tables, or None when it failed, was killed, or
         ``cancel`` was set or ``timeout_s`` passed first (the child is then killed;
         :attr:`error` says why)."""
+        if self._mm is None:  # asked before: the tables went to that caller
+            raise InputError("this child's result was taken already; keep the tables "
+                             "the first call returned")
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while not self._reap(block=False):
             if cancel is not None and cancel.is_set():
@@ -211,7 +223,9 @@ class ForkedLandmarks:
                 select.select([self._pidfd], [], [], 0.05)
             else:
                 time.sleep(0.02)
-        return self._tables()
+        lm = self._tables()
+        self._mm = None  # the tables' arrays keep what they map: they go with the tables
+        return lm
 
     def _tables(self) -> Landmarks | None:
         status = self._status

@@ -64,6 +64,10 @@ DEFAULT_CONTEXT_LANDMARKS = 8
 #: The most memory a default context set may take (4 bytes per cell per landmark): the 8
 #: landmarks fit zion-fine's 8.6 M cells (275 MB), not zion-xl's 34 M (1.1 GB).
 CONTEXT_SET_BUDGET_BYTES = 300 * 2**20
+#: The most memory a full set of context tables may take for a planner to rebuild them
+#: by default after its context landmarks (``PlannerConfig.refresh_landmarks`` None):
+#: zion-fine's 32 landmarks take 1.02 GiB, zion-xl's 4.1 GiB.
+CONTEXT_TABLES_BUDGET_BYTES = 5 * 2**28
 
 
 def default_context_landmarks(n_cells: int) -> int:
@@ -75,6 +79,14 @@ def default_context_landmarks(n_cells: int) -> int:
     visible in both agents after 52 ms against 23 ms."""
     fits = 4 * DEFAULT_CONTEXT_LANDMARKS * max(1, int(n_cells)) <= CONTEXT_SET_BUDGET_BYTES
     return DEFAULT_CONTEXT_LANDMARKS if fits else 0
+
+
+def default_context_tables(n_cells: int, n_landmarks: int) -> bool:
+    """Whether a planner on ``n_cells`` cells with ``n_landmarks`` as-built landmarks rebuilds
+    every table on a context's costs by default (``PlannerConfig.refresh_landmarks`` None):
+    where they take at most ``CONTEXT_TABLES_BUDGET_BYTES``.  They replace the as-built
+    tables while in use (those are paged out), so the process holds about as much as before."""
+    return 4 * int(n_landmarks) * max(1, int(n_cells)) <= CONTEXT_TABLES_BUDGET_BYTES
 
 
 @dataclass(frozen=True)
@@ -89,13 +101,20 @@ class PlannerConfig:
     region_widen_steps: int = 1  # neighbour rings added to the region corridor on failure
     landmarks: int = DEFAULT_LANDMARKS  # ALT landmarks, half border, half interior (0: none)
     time_limit_s: float | None = None  # per query; TIMEOUT status when exceeded
-    refresh_landmarks: bool = False  # rebuild tables in the background after cost rises
+    # rebuild every table on a context's own costs after a change that raises costs, so that
+    # long queries get bounds as tight as on a dry map.  None (default): once its context
+    # landmarks are in, in a forked child like them (`context_in_child`), where the tables
+    # take at most CONTEXT_TABLES_BUDGET_BYTES (zion-fine: yes; zion-xl: no); in use for
+    # that context and while later changes only raise costs, not kept after it.  True: at
+    # once, in a thread, from a copy of the costs, instead of context landmarks, and kept
+    # per context (`context_tables`).  False: never.
+    refresh_landmarks: bool | None = None
     # after a change that raises costs, this many landmarks are computed on the new costs in
     # the background and searched with beside the as-built tables, so a blockage's detours
     # and rain's dearer moves are bounded too: on zion-fine 8 settle each context in 6-11 s,
     # for 4 bytes per cell per landmark kept (None: `default_context_landmarks`, 8 where
-    # they take at most CONTEXT_SET_BUDGET_BYTES, else none; 0: none; `refresh_landmarks`
-    # rebuilds every table instead)
+    # they take at most CONTEXT_SET_BUDGET_BYTES, else none; 0: none; context tables follow
+    # them by default, see `refresh_landmarks`)
     context_landmarks: int | None = None
     # compute them in a forked child process (Linux), which reads a snapshot of the costs
     # and leaves only the tables behind in this process; False (or no fork): in a thread
@@ -258,6 +277,7 @@ class Planner:
         self._context_changed = threading.Event()  # set: a change began since the last start
         self._context_error = ""
         self._context_child: ForkedLandmarks | None = None  # the last child started
+        self._context_held: list[np.ndarray] = []  # the layouts the next child would fork on
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
         self.applied = 0
@@ -575,13 +595,34 @@ class Planner:
         return default_context_landmarks(self.grid.n_cells) if n is None else n
 
     @property
+    def rebuilds_context_tables(self) -> bool:
+        """Whether a change that raises costs, once its context landmarks are in, rebuilds
+        every table on the new costs in a forked child (``PlannerConfig.refresh_landmarks``
+        None and :func:`default_context_tables`, or False/True; needs fork and
+        ``context_in_child``): searched with instead of the as-built tables for that context
+        and while later changes only raise costs."""
+        base = self._base_landmarks
+        if (self.config.refresh_landmarks is not None or base is None
+                or not (self.config.context_in_child and FORK_AVAILABLE)):
+            return False
+        return default_context_tables(self.grid.n_cells, base.n_landmarks)
+
+    @property
+    def background_running(self) -> bool:
+        """Whether background bounds (context landmarks, context tables, a refresh) are
+        being computed now."""
+        t = self._refresh_thread
+        return t is not None and t.is_alive()
+
+    @property
     def context_error(self) -> str:
         """Why the last context landmarks computed in a child process were not had (it
         failed, was killed, timed out, or was cancelled), or ''."""
         return self._context_error
 
     def _start_context_landmarks(self, out_cm: np.ndarray, in_cm: np.ndarray,
-                                 count: int, begun: int, delay_s: float | None = None) -> bool:
+                                 count: int, begun: int, delay_s: float | None = None,
+                                 tables: bool = False) -> bool:
         """Start the background work of :meth:`add_context_landmarks` on the layouts
         ``search_layouts()`` returned after ``begun`` changes had begun; False (nothing
         started) when a change began since, so that the layouts may not be this context's.
@@ -607,47 +648,83 @@ class Planner:
             # made here, so that every change that begins after the check above sets them
             cancel = self._context_cancel = threading.Event()
             changed = self._context_changed = threading.Event()
-        shape = self.grid.shape
-        meta = {"context": "current"}
-        in_child = self.config.context_in_child and FORK_AVAILABLE
-        delay_s = self.config.context_delay_s if delay_s is None else delay_s
-        # the layouts, let go of once the child has them: a change that switches the costs
-        # to another level's files must not find these kept alive (and resident) meanwhile
-        held = [out_cm, in_cm]
+            # the layouts, let go of by the first change (`apply`) or once the last child
+            # has them: a change that switches the costs to another level's files must not
+            # find these kept alive (and resident) meanwhile
+            held = self._context_held = [out_cm, in_cm]
         del out_cm, in_cm
+        shape = self.grid.shape
+        in_child = self.config.context_in_child and FORK_AVAILABLE
+        base = self._base_landmarks
+        rebuild = tables and in_child and base is not None
+        delay_s = self.config.context_delay_s if delay_s is None else delay_s
+
+        def layouts() -> tuple[np.ndarray, np.ndarray] | None:
+            with self._lm_lock:  # `apply` empties `held` under it
+                return (held[0], held[1]) if held and not changed.is_set() else None
+
+        def compute(n: int, placement: str, cells: np.ndarray | None, what: str,
+                    last: bool) -> Landmarks | None:
+            lay = layouts()
+            if lay is None:
+                return None
+            meta = {"context": "current"}
+            if not in_child:
+                yield_to_queries()
+                try:
+                    return Landmarks.from_layouts(lay, shape, n=n, placement=placement,
+                                                  cells=cells, threads=_usable_cores(),
+                                                  progress=False, background=True, meta=meta)
+                finally:
+                    if last:
+                        held.clear()
+            try:  # fork at normal priority (it holds the interpreter), then idle
+                child = self._context_child = ForkedLandmarks(
+                    lay, shape, n, placement=placement, cells=cells,
+                    threads=_usable_cores(), meta=meta)
+            finally:
+                del lay
+                if last:
+                    held.clear()
+            yield_to_queries()
+            lm = child.result(cancel=cancel, timeout_s=CONTEXT_CHILD_TIMEOUT_S)
+            if lm is None:
+                self._context_error = f"{what}: {child.error}"
+                if child.error != "cancelled":
+                    _log.warning("%s were not computed: %s", what, child.error)
+            return lm
+
+        def installable() -> bool:  # caller holds _lm_lock: no change can begin meanwhile
+            return not (self._relabelled or self._lowered != started_at
+                        or self._changes_begun != self._changes_done)
 
         def work() -> None:
-            if delay_s > 0 and (changed.wait(delay_s) or cancel.is_set()):
-                held.clear()  # the context did not last
-                return
-            if in_child:  # fork at normal priority (it holds the interpreter), then idle
-                try:
-                    child = self._context_child = ForkedLandmarks(
-                        (held[0], held[1]), shape, count, placement="border",
-                        threads=_usable_cores(), meta=meta)
-                finally:
-                    held.clear()
-                yield_to_queries()
-                lm = child.result(cancel=cancel, timeout_s=CONTEXT_CHILD_TIMEOUT_S)
-                if lm is None:
-                    self._context_error = child.error
-                    if child.error != "cancelled":
-                        _log.warning("context landmarks were not computed: %s", child.error)
-                    return
-            else:
-                yield_to_queries()
-                lm = Landmarks.from_layouts((held[0], held[1]), shape, n=count,
-                                            placement="border", threads=_usable_cores(),
-                                            progress=False, background=True, meta=meta)
+            try:
+                if delay_s > 0 and (changed.wait(delay_s) or cancel.is_set()):
+                    return  # the context did not last
+                if count:
+                    lm = compute(count, "border", None, "context landmarks", not rebuild)
+                    if lm is None:
+                        return
+                    with self._lm_lock:
+                        if not installable():
+                            return
+                        self._context_error = ""
+                        self._remember_context_tables(self._context_key(), lm,
+                                                      self._context_sets, CONTEXT_SETS_KEPT)
+                        self._context_set = lm
+                if rebuild:  # every table on the context's costs, at the as-built cells
+                    lm = compute(base.n_landmarks, "mixed", base.cells, "context tables", True)
+                    if lm is None:
+                        return
+                    with self._lm_lock:
+                        if not installable():
+                            return
+                        self._context_error = ""
+                        self._use_tables(lm)  # the as-built tables are paged out
+                        self._context_set = None  # the rebuilt tables bound at least as well
+            finally:
                 held.clear()
-            with self._lm_lock:  # no change can begin while this is held
-                if (self._relabelled or self._lowered != started_at
-                        or self._changes_begun != self._changes_done):
-                    return
-                self._context_error = ""
-                self._remember_context_tables(self._context_key(), lm, self._context_sets,
-                                              CONTEXT_SETS_KEPT)
-                self._context_set = lm
 
         self._refresh_thread = threading.Thread(target=work, name=_CONTEXT_THREAD, daemon=True)
         self._refresh_thread.start()
@@ -711,6 +788,7 @@ class Planner:
         with self._lm_lock:  # context landmarks being computed see that a change is under way
             self._changes_begun += 1
             self._context_changed.set()  # context landmarks not yet started: this context ended
+            self._context_held.clear()  # its layouts: not kept alive for a child to come
         try:
             return self._apply(cs, restore_tiles)
         finally:
@@ -782,9 +860,9 @@ class Planner:
                 self._context_set = seen_set
         elif (not lowers and self.landmarks is not None and n_cells
               and not self._tables_exact()):
-            if self.config.refresh_landmarks:
+            if self.config.refresh_landmarks is True:
                 self.refresh_landmarks()
-            elif self.context_landmark_count:
+            elif self.context_landmark_count or self.rebuilds_context_tables:
                 self._context_pending = True
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
@@ -947,7 +1025,7 @@ class Planner:
             if self._context_pending and not (self._refresh_thread is not None
                                               and self._refresh_thread.is_alive()):
                 self._start_context_landmarks(out_cm, in_cm, self.context_landmark_count,
-                                              begun)
+                                              begun, tables=self.rebuilds_context_tables)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
             return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
                                        cell_size_m=self.grid.cell_size_m,

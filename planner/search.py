@@ -621,11 +621,14 @@ class Landmarks:
         meta: dict[str, str] | None = None,
         background: bool = False,
         started: float | None = None,
+        out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> Landmarks:
         """:meth:`build` on costs already in the two cell-major layouts a one-to-all search
         reads (``(out_cm, in_cm)``, float32 ``(H*W, 8)``, as
         :func:`planner.bidirectional.cell_major_layouts` makes them and a planner's
-        ``costs.search_layouts()`` holds them): no layout is made."""
+        ``costs.search_layouts()`` holds them): no layout is made.  ``out`` is
+        ``(fwd, rev, quant)`` to write the tables into (uint16 ``(H*W, L)`` twice and float64
+        ``(2, blocks, L, 2)``, C-contiguous) instead of new arrays."""
         t0 = time.perf_counter() if started is None else started
         shape = _check_shape(shape)
         h, w = shape
@@ -638,23 +641,18 @@ class Landmarks:
         layouts = (_guarded_layout(layouts[0], shape, False),
                    _guarded_layout(layouts[1], shape, True))
         m = _flat_mask(mask, nc)
-        if placement not in ("mixed", "border"):
-            raise InputError(f"placement must be 'mixed' or 'border', got {placement!r}")
         if cells is None:
-            if n < 1:
-                raise InputError(f"need at least one landmark, got n={n}")
-            valid = _valid_in_layouts(layouts, shape)
-            if m.size:
-                valid &= m.reshape(shape).astype(bool)
-            place = landmark_cells if placement == "mixed" else border_landmark_cells
-            cells = place(valid, n)
+            cells = place_landmarks(layouts, shape, n, placement, m)
         cells = np.asarray(cells, dtype=np.int64).ravel()
         if cells.size == 0 or cells.min() < 0 or cells.max() >= nc:
             raise InputError(f"landmark cells must be flat indices in [0, {nc}), got {cells!r}")
         L = cells.size
-        fwd = np.empty((nc, L), dtype=np.uint16)
-        rev = np.empty((nc, L), dtype=np.uint16)
-        quant = np.ones((2, n_qblocks(shape), L, 2), dtype=np.float64)
+        if out is None:
+            fwd = np.empty((nc, L), dtype=np.uint16)
+            rev = np.empty((nc, L), dtype=np.uint16)
+            quant = np.ones((2, n_qblocks(shape), L, 2), dtype=np.float64)
+        else:
+            fwd, rev, quant = _checked_out(out, nc, n_qblocks(shape), L)
         dmax = np.zeros((2, L), dtype=np.float64)
         step = np.zeros((2, L), dtype=np.float64)
         jobs = [(l, rv) for l in range(L) for rv in (False, True)]
@@ -696,6 +694,36 @@ class Landmarks:
             meta = dict(zip(z["meta_keys"].tolist(), z["meta_vals"].tolist(), strict=True))
             return cls(got, z["cells"], z["fwd_cells"], z["rev_cells"], z["quant"],
                        float(z["build_s"]), meta)
+
+
+def place_landmarks(layouts: tuple[np.ndarray, np.ndarray], shape: tuple[int, int], n: int,
+                    placement: str = "mixed", mask: np.ndarray | None = None) -> np.ndarray:
+    """The flat cells of ``n`` landmarks on the cells a move leaves or enters in ``layouts``
+    (within ``mask``): ``"mixed"`` (:func:`landmark_cells`) or ``"border"``
+    (:func:`border_landmark_cells`)."""
+    if placement not in ("mixed", "border"):
+        raise InputError(f"placement must be 'mixed' or 'border', got {placement!r}")
+    if n < 1:
+        raise InputError(f"need at least one landmark, got n={n}")
+    valid = _valid_in_layouts(layouts, shape)
+    m = _flat_mask(mask if mask is not None and np.size(mask) else None, shape[0] * shape[1])
+    if m.size:
+        valid &= m.reshape(shape).astype(bool)
+    place = landmark_cells if placement == "mixed" else border_landmark_cells
+    return np.asarray(place(valid, n), dtype=np.int64)
+
+
+def _checked_out(out: tuple[np.ndarray, np.ndarray, np.ndarray], nc: int, nb: int, L: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``from_layouts``'s ``out`` arrays, checked; ``quant`` set to its neutral ones."""
+    want = (((nc, L), np.uint16), ((nc, L), np.uint16), ((2, nb, L, 2), np.float64))
+    if len(out) != 3 or any(not isinstance(a, np.ndarray) or a.shape != shp or a.dtype != dt
+                            or not a.flags.c_contiguous or not a.flags.writeable
+                            for a, (shp, dt) in zip(out, want)):
+        raise InputError(f"out must be writable C-contiguous (fwd, rev, quant) arrays of "
+                         f"shapes {[w[0] for w in want]} and dtypes uint16, uint16, float64")
+    out[2].fill(1.0)
+    return out[0], out[1], out[2]
 
 
 def yield_to_queries() -> None:

@@ -15,14 +15,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("background", [["--refresh"], ["--context-landmarks", "2"]],
-                         ids=["refresh", "context-landmarks"])
+@pytest.mark.parametrize("background", [["--refresh"], ["--context-landmarks", "2"],
+                                        ["--context-landmarks", "2", "--no-context-tables"]],
+                         ids=["refresh", "default", "no-context-tables"])
 def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
                                                                        background) -> None:
     out = tmp_path / "contexts.json"
     proc = subprocess.run(
         [sys.executable, "-m", "hophy.cli", "bench", "contexts", "--map", "gardiner",
-         "--pairs", "3", *(["--no-agent"] if background == ["--refresh"] else []), *background,
+         "--pairs", "3", *(["--no-agent"] if background[0] == "--refresh" else []), *background,
          "--cache", str(tmp_path / "stores"),
          "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -34,7 +35,7 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
     assert {"dry, from start", "light rain", "blockage wall", "warm dry"} <= set(ctx)
     # rain and a blockage raise costs: tables were rebuilt on them (or landmarks computed on
     # them) and then searched with
-    settled = "context" if background == ["--refresh"] else "dry+2"
+    settled = "dry+2" if "--no-context-tables" in background else "context"
     for name in ("light rain", "medium rain", "blockage wall"):
         assert ctx[name]["settle_s"] > 0, name
         assert ctx[name]["settled_landmarks"] == settled, name
@@ -43,8 +44,11 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
     # a clear may lower costs: nothing is rebuilt, the as-built tables bound it exactly
     assert "settle_s" not in ctx["clear (light)"]
     assert "settled (background bounds)" in proc.stdout
-    if background != ["--refresh"]:  # the agent reported the set in use, then answered
+    if background[0] != "--refresh":  # the agent reported the bounds in use, then answered
         agent = res["agent_process"]
         assert agent["after_queries"]["queries"] == 100
-        assert agent["settled"]["context_landmarks"] == 2
+        if "--no-context-tables" in background:
+            assert agent["settled"]["context_landmarks"] == 2
+        else:  # the context tables replaced the landmarks
+            assert agent["settled"]["landmark_level"] == "context"
         assert agent["settled"]["ms"]["n"] == 20 and agent["settled"]["rss_mb"] > 0  # its pairs

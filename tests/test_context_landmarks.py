@@ -18,6 +18,7 @@ def _planner(store, **config):
     from agents.costmodel import MLPCostModel
     from planner import Planner, PlannerConfig
 
+    config.setdefault("refresh_landmarks", False)  # context tables: their own tests
     p = Planner(store, MLPCostModel(), "jackal", landmarks=None,
                 config=PlannerConfig(**config))
     p.build_landmarks(4)
@@ -201,7 +202,7 @@ def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(st
         worker.join()
         assert p.context_set is None
         if in_child:
-            assert p.context_error == "cancelled", "its set would be discarded: it is stopped"
+            assert p.context_error == "context landmarks: cancelled", "its set would be discarded: it is stopped"
         assert second not in p._context_sets and blocked not in p._context_sets, \
             "a set read across a fall in costs is not kept"
 
@@ -322,7 +323,7 @@ def test_a_child_killed_while_it_computes_leaves_no_set_and_the_planner_carries_
         p.close()
         worker.join(timeout=10)
         assert not worker.is_alive() and time.monotonic() - t0 < 2.0
-        assert p.context_error == "cancelled"
+        assert p.context_error == "context landmarks: cancelled"
         with pytest.raises(ChildProcessError):
             os.waitpid(p._context_child.pid, os.WNOHANG)  # collected, no zombie left
 
@@ -359,3 +360,104 @@ def test_a_context_that_does_not_last_starts_none(store_copy):
         assert time.monotonic() - t0 >= 0.5
         with pytest.raises(InputError, match="context_delay_s"):
             _planner(store_copy, context_delay_s=-1.0)
+
+
+def _tables_bound(lm, costs) -> None:
+    """Each entry's range holds scipy's distance on ``costs``, both ways."""
+    graph = directed_csr(costs)
+    for reverse in (False, True):
+        ref = scipy_dijkstra(graph.T if reverse else graph, indices=lm.cells)
+        lo, hi = lm.distance_range(reverse=reverse)
+        fin = np.isfinite(ref)
+        assert np.array_equal(fin, np.isfinite(lo)), "reachability as on the costs"
+        assert (lo[fin] <= ref[fin] * (1 + 1e-6)).all()
+        assert (ref[fin] <= hi[fin] * (1 + 1e-6)).all()
+
+
+def test_context_tables_replace_the_as_built_ones_for_their_context(store_copy):
+    """By default, once the context landmarks are in, a second child rebuilds every table on
+    the context's costs at the as-built cells; they are searched with instead of the
+    as-built tables, bound exactly those costs, keep every answer equal to scipy's, stay in
+    use while costs only rise, and are dropped (not kept) when costs fall."""
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Clear, Rain, Updater
+
+    p = _planner(store_copy, context_landmarks=2, context_delay_s=0, refresh_landmarks=None)
+    base = p.landmarks
+    assert p.rebuilds_context_tables and p.landmark_level == "dry"
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Block(_wall(p.grid))))
+        _settle(p)
+        assert not p.background_running
+        assert p.landmark_level == "context" and p.context_set is None, p.context_error
+        tabs = p.landmarks
+        assert tabs is not base and np.array_equal(tabs.cells, base.cells)
+        _tables_bound(tabs, _live_costs(p))
+        graph = directed_csr(_live_costs(p))
+        h, w = p.grid.shape
+        pairs = _pairs(p, 10, seed=7)
+        dist = scipy_dijkstra(graph, indices=[s[0] * w + s[1] for s, _ in pairs])
+        for i, (s, g) in enumerate(pairs):
+            want = dist[i, g[0] * w + g[1]]
+            got = p.query(s, g)
+            assert got.cost == pytest.approx(want, rel=1e-6) if np.isfinite(want) \
+                else not got.feasible
+        p.apply(up.apply(Rain("medium")))  # costs rise: the tables still bound them
+        assert p.landmarks is tabs
+        _settle(p)  # and the new context gets its own
+        assert p.landmark_level == "context" and p.landmarks is not tabs
+        _tables_bound(p.landmarks, _live_costs(p))
+        p.apply(up.apply(Clear("rain")))  # costs fall
+        assert p.landmarks is base and p.context_set is None
+        assert p.landmark_contexts == 0, "context tables are not kept after their context"
+
+
+def test_context_tables_are_not_rebuilt_on_layouts_a_change_replaced(store_copy, monkeypatch):
+    """A change that begins while the context landmarks are computed lets go of the layouts
+    they forked on: no second child starts on them, and the change's own next search starts
+    the work again for the context it made."""
+    import time
+
+    import planner.forked as forked_module
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Rain, Updater
+
+    monkeypatch.setattr(forked_module, "yield_to_queries", lambda: time.sleep(0.5))
+    p = _planner(store_copy, context_landmarks=2, context_delay_s=0, refresh_landmarks=None)
+    pair = _pairs(p, 1, seed=2)[0]
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Block(_wall(p.grid))))
+        p.costs.ensure_all()
+        p.query(*pair)
+        worker, first = p._refresh_thread, p._context_child
+        assert worker.is_alive() and first is not None
+        p.apply(up.apply(Rain("light")))  # only raises costs: the first set is still sound
+        assert not p._context_held, "the change let go of the layouts"
+        worker.join(timeout=30)
+        assert p._context_child is first, "no second child on the replaced layouts"
+        assert p.context_set is not None and p.landmark_level == "dry"
+        monkeypatch.setattr(forked_module, "yield_to_queries", lambda: None)
+        _settle(p, pair)
+        assert p.landmark_level == "context"
+        _tables_bound(p.landmarks, _live_costs(p))
+
+
+def test_context_tables_by_default_only_where_they_fit(store_copy, monkeypatch):
+    """None (the default) rebuilds where the tables take at most the budget (zion-fine's
+    32 landmarks on 8.6 M cells, not zion-xl's on 34 M); False never; True is the thread
+    refresh at each change instead."""
+    import planner.planner as planner_module
+    from planner.planner import CONTEXT_TABLES_BUDGET_BYTES, default_context_tables
+
+    assert default_context_tables(3296 * 2604, 32)  # zion-fine
+    assert not default_context_tables(6594 * 5206, 32)  # zion-xl
+    assert 4 * 32 * 3296 * 2604 <= CONTEXT_TABLES_BUDGET_BYTES < 4 * 32 * 6594 * 5206
+    assert not _planner(store_copy, refresh_landmarks=False).rebuilds_context_tables
+    assert not _planner(store_copy, refresh_landmarks=True).rebuilds_context_tables
+    assert not _planner(store_copy, refresh_landmarks=None,
+                        context_in_child=False).rebuilds_context_tables
+    assert _planner(store_copy, refresh_landmarks=None).rebuilds_context_tables
+    monkeypatch.setattr(planner_module, "CONTEXT_TABLES_BUDGET_BYTES", 1024)
+    assert not _planner(store_copy, refresh_landmarks=None).rebuilds_context_tables

@@ -53,6 +53,15 @@ def test_the_child_reads_the_costs_as_at_the_fork(monkeypatch):
         assert np.array_equal(getattr(got, name), getattr(want, name)), name
     assert got.meta == {**want.meta, "context": "x"}
     assert _gone(child.pid)
+    with pytest.raises(InputError, match="taken already"):  # it keeps no reference to them
+        child.result()
+    cells = want.cells[::-1].copy()  # given cells: those, in that order
+    child = forked.ForkedLandmarks(before, shape, 99, cells=cells)
+    got = child.result(timeout_s=60)
+    want = Landmarks.from_layouts(before, shape, cells=cells, progress=False)
+    assert got.n_landmarks == 3 and np.array_equal(got.cells, cells)
+    for name in ("fwd_cells", "rev_cells", "quant"):
+        assert np.array_equal(getattr(got, name), getattr(want, name)), name
 
 
 def test_a_child_that_fails_reports_why_and_leaves_nothing(monkeypatch):

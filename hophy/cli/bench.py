@@ -99,11 +99,15 @@ bench.add_command(bench_mission)
                    "how long until the queries settle (default: the planner's, 8 where they "
                    "take at most 300 MB; 0: none).")
 @click.option("--refresh", is_flag=True,
-              help="Rebuild every landmark table on each context's costs in the background "
-                   "instead, and time how long until the queries settle.")
+              help="Rebuild every landmark table on each context's costs at each change, in "
+                   "a thread, instead, and time how long until the queries settle.")
+@click.option("--no-context-tables", is_flag=True,
+              help="No context tables (every table rebuilt on the context's costs in a child "
+                   "process after its context landmarks; default: where they fit).")
 def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: bool,
                    cache_dir: str, out: str, active_landmarks: int | None,
-                   context_landmarks: int | None, refresh: bool) -> None:
+                   context_landmarks: int | None, refresh: bool,
+                   no_context_tables: bool) -> None:
     """The moments users meet: a cold process, `hophy query`, an agent's first answer, and
     every context right after its change (rain, area rain, a blockage, each clear), checked
     against the full-grid oracle."""
@@ -117,6 +121,8 @@ def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: b
         argv += ["--context-landmarks", str(context_landmarks)]
     if refresh:
         argv.append("--refresh")
+    if no_context_tables:
+        argv.append("--no-context-tables")
     raise SystemExit(script.main(argv))
 
 

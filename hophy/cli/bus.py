@@ -134,10 +134,13 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
               help="Run a route executor (implied by --route): routes arrive on .../route.")
 @click.option("--sim-rate", "sim_rate", default=1.0, show_default=True,
               help="Simulated seconds driven per real second.")
-@click.option("--refresh-landmarks", is_flag=True,
-              help="Rebuild the landmark tables in the background after rain or a blockage "
-                   "(one core; seconds to minutes by map size), and keep them for when the same "
-                   "context comes back. Queries stay exact meanwhile.")
+@click.option("--refresh-landmarks/--no-refresh-landmarks", default=None,
+              help="After rain or a blockage, rebuild every landmark table on the new costs. "
+                   "Default: once the context landmarks are in, in a child process, where "
+                   "the tables take at most 1.25 GiB (zion-fine: in about 30 s; not "
+                   "zion-xl), searched with instead of the as-built ones for that context. "
+                   "--refresh-landmarks: at once, in a thread, kept for when the same "
+                   "context comes back. --no-refresh-landmarks: never. Queries stay exact.")
 @click.option("--context-landmarks", type=click.IntRange(min=0), default=None,
               help="Landmarks computed on the new costs in the background after rain or a "
                    "blockage, in a child process, and searched with beside the tables "
@@ -148,7 +151,7 @@ def agent(connect: tuple[str, ...], map_name: str, agent_name: str, name: str | 
           tables: str | None, no_tables: bool, listen: tuple[str, ...], mode: str,
           config_file: str | None,
           status_s: float, start_timeout_s: float, as_json: bool, route_file: str | None,
-          executor: bool, sim_rate: float, refresh_landmarks: bool,
+          executor: bool, sim_rate: float, refresh_landmarks: bool | None,
           context_landmarks: int | None) -> None:
     """Run a planner process that follows the store service and answers path queries.
 
