@@ -81,6 +81,15 @@ def default_context_landmarks(n_cells: int) -> int:
     return DEFAULT_CONTEXT_LANDMARKS if fits else 0
 
 
+def _let_go(lm: Landmarks) -> None:
+    """Drop a reference to tables no longer searched with in a short-lived thread: when it is
+    the last, unmapping them (1.1 GB of context tables on zion-fine: about 250 ms) happens
+    there, with the interpreter released, not in the change being applied."""
+    held = [lm]
+    del lm
+    threading.Thread(target=held.clear, name="hophy-let-go", daemon=True).start()
+
+
 def default_context_tables(n_cells: int, n_landmarks: int) -> bool:
     """Whether a planner on ``n_cells`` cells with ``n_landmarks`` as-built landmarks rebuilds
     every table on a context's costs by default (``PlannerConfig.refresh_landmarks`` None):
@@ -417,6 +426,8 @@ class Planner:
         self.landmarks = lm
         if old is not None and self._is_as_built(old):
             page_out(old)
+        elif old is not None:
+            _let_go(old)
 
     def build_landmarks(self, n: int | None = None, *, progress: bool = False,
                         save: bool = False) -> Landmarks:
