@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import mmap
 import os
 import threading
 import time
@@ -81,13 +82,37 @@ def default_context_landmarks(n_cells: int) -> int:
     return DEFAULT_CONTEXT_LANDMARKS if fits else 0
 
 
-def _let_go(lm: Landmarks) -> None:
-    """Drop a reference to tables no longer searched with in a short-lived thread: when it is
-    the last, unmapping them (1.1 GB of context tables on zion-fine: about 250 ms) happens
-    there, with the interpreter released, not in the change being applied."""
-    held = [lm]
-    del lm
-    threading.Thread(target=held.clear, name="hophy-let-go", daemon=True).start()
+def _let_go(held: list[Landmarks]) -> None:
+    """Drop the references in ``held`` (the caller's last ones to tables no longer searched
+    with) in a short-lived thread, so that freeing them (1.1 GB of context tables on
+    zion-fine: about 250 ms) is not part of the change being applied.  Tables in a shared
+    mapping (:mod:`planner.forked`) leave this process's page tables a slice at a time
+    first: a shared mapping keeps its contents for whoever still reads it, and unmapping
+    1.1 GB at once held up other threads' page faults for 60 ms, slices for 12 ms."""
+
+    def run() -> None:
+        for mm in {id(m): m for lm in held for m in _shared_maps(lm)}.values():
+            step = 32 * 2**20
+            for off in range(0, len(mm), step):
+                try:
+                    mm.madvise(mmap.MADV_DONTNEED, off, min(step, len(mm) - off))
+                except (OSError, ValueError, AttributeError):
+                    break
+        held.clear()
+
+    threading.Thread(target=run, name="hophy-let-go", daemon=True).start()
+
+
+def _shared_maps(lm: Landmarks) -> list[mmap.mmap]:
+    """The mmap objects the tables' arrays are views of (none for arrays of their own)."""
+    out = []
+    for arr in (lm.fwd_cells, lm.rev_cells):
+        b = arr
+        while b is not None and not isinstance(b, mmap.mmap):
+            b = b.base if isinstance(b, np.ndarray) else getattr(b, "obj", None)
+        if b is not None:
+            out.append(b)
+    return out
 
 
 def default_context_tables(n_cells: int, n_landmarks: int) -> bool:
@@ -281,6 +306,7 @@ class Planner:
         # a change raised costs: the next whole-grid search starts the context landmarks
         # (once its layouts are current, so applying the change scores and fills nothing)
         self._context_pending = False
+        self._pending_landmarks = 0  # how many context landmarks the pending work computes
         self._changes_begun = self._changes_done = 0  # applies started and finished
         self._context_cancel = threading.Event()  # set: a context child is killed
         self._context_changed = threading.Event()  # set: a change began since the last start
@@ -427,7 +453,9 @@ class Planner:
         if old is not None and self._is_as_built(old):
             page_out(old)
         elif old is not None:
-            _let_go(old)
+            held = [old]
+            del old  # the thread's reference is the last of this process's
+            _let_go(held)
 
     def build_landmarks(self, n: int | None = None, *, progress: bool = False,
                         save: bool = False) -> Landmarks:
@@ -869,12 +897,15 @@ class Planner:
         elif seen_set is not None:
             with self._lm_lock:  # context landmarks of exactly these costs, computed before
                 self._context_set = seen_set
+            if self.rebuilds_context_tables:  # the context tables were not kept: again
+                self._context_pending, self._pending_landmarks = True, 0
         elif (not lowers and self.landmarks is not None and n_cells
               and not self._tables_exact()):
             if self.config.refresh_landmarks is True:
                 self.refresh_landmarks()
             elif self.context_landmark_count or self.rebuilds_context_tables:
                 self._context_pending = True
+                self._pending_landmarks = self.context_landmark_count
         self.applied += 1
         return {"seq": cs.seq, "cells": n_cells, "tiles_dropped": dropped,
                 "nodes_reweighted": int(rate_nodes.size)}
@@ -1035,7 +1066,7 @@ class Planner:
             out_cm, in_cm = self.costs.search_layouts()
             if self._context_pending and not (self._refresh_thread is not None
                                               and self._refresh_thread.is_alive()):
-                self._start_context_landmarks(out_cm, in_cm, self.context_landmark_count,
+                self._start_context_landmarks(out_cm, in_cm, self._pending_landmarks,
                                               begun, tables=self.rebuilds_context_tables)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
             return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,

@@ -211,8 +211,9 @@ def test_an_agent_process_started_with_context_landmarks_reports_and_uses_them(t
                                                                              gardiner_terrain,
                                                                              gardiner_hierarchy):
     """A real service and a real `hophy agent --context-landmarks 2` on a prepared store (cost
-    bank and tables): after a blockage its first query starts them, its status reports them
-    once they are in use, and its answers equal the full-grid oracle's throughout."""
+    bank and tables): after a blockage its first query starts them and then the context
+    tables, its status reports the tables once they are in use, and its answers equal the
+    full-grid oracle's throughout."""
     import json
     import subprocess
     import sys
@@ -262,10 +263,12 @@ def test_an_agent_process_started_with_context_landmarks_reports_and_uses_them(t
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < 60.0:
                     w.wait_for(["a"], 1, timeout_s=30)
-                    if w.latest["a"].get("context_landmarks") == 2:
-                        break
+                    st = w.latest["a"]
+                    if st.get("landmark_level") == "context" and not st.get("background"):
+                        break  # the context landmarks came, then the tables replaced them
                     time.sleep(0.3)
-                assert w.latest["a"]["context_landmarks"] == 2
+                assert w.latest["a"]["landmark_level"] == "context"
+                assert w.latest["a"]["context_landmarks"] == 0
                 assert w.latest["a"]["context_error"] == ""
                 ask()
         finally:
@@ -379,6 +382,9 @@ def test_context_tables_replace_the_as_built_ones_for_their_context(store_copy):
     the context's costs at the as-built cells; they are searched with instead of the
     as-built tables, bound exactly those costs, keep every answer equal to scipy's, stay in
     use while costs only rise, and are dropped (not kept) when costs fall."""
+    import time
+    import weakref
+
     from hophy_store.store import open_store
     from hophy_store.updates import Block, Clear, Rain, Updater
 
@@ -408,9 +414,24 @@ def test_context_tables_replace_the_as_built_ones_for_their_context(store_copy):
         _settle(p)  # and the new context gets its own
         assert p.landmark_level == "context" and p.landmarks is not tabs
         _tables_bound(p.landmarks, _live_costs(p))
+        dropped = weakref.ref(p.landmarks)
         p.apply(up.apply(Clear("rain")))  # costs fall
         assert p.landmarks is base and p.context_set is None
         assert p.landmark_contexts == 0, "context tables are not kept after their context"
+        deadline = time.monotonic() + 10
+        while dropped() is not None and time.monotonic() < deadline:
+            time.sleep(0.05)  # let go of in a thread of their own
+        assert dropped() is None, "nothing holds the dropped tables"
+        # the blocked and rainy context again: its context landmarks (the last set, kept)
+        # come back at once, and only the tables, which were not kept, are computed again
+        p.apply(up.apply(Rain("medium")))
+        kept = p.context_set
+        assert kept is not None and kept.n_landmarks == 2
+        child = p._context_child
+        _settle(p)
+        assert p.landmark_level == "context" and p._context_child is not child
+        assert p._context_child.n == base.n_landmarks, "no second set of context landmarks"
+        _tables_bound(p.landmarks, _live_costs(p))
 
 
 def test_context_tables_are_not_rebuilt_on_layouts_a_change_replaced(store_copy, monkeypatch):
