@@ -88,9 +88,12 @@ def _let_go(held: list[Landmarks]) -> None:
     zion-fine: about 250 ms) is not part of the change being applied.  Tables in a shared
     mapping (:mod:`planner.forked`) leave this process's page tables a slice at a time
     first: a shared mapping keeps its contents for whoever still reads it, and unmapping
-    1.1 GB at once held up other threads' page faults for 60 ms, slices for 12 ms."""
+    1.1 GB at once held up other threads' page faults for 60 ms, slices for 12 ms.  It runs
+    in the idle scheduling class: at normal priority it slowed the queries right after a
+    clear on zion-fine from a median of 13-15 ms to 22-25 ms."""
 
     def run() -> None:
+        yield_to_queries()  # idle time only: the queries after the change keep the cores
         for mm in {id(m): m for lm in held for m in _shared_maps(lm)}.values():
             step = 32 * 2**20
             for off in range(0, len(mm), step):
