@@ -59,11 +59,13 @@ STAGES: dict[str, StageMemory] = {
     # snapshot built, encoded and sent): 368 / 1,354 / 4,232
     "service": StageMemory(fixed=269 * _MB, per_cell=121.7),
     # one agent process after 100 queries over the bus across five contexts (rain over the
-    # whole map and over part of it, a blockage, each cleared), its anonymous memory: the line
-    # through zion-fine's 1,264 MB (``bench_contexts.py``) and zion-xl's 4,072 MB
-    # (``bench_replan.py --queries 100``); a planner that has answered dry queries only holds
-    # about half (207 / 537 / 1,825 MB after 21 pairs asked three times) ...
-    "planner_anon": StageMemory(fixed=328 * _MB, per_cell=114.4),
+    # whole map and over part of it, a blockage, each undone), its anonymous memory: the line
+    # through the larger agent of each map in ``bench_replan.py --queries 100`` (jackal and
+    # warthog), zion-fine's 552 MB (2026-12-24, with context tables) and zion-xl's 1,739 MB
+    # (2026-12-24, with context landmarks off, as they and context tables are by default on
+    # a grid that large);
+    # session 11's code held 1,264 / 4,072 MB (114.4 bytes per cell + 328 MB) ...
+    "planner_anon": StageMemory(fixed=157 * _MB, per_cell=48.3),
     # ... and its file-backed resident pages (the memory-mapped landmark tables and banked
     # layouts; processes mapping the same files share them): 443 / 1,810 / 6,629
     "planner_mapped": StageMemory(fixed=181 * _MB, per_cell=197.1),
