@@ -310,6 +310,7 @@ class Planner:
         # (once its layouts are current, so applying the change scores and fills nothing)
         self._context_pending = False
         self._pending_landmarks = 0  # how many context landmarks the pending work computes
+        self._pending_reuse: Landmarks | None = None  # a kept set of exactly its context
         self._changes_begun = self._changes_done = 0  # applies started and finished
         self._context_cancel = threading.Event()  # set: a context child is killed
         self._context_changed = threading.Event()  # set: a change began since the last start
@@ -639,10 +640,11 @@ class Planner:
     @property
     def rebuilds_context_tables(self) -> bool:
         """Whether a change that raises costs, once its context landmarks are in, rebuilds
-        every table on the new costs in a forked child (``PlannerConfig.refresh_landmarks``
-        None and :func:`default_context_tables`, or False/True; needs fork and
-        ``context_in_child``): searched with instead of the as-built tables for that context
-        and while later changes only raise costs."""
+        the tables on the new costs in a forked child (``PlannerConfig.refresh_landmarks``
+        None and :func:`default_context_tables`; needs fork and ``context_in_child``), at
+        the as-built cells the context landmarks do not cover: searched with, beside those,
+        instead of the as-built tables for that context and while later changes only raise
+        costs."""
         base = self._base_landmarks
         if (self.config.refresh_landmarks is not None or base is None
                 or not (self.config.context_in_child and FORK_AVAILABLE)):
@@ -694,6 +696,7 @@ class Planner:
             # has them: a change that switches the costs to another level's files must not
             # find these kept alive (and resident) meanwhile
             held = self._context_held = [out_cm, in_cm]
+            reuse, self._pending_reuse = self._pending_reuse, None
         del out_cm, in_cm
         shape = self.grid.shape
         in_child = self.config.context_in_child and FORK_AVAILABLE
@@ -741,7 +744,8 @@ class Planner:
                         or self._changes_begun != self._changes_done)
 
         def work() -> None:
-            try:
+            exact = reuse  # context landmarks on exactly these costs, whose columns the
+            try:           # tables need not compute again
                 if delay_s > 0 and (changed.wait(delay_s) or cancel.is_set()):
                     return  # the context did not last
                 if count:
@@ -754,9 +758,17 @@ class Planner:
                         self._context_error = ""
                         self._remember_context_tables(self._context_key(), lm,
                                                       self._context_sets, CONTEXT_SETS_KEPT)
-                        self._context_set = lm
+                        self._context_set = exact = lm
                 if rebuild:  # every table on the context's costs, at the as-built cells
-                    lm = compute(base.n_landmarks, "mixed", base.cells, "context tables", True)
+                    # but those of the context landmarks: searched beside them, the two sets
+                    # bound exactly as the whole set would (the same distances, quantized per
+                    # block and landmark alike), for a third fewer searches on zion-fine
+                    cells = base.cells
+                    if exact is not None:
+                        cells = cells[~np.isin(cells, exact.cells)]
+                    if cells.size == 0:
+                        return
+                    lm = compute(cells.size, "mixed", cells, "context tables", True)
                     if lm is None:
                         return
                     with self._lm_lock:
@@ -764,7 +776,7 @@ class Planner:
                             return
                         self._context_error = ""
                         self._use_tables(lm)  # the as-built tables are paged out
-                        self._context_set = None  # the rebuilt tables bound at least as well
+                        self._context_set = exact  # None: the tables bound at least as well
             finally:
                 held.clear()
 
@@ -883,6 +895,7 @@ class Planner:
             seen, seen_set = self._context_tables.get(key), self._context_sets.get(key)
         lowers = relabel or reopened or _may_lower_costs(cs)
         self._context_pending = False
+        self._pending_reuse = None
         if lowers:
             self._context_cancel.set()  # a set being computed would be discarded: stop it
             with self._lm_lock:
@@ -902,6 +915,7 @@ class Planner:
                 self._context_set = seen_set
             if self.rebuilds_context_tables:  # the context tables were not kept: again
                 self._context_pending, self._pending_landmarks = True, 0
+                self._pending_reuse = seen_set
         elif (not lowers and self.landmarks is not None and n_cells
               and not self._tables_exact()):
             if self.config.refresh_landmarks is True:

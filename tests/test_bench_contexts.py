@@ -35,7 +35,8 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
     assert {"dry, from start", "light rain", "blockage wall", "warm dry"} <= set(ctx)
     # rain and a blockage raise costs: tables were rebuilt on them (or landmarks computed on
     # them) and then searched with
-    settled = "dry+2" if "--no-context-tables" in background else "context"
+    settled = {"--refresh": "context", "--no-context-tables": "dry+2"}.get(background[-1],
+                                                                          "context+2")
     for name in ("light rain", "medium rain", "blockage wall"):
         assert ctx[name]["settle_s"] > 0, name
         assert ctx[name]["settled_landmarks"] == settled, name

@@ -268,7 +268,7 @@ def test_an_agent_process_started_with_context_landmarks_reports_and_uses_them(t
                         break  # the context landmarks came, then the tables replaced them
                     time.sleep(0.3)
                 assert w.latest["a"]["landmark_level"] == "context"
-                assert w.latest["a"]["context_landmarks"] == 0
+                assert w.latest["a"]["context_landmarks"] == 2  # searched beside the tables
                 assert w.latest["a"]["context_error"] == ""
                 ask()
         finally:
@@ -396,10 +396,17 @@ def test_context_tables_replace_the_as_built_ones_for_their_context(store_copy):
         p.apply(up.apply(Block(_wall(p.grid))))
         _settle(p)
         assert not p.background_running
-        assert p.landmark_level == "context" and p.context_set is None, p.context_error
-        tabs = p.landmarks
-        assert tabs is not base and np.array_equal(tabs.cells, base.cells)
+        assert p.landmark_level == "context", p.context_error
+        tabs, ctx = p.landmarks, p.context_set
+        assert tabs is not base and ctx is not None and ctx.n_landmarks == 2
+        # the tables leave out the as-built cells the context landmarks already cover: the
+        # two sets together are the as-built cells (and any context cell not among them)
+        assert not set(tabs.cells.tolist()) & set(ctx.cells.tolist())
+        assert set(tabs.cells.tolist()) | set(ctx.cells.tolist()) == \
+            set(base.cells.tolist()) | set(ctx.cells.tolist())
+        assert tabs.n_landmarks < base.n_landmarks, "a border landmark was not computed twice"
         _tables_bound(tabs, _live_costs(p))
+        _tables_bound(ctx, _live_costs(p))
         graph = directed_csr(_live_costs(p))
         h, w = p.grid.shape
         pairs = _pairs(p, 10, seed=7)
@@ -430,7 +437,8 @@ def test_context_tables_replace_the_as_built_ones_for_their_context(store_copy):
         child = p._context_child
         _settle(p)
         assert p.landmark_level == "context" and p._context_child is not child
-        assert p._context_child.n == base.n_landmarks, "no second set of context landmarks"
+        assert p.context_set is kept, "no second set of context landmarks"
+        assert not set(p.landmarks.cells.tolist()) & set(kept.cells.tolist())
         _tables_bound(p.landmarks, _live_costs(p))
 
 
