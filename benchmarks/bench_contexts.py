@@ -531,8 +531,11 @@ def table(r: dict) -> str:
                          f"{q.get('peak_rss_mb', 0):.0f} MB (goal <= 2700 MB)")
         st = a.get("settled") or {}
         if st:
-            bounds = (f"{st['context_landmarks']} context landmarks" if st["context_landmarks"]
-                      else f"{st.get('landmark_level')} tables")
+            parts = ([f"{st.get('landmark_level')} tables"]
+                     if st.get("landmark_level") == "context" else [])
+            if st["context_landmarks"]:
+                parts.append(f"{st['context_landmarks']} context landmarks")
+            bounds = " and ".join(parts) or f"{st.get('landmark_level')} tables"
             lines.append(f"  agent with {bounds} in use "
                          f"({st['waited_s']:.1f} s later), the pairs again: median "
                          f"{st['ms']['median']:.1f} ms, p95 {st['ms']['p95']:.1f} ms; resident "
