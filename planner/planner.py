@@ -20,7 +20,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -739,9 +739,23 @@ class Planner:
                     _log.warning("%s were not computed: %s", what, child.error)
             return lm
 
-        def installable() -> bool:  # caller holds _lm_lock: no change can begin meanwhile
-            return not (self._relabelled or self._lowered != started_at
-                        or self._changes_begun != self._changes_done)
+        def install(lm: Landmarks | None, put: Callable[[Landmarks], None]) -> bool:
+            """Put ``lm`` in use with ``put``, unless it is None or a change since the start
+            means it may not bound the costs (True when it did)."""
+            if lm is None:
+                return False
+            with self._lm_lock:  # no change can begin while this is held
+                if (self._relabelled or self._lowered != started_at
+                        or self._changes_begun != self._changes_done):
+                    return False
+                self._context_error = ""
+                put(lm)
+                return True
+
+        def put_set(lm: Landmarks) -> None:
+            self._remember_context_tables(self._context_key(), lm, self._context_sets,
+                                          CONTEXT_SETS_KEPT)
+            self._context_set = lm
 
         def work() -> None:
             exact = reuse  # context landmarks on exactly these costs, whose columns the
@@ -750,15 +764,9 @@ class Planner:
                     return  # the context did not last
                 if count:
                     lm = compute(count, "border", None, "context landmarks", not rebuild)
-                    if lm is None:
+                    if not install(lm, put_set):
                         return
-                    with self._lm_lock:
-                        if not installable():
-                            return
-                        self._context_error = ""
-                        self._remember_context_tables(self._context_key(), lm,
-                                                      self._context_sets, CONTEXT_SETS_KEPT)
-                        self._context_set = exact = lm
+                    exact = lm
                 if rebuild:  # every table on the context's costs, at the as-built cells
                     # but those of the context landmarks: searched beside them, the two sets
                     # bound exactly as the whole set would (the same distances, quantized per
@@ -768,15 +776,13 @@ class Planner:
                         cells = cells[~np.isin(cells, exact.cells)]
                     if cells.size == 0:
                         return
-                    lm = compute(cells.size, "mixed", cells, "context tables", True)
-                    if lm is None:
-                        return
-                    with self._lm_lock:
-                        if not installable():
-                            return
-                        self._context_error = ""
+
+                    def put_tables(lm: Landmarks) -> None:
                         self._use_tables(lm)  # the as-built tables are paged out
                         self._context_set = exact  # None: the tables bound at least as well
+
+                    install(compute(cells.size, "mixed", cells, "context tables", True),
+                            put_tables)
             finally:
                 held.clear()
 

@@ -42,9 +42,48 @@ def _live_costs(p) -> np.ndarray:
     return np.ascontiguousarray(p.costs.costs).reshape(8, h, w)
 
 
+def _block_and_start(p, up):
+    """Apply the wall and run a whole-grid query, which starts the context work: returns the
+    pair asked, the background thread and its child (both checked running)."""
+    from hophy_store.updates import Block
+
+    pair = _pairs(p, 1, seed=2)[0]
+    p.apply(up.apply(Block(_wall(p.grid))))
+    p.costs.ensure_all()
+    p.query(*pair)
+    worker, child = p._refresh_thread, p._context_child
+    assert worker.is_alive() and child is not None
+    return pair, worker, child
+
+
+def _answers_equal_scipy(p, n: int, seed: int) -> None:
+    """``n`` seeded queries equal scipy's shortest paths on the planner's live costs."""
+    graph = directed_csr(_live_costs(p))
+    h, w = p.grid.shape
+    pairs = _pairs(p, n, seed=seed)
+    dist = scipy_dijkstra(graph, indices=[s[0] * w + s[1] for s, _ in pairs])
+    for i, (s, g) in enumerate(pairs):
+        want = dist[i, g[0] * w + g[1]]
+        got = p.query(s, g)
+        assert got.cost == pytest.approx(want, rel=1e-6) if np.isfinite(want) \
+            else not got.feasible
+
+
 def _wall(grid):
     h, w = grid.shape
     return _area(grid, h // 2 - 2, w // 5, h // 2 + 2, 4 * w // 5)
+
+
+def _tables_bound(lm, costs) -> None:
+    """Each entry's range holds scipy's distance on ``costs``, both ways."""
+    graph = directed_csr(costs)
+    for reverse in (False, True):
+        ref = scipy_dijkstra(graph.T if reverse else graph, indices=lm.cells)
+        lo, hi = lm.distance_range(reverse=reverse)
+        fin = np.isfinite(ref)
+        assert np.array_equal(fin, np.isfinite(lo)), "reachability as on the costs"
+        assert (lo[fin] <= ref[fin] * (1 + 1e-6)).all()
+        assert (ref[fin] <= hi[fin] * (1 + 1e-6)).all()
 
 
 def test_after_a_blockage_they_bound_the_new_costs_and_answers_stay_exact(store_copy):
@@ -64,24 +103,8 @@ def test_after_a_blockage_they_bound_the_new_costs_and_answers_stay_exact(store_
     _settle(p)
     ctx = p.context_set
     assert ctx is not None and ctx.n_landmarks == 3
-    costs = _live_costs(p)
-    graph = directed_csr(costs)
-    for reverse in (False, True):
-        ref = scipy_dijkstra(graph.T if reverse else graph, indices=ctx.cells)
-        lo, hi = ctx.distance_range(reverse=reverse)
-        fin = np.isfinite(ref)
-        assert np.array_equal(fin, np.isfinite(lo)), "reachability as on the blocked costs"
-        assert (lo[fin] <= ref[fin] * (1 + 1e-6)).all() and (ref[fin] <= hi[fin] * (1 + 1e-6)).all()
-    pairs = _pairs(p, 12, seed=5)
-    h, w = p.grid.shape
-    dist = scipy_dijkstra(graph, indices=[s[0] * w + s[1] for s, _ in pairs])
-    for i, (s, g) in enumerate(pairs):
-        got = p.query(s, g)
-        want = dist[i, g[0] * w + g[1]]
-        if np.isfinite(want):
-            assert got.cost == pytest.approx(want, rel=1e-6), (s, g)
-        else:
-            assert not got.feasible
+    _tables_bound(ctx, _live_costs(p))
+    _answers_equal_scipy(p, 12, seed=5)
 
 
 def test_costs_that_fall_drop_them_and_their_context_brings_them_back(store_copy):
@@ -288,31 +311,18 @@ def test_a_child_killed_while_it_computes_leaves_no_set_and_the_planner_carries_
 
     import planner.forked as forked_module
     from hophy_store.store import open_store
-    from hophy_store.updates import Block, Rain, Updater
+    from hophy_store.updates import Rain, Updater
 
     monkeypatch.setattr(forked_module, "yield_to_queries", lambda: time.sleep(5.0))
     p = _planner(store_copy, context_landmarks=2, context_delay_s=0)
-    pair = _pairs(p, 1, seed=2)[0]
     with open_store(store_copy, write=True) as st:
         up = Updater(st)
-        p.apply(up.apply(Block(_wall(p.grid))))
-        p.costs.ensure_all()
-        p.query(*pair)
-        worker, child = p._refresh_thread, p._context_child
-        assert worker.is_alive() and child is not None
+        pair, worker, child = _block_and_start(p, up)
         os.kill(child.pid, signal.SIGKILL)
         worker.join(timeout=10)
         assert not worker.is_alive()
         assert p.context_set is None and "killed by signal 9" in p.context_error
-        graph = directed_csr(_live_costs(p))
-        h, w = p.grid.shape
-        pairs = _pairs(p, 6, seed=9)
-        dist = scipy_dijkstra(graph, indices=[s[0] * w + s[1] for s, _ in pairs])
-        for i, (s, g) in enumerate(pairs):
-            want = dist[i, g[0] * w + g[1]]
-            got = p.query(s, g)
-            assert got.cost == pytest.approx(want, rel=1e-6) if np.isfinite(want) \
-                else not got.feasible
+        _answers_equal_scipy(p, 6, seed=9)
         monkeypatch.setattr(forked_module, "yield_to_queries", lambda: None)
         p.apply(up.apply(Rain("light")))
         _settle(p, pair)
@@ -365,18 +375,6 @@ def test_a_context_that_does_not_last_starts_none(store_copy):
             _planner(store_copy, context_delay_s=-1.0)
 
 
-def _tables_bound(lm, costs) -> None:
-    """Each entry's range holds scipy's distance on ``costs``, both ways."""
-    graph = directed_csr(costs)
-    for reverse in (False, True):
-        ref = scipy_dijkstra(graph.T if reverse else graph, indices=lm.cells)
-        lo, hi = lm.distance_range(reverse=reverse)
-        fin = np.isfinite(ref)
-        assert np.array_equal(fin, np.isfinite(lo)), "reachability as on the costs"
-        assert (lo[fin] <= ref[fin] * (1 + 1e-6)).all()
-        assert (ref[fin] <= hi[fin] * (1 + 1e-6)).all()
-
-
 def test_context_tables_replace_the_as_built_ones_for_their_context(store_copy):
     """By default, once the context landmarks are in, a second child rebuilds every table on
     the context's costs at the as-built cells; they are searched with instead of the
@@ -407,15 +405,7 @@ def test_context_tables_replace_the_as_built_ones_for_their_context(store_copy):
         assert tabs.n_landmarks < base.n_landmarks, "a border landmark was not computed twice"
         _tables_bound(tabs, _live_costs(p))
         _tables_bound(ctx, _live_costs(p))
-        graph = directed_csr(_live_costs(p))
-        h, w = p.grid.shape
-        pairs = _pairs(p, 10, seed=7)
-        dist = scipy_dijkstra(graph, indices=[s[0] * w + s[1] for s, _ in pairs])
-        for i, (s, g) in enumerate(pairs):
-            want = dist[i, g[0] * w + g[1]]
-            got = p.query(s, g)
-            assert got.cost == pytest.approx(want, rel=1e-6) if np.isfinite(want) \
-                else not got.feasible
+        _answers_equal_scipy(p, 10, seed=7)
         p.apply(up.apply(Rain("medium")))  # costs rise: the tables still bound them
         assert p.landmarks is tabs
         _settle(p)  # and the new context gets its own
@@ -450,18 +440,13 @@ def test_context_tables_are_not_rebuilt_on_layouts_a_change_replaced(store_copy,
 
     import planner.forked as forked_module
     from hophy_store.store import open_store
-    from hophy_store.updates import Block, Rain, Updater
+    from hophy_store.updates import Rain, Updater
 
     monkeypatch.setattr(forked_module, "yield_to_queries", lambda: time.sleep(0.5))
     p = _planner(store_copy, context_landmarks=2, context_delay_s=0, refresh_landmarks=None)
-    pair = _pairs(p, 1, seed=2)[0]
     with open_store(store_copy, write=True) as st:
         up = Updater(st)
-        p.apply(up.apply(Block(_wall(p.grid))))
-        p.costs.ensure_all()
-        p.query(*pair)
-        worker, first = p._refresh_thread, p._context_child
-        assert worker.is_alive() and first is not None
+        pair, worker, first = _block_and_start(p, up)
         p.apply(up.apply(Rain("light")))  # only raises costs: the first set is still sound
         assert not p._context_held, "the change let go of the layouts"
         worker.join(timeout=30)
