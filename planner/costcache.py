@@ -297,6 +297,52 @@ class TiledCosts:
                 self._remember(ty, tx, old, self._tile_view(ty, tx))
         return self._recompose(todo) if todo else 0
 
+    def _compose_first(self, keys: dict[tuple[int, int], bytes]) -> set[tuple[int, int]]:
+        """Compose at once, on both cores (:func:`~planner.costbank.compose_boxes`), the
+        not-ready tiles of ``keys`` that :meth:`_reuse` would compose one by one: no level
+        holds them as a whole, they hold other values and nothing is remembered for their
+        inputs (the edge of an area of rain seen for the first time).  Their values are
+        remembered first, as :meth:`_reuse` does.  A tile that would leave most cells to
+        score is left not ready, its values spent, to be scored when a search needs it.
+        Returns the tiles tried."""
+        if self.bank is None:
+            return set()
+        todo = []
+        for (ty, tx), key in keys.items():
+            old = self._keys[ty][tx]
+            if self.ready[ty, tx] or old == key or (ty, tx, key) in self._stash \
+                    or self.bank.level_of(ty, tx, key[:KEY_BYTES]) is not None:
+                continue
+            if old is not None and self.stash_bytes > 0 and \
+                    self.bank.level_of(ty, tx, old[:KEY_BYTES]) is None:
+                self._remember(ty, tx, old, self._tile_view(ty, tx))
+            todo.append((ty, tx, key))
+        if len(todo) < 2:
+            return set()  # one tile: `_reuse` composes it without touching what it holds
+        t = self.tile
+        h, w = self.shape
+        boxes = np.array([(ty * t, min(ty * t + t, h), tx * t, min(tx * t + t, w))
+                          for ty, tx, _ in todo], dtype=np.int64)
+        unheld = np.zeros((len(todo), t, t), dtype=np.bool_)
+        inp = self._current()
+        compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld)
+        for i, (ty, tx, key) in enumerate(todo):
+            r0, r1, c0, c1 = (int(x) for x in boxes[i])
+            mask = unheld[i, : r1 - r0, : c1 - c0]
+            n = int(mask.sum())
+            if n > COMPOSE_MAX_SCORED * mask.size:
+                self._keys[ty][tx] = None  # neither the old values nor the new
+                continue
+            block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked, r0, c0)
+            rr, cc = np.nonzero(mask)
+            if n:  # scored with the other composed tiles' cells, in one call
+                self._unscored.append((rr + r0).astype(np.int64) * w + (cc + c0))
+            self._now_holds(ty, tx, key)
+            self._composed[ty, tx] = (key, rr.astype(np.int16), cc.astype(np.int16))
+            self.tiles_composed += 1
+            self.cells_scored += n
+        return {(ty, tx) for ty, tx, _ in todo}
+
     def _recompose(self, todo: list[tuple[int, int, bytes, "ScoredCells"]]) -> int:
         """Compose the tiles of ``todo`` (``(ty, tx, key, remembered)``) from the bank's levels
         in place, all at once on both cores (:func:`~planner.costbank.compose_boxes`), and
@@ -396,8 +442,9 @@ class TiledCosts:
         self._switch_level(keys, level)
         self._fill_banked(keys)
         self._recompose_remembered(keys)
+        tried = self._compose_first(keys)
         for (ty, tx), key in keys.items():
-            if not self.ready[ty, tx]:
+            if not self.ready[ty, tx] and (ty, tx) not in tried:
                 self._reuse(ty, tx, key)
         self._score_composed()
         if self.bank is not None:
