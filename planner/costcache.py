@@ -245,26 +245,29 @@ class TiledCosts:
         rain); False, leaving the tile as it was, when most cells would need scoring."""
         if self.bank is None:
             return False
-        t = self.tile
         view = self._tile_view(ty, tx)
         fresh = np.empty_like(view)
         inp = self._current()
-        unheld = compose_tile(self.bank, inp.friction, inp.landcover, ty, tx,
-                              fresh)
-        n = int(unheld.sum())
-        if n > COMPOSE_MAX_SCORED * unheld.size:
+        unheld = compose_tile(self.bank, inp.friction, inp.landcover, ty, tx, fresh)
+        if int(unheld.sum()) > COMPOSE_MAX_SCORED * unheld.size:
             return False
-        r0, c0 = ty * t, tx * t
-        block_moves_onto(fresh, self.inputs.blocked, r0, c0)
         view[:] = fresh
+        self._hold_composed(ty, tx, key, unheld)
+        return True
+
+    def _hold_composed(self, ty: int, tx: int, key: bytes, unheld: np.ndarray) -> None:
+        """Finish a tile just composed in place for inputs ``key``: its blocked moves
+        written in, the cells of ``unheld`` (the tile's mask of moves no level holds) queued
+        for :meth:`_score_composed`, and the tile ready."""
+        r0, c0 = ty * self.tile, tx * self.tile
+        block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked, r0, c0)
         rr, cc = np.nonzero(unheld)
-        if n:  # scored with the other composed tiles' cells, in one call
+        if rr.size:  # scored with the other composed tiles' cells, in one call
             self._unscored.append((rr + r0).astype(np.int64) * self.shape[1] + (cc + c0))
         self._now_holds(ty, tx, key)
         self._composed[ty, tx] = (key, rr.astype(np.int16), cc.astype(np.int16))
         self.tiles_composed += 1
-        self.cells_scored += n
-        return True
+        self.cells_scored += int(rr.size)
 
     def _score_composed(self) -> None:
         """Score the cells composed tiles left for scoring (every caller of :meth:`_reuse`
@@ -327,20 +330,12 @@ class TiledCosts:
         inp = self._current()
         compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld)
         for i, (ty, tx, key) in enumerate(todo):
-            r0, r1, c0, c1 = (int(x) for x in boxes[i])
+            r0, r1, c0, c1 = boxes[i]
             mask = unheld[i, : r1 - r0, : c1 - c0]
-            n = int(mask.sum())
-            if n > COMPOSE_MAX_SCORED * mask.size:
+            if int(mask.sum()) > COMPOSE_MAX_SCORED * mask.size:
                 self._keys[ty][tx] = None  # neither the old values nor the new
                 continue
-            block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked, r0, c0)
-            rr, cc = np.nonzero(mask)
-            if n:  # scored with the other composed tiles' cells, in one call
-                self._unscored.append((rr + r0).astype(np.int64) * w + (cc + c0))
-            self._now_holds(ty, tx, key)
-            self._composed[ty, tx] = (key, rr.astype(np.int16), cc.astype(np.int16))
-            self.tiles_composed += 1
-            self.cells_scored += n
+            self._hold_composed(ty, tx, key, mask)
         return {(ty, tx) for ty, tx, _ in todo}
 
     def _recompose(self, todo: list[tuple[int, int, bytes, "ScoredCells"]]) -> int:

@@ -310,7 +310,6 @@ class Planner:
         # (once its layouts are current, so applying the change scores and fills nothing)
         self._context_pending = False
         self._pending_landmarks = 0  # how many context landmarks the pending work computes
-        self._pending_reuse: Landmarks | None = None  # a kept set of exactly its context
         self._changes_begun = self._changes_done = 0  # applies started and finished
         self._context_cancel = threading.Event()  # set: a context child is killed
         self._context_changed = threading.Event()  # set: a change began since the last start
@@ -696,7 +695,10 @@ class Planner:
             # has them: a change that switches the costs to another level's files must not
             # find these kept alive (and resident) meanwhile
             held = self._context_held = [out_cm, in_cm]
-            reuse, self._pending_reuse = self._pending_reuse, None
+            # without landmarks of its own to compute, a context whose set was kept (it came
+            # back) lends the tables that set's columns
+            reuse = (self._context_sets.get(self._context_key())
+                     if not count and self._context_sets else None)
         del out_cm, in_cm
         shape = self.grid.shape
         in_child = self.config.context_in_child and FORK_AVAILABLE
@@ -901,7 +903,6 @@ class Planner:
             seen, seen_set = self._context_tables.get(key), self._context_sets.get(key)
         lowers = relabel or reopened or _may_lower_costs(cs)
         self._context_pending = False
-        self._pending_reuse = None
         if lowers:
             self._context_cancel.set()  # a set being computed would be discarded: stop it
             with self._lm_lock:
@@ -921,7 +922,6 @@ class Planner:
                 self._context_set = seen_set
             if self.rebuilds_context_tables:  # the context tables were not kept: again
                 self._context_pending, self._pending_landmarks = True, 0
-                self._pending_reuse = seen_set
         elif (not lowers and self.landmarks is not None and n_cells
               and not self._tables_exact()):
             if self.config.refresh_landmarks is True:
@@ -1087,8 +1087,7 @@ class Planner:
         try:
             begun = self._changes_begun
             out_cm, in_cm = self.costs.search_layouts()
-            if self._context_pending and not (self._refresh_thread is not None
-                                              and self._refresh_thread.is_alive()):
+            if self._context_pending and not self.background_running:
                 self._start_context_landmarks(out_cm, in_cm, self._pending_landmarks,
                                               begun, tables=self.rebuilds_context_tables)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
