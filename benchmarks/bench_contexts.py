@@ -153,8 +153,10 @@ def child_cold(store: str, agent: str, start: list[int], goal: list[int]) -> dic
 
 def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
                    active_landmarks: int | None = None, refresh: bool | None = None,
-                   context_landmarks: int | None = None) -> dict:
+                   context_landmarks: int | None = None, timeline: bool = False) -> dict:
     """One process: the pairs from start, after each change, then warm; with the oracle.
+    ``timeline``: while a change's background work runs, the pairs are asked over and over,
+    each answer kept with its time since the change and the tables it was searched with.
     ``active_landmarks`` and ``context_landmarks``: the planner's ``PlannerConfig`` values
     (its defaults when None); ``refresh``: ``PlannerConfig.refresh_landmarks`` (None: context
     tables where they fit; True: every table rebuilt in a thread at each change; False: none).  Background work started by a change is waited for after the pairs, and the
@@ -227,17 +229,30 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
             apply_ms = 1000 * (time.perf_counter() - t)
             oracle.apply(cs)
             settle: dict[str, float] = {}
+            line: list[dict] = []
 
             def wait_for_background() -> None:
                 """Background bounds started by the change or by the queries after it (the
                 first whole-grid search starts context landmarks): wait, and time them."""
                 worker = planner._refresh_thread
                 if worker is not None and worker.is_alive():
+                    while timeline and worker.is_alive():
+                        for i, (sr, sc, gr, gc) in enumerate(pairs):
+                            r = planner.query((int(sr), int(sc)), (int(gr), int(gc)))
+                            line.append({"t_s": time.perf_counter() - t, "ms": r.query_ms,
+                                         "pair": i, "cost": r.cost, "tables": tables_in_use()})
+                            if not worker.is_alive():
+                                break
                     worker.join()
                     settle["s"] = time.perf_counter() - t
 
             res = ask(label, wait_for_background)
             res["apply_ms"] = apply_ms
+            res["table_stages"] = [list(x) for x in planner.context_table_stages]
+            if line:
+                res["timeline"] = timeline_phases(line)
+                res["timeline_exact"] = all(
+                    _same_cost(x["cost"], res["rows"][x["pair"]]["cost"]) for x in line)
             if settle:
                 res["settle_s"] = settle["s"]
                 settled = ask(f"{label}, settled")
@@ -252,6 +267,18 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
     results.append(warm)
     return {"planner_start_s": start_s, "contexts": results, "memory": memory(planner, store),
             **rss_mb()}
+
+
+def timeline_phases(line: list[dict]) -> list[dict]:
+    """The answers asked while background work ran, grouped by the tables they were searched
+    with, in the order those came into use: when each phase began, its count and times."""
+    phases: list[dict] = []
+    for x in line:
+        if not phases or phases[-1]["tables"] != x["tables"]:
+            phases.append({"tables": x["tables"], "from_s": x["t_s"], "ms": []})
+        phases[-1]["ms"].append(x["ms"])
+    return [{"tables": ph["tables"], "from_s": ph["from_s"], "n": len(ph["ms"]),
+             **stats(ph["ms"])} for ph in phases]
 
 
 def memory(planner: Any, store: str) -> dict:
@@ -458,7 +485,8 @@ def _spawn_child(kind: str, payload: dict) -> dict:
 
 def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
         landmarks: int, skip_agent: bool = False, active_landmarks: int | None = None,
-        refresh: bool | None = None, context_landmarks: int | None = None) -> dict:
+        refresh: bool | None = None, context_landmarks: int | None = None,
+        timeline: bool = False) -> dict:
     from agents.costmodel import MLPCostModel
     from planner import Planner
 
@@ -498,7 +526,8 @@ def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
         ctx = _spawn_child("contexts", {"store": str(work), "agent": agent, "n_pairs": n_pairs,
                                         "seed": seed, "active_landmarks": active_landmarks,
                                         "refresh": refresh,
-                                        "context_landmarks": context_landmarks})
+                                        "context_landmarks": context_landmarks,
+                                        "timeline": timeline})
     finally:
         work.unlink(missing_ok=True)
         Path(str(work) + ".wal").unlink(missing_ok=True)
@@ -556,6 +585,18 @@ def table(r: dict) -> str:
             lines.append(f"  {c['context']:<26} {c['settled_ms']['median']:8.1f} "
                          f"{c['settled_ms']['p95']:8.1f} {c['settled_ms']['max']:8.1f} "
                          f"{c['settle_s']:8.1f}  {c.get('settled_landmarks')}")
+            if c.get("table_stages"):
+                lines.append("  " + " " * 26 + " tables in use: " + ", ".join(
+                    f"{n} landmarks after {s:.1f} s" for n, s in c["table_stages"]))
+    timed = [c for c in r["contexts"] if c.get("timeline")]
+    if timed:
+        lines.append(f"  {'while background work ran':<26} {'median':>8} {'p95':>8} "
+                     f"{'max':>8} {'from s':>8} {'n':>5}  tables (exact)")
+        for c in timed:
+            for ph in c["timeline"]:
+                lines.append(f"  {c['context']:<26} {ph['median']:8.1f} {ph['p95']:8.1f} "
+                             f"{ph['max']:8.1f} {ph['from_s']:8.1f} {ph['n']:5d}  "
+                             f"{ph['tables']} ({c['timeline_exact']})")
     m = r["memory"]
     lines.append("  memory: " + ", ".join(f"{k} {v:.1f}" for k, v in m.items() if k != "cells")
                  + f"; resident {r.get('rss_mb', 0):.0f} MB (peak {r.get('peak_rss_mb', 0):.0f} MB)")
@@ -586,6 +627,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-context-tables", action="store_true",
                     help="no context tables after the context landmarks "
                          "(PlannerConfig.refresh_landmarks=False; default: where they fit)")
+    ap.add_argument("--timeline", action="store_true",
+                    help="while each change's background work runs, ask the pairs over and "
+                         "over, and report the answers by the tables they used (the queries "
+                         "share the cores with that work, so it settles later)")
     ap.add_argument("--store-dir", default=str(ROOT / "results" / "stores"),
                     help="where the store is built or found (default: results/stores)")
     ap.add_argument("--out", default=str(ROOT / "results" / "contexts.json"),
@@ -604,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
     res = run(a.map, a.agent, a.pairs, a.seed, store_dir, a.landmarks, skip_agent=a.no_agent,
               active_landmarks=a.active_landmarks,
               refresh=True if a.refresh else False if a.no_context_tables else None,
-              context_landmarks=a.context_landmarks)
+              context_landmarks=a.context_landmarks, timeline=a.timeline)
     res["meta"] = {"date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_1min": os.getloadavg()[0],
                    "command": " ".join(sys.argv), "goals": GOALS}
     out = Path(a.out)

@@ -103,22 +103,32 @@ def unforked_empty(shape: int | tuple[int, ...], dtype) -> np.ndarray:
 
 class ForkedLandmarks:
     """One child computing :meth:`Landmarks.from_layouts` on ``layouts`` as they are at
-    construction (the fork).  :meth:`result` waits for it; :meth:`kill` stops it."""
+    construction (the fork).  :meth:`result` waits for it; :meth:`kill` stops it.  With
+    ``head`` (tables on the same costs) the child's tables start with its columns and search
+    for ``cells`` only."""
 
     def __init__(self, layouts: tuple[np.ndarray, np.ndarray], shape: tuple[int, int],
                  n: int, *, placement: str = "border", cells: np.ndarray | None = None,
-                 threads: int = 2, meta: dict[str, str] | None = None) -> None:
+                 threads: int = 2, meta: dict[str, str] | None = None,
+                 head: Landmarks | None = None) -> None:
         if not FORK_AVAILABLE:
             raise InputError("landmarks in a forked child need Linux (os.fork); "
                              "compute them in a thread (Landmarks.from_layouts) instead")
         if cells is not None:
             cells = np.asarray(cells, dtype=np.int64).ravel()
             n = cells.size
+        elif head is not None:
+            raise InputError("tables that extend a head need the cells of their landmarks")
         if n < 1:
             raise InputError(f"need at least one landmark, got n={n}")
+        if head is not None and head.shape != (int(shape[0]), int(shape[1])):
+            raise InputError(f"head must be Landmarks on this grid {tuple(shape)}, got "
+                             f"{head.shape}")
+        self._head = head  # read by the child (its columns come first), not kept after
+        n_total = int(n) + (head.n_landmarks if head is not None else 0)
         _warm_kernels()
         self.shape = (int(shape[0]), int(shape[1]))
-        self.n = int(n)
+        self.n = n_total
         nc = self.shape[0] * self.shape[1]
         self._nb = n_qblocks(self.shape)
         self._off, size = _sections(nc, self._nb, self.n)
@@ -133,6 +143,7 @@ class ForkedLandmarks:
             pid = os.fork()
         if pid == 0:  # pragma: no cover - the child (its coverage is not collected)
             self._child(parent, layouts, placement, cells, threads, meta)
+        self._head = None
         self.pid = pid
         try:
             self._pidfd = os.pidfd_open(pid)
@@ -153,9 +164,11 @@ class ForkedLandmarks:
             if os.getppid() != parent:  # the parent went before the signal was armed
                 os._exit(1)
             yield_to_queries()
+            head = self._head
             if cells is None:
                 cells = place_landmarks(layouts, self.shape, self.n, placement)
-            L, nc = int(cells.size), self.shape[0] * self.shape[1]
+            L = int(cells.size) + (head.n_landmarks if head is not None else 0)
+            nc = self.shape[0] * self.shape[1]
             if L > self.n:
                 raise RuntimeError(f"placement gave {L} landmarks for {self.n} places")
             # written straight into the shared block: no second copy of the tables
@@ -164,7 +177,8 @@ class ForkedLandmarks:
                    self._view("quant", np.float64, 2 * self._nb * L * 2)
                    .reshape(2, self._nb, L, 2))
             lm = Landmarks.from_layouts(layouts, self.shape, cells=cells, threads=threads,
-                                        progress=False, background=True, meta=meta, out=out)
+                                        progress=False, background=True, meta=meta, out=out,
+                                        head=head)
             self._view("cells", np.int64, L)[:] = lm.cells
             head = self._view("header", np.float64, _HEADER)
             head[1:] = (L, float(lm.meta["finite_max"]), float(lm.meta["quantum_max"]))

@@ -118,6 +118,22 @@ def _shared_maps(lm: Landmarks) -> list[mmap.mmap]:
     return out
 
 
+#: Context tables of at least this many landmarks are computed, and put in use, in two
+#: halves (alternate cells): on zion-fine's medium rain 12 of the 24 beside the 8 context
+#: landmarks bring the p95 of 21 pairs from 244 ms (with the as-built tables) to 93 ms, all
+#: 24 to 72 ms, and the first half is in use in half the time.
+CONTEXT_TABLES_SPLIT = 8
+
+
+def context_table_parts(cells: np.ndarray) -> list[np.ndarray]:
+    """The landmark cells of context tables in the order of the parts they are computed in,
+    each part in use (beside the earlier ones) as soon as it is done."""
+    cells = np.asarray(cells, dtype=np.int64)
+    if cells.size < CONTEXT_TABLES_SPLIT:
+        return [cells]
+    return [cells[0::2], cells[1::2]]
+
+
 def default_context_tables(n_cells: int, n_landmarks: int) -> bool:
     """Whether a planner on ``n_cells`` cells with ``n_landmarks`` as-built landmarks rebuilds
     every table on a context's costs by default (``PlannerConfig.refresh_landmarks`` None):
@@ -316,6 +332,9 @@ class Planner:
         self._context_error = ""
         self._context_child: ForkedLandmarks | None = None  # the last child started
         self._context_held: list[np.ndarray] = []  # the layouts the next child would fork on
+        # the context tables put in use since the last change: (landmarks, seconds after it)
+        self._table_stages: list[tuple[int, float]] = []
+        self._changed_at = time.perf_counter()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
         self.applied = 0
@@ -629,6 +648,13 @@ class Planner:
         return True
 
     @property
+    def context_table_stages(self) -> tuple[tuple[int, float], ...]:
+        """The context tables put in use since the last change began, in order: how many
+        landmarks each set holds and how many seconds after that change it came into use
+        (the halves of :func:`context_table_parts`; empty until the first is in)."""
+        return tuple(self._table_stages)
+
+    @property
     def context_landmark_count(self) -> int:
         """How many context landmarks a change that raises costs starts
         (``PlannerConfig.context_landmarks``, else :func:`default_context_landmarks` of this
@@ -711,7 +737,7 @@ class Planner:
                 return (held[0], held[1]) if held and not changed.is_set() else None
 
         def compute(n: int, placement: str, cells: np.ndarray | None, what: str,
-                    last: bool) -> Landmarks | None:
+                    last: bool, head: Landmarks | None = None) -> Landmarks | None:
             lay = layouts()
             if lay is None:
                 return None
@@ -721,14 +747,15 @@ class Planner:
                 try:
                     return Landmarks.from_layouts(lay, shape, n=n, placement=placement,
                                                   cells=cells, threads=_usable_cores(),
-                                                  progress=False, background=True, meta=meta)
+                                                  progress=False, background=True, meta=meta,
+                                                  head=head)
                 finally:
                     if last:
                         held.clear()
             try:  # fork at normal priority (it holds the interpreter), then idle
                 child = self._context_child = ForkedLandmarks(
                     lay, shape, n, placement=placement, cells=cells,
-                    threads=_usable_cores(), meta=meta)
+                    threads=_usable_cores(), meta=meta, head=head)
             finally:
                 del lay
                 if last:
@@ -780,11 +807,18 @@ class Planner:
                         return
 
                     def put_tables(lm: Landmarks) -> None:
-                        self._use_tables(lm)  # the as-built tables are paged out
+                        self._use_tables(lm)  # the tables searched before are let go of
                         self._context_set = exact  # None: the tables bound at least as well
+                        self._table_stages.append(
+                            (lm.n_landmarks, time.perf_counter() - self._changed_at))
 
-                    install(compute(cells.size, "mixed", cells, "context tables", True),
-                            put_tables)
+                    parts = context_table_parts(cells)
+                    tables = None
+                    for i, part in enumerate(parts):  # each part in use as soon as done
+                        tables = compute(part.size, "mixed", part, "context tables",
+                                         i == len(parts) - 1, head=tables)
+                        if not install(tables, put_tables):
+                            return
             finally:
                 held.clear()
 
@@ -849,6 +883,8 @@ class Planner:
                              "apply change sets in order or resync from a snapshot")
         with self._lm_lock:  # context landmarks being computed see that a change is under way
             self._changes_begun += 1
+            self._changed_at = time.perf_counter()
+            self._table_stages = []
             self._context_changed.set()  # context landmarks not yet started: this context ended
             self._context_held.clear()  # its layouts: not kept alive for a child to come
         try:

@@ -622,13 +622,18 @@ class Landmarks:
         background: bool = False,
         started: float | None = None,
         out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        head: Landmarks | None = None,
     ) -> Landmarks:
         """:meth:`build` on costs already in the two cell-major layouts a one-to-all search
         reads (``(out_cm, in_cm)``, float32 ``(H*W, 8)``, as
         :func:`planner.bidirectional.cell_major_layouts` makes them and a planner's
         ``costs.search_layouts()`` holds them): no layout is made.  ``out`` is
         ``(fwd, rev, quant)`` to write the tables into (uint16 ``(H*W, L)`` twice and float64
-        ``(2, blocks, L, 2)``, C-contiguous) instead of new arrays."""
+        ``(2, blocks, L, 2)``, C-contiguous) instead of new arrays.
+
+        ``head``: tables already computed on these same costs.  Their landmarks come first,
+        their columns copied, and only ``cells`` (or ``n`` more placed ones) are searched
+        for: the result equals tables built at once at ``head.cells`` then ``cells``."""
         t0 = time.perf_counter() if started is None else started
         shape = _check_shape(shape)
         h, w = shape
@@ -646,6 +651,13 @@ class Landmarks:
         cells = np.asarray(cells, dtype=np.int64).ravel()
         if cells.size == 0 or cells.min() < 0 or cells.max() >= nc:
             raise InputError(f"landmark cells must be flat indices in [0, {nc}), got {cells!r}")
+        k = 0
+        if head is not None:
+            if not isinstance(head, Landmarks) or head.shape != shape:
+                raise InputError(f"head must be Landmarks on this grid {shape}, got "
+                                 f"{getattr(head, 'shape', type(head).__name__)}")
+            k = head.n_landmarks
+            cells = np.concatenate([head.cells, cells])
         L = cells.size
         if out is None:
             fwd = np.empty((nc, L), dtype=np.uint16)
@@ -655,7 +667,13 @@ class Landmarks:
             fwd, rev, quant = _checked_out(out, nc, n_qblocks(shape), L)
         dmax = np.zeros((2, L), dtype=np.float64)
         step = np.zeros((2, L), dtype=np.float64)
-        jobs = [(l, rv) for l in range(L) for rv in (False, True)]
+        if head is not None:  # columns of their own per landmark: copied, not searched again
+            fwd[:, :k] = head.fwd_cells
+            rev[:, :k] = head.rev_cells
+            quant[:, :, :k] = head.quant
+            dmax[:, :k] = float(head.meta["finite_max"])
+            step[:, :k] = float(head.meta["quantum_max"])
+        jobs = [(l, rv) for l in range(k, L) for rv in (False, True)]
 
         def run(job: tuple[int, bool]) -> None:
             l, rv = job

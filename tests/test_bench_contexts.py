@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("background", [["--refresh"], ["--context-landmarks", "2"],
+@pytest.mark.parametrize("background", [["--refresh"], ["--context-landmarks", "2", "--timeline"],
                                         ["--context-landmarks", "2", "--no-context-tables"]],
                          ids=["refresh", "default", "no-context-tables"])
 def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
@@ -37,6 +37,15 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
     # them) and then searched with
     settled = {"--refresh": "context", "--no-context-tables": "dry+2"}.get(background[-1],
                                                                           "context+2")
+    if "--timeline" in background:  # the pairs asked while the work ran, and its stages
+        for name in ("light rain", "medium rain", "blockage wall"):
+            phases = ctx[name]["timeline"]
+            assert phases and ctx[name]["timeline_exact"], name
+            assert [ph["from_s"] for ph in phases] == sorted(ph["from_s"] for ph in phases)
+            assert phases[-1]["tables"] in ("dry+2", "context+2"), phases
+            (n1, t1), (n2, t2) = ctx[name]["table_stages"]  # the tables came in two halves
+            assert n1 < n2 and t1 <= t2 <= ctx[name]["settle_s"], name
+        assert "while background work ran" in proc.stdout
     for name in ("light rain", "medium rain", "blockage wall"):
         assert ctx[name]["settle_s"] > 0, name
         assert ctx[name]["settled_landmarks"] == settled, name

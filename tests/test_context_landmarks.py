@@ -475,3 +475,48 @@ def test_context_tables_by_default_only_where_they_fit(store_copy, monkeypatch):
     assert _planner(store_copy, refresh_landmarks=None).rebuilds_context_tables
     monkeypatch.setattr(planner_module, "CONTEXT_TABLES_BUDGET_BYTES", 1024)
     assert not _planner(store_copy, refresh_landmarks=None).rebuilds_context_tables
+
+
+def test_context_tables_come_in_two_halves_each_in_use_once_done(store_copy):
+    """Context tables of eight or more landmarks are computed in two halves: the first half
+    is searched with as soon as it is done, then tables starting with its columns and
+    ending with the other half's.  The planner reports both, in order, with the time since
+    the change; the final tables bound the context's costs and every answer equals scipy's;
+    the half set is let go of."""
+    import time
+    import weakref
+
+    from hophy_store.store import open_store
+    from hophy_store.updates import Block, Rain, Updater
+    from planner.planner import CONTEXT_TABLES_SPLIT, context_table_parts
+
+    p = _planner(store_copy, context_landmarks=2, context_delay_s=0, refresh_landmarks=None)
+    p.build_landmarks(12)
+    base = p.landmarks
+    with open_store(store_copy, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Block(_wall(p.grid))))
+        assert p.context_table_stages == ()
+        _settle(p)
+        assert p.landmark_level == "context", p.context_error
+        ctx, tabs = p.context_set, p.landmarks
+        rest = base.cells[~np.isin(base.cells, ctx.cells)]
+        assert rest.size >= CONTEXT_TABLES_SPLIT
+        halves = context_table_parts(rest)
+        assert [h.size for h in halves] == [(rest.size + 1) // 2, rest.size // 2]
+        (n1, t1), (n2, t2) = p.context_table_stages
+        assert (n1, n2) == (halves[0].size, rest.size) and 0 < t1 <= t2
+        assert np.array_equal(tabs.cells, np.concatenate(halves))
+        _tables_bound(tabs, _live_costs(p))
+        _answers_equal_scipy(p, 8, seed=11)
+        held = weakref.ref(tabs)
+        p.apply(up.apply(Rain("light")))  # costs rise again: a new context, new tables
+        assert p.context_table_stages == (), "reported per change"
+        _settle(p)
+        assert len(p.context_table_stages) == 2 and p.landmarks is not tabs
+        del tabs
+        deadline = time.monotonic() + 10
+        while held() is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert held() is None, "the tables searched with before are let go of"
+    assert len(context_table_parts(np.arange(CONTEXT_TABLES_SPLIT - 1))) == 1, "fewer: at once"

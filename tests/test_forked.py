@@ -132,3 +132,30 @@ def test_the_child_dies_with_its_process(tmp_path):
 def test_bad_input_is_refused():
     with pytest.raises(InputError, match="at least one landmark"):
         forked.ForkedLandmarks(_layouts(5), (60, 90), 0)
+
+
+def test_tables_that_extend_a_head_equal_tables_built_at_once():
+    """Tables built in two parts, the second starting from the first's columns (in this
+    process and in a child), equal the tables built at once at the same cells in the same
+    order, bit for bit, with the larger of the two parts' margins."""
+    shape = (60, 90)
+    lay = _layouts(7, shape)
+    whole = Landmarks.from_layouts(lay, shape, n=6, placement="mixed", progress=False)
+    first = Landmarks.from_layouts(lay, shape, cells=whole.cells[:2], progress=False)
+    here = Landmarks.from_layouts(lay, shape, cells=whole.cells[2:], head=first, progress=False)
+    got = forked.ForkedLandmarks(lay, shape, 0, cells=whole.cells[2:], head=first
+                                 ).result(timeout_s=60)
+    assert got is not None
+    for tabs in (here, got):
+        assert tabs.n_landmarks == 6
+        for name in ("cells", "fwd_cells", "rev_cells", "quant"):
+            assert np.array_equal(getattr(tabs, name), getattr(whole, name)), name
+        for key in ("finite_max", "quantum_max"):
+            assert float(tabs.meta[key]) == float(whole.meta[key]), key
+    with pytest.raises(InputError, match="cells of their landmarks"):
+        forked.ForkedLandmarks(lay, shape, 2, head=first)
+    other = Landmarks.from_layouts(_layouts(7, (30, 90)), (30, 90), n=1, progress=False)
+    with pytest.raises(InputError, match="on this grid"):
+        Landmarks.from_layouts(lay, shape, cells=whole.cells[2:], head=other, progress=False)
+    with pytest.raises(InputError, match="on this grid"):
+        forked.ForkedLandmarks(lay, shape, 0, cells=whole.cells[2:], head=other)

@@ -104,10 +104,13 @@ bench.add_command(bench_mission)
 @click.option("--no-context-tables", is_flag=True,
               help="No context tables (every table rebuilt on the context's costs in a child "
                    "process after its context landmarks; default: where they fit).")
+@click.option("--timeline", is_flag=True,
+              help="While each change's background work runs, ask the pairs over and over "
+                   "and report them by the tables they used (it then settles later).")
 def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: bool,
                    cache_dir: str, out: str, active_landmarks: int | None,
                    context_landmarks: int | None, refresh: bool,
-                   no_context_tables: bool) -> None:
+                   no_context_tables: bool, timeline: bool) -> None:
     """The moments users meet: a cold process, `hophy query`, an agent's first answer, and
     every context right after its change (rain, area rain, a blockage, each clear), checked
     against the full-grid oracle."""
@@ -123,6 +126,8 @@ def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: b
         argv.append("--refresh")
     if no_context_tables:
         argv.append("--no-context-tables")
+    if timeline:
+        argv.append("--timeline")
     raise SystemExit(script.main(argv))
 
 
