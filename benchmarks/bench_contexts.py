@@ -153,10 +153,11 @@ def child_cold(store: str, agent: str, start: list[int], goal: list[int]) -> dic
 
 def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
                    active_landmarks: int | None = None, refresh: bool | None = None,
-                   context_landmarks: int | None = None, timeline: bool = False) -> dict:
+                   context_landmarks: int | None = None, timeline: float = 0.0) -> dict:
     """One process: the pairs from start, after each change, then warm; with the oracle.
-    ``timeline``: while a change's background work runs, the pairs are asked over and over,
-    each answer kept with its time since the change and the tables it was searched with.
+    ``timeline`` (seconds, 0: off): while a change's background work runs, the pairs are
+    asked over and over, one every ``timeline`` seconds, each answer kept with its time
+    since the change and the tables it was searched with.
     ``active_landmarks`` and ``context_landmarks``: the planner's ``PlannerConfig`` values
     (its defaults when None); ``refresh``: ``PlannerConfig.refresh_landmarks`` (None: context
     tables where they fit; True: every table rebuilt in a thread at each change; False: none).  Background work started by a change is waited for after the pairs, and the
@@ -185,8 +186,12 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
     oracle = probe  # octile full-grid A*, on its own copy of the same costs
 
     def tables_in_use() -> str | None:
-        ctx = planner.context_set
+        """The tables searched with: their level ("context" with its landmark count, as
+        context tables come in parts) and the context landmarks beside them."""
+        ctx, tabs = planner.context_set, planner.landmarks
         level = planner.landmark_level
+        if level == "context" and tabs is not None:
+            level = f"context{tabs.n_landmarks}"
         return level if ctx is None else f"{level}+{ctx.n_landmarks}"
 
     def ask(label: str, after_queries: Any = None) -> dict:
@@ -236,11 +241,14 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
                 first whole-grid search starts context landmarks): wait, and time them."""
                 worker = planner._refresh_thread
                 if worker is not None and worker.is_alive():
+                    tick = time.perf_counter()
                     while timeline and worker.is_alive():
                         for i, (sr, sc, gr, gc) in enumerate(pairs):
                             r = planner.query((int(sr), int(sc)), (int(gr), int(gc)))
                             line.append({"t_s": time.perf_counter() - t, "ms": r.query_ms,
                                          "pair": i, "cost": r.cost, "tables": tables_in_use()})
+                            tick += timeline  # paced like an agent replanning, so the work
+                            worker.join(max(0.0, tick - time.perf_counter()))  # gets cores
                             if not worker.is_alive():
                                 break
                     worker.join()
@@ -486,7 +494,7 @@ def _spawn_child(kind: str, payload: dict) -> dict:
 def run(map_name: str, agent: str, n_pairs: int, seed: int, store_dir: Path,
         landmarks: int, skip_agent: bool = False, active_landmarks: int | None = None,
         refresh: bool | None = None, context_landmarks: int | None = None,
-        timeline: bool = False) -> dict:
+        timeline: float = 0.0) -> dict:
     from agents.costmodel import MLPCostModel
     from planner import Planner
 
@@ -627,10 +635,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-context-tables", action="store_true",
                     help="no context tables after the context landmarks "
                          "(PlannerConfig.refresh_landmarks=False; default: where they fit)")
-    ap.add_argument("--timeline", action="store_true",
+    ap.add_argument("--timeline", type=float, default=0.0, metavar="S",
                     help="while each change's background work runs, ask the pairs over and "
-                         "over, and report the answers by the tables they used (the queries "
-                         "share the cores with that work, so it settles later)")
+                         "over, one every S seconds, and report the answers by the tables "
+                         "they used (the queries share the cores with that work, so it "
+                         "settles later; default 0: off)")
     ap.add_argument("--store-dir", default=str(ROOT / "results" / "stores"),
                     help="where the store is built or found (default: results/stores)")
     ap.add_argument("--out", default=str(ROOT / "results" / "contexts.json"),

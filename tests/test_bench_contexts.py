@@ -5,6 +5,7 @@ the settled figures after the background table rebuild (--refresh) or context la
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("background", [["--refresh"], ["--context-landmarks", "2", "--timeline"],
+@pytest.mark.parametrize("background", [["--refresh"], ["--context-landmarks", "2", "--timeline", "0.05"],
                                         ["--context-landmarks", "2", "--no-context-tables"]],
                          ids=["refresh", "default", "no-context-tables"])
 def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
@@ -35,20 +36,21 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
     assert {"dry, from start", "light rain", "blockage wall", "warm dry"} <= set(ctx)
     # rain and a blockage raise costs: tables were rebuilt on them (or landmarks computed on
     # them) and then searched with
-    settled = {"--refresh": "context", "--no-context-tables": "dry+2"}.get(background[-1],
-                                                                          "context+2")
+    settled = {"--refresh": r"context\d+", "--no-context-tables": r"dry\+2"}.get(
+        background[0] if background[0] == "--refresh" else background[-1], r"context\d+\+2")
     if "--timeline" in background:  # the pairs asked while the work ran, and its stages
         for name in ("light rain", "medium rain", "blockage wall"):
             phases = ctx[name]["timeline"]
             assert phases and ctx[name]["timeline_exact"], name
             assert [ph["from_s"] for ph in phases] == sorted(ph["from_s"] for ph in phases)
-            assert phases[-1]["tables"] in ("dry+2", "context+2"), phases
+            assert all(re.fullmatch(r"dry|dry\+2|context\d+\+2", ph["tables"])
+                       for ph in phases), phases
             (n1, t1), (n2, t2) = ctx[name]["table_stages"]  # the tables came in two halves
             assert n1 < n2 and t1 <= t2 <= ctx[name]["settle_s"], name
         assert "while background work ran" in proc.stdout
     for name in ("light rain", "medium rain", "blockage wall"):
         assert ctx[name]["settle_s"] > 0, name
-        assert ctx[name]["settled_landmarks"] == settled, name
+        assert re.fullmatch(settled, ctx[name]["settled_landmarks"]), name
         assert ctx[name]["settled_ms"]["n"] == 3, name
         assert ctx[name]["settled_exact"], name
     # a clear may lower costs: nothing is rebuilt, the as-built tables bound it exactly

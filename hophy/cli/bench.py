@@ -104,13 +104,14 @@ bench.add_command(bench_mission)
 @click.option("--no-context-tables", is_flag=True,
               help="No context tables (every table rebuilt on the context's costs in a child "
                    "process after its context landmarks; default: where they fit).")
-@click.option("--timeline", is_flag=True,
-              help="While each change's background work runs, ask the pairs over and over "
-                   "and report them by the tables they used (it then settles later).")
+@click.option("--timeline", type=click.FloatRange(min=0.0), default=0.0, metavar="S",
+              help="While each change's background work runs, ask the pairs over and over, "
+                   "one every S seconds, and report them by the tables they used (it then "
+                   "settles later; 0: off).")
 def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: bool,
                    cache_dir: str, out: str, active_landmarks: int | None,
                    context_landmarks: int | None, refresh: bool,
-                   no_context_tables: bool, timeline: bool) -> None:
+                   no_context_tables: bool, timeline: float) -> None:
     """The moments users meet: a cold process, `hophy query`, an agent's first answer, and
     every context right after its change (rain, area rain, a blockage, each clear), checked
     against the full-grid oracle."""
@@ -127,7 +128,7 @@ def bench_contexts(map_name: str, agent: str, pairs: int, seed: int, no_agent: b
     if no_context_tables:
         argv.append("--no-context-tables")
     if timeline:
-        argv.append("--timeline")
+        argv += ["--timeline", str(timeline)]
     raise SystemExit(script.main(argv))
 
 
