@@ -256,7 +256,7 @@ def child_contexts(store: str, agent: str, n_pairs: int, seed: int,
 
             res = ask(label, wait_for_background)
             res["apply_ms"] = apply_ms
-            res["table_stages"] = [list(x) for x in planner.context_table_stages]
+            res["stages"] = [list(x) for x in planner.context_stages]
             if line:
                 res["timeline"] = timeline_phases(line)
                 res["timeline_exact"] = all(
@@ -593,9 +593,9 @@ def table(r: dict) -> str:
             lines.append(f"  {c['context']:<26} {c['settled_ms']['median']:8.1f} "
                          f"{c['settled_ms']['p95']:8.1f} {c['settled_ms']['max']:8.1f} "
                          f"{c['settle_s']:8.1f}  {c.get('settled_landmarks')}")
-            if c.get("table_stages"):
-                lines.append("  " + " " * 26 + " tables in use: " + ", ".join(
-                    f"{n} landmarks after {s:.1f} s" for n, s in c["table_stages"]))
+            if c.get("stages"):
+                lines.append("  " + " " * 26 + " in use: " + ", ".join(
+                    f"{n} context {kind} after {s:.1f} s" for kind, n, s in c["stages"]))
     timed = [c for c in r["contexts"] if c.get("timeline")]
     if timed:
         lines.append(f"  {'while background work ran':<26} {'median':>8} {'p95':>8} "

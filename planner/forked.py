@@ -105,7 +105,8 @@ class ForkedLandmarks:
     """One child computing :meth:`Landmarks.from_layouts` on ``layouts`` as they are at
     construction (the fork).  :meth:`result` waits for it; :meth:`kill` stops it.  With
     ``head`` (tables on the same costs) the child's tables start with its columns and search
-    for ``cells`` only."""
+    for ``cells`` only, or without ``cells`` for those of ``n`` placed landmarks (``n``
+    counting head's) that head does not hold."""
 
     def __init__(self, layouts: tuple[np.ndarray, np.ndarray], shape: tuple[int, int],
                  n: int, *, placement: str = "border", cells: np.ndarray | None = None,
@@ -114,18 +115,21 @@ class ForkedLandmarks:
         if not FORK_AVAILABLE:
             raise InputError("landmarks in a forked child need Linux (os.fork); "
                              "compute them in a thread (Landmarks.from_layouts) instead")
+        k = head.n_landmarks if head is not None else 0
         if cells is not None:
             cells = np.asarray(cells, dtype=np.int64).ravel()
-            n = cells.size
-        elif head is not None:
-            raise InputError("tables that extend a head need the cells of their landmarks")
-        if n < 1:
+            n_total = cells.size + k
+        else:  # placed in the child; with a head, n counts its landmarks
+            n_total = int(n)
+            if head is not None and n_total <= k:
+                raise InputError(f"{n_total} landmarks placed add none to the head's {k}: "
+                                 "ask for more")
+        if n_total - k < 1:
             raise InputError(f"need at least one landmark, got n={n}")
         if head is not None and head.shape != (int(shape[0]), int(shape[1])):
             raise InputError(f"head must be Landmarks on this grid {tuple(shape)}, got "
                              f"{head.shape}")
         self._head = head  # read by the child (its columns come first), not kept after
-        n_total = int(n) + (head.n_landmarks if head is not None else 0)
         _warm_kernels()
         self.shape = (int(shape[0]), int(shape[1]))
         self.n = n_total
@@ -167,6 +171,8 @@ class ForkedLandmarks:
             head = self._head
             if cells is None:
                 cells = place_landmarks(layouts, self.shape, self.n, placement)
+                if head is not None:
+                    cells = cells[~np.isin(cells, head.cells)][:self.n - head.n_landmarks]
             L = int(cells.size) + (head.n_landmarks if head is not None else 0)
             nc = self.shape[0] * self.shape[1]
             if L > self.n:

@@ -118,20 +118,27 @@ def _shared_maps(lm: Landmarks) -> list[mmap.mmap]:
     return out
 
 
-#: Context tables of at least this many landmarks are computed, and put in use, in two
-#: halves (alternate cells): on zion-fine's medium rain 12 of the 24 beside the 8 context
-#: landmarks bring the p95 of 21 pairs from 244 ms (with the as-built tables) to 93 ms, all
-#: 24 to 72 ms, and the first half is in use in half the time.
-CONTEXT_TABLES_SPLIT = 8
+#: Context landmarks and context tables of at least this many landmarks are computed, and
+#: put in use, in two parts, each searched with as soon as it is done.  On zion-fine's
+#: medium rain, 12 of the 24 tables beside the 8 context landmarks bring the p95 of 21
+#: pairs from 244 ms (with the as-built tables) to 93 ms, all 24 to 72 ms; after its
+#: blockage wall, 4 of the 8 context landmarks bring it from 544 to 201 ms, all 8 to 172.
+CONTEXT_SPLIT = 8
 
 
 def context_table_parts(cells: np.ndarray) -> list[np.ndarray]:
-    """The landmark cells of context tables in the order of the parts they are computed in,
-    each part in use (beside the earlier ones) as soon as it is done."""
+    """The landmark cells of context tables by the part they are computed in: halves of
+    alternate cells (each a mix of the as-built border and interior ones), or one part."""
     cells = np.asarray(cells, dtype=np.int64)
-    if cells.size < CONTEXT_TABLES_SPLIT:
+    if cells.size < CONTEXT_SPLIT:
         return [cells]
     return [cells[0::2], cells[1::2]]
+
+
+def context_set_counts(n: int) -> list[int]:
+    """How many context landmarks are in use after each part: half, then all (border
+    placement puts the same first ones whatever the count), or all at once."""
+    return [n // 2, n] if n >= CONTEXT_SPLIT else [n]
 
 
 def default_context_tables(n_cells: int, n_landmarks: int) -> bool:
@@ -332,8 +339,8 @@ class Planner:
         self._context_error = ""
         self._context_child: ForkedLandmarks | None = None  # the last child started
         self._context_held: list[np.ndarray] = []  # the layouts the next child would fork on
-        # the context tables put in use since the last change: (landmarks, seconds after it)
-        self._table_stages: list[tuple[int, float]] = []
+        # context landmarks and tables put in use since the last change began, in order
+        self._stages: list[tuple[str, int, float]] = []
         self._changed_at = time.perf_counter()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
@@ -648,11 +655,12 @@ class Planner:
         return True
 
     @property
-    def context_table_stages(self) -> tuple[tuple[int, float], ...]:
-        """The context tables put in use since the last change began, in order: how many
-        landmarks each set holds and how many seconds after that change it came into use
-        (the halves of :func:`context_table_parts`; empty until the first is in)."""
-        return tuple(self._table_stages)
+    def context_stages(self) -> tuple[tuple[str, int, float], ...]:
+        """What background work put in use since the last change began, in order:
+        ``("landmarks" | "tables", landmarks in the set, seconds after the change)``, a set
+        of context landmarks or context tables per part (:func:`context_set_counts`,
+        :func:`context_table_parts`); empty until the first is in."""
+        return tuple(self._stages)
 
     @property
     def context_landmark_count(self) -> int:
@@ -785,6 +793,7 @@ class Planner:
             self._remember_context_tables(self._context_key(), lm, self._context_sets,
                                           CONTEXT_SETS_KEPT)
             self._context_set = lm
+            self._staged("landmarks", lm)
 
         def work() -> None:
             exact = reuse  # context landmarks on exactly these costs, whose columns the
@@ -792,9 +801,13 @@ class Planner:
                 if delay_s > 0 and (changed.wait(delay_s) or cancel.is_set()):
                     return  # the context did not last
                 if count:
-                    lm = compute(count, "border", None, "context landmarks", not rebuild)
-                    if not install(lm, put_set):
-                        return
+                    counts = context_set_counts(count)
+                    lm = None
+                    for i, n in enumerate(counts):  # each part in use as soon as done
+                        lm = compute(n, "border", None, "context landmarks",
+                                     i == len(counts) - 1 and not rebuild, head=lm)
+                        if not install(lm, put_set):
+                            return
                     exact = lm
                 if rebuild:  # every table on the context's costs, at the as-built cells
                     # but those of the context landmarks: searched beside them, the two sets
@@ -809,8 +822,7 @@ class Planner:
                     def put_tables(lm: Landmarks) -> None:
                         self._use_tables(lm)  # the tables searched before are let go of
                         self._context_set = exact  # None: the tables bound at least as well
-                        self._table_stages.append(
-                            (lm.n_landmarks, time.perf_counter() - self._changed_at))
+                        self._staged("tables", lm)
 
                     parts = context_table_parts(cells)
                     tables = None
@@ -825,6 +837,10 @@ class Planner:
         self._refresh_thread = threading.Thread(target=work, name=_CONTEXT_THREAD, daemon=True)
         self._refresh_thread.start()
         return True
+
+    def _staged(self, kind: str, lm: Landmarks) -> None:
+        """Record that ``lm`` (context ``kind``) came into use (caller holds ``_lm_lock``)."""
+        self._stages.append((kind, lm.n_landmarks, time.perf_counter() - self._changed_at))
 
     def _context_key(self) -> bytes:
         """Digest of the context state the costs depend on (friction per GSNode, blocked
@@ -884,7 +900,7 @@ class Planner:
         with self._lm_lock:  # context landmarks being computed see that a change is under way
             self._changes_begun += 1
             self._changed_at = time.perf_counter()
-            self._table_stages = []
+            self._stages = []
             self._context_changed.set()  # context landmarks not yet started: this context ended
             self._context_held.clear()  # its layouts: not kept alive for a child to come
         try:

@@ -632,8 +632,9 @@ class Landmarks:
         ``(2, blocks, L, 2)``, C-contiguous) instead of new arrays.
 
         ``head``: tables already computed on these same costs.  Their landmarks come first,
-        their columns copied, and only ``cells`` (or ``n`` more placed ones) are searched
-        for: the result equals tables built at once at ``head.cells`` then ``cells``."""
+        their columns copied, and only ``cells`` are searched for (without ``cells``: those
+        of ``n`` placed landmarks, ``n`` counting head's, that head does not hold): the
+        result equals tables built at once at ``head.cells`` then those cells."""
         t0 = time.perf_counter() if started is None else started
         shape = _check_shape(shape)
         h, w = shape
@@ -646,16 +647,21 @@ class Landmarks:
         layouts = (_guarded_layout(layouts[0], shape, False),
                    _guarded_layout(layouts[1], shape, True))
         m = _flat_mask(mask, nc)
+        if head is not None and (not isinstance(head, Landmarks) or head.shape != shape):
+            raise InputError(f"head must be Landmarks on this grid {shape}, got "
+                             f"{getattr(head, 'shape', type(head).__name__)}")
         if cells is None:
             cells = place_landmarks(layouts, shape, n, placement, m)
+            if head is not None:
+                cells = cells[~np.isin(cells, head.cells)]
+                if cells.size == 0:
+                    raise InputError(f"{n} placed landmarks add none to the head's "
+                                     f"{head.n_landmarks}: ask for more")
         cells = np.asarray(cells, dtype=np.int64).ravel()
         if cells.size == 0 or cells.min() < 0 or cells.max() >= nc:
             raise InputError(f"landmark cells must be flat indices in [0, {nc}), got {cells!r}")
         k = 0
         if head is not None:
-            if not isinstance(head, Landmarks) or head.shape != shape:
-                raise InputError(f"head must be Landmarks on this grid {shape}, got "
-                                 f"{getattr(head, 'shape', type(head).__name__)}")
             k = head.n_landmarks
             cells = np.concatenate([head.cells, cells])
         L = cells.size

@@ -45,8 +45,10 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
             assert [ph["from_s"] for ph in phases] == sorted(ph["from_s"] for ph in phases)
             assert all(re.fullmatch(r"dry|dry\+2|context\d+\+2", ph["tables"])
                        for ph in phases), phases
-            (n1, t1), (n2, t2) = ctx[name]["table_stages"]  # the tables came in two halves
-            assert n1 < n2 and t1 <= t2 <= ctx[name]["settle_s"], name
+            stages = ctx[name]["stages"]  # 2 context landmarks, then tables in two halves
+            assert [(kind, n) for kind, n, _ in stages[:2]] == [("landmarks", 2), ("tables", stages[1][1])]
+            (_, n1, t1), (_, n2, t2) = stages[1:]
+            assert n1 < n2 and stages[0][2] <= t1 <= t2 <= ctx[name]["settle_s"], name
         assert "while background work ran" in proc.stdout
     for name in ("light rain", "medium rain", "blockage wall"):
         assert ctx[name]["settle_s"] > 0, name

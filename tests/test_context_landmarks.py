@@ -477,46 +477,57 @@ def test_context_tables_by_default_only_where_they_fit(store_copy, monkeypatch):
     assert not _planner(store_copy, refresh_landmarks=None).rebuilds_context_tables
 
 
-def test_context_tables_come_in_two_halves_each_in_use_once_done(store_copy):
-    """Context tables of eight or more landmarks are computed in two halves: the first half
-    is searched with as soon as it is done, then tables starting with its columns and
-    ending with the other half's.  The planner reports both, in order, with the time since
-    the change; the final tables bound the context's costs and every answer equals scipy's;
-    the half set is let go of."""
+def test_context_landmarks_and_tables_come_in_two_parts_each_in_use_once_done(store_copy):
+    """Eight or more context landmarks, and context tables of eight or more, are computed in
+    two parts: the first is searched with as soon as it is done, then a set that starts with
+    its columns and adds the rest.  The planner reports each, in order, with the time since
+    the change; the final sets bound the context's costs (the landmarks where border
+    placement puts eight at once) and every answer equals scipy's; the sets replaced are
+    let go of."""
     import time
     import weakref
 
     from hophy_store.store import open_store
     from hophy_store.updates import Block, Rain, Updater
-    from planner.planner import CONTEXT_TABLES_SPLIT, context_table_parts
+    from planner.planner import CONTEXT_SPLIT, context_set_counts, context_table_parts
+    from planner.search import border_landmark_cells
 
-    p = _planner(store_copy, context_landmarks=2, context_delay_s=0, refresh_landmarks=None)
-    p.build_landmarks(12)
+    p = _planner(store_copy, context_landmarks=8, context_delay_s=0, refresh_landmarks=None)
+    p.build_landmarks(20)
     base = p.landmarks
     with open_store(store_copy, write=True) as st:
         up = Updater(st)
         p.apply(up.apply(Block(_wall(p.grid))))
-        assert p.context_table_stages == ()
+        assert p.context_stages == ()
         _settle(p)
         assert p.landmark_level == "context", p.context_error
         ctx, tabs = p.context_set, p.landmarks
+        live = _live_costs(p)
+        valid = np.isfinite(live).any(axis=0)
+        assert np.array_equal(ctx.cells, border_landmark_cells(valid, 8))
         rest = base.cells[~np.isin(base.cells, ctx.cells)]
-        assert rest.size >= CONTEXT_TABLES_SPLIT
+        assert rest.size >= CONTEXT_SPLIT
         halves = context_table_parts(rest)
         assert [h.size for h in halves] == [(rest.size + 1) // 2, rest.size // 2]
-        (n1, t1), (n2, t2) = p.context_table_stages
-        assert (n1, n2) == (halves[0].size, rest.size) and 0 < t1 <= t2
+        stages = p.context_stages
+        assert [(kind, n) for kind, n, _ in stages] == [
+            ("landmarks", 4), ("landmarks", 8), ("tables", halves[0].size),
+            ("tables", rest.size)]
+        assert all(0 < a[2] <= b[2] for a, b in zip(stages, stages[1:]))
         assert np.array_equal(tabs.cells, np.concatenate(halves))
-        _tables_bound(tabs, _live_costs(p))
+        _tables_bound(ctx, live)
+        _tables_bound(tabs, live)
         _answers_equal_scipy(p, 8, seed=11)
-        held = weakref.ref(tabs)
-        p.apply(up.apply(Rain("light")))  # costs rise again: a new context, new tables
-        assert p.context_table_stages == (), "reported per change"
+        held = [weakref.ref(tabs), weakref.ref(ctx)]
+        p.apply(up.apply(Rain("light")))  # costs rise again: a new context, new sets
+        assert p.context_stages == (), "reported per change"
         _settle(p)
-        assert len(p.context_table_stages) == 2 and p.landmarks is not tabs
-        del tabs
+        assert len(p.context_stages) == 4 and p.landmarks is not tabs
+        del tabs, ctx
+        p._context_sets.clear()  # the kept sets: the blocked context's would come back
         deadline = time.monotonic() + 10
-        while held() is not None and time.monotonic() < deadline:
+        while any(r() is not None for r in held) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert held() is None, "the tables searched with before are let go of"
-    assert len(context_table_parts(np.arange(CONTEXT_TABLES_SPLIT - 1))) == 1, "fewer: at once"
+        assert all(r() is None for r in held), "the sets searched with before are let go of"
+    assert context_set_counts(CONTEXT_SPLIT - 1) == [CONTEXT_SPLIT - 1], "fewer: at once"
+    assert len(context_table_parts(np.arange(CONTEXT_SPLIT - 1))) == 1, "fewer: at once"

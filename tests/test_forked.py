@@ -152,8 +152,22 @@ def test_tables_that_extend_a_head_equal_tables_built_at_once():
             assert np.array_equal(getattr(tabs, name), getattr(whole, name)), name
         for key in ("finite_max", "quantum_max"):
             assert float(tabs.meta[key]) == float(whole.meta[key]), key
-    with pytest.raises(InputError, match="cells of their landmarks"):
+    # placed, not given: n landmarks in all, the head's among them (border placement puts
+    # the same first ones whatever n is)
+    border = Landmarks.from_layouts(lay, shape, n=5, placement="border", progress=False)
+    corners = Landmarks.from_layouts(lay, shape, n=2, placement="border", progress=False)
+    assert np.array_equal(corners.cells, border.cells[:2])
+    for tabs in (Landmarks.from_layouts(lay, shape, n=5, placement="border", head=corners,
+                                        progress=False),
+                 forked.ForkedLandmarks(lay, shape, 5, placement="border", head=corners
+                                        ).result(timeout_s=60)):
+        for name in ("cells", "fwd_cells", "rev_cells", "quant"):
+            assert np.array_equal(getattr(tabs, name), getattr(border, name)), name
+    with pytest.raises(InputError, match="add none"):
         forked.ForkedLandmarks(lay, shape, 2, head=first)
+    with pytest.raises(InputError, match="add none"):
+        Landmarks.from_layouts(lay, shape, n=2, placement="border", head=corners,
+                               progress=False)
     other = Landmarks.from_layouts(_layouts(7, (30, 90)), (30, 90), n=1, progress=False)
     with pytest.raises(InputError, match="on this grid"):
         Landmarks.from_layouts(lay, shape, cells=whole.cells[2:], head=other, progress=False)
