@@ -309,6 +309,9 @@ class AgentProcess(Lifecycle):
                                            if self.planner else 0),
                 "context_error": self.planner.context_error if self.planner else "",
                 "background": bool(self.planner and self.planner.background_running),
+                # the context landmarks and tables put in use since the last change, in order
+                "context_stages": ([[kind, n, round(t, 3)] for kind, n, t
+                                    in self.planner.context_stages] if self.planner else []),
                 "cost_bank": bool(self.planner and self.planner.costs.bank is not None),
                 "snapshot_bytes": self.snapshot_bytes,
                 "layers_mapped": self._layers is not None, "pid": os.getpid()}

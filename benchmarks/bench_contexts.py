@@ -438,6 +438,7 @@ def _settled_agent(client: Any, cfg: Any, map_name: str, agent: str,
         ms.append(1000 * (time.perf_counter() - t0))
     return {"waited_s": waited, "context_landmarks": status["context_landmarks"],
             "landmark_level": status.get("landmark_level"),
+            "stages": status.get("context_stages", []),
             "ms": stats(ms), **process_memory_mb(pid)}
 
 

@@ -65,4 +65,7 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
             assert agent["settled"]["context_landmarks"] == 2
         else:  # the context tables replaced the landmarks
             assert agent["settled"]["landmark_level"] == "context"
+            # its status said what came into use: 2 context landmarks, then the tables
+            assert [kind for kind, _, _ in agent["settled"]["stages"]][:2] == [
+                "landmarks", "tables"]
         assert agent["settled"]["ms"]["n"] == 20 and agent["settled"]["rss_mb"] > 0  # its pairs
