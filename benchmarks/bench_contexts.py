@@ -285,8 +285,8 @@ def timeline_phases(line: list[dict]) -> list[dict]:
         if not phases or phases[-1]["tables"] != x["tables"]:
             phases.append({"tables": x["tables"], "from_s": x["t_s"], "ms": []})
         phases[-1]["ms"].append(x["ms"])
-    return [{"tables": ph["tables"], "from_s": ph["from_s"], "n": len(ph["ms"]),
-             **stats(ph["ms"])} for ph in phases]
+    return [{"tables": ph["tables"], "from_s": ph["from_s"], **stats(ph["ms"])}
+            for ph in phases]
 
 
 def memory(planner: Any, store: str) -> dict:

@@ -122,8 +122,8 @@ class ForkedLandmarks:
         else:  # placed in the child; with a head, n counts its landmarks
             n_total = int(n)
             if head is not None and n_total <= k:
-                raise InputError(f"{n_total} landmarks placed add none to the head's {k}: "
-                                 "ask for more")
+                raise InputError(f"{n_total} placed landmarks add none to the {k} already "
+                                 "computed: ask for more")
         if n_total - k < 1:
             raise InputError(f"need at least one landmark, got n={n}")
         if head is not None and head.shape != (int(shape[0]), int(shape[1])):
@@ -170,9 +170,7 @@ class ForkedLandmarks:
             yield_to_queries()
             head = self._head
             if cells is None:
-                cells = place_landmarks(layouts, self.shape, self.n, placement)
-                if head is not None:
-                    cells = cells[~np.isin(cells, head.cells)][:self.n - head.n_landmarks]
+                cells = place_landmarks(layouts, self.shape, self.n, placement, beyond=head)
             L = int(cells.size) + (head.n_landmarks if head is not None else 0)
             nc = self.shape[0] * self.shape[1]
             if L > self.n:

@@ -651,12 +651,7 @@ class Landmarks:
             raise InputError(f"head must be Landmarks on this grid {shape}, got "
                              f"{getattr(head, 'shape', type(head).__name__)}")
         if cells is None:
-            cells = place_landmarks(layouts, shape, n, placement, m)
-            if head is not None:
-                cells = cells[~np.isin(cells, head.cells)]
-                if cells.size == 0:
-                    raise InputError(f"{n} placed landmarks add none to the head's "
-                                     f"{head.n_landmarks}: ask for more")
+            cells = place_landmarks(layouts, shape, n, placement, m, beyond=head)
         cells = np.asarray(cells, dtype=np.int64).ravel()
         if cells.size == 0 or cells.min() < 0 or cells.max() >= nc:
             raise InputError(f"landmark cells must be flat indices in [0, {nc}), got {cells!r}")
@@ -721,10 +716,20 @@ class Landmarks:
 
 
 def place_landmarks(layouts: tuple[np.ndarray, np.ndarray], shape: tuple[int, int], n: int,
-                    placement: str = "mixed", mask: np.ndarray | None = None) -> np.ndarray:
+                    placement: str = "mixed", mask: np.ndarray | None = None,
+                    beyond: Landmarks | None = None) -> np.ndarray:
     """The flat cells of ``n`` landmarks on the cells a move leaves or enters in ``layouts``
     (within ``mask``): ``"mixed"`` (:func:`landmark_cells`) or ``"border"``
-    (:func:`border_landmark_cells`)."""
+    (:func:`border_landmark_cells`).  ``beyond``: tables already computed; the cells are
+    those of the ``n`` placed (``n`` counting its landmarks) that it does not hold, and
+    ``InputError`` when there are none."""
+    if beyond is not None:
+        placed = place_landmarks(layouts, shape, n, placement, mask)
+        cells = placed[~np.isin(placed, beyond.cells)][:max(n - beyond.n_landmarks, 0)]
+        if cells.size == 0:
+            raise InputError(f"{n} placed landmarks add none to the "
+                             f"{beyond.n_landmarks} already computed: ask for more")
+        return cells
     if placement not in ("mixed", "border"):
         raise InputError(f"placement must be 'mixed' or 'border', got {placement!r}")
     if n < 1:

@@ -46,7 +46,8 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
             assert all(re.fullmatch(r"dry|dry\+2|context\d+\+2", ph["tables"])
                        for ph in phases), phases
             stages = ctx[name]["stages"]  # 2 context landmarks, then tables in two halves
-            assert [(kind, n) for kind, n, _ in stages[:2]] == [("landmarks", 2), ("tables", stages[1][1])]
+            assert [(kind, n) for kind, n, _ in stages[:1]] == [("landmarks", 2)]
+            assert [kind for kind, _, _ in stages[1:]] == ["tables", "tables"]
             (_, n1, t1), (_, n2, t2) = stages[1:]
             assert n1 < n2 and stages[0][2] <= t1 <= t2 <= ctx[name]["settle_s"], name
         assert "while background work ran" in proc.stdout

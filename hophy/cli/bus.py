@@ -137,8 +137,8 @@ def serve(store: str, listen: tuple[str, ...], connect: tuple[str, ...], mode: s
 @click.option("--refresh-landmarks/--no-refresh-landmarks", default=None,
               help="After rain or a blockage, rebuild every landmark table on the new costs. "
                    "Default: once the context landmarks are in, in a child process, where "
-                   "the tables take at most 1.25 GiB (zion-fine: in use 16-23 s after "
-                   "the change; not zion-xl), searched with instead of the as-built ones for that context. "
+                   "the tables take at most 1.25 GiB (zion-fine: all in use 16-30 s after "
+                   "the change, the first half 7-9 s sooner; not zion-xl), searched with instead of the as-built ones for that context. "
                    "--refresh-landmarks: at once, in a thread, kept for when the same "
                    "context comes back. --no-refresh-landmarks: never. Queries stay exact.")
 @click.option("--context-landmarks", type=click.IntRange(min=0), default=None,
