@@ -299,10 +299,8 @@ def memory(planner: Any, store: str) -> dict:
     d = tables_dir(store)
     if d.is_dir():
         out["tables_on_disk_b_per_cell"] = sum(p.stat().st_size for p in d.iterdir()) / n
-    # the costs are the outgoing layout; the incoming one is the second layout
+    # the costs are the one layout the searches read
     out["costs_b_per_cell"] = planner.costs.costs.nbytes / n
-    in_cm = getattr(planner.costs, "_in_cm", None)
-    out["incoming_layout_b_per_cell"] = (0 if in_cm is None else in_cm.nbytes) / n
     ws = getattr(planner, "_bidir", None)
     if ws is not None:  # per side: lists of one array each
         arrays = [a for v in vars(ws).values() for a in (v if isinstance(v, list) else [v])

@@ -223,10 +223,10 @@ def _cases(d: Data) -> dict[str, tuple[str, Callable[[dict[str, Any]], Any]]]:
 
     def bidir(k):
         from planner.bidirectional import BidirectionalSearch, bidirectional_astar
-        out_cm, in_cm = d.out_cm, d.in_cm
+        out_cm = d.out_cm
         bs = BidirectionalSearch(h * w)
         try:
-            return [bidirectional_astar(out_cm, in_cm, d.shape, s, g, cell_size_m=d.cell_m,
+            return [bidirectional_astar(out_cm, d.shape, s, g, cell_size_m=d.cell_m,
                                         lower_bound=d.lower_bound, landmarks=d.tables(),
                                         search=bs).cost for s, g in d.pairs]
         finally:
@@ -274,8 +274,8 @@ def main() -> None:
     sides = {"written": kernels_at(args.written), "shared": kernels_at(args.shared)}
     print("loading gardiner and its costs ...", file=sys.stderr, flush=True)
     d = Data()
-    from planner.bidirectional import cell_major_layouts
-    d.out_cm, d.in_cm = cell_major_layouts(d.costs, d.shape)
+    from planner.bidirectional import cell_major_costs
+    d.out_cm = cell_major_costs(d.costs, d.shape)
     cases = _cases(d)
     names = args.cases or list(cases)
     rows = []

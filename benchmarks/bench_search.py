@@ -31,7 +31,7 @@ import numpy as np
 import rasterio
 
 from hophy_store.grid import DIR_LEN, DIRS
-from planner.bidirectional import BidirectionalSearch, bidirectional_astar, cell_major_layouts
+from planner.bidirectional import BidirectionalSearch, bidirectional_astar, cell_major_costs
 from planner.kernels.corridor import full_mask, polyline_corridor
 from planner.search import Landmarks, astar, dijkstra, valid_cells
 
@@ -185,11 +185,11 @@ def run(scale: float, repeats: int, n_pairs: int, n_landmarks: int, seed: int) -
           f"({alt_build_cpu_s:.1f} CPU s over 2 threads), {lm.nbytes / 2**20:.0f} MiB tables", flush=True)
     bench(f"ALT-{n_landmarks}, corner to corner", corners, repeats, exact, landmarks=lm)
     bench(f"ALT-{n_landmarks}, ~1000-cell", short, repeats, exact, landmarks=lm)
-    out_cm, in_cm = cell_major_layouts(costs, shape)
+    out_cm = cell_major_costs(costs, shape)
     both = BidirectionalSearch(h * w)
 
     def bidir(p):
-        return bidirectional_astar(out_cm, in_cm, shape, p[0], p[1], landmarks=lm, search=both,
+        return bidirectional_astar(out_cm, shape, p[0], p[1], landmarks=lm, search=both,
                                    **lb)
 
     bidir(short[0])  # start its worker thread and scan the tables once, outside the timings

@@ -7,14 +7,16 @@ rule and why it stays exact with quantized tables).  On the shipped maps its two
 expand 20–45 % fewer cells than the one-directional search (median per pair), and they run in
 parallel.
 
-It reads the costs in two cell-major layouts (:func:`cell_major_layouts`):
+It reads the costs in one cell-major layout, the moves out of each cell
+(:func:`cell_major_costs`); the backward side reads a move into a cell from the row of the
+cell it starts in:
 
 >>> import numpy as np
 >>> from planner.search import Landmarks
 >>> costs = np.ones((8, 4, 4), dtype=np.float32)
 >>> lm = Landmarks.build(costs, (4, 4), n=2, progress=False)
->>> out_cm, in_cm = cell_major_layouts(costs, (4, 4))
->>> r = bidirectional_astar(out_cm, in_cm, (4, 4), (0, 0), (3, 3), cell_size_m=1.0,
+>>> out_cm = cell_major_costs(costs, (4, 4))
+>>> r = bidirectional_astar(out_cm, (4, 4), (0, 0), (3, 3), cell_size_m=1.0,
 ...                         lower_bound=(1.0, 0.0), landmarks=lm)
 >>> r.status, r.cost, len(r.cells)
 ('EXACT', 3.0, 4)
@@ -37,7 +39,7 @@ from .kernels import bidir as KB
 from .kernels import search as K
 from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
                      _flat_costs, _has_in_move, _has_out_move, _lower_bound,
-                     check_active_landmarks, n_qblocks)
+                     check_active_landmarks, incoming_layout, n_qblocks)
 
 logger = logging.getLogger(__name__)
 
@@ -47,19 +49,27 @@ logger = logging.getLogger(__name__)
 #: p95 159-181 against 242 ms; 4 and 6 expanded 2.91 M and 2.51 M).
 ACTIVE_LANDMARKS = 8
 
-__all__ = ["BidirectionalSearch", "bidirectional_astar", "cell_major_layouts", "warm_bidirectional"]
+__all__ = ["BidirectionalSearch", "bidirectional_astar", "cell_major_costs",
+           "cell_major_layouts", "warm_bidirectional"]
 
 
-def cell_major_layouts(costs: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """``(out_cm, in_cm)``, float32 ``(H*W, 8)``: ``out_cm[u, k]`` the cost of the move from
-    ``u`` in direction ``k``, ``in_cm[v, k]`` that of the move into ``v`` in direction ``k``
-    (+inf when it would start off the grid).  ``costs`` as for :func:`planner.search.astar`."""
+def cell_major_costs(costs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """``out_cm``, float32 ``(H*W, 8)``: ``out_cm[u, k]`` the cost of the move from ``u`` in
+    direction ``k``, what :func:`bidirectional_astar` reads.  ``costs`` as for
+    :func:`planner.search.astar`."""
     h, w = _check_shape(shape)
     flat = _flat_costs(costs, (h, w))
     out_cm = np.empty((h * w, 8), dtype=np.float32)
-    in_cm = np.empty((h * w, 8), dtype=np.float32)
-    KB.fill_cell_major(flat, h, w, 0, h, 0, w, out_cm, in_cm)
-    return out_cm, in_cm
+    KB.fill_outgoing(flat, h, w, out_cm)
+    return out_cm
+
+
+def cell_major_layouts(costs: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """``(out_cm, in_cm)``: :func:`cell_major_costs` and
+    :func:`planner.search.incoming_layout` of it, the two layouts
+    :meth:`planner.search.Landmarks.from_layouts` searches."""
+    out_cm = cell_major_costs(costs, shape)
+    return out_cm, incoming_layout(out_cm, shape)
 
 
 def _check_layout(a: np.ndarray, n: int, name: str) -> None:
@@ -67,7 +77,7 @@ def _check_layout(a: np.ndarray, n: int, name: str) -> None:
             or not a.flags.c_contiguous):
         got = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
         raise InputError(f"{name} must be a C-contiguous float32 ({n}, 8) array from "
-                         f"cell_major_layouts(), got {got}")
+                         f"cell_major_costs(), got {got}")
 
 
 class BidirectionalSearch:
@@ -139,7 +149,7 @@ class BidirectionalSearch:
             self._pool.shutdown(wait=True)
             self._pool = None
 
-    def run(self, out_cm: np.ndarray, in_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
+    def run(self, out_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
             h_params: np.ndarray, landmarks: Landmarks, max_expansions: int,
             time_limit_s: float | None, extra: Landmarks | None = None
             ) -> tuple[str, float, np.ndarray | None, int]:
@@ -173,7 +183,7 @@ class BidirectionalSearch:
             per_side = max(1, max_expansions // 2)
 
             def side_args(side: int) -> tuple:
-                return (side, out_cm if side == 0 else in_cm, h, w, s, t, params, sets,
+                return (side, out_cm, h, w, s, t, params, sets,
                         self.gp[side], self.parent[side], self.gp[1 - side],
                         self.heap[side], self.touched[side], sh, meet, gen, per_side,
                         self.blocks[side], self.blocks[1 - side])
@@ -259,16 +269,14 @@ def warm_bidirectional() -> None:
                          meta={"finite_max": "16.0", "quantum_max": "1.0"})
 
     out_cm = np.ones((n, 8), dtype=np.float32)  # the kernels keep to the grid themselves
-    in_cm = out_cm.copy()
     for extra in (None, zero_tables()):
-        bidirectional_astar(out_cm, in_cm, shape, (0, 0), (3, 3), cell_size_m=1.0,
+        bidirectional_astar(out_cm, shape, (0, 0), (3, 3), cell_size_m=1.0,
                             lower_bound=(0.0, 0.0), landmarks=zero_tables(),
                             extra_landmarks=extra)
 
 
 def bidirectional_astar(
     out_cm: np.ndarray,
-    in_cm: np.ndarray,
     shape: tuple[int, int],
     start_rc: tuple[int, int],
     goal_rc: tuple[int, int],
@@ -284,7 +292,7 @@ def bidirectional_astar(
 ) -> SearchResult:
     """Exact shortest directed path on the whole grid, searched from both ends at once.
 
-    ``out_cm``/``in_cm`` from :func:`cell_major_layouts` on the query's costs; ``landmarks``
+    ``out_cm`` from :func:`cell_major_costs` on the query's costs; ``landmarks``
     are required (built on these costs or on pointwise lower ones) and whole-grid;
     ``extra_landmarks``, a second set under the same conditions (e.g. a few landmarks on the
     current costs beside tables built on lower ones), bounds the cells beside them.  Statuses,
@@ -297,7 +305,6 @@ def bidirectional_astar(
     h, w = shape
     n = h * w
     _check_layout(out_cm, n, "out_cm")
-    _check_layout(in_cm, n, "in_cm")
     if not isinstance(landmarks, Landmarks) or landmarks.n_landmarks == 0:
         raise InputError("bidirectional_astar needs landmark tables (planner.search.Landmarks); "
                          "use planner.search.astar without them")
@@ -335,11 +342,11 @@ def bidirectional_astar(
         raise InputError(f"search workspace is for {ws.n_cells} cells, the grid has {n}")
     try:
         if locked:
-            status, _mu, path, exp = ws.run(out_cm, in_cm, shape, s, t, h_params, landmarks,
+            status, _mu, path, exp = ws.run(out_cm, shape, s, t, h_params, landmarks,
                                             budget, time_limit_s, extra_landmarks)
         else:
             with ws.lock:
-                status, _mu, path, exp = ws.run(out_cm, in_cm, shape, s, t, h_params,
+                status, _mu, path, exp = ws.run(out_cm, shape, s, t, h_params,
                                                 landmarks, budget, time_limit_s,
                                                 extra_landmarks)
     finally:

@@ -3,15 +3,15 @@
 Scoring a tile with the cost model is what makes the first queries after a start, or after
 rain begins, slow.  The bank scores the whole grid once per agent and weather level — dry,
 and a light and a medium rain over the whole map — when the store is prepared, and keeps each
-level's cell-major layouts (``(H*W, 8)`` float32: the moves out of each cell and the moves
-into it, what the bidirectional search reads) beside the store (``<store>.alt/``, with the
-landmark tables): 192 bytes per cell.  Planners memory-map them:
+level's cell-major costs (``(H*W, 8)`` float32: the moves out of each cell, all the
+bidirectional search reads) beside the store (``<store>.alt/``, with the landmark tables):
+96 bytes per cell.  Planners memory-map them:
 
 - a planner's costs start as the dry level's layouts mapped copy-on-write (processes on one
   machine share the pages none of them wrote): no tile is scored and nothing is copied before
   the first query; after a whole-map rain or its clearing the planner switches to that
-  level's layouts the same way (:meth:`CostBank.start_layouts`), so neither the first
-  whole-grid query nor the first one after such a change fills the grid's layouts;
+  level's costs the same way (:meth:`CostBank.start_costs`), so neither the first
+  whole-grid query nor the first one after such a change copies the grid's costs;
 - a tile whose inputs change (rain, its end, a blockage, a closure) is looked up by the digest
   of its *surface* inputs — friction and land cover on the tile and its one-cell halo — in
   every level; a hit is a copy;
@@ -58,10 +58,10 @@ if TYPE_CHECKING:
 
 __all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "block_moves_onto",
            "node_tile_index", "node_tiles_path",
-           "build_cost_bank", "compose_tile", "level_inputs", "surface_key",
+           "build_cost_bank", "compose_tile", "costs_path", "level_inputs", "surface_key",
            "tile_surface_keys"]
 
-BANK_VERSION = 4
+BANK_VERSION = 5
 #: The weather levels a bank holds: each is that weather over the whole map.
 LEVELS: tuple[str, ...] = tuple(WEATHER_LEVELS)
 KEY_BYTES = 16
@@ -74,8 +74,8 @@ COMPOSE_MAX_SCORED = 0.5
 
 
 def bank_paths(store_path: str | os.PathLike, agent: str) -> tuple[Path, dict[str, Path]]:
-    """(metadata, level -> tile keys file) of ``agent``'s bank (:func:`layout_paths` names
-    each level's layouts)."""
+    """(metadata, level -> tile keys file) of ``agent``'s bank (:func:`costs_path` names
+    each level's costs)."""
     d = tables_dir(store_path)
     return d / f"{agent}.costs.json", {lv: d / f"{agent}.costs.{lv}.keys.npy" for lv in LEVELS}
 
@@ -133,10 +133,15 @@ def _read_node_tiles(path: Path, n_nodes: int, n_tiles: int
     return csr_ptr(owner, n_nodes), np.ascontiguousarray(tiles)
 
 
-def layout_paths(store_path: str | os.PathLike, agent: str, level: str) -> tuple[Path, Path]:
-    """A level's cell-major ``(H*W, 8)`` layouts: outgoing and incoming moves."""
+def costs_path(store_path: str | os.PathLike, agent: str, level: str) -> Path:
+    """A level's cell-major ``(H*W, 8)`` costs: the moves out of each cell."""
+    return tables_dir(store_path) / f"{agent}.costs.{level}.out_cm.npy"
+
+
+def _older_files(store_path: str | os.PathLike, agent: str, level: str) -> list[Path]:
+    """A level's files from older formats: its ``(8, H*W)`` costs, its incoming moves."""
     d = tables_dir(store_path)
-    return d / f"{agent}.costs.{level}.out_cm.npy", d / f"{agent}.costs.{level}.in_cm.npy"
+    return [d / f"{agent}.costs.{level}.npy", d / f"{agent}.costs.{level}.in_cm.npy"]
 
 
 def surface_key(friction: np.ndarray, landcover: np.ndarray, tile: int, ty: int, tx: int
@@ -278,29 +283,26 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
         tmp = key_paths[level].with_suffix(".tmp.npy")
         np.save(tmp, keys)
         os.replace(tmp, key_paths[level])
-        _write_layouts(layout_paths(store_path, agent.name, level), costs, shape)
+        _write_costs(costs_path(store_path, agent.name, level), costs, shape)
         del costs
-        # a level's (8, H*W) costs file, from an older format
-        (meta_path.parent / f"{agent.name}.costs.{level}.npy").unlink(missing_ok=True)
+        for old in _older_files(store_path, agent.name, level):
+            old.unlink(missing_ok=True)
     tmp = meta_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(_meta(stamp, tile)))
     os.replace(tmp, meta_path)
     return time.perf_counter() - t0
 
 
-def _write_layouts(paths: tuple[Path, Path], costs: np.ndarray, shape: tuple[int, int]) -> None:
-    from .kernels.bidir import fill_cell_major
+def _write_costs(path: Path, costs: np.ndarray, shape: tuple[int, int]) -> None:
+    from .kernels.bidir import fill_outgoing
 
     h, w = shape
-    tmps = [p.with_suffix(".tmp.npy") for p in paths]
-    out_cm, in_cm = (np.lib.format.open_memmap(t, mode="w+", dtype=np.float32, shape=(h * w, 8))
-                     for t in tmps)
-    fill_cell_major(costs, h, w, 0, h, 0, w, out_cm, in_cm)
+    tmp = path.with_suffix(".tmp.npy")
+    out_cm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(h * w, 8))
+    fill_outgoing(costs, h, w, out_cm)
     out_cm.flush()
-    in_cm.flush()
-    del out_cm, in_cm
-    for t, p in zip(tmps, paths):
-        os.replace(t, p)
+    del out_cm
+    os.replace(tmp, path)
 
 
 class CostBank:
@@ -310,13 +312,13 @@ class CostBank:
 
     def __init__(self, outs: dict[str, np.ndarray], keys: dict[str, np.ndarray],
                  tile: int, shape: tuple[int, int],
-                 layouts: dict[str, tuple[Path, Path]], surface: np.ndarray) -> None:
+                 files: dict[str, Path], surface: np.ndarray) -> None:
         self.outs = outs  # level -> (H*W, 8) float32 moves out of each cell
         self.keys = keys
         self.surface = surface  # (2, H, W) uint8: scored land cover, friction class
         self.tile = tile
         self.shape = shape
-        self.layouts = layouts  # level -> (out_cm, in_cm) files
+        self.files = files  # level -> its out_cm file
         self.node_tiles_file: Path | None = None  # see node_tiles()
         self._maps: list[np.memmap] = []  # the memory maps under ``outs``
 
@@ -352,48 +354,43 @@ class CostBank:
             return None
         if meta != _meta(stamp, tile):
             return None
-        layouts = {lv: layout_paths(store_path, agent, lv) for lv in LEVELS}
+        files = {lv: costs_path(store_path, agent, lv) for lv in LEVELS}
         n = shape[0] * shape[1]
         try:
-            maps = {lv: np.load(layouts[lv][0], mmap_mode="r") for lv in LEVELS}
+            maps = {lv: np.load(files[lv], mmap_mode="r") for lv in LEVELS}
             outs = {lv: np.asarray(m) for lv, m in maps.items()}  # plain arrays over the maps
-            ins = [np.load(layouts[lv][1], mmap_mode="r") for lv in LEVELS]
             keys = {lv: np.load(key_paths[lv]) for lv in LEVELS}
             surface = np.load(surface_path(store_path, agent))
         except (OSError, ValueError):
             return None
-        if any(a.shape != (n, 8) or a.dtype != np.float32 for a in (*outs.values(), *ins)):
+        if any(a.shape != (n, 8) or a.dtype != np.float32 for a in outs.values()):
             return None
         if surface.shape != (2, *shape) or surface.dtype != np.uint8:
             return None
-        bank = cls(outs, keys, tile, shape, layouts, surface)
+        bank = cls(outs, keys, tile, shape, files, surface)
         bank._maps = list(maps.values())
         bank.node_tiles_file = node_tiles_path(store_path, agent)
         return bank
 
-    def start_layouts(self, level: str = "dry") -> tuple[np.ndarray, np.ndarray] | None:
-        """A level's ``(out_cm, in_cm)`` as private copy-on-write arrays (None if the files
-        went away)."""
-        n = self.shape[0] * self.shape[1]
-        try:
-            arrays = [np.asarray(np.load(p, mmap_mode="c")) for p in self.layouts[level]]
-        except (OSError, ValueError):
-            return None
-        if any(a.shape != (n, 8) or a.dtype != np.float32 for a in arrays):
-            return None
-        return arrays[0], arrays[1]
+    def start_costs(self, level: str = "dry") -> np.ndarray | None:
+        """A level's ``out_cm`` as a private copy-on-write array (None if the file went
+        away)."""
+        return self._level_map(level, "c")
 
-    def level_layouts(self, level: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """A level's ``(out_cm, in_cm)`` read-only memory maps (to copy tiles out of; None if
-        the files went away)."""
+    def level_costs(self, level: str) -> np.ndarray | None:
+        """A level's ``out_cm`` read-only memory map (to copy tiles out of; None if the file
+        went away)."""
+        return self._level_map(level, "r")
+
+    def _level_map(self, level: str, mode: str) -> np.ndarray | None:
         n = self.shape[0] * self.shape[1]
         try:
-            arrays = [np.load(p, mmap_mode="r") for p in self.layouts[level]]
+            a = np.load(self.files[level], mmap_mode=mode)
         except (OSError, ValueError):
             return None
-        if any(a.shape != (n, 8) or a.dtype != np.float32 for a in arrays):
+        if a.shape != (n, 8) or a.dtype != np.float32:
             return None
-        return arrays[0], arrays[1]
+        return np.asarray(a) if mode == "c" else a
 
     def level_of(self, ty: int, tx: int, key: bytes) -> str | None:
         """The first level whose tile ``(ty, tx)`` has surface ``key``; None when none has."""

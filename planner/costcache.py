@@ -14,11 +14,12 @@ of a cost-model evaluation.  The remembered tiles live in an LRU under a byte bu
 
 The costs live in one array, cell-major: ``out_cm[u, k]`` is the cost of the move from cell
 ``u`` in direction ``k`` (:attr:`TiledCosts.costs` is its ``(8, H*W)`` transposed view, what
-the forward searches index as ``costs[k, u]``).  The bidirectional search also reads the
-incoming moves, ``in_cm``, kept from the outgoing ones tile by tile.
+the forward searches index as ``costs[k, u]``).  It is all the searches read: the backward
+side of the bidirectional search reads a move into a cell from the row of the cell it starts
+in, so nothing beside the costs is refreshed when they change.
 
 With a :class:`~planner.costbank.CostBank` (pre-scored dry, light-rain and medium-rain costs
-beside the store) both layouts start as the bank's dry level mapped copy-on-write (processes on
+beside the store) the costs start as the bank's dry level mapped copy-on-write (processes on
 one machine share the pages they do not write), with every tile ready,
 and a tile whose surface inputs match a banked level takes the bank's values instead of
 being scored (the level's file pages mapped over the live costs where a run of such tiles
@@ -45,17 +46,13 @@ from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, Co
                        block_moves_onto, compose_boxes, compose_tile, node_tile_index,
                        surface_key)
 from .costs import CellInputs, CostModel
-from .kernels.bidir import fill_incoming, fill_incoming_boxes
 from .kernels.layers import mark_tiles_near, surface_is_level
 
 TILE = 128
-#: Above this share of tiles with stale search layouts, one parallel pass fills the whole grid
-#: (tile by tile is serial: about the same time at 40 % on two cores).
-FILL_ALL_SHARE = 0.4
 #: Switch the live layouts to a banked level when that copies at least this share of the
 #: grid's tiles fewer than copying the level into them (:meth:`TiledCosts._switch_level`).
 SWITCH_SHARE = 0.25
-#: Most file mappings (:func:`fill_tiles`) made into one pair of live layouts; past it
+#: Most file mappings (:func:`fill_tiles`) made into one live layout; past it
 #: level tiles are copied (each mapping counts against the process's ``vm.max_map_count``,
 #: 65,530 by default).
 MAP_BUDGET = 16384
@@ -90,11 +87,11 @@ class TiledCosts:
         h, w = inputs.grid.shape
         self.shape = (h, w)
         self.bank = bank if bank is not None and bank.tile == tile else None
-        layouts = self.bank.start_layouts() if self.bank is not None else None
-        if layouts is None:  # no bank, or its files went away since it was opened
+        out_cm = self.bank.start_costs() if self.bank is not None else None
+        if out_cm is None:  # no bank, or its files went away since it was opened
             self.bank = None
-            layouts = (np.full((h * w, 8), np.inf, dtype=np.float32), None)
-        self._hold(*layouts)
+            out_cm = np.full((h * w, 8), np.inf, dtype=np.float32)
+        self._hold(out_cm)
         self.nty = (h + tile - 1) // tile
         self.ntx = (w + tile - 1) // tile
         self.ready = np.zeros((self.nty, self.ntx), dtype=bool)
@@ -105,7 +102,6 @@ class TiledCosts:
         self.cells_scored = 0  # cells scored for composed tiles
         self._unscored: list[np.ndarray] = []  # flat cells of composed tiles still to score
         self.layouts_banked = 0  # times the live layouts switched to a bank level's files
-        self.incoming_banked = 0  # tiles whose incoming moves were taken from a bank level
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
         # digest of the inputs each tile's current cost values were scored from (None: none)
         self._keys: list[list[bytes | None]] = [[None] * self.ntx for _ in range(self.nty)]
@@ -116,21 +112,17 @@ class TiledCosts:
         # composed tiles: (their inputs' key, the tile-local rows and columns scored)
         self._composed: dict[tuple[int, int], tuple[bytes, np.ndarray, np.ndarray]] = {}
         self.stash_bytes = int(stash_bytes)
-        # tiles whose values changed since the incoming moves were last taken from them
-        self._layout_stale = np.ones((self.nty, self.ntx), dtype=bool)
         # index into LEVELS of the bank level a tile's values are, as is (no blocked cell
         # written in); -1 for scored, restored or overlaid tiles
         self._source = np.full((self.nty, self.ntx), -1, dtype=np.int8)
         if self.bank is not None:
             self._start_from_bank()
 
-    def _hold(self, out_cm: np.ndarray, in_cm: np.ndarray | None) -> None:
-        """Make ``out_cm`` (``(H*W, 8)``) the live costs and ``in_cm`` their incoming moves
-        (None: allocated when a search first asks for them)."""
+    def _hold(self, out_cm: np.ndarray) -> None:
+        """Make ``out_cm`` (``(H*W, 8)``) the live costs."""
         h, w = self.shape
         self._out_cm = out_cm
-        self._in_cm = in_cm
-        self._maps_left = MAP_BUDGET  # file mappings these layouts may still take
+        self._maps_left = MAP_BUDGET  # file mappings this layout may still take
         self.costs = out_cm.T
         self._view = out_cm.reshape(h, w, 8).transpose(2, 0, 1)
 
@@ -153,7 +145,6 @@ class TiledCosts:
                                                 ty * t, tx * t)
                     self._keys[ty][tx] = key
                     self.ready[ty, tx] = True
-                    self._layout_stale[ty, tx] = overlaid > 0
                     self._source[ty, tx] = 0 if overlaid == 0 else -1
                     self.tiles_banked += 1
         for ty, tx in np.argwhere(~self.ready):  # another level, or composed from levels
@@ -231,10 +222,9 @@ class TiledCosts:
         return None
 
     def _now_holds(self, ty: int, tx: int, key: bytes, source: int = -1) -> None:
-        """Record that tile ``(ty, tx)`` now holds fresh values for inputs ``key``: ready, its
-        layouts stale, and ``source`` the bank level it is as is (-1: none)."""
+        """Record that tile ``(ty, tx)`` now holds fresh values for inputs ``key``: ready,
+        and ``source`` the bank level it is as is (-1: none)."""
         self._source[ty, tx] = source
-        self._layout_stale[ty, tx] = True
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
         self._composed.pop((ty, tx), None)
@@ -540,33 +530,30 @@ class TiledCosts:
             overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
                                         ty * t, tx * t)
             self._now_holds(ty, tx, key, best if overlaid == 0 else -1)
-            self._layout_stale[ty, tx] = overlaid > 0
             self.tiles_banked += 1
         return True
 
     def _adopt_level(self, best: int, keep: np.ndarray) -> bool:
-        """Make level ``LEVELS[best]``'s banked layouts (copy-on-write) the live ones, with
+        """Make level ``LEVELS[best]``'s banked costs (copy-on-write) the live ones, with
         the live values of the tiles flagged in ``keep`` carried across (those that are
         another level as is mapped from that level's file, :func:`fill_tiles`; the others
-        copied); those tiles' incoming moves are then stale.  False (nothing changed) if the
-        level's files went away."""
-        layouts = self.bank.start_layouts(LEVELS[best])
-        if layouts is None:
+        copied).  False (nothing changed) if the level's files went away."""
+        new_cm = self.bank.start_costs(LEVELS[best])
+        if new_cm is None:
             return False
         h, w = self.shape
-        banked = {i: self.bank.level_layouts(level) for i, level in enumerate(LEVELS)
+        banked = {i: self.bank.level_costs(level) for i, level in enumerate(LEVELS)
                   if i != best and (keep & (self._source == i)).any()}
         banked = {i: src for i, src in banked.items() if src is not None}
         rest = keep & ~np.isin(self._source, list(banked))  # copied from the live values
         live = self._out_cm.reshape(h, w, 8)
-        new = layouts[0].reshape(h, w, 8)
+        new = new_cm.reshape(h, w, 8)
         for ty, tx in np.argwhere(rest):
             sl = _tile_slices(int(ty), int(tx), self.tile, h, w)
             new[sl] = live[sl]
-        self._hold(*layouts)
+        self._hold(new_cm)
         for i, src in banked.items():  # other levels' tiles: their files' pages
-            self._map_level(self._out_cm, src[0], keep & (self._source == i))
-        self._layout_stale = keep.copy()
+            self._map_level(self._out_cm, src, keep & (self._source == i))
         self.layouts_banked += 1
         return True
 
@@ -578,7 +565,6 @@ class TiledCosts:
         # ready tiles inside the strip are re-scored to the values they already hold
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self._current(), self.agent, (r0, c0, r1, c1))
-        self._layout_stale[ty, tx0:tx1] = True
         self._source[ty, tx0:tx1] = -1
         for tx in range(tx0, tx1):
             if (ty, tx) in keys:
@@ -603,7 +589,6 @@ class TiledCosts:
         if self.bank is None and not self.ready.any() and \
                 all(k is None for row in self._keys for k in row):
             self._view[:] = self.model.directed_costs(self._current(), self.agent, None)
-            self._layout_stale[:] = True
             self._keys = [[self._inputs_key(ty, tx) for tx in range(self.ntx)]
                           for ty in range(self.nty)]
             self.ready[:] = True
@@ -611,71 +596,18 @@ class TiledCosts:
             return int(self.ready.size)
         return self.ensure_tiles(np.ones_like(self.ready))
 
-    def search_layouts(self) -> tuple[np.ndarray, np.ndarray]:
-        """Cell-major ``(out_cm, in_cm)`` of the whole grid (see
-        :func:`planner.bidirectional.cell_major_layouts`), for a search that reads one row per
-        cell.  Every tile is made ready first; ``out_cm`` is the live costs, and ``in_cm`` is
-        refreshed only around the tiles whose values changed since the last call (32 bytes
-        per cell, allocated on first use): those that are a bank level as is take that
-        level's incoming moves (:meth:`_incoming_from_bank`), the rest are filled from
-        ``out_cm``."""
+    def search_costs(self) -> np.ndarray:
+        """The whole grid's cell-major ``out_cm`` (``(H*W, 8)``, see
+        :func:`planner.bidirectional.cell_major_costs`), every tile made ready first: what a
+        whole-grid search reads.  Read it again after a change instead of keeping it (a switch
+        to a banked level replaces the array)."""
         self.ensure_all()
-        h, w = self.shape
-        if self._in_cm is None:
-            self._in_cm = np.empty((h * w, 8), dtype=np.float32)
-            self._layout_stale[:] = True
-        t = self.tile
-        unheld = self._layout_stale & (self._source < 0)  # tiles no level holds as they are
-        if unheld.mean() > FILL_ALL_SHARE:  # one parallel pass beats tile by tile
-            fill_incoming(self._out_cm, h, w, 0, h, 0, w, self._in_cm)
-        else:  # the stale tiles, and the sides of level tiles toward other tiles, at once
-            edges = self._incoming_from_bank()
-            boxes = [(r0, min(r0 + t, h), c0, min(c0 + t, w))
-                     for r0, c0 in (np.argwhere(self._layout_stale) * t).tolist()]
-            for ty, tx, sides in edges:  # moves across these sides start in other tiles
-                r0, c0 = ty * t, tx * t
-                r1, c1 = min(r0 + t, h), min(c0 + t, w)
-                boxes.extend(box for side, box in zip(sides, (
-                    (r0, r0 + 1, c0, c1), (r1 - 1, r1, c0, c1),
-                    (r0, r1, c0, c0 + 1), (r0, r1, c1 - 1, c1))) if side)
-            fill_incoming_boxes(self._out_cm, h, w, boxes, self._in_cm)
-        self._layout_stale[:] = False
-        return self._out_cm, self._in_cm
+        return self._out_cm
 
     def _map_level(self, dst: np.ndarray, src: np.ndarray, tiles: np.ndarray) -> None:
-        """:func:`fill_tiles` into one of the live layouts, within their mapping budget."""
+        """:func:`fill_tiles` into the live costs, within their mapping budget."""
         self._maps_left -= fill_tiles(dst, src, tiles, self.tile, self.shape,
                                       max(self._maps_left, 0))
-
-    def _incoming_from_bank(self) -> list[tuple[int, int, np.ndarray]]:
-        """Give each tile with stale incoming moves that is a bank level as is that level's
-        incoming moves, mapped from the level's file where whole pages allow
-        (:func:`fill_tiles`: the pages stay shared with the page cache).  Moves into a tile's
-        edge cells start in its neighbours: returns ``(ty, tx, sides)`` for the tiles whose
-        top, bottom, left or right side (``sides``, four bools) borders a tile that did not
-        take the same level's moves in this call, so that side and the ring beyond it are
-        filled from the live costs."""
-        if self.bank is None:
-            return []
-        edges: list[tuple[int, int, np.ndarray]] = []
-        for i, level in enumerate(LEVELS):
-            tiles = self._layout_stale & (self._source == i)
-            src = self.bank.level_layouts(level) if tiles.any() else None
-            if src is None:
-                continue
-            self._map_level(self._in_cm, src[1], tiles)
-            self.incoming_banked += int(tiles.sum())
-            self._layout_stale &= ~tiles
-            same = np.pad(tiles, 1, constant_values=True)  # off the grid: nothing to fill
-            n_y, n_x = tiles.shape
-            sides = np.stack([  # every tile across the side (diagonals included) took them
-                ~(same[0:n_y, 0:n_x] & same[0:n_y, 1:n_x + 1] & same[0:n_y, 2:]),
-                ~(same[2:, 0:n_x] & same[2:, 1:n_x + 1] & same[2:, 2:]),
-                ~(same[0:n_y, 0:n_x] & same[1:n_y + 1, 0:n_x] & same[2:, 0:n_x]),
-                ~(same[0:n_y, 2:] & same[1:n_y + 1, 2:] & same[2:, 2:])], axis=-1)
-            for ty, tx in np.argwhere(tiles & sides.any(axis=-1)):
-                edges.append((int(ty), int(tx), sides[ty, tx]))
-        return edges
 
     def tiles_of(self, mask: np.ndarray) -> np.ndarray:
         h, w = self.shape
@@ -725,7 +657,6 @@ class TiledCosts:
     def invalidate_all(self) -> None:
         """Forget every score, remembered contexts included (the next use re-scores)."""
         self.ready[:] = False
-        self._layout_stale[:] = True
         self._source[:] = -1
         self._keys = [[None] * self.ntx for _ in range(self.nty)]
         self._stash.clear()

@@ -48,7 +48,7 @@ from .kernels.corridor import polyline_corridor
 from .landmarks import build_stamp, page_in, page_out
 from .path import Path, Status
 from .search import (DEFAULT_LANDMARKS, Landmarks, astar, check_active_landmarks,
-                     yield_to_queries)
+                     incoming_layout, yield_to_queries)
 
 #: What ``Planner.query`` answers with: hophy, the hierarchical planner; astar, the full-grid
 #: oracle.  Every method name (these and the baselines) is registered in ``planner.methods``.
@@ -191,7 +191,7 @@ class PlannerConfig:
     context_tables: int = 2  # refreshed landmark table sets kept per context (LRU; 0: none)
     restore_tiles: int = 64  # at most this many dropped cost tiles are restored eagerly
     # whole-grid queries with landmark tables search from both ends at once, the backward
-    # side on a second thread (exact; about 34 + 64 bytes per cell more memory; only when the
+    # side on a second thread (exact; about 34 bytes per cell more memory; only when the
     # process may use two cores or more)
     bidirectional: bool = True
     # landmarks that bound the cells of one search: those that bound its start-goal distance
@@ -338,7 +338,7 @@ class Planner:
         self._context_changed = threading.Event()  # set: a change began since the last start
         self._context_error = ""
         self._context_child: ForkedLandmarks | None = None  # the last child started
-        self._context_held: list[np.ndarray] = []  # the layouts the next child would fork on
+        self._context_held: list[np.ndarray] = []  # the costs the next child would fork on
         # context landmarks and tables put in use since the last change began, in order
         self._stages: list[tuple[str, int, float]] = []
         self._changed_at = time.perf_counter()
@@ -647,8 +647,8 @@ class Planner:
         if n < 1:
             raise InputError(f"need at least one context landmark, got n={n}")
         begun = self._changes_begun
-        out_cm, in_cm = self.costs.search_layouts()  # every tile ready, both layouts current
-        if not self._start_context_landmarks(out_cm, in_cm, n, begun, delay_s=0.0):
+        out_cm = self.costs.search_costs()  # every tile ready
+        if not self._start_context_landmarks(out_cm, n, begun, delay_s=0.0):
             return False
         if wait:
             self._refresh_thread.join()
@@ -697,17 +697,20 @@ class Planner:
         failed, was killed, timed out, or was cancelled), or ''."""
         return self._context_error
 
-    def _start_context_landmarks(self, out_cm: np.ndarray, in_cm: np.ndarray,
+    def _start_context_landmarks(self, out_cm: np.ndarray,
                                  count: int, begun: int, delay_s: float | None = None,
                                  tables: bool = False) -> bool:
-        """Start the background work of :meth:`add_context_landmarks` on the layouts
-        ``search_layouts()`` returned after ``begun`` changes had begun; False (nothing
-        started) when a change began since, so that the layouts may not be this context's.
+        """Start the background work of :meth:`add_context_landmarks` on the costs
+        ``search_costs()`` returned after ``begun`` changes had begun; False (nothing
+        started) when a change began since, so that the costs may not be this context's.
         The work waits ``delay_s`` (``PlannerConfig.context_delay_s``) first and ends, having
         done nothing, when a change begins meanwhile (that change decides what comes next).
 
         In a child process (:class:`planner.forked.ForkedLandmarks`) the Dijkstras read the
-        costs as they are at the fork; in a thread they read the live layouts, with no copy.
+        costs as they are at the fork; in a thread the searches from a cell read the live
+        costs, with no copy, and those toward a cell the incoming moves made of them when
+        the thread starts (:func:`planner.search.incoming_layout`), which cost at most what
+        they cost once the searches are done.
         Either way changes applied meanwhile do not wait, and the result stays sound while
         they only raise costs.  In a child, the distances are those of costs at most the
         final ones, so they bound them.  In a thread, each move the Dijkstras read costs at
@@ -728,31 +731,32 @@ class Planner:
             # the layouts, let go of by the first change (`apply`) or once the last child
             # has them: a change that switches the costs to another level's files must not
             # find these kept alive (and resident) meanwhile
-            held = self._context_held = [out_cm, in_cm]
+            held = self._context_held = [out_cm]
             # without landmarks of its own to compute, a context whose set was kept (it came
             # back) lends the tables that set's columns
             reuse = (self._context_sets.get(self._context_key())
                      if not count and self._context_sets else None)
-        del out_cm, in_cm
+        del out_cm
         shape = self.grid.shape
         in_child = self.config.context_in_child and FORK_AVAILABLE
         base = self._base_landmarks
         rebuild = tables and in_child and base is not None
         delay_s = self.config.context_delay_s if delay_s is None else delay_s
 
-        def layouts() -> tuple[np.ndarray, np.ndarray] | None:
+        def costs() -> np.ndarray | None:
             with self._lm_lock:  # `apply` empties `held` under it
-                return (held[0], held[1]) if held and not changed.is_set() else None
+                return held[0] if held and not changed.is_set() else None
 
         def compute(n: int, placement: str, cells: np.ndarray | None, what: str,
                     last: bool, head: Landmarks | None = None) -> Landmarks | None:
-            lay = layouts()
-            if lay is None:
+            out_cm = costs()
+            if out_cm is None:
                 return None
             meta = {"context": "current"}
             if not in_child:
                 yield_to_queries()
                 try:
+                    lay = (out_cm, incoming_layout(out_cm, shape))
                     return Landmarks.from_layouts(lay, shape, n=n, placement=placement,
                                                   cells=cells, threads=_usable_cores(),
                                                   progress=False, background=True, meta=meta,
@@ -762,10 +766,10 @@ class Planner:
                         held.clear()
             try:  # fork at normal priority (it holds the interpreter), then idle
                 child = self._context_child = ForkedLandmarks(
-                    lay, shape, n, placement=placement, cells=cells,
+                    out_cm, shape, n, placement=placement, cells=cells,
                     threads=_usable_cores(), meta=meta, head=head)
             finally:
-                del lay
+                del out_cm
                 if last:
                     held.clear()
             yield_to_queries()
@@ -902,7 +906,7 @@ class Planner:
             self._changed_at = time.perf_counter()
             self._stages = []
             self._context_changed.set()  # context landmarks not yet started: this context ended
-            self._context_held.clear()  # its layouts: not kept alive for a child to come
+            self._context_held.clear()  # its costs: not kept alive for a child to come
         try:
             return self._apply(cs, restore_tiles)
         finally:
@@ -1138,12 +1142,12 @@ class Planner:
             return None
         try:
             begun = self._changes_begun
-            out_cm, in_cm = self.costs.search_layouts()
+            out_cm = self.costs.search_costs()
             if self._context_pending and not self.background_running:
-                self._start_context_landmarks(out_cm, in_cm, self._pending_landmarks,
+                self._start_context_landmarks(out_cm, self._pending_landmarks,
                                               begun, tables=self.rebuilds_context_tables)
             remaining = None if limit is None else max(1e-4, limit - (time.perf_counter() - t0))
-            return bidirectional_astar(out_cm, in_cm, self.grid.shape, s_rc, g_rc,
+            return bidirectional_astar(out_cm, self.grid.shape, s_rc, g_rc,
                                        cell_size_m=self.grid.cell_size_m,
                                        lower_bound=self.lower_bound, landmarks=landmarks,
                                        extra_landmarks=extra,

@@ -12,7 +12,7 @@ from hophy_store.store import open_store
 
 from .costs import CostModel
 from .planner import Planner, PlannerConfig
-from .search import DEFAULT_LANDMARKS
+from .search import DEFAULT_LANDMARKS, incoming_layout
 
 __all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_store", "warm_kernels"]
 
@@ -48,7 +48,6 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
     the cost model on a few cells.  Returns the seconds spent (mostly compiling, once)."""
     import numpy as np
 
-    from .kernels.bidir import fill_incoming_boxes, warm_fill_incoming
     from .kernels.layers import mark_tiles_near, warm_fill_from_nodes
 
     t = time.perf_counter()
@@ -68,9 +67,9 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         flat = (r * planner.grid.width + cols[:4]).astype(np.int64)
         cost_model.cell_costs(planner.inputs, planner.agent, flat)
         planner.costs.whole_map_level()  # what applying a whole-map rain runs first
-        out_cm, in_cm = planner.costs.search_layouts()  # the refresh of changed tiles' moves
-        fill_incoming_boxes(out_cm, *planner.grid.shape, [(r, r + 1, 0, 1)], in_cm)
-        warm_fill_incoming(out_cm, *planner.grid.shape, in_cm)  # a changed tile's, one box
+        tiny = np.ones((64, 8), dtype=np.float32)  # what context landmarks make first
+        for parallel in (True, False):
+            incoming_layout(tiny, (8, 8), parallel=parallel)
         # what a change runs first: the tiles near changed cells, the friction layer's write
         costs = planner.costs
         mark_tiles_near(np.zeros(0, dtype=np.int64), *planner.grid.shape, costs.tile,

@@ -39,6 +39,7 @@ __all__ = [
     "landmark_cells",
     "DEFAULT_LANDMARKS",
     "dijkstra",
+    "incoming_layout",
     "valid_cells",
 ]
 
@@ -123,6 +124,26 @@ def _check_shape(shape: tuple[int, int]) -> tuple[int, int]:
     if h < 1 or w < 1:
         raise InputError(f"shape must be positive, got {shape!r}")
     return h, w
+
+
+def incoming_layout(out_cm: np.ndarray, shape: tuple[int, int], *,
+                    parallel: bool = True) -> np.ndarray:
+    """``in_cm``, float32 ``(H*W, 8)``: ``in_cm[v, k]`` the cost of the move into ``v`` in
+    direction ``k`` (from ``v - DIRS[k]``; +inf when that cell is off the grid), made from the
+    cell-major ``out_cm`` (:func:`planner.bidirectional.cell_major_costs`), on both cores
+    unless ``parallel`` is False (in a forked child): the second layout
+    :meth:`Landmarks.from_layouts` reads, for its searches toward a cell."""
+    from .kernels.bidir import fill_incoming
+
+    h, w = _check_shape(shape)
+    if (not isinstance(out_cm, np.ndarray) or out_cm.dtype != np.float32
+            or out_cm.shape != (h * w, 8) or not out_cm.flags.c_contiguous):
+        got = (f"{out_cm.dtype} {out_cm.shape}" if isinstance(out_cm, np.ndarray)
+               else type(out_cm).__name__)
+        raise InputError(f"out_cm must be a C-contiguous float32 ({h * w}, 8) array, got {got}")
+    in_cm = np.empty((h * w, 8), dtype=np.float32)
+    fill_incoming(out_cm, h, w, 0, h, 0, w, in_cm, parallel)
+    return in_cm
 
 
 def check_active_landmarks(k: object) -> None:
@@ -626,8 +647,8 @@ class Landmarks:
     ) -> Landmarks:
         """:meth:`build` on costs already in the two cell-major layouts a one-to-all search
         reads (``(out_cm, in_cm)``, float32 ``(H*W, 8)``, as
-        :func:`planner.bidirectional.cell_major_layouts` makes them and a planner's
-        ``costs.search_layouts()`` holds them): no layout is made.  ``out`` is
+        :func:`planner.bidirectional.cell_major_layouts` makes them, or a planner's
+        ``costs.search_costs()`` and :func:`incoming_layout` of it): no layout is made.  ``out`` is
         ``(fwd, rev, quant)`` to write the tables into (uint16 ``(H*W, L)`` twice and float64
         ``(2, blocks, L, 2)``, C-contiguous) instead of new arrays.
 

@@ -10,8 +10,9 @@ from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
 
 from hophy_store.errors import InputError
 from hophy_store.grid import DIR_LEN, DIRS
-from planner.bidirectional import BidirectionalSearch, bidirectional_astar, cell_major_layouts
-from planner.search import Landmarks, astar, valid_cells
+from planner.bidirectional import (BidirectionalSearch, bidirectional_astar, cell_major_costs,
+                                   cell_major_layouts)
+from planner.search import Landmarks, astar, incoming_layout, valid_cells
 from test_search import (  # noqa: F401  (dem_crop is a fixture)
     LB,
     assert_valid_path,
@@ -29,8 +30,8 @@ def tables(costs: np.ndarray, n: int = 6) -> Landmarks:
 
 def bidir(costs, start, goal, lm, search=None, **kw):
     h, w = costs.shape[1:]
-    out_cm, in_cm = cell_major_layouts(costs, (h, w))
-    return bidirectional_astar(out_cm, in_cm, (h, w), start, goal, landmarks=lm, search=search,
+    out_cm = cell_major_costs(costs, (h, w))
+    return bidirectional_astar(out_cm, (h, w), start, goal, landmarks=lm, search=search,
                                **{**LB, **kw})
 
 
@@ -40,6 +41,7 @@ def test_cell_major_layouts_hold_outgoing_and_incoming_moves():
     costs = random_costs(rng, h, w, 0.2)
     out_cm, in_cm = cell_major_layouts(costs, (h, w))
     assert np.array_equal(out_cm, costs.reshape(8, -1).T)
+    assert np.array_equal(cell_major_costs(costs, (h, w)), out_cm)
     for v in range(h * w):
         r, c = divmod(v, w)
         for k, (dr, dc) in enumerate(DIRS):
@@ -70,26 +72,25 @@ def test_valid_cells_read_from_the_layouts_equal_those_of_the_costs():
         np.testing.assert_array_equal(a.rev_cells, b.rev_cells)
 
 
-def test_incoming_moves_of_many_boxes_at_once_equal_box_by_box():
-    """fill_incoming_boxes (rows on both cores) refreshes what fill_incoming does box by box,
-    overlapping boxes, rings at the grid's edge and one-cell sides included."""
-    from planner.kernels.bidir import fill_incoming, fill_incoming_boxes
+def test_incoming_layout_on_one_core_equals_both_and_what_the_costs_say(monkeypatch):
+    """incoming_layout (both cores, or one as in a forked child) holds each move into a cell,
+    +inf where it would start off the grid, read from cell_major_costs' rows."""
+    import planner.kernels.bidir as KB
 
     rng = np.random.default_rng(3)
     h, w = 37, 41
-    out_cm, want_in = cell_major_layouts(random_costs(rng, h, w, 0.2), (h, w))
-    boxes = [(0, 8, 0, 8), (5, 13, 4, 12), (36, 37, 0, 41), (10, 30, 40, 41), (20, 21, 20, 21),
-             (12, 20, 30, 38)]
-    got = np.full_like(want_in, -1.0)
-    one_by_one = got.copy()
-    fill_incoming_boxes(out_cm, h, w, boxes, got)
-    for box in boxes:
-        fill_incoming(out_cm, h, w, *box, one_by_one)
-    assert np.array_equal(got, one_by_one)
-    touched = got[:, 0] != -1.0
-    assert np.array_equal(got[touched], want_in[touched])  # what the full layout holds there
-    assert touched[0] and touched[-1] and not touched.all()
-    fill_incoming_boxes(out_cm, h, w, [], got)  # no box: nothing to do
+    costs = random_costs(rng, h, w, 0.2)
+    out_cm = cell_major_costs(costs, (h, w))
+    one = incoming_layout(out_cm, (h, w), parallel=False)
+    monkeypatch.setattr(KB, "PARALLEL_FILL_CELLS", 1)  # this small grid on both cores
+    assert np.array_equal(cell_major_costs(costs, (h, w)), out_cm)
+    both = incoming_layout(out_cm, (h, w))
+    assert np.array_equal(both, one)
+    for k, (dr, dc) in enumerate(DIRS):  # in[v, k] is the move v - d_k -> v
+        want = np.full((h, w), np.inf, dtype=np.float32)
+        want[max(dr, 0):h + min(dr, 0), max(dc, 0):w + min(dc, 0)] = \
+            costs[k, max(-dr, 0):h + min(-dr, 0), max(-dc, 0):w + min(-dc, 0)]
+        assert np.array_equal(both[:, k].reshape(h, w), want), k
 
 
 @pytest.mark.parametrize("active", [1, 3, 8])
@@ -137,16 +138,16 @@ def test_a_second_table_set_on_the_live_costs_keeps_answers_exact(seed):
     stale = tables(lower, 6)
     live = tables(costs, 2)
     dist = scipy_dijkstra(directed_csr(costs))
-    out_cm, in_cm = cell_major_layouts(costs, (h, w))
+    out_cm = cell_major_costs(costs, (h, w))
     exp_both = exp_alone = total = 0
     for active in (1, 3, 8):
         ws = BidirectionalSearch(h * w, active)
         try:
             for start, goal in random_queries(rng, costs, 50):
                 ref = dist[start[0] * w + start[1], goal[0] * w + goal[1]]
-                both = bidirectional_astar(out_cm, in_cm, (h, w), start, goal, landmarks=stale,
+                both = bidirectional_astar(out_cm, (h, w), start, goal, landmarks=stale,
                                            extra_landmarks=live, search=ws, **LB)
-                alone = bidirectional_astar(out_cm, in_cm, (h, w), start, goal,
+                alone = bidirectional_astar(out_cm, (h, w), start, goal,
                                             landmarks=stale, search=ws, **LB)
                 assert both.status == alone.status
                 if both.status == "EXACT":
@@ -162,7 +163,7 @@ def test_a_second_table_set_on_the_live_costs_keeps_answers_exact(seed):
             ws.close()
     assert total > 50 and exp_both < exp_alone
     with pytest.raises(InputError, match="built for a"):
-        bidirectional_astar(out_cm, in_cm, (h, w), (0, 0), (1, 1), landmarks=stale,
+        bidirectional_astar(out_cm, (h, w), (0, 0), (1, 1), landmarks=stale,
                             extra_landmarks=tables(random_costs(rng, 5, 5), 1), **LB)
 
 
@@ -230,8 +231,8 @@ def test_equals_forward_astar_on_real_dem_with_fresh_and_stale_tables(dem_crop):
         for lm in (tables(costs, 8), tables(lower, 8)):
             for start, goal in random_queries(rng, costs, 40):
                 ref = astar(costs, (h, w), start, goal, landmarks=lm, **kw)
-                out_cm, in_cm = cell_major_layouts(costs, (h, w))
-                res = bidirectional_astar(out_cm, in_cm, (h, w), start, goal, landmarks=lm,
+                out_cm = cell_major_costs(costs, (h, w))
+                res = bidirectional_astar(out_cm, (h, w), start, goal, landmarks=lm,
                                           search=ws, **kw)
                 assert res.status == ref.status
                 if res.status == "EXACT":
@@ -307,23 +308,25 @@ def test_time_limit_stops_both_sides_then_the_next_query_is_exact():
 def test_bad_inputs_raise_input_error():
     costs = np.ones((8, 4, 5), dtype=np.float32)
     lm = tables(costs, 2)
-    out_cm, in_cm = cell_major_layouts(costs, (4, 5))
+    out_cm = cell_major_costs(costs, (4, 5))
     call = dict(cell_size_m=1.0, lower_bound=(1.0, 0.0), landmarks=lm)
     with pytest.raises(InputError, match="out_cm"):
-        bidirectional_astar(out_cm.T.copy(), in_cm, (4, 5), (0, 0), (3, 4), **call)
-    with pytest.raises(InputError, match="in_cm"):
-        bidirectional_astar(out_cm, in_cm.astype(np.float64), (4, 5), (0, 0), (3, 4), **call)
+        bidirectional_astar(out_cm.T.copy(), (4, 5), (0, 0), (3, 4), **call)
+    with pytest.raises(InputError, match="out_cm"):
+        bidirectional_astar(out_cm.astype(np.float64), (4, 5), (0, 0), (3, 4), **call)
+    with pytest.raises(InputError, match="out_cm"):
+        incoming_layout(out_cm[:-1], (4, 5))
     with pytest.raises(InputError, match="outside the grid"):
-        bidirectional_astar(out_cm, in_cm, (4, 5), (0, 0), (4, 0), **call)
+        bidirectional_astar(out_cm, (4, 5), (0, 0), (4, 0), **call)
     with pytest.raises(InputError, match="landmark tables"):
-        bidirectional_astar(out_cm, in_cm, (4, 5), (0, 0), (3, 4), cell_size_m=1.0,
+        bidirectional_astar(out_cm, (4, 5), (0, 0), (3, 4), cell_size_m=1.0,
                             lower_bound=(1.0, 0.0), landmarks=None)  # type: ignore[arg-type]
     other = tables(np.ones((8, 5, 4), dtype=np.float32), 2)
     with pytest.raises(InputError, match="built for a"):
-        bidirectional_astar(out_cm, in_cm, (4, 5), (0, 0), (3, 4), cell_size_m=1.0,
+        bidirectional_astar(out_cm, (4, 5), (0, 0), (3, 4), cell_size_m=1.0,
                             lower_bound=(1.0, 0.0), landmarks=other)
     with pytest.raises(InputError, match="float32"):
-        cell_major_layouts(costs.astype(np.float64), (4, 5))
+        cell_major_costs(costs.astype(np.float64), (4, 5))
 
 
 @st.composite

@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hophy_store.mapped import memmap_of
 from hophy_store.store import create_store, open_store
 from hophy_store.updates import Area, Block, Clear, Rain, Relabel, SetAgentFeasibility, Updater
 from planner import Planner, PlannerConfig
-from planner.costbank import CostBank, bank_paths, block_moves_onto, layout_paths
+from planner.costbank import CostBank, bank_paths, block_moves_onto, costs_path
 from planner.methods import query_with
 from planner.prepare import prepare_cost_bank
 
@@ -107,16 +108,19 @@ def _exact(banked: Planner, scored: Planner, label: str) -> None:
 def test_a_planner_starts_ready_on_exactly_the_scored_dry_costs(store, model) -> None:
     banked, scored = _pair(store, model)
     assert banked.costs.ready.all() and banked.costs.tiles_computed == 0
-    assert not banked.costs._layout_stale.all(), "the dry layouts come from the bank"
+    live = memmap_of(banked.costs.search_costs())
+    assert live is not None and Path(live.filename) == costs_path(store, "jackal", "dry"), \
+        "the live costs are the dry level's file pages, copy-on-write"
     scored.costs.ensure_all()
     assert _same(banked.costs.costs, scored.costs.costs)
-    for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
-        assert _same(a, b)
+    assert _same(banked.costs.search_costs(), scored.costs.search_costs())
     assert np.isfinite(banked.costs.costs).mean() > 0.3
     meta, keys = bank_paths(store, "jackal")
     assert meta.is_file() and all(p.is_file() for p in keys.values())
     for level in ("dry", "light", "medium"):
-        assert all(p.is_file() for p in layout_paths(store, "jackal", level))
+        assert costs_path(store, "jackal", level).is_file()
+    # the bank keeps the moves out of each cell only (96 bytes per cell for three levels)
+    assert not list(meta.parent.glob("jackal.costs.*.in_cm.npy"))
 
 
 @pytest.mark.parametrize("min_pages", [8, 1])
@@ -175,9 +179,8 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             banked.costs.ensure_all()
             scored.costs.ensure_all()
             assert _same(banked.costs.costs, scored.costs.costs), label
-            for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
-                assert _same(a, b), label  # what the bidirectional search reads
-            # the search's incoming moves come from the levels' files: the layouts stay
+            # what the bidirectional search reads, and reading it switches nothing
+            assert _same(banked.costs.search_costs(), scored.costs.search_costs()), label
             assert banked.costs.layouts_banked == swaps, label
             if label in ("light rain", "medium rain", "clear", "blockage", "closure", "reopen"):
                 # whole-map levels and overlays come from the bank: nothing is scored
@@ -198,8 +201,7 @@ def test_relabelled_tiles_are_scored_and_still_exact(store, model) -> None:
     # no level has the new land cover: its cells (at least) are scored
     assert banked.costs.cells_scored + banked.costs.tiles_computed * 128 * 128 >= before + 41 * 61
     assert _same(banked.costs.costs, scored.costs.costs)
-    for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
-        assert _same(a, b)
+    assert _same(banked.costs.search_costs(), scored.costs.search_costs())
 
 
 def test_a_bank_for_another_build_or_model_is_not_used(store, model, gardiner_terrain,
@@ -250,8 +252,7 @@ def test_a_planner_started_after_changes_holds_the_scored_costs(store, model) ->
     banked.costs.ensure_all()
     scored.costs.ensure_all()
     assert _same(banked.costs.costs, scored.costs.costs)
-    for a, b in zip(banked.costs.search_layouts(), scored.costs.search_layouts()):
-        assert _same(a, b)
+    assert _same(banked.costs.search_costs(), scored.costs.search_costs())
     got = banked.query(*PAIRS[0])
     want = query_with(scored, "astar", *PAIRS[0], heuristic="octile")
     assert got.status == want.status and got.cost == pytest.approx(want.cost, rel=1e-9)
@@ -318,7 +319,7 @@ def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
     assert CostBank.open(store, "jackal", stamp, shape, 128) is None
     meta_path.write_text(json.dumps(meta))
     assert CostBank.open(store, "jackal", stamp, shape, 128) is not None
-    layout_paths(store, "jackal", "medium")[1].unlink()
+    costs_path(store, "jackal", "medium").unlink()
     assert CostBank.open(store, "jackal", stamp, shape, 128) is None
     q = Planner(str(store), model, "jackal", landmarks=None)
     assert q.costs.bank is None
@@ -362,19 +363,13 @@ def test_the_node_tiles_index_kept_with_the_bank_is_the_computed_one(store, mode
     assert np.array_equal(q.costs._node_tiles[1], want[1])
 
 
-@pytest.mark.parametrize("min_pages", [8, 1])
-def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model, monkeypatch,
-                                                                  min_pages) -> None:
-    """Rain over a corner, on 32-cell tiles: most tiles are the dry or the medium level as
-    is, so each level's tiles take that level's incoming moves from its file (mapped where
-    runs of them hold whole pages: with ``min_pages`` 1 the runs of this small map are
-    mapped too), and only the tiles at the edge of the rain, and the sides between levels,
-    are filled: the result equals the layouts filled from scored costs, cell for cell."""
-    import hophy_store.mapped as mapped
+def test_a_planner_started_on_rain_over_an_area_takes_each_levels_tiles(store, model
+                                                                       ) -> None:
+    """Rain over a corner, on 32-cell tiles, before the planner starts: most tiles are the
+    dry or the medium level as is and come from the bank, only those at the edge of the
+    rain are composed, a few scored whole: the costs equal the scored ones cell for cell."""
     from planner.costbank import build_cost_bank
-    from planner.costcache import MAP_BUDGET, TiledCosts
-
-    monkeypatch.setattr(mapped, "MIN_MAP_PAGES", min_pages)
+    from planner.costcache import TiledCosts
 
     with open_store(store, write=True) as st:
         grid = st.grid
@@ -389,17 +384,12 @@ def test_layouts_after_rain_over_an_area_copy_each_levels_tiles(store, model, mo
     banked = TiledCosts(p.inputs, model, p.agent, tile=32, bank=bank)
     scored = TiledCosts(p.inputs, model, p.agent, tile=32)
     assert banked.tiles_composed > 0 and banked.tiles_computed == 0
-    banked.ensure_all()  # a tile mostly at the edge is scored whole
+    got = banked.search_costs()  # a tile mostly at the edge is scored whole
     assert banked.tiles_computed < 0.1 * banked.ready.size
-    banked._layout_stale[:] = True  # as after the rain reached a planner's layouts
-    got = banked.search_layouts()
-    assert banked.layouts_banked == 0  # the live layouts stay: each level's tiles are filled
-    assert banked.incoming_banked == int((banked._source >= 0).sum())
-    if min_pages == 1:
-        assert banked._maps_left < MAP_BUDGET, "runs of level tiles were mapped"
-    assert (banked._source == 2).sum() > 0, "some tiles are the medium level as is"
-    for a, b in zip(got, scored.search_layouts()):
-        assert _same(a, b)
+    assert banked.layouts_banked == 0
+    assert (banked._source == 0).sum() > 0 and (banked._source == 2).sum() > 0, \
+        "some tiles are the dry level as is, some the medium level"
+    assert _same(got, scored.search_costs())
     assert _same(banked.costs, scored.costs)
 
 

@@ -483,14 +483,13 @@ def test_a_blockage_seen_before_restores_its_tiles_at_apply(store_copy):
 
 
 def test_bidirectional_queries_stay_exact_as_the_planner_follows_updates(store_copy):
-    """Whole-grid queries go bidirectional once every tile is scored; after each update the
-    cell-major cost copies they read equal a fresh transposition of the live costs, and the
-    answers equal the octile oracle's."""
+    """Whole-grid queries go bidirectional once every tile is scored, and after each update
+    (rain over an area, a blockage, whole-map rain, each cleared) their answers equal the
+    octile oracle's: the backward side reads the live costs' rows, nothing refreshed."""
     from agents.costmodel import MLPCostModel
     from hophy_store.store import open_store
     from hophy_store.updates import Block, Clear, Rain, Updater
     from planner import Planner
-    from planner.bidirectional import cell_major_layouts
 
     model = MLPCostModel()
     p = Planner(store_copy, model, "jackal", landmarks=None)
@@ -514,9 +513,6 @@ def test_bidirectional_queries_stay_exact_as_the_planner_follows_updates(store_c
                 if a.feasible:
                     assert a.stats["search"] == "bidirectional"
                     assert a.cost == pytest.approx(b.cost, rel=1e-9), op
-            out_cm, in_cm = cell_major_layouts(p.costs.costs, (h, w))
-            got_out, got_in = p.costs.search_layouts()
-            assert np.array_equal(got_out, out_cm) and np.array_equal(got_in, in_cm), op
     p.close()
 
 

@@ -37,7 +37,7 @@ from .common import emit, log
               help="ALT landmark tables per agent (0: none; queries then use a weaker bound).")
 @click.option("--cost-bank/--no-cost-bank", default=True, show_default=True,
               help="Pre-score each agent's costs dry, in light and in medium rain beside the store "
-                   "(192 B per cell per agent on disk), so first queries and weather "
+                   "(96 B per cell per agent on disk), so first queries and weather "
                    "changes score nothing.")
 @click.option("--rain-tables", is_flag=True,
               help="Also landmark tables on a light and a medium rain over the whole map "

@@ -41,17 +41,20 @@ computed and kept beside the label).  No cell is marked closed: a queue entry is
 its key is not the key of the cell's current label, and a cell whose label improves is queued
 again (the searches are label-correcting).
 
-Cost layouts are cell-major: ``out_cm[u, k]`` is the cost of the move from ``u`` in direction
-``k``, ``in_cm[v, k]`` the cost of the move into ``v`` in direction ``k`` (from ``v - d_k``), so
-each expansion reads one 32-byte row.
+Both sides read one cell-major layout, ``out_cm[u, k]`` the cost of the move from ``u`` in
+direction ``k``: a forward expansion of ``u`` reads its own 32-byte row, a backward one reads
+the move into ``u`` from each neighbour ``v`` in that neighbour's row (``out_cm[v, k]``, ``v =
+u - d_k``), the rows whose labels it reads anyway.  A second, incoming layout would make the
+backward side read one row too, but it costs 32 bytes per cell and must be refreshed wherever
+costs change before the next search: on zion-fine, warm, the two ways answered alike (medians
+14.2-19.2 ms one layout, 16.1-18.4 ms two, five interleaved runs), and one medium rain over
+half the map made the first query after it spend 256 ms refreshing the incoming layout.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit, prange
-
-from hophy_store.arrays import ranges
 
 from .intrinsics import fence, prefetch
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, QBLOCK, _base_h, _heap_pop, _heap_push, _key,
@@ -272,6 +275,9 @@ def bidir_run(side, cm, h, w, s, t, params, sets, gp, parent, other_gp, heap, to
             up = max(nx - w - 1, 0)
             dn = min(nx + w - 1, last)
             prefetch(cm, nx)
+            if side == 1:
+                prefetch(cm, up)
+                prefetch(cm, dn)
             prefetch(gp, 2 * up)
             prefetch(gp, 2 * dn)
             for j in range(len(sets)):
@@ -288,14 +294,14 @@ def bidir_run(side, cm, h, w, s, t, params, sets, gp, parent, other_gp, heap, to
         uc = u % w
         n_up = 0
         for k in range(8):
-            c = cm[u, k]
-            if not (c < np.inf):
-                continue
             vr = ur + sgn * _DR[k]
             vc = uc + sgn * _DC[k]
             if vr < 0 or vr >= h or vc < 0 or vc >= w:
                 continue
             v = vr * w + vc
+            c = cm[u, k] if side == 0 else cm[v, k]  # backward: the move v -> u
+            if not (c < np.inf):
+                continue
             gv = gu + np.float64(c)
             gold = gp[2 * v]
             if gold == np.inf:  # not labelled in this query: bound it
@@ -373,33 +379,26 @@ def bidir_trace(meet, w, parent_f, parent_b):
     return out
 
 
-#: Below this many cells a layout refresh runs on one thread.
+#: Below this many cells a layout is filled on one thread (and a small grid's process never
+#: starts numba's thread pool, which a process that forks later must not have started).
 PARALLEL_FILL_CELLS = 1 << 20
 
 
-def fill_cell_major(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
-    """Refresh the cell-major layouts of ``costs`` (``(8, H*W)``) for rows ``r0:r1`` and
-    columns ``c0:c1``: ``out_cm`` for those cells, then ``in_cm`` from it as
-    :func:`fill_incoming` does.  Large boxes use both cores."""
-    big = (r1 - r0) * (c1 - c0) >= PARALLEL_FILL_CELLS
-    (_fill_parallel if big else _fill_serial)(costs, h, w, r0, r1, c0, c1, out_cm, in_cm)
+def fill_outgoing(costs, h, w, out_cm):
+    """``out_cm[u, k] = costs[k, u]`` for every cell (``costs`` ``(8, H*W)``): the
+    cell-major layout :func:`bidir_run` reads.  Large grids use both cores."""
+    big = h * w >= PARALLEL_FILL_CELLS
+    (_fill_out_parallel if big else _fill_out_serial)(costs, h, w, out_cm)
 
 
-def fill_incoming(out_cm, h, w, r0, r1, c0, c1, in_cm):
-    """Refresh ``in_cm`` from ``out_cm`` for the cells of rows ``r0:r1`` and columns
-    ``c0:c1`` and the one-cell ring around them (their incoming moves start inside the box).
-    Moves that would start off the grid get +inf (searches never take a move off the grid).
-    Large boxes use both cores."""
-    big = (r1 - r0) * (c1 - c0) >= PARALLEL_FILL_CELLS
+def fill_incoming(out_cm, h, w, r0, r1, c0, c1, in_cm, parallel=True):
+    """Write ``in_cm`` from ``out_cm`` for the cells of rows ``r0:r1`` and columns ``c0:c1``
+    and the one-cell ring around them (their incoming moves start inside the box), on both
+    cores for a large box unless ``parallel`` is False (in a forked child: numba's OpenMP
+    thread pool cannot run there).  Moves that would start off the grid get +inf (a one-to-all search toward a
+    cell reads them without checking the grid's edge)."""
+    big = parallel and (r1 - r0) * (c1 - c0) >= PARALLEL_FILL_CELLS
     (_fill_in_parallel if big else _fill_in_serial)(out_cm, h, w, r0, r1, c0, c1, in_cm)
-
-
-@njit(cache=True, inline="always")
-def _fill_out_row(costs, w, r, c0, c1, out_cm):
-    base = r * w
-    for k in range(8):
-        for c in range(c0, c1):
-            out_cm[base + c, k] = costs[k, base + c]
 
 
 @njit(cache=True, inline="always")
@@ -416,63 +415,33 @@ def _fill_in_row(out_cm, h, w, r, c0, c1, in_cm):
                 in_cm[base + c, k] = out_cm[ur * w + uc, k]
 
 
-@njit(cache=True, nogil=True)
-def _fill_serial(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
-    for r in range(r0, r1):
-        _fill_out_row(costs, w, r, c0, c1, out_cm)
-    _fill_in_serial(out_cm, h, w, r0, r1, c0, c1, in_cm)
+@njit(cache=True, inline="always")
+def _fill_out_row(costs, w, r, out_cm):
+    base = r * w
+    for k in range(8):
+        for c in range(w):
+            out_cm[base + c, k] = costs[k, base + c]
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _fill_parallel(costs, h, w, r0, r1, c0, c1, out_cm, in_cm):
-    for r in prange(r0, r1):
-        _fill_out_row(costs, w, r, c0, c1, out_cm)
-    for r in prange(max(r0 - 1, 0), min(r1 + 1, h)):
-        _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
-
-
-def warm_fill_incoming(out_cm, h, w, in_cm):
-    """Compile both variants of :func:`fill_incoming` for these layouts' types (an empty
-    box below the grid: nothing is written)."""
-    _fill_in_serial(out_cm, h, w, h + 1, h + 1, 0, 0, in_cm)
-    _fill_in_parallel(out_cm, h, w, h + 1, h + 1, 0, 0, in_cm)
-
-
-def fill_incoming_boxes(out_cm, h, w, boxes, in_cm):
-    """:func:`fill_incoming` for every box of ``boxes`` (``(n, 4)`` int64 rows ``r0, r1, c0,
-    c1``) in one call: the rows of the boxes and of their rings become segments grouped by
-    row, and the rows are filled on both cores (all of one row's segments on one thread, so
-    no two threads write one cell, however the boxes overlap)."""
-    boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 4)
-    if boxes.shape[0] == 0:
-        return
-    lo = np.maximum(boxes[:, 0] - 1, 0)
-    hi = np.minimum(boxes[:, 1] + 1, h)
-    rows = ranges(lo, hi)
-    owner = np.repeat(np.arange(boxes.shape[0]), np.maximum(hi - lo, 0))
-    order = np.argsort(rows, kind="stable")
-    rows, owner = rows[order], owner[order]
-    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-    ptr = np.append(starts, rows.shape[0]).astype(np.int64)
-    c0 = np.ascontiguousarray(boxes[owner, 2])
-    c1 = np.ascontiguousarray(boxes[owner, 3])
-    _fill_in_segments(out_cm, h, w, np.ascontiguousarray(rows[starts]), ptr, c0, c1, in_cm)
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _fill_in_segments(out_cm, h, w, rows, ptr, c0, c1, in_cm):
-    for i in prange(rows.shape[0]):
-        for j in range(ptr[i], ptr[i + 1]):
-            _fill_in_row(out_cm, h, w, rows[i], c0[j], c1[j], in_cm)
+def _fill_out_parallel(costs, h, w, out_cm):
+    for r in prange(h):
+        _fill_out_row(costs, w, r, out_cm)
 
 
 @njit(cache=True, nogil=True)
-def _fill_in_serial(out_cm, h, w, r0, r1, c0, c1, in_cm):
-    for r in range(max(r0 - 1, 0), min(r1 + 1, h)):
-        _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
+def _fill_out_serial(costs, h, w, out_cm):
+    for r in range(h):
+        _fill_out_row(costs, w, r, out_cm)
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def _fill_in_parallel(out_cm, h, w, r0, r1, c0, c1, in_cm):
     for r in prange(max(r0 - 1, 0), min(r1 + 1, h)):
+        _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
+
+
+@njit(cache=True, nogil=True)
+def _fill_in_serial(out_cm, h, w, r0, r1, c0, c1, in_cm):
+    for r in range(max(r0 - 1, 0), min(r1 + 1, h)):
         _fill_in_row(out_cm, h, w, r, c0, c1, in_cm)
