@@ -113,10 +113,9 @@ _LAYER_DTYPES = (("elevation_m", np.float32), ("landcover", np.uint8), ("roughne
                  ("valid", np.bool_), ("friction", np.float32), ("blocked", np.bool_))
 
 
-def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: np.ndarray
-                 ) -> tuple[np.ndarray, ...] | None:
-    """Flat views of the whole-grid layers when they already have the kernel's dtypes and are
-    C-contiguous (None otherwise), after checking the layers on the moves' end cells only."""
+def _typed_full_layers(inputs: CellInputs) -> tuple[np.ndarray, ...] | None:
+    """Flat read-only views of the whole-grid layers when they already have the kernel's
+    dtypes and are C-contiguous (None otherwise), unchecked."""
     shape = inputs.grid.shape
     arrs = []
     for name, dtype in _LAYER_DTYPES:
@@ -124,8 +123,17 @@ def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: n
         if not (isinstance(arr, np.ndarray) and arr.shape == shape and arr.dtype == dtype
                 and arr.flags.c_contiguous):
             return None
-        arrs.append(arr.reshape(-1))
-    H, W = shape
+        arrs.append(_read_only(arr.reshape(-1)))
+    return tuple(arrs)
+
+
+def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: np.ndarray
+                 ) -> tuple[np.ndarray, ...] | None:
+    """:func:`_typed_full_layers`, after checking the layers on the moves' end cells only."""
+    arrs = _typed_full_layers(inputs)
+    if arrs is None:
+        return None
+    H, W = inputs.grid.shape
     nr = np.clip(rows + DIR_DR[dirs], 0, H - 1)
     nc = np.clip(cols + DIR_DC[dirs], 0, W - 1)
     inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
@@ -134,7 +142,7 @@ def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: n
     v = valid[ends]
     lcv = lc[ends][v]
     if ((lcv < 1) | (lcv > 8)).any():
-        raise InputError("valid cells on the path have land-cover codes outside 1..8; mark them invalid")
+        raise InputError("valid cells the moves read have land-cover codes outside 1..8; mark them invalid")
     for name, arr, lo in (("elevation_m", elev, None), ("roughness", rough, 0.0), ("friction", fric, 0.0)):
         x = arr[ends][v]
         bad = ~np.isfinite(x) if lo is None else ~(x >= lo) | ~np.isfinite(x)
@@ -142,6 +150,20 @@ def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: n
             need = "finite" if lo is None else f"finite and >= {lo}"
             raise InputError(f"CellInputs.{name} must be {need} on valid cells; {int(bad.sum())} are not")
     return tuple(arrs)
+
+
+def _raise_layer_faults(bad: np.ndarray) -> None:
+    """InputError naming the first kind of fault :func:`planner.kernels.cost.layer_faults`
+    counted, if any."""
+    if bad[0]:
+        raise InputError(f"{int(bad[0])} valid cells have land-cover codes outside 1..8; "
+                         "mark them invalid")
+    for count, name, need in ((bad[1], "elevation_m", "finite"),
+                              (bad[2], "roughness", "finite and >= 0.0"),
+                              (bad[3], "friction", "finite and >= 0.0")):
+        if count:
+            raise InputError(f"CellInputs.{name} must be {need} on valid cells; "
+                             f"{int(count)} are not")
 
 
 def _prepare_layers(inputs: CellInputs, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, ...]:
@@ -289,6 +311,13 @@ class MLPCostModel:
             raise InputError(f"cell indices must lie in [0, {H * W}), got {cells.min()}..{cells.max()}")
         packed = self._pack(agent, inputs.grid.cell_size_m)
         rows, cols = np.divmod(cells, W)
+        # the whole grid's layers as they are, checked on the cells and their neighbours
+        # only: scattered cells (the edge of an area of rain) span most of the grid, whose
+        # window copied and checked took 0.3 s on zion-fine
+        full = _typed_full_layers(inputs)
+        if full is not None:
+            _raise_layer_faults(K.layer_faults(cells, W, *full[:5]))
+            return K.cell_costs(cells, W, *full, *packed.args())
         hr0, hc0 = max(int(rows.min()) - 1, 0), max(int(cols.min()) - 1, 0)
         hr1, hc1 = min(int(rows.max()) + 2, H), min(int(cols.max()) + 2, W)
         layers = _prepare_layers(inputs, hr0, hr1, hc0, hc1)

@@ -201,6 +201,43 @@ def test_move_terms_same_with_and_without_copies(dry, model) -> None:
         model.move_terms(replace(typed, elevation_m=bad, valid=valid), JACKAL, rows[:1], cols[:1], dirs[:1])
 
 
+def test_cell_costs_same_with_and_without_copies(dry, model) -> None:
+    """Scattered cells over typed whole-grid layers are scored in place, checked on the cells
+    they read only; other layouts go through a window copy: the same costs.  A bad layer
+    value on a cell read raises, one elsewhere does not matter."""
+    from dataclasses import replace
+
+    inp, costs = dry
+    h, w = inp.grid.shape
+    typed = replace(inp, elevation_m=inp.elevation_m.astype(np.float32),
+                    roughness=inp.roughness.astype(np.float32),
+                    friction=inp.friction.astype(np.float32))
+    other = replace(typed, elevation_m=typed.elevation_m.astype(np.float64))
+    rng = np.random.default_rng(4)
+    cells = np.concatenate([rng.choice(h * w, 2000, replace=False), [0, h * w - 1]])
+    a = model.cell_costs(typed, JACKAL, cells)
+    assert np.array_equal(a, model.cell_costs(other, JACKAL, cells))
+    assert np.array_equal(a, costs["jackal"].reshape(8, -1)[:, cells])
+    cell = int(cells[0])
+    r, c = divmod(cell, w)
+    valid = typed.valid.copy()
+    valid[r, c] = True
+    for name, value, match in (("elevation_m", np.nan, "elevation_m must be finite"),
+                               ("roughness", -1.0, "roughness must be finite and >= 0"),
+                               ("friction", np.inf, "friction must be finite and >= 0")):
+        bad = getattr(typed, name).copy()
+        bad[r, c] = value
+        broken = replace(typed, **{name: bad}, valid=valid)
+        with pytest.raises(InputError, match=match):
+            model.cell_costs(broken, JACKAL, np.array([cell]))
+        far = (r + h // 2) % h * w + (c + w // 2) % w  # a cell that reads no neighbour of it
+        assert model.cell_costs(broken, JACKAL, np.array([far])).shape == (8, 1)
+    lc = typed.landcover.copy()
+    lc[r, c] = 0
+    with pytest.raises(InputError, match="land-cover codes outside 1..8"):
+        model.cell_costs(replace(typed, landcover=lc, valid=valid), JACKAL, np.array([cell]))
+
+
 # -- the objective's properties on real terrain -----------------------------------------------
 
 

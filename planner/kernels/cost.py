@@ -327,3 +327,33 @@ def move_terms(
         out[2, i] = risk
         out[3, i] = time_s
     return out
+
+
+@njit(cache=True)
+def layer_faults(cells, width, elev, lc, rough, valid, fric):
+    """Count the valid cells among ``cells`` and their eight neighbours (each as often as it
+    is read) whose layers the kernels cannot use: ``[land cover outside 1..8, elevation not
+    finite, roughness not finite and >= 0, friction not finite and >= 0]`` (int64)."""
+    height = elev.shape[0] // width
+    bad = np.zeros(4, dtype=np.int64)
+    for i in range(cells.shape[0]):
+        r = cells[i] // width
+        c = cells[i] - r * width
+        for dr in range(-1, 2):
+            for dc in range(-1, 2):
+                nr = r + dr
+                nc = c + dc
+                if nr < 0 or nr >= height or nc < 0 or nc >= width:
+                    continue
+                e = nr * width + nc
+                if not valid[e]:
+                    continue
+                if lc[e] < 1 or lc[e] > 8:
+                    bad[0] += 1
+                if not np.isfinite(elev[e]):
+                    bad[1] += 1
+                if not (rough[e] >= 0.0 and np.isfinite(rough[e])):
+                    bad[2] += 1
+                if not (fric[e] >= 0.0 and np.isfinite(fric[e])):
+                    bad[3] += 1
+    return bad
