@@ -36,7 +36,7 @@ import numpy as np
 
 from hophy_store.errors import InputError
 
-from .search import Landmarks, incoming_layout, n_qblocks, place_landmarks, yield_to_queries
+from .search import Landmarks, n_qblocks, place_landmarks, yield_to_queries
 
 #: Whether this platform can compute landmarks in a forked child (else a thread does).
 FORK_AVAILABLE = sys.platform.startswith("linux") and hasattr(os, "fork")
@@ -75,8 +75,8 @@ def _warm_kernels() -> None:
             return
         shape = (8, 8)
         lay = np.ones((64, 8), dtype=np.float32)
-        Landmarks.from_layouts((lay, incoming_layout(lay, shape, parallel=False)), shape, n=1,
-                               placement="border", threads=1, progress=False)
+        Landmarks.from_layouts((lay, lay.copy()), shape, n=1, placement="border", threads=1,
+                               progress=False)
         _warmed = True
 
 
@@ -102,15 +102,13 @@ def unforked_empty(shape: int | tuple[int, ...], dtype) -> np.ndarray:
 
 
 class ForkedLandmarks:
-    """One child computing :meth:`Landmarks.from_layouts` on the cell-major costs ``out_cm``
-    as they are at construction (the fork), and on the incoming layout the child makes of
-    them (:func:`~planner.search.incoming_layout`: 32 bytes per cell, the child's own).
-    :meth:`result` waits for it; :meth:`kill` stops it.  With
+    """One child computing :meth:`Landmarks.from_layouts` on ``layouts`` as they are at
+    construction (the fork).  :meth:`result` waits for it; :meth:`kill` stops it.  With
     ``head`` (tables on the same costs) the child's tables start with its columns and search
     for ``cells`` only, or without ``cells`` for those of ``n`` placed landmarks (``n``
     counting head's) that head does not hold."""
 
-    def __init__(self, out_cm: np.ndarray, shape: tuple[int, int],
+    def __init__(self, layouts: tuple[np.ndarray, np.ndarray], shape: tuple[int, int],
                  n: int, *, placement: str = "border", cells: np.ndarray | None = None,
                  threads: int = 2, meta: dict[str, str] | None = None,
                  head: Landmarks | None = None) -> None:
@@ -148,7 +146,7 @@ class ForkedLandmarks:
             warnings.simplefilter("ignore", DeprecationWarning)
             pid = os.fork()
         if pid == 0:  # pragma: no cover - the child (its coverage is not collected)
-            self._child(parent, out_cm, placement, cells, threads, meta)
+            self._child(parent, layouts, placement, cells, threads, meta)
         self._head = None
         self.pid = pid
         try:
@@ -159,7 +157,7 @@ class ForkedLandmarks:
     def _view(self, name: str, dtype, count: int) -> np.ndarray:
         return np.frombuffer(self._mm, dtype=dtype, count=count, offset=self._off[name])
 
-    def _child(self, parent: int, out_cm: np.ndarray, placement: str, cells: np.ndarray | None,
+    def _child(self, parent: int, layouts, placement: str, cells: np.ndarray | None,
                threads: int, meta: dict[str, str] | None
                ) -> None:  # pragma: no cover - runs in the child
         code = 1
@@ -171,7 +169,6 @@ class ForkedLandmarks:
                 os._exit(1)
             yield_to_queries()
             head = self._head
-            layouts = (out_cm, incoming_layout(out_cm, self.shape, parallel=False))
             if cells is None:
                 cells = place_landmarks(layouts, self.shape, self.n, placement, beyond=head)
             L = int(cells.size) + (head.n_landmarks if head is not None else 0)

@@ -706,11 +706,13 @@ class Planner:
         The work waits ``delay_s`` (``PlannerConfig.context_delay_s``) first and ends, having
         done nothing, when a change begins meanwhile (that change decides what comes next).
 
-        In a child process (:class:`planner.forked.ForkedLandmarks`) the Dijkstras read the
-        costs as they are at the fork; in a thread the searches from a cell read the live
-        costs, with no copy, and those toward a cell the incoming moves made of them when
-        the thread starts (:func:`planner.search.incoming_layout`), which cost at most what
-        they cost once the searches are done.
+        The searches toward a cell read the incoming moves, made of the costs once for the
+        context, before its first set (:func:`planner.search.incoming_layout`, 32 bytes per
+        cell, let go of with the costs).  In a child process
+        (:class:`planner.forked.ForkedLandmarks`) the Dijkstras read both as they are at the
+        fork; in a thread the searches from a cell read the live costs, with no copy, and
+        those toward a cell the incoming moves, which cost at most what they cost once the
+        searches are done.
         Either way changes applied meanwhile do not wait, and the result stays sound while
         they only raise costs.  In a child, the distances are those of costs at most the
         final ones, so they bound them.  In a thread, each move the Dijkstras read costs at
@@ -728,9 +730,9 @@ class Planner:
             # made here, so that every change that begins after the check above sets them
             cancel = self._context_cancel = threading.Event()
             changed = self._context_changed = threading.Event()
-            # the layouts, let go of by the first change (`apply`) or once the last child
-            # has them: a change that switches the costs to another level's files must not
-            # find these kept alive (and resident) meanwhile
+            # the costs, and their incoming moves once made, let go of by the first change
+            # (`apply`) or once the last child has them: a change that switches the costs to
+            # another level's files must not find these kept alive (and resident) meanwhile
             held = self._context_held = [out_cm]
             # without landmarks of its own to compute, a context whose set was kept (it came
             # back) lends the tables that set's columns
@@ -743,20 +745,33 @@ class Planner:
         rebuild = tables and in_child and base is not None
         delay_s = self.config.context_delay_s if delay_s is None else delay_s
 
-        def costs() -> np.ndarray | None:
+        def layouts() -> tuple[np.ndarray, np.ndarray] | None:
+            """The costs and their incoming moves (made on the first call), or None when a
+            change began."""
             with self._lm_lock:  # `apply` empties `held` under it
-                return held[0] if held and not changed.is_set() else None
+                if not held or changed.is_set():
+                    return None
+                if len(held) == 2:
+                    return held[0], held[1]
+                out_cm = held[0]
+            # on this thread only: numba's thread pool may not be shared with the queries'
+            # (0.3 s on zion-fine, once per context)
+            incoming = incoming_layout(out_cm, shape, parallel=False)
+            with self._lm_lock:
+                if not held or changed.is_set():
+                    return None
+                held.append(incoming)
+                return out_cm, incoming
 
         def compute(n: int, placement: str, cells: np.ndarray | None, what: str,
                     last: bool, head: Landmarks | None = None) -> Landmarks | None:
-            out_cm = costs()
-            if out_cm is None:
+            lay = layouts()
+            if lay is None:
                 return None
             meta = {"context": "current"}
             if not in_child:
                 yield_to_queries()
                 try:
-                    lay = (out_cm, incoming_layout(out_cm, shape))
                     return Landmarks.from_layouts(lay, shape, n=n, placement=placement,
                                                   cells=cells, threads=_usable_cores(),
                                                   progress=False, background=True, meta=meta,
@@ -766,10 +781,10 @@ class Planner:
                         held.clear()
             try:  # fork at normal priority (it holds the interpreter), then idle
                 child = self._context_child = ForkedLandmarks(
-                    out_cm, shape, n, placement=placement, cells=cells,
+                    lay, shape, n, placement=placement, cells=cells,
                     threads=_usable_cores(), meta=meta, head=head)
             finally:
-                del out_cm
+                del lay
                 if last:
                     held.clear()
             yield_to_queries()

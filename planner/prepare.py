@@ -67,9 +67,8 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         flat = (r * planner.grid.width + cols[:4]).astype(np.int64)
         cost_model.cell_costs(planner.inputs, planner.agent, flat)
         planner.costs.whole_map_level()  # what applying a whole-map rain runs first
-        tiny = np.ones((64, 8), dtype=np.float32)  # what context landmarks make first
-        for parallel in (True, False):
-            incoming_layout(tiny, (8, 8), parallel=parallel)
+        # what context landmarks make first, on their thread
+        incoming_layout(np.ones((64, 8), dtype=np.float32), (8, 8), parallel=False)
         # what a change runs first: the tiles near changed cells, the friction layer's write
         costs = planner.costs
         mark_tiles_near(np.zeros(0, dtype=np.int64), *planner.grid.shape, costs.tile,

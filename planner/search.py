@@ -131,8 +131,9 @@ def incoming_layout(out_cm: np.ndarray, shape: tuple[int, int], *,
     """``in_cm``, float32 ``(H*W, 8)``: ``in_cm[v, k]`` the cost of the move into ``v`` in
     direction ``k`` (from ``v - DIRS[k]``; +inf when that cell is off the grid), made from the
     cell-major ``out_cm`` (:func:`planner.bidirectional.cell_major_costs`), on both cores
-    unless ``parallel`` is False (in a forked child): the second layout
-    :meth:`Landmarks.from_layouts` reads, for its searches toward a cell."""
+    unless ``parallel`` is False (in a background thread or a forked child, where numba's
+    thread pool is not to be used): the second layout :meth:`Landmarks.from_layouts` reads,
+    for its searches toward a cell."""
     from .kernels.bidir import fill_incoming
 
     h, w = _check_shape(shape)

@@ -14,23 +14,17 @@ import pytest
 
 import planner.forked as forked
 from hophy_store.errors import InputError
-from planner.search import Landmarks, incoming_layout
+from planner.search import Landmarks
 
 pytestmark = pytest.mark.skipif(not forked.FORK_AVAILABLE, reason="needs Linux fork")
 
 
-def _costs(seed: int, shape=(60, 90)) -> np.ndarray:
-    """Random cell-major costs ``out_cm``, what a child is given."""
+def _layouts(seed: int, shape=(60, 90)) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     nc = shape[0] * shape[1]
     out = rng.uniform(1.0, 4.0, (nc, 8)).astype(np.float32)
     out[rng.random((nc, 8)) < 0.05] = np.inf  # some impassable moves
-    return out
-
-
-def _layouts(out: np.ndarray, shape=(60, 90)) -> tuple[np.ndarray, np.ndarray]:
-    """The two layouts Landmarks.from_layouts reads, in this process."""
-    return out, incoming_layout(out, shape)
+    return out, rng.uniform(1.0, 4.0, (nc, 8)).astype(np.float32)
 
 
 def _gone(pid: int) -> bool:
@@ -47,10 +41,11 @@ def test_the_child_reads_the_costs_as_at_the_fork(monkeypatch):
     the meta the caller gave."""
     monkeypatch.setattr(forked, "yield_to_queries", lambda: time.sleep(0.3))
     shape = (60, 90)
-    out = _costs(1, shape)
-    before = _layouts(out.copy(), shape)
-    child = forked.ForkedLandmarks(out, shape, 3, meta={"context": "x"})
+    out, inn = _layouts(1, shape)
+    before = (out.copy(), inn.copy())
+    child = forked.ForkedLandmarks((out, inn), shape, 3, meta={"context": "x"})
     out *= 5.0  # after the fork: the child does not see this
+    inn[:] = np.inf
     got = child.result(timeout_s=60)
     assert got is not None, child.error
     want = Landmarks.from_layouts(before, shape, n=3, placement="border", progress=False)
@@ -61,7 +56,7 @@ def test_the_child_reads_the_costs_as_at_the_fork(monkeypatch):
     with pytest.raises(InputError, match="taken already"):  # it keeps no reference to them
         child.result()
     cells = want.cells[::-1].copy()  # given cells: those, in that order
-    child = forked.ForkedLandmarks(before[0], shape, 99, cells=cells)
+    child = forked.ForkedLandmarks(before, shape, 99, cells=cells)
     got = child.result(timeout_s=60)
     want = Landmarks.from_layouts(before, shape, cells=cells, progress=False)
     assert got.n_landmarks == 3 and np.array_equal(got.cells, cells)
@@ -75,7 +70,7 @@ def test_a_child_that_fails_reports_why_and_leaves_nothing(monkeypatch):
 
     monkeypatch.setattr(forked, "yield_to_queries", boom)
     shape = (60, 90)
-    child = forked.ForkedLandmarks(_costs(2, shape), shape, 2)
+    child = forked.ForkedLandmarks(_layouts(2, shape), shape, 2)
     assert child.result(timeout_s=60) is None
     assert "RuntimeError: no cores today" in child.error
     assert _gone(child.pid)
@@ -84,13 +79,13 @@ def test_a_child_that_fails_reports_why_and_leaves_nothing(monkeypatch):
 def test_a_child_past_its_time_or_cancelled_is_killed(monkeypatch):
     monkeypatch.setattr(forked, "yield_to_queries", lambda: time.sleep(30))
     shape = (60, 90)
-    child = forked.ForkedLandmarks(_costs(3, shape), shape, 2)
+    child = forked.ForkedLandmarks(_layouts(3, shape), shape, 2)
     t0 = time.monotonic()
     assert child.result(timeout_s=0.2) is None
     assert time.monotonic() - t0 < 5 and "no tables after" in child.error
     assert _gone(child.pid)
     cancel = threading.Event()
-    child = forked.ForkedLandmarks(_costs(3, shape), shape, 2)
+    child = forked.ForkedLandmarks(_layouts(3, shape), shape, 2)
     threading.Timer(0.2, cancel.set).start()
     assert child.result(cancel=cancel) is None and child.error == "cancelled"
     assert _gone(child.pid)
@@ -117,7 +112,7 @@ def test_the_child_dies_with_its_process(tmp_path):
         "import planner.forked as forked\n"
         "forked.yield_to_queries = lambda: time.sleep(30)\n"
         "lay = np.ones((60 * 90, 8), dtype=np.float32)\n"
-        "child = forked.ForkedLandmarks(lay, (60, 90), 2)\n"
+        "child = forked.ForkedLandmarks((lay, lay.copy()), (60, 90), 2)\n"
         "print(child.pid, flush=True)\n"
         "time.sleep(0.5)\n"
         "os._exit(0)\n")
@@ -136,7 +131,7 @@ def test_the_child_dies_with_its_process(tmp_path):
 
 def test_bad_input_is_refused():
     with pytest.raises(InputError, match="at least one landmark"):
-        forked.ForkedLandmarks(_costs(5), (60, 90), 0)
+        forked.ForkedLandmarks(_layouts(5), (60, 90), 0)
 
 
 def test_tables_that_extend_a_head_equal_tables_built_at_once():
@@ -144,12 +139,11 @@ def test_tables_that_extend_a_head_equal_tables_built_at_once():
     process and in a child), equal the tables built at once at the same cells in the same
     order, bit for bit, with the larger of the two parts' margins."""
     shape = (60, 90)
-    out = _costs(7, shape)
-    lay = _layouts(out, shape)
+    lay = _layouts(7, shape)
     whole = Landmarks.from_layouts(lay, shape, n=6, placement="mixed", progress=False)
     first = Landmarks.from_layouts(lay, shape, cells=whole.cells[:2], progress=False)
     here = Landmarks.from_layouts(lay, shape, cells=whole.cells[2:], head=first, progress=False)
-    got = forked.ForkedLandmarks(out, shape, 0, cells=whole.cells[2:], head=first
+    got = forked.ForkedLandmarks(lay, shape, 0, cells=whole.cells[2:], head=first
                                  ).result(timeout_s=60)
     assert got is not None
     for tabs in (here, got):
@@ -165,18 +159,17 @@ def test_tables_that_extend_a_head_equal_tables_built_at_once():
     assert np.array_equal(corners.cells, border.cells[:2])
     for tabs in (Landmarks.from_layouts(lay, shape, n=5, placement="border", head=corners,
                                         progress=False),
-                 forked.ForkedLandmarks(out, shape, 5, placement="border", head=corners
+                 forked.ForkedLandmarks(lay, shape, 5, placement="border", head=corners
                                         ).result(timeout_s=60)):
         for name in ("cells", "fwd_cells", "rev_cells", "quant"):
             assert np.array_equal(getattr(tabs, name), getattr(border, name)), name
     with pytest.raises(InputError, match="add none"):
-        forked.ForkedLandmarks(out, shape, 2, head=first)
+        forked.ForkedLandmarks(lay, shape, 2, head=first)
     with pytest.raises(InputError, match="add none"):
         Landmarks.from_layouts(lay, shape, n=2, placement="border", head=corners,
                                progress=False)
-    other = Landmarks.from_layouts(_layouts(_costs(7, (30, 90)), (30, 90)), (30, 90), n=1,
-                                   progress=False)
+    other = Landmarks.from_layouts(_layouts(7, (30, 90)), (30, 90), n=1, progress=False)
     with pytest.raises(InputError, match="on this grid"):
         Landmarks.from_layouts(lay, shape, cells=whole.cells[2:], head=other, progress=False)
     with pytest.raises(InputError, match="on this grid"):
-        forked.ForkedLandmarks(out, shape, 0, cells=whole.cells[2:], head=other)
+        forked.ForkedLandmarks(lay, shape, 0, cells=whole.cells[2:], head=other)

@@ -394,8 +394,8 @@ def fill_outgoing(costs, h, w, out_cm):
 def fill_incoming(out_cm, h, w, r0, r1, c0, c1, in_cm, parallel=True):
     """Write ``in_cm`` from ``out_cm`` for the cells of rows ``r0:r1`` and columns ``c0:c1``
     and the one-cell ring around them (their incoming moves start inside the box), on both
-    cores for a large box unless ``parallel`` is False (in a forked child: numba's OpenMP
-    thread pool cannot run there).  Moves that would start off the grid get +inf (a one-to-all search toward a
+    cores for a large box unless ``parallel`` is False (in a forked child, where numba's
+    OpenMP thread pool cannot run, or a background thread beside searches that use it).  Moves that would start off the grid get +inf (a one-to-all search toward a
     cell reads them without checking the grid's edge)."""
     big = parallel and (r1 - r0) * (c1 - c0) >= PARALLEL_FILL_CELLS
     (_fill_in_parallel if big else _fill_in_serial)(out_cm, h, w, r0, r1, c0, c1, in_cm)
