@@ -67,7 +67,9 @@ STAGES: dict[str, StageMemory] = {
     # session 11's code held 1,264 / 4,072 MB (114.4 bytes per cell + 328 MB) ...
     "planner_anon": StageMemory(fixed=157 * _MB, per_cell=48.3),
     # ... and its file-backed resident pages (the memory-mapped landmark tables and banked
-    # layouts; processes mapping the same files share them): 443 / 1,810 / 6,629
+    # layouts; processes mapping the same files share them): 443 / 1,810 / 6,629.  Measured
+    # when the bank held an incoming layout too (837 MB of zion-xl's 6,629 were its pages;
+    # the bank keeps the outgoing costs only since format 5), so this line overestimates
     "planner_mapped": StageMemory(fixed=181 * _MB, per_cell=197.1),
 }
 _BUILD_STAGES = ("store", "cost_bank", "landmark_tables")

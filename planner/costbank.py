@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import time
 from dataclasses import replace
@@ -60,6 +61,8 @@ __all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "block_moves_onto
            "node_tile_index", "node_tiles_path",
            "build_cost_bank", "compose_tile", "costs_path", "level_inputs", "surface_key",
            "tile_surface_keys"]
+
+_log = logging.getLogger(__name__)
 
 BANK_VERSION = 5
 #: The weather levels a bank holds: each is that weather over the whole map.
@@ -352,7 +355,14 @@ class CostBank:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError):
             return None
-        if meta != _meta(stamp, tile):
+        want = _meta(stamp, tile)
+        if meta != want:
+            why = (f"format {meta.get('version')}, this HOPHY reads {BANK_VERSION}"
+                   if isinstance(meta, dict) and meta.get("version") != BANK_VERSION
+                   else "another build of the store, cost model or tile size")
+            _log.warning("the cost bank of %s beside %s is for %s: not used (first queries "
+                         "and weather changes score costs); run `hophy prepare %s` to write "
+                         "it again", agent, store_path, why, store_path)
             return None
         files = {lv: costs_path(store_path, agent, lv) for lv in LEVELS}
         n = shape[0] * shape[1]

@@ -304,17 +304,22 @@ def test_an_agent_process_beside_the_service_uses_its_bank_and_tables(store, mod
                 p.stdout.close()
 
 
-def test_a_bank_of_another_format_or_torn_is_not_used(store, model) -> None:
+def test_a_bank_of_another_format_or_torn_is_not_used(store, model, caplog) -> None:
     """An older format version, a missing level file or metadata that is not JSON: the
-    planner runs without the bank (and stays exact) instead of reading it."""
+    planner runs without the bank (and stays exact) instead of reading it; an older format
+    is named, with the command that writes the bank again."""
     import json
+    import logging
 
     p = Planner(str(store), model, "jackal", landmarks=None)
     stamp, shape = p._stamp(), p.grid.shape
     meta_path, _ = bank_paths(store, "jackal")
     meta = json.loads(meta_path.read_text())
     meta_path.write_text(json.dumps({**meta, "version": meta["version"] - 1}))
-    assert CostBank.open(store, "jackal", stamp, shape, 128) is None
+    with caplog.at_level(logging.WARNING, logger="planner.costbank"):
+        assert CostBank.open(store, "jackal", stamp, shape, 128) is None
+    assert f"format {meta['version'] - 1}, this HOPHY reads {meta['version']}" in caplog.text
+    assert "hophy prepare" in caplog.text
     meta_path.write_text("{not json")
     assert CostBank.open(store, "jackal", stamp, shape, 128) is None
     meta_path.write_text(json.dumps(meta))
