@@ -46,7 +46,7 @@ from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, Co
                        block_moves_onto, compose_boxes, compose_tile, node_tile_index,
                        surface_key)
 from .costs import CellInputs, CostModel
-from .kernels.layers import mark_tiles_near, surface_is_level
+from .kernels.layers import mark_tiles_near, surface_is_level, window_is_level
 
 TILE = 128
 #: Switch the live layouts to a banked level when that copies at least this share of the
@@ -159,6 +159,34 @@ class TiledCosts:
         inp = self._current()
         return (surface_key(inp.friction, inp.landcover, self.tile, ty, tx)
                 + self._blocked_digest(ty, tx))
+
+    def _keys_of(self, tiles: np.ndarray) -> dict[tuple[int, int], bytes]:
+        """:meth:`_inputs_key` of each tile of ``tiles`` (``(n, 2)`` rows ``ty, tx``).  With a
+        bank, a tile whose surface is a level's as it was banked takes that level's banked
+        digest, the surface compared cell by cell (:func:`~planner.kernels.layers.
+        window_is_level`, no copy and no hashing: most tiles a rain over an area drops are
+        one level or another as is); the others are hashed."""
+        if self.bank is None:
+            return {(int(ty), int(tx)): self._inputs_key(int(ty), int(tx)) for ty, tx in tiles}
+        inp = self._current()
+        fric = np.ascontiguousarray(inp.friction, dtype=np.float32)
+        lc = np.ascontiguousarray(inp.landcover, dtype=np.uint8)
+        scored_lc, fclass = self.bank.surface
+        h, w = self.shape
+        t = self.tile
+        keys: dict[tuple[int, int], bytes] = {}
+        for ty, tx in tiles:
+            ty, tx = int(ty), int(tx)
+            r0, c0 = ty * t, tx * t
+            box = (max(r0 - 1, 0), min(r0 + t + 1, h), max(c0 - 1, 0), min(c0 + t + 1, w))
+            for i, level in enumerate(LEVELS):
+                if window_is_level(fric, lc, scored_lc, fclass, LEVEL_FRICTION[i], *box):
+                    keys[ty, tx] = (self.bank.keys[level][ty, tx].tobytes()
+                                    + self._blocked_digest(ty, tx))
+                    break
+            else:
+                keys[ty, tx] = self._inputs_key(ty, tx)
+        return keys
 
     def _current(self) -> CellInputs:
         """The inputs, their friction layer written (``sync_inputs``)."""
@@ -419,7 +447,7 @@ class TiledCosts:
         # only a change to many tiles can switch; a few are hashed sooner than the grid read
         level = self.whole_map_level() if len(todo) > SWITCH_SHARE * self.ready.size else None
         if level is None:
-            keys = {(int(ty), int(tx)): self._inputs_key(int(ty), int(tx)) for ty, tx in todo}
+            keys = self._keys_of(todo)
         else:  # every tile's surface is the level's as banked: no tile needs hashing
             banked = self.bank.keys[level]
             keys = {(int(ty), int(tx)): banked[ty, tx].tobytes() + self._blocked_digest(ty, tx)

@@ -88,6 +88,7 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
             compose_boxes(bank, inp.friction, inp.landcover,
                           np.array([[0, side, 0, side]], dtype=np.int64), scratch,
                           np.zeros((1, side, side), dtype=np.bool_))
+            costs._keys_of(np.zeros((1, 2), dtype=np.int64))  # which level a dropped tile is
     planner.close()
     return round(time.perf_counter() - t, 2)
 

@@ -194,3 +194,14 @@ def surface_is_level(fric, lc, scored_lc, fclass, level_fric):
             return False
     return True
 
+
+
+@nb.njit(cache=True, nogil=True)
+def window_is_level(fric, lc, scored_lc, fclass, level_fric, r0, r1, c0, c1):
+    """:func:`surface_is_level` on rows ``r0:r1`` and columns ``c0:c1`` of the ``(H, W)``
+    layers only (a tile and its halo)."""
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            if lc[r, c] != scored_lc[r, c] or fric[r, c] != level_fric[fclass[r, c]]:
+                return False
+    return True
