@@ -47,8 +47,9 @@ the move into ``u`` from each neighbour ``v`` in that neighbour's row (``out_cm[
 u - d_k``), the rows whose labels it reads anyway.  A second, incoming layout would make the
 backward side read one row too, but it costs 32 bytes per cell and must be refreshed wherever
 costs change before the next search: on zion-fine, warm, the two ways answered alike (medians
-14.2-19.2 ms one layout, 16.1-18.4 ms two, five interleaved runs), and one medium rain over
-half the map made the first query after it spend 256 ms refreshing the incoming layout.
+14.2-19.2 ms one layout, 16.1-18.4 ms two, five interleaved runs), and after a medium rain
+over half the map the first query spent about 180 ms of its 194 refreshing the incoming
+layout (10 ms in all with one layout).
 """
 
 from __future__ import annotations
@@ -393,10 +394,11 @@ def fill_outgoing(costs, h, w, out_cm):
 
 def fill_incoming(out_cm, h, w, r0, r1, c0, c1, in_cm, parallel=True):
     """Write ``in_cm`` from ``out_cm`` for the cells of rows ``r0:r1`` and columns ``c0:c1``
-    and the one-cell ring around them (their incoming moves start inside the box), on both
-    cores for a large box unless ``parallel`` is False (in a forked child, where numba's
-    OpenMP thread pool cannot run, or a background thread beside searches that use it).  Moves that would start off the grid get +inf (a one-to-all search toward a
-    cell reads them without checking the grid's edge)."""
+    and the one-cell ring around them (their incoming moves start inside the box).  A large
+    box uses both cores unless ``parallel`` is False: in a forked child, where numba's OpenMP
+    thread pool cannot run, or on a background thread beside searches that use it.  Moves
+    that would start off the grid get +inf (a one-to-all search toward a cell reads them
+    without checking the grid's edge)."""
     big = parallel and (r1 - r0) * (c1 - c0) >= PARALLEL_FILL_CELLS
     (_fill_in_parallel if big else _fill_in_serial)(out_cm, h, w, r0, r1, c0, c1, in_cm)
 
