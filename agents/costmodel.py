@@ -139,17 +139,18 @@ def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: n
     inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
     ends = np.concatenate([rows[inside] * W + cols[inside], (nr * W + nc)[inside]])
     elev, lc, rough, valid, fric, _ = arrs
-    v = valid[ends]
-    lcv = lc[ends][v]
-    if ((lcv < 1) | (lcv > 8)).any():
-        raise InputError("valid cells the moves read have land-cover codes outside 1..8; mark them invalid")
-    for name, arr, lo in (("elevation_m", elev, None), ("roughness", rough, 0.0), ("friction", fric, 0.0)):
-        x = arr[ends][v]
-        bad = ~np.isfinite(x) if lo is None else ~(x >= lo) | ~np.isfinite(x)
-        if bad.any():
-            need = "finite" if lo is None else f"finite and >= {lo}"
-            raise InputError(f"CellInputs.{name} must be {need} on valid cells; {int(bad.sum())} are not")
+    e = ends[valid[ends]]
+    _raise_layer_faults(_fault_counts(lc[e], elev[e], rough[e], fric[e]))
     return tuple(arrs)
+
+
+def _fault_counts(lc: np.ndarray, elev: np.ndarray, rough: np.ndarray, fric: np.ndarray
+                  ) -> np.ndarray:
+    """The counts :func:`planner.kernels.cost.layer_faults` gives, of the values of valid
+    cells given."""
+    return np.array([int(((lc < 1) | (lc > 8)).sum()), int((~np.isfinite(elev)).sum()),
+                     int((~((rough >= 0.0) & np.isfinite(rough))).sum()),
+                     int((~((fric >= 0.0) & np.isfinite(fric))).sum())])
 
 
 def _raise_layer_faults(bad: np.ndarray) -> None:
@@ -180,15 +181,7 @@ def _prepare_layers(inputs: CellInputs, r0: int, r1: int, c0: int, c1: int) -> t
     valid = np.ascontiguousarray(inputs.valid[sl], dtype=np.bool_)
     fric = np.ascontiguousarray(inputs.friction[sl], dtype=np.float32)
     blocked = np.ascontiguousarray(inputs.blocked[sl], dtype=np.bool_)
-    bad_lc = valid & ((lc < 1) | (lc > 8))
-    if bad_lc.any():
-        raise InputError(f"{int(bad_lc.sum())} valid cells have land-cover codes outside 1..8; mark them invalid")
-    for name, arr, lo in (("elevation_m", elev, None), ("roughness", rough, 0.0), ("friction", fric, 0.0)):
-        v = arr[valid]
-        bad = ~np.isfinite(v) if lo is None else ~(v >= lo) | ~np.isfinite(v)
-        if bad.any():
-            need = "finite" if lo is None else f"finite and >= {lo}"
-            raise InputError(f"CellInputs.{name} must be {need} on valid cells; {int(bad.sum())} are not")
+    _raise_layer_faults(_fault_counts(lc[valid], elev[valid], rough[valid], fric[valid]))
     return tuple(_read_only(a.ravel()) for a in (elev, lc, rough, valid, fric, blocked))
 
 

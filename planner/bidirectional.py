@@ -39,7 +39,8 @@ from .kernels import bidir as KB
 from .kernels import search as K
 from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
                      _flat_costs, _has_in_move, _has_out_move, _lower_bound,
-                     check_active_landmarks, incoming_layout, n_qblocks)
+                     check_active_landmarks, check_cell_major, incoming_layout,
+                     n_qblocks)
 
 logger = logging.getLogger(__name__)
 
@@ -70,14 +71,6 @@ def cell_major_layouts(costs: np.ndarray, shape: tuple[int, int]) -> tuple[np.nd
     :meth:`planner.search.Landmarks.from_layouts` searches."""
     out_cm = cell_major_costs(costs, shape)
     return out_cm, incoming_layout(out_cm, shape)
-
-
-def _check_layout(a: np.ndarray, n: int, name: str) -> None:
-    if (not isinstance(a, np.ndarray) or a.dtype != np.float32 or a.shape != (n, 8)
-            or not a.flags.c_contiguous):
-        got = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
-        raise InputError(f"{name} must be a C-contiguous float32 ({n}, 8) array from "
-                         f"cell_major_costs(), got {got}")
 
 
 class BidirectionalSearch:
@@ -304,7 +297,7 @@ def bidirectional_astar(
     shape = _check_shape(shape)
     h, w = shape
     n = h * w
-    _check_layout(out_cm, n, "out_cm")
+    check_cell_major(out_cm, n, "out_cm")
     if not isinstance(landmarks, Landmarks) or landmarks.n_landmarks == 0:
         raise InputError("bidirectional_astar needs landmark tables (planner.search.Landmarks); "
                          "use planner.search.astar without them")

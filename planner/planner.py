@@ -755,7 +755,7 @@ class Planner:
                     return held[0], held[1]
                 out_cm = held[0]
             # on this thread only: numba's thread pool may not be shared with the queries'
-            # (0.3 s on zion-fine, once per context)
+            # (0.07-0.65 s on zion-fine in fresh processes, once per context)
             incoming = incoming_layout(out_cm, shape, parallel=False)
             with self._lm_lock:
                 if not held or changed.is_set():

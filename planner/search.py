@@ -137,14 +137,20 @@ def incoming_layout(out_cm: np.ndarray, shape: tuple[int, int], *,
     from .kernels.bidir import fill_incoming
 
     h, w = _check_shape(shape)
-    if (not isinstance(out_cm, np.ndarray) or out_cm.dtype != np.float32
-            or out_cm.shape != (h * w, 8) or not out_cm.flags.c_contiguous):
-        got = (f"{out_cm.dtype} {out_cm.shape}" if isinstance(out_cm, np.ndarray)
-               else type(out_cm).__name__)
-        raise InputError(f"out_cm must be a C-contiguous float32 ({h * w}, 8) array, got {got}")
+    check_cell_major(out_cm, h * w, "out_cm")
     in_cm = np.empty((h * w, 8), dtype=np.float32)
     fill_incoming(out_cm, h, w, 0, h, 0, w, in_cm, parallel)
     return in_cm
+
+
+def check_cell_major(a: object, n: int, name: str) -> None:
+    """Raise InputError unless ``a`` is a cell-major layout of ``n`` cells: a C-contiguous
+    float32 ``(n, 8)`` array."""
+    if (not isinstance(a, np.ndarray) or a.dtype != np.float32 or a.shape != (n, 8)
+            or not a.flags.c_contiguous):
+        got = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
+        raise InputError(f"{name} must be a C-contiguous float32 ({n}, 8) array from "
+                         f"cell_major_costs(), got {got}")
 
 
 def check_active_landmarks(k: object) -> None:

@@ -41,7 +41,6 @@ def test_cell_major_layouts_hold_outgoing_and_incoming_moves():
     costs = random_costs(rng, h, w, 0.2)
     out_cm, in_cm = cell_major_layouts(costs, (h, w))
     assert np.array_equal(out_cm, costs.reshape(8, -1).T)
-    assert np.array_equal(cell_major_costs(costs, (h, w)), out_cm)
     for v in range(h * w):
         r, c = divmod(v, w)
         for k, (dr, dc) in enumerate(DIRS):
