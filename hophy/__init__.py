@@ -80,12 +80,14 @@ class Build:
 
 
 def build(store: str | os.PathLike, map_name: str, *, landmarks: int | None = None,
-          rain_tables: bool = False, overwrite: bool = False, progress: bool = False) -> Build:
+          rain_tables: int | None = None, overwrite: bool = False,
+          progress: bool = False) -> Build:
     """Build a query-ready store from the shipped map ``map_name``, as ``hophy build`` does:
     the hierarchy and the store with the shipped agents, then per agent on the shipped cost
     model its cost bank (pre-scored dry / light / medium costs) and ``landmarks`` landmark
-    tables (default 32; 0 for none: queries then use the octile bound), with
-    ``rain_tables`` also on a light and a medium rain over the whole map (``--rain-tables``).
+    tables (default 32; 0 for none: queries then use the octile bound), and ``rain_tables``
+    more on a light and on a medium rain over the whole map (``--rain-tables``; None: 16
+    where they fit, :func:`planner.landmarks.default_rain_landmarks`; 0: none).
     ``hophy_store.build`` makes the store alone."""
     import hophy_store
     from agents.costmodel import MLPCostModel

@@ -30,6 +30,22 @@ from .search import Landmarks
 #: 2: uint16 tables quantized per block of cells, ``<agent>.quant.npy`` beside them (1 held
 #: float32 tables).
 FORMAT = 2
+#: Landmarks per rain level of the rain tables ``hophy build`` writes by default, at the
+#: first of the dry tables' cells.  On zion-fine's medium rain over the whole map, 16 took
+#: the bidirectional search's expansions for the benchmark's 21 pairs from 8.8 M (with the
+#: dry tables) to 2.6 M, and 32 to 2.1 M, at half the disk and build time.
+DEFAULT_RAIN_LANDMARKS = 16
+#: Disk per agent the default rain tables (both levels) may take: zion-fine's 1.1 GB fit,
+#: zion-xl's 4.4 GB (and the 2 minutes per agent to compute them) do not.
+RAIN_TABLES_BUDGET_BYTES = 5 * 2**28
+
+
+def default_rain_landmarks(n_cells: int, n_landmarks: int) -> int:
+    """How many rain landmarks per level ``hophy build`` computes on a grid of ``n_cells``
+    beside ``n_landmarks`` dry ones: :data:`DEFAULT_RAIN_LANDMARKS` (at most the dry count)
+    where both levels take at most :data:`RAIN_TABLES_BUDGET_BYTES`, else none."""
+    n = min(DEFAULT_RAIN_LANDMARKS, max(0, int(n_landmarks)))
+    return n if 2 * 4 * n * max(1, int(n_cells)) <= RAIN_TABLES_BUDGET_BYTES else 0
 
 
 def build_stamp(map_name: str, built_at: str | None, shape: tuple[int, int],

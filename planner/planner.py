@@ -35,7 +35,8 @@ if TYPE_CHECKING:
     from hophy_store.changes import ChangeSet
 
 from .abstract import AbstractGraph
-from .bidirectional import ACTIVE_LANDMARKS, BidirectionalSearch, bidirectional_astar
+from .bidirectional import (ACTIVE_LANDMARKS, BidirectionalSearch, bidirectional_astar,
+                            cell_major_layouts)
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
 from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_inputs
@@ -45,7 +46,7 @@ from .costs import CellInputs, CostModel
 from .forked import FORK_AVAILABLE, ForkedLandmarks
 from .friction import FrictionLayer
 from .kernels.corridor import polyline_corridor
-from .landmarks import build_stamp, page_in, page_out
+from .landmarks import DEFAULT_RAIN_LANDMARKS, build_stamp, page_in, page_out
 from .path import Path, Status
 from .search import (DEFAULT_LANDMARKS, Landmarks, astar, check_active_landmarks,
                      incoming_layout, yield_to_queries)
@@ -444,16 +445,25 @@ class Planner:
         live = self.snapshot.state.friction_factor.astype(np.float32)
         return live, LEVEL_FRICTION[:, self.snapshot.hierarchy.node_landcover]
 
-    def _tables_exact(self) -> bool:
-        """True when the as-built tables in use were computed on exactly the current costs
-        (their level's weather on every GSNode, nothing blocked or closed): a refresh would
-        compute them again."""
+    def _exact_as_built(self) -> Landmarks | None:
+        """The as-built tables in use when they were computed on exactly the current costs
+        (their level's weather on every GSNode, nothing blocked or closed), else None."""
         level = self.landmark_level
         if level not in LEVELS:
-            return False
+            return None
         live, level_f = self._node_friction_by_level()
-        return bool((live == level_f[LEVELS.index(level)]).all()) and \
-            not self._inputs.blocked.any()
+        if not (live == level_f[LEVELS.index(level)]).all() or self._inputs.blocked.any():
+            return None
+        return self.landmarks
+
+    def _tables_exact(self) -> bool:
+        """True when the as-built tables in use were computed on exactly the current costs
+        and are as many as the dry ones: a refresh or the context tables would compute them
+        again.  Rain tables of fewer landmarks are exact but not all the context tables
+        would be: those still follow, and take their columns as they are."""
+        lm = self._exact_as_built()
+        base = self._base_landmarks
+        return lm is not None and (base is None or lm.n_landmarks >= base.n_landmarks)
 
     def _as_built_tables(self) -> Landmarks | None:
         """The as-built tables that bound the current context most tightly: the rain tables
@@ -514,13 +524,17 @@ class Planner:
         return lm
 
     def build_rain_landmarks(self, levels: tuple[str, ...] = ("light", "medium"),
-                             n: int | None = None, *, progress: bool = False,
+                             n: int = DEFAULT_RAIN_LANDMARKS, *, progress: bool = False,
                              save: bool = False) -> dict[str, Landmarks]:
-        """Compute landmark tables on the as-built costs under each of ``levels`` of rain over
-        the whole map (``n`` landmarks, as many as the dry tables by default).  The planner
-        searches with the wettest set that bounds its context (:meth:`landmark_level`):
-        after a whole-map rain the bounds are then as tight as dry ones on a dry map.
-        ``save`` writes them beside the store (``<agent>.<level>.*``)."""
+        """Compute ``n`` landmark tables on the as-built costs under each of ``levels`` of
+        rain over the whole map, at the first ``n`` of the dry tables' landmark cells (placed
+        anew without them).  The planner searches with the wettest set that bounds its
+        context (:meth:`landmark_level`): after a whole-map rain its bounds are then about as
+        tight as dry ones on a dry map from the first query.  With fewer landmarks than the
+        dry tables, the context tables a rain starts (:attr:`rebuilds_context_tables`) still
+        follow and take these columns as they are.  The costs are the cost bank's level when
+        there is one (else scored here).  ``save`` writes them beside the store
+        (``<agent>.<level>.*``)."""
         if self._relabelled:
             raise InputError("this store has committed relabels: landmark tables from its "
                              "as-built costs could overestimate; rebuild the store to use them")
@@ -529,15 +543,15 @@ class Planner:
         bad = [lv for lv in levels if lv not in LEVELS[1:]]
         if bad:
             raise InputError(f"rain tables are made for {list(LEVELS[1:])}, got {bad}")
-        count = n or (self._base_landmarks.n_landmarks if self._base_landmarks is not None
-                      else self.config.landmarks or DEFAULT_LANDMARKS)
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise InputError(f"rain tables need a landmark count >= 1, got {n!r}")
+        base = self._base_landmarks
+        cells = base.cells[:n] if base is not None and n <= base.n_landmarks else None
         out: dict[str, Landmarks] = {}
         for level in levels:
-            costs = self.model.directed_costs(level_inputs(self.snapshot, self.inputs, level),
-                                              self.agent).reshape(8, -1)
-            lm = Landmarks.build(costs, self.grid.shape, n=count, progress=progress,
-                                 meta={"level": level})
-            del costs
+            lm = Landmarks.from_layouts(self._level_layouts(level), self.grid.shape, int(n),
+                                        cells=cells, threads=_usable_cores(),
+                                        progress=progress, meta={"level": level})
             if save:
                 from .landmarks import save_landmarks
 
@@ -548,6 +562,18 @@ class Planner:
             if self._is_as_built(self.landmarks) or self.landmarks is None:
                 self._use_tables(self._as_built_tables())
         return out
+
+    def _level_layouts(self, level: str) -> tuple[np.ndarray, np.ndarray]:
+        """The as-built costs under ``level`` over the whole map, as the two cell-major
+        layouts a one-to-all search reads: the bank's level when kept, else scored."""
+        bank = self.costs.bank
+        out_cm = bank.level_costs(level) if bank is not None else None
+        if out_cm is None:
+            costs = self.model.directed_costs(level_inputs(self.snapshot, self.inputs, level),
+                                              self.agent)
+            return cell_major_layouts(costs, self.grid.shape)
+        out_cm = np.asarray(out_cm)  # the read-only map of the bank's file
+        return out_cm, incoming_layout(out_cm, self.grid.shape)
 
     def build_cost_bank(self, *, progress: bool = False) -> float:
         """Score the whole grid dry, in light and in medium rain for this agent and write the
@@ -738,6 +764,8 @@ class Planner:
             # back) lends the tables that set's columns
             reuse = (self._context_sets.get(self._context_key())
                      if not count and self._context_sets else None)
+            # rain tables of fewer landmarks than the context tables, on exactly these costs
+            seed = self._exact_as_built() if tables else None
         del out_cm
         shape = self.grid.shape
         in_child = self.config.context_in_child and FORK_AVAILABLE
@@ -833,8 +861,9 @@ class Planner:
                     # bound exactly as the whole set would (the same distances, quantized per
                     # block and landmark alike), for a third fewer searches on zion-fine
                     cells = base.cells
-                    if exact is not None:
-                        cells = cells[~np.isin(cells, exact.cells)]
+                    for have in (exact, seed):  # their columns are not searched again
+                        if have is not None:
+                            cells = cells[~np.isin(cells, have.cells)]
                     if cells.size == 0:
                         return
 
@@ -844,7 +873,7 @@ class Planner:
                         self._staged("tables", lm)
 
                     parts = context_table_parts(cells)
-                    tables = None
+                    tables = seed  # the rain tables' columns come first, as they are
                     for i, part in enumerate(parts):  # each part in use as soon as done
                         tables = compute(part.size, "mixed", part, "context tables",
                                          i == len(parts) - 1, head=tables)

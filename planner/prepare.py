@@ -12,6 +12,7 @@ from hophy_store.store import open_store
 
 from .costs import CostModel
 from .planner import Planner, PlannerConfig
+from .landmarks import default_rain_landmarks
 from .search import DEFAULT_LANDMARKS, incoming_layout
 
 __all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_store", "warm_kernels"]
@@ -19,23 +20,29 @@ __all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_store", "warm_kern
 
 def prepare_store(store: str | os.PathLike, cost_model: CostModel,
                   agents: Sequence[str] | None = None, *, landmarks: int = DEFAULT_LANDMARKS,
-                  cost_bank: bool = True, rain_tables: bool = False,
+                  cost_bank: bool = True, rain_tables: int | None = None,
                   progress: bool = False) -> dict[str, dict[str, float]]:
     """What ``hophy build`` does after the store: each agent's cost bank (unless
     ``cost_bank=False``), then its ``landmarks`` landmark tables (computed on the bank's dry
-    costs; with ``rain_tables`` also on a light and a medium rain over the whole map, see
-    :meth:`planner.Planner.build_rain_landmarks`), then :func:`warm_kernels`; first the
-    store's layer cache (:mod:`hophy_store.derived`) when it is missing or stale.  Returns
-    ``{"cost_bank": seconds per agent, "landmarks": seconds per agent, "warm_kernels":
-    {"s": seconds}, "layer_cache": {"s": seconds}}``."""
+    costs) and ``rain_tables`` more on a light and on a medium rain over the whole map (see
+    :meth:`planner.Planner.build_rain_landmarks`; 0: none; None:
+    :func:`planner.landmarks.default_rain_landmarks` of the grid), then
+    :func:`warm_kernels`; first the store's layer cache (:mod:`hophy_store.derived`) when it
+    is missing or stale.  Returns ``{"cost_bank": seconds per agent, "landmarks": seconds
+    per agent, "rain_landmarks": {"n": per level}, "warm_kernels": {"s": seconds},
+    "layer_cache": {"s": seconds}}``."""
     t = time.perf_counter()
     with open_store(store) as s:
         s.ensure_layer_cache()
+        n_cells = s.grid.n_cells
+    if rain_tables is None:
+        rain_tables = default_rain_landmarks(n_cells, landmarks)
     layer_s = round(time.perf_counter() - t, 2)
     bank = prepare_cost_bank(store, cost_model, agents, progress=progress) if cost_bank else {}
     out = {"cost_bank": bank,
            "landmarks": prepare_landmarks(store, cost_model, agents, landmarks,
                                           rain_tables=rain_tables, progress=progress)}
+    out["rain_landmarks"] = {"n": rain_tables if landmarks else 0}
     out["warm_kernels"] = {"s": warm_kernels(store, cost_model)}
     out["layer_cache"] = {"s": layer_s}
     return out
@@ -111,13 +118,15 @@ def prepare_cost_bank(store: str | os.PathLike, cost_model: CostModel,
 
 def prepare_landmarks(store: str | os.PathLike, cost_model: CostModel,
                       agents: Sequence[str] | None = None, n: int = DEFAULT_LANDMARKS, *,
-                      rain_tables: bool = False, progress: bool = False) -> dict[str, float]:
+                      rain_tables: int = 0, progress: bool = False) -> dict[str, float]:
     """Compute and save ``n`` landmark tables for each of ``agents`` (default: every agent in
-    the store) on its as-built costs, and with ``rain_tables`` on them under a light and a
-    medium rain over the whole map (three times the disk and the time); returns the seconds
-    each agent took.  ``n = 0`` does nothing (queries then use the octile bound)."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-        raise InputError(f"landmarks must be an integer >= 0, got {n!r}")
+    the store) on its as-built costs, and ``rain_tables`` more on them under a light and
+    under a medium rain over the whole map (0: none; :data:`DEFAULT_RAIN_LANDMARKS` is what
+    ``hophy build`` writes); returns the seconds each agent took.  ``n = 0`` does nothing
+    (queries then use the octile bound)."""
+    for name, value in (("landmarks", n), ("rain_tables", rain_tables)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise InputError(f"{name} must be an integer >= 0, got {value!r}")
     if n == 0:
         return {}
     out: dict[str, float] = {}
@@ -128,6 +137,6 @@ def prepare_landmarks(store: str | os.PathLike, cost_model: CostModel,
             planner = Planner(s, cost_model, name, landmarks=None)
             planner.build_landmarks(n, progress=progress, save=True)
             if rain_tables:
-                planner.build_rain_landmarks(n=n, progress=progress, save=True)
+                planner.build_rain_landmarks(n=rain_tables, progress=progress, save=True)
             out[name] = round(time.perf_counter() - t, 2)
     return out

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
 
+from hophy_store.errors import InputError
 from hophy_store.store import create_store, open_store
 from hophy_store.updates import Clear, Rain, Relabel, Updater
 from planner import Planner
@@ -44,7 +45,7 @@ def template(tmp_path_factory, gardiner_terrain, gardiner_hierarchy, model) -> P
     path = tmp_path_factory.mktemp("rain") / "gardiner.duckdb"
     create_store(path, gardiner_terrain, gardiner_hierarchy, list(load_catalog().values()),
                  map_name="gardiner")
-    prepare_store(path, model, ["jackal"], landmarks=N_LANDMARKS, rain_tables=True)
+    prepare_store(path, model, ["jackal"], landmarks=N_LANDMARKS, rain_tables=N_LANDMARKS)
     return path
 
 
@@ -244,3 +245,83 @@ def test_no_refresh_when_the_rain_tables_are_exact_for_the_context(store, model)
         p.refresh_landmarks(wait=True)
         assert p.landmark_level == "context"
         _check_exact(p)
+
+
+def test_rain_tables_from_the_bank_equal_tables_on_scored_costs(store, model):
+    """The rain tables read the cost bank's level when there is one; scoring the level
+    instead gives the same tables, at the first of the dry tables' cells."""
+    from planner import PlannerConfig
+
+    banked = Planner(store, model, "jackal", rain_landmarks=None)
+    scored = Planner(store, model, "jackal", rain_landmarks=None,
+                     config=PlannerConfig(cost_bank=False))
+    assert banked.costs.bank is not None and scored.costs.bank is None
+    a = banked.build_rain_landmarks(("medium",), n=3)["medium"]
+    b = scored.build_rain_landmarks(("medium",), n=3)["medium"]
+    assert np.array_equal(a.cells, banked.landmarks.cells[:3])
+    for x, y in ((a.fwd_cells, b.fwd_cells), (a.rev_cells, b.rev_cells), (a.quant, b.quant)):
+        assert np.array_equal(x, y)
+    with pytest.raises(InputError, match="landmark count"):
+        banked.build_rain_landmarks(n=0)
+
+
+def _settled(p: Planner) -> None:
+    """A whole-grid query (it starts the background work after a change), then wait."""
+    p.costs.ensure_all()
+    assert p.query(*PAIRS[0]).stats.get("search") == "bidirectional"
+    if p._refresh_thread is not None:
+        p._refresh_thread.join()
+
+
+def test_fewer_rain_landmarks_are_followed_by_context_tables_that_keep_their_columns(
+        store, model):
+    """Rain tables of fewer landmarks than the dry ones bound a whole-map rain from its first
+    query; the context tables still follow, take the rain tables' columns as they are and
+    search only the other dry cells; they bound the rain's costs (scipy) and every answer
+    stays exact.  Rain tables of as many landmarks as the dry ones start nothing."""
+    from planner import PlannerConfig
+    from test_context_landmarks import _live_costs, _tables_bound
+
+    config = PlannerConfig(context_landmarks=2, context_delay_s=0)
+    p = Planner(store, model, "jackal", rain_landmarks=None, config=config)
+    base = p.landmarks
+    assert p.rebuilds_context_tables and base.n_landmarks == N_LANDMARKS
+    rain = p.build_rain_landmarks(("light",), n=3)["light"]
+    with open_store(store, write=True) as st:
+        p.apply(Updater(st).apply(Rain("light")))
+        assert p.landmark_level == "light" and p.landmarks is rain
+        _settled(p)
+    assert p.landmark_level == "context", p.context_error
+    tabs, ctx = p.landmarks, p.context_set
+    assert [kind for kind, _, _ in p.context_stages] == ["landmarks", "tables"]
+    assert np.array_equal(tabs.cells[:3], rain.cells)
+    for x, y in ((tabs.fwd_cells, rain.fwd_cells), (tabs.rev_cells, rain.rev_cells)):
+        assert np.array_equal(x[:, :3], y)
+    assert np.array_equal(tabs.quant[:, :, :3], rain.quant)
+    rest = tabs.cells[3:]
+    assert not np.isin(rest, rain.cells).any() and not np.isin(rest, ctx.cells).any()
+    assert set(tabs.cells) | set(ctx.cells) == set(base.cells) | set(ctx.cells)
+    live = _live_costs(p)
+    _tables_bound(tabs, live)
+    _check_exact(p)
+
+    full = Planner(store, model, "jackal", config=config)  # the prepared 8 per level
+    assert full.landmark_level == "light"  # the store is in light rain now
+    _settled(full)
+    assert full.landmark_level == "light" and full.context_stages == ()
+    _check_exact(full)
+
+
+def test_default_rain_tables_where_they_fit(tmp_path):
+    """16 per level where both levels fit the budget (zion-fine), never more than the dry
+    tables, none on zion-xl; counts are checked."""
+    from planner.landmarks import DEFAULT_RAIN_LANDMARKS, default_rain_landmarks
+    from planner.prepare import prepare_landmarks
+
+    assert default_rain_landmarks(3296 * 2604, 32) == DEFAULT_RAIN_LANDMARKS == 16
+    assert default_rain_landmarks(3296 * 2604, 8) == 8
+    assert default_rain_landmarks(6594 * 5206, 32) == 0
+    assert default_rain_landmarks(1000, 0) == 0
+    for bad in (True, -1, 2.5):
+        with pytest.raises(InputError, match="rain_tables"):
+            prepare_landmarks(tmp_path / "none.duckdb", None, rain_tables=bad)

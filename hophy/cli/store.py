@@ -39,17 +39,19 @@ from .common import emit, log
               help="Pre-score each agent's costs dry, in light and in medium rain beside the store "
                    "(96 B per cell per agent on disk), so first queries and weather "
                    "changes score nothing.")
-@click.option("--rain-tables", is_flag=True,
-              help="Also landmark tables on a light and a medium rain over the whole map "
-                   "(twice the tables' disk and build time again): queries after a whole-map "
-                   "rain are then about as fast as dry ones.")
+@click.option("--rain-tables", "rain_tables", type=click.IntRange(min=0), default=None,
+              help="Landmarks per level of the tables on a light and on a medium rain over "
+                   "the whole map, 4 B per cell each: the first queries after a whole-map "
+                   "rain then search about as little as dry ones.  0: none.  [default: 16, "
+                   "at most --landmarks, on grids where both levels take at most 1.25 GiB; "
+                   "else none]")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", is_flag=True, help="No progress output.")
 def build(map_name: str | None, dem: str | None, landcover: str | None, legend: str,
           default_class: str | None, cell_size: float | None, crs: str | None,
           grid_from: str, bbox: str | None, preset: str | None, a_fine: int | None, alpha_f: int | None, alpha_c: int | None,
           a_min: int | None, name: str | None, store_path: str, overwrite: bool,
-          n_landmarks: int, cost_bank: bool, rain_tables: bool, as_json: bool,
+          n_landmarks: int, cost_bank: bool, rain_tables: int | None, as_json: bool,
           quiet: bool) -> None:
     """Build a store from a shipped map or a DEM + land-cover pair."""
     from hophy_store.hierarchy import BuildParams
@@ -116,12 +118,12 @@ def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
               help="Landmarks per agent.")
 @click.option("--cost-bank/--no-cost-bank", default=True, show_default=True,
               help="Also write the pre-scored dry / light / medium costs (see hophy build).")
-@click.option("--rain-tables", is_flag=True,
-              help="Also landmark tables on a light and a medium rain over the whole map "
-                   "(see hophy build).")
+@click.option("--rain-tables", "rain_tables", type=click.IntRange(min=0), default=None,
+              help="Landmarks per level of the rain tables (see hophy build; 0: none).  "
+                   "[default: as hophy build]")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bool,
-            rain_tables: bool, as_json: bool) -> None:
+            rain_tables: int | None, as_json: bool) -> None:
     """Compute the per-agent cost bank and landmark tables that make exact queries fast
     (and the store's layer cache when it is missing or stale)."""
     if n_landmarks < 1:
@@ -131,10 +133,13 @@ def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bo
 
     prep = prepare_store(store, MLPCostModel(), list(agents) or None, landmarks=n_landmarks,
                          cost_bank=cost_bank, rain_tables=rain_tables, progress=not as_json)
-    out = {"store": store, "landmarks": n_landmarks, "seconds": prep["landmarks"],
+    out = {"store": store, "landmarks": n_landmarks,
+           "rain_landmarks": prep["rain_landmarks"]["n"], "seconds": prep["landmarks"],
            "cost_bank_s": prep["cost_bank"]}
     emit(out, as_json, lambda o: "\n".join(
-        f"{a}: landmark tables {t:.1f} s" + (f", cost bank {o['cost_bank_s'][a]:.1f} s"
+        f"{a}: landmark tables {t:.1f} s"
+        + (f" (with {o['rain_landmarks']} per rain level)" if o["rain_landmarks"] else "")
+        + (f", cost bank {o['cost_bank_s'][a]:.1f} s"
                                              if a in o["cost_bank_s"] else "")
         for a, t in o["seconds"].items()))
 
