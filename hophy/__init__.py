@@ -58,14 +58,16 @@ def __getattr__(name: str) -> Any:
 
 class Build:
     """What :func:`build` made: the store's ``report`` (a ``hophy_store.BuildReport``) and
-    the seconds each agent's landmark tables (``landmarks_s``) and cost bank
-    (``cost_bank_s``) took."""
+    the seconds each agent's landmark tables (``landmarks_s``), cost bank (``cost_bank_s``)
+    and rain tables (``rain_landmarks_s``) took."""
 
     def __init__(self, report: "BuildReport", landmarks_s: dict[str, float],
-                 cost_bank_s: dict[str, float] | None = None) -> None:
+                 cost_bank_s: dict[str, float] | None = None,
+                 rain_landmarks_s: dict[str, float] | None = None) -> None:
         self.report = report
         self.landmarks_s = landmarks_s
         self.cost_bank_s = cost_bank_s or {}
+        self.rain_landmarks_s = rain_landmarks_s or {}
 
     @property
     def store(self) -> os.PathLike:
@@ -73,7 +75,7 @@ class Build:
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.report.to_dict(), "landmarks": self.landmarks_s,
-                "cost_bank": self.cost_bank_s}
+                "cost_bank": self.cost_bank_s, "rain_landmarks": self.rain_landmarks_s}
 
     def __repr__(self) -> str:
         return f"<hophy.Build {self.report.store} ({self.report.map_name})>"
@@ -98,7 +100,7 @@ def build(store: str | os.PathLike, map_name: str, *, landmarks: int | None = No
     n = DEFAULT_LANDMARKS if landmarks is None else landmarks
     prep = prepare_store(store, MLPCostModel(), None, landmarks=n, rain_tables=rain_tables,
                          progress=progress)
-    return Build(report, prep["landmarks"], prep["cost_bank"])
+    return Build(report, prep["landmarks"], prep["cost_bank"], prep["rain_landmarks"]["s"])
 
 
 def planner(store: Any, agent: str, cost_model: Any = None, **options: Any) -> "Planner":

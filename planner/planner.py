@@ -289,6 +289,7 @@ class Planner:
             landmarks = self._load_landmarks() if self.config.landmarks else None
         # as-built tables on a whole-map rain, by level (``hophy prepare --rain-tables``)
         self._rain_tables: dict[str, Landmarks] = {}
+        self._rain_from_store = False  # rain tables written later are looked for (apply)
         if landmarks is not None and rain_landmarks is not None:
             if isinstance(rain_landmarks, str):
                 if rain_landmarks != "auto":
@@ -297,6 +298,7 @@ class Planner:
                 if from_store:  # the dry tables came from the store: so may these
                     from .landmarks import load_rain_landmarks
 
+                    self._rain_from_store = True
                     self._rain_tables = load_rain_landmarks(self.store_path, self.agent.name,
                                                             self._stamp())
             else:
@@ -464,6 +466,21 @@ class Planner:
         lm = self._exact_as_built()
         base = self._base_landmarks
         return lm is not None and (base is None or lm.n_landmarks >= base.n_landmarks)
+
+    def _pick_up_rain_tables(self) -> None:
+        """Load the rain tables written beside the store since this planner started
+        (``hophy build`` writes them once the store is query-ready) when the context is a
+        whole-map rain that a level not yet loaded could bound: a few file checks."""
+        if (not self._rain_from_store or self._relabelled or self._base_landmarks is None
+                or len(self._rain_tables) == len(LEVELS) - 1
+                or self.wettest_bounded_level() == LEVELS[0]):
+            return
+        from .landmarks import load_rain_landmarks
+
+        found = load_rain_landmarks(self.store_path, self.agent.name, self._stamp())
+        with self._lm_lock:
+            for level, lm in found.items():
+                self._rain_tables.setdefault(level, lm)
 
     def _as_built_tables(self) -> Landmarks | None:
         """The as-built tables that bound the current context most tightly: the rain tables
@@ -1003,6 +1020,7 @@ class Planner:
             seen, seen_set = self._context_tables.get(key), self._context_sets.get(key)
         lowers = relabel or reopened or _may_lower_costs(cs)
         self._context_pending = False
+        self._pick_up_rain_tables()
         if lowers:
             self._context_cancel.set()  # a set being computed would be discarded: stop it
             with self._lm_lock:

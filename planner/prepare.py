@@ -12,39 +12,46 @@ from hophy_store.store import open_store
 
 from .costs import CostModel
 from .planner import Planner, PlannerConfig
-from .landmarks import default_rain_landmarks
+from .landmarks import DEFAULT_RAIN_LANDMARKS, default_rain_landmarks
 from .search import DEFAULT_LANDMARKS, incoming_layout
 
-__all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_store", "warm_kernels"]
+__all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_rain_landmarks", "prepare_store",
+           "warm_kernels"]
 
 
 def prepare_store(store: str | os.PathLike, cost_model: CostModel,
                   agents: Sequence[str] | None = None, *, landmarks: int = DEFAULT_LANDMARKS,
                   cost_bank: bool = True, rain_tables: int | None = None,
                   progress: bool = False) -> dict[str, dict[str, float]]:
-    """What ``hophy build`` does after the store: each agent's cost bank (unless
-    ``cost_bank=False``), then its ``landmarks`` landmark tables (computed on the bank's dry
-    costs) and ``rain_tables`` more on a light and on a medium rain over the whole map (see
-    :meth:`planner.Planner.build_rain_landmarks`; 0: none; None:
-    :func:`planner.landmarks.default_rain_landmarks` of the grid), then
-    :func:`warm_kernels`; first the store's layer cache (:mod:`hophy_store.derived`) when it
-    is missing or stale.  Returns ``{"cost_bank": seconds per agent, "landmarks": seconds
-    per agent, "rain_landmarks": {"n": per level}, "warm_kernels": {"s": seconds},
-    "layer_cache": {"s": seconds}}``."""
+    """What ``hophy build`` does after the store, first the store's layer cache
+    (:mod:`hophy_store.derived`) when it is missing or stale: each agent's cost bank (unless
+    ``cost_bank=False``), then its ``landmarks`` landmark tables (on the bank's dry costs),
+    then :func:`warm_kernels`: from here on the store is query-ready.  Last, each agent's
+    ``rain_tables`` landmarks per level on a light and on a medium rain over the whole map
+    (:func:`prepare_rain_landmarks`; 0: none; None:
+    :func:`planner.landmarks.default_rain_landmarks` of the grid), which planners already
+    running pick up at the next whole-map rain.  Returns ``{"cost_bank": seconds per
+    agent, "landmarks": seconds per agent, "rain_landmarks": {"n": per level, "s": seconds
+    per agent}, "warm_kernels": {"s": seconds}, "layer_cache": {"s": seconds},
+    "query_ready": {"s": seconds}}``."""
     t = time.perf_counter()
     with open_store(store) as s:
         s.ensure_layer_cache()
         n_cells = s.grid.n_cells
     if rain_tables is None:
         rain_tables = default_rain_landmarks(n_cells, landmarks)
+    _check_count("rain_tables", rain_tables)
     layer_s = round(time.perf_counter() - t, 2)
     bank = prepare_cost_bank(store, cost_model, agents, progress=progress) if cost_bank else {}
     out = {"cost_bank": bank,
            "landmarks": prepare_landmarks(store, cost_model, agents, landmarks,
-                                          rain_tables=rain_tables, progress=progress)}
-    out["rain_landmarks"] = {"n": rain_tables if landmarks else 0}
+                                          progress=progress)}
     out["warm_kernels"] = {"s": warm_kernels(store, cost_model)}
     out["layer_cache"] = {"s": layer_s}
+    out["query_ready"] = {"s": round(time.perf_counter() - t, 2)}
+    n_rain = rain_tables if landmarks else 0
+    out["rain_landmarks"] = {"n": n_rain, "s": prepare_rain_landmarks(
+        store, cost_model, agents, n_rain, progress=progress)}
     return out
 
 
@@ -116,17 +123,18 @@ def prepare_cost_bank(store: str | os.PathLike, cost_model: CostModel,
     return out
 
 
+def _check_count(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise InputError(f"{name} must be an integer >= 0, got {value!r}")
+
+
 def prepare_landmarks(store: str | os.PathLike, cost_model: CostModel,
                       agents: Sequence[str] | None = None, n: int = DEFAULT_LANDMARKS, *,
-                      rain_tables: int = 0, progress: bool = False) -> dict[str, float]:
+                      progress: bool = False) -> dict[str, float]:
     """Compute and save ``n`` landmark tables for each of ``agents`` (default: every agent in
-    the store) on its as-built costs, and ``rain_tables`` more on them under a light and
-    under a medium rain over the whole map (0: none; :data:`DEFAULT_RAIN_LANDMARKS` is what
-    ``hophy build`` writes); returns the seconds each agent took.  ``n = 0`` does nothing
-    (queries then use the octile bound)."""
-    for name, value in (("landmarks", n), ("rain_tables", rain_tables)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise InputError(f"{name} must be an integer >= 0, got {value!r}")
+    the store) on its as-built costs; returns the seconds each agent took.  ``n = 0`` does
+    nothing (queries then use the octile bound)."""
+    _check_count("landmarks", n)
     if n == 0:
         return {}
     out: dict[str, float] = {}
@@ -136,7 +144,28 @@ def prepare_landmarks(store: str | os.PathLike, cost_model: CostModel,
             t = time.perf_counter()
             planner = Planner(s, cost_model, name, landmarks=None)
             planner.build_landmarks(n, progress=progress, save=True)
-            if rain_tables:
-                planner.build_rain_landmarks(n=rain_tables, progress=progress, save=True)
+            out[name] = round(time.perf_counter() - t, 2)
+    return out
+
+
+def prepare_rain_landmarks(store: str | os.PathLike, cost_model: CostModel,
+                           agents: Sequence[str] | None = None,
+                           n: int = DEFAULT_RAIN_LANDMARKS, *,
+                           progress: bool = False) -> dict[str, float]:
+    """Compute and save ``n`` landmark tables per level for each of ``agents`` (default:
+    every agent in the store) on its as-built costs under a light and under a medium rain
+    over the whole map (:meth:`planner.Planner.build_rain_landmarks`, at the first of its
+    dry tables' cells when those are prepared); returns the seconds each agent took.
+    ``n = 0`` does nothing."""
+    _check_count("rain_tables", n)
+    if n == 0:
+        return {}
+    out: dict[str, float] = {}
+    with open_store(store) as s:
+        names = list(agents) if agents else [a.name for a in s.agents()]
+        for name in names:
+            t = time.perf_counter()
+            planner = Planner(s, cost_model, name, rain_landmarks=None)
+            planner.build_rain_landmarks(n=n, progress=progress, save=True)
             out[name] = round(time.perf_counter() - t, 2)
     return out

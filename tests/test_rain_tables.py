@@ -316,7 +316,7 @@ def test_default_rain_tables_where_they_fit(tmp_path):
     """16 per level where both levels fit the budget (zion-fine), never more than the dry
     tables, none on zion-xl; counts are checked."""
     from planner.landmarks import DEFAULT_RAIN_LANDMARKS, default_rain_landmarks
-    from planner.prepare import prepare_landmarks
+    from planner.prepare import prepare_rain_landmarks
 
     assert default_rain_landmarks(3296 * 2604, 32) == DEFAULT_RAIN_LANDMARKS == 16
     assert default_rain_landmarks(3296 * 2604, 8) == 8
@@ -324,4 +324,22 @@ def test_default_rain_tables_where_they_fit(tmp_path):
     assert default_rain_landmarks(1000, 0) == 0
     for bad in (True, -1, 2.5):
         with pytest.raises(InputError, match="rain_tables"):
-            prepare_landmarks(tmp_path / "none.duckdb", None, rain_tables=bad)
+            prepare_rain_landmarks(tmp_path / "none.duckdb", None, n=bad)
+
+
+def test_a_running_planner_picks_up_rain_tables_written_after_it_started(store, model):
+    """`hophy build` writes the rain tables after the store is query-ready: a planner that
+    started before them uses them from the next whole-map rain on."""
+    d = tables_dir(store)
+    aside = store.parent / "aside"
+    aside.mkdir()
+    for f in d.glob("jackal.light.*"):
+        f.rename(aside / f.name)
+    p = Planner(store, model, "jackal")
+    assert set(p._rain_tables) == {"medium"}
+    for f in aside.iterdir():
+        f.rename(d / f.name)
+    with open_store(store, write=True) as st:
+        p.apply(Updater(st).apply(Rain("light")))
+    assert p.landmark_level == "light"
+    _check_exact(p)

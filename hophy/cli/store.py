@@ -90,13 +90,18 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
     from agents.costmodel import MLPCostModel
     from planner.prepare import prepare_store
 
+    t1 = time.perf_counter()
     prep = prepare_store(store_path, MLPCostModel(), None, landmarks=n_landmarks,
                          cost_bank=cost_bank, rain_tables=rain_tables,
                          progress=not (quiet or as_json))
-    out = {**report.to_dict(), **prep, "total_s": round(time.perf_counter() - t0, 3)}
+    out = {**report.to_dict(), **prep, "total_s": round(time.perf_counter() - t0, 3),
+           "query_ready_s": round(t1 - t0 + prep["query_ready"]["s"], 3)}
     emit(out, as_json, lambda o: (
         f"built {o['store']} ({o['map']}): {o['gsnodes']} GSNodes, {o['coarse_regions']} coarse "
-        f"regions, {o['gsnode_edges']} directed edges in {o['total_s']:.1f} s"))
+        f"regions, {o['gsnode_edges']} directed edges in {o['total_s']:.1f} s"
+        + (f" (query-ready after {o['query_ready_s']:.1f} s; then rain tables of "
+           f"{o['rain_landmarks']['n']} landmarks per level)" if o["rain_landmarks"]["n"]
+           else "")))
 
 
 def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
@@ -133,14 +138,14 @@ def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bo
 
     prep = prepare_store(store, MLPCostModel(), list(agents) or None, landmarks=n_landmarks,
                          cost_bank=cost_bank, rain_tables=rain_tables, progress=not as_json)
-    out = {"store": store, "landmarks": n_landmarks,
-           "rain_landmarks": prep["rain_landmarks"]["n"], "seconds": prep["landmarks"],
-           "cost_bank_s": prep["cost_bank"]}
+    out = {"store": store, "landmarks": n_landmarks, "seconds": prep["landmarks"],
+           "rain_landmarks": prep["rain_landmarks"]["n"],
+           "rain_tables_s": prep["rain_landmarks"]["s"], "cost_bank_s": prep["cost_bank"]}
     emit(out, as_json, lambda o: "\n".join(
         f"{a}: landmark tables {t:.1f} s"
-        + (f" (with {o['rain_landmarks']} per rain level)" if o["rain_landmarks"] else "")
-        + (f", cost bank {o['cost_bank_s'][a]:.1f} s"
-                                             if a in o["cost_bank_s"] else "")
+        + (f", rain tables ({o['rain_landmarks']} per level) {o['rain_tables_s'][a]:.1f} s"
+           if a in o["rain_tables_s"] else "")
+        + (f", cost bank {o['cost_bank_s'][a]:.1f} s" if a in o["cost_bank_s"] else "")
         for a, t in o["seconds"].items()))
 
 
