@@ -3,9 +3,10 @@ it (``<store>.alt/``)."""
 
 from __future__ import annotations
 
+import gc
 import os
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 from hophy_store.errors import InputError
 from hophy_store.store import open_store
@@ -107,20 +108,38 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
     return round(time.perf_counter() - t, 2)
 
 
+def _each_agent(store: str | os.PathLike, cost_model: CostModel,
+                agents: Sequence[str] | None, work: Callable[[Planner], object],
+                **options: object) -> dict[str, float]:
+    """Run ``work`` on a planner (``options`` to :class:`Planner`) for each of ``agents``
+    (default: every agent in the store) in turn, each planner closed and freed before the
+    next is made, so that one agent's costs and tables at a time are in memory; returns the
+    seconds each agent took."""
+    out: dict[str, float] = {}
+    with open_store(store) as s:
+        names = list(agents) if agents else [a.name for a in s.agents()]
+        for name in names:
+            t = time.perf_counter()
+            planner = Planner(s, cost_model, name, **options)
+            try:
+                work(planner)
+            finally:
+                planner.close()
+                del planner
+                gc.collect()  # its worker thread and closures hold it in reference cycles
+            out[name] = round(time.perf_counter() - t, 2)
+    return out
+
+
 def prepare_cost_bank(store: str | os.PathLike, cost_model: CostModel,
                       agents: Sequence[str] | None = None, *,
                       progress: bool = False) -> dict[str, float]:
     """Write the cost bank (the whole grid's directed costs dry, in light and in medium rain;
     :mod:`planner.costbank`) of each of ``agents`` (default: every agent in the store);
     returns the seconds each agent took."""
-    out: dict[str, float] = {}
-    with open_store(store) as s:
-        names = list(agents) if agents else [a.name for a in s.agents()]
-        for name in names:
-            planner = Planner(s, cost_model, name, landmarks=None,
-                              config=PlannerConfig(cost_bank=False))
-            out[name] = round(planner.build_cost_bank(progress=progress), 2)
-    return out
+    return _each_agent(store, cost_model, agents,
+                       lambda p: p.build_cost_bank(progress=progress), landmarks=None,
+                       config=PlannerConfig(cost_bank=False))
 
 
 def _check_count(name: str, value: object) -> None:
@@ -137,15 +156,9 @@ def prepare_landmarks(store: str | os.PathLike, cost_model: CostModel,
     _check_count("landmarks", n)
     if n == 0:
         return {}
-    out: dict[str, float] = {}
-    with open_store(store) as s:
-        names = list(agents) if agents else [a.name for a in s.agents()]
-        for name in names:
-            t = time.perf_counter()
-            planner = Planner(s, cost_model, name, landmarks=None)
-            planner.build_landmarks(n, progress=progress, save=True)
-            out[name] = round(time.perf_counter() - t, 2)
-    return out
+    return _each_agent(store, cost_model, agents,
+                       lambda p: p.build_landmarks(n, progress=progress, save=True),
+                       landmarks=None)
 
 
 def prepare_rain_landmarks(store: str | os.PathLike, cost_model: CostModel,
@@ -160,12 +173,6 @@ def prepare_rain_landmarks(store: str | os.PathLike, cost_model: CostModel,
     _check_count("rain_tables", n)
     if n == 0:
         return {}
-    out: dict[str, float] = {}
-    with open_store(store) as s:
-        names = list(agents) if agents else [a.name for a in s.agents()]
-        for name in names:
-            t = time.perf_counter()
-            planner = Planner(s, cost_model, name, rain_landmarks=None)
-            planner.build_rain_landmarks(n=n, progress=progress, save=True)
-            out[name] = round(time.perf_counter() - t, 2)
-    return out
+    return _each_agent(store, cost_model, agents,
+                       lambda p: p.build_rain_landmarks(n=n, progress=progress, save=True),
+                       rain_landmarks=None, config=PlannerConfig(bidirectional=False))
