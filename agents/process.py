@@ -456,26 +456,27 @@ class AgentProcess(Lifecycle):
                            self._model.fingerprint(snap.agent(self.agent_name)))
 
     def _landmarks_for(self, snap: Snapshot, info: dict[str, Any] | None
-                       ) -> tuple[Landmarks | None, dict[str, Landmarks]]:
+                       ) -> tuple[Landmarks | None, Callable[[], dict[str, Landmarks]]]:
         """The sidecar tables for this agent if they fit this map and no relabel happened:
-        the dry ones (None without) and the rain tables by level (``hophy prepare
-        --rain-tables``; empty without)."""
+        the dry ones (None without) and a function returning the rain tables found beside
+        the store by level (``hophy build`` writes them last: levels missing are looked for
+        again at each call, those found are kept)."""
         path = self._tables_path(info)
         if path is None:
-            return None, {}
+            return None, dict
         if info is None or int(info.get("relabels", 1)) > 0:
-            return None, {}  # tables made on as-built costs may overestimate after a relabel
+            return None, dict  # tables made on as-built costs may overestimate after a relabel
         stamp = self._stamp(snap, info)
         key = tuple(json.dumps(stamp, sort_keys=True))
         if self._landmarks is None or self._landmarks[0] != key:
-            from planner.landmarks import load_landmarks, load_rain_landmarks
+            from planner.landmarks import load_landmarks, rain_tables_loader
 
             lm = load_landmarks(path, self.agent_name, stamp)
             if lm is None:
                 logger.warning("no landmark tables for %s beside %s; queries use the octile "
                                "bound (run `hophy prepare`)", self.agent_name, path)
-            rain = load_rain_landmarks(path, self.agent_name, stamp) if lm is not None else {}
-            self._landmarks = (key, lm, rain)
+            self._landmarks = (key, lm, rain_tables_loader(path, self.agent_name, stamp)
+                               if lm is not None else dict)
         return self._landmarks[1], self._landmarks[2]
 
     def _service_info(self, timeout_s: float = 5.0, *, quiet: bool = False

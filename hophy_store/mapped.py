@@ -18,11 +18,13 @@ import sys
 
 import numpy as np
 
-__all__ = ["FilePages", "advise", "memmap_of"]
+__all__ = ["FilePages", "advise", "cached_share", "memmap_of", "populate"]
 
 #: Linux's ``MAP_FIXED`` (Python's ``mmap`` module does not export it).
 _MAP_FIXED = 0x10
 _PAGE = mmap.PAGESIZE
+#: Linux's ``MADV_POPULATE_READ`` (5.14+; Python's ``mmap`` module does not export it).
+_MADV_POPULATE_READ = 22
 #: Fewest whole pages a range must hold to be mapped rather than copied (smaller ones cost
 #: about as much to copy, and every mapping counts against the process's map limit).
 MIN_MAP_PAGES = 8
@@ -51,6 +53,45 @@ def advise(m: np.ndarray, advice: str) -> None:
         pass
 
 
+def _page_span(a: np.ndarray) -> tuple[int, int]:
+    """(page-aligned start address, length in bytes) of the pages under ``a``'s data."""
+    start = a.ctypes.data
+    lo = start - start % _PAGE
+    return lo, start + a.nbytes - lo
+
+
+def cached_share(a: np.ndarray) -> float:
+    """The share of the pages under ``a`` (a C-contiguous array over a memory-mapped file)
+    that are in the page cache now (``mincore``): 1.0 where it cannot tell (not a file map,
+    not Linux), so that callers then act as if the pages were there."""
+    if _LIBC is None or memmap_of(a) is None or a.nbytes == 0 or not a.flags.c_contiguous:
+        return 1.0
+    lo, length = _page_span(a)
+    pages = (length + _PAGE - 1) // _PAGE
+    vec = (ctypes.c_ubyte * pages)()
+    if _LIBC.mincore(ctypes.c_void_p(lo), ctypes.c_size_t(length), vec) != 0:
+        return 1.0
+    return float(np.frombuffer(vec, dtype=np.uint8).__and__(1).sum()) / pages
+
+
+def populate(a: np.ndarray) -> bool:
+    """Fault the pages under ``a`` (an array over a memory-mapped file) into this process,
+    reading them from disk where the page cache lacks them, with the interpreter lock
+    released (``MADV_POPULATE_READ``; on kernels without it, one read per page).  Returns
+    False for an array that is not a file map."""
+    if memmap_of(a) is None or a.nbytes == 0:
+        return False
+    if _LIBC is not None and a.flags.c_contiguous:
+        lo, length = _page_span(a)
+        if _LIBC.madvise(ctypes.c_void_p(lo), ctypes.c_size_t(length),
+                         _MADV_POPULATE_READ) == 0:
+            return True
+    flat = a.reshape(-1).view(np.uint8) if a.flags.c_contiguous else None
+    if flat is not None:
+        int(flat[::_PAGE].sum())  # one byte per page
+    return True
+
+
 def _libc_mmap():
     if not sys.platform.startswith("linux"):
         return None
@@ -66,6 +107,25 @@ def _libc_mmap():
 
 
 _MMAP = _libc_mmap()
+
+
+def _libc() -> ctypes.CDLL | None:
+    """libc with ``mincore`` and ``madvise`` typed (ctypes releases the interpreter lock
+    around each call), or None off Linux."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return None
+    libc.mincore.restype = ctypes.c_int
+    libc.mincore.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
+    libc.madvise.restype = ctypes.c_int
+    libc.madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    return libc
+
+
+_LIBC = _libc()
 
 
 class FilePages:

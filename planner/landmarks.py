@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -150,3 +151,20 @@ def load_rain_landmarks(store_path: str | os.PathLike, agent: str,
         if lm is not None:
             out[level] = lm
     return out
+
+
+def rain_tables_loader(store_path: str | os.PathLike, agent: str, stamp: dict[str, object]
+                       ) -> Callable[[], dict[str, Landmarks]]:
+    """A function returning ``agent``'s rain tables beside ``store_path`` by level
+    (:func:`load_rain_landmarks`), for a planner to call at its start and again later:
+    levels found are kept, levels missing are looked for again at each call (``hophy
+    build`` writes the rain tables after the store is query-ready)."""
+    found: dict[str, Landmarks] = {}
+
+    def load() -> dict[str, Landmarks]:
+        if len(found) < len(WEATHER_LEVELS) - 1:
+            for level, lm in load_rain_landmarks(store_path, agent, stamp).items():
+                found.setdefault(level, lm)
+        return dict(found)
+
+    return load

@@ -29,6 +29,7 @@ from hophy_store.arrays import drop_repeats
 from hophy_store.changes import cell_runs, strictly_increasing
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import Grid, step_dirs
+from hophy_store.mapped import cached_share, populate
 from hophy_store.snapshot import Snapshot
 
 if TYPE_CHECKING:
@@ -70,6 +71,10 @@ CONTEXT_SET_BUDGET_BYTES = 300 * 2**20
 #: by default after its context landmarks (``PlannerConfig.refresh_landmarks`` None):
 #: zion-fine's 32 landmarks take 1.02 GiB, zion-xl's 4.1 GiB.
 CONTEXT_TABLES_BUDGET_BYTES = 5 * 2**28
+#: As-built tables at least this large, switched to after a rain while the page cache does
+#: not hold them whole, are faulted in before they are searched with
+#: (`Planner._use_tables_paged`).
+PAGE_IN_MIN_BYTES = 64 * 2**20
 
 
 def default_context_landmarks(n_cells: int) -> int:
@@ -262,13 +267,18 @@ class Planner:
 
     ``source`` is a ``Snapshot``, an open ``Store`` or a store path.  ``cost_model`` implements
     ``planner.costs.CostModel``.  ``agent`` is a name in the map's ``agents`` table or a spec.
+    ``landmarks``, ``cost_bank`` and ``rain_landmarks`` ("auto": found beside the store file)
+    are the prepared structures; ``rain_landmarks`` may also be a function returning the
+    rain tables found now, by level, which the planner calls at its start and again at a
+    whole-map rain while a level is missing (tables written after it started).
     """
 
     def __init__(self, source: Any, cost_model: CostModel, agent: str | AgentSpec,
                  config: PlannerConfig | None = None, *,
                  landmarks: Landmarks | str | None = "auto",
                  cost_bank: CostBank | str | None = "auto",
-                 rain_landmarks: dict[str, Landmarks] | str | None = "auto") -> None:
+                 rain_landmarks: dict[str, Landmarks] | Callable[[], dict[str, Landmarks]]
+                 | str | None = "auto") -> None:
         self.config = config or PlannerConfig()
         warm_in_background()  # numba's set-up overlaps reading the store
         self.snapshot, self.store_path, self._built_at, self._relabelled = _as_snapshot(source)
@@ -287,22 +297,27 @@ class Planner:
                 raise InputError(f"landmarks must be 'auto', None or a Landmarks object, "
                                  f"got {landmarks!r}")
             landmarks = self._load_landmarks() if self.config.landmarks else None
-        # as-built tables on a whole-map rain, by level (``hophy prepare --rain-tables``)
+        # as-built tables on a whole-map rain, by level (``hophy prepare --rain-tables``),
+        # and where to look again for levels written later (see `_pick_up_rain_tables`)
         self._rain_tables: dict[str, Landmarks] = {}
-        self._rain_from_store = False  # rain tables written later are looked for (apply)
+        self._rain_loader: Callable[[], dict[str, Landmarks]] | None = None
         if landmarks is not None and rain_landmarks is not None:
             if isinstance(rain_landmarks, str):
                 if rain_landmarks != "auto":
-                    raise InputError(f"rain_landmarks must be 'auto', None or a dict of "
-                                     f"Landmarks by level, got {rain_landmarks!r}")
+                    raise InputError(f"rain_landmarks must be 'auto', None, a dict of "
+                                     f"Landmarks by level or a function returning one, got "
+                                     f"{rain_landmarks!r}")
                 if from_store:  # the dry tables came from the store: so may these
-                    from .landmarks import load_rain_landmarks
+                    from .landmarks import rain_tables_loader
 
-                    self._rain_from_store = True
-                    self._rain_tables = load_rain_landmarks(self.store_path, self.agent.name,
-                                                            self._stamp())
+                    self._rain_loader = rain_tables_loader(self.store_path, self.agent.name,
+                                                           self._stamp())
+            elif callable(rain_landmarks):
+                self._rain_loader = rain_landmarks
             else:
                 self._rain_tables = self._checked_rain_tables(rain_landmarks, landmarks)
+            if self._rain_loader is not None:
+                self._rain_tables = self._checked_rain_tables(self._rain_loader(), landmarks)
         self._bidir: BidirectionalSearch | None = None
         if landmarks is not None and self.config.bidirectional and _usable_cores() >= 2:
             # whole-grid queries will run: its workspace is written meanwhile, on its thread
@@ -419,7 +434,10 @@ class Planner:
         """Which landmark tables bound the whole-grid searches now: ``"dry"``, ``"light"`` or
         ``"medium"`` (as-built tables of that weather over the whole map), ``"context"``
         (tables refreshed on a context's own costs), or None (octile bounds only)."""
-        lm = self.landmarks
+        return self._level_of(self.landmarks)
+
+    def _level_of(self, lm: Landmarks | None) -> str | None:
+        """:attr:`landmark_level` of the tables ``lm``."""
         if lm is None:
             return None
         if lm is self._base_landmarks:
@@ -448,15 +466,20 @@ class Planner:
         return live, LEVEL_FRICTION[:, self.snapshot.hierarchy.node_landcover]
 
     def _exact_as_built(self) -> Landmarks | None:
-        """The as-built tables in use when they were computed on exactly the current costs
-        (their level's weather on every GSNode, nothing blocked or closed), else None."""
-        level = self.landmark_level
+        """The as-built tables that bound the context when they were computed on exactly the
+        current costs (their level's weather on every GSNode, nothing blocked or closed),
+        else None; None too while context tables are in use.  They may still be being paged
+        in (:meth:`_use_tables_paged`)."""
+        if not self._is_as_built(self.landmarks):
+            return None
+        lm = self._as_built_tables()
+        level = self._level_of(lm)
         if level not in LEVELS:
             return None
         live, level_f = self._node_friction_by_level()
         if not (live == level_f[LEVELS.index(level)]).all() or self._inputs.blocked.any():
             return None
-        return self.landmarks
+        return lm
 
     def _tables_exact(self) -> bool:
         """True when the as-built tables in use were computed on exactly the current costs
@@ -468,16 +491,14 @@ class Planner:
         return lm is not None and (base is None or lm.n_landmarks >= base.n_landmarks)
 
     def _pick_up_rain_tables(self) -> None:
-        """Load the rain tables written beside the store since this planner started
-        (``hophy build`` writes them once the store is query-ready) when the context is a
-        whole-map rain that a level not yet loaded could bound: a few file checks."""
-        if (not self._rain_from_store or self._relabelled or self._base_landmarks is None
+        """Load the rain tables written since this planner started (``hophy build`` writes
+        them once the store is query-ready) when the context is a whole-map rain that a level
+        not yet loaded could bound: the loader's few file checks."""
+        if (self._rain_loader is None or self._relabelled or self._base_landmarks is None
                 or len(self._rain_tables) == len(LEVELS) - 1
                 or self.wettest_bounded_level() == LEVELS[0]):
             return
-        from .landmarks import load_rain_landmarks
-
-        found = load_rain_landmarks(self.store_path, self.agent.name, self._stamp())
+        found = self._checked_rain_tables(self._rain_loader(), self._base_landmarks)
         with self._lm_lock:
             for level, lm in found.items():
                 self._rain_tables.setdefault(level, lm)
@@ -512,6 +533,33 @@ class Planner:
             held = [old]
             del old  # the thread's reference is the last of this process's
             _let_go(held)
+
+    def _use_tables_paged(self, lm: Landmarks | None) -> None:
+        """:meth:`_use_tables` for as-built tables that bound the context at least as
+        tightly as those in use, which stay admissible (costs only rose).  Tables of at
+        least ``PAGE_IN_MIN_BYTES`` memory-mapped from files the page cache does not hold
+        whole are first faulted in by a thread (:func:`hophy_store.mapped.populate`,
+        0.4 s per 262 MB from this disk) and searched with once in, unless a change began
+        meanwhile: searched with at once, their first queries after a rain would each wait
+        for the disk."""
+        if lm is None or lm is self.landmarks:
+            return
+        tabs = (lm.fwd_cells, lm.rev_cells)
+        if sum(t.nbytes for t in tabs) < PAGE_IN_MIN_BYTES or \
+                min(cached_share(t) for t in tabs) >= 0.99:
+            with self._lm_lock:
+                self._use_tables(lm)
+            return
+        begun = self._changes_begun
+
+        def run() -> None:
+            for t in tabs:
+                populate(t)
+            with self._lm_lock:
+                if self._changes_begun == begun and self._is_as_built(self.landmarks):
+                    self._use_tables(lm)
+
+        threading.Thread(target=run, name="tables-page-in", daemon=True).start()
 
     def build_landmarks(self, n: int | None = None, *, progress: bool = False,
                         save: bool = False) -> Landmarks:
@@ -1029,8 +1077,8 @@ class Planner:
                 self._use_tables(self._as_built_tables())
                 self._context_set = None
         elif self._rain_tables and self._is_as_built(self.landmarks):
-            with self._lm_lock:  # rain over the whole map: that level's tables bound it
-                self._use_tables(self._as_built_tables())
+            # rain over the whole map: that level's tables bound it (once in memory)
+            self._use_tables_paged(self._as_built_tables())
         if seen is not None:
             with self._lm_lock:  # tables refreshed on exactly these costs before
                 self._use_tables(seen)

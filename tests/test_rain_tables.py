@@ -329,17 +329,92 @@ def test_default_rain_tables_where_they_fit(tmp_path):
 
 def test_a_running_planner_picks_up_rain_tables_written_after_it_started(store, model):
     """`hophy build` writes the rain tables after the store is query-ready: a planner that
-    started before them uses them from the next whole-map rain on."""
+    started before them uses them from the next whole-map rain on, whether it found the
+    tables beside its store file or was given a loader with a snapshot (as an agent
+    process is)."""
+    from hophy_store.snapshot import from_store
+    from planner.landmarks import load_landmarks, rain_tables_loader
+
     d = tables_dir(store)
     aside = store.parent / "aside"
     aside.mkdir()
     for f in d.glob("jackal.light.*"):
         f.rename(aside / f.name)
     p = Planner(store, model, "jackal")
-    assert set(p._rain_tables) == {"medium"}
+    with open_store(store) as st:
+        snap = from_store(st)
+    stamp = p._stamp()
+    q = Planner(snap, model, "jackal", landmarks=load_landmarks(store, "jackal", stamp),
+                rain_landmarks=rain_tables_loader(store, "jackal", stamp))
+    assert set(p._rain_tables) == set(q._rain_tables) == {"medium"}
     for f in aside.iterdir():
         f.rename(d / f.name)
     with open_store(store, write=True) as st:
-        p.apply(Updater(st).apply(Rain("light")))
-    assert p.landmark_level == "light"
-    _check_exact(p)
+        cs = Updater(st).apply(Rain("light"))
+    for planner in (p, q):
+        planner.apply(cs)
+        assert planner.landmark_level == "light"
+        _check_exact(planner)
+
+
+def _evict(paths) -> None:
+    """Drop the files' pages from the page cache (written back first)."""
+    import os
+
+    for path in paths:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def test_rain_tables_not_in_the_page_cache_are_faulted_in_before_they_are_searched_with(
+        store, model, monkeypatch):
+    """Right after a whole-map rain, tables whose files the page cache does not hold are
+    read in by a thread while the dry tables (still admissible) answer; then the rain's
+    tables are searched with.  A change that begins meanwhile keeps its own choice.
+    Every answer stays exact."""
+    import threading
+    import time
+
+    import planner.planner as planner_module
+    from hophy_store.mapped import cached_share
+
+    monkeypatch.setattr(planner_module, "PAGE_IN_MIN_BYTES", 0)
+    p = Planner(store, model, "jackal")
+    light = p._rain_tables["light"]
+    _evict(tables_dir(store).glob("jackal.light.*.npy"))
+    assert cached_share(light.fwd_cells) < 0.99
+    with open_store(store, write=True) as st:
+        up = Updater(st)
+        p.apply(up.apply(Rain("light")))
+        assert p.landmark_level in ("dry", "light")  # "light" once the thread is done
+        _check_exact(p)
+        deadline = time.monotonic() + 20
+        while p.landmark_level != "light" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert p.landmark_level == "light"
+        assert cached_share(light.fwd_cells) == cached_share(light.rev_cells) == 1.0
+        _check_exact(p)
+
+        p.apply(up.apply(Clear("rain")))
+        assert p.landmark_level == "dry"
+        release, started = threading.Event(), threading.Event()
+
+        def slow_populate(tab):
+            started.set()
+            release.wait(20)
+
+        monkeypatch.setattr(planner_module, "populate", slow_populate)
+        monkeypatch.setattr(planner_module, "cached_share", lambda tab: 0.0)
+        p.apply(up.apply(Rain("light")))
+        assert started.wait(20) and p.landmark_level == "dry"
+        p.apply(up.apply(Clear("rain")))  # begins while the tables are read in
+        release.set()
+        for t in threading.enumerate():
+            if t.name == "tables-page-in":
+                t.join(20)
+        assert p.landmark_level == "dry"
+        _check_exact(p)
