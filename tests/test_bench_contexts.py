@@ -36,15 +36,17 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
     assert {"dry, from start", "light rain", "blockage wall", "warm dry"} <= set(ctx)
     # rain and a blockage raise costs: tables were rebuilt on them (or landmarks computed on
     # them) and then searched with
-    settled = {"--refresh": r"context\d+", "--no-context-tables": r"dry\+2"}.get(
+    # the as-built tables each context starts with: a whole-map rain's own rain tables
+    level = {"light rain": "light", "medium rain": "medium", "blockage wall": "dry"}
+    settled = {"--refresh": r"context\d+", "--no-context-tables": r"{level}\+2"}.get(
         background[0] if background[0] == "--refresh" else background[-1], r"context\d+\+2")
     if "--timeline" in background:  # the pairs asked while the work ran, and its stages
         for name in ("light rain", "medium rain", "blockage wall"):
             phases = ctx[name]["timeline"]
             assert phases and ctx[name]["timeline_exact"], name
             assert [ph["from_s"] for ph in phases] == sorted(ph["from_s"] for ph in phases)
-            assert all(re.fullmatch(r"dry|dry\+2|context\d+\+2", ph["tables"])
-                       for ph in phases), phases
+            assert all(re.fullmatch(rf"{level[name]}|{level[name]}\+2|context\d+\+2",
+                                    ph["tables"]) for ph in phases), phases
             stages = ctx[name]["stages"]  # 2 context landmarks, then tables in two halves
             assert [(kind, n) for kind, n, _ in stages[:1]] == [("landmarks", 2)]
             assert [kind for kind, _, _ in stages[1:]] == ["tables", "tables"]
@@ -53,7 +55,8 @@ def test_bench_contexts_measures_every_moment_and_the_settled_contexts(tmp_path,
         assert "while background work ran" in proc.stdout
     for name in ("light rain", "medium rain", "blockage wall"):
         assert ctx[name]["settle_s"] > 0, name
-        assert re.fullmatch(settled, ctx[name]["settled_landmarks"]), name
+        assert re.fullmatch(settled.format(level=level[name]),
+                            ctx[name]["settled_landmarks"]), name
         assert ctx[name]["settled_ms"]["n"] == 3, name
         assert ctx[name]["settled_exact"], name
     # a clear may lower costs: nothing is rebuilt, the as-built tables bound it exactly
