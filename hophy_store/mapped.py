@@ -92,32 +92,18 @@ def populate(a: np.ndarray) -> bool:
     return True
 
 
-def _libc_mmap():
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-    except OSError:
-        return None
-    fn = libc.mmap
-    fn.restype = ctypes.c_void_p
-    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int,
-                   ctypes.c_long]
-    return fn
-
-
-_MMAP = _libc_mmap()
-
-
 def _libc() -> ctypes.CDLL | None:
-    """libc with ``mincore`` and ``madvise`` typed (ctypes releases the interpreter lock
-    around each call), or None off Linux."""
+    """libc with ``mmap``, ``mincore`` and ``madvise`` typed (ctypes releases the interpreter
+    lock around each call), or None off Linux."""
     if not sys.platform.startswith("linux"):
         return None
     try:
         libc = ctypes.CDLL(None, use_errno=True)
     except OSError:
         return None
+    libc.mmap.restype = ctypes.c_void_p
+    libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int,
+                          ctypes.c_int, ctypes.c_long]
     libc.mincore.restype = ctypes.c_int
     libc.mincore.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
     libc.madvise.restype = ctypes.c_int
@@ -126,6 +112,7 @@ def _libc() -> ctypes.CDLL | None:
 
 
 _LIBC = _libc()
+_MMAP = None if _LIBC is None else _LIBC.mmap
 
 
 class FilePages:
