@@ -15,16 +15,17 @@ import ctypes
 import mmap
 import os
 import sys
+import threading
 
 import numpy as np
 
-__all__ = ["FilePages", "advise", "cached_share", "memmap_of", "populate"]
+__all__ = ["FilePages", "advise", "cached_share", "memmap_of", "read_in", "read_in_background"]
 
 #: Linux's ``MAP_FIXED`` (Python's ``mmap`` module does not export it).
 _MAP_FIXED = 0x10
 _PAGE = mmap.PAGESIZE
-#: Linux's ``MADV_POPULATE_READ`` (5.14+; Python's ``mmap`` module does not export it).
-_MADV_POPULATE_READ = 22
+#: Bytes :func:`read_in` reads at a time.
+_READ_CHUNK = 8 * 2**20
 #: Fewest whole pages a range must hold to be mapped rather than copied (smaller ones cost
 #: about as much to copy, and every mapping counts against the process's map limit).
 MIN_MAP_PAGES = 8
@@ -74,27 +75,44 @@ def cached_share(a: np.ndarray) -> float:
     return float(np.frombuffer(vec, dtype=np.uint8).__and__(1).sum()) / pages
 
 
-def populate(a: np.ndarray) -> bool:
-    """Fault the pages under ``a`` (an array over a memory-mapped file) into this process,
-    reading them from disk where the page cache lacks them, with the interpreter lock
-    released (``MADV_POPULATE_READ``; on kernels without it, one read per page).  Returns
-    False for an array that is not a file map."""
-    if memmap_of(a) is None or a.nbytes == 0:
+def read_in(a: np.ndarray) -> bool:
+    """Read the file bytes under ``a`` (an array over a memory-mapped file) into the page
+    cache, in order, 8 MB at a time, with the interpreter lock released: later page faults
+    on them then find them there.  Nothing is mapped into this process, so its resident
+    memory does not grow (the kernel's read-ahead for ``MADV_WILLNEED`` stops after a few
+    MB).  Returns False for an array that is not a file map or a file that cannot be read."""
+    mm = memmap_of(a)
+    if mm is None or a.nbytes == 0 or not a.flags.c_contiguous:
         return False
-    if _LIBC is not None and a.flags.c_contiguous:
-        lo, length = _page_span(a)
-        if _LIBC.madvise(ctypes.c_void_p(lo), ctypes.c_size_t(length),
-                         _MADV_POPULATE_READ) == 0:
-            return True
-    flat = a.reshape(-1).view(np.uint8) if a.flags.c_contiguous else None
-    if flat is not None:
-        int(flat[::_PAGE].sum())  # one byte per page
+    start = int(mm.offset) + (a.ctypes.data - mm.ctypes.data)
+    buf = memoryview(bytearray(_READ_CHUNK))
+    try:
+        with open(mm.filename, "rb", buffering=0) as f:
+            f.seek(start)
+            left = a.nbytes
+            while left > 0:
+                got = f.readinto(buf[:min(left, _READ_CHUNK)])
+                if not got:
+                    break
+                left -= got
+    except OSError:
+        return False
+    return True
+
+
+def read_in_background(a: np.ndarray) -> bool:
+    """:func:`read_in` on a daemon thread when the page cache lacks some of the pages under
+    ``a``: readers that fault them in one at a time meanwhile find most of them read.
+    Returns whether a thread started."""
+    if cached_share(a) >= 0.99:
+        return False
+    threading.Thread(target=read_in, args=(a,), name="read-in", daemon=True).start()
     return True
 
 
 def _libc() -> ctypes.CDLL | None:
-    """libc with ``mmap``, ``mincore`` and ``madvise`` typed (ctypes releases the interpreter
-    lock around each call), or None off Linux."""
+    """libc with ``mmap`` and ``mincore`` typed (ctypes releases the interpreter lock around
+    each call), or None off Linux."""
     if not sys.platform.startswith("linux"):
         return None
     try:
@@ -106,8 +124,6 @@ def _libc() -> ctypes.CDLL | None:
                           ctypes.c_int, ctypes.c_long]
     libc.mincore.restype = ctypes.c_int
     libc.mincore.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
-    libc.madvise.restype = ctypes.c_int
-    libc.madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
     return libc
 
 

@@ -29,7 +29,7 @@ from hophy_store.arrays import drop_repeats
 from hophy_store.changes import cell_runs, strictly_increasing
 from hophy_store.errors import InputError, NotFoundError
 from hophy_store.grid import Grid, step_dirs
-from hophy_store.mapped import cached_share, populate
+from hophy_store.mapped import cached_share, read_in
 from hophy_store.snapshot import Snapshot
 
 if TYPE_CHECKING:
@@ -538,10 +538,9 @@ class Planner:
         """:meth:`_use_tables` for as-built tables that bound the context at least as
         tightly as those in use, which stay admissible (costs only rose).  Tables of at
         least ``PAGE_IN_MIN_BYTES`` memory-mapped from files the page cache does not hold
-        whole are first faulted in by a thread (:func:`hophy_store.mapped.populate`,
-        0.4 s per 262 MB from this disk) and searched with once in, unless a change began
-        meanwhile: searched with at once, their first queries after a rain would each wait
-        for the disk."""
+        whole are first read into it by a thread (:func:`hophy_store.mapped.read_in`) and
+        searched with once in, unless a change began meanwhile: searched with at once, their
+        first queries after a rain would each wait for the disk."""
         if lm is None or lm is self.landmarks:
             return
         tabs = (lm.fwd_cells, lm.rev_cells)
@@ -554,7 +553,7 @@ class Planner:
 
         def run() -> None:
             for t in tabs:
-                populate(t)
+                read_in(t)
             with self._lm_lock:
                 if self._changes_begun == begun and self._is_as_built(self.landmarks):
                     self._use_tables(lm)

@@ -403,11 +403,11 @@ def test_rain_tables_not_in_the_page_cache_are_faulted_in_before_they_are_search
         assert p.landmark_level == "dry"
         release, started = threading.Event(), threading.Event()
 
-        def slow_populate(tab):
+        def slow_read_in(tab):
             started.set()
             release.wait(20)
 
-        monkeypatch.setattr(planner_module, "populate", slow_populate)
+        monkeypatch.setattr(planner_module, "read_in", slow_read_in)
         monkeypatch.setattr(planner_module, "cached_share", lambda tab: 0.0)
         p.apply(up.apply(Rain("light")))
         assert started.wait(20) and p.landmark_level == "dry"
