@@ -15,11 +15,10 @@ import ctypes
 import mmap
 import os
 import sys
-import threading
 
 import numpy as np
 
-__all__ = ["FilePages", "advise", "cached_share", "memmap_of", "read_in", "read_in_background"]
+__all__ = ["FilePages", "advise", "cached_share", "memmap_of", "read_in"]
 
 #: Linux's ``MAP_FIXED`` (Python's ``mmap`` module does not export it).
 _MAP_FIXED = 0x10
@@ -97,16 +96,6 @@ def read_in(a: np.ndarray) -> bool:
                 left -= got
     except OSError:
         return False
-    return True
-
-
-def read_in_background(a: np.ndarray) -> bool:
-    """:func:`read_in` on a daemon thread when the page cache lacks some of the pages under
-    ``a``: readers that fault them in one at a time meanwhile find most of them read.
-    Returns whether a thread started."""
-    if cached_share(a) >= 0.99:
-        return False
-    threading.Thread(target=read_in, args=(a,), name="read-in", daemon=True).start()
     return True
 
 

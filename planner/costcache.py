@@ -40,7 +40,7 @@ import numpy as np
 
 from hophy_store.agentspec import AgentSpec
 from hophy_store.arrays import csr_gather
-from hophy_store.mapped import FilePages, read_in_background
+from hophy_store.mapped import FilePages
 
 from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, CostBank,
                        block_moves_onto, compose_boxes, compose_tile, node_tile_index,
@@ -580,9 +580,6 @@ class TiledCosts:
             sl = _tile_slices(int(ty), int(tx), self.tile, h, w)
             new[sl] = live[sl]
         self._hold(new_cm)
-        # the level's file read in order on a thread: the queries right after a whole-map
-        # rain would otherwise fault its pages from disk one at a time
-        read_in_background(new_cm)
         for i, src in banked.items():  # other levels' tiles: their files' pages
             self._map_level(self._out_cm, src, keep & (self._source == i))
         self.layouts_banked += 1
