@@ -571,13 +571,14 @@ class Planner:
             raise InputError("this store has committed relabels: landmark tables from its "
                              "as-built costs could overestimate; rebuild the store to use them")
         dry = self._dry_inputs()
-        if dry is self.inputs:
-            self.costs.ensure_all()
-            costs = self.costs.costs
+        count = n or self.config.landmarks or DEFAULT_LANDMARKS
+        if dry is self.inputs:  # the live costs are already the layout a search reads
+            out_cm = self.costs.search_costs()
+            lm = Landmarks.from_layouts((out_cm, incoming_layout(out_cm, self.grid.shape)),
+                                        self.grid.shape, n=count, progress=progress)
         else:
             costs = self.model.directed_costs(dry, self.agent).reshape(8, -1)
-        lm = Landmarks.build(costs, self.grid.shape,
-                             n=n or self.config.landmarks or DEFAULT_LANDMARKS, progress=progress)
+            lm = Landmarks.build(costs, self.grid.shape, n=count, progress=progress)
         self.landmarks = self._base_landmarks = lm
         if save:
             if self.store_path is None:

@@ -456,16 +456,14 @@ def _border_targets(shape: tuple[int, int], n: int) -> list[tuple[float, float]]
 def border_landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
     """Up to ``n`` distinct flat cell indices: the valid cells nearest to border points
     (corners first, then edge midpoints, quarter points, ...).  ``valid`` is bool (H, W)."""
-    h, w = valid.shape
-    vr, vc = np.nonzero(valid)
-    if vr.size == 0:
+    valid = np.ascontiguousarray(valid, dtype=np.bool_)
+    if not valid.any():
         raise InputError("no valid cell to place landmarks on: every cell lacks a feasible move")
     chosen: list[int] = []
-    for tr, tc in _border_targets((h, w), 4 * n + 8):
+    for tr, tc in _border_targets(valid.shape, 4 * n + 8):
         if len(chosen) >= n:
             break
-        i = int(np.argmin((vr - tr) ** 2 + (vc - tc) ** 2))
-        cell = int(vr[i]) * w + int(vc[i])
+        cell = int(K.nearest_valid(valid, tr, tc))
         if cell not in chosen:
             chosen.append(cell)
     return np.array(chosen, dtype=np.int64)
@@ -490,11 +488,9 @@ def landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
     n_in = n // 2 if n >= 8 else 0
     chosen = [int(c) for c in border_landmark_cells(valid, n - n_in)]
     if n_in:
-        h, w = valid.shape
-        vr, vc = np.nonzero(valid)
-        for tr, tc in _interior_targets((h, w), n_in):
-            i = int(np.argmin((vr - tr) ** 2 + (vc - tc) ** 2))
-            cell = int(vr[i]) * w + int(vc[i])
+        valid = np.ascontiguousarray(valid, dtype=np.bool_)
+        for tr, tc in _interior_targets(valid.shape, n_in):
+            cell = int(K.nearest_valid(valid, tr, tc))
             if cell not in chosen:
                 chosen.append(cell)
     return np.array(chosen, dtype=np.int64)

@@ -313,6 +313,33 @@ def test_mixed_landmarks_half_on_the_border_half_on_an_interior_lattice():
     assert len(landmark_cells(valid, 9)) == 9
 
 
+
+@settings(max_examples=60, deadline=None)
+@given(h=st.integers(1, 40), w=st.integers(1, 40), density=st.floats(0.0, 1.0),
+       seed=st.integers(0, 2**31 - 1), tr=st.floats(-5.0, 45.0), tc=st.floats(-5.0, 45.0))
+def test_nearest_valid_cell_is_the_argmin_over_every_valid_cell(h, w, density, seed, tr, tc):
+    """The windowed search picks what a scan of every valid cell picks, ties included (the
+    smallest flat index), points off the grid and sparse grids included."""
+    valid = np.random.default_rng(seed).random((h, w)) < density
+    got = K.nearest_valid(valid, tr, tc)
+    vr, vc = np.nonzero(valid)
+    if vr.size == 0:
+        assert got == -1
+        return
+    i = int(np.argmin((vr - tr) ** 2 + (vc - tc) ** 2))
+    assert got == int(vr[i]) * w + int(vc[i])
+
+
+def test_nearest_valid_cell_ties_and_far_cells():
+    valid = np.zeros((30, 30), dtype=bool)
+    valid[10, 14] = valid[10, 16] = True  # equally near (10, 15): the smaller index
+    assert K.nearest_valid(valid, 10.0, 15.0) == 10 * 30 + 14
+    valid[:] = False
+    valid[29, 0] = True  # beyond the first squares searched
+    assert K.nearest_valid(valid, 0.0, 29.0) == 29 * 30
+    with pytest.raises(InputError, match="no valid cell"):
+        border_landmark_cells(np.zeros((4, 4), dtype=bool), 2)
+
 def test_landmark_placement_is_checked():
     costs = np.ones((8, 5, 5), dtype=np.float32)
     with pytest.raises(InputError, match="placement"):

@@ -483,6 +483,43 @@ def path_cost(costs: np.ndarray, w: int, path: np.ndarray) -> float:
     return total
 
 
+# ----------------------------------------------------------------------------- landmark placement
+
+
+@njit(cache=True, nogil=True)
+def nearest_valid(valid: np.ndarray, tr: float, tc: float) -> int:
+    """Flat index of the True cell of the bool ``(H, W)`` array ``valid`` nearest to the point
+    ``(tr, tc)`` (row, column; squared Euclidean distance in cells), the smallest flat index
+    among equally near ones, as ``np.argmin`` over ``np.nonzero(valid)`` picks it; -1 when
+    no cell is True.  Reads squares of doubling half-side around the point, not the grid:
+    a cell outside a square of half-side ``R`` is farther than ``R``."""
+    h, w = valid.shape
+    half = 8.0
+    while True:
+        r0 = max(int(np.floor(tr - half)), 0)
+        r1 = min(int(np.ceil(tr + half)), h - 1)
+        c0 = max(int(np.floor(tc - half)), 0)
+        c1 = min(int(np.ceil(tc + half)), w - 1)
+        best = -1
+        bd = np.inf
+        for r in range(r0, r1 + 1):  # row-major: the first of equals is the smallest index
+            dr = r - tr
+            dr2 = dr * dr
+            if dr2 > bd:
+                continue
+            for c in range(c0, c1 + 1):
+                if valid[r, c]:
+                    dc = c - tc
+                    d2 = dr2 + dc * dc
+                    if d2 < bd:
+                        bd = d2
+                        best = r * w + c
+        whole = r0 == 0 and c0 == 0 and r1 == h - 1 and c1 == w - 1
+        if (best >= 0 and bd <= half * half) or whole:
+            return best
+        half *= 2.0
+
+
 # ----------------------------------------------------------------------------- Dijkstra
 
 
@@ -755,17 +792,23 @@ def store_column(table: np.ndarray, col: int, dist: np.ndarray, w: int, quant: n
     ``quant[d, :, col]``; returns the largest finite distance and the largest step of a block
     with a finite distance (0.0 when none)."""
     n = dist.shape[0]
+    h = n // w
     nb = quant.shape[1]
+    nbw = (w + QBLOCK - 1) // QBLOCK
     bmin = np.full(nb, np.inf)
     bmax = np.full(nb, -np.inf)
     dmax = 0.0
-    for i in range(n):
-        x = dist[i]
-        if x < np.inf:
-            b = qblock(i // w, i % w, w)
-            bmin[b] = min(bmin[b], x)
-            bmax[b] = max(bmax[b], x)
-            dmax = max(dmax, x)
+    # by row and column, not i // w and i % w per cell: the division was most of the time
+    for r in range(h):
+        row = r * w
+        brow = (r // QBLOCK) * nbw
+        for c in range(w):
+            x = dist[row + c]
+            if x < np.inf:
+                b = brow + c // QBLOCK
+                bmin[b] = min(bmin[b], x)
+                bmax[b] = max(bmax[b], x)
+                dmax = max(dmax, x)
     step_max = 0.0
     for b in range(nb):
         if bmin[b] < np.inf:
@@ -777,20 +820,24 @@ def store_column(table: np.ndarray, col: int, dist: np.ndarray, w: int, quant: n
         else:  # nothing finite: every entry is Q_UNREACHED, the step is never read
             quant[d, b, col, 0] = 0.0
             quant[d, b, col, 1] = 1.0
-    for i in range(n):
-        x = dist[i]
-        if not x < np.inf:
-            table[i, col] = Q_UNREACHED
-            continue
-        b = qblock(i // w, i % w, w)
-        base = quant[d, b, col, 0]
-        step = quant[d, b, col, 1]
-        q = np.floor((x - base) / step)
-        # base + q step <= x <= base + (q + 1) step exactly as entry_lo / entry_hi compute
-        # them, whatever the rounding of the division
-        while q > 0.0 and base + q * step > x:
-            q -= 1.0
-        while q < QMAX and base + (q + 1.0) * step < x:
-            q += 1.0
-        table[i, col] = np.uint16(max(min(q, QMAX), 0.0))
+    for r in range(h):
+        row = r * w
+        brow = (r // QBLOCK) * nbw
+        for c in range(w):
+            i = row + c
+            x = dist[i]
+            if not x < np.inf:
+                table[i, col] = Q_UNREACHED
+                continue
+            b = brow + c // QBLOCK
+            base = quant[d, b, col, 0]
+            step = quant[d, b, col, 1]
+            q = np.floor((x - base) / step)
+            # base + q step <= x <= base + (q + 1) step exactly as entry_lo / entry_hi compute
+            # them, whatever the rounding of the division
+            while q > 0.0 and base + q * step > x:
+                q -= 1.0
+            while q < QMAX and base + (q + 1.0) * step < x:
+                q += 1.0
+            table[i, col] = np.uint16(max(min(q, QMAX), 0.0))
     return dmax, step_max
