@@ -134,7 +134,8 @@ CONTEXT_SPLIT = 8
 
 def context_table_parts(cells: np.ndarray) -> list[np.ndarray]:
     """The landmark cells of context tables by the part they are computed in: halves of
-    alternate cells (each a mix of the as-built border and interior ones), or one part."""
+    alternate cells (each spread over the as-built ones, as they go around the border), or
+    one part."""
     cells = np.asarray(cells, dtype=np.int64)
     if cells.size < CONTEXT_SPLIT:
         return [cells]
@@ -940,7 +941,7 @@ class Planner:
                     parts = context_table_parts(cells)
                     tables = seed  # the rain tables' columns come first, as they are
                     for i, part in enumerate(parts):  # each part in use as soon as done
-                        tables = compute(part.size, "mixed", part, "context tables",
+                        tables = compute(part.size, "border", part, "context tables",
                                          i == len(parts) - 1, head=tables)
                         if not install(tables, put_tables):
                             return

@@ -482,9 +482,10 @@ def _interior_targets(shape: tuple[int, int], n: int) -> list[tuple[float, float
 def landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
     """Up to ``n`` distinct flat cell indices: half near the border
     (:func:`border_landmark_cells`) and, from 8 landmarks on, half at the valid cells nearest
-    to an interior lattice.  Border landmarks bound long trips well; interior ones bound the
-    trips between them that detour, where border ones are loose (on zion-fine, 16 + 16
-    expand 19–35 % fewer cells than 16 on the border, median per query, on two pair sets)."""
+    to an interior lattice (``placement="mixed"``).  16 + 16 expand fewer cells than 16 on the
+    border, but 32 on the border expand fewer than 16 + 16 (on zion-fine 3-43 % fewer in all
+    on 6 of 7 seeded pair sets, 8-45 % fewer at the 95th percentile of every set), so the
+    tables are placed on the border by default."""
     n_in = n // 2 if n >= 8 else 0
     chosen = [int(c) for c in border_landmark_cells(valid, n - n_in)]
     if n_in:
@@ -602,7 +603,7 @@ class Landmarks:
         n: int = DEFAULT_LANDMARKS,
         *,
         cells: np.ndarray | None = None,
-        placement: str = "mixed",
+        placement: str = "border",
         mask: np.ndarray | None = None,
         threads: int = 2,
         progress: bool = True,
@@ -611,8 +612,9 @@ class Landmarks:
     ) -> Landmarks:
         """Run ``2 * n`` one-to-all Dijkstras (forward and reverse) from ``n`` landmarks.
 
-        ``placement`` is ``"mixed"`` (:func:`landmark_cells`: half on the border, half inside)
-        or ``"border"`` (:func:`border_landmark_cells`); ``cells`` overrides it (flat indices).  With ``mask``, distances are those
+        ``placement`` is ``"border"`` (:func:`border_landmark_cells`, the default) or
+        ``"mixed"`` (:func:`landmark_cells`: half on the border, half inside); ``cells``
+        overrides it (flat indices).  With ``mask``, distances are those
         of the masked subgraph, so the tables bound only queries inside that mask (or a
         smaller one).  ``threads`` Dijkstras run at once
         (the kernel releases the GIL, and reads the costs cell-major: 64 bytes per cell for
@@ -638,7 +640,7 @@ class Landmarks:
         n: int = DEFAULT_LANDMARKS,
         *,
         cells: np.ndarray | None = None,
-        placement: str = "mixed",
+        placement: str = "border",
         mask: np.ndarray | None = None,
         threads: int = 2,
         progress: bool = True,
@@ -740,11 +742,11 @@ class Landmarks:
 
 
 def place_landmarks(layouts: tuple[np.ndarray, np.ndarray], shape: tuple[int, int], n: int,
-                    placement: str = "mixed", mask: np.ndarray | None = None,
+                    placement: str = "border", mask: np.ndarray | None = None,
                     beyond: Landmarks | None = None) -> np.ndarray:
     """The flat cells of ``n`` landmarks on the cells a move leaves or enters in ``layouts``
-    (within ``mask``): ``"mixed"`` (:func:`landmark_cells`) or ``"border"``
-    (:func:`border_landmark_cells`).  ``beyond``: tables already computed; the cells are
+    (within ``mask``): ``"border"`` (:func:`border_landmark_cells`) or ``"mixed"``
+    (:func:`landmark_cells`).  ``beyond``: tables already computed; the cells are
     those of the ``n`` placed (``n`` counting its landmarks) that it does not hold, and
     ``InputError`` when there are none."""
     if beyond is not None:
