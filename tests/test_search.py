@@ -340,6 +340,19 @@ def test_nearest_valid_cell_ties_and_far_cells():
     with pytest.raises(InputError, match="no valid cell"):
         border_landmark_cells(np.zeros((4, 4), dtype=bool), 2)
 
+def test_tables_are_placed_around_the_border_by_default():
+    """An even ring of border landmarks bounds long trips best (BENCHMARKS.md, session 19):
+    the default placement, unless ``placement="mixed"`` asks for interior ones too."""
+    costs = np.ones((8, 24, 30), dtype=np.float32)
+    valid = valid_cells(costs, (24, 30))
+    lm = Landmarks.build(costs, (24, 30), 16, progress=False)
+    assert np.array_equal(lm.cells, border_landmark_cells(valid, 16))
+    rc = np.array([divmod(int(c), 30) for c in lm.cells])
+    assert ((rc[:, 0] == 0) | (rc[:, 0] == 23) | (rc[:, 1] == 0) | (rc[:, 1] == 29)).all()
+    mixed = Landmarks.build(costs, (24, 30), 16, placement="mixed", progress=False)
+    assert np.array_equal(mixed.cells, landmark_cells(valid, 16))
+
+
 def test_landmark_placement_is_checked():
     costs = np.ones((8, 5, 5), dtype=np.float32)
     with pytest.raises(InputError, match="placement"):
