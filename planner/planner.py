@@ -132,13 +132,20 @@ def _shared_maps(lm: Landmarks) -> list[mmap.mmap]:
 CONTEXT_SPLIT = 8
 
 
-def context_table_parts(cells: np.ndarray) -> list[np.ndarray]:
+def context_table_parts(cells: np.ndarray,
+                        shape: tuple[int, int] | None = None) -> list[np.ndarray]:
     """The landmark cells of context tables by the part they are computed in: halves of
-    alternate cells (each spread over the as-built ones, as they go around the border), or
-    one part."""
+    alternate cells, or one part.  With the grid's ``shape``, alternate in the order of the
+    cells' bearing from the grid's centre, so that each half goes around the map (the
+    as-built border ring lists its points side by side: taken in that order, one half
+    would hold the top and right sides, the other the bottom and left)."""
     cells = np.asarray(cells, dtype=np.int64)
     if cells.size < CONTEXT_SPLIT:
         return [cells]
+    if shape is not None:
+        h, w = shape
+        rr, cc = np.divmod(cells, w)
+        cells = cells[np.argsort(np.arctan2(rr - (h - 1) / 2, cc - (w - 1) / 2), kind="stable")]
     return [cells[0::2], cells[1::2]]
 
 
@@ -938,7 +945,7 @@ class Planner:
                         self._context_set = exact  # None: the tables bound at least as well
                         self._staged("tables", lm)
 
-                    parts = context_table_parts(cells)
+                    parts = context_table_parts(cells, shape)
                     tables = seed  # the rain tables' columns come first, as they are
                     for i, part in enumerate(parts):  # each part in use as soon as done
                         tables = compute(part.size, "border", part, "context tables",

@@ -507,7 +507,7 @@ def test_context_landmarks_and_tables_come_in_two_parts_each_in_use_once_done(st
         assert np.array_equal(ctx.cells, border_landmark_cells(valid, 8))
         rest = base.cells[~np.isin(base.cells, ctx.cells)]
         assert rest.size >= CONTEXT_SPLIT
-        halves = context_table_parts(rest)
+        halves = context_table_parts(rest, p.grid.shape)
         assert [h.size for h in halves] == [(rest.size + 1) // 2, rest.size // 2]
         stages = p.context_stages
         assert [(kind, n) for kind, n, _ in stages] == [
@@ -531,3 +531,26 @@ def test_context_landmarks_and_tables_come_in_two_parts_each_in_use_once_done(st
         assert all(r() is None for r in held), "the sets searched with before are let go of"
     assert context_set_counts(CONTEXT_SPLIT - 1) == [CONTEXT_SPLIT - 1], "fewer: at once"
     assert len(context_table_parts(np.arange(CONTEXT_SPLIT - 1))) == 1, "fewer: at once"
+
+
+def test_each_part_of_the_context_tables_goes_around_the_map():
+    """The as-built border ring, less its first 8 cells (the context landmarks), split in two
+    parts: each part has cells on all four sides, where the ring's own order would give one
+    part the top and right sides and the other the bottom and left."""
+    from planner.planner import context_table_parts
+    from planner.search import border_landmark_cells
+
+    h, w = 300, 400
+    ring = border_landmark_cells(np.ones((h, w), dtype=bool), 32)
+    rest = ring[8:]
+    for part in context_table_parts(rest, (h, w)):
+        rr, cc = np.divmod(part, w)
+        sides = {"top": (rr == 0).any(), "bottom": (rr == h - 1).any(),
+                 "left": (cc == 0).any(), "right": (cc == w - 1).any()}
+        assert all(sides.values()), sides
+    parts = context_table_parts(rest, (h, w))
+    assert sorted(np.concatenate(parts).tolist()) == sorted(rest.tolist())
+    assert [p.size for p in parts] == [12, 12]
+    naive = context_table_parts(rest)  # without the shape: the ring's own order
+    rr, _ = np.divmod(naive[0], w)
+    assert not (rr == h - 1).any(), "the split this test guards against"
