@@ -79,6 +79,7 @@ def ensure_store(map_name: str, store_dir: Path, landmarks: int) -> Path:
     """The benchmark store (built once with the default `hophy build` steps)."""
     path = store_dir / f"{map_name}.duckdb"
     if not path.exists():
+        store_dir.mkdir(parents=True, exist_ok=True)
         print(f"[{map_name}] building the store (hophy build) …", file=sys.stderr, flush=True)
         subprocess.run([sys.executable, "-m", "hophy.cli", "build", "--map", map_name,
                         "--store", str(path), "--landmarks", str(landmarks), "--quiet"],

@@ -10,7 +10,8 @@ placement: cells expanded in all and at the 95th percentile, median and p95 ms, 
 to the first placement.  Every answer is checked against the others' (the same cost), and the
 pairs of the first set against the plain octile full-grid A* oracle.
 
-The store is built (``hophy build --landmarks 0 --rain-tables 0``) when missing.
+The store is built (``hophy build --landmarks 0``, :func:`bench_contexts.ensure_store`) when
+missing.
 
     python benchmarks/bench_placement.py --map zion-fine --store-dir <dir> --out results/placement.json
 """
@@ -21,37 +22,20 @@ import argparse
 import datetime as _dt
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-
-
-def ensure_store(map_name: str, store_dir: Path) -> Path:
-    """The map's store in ``store_dir``, built without tables when missing."""
-    path = store_dir / f"{map_name}.duckdb"
-    if not path.exists():
-        store_dir.mkdir(parents=True, exist_ok=True)
-        print(f"[{map_name}] building the store (hophy build) …", file=sys.stderr, flush=True)
-        subprocess.run([sys.executable, "-m", "hophy.cli", "build", "--map", map_name,
-                        "--store", str(path), "--landmarks", "0", "--rain-tables", "0",
-                        "--quiet"], check=True, cwd=ROOT)
-    return path
-
-
-def _pct(x: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(x, dtype=float), q))
 
 
 def run(store: Path, agent: str, placements: list[str], n: int, seeds: list[int],
         n_pairs: int) -> dict:
     from agents.costmodel import MLPCostModel
     from bench_contexts import _same_cost, pairs_in_largest_scc
+    from harness import stats
     from planner import Planner
     from planner.bidirectional import BidirectionalSearch, bidirectional_astar
     from planner.search import Landmarks, incoming_layout, place_landmarks
@@ -97,9 +81,10 @@ def run(store: Path, agent: str, placements: list[str], n: int, seeds: list[int]
         per = {}
         for name in placements:
             x = rows[name]
-            per[name] = {"expansions": int(sum(x["exp"])), "p95_expansions": _pct(x["exp"], 95),
-                         "median_ms": _pct(x["ms"], 50), "p95_ms": _pct(x["ms"], 95),
-                         "max_ms": max(x["ms"])}
+            ms = stats(x["ms"])
+            per[name] = {"expansions": int(sum(x["exp"])),
+                         "p95_expansions": stats(x["exp"])["p95"],
+                         "median_ms": ms["median"], "p95_ms": ms["p95"], "max_ms": ms["max"]}
         ref = per[placements[0]]
         for name in placements:
             per[name]["expansions_ratio"] = per[name]["expansions"] / max(ref["expansions"], 1)
@@ -154,7 +139,9 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [int(x) for x in a.seeds.split(",")]
     except ValueError:
         ap.error(f"seeds must be comma-separated integers, got {a.seeds!r}")
-    store = ensure_store(a.map, Path(a.store_dir))
+    from bench_contexts import ensure_store
+
+    store = ensure_store(a.map, Path(a.store_dir), 0)
     res = run(store, a.agent, placements, a.landmarks, seeds, a.pairs)
     res["meta"] = {"date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"),
                    "load_avg_1min": os.getloadavg()[0], "command": " ".join(sys.argv),

@@ -483,9 +483,9 @@ def landmark_cells(valid: np.ndarray, n: int) -> np.ndarray:
     """Up to ``n`` distinct flat cell indices: half near the border
     (:func:`border_landmark_cells`) and, from 8 landmarks on, half at the valid cells nearest
     to an interior lattice (``placement="mixed"``).  16 + 16 expand fewer cells than 16 on the
-    border, but 32 on the border expand fewer than 16 + 16 (on zion-fine 3-43 % fewer in all
-    on 6 of 7 seeded pair sets, 8-45 % fewer at the 95th percentile of every set), so the
-    tables are placed on the border by default."""
+    border, but 32 on the border expand fewer than 16 + 16 (on zion-fine 4-46 % fewer in all
+    on 6 of 7 seeded pair sets, 7-44 % fewer at the 95th percentile of every set;
+    ``benchmarks/bench_placement.py``), so the tables are placed on the border by default."""
     n_in = n // 2 if n >= 8 else 0
     chosen = [int(c) for c in border_landmark_cells(valid, n - n_in)]
     if n_in:
