@@ -80,24 +80,32 @@ def _warm_kernels() -> None:
         _warmed = True
 
 
-def unforked_empty(shape: int | tuple[int, ...], dtype) -> np.ndarray:
+def unforked_empty(shape: int | tuple[int, ...], dtype, *, huge: bool = True) -> np.ndarray:
     """An uninitialised array in pages of its own that a forked child does not inherit
     (``MADV_DONTFORK``; a plain ``np.empty`` where that cannot be had).
 
     For the workspaces queries write at every search: pages a child shares copy-on-write
     are copied at the parent's first write to each while the child lives, which made the
     first queries beside a child 2.5 times as slow on zion-fine; pages it never had cost
-    nothing.  A child must not touch such an array (it is not mapped there)."""
+    nothing.  A child must not touch such an array (it is not mapped there).
+
+    ``huge`` (the default) asks for transparent huge pages (``MADV_HUGEPAGE``; Linux gives
+    them to an anonymous map only when asked, as numpy asks for its own large arrays): a
+    search reads its labels at random over the whole grid, and 2 MB pages spare it most
+    of the address-translation misses of 4 kB ones."""
     dt = np.dtype(dtype)
     shape = (int(shape),) if np.isscalar(shape) else tuple(int(x) for x in shape)
     nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
     if nbytes < mmap.PAGESIZE or not hasattr(mmap, "MADV_DONTFORK"):
         return np.empty(shape, dtype=dt)
     mm = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-    try:
-        mm.madvise(mmap.MADV_DONTFORK)
-    except OSError:
-        pass
+    advice = ["MADV_DONTFORK"] + (["MADV_HUGEPAGE"] if huge else [])
+    for flag in (getattr(mmap, a, None) for a in advice):
+        try:
+            if flag is not None:
+                mm.madvise(flag)
+        except OSError:
+            pass
     return np.frombuffer(mm, dtype=dt).reshape(shape)
 
 

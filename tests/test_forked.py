@@ -173,3 +173,29 @@ def test_tables_that_extend_a_head_equal_tables_built_at_once():
         Landmarks.from_layouts(lay, shape, cells=whole.cells[2:], head=other, progress=False)
     with pytest.raises(InputError, match="on this grid"):
         forked.ForkedLandmarks(lay, shape, 0, cells=whole.cells[2:], head=other)
+
+
+def _vm_flags(addr: int) -> set[str]:
+    """The ``VmFlags`` of the mapping holding ``addr`` (``/proc/self/smaps``)."""
+    inside = False
+    with open("/proc/self/smaps") as f:
+        for line in f:
+            head = line.split()[0]
+            if "-" in head and not head.endswith(":"):
+                lo, hi = (int(x, 16) for x in head.split("-"))
+                inside = lo <= addr < hi
+            elif inside and head == "VmFlags:":
+                return set(line.split()[1:])
+    return set()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="needs Linux's smaps")
+def test_unforked_arrays_are_not_inherited_and_ask_for_huge_pages():
+    a = forked.unforked_empty(1 << 22, np.float64)
+    flags = _vm_flags(a.ctypes.data)
+    assert "dc" in flags  # MADV_DONTFORK: a forked child does not inherit it
+    assert "hg" in flags  # MADV_HUGEPAGE
+    b = forked.unforked_empty(1 << 22, np.float64, huge=False)
+    assert "hg" not in _vm_flags(b.ctypes.data) and "dc" in _vm_flags(b.ctypes.data)
+    small = forked.unforked_empty(8, np.int8)  # under a page: a plain array
+    assert small.shape == (8,) and small.dtype == np.int8
