@@ -204,6 +204,7 @@ class MLPCostModel:
     def __init__(self, weights: str | Path | None = None) -> None:
         self.weights_path = Path(weights) if weights is not None else weights_dir()
         self._weights: dict[str, dict[str, np.ndarray]] = {}
+        self._packs: dict[tuple[AgentSpec, float], _Packed] = {}
 
     # -- weights and constants ------------------------------------------------------------
     def weights_for(self, agent: AgentSpec) -> dict[str, np.ndarray]:
@@ -233,6 +234,19 @@ class MLPCostModel:
         return h.hexdigest()[:16]
 
     def _pack(self, agent: AgentSpec, cell_size_m: float) -> _Packed:
+        """The kernels' arguments for ``agent`` at ``cell_size_m``, made once per pair (each
+        query's path figures ask for them)."""
+        key = (agent, float(cell_size_m))
+        try:
+            return self._packs[key]
+        except KeyError:
+            pass
+        except TypeError:  # an agent spec that cannot be hashed: made every time
+            return self._make_pack(agent, cell_size_m)
+        packed = self._packs[key] = self._make_pack(agent, cell_size_m)
+        return packed
+
+    def _make_pack(self, agent: AgentSpec, cell_size_m: float) -> _Packed:
         w = self.weights_for(agent)
         lo, hi = w["x_lo"], w["x_hi"]
         if not (lo[4] <= cell_size_m and cell_size_m * np.sqrt(2.0) <= hi[4]):

@@ -433,3 +433,21 @@ def test_queries_never_import_torch() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_kernel_arguments_are_made_once_per_agent_spec_and_cell_size(dry, model) -> None:
+    """Path figures ask for the packed weights at every query: they are kept per (spec, cell
+    size), and a spec that differs (another speed under the same name) gets its own."""
+    from dataclasses import replace
+
+    inp, _ = dry
+    size = inp.grid.cell_size_m
+    first = model._pack(JACKAL, size)
+    assert model._pack(JACKAL, size) is first
+    slower = replace(JACKAL, target_speed_mps=JACKAL.target_speed_mps * 0.9)
+    other = model._pack(slower, size)
+    assert other is not first and not np.array_equal(other.pre1, first.pre1)
+    rows, cols, dirs = np.array([5, 6]), np.array([5, 6]), np.array([2, 3])
+    a = model.move_terms(inp, JACKAL, rows, cols, dirs)
+    b = model.move_terms(inp, slower, rows, cols, dirs)
+    assert np.all(b.time_s > a.time_s)  # a slower target speed takes longer on every move

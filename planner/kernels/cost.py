@@ -294,18 +294,21 @@ def move_terms(
     phys, base_mu, allowed, w1, pre1, w2t, b2, w3, b3, xn, yn,
 ):
     """Per move (w, cost, risk, time_s) as a (4, n) float64 array; +inf where the move is
-    infeasible or leaves the (local) grid."""
+    infeasible or leaves the (local) grid.  The MLP runs on ``CHUNK`` moves at a time, as in
+    the scoring kernels (one move at a time took most of a path's figures)."""
     height = elev.shape[0] // width
     n_moves = rows.shape[0]
     out = np.full((4, n_moves), np.inf, dtype=np.float64)
-    fg = np.empty(1, np.float32)
-    fr = np.empty(1, np.float32)
-    fm = np.empty(1, np.float32)
-    fd = np.empty(1, np.float32)
-    ft = np.empty(1, np.float64)
-    h1 = np.empty((w1.shape[0], 1), np.float32)
-    tmp = np.empty(1, np.float32)
-    y = np.empty((3, 1), np.float32)
+    fg = np.empty(CHUNK, np.float32)
+    fr = np.empty(CHUNK, np.float32)
+    fm = np.empty(CHUNK, np.float32)
+    fd = np.empty(CHUNK, np.float32)
+    ft = np.empty(CHUNK, np.float64)
+    slots = np.empty(CHUNK, np.int64)
+    h1 = np.empty((w1.shape[0], CHUNK), np.float32)
+    tmp = np.empty(CHUNK, np.float32)
+    y = np.empty((3, CHUNK), np.float32)
+    n = 0
     for i in range(n_moves):
         r = rows[i]
         c = cols[i]
@@ -319,14 +322,32 @@ def move_terms(
                                      fric, blocked, phys, base_mu, allowed)
         if not ok:
             continue
-        _store(0, diag, tan, r_m, mu, xn, fg, fr, fm, fd, ft)
-        _mlp_batch(fg, fr, fm, fd, 1, w1, pre1, w2t, b2, w3, b3, h1, tmp, y)
-        w, cost, risk, time_s = _terms(y[0, 0], y[1, 0], y[2, 0], np.float64(diag), tan, phys, yn)
-        out[0, i] = w
-        out[1, i] = cost
-        out[2, i] = risk
-        out[3, i] = time_s
+        _store(n, diag, tan, r_m, mu, xn, fg, fr, fm, fd, ft)
+        slots[n] = i
+        n += 1
+        if n == CHUNK:
+            _flush_terms(n, slots, out, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, yn, phys,
+                         h1, tmp, y)
+            n = 0
+    if n > 0:
+        _flush_terms(n, slots, out, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, yn, phys, h1,
+                     tmp, y)
     return out
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _flush_terms(n, slots, out, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, yn, phys, h1, tmp,
+                 y):
+    """Run the MLP on the ``n`` buffered moves and write their terms to ``out[:, slots]``."""
+    _mlp_batch(fg, fr, fm, fd, n, w1, pre1, w2t, b2, w3, b3, h1, tmp, y)
+    for s in range(n):
+        w, cost, risk, time_s = _terms(y[0, s], y[1, s], y[2, s], np.float64(fd[s]), ft[s], phys,
+                                       yn)
+        j = slots[s]
+        out[0, j] = w
+        out[1, j] = cost
+        out[2, j] = risk
+        out[3, j] = time_s
 
 
 @njit(cache=True)
