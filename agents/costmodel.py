@@ -24,7 +24,7 @@ import numpy as np
 from hophy_store.agentspec import AgentSpec
 from hophy_store.data import data_dir
 from hophy_store.errors import InputError, NotFoundError
-from hophy_store.grid import DIR_DC, DIR_DR, DIR_LEN
+from hophy_store.grid import DIR_LEN
 from planner.costs import CellInputs, MoveTerms, Window
 from planner.kernels import cost as K
 
@@ -133,14 +133,7 @@ def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: n
     arrs = _typed_full_layers(inputs)
     if arrs is None:
         return None
-    H, W = inputs.grid.shape
-    nr = np.clip(rows + DIR_DR[dirs], 0, H - 1)
-    nc = np.clip(cols + DIR_DC[dirs], 0, W - 1)
-    inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
-    ends = np.concatenate([rows[inside] * W + cols[inside], (nr * W + nc)[inside]])
-    elev, lc, rough, valid, fric, _ = arrs
-    e = ends[valid[ends]]
-    _raise_layer_faults(_fault_counts(lc[e], elev[e], rough[e], fric[e]))
+    _raise_layer_faults(K.move_faults(rows, cols, dirs, inputs.grid.shape[1], *arrs[:5]))
     return tuple(arrs)
 
 

@@ -350,6 +350,21 @@ def _flush_terms(n, slots, out, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, y
         out[3, j] = time_s
 
 
+@njit(cache=True, inline="always")
+def _count_faults(e, elev, lc, rough, valid, fric, bad):
+    """Add cell ``e``'s faults to ``bad`` (see :func:`layer_faults`) if it is valid."""
+    if not valid[e]:
+        return
+    if lc[e] < 1 or lc[e] > 8:
+        bad[0] += 1
+    if not np.isfinite(elev[e]):
+        bad[1] += 1
+    if not (rough[e] >= 0.0 and np.isfinite(rough[e])):
+        bad[2] += 1
+    if not (fric[e] >= 0.0 and np.isfinite(fric[e])):
+        bad[3] += 1
+
+
 @njit(cache=True)
 def layer_faults(cells, width, elev, lc, rough, valid, fric):
     """Count the valid cells among ``cells`` and their eight neighbours (each as often as it
@@ -366,15 +381,23 @@ def layer_faults(cells, width, elev, lc, rough, valid, fric):
                 nc = c + dc
                 if nr < 0 or nr >= height or nc < 0 or nc >= width:
                     continue
-                e = nr * width + nc
-                if not valid[e]:
-                    continue
-                if lc[e] < 1 or lc[e] > 8:
-                    bad[0] += 1
-                if not np.isfinite(elev[e]):
-                    bad[1] += 1
-                if not (rough[e] >= 0.0 and np.isfinite(rough[e])):
-                    bad[2] += 1
-                if not (fric[e] >= 0.0 and np.isfinite(fric[e])):
-                    bad[3] += 1
+                _count_faults(nr * width + nc, elev, lc, rough, valid, fric, bad)
+    return bad
+
+
+@njit(cache=True)
+def move_faults(rows, cols, dirs, width, elev, lc, rough, valid, fric):
+    """:func:`layer_faults` of the two end cells of each move that starts on the grid (the
+    end clipped to the grid), the cells :func:`move_terms` reads."""
+    height = elev.shape[0] // width
+    bad = np.zeros(4, dtype=np.int64)
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        c = cols[i]
+        if r < 0 or r >= height or c < 0 or c >= width:
+            continue
+        nr = min(max(r + DR[dirs[i]], 0), height - 1)
+        nc = min(max(c + DC[dirs[i]], 0), width - 1)
+        _count_faults(r * width + c, elev, lc, rough, valid, fric, bad)
+        _count_faults(nr * width + nc, elev, lc, rough, valid, fric, bad)
     return bad
