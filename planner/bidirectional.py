@@ -79,19 +79,23 @@ class BidirectionalSearch:
     serialised by ``lock`` (a caller may try it without blocking and search otherwise).
     ``close`` stops the worker thread.  ``active`` is how many landmarks bound the cells of
     one query (those that bound its start-goal distance best,
-    :func:`planner.kernels.search.active_landmarks`)."""
+    :func:`planner.kernels.search.active_landmarks`).  ``huge_pages``: the labels and
+    parents on transparent huge pages (:func:`planner.forked.unforked_empty`; False only to
+    measure what they save)."""
 
-    def __init__(self, n_cells: int, active: int = ACTIVE_LANDMARKS) -> None:
+    def __init__(self, n_cells: int, active: int = ACTIVE_LANDMARKS, *,
+                 huge_pages: bool = True) -> None:
         if n_cells >= 2**32:
             raise InputError(f"grid of {n_cells} cells is too large: at most 2**32 - 1 cells")
         check_active_landmarks(active)
         n = int(n_cells)
         self.n_cells = n
         self.active = active
+        self.huge_pages = huge_pages
         self._pid = os.getpid()
         # the labels and parents are written at every query: in pages a forked child does
         # not share (so the parent copies none of them while a child lives)
-        self.parent = [unforked_empty(n, np.int8) for _ in range(2)]
+        self.parent = [unforked_empty(n, np.int8, huge=huge_pages) for _ in range(2)]
         self.heap = [np.empty(1 << 16, dtype=np.uint64) for _ in range(2)]
         self.touched = [np.empty(1 << 16, dtype=np.int64) for _ in range(2)]
         # per side, the generation of the last query that labelled a cell in each block of
@@ -103,7 +107,7 @@ class BidirectionalSearch:
         # the labels (16 bytes per cell per side, +inf) are written on the worker thread, so
         # that a workspace made ahead of the first query costs that query nothing
         self._gp: list[np.ndarray] | None = None
-        self._gp_future = self._pool_get().submit(_infinite_labels, n)
+        self._gp_future = self._pool_get().submit(_infinite_labels, n, huge=huge_pages)
 
     @property
     def gp(self) -> list[np.ndarray]:
@@ -120,8 +124,9 @@ class BidirectionalSearch:
             return
         self._pid = os.getpid()
         self._pool = None
-        self.parent = [unforked_empty(self.n_cells, np.int8) for _ in range(2)]
-        self._gp = _infinite_labels(self.n_cells, warm=False)
+        self.parent = [unforked_empty(self.n_cells, np.int8, huge=self.huge_pages)
+                       for _ in range(2)]
+        self._gp = _infinite_labels(self.n_cells, warm=False, huge=self.huge_pages)
         self.blocks = []
 
     def _next_generation(self) -> int:
@@ -234,8 +239,8 @@ def _table_sets(landmarks: Landmarks, extra: Landmarks | None, w: int, s: int, t
     return ((fwd, rev, quant, best[best < n1]), (fwd2, rev2, quant2, best[best >= n1] - n1))
 
 
-def _infinite_labels(n: int, warm: bool = True) -> list[np.ndarray]:
-    labels = [unforked_empty(2 * n, np.float64) for _ in range(2)]
+def _infinite_labels(n: int, warm: bool = True, huge: bool = True) -> list[np.ndarray]:
+    labels = [unforked_empty(2 * n, np.float64, huge=huge) for _ in range(2)]
     for lab in labels:
         lab.fill(np.inf)
     if warm and n > 4096:  # a real grid: load its first query's kernels meanwhile
