@@ -5,6 +5,8 @@ against scipy's Dijkstra on the planner's exported costs and against the context
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
@@ -172,25 +174,42 @@ def test_by_default_eight_where_they_fit_the_memory_budget(store_copy):
     assert _planner(store_copy, context_landmarks=3).context_landmark_count == 3
 
 
+def _waits_for(gate: Path):
+    """A stand-in for ``yield_to_queries`` that waits until the file ``gate`` exists (at most
+    a minute): a test holds background work back until its changes have landed, however
+    long they take, and a forked child sees the file too."""
+    import time
+
+    def wait() -> None:
+        deadline = time.monotonic() + 60.0
+        while not gate.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    return wait
+
+
 @pytest.mark.parametrize("in_child", [True, False], ids=["child", "thread"])
 def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(store_copy,
                                                                            monkeypatch,
+                                                                           tmp_path,
                                                                            in_child):
     """A rain applied while the set is computed only raises the costs, so the set bounds
     the rainy costs and is kept for the blocked-and-rainy context, never for the blocked
     one it started in (whose costs are lower).  A change that lowers costs while it runs
     discards it.  Both ways: a child process (which reads the costs as at its fork) and a
     thread (which reads the live costs)."""
-    import time
 
     import planner.forked as forked_module
     import planner.planner as planner_module
     from hophy_store.store import open_store
     from hophy_store.updates import Block, Clear, Rain, Updater
 
-    # the child, or the thread, waits before its Dijkstras
+    # the child, or the thread, waits before its Dijkstras until the test opens the gate (a
+    # file, which a forked child sees too), so that the changes land while it runs however
+    # long they take (a kernel compiled on first use, a loaded machine)
+    gate = tmp_path / "gate"
     module = forked_module if in_child else planner_module
-    monkeypatch.setattr(module, "yield_to_queries", lambda: time.sleep(0.4))
+    monkeypatch.setattr(module, "yield_to_queries", _waits_for(gate))
     p = _planner(store_copy, context_landmarks=2, context_in_child=in_child, context_delay_s=0)
     wall = _wall(p.grid)
     pair = _pairs(p, 1, seed=2)[0]
@@ -204,6 +223,7 @@ def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(st
         assert worker is not None and worker.is_alive()
         p.apply(up.apply(Rain("medium")))  # at once: the change does not wait
         assert worker.is_alive(), "the change did not wait for the thread"
+        gate.touch()
         worker.join()
         ctx = p.context_set
         assert ctx is not None
@@ -215,6 +235,7 @@ def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(st
         assert (lo[fin] <= ref[fin] * (1 + 1e-6)).all(), "admissible on the rainy costs"
         p.apply(up.apply(Clear("rain")))  # back to the blocked context: lower costs
         assert p.context_set is None
+        gate.unlink()
         p.apply(up.apply(Block(_area(p.grid, 5, 5, 12, 12))))  # costs rise: a new set
         second = p._context_key()
         p.costs.ensure_all()
@@ -222,6 +243,7 @@ def test_a_set_computed_while_changes_land_is_kept_for_the_context_it_ends_in(st
         worker = p._refresh_thread
         assert worker is not None and worker.is_alive()
         p.apply(up.apply(Clear("block")))  # costs fall while it runs
+        gate.touch()
         worker.join()
         assert p.context_set is None
         if in_child:
@@ -432,23 +454,25 @@ def test_context_tables_replace_the_as_built_ones_for_their_context(store_copy):
         _tables_bound(p.landmarks, _live_costs(p))
 
 
-def test_context_tables_are_not_rebuilt_on_layouts_a_change_replaced(store_copy, monkeypatch):
+def test_context_tables_are_not_rebuilt_on_layouts_a_change_replaced(store_copy, monkeypatch,
+                                                                    tmp_path):
     """A change that begins while the context landmarks are computed lets go of the layouts
     they forked on: no second child starts on them, and the change's own next search starts
     the work again for the context it made."""
-    import time
 
     import planner.forked as forked_module
     from hophy_store.store import open_store
     from hophy_store.updates import Rain, Updater
 
-    monkeypatch.setattr(forked_module, "yield_to_queries", lambda: time.sleep(0.5))
+    gate = tmp_path / "gate"  # the first child waits until the change has begun
+    monkeypatch.setattr(forked_module, "yield_to_queries", _waits_for(gate))
     p = _planner(store_copy, context_landmarks=2, context_delay_s=0, refresh_landmarks=None)
     with open_store(store_copy, write=True) as st:
         up = Updater(st)
         pair, worker, first = _block_and_start(p, up)
         p.apply(up.apply(Rain("light")))  # only raises costs: the first set is still sound
         assert not p._context_held, "the change let go of the layouts"
+        gate.touch()
         worker.join(timeout=30)
         assert p._context_child is first, "no second child on the replaced layouts"
         assert p.context_set is not None and p.landmark_level == "dry"

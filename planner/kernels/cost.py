@@ -181,6 +181,18 @@ def _terms(y0, y1, y2, diag, tan, phys, yn):
     return w, cost, risk, time_s
 
 
+@njit(cache=True, inline="always")
+def _mlp_scratch(n_hidden):
+    """The buffers of ``CHUNK`` moves the MLP kernels fill and evaluate: the four features
+    (``fg, fr, fm, fd``), the tangent (``ft``), each move's output slot, the hidden layer,
+    a scratch row and the three head outputs."""
+    return (np.empty(CHUNK, np.float32), np.empty(CHUNK, np.float32),
+            np.empty(CHUNK, np.float32), np.empty(CHUNK, np.float32),
+            np.empty(CHUNK, np.float64), np.empty(CHUNK, np.int64),
+            np.empty((n_hidden, CHUNK), np.float32), np.empty(CHUNK, np.float32),
+            np.empty((3, CHUNK), np.float32))
+
+
 @njit(cache=True, fastmath=_FM, error_model="numpy")
 def _flush(n, slots, out, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, yn, phys, h1, tmp, y):
     """Run the MLP on the ``n`` buffered moves and write their objective to ``out[slots]``."""
@@ -226,15 +238,7 @@ def window_costs(
     out = np.empty((8, wh, ww), dtype=np.float32)
     flat = out.reshape(8 * wh * ww)
     for rr in prange(wh):
-        fg = np.empty(CHUNK, np.float32)
-        fr = np.empty(CHUNK, np.float32)
-        fm = np.empty(CHUNK, np.float32)
-        fd = np.empty(CHUNK, np.float32)
-        ft = np.empty(CHUNK, np.float64)
-        slots = np.empty(CHUNK, np.int64)
-        h1 = np.empty((w1.shape[0], CHUNK), np.float32)
-        tmp = np.empty(CHUNK, np.float32)
-        y = np.empty((3, CHUNK), np.float32)
+        fg, fr, fm, fd, ft, slots, h1, tmp, y = _mlp_scratch(w1.shape[0])
         r = r0 + rr
         n = 0
         for cc in range(ww):
@@ -265,15 +269,7 @@ def cell_costs(
     per_block = CHUNK // 8
     n_blocks = (n_cells + per_block - 1) // per_block
     for b in prange(n_blocks):
-        fg = np.empty(CHUNK, np.float32)
-        fr = np.empty(CHUNK, np.float32)
-        fm = np.empty(CHUNK, np.float32)
-        fd = np.empty(CHUNK, np.float32)
-        ft = np.empty(CHUNK, np.float64)
-        slots = np.empty(CHUNK, np.int64)
-        h1 = np.empty((w1.shape[0], CHUNK), np.float32)
-        tmp = np.empty(CHUNK, np.float32)
-        y = np.empty((3, CHUNK), np.float32)
+        fg, fr, fm, fd, ft, slots, h1, tmp, y = _mlp_scratch(w1.shape[0])
         n = 0
         for i in range(b * per_block, min((b + 1) * per_block, n_cells)):
             src = cells[i]
@@ -299,15 +295,7 @@ def move_terms(
     height = elev.shape[0] // width
     n_moves = rows.shape[0]
     out = np.full((4, n_moves), np.inf, dtype=np.float64)
-    fg = np.empty(CHUNK, np.float32)
-    fr = np.empty(CHUNK, np.float32)
-    fm = np.empty(CHUNK, np.float32)
-    fd = np.empty(CHUNK, np.float32)
-    ft = np.empty(CHUNK, np.float64)
-    slots = np.empty(CHUNK, np.int64)
-    h1 = np.empty((w1.shape[0], CHUNK), np.float32)
-    tmp = np.empty(CHUNK, np.float32)
-    y = np.empty((3, CHUNK), np.float32)
+    fg, fr, fm, fd, ft, slots, h1, tmp, y = _mlp_scratch(w1.shape[0])
     n = 0
     for i in range(n_moves):
         r = rows[i]
