@@ -229,14 +229,10 @@ class MLPCostModel:
     def _pack(self, agent: AgentSpec, cell_size_m: float) -> _Packed:
         """The kernels' arguments for ``agent`` at ``cell_size_m``, made once per pair (each
         query's path figures ask for them)."""
-        key = (agent, float(cell_size_m))
-        try:
-            return self._packs[key]
-        except KeyError:
-            pass
-        except TypeError:  # an agent spec that cannot be hashed: made every time
-            return self._make_pack(agent, cell_size_m)
-        packed = self._packs[key] = self._make_pack(agent, cell_size_m)
+        key = (agent, float(cell_size_m))  # a frozen spec, its classes a tuple: hashable
+        packed = self._packs.get(key)
+        if packed is None:
+            packed = self._packs[key] = self._make_pack(agent, cell_size_m)
         return packed
 
     def _make_pack(self, agent: AgentSpec, cell_size_m: float) -> _Packed:

@@ -99,12 +99,13 @@ def unforked_empty(shape: int | tuple[int, ...], dtype, *, huge: bool = True) ->
     if nbytes < mmap.PAGESIZE or not hasattr(mmap, "MADV_DONTFORK"):
         return np.empty(shape, dtype=dt)
     mm = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-    advice = ["MADV_DONTFORK"] + (["MADV_HUGEPAGE"] if huge else [])
-    for flag in (getattr(mmap, a, None) for a in advice):
+    advice = [mmap.MADV_DONTFORK]
+    if huge and hasattr(mmap, "MADV_HUGEPAGE"):
+        advice.append(mmap.MADV_HUGEPAGE)
+    for flag in advice:
         try:
-            if flag is not None:
-                mm.madvise(flag)
-        except OSError:
+            mm.madvise(flag)
+        except OSError:  # advice only (a kernel without huge pages refuses that one)
             pass
     return np.frombuffer(mm, dtype=dt).reshape(shape)
 

@@ -194,7 +194,8 @@ def test_unforked_arrays_are_not_inherited_and_ask_for_huge_pages():
     a = forked.unforked_empty(1 << 22, np.float64)
     flags = _vm_flags(a.ctypes.data)
     assert "dc" in flags  # MADV_DONTFORK: a forked child does not inherit it
-    assert "hg" in flags  # MADV_HUGEPAGE
+    if os.path.exists("/sys/kernel/mm/transparent_hugepage/enabled"):
+        assert "hg" in flags  # MADV_HUGEPAGE (refused by a kernel without huge pages)
     b = forked.unforked_empty(1 << 22, np.float64, huge=False)
     assert "hg" not in _vm_flags(b.ctypes.data) and "dc" in _vm_flags(b.ctypes.data)
     small = forked.unforked_empty(8, np.int8)  # under a page: a plain array
