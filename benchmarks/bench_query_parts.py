@@ -32,9 +32,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def _alternating(pairs: np.ndarray, reps: int, sides: dict) -> dict[str, list]:
+def _alternating(pairs: np.ndarray, reps: int, sides: dict,
+                 keep_first: bool = False) -> dict[str, list]:
     """Run each side's function on every pair, the order swapped pair by pair; the first
-    round warms up and is not kept.  Each function returns ``(ms, cost)``."""
+    round warms up and is not kept (unless ``keep_first``: the first queries are what is
+    measured).  Each function returns ``(ms, cost)``."""
     names = list(sides)
     ms: dict[str, list] = {k: [] for k in names}
     for rep in range(reps + 1):
@@ -44,7 +46,7 @@ def _alternating(pairs: np.ndarray, reps: int, sides: dict) -> dict[str, list]:
             cost = {}
             for k in order:
                 t, cost[k] = sides[k](s, g)
-                if rep:
+                if rep or keep_first:
                     ms[k].append(t)
             a, b = (cost[k] for k in names)
             if not (a == b or abs(a - b) <= 1e-9 * max(abs(b), 1.0)):

@@ -37,7 +37,7 @@ if TYPE_CHECKING:
 
 from .abstract import AbstractGraph
 from .bidirectional import (ACTIVE_LANDMARKS, BidirectionalSearch, bidirectional_astar,
-                            cell_major_layouts)
+                            blockage_cut, cell_major_layouts)
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
 from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_inputs
@@ -214,6 +214,10 @@ class PlannerConfig:
     # start from, and copy tiles out of, the pre-scored costs beside the store when they were
     # made for this cost model and agent (planner.costbank; `hophy build` writes them)
     cost_bank: bool = True
+    # whole-grid searches also bound cells through the row or column the blocked cells
+    # block most (planner.bidirectional.blockage_cut), while the tables in use were built
+    # without them: a detour around a blockage is then bounded from the change on
+    blockage_cuts: bool = True
 
     def __post_init__(self) -> None:
         if self.corridor_radius < 1:
@@ -370,6 +374,7 @@ class Planner:
         self._changed_at = time.perf_counter()
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
+        self._cut = blockage_cut(snap.blocked_cell_ids, self.grid.shape)
         self.applied = 0
         self._use_landmarks = True
         self.queries = 0
@@ -1043,6 +1048,8 @@ class Planner:
                             snap.terrain.landcover, h.label)
             self._landcover_as_scored = None
         self.snapshot = replace(snap, seq=cs.seq, state=state, blocked_cell_ids=blocked)
+        if cs.cells.part("blocked")[0].size:
+            self._cut = blockage_cut(blocked, self.grid.shape)
         if self._abstract is not None:
             self._abstract.snap = self.snapshot
         fnodes = cs.nodes.ids["node_id"][cs.nodes.where("friction_factor")].astype(np.int64)
@@ -1270,9 +1277,23 @@ class Planner:
                                        lower_bound=self.lower_bound, landmarks=landmarks,
                                        extra_landmarks=extra,
                                        time_limit_s=remaining, search=self._bidir,
-                                       locked=True)
+                                       locked=True, cut=self.cut_for(landmarks))
         finally:
             self._bidir.lock.release()
+
+    @property
+    def cut(self) -> tuple[int, int] | None:
+        """The row ``(0, r)`` or column ``(1, c)`` the blocked cells block most, when they
+        block enough of one for whole-grid searches to bound cells through it
+        (:func:`planner.bidirectional.blockage_cut`), else None."""
+        return self._cut
+
+    def cut_for(self, landmarks: Landmarks | None) -> tuple[int, int] | None:
+        """The cut a whole-grid search with ``landmarks`` uses: :attr:`cut` while those are
+        as-built tables (tables on the context's own costs know the blockage already)."""
+        if not self.config.blockage_cuts or not self._is_as_built(landmarks):
+            return None
+        return self._cut
 
     def close(self) -> None:
         """Stop the bidirectional search's worker thread (a running landmark refresh, a daemon

@@ -57,6 +57,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from .cuts import cut_bounds
 from .intrinsics import fence, prefetch
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, QBLOCK, _base_h, _heap_pop, _heap_push, _key,
                      _key_value, entry_hi, entry_lo, qblock, trace_path)
@@ -115,7 +116,7 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows):
 
 
 @njit(cache=True, inline="always")
-def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows):
+def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows, cut):
     """(lower bound on d(v, t), lower bound on d(s, v)): the octile bound and the bounds of
     the active landmarks of each table set (``sets``, a tuple of ``(fwd, rev, quant, act)``:
     one set, or the as-built tables and a few landmarks on the current costs; ``rows`` their
@@ -126,8 +127,17 @@ def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows):
     Clamping +inf entries to ``BIG`` keeps every case right: a reachable entry against a
     clamped one gives about ``+BIG`` exactly when the infinite bound is sound (e.g. L reaches
     v but not t, so v cannot reach t) and a large negative number (no bound) otherwise; two
-    clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN."""
+    clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN.
+
+    ``cut`` is ``(cut_i, seg, ct, cs, scratch, act)`` (:mod:`planner.kernels.cuts`;
+    ``cut_i[0]`` -1 for none): a cell across the cut from an endpoint is bounded through
+    the cut too, with the landmarks ``act`` of the first set."""
     ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows)
+    cut_i, seg, ct, cs, scratch, cact = cut
+    if cut_i[0] >= 0:
+        fwd, rev, quant, _ = sets[0]
+        ht, hs = cut_bounds(v, v // w, v % w, w, ht, hs, per_move, per_cell, cut_i, seg, ct,
+                            cs, fwd, rev, quant, cact, scratch)
     if ht >= 0.5 * BIG:
         ht = np.inf
     if hs >= 0.5 * BIG:
@@ -187,14 +197,30 @@ def _side_potential(side, ht, hs):
 
 
 @njit(cache=True)
-def bidir_init(side, src, s, t, w, params, sets, gp, parent, heap, sh, gen, blocks):
+def bounds_at(cells, s, t, w, params, sets):
+    """The search's landmark bounds ``(h_t, h_s)`` at ``cells`` (no cut), +inf where the
+    tables prove a cell off every start-goal path."""
+    rows = _endpoint_rows(sets, w, s, t)
+    ht = np.empty(cells.shape[0])
+    hs = np.empty(cells.shape[0])
+    none = (np.full(4, -1, dtype=np.int64), np.zeros((0, 2), dtype=np.int64),
+            np.zeros((0, 1)), np.zeros((0, 1)), np.zeros((5, 1)), np.zeros(0, dtype=np.int64))
+    for j in range(cells.shape[0]):
+        ht[j], hs[j] = _bounds(cells[j], w, s // w, s % w, t // w, t % w, params[0], params[1],
+                               sets, rows, none)
+    return ht, hs
+
+
+@njit(cache=True)
+def bidir_init(side, src, s, t, w, params, sets, cut, gp, parent, heap, sh, gen, blocks):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
     the other endpoint unreachable from it.  ``sets`` as for :func:`_bounds`.  Returns
     ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
     rows = _endpoint_rows(sets, w, s, t)
-    ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], sets, rows)
+    ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], sets, rows,
+                     cut)
     q = _side_potential(side, ht, hs)
     blocks[qblock(src // w, src % w, w)] = gen
     gp[2 * src] = 0.0
@@ -208,8 +234,8 @@ def bidir_init(side, src, s, t, w, params, sets, gp, parent, heap, sh, gen, bloc
 
 
 @njit(cache=True, nogil=True)
-def bidir_run(side, cm, h, w, s, t, params, sets, gp, parent, other_gp, heap, touched, sh,
-              meet, gen, max_exp, blocks, other_blocks):
+def bidir_run(side, cm, h, w, s, t, params, sets, cut, gp, parent, other_gp, heap, touched,
+              sh, meet, gen, max_exp, blocks, other_blocks):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table distance, largest
     table quantum]`` (over every table set); cells are bounded with the active landmarks of
@@ -306,7 +332,8 @@ def bidir_run(side, cm, h, w, s, t, params, sets, gp, parent, other_gp, heap, to
             gv = gu + np.float64(c)
             gold = gp[2 * v]
             if gold == np.inf:  # not labelled in this query: bound it
-                ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows)
+                ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows,
+                                 cut)
                 q = _side_potential(side, ht, hs)
                 gp[2 * v + 1] = q
                 if q == np.inf:

@@ -1,0 +1,166 @@
+"""Queries right after a blockage the tables do not know, with and without a cut through it.
+
+    python benchmarks/bench_blockage.py --store results/stores/zion-fine.duckdb
+        [--seeds 0] [--pairs 21] [--reps 2] [--out results/blockage.json]
+
+The store is copied (its derived folder linked) and the copy gets the blockage
+of ``bench_contexts.py``: a wall across the middle of the map, open at both ends.  Two
+planners on the copy, alike but for ``PlannerConfig.blockage_cuts``, follow the change;
+neither computes context landmarks or tables (those come seconds later, and
+``bench_contexts.py`` measures them), so both search with the as-built tables, as every
+planner does right after a change it has never seen.  Then:
+
+- **right after**: each planner answers the seeded pairs of
+  ``bench_contexts.pairs_in_largest_scc`` once, with no warm-up, the two alternating pair by
+  pair (``Planner.query``, what a user meets);
+- **search**: ``bidirectional_astar`` on the same costs and tables, with the planner's cut
+  and without, ``--reps`` rounds after a warm-up round, alternating pair by pair, with the
+  cells each expanded.
+
+Every pair's cost is checked to be the same on both sides and equal to the plain octile
+full-grid oracle's.  Prints a table and writes JSON (median, p95, worst, the median of the
+per-pair time ratios).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def _copy_store(store: str, folder: str) -> str:
+    """A copy of the store file whose derived folder is the original's, linked."""
+    path = os.path.join(folder, Path(store).name)
+    shutil.copy(store, path)
+    os.symlink(os.path.abspath(store + ".alt"), path + ".alt")
+    return path
+
+
+def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int) -> dict:
+    from agents.costmodel import MLPCostModel
+    from bench_contexts import context_script, pairs_in_largest_scc
+    from bench_query_parts import _alternating
+    from harness import stats
+    from hophy_store.service import parse_update_request
+    from hophy_store.store import open_store
+    from hophy_store.updates import Updater
+    from planner import Planner, PlannerConfig
+    from planner.bidirectional import bidirectional_astar
+
+    model = MLPCostModel()
+    with tempfile.TemporaryDirectory(prefix="hophy-blockage-") as tmp:
+        copy = _copy_store(store, tmp)
+        quiet = {"context_landmarks": 0, "refresh_landmarks": False}
+        planners = {"cut": Planner(copy, model, agent, config=PlannerConfig(**quiet)),
+                    "no cut": Planner(copy, model, agent,
+                                      config=PlannerConfig(blockage_cuts=False, **quiet))}
+        oracle = Planner(copy, model, agent, landmarks=None)
+        if planners["cut"].landmarks is None:
+            raise SystemExit(f"{store} has no landmark tables for {agent}: run `hophy prepare`")
+        pairs = np.concatenate([pairs_in_largest_scc(oracle, n_pairs, s)[0] for s in seeds])
+        request = dict(context_script(oracle.grid))["blockage wall"]
+        with open_store(copy, write=True) as st:
+            cs = Updater(st).apply(parse_update_request(request))
+        t = time.perf_counter()
+        for p in (*planners.values(), oracle):
+            p.apply(cs)
+        apply_ms = 1e3 * (time.perf_counter() - t)
+        cut = planners["cut"].cut
+
+        def query(p):
+            def go(s, g):
+                r = p.query(s, g)
+                return r.query_ms, r.cost
+            return go
+
+        after = _alternating(pairs, 0, {k: query(p) for k, p in planners.items()}, keep_first=True)
+        want = [oracle.query((int(a), int(b)), (int(c), int(d)), method="astar",
+                             heuristic="octile").cost for a, b, c, d in pairs]
+        got = [planners["cut"].query((int(a), int(b)), (int(c), int(d))).cost
+               for a, b, c, d in pairs]
+        for (a, b, c, d), x, y in zip(pairs, got, want):
+            if not (x == y or abs(x - y) <= 1e-9 * max(abs(y), 1.0)):
+                raise RuntimeError(f"pair {(a, b)} -> {(c, d)}: cost {x} != oracle {y}")
+        p = planners["cut"]
+        out_cm = p.costs.search_costs()
+        kw = {"cell_size_m": p.grid.cell_size_m, "lower_bound": p.lower_bound,
+              "landmarks": p.landmarks, "search": p._bidir}
+        cells: dict[str, list[int]] = {"cut": [], "no cut": []}
+
+        def search(c, name):
+            def go(s, g):
+                r = bidirectional_astar(out_cm, p.grid.shape, s, g, cut=c, **kw)
+                cells[name].append(r.expansions)
+                return r.ms, r.cost
+            return go
+
+        kernel = _alternating(pairs, reps, {"cut": search(cut, "cut"),
+                                            "no cut": search(None, "no cut")})
+        for q in (*planners.values(), oracle):
+            q.close()
+    n = len(pairs)
+    exp = {k: v[n:] for k, v in cells.items()}  # the warm-up round aside
+
+    def ratio(d: dict) -> float:
+        return float(np.median(np.array(d["cut"]) / np.array(d["no cut"])))
+
+    return {"store": store, "agent": agent, "seeds": seeds, "pairs": int(n), "reps": reps,
+            "cut": list(cut) if cut else None, "apply_ms_three_planners": apply_ms,
+            "right_after": {k: stats(v) for k, v in after.items()},
+            "right_after_ratio_median": ratio(after),
+            "search": {k: stats(v) for k, v in kernel.items()},
+            "search_ratio_median": ratio(kernel),
+            "expanded": {k: stats(v) for k, v in exp.items()},
+            "expanded_ratio_median": ratio(exp), "exact": True}
+
+
+def print_table(r: dict) -> None:
+    print(f"{r['store']} / {r['agent']}: {r['pairs']} pairs, a wall across the middle "
+          f"(cut {r['cut']})")
+    print(f"  {'part':<30} {'median':>10} {'p95':>10} {'max':>10}")
+    for group, unit in (("right_after", "ms"), ("search", "ms"), ("expanded", "cells")):
+        for k, v in r[group].items():
+            print(f"  {group.replace('_', ' ') + ', ' + k + ' (' + unit + ')':<30} "
+                  f"{v['median']:>10.1f} {v['p95']:>10.1f} {v['max']:>10.1f}")
+    print(f"  cut / no cut, median per-pair ratio: right after {r['right_after_ratio_median']:.3f}, "
+          f"search {r['search_ratio_median']:.3f}, cells {r['expanded_ratio_median']:.3f}; "
+          f"every answer equal to the octile oracle's")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", required=True, help="a store built by `hophy build`")
+    ap.add_argument("--agent", default="jackal")
+    ap.add_argument("--seeds", default="0", help="comma-separated pair seeds")
+    ap.add_argument("--pairs", type=int, default=21, help="pairs per seed")
+    ap.add_argument("--reps", type=int, default=2, help="timed search rounds after a warm-up")
+    ap.add_argument("--out", type=Path, help="write the figures as JSON here")
+    a = ap.parse_args(argv)
+    try:
+        seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
+    except ValueError:
+        ap.error(f"--seeds must be comma-separated integers, got {a.seeds!r}")
+    if not seeds or a.pairs < 1 or a.reps < 1:
+        ap.error("need at least one seed, one pair and one timed round")
+    if not Path(a.store).is_file():
+        ap.error(f"no store at {a.store}: build one with `hophy build --map ... --store ...`")
+    res = run(a.store, a.agent, seeds, a.pairs, a.reps)
+    print_table(res)
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
