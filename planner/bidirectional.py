@@ -34,9 +34,9 @@ import numpy as np
 
 from hophy_store.errors import InputError
 
+from .cuts import Cut, check_cut, cut_arrays
 from .forked import unforked_empty
 from .kernels import bidir as KB
-from .kernels import cuts as KC
 from .kernels import search as K
 from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
                      _flat_costs, _has_in_move, _has_out_move, _lower_bound,
@@ -51,7 +51,7 @@ logger = logging.getLogger(__name__)
 #: p95 159-181 against 242 ms; 4 and 6 expanded 2.91 M and 2.51 M).
 ACTIVE_LANDMARKS = 8
 
-__all__ = ["BidirectionalSearch", "bidirectional_astar", "blockage_cut", "cell_major_costs",
+__all__ = ["BidirectionalSearch", "bidirectional_astar", "cell_major_costs",
            "cell_major_layouts", "warm_bidirectional"]
 
 
@@ -151,13 +151,13 @@ class BidirectionalSearch:
     def run(self, out_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
             h_params: np.ndarray, landmarks: Landmarks, max_expansions: int,
             time_limit_s: float | None, extra: Landmarks | None = None,
-            cut: tuple[int, int] | None = None
+            cut: Cut | None = None
             ) -> tuple[str, float, np.ndarray | None, int]:
         """Kernel driver on validated inputs: ``(status, mu, flat path or None, expansions)``
         with status FOUND, NO_PATH or TIMEOUT.  ``extra`` is a second table set searched
         with beside ``landmarks`` (the active landmarks are chosen from both); ``cut`` a
-        row ``(0, r)`` or column ``(1, c)`` cells are also bounded through
-        (:mod:`planner.kernels.cuts`).  Call with ``lock`` held."""
+        line cells are also bounded through (:mod:`planner.cuts`).  Call with ``lock``
+        held."""
         self._own_process()
         h, w = shape
         sets = _table_sets(landmarks, extra, w, s, t, self.active)
@@ -171,7 +171,7 @@ class BidirectionalSearch:
         sh = np.zeros(KB.SH_LEN)
         sh[KB.SH_MU_F] = sh[KB.SH_MU_B] = np.inf
         meet = np.full(2, -1, dtype=np.int64)
-        sets, cuts = _cut_arrays(out_cm, shape, s, t, params, sets, cut)
+        sets, cuts = cut_arrays(out_cm, shape, s, t, params, sets, cut)
         reachable = True
         for side, src in ((0, s), (1, t)):
             self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, sets, cuts[side],
@@ -243,60 +243,6 @@ def _table_sets(landmarks: Landmarks, extra: Landmarks | None, w: int, s: int, t
     return ((fwd, rev, quant, best[best < n1]), (fwd2, rev2, quant2, best[best >= n1] - n1))
 
 
-def _cut_arrays(out_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
-                params: np.ndarray, sets: tuple, cut: tuple[int, int] | None
-                ) -> tuple[tuple, list[tuple]]:
-    """``(sets, cuts)``: the table sets with the first set's active landmarks as a cut
-    wants them, and each side's ``cut`` argument of the kernels (its own scratch row): the
-    cut's constants for this pair, or no cut when none is given or both endpoints lie on
-    one side of it (a cell across it is then off the way)."""
-    h, w = shape
-    if cut is not None:
-        axis, pos = cut
-        side = [(0 if x == pos else (1 if x > pos else -1))
-                for x in ((s // w, t // w) if axis == 0 else (s % w, t % w))]
-        if not side[0] == side[1] != 0:
-            cells = KC.cut_cells(out_cm, h, w, axis, pos, s)
-            ht, hs = KB.bounds_at(cells, s, t, w, params, sets)
-            fwd, rev, quant, act0 = sets[0]
-            # the first set's active landmarks become the legs': the search's own bounds at
-            # the cut (what the cut adds to) and beyond it then look along the detour
-            act = _cut_landmarks(fwd, rev, quant, w, s, t, cells, ht, hs, len(act0))
-            sets = ((fwd, rev, quant, act),) + tuple(sets[1:])
-            ht, hs = KB.bounds_at(cells, s, t, w, params, sets)
-            seg, ct, cs = KC.cut_constants(cells, ht, hs, axis, w, fwd, rev, quant, act)
-            cut_i = np.array([axis, pos, side[1], side[0]], dtype=np.int64)
-            return sets, [(cut_i, seg, ct, cs, KC.scratch_for(act.size), act)
-                          for _ in range(2)]
-    return sets, [KC.no_cut() for _ in range(2)]
-
-
-def _cut_landmarks(fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray, w: int, s: int,
-                   t: int, cells: np.ndarray, ht: np.ndarray, hs: np.ndarray,
-                   k: int) -> np.ndarray:
-    """The active landmarks of the first table set in a search with a cut (its bounds and
-    the cut's read them): the ``k`` (at least 8) that bound the two legs through the
-    likeliest crossing best, alternately ``s -> g`` and ``g -> t``, ``g`` the cell of the cut
-    with the least bound on a trip through it.  The landmarks that bound ``d(s, t)`` best
-    look along the straight line, which the blockage closes; the detour's legs point
-    elsewhere (zion-fine, a wall across the middle, five slow pairs: 0.09-0.75 M cells
-    expanded against 0.09-0.95 M with the straight line's landmarks)."""
-    n_l = fwd.shape[1]
-    k = min(max(k, 8), n_l)
-    through = ht + hs
-    if cells.size == 0 or not np.isfinite(through).any():
-        return np.arange(min(k, n_l), dtype=np.int64)
-    g = int(cells[int(np.argmin(through))])
-    legs = (K.landmark_scores(fwd, rev, quant, w, s, g), K.landmark_scores(fwd, rev, quant, w, g, t))
-    chosen: list[int] = []
-    for i in range(k):  # alternate between the legs' rankings
-        for l in np.argsort(-legs[i % 2], kind="stable"):
-            if int(l) not in chosen:
-                chosen.append(int(l))
-                break
-    return np.sort(np.array(chosen, dtype=np.int64))
-
-
 def _infinite_labels(n: int, warm: bool = True, huge: bool = True) -> list[np.ndarray]:
     labels = [unforked_empty(2 * n, np.float64, huge=huge) for _ in range(2)]
     for lab in labels:
@@ -345,7 +291,7 @@ def bidirectional_astar(
     time_limit_s: float | None = None,
     search: BidirectionalSearch | None = None,
     locked: bool = False,
-    cut: tuple[int, int] | None = None,
+    cut: Cut | tuple[int, int] | None = None,
 ) -> SearchResult:
     """Exact shortest directed path on the whole grid, searched from both ends at once.
 
@@ -355,10 +301,10 @@ def bidirectional_astar(
     current costs beside tables built on lower ones), bounds the cells beside them.  Statuses,
     ``lower_bound`` and budgets as for :func:`planner.search.astar`; ``expansions`` counts both
     sides.  ``search`` reuses workspaces (one is made per call otherwise); ``locked=True``
-    says the caller already holds ``search.lock``.  ``cut``, ``(0, row)`` or ``(1, column)``:
-    a line of the grid that cells across it from an endpoint are also bounded through
-    (:mod:`planner.kernels.cuts`; any line is exact, one that is mostly blocked where the
-    tables do not know it is fast).
+    says the caller already holds ``search.lock``.  ``cut``, a :class:`planner.cuts.Cut` or
+    ``(0, row)`` / ``(1, column)``: a line of the grid that cells across it from an endpoint
+    are also bounded through (:mod:`planner.cuts`; any line is exact, one that is mostly
+    blocked where the tables do not know it is fast).
     """
     t0 = time.perf_counter()
     shape = _check_shape(shape)
@@ -378,7 +324,7 @@ def bidirectional_astar(
             raise InputError(f"landmarks were built for a {lm.shape} grid, not {shape}")
     s = _cell_index(start_rc, shape, "start")
     t = _cell_index(goal_rc, shape, "goal")
-    cut = _check_cut(cut, shape)
+    cut = check_cut(cut, shape)
     h_params = _lower_bound(lower_bound, cell_size_m)
     budget = _check_budgets(max_expansions, time_limit_s)
     if budget is None:
@@ -417,41 +363,3 @@ def bidirectional_astar(
         assert path is not None
         return done("EXACT", K.path_cost(by_direction, w, path), path, exp)
     return done(status, exp=exp)
-
-
-#: Share of a row or column the blocked cells must cover for :func:`blockage_cut` to cut
-#: through it.
-CUT_MIN_SHARE = 0.25
-
-
-def blockage_cut(blocked_ids: np.ndarray, shape: tuple[int, int],
-                 min_share: float = CUT_MIN_SHARE) -> tuple[int, int] | None:
-    """The row ``(0, r)`` or column ``(1, c)`` whose largest share the blocked cells
-    (``blocked_ids``, flat) cover, when that share is at least ``min_share``; else None.  A
-    search bounds cells through it (:mod:`planner.kernels.cuts`): a wall across the map
-    is then bounded by the detour around it."""
-    h, w = shape
-    ids = np.asarray(blocked_ids, dtype=np.int64).reshape(-1)
-    if ids.size == 0:
-        return None
-    rows = np.bincount(ids // w, minlength=h) / w
-    cols = np.bincount(ids % w, minlength=w) / h
-    r, c = int(np.argmax(rows)), int(np.argmax(cols))
-    axis, pos, share = (0, r, rows[r]) if rows[r] >= cols[c] else (1, c, cols[c])
-    return (axis, pos) if share >= min_share else None
-
-
-def _check_cut(cut: object, shape: tuple[int, int]) -> tuple[int, int] | None:
-    """A cut as ``(axis, index)`` of ints, or an InputError saying what is wrong."""
-    if cut is None:
-        return None
-    try:
-        axis, pos = (int(x) for x in cut)  # type: ignore[union-attr]
-    except (TypeError, ValueError):
-        raise InputError(f"cut must be (0, row) or (1, column), got {cut!r}") from None
-    if axis not in (0, 1):
-        raise InputError(f"cut axis must be 0 (a row) or 1 (a column), got {axis}")
-    if not 0 <= pos < shape[axis]:
-        raise InputError(f"cut {'row' if axis == 0 else 'column'} {pos} is off the "
-                         f"{shape[0]} x {shape[1]} grid")
-    return axis, pos

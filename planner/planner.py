@@ -37,9 +37,10 @@ if TYPE_CHECKING:
 
 from .abstract import AbstractGraph
 from .bidirectional import (ACTIVE_LANDMARKS, BidirectionalSearch, bidirectional_astar,
-                            blockage_cut, cell_major_layouts)
+                            cell_major_layouts)
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
+from .cuts import Cut, blockage_cut
 from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_inputs
 from .costcache import TILE, TiledCosts
 from .kernels import warm_in_background
@@ -214,10 +215,10 @@ class PlannerConfig:
     # start from, and copy tiles out of, the pre-scored costs beside the store when they were
     # made for this cost model and agent (planner.costbank; `hophy build` writes them)
     cost_bank: bool = True
-    # whole-grid searches also bound cells through the row or column the blocked cells
-    # block most (planner.bidirectional.blockage_cut), while the tables in use were built
-    # without them: a detour around a blockage is then bounded from the change on
-    blockage_cuts: bool = True
+    # whole-grid searches with as-built tables also bound cells through the row or column
+    # the blocked cells block most (planner.cuts), so a detour around a blockage is
+    # bounded from the change on
+    cuts: bool = True
 
     def __post_init__(self) -> None:
         if self.corridor_radius < 1:
@@ -1282,16 +1283,16 @@ class Planner:
             self._bidir.lock.release()
 
     @property
-    def cut(self) -> tuple[int, int] | None:
-        """The row ``(0, r)`` or column ``(1, c)`` the blocked cells block most, when they
-        block enough of one for whole-grid searches to bound cells through it
-        (:func:`planner.bidirectional.blockage_cut`), else None."""
+    def cut(self) -> Cut | None:
+        """The row or column the blocked cells block most, when they block enough of one
+        for whole-grid searches to bound cells through it (:func:`planner.cuts.blockage_cut`),
+        else None."""
         return self._cut
 
-    def cut_for(self, landmarks: Landmarks | None) -> tuple[int, int] | None:
+    def cut_for(self, landmarks: Landmarks | None) -> Cut | None:
         """The cut a whole-grid search with ``landmarks`` uses: :attr:`cut` while those are
         as-built tables (tables on the context's own costs know the blockage already)."""
-        if not self.config.blockage_cuts or not self._is_as_built(landmarks):
+        if not self.config.cuts or not self._is_as_built(landmarks):
             return None
         return self._cut
 

@@ -11,8 +11,8 @@ from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
 
 from hophy_store.errors import InputError
 from hophy_store.grid import DIR_LEN, DIRS
-from planner.bidirectional import (_cut_arrays, _table_sets, bidirectional_astar,
-                                   blockage_cut, cell_major_costs)
+from planner.bidirectional import _table_sets, bidirectional_astar, cell_major_costs
+from planner.cuts import Cut, blockage_cut, cut_arrays
 from planner.kernels import bidir as KB
 from planner.search import Landmarks, _lower_bound
 from test_planner_updates import _area, store_copy  # noqa: F401  (store_copy is a fixture)
@@ -78,9 +78,9 @@ def test_every_cut_bound_is_below_the_exact_distance(seed):
         d_to_t = scipy_dijkstra(g.T.tocsr(), indices=t)
         for cut in ((0, h // 2), (0, int(rng.integers(0, h))), (1, int(rng.integers(0, w)))):
             sets = _table_sets(lm, None, w, s, t, 4)
-            plain = _bounds_of(cells, s, t, w, params, sets, _cut_arrays(
+            plain = _bounds_of(cells, s, t, w, params, sets, cut_arrays(
                 out_cm, (h, w), s, t, params, sets, None)[1][0])
-            sets, cuts = _cut_arrays(out_cm, (h, w), s, t, params, sets, cut)
+            sets, cuts = cut_arrays(out_cm, (h, w), s, t, params, sets, Cut(*cut))
             b = _bounds_of(cells, s, t, w, params, sets, cuts[0])
             slack = 1e-6 * np.nanmax(np.where(np.isfinite(d_to_t), d_to_t, 0)) + 1e-6
             on = np.isfinite(d_to_t) & np.isfinite(d_from_s)  # the cells of s-t paths
@@ -143,7 +143,7 @@ def test_the_wall_row_saves_cells_for_pairs_across_it():
     cur = _block(dry, wall)
     out_cm = cell_major_costs(cur, (h, w))
     cut = blockage_cut(np.flatnonzero(wall), (h, w))
-    assert cut is not None and cut[0] == 0 and h // 2 - 2 <= cut[1] < h // 2 + 2
+    assert cut is not None and cut.axis == 0 and h // 2 - 2 <= cut.pos < h // 2 + 2
     with_cut = without = 0
     for c0 in (30, 60, 90):
         s, t = (5, c0), (h - 6, w - c0)
@@ -159,9 +159,9 @@ def test_blockage_cut_takes_the_most_blocked_line_or_none():
     shape = (50, 80)
     band = np.ravel_multi_index(np.nonzero(np.pad(np.ones((3, 60), bool), ((20, 27), (10, 10)))),
                                 shape)
-    assert blockage_cut(band, shape) == (0, 20)
+    assert blockage_cut(band, shape) == Cut(0, 20)  # the band of rows 20-22: its first
     column = np.arange(5, 45) * 80 + 33
-    assert blockage_cut(column, shape) == (1, 33)
+    assert blockage_cut(column, shape) == Cut(1, 33)
     small = np.ravel_multi_index(np.nonzero(np.pad(np.ones((6, 6), bool), ((10, 34), (10, 64)))),
                                  shape)
     assert blockage_cut(small, shape) is None
@@ -203,7 +203,7 @@ def test_a_planner_cuts_through_a_wall_it_was_told_of_and_stays_exact(store_copy
         up = Updater(st)
         p.apply(up.apply(Block(area=_area(p.grid, h // 2 - 3, w // 8, h // 2 + 3,
                                           w - w // 8))))
-        assert p.cut is not None and p.cut[0] == 0 and abs(p.cut[1] - h // 2) <= 4
+        assert p.cut is not None and p.cut.axis == 0 and abs(p.cut.pos - h // 2) <= 4
         assert p.cut_for(p.landmarks) == p.cut
         p.costs.ensure_all()
         for s, g in pairs:
@@ -216,3 +216,4 @@ def test_a_planner_cuts_through_a_wall_it_was_told_of_and_stays_exact(store_copy
         p.apply(up.apply(Clear("block")))
         assert p.cut is None
     p.close()
+

@@ -43,15 +43,19 @@ CUT_POS = 1
 CUT_SIDE_T = 2
 CUT_SIDE_S = 3
 
-#: Segments a cut is split into at most: a cell's bound reads each of them.
-MAX_SEGMENTS = 48
-#: Cells a segment spans at least (fewer, longer segments when the cut is long).
-MIN_SEGMENT = 8
+#: Segments a cut is split into at most: a cell's bound reads each of them (most only for
+#: their octile term).
+MAX_SEGMENTS = 64
+#: A segment's bounds to the goal (and from the start) spread by at most this share of the
+#: least bound through the cut where a trip through it may be the cheapest.
+SEGMENT_TOLERANCE = 1e-3
+#: A segment does not span a gap of more blocked cells than this.
+MAX_GAP = 8
 
 BIG = 1e30
 
 
-def no_cut() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def no_cut() -> tuple:
     """The ``cut`` argument of a search without a cut: ``(cut_i, seg, ct, cs, scratch,
     act)``, ``act`` the landmark columns of the first table set the cut's bounds read."""
     cut_i = np.full(4, -1, dtype=np.int64)
@@ -107,8 +111,8 @@ def cut_bounds(v, vr, vc, w, ht, hs, per_move, per_cell, cut_i, seg, ct, cs, fwd
     side = cut_side(vr, vc, cut_i)
     if side == 0:
         return ht, hs
-    do_t = side != cut_i[2]
-    do_s = side != cut_i[3]
+    do_t = side != cut_i[CUT_SIDE_T]
+    do_s = side != cut_i[CUT_SIDE_S]
     if not (do_t or do_s):
         return ht, hs
     lo = 1.0 - 2.0**-21
@@ -121,8 +125,8 @@ def cut_bounds(v, vr, vc, w, ht, hs, per_move, per_cell, cut_i, seg, ct, cs, fwd
         scratch[1, i] = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
         scratch[2, i] = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
         scratch[3, i] = min(entry_hi(rev[v, l], quant, 1, b, l), BIG)
-    row = cut_i[0] == 0
-    pos = cut_i[1]
+    row = cut_i[CUT_AXIS] == 0
+    pos = cut_i[CUT_POS]
     n_seg = seg.shape[0]
     for j in range(2):
         if (j == 0 and not do_t) or (j == 1 and not do_s):
@@ -182,6 +186,43 @@ def cut_cells(out_cm, h, w, axis, pos, s):
 
 
 @njit(cache=True)
+def _segments(cells, keep, m, ht_g, hs_g, axis, w, best, tol0):
+    """Greedy segments of the kept cells, as ``(starts, count)``: a segment ends where the
+    next cell would spread its bounds to the goal or from the start by more than the
+    tolerance, or lies past a gap of more than ``MAX_GAP`` cells.  The tolerance is
+    ``tol0`` where a trip through the segment may be the cheapest and grows with how much
+    dearer than ``best`` a trip through it must be: a segment's bound takes each minimum
+    apart, so it loses up to the two spreads, which matters only where it could be least."""
+    starts = np.empty(m + 1, dtype=np.int64)
+    n_seg = 0
+    prev = -(1 << 40)
+    t_lo = t_hi = s_lo = s_hi = through = 0.0
+    lo_t = hi_t = lo_s = hi_s = thr = 0.0
+    for jj in range(m):
+        j = keep[jj]
+        g = cells[j]
+        x = g % w if axis == 0 else g // w
+        a, b = ht_g[j], hs_g[j]
+        new = n_seg == 0 or x - prev > MAX_GAP
+        if not new:
+            lo_t, hi_t = min(t_lo, a), max(t_hi, a)
+            lo_s, hi_s = min(s_lo, b), max(s_hi, b)
+            thr = min(through, a + b)
+            tol = max(tol0, 0.5 * (thr - best))
+            new = hi_t - lo_t > tol or hi_s - lo_s > tol
+        if new:
+            starts[n_seg] = jj
+            n_seg += 1
+            t_lo = t_hi = a
+            s_lo = s_hi = b
+            through = a + b
+        else:
+            t_lo, t_hi, s_lo, s_hi, through = lo_t, hi_t, lo_s, hi_s, thr
+        prev = x
+    return starts, n_seg
+
+
+@njit(cache=True)
 def cut_constants(cells, ht_g, hs_g, axis, w, fwd, rev, quant, act):
     """Split the cut's ``cells`` (in order along it; ``ht_g``, ``hs_g`` the search's bounds
     there, +inf where the tables prove a cell off every start-goal path, which is left out)
@@ -196,24 +237,15 @@ def cut_constants(cells, ht_g, hs_g, axis, w, fwd, rev, quant, act):
             keep[m] = j
             m += 1
     na = act.shape[0]
-    seg_len = max(MIN_SEGMENT, (m + MAX_SEGMENTS - 1) // MAX_SEGMENTS)
-    while True:  # segments break at gaps wider than a segment, and hold seg_len cells at most
-        starts = np.empty(m + 1, dtype=np.int64)
-        n_seg = 0
-        prev = -(1 << 40)
-        count = 0
-        for jj in range(m):
-            g = cells[keep[jj]]
-            x = g % w if axis == 0 else g // w
-            if count >= seg_len or x - prev > seg_len:
-                starts[n_seg] = jj
-                n_seg += 1
-                count = 0
-            count += 1
-            prev = x
-        if n_seg <= MAX_SEGMENTS:
+    best = np.inf  # the least bound on a trip through the cut
+    for jj in range(m):
+        best = min(best, ht_g[keep[jj]] + hs_g[keep[jj]])
+    tol0 = SEGMENT_TOLERANCE * best if best < np.inf else 0.0
+    while True:
+        starts, n_seg = _segments(cells, keep, m, ht_g, hs_g, axis, w, best, tol0)
+        if n_seg <= MAX_SEGMENTS or tol0 > best:
             break
-        seg_len *= 2
+        tol0 = 2.0 * tol0 + 1e-9
     starts[n_seg] = m
     seg = np.empty((n_seg, 2), dtype=np.int64)
     ct = np.empty((n_seg, 2 * na + 1))

@@ -1,12 +1,13 @@
-"""Queries right after a blockage the tables do not know, with and without a cut through it.
+"""Queries right after a blockage the tables do not know, with and without the planner's cut.
 
-    python benchmarks/bench_blockage.py --store results/stores/zion-fine.duckdb
-        [--seeds 0] [--pairs 21] [--reps 2] [--out results/blockage.json]
+    python benchmarks/bench_cuts.py --store results/stores/zion-fine.duckdb
+        [--context "blockage wall"] [--seeds 0] [--pairs 21] [--reps 2]
+        [--out results/cuts.json]
 
-The store is copied (its derived folder linked) and the copy gets the blockage
-of ``bench_contexts.py``: a wall across the middle of the map, open at both ends.  Two
-planners on the copy, alike but for ``PlannerConfig.blockage_cuts``, follow the change;
-neither computes context landmarks or tables (those come seconds later, and
+For each context (by default ``bench_contexts.py``'s blockage: a wall across the middle of
+the map, open at both ends) the store is copied (its derived folder linked) and the copy
+gets that change.  Two planners on the copy, alike but for ``PlannerConfig.cuts``, follow
+it; neither computes context landmarks or tables (those come seconds later, and
 ``bench_contexts.py`` measures them), so both search with the as-built tables, as every
 planner does right after a change it has never seen.  Then:
 
@@ -46,7 +47,12 @@ def _copy_store(store: str, folder: str) -> str:
     return path
 
 
-def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int) -> dict:
+#: The contexts measured by default (names of ``bench_contexts.context_script``).
+CONTEXTS = ("blockage wall",)
+
+
+def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
+        context: str = "blockage wall") -> dict:
     from agents.costmodel import MLPCostModel
     from bench_contexts import context_script, pairs_in_largest_scc
     from bench_query_parts import _alternating
@@ -58,24 +64,27 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int) -> di
     from planner.bidirectional import bidirectional_astar
 
     model = MLPCostModel()
-    with tempfile.TemporaryDirectory(prefix="hophy-blockage-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="hophy-cuts-") as tmp:
         copy = _copy_store(store, tmp)
         quiet = {"context_landmarks": 0, "refresh_landmarks": False}
         planners = {"cut": Planner(copy, model, agent, config=PlannerConfig(**quiet)),
                     "no cut": Planner(copy, model, agent,
-                                      config=PlannerConfig(blockage_cuts=False, **quiet))}
+                                      config=PlannerConfig(cuts=False, **quiet))}
         oracle = Planner(copy, model, agent, landmarks=None)
         if planners["cut"].landmarks is None:
             raise SystemExit(f"{store} has no landmark tables for {agent}: run `hophy prepare`")
         pairs = np.concatenate([pairs_in_largest_scc(oracle, n_pairs, s)[0] for s in seeds])
-        request = dict(context_script(oracle.grid))["blockage wall"]
+        script = dict(context_script(oracle.grid))
+        if context not in script:
+            raise SystemExit(f"no context {context!r}: choose from {', '.join(script)}")
+        request = script[context]
         with open_store(copy, write=True) as st:
             cs = Updater(st).apply(parse_update_request(request))
         t = time.perf_counter()
         for p in (*planners.values(), oracle):
             p.apply(cs)
         apply_ms = 1e3 * (time.perf_counter() - t)
-        cut = planners["cut"].cut
+        cut = planners["cut"].cut_for(planners["cut"].landmarks)
 
         def query(p):
             def go(s, g):
@@ -114,8 +123,10 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int) -> di
     def ratio(d: dict) -> float:
         return float(np.median(np.array(d["cut"]) / np.array(d["no cut"])))
 
-    return {"store": store, "agent": agent, "seeds": seeds, "pairs": int(n), "reps": reps,
-            "cut": list(cut) if cut else None, "apply_ms_three_planners": apply_ms,
+    return {"store": store, "agent": agent, "context": context, "seeds": seeds,
+            "pairs": int(n), "reps": reps,
+            "cut": {"axis": cut.axis, "pos": cut.pos} if cut else None,
+            "apply_ms_three_planners": apply_ms,
             "right_after": {k: stats(v) for k, v in after.items()},
             "right_after_ratio_median": ratio(after),
             "search": {k: stats(v) for k, v in kernel.items()},
@@ -125,7 +136,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int) -> di
 
 
 def print_table(r: dict) -> None:
-    print(f"{r['store']} / {r['agent']}: {r['pairs']} pairs, a wall across the middle "
+    print(f"{r['store']} / {r['agent']}: {r['pairs']} pairs right after {r['context']!r} "
           f"(cut {r['cut']})")
     print(f"  {'part':<30} {'median':>10} {'p95':>10} {'max':>10}")
     for group, unit in (("right_after", "ms"), ("search", "ms"), ("expanded", "cells")):
@@ -144,6 +155,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0", help="comma-separated pair seeds")
     ap.add_argument("--pairs", type=int, default=21, help="pairs per seed")
     ap.add_argument("--reps", type=int, default=2, help="timed search rounds after a warm-up")
+    ap.add_argument("--context", action="append", metavar="NAME",
+                    help="a context of bench_contexts.py to measure, once per context "
+                         f"(default: {' and '.join(repr(c) for c in CONTEXTS)})")
     ap.add_argument("--out", type=Path, help="write the figures as JSON here")
     a = ap.parse_args(argv)
     try:
@@ -154,11 +168,14 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("need at least one seed, one pair and one timed round")
     if not Path(a.store).is_file():
         ap.error(f"no store at {a.store}: build one with `hophy build --map ... --store ...`")
-    res = run(a.store, a.agent, seeds, a.pairs, a.reps)
-    print_table(res)
+    results = []
+    for context in a.context or CONTEXTS:
+        res = run(a.store, a.agent, seeds, a.pairs, a.reps, context)
+        print_table(res)
+        results.append(res)
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
+        a.out.write_text(json.dumps({"contexts": results}, indent=1))
     return 0
 
 
