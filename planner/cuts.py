@@ -80,13 +80,14 @@ def check_cut(cut: object, shape: tuple[int, int]) -> Cut | None:
 
 
 def cut_arrays(out_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
-               params: np.ndarray, sets: tuple, cut: Cut | None) -> tuple[tuple, list[tuple]]:
+               params: np.ndarray, sets: tuple, cut: Cut | None
+               ) -> tuple[tuple, list[tuple | None]]:
     """``(sets, cuts)``: the search's table sets, the first set's active landmarks as a
     cut wants them, and each side's ``cut`` argument of the kernels (each its own scratch
-    rows): the cut's constants for this pair, or no cut when none is given or both
+    rows): the cut's constants for this pair, or None when no cut is given or both
     endpoints lie on one side of it (a cell across it is then off the way)."""
     h, w = shape
-    none = [KC.no_cut() for _ in range(2)]
+    none: list[tuple | None] = [None, None]  # the kernels then compile without cuts
     if cut is None:
         return sets, none
     side = [(0 if x == cut.pos else (1 if x > cut.pos else -1))

@@ -129,12 +129,12 @@ def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows, cut):
     v but not t, so v cannot reach t) and a large negative number (no bound) otherwise; two
     clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN.
 
-    ``cut`` is ``(cut_i, seg, ct, cs, scratch, act)`` (:mod:`planner.kernels.cuts`;
-    ``cut_i[0]`` -1 for none): a cell across the cut from an endpoint is bounded through
-    the cut too, with the landmarks ``act`` of the first set."""
+    ``cut`` is None or ``(cut_i, seg, ct, cs, scratch, act)`` (:mod:`planner.kernels.cuts`):
+    a cell across the cut from an endpoint is bounded through the cut too, with the
+    landmarks ``act`` of the first set."""
     ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows)
-    cut_i, seg, ct, cs, scratch, cact = cut
-    if cut_i[0] >= 0:
+    if cut is not None:  # None compiles to the search without cuts, not a branch per cell
+        cut_i, seg, ct, cs, scratch, cact = cut
         fwd, rev, quant, _ = sets[0]
         ht, hs = cut_bounds(v, v // w, v % w, w, ht, hs, per_move, per_cell, cut_i, seg, ct,
                             cs, fwd, rev, quant, cact, scratch)
@@ -203,11 +203,9 @@ def bounds_at(cells, s, t, w, params, sets):
     rows = _endpoint_rows(sets, w, s, t)
     ht = np.empty(cells.shape[0])
     hs = np.empty(cells.shape[0])
-    none = (np.full(4, -1, dtype=np.int64), np.zeros((0, 2), dtype=np.int64),
-            np.zeros((0, 1)), np.zeros((0, 1)), np.zeros((5, 1)), np.zeros(0, dtype=np.int64))
     for j in range(cells.shape[0]):
         ht[j], hs[j] = _bounds(cells[j], w, s // w, s % w, t // w, t % w, params[0], params[1],
-                               sets, rows, none)
+                               sets, rows, None)
     return ht, hs
 
 

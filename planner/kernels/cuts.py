@@ -36,7 +36,7 @@ from numba import njit
 
 from .search import _DC, _DR, _base_h, entry_hi, entry_lo, qblock
 
-#: ``cut_i``, the int64 header a search reads: the axis (-1: no cut, 0: a row, 1: a column),
+#: ``cut_i``, the int64 header a search reads: the axis (0: a row, 1: a column),
 #: the row or column, and the side of it the goal and the start are on (-1, 0 on it, +1).
 CUT_AXIS = 0
 CUT_POS = 1
@@ -53,14 +53,6 @@ SEGMENT_TOLERANCE = 1e-3
 MAX_GAP = 8
 
 BIG = 1e30
-
-
-def no_cut() -> tuple:
-    """The ``cut`` argument of a search without a cut: ``(cut_i, seg, ct, cs, scratch,
-    act)``, ``act`` the landmark columns of the first table set the cut's bounds read."""
-    cut_i = np.full(4, -1, dtype=np.int64)
-    return (cut_i, np.zeros((0, 2), dtype=np.int64), np.zeros((0, 1)), np.zeros((0, 1)),
-            np.zeros((5, 1)), np.zeros(0, dtype=np.int64))
 
 
 def scratch_for(n_active: int) -> np.ndarray:
