@@ -121,7 +121,9 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
     exp = {k: v[n:] for k, v in cells.items()}  # the warm-up round aside
 
     def ratio(d: dict) -> float:
-        return float(np.median(np.array(d["cut"]) / np.array(d["no cut"])))
+        a, b = np.array(d["cut"], dtype=float), np.array(d["no cut"], dtype=float)
+        ok = b > 0  # a pair proved unreachable at once expands nothing on either side
+        return float(np.median(a[ok] / b[ok])) if ok.any() else float("nan")
 
     return {"store": store, "agent": agent, "context": context, "seeds": seeds,
             "pairs": int(n), "reps": reps,
@@ -132,7 +134,11 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
             "search": {k: stats(v) for k, v in kernel.items()},
             "search_ratio_median": ratio(kernel),
             "expanded": {k: stats(v) for k, v in exp.items()},
-            "expanded_ratio_median": ratio(exp), "exact": True}
+            "expanded_ratio_median": ratio(exp), "exact": True,
+            "rows": [{"pair": [int(x) for x in pr], "cost": c,
+                      "right_after_ms": {k: after[k][i] for k in after},
+                      "cells": {k: exp[k][i::n] for k in exp}}
+                     for i, (pr, c) in enumerate(zip(pairs, want))]}
 
 
 def print_table(r: dict) -> None:
