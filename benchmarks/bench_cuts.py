@@ -26,9 +26,6 @@ per-pair time ratios).
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import shutil
 import sys
 import tempfile
 import time
@@ -37,14 +34,6 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-
-def _copy_store(store: str, folder: str) -> str:
-    """A copy of the store file whose derived folder is the original's, linked."""
-    path = os.path.join(folder, Path(store).name)
-    shutil.copy(store, path)
-    os.symlink(os.path.abspath(store + ".alt"), path + ".alt")
-    return path
 
 
 #: The contexts measured by default (names of ``bench_contexts.context_script``).
@@ -56,7 +45,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
     from agents.costmodel import MLPCostModel
     from bench_contexts import context_script, pairs_in_largest_scc
     from bench_query_parts import _alternating
-    from harness import stats
+    from harness import copy_store, stats
     from hophy_store.service import parse_update_request
     from hophy_store.store import open_store
     from hophy_store.updates import Updater
@@ -65,7 +54,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
 
     model = MLPCostModel()
     with tempfile.TemporaryDirectory(prefix="hophy-cuts-") as tmp:
-        copy = _copy_store(store, tmp)
+        copy = str(copy_store(Path(store), Path(tmp)))
         quiet = {"context_landmarks": 0, "refresh_landmarks": False}
         planners = {"cut": Planner(copy, model, agent, config=PlannerConfig(**quiet)),
                     "no cut": Planner(copy, model, agent,
@@ -155,33 +144,21 @@ def print_table(r: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from harness import add_store_pair_args, checked_seeds, write_figures
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--store", required=True, help="a store built by `hophy build`")
-    ap.add_argument("--agent", default="jackal")
-    ap.add_argument("--seeds", default="0", help="comma-separated pair seeds")
-    ap.add_argument("--pairs", type=int, default=21, help="pairs per seed")
-    ap.add_argument("--reps", type=int, default=2, help="timed search rounds after a warm-up")
+    add_store_pair_args(ap, 2, "timed search rounds after a warm-up")
     ap.add_argument("--context", action="append", metavar="NAME",
                     help="a context of bench_contexts.py to measure, once per context "
                          f"(default: {' and '.join(repr(c) for c in CONTEXTS)})")
-    ap.add_argument("--out", type=Path, help="write the figures as JSON here")
     a = ap.parse_args(argv)
-    try:
-        seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
-    except ValueError:
-        ap.error(f"--seeds must be comma-separated integers, got {a.seeds!r}")
-    if not seeds or a.pairs < 1 or a.reps < 1:
-        ap.error("need at least one seed, one pair and one timed round")
-    if not Path(a.store).is_file():
-        ap.error(f"no store at {a.store}: build one with `hophy build --map ... --store ...`")
+    seeds = checked_seeds(ap, a)
     results = []
     for context in a.context or CONTEXTS:
         res = run(a.store, a.agent, seeds, a.pairs, a.reps, context)
         print_table(res)
         results.append(res)
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps({"contexts": results}, indent=1))
+    write_figures(a.out, {"contexts": results})
     return 0
 
 

@@ -22,7 +22,6 @@ the pairs seen), not the moments after a start or a change (``bench_contexts.py`
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -125,27 +124,14 @@ def print_table(r: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from harness import add_store_pair_args, checked_seeds, write_figures
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--store", required=True, help="a store built by `hophy build`")
-    ap.add_argument("--agent", default="jackal")
-    ap.add_argument("--seeds", default="0", help="comma-separated pair seeds")
-    ap.add_argument("--pairs", type=int, default=21, help="pairs per seed")
-    ap.add_argument("--reps", type=int, default=3, help="timed rounds after the warm-up")
-    ap.add_argument("--out", type=Path, help="write the figures as JSON here")
+    add_store_pair_args(ap, 3, "timed rounds after the warm-up")
     a = ap.parse_args(argv)
-    try:
-        seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
-    except ValueError:
-        ap.error(f"--seeds must be comma-separated integers, got {a.seeds!r}")
-    if not seeds or a.pairs < 1 or a.reps < 1:
-        ap.error("need at least one seed, one pair and one timed round")
-    if not Path(a.store).is_file():
-        ap.error(f"no store at {a.store}: build one with `hophy build --map ... --store ...`")
-    res = run(a.store, a.agent, seeds, a.pairs, a.reps)
+    res = run(a.store, a.agent, checked_seeds(ap, a), a.pairs, a.reps)
     print_table(res)
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
+    write_figures(a.out, res)
     return 0
 
 

@@ -280,12 +280,12 @@ def bench_in_process(name: str, store: Path, repeat: int, n_pairs: int,
 
     if str(Path(__file__).resolve().parent) not in sys.path:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from harness import _copy_store  # the writable store copy of the paper harness
+    from harness import copy_store  # the writable store copy of the paper harness
 
     tmp = Path(tempfile.mkdtemp(prefix="hophy-replan-ip-"))
     rows = []
     try:
-        copy = _copy_store(store, tmp)
+        copy = copy_store(store, tmp)
         with open_store(copy, write=True) as st:
             up = Updater(st)
             planner = Planner(st, MLPCostModel(), AGENTS[0][0])

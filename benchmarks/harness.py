@@ -240,7 +240,7 @@ def fig_time_vs_length(res: dict, path: Path) -> None:
 # ----------------------------------------------------------------------------- replanning
 
 
-def _copy_store(store: Path, folder: Path) -> Path:
+def copy_store(store: Path, folder: Path) -> Path:
     """A writable copy of the store; its landmark tables are linked, not copied."""
     from planner.landmarks import tables_dir
 
@@ -250,6 +250,38 @@ def _copy_store(store: Path, folder: Path) -> Path:
     if src_alt.exists():
         os.symlink(src_alt.resolve(), tables_dir(dst), target_is_directory=True)
     return dst
+
+
+def add_store_pair_args(ap: argparse.ArgumentParser, reps: int, reps_help: str) -> None:
+    """The options of a benchmark over a built store's seeded pairs: ``--store``,
+    ``--agent``, ``--seeds``, ``--pairs``, ``--reps`` (default ``reps``) and ``--out``."""
+    ap.add_argument("--store", required=True, help="a store built by `hophy build`")
+    ap.add_argument("--agent", default="jackal")
+    ap.add_argument("--seeds", default="0", help="comma-separated pair seeds")
+    ap.add_argument("--pairs", type=int, default=21, help="pairs per seed")
+    ap.add_argument("--reps", type=int, default=reps, help=reps_help)
+    ap.add_argument("--out", type=Path, help="write the figures as JSON here")
+
+
+def checked_seeds(ap: argparse.ArgumentParser, a: argparse.Namespace) -> list[int]:
+    """The seeds of :func:`add_store_pair_args`' options, or the parser's error saying what
+    is wrong with them (or that there is no store)."""
+    try:
+        seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
+    except ValueError:
+        ap.error(f"--seeds must be comma-separated integers, got {a.seeds!r}")
+    if not seeds or a.pairs < 1 or a.reps < 1:
+        ap.error("need at least one seed, one pair and one timed round")
+    if not Path(a.store).is_file():
+        ap.error(f"no store at {a.store}: build one with `hophy build --map ... --store ...`")
+    return seeds
+
+
+def write_figures(out: Path | None, payload: Any) -> None:
+    """Write a benchmark's figures as JSON to ``out`` (nothing when None)."""
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(payload, indent=1))
 
 
 def scenarios(grid: Any) -> list[tuple[str, Any]]:
@@ -279,7 +311,7 @@ def exp_replan(mb: MapBench, n_pairs: int, seed: int = 0,
     tmp = Path(tempfile.mkdtemp(prefix="hophy-replan-"))
     out: list[dict] = []
     try:
-        copy = _copy_store(mb.store, tmp)
+        copy = copy_store(mb.store, tmp)
         with open_store(copy, write=True) as st:
             up = Updater(st)
             planner = Planner(st, MLPCostModel(), mb.planner.agent.name)

@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 import selectors
 import subprocess
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 
@@ -103,3 +105,11 @@ def same_answers(got: Any, want: Any) -> None:
     assert [s for s, _ in got] == [s for s, _ in want]
     for (_, a), (_, b) in zip(got, want):
         assert (a is None) == (b is None) and (b is None or abs(a - b) <= 1e-9 * abs(b)), (a, b)
+
+
+def run_benchmark(script: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``benchmarks/<script>`` with ``args`` in a new process from the repository root,
+    its output captured."""
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.run([sys.executable, str(root / "benchmarks" / script), *args], cwd=root,
+                          capture_output=True, text=True, timeout=timeout)

@@ -4,11 +4,8 @@ the wall, and the search with and without its cut, every answer the oracle's."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from helpers import run_benchmark
 
 
 def test_bench_cuts_measures_both_sides_on_the_same_pairs(store_path, model, tmp_path
@@ -17,10 +14,8 @@ def test_bench_cuts_measures_both_sides_on_the_same_pairs(store_path, model, tmp
 
     prepare_store(store_path, model, ["jackal"], landmarks=4, rain_tables=0)
     out = tmp_path / "cuts.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_cuts.py"), "--store",
-         str(store_path), "--pairs", "4", "--reps", "1", "--out", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = run_benchmark("bench_cuts.py", "--store", str(store_path), "--pairs", "4", "--reps",
+                         "1", "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
     (res,) = json.loads(out.read_text())["contexts"]
     assert res["context"] == "blockage wall"
@@ -34,7 +29,5 @@ def test_bench_cuts_measures_both_sides_on_the_same_pairs(store_path, model, tmp
 
 
 def test_bench_cuts_refuses_a_missing_store(tmp_path) -> None:
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_cuts.py"), "--store",
-         str(tmp_path / "none.duckdb")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = run_benchmark("bench_cuts.py", "--store", str(tmp_path / "none.duckdb"), timeout=300)
     assert proc.returncode == 2 and "no store at" in proc.stderr

@@ -4,11 +4,8 @@ page sizes and the whole query against the search alone, every pair's cost equal
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from helpers import run_benchmark
 
 
 def test_bench_query_parts_measures_each_part_on_the_same_pairs(store_path, model, tmp_path
@@ -17,10 +14,8 @@ def test_bench_query_parts_measures_each_part_on_the_same_pairs(store_path, mode
 
     prepare_store(store_path, model, ["jackal"], landmarks=4, rain_tables=0)
     out = tmp_path / "parts.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_query_parts.py"), "--store",
-         str(store_path), "--seeds", "0,1", "--pairs", "3", "--reps", "2", "--out", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = run_benchmark("bench_query_parts.py", "--store", str(store_path), "--seeds", "0,1",
+                         "--pairs", "3", "--reps", "2", "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(out.read_text())
     assert res["pairs"] == 6 and res["reps"] == 2
@@ -33,7 +28,6 @@ def test_bench_query_parts_measures_each_part_on_the_same_pairs(store_path, mode
 
 
 def test_bench_query_parts_refuses_a_missing_store(tmp_path) -> None:
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_query_parts.py"), "--store",
-         str(tmp_path / "none.duckdb")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = run_benchmark("bench_query_parts.py", "--store", str(tmp_path / "none.duckdb"),
+                         timeout=300)
     assert proc.returncode == 2 and "no store at" in proc.stderr
