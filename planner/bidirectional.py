@@ -249,17 +249,28 @@ def _infinite_labels(n: int, warm: bool = True, huge: bool = True) -> list[np.nd
         lab.fill(np.inf)
     if warm and n > 4096:  # a real grid: load its first query's kernels meanwhile
         try:
-            warm_bidirectional()
+            warm_bidirectional(cut=False)
         except Exception:  # noqa: BLE001 - only a head start: the query loads them anyway
             logger.debug("warming the bidirectional kernels failed", exc_info=True)
+        # the search with a cut, on a thread of its own: on an empty numba cache it
+        # compiles for about 30 s, which the first query must not wait for
+        threading.Thread(target=_warm_cut_search, name="hophy-warm-cut", daemon=True).start()
     return labels
 
 
-def warm_bidirectional() -> None:
-    """Search a 4 x 4 grid with one table set, with two and with a cut, so that numba loads
-    the search's kernels (from its on-disk cache: about 0.15 s) now rather than in the first
-    real query (or the first one after a change brings context landmarks or a blockage).  The arrays have the types a
-    planner's searches pass, which is what numba's cache is keyed by."""
+def _warm_cut_search() -> None:
+    try:
+        warm_bidirectional(plain=False)
+    except Exception:  # noqa: BLE001 - only a head start: the first cut query loads them
+        logger.debug("warming the bidirectional kernels with a cut failed", exc_info=True)
+
+
+def warm_bidirectional(*, plain: bool = True, cut: bool = True) -> None:
+    """Search a 4 x 4 grid with one table set and with two (``plain``) and with a cut
+    (``cut``), so that numba loads the search's kernels (from its on-disk cache: about 0.15
+    s) now rather than in the first real query (or the first one after a change brings
+    context landmarks or a blockage).  The arrays have the types a planner's searches pass,
+    which is what numba's cache is keyed by."""
     shape = (4, 4)
     n = shape[0] * shape[1]
 
@@ -271,10 +282,12 @@ def warm_bidirectional() -> None:
                          meta={"finite_max": "16.0", "quantum_max": "1.0"})
 
     out_cm = np.ones((n, 8), dtype=np.float32)  # the kernels keep to the grid themselves
-    for extra, cut in ((None, None), (zero_tables(), None), (None, (0, 1))):
+    runs = (((None, None), (zero_tables(), None)) if plain else ()) + (
+        ((None, (0, 1)),) if cut else ())
+    for extra, c in runs:
         bidirectional_astar(out_cm, shape, (0, 0), (3, 3), cell_size_m=1.0,
                             lower_bound=(0.0, 0.0), landmarks=zero_tables(),
-                            extra_landmarks=extra, cut=cut)
+                            extra_landmarks=extra, cut=c)
 
 
 def bidirectional_astar(

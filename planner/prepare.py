@@ -11,6 +11,7 @@ from typing import Callable, Sequence
 from hophy_store.errors import InputError
 from hophy_store.store import open_store
 
+from .bidirectional import warm_bidirectional
 from .costs import CostModel
 from .planner import Planner, PlannerConfig
 from .landmarks import DEFAULT_RAIN_LANDMARKS, default_rain_landmarks
@@ -79,6 +80,7 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         a, b = (r, int(cols[0])), (r, int(cols[min(5, cols.size - 1)]))
         planner.query(a, b)
         planner.query(a, b, method="astar", heuristic="octile")
+        warm_bidirectional(plain=False)  # the search with a cut (a blockage's), here and now
         flat = (r * planner.grid.width + cols[:4]).astype(np.int64)
         cost_model.cell_costs(planner.inputs, planner.agent, flat)
         planner.costs.whole_map_level()  # what applying a whole-map rain runs first

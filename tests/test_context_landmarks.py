@@ -5,6 +5,8 @@ against scipy's Dijkstra on the planner's exported costs and against the context
 
 from __future__ import annotations
 
+import time
+
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +55,11 @@ def _block_and_start(p, up):
     p.apply(up.apply(Block(_wall(p.grid))))
     p.costs.ensure_all()
     p.query(*pair)
-    worker, child = p._refresh_thread, p._context_child
+    worker = p._refresh_thread
+    deadline = time.monotonic() + 120  # the query may end before the thread forks its child
+    while p._context_child is None and worker.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    child = p._context_child
     assert worker.is_alive() and child is not None
     return pair, worker, child
 
