@@ -104,7 +104,7 @@ def cut_arrays(out_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
     ht, hs = KB.bounds_at(cells, s, t, w, params, sets)
     seg, ct, cs = KC.cut_constants(cells, ht, hs, cut.axis, w, fwd, rev, quant, act)
     cut_i = np.array([cut.axis, cut.pos, side[1], side[0]], dtype=np.int64)
-    return sets, [(cut_i, seg, ct, cs, KC.scratch_for(act.size), act) for _ in range(2)]
+    return sets, [(cut_i, seg, ct, cs, KC.scratch_for(act.size)) for _ in range(2)]
 
 
 def _cut_landmarks(fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray, w: int, s: int,

@@ -6,7 +6,6 @@ against scipy's Dijkstra on the planner's exported costs and against the context
 from __future__ import annotations
 
 import time
-
 from pathlib import Path
 
 import numpy as np
@@ -184,7 +183,6 @@ def _waits_for(gate: Path):
     """A stand-in for ``yield_to_queries`` that waits until the file ``gate`` exists (at most
     a minute): a test holds background work back until its changes have landed, however
     long they take, and a forked child sees the file too."""
-    import time
 
     def wait() -> None:
         deadline = time.monotonic() + 60.0

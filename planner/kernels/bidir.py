@@ -59,8 +59,8 @@ from numba import njit, prange
 
 from .cuts import cut_bounds
 from .intrinsics import fence, prefetch
-from .search import (_DC, _DR, _LOW32, ALT_MARGIN, QBLOCK, _base_h, _heap_pop, _heap_push, _key,
-                     _key_value, entry_hi, entry_lo, qblock, trace_path)
+from .search import (_DC, _DR, _LOW32, ALT_MARGIN, BIG, QBLOCK, _base_h, _heap_pop, _heap_push,
+                     _key, _key_value, entry_hi, entry_lo, qblock, trace_path)
 
 #: Slots of the shared float64 array, one cache line (8 doubles) apart.
 SH_MU_F = 0
@@ -78,10 +78,6 @@ SYNC_EVERY = 32
 #: error), with room; the quantum of the tables is added on top (:func:`_slack`).
 TABLE_ROUND = 2.0**-23
 
-
-#: Table entries are clamped to this before use, so that no NaN can arise (``inf - inf``); a
-#: bound at or above ``BIG / 2`` means "provably unreachable".
-BIG = 1e30
 
 
 @njit(cache=True, inline="always")
@@ -129,15 +125,15 @@ def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows, cut):
     v but not t, so v cannot reach t) and a large negative number (no bound) otherwise; two
     clamped entries give ``-2 m BIG`` < 0 (no bound), where IEEE arithmetic gave NaN.
 
-    ``cut`` is None or ``(cut_i, seg, ct, cs, scratch, act)`` (:mod:`planner.kernels.cuts`):
-    a cell across the cut from an endpoint is bounded through the cut too, with the
-    landmarks ``act`` of the first set."""
+    ``cut`` is None or ``(cut_i, seg, ct, cs, scratch)`` (:mod:`planner.kernels.cuts`): a
+    cell across the cut from an endpoint is bounded through the cut too, with the active
+    landmarks of the first set."""
     ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows)
     if cut is not None:  # None compiles to the search without cuts, not a branch per cell
-        cut_i, seg, ct, cs, scratch, cact = cut
-        fwd, rev, quant, _ = sets[0]
+        cut_i, seg, ct, cs, scratch = cut
+        fwd, rev, quant, act = sets[0]
         ht, hs = cut_bounds(v, v // w, v % w, w, ht, hs, per_move, per_cell, cut_i, seg, ct,
-                            cs, fwd, rev, quant, cact, scratch)
+                            cs, fwd, rev, quant, act, scratch)
     if ht >= 0.5 * BIG:
         ht = np.inf
     if hs >= 0.5 * BIG:

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .search import _DC, _DR, _base_h, entry_hi, entry_lo, qblock
+from .search import _DC, _DR, ALT_MARGIN, BIG, _base_h, entry_hi, entry_lo, qblock
 
 #: ``cut_i``, the int64 header a search reads: the axis (0: a row, 1: a column),
 #: the row or column, and the side of it the goal and the start are on (-1, 0 on it, +1).
@@ -52,7 +52,6 @@ SEGMENT_TOLERANCE = 1e-3
 #: A segment does not span a gap of more blocked cells than this.
 MAX_GAP = 8
 
-BIG = 1e30
 
 
 def scratch_for(n_active: int) -> np.ndarray:
@@ -107,8 +106,8 @@ def cut_bounds(v, vr, vc, w, ht, hs, per_move, per_cell, cut_i, seg, ct, cs, fwd
     do_s = side != cut_i[CUT_SIDE_S]
     if not (do_t or do_s):
         return ht, hs
-    lo = 1.0 - 2.0**-21
-    hi = 1.0 + 2.0**-21
+    lo = 1.0 - ALT_MARGIN
+    hi = 1.0 + ALT_MARGIN
     na = act.shape[0]
     b = qblock(vr, vc, w)
     for i in range(na):
@@ -189,28 +188,25 @@ def _segments(cells, keep, m, ht_g, hs_g, axis, w, best, tol0):
     n_seg = 0
     prev = -(1 << 40)
     t_lo = t_hi = s_lo = s_hi = through = 0.0
-    lo_t = hi_t = lo_s = hi_s = thr = 0.0
     for jj in range(m):
         j = keep[jj]
-        g = cells[j]
-        x = g % w if axis == 0 else g // w
+        x = cells[j] % w if axis == 0 else cells[j] // w
         a, b = ht_g[j], hs_g[j]
-        new = n_seg == 0 or x - prev > MAX_GAP
-        if not new:
-            lo_t, hi_t = min(t_lo, a), max(t_hi, a)
-            lo_s, hi_s = min(s_lo, b), max(s_hi, b)
+        gap = x - prev > MAX_GAP
+        prev = x
+        if n_seg > 0 and not gap:  # the cell joins the segment if its spreads stay small
             thr = min(through, a + b)
             tol = max(tol0, 0.5 * (thr - best))
-            new = hi_t - lo_t > tol or hi_s - lo_s > tol
-        if new:
-            starts[n_seg] = jj
-            n_seg += 1
-            t_lo = t_hi = a
-            s_lo = s_hi = b
-            through = a + b
-        else:
-            t_lo, t_hi, s_lo, s_hi, through = lo_t, hi_t, lo_s, hi_s, thr
-        prev = x
+            if max(t_hi, a) - min(t_lo, a) <= tol and max(s_hi, b) - min(s_lo, b) <= tol:
+                t_lo, t_hi = min(t_lo, a), max(t_hi, a)
+                s_lo, s_hi = min(s_lo, b), max(s_hi, b)
+                through = thr
+                continue
+        starts[n_seg] = jj
+        n_seg += 1
+        t_lo = t_hi = a
+        s_lo = s_hi = b
+        through = a + b
     return starts, n_seg
 
 

@@ -54,6 +54,11 @@ ST_LEN = 4
 #: entry (``q * s``) and of the distances the tables were built from, with room to spare.
 ALT_MARGIN = 2.0**-21
 
+#: Table entries are clamped to this before the bidirectional search and its cuts combine
+#: them, so that no NaN can arise (``inf - inf``); a bound at or above ``BIG / 2`` means
+#: "provably unreachable".
+BIG = 1e30
+
 #: Largest quantum count of a finite table entry, and the entry of an unreachable cell.
 QMAX = 65534
 Q_UNREACHED = 65535
