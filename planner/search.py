@@ -701,10 +701,12 @@ class Landmarks:
             dmax[:, :k] = float(head.meta["finite_max"])
             step[:, :k] = float(head.meta["quantum_max"])
         jobs = [(l, rv) for l in range(k, L) for rv in (False, True)]
+        ranges = [K.finite_cost_range(lay) if k < L else (0.0, 0.0) for lay in layouts]
 
         def run(job: tuple[int, bool]) -> None:
             l, rv = job
-            dist = K.dijkstra(layouts[int(rv)], h, w, cells[l : l + 1], m, rv)
+            lo, hi = ranges[int(rv)]
+            dist = K.dijkstra_in_range(layouts[int(rv)], h, w, cells[l : l + 1], m, rv, lo, hi)
             dmax[int(rv), l], step[int(rv), l] = K.store_column(rev if rv else fwd, l, dist, w,
                                                                 quant, int(rv))
 

@@ -137,6 +137,44 @@ def test_dijkstra_buckets_grow_past_their_first_size(reverse):
     assert_one_to_all_like_scipy(_buckets, costs, (h // 2) * w + w // 2, reverse)
 
 
+def _unit_below_one_bucket() -> float:
+    """A float32 cost ``c`` whose float64 ``c * (1 / c)`` rounds below 1: with ``c`` the
+    bucket width, a move of cost ``c`` from a distance on a bucket's edge can round into the
+    bucket it leaves."""
+    for x in np.linspace(0.05, 3.0, 4000):
+        c = float(np.float32(x))
+        if c * (1.0 / c) < 1.0:
+            return c
+    raise AssertionError("no such float32 cost in the range scanned")
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_dijkstra_buckets_exact_when_rounding_keeps_a_move_in_its_bucket(reverse):
+    """Every cost one or two widths, the width a float whose reciprocal rounds down: many
+    moves then land, by rounding, in the bucket being drained (drained again before the
+    next), and entries left behind in later buckets are stale.  The distances must still be
+    exact."""
+    unit = _unit_below_one_bucket()
+    rng = np.random.default_rng(12)
+    h, w = 40, 50
+    costs = (np.float32(unit) * rng.integers(1, 3, (8, h, w))).astype(np.float32)
+    costs[rng.random((8, h, w)) < 0.05] = np.inf
+    src = (h // 2) * w + w // 3
+    layout = K.search_layout(costs.reshape(8, -1), h, w, reverse)
+    ref = scipy_dijkstra(directed_csr(costs).T.tocsr() if reverse else directed_csr(costs),
+                         indices=src)
+    inv = 1.0 / float(np.float32(unit))
+    off = K._move_offsets(w, reverse)
+    kept = 0  # moves out of a cell at its exact distance that round into its own bucket
+    for k in range(8):
+        u = np.flatnonzero(np.isfinite(layout[:, k]) & np.isfinite(ref))
+        dv = ref[u] + layout[u, k].astype(np.float64)
+        kept += int(np.sum(np.floor(dv * inv) <= np.floor(ref[u] * inv)))
+        assert np.all((u + off[k] >= 0) & (u + off[k] < h * w))
+    assert kept > 0, "the case does not exercise moves kept in their bucket"
+    assert_one_to_all_like_scipy(_buckets, costs, src, reverse)
+
+
 def test_dijkstra_refuses_a_layout_with_moves_off_the_grid():
     h, w = 6, 7
     costs = np.ones((8, h, w), dtype=np.float32)

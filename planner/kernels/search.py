@@ -589,6 +589,16 @@ def dijkstra(
     distance improves, so float rounding at bucket edges cannot make them inexact.
     """
     lo, hi = finite_cost_range(layout)
+    return dijkstra_in_range(layout, h, w, sources, mask, reverse, lo, hi)
+
+
+@njit(cache=True, nogil=True)
+def dijkstra_in_range(
+    layout: np.ndarray, h: int, w: int, sources: np.ndarray, mask: np.ndarray, reverse: bool,
+    lo: float, hi: float,
+) -> np.ndarray:
+    """:func:`dijkstra` given ``(lo, hi) = finite_cost_range(layout)``, for many searches on
+    one layout: on zion-fine the scan takes about 70 ms, an eighth of a search."""
     if lo > 0.0 and lo < np.inf and hi / lo < MAX_BUCKETS - 2:
         return _dijkstra_buckets(layout, h, w, sources, mask, reverse, lo, hi)
     return _dijkstra_heap(layout, h, w, sources, mask, reverse)
