@@ -871,3 +871,22 @@ def test_a_user_operator_that_breaks_the_contract_commits_nothing(store, up):
     assert_same_state(read_state(store), initial)
     assert store.seq() == 0
     assert up.apply(SetFriction("shrub", 0.5)).seq == 1  # the updater goes on
+
+
+def test_mirror_touched_nodes_are_the_distinct_nodes_of_the_cells(store, up):
+    """The nodes of any cell set, nodeless cells left out, sorted and distinct, as a plain
+    ``np.unique`` of the store's cell layer gives them."""
+    node_of_cell = store.con.execute(
+        "SELECT gsnode_id FROM layers ORDER BY cell_id").fetchnumpy()["gsnode_id"]
+    node_of_cell = np.asarray(node_of_cell, dtype=np.int64)
+    rng = np.random.default_rng(3)
+    n = node_of_cell.size
+    nodeless = np.flatnonzero(node_of_cell < 0)
+    assert nodeless.size, "the map has no cell of no node: the case below tests nothing"
+    for cells in (np.arange(n), rng.choice(n, 500, replace=False), np.zeros(0, dtype=np.int64),
+                  nodeless[:50], np.concatenate([nodeless[:5], [int(np.argmax(node_of_cell))]]),
+                  rng.integers(0, n, 2000)):
+        want = np.unique(node_of_cell[cells][node_of_cell[cells] >= 0])
+        got = up.mirror.touched_nodes(cells)
+        assert got.dtype == np.int32
+        np.testing.assert_array_equal(got, want)

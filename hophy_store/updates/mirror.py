@@ -99,9 +99,12 @@ class Mirror:
         return int(cells.size - np.count_nonzero(self.cell_blocked[cells]))
 
     def touched_nodes(self, cells: np.ndarray) -> np.ndarray:
-        """Sorted distinct GSNode ids (int32) of ``cells`` (cells of no node left out)."""
+        """Sorted distinct GSNode ids (int32) of ``cells`` (cells of no node left out), marked
+        in one array over the nodes: half of zion-fine's cells took 66 ms to ``np.unique``."""
         n = self.node_of_cell[cells]
-        return np.unique(n[n >= 0]).astype(np.int32)
+        seen = np.zeros(self.n_nodes + 1, dtype=np.bool_)
+        seen[n] = True  # a cell of no node (-1) marks the last slot, dropped below
+        return np.flatnonzero(seen[:-1]).astype(np.int32)
 
     def cells_of(self, nodes: np.ndarray) -> np.ndarray:
         """The cell ids (int64) of ``nodes``, node by node, ascending within a node."""
