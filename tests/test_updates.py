@@ -137,6 +137,42 @@ def test_rain_in_area_matches_brute_force(store, up):
     assert row and row[0][0] == "weather"
 
 
+@pytest.mark.parametrize("frac", [(0.2, 0.25, 0.55, 0.6), (0.3, 0.3, 0.42, 0.4),
+                                  (0.0, 0.0, 1.0, 1.0)])
+@pytest.mark.parametrize("scan", [1, 10**9])
+def test_area_cells_by_rows_or_by_a_grid_mask_are_the_brute_force_cells(store, up, frac, scan,
+                                                                         monkeypatch):
+    """An area's cells are the valid cells whose centre lies in it, whether they are read
+    off the window row by row (``scan`` 1: only a whole-grid window takes the mask) or off a
+    grid-sized mask (``scan`` huge: every window does)."""
+    from hophy_store.updates import ChangeRows, Operator
+    from hophy_store.updates import context as ctx_mod
+    from hophy_store.updates.areas import Area
+
+    class ReadCells(Operator):  # a user's operator that only reads the area's cells
+        operator = "read_cells"
+        kind = "cost"
+
+        def __init__(self, area):
+            self.area, self.cells = Area.parse(area), None
+
+        def params(self):
+            return {"area": self.area.to_params()}
+
+        def plan(self, ctx):
+            self.cells = ctx.area_cells(self.area)
+            return ChangeRows()
+
+    monkeypatch.setattr(ctx_mod, "WHOLE_GRID_SCAN", scan)
+    area = an_area(store, frac)
+    state = read_state(store)
+    want = np.flatnonzero(cell_centres_in(store, area).ravel() & state["cell_valid"])
+    op = ReadCells(area)
+    up.apply(op)
+    assert op.cells.dtype == np.int64
+    np.testing.assert_array_equal(op.cells, want)
+
+
 def test_rain_everywhere_light_then_medium(store, up):
     before = read_state(store)
     every = np.arange(before["node_node_id"].size)

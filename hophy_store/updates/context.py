@@ -33,6 +33,10 @@ STATE_COLUMNS: tuple[str, ...] = ("landcover", "grade_bin", "agent_mask", "weath
 FILTER_KINDS: tuple[str, ...] = ("hyperedge", "landcover", "grade_bin", "agent", "nodes", "wet",
                                  "dirty")
 
+#: An area whose window holds at least 1 / WHOLE_GRID_SCAN of the grid's cells has its cells
+#: read off a grid-sized mask (:meth:`UpdateContext.area_cells`).
+WHOLE_GRID_SCAN = 16
+
 
 class UpdateContext:
     """Reads and bookkeeping for one update, handed to :meth:`Operator.plan`.
@@ -88,13 +92,20 @@ class UpdateContext:
             return np.flatnonzero(valid)
         (r0, c0, r1, c1), inside = self._area_window(area)
         w = self.mirror.grid.width
-        inside = inside & valid.reshape(-1, w)[r0:r1, c0:c1]
-        # flat window index + each window row's offset onto the grid (no 2-D index arrays)
-        ww = c1 - c0
-        rows = np.arange(r1 - r0, dtype=np.int64)
-        offset = (r0 + rows) * w + c0 - rows * ww
-        cells = (np.flatnonzero(inside)
-                 + np.repeat(offset, np.count_nonzero(inside, axis=1)))
+        if inside.size * WHOLE_GRID_SCAN >= valid.size:
+            # a large window: marked on a grid-sized mask and read off in one scan (half of
+            # zion-fine: 8-17 ms against 29-56 ms by rows below)
+            mask = np.zeros(valid.size, dtype=np.bool_).reshape(-1, w)
+            np.logical_and(inside, valid.reshape(-1, w)[r0:r1, c0:c1], out=mask[r0:r1, c0:c1])
+            cells = np.flatnonzero(mask)
+        else:
+            inside = inside & valid.reshape(-1, w)[r0:r1, c0:c1]
+            # flat window index + each window row's offset onto the grid (no 2-D index arrays)
+            ww = c1 - c0
+            rows = np.arange(r1 - r0, dtype=np.int64)
+            offset = (r0 + rows) * w + c0 - rows * ww
+            cells = (np.flatnonzero(inside)
+                     + np.repeat(offset, np.count_nonzero(inside, axis=1)))
         if cells.size == 0:
             raise InputError("area covers only invalid (nodata) cells of the map; move it onto "
                              "the terrain")
