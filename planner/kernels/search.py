@@ -813,17 +813,23 @@ def store_column(table: np.ndarray, col: int, dist: np.ndarray, w: int, quant: n
     bmin = np.full(nb, np.inf)
     bmax = np.full(nb, -np.inf)
     dmax = 0.0
-    # by row and column, not i // w and i % w per cell: the division was most of the time
+    # by row and each row's run of a block's cells, not i // w and i % w per cell (the
+    # divisions were most of the time), the block's entries read once per run
     for r in range(h):
         row = r * w
         brow = (r // QBLOCK) * nbw
-        for c in range(w):
-            x = dist[row + c]
-            if x < np.inf:
-                b = brow + c // QBLOCK
-                bmin[b] = min(bmin[b], x)
-                bmax[b] = max(bmax[b], x)
-                dmax = max(dmax, x)
+        for bc in range(nbw):
+            b = brow + bc
+            lo = bmin[b]
+            hi = bmax[b]
+            for i in range(row + bc * QBLOCK, row + min(bc * QBLOCK + QBLOCK, w)):
+                x = dist[i]
+                lo = min(lo, x)  # +inf (unreachable) leaves both as they are
+                hi = max(hi, x if x < np.inf else -np.inf)
+            bmin[b] = lo
+            bmax[b] = hi
+            if hi > dmax:
+                dmax = hi
     step_max = 0.0
     for b in range(nb):
         if bmin[b] < np.inf:
@@ -838,21 +844,21 @@ def store_column(table: np.ndarray, col: int, dist: np.ndarray, w: int, quant: n
     for r in range(h):
         row = r * w
         brow = (r // QBLOCK) * nbw
-        for c in range(w):
-            i = row + c
-            x = dist[i]
-            if not x < np.inf:
-                table[i, col] = Q_UNREACHED
-                continue
-            b = brow + c // QBLOCK
+        for bc in range(nbw):
+            b = brow + bc
             base = quant[d, b, col, 0]
             step = quant[d, b, col, 1]
-            q = np.floor((x - base) / step)
-            # base + q step <= x <= base + (q + 1) step exactly as entry_lo / entry_hi compute
-            # them, whatever the rounding of the division
-            while q > 0.0 and base + q * step > x:
-                q -= 1.0
-            while q < QMAX and base + (q + 1.0) * step < x:
-                q += 1.0
-            table[i, col] = np.uint16(max(min(q, QMAX), 0.0))
+            for i in range(row + bc * QBLOCK, row + min(bc * QBLOCK + QBLOCK, w)):
+                x = dist[i]
+                if not x < np.inf:
+                    table[i, col] = Q_UNREACHED
+                    continue
+                q = np.floor((x - base) / step)
+                # base + q step <= x <= base + (q + 1) step exactly as entry_lo / entry_hi
+                # compute them, whatever the rounding of the division
+                while q > 0.0 and base + q * step > x:
+                    q -= 1.0
+                while q < QMAX and base + (q + 1.0) * step < x:
+                    q += 1.0
+                table[i, col] = np.uint16(max(min(q, QMAX), 0.0))
     return dmax, step_max
