@@ -37,6 +37,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -279,6 +280,7 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
         from tqdm import tqdm
 
         levels = tqdm(LEVELS, desc=f"cost bank {agent.name}", unit="level")
+    writes: list[_CostsWrite] = []
     for level in levels:
         lv = level_inputs(snap, inputs, level)
         costs = np.ascontiguousarray(model.directed_costs(lv, agent, None).reshape(8, -1))
@@ -286,8 +288,11 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
         tmp = key_paths[level].with_suffix(".tmp.npy")
         np.save(tmp, keys)
         os.replace(tmp, key_paths[level])
-        _write_costs(costs_path(store_path, agent.name, level), costs, shape)
+        writes.append(_CostsWrite(costs_path(store_path, agent.name, level), costs, shape))
         del costs
+    for write in writes:  # each level on disk, under its name, before the metadata
+        write.wait()
+    for level in LEVELS:
         for old in _older_files(store_path, agent.name, level):
             old.unlink(missing_ok=True)
     tmp = meta_path.with_suffix(".tmp")
@@ -296,16 +301,42 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
     return time.perf_counter() - t0
 
 
-def _write_costs(path: Path, costs: np.ndarray, shape: tuple[int, int]) -> None:
-    from .kernels.bidir import fill_outgoing
+class _CostsWrite:
+    """One level's costs written as its cell-major layout under a temporary name, then
+    flushed to disk and renamed on a thread of its own, so the next level is scored while
+    the disk takes this one (on zion-xl a level is 1.1 GB: about 1.5 s of writing each).
+    :meth:`wait` returns once the file is on disk under ``path`` (or raises what failed)."""
 
-    h, w = shape
-    tmp = path.with_suffix(".tmp.npy")
-    out_cm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(h * w, 8))
-    fill_outgoing(costs, h, w, out_cm)
-    out_cm.flush()
-    del out_cm
-    os.replace(tmp, path)
+    def __init__(self, path: Path, costs: np.ndarray, shape: tuple[int, int]) -> None:
+        from .kernels.bidir import fill_outgoing
+
+        h, w = shape
+        self._tmp = path.with_suffix(".tmp.npy")
+        self._path = path
+        self._error: BaseException | None = None
+        out_cm = np.lib.format.open_memmap(self._tmp, mode="w+", dtype=np.float32,
+                                           shape=(h * w, 8))
+        fill_outgoing(costs, h, w, out_cm)
+        self._thread = threading.Thread(target=self._finish, args=(out_cm,),
+                                        name="cost-bank-write", daemon=True)
+        self._thread.start()
+
+    def _finish(self, out_cm: np.memmap) -> None:
+        try:
+            del out_cm  # unmapped; its pages stay dirty in the page cache until the fsync
+            fd = os.open(self._tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)  # unlike a map's flush, this lets the interpreter lock go
+            finally:
+                os.close(fd)
+            os.replace(self._tmp, self._path)
+        except BaseException as exc:  # re-raised by wait()
+            self._error = exc
+
+    def wait(self) -> None:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
 
 
 class CostBank:

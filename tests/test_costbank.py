@@ -333,6 +333,38 @@ def test_a_bank_of_another_format_or_torn_is_not_used(store, model, caplog) -> N
     assert got.cost == pytest.approx(want.cost, rel=1e-9)
 
 
+def test_a_level_that_fails_to_reach_the_disk_leaves_no_bank(store, model, monkeypatch) -> None:
+    """The levels go to disk on threads of their own while the next is scored: when one
+    fails (here its fsync), the error reaches the caller, no metadata is written, and a
+    planner runs without the bank; written again, the bank holds the same costs."""
+    import os
+
+    import planner.costbank as cb
+
+    meta_path, _ = bank_paths(store, "jackal")
+    before = np.array(np.load(costs_path(store, "jackal", "light"), mmap_mode="r"))
+    p = Planner(str(store), model, "jackal", landmarks=None)
+    real_fsync = os.fsync
+    calls = []
+
+    def failing_fsync(fd):
+        calls.append(fd)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(cb.os, "fsync", failing_fsync)
+    with pytest.raises(OSError, match="No space left"):
+        p.build_cost_bank()
+    assert not meta_path.exists()
+    assert Planner(str(store), model, "jackal", landmarks=None).costs.bank is None
+    monkeypatch.setattr(cb.os, "fsync", real_fsync)
+    p.build_cost_bank()
+    assert meta_path.is_file()
+    assert _same(np.asarray(np.load(costs_path(store, "jackal", "light"), mmap_mode="r")), before)
+    assert Planner(str(store), model, "jackal", landmarks=None).costs.bank is not None
+
+
 def test_the_node_tiles_index_kept_with_the_bank_is_the_computed_one(store, model,
                                                                      monkeypatch) -> None:
     """The bank keeps the node -> tiles index a planner's first node-wide change needs; it
