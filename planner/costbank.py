@@ -317,13 +317,13 @@ class _CostsWrite:
         out_cm = np.lib.format.open_memmap(self._tmp, mode="w+", dtype=np.float32,
                                            shape=(h * w, 8))
         fill_outgoing(costs, h, w, out_cm)
-        self._thread = threading.Thread(target=self._finish, args=(out_cm,),
-                                        name="cost-bank-write", daemon=True)
+        del out_cm  # unmapped; the pages it wrote stay dirty in the page cache until the fsync
+        self._thread = threading.Thread(target=self._finish, name="cost-bank-write",
+                                        daemon=True)
         self._thread.start()
 
-    def _finish(self, out_cm: np.memmap) -> None:
+    def _finish(self) -> None:
         try:
-            del out_cm  # unmapped; its pages stay dirty in the page cache until the fsync
             fd = os.open(self._tmp, os.O_RDONLY)
             try:
                 os.fsync(fd)  # unlike a map's flush, this lets the interpreter lock go
