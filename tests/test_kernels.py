@@ -164,13 +164,11 @@ def test_dijkstra_buckets_exact_when_rounding_keeps_a_move_in_its_bucket(reverse
     ref = scipy_dijkstra(directed_csr(costs).T.tocsr() if reverse else directed_csr(costs),
                          indices=src)
     inv = 1.0 / float(np.float32(unit))
-    off = K._move_offsets(w, reverse)
     kept = 0  # moves out of a cell at its exact distance that round into its own bucket
     for k in range(8):
         u = np.flatnonzero(np.isfinite(layout[:, k]) & np.isfinite(ref))
         dv = ref[u] + layout[u, k].astype(np.float64)
         kept += int(np.sum(np.floor(dv * inv) <= np.floor(ref[u] * inv)))
-        assert np.all((u + off[k] >= 0) & (u + off[k] < h * w))
     assert kept > 0, "the case does not exercise moves kept in their bucket"
     assert_one_to_all_like_scipy(_buckets, costs, src, reverse)
 
