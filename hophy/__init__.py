@@ -100,7 +100,9 @@ def build(store: str | os.PathLike, map_name: str, *, landmarks: int | None = No
     n = DEFAULT_LANDMARKS if landmarks is None else landmarks
     prep = prepare_store(store, MLPCostModel(), None, landmarks=n, rain_tables=rain_tables,
                          progress=progress)
-    return Build(report, prep["landmarks"], prep["cost_bank"], prep["rain_landmarks"]["s"])
+    bank = {a: round(t + prep["rain_cost_bank"].get(a, 0.0), 2)
+            for a, t in prep["cost_bank"].items()}
+    return Build(report, prep["landmarks"], bank, prep["rain_landmarks"]["s"])
 
 
 def planner(store: Any, agent: str, cost_model: Any = None, **options: Any) -> "Planner":

@@ -58,7 +58,7 @@ if TYPE_CHECKING:
     from hophy_store.agentspec import AgentSpec
     from hophy_store.snapshot import Snapshot
 
-__all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "block_moves_onto",
+__all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "banked_levels", "block_moves_onto",
            "node_tile_index", "node_tiles_path",
            "build_cost_bank", "compose_tile", "costs_path", "level_inputs", "surface_key",
            "tile_surface_keys"]
@@ -218,9 +218,9 @@ def compose_tile(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
     th, tw = view.shape[1], view.shape[2]
     r0, c0 = ty * t, tx * t
     unheld = np.zeros((th, tw), dtype=np.bool_)
-    compose_moves(tuple(bank.outs[lv] for lv in LEVELS), friction.reshape(-1),
+    compose_moves(tuple(bank.outs[lv] for lv in bank.levels), friction.reshape(-1),
                   landcover.reshape(-1), bank.surface[0].reshape(-1),
-                  bank.surface[1].reshape(-1), LEVEL_FRICTION, h, w, r0, r0 + th, c0, c0 + tw,
+                  bank.surface[1].reshape(-1), bank.level_frictions(), h, w, r0, r0 + th, c0, c0 + tw,
                   view, unheld)
     return unheld
 
@@ -234,9 +234,9 @@ def compose_boxes(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
     from .kernels.layers import compose_many
 
     h, w = bank.shape
-    compose_many(tuple(bank.outs[lv] for lv in LEVELS), friction.reshape(-1),
+    compose_many(tuple(bank.outs[lv] for lv in bank.levels), friction.reshape(-1),
                  landcover.reshape(-1), bank.surface[0].reshape(-1),
-                 bank.surface[1].reshape(-1), LEVEL_FRICTION, h, w, boxes, live, unheld)
+                 bank.surface[1].reshape(-1), bank.level_frictions(), h, w, boxes, live, unheld)
 
 
 def level_inputs(snap: "Snapshot", inputs: CellInputs, level: str) -> CellInputs:
@@ -249,39 +249,80 @@ def level_inputs(snap: "Snapshot", inputs: CellInputs, level: str) -> CellInputs
     return replace(inputs, friction=friction, blocked=np.zeros(inputs.grid.shape, dtype=bool))
 
 
-def _meta(stamp: dict, tile: int) -> dict:
+def _meta(stamp: dict, tile: int, levels: tuple[str, ...] = LEVELS) -> dict:
     """What a bank is valid for: the planner's stamp (map, the store's build time, grid shape,
-    the cost model's fingerprint for the agent), the tile size, the levels, the format."""
+    the cost model's fingerprint for the agent), the tile size, the format; and the levels it
+    holds."""
     return {"version": BANK_VERSION, "stamp": json.loads(json.dumps(stamp)), "tile": int(tile),
-            "levels": list(LEVELS)}
+            "levels": list(levels)}
+
+
+def _check_levels(levels: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """``levels`` in :data:`LEVELS` order, or an InputError naming the unknown ones."""
+    bad = [lv for lv in levels if lv not in LEVELS]
+    if bad or not levels:
+        raise InputError(f"a cost bank holds some of the levels {list(LEVELS)}, got "
+                         f"{list(levels)}")
+    return tuple(lv for lv in LEVELS if lv in levels)
+
+
+def banked_levels(store_path: str | os.PathLike, agent: str, stamp: dict,
+                  tile: int) -> tuple[str, ...]:
+    """The levels ``agent``'s bank beside ``store_path`` holds when it was made for
+    ``stamp`` and ``tile`` (empty when there is no such bank)."""
+    meta_path, _ = bank_paths(store_path, agent)
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError):
+        return ()
+    if not isinstance(meta, dict) or not isinstance(meta.get("levels"), list):
+        return ()
+    levels = tuple(lv for lv in LEVELS if lv in meta["levels"])
+    if meta != _meta(stamp, tile, levels) or "dry" not in levels:
+        return ()
+    return levels
 
 
 def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: CellInputs,
                     model: CostModel, agent: "AgentSpec", tile: int, stamp: dict,
-                    progress: bool = False) -> float:
-    """Score the whole grid for every level and write ``agent``'s bank beside the store
-    (temporary names, then renames, the metadata last).  Returns the seconds spent."""
+                    progress: bool = False, levels: tuple[str, ...] = LEVELS) -> float:
+    """Score the whole grid for each of ``levels`` and write ``agent``'s bank beside the
+    store (temporary names, then renames, the metadata last).  With ``"dry"`` among them the
+    bank is written afresh; without, the levels are added to the bank already there (which
+    planners keep using meanwhile; an InputError if there is none for this build):
+    ``hophy build`` writes the dry level before the store is query-ready and the rain levels
+    after.  Returns the seconds spent."""
     t0 = time.perf_counter()
+    levels = _check_levels(levels)
     meta_path, key_paths = bank_paths(store_path, agent.name)
     meta_path.parent.mkdir(parents=True, exist_ok=True)
-    meta_path.unlink(missing_ok=True)  # a half-written bank is never used
     shape = inputs.grid.shape
-    surface = np.stack([np.asarray(inputs.landcover, dtype=np.uint8), friction_class(snap)])
-    tmp = surface_path(store_path, agent.name).with_suffix(".tmp.npy")
-    np.save(tmp, surface)
-    os.replace(tmp, surface_path(store_path, agent.name))
-    ptr, tiles = node_tile_index(snap.hierarchy.node_of_cell, tile)
-    owner = np.repeat(np.arange(ptr.size - 1, dtype=np.int64), np.diff(ptr))
-    tmp = node_tiles_path(store_path, agent.name).with_suffix(".tmp.npy")
-    np.save(tmp, np.stack([owner, tiles]))
-    os.replace(tmp, node_tiles_path(store_path, agent.name))
-    levels = LEVELS
+    if "dry" in levels:
+        kept: tuple[str, ...] = ()
+        meta_path.unlink(missing_ok=True)  # a half-written bank is never used
+        surface = np.stack([np.asarray(inputs.landcover, dtype=np.uint8),
+                            friction_class(snap)])
+        tmp = surface_path(store_path, agent.name).with_suffix(".tmp.npy")
+        np.save(tmp, surface)
+        os.replace(tmp, surface_path(store_path, agent.name))
+        ptr, tiles = node_tile_index(snap.hierarchy.node_of_cell, tile)
+        owner = np.repeat(np.arange(ptr.size - 1, dtype=np.int64), np.diff(ptr))
+        tmp = node_tiles_path(store_path, agent.name).with_suffix(".tmp.npy")
+        np.save(tmp, np.stack([owner, tiles]))
+        os.replace(tmp, node_tiles_path(store_path, agent.name))
+    else:
+        kept = banked_levels(store_path, agent.name, stamp, tile)
+        if not kept:
+            raise InputError(f"no cost bank of {agent.name} for this build of the store "
+                             f"beside {store_path} to add {list(levels)} to: write it whole "
+                             f"(`hophy prepare {store_path}`)")
+    todo = levels
     if progress:
         from tqdm import tqdm
 
-        levels = tqdm(LEVELS, desc=f"cost bank {agent.name}", unit="level")
+        todo = tqdm(levels, desc=f"cost bank {agent.name}", unit="level")
     writes: list[_CostsWrite] = []
-    for level in levels:
+    for level in todo:
         lv = level_inputs(snap, inputs, level)
         costs = np.ascontiguousarray(model.directed_costs(lv, agent, None).reshape(8, -1))
         keys = tile_surface_keys(lv.friction, lv.landcover, tile)
@@ -292,11 +333,11 @@ def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: Cel
         del costs
     for write in writes:  # each level on disk, under its name, before the metadata
         write.wait()
-    for level in LEVELS:
+    for level in levels:
         for old in _older_files(store_path, agent.name, level):
             old.unlink(missing_ok=True)
     tmp = meta_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(_meta(stamp, tile)))
+    tmp.write_text(json.dumps(_meta(stamp, tile, _check_levels(kept + levels))))
     os.replace(tmp, meta_path)
     return time.perf_counter() - t0
 
@@ -342,11 +383,14 @@ class _CostsWrite:
 class CostBank:
     """One agent's bank, memory-mapped: per level the outgoing cell-major layout (read-only,
     what tiles are copied from) and the tile surface keys.  :meth:`open` returns None where no
-    usable bank exists."""
+    usable bank exists.  :attr:`levels` are the levels it holds: the dry one always, the rain
+    levels once written (:meth:`complete`; a planner looks again at its next change,
+    :meth:`reopened`)."""
 
     def __init__(self, outs: dict[str, np.ndarray], keys: dict[str, np.ndarray],
                  tile: int, shape: tuple[int, int],
                  files: dict[str, Path], surface: np.ndarray) -> None:
+        self.levels = tuple(lv for lv in LEVELS if lv in outs)
         self.outs = outs  # level -> (H*W, 8) float32 moves out of each cell
         self.keys = keys
         self.surface = surface  # (2, H, W) uint8: scored land cover, friction class
@@ -386,8 +430,8 @@ class CostBank:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError):
             return None
-        want = _meta(stamp, tile)
-        if meta != want:
+        levels = banked_levels(store_path, agent, stamp, tile)
+        if not levels:
             why = (f"format {meta.get('version')}, this HOPHY reads {BANK_VERSION}"
                    if isinstance(meta, dict) and meta.get("version") != BANK_VERSION
                    else "another build of the store, cost model or tile size")
@@ -395,12 +439,12 @@ class CostBank:
                          "and weather changes score costs); run `hophy prepare %s` to write "
                          "it again", agent, store_path, why, store_path)
             return None
-        files = {lv: costs_path(store_path, agent, lv) for lv in LEVELS}
+        files = {lv: costs_path(store_path, agent, lv) for lv in levels}
         n = shape[0] * shape[1]
         try:
-            maps = {lv: np.load(files[lv], mmap_mode="r") for lv in LEVELS}
+            maps = {lv: np.load(files[lv], mmap_mode="r") for lv in levels}
             outs = {lv: np.asarray(m) for lv, m in maps.items()}  # plain arrays over the maps
-            keys = {lv: np.load(key_paths[lv]) for lv in LEVELS}
+            keys = {lv: np.load(key_paths[lv]) for lv in levels}
             surface = np.load(surface_path(store_path, agent))
         except (OSError, ValueError):
             return None
@@ -412,6 +456,23 @@ class CostBank:
         bank._maps = list(maps.values())
         bank.node_tiles_file = node_tiles_path(store_path, agent)
         return bank
+
+    @property
+    def complete(self) -> bool:
+        """Whether the bank holds every level of :data:`LEVELS`."""
+        return self.levels == LEVELS
+
+    def reopened(self, store_path: str | os.PathLike, agent: str, stamp: dict
+                 ) -> "CostBank | None":
+        """The bank as it is now beside the store when it holds more levels than this one
+        (written since this was opened), else None."""
+        if len(banked_levels(store_path, agent, stamp, self.tile)) <= len(self.levels):
+            return None
+        return CostBank.open(store_path, agent, stamp, self.shape, self.tile)
+
+    def level_frictions(self) -> np.ndarray:
+        """:data:`LEVEL_FRICTION`'s rows of the levels the bank holds, in their order."""
+        return LEVEL_FRICTION[[LEVELS.index(lv) for lv in self.levels]]
 
     def start_costs(self, level: str = "dry") -> np.ndarray | None:
         """A level's ``out_cm`` as a private copy-on-write array (None if the file went
@@ -425,6 +486,8 @@ class CostBank:
 
     def _level_map(self, level: str, mode: str) -> np.ndarray | None:
         n = self.shape[0] * self.shape[1]
+        if level not in self.files:
+            return None
         try:
             a = np.load(self.files[level], mmap_mode=mode)
         except (OSError, ValueError):
@@ -436,7 +499,7 @@ class CostBank:
     def level_of(self, ty: int, tx: int, key: bytes) -> str | None:
         """The first level whose tile ``(ty, tx)`` has surface ``key``; None when none has."""
         want = np.frombuffer(key, dtype=np.uint8)
-        for lv in LEVELS:
+        for lv in self.levels:
             if np.array_equal(self.keys[lv][ty, tx], want):
                 return lv
         return None

@@ -115,6 +115,9 @@ class TiledCosts:
         # index into LEVELS of the bank level a tile's values are, as is (no blocked cell
         # written in); -1 for scored, restored or overlaid tiles
         self._source = np.full((self.nty, self.ntx), -1, dtype=np.int8)
+        # index into LEVELS of the bank level a tile's values are with its blocked moves
+        # written in or not (each move at least that level's): what a level region is made of
+        self._floor = np.full((self.nty, self.ntx), -1, dtype=np.int8)
         if self.bank is not None:
             self._start_from_bank()
 
@@ -146,6 +149,7 @@ class TiledCosts:
                     self._keys[ty][tx] = key
                     self.ready[ty, tx] = True
                     self._source[ty, tx] = 0 if overlaid == 0 else -1
+                    self._floor[ty, tx] = 0
                     self.tiles_banked += 1
         for ty, tx in np.argwhere(~self.ready):  # another level, or composed from levels
             self._reuse(int(ty), int(tx))
@@ -179,7 +183,8 @@ class TiledCosts:
             ty, tx = int(ty), int(tx)
             r0, c0 = ty * t, tx * t
             box = (max(r0 - 1, 0), min(r0 + t + 1, h), max(c0 - 1, 0), min(c0 + t + 1, w))
-            for i, level in enumerate(LEVELS):
+            for level in self.bank.levels:
+                i = LEVELS.index(level)
                 if window_is_level(fric, lc, scored_lc, fclass, LEVEL_FRICTION[i], *box):
                     keys[ty, tx] = (self.bank.keys[level][ty, tx].tobytes()
                                     + self._blocked_digest(ty, tx))
@@ -236,7 +241,8 @@ class TiledCosts:
                 return None if self._compose(ty, tx, key) else key
             view[:] = self.bank.tile_costs(level, ty, tx)
             overlaid = block_moves_onto(view, self.inputs.blocked, ty * self.tile, tx * self.tile)
-            self._now_holds(ty, tx, key, LEVELS.index(level) if overlaid == 0 else -1)
+            i = LEVELS.index(level)
+            self._now_holds(ty, tx, key, i if overlaid == 0 else -1, i)
             self.tiles_banked += 1
             return None
         self._stash_nbytes -= hit.nbytes
@@ -249,10 +255,13 @@ class TiledCosts:
         self.tiles_reused += 1
         return None
 
-    def _now_holds(self, ty: int, tx: int, key: bytes, source: int = -1) -> None:
+    def _now_holds(self, ty: int, tx: int, key: bytes, source: int = -1,
+                   floor: int | None = None) -> None:
         """Record that tile ``(ty, tx)`` now holds fresh values for inputs ``key``: ready,
-        and ``source`` the bank level it is as is (-1: none)."""
+        ``source`` the bank level it is as is (-1: none) and ``floor`` the one it is with
+        blocked moves written in or not (default ``source``)."""
         self._source[ty, tx] = source
+        self._floor[ty, tx] = source if floor is None else floor
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
         self._composed.pop((ty, tx), None)
@@ -493,25 +502,39 @@ class TiledCosts:
             for ty, tx, key in todo:
                 overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
                                             ty * t, tx * t)
-                self._now_holds(ty, tx, key, i if overlaid == 0 else -1)
+                self._now_holds(ty, tx, key, i if overlaid == 0 else -1, i)
                 self.tiles_banked += 1
         return sum(len(v) for v in by_level.values())
 
+    def level_tiles(self, level: str) -> np.ndarray:
+        """The ready tiles (bool ``(nty, ntx)``) whose every move costs at least what it
+        costs at bank level ``level``: that level's banked values, blocked moves written in
+        or not (:class:`planner.regions.LevelRegion`)."""
+        return self.ready & (self._floor == LEVELS.index(level))
+
     def whole_map_level(self) -> str | None:
         """The bank level whose surface every cell has now (one weather over the whole map,
-        the land cover the bank scored), or None.  One pass over the grid, stopping at the
+        the land cover the bank scored) when the bank holds it, or None.  One pass over the grid, stopping at the
         first cell that differs."""
         if self.bank is None:
             return None
         if self._surface_level is not None:
-            return self._surface_level()
+            level = self._surface_level()
+            return level if level in self.bank.levels else None
         scored_lc, fclass = (a.reshape(-1) for a in self.bank.surface)
         fric = np.ascontiguousarray(self._current().friction, dtype=np.float32).reshape(-1)
         lc = np.ascontiguousarray(self.inputs.landcover, dtype=np.uint8).reshape(-1)
-        for i, level in enumerate(LEVELS):
-            if surface_is_level(fric, lc, scored_lc, fclass, LEVEL_FRICTION[i]):
+        for level in self.bank.levels:
+            if surface_is_level(fric, lc, scored_lc, fclass, LEVEL_FRICTION[LEVELS.index(level)]):
                 return level
         return None
+
+    def adopt_bank(self, bank: CostBank) -> None:
+        """Copy tiles out of ``bank`` from now on: the same bank opened again once it holds
+        more levels (:meth:`planner.costbank.CostBank.reopened`; its dry level, which the live
+        costs started from, is the same file)."""
+        if self.bank is not None and bank.tile == self.tile and bank.shape == self.shape:
+            self.bank = bank
 
     def _switch_level(self, keys: dict[tuple[int, int], bytes], level: str | None = None
                       ) -> bool:
@@ -557,7 +580,7 @@ class TiledCosts:
                 continue
             overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
                                         ty * t, tx * t)
-            self._now_holds(ty, tx, key, best if overlaid == 0 else -1)
+            self._now_holds(ty, tx, key, best if overlaid == 0 else -1, best)
             self.tiles_banked += 1
         return True
 
@@ -594,6 +617,7 @@ class TiledCosts:
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self._current(), self.agent, (r0, c0, r1, c1))
         self._source[ty, tx0:tx1] = -1
+        self._floor[ty, tx0:tx1] = -1
         for tx in range(tx0, tx1):
             if (ty, tx) in keys:
                 self._keys[ty][tx] = keys[ty, tx]
@@ -686,6 +710,7 @@ class TiledCosts:
         """Forget every score, remembered contexts included (the next use re-scores)."""
         self.ready[:] = False
         self._source[:] = -1
+        self._floor[:] = -1
         self._keys = [[None] * self.ntx for _ in range(self.nty)]
         self._stash.clear()
         self._stash_nbytes = 0

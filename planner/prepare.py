@@ -12,6 +12,7 @@ from hophy_store.errors import InputError
 from hophy_store.store import open_store
 
 from .bidirectional import warm_bidirectional
+from .costbank import LEVELS
 from .costs import CostModel
 from .planner import Planner, PlannerConfig
 from .landmarks import DEFAULT_RAIN_LANDMARKS, default_rain_landmarks
@@ -26,16 +27,18 @@ def prepare_store(store: str | os.PathLike, cost_model: CostModel,
                   cost_bank: bool = True, rain_tables: int | None = None,
                   progress: bool = False) -> dict[str, dict[str, float]]:
     """What ``hophy build`` does after the store, first the store's layer cache
-    (:mod:`hophy_store.derived`) when it is missing or stale: each agent's cost bank (unless
-    ``cost_bank=False``), then its ``landmarks`` landmark tables (on the bank's dry costs),
-    then :func:`warm_kernels`: from here on the store is query-ready.  Last, each agent's
-    ``rain_tables`` landmarks per level on a light and on a medium rain over the whole map
+    (:mod:`hophy_store.derived`) when it is missing or stale: each agent's cost bank's dry
+    level (unless ``cost_bank=False``), then its ``landmarks`` landmark tables (on those
+    costs), then :func:`warm_kernels`: from here on the store is query-ready.  Then each
+    agent's bank's rain levels, which planners already running take at their next change
+    (until then a rain scores its tiles), and last each agent's ``rain_tables`` landmarks
+    per level on a light and on a medium rain over the whole map
     (:func:`prepare_rain_landmarks`; 0: none; None:
     :func:`planner.landmarks.default_rain_landmarks` of the grid), which planners already
     running pick up at the next whole-map rain.  Returns ``{"cost_bank": seconds per
-    agent, "landmarks": seconds per agent, "rain_landmarks": {"n": per level, "s": seconds
-    per agent}, "warm_kernels": {"s": seconds}, "layer_cache": {"s": seconds},
-    "query_ready": {"s": seconds}}``."""
+    agent, "landmarks": seconds per agent, "rain_cost_bank": seconds per agent,
+    "rain_landmarks": {"n": per level, "s": seconds per agent}, "warm_kernels": {"s":
+    seconds}, "layer_cache": {"s": seconds}, "query_ready": {"s": seconds}}``."""
     t = time.perf_counter()
     with open_store(store) as s:
         s.ensure_layer_cache()
@@ -44,13 +47,16 @@ def prepare_store(store: str | os.PathLike, cost_model: CostModel,
         rain_tables = default_rain_landmarks(n_cells, landmarks)
     _check_count("rain_tables", rain_tables)
     layer_s = round(time.perf_counter() - t, 2)
-    bank = prepare_cost_bank(store, cost_model, agents, progress=progress) if cost_bank else {}
+    bank = prepare_cost_bank(store, cost_model, agents, levels=("dry",),
+                             progress=progress) if cost_bank else {}
     out = {"cost_bank": bank,
            "landmarks": prepare_landmarks(store, cost_model, agents, landmarks,
                                           progress=progress)}
     out["warm_kernels"] = {"s": warm_kernels(store, cost_model)}
     out["layer_cache"] = {"s": layer_s}
     out["query_ready"] = {"s": round(time.perf_counter() - t, 2)}
+    out["rain_cost_bank"] = prepare_cost_bank(store, cost_model, agents, levels=LEVELS[1:],
+                                              progress=progress) if cost_bank else {}
     n_rain = rain_tables if landmarks else 0
     out["rain_landmarks"] = {"n": n_rain, "s": prepare_rain_landmarks(
         store, cost_model, agents, n_rain, progress=progress)}
@@ -134,14 +140,16 @@ def _each_agent(store: str | os.PathLike, cost_model: CostModel,
 
 
 def prepare_cost_bank(store: str | os.PathLike, cost_model: CostModel,
-                      agents: Sequence[str] | None = None, *,
+                      agents: Sequence[str] | None = None, *, levels: Sequence[str] = LEVELS,
                       progress: bool = False) -> dict[str, float]:
     """Write the cost bank (the whole grid's directed costs dry, in light and in medium rain;
-    :mod:`planner.costbank`) of each of ``agents`` (default: every agent in the store);
-    returns the seconds each agent took."""
+    :mod:`planner.costbank`) of each of ``agents`` (default: every agent in the store), or
+    its ``levels`` (without the dry one: added to the bank there); returns the seconds each
+    agent took."""
+    levels = tuple(levels)
     return _each_agent(store, cost_model, agents,
-                       lambda p: p.build_cost_bank(progress=progress), landmarks=None,
-                       config=PlannerConfig(cost_bank=False))
+                       lambda p: p.build_cost_bank(progress=progress, levels=levels),
+                       landmarks=None, config=PlannerConfig(cost_bank=False))
 
 
 def _check_count(name: str, value: object) -> None:

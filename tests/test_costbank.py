@@ -506,3 +506,61 @@ def test_a_whole_map_rain_writes_no_friction_and_later_readers_see_it(store, mod
     assert banked._friction.pending > 0
     assert np.array_equal(banked.abstract.rates.rate, fresh.abstract.rates.rate)
     assert banked._friction.pending == 0
+
+
+def test_a_bank_written_dry_first_then_its_rain_levels_is_the_bank_written_whole(
+        store, model) -> None:
+    """``hophy build`` writes the dry level before the store is query-ready and the rain
+    levels after: the bank then holds the same bytes as one written whole, its metadata
+    names the levels it holds at each step, and adding levels to no bank is refused."""
+    import json
+
+    from hophy_store.errors import InputError
+
+    whole = {lv: np.load(costs_path(store, "jackal", lv)) for lv in ("dry", "light", "medium")}
+    meta_path, keys = bank_paths(store, "jackal")
+    whole_keys = {lv: np.load(keys[lv]) for lv in keys}
+    prepare_cost_bank(store, model, ["jackal"], levels=("dry",))
+    assert json.loads(meta_path.read_text())["levels"] == ["dry"]
+    p = Planner(str(store), model, "jackal", landmarks=None)
+    assert p.costs.bank is not None and p.costs.bank.levels == ("dry",)
+    prepare_cost_bank(store, model, ["jackal"], levels=("medium", "light"))
+    assert json.loads(meta_path.read_text())["levels"] == ["dry", "light", "medium"]
+    for lv, want in whole.items():
+        assert _same(np.load(costs_path(store, "jackal", lv)), want), lv
+        assert np.array_equal(np.load(keys[lv]), whole_keys[lv]), lv
+    meta_path.unlink()
+    with pytest.raises(InputError, match="no cost bank of jackal"):
+        prepare_cost_bank(store, model, ["jackal"], levels=("light",))
+    with pytest.raises(InputError, match="some of the levels"):
+        prepare_cost_bank(store, model, ["jackal"], levels=("drizzle",))
+
+
+def test_a_planner_on_the_dry_level_alone_takes_the_rain_levels_at_its_next_change(
+        store, model) -> None:
+    """A planner that opened the bank before its rain levels were written scores a rain's
+    tiles (and stays exact); once the levels are written it copies tiles out of them from
+    its next change on, and holds the cost model's costs in every context."""
+    prepare_cost_bank(store, model, ["jackal"], levels=("dry",))
+    banked, scored = _pair(store, model)
+    assert banked.costs.bank.levels == ("dry",) and banked.costs.whole_map_level() == "dry"
+    for step, op in enumerate((Rain("light"), Clear("rain"), Rain("medium"),
+                               Clear("rain"), Rain("light"))):
+        if step == 2:  # written while the planners run
+            prepare_cost_bank(store, model, ["jackal"], levels=("light", "medium"))
+        with open_store(store, write=True) as st:
+            cs = Updater(st).apply(op)
+        computed, swaps = banked.costs.tiles_computed, banked.costs.layouts_banked
+        banked.apply(cs)
+        scored.apply(cs)
+        banked.costs.ensure_all()
+        scored.costs.ensure_all()
+        if step == 0:  # no light level yet: every tile scored, nothing switched
+            assert banked.costs.tiles_computed > computed
+            assert banked.costs.layouts_banked == swaps
+        if step >= 2:  # the levels were taken at this change
+            assert banked.costs.bank.complete
+            assert banked.costs.layouts_banked == swaps + 1, step  # the level's files
+            assert banked.costs.tiles_computed == computed, step
+        assert _same(banked.costs.search_costs(), scored.costs.search_costs()), step
+        _exact(banked, scored, f"step {step}")

@@ -99,9 +99,10 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
     emit(out, as_json, lambda o: (
         f"built {o['store']} ({o['map']}): {o['gsnodes']} GSNodes, {o['coarse_regions']} coarse "
         f"regions, {o['gsnode_edges']} directed edges in {o['total_s']:.1f} s"
-        + (f" (query-ready after {o['query_ready_s']:.1f} s; then rain tables of "
-           f"{o['rain_landmarks']['n']} landmarks per level)" if o["rain_landmarks"]["n"]
-           else "")))
+        + f" (query-ready after {o['query_ready_s']:.1f} s"
+        + ("; then the cost bank's rain levels" if o["rain_cost_bank"] else "")
+        + (f"; then rain tables of {o['rain_landmarks']['n']} landmarks per level"
+           if o["rain_landmarks"]["n"] else "") + ")"))
 
 
 def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
@@ -140,7 +141,9 @@ def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bo
                          cost_bank=cost_bank, rain_tables=rain_tables, progress=not as_json)
     out = {"store": store, "landmarks": n_landmarks, "seconds": prep["landmarks"],
            "rain_landmarks": prep["rain_landmarks"]["n"],
-           "rain_tables_s": prep["rain_landmarks"]["s"], "cost_bank_s": prep["cost_bank"]}
+           "rain_tables_s": prep["rain_landmarks"]["s"],
+           "cost_bank_s": {a: round(t + prep["rain_cost_bank"].get(a, 0.0), 2)
+                           for a, t in prep["cost_bank"].items()}}
     emit(out, as_json, lambda o: "\n".join(
         f"{a}: landmark tables {t:.1f} s"
         + (f", rain tables ({o['rain_landmarks']} per level) {o['rain_tables_s'][a]:.1f} s"
