@@ -29,6 +29,11 @@ made current by setting the moves onto its blocked neighbours to ``+inf``
 model's fingerprint for the agent (:func:`planner.landmarks.build_stamp`), the tile size and
 the format version; a bank that does not match is not used (queries stay exact, they just
 score tiles again).
+
+A bank may hold the dry level alone for a while: ``hophy build`` writes it before the store
+is query-ready and adds the rain levels after (:func:`build_cost_bank` with ``levels``; the
+metadata lists the levels written, :attr:`CostBank.levels`).  Until a planner takes them
+(:meth:`CostBank.reopened`, at its next change) it scores a rain's tiles.
 """
 
 from __future__ import annotations
