@@ -19,7 +19,7 @@ from .landmarks import DEFAULT_RAIN_LANDMARKS, default_rain_landmarks
 from .search import DEFAULT_LANDMARKS, incoming_layout
 
 __all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_rain_landmarks", "prepare_store",
-           "warm_kernels"]
+           "warm_compose", "warm_kernels"]
 
 
 def prepare_store(store: str | os.PathLike, cost_model: CostModel,
@@ -55,8 +55,11 @@ def prepare_store(store: str | os.PathLike, cost_model: CostModel,
     out["warm_kernels"] = {"s": warm_kernels(store, cost_model)}
     out["layer_cache"] = {"s": layer_s}
     out["query_ready"] = {"s": round(time.perf_counter() - t, 2)}
-    out["rain_cost_bank"] = prepare_cost_bank(store, cost_model, agents, levels=LEVELS[1:],
-                                              progress=progress) if cost_bank else {}
+    out["rain_cost_bank"] = {}
+    if cost_bank:
+        out["rain_cost_bank"] = prepare_cost_bank(store, cost_model, agents,
+                                                  levels=LEVELS[1:], progress=progress)
+        out["warm_kernels"]["compose_s"] = warm_compose(store, cost_model)
     n_rain = rain_tables if landmarks else 0
     out["rain_landmarks"] = {"n": n_rain, "s": prepare_rain_landmarks(
         store, cost_model, agents, n_rain, progress=progress)}
@@ -100,20 +103,44 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         warm_fill_from_nodes(snap.state.friction_factor.astype(np.float32),
                              snap.hierarchy.node_of_cell.reshape(-1),
                              planner.inputs.friction.reshape(-1))
-        bank = costs.bank
-        if bank is not None:  # composing tiles at the edge of an area of rain, one and many
-            from .costbank import compose_boxes, compose_tile
-
-            side = min(bank.tile, *planner.grid.shape)
-            scratch = np.empty((side, side, 8), dtype=np.float32).transpose(2, 0, 1)  # as live
-            inp = planner.inputs
-            compose_tile(bank, inp.friction, inp.landcover, 0, 0, scratch)
-            compose_boxes(bank, inp.friction, inp.landcover,
-                          np.array([[0, side, 0, side]], dtype=np.int64), scratch,
-                          np.zeros((1, side, side), dtype=np.bool_))
-            costs._keys_of(np.zeros((1, 2), dtype=np.int64))  # which level a dropped tile is
+        _warm_compose(planner)
     planner.close()
     return round(time.perf_counter() - t, 2)
+
+
+def warm_compose(store: str | os.PathLike, cost_model: CostModel) -> float:
+    """:func:`warm_kernels`' part for composing tiles at the edge of an area of rain, run
+    again once the cost bank holds its rain levels (the kernels are compiled for the number
+    of levels they compose from).  Returns the seconds spent."""
+    t = time.perf_counter()
+    with open_store(store) as s:
+        agents = [a.name for a in s.agents()]
+    if agents:
+        planner = Planner(str(store), cost_model, agents[0])
+        _warm_compose(planner)
+        planner.close()
+    return round(time.perf_counter() - t, 2)
+
+
+def _warm_compose(planner: Planner) -> None:
+    """Compose one tile and one box of tiles from the planner's bank's levels, and find the
+    level of a dropped tile: what rain over an area runs first."""
+    import numpy as np
+
+    from .costbank import compose_boxes, compose_tile
+
+    costs = planner.costs
+    bank = costs.bank
+    if bank is None:
+        return
+    side = min(bank.tile, *planner.grid.shape)
+    scratch = np.empty((side, side, 8), dtype=np.float32).transpose(2, 0, 1)  # as live
+    inp = planner.inputs
+    compose_tile(bank, inp.friction, inp.landcover, 0, 0, scratch)
+    compose_boxes(bank, inp.friction, inp.landcover,
+                  np.array([[0, side, 0, side]], dtype=np.int64), scratch,
+                  np.zeros((1, side, side), dtype=np.bool_))
+    costs._keys_of(np.zeros((1, 2), dtype=np.int64))  # which level a dropped tile is
 
 
 def _each_agent(store: str | os.PathLike, cost_model: CostModel,

@@ -1,5 +1,6 @@
-"""`hophy build`'s kernel warm-up (:func:`planner.prepare.warm_kernels`) compiles what the
-first changes after an install run: a process that starts on an empty numba cache warmed by
+"""`hophy build`'s kernel warm-up (:func:`planner.prepare.warm_kernels`, and
+:func:`planner.prepare.warm_compose` once the cost bank's rain levels are written) compiles
+what the first changes after an install run: a process that starts on an empty numba cache warmed by
 it applies a whole-map rain, a blockage and rain over half the map, and answers a query,
 without compiling a kernel (numba's cache debug output names every one it saves)."""
 
@@ -39,16 +40,14 @@ print(p.query((30, 20), (340, 380)).status)
 
 @pytest.mark.slow
 def test_the_first_changes_after_an_install_compile_nothing(store_path, tmp_path):
-    from agents.costmodel import MLPCostModel
-    from planner.prepare import prepare_cost_bank, prepare_landmarks
-
-    prepare_cost_bank(store_path, MLPCostModel(), ["jackal"])
-    prepare_landmarks(store_path, MLPCostModel(), ["jackal"], 4, progress=False)
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    # what `hophy build` runs after the store, in its order (the bank's rain levels after
+    # the warm-up of the query-ready store, then the kernels that compose from them)
     warm = subprocess.run(
         [sys.executable, "-c", "import sys\nfrom agents.costmodel import MLPCostModel\n"
-         "from planner.prepare import warm_kernels\n"
-         "warm_kernels(sys.argv[1], MLPCostModel())", str(store_path)],
+         "from planner.prepare import prepare_store\n"
+         "prepare_store(sys.argv[1], MLPCostModel(), ['jackal'], landmarks=4, rain_tables=0)",
+         str(store_path)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert warm.returncode == 0, warm.stderr[-2000:]
     run = subprocess.run([sys.executable, "-c", CHANGES, str(store_path),
