@@ -38,7 +38,8 @@ from .common import emit, log
 @click.option("--cost-bank/--no-cost-bank", default=True, show_default=True,
               help="Pre-score each agent's costs dry, in light and in medium rain beside the store "
                    "(96 B per cell per agent on disk), so first queries and weather "
-                   "changes score nothing.")
+                   "changes score nothing.  The rain levels are written once the store is "
+                   "query-ready.")
 @click.option("--rain-tables", "rain_tables", type=click.IntRange(min=0), default=None,
               help="Landmarks per level of the tables on a light and on a medium rain over "
                    "the whole map, 4 B per cell each: the first queries after a whole-map "
@@ -53,7 +54,11 @@ def build(map_name: str | None, dem: str | None, landcover: str | None, legend: 
           a_min: int | None, name: str | None, store_path: str, overwrite: bool,
           n_landmarks: int, cost_bank: bool, rain_tables: int | None, as_json: bool,
           quiet: bool) -> None:
-    """Build a store from a shipped map or a DEM + land-cover pair."""
+    """Build a store from a shipped map or a DEM + land-cover pair.
+
+    Then, per agent, the cost bank's dry level and the landmark tables (the store is
+    query-ready from here: `query_ready_s` in --json), the bank's rain levels and the rain
+    tables."""
     from hophy_store.hierarchy import BuildParams
     from hophy_store.ingest import load_terrain
     from hophy_store.maps import map_spec
