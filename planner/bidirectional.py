@@ -35,7 +35,6 @@ import numpy as np
 from hophy_store.errors import InputError
 
 from .cuts import Cut, check_cut, cut_arrays
-from .regions import LevelRegion, check_region, region_arrays
 from .forked import unforked_empty
 from .kernels import bidir as KB
 from .kernels import search as K
@@ -152,20 +151,17 @@ class BidirectionalSearch:
     def run(self, out_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
             h_params: np.ndarray, landmarks: Landmarks, max_expansions: int,
             time_limit_s: float | None, extra: Landmarks | None = None,
-            cut: Cut | None = None, region: LevelRegion | None = None
+            cut: Cut | None = None
             ) -> tuple[str, float, np.ndarray | None, int]:
         """Kernel driver on validated inputs: ``(status, mu, flat path or None, expansions)``
         with status FOUND, NO_PATH or TIMEOUT.  ``extra`` is a second table set searched
         with beside ``landmarks`` (the active landmarks are chosen from both); ``cut`` a
-        line cells are also bounded through (:mod:`planner.cuts`), ``region`` a level
-        region whose cells are also bounded with its tables (:mod:`planner.regions`; not
-        for a pair the cut bounds).  Call with ``lock`` held."""
+        line cells are also bounded through (:mod:`planner.cuts`).  Call with ``lock``
+        held."""
         self._own_process()
         h, w = shape
         sets = _table_sets(landmarks, extra, w, s, t, self.active)
         used = (landmarks,) if extra is None else (landmarks, extra)
-        if region is not None:
-            used = used + (region.tables,)
         params = np.array([h_params[0], h_params[1], max(lm.finite_max() for lm in used),
                            max(lm.quantum_max() for lm in used)])
         nb = n_qblocks(shape)
@@ -176,12 +172,10 @@ class BidirectionalSearch:
         sh[KB.SH_MU_F] = sh[KB.SH_MU_B] = np.inf
         meet = np.full(2, -1, dtype=np.int64)
         sets, cuts = cut_arrays(out_cm, shape, s, t, params, sets, cut)
-        regions = region_arrays(region if cuts[0] is None else None, s, t, params, sets,
-                                self.active)
         reachable = True
         for side, src in ((0, s), (1, t)):
             self.heap[side], ok = KB.bidir_init(side, src, s, t, w, params, sets, cuts[side],
-                                                regions[side], self.gp[side], self.parent[side],
+                                                self.gp[side], self.parent[side],
                                                 self.heap[side], sh, gen, self.blocks[side])
             reachable = reachable and ok
         n_touched = [1, 1]
@@ -191,7 +185,7 @@ class BidirectionalSearch:
             per_side = max(1, max_expansions // 2)
 
             def side_args(side: int) -> tuple:
-                return (side, out_cm, h, w, s, t, params, sets, cuts[side], regions[side],
+                return (side, out_cm, h, w, s, t, params, sets, cuts[side],
                         self.gp[side], self.parent[side], self.gp[1 - side],
                         self.heap[side], self.touched[side], sh, meet, gen, per_side,
                         self.blocks[side], self.blocks[1 - side])
@@ -272,8 +266,8 @@ def _warm_cut_search() -> None:
 
 
 def warm_bidirectional(*, plain: bool = True, cut: bool = True) -> None:
-    """Search a 4 x 4 grid with one table set and with two (``plain``) and with a cut or a
-    level region (``cut``), so that numba loads the search's kernels (from its on-disk cache: about 0.15
+    """Search a 4 x 4 grid with one table set and with two (``plain``) and with a cut
+    (``cut``), so that numba loads the search's kernels (from its on-disk cache: about 0.15
     s) now rather than in the first real query (or the first one after a change brings
     context landmarks or a blockage).  The arrays have the types a planner's searches pass,
     which is what numba's cache is keyed by."""
@@ -288,16 +282,12 @@ def warm_bidirectional(*, plain: bool = True, cut: bool = True) -> None:
                          meta={"finite_max": "16.0", "quantum_max": "1.0"})
 
     out_cm = np.ones((n, 8), dtype=np.float32)  # the kernels keep to the grid themselves
-    tiles = np.zeros((2, 2), dtype=bool)
-    tiles[0] = True  # the top half, a region with an edge
-    region = LevelRegion("medium", 2, tiles, zero_tables(), shape)
-    runs = (((None, None, None), (zero_tables(), None, None)) if plain else ()) + (
-        ((None, (0, 1), None), (None, None, region), (zero_tables(), None, region))
-        if cut else ())
-    for extra, c, reg in runs:
+    runs = (((None, None), (zero_tables(), None)) if plain else ()) + (
+        ((None, (0, 1)),) if cut else ())
+    for extra, c in runs:
         bidirectional_astar(out_cm, shape, (0, 0), (3, 3), cell_size_m=1.0,
                             lower_bound=(0.0, 0.0), landmarks=zero_tables(),
-                            extra_landmarks=extra, cut=c, region=reg)
+                            extra_landmarks=extra, cut=c)
 
 
 def bidirectional_astar(
@@ -315,7 +305,6 @@ def bidirectional_astar(
     search: BidirectionalSearch | None = None,
     locked: bool = False,
     cut: Cut | tuple[int, int] | None = None,
-    region: LevelRegion | None = None,
 ) -> SearchResult:
     """Exact shortest directed path on the whole grid, searched from both ends at once.
 
@@ -328,10 +317,7 @@ def bidirectional_astar(
     says the caller already holds ``search.lock``.  ``cut``, a :class:`planner.cuts.Cut` or
     ``(0, row)`` / ``(1, column)``: a line of the grid that cells across it from an endpoint
     are also bounded through (:mod:`planner.cuts`; any line is exact, one that is mostly
-    blocked where the tables do not know it is fast).  ``region``, a
-    :class:`planner.regions.LevelRegion`: tiles whose moves cost at least a weather level's
-    over the whole map, whose cells are also bounded with that level's tables
-    (:mod:`planner.regions`; not for a pair ``cut`` bounds).
+    blocked where the tables do not know it is fast).
     """
     t0 = time.perf_counter()
     shape = _check_shape(shape)
@@ -352,7 +338,6 @@ def bidirectional_astar(
     s = _cell_index(start_rc, shape, "start")
     t = _cell_index(goal_rc, shape, "goal")
     cut = check_cut(cut, shape)
-    check_region(region, shape)
     h_params = _lower_bound(lower_bound, cell_size_m)
     budget = _check_budgets(max_expansions, time_limit_s)
     if budget is None:
@@ -378,13 +363,12 @@ def bidirectional_astar(
     try:
         if locked:
             status, _mu, path, exp = ws.run(out_cm, shape, s, t, h_params, landmarks,
-                                            budget, time_limit_s, extra_landmarks, cut,
-                                            region)
+                                            budget, time_limit_s, extra_landmarks, cut)
         else:
             with ws.lock:
                 status, _mu, path, exp = ws.run(out_cm, shape, s, t, h_params,
                                                 landmarks, budget, time_limit_s,
-                                                extra_landmarks, cut, region)
+                                                extra_landmarks, cut)
     finally:
         if search is None:
             ws.close()

@@ -115,9 +115,6 @@ class TiledCosts:
         # index into LEVELS of the bank level a tile's values are, as is (no blocked cell
         # written in); -1 for scored, restored or overlaid tiles
         self._source = np.full((self.nty, self.ntx), -1, dtype=np.int8)
-        # index into LEVELS of the bank level a tile's values are with its blocked moves
-        # written in or not (each move at least that level's): what a level region is made of
-        self._floor = np.full((self.nty, self.ntx), -1, dtype=np.int8)
         if self.bank is not None:
             self._start_from_bank()
 
@@ -149,7 +146,6 @@ class TiledCosts:
                     self._keys[ty][tx] = key
                     self.ready[ty, tx] = True
                     self._source[ty, tx] = 0 if overlaid == 0 else -1
-                    self._floor[ty, tx] = 0
                     self.tiles_banked += 1
         for ty, tx in np.argwhere(~self.ready):  # another level, or composed from levels
             self._reuse(int(ty), int(tx))
@@ -241,8 +237,7 @@ class TiledCosts:
                 return None if self._compose(ty, tx, key) else key
             view[:] = self.bank.tile_costs(level, ty, tx)
             overlaid = block_moves_onto(view, self.inputs.blocked, ty * self.tile, tx * self.tile)
-            i = LEVELS.index(level)
-            self._now_holds(ty, tx, key, i if overlaid == 0 else -1, i)
+            self._now_holds(ty, tx, key, LEVELS.index(level) if overlaid == 0 else -1)
             self.tiles_banked += 1
             return None
         self._stash_nbytes -= hit.nbytes
@@ -255,13 +250,10 @@ class TiledCosts:
         self.tiles_reused += 1
         return None
 
-    def _now_holds(self, ty: int, tx: int, key: bytes, source: int = -1,
-                   floor: int | None = None) -> None:
+    def _now_holds(self, ty: int, tx: int, key: bytes, source: int = -1) -> None:
         """Record that tile ``(ty, tx)`` now holds fresh values for inputs ``key``: ready,
-        ``source`` the bank level it is as is (-1: none) and ``floor`` the one it is with
-        blocked moves written in or not (default ``source``)."""
+        and ``source`` the bank level it is as is (-1: none)."""
         self._source[ty, tx] = source
-        self._floor[ty, tx] = source if floor is None else floor
         self._keys[ty][tx] = key
         self.ready[ty, tx] = True
         self._composed.pop((ty, tx), None)
@@ -502,20 +494,14 @@ class TiledCosts:
             for ty, tx, key in todo:
                 overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
                                             ty * t, tx * t)
-                self._now_holds(ty, tx, key, i if overlaid == 0 else -1, i)
+                self._now_holds(ty, tx, key, i if overlaid == 0 else -1)
                 self.tiles_banked += 1
         return sum(len(v) for v in by_level.values())
 
-    def level_tiles(self, level: str) -> np.ndarray:
-        """The ready tiles (bool ``(nty, ntx)``) whose every move costs at least what it
-        costs at bank level ``level``: that level's banked values, blocked moves written in
-        or not (:class:`planner.regions.LevelRegion`)."""
-        return self.ready & (self._floor == LEVELS.index(level))
-
     def whole_map_level(self) -> str | None:
         """The bank level whose surface every cell has now (one weather over the whole map,
-        the land cover the bank scored) when the bank holds it, or None.  One pass over the grid, stopping at the
-        first cell that differs."""
+        the land cover the bank scored) when the bank holds it, or None.  One pass over the
+        grid, stopping at the first cell that differs."""
         if self.bank is None:
             return None
         if self._surface_level is not None:
@@ -580,7 +566,7 @@ class TiledCosts:
                 continue
             overlaid = block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked,
                                         ty * t, tx * t)
-            self._now_holds(ty, tx, key, best if overlaid == 0 else -1, best)
+            self._now_holds(ty, tx, key, best if overlaid == 0 else -1)
             self.tiles_banked += 1
         return True
 
@@ -617,7 +603,6 @@ class TiledCosts:
         self._view[:, r0:r1, c0:c1] = self.model.directed_costs(
             self._current(), self.agent, (r0, c0, r1, c1))
         self._source[ty, tx0:tx1] = -1
-        self._floor[ty, tx0:tx1] = -1
         for tx in range(tx0, tx1):
             if (ty, tx) in keys:
                 self._keys[ty][tx] = keys[ty, tx]
@@ -710,7 +695,6 @@ class TiledCosts:
         """Forget every score, remembered contexts included (the next use re-scores)."""
         self.ready[:] = False
         self._source[:] = -1
-        self._floor[:] = -1
         self._keys = [[None] * self.ntx for _ in range(self.nty)]
         self._stash.clear()
         self._stash_nbytes = 0

@@ -22,13 +22,11 @@ from .kernels import bidir as KB
 from .kernels import cuts as KC
 from .kernels import search as K
 
-__all__ = ["CUT_MIN_SHARE", "Cut", "blockage_cut", "check_cut", "cut_arrays", "leg_landmarks"]
+__all__ = ["CUT_MIN_SHARE", "Cut", "blockage_cut", "check_cut", "cut_arrays"]
 
 #: Share of a row or column the blocked cells must cover for :func:`blockage_cut` to cut
 #: through it.
 CUT_MIN_SHARE = 0.25
-#: A cut's segments are as long along it as their bounds allow.
-ANY_EXTENT = 1 << 40
 
 
 @dataclass(frozen=True)
@@ -101,23 +99,21 @@ def cut_arrays(out_cm: np.ndarray, shape: tuple[int, int], s: int, t: int,
     ht, hs = KB.bounds_at(cells, s, t, w, params, sets)
     # the first set's active landmarks become the legs': the search's own bounds at the
     # cut (what the cut's bound adds to) and beyond it then look along the detour
-    act = leg_landmarks(fwd, rev, quant, w, s, t, cells, ht, hs, len(act0))
+    act = _cut_landmarks(fwd, rev, quant, w, s, t, cells, ht, hs, len(act0))
     sets = ((fwd, rev, quant, act),) + tuple(sets[1:])
     ht, hs = KB.bounds_at(cells, s, t, w, params, sets)
-    seg, ct, cs = KC.segment_constants(cells, ht, hs, w, fwd, rev, quant, act, ANY_EXTENT,
-                                       KC.MAX_SEGMENTS)
+    seg, ct, cs = KC.cut_constants(cells, ht, hs, cut.axis, w, fwd, rev, quant, act)
     cut_i = np.array([cut.axis, cut.pos, side[1], side[0]], dtype=np.int64)
     return sets, [(cut_i, seg, ct, cs, KC.scratch_for(act.size)) for _ in range(2)]
 
 
-def leg_landmarks(fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray, w: int, s: int,
-                  t: int, cells: np.ndarray, ht: np.ndarray, hs: np.ndarray,
-                  k: int) -> np.ndarray:
-    """The landmarks of a table set that bound the two legs of a trip through ``cells``
-    best (a cut's, or the edge of a level region's, :mod:`planner.regions`), the active ones
-    of a search bounded through them:
-    ``k`` of them (at least 8), alternately ``s -> g`` and ``g -> t``, ``g`` the cell of
-    ``cells`` with the least bound on a trip through it (``ht + hs``, the search's bounds).  The landmarks that bound ``d(s, t)``
+def _cut_landmarks(fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray, w: int, s: int,
+                   t: int, cells: np.ndarray, ht: np.ndarray, hs: np.ndarray,
+                   k: int) -> np.ndarray:
+    """The landmarks of the first table set that bound the two legs of a trip through the
+    cut best, the active ones of a search with a cut:
+    ``k`` of them (at least 8), alternately ``s -> g`` and ``g -> t``, ``g`` the cell of the
+    cut with the least bound on a trip through it.  The landmarks that bound ``d(s, t)``
     best look along the straight line, which a blockage closes; the detour's legs point
     elsewhere (zion-fine, a wall across the middle, five slow pairs: 0.09-0.75 M cells
     expanded against 0.09-0.95 M with the straight line's landmarks)."""

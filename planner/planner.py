@@ -41,7 +41,6 @@ from .bidirectional import (ACTIVE_LANDMARKS, BidirectionalSearch, bidirectional
 from .closures import closed_nodes, impassable_layer, rewrite_closed_cells
 from .coords import parse_point
 from .cuts import Cut, blockage_cut
-from .regions import LevelRegion, region_level
 from .costbank import LEVEL_FRICTION, LEVELS, CostBank, build_cost_bank, level_inputs
 from .costcache import TILE, TiledCosts
 from .kernels import warm_in_background
@@ -220,10 +219,6 @@ class PlannerConfig:
     # the blocked cells block most (planner.cuts), so a detour around a blockage is
     # bounded from the change on
     cuts: bool = True
-    # whole-grid searches with as-built tables also bound the cells of tiles that are a
-    # wetter level's banked costs (rain over an area) with that level's rain tables, inside
-    # the area and through its edge (planner.regions)
-    level_regions: bool = True
 
     def __post_init__(self) -> None:
         if self.corridor_radius < 1:
@@ -381,9 +376,6 @@ class Planner:
         self._mask = np.zeros(self.grid.n_cells, dtype=bool)
         self._mask_bbox = None
         self._cut = blockage_cut(snap.blocked_cell_ids, self.grid.shape)
-        self._region: LevelRegion | None = None  # the last level region searched with
-        self._paging: set[int] = set()  # ids of rain tables being read into the page cache
-        self._paged_in: set[int] = set()  # and of those read in
         self.applied = 0
         self._use_landmarks = True
         self.queries = 0
@@ -1102,7 +1094,6 @@ class Planner:
             self._context_tables.clear()
             self._context_sets.clear()
             self._context_set = None
-            self._region = None
         seen = seen_set = None
         if (self._context_tables or self._context_sets) and not self._relabelled:
             key = self._context_key()
@@ -1303,51 +1294,9 @@ class Planner:
                                        lower_bound=self.lower_bound, landmarks=landmarks,
                                        extra_landmarks=extra,
                                        time_limit_s=remaining, search=self._bidir,
-                                       locked=True, cut=self.cut_for(landmarks),
-                                       region=self.level_region(landmarks))
+                                       locked=True, cut=self.cut_for(landmarks))
         finally:
             self._bidir.lock.release()
-
-    def level_region(self, landmarks: Landmarks | None) -> LevelRegion | None:
-        """The level region a whole-grid search with ``landmarks`` also bounds cells with
-        (:mod:`planner.regions`): while those are as-built tables, the cost tiles that are a
-        wetter banked level's whose rain tables this planner keeps, once those tables are in
-        the page cache (a thread reads them in meanwhile); else None."""
-        if not (self.config.level_regions and self._is_as_built(landmarks)):
-            return None
-        found = region_level(self.costs.level_tiles, self._level_of(landmarks) or "",
-                             self._rain_tables)
-        if found is None:
-            return None
-        level, tiles = found
-        tables = self._rain_tables[level]
-        old = self._region
-        if old is not None and old.tables is tables and np.array_equal(old.tiles, tiles):
-            return old
-        if not self._in_page_cache(tables):
-            return None
-        self._region = LevelRegion(level, self.costs.tile, tiles, tables, self.grid.shape)
-        return self._region
-
-    def _in_page_cache(self, lm: Landmarks) -> bool:
-        """Whether the page cache holds memory-mapped tables ``lm`` whole (or they are
-        small); if not, a thread reads them in, once, and this says False until then."""
-        tabs = (lm.fwd_cells, lm.rev_cells)
-        if sum(t.nbytes for t in tabs) < PAGE_IN_MIN_BYTES or id(lm) in self._paged_in:
-            return True
-        if min(cached_share(t) for t in tabs) >= 0.99:
-            self._paged_in.add(id(lm))
-            return True
-        if id(lm) not in self._paging:
-            self._paging.add(id(lm))
-
-            def run() -> None:
-                for t in tabs:
-                    read_in(t)
-                self._paged_in.add(id(lm))
-
-            threading.Thread(target=run, name="region-tables-page-in", daemon=True).start()
-        return False
 
     @property
     def cut(self) -> Cut | None:

@@ -59,7 +59,6 @@ from numba import njit, prange
 
 from .cuts import cut_bounds
 from .intrinsics import fence, prefetch
-from .regions import region_bounds
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, BIG, QBLOCK, _base_h, _heap_pop, _heap_push,
                      _key, _key_value, entry_hi, entry_lo, qblock, trace_path)
 
@@ -113,7 +112,7 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows):
 
 
 @njit(cache=True, inline="always")
-def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows, cut, region):
+def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows, cut):
     """(lower bound on d(v, t), lower bound on d(s, v)): the octile bound and the bounds of
     the active landmarks of each table set (``sets``, a tuple of ``(fwd, rev, quant, act)``:
     one set, or the as-built tables and a few landmarks on the current costs; ``rows`` their
@@ -128,19 +127,13 @@ def _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows, cut, region):
 
     ``cut`` is None or ``(cut_i, seg, ct, cs, scratch)`` (:mod:`planner.kernels.cuts`): a
     cell across the cut from an endpoint is bounded through the cut too, with the active
-    landmarks of the first set.
-
-    ``region`` is None or the arrays of a level region (:mod:`planner.kernels.regions`): a
-    cell in it is also bounded with the region's tables, inside it and through its edge."""
+    landmarks of the first set."""
     ht, hs = _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows)
     if cut is not None:  # None compiles to the search without cuts, not a branch per cell
         cut_i, seg, ct, cs, scratch = cut
         fwd, rev, quant, act = sets[0]
         ht, hs = cut_bounds(v, v // w, v % w, w, ht, hs, per_move, per_cell, cut_i, seg, ct,
                             cs, fwd, rev, quant, act, scratch)
-    if region is not None:  # likewise
-        ht, hs = region_bounds(v, v // w, v % w, sr, sc, tr, tc, w, ht, hs, per_move, per_cell,
-                               region)
     if ht >= 0.5 * BIG:
         ht = np.inf
     if hs >= 0.5 * BIG:
@@ -208,22 +201,20 @@ def bounds_at(cells, s, t, w, params, sets):
     hs = np.empty(cells.shape[0])
     for j in range(cells.shape[0]):
         ht[j], hs[j] = _bounds(cells[j], w, s // w, s % w, t // w, t % w, params[0], params[1],
-                               sets, rows, None, None)
+                               sets, rows, None)
     return ht, hs
 
 
 @njit(cache=True)
-def bidir_init(side, src, s, t, w, params, sets, cut, region, gp, parent, heap, sh, gen,
-               blocks):
+def bidir_init(side, src, s, t, w, params, sets, cut, gp, parent, heap, sh, gen, blocks):
     """Queue ``src`` (``s`` forward, ``t`` backward) for one side; False when the tables prove
-    the other endpoint unreachable from it.  ``sets``, ``cut`` and ``region`` as for
-    :func:`_bounds`.  Returns
+    the other endpoint unreachable from it.  ``sets`` as for :func:`_bounds`.  Returns
     ``(heap, reachable)``."""
     buf32 = np.zeros(1, dtype=np.float32)
     bits = buf32.view(np.uint32)
     rows = _endpoint_rows(sets, w, s, t)
     ht, hs = _bounds(src, w, s // w, s % w, t // w, t % w, params[0], params[1], sets, rows,
-                     cut, region)
+                     cut)
     q = _side_potential(side, ht, hs)
     blocks[qblock(src // w, src % w, w)] = gen
     gp[2 * src] = 0.0
@@ -237,11 +228,11 @@ def bidir_init(side, src, s, t, w, params, sets, cut, region, gp, parent, heap, 
 
 
 @njit(cache=True, nogil=True)
-def bidir_run(side, cm, h, w, s, t, params, sets, cut, region, gp, parent, other_gp, heap,
-              touched, sh, meet, gen, max_exp, blocks, other_blocks):
+def bidir_run(side, cm, h, w, s, t, params, sets, cut, gp, parent, other_gp, heap, touched,
+              sh, meet, gen, max_exp, blocks, other_blocks):
     """Run one side until the pair is decided, the other side decided it, or ``max_exp``
     expansions.  ``params = [per_move, per_cell, largest finite table distance, largest
-    table quantum]`` (over every table set, a level region's tables included); cells are bounded with the active landmarks of
+    table quantum]`` (over every table set); cells are bounded with the active landmarks of
     ``sets`` (see :func:`_bounds`; both sides the same: see
     :func:`planner.kernels.search.active_landmarks`).  ``blocks[b] == gen`` marks the quantization blocks in
     which this side has labelled a cell in this query (``other_blocks`` the other side's):
@@ -336,7 +327,7 @@ def bidir_run(side, cm, h, w, s, t, params, sets, cut, region, gp, parent, other
             gold = gp[2 * v]
             if gold == np.inf:  # not labelled in this query: bound it
                 ht, hs = _bounds(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows,
-                                 cut, region)
+                                 cut)
                 q = _side_potential(side, ht, hs)
                 gp[2 * v + 1] = q
                 if q == np.inf:

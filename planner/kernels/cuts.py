@@ -27,10 +27,6 @@ tables (:mod:`planner.kernels.bidir`).
 A row mostly blocked gives a bound close to the detour's cost; a row with nothing blocked
 gives nothing worse than the landmarks.  Cells of the cut the tables prove off every
 start-goal path are left out of ``G`` (no path cheaper than the answer crosses there).
-
-The segments (each a box: the nearest cell of ``S`` is read as the nearest cell of its box,
-a lower bound still) and the bound through them (:func:`segment_constants`,
-:func:`least_through`) serve the edge of a level region too (:mod:`planner.kernels.regions`).
 """
 
 from __future__ import annotations
@@ -58,9 +54,9 @@ MAX_GAP = 8
 
 
 
-def scratch_for(n_active: int, rows: int = 5) -> np.ndarray:
-    """A search side's own scratch rows for :func:`cut_bounds` (or ``rows`` of them)."""
-    return np.empty((rows, max(n_active, MAX_SEGMENTS)))
+def scratch_for(n_active: int) -> np.ndarray:
+    """A search side's own scratch rows for :func:`cut_bounds`."""
+    return np.empty((5, max(n_active, MAX_SEGMENTS)))
 
 
 @njit(cache=True, inline="always")
@@ -74,11 +70,12 @@ def cut_side(vr, vc, cut_i):
 
 
 @njit(cache=True, inline="always")
-def box_base(vr, vc, box, per_move, per_cell):
-    """The octile bound from ``(vr, vc)`` to the nearest cell of ``box = (r0, c0, r1, c1)``
-    (inclusive; symmetric: a bound both ways)."""
-    return _base_h(vr, vc, min(max(vr, box[0]), box[2]), min(max(vc, box[1]), box[3]),
-                   per_move, per_cell)
+def _segment_base(vr, vc, row, pos, a, z, per_move, per_cell):
+    """The octile bound from ``(vr, vc)`` to the nearest cell of a segment ``a..z`` of the
+    cut (symmetric: a bound both ways)."""
+    if row:
+        return _base_h(vr, vc, pos, min(max(vc, a), z), per_move, per_cell)
+    return _base_h(vr, vc, min(max(vr, a), z), pos, per_move, per_cell)
 
 
 @njit(cache=True, inline="always")
@@ -94,49 +91,14 @@ def _through(k, na, c, far, near, scratch, base, lo, hi):
 
 
 @njit(cache=True, inline="always")
-def least_through(n_seg, na, c, far, near, base, scratch, lo, hi):
-    """``min over S of LB(v, S) + D(S)`` (+inf with no segment), the octile terms of the
-    segments in ``scratch[base, :n_seg]``: the segment whose octile term looks nearest is
-    read first, and one whose octile term alone cannot beat the best so far is not read."""
-    first = -1
-    first_lb = np.inf
-    for k in range(n_seg):
-        x = scratch[base, k] + c[k, 2 * na]
-        if x < first_lb:
-            first_lb = x
-            first = k
-    best = np.inf
-    if first >= 0:
-        best = _through(first, na, c, far, near, scratch, scratch[base, first], lo, hi)
-    for k in range(n_seg):
-        if k == first or scratch[base, k] + c[k, 2 * na] >= best:
-            continue
-        best = min(best, _through(k, na, c, far, near, scratch, scratch[base, k], lo, hi))
-    return best
-
-
-@njit(cache=True, inline="always")
-def read_entries(v, vr, vc, w, fwd, rev, quant, act, scratch, row):
-    """``scratch[row:row + 4, i]``: the cell's ``fwd`` lower and upper ends, then its
-    ``rev`` ones, for each active landmark ``act[i]``, clamped to ``BIG``."""
-    b = qblock(vr, vc, w)
-    for i in range(act.shape[0]):
-        l = act[i]
-        scratch[row, i] = min(entry_lo(fwd[v, l], quant, 0, b, l), BIG)
-        scratch[row + 1, i] = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
-        scratch[row + 2, i] = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
-        scratch[row + 3, i] = min(entry_hi(rev[v, l], quant, 1, b, l), BIG)
-
-
-@njit(cache=True, inline="always")
 def cut_bounds(v, vr, vc, w, ht, hs, per_move, per_cell, cut_i, seg, ct, cs, fwd, rev, quant,
                act, scratch):
     """``(ht, hs)`` raised by the cut's bounds where ``v`` lies across the cut from the goal
     (``ht``) or the start (``hs``); entries clamped to ``BIG`` as the landmark bounds are, so
     a result at or above ``BIG / 2`` means the cell cannot reach the goal through the cut
-    (the caller turns it into +inf).  ``seg`` the segments' boxes, ``scratch`` float64
-    ``(5, max(len(act), MAX_SEGMENTS))``.  A segment whose octile term alone cannot beat the
-    best so far is not read further: the nearest-looking segment is read first."""
+    (the caller turns it into +inf).  ``scratch`` is float64 ``(5, max(len(act),
+    MAX_SEGMENTS))``.  A segment whose octile term alone cannot beat the best so far is not
+    read further: the nearest-looking segment is read first."""
     side = cut_side(vr, vc, cut_i)
     if side == 0:
         return ht, hs
@@ -147,17 +109,44 @@ def cut_bounds(v, vr, vc, w, ht, hs, per_move, per_cell, cut_i, seg, ct, cs, fwd
     lo = 1.0 - ALT_MARGIN
     hi = 1.0 + ALT_MARGIN
     na = act.shape[0]
-    read_entries(v, vr, vc, w, fwd, rev, quant, act, scratch, 0)
+    b = qblock(vr, vc, w)
+    for i in range(na):
+        l = act[i]
+        scratch[0, i] = min(entry_lo(fwd[v, l], quant, 0, b, l), BIG)
+        scratch[1, i] = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
+        scratch[2, i] = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
+        scratch[3, i] = min(entry_hi(rev[v, l], quant, 1, b, l), BIG)
+    row = cut_i[CUT_AXIS] == 0
+    pos = cut_i[CUT_POS]
     n_seg = seg.shape[0]
-    for k in range(n_seg):
-        scratch[4, k] = box_base(vr, vc, seg[k], per_move, per_cell)
-    # v -> g: min_S d(L,g) - d(L,v) (fwd upper end subtracted), d(v,L) - max_S d(g,L)
-    # (rev lower end added); g -> v: min_S d(g,L) - d(v,L) (rev upper end subtracted),
-    # d(L,v) - max_S d(L,g) (fwd lower end added)
-    if do_t:
-        ht = max(ht, min(least_through(n_seg, na, ct, 1, 2, 4, scratch, lo, hi), BIG))
-    if do_s:
-        hs = max(hs, min(least_through(n_seg, na, cs, 3, 0, 4, scratch, lo, hi), BIG))
+    for j in range(2):
+        if (j == 0 and not do_t) or (j == 1 and not do_s):
+            continue
+        c = ct if j == 0 else cs
+        # v -> g: min_S d(L,g) - d(L,v) (fwd upper end subtracted), d(v,L) - max_S d(g,L)
+        # (rev lower end added); g -> v: min_S d(g,L) - d(v,L) (rev upper end subtracted),
+        # d(L,v) - max_S d(L,g) (fwd lower end added)
+        far = 1 if j == 0 else 3
+        near = 2 if j == 0 else 0
+        first = -1
+        first_lb = np.inf
+        for k in range(n_seg):
+            x = _segment_base(vr, vc, row, pos, seg[k, 0], seg[k, 1], per_move, per_cell)
+            scratch[4, k] = x
+            if x + c[k, 2 * na] < first_lb:
+                first_lb = x + c[k, 2 * na]
+                first = k
+        best = np.inf
+        if first >= 0:
+            best = _through(first, na, c, far, near, scratch, scratch[4, first], lo, hi)
+        for k in range(n_seg):
+            if k == first or scratch[4, k] + c[k, 2 * na] >= best:
+                continue
+            best = min(best, _through(k, na, c, far, near, scratch, scratch[4, k], lo, hi))
+        if j == 0:
+            ht = max(ht, min(best, BIG))
+        else:
+            hs = max(hs, min(best, BIG))
     return ht, hs
 
 
@@ -188,40 +177,33 @@ def cut_cells(out_cm, h, w, axis, pos, s):
 
 
 @njit(cache=True)
-def _segments(cells, keep, m, ht_g, hs_g, w, best, tol0, max_extent):
-    """Greedy segments of the kept cells (in their order), as ``(starts, count)``: a
-    segment ends where the next cell would spread its bounds to the goal or from the start
-    by more than the tolerance, lies more than ``MAX_GAP`` cells (Chebyshev) from the cell
-    before it, or would stretch the segment's box past ``max_extent`` cells.  The tolerance
-    is ``tol0`` where a trip through the segment may be the cheapest and grows with how much
+def _segments(cells, keep, m, ht_g, hs_g, axis, w, best, tol0):
+    """Greedy segments of the kept cells, as ``(starts, count)``: a segment ends where the
+    next cell would spread its bounds to the goal or from the start by more than the
+    tolerance, or lies past a gap of more than ``MAX_GAP`` cells.  The tolerance is
+    ``tol0`` where a trip through the segment may be the cheapest and grows with how much
     dearer than ``best`` a trip through it must be: a segment's bound takes each minimum
     apart, so it loses up to the two spreads, which matters only where it could be least."""
     starts = np.empty(m + 1, dtype=np.int64)
     n_seg = 0
-    pr = pc = -(1 << 40)
-    r0 = r1 = c0 = c1 = 0
+    prev = -(1 << 40)
     t_lo = t_hi = s_lo = s_hi = through = 0.0
     for jj in range(m):
         j = keep[jj]
-        r = cells[j] // w
-        c = cells[j] % w
+        x = cells[j] % w if axis == 0 else cells[j] // w
         a, b = ht_g[j], hs_g[j]
-        gap = max(abs(r - pr), abs(c - pc)) > MAX_GAP
-        pr, pc = r, c
-        if n_seg > 0 and not gap and max(max(r1, r) - min(r0, r),
-                                         max(c1, c) - min(c0, c)) <= max_extent:
+        gap = x - prev > MAX_GAP
+        prev = x
+        if n_seg > 0 and not gap:  # the cell joins the segment if its spreads stay small
             thr = min(through, a + b)
             tol = max(tol0, 0.5 * (thr - best))
             if max(t_hi, a) - min(t_lo, a) <= tol and max(s_hi, b) - min(s_lo, b) <= tol:
                 t_lo, t_hi = min(t_lo, a), max(t_hi, a)
                 s_lo, s_hi = min(s_lo, b), max(s_hi, b)
-                r0, r1, c0, c1 = min(r0, r), max(r1, r), min(c0, c), max(c1, c)
                 through = thr
                 continue
         starts[n_seg] = jj
         n_seg += 1
-        r0 = r1 = r
-        c0 = c1 = c
         t_lo = t_hi = a
         s_lo = s_hi = b
         through = a + b
@@ -229,14 +211,13 @@ def _segments(cells, keep, m, ht_g, hs_g, w, best, tol0, max_extent):
 
 
 @njit(cache=True)
-def segment_constants(cells, ht_g, hs_g, w, fwd, rev, quant, act, max_extent, max_segments):
-    """Split ``cells`` (in an order that keeps neighbours together, e.g. along a cut;
-    ``ht_g``, ``hs_g`` the search's bounds there, +inf where the tables prove a cell off every
-    start-goal path, which is left out) into at most ``max_segments`` segments and give each
-    its constants for :func:`least_through`: ``(seg, ct, cs)``, ``seg[k] = (r0, c0, r1, c1)``
-    the segment's box (inclusive), ``ct[k] = (min d(L,g), max d(g,L) per active landmark,
-    min h_t)``, ``cs[k] = (min d(g,L), max d(L,g), min h_s)``: each first the entries added,
-    then those subtracted."""
+def cut_constants(cells, ht_g, hs_g, axis, w, fwd, rev, quant, act):
+    """Split the cut's ``cells`` (in order along it; ``ht_g``, ``hs_g`` the search's bounds
+    there, +inf where the tables prove a cell off every start-goal path, which is left out)
+    into segments and give each its constants for :func:`cut_bounds`: ``(seg, ct, cs)``,
+    ``seg[k] = (first, last)`` position along the cut, ``ct[k] = (min d(L,g), max d(g,L)
+    per active landmark, min h_t)``, ``cs[k] = (min d(g,L), max d(L,g), min h_s)``: each
+    first the entries added, then those subtracted."""
     keep = np.empty(cells.shape[0], dtype=np.int64)
     m = 0
     for j in range(cells.shape[0]):
@@ -244,17 +225,17 @@ def segment_constants(cells, ht_g, hs_g, w, fwd, rev, quant, act, max_extent, ma
             keep[m] = j
             m += 1
     na = act.shape[0]
-    best = np.inf  # the least bound on a trip through the segments
+    best = np.inf  # the least bound on a trip through the cut
     for jj in range(m):
         best = min(best, ht_g[keep[jj]] + hs_g[keep[jj]])
     tol0 = SEGMENT_TOLERANCE * best if best < np.inf else 0.0
     while True:
-        starts, n_seg = _segments(cells, keep, m, ht_g, hs_g, w, best, tol0, max_extent)
-        if n_seg <= max_segments or tol0 > best:
+        starts, n_seg = _segments(cells, keep, m, ht_g, hs_g, axis, w, best, tol0)
+        if n_seg <= MAX_SEGMENTS or tol0 > best:
             break
         tol0 = 2.0 * tol0 + 1e-9
     starts[n_seg] = m
-    seg = np.empty((n_seg, 4), dtype=np.int64)
+    seg = np.empty((n_seg, 2), dtype=np.int64)
     ct = np.empty((n_seg, 2 * na + 1))
     cs = np.empty((n_seg, 2 * na + 1))
     for k in range(n_seg):
@@ -269,13 +250,10 @@ def segment_constants(cells, ht_g, hs_g, w, fwd, rev, quant, act, max_extent, ma
             g = cells[j]
             gr = g // w
             gc = g % w
+            x = gc if axis == 0 else gr
             if jj == starts[k]:
-                seg[k, 0] = seg[k, 2] = gr
-                seg[k, 1] = seg[k, 3] = gc
-            seg[k, 0] = min(seg[k, 0], gr)
-            seg[k, 1] = min(seg[k, 1], gc)
-            seg[k, 2] = max(seg[k, 2], gr)
-            seg[k, 3] = max(seg[k, 3], gc)
+                seg[k, 0] = x
+            seg[k, 1] = x
             b = qblock(gr, gc, w)
             for i in range(na):
                 l = act[i]
