@@ -93,16 +93,15 @@ def build(store: str | os.PathLike, map_name: str, *, landmarks: int | None = No
     ``hophy_store.build`` makes the store alone."""
     import hophy_store
     from agents.costmodel import MLPCostModel
-    from planner.prepare import prepare_store
+    from planner.prepare import cost_bank_seconds, prepare_store
     from planner.search import DEFAULT_LANDMARKS
 
     report = hophy_store.build(store, map_name=map_name, overwrite=overwrite, progress=progress)
     n = DEFAULT_LANDMARKS if landmarks is None else landmarks
     prep = prepare_store(store, MLPCostModel(), None, landmarks=n, rain_tables=rain_tables,
                          progress=progress)
-    bank = {a: round(t + prep["rain_cost_bank"].get(a, 0.0), 2)
-            for a, t in prep["cost_bank"].items()}
-    return Build(report, prep["landmarks"], bank, prep["rain_landmarks"]["s"])
+    return Build(report, prep["landmarks"], cost_bank_seconds(prep),
+                 prep["rain_landmarks"]["s"])
 
 
 def planner(store: Any, agent: str, cost_model: Any = None, **options: Any) -> "Planner":

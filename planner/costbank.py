@@ -63,8 +63,8 @@ if TYPE_CHECKING:
     from hophy_store.agentspec import AgentSpec
     from hophy_store.snapshot import Snapshot
 
-__all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "banked_levels", "block_moves_onto",
-           "node_tile_index", "node_tiles_path",
+__all__ = ["BANK_VERSION", "CostBank", "LEVELS", "bank_paths", "banked_levels",
+           "block_moves_onto", "node_tile_index", "node_tiles_path",
            "build_cost_bank", "compose_tile", "costs_path", "level_inputs", "surface_key",
            "tile_surface_keys"]
 
@@ -225,8 +225,8 @@ def compose_tile(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
     unheld = np.zeros((th, tw), dtype=np.bool_)
     compose_moves(tuple(bank.outs[lv] for lv in bank.levels), friction.reshape(-1),
                   landcover.reshape(-1), bank.surface[0].reshape(-1),
-                  bank.surface[1].reshape(-1), bank.level_frictions(), h, w, r0, r0 + th, c0, c0 + tw,
-                  view, unheld)
+                  bank.surface[1].reshape(-1), bank.level_frictions(), h, w, r0, r0 + th, c0,
+                  c0 + tw, view, unheld)
     return unheld
 
 
@@ -241,7 +241,8 @@ def compose_boxes(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
     h, w = bank.shape
     compose_many(tuple(bank.outs[lv] for lv in bank.levels), friction.reshape(-1),
                  landcover.reshape(-1), bank.surface[0].reshape(-1),
-                 bank.surface[1].reshape(-1), bank.level_frictions(), h, w, boxes, live, unheld)
+                 bank.surface[1].reshape(-1), bank.level_frictions(), h, w, boxes, live,
+                 unheld)
 
 
 def level_inputs(snap: "Snapshot", inputs: CellInputs, level: str) -> CellInputs:
@@ -271,21 +272,30 @@ def _check_levels(levels: tuple[str, ...] | list[str]) -> tuple[str, ...]:
     return tuple(lv for lv in LEVELS if lv in levels)
 
 
-def banked_levels(store_path: str | os.PathLike, agent: str, stamp: dict,
-                  tile: int) -> tuple[str, ...]:
-    """The levels ``agent``'s bank beside ``store_path`` holds when it was made for
-    ``stamp`` and ``tile`` (empty when there is no such bank)."""
-    meta_path, _ = bank_paths(store_path, agent)
+def _read_meta(store_path: str | os.PathLike, agent: str) -> object:
+    """``agent``'s bank metadata as written (None when missing or not JSON)."""
     try:
-        meta = json.loads(meta_path.read_text())
+        return json.loads(bank_paths(store_path, agent)[0].read_text())
     except (OSError, ValueError):
-        return ()
+        return None
+
+
+def _levels_in(meta: object, stamp: dict, tile: int) -> tuple[str, ...]:
+    """The levels metadata ``meta`` names when it was written for ``stamp`` and ``tile``
+    and holds the dry level (empty otherwise)."""
     if not isinstance(meta, dict) or not isinstance(meta.get("levels"), list):
         return ()
     levels = tuple(lv for lv in LEVELS if lv in meta["levels"])
     if meta != _meta(stamp, tile, levels) or "dry" not in levels:
         return ()
     return levels
+
+
+def banked_levels(store_path: str | os.PathLike, agent: str, stamp: dict,
+                  tile: int) -> tuple[str, ...]:
+    """The levels ``agent``'s bank beside ``store_path`` holds when it was made for
+    ``stamp`` and ``tile`` (empty when there is no such bank)."""
+    return _levels_in(_read_meta(store_path, agent), stamp, tile)
 
 
 def build_cost_bank(store_path: str | os.PathLike, snap: "Snapshot", inputs: CellInputs,
@@ -430,12 +440,11 @@ class CostBank:
         never prepared, or stale)."""
         if store_path is None:
             return None
-        meta_path, key_paths = bank_paths(store_path, agent)
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, ValueError):
+        _, key_paths = bank_paths(store_path, agent)
+        meta = _read_meta(store_path, agent)
+        if meta is None:
             return None
-        levels = banked_levels(store_path, agent, stamp, tile)
+        levels = _levels_in(meta, stamp, tile)
         if not levels:
             why = (f"format {meta.get('version')}, this HOPHY reads {BANK_VERSION}"
                    if isinstance(meta, dict) and meta.get("version") != BANK_VERSION

@@ -42,7 +42,7 @@ from hophy_store.agentspec import AgentSpec
 from hophy_store.arrays import csr_gather
 from hophy_store.mapped import FilePages
 
-from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVEL_FRICTION, LEVELS, CostBank,
+from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVELS, CostBank,
                        block_moves_onto, compose_boxes, compose_tile, node_tile_index,
                        surface_key)
 from .costs import CellInputs, CostModel
@@ -179,9 +179,8 @@ class TiledCosts:
             ty, tx = int(ty), int(tx)
             r0, c0 = ty * t, tx * t
             box = (max(r0 - 1, 0), min(r0 + t + 1, h), max(c0 - 1, 0), min(c0 + t + 1, w))
-            for level in self.bank.levels:
-                i = LEVELS.index(level)
-                if window_is_level(fric, lc, scored_lc, fclass, LEVEL_FRICTION[i], *box):
+            for level, level_fric in zip(self.bank.levels, self.bank.level_frictions()):
+                if window_is_level(fric, lc, scored_lc, fclass, level_fric, *box):
                     keys[ty, tx] = (self.bank.keys[level][ty, tx].tobytes()
                                     + self._blocked_digest(ty, tx))
                     break
@@ -510,8 +509,8 @@ class TiledCosts:
         scored_lc, fclass = (a.reshape(-1) for a in self.bank.surface)
         fric = np.ascontiguousarray(self._current().friction, dtype=np.float32).reshape(-1)
         lc = np.ascontiguousarray(self.inputs.landcover, dtype=np.uint8).reshape(-1)
-        for level in self.bank.levels:
-            if surface_is_level(fric, lc, scored_lc, fclass, LEVEL_FRICTION[LEVELS.index(level)]):
+        for level, level_fric in zip(self.bank.levels, self.bank.level_frictions()):
+            if surface_is_level(fric, lc, scored_lc, fclass, level_fric):
                 return level
         return None
 

@@ -18,8 +18,8 @@ from .planner import Planner, PlannerConfig
 from .landmarks import DEFAULT_RAIN_LANDMARKS, default_rain_landmarks
 from .search import DEFAULT_LANDMARKS, incoming_layout
 
-__all__ = ["prepare_cost_bank", "prepare_landmarks", "prepare_rain_landmarks", "prepare_store",
-           "warm_compose", "warm_kernels"]
+__all__ = ["cost_bank_seconds", "prepare_cost_bank", "prepare_landmarks",
+           "prepare_rain_landmarks", "prepare_store", "warm_compose", "warm_kernels"]
 
 
 def prepare_store(store: str | os.PathLike, cost_model: CostModel,
@@ -64,6 +64,13 @@ def prepare_store(store: str | os.PathLike, cost_model: CostModel,
     out["rain_landmarks"] = {"n": n_rain, "s": prepare_rain_landmarks(
         store, cost_model, agents, n_rain, progress=progress)}
     return out
+
+
+def cost_bank_seconds(prep: dict) -> dict[str, float]:
+    """Each agent's seconds for its whole cost bank in a :func:`prepare_store` result: the
+    dry level before the store was query-ready and the rain levels after."""
+    rain = prep.get("rain_cost_bank", {})
+    return {a: round(t + rain.get(a, 0.0), 2) for a, t in prep["cost_bank"].items()}
 
 
 def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:

@@ -140,15 +140,14 @@ def prepare(store: str, agents: tuple[str, ...], n_landmarks: int, cost_bank: bo
     if n_landmarks < 1:
         raise click.BadParameter("need at least 1 landmark", param_hint="--landmarks")
     from agents.costmodel import MLPCostModel
-    from planner.prepare import prepare_store
+    from planner.prepare import cost_bank_seconds, prepare_store
 
     prep = prepare_store(store, MLPCostModel(), list(agents) or None, landmarks=n_landmarks,
                          cost_bank=cost_bank, rain_tables=rain_tables, progress=not as_json)
     out = {"store": store, "landmarks": n_landmarks, "seconds": prep["landmarks"],
            "rain_landmarks": prep["rain_landmarks"]["n"],
            "rain_tables_s": prep["rain_landmarks"]["s"],
-           "cost_bank_s": {a: round(t + prep["rain_cost_bank"].get(a, 0.0), 2)
-                           for a, t in prep["cost_bank"].items()}}
+           "cost_bank_s": cost_bank_seconds(prep)}
     emit(out, as_json, lambda o: "\n".join(
         f"{a}: landmark tables {t:.1f} s"
         + (f", rain tables ({o['rain_landmarks']} per level) {o['rain_tables_s'][a]:.1f} s"
