@@ -320,6 +320,40 @@ class MLPCostModel:
         local = (rows - hr0) * (hc1 - hc0) + (cols - hc0)
         return K.cell_costs(local, hc1 - hc0, *layers, *packed.args())
 
+    def move_costs(self, inputs: CellInputs, agent: AgentSpec, cells: np.ndarray,
+                   dirs: np.ndarray) -> np.ndarray:
+        """Costs ``(n,)`` float32 of the move from each cell ``cells[i]`` (flat index
+        ``row * width + col``) in direction ``dirs[i]``: what :meth:`cell_costs` gives those
+        moves, without scoring the cells' other moves."""
+        H, W = inputs.grid.shape
+        cells = np.asarray(cells)
+        dirs = np.asarray(dirs)
+        if cells.ndim != 1 or dirs.shape != cells.shape:
+            raise InputError(f"cells and dirs must be 1-D arrays of one entry per move, got "
+                             f"shapes {cells.shape} and {dirs.shape}")
+        if cells.size == 0:
+            return np.empty(0, dtype=np.float32)
+        if not (np.issubdtype(cells.dtype, np.integer) and np.issubdtype(dirs.dtype, np.integer)):
+            raise InputError("cells (flat indices row * width + col) and dirs must be integers")
+        cells = cells.astype(np.int64)
+        dirs = dirs.astype(np.int64)
+        if cells.min() < 0 or cells.max() >= H * W:
+            raise InputError(f"cell indices must lie in [0, {H * W}), got {cells.min()}..{cells.max()}")
+        if dirs.min() < 0 or dirs.max() > 7:
+            raise InputError("dirs must be direction numbers 0..7 (N, NE, E, SE, S, SW, W, NW)")
+        packed = self._pack(agent, inputs.grid.cell_size_m)
+        full = _typed_full_layers(inputs)
+        if full is not None:  # the moves' two cells checked as the kernel reads them
+            out, bad = K.move_costs(cells, dirs, W, *full, *packed.args())
+            _raise_layer_faults(bad)
+            return out
+        rows, cols = np.divmod(cells, W)
+        hr0, hc0 = max(int(rows.min()) - 1, 0), max(int(cols.min()) - 1, 0)
+        hr1, hc1 = min(int(rows.max()) + 2, H), min(int(cols.max()) + 2, W)
+        layers = _prepare_layers(inputs, hr0, hr1, hc0, hc1)  # checks the window's layers
+        local = (rows - hr0) * (hc1 - hc0) + (cols - hc0)
+        return K.move_costs(local, dirs, hc1 - hc0, *layers, *packed.args())[0]
+
     def move_terms(
         self,
         inputs: CellInputs,

@@ -212,9 +212,9 @@ def friction_class(snap: "Snapshot") -> np.ndarray:
 def compose_tile(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
                  ty: int, tx: int, view: np.ndarray) -> np.ndarray:
     """Write into ``view`` (the tile's ``(8, th, tw)`` costs) each move's banked cost from a
-    level that scored both its cells' current surface, dry first; returns the bool
-    ``(th, tw)`` mask of the cells with a move no level holds (their costs in ``view`` are
-    then stale and must be scored).  Blocked cells are not written in (see
+    level that scored both its cells' current surface, dry first; returns the uint8
+    ``(th, tw)`` move bits of the moves no level holds (bit ``k`` of a cell: its move ``k``,
+    +inf in ``view`` until scored).  Blocked cells are not written in (see
     :func:`block_moves_onto`)."""
     from .kernels.layers import compose_moves
 
@@ -222,7 +222,7 @@ def compose_tile(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
     t = bank.tile
     th, tw = view.shape[1], view.shape[2]
     r0, c0 = ty * t, tx * t
-    unheld = np.zeros((th, tw), dtype=np.bool_)
+    unheld = np.zeros((th, tw), dtype=np.uint8)
     compose_moves(tuple(bank.outs[lv] for lv in bank.levels), friction.reshape(-1),
                   landcover.reshape(-1), bank.surface[0].reshape(-1),
                   bank.surface[1].reshape(-1), bank.level_frictions(), h, w, r0, r0 + th, c0,
@@ -234,8 +234,8 @@ def compose_boxes(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
                   boxes: np.ndarray, live: np.ndarray, unheld: np.ndarray) -> None:
     """:func:`compose_tile` for many tiles at once, on both cores: ``boxes`` ``(n, 4)`` int64
     rows ``r0, r1, c0, c1``, written into ``live`` (the whole grid's ``(8, H, W)`` costs) in
-    place; ``unheld[i]`` (``(n, tile, tile)`` bool, zeros) gets box ``i``'s mask of cells
-    with a move no level holds."""
+    place; ``unheld[i]`` (``(n, tile, tile)`` uint8, zeros) gets, for each cell of box
+    ``i``, bit ``k`` set when no level holds its move ``k``."""
     from .kernels.layers import compose_many
 
     h, w = bank.shape

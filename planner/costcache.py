@@ -99,8 +99,10 @@ class TiledCosts:
         self.tiles_reused = 0  # tiles brought back for a context seen before
         self.tiles_banked = 0  # tiles copied from the cost bank
         self.tiles_composed = 0  # tiles composed from several bank levels move by move
-        self.cells_scored = 0  # cells scored for composed tiles
-        self._unscored: list[np.ndarray] = []  # flat cells of composed tiles still to score
+        self.cells_scored = 0  # cells of composed tiles with a move scored
+        self.moves_scored = 0  # moves scored for composed tiles (those no level holds)
+        #: (flat cells, directions) of composed tiles' moves still to score
+        self._unscored: list[tuple[np.ndarray, np.ndarray]] = []
         self.layouts_banked = 0  # times the live layouts switched to a bank level's files
         self._node_tiles: tuple[np.ndarray, np.ndarray] | None = None
         # digest of the inputs each tile's current cost values were scored from (None: none)
@@ -267,7 +269,7 @@ class TiledCosts:
         fresh = np.empty_like(view)
         inp = self._current()
         unheld = compose_tile(self.bank, inp.friction, inp.landcover, ty, tx, fresh)
-        if int(unheld.sum()) > COMPOSE_MAX_SCORED * unheld.size:
+        if np.count_nonzero(unheld) > COMPOSE_MAX_SCORED * unheld.size:
             return False
         view[:] = fresh
         self._hold_composed(ty, tx, key, unheld)
@@ -275,28 +277,31 @@ class TiledCosts:
 
     def _hold_composed(self, ty: int, tx: int, key: bytes, unheld: np.ndarray) -> None:
         """Finish a tile just composed in place for inputs ``key``: its blocked moves
-        written in, the cells of ``unheld`` (the tile's mask of moves no level holds) queued
-        for :meth:`_score_composed`, and the tile ready."""
+        written in, the moves of ``unheld`` (the tile's move bits of moves no level holds)
+        queued for :meth:`_score_composed`, and the tile ready."""
         r0, c0 = ty * self.tile, tx * self.tile
         block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked, r0, c0)
         rr, cc = np.nonzero(unheld)
-        if rr.size:  # scored with the other composed tiles' cells, in one call
-            self._unscored.append((rr + r0).astype(np.int64) * self.shape[1] + (cc + c0))
+        if rr.size:  # scored with the other composed tiles' moves, in one call
+            cell, dirs = np.nonzero(np.unpackbits(unheld[rr, cc][:, None], axis=1,
+                                                  bitorder="little"))
+            flat = (rr + r0).astype(np.int64) * self.shape[1] + (cc + c0)
+            self._unscored.append((flat[cell], dirs.astype(np.int64)))
+            self.moves_scored += int(cell.size)
         self._now_holds(ty, tx, key)
         self._composed[ty, tx] = (key, rr.astype(np.int16), cc.astype(np.int16))
         self.tiles_composed += 1
         self.cells_scored += int(rr.size)
 
     def _score_composed(self) -> None:
-        """Score the cells composed tiles left for scoring (every caller of :meth:`_reuse`
-        runs this before a search can read the tiles)."""
+        """Score the moves composed tiles left for scoring, those no level holds (every
+        caller of :meth:`_reuse` runs this before a search can read the tiles)."""
         if not self._unscored:
             return
-        cells = np.concatenate(self._unscored)
+        cells = np.concatenate([c for c, _ in self._unscored])
+        dirs = np.concatenate([d for _, d in self._unscored])
         self._unscored.clear()
-        got = self.model.cell_costs(self._current(), self.agent, cells)
-        for k in range(8):
-            self.costs[k, cells] = got[k]
+        self.costs[dirs, cells] = self.model.move_costs(self._current(), self.agent, cells, dirs)
 
     def _recompose_remembered(self, keys: dict[tuple[int, int], bytes]) -> int:
         """Bring back at once every not-ready tile of ``keys`` remembered by its scored cells
@@ -344,13 +349,13 @@ class TiledCosts:
         h, w = self.shape
         boxes = np.array([(ty * t, min(ty * t + t, h), tx * t, min(tx * t + t, w))
                           for ty, tx, _ in todo], dtype=np.int64)
-        unheld = np.zeros((len(todo), t, t), dtype=np.bool_)
+        unheld = np.zeros((len(todo), t, t), dtype=np.uint8)
         inp = self._current()
         compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld)
         for i, (ty, tx, key) in enumerate(todo):
             r0, r1, c0, c1 = boxes[i]
             mask = unheld[i, : r1 - r0, : c1 - c0]
-            if int(mask.sum()) > COMPOSE_MAX_SCORED * mask.size:
+            if np.count_nonzero(mask) > COMPOSE_MAX_SCORED * mask.size:
                 self._keys[ty][tx] = None  # neither the old values nor the new
                 continue
             self._hold_composed(ty, tx, key, mask)
@@ -366,7 +371,7 @@ class TiledCosts:
         h, w = self.shape
         boxes = np.array([(ty * t, min(ty * t + t, h), tx * t, min(tx * t + t, w))
                           for ty, tx, _, _ in todo], dtype=np.int64)
-        unheld = np.zeros((len(todo), t, t), dtype=np.bool_)
+        unheld = np.zeros((len(todo), t, t), dtype=np.uint8)
         inp = self._current()
         compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld)
         back = 0

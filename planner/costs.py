@@ -65,6 +65,12 @@ class CostModel(Protocol):
         """Costs ``(8, n)`` float32 of leaving each cell ``cells[i]`` (flat index r*W + c)."""
         ...
 
+    def move_costs(self, inputs: CellInputs, agent: AgentSpec, cells: np.ndarray,
+                   dirs: np.ndarray) -> np.ndarray:
+        """Costs ``(n,)`` float32 of the move from ``cells[i]`` in direction ``dirs[i]``, the
+        numbers :meth:`cell_costs` gives them."""
+        ...
+
     def move_terms(
         self,
         inputs: CellInputs,

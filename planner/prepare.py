@@ -99,6 +99,7 @@ def warm_kernels(store: str | os.PathLike, cost_model: CostModel) -> float:
         warm_bidirectional(plain=False)  # the search with a cut (a blockage's), here and now
         flat = (r * planner.grid.width + cols[:4]).astype(np.int64)
         cost_model.cell_costs(planner.inputs, planner.agent, flat)
+        cost_model.move_costs(planner.inputs, planner.agent, flat, np.arange(flat.size) % 8)
         planner.costs.whole_map_level()  # what applying a whole-map rain runs first
         # what context landmarks make first, on their thread
         incoming_layout(np.ones((64, 8), dtype=np.float32), (8, 8), parallel=False)
@@ -146,7 +147,7 @@ def _warm_compose(planner: Planner) -> None:
     compose_tile(bank, inp.friction, inp.landcover, 0, 0, scratch)
     compose_boxes(bank, inp.friction, inp.landcover,
                   np.array([[0, side, 0, side]], dtype=np.int64), scratch,
-                  np.zeros((1, side, side), dtype=np.bool_))
+                  np.zeros((1, side, side), dtype=np.uint8))
     costs._keys_of(np.zeros((1, 2), dtype=np.int64))  # which level a dropped tile is
 
 

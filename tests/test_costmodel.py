@@ -451,3 +451,48 @@ def test_kernel_arguments_are_made_once_per_agent_spec_and_cell_size(dry, model)
     a = model.move_terms(inp, JACKAL, rows, cols, dirs)
     b = model.move_terms(inp, slower, rows, cols, dirs)
     assert np.all(b.time_s > a.time_s)  # a slower target speed takes longer on every move
+
+
+def test_move_costs_are_the_cell_costs_of_those_moves(dry, model) -> None:
+    """Scoring chosen moves gives, bit for bit, what scoring their cells gives those moves,
+    in place on typed layers and through a window copy; a bad layer value on one of a move's
+    two cells raises, one on a cell of the source's other moves does not; bad input is
+    refused with what to pass."""
+    from dataclasses import replace
+
+    inp, costs = dry
+    h, w = inp.grid.shape
+    typed = replace(inp, elevation_m=inp.elevation_m.astype(np.float32),
+                    roughness=inp.roughness.astype(np.float32),
+                    friction=inp.friction.astype(np.float32))
+    other = replace(typed, elevation_m=typed.elevation_m.astype(np.float64))
+    rng = np.random.default_rng(5)
+    cells = np.concatenate([rng.integers(0, h * w, 4000), [0, w - 1, h * w - 1, (h - 1) * w]])
+    dirs = rng.integers(0, 8, cells.size)
+    expect = costs["jackal"].reshape(8, -1)[dirs, cells]
+    got = model.move_costs(typed, JACKAL, cells, dirs)
+    assert got.dtype == np.float32 and np.array_equal(got, expect)
+    assert np.isfinite(got).any() and np.isinf(got).any()  # off the grid and infeasible moves
+    assert np.array_equal(model.move_costs(other, JACKAL, cells, dirs), expect)
+    for k in range(8):  # every move of a few cells: their cell costs, row by row
+        few = cells[:50]
+        assert np.array_equal(model.move_costs(typed, JACKAL, few, np.full(few.size, k)),
+                              model.cell_costs(typed, JACKAL, few)[k])
+    assert model.move_costs(typed, JACKAL, np.array([], np.int64), np.array([], np.int64)).size == 0
+
+    r, c = h // 2, w // 2
+    cell = r * w + c
+    valid = typed.valid.copy()
+    valid[r, c - 1 : c + 2] = True
+    bad = typed.elevation_m.copy()
+    bad[r, c + 1] = np.nan  # the east neighbour (direction 2) only
+    broken = replace(typed, elevation_m=bad, valid=valid)
+    with pytest.raises(InputError, match="elevation_m must be finite"):
+        model.move_costs(broken, JACKAL, np.array([cell]), np.array([2]))
+    assert model.move_costs(broken, JACKAL, np.array([cell]), np.array([6])).shape == (1,)
+    with pytest.raises(InputError, match="one entry per move"):
+        model.move_costs(typed, JACKAL, np.array([cell, cell]), np.array([2]))
+    with pytest.raises(InputError, match="direction numbers"):
+        model.move_costs(typed, JACKAL, np.array([cell]), np.array([8]))
+    with pytest.raises(InputError, match="cell indices"):
+        model.move_costs(typed, JACKAL, np.array([h * w]), np.array([0]))

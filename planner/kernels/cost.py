@@ -284,6 +284,44 @@ def cell_costs(
     return out
 
 
+@njit(cache=True, parallel=True, fastmath=_FM, error_model="numpy")
+def move_costs(
+    cells, dirs, width, elev, lc, rough, valid, fric, blocked,
+    phys, base_mu, allowed, w1, pre1, w2t, b2, w3, b3, xn, yn,
+):
+    """Costs (n,) float32 of the move from flat cell ``cells[i]`` in direction ``dirs[i]``:
+    the numbers :func:`cell_costs` gives those moves, for callers that need a few moves of
+    each cell (the moves across the edge of an area of rain).  Returns ``(costs, faults)``,
+    ``faults`` what :func:`move_faults` counts on the moves' two cells, counted as they are
+    read (the caller raises on any)."""
+    height = elev.shape[0] // width
+    n_moves = cells.shape[0]
+    out = np.empty(n_moves, dtype=np.float32)
+    n_blocks = (n_moves + CHUNK - 1) // CHUNK
+    bad = np.zeros((n_blocks, 4), dtype=np.int64)
+    for b in prange(n_blocks):
+        fg, fr, fm, fd, ft, slots, h1, tmp, y = _mlp_scratch(w1.shape[0])
+        n = 0
+        for i in range(b * CHUNK, min((b + 1) * CHUNK, n_moves)):
+            src = cells[i]
+            r = src // width
+            c = src - r * width
+            k = dirs[i]
+            nr = min(max(r + DR[k], 0), height - 1)
+            nc = min(max(c + DC[k], 0), width - 1)
+            _count_faults(src, elev, lc, rough, valid, fric, bad[b])
+            _count_faults(nr * width + nc, elev, lc, rough, valid, fric, bad[b])
+            n = _queue_move(n, i, src, r, c, k, height, width, elev, lc, rough, valid,
+                            fric, blocked, phys, base_mu, allowed, xn, out, slots, fg, fr, fm,
+                            fd, ft)
+        if n > 0:
+            _flush(n, slots, out, fg, fr, fm, fd, ft, w1, pre1, w2t, b2, w3, b3, yn, phys, h1, tmp, y)
+    faults = np.zeros(4, dtype=np.int64)
+    for b in range(n_blocks):
+        faults += bad[b]
+    return out, faults
+
+
 @njit(cache=True, fastmath=_FM, error_model="numpy")
 def move_terms(
     rows, cols, dirs, width, elev, lc, rough, valid, fric, blocked,

@@ -134,9 +134,10 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
     """Fill ``view`` (``(8, r1 - r0, c1 - c0)`` costs of the cells' outgoing moves) from the
     banked levels' outgoing layouts ``outs`` (a tuple of ``(H*W, 8)``): each move takes the first
     level whose surface both its cells have now (``level_fric[l, class]`` the friction level
-    ``l`` gives a class, ``scored_lc`` the land cover it scored).  ``unheld[rr, cc]`` is set
-    for the cells with a move no level holds (left as +inf in ``view``); returns how many.
-    Moves off the grid take any level's value (+inf in all)."""
+    ``l`` gives a class, ``scored_lc`` the land cover it scored).  ``unheld[rr, cc]``
+    (uint8) gets bit ``k`` for each move ``k`` of the cell that no level holds (left as +inf
+    in ``view``); returns how many cells have one.  Moves off the grid take any level's value
+    (+inf in all)."""
     n = 0
     nl = len(outs)
     # the level bits of the block and its one-cell ring, once each (off the grid: all levels)
@@ -155,7 +156,21 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
         for c in range(c0, c1):
             i = r * w + c
             own = bits[r - r0 + 1, c - c0 + 1]
-            miss = False
+            inside = own != 0  # every neighbour has each level the cell has: one level's row
+            for k in range(8):
+                nb = bits[r - r0 + 1 + _DR[k], c - c0 + 1 + _DC[k]]
+                if (own & nb) != own:
+                    inside = False
+                    break
+            if inside:
+                lv = 0
+                while not own & (1 << lv):
+                    lv += 1
+                for k in range(8):
+                    view[k, r - r0, c - c0] = outs[lv][i, k]
+                unheld[r - r0, c - c0] = 0
+                continue
+            miss = 0
             for k in range(8):
                 common = own & bits[r - r0 + 1 + _DR[k], c - c0 + 1 + _DC[k]]
                 x = np.inf
@@ -167,7 +182,7 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
                         break
                 view[k, r - r0, c - c0] = x
                 if not found:
-                    miss = True
+                    miss |= 1 << k
             unheld[r - r0, c - c0] = miss
             if miss:
                 n += 1
@@ -177,7 +192,8 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
 @nb.njit(cache=True, nogil=True, parallel=True)
 def compose_many(outs, fric, lc, scored_lc, fclass, level_fric, h, w, boxes, live, unheld):
     """:func:`compose_moves` for each box ``r0, r1, c0, c1`` of ``boxes`` (disjoint), into
-    ``live`` (``(8, H, W)``) and ``unheld[i]``, the boxes spread over the cores."""
+    ``live`` (``(8, H, W)``) and ``unheld[i]`` (uint8 move bits), the boxes spread over the
+    cores."""
     for i in nb.prange(boxes.shape[0]):
         r0, r1, c0, c1 = boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3]
         compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c0, c1,
