@@ -46,7 +46,7 @@ import threading
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -231,18 +231,25 @@ def compose_tile(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
 
 
 def compose_boxes(bank: "CostBank", friction: np.ndarray, landcover: np.ndarray,
-                  boxes: np.ndarray, live: np.ndarray, unheld: np.ndarray) -> None:
+                  boxes: np.ndarray, live: np.ndarray, unheld: np.ndarray,
+                  held: Sequence[str | None] | None = None) -> None:
     """:func:`compose_tile` for many tiles at once, on both cores: ``boxes`` ``(n, 4)`` int64
     rows ``r0, r1, c0, c1``, written into ``live`` (the whole grid's ``(8, H, W)`` costs) in
     place; ``unheld[i]`` (``(n, tile, tile)`` uint8, zeros) gets, for each cell of box
-    ``i``, bit ``k`` set when no level holds its move ``k``."""
+    ``i``, bit ``k`` set when no level holds its move ``k``.  ``held[i]``: the level box
+    ``i`` of ``live`` holds as is now (None: none, or unknown); the moves that keep it are
+    not written again."""
     from .kernels.layers import compose_many
 
     h, w = bank.shape
+    idx = np.full(len(boxes), -1, dtype=np.int64)
+    for i, lv in enumerate(held or ()):
+        if lv in bank.levels:
+            idx[i] = bank.levels.index(lv)
     compose_many(tuple(bank.outs[lv] for lv in bank.levels), friction.reshape(-1),
                  landcover.reshape(-1), bank.surface[0].reshape(-1),
                  bank.surface[1].reshape(-1), bank.level_frictions(), h, w, boxes, live,
-                 unheld)
+                 unheld, idx)
 
 
 def level_inputs(snap: "Snapshot", inputs: CellInputs, level: str) -> CellInputs:

@@ -251,6 +251,12 @@ class TiledCosts:
         self.tiles_reused += 1
         return None
 
+    def _held_level(self, ty: int, tx: int) -> str | None:
+        """The bank level tile ``(ty, tx)``'s values are as is (ready or not: what it last
+        held), or None."""
+        s = int(self._source[ty, tx])
+        return LEVELS[s] if s >= 0 else None
+
     def _now_holds(self, ty: int, tx: int, key: bytes, source: int = -1) -> None:
         """Record that tile ``(ty, tx)`` now holds fresh values for inputs ``key``: ready,
         and ``source`` the bank level it is as is (-1: none)."""
@@ -351,12 +357,14 @@ class TiledCosts:
                           for ty, tx, _ in todo], dtype=np.int64)
         unheld = np.zeros((len(todo), t, t), dtype=np.uint8)
         inp = self._current()
-        compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld)
+        compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld,
+                      [self._held_level(ty, tx) for ty, tx, _ in todo])
         for i, (ty, tx, key) in enumerate(todo):
             r0, r1, c0, c1 = boxes[i]
             mask = unheld[i, : r1 - r0, : c1 - c0]
             if np.count_nonzero(mask) > COMPOSE_MAX_SCORED * mask.size:
                 self._keys[ty][tx] = None  # neither the old values nor the new
+                self._source[ty, tx] = -1
                 continue
             self._hold_composed(ty, tx, key, mask)
         return {(ty, tx) for ty, tx, _ in todo}
@@ -373,13 +381,15 @@ class TiledCosts:
                           for ty, tx, _, _ in todo], dtype=np.int64)
         unheld = np.zeros((len(todo), t, t), dtype=np.uint8)
         inp = self._current()
-        compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld)
+        compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld,
+                      [self._held_level(ty, tx) for ty, tx, _, _ in todo])
         back = 0
         for i, (ty, tx, key, hit) in enumerate(todo):
             r0, r1, c0, c1 = boxes[i]
             rr, cc = np.nonzero(unheld[i, : r1 - r0, : c1 - c0])
             if not (np.array_equal(rr, hit.rows) and np.array_equal(cc, hit.cols)):
                 self._keys[ty][tx] = None  # neither the old values nor the new
+                self._source[ty, tx] = -1
                 continue
             view = self._tile_view(ty, tx)
             block_moves_onto(view, self.inputs.blocked, int(r0), int(c0))

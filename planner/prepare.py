@@ -147,7 +147,7 @@ def _warm_compose(planner: Planner) -> None:
     compose_tile(bank, inp.friction, inp.landcover, 0, 0, scratch)
     compose_boxes(bank, inp.friction, inp.landcover,
                   np.array([[0, side, 0, side]], dtype=np.int64), scratch,
-                  np.zeros((1, side, side), dtype=np.uint8))
+                  np.zeros((1, side, side), dtype=np.uint8), ["dry"])
     costs._keys_of(np.zeros((1, 2), dtype=np.int64))  # which level a dropped tile is
 
 

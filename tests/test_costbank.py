@@ -87,6 +87,27 @@ def _cells_across_levels(p: Planner) -> int:
     return n
 
 
+def _moves_across_levels(p: Planner) -> int:
+    """Brute force: the in-grid moves whose two cells no weather level gives both their
+    current friction."""
+    from planner.costbank import LEVEL_FRICTION, friction_class
+    from hophy_store.grid import DIRS
+
+    fclass = friction_class(p.snapshot)
+    fits = np.stack([p.inputs.friction == LEVEL_FRICTION[i][fclass] for i in range(3)])
+    h, w = fclass.shape
+    pad = np.zeros((3, h + 2, w + 2), dtype=bool)
+    pad[:, 1:-1, 1:-1] = fits
+    inside = np.zeros((h + 2, w + 2), dtype=bool)
+    inside[1:-1, 1:-1] = True
+    n = 0
+    for dr, dc in DIRS:
+        there = pad[:, 1 + dr: 1 + dr + h, 1 + dc: 1 + dc + w]
+        on_grid = inside[1 + dr: 1 + dr + h, 1 + dc: 1 + dc + w]
+        n += int((on_grid & ~(fits & there).any(axis=0)).sum())
+    return n
+
+
 def _pair(store: Path, model, agent: str = "jackal") -> tuple[Planner, Planner]:
     banked = Planner(str(store), model, agent, landmarks=None)
     scored = Planner(str(store), model, agent, landmarks=None,
@@ -143,7 +164,9 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
                                               area=_box(grid, 200, 100, 230, 140))),
               ("reopen", SetAgentFeasibility("jackal", True,
                                              area=_box(grid, 200, 100, 230, 140)))]
-    script[4:4] = [("rain west half", Rain("medium", area=west)), ("clear", Clear("rain"))]
+    # the west half twice: composed the first time, brought back from what was remembered
+    # (recomposed over the dry level it holds) the second
+    script[4:4] = 2 * [("rain west half", Rain("medium", area=west)), ("clear", Clear("rain"))]
     with open_store(store, write=True) as st:
         up = Updater(st)
         rained = False  # the last change was rain (over the whole map or its west half)
@@ -173,7 +196,10 @@ def test_every_context_holds_the_cost_models_costs_and_exact_answers(store, mode
             if label == "rain west half":
                 assert banked.costs.tiles_composed > 0 and banked.costs.tiles_computed == 0
                 # only the cells with a move across the edge of the rain are scored
+                # (counted once: the second time they come back from what was remembered)
                 assert banked.costs.cells_scored == _cells_across_levels(banked) > 0
+                assert banked.costs.moves_scored == _moves_across_levels(banked) > \
+                    banked.costs.cells_scored  # the moves across the edge only
             computed = banked.costs.tiles_computed
             swaps = banked.costs.layouts_banked
             banked.costs.ensure_all()

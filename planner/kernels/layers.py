@@ -130,14 +130,16 @@ def _level_bits(i, fric, lc, scored_lc, fclass, level_fric):
 
 @nb.njit(cache=True)
 def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c0, c1,
-                  view, unheld):
+                  view, unheld, held=-1):
     """Fill ``view`` (``(8, r1 - r0, c1 - c0)`` costs of the cells' outgoing moves) from the
     banked levels' outgoing layouts ``outs`` (a tuple of ``(H*W, 8)``): each move takes the first
     level whose surface both its cells have now (``level_fric[l, class]`` the friction level
     ``l`` gives a class, ``scored_lc`` the land cover it scored).  ``unheld[rr, cc]``
     (uint8) gets bit ``k`` for each move ``k`` of the cell that no level holds (left as +inf
     in ``view``); returns how many cells have one.  Moves off the grid take any level's value
-    (+inf in all)."""
+    (+inf in all).  ``held``: the index in ``outs`` of the level ``view`` holds as is now
+    (-1: none); its moves are left as they are, not read from its file again (most cells at
+    the edge of an area of rain keep the level they had)."""
     n = 0
     nl = len(outs)
     # the level bits of the block and its one-cell ring, once each (off the grid: all levels)
@@ -166,23 +168,23 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
                 lv = 0
                 while not own & (1 << lv):
                     lv += 1
-                for k in range(8):
-                    view[k, r - r0, c - c0] = outs[lv][i, k]
+                if lv != held:
+                    for k in range(8):
+                        view[k, r - r0, c - c0] = outs[lv][i, k]
                 unheld[r - r0, c - c0] = 0
                 continue
             miss = 0
             for k in range(8):
                 common = own & bits[r - r0 + 1 + _DR[k], c - c0 + 1 + _DC[k]]
-                x = np.inf
-                found = False
-                for lv in range(nl):
-                    if common & (1 << lv):
-                        x = outs[lv][i, k]
-                        found = True
-                        break
-                view[k, r - r0, c - c0] = x
-                if not found:
+                if common == 0:
+                    view[k, r - r0, c - c0] = np.inf
                     miss |= 1 << k
+                    continue
+                lv = 0
+                while not common & (1 << lv):
+                    lv += 1
+                if lv != held:
+                    view[k, r - r0, c - c0] = outs[lv][i, k]
             unheld[r - r0, c - c0] = miss
             if miss:
                 n += 1
@@ -190,14 +192,15 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def compose_many(outs, fric, lc, scored_lc, fclass, level_fric, h, w, boxes, live, unheld):
+def compose_many(outs, fric, lc, scored_lc, fclass, level_fric, h, w, boxes, live, unheld,
+                 held):
     """:func:`compose_moves` for each box ``r0, r1, c0, c1`` of ``boxes`` (disjoint), into
-    ``live`` (``(8, H, W)``) and ``unheld[i]`` (uint8 move bits), the boxes spread over the
-    cores."""
+    ``live`` (``(8, H, W)``) and ``unheld[i]`` (uint8 move bits), ``held[i]`` the level box
+    ``i`` holds as is (-1: none), the boxes spread over the cores."""
     for i in nb.prange(boxes.shape[0]):
         r0, r1, c0, c1 = boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3]
         compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c0, c1,
-                      live[:, r0:r1, c0:c1], unheld[i, : r1 - r0, : c1 - c0])
+                      live[:, r0:r1, c0:c1], unheld[i, : r1 - r0, : c1 - c0], held[i])
 
 
 @nb.njit(cache=True, nogil=True)
