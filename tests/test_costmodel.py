@@ -51,6 +51,17 @@ def dry(terrain, model):
     return inp, {a.name: model.directed_costs(inp, a) for a in (JACKAL, WARTHOG)}
 
 
+def _typed_and_copied(inp: CellInputs) -> tuple[CellInputs, CellInputs]:
+    """``inp`` with every layer in the kernels' dtypes (read in place), and the same with
+    one layer in another dtype (read through a window copy)."""
+    from dataclasses import replace
+
+    typed = replace(inp, elevation_m=inp.elevation_m.astype(np.float32),
+                    roughness=inp.roughness.astype(np.float32),
+                    friction=inp.friction.astype(np.float32))
+    return typed, replace(typed, elevation_m=typed.elevation_m.astype(np.float64))
+
+
 def _grade_along(inp: CellInputs, k: int) -> np.ndarray:
     """Signed grade (%) of the move in direction k from every cell (NaN off-map)."""
     dr, dc = DIRS[k]
@@ -185,9 +196,7 @@ def test_move_terms_same_with_and_without_copies(dry, model) -> None:
     h, w = inp.grid.shape
     rng = np.random.default_rng(2)
     rows, cols, dirs = rng.integers(0, h, 3000), rng.integers(0, w, 3000), rng.integers(0, 8, 3000)
-    typed = replace(inp, elevation_m=inp.elevation_m.astype(np.float32),
-                    roughness=inp.roughness.astype(np.float32), friction=inp.friction.astype(np.float32))
-    other = replace(typed, elevation_m=typed.elevation_m.astype(np.float64))  # not the kernel's dtype
+    typed, other = _typed_and_copied(inp)
     a = model.move_terms(typed, JACKAL, rows, cols, dirs)
     b = model.move_terms(other, JACKAL, rows, cols, dirs)
     for name in ("cost", "energy", "time_s", "risk"):
@@ -209,10 +218,7 @@ def test_cell_costs_same_with_and_without_copies(dry, model) -> None:
 
     inp, costs = dry
     h, w = inp.grid.shape
-    typed = replace(inp, elevation_m=inp.elevation_m.astype(np.float32),
-                    roughness=inp.roughness.astype(np.float32),
-                    friction=inp.friction.astype(np.float32))
-    other = replace(typed, elevation_m=typed.elevation_m.astype(np.float64))
+    typed, other = _typed_and_copied(inp)
     rng = np.random.default_rng(4)
     cells = np.concatenate([rng.choice(h * w, 2000, replace=False), [0, h * w - 1]])
     a = model.cell_costs(typed, JACKAL, cells)
@@ -462,10 +468,7 @@ def test_move_costs_are_the_cell_costs_of_those_moves(dry, model) -> None:
 
     inp, costs = dry
     h, w = inp.grid.shape
-    typed = replace(inp, elevation_m=inp.elevation_m.astype(np.float32),
-                    roughness=inp.roughness.astype(np.float32),
-                    friction=inp.friction.astype(np.float32))
-    other = replace(typed, elevation_m=typed.elevation_m.astype(np.float64))
+    typed, other = _typed_and_copied(inp)
     rng = np.random.default_rng(5)
     cells = np.concatenate([rng.integers(0, h * w, 4000), [0, w - 1, h * w - 1, (h - 1) * w]])
     dirs = rng.integers(0, 8, cells.size)
