@@ -46,7 +46,7 @@ from .costbank import (COMPOSE_MAX_SCORED, KEY_BYTES, LEVELS, CostBank,
                        block_moves_onto, compose_boxes, compose_tile, node_tile_index,
                        surface_key)
 from .costs import CellInputs, CostModel
-from .kernels.layers import mark_tiles_near, surface_is_level, window_is_level
+from .kernels.layers import mark_tiles_near, surface_is_level, unheld_moves, window_is_level
 
 TILE = 128
 #: Switch the live layouts to a banked level when that copies at least this share of the
@@ -278,26 +278,28 @@ class TiledCosts:
         if np.count_nonzero(unheld) > COMPOSE_MAX_SCORED * unheld.size:
             return False
         view[:] = fresh
-        self._hold_composed(ty, tx, key, unheld)
+        r0, c0 = ty * self.tile, tx * self.tile
+        box = np.array([[r0, r0 + view.shape[1], c0, c0 + view.shape[2]]], dtype=np.int64)
+        moves = unheld_moves(unheld[None], box, self.shape[1])
+        self._hold_composed(ty, tx, key, *(a[moves[0][0]:moves[0][1]] for a in moves[1:3]),
+                            *(a[moves[3][0]:moves[3][1]] for a in moves[4:]))
         return True
 
-    def _hold_composed(self, ty: int, tx: int, key: bytes, unheld: np.ndarray) -> None:
+    def _hold_composed(self, ty: int, tx: int, key: bytes, rows: np.ndarray,
+                       cols: np.ndarray, flat: np.ndarray, dirs: np.ndarray) -> None:
         """Finish a tile just composed in place for inputs ``key``: its blocked moves
-        written in, the moves of ``unheld`` (the tile's move bits of moves no level holds)
-        queued for :meth:`_score_composed`, and the tile ready."""
-        r0, c0 = ty * self.tile, tx * self.tile
-        block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked, r0, c0)
-        rr, cc = np.nonzero(unheld)
-        if rr.size:  # scored with the other composed tiles' moves, in one call
-            cell, dirs = np.nonzero(np.unpackbits(unheld[rr, cc][:, None], axis=1,
-                                                  bitorder="little"))
-            flat = (rr + r0).astype(np.int64) * self.shape[1] + (cc + c0)
-            self._unscored.append((flat[cell], dirs.astype(np.int64)))
-            self.moves_scored += int(cell.size)
+        written in, the moves no level holds (grid cells ``flat``, directions ``dirs``)
+        queued for :meth:`_score_composed`, the tile-local ``rows, cols`` of their cells
+        kept, and the tile ready (:func:`~planner.kernels.layers.unheld_moves`)."""
+        block_moves_onto(self._tile_view(ty, tx), self.inputs.blocked, ty * self.tile,
+                         tx * self.tile)
+        if flat.size:  # scored with the other composed tiles' moves, in one call
+            self._unscored.append((flat, dirs))
+            self.moves_scored += int(flat.size)
         self._now_holds(ty, tx, key)
-        self._composed[ty, tx] = (key, rr.astype(np.int16), cc.astype(np.int16))
+        self._composed[ty, tx] = (key, rows, cols)
         self.tiles_composed += 1
-        self.cells_scored += int(rr.size)
+        self.cells_scored += int(rows.size)
 
     def _score_composed(self) -> None:
         """Score the moves composed tiles left for scoring, those no level holds (every
@@ -359,14 +361,15 @@ class TiledCosts:
         inp = self._current()
         compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld,
                       [self._held_level(ty, tx) for ty, tx, _ in todo])
+        cs, rows, cols, ms, flat, dirs = unheld_moves(unheld, boxes, w)
         for i, (ty, tx, key) in enumerate(todo):
             r0, r1, c0, c1 = boxes[i]
-            mask = unheld[i, : r1 - r0, : c1 - c0]
-            if np.count_nonzero(mask) > COMPOSE_MAX_SCORED * mask.size:
+            if cs[i + 1] - cs[i] > COMPOSE_MAX_SCORED * (r1 - r0) * (c1 - c0):
                 self._keys[ty][tx] = None  # neither the old values nor the new
                 self._source[ty, tx] = -1
                 continue
-            self._hold_composed(ty, tx, key, mask)
+            self._hold_composed(ty, tx, key, rows[cs[i]:cs[i + 1]], cols[cs[i]:cs[i + 1]],
+                                flat[ms[i]:ms[i + 1]], dirs[ms[i]:ms[i + 1]])
         return {(ty, tx) for ty, tx, _ in todo}
 
     def _recompose(self, todo: list[tuple[int, int, bytes, "ScoredCells"]]) -> int:
@@ -383,10 +386,11 @@ class TiledCosts:
         inp = self._current()
         compose_boxes(self.bank, inp.friction, inp.landcover, boxes, self._view, unheld,
                       [self._held_level(ty, tx) for ty, tx, _, _ in todo])
+        cs, rows, cols = unheld_moves(unheld, boxes, w)[:3]
         back = 0
         for i, (ty, tx, key, hit) in enumerate(todo):
             r0, r1, c0, c1 = boxes[i]
-            rr, cc = np.nonzero(unheld[i, : r1 - r0, : c1 - c0])
+            rr, cc = rows[cs[i]:cs[i + 1]], cols[cs[i]:cs[i + 1]]
             if not (np.array_equal(rr, hit.rows) and np.array_equal(cc, hit.cols)):
                 self._keys[ty][tx] = None  # neither the old values nor the new
                 self._source[ty, tx] = -1

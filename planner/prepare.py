@@ -136,6 +136,7 @@ def _warm_compose(planner: Planner) -> None:
     import numpy as np
 
     from .costbank import compose_boxes, compose_tile
+    from .kernels.layers import unheld_moves
 
     costs = planner.costs
     bank = costs.bank
@@ -145,9 +146,10 @@ def _warm_compose(planner: Planner) -> None:
     scratch = np.empty((side, side, 8), dtype=np.float32).transpose(2, 0, 1)  # as live
     inp = planner.inputs
     compose_tile(bank, inp.friction, inp.landcover, 0, 0, scratch)
-    compose_boxes(bank, inp.friction, inp.landcover,
-                  np.array([[0, side, 0, side]], dtype=np.int64), scratch,
-                  np.zeros((1, side, side), dtype=np.uint8), ["dry"])
+    box = np.array([[0, side, 0, side]], dtype=np.int64)
+    unheld = np.zeros((1, side, side), dtype=np.uint8)
+    compose_boxes(bank, inp.friction, inp.landcover, box, scratch, unheld, ["dry"])
+    unheld_moves(unheld, box, planner.grid.shape[1])
     costs._keys_of(np.zeros((1, 2), dtype=np.int64))  # which level a dropped tile is
 
 

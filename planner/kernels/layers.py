@@ -204,6 +204,53 @@ def compose_many(outs, fric, lc, scored_lc, fclass, level_fric, h, w, boxes, liv
 
 
 @nb.njit(cache=True, nogil=True)
+def unheld_moves(unheld, boxes, w):
+    """The cells and moves of ``unheld`` (``(n, tile, tile)`` uint8 move bits of the boxes
+    ``r0, r1, c0, c1`` of ``boxes``, as :func:`compose_many` wrote them), box by box:
+    ``(cell_starts, rows, cols, move_starts, flat, dirs)``.  Box ``i``'s cells with a bit set
+    are ``rows[a:b], cols[a:b]`` (int16, box-local, row-major), ``a, b = cell_starts[i],
+    cell_starts[i + 1]``; their moves are ``flat[p:q], dirs[p:q]`` (int64 grid cell, and
+    direction ``k`` of each set bit), ``p, q = move_starts[i], move_starts[i + 1]``."""
+    n = boxes.shape[0]
+    cell_starts = np.zeros(n + 1, dtype=np.int64)
+    move_starts = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        nc = 0
+        nm = 0
+        for rr in range(boxes[i, 1] - boxes[i, 0]):
+            for cc in range(boxes[i, 3] - boxes[i, 2]):
+                x = unheld[i, rr, cc]
+                if x:
+                    nc += 1
+                    for k in range(8):
+                        nm += (x >> k) & 1
+        cell_starts[i + 1] = cell_starts[i] + nc
+        move_starts[i + 1] = move_starts[i] + nm
+    rows = np.empty(cell_starts[n], dtype=np.int16)
+    cols = np.empty(cell_starts[n], dtype=np.int16)
+    flat = np.empty(move_starts[n], dtype=np.int64)
+    dirs = np.empty(move_starts[n], dtype=np.int64)
+    for i in range(n):
+        a = cell_starts[i]
+        p = move_starts[i]
+        for rr in range(boxes[i, 1] - boxes[i, 0]):
+            for cc in range(boxes[i, 3] - boxes[i, 2]):
+                x = unheld[i, rr, cc]
+                if not x:
+                    continue
+                rows[a] = rr
+                cols[a] = cc
+                a += 1
+                cell = (boxes[i, 0] + rr) * w + boxes[i, 2] + cc
+                for k in range(8):
+                    if (x >> k) & 1:
+                        flat[p] = cell
+                        dirs[p] = k
+                        p += 1
+    return cell_starts, rows, cols, move_starts, flat, dirs
+
+
+@nb.njit(cache=True, nogil=True)
 def surface_is_level(fric, lc, scored_lc, fclass, level_fric):
     """True when every cell has the land cover the bank scored (``scored_lc``) and the
     friction ``level_fric[fclass]`` of one weather level over the whole map (all arrays flat;
