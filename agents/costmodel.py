@@ -137,6 +137,19 @@ def _full_layers(inputs: CellInputs, rows: np.ndarray, cols: np.ndarray, dirs: n
     return tuple(arrs)
 
 
+def _cells_window(inputs: CellInputs, cells: np.ndarray
+                  ) -> tuple[np.ndarray, int, tuple[np.ndarray, ...]]:
+    """``(local, width, layers)``: the flat ``cells`` (int64, on the grid) as indices into
+    the window around them with a one-cell halo, its width, and its layers copied and
+    checked (:func:`_prepare_layers`)."""
+    H, W = inputs.grid.shape
+    rows, cols = np.divmod(cells, W)
+    hr0, hc0 = max(int(rows.min()) - 1, 0), max(int(cols.min()) - 1, 0)
+    hr1, hc1 = min(int(rows.max()) + 2, H), min(int(cols.max()) + 2, W)
+    layers = _prepare_layers(inputs, hr0, hr1, hc0, hc1)
+    return (rows - hr0) * (hc1 - hc0) + (cols - hc0), hc1 - hc0, layers
+
+
 def _fault_counts(lc: np.ndarray, elev: np.ndarray, rough: np.ndarray, fric: np.ndarray
                   ) -> np.ndarray:
     """The counts :func:`planner.kernels.cost.layer_faults` gives, of the values of valid
@@ -306,7 +319,6 @@ class MLPCostModel:
         if cells.min() < 0 or cells.max() >= H * W:
             raise InputError(f"cell indices must lie in [0, {H * W}), got {cells.min()}..{cells.max()}")
         packed = self._pack(agent, inputs.grid.cell_size_m)
-        rows, cols = np.divmod(cells, W)
         # the whole grid's layers as they are, checked on the cells and their neighbours
         # only: scattered cells (the edge of an area of rain) span most of the grid, whose
         # window copied and checked took 0.3 s on zion-fine
@@ -314,11 +326,8 @@ class MLPCostModel:
         if full is not None:
             _raise_layer_faults(K.layer_faults(cells, W, *full[:5]))
             return K.cell_costs(cells, W, *full, *packed.args())
-        hr0, hc0 = max(int(rows.min()) - 1, 0), max(int(cols.min()) - 1, 0)
-        hr1, hc1 = min(int(rows.max()) + 2, H), min(int(cols.max()) + 2, W)
-        layers = _prepare_layers(inputs, hr0, hr1, hc0, hc1)
-        local = (rows - hr0) * (hc1 - hc0) + (cols - hc0)
-        return K.cell_costs(local, hc1 - hc0, *layers, *packed.args())
+        local, width, layers = _cells_window(inputs, cells)
+        return K.cell_costs(local, width, *layers, *packed.args())
 
     def move_costs(self, inputs: CellInputs, agent: AgentSpec, cells: np.ndarray,
                    dirs: np.ndarray) -> np.ndarray:
@@ -347,12 +356,8 @@ class MLPCostModel:
             out, bad = K.move_costs(cells, dirs, W, *full, *packed.args())
             _raise_layer_faults(bad)
             return out
-        rows, cols = np.divmod(cells, W)
-        hr0, hc0 = max(int(rows.min()) - 1, 0), max(int(cols.min()) - 1, 0)
-        hr1, hc1 = min(int(rows.max()) + 2, H), min(int(cols.max()) + 2, W)
-        layers = _prepare_layers(inputs, hr0, hr1, hc0, hc1)  # checks the window's layers
-        local = (rows - hr0) * (hc1 - hc0) + (cols - hc0)
-        return K.move_costs(local, dirs, hc1 - hc0, *layers, *packed.args())[0]
+        local, width, layers = _cells_window(inputs, cells)
+        return K.move_costs(local, dirs, width, *layers, *packed.args())[0]
 
     def move_terms(
         self,

@@ -280,9 +280,8 @@ class TiledCosts:
         view[:] = fresh
         r0, c0 = ty * self.tile, tx * self.tile
         box = np.array([[r0, r0 + view.shape[1], c0, c0 + view.shape[2]]], dtype=np.int64)
-        moves = unheld_moves(unheld[None], box, self.shape[1])
-        self._hold_composed(ty, tx, key, *(a[moves[0][0]:moves[0][1]] for a in moves[1:3]),
-                            *(a[moves[3][0]:moves[3][1]] for a in moves[4:]))
+        _, rows, cols, _, flat, dirs = unheld_moves(unheld[None], box, self.shape[1])
+        self._hold_composed(ty, tx, key, rows, cols, flat, dirs)  # one box: all of them
         return True
 
     def _hold_composed(self, ty: int, tx: int, key: bytes, rows: np.ndarray,

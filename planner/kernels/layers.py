@@ -128,6 +128,15 @@ def _level_bits(i, fric, lc, scored_lc, fclass, level_fric):
     return bits
 
 
+@nb.njit(cache=True, inline="always")
+def _first_level(bits):
+    """The lowest level whose bit is set in ``bits`` (not 0)."""
+    lv = 0
+    while not bits & (1 << lv):
+        lv += 1
+    return lv
+
+
 @nb.njit(cache=True)
 def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c0, c1,
                   view, unheld, held=-1):
@@ -165,9 +174,7 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
                     inside = False
                     break
             if inside:
-                lv = 0
-                while not own & (1 << lv):
-                    lv += 1
+                lv = _first_level(own)
                 if lv != held:
                     for k in range(8):
                         view[k, r - r0, c - c0] = outs[lv][i, k]
@@ -180,9 +187,7 @@ def compose_moves(outs, fric, lc, scored_lc, fclass, level_fric, h, w, r0, r1, c
                     view[k, r - r0, c - c0] = np.inf
                     miss |= 1 << k
                     continue
-                lv = 0
-                while not common & (1 << lv):
-                    lv += 1
+                lv = _first_level(common)
                 if lv != held:
                     view[k, r - r0, c - c0] = outs[lv][i, k]
             unheld[r - r0, c - c0] = miss
