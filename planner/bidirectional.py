@@ -41,7 +41,7 @@ from .kernels import search as K
 from .search import (Landmarks, SearchResult, _cell_index, _check_budgets, _check_shape,
                      _flat_costs, _has_in_move, _has_out_move, _lower_bound,
                      check_active_landmarks, check_cell_major, incoming_layout,
-                     n_qblocks)
+                     n_qblocks, table_shape)
 
 logger = logging.getLogger(__name__)
 
@@ -277,7 +277,7 @@ def warm_bidirectional(*, plain: bool = True, cut: bool = True) -> None:
     def zero_tables() -> Landmarks:  # every bound 0: admissible, and nothing to build
         quant = np.zeros((2, n_qblocks(shape), 1, 2))
         quant[..., 1] = 1.0
-        flat = np.zeros((n, 1), dtype=np.uint16)
+        flat = np.zeros(table_shape(shape, 1), dtype=np.uint16)
         return Landmarks(shape, np.zeros(1, dtype=np.int64), flat, flat.copy(), quant,
                          meta={"finite_max": "16.0", "quantum_max": "1.0"})
 

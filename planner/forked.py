@@ -36,7 +36,8 @@ import numpy as np
 
 from hophy_store.errors import InputError
 
-from .search import Landmarks, n_qblocks, place_landmarks, yield_to_queries
+from .kernels.search import QCELLS
+from .search import Landmarks, n_qblocks, place_landmarks, table_shape, yield_to_queries
 
 #: Whether this platform can compute landmarks in a forked child (else a thread does).
 FORK_AVAILABLE = sys.platform.startswith("linux") and hasattr(os, "fork")
@@ -55,10 +56,11 @@ _warmed = False
 _warm_lock = threading.Lock()
 
 
-def _sections(nc: int, nb: int, n: int) -> tuple[dict[str, int], int]:
-    """Byte offsets of the shared block's parts for ``n`` landmarks on ``nc`` cells."""
+def _sections(nb: int, n: int) -> tuple[dict[str, int], int]:
+    """Byte offsets of the shared block's parts for ``n`` landmarks on ``nb`` blocks."""
     sizes = {"header": _HEADER * 8, "error": _ERROR_BYTES, "cells": n * 8,
-             "quant": 2 * nb * n * 2 * 8, "fwd": nc * n * 2, "rev": nc * n * 2}
+             "quant": 2 * nb * n * 2 * 8, "fwd": nb * n * QCELLS * 2,
+             "rev": nb * n * QCELLS * 2}
     offsets, at = {}, 0
     for name, size in sizes.items():
         offsets[name] = at
@@ -142,9 +144,8 @@ class ForkedLandmarks:
         _warm_kernels()
         self.shape = (int(shape[0]), int(shape[1]))
         self.n = n_total
-        nc = self.shape[0] * self.shape[1]
         self._nb = n_qblocks(self.shape)
-        self._off, size = _sections(nc, self._nb, self.n)
+        self._off, size = _sections(self._nb, self.n)
         self._mm = mmap.mmap(-1, size)  # shared and anonymous: the child writes, we read
         self._t0 = time.perf_counter()
         self._status: int | None = None
@@ -166,6 +167,11 @@ class ForkedLandmarks:
     def _view(self, name: str, dtype, count: int) -> np.ndarray:
         return np.frombuffer(self._mm, dtype=dtype, count=count, offset=self._off[name])
 
+    def _table_view(self, name: str, n_landmarks: int) -> np.ndarray:
+        """The shared block's ``fwd`` or ``rev`` table of ``n_landmarks`` landmarks."""
+        shape = table_shape(self.shape, n_landmarks)
+        return self._view(name, np.uint16, int(np.prod(shape))).reshape(shape)
+
     def _child(self, parent: int, layouts, placement: str, cells: np.ndarray | None,
                threads: int, meta: dict[str, str] | None
                ) -> None:  # pragma: no cover - runs in the child
@@ -181,12 +187,10 @@ class ForkedLandmarks:
             if cells is None:
                 cells = place_landmarks(layouts, self.shape, self.n, placement, beyond=head)
             L = int(cells.size) + (head.n_landmarks if head is not None else 0)
-            nc = self.shape[0] * self.shape[1]
             if L > self.n:
                 raise RuntimeError(f"placement gave {L} landmarks for {self.n} places")
             # written straight into the shared block: no second copy of the tables
-            out = (self._view("fwd", np.uint16, nc * L).reshape(nc, L),
-                   self._view("rev", np.uint16, nc * L).reshape(nc, L),
+            out = (self._table_view("fwd", L), self._table_view("rev", L),
                    self._view("quant", np.float64, 2 * self._nb * L * 2)
                    .reshape(2, self._nb, L, 2))
             lm = Landmarks.from_layouts(layouts, self.shape, cells=cells, threads=threads,
@@ -264,12 +268,11 @@ class ForkedLandmarks:
                 why = f"killed by signal {os.WTERMSIG(status)}" + (f": {why}" if why else "")
             self.error = why or f"exited with status {os.waitstatus_to_exitcode(status)}"
             return None
-        L, nc = int(head[1]), self.shape[0] * self.shape[1]
+        L = int(head[1])
         meta = {**self._meta, "finite_max": repr(float(head[2])),
                 "quantum_max": repr(float(head[3]))}
         return Landmarks(self.shape, self._view("cells", np.int64, L).copy(),
-                         self._view("fwd", np.uint16, nc * L).reshape(nc, L),
-                         self._view("rev", np.uint16, nc * L).reshape(nc, L),
+                         self._table_view("fwd", L), self._table_view("rev", L),
                          self._view("quant", np.float64, 2 * self._nb * L * 2)
                          .reshape(2, self._nb, L, 2),
                          time.perf_counter() - self._t0, meta)

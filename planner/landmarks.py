@@ -15,7 +15,9 @@ set whose metadata does not match the store (rebuilt map, other grid) is ignored
 from __future__ import annotations
 
 import json
+import logging
 import os
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -26,11 +28,19 @@ from hophy_store.derived import derived_dir
 from hophy_store.errors import InputError
 from hophy_store.weather import WEATHER_LEVELS
 
-from .search import Landmarks
+from .kernels.search import tables_by_block
+from .search import Landmarks, table_shape
 
-#: 2: uint16 tables quantized per block of cells, ``<agent>.quant.npy`` beside them (1 held
-#: float32 tables).
-FORMAT = 2
+_log = logging.getLogger(__name__)
+
+#: 3: uint16 tables quantized per block of cells and laid out by block (each block's entries
+#: of one landmark together), ``<agent>.quant.npy`` beside them (2 held one row of all
+#: landmarks per cell, rewritten when loaded; 1 float32 tables, not used: ``hophy prepare``
+#: writes them again).
+FORMAT = 3
+#: The format of tables one row of all landmarks per cell: rewritten in :data:`FORMAT` when
+#: loaded.
+ROWS_FORMAT = 2
 #: Landmarks per rain level of the rain tables ``hophy build`` writes by default, at the
 #: first of the dry tables' cells.  On zion-fine's medium rain over the whole map, 16 took
 #: the bidirectional search's expansions for the benchmark's 21 pairs from 8.8 M (with the
@@ -123,8 +133,11 @@ def load_landmarks(store_path: str | os.PathLike, agent: str, stamp: dict[str, o
         meta = json.loads(meta_p.read_text())
     except (OSError, ValueError):
         return None
-    if meta.get("format") != FORMAT or meta.get("level", "dry") != level \
-            or any(meta.get(k) != v for k, v in stamp.items()):
+    if meta.get("level", "dry") != level or any(meta.get(k) != v for k, v in stamp.items()):
+        return None
+    if meta.get("format") == ROWS_FORMAT:
+        meta = _upgrade_rows(meta, meta_p, fwd_p, rev_p)
+    if meta is None or meta.get("format") != FORMAT:
         return None
     try:
         maps = [np.load(fwd_p, mmap_mode="c"), np.load(rev_p, mmap_mode="c")]
@@ -138,6 +151,39 @@ def load_landmarks(store_path: str | os.PathLike, agent: str, stamp: dict[str, o
                          rev, np.load(quant_p), float(meta.get("build_s", 0.0)), extra)
     except (OSError, ValueError, KeyError, TypeError, InputError):
         return None
+
+
+def _upgrade_rows(meta: dict, meta_p: Path, fwd_p: Path, rev_p: Path) -> dict | None:
+    """Rewrite tables of :data:`ROWS_FORMAT` (one row of all landmarks per cell) laid out by
+    block, in place (the same entries and quantization; seconds where computing them again
+    takes minutes), and return their new metadata; None, with a warning naming the fix,
+    when the files cannot be rewritten."""
+    t0 = time.perf_counter()
+    try:
+        shape = (int(meta["shape"][0]), int(meta["shape"][1]))
+        for src in (fwd_p, rev_p):
+            rows = np.load(src, mmap_mode="r")
+            if rows.ndim != 2 or rows.shape[0] != shape[0] * shape[1]:
+                raise ValueError(f"{src.name} holds {rows.shape}, not a row per cell")
+            tmp = src.with_name(src.name + f".tmp-{os.getpid()}")
+            out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint16,
+                                            shape=table_shape(shape, rows.shape[1]))
+            tables_by_block(rows, shape[1], out)
+            out.flush()
+            del out, rows
+            os.replace(tmp, src)
+        meta = {**meta, "format": FORMAT}
+        tmp = meta_p.with_name(meta_p.name + f".tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(meta, indent=1))
+        os.replace(tmp, meta_p)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        _log.warning("landmark tables %s are of format %d and could not be rewritten in "
+                     "format %d (%s); they are not used: run `hophy prepare` on the store",
+                     meta_p, ROWS_FORMAT, FORMAT, exc)
+        return None
+    _log.info("landmark tables %s rewritten from format %d to %d in %.1f s", meta_p,
+              ROWS_FORMAT, FORMAT, time.perf_counter() - t0)
+    return meta
 
 
 def load_rain_landmarks(store_path: str | os.PathLike, agent: str,

@@ -47,7 +47,6 @@ Status = Literal["EXACT", "NO_PATH", "TIMEOUT", "INVALID_START", "INVALID_GOAL"]
 
 #: Expansions per kernel call when a time limit is set (a few ms of work).
 _TIME_CHUNK = 16384
-_NO_TABLE_CACHE: dict[int, np.ndarray] = {}
 
 
 @dataclass(frozen=True, eq=False)
@@ -243,14 +242,12 @@ def _check_budgets(max_expansions: int | None, time_limit_s: float | None) -> in
 
 
 def _no_tables(n: int) -> np.ndarray:
-    tab = _NO_TABLE_CACHE.get(n)
-    if tab is None:
-        tab = np.empty((n, 0), dtype=np.uint16)
-        _NO_TABLE_CACHE[n] = tab
-    return tab
+    """A table of no landmarks (the kernels' types as with tables: no entry is read)."""
+    return _NO_TABLE
 
 
 _NO_QUANT = np.ones((2, 1, 0, 2), dtype=np.float64)
+_NO_TABLE = np.empty((1, 0, K.QCELLS), dtype=np.uint16)
 
 
 # ----------------------------------------------------------------------------- A*
@@ -503,23 +500,47 @@ def n_qblocks(shape: tuple[int, int]) -> int:
     return ((shape[0] + q - 1) // q) * ((shape[1] + q - 1) // q)
 
 
+def table_shape(shape: tuple[int, int], n_landmarks: int) -> tuple[int, int, int]:
+    """The shape of one direction's landmark table on a grid of ``shape``: ``(blocks,
+    landmarks, QCELLS)``, each block's entries of one landmark together
+    (:func:`planner.kernels.search.qslot`)."""
+    return (n_qblocks(shape), int(n_landmarks), K.QCELLS)
+
+
+def cell_slots(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """``(blocks, slots)``: each cell's block and its slot in the block's runs, in cell
+    order, so that ``table[blocks, :, slots]`` is the table cell by cell ``(H*W, L)``."""
+    h, w = shape
+    rr, cc = np.divmod(np.arange(h * w, dtype=np.int64), w)
+    q = K.QBLOCK
+    blocks = (rr // q) * ((w + q - 1) // q) + cc // q
+    rb, cb = rr % q, cc % q
+    patch = (rb // K.QPATCH_R) * (q // K.QPATCH_C) + cb // K.QPATCH_C
+    slots = patch * (K.QPATCH_R * K.QPATCH_C) + (rb % K.QPATCH_R) * K.QPATCH_C + cb % K.QPATCH_C
+    return blocks, slots
+
+
 #: Landmarks per agent unless told otherwise.
 DEFAULT_LANDMARKS = 32
-#: Format of :meth:`Landmarks.save` files (2: uint16 tables quantized per block of cells).
-NPZ_FORMAT = 2
+#: Format of :meth:`Landmarks.save` files (3: uint16 tables quantized per block of cells and
+#: laid out by block; 2 held them one row of all landmarks per cell).
+NPZ_FORMAT = 3
 
 
 @dataclass(frozen=True, eq=False)
 class Landmarks:
     """Landmark distance tables for ALT lower bounds on one grid.
 
-    ``cells`` (L,) flat indices; ``fwd_cells[v, l]`` holds d(landmark l, v) and
-    ``rev_cells[v, l]`` d(v, landmark l), quantized: uint16 counts of a quantum above a base,
-    both per block of ``QBLOCK x QBLOCK`` cells and landmark (``quant[0]`` forward,
-    ``quant[1]`` reverse, each ``(blocks, L, 2)`` of ``(base, step)``), rounded down, and
-    ``Q_UNREACHED`` for +inf (see :mod:`planner.kernels.search`).  Cell-major ``(H*W, L)``, so
-    one query reads one cache line per cell: 4 bytes per cell per landmark, plus 32 bytes per
-    block per landmark.  ``fwd``/``rev`` give the distances' lower ends,
+    ``cells`` (L,) flat indices; ``fwd_cells`` holds d(landmark l, v) and ``rev_cells``
+    d(v, landmark l), quantized: uint16 counts of a quantum above a base, both per block of
+    ``QBLOCK x QBLOCK`` cells and landmark (``quant[0]`` forward, ``quant[1]`` reverse, each
+    ``(blocks, L, 2)`` of ``(base, step)``), rounded down, and ``Q_UNREACHED`` for +inf (see
+    :mod:`planner.kernels.search`).  Laid out by block, ``(blocks, L, QCELLS)``
+    (:func:`table_shape`): cell ``v``'s entry for landmark ``l`` is ``[b, l, i]`` with ``b`` its
+    block and ``i`` its slot (:func:`cell_slots`), so a landmark's entries for 32 neighbouring
+    cells share a cache line.  4 bytes per cell per landmark (slots off the grid in the last
+    blocks included), plus 32 bytes per block per landmark.  ``fwd``/``rev`` give the
+    distances' lower ends cell by cell,
     :meth:`distance_range` both ends.  Tables built on some costs stay valid lower bounds for
     any costs that are pointwise greater or equal (rain, blockage), and for any mask.
     ``meta`` records ``finite_max``, the largest finite distance, and ``quantum_max``, the
@@ -535,13 +556,14 @@ class Landmarks:
     meta: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        n = self.shape[0] * self.shape[1]
         L = self.cells.shape[0]
+        want = table_shape(self.shape, L)
         for name in ("fwd_cells", "rev_cells"):
             tab = getattr(self, name)
-            if tab.dtype != np.uint16 or tab.shape != (n, L) or not tab.flags.c_contiguous:
-                raise InputError(f"Landmarks.{name} must be C-contiguous uint16 ({n}, {L}), "
-                                 f"got {tab.dtype} {tab.shape}")
+            if tab.dtype != np.uint16 or tab.shape != want or not tab.flags.c_contiguous:
+                raise InputError(f"Landmarks.{name} must be C-contiguous uint16 {want} "
+                                 f"(blocks, landmarks, cells per block), got {tab.dtype} "
+                                 f"{tab.shape}")
         nb = n_qblocks(self.shape)
         qt = self.quant
         if qt.dtype != np.float64 or qt.shape != (2, nb, L, 2) or not qt.flags.c_contiguous \
@@ -556,10 +578,8 @@ class Landmarks:
     def distance_range(self, reverse: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """float64 ``(L, H*W)`` lower and upper ends of the distances from (``reverse``: to)
         each landmark; +inf where unreachable.  Materialises the whole table (for checks)."""
-        tab = self.rev_cells if reverse else self.fwd_cells
-        h, w = self.shape
-        rr, cc = np.divmod(np.arange(h * w), w)
-        blocks = (rr // K.QBLOCK) * ((w + K.QBLOCK - 1) // K.QBLOCK) + cc // K.QBLOCK
+        blocks, slots = cell_slots(self.shape)
+        tab = (self.rev_cells if reverse else self.fwd_cells)[blocks, :, slots]  # (H*W, L)
         qt = self.quant[1 if reverse else 0][blocks]  # (H*W, L, 2)
         base, step = qt[..., 0].T, qt[..., 1].T
         q = tab.T.astype(np.float64)
@@ -654,8 +674,8 @@ class Landmarks:
         reads (``(out_cm, in_cm)``, float32 ``(H*W, 8)``, as
         :func:`planner.bidirectional.cell_major_layouts` makes them, or a planner's
         ``costs.search_costs()`` and :func:`incoming_layout` of it): no layout is made.  ``out`` is
-        ``(fwd, rev, quant)`` to write the tables into (uint16 ``(H*W, L)`` twice and float64
-        ``(2, blocks, L, 2)``, C-contiguous) instead of new arrays.
+        ``(fwd, rev, quant)`` to write the tables into (uint16 :func:`table_shape` twice and
+        float64 ``(2, blocks, L, 2)``, C-contiguous) instead of new arrays.
 
         ``head``: tables already computed on these same costs.  Their landmarks come first,
         their columns copied, and only ``cells`` are searched for (without ``cells``: those
@@ -687,11 +707,11 @@ class Landmarks:
             cells = np.concatenate([head.cells, cells])
         L = cells.size
         if out is None:
-            fwd = np.empty((nc, L), dtype=np.uint16)
-            rev = np.empty((nc, L), dtype=np.uint16)
+            fwd = np.empty(table_shape(shape, L), dtype=np.uint16)
+            rev = np.empty(table_shape(shape, L), dtype=np.uint16)
             quant = np.ones((2, n_qblocks(shape), L, 2), dtype=np.float64)
         else:
-            fwd, rev, quant = _checked_out(out, nc, n_qblocks(shape), L)
+            fwd, rev, quant = _checked_out(out, shape, L)
         dmax = np.zeros((2, L), dtype=np.float64)
         step = np.zeros((2, L), dtype=np.float64)
         if head is not None:  # columns of their own per landmark: copied, not searched again
@@ -770,10 +790,11 @@ def place_landmarks(layouts: tuple[np.ndarray, np.ndarray], shape: tuple[int, in
     return np.asarray(place(valid, n), dtype=np.int64)
 
 
-def _checked_out(out: tuple[np.ndarray, np.ndarray, np.ndarray], nc: int, nb: int, L: int
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _checked_out(out: tuple[np.ndarray, np.ndarray, np.ndarray], shape: tuple[int, int],
+                 L: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``from_layouts``'s ``out`` arrays, checked; ``quant`` set to its neutral ones."""
-    want = (((nc, L), np.uint16), ((nc, L), np.uint16), ((2, nb, L, 2), np.float64))
+    tab = table_shape(shape, L)
+    want = ((tab, np.uint16), (tab, np.uint16), ((2, n_qblocks(shape), L, 2), np.float64))
     if len(out) != 3 or any(not isinstance(a, np.ndarray) or a.shape != shp or a.dtype != dt
                             or not a.flags.c_contiguous or not a.flags.writeable
                             for a, (shp, dt) in zip(out, want)):

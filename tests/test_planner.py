@@ -3,6 +3,8 @@ costs), on the real gardiner map with the shipped cost model."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -282,6 +284,59 @@ def test_saved_landmarks_are_reused_only_for_the_same_cost_model(tmp_path, catal
 
     other = Planner(store, Retrained(), "jackal")
     assert other.landmarks is None, "tables from other costs could overestimate: never reuse them"
+
+
+def test_tables_laid_out_by_cell_rows_are_rewritten_by_block_once(tmp_path, catalog_store,
+                                                                  cost_model, caplog):
+    """Tables an older hophy wrote one row of all landmarks per cell (format 2) are rewritten
+    in the block layout when first loaded: the same entries, answers equal to the tables
+    built now; where the folder cannot be written they are not used, with a warning that
+    names the fix; tables of format 1 are never read."""
+    import json
+    import logging
+    import shutil
+
+    from planner import Planner
+    from planner import landmarks as LM
+    from planner.search import cell_slots
+
+    store = tmp_path / "g.duckdb"
+    shutil.copy(catalog_store, store)
+    built = Planner(store, cost_model, "jackal")
+    built.build_landmarks(4, save=True)
+    want = built.landmarks
+    fwd_p, rev_p, _, meta_p = LM._paths(store, "jackal")
+    blocks, slots = cell_slots(want.shape)
+
+    def write_rows(fmt: int) -> None:
+        for tab, path in ((want.fwd_cells, fwd_p), (want.rev_cells, rev_p)):
+            np.save(path, np.ascontiguousarray(tab[blocks, :, slots]))  # (H*W, L)
+        meta = json.loads(meta_p.read_text())
+        meta_p.write_text(json.dumps({**meta, "format": fmt}))
+
+    write_rows(LM.ROWS_FORMAT)
+    with caplog.at_level(logging.INFO, logger="planner.landmarks"):
+        again = Planner(store, cost_model, "jackal")
+    assert "rewritten from format 2 to 3" in caplog.text
+    assert json.loads(meta_p.read_text())["format"] == LM.FORMAT
+    for a, b in ((again.landmarks.fwd_cells, want.fwd_cells),
+                 (again.landmarks.rev_cells, want.rev_cells)):
+        assert a.shape == b.shape and np.array_equal(a, b)
+    cells = np.argwhere(built.inputs.valid)
+    s, g = tuple(cells[0]), tuple(cells[-1])
+    assert again.query(s, g).cost == built.query(s, g).cost == built.query(s, g, method="astar").cost
+
+    write_rows(LM.ROWS_FORMAT)  # the rewrite cannot write its file: the tables are not used
+    caplog.clear()
+    blocker = fwd_p.with_name(fwd_p.name + f".tmp-{os.getpid()}")
+    blocker.mkdir()  # where the rewrite writes (a folder: refused even to root)
+    with caplog.at_level(logging.WARNING, logger="planner.landmarks"):
+        stuck = Planner(store, cost_model, "jackal")
+    assert stuck.landmarks is None and "run `hophy prepare`" in caplog.text
+    assert json.loads(meta_p.read_text())["format"] == LM.ROWS_FORMAT  # nothing half-done
+    blocker.rmdir()
+    write_rows(1)
+    assert Planner(store, cost_model, "jackal").landmarks is None
 
 
 @pytest.mark.slow

@@ -21,8 +21,10 @@ from planner.search import (
     SearchWorkspace,
     astar,
     border_landmark_cells,
+    cell_slots,
     landmark_cells,
     dijkstra,
+    n_qblocks,
     valid_cells,
 )
 
@@ -375,7 +377,9 @@ def test_landmark_tables_equal_scipy_and_bounds_are_admissible():
     g = directed_csr(costs)
     fwd_ref = scipy_dijkstra(g, indices=lm.cells)
     rev_ref = scipy_dijkstra(g.T.tocsr(), indices=lm.cells)
-    assert lm.fwd.shape == (6, h * w) and lm.nbytes == 2 * 6 * h * w * 2 + lm.quant.nbytes
+    assert lm.fwd.shape == (6, h * w)
+    assert lm.fwd_cells.shape == (n_qblocks((h, w)), 6, K.QCELLS)
+    assert lm.nbytes == 2 * lm.fwd_cells.size * 2 + lm.quant.nbytes
     assert lm.finite_max() == max(float(r[np.isfinite(r)].max()) for r in (fwd_ref, rev_ref))
     for reverse, ref in ((False, fwd_ref), (True, rev_ref)):
         lo, hi = lm.distance_range(reverse)
@@ -397,6 +401,30 @@ def test_landmark_tables_equal_scipy_and_bounds_are_admissible():
                        for v in range(h * w)])
         assert np.all(hv <= dist[:, t] + 1e-12)
         assert np.any((hv > 0) & np.isfinite(hv))
+
+
+@pytest.mark.parametrize("shape", [(24, 30), (32, 48), (5, 70), (17, 16)])
+def test_tables_are_laid_out_by_block_with_the_grid_edge_unreached(shape):
+    """Every cell has its own slot of its block, the kernels and ``cell_slots`` agree on
+    it, and the slots of the last blocks that lie off the grid hold Q_UNREACHED."""
+    h, w = shape
+    blocks, slots = cell_slots(shape)
+    assert blocks.shape == slots.shape == (h * w,)
+    assert len(set(zip(blocks.tolist(), slots.tolist()))) == h * w  # one slot per cell
+    assert slots.min() >= 0 and slots.max() < K.QCELLS
+    assert all(K.qslot(v // w, v % w) == slots[v] and K.qblock(v // w, v % w, w) == blocks[v]
+               for v in range(0, h * w, 7))
+    # a patch of 4 x 8 cells shares one 64-byte line of a landmark's entries
+    assert len({(blocks[v], slots[v] // 32) for v in (r * w + c for r in range(4)
+                                                     for c in range(8) if r < h)}) == 1
+    rng = np.random.default_rng(3)
+    lm = Landmarks.build(random_costs(rng, h, w), shape, 2, progress=False, threads=1)
+    off = np.ones(lm.fwd_cells.shape, dtype=bool)
+    off[blocks, :, slots] = False
+    for tab in (lm.fwd_cells, lm.rev_cells):
+        assert np.all(tab[off] == K.Q_UNREACHED)
+    want = lm.distance_range()[0][:, 5]
+    assert np.array_equal(K.table_row(lm.fwd_cells, 5, w, lm.quant, 0, False), want)
 
 
 @pytest.mark.parametrize("active", [None, 2])

@@ -60,7 +60,7 @@ from numba import njit, prange
 from .cuts import cut_bounds
 from .intrinsics import fence, prefetch
 from .search import (_DC, _DR, _LOW32, ALT_MARGIN, BIG, QBLOCK, _base_h, _heap_pop, _heap_push,
-                     _key, _key_value, entry_hi, entry_lo, qblock, trace_path)
+                     _key, _key_value, entry_hi, entry_lo, qblock, qslot, trace_path)
 
 #: Slots of the shared float64 array, one cache line (8 doubles) apart.
 SH_MU_F = 0
@@ -95,15 +95,18 @@ def _bounds_clamped(v, w, sr, sc, tr, tc, per_move, per_cell, sets, rows):
     lo = 1.0 - ALT_MARGIN
     hi = 1.0 + ALT_MARGIN
     b = qblock(vr, vc, w)
+    slot = qslot(vr, vc)
     fs, rs, ft, rt = rows
     for j in range(len(sets)):  # a tuple's length is known when compiling: unrolled
         fwd, rev, quant, act = sets[j]
         for i in range(act.shape[0]):
             l = act[i]
-            f_lo = min(entry_lo(fwd[v, l], quant, 0, b, l), BIG)
-            f_hi = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
-            r_lo = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
-            r_hi = min(entry_hi(rev[v, l], quant, 1, b, l), BIG)
+            qf = fwd[b, l, slot]
+            qr = rev[b, l, slot]
+            f_lo = min(entry_lo(qf, quant, 0, b, l), BIG)
+            f_hi = min(entry_hi(qf, quant, 0, b, l), BIG)
+            r_lo = min(entry_lo(qr, quant, 1, b, l), BIG)
+            r_hi = min(entry_hi(qr, quant, 1, b, l), BIG)
             ht = max(ht, ft[j, l] * lo - f_hi * hi)  # d(L,t) - d(L,v)
             ht = max(ht, r_lo * lo - rt[j, l] * hi)  # d(v,L) - d(t,L)
             hs = max(hs, f_lo * lo - fs[j, l] * hi)  # d(L,v) - d(L,s)
@@ -147,8 +150,9 @@ def _row(table, v, w, quant, d, upper):
     clamped to ``BIG``."""
     out = np.empty(table.shape[1], dtype=np.float64)
     b = qblock(v // w, v % w, w)
+    slot = qslot(v // w, v % w)
     for l in range(out.shape[0]):
-        q = table[v, l]
+        q = table[b, l, slot]
         x = entry_hi(q, quant, d, b, l) if upper else entry_lo(q, quant, d, b, l)
         out[l] = min(x, BIG)
     return out
@@ -301,11 +305,8 @@ def bidir_run(side, cm, h, w, s, t, params, sets, cut, gp, parent, other_gp, hea
                 prefetch(cm, dn)
             prefetch(gp, 2 * up)
             prefetch(gp, 2 * dn)
-            for j in range(len(sets)):
-                prefetch(sets[j][0], up)
-                prefetch(sets[j][0], dn)
-                prefetch(sets[j][1], up)
-                prefetch(sets[j][1], dn)
+            # no table lines: a line holds 32 neighbouring cells' entries of one landmark,
+            # mostly in cache already from the cells labelled just before
         ku = gp[2 * u] + gp[2 * u + 1]
         if _key(ku if ku > 0.0 else 0.0, u, buf32, bits) != key:
             continue  # queued again since with a lower key: this entry is stale

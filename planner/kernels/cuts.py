@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .search import _DC, _DR, ALT_MARGIN, BIG, _base_h, entry_hi, entry_lo, qblock
+from .search import _DC, _DR, ALT_MARGIN, BIG, _base_h, entry_hi, entry_lo, qblock, qslot
 
 #: ``cut_i``, the int64 header a search reads: the axis (0: a row, 1: a column),
 #: the row or column, and the side of it the goal and the start are on (-1, 0 on it, +1).
@@ -110,12 +110,13 @@ def cut_bounds(v, vr, vc, w, ht, hs, per_move, per_cell, cut_i, seg, ct, cs, fwd
     hi = 1.0 + ALT_MARGIN
     na = act.shape[0]
     b = qblock(vr, vc, w)
+    slot = qslot(vr, vc)
     for i in range(na):
         l = act[i]
-        scratch[0, i] = min(entry_lo(fwd[v, l], quant, 0, b, l), BIG)
-        scratch[1, i] = min(entry_hi(fwd[v, l], quant, 0, b, l), BIG)
-        scratch[2, i] = min(entry_lo(rev[v, l], quant, 1, b, l), BIG)
-        scratch[3, i] = min(entry_hi(rev[v, l], quant, 1, b, l), BIG)
+        scratch[0, i] = min(entry_lo(fwd[b, l, slot], quant, 0, b, l), BIG)
+        scratch[1, i] = min(entry_hi(fwd[b, l, slot], quant, 0, b, l), BIG)
+        scratch[2, i] = min(entry_lo(rev[b, l, slot], quant, 1, b, l), BIG)
+        scratch[3, i] = min(entry_hi(rev[b, l, slot], quant, 1, b, l), BIG)
     row = cut_i[CUT_AXIS] == 0
     pos = cut_i[CUT_POS]
     n_seg = seg.shape[0]
@@ -255,12 +256,13 @@ def cut_constants(cells, ht_g, hs_g, axis, w, fwd, rev, quant, act):
                 seg[k, 0] = x
             seg[k, 1] = x
             b = qblock(gr, gc, w)
+            slot = qslot(gr, gc)
             for i in range(na):
                 l = act[i]
-                f_lo = min(entry_lo(fwd[g, l], quant, 0, b, l), BIG)
-                f_hi = min(entry_hi(fwd[g, l], quant, 0, b, l), BIG)
-                r_lo = min(entry_lo(rev[g, l], quant, 1, b, l), BIG)
-                r_hi = min(entry_hi(rev[g, l], quant, 1, b, l), BIG)
+                f_lo = min(entry_lo(fwd[b, l, slot], quant, 0, b, l), BIG)
+                f_hi = min(entry_hi(fwd[b, l, slot], quant, 0, b, l), BIG)
+                r_lo = min(entry_lo(rev[b, l, slot], quant, 1, b, l), BIG)
+                r_hi = min(entry_hi(rev[b, l, slot], quant, 1, b, l), BIG)
                 ct[k, i] = min(ct[k, i], f_lo)
                 ct[k, na + i] = max(ct[k, na + i], r_hi)
                 cs[k, i] = min(cs[k, i], r_lo)

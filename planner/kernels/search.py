@@ -17,8 +17,13 @@ exact anyway:
 This is exact for any admissible heuristic, which matters because the landmark (ALT) bounds
 read quantized tables and are consistent only up to one quantum.
 
-Landmark tables are cell-major ``(H*W, L)`` uint16, quantized per block of
-``QBLOCK x QBLOCK`` cells: an entry holds ``q = floor((d - base) / step)`` for the distance
+Landmark tables are uint16 entries quantized per block of ``QBLOCK x QBLOCK`` cells, laid
+out by block ``(blocks, L, QCELLS)``: the entries of one block and one landmark lie together,
+in 4 x 8 patches of cells, so that one 64-byte cache line holds a landmark's entries for 32
+neighbouring cells (:func:`qslot`).  A search labels cells in a wavefront, so the cells it
+bounds one after another share lines: on zion-fine the bounds of the cells a search labels
+took 112 ns per cell in this layout against 195 ns with one row of all landmarks per cell
+(the row is a line of its own per cell, whatever few landmarks a query reads).  An entry holds ``q = floor((d - base) / step)`` for the distance
 ``d`` to or from landmark ``l``, where ``base`` and ``step`` belong to the cell's block and the
 landmark (``quant[direction, block, l] = (base, step)``: the smallest finite distance in the
 block and its range over ``QMAX``), and ``Q_UNREACHED`` where ``d`` is infinite.  So
@@ -64,6 +69,11 @@ QMAX = 65534
 Q_UNREACHED = 65535
 #: Side of the square blocks of cells that share a landmark table's quantization.
 QBLOCK = 16
+#: Cells per block: a table holds each block's entries of one landmark as a run this long.
+QCELLS = QBLOCK * QBLOCK
+#: Rows and columns of the patches of cells whose entries share a 64-byte line.
+QPATCH_R = 4
+QPATCH_C = 8
 
 _LOW32 = np.uint64(0xFFFFFFFF)
 
@@ -177,6 +187,17 @@ def qblock(r: int, c: int, w: int) -> int:
 
 
 @njit(cache=True, inline="always")
+def qslot(r: int, c: int) -> int:
+    """Where cell ``(r, c)`` sits in its block's run of ``QCELLS`` entries of one landmark:
+    the block's ``QPATCH_R x QPATCH_C`` patches one after another, row by row, and the cells
+    of a patch row by row."""
+    rr = r % QBLOCK
+    cc = c % QBLOCK
+    patch = (rr // QPATCH_R) * (QBLOCK // QPATCH_C) + cc // QPATCH_C
+    return patch * (QPATCH_R * QPATCH_C) + (rr % QPATCH_R) * QPATCH_C + cc % QPATCH_C
+
+
+@njit(cache=True, inline="always")
 def entry_lo(q, quant: np.ndarray, d: int, b: int, l: int) -> float:
     """The lower end ``base + q step`` of a table entry's distance range (direction ``d``,
     block ``b``, landmark ``l``); +inf when unreachable."""
@@ -202,9 +223,10 @@ def table_row(table: np.ndarray, v: int, w: int, quant: np.ndarray, d: int,
     unreachable."""
     n_l = table.shape[1]
     b = qblock(v // w, v % w, w)
+    i = qslot(v // w, v % w)
     out = np.empty(n_l, dtype=np.float64)
     for l in range(n_l):
-        q = table[v, l]
+        q = table[b, l, i]
         out[l] = entry_hi(q, quant, d, b, l) if upper else entry_lo(q, quant, d, b, l)
     return out
 
@@ -213,9 +235,10 @@ def table_row(table: np.ndarray, v: int, w: int, quant: np.ndarray, d: int,
 def _alt_h(v: int, w: int, fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray,
            act: np.ndarray, ft_lo: np.ndarray, rt_hi: np.ndarray) -> float:
     """Landmark lower bound on d(v, t) from the landmarks in ``act`` (column indices); tables
-    are cell-major quantized ``(N, L)``.
+    quantized by block ``(blocks, L, QCELLS)``.
 
-    ``fwd[v, l]`` holds d(L, v) and ``rev[v, l]`` d(v, L) (quantized by ``quant``);
+    ``fwd[b, l, i]`` holds d(L, v) and ``rev[b, l, i]`` d(v, L) (quantized by ``quant``; ``b``
+    the block of ``v``, ``i`` its :func:`qslot`);
     ``ft_lo`` is the goal's forward row (lower ends), ``rt_hi`` its reverse row (upper ends).
     Each bound is ``a (1 - m) - b (1 + m)`` with the lower end ``a`` of the distance it adds,
     the upper end ``b`` of the one it subtracts and the safety margin ``m``, written so that
@@ -227,10 +250,11 @@ def _alt_h(v: int, w: int, fwd: np.ndarray, rev: np.ndarray, quant: np.ndarray,
     hi = 1.0 + ALT_MARGIN
     best = 0.0
     b = qblock(v // w, v % w, w)
+    j = qslot(v // w, v % w)
     for i in range(act.shape[0]):
         l = act[i]
-        x = ft_lo[l] * lo - entry_hi(fwd[v, l], quant, 0, b, l) * hi  # d(L,t) - d(L,v)
-        y = entry_lo(rev[v, l], quant, 1, b, l) * lo - rt_hi[l] * hi  # d(v,L) - d(t,L)
+        x = ft_lo[l] * lo - entry_hi(fwd[b, l, j], quant, 0, b, l) * hi  # d(L,t) - d(L,v)
+        y = entry_lo(rev[b, l, j], quant, 1, b, l) * lo - rt_hi[l] * hi  # d(v,L) - d(t,L)
         if x > best:
             best = x
         if y > best:
@@ -802,9 +826,10 @@ def _dijkstra_heap(
 @njit(cache=True, nogil=True)
 def store_column(table: np.ndarray, col: int, dist: np.ndarray, w: int, quant: np.ndarray,
                  d: int) -> tuple[float, float]:
-    """Quantize the float64 distances ``dist`` (one per cell of a grid ``w`` wide) into column
-    ``col`` of a cell-major uint16 table, writing each block's ``(base, step)`` to
-    ``quant[d, :, col]``; returns the largest finite distance and the largest step of a block
+    """Quantize the float64 distances ``dist`` (one per cell of a grid ``w`` wide) into
+    landmark ``col`` of a uint16 table ``(blocks, L, QCELLS)``, writing each block's ``(base,
+    step)`` to ``quant[d, :, col]``; the slots of a block's run that lie off the grid get
+    ``Q_UNREACHED``.  Returns the largest finite distance and the largest step of a block
     with a finite distance (0.0 when none)."""
     n = dist.shape[0]
     h = n // w
@@ -850,8 +875,9 @@ def store_column(table: np.ndarray, col: int, dist: np.ndarray, w: int, quant: n
             step = quant[d, b, col, 1]
             for i in range(row + bc * QBLOCK, row + min(bc * QBLOCK + QBLOCK, w)):
                 x = dist[i]
+                slot = qslot(r, i - row)
                 if not x < np.inf:
-                    table[i, col] = Q_UNREACHED
+                    table[b, col, slot] = Q_UNREACHED
                     continue
                 q = np.floor((x - base) / step)
                 # base + q step <= x <= base + (q + 1) step exactly as entry_lo / entry_hi
@@ -860,5 +886,47 @@ def store_column(table: np.ndarray, col: int, dist: np.ndarray, w: int, quant: n
                     q -= 1.0
                 while q < QMAX and base + (q + 1.0) * step < x:
                     q += 1.0
-                table[i, col] = np.uint16(max(min(q, QMAX), 0.0))
+                table[b, col, slot] = np.uint16(max(min(q, QMAX), 0.0))
+    _pad_column(table, col, h, w)
     return dmax, step_max
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pad_column(table: np.ndarray, col: int, h: int, w: int) -> None:
+    """``Q_UNREACHED`` in the slots of landmark ``col``'s runs that lie off the grid (blocks
+    along the grid's last rows and columns when its sides are not multiples of QBLOCK)."""
+    nbw = (w + QBLOCK - 1) // QBLOCK
+    nbh = (h + QBLOCK - 1) // QBLOCK
+    if h % QBLOCK == 0 and w % QBLOCK == 0:
+        return
+    for br in range(nbh):
+        for bc in range(nbw):
+            if (br + 1) * QBLOCK <= h and (bc + 1) * QBLOCK <= w:
+                continue
+            b = br * nbw + bc
+            for rr in range(QBLOCK):
+                for cc in range(QBLOCK):
+                    r = br * QBLOCK + rr
+                    c = bc * QBLOCK + cc
+                    if r >= h or c >= w:
+                        table[b, col, qslot(r, c)] = Q_UNREACHED
+
+
+@njit(cache=True, nogil=True)
+def tables_by_block(rows: np.ndarray, w: int, out: np.ndarray) -> None:
+    """Write a table held one row of all landmarks per cell (``rows``, uint16 ``(H*W, L)``,
+    the layout of table format 2) into ``out`` laid out by block ``(blocks, L, QCELLS)``,
+    the slots off the grid ``Q_UNREACHED``: the same entries, so the same quantization."""
+    n, n_l = rows.shape
+    h = n // w
+    nbw = (w + QBLOCK - 1) // QBLOCK
+    for r in range(h):
+        brow = (r // QBLOCK) * nbw
+        for c in range(w):
+            b = brow + c // QBLOCK
+            slot = qslot(r, c)
+            v = r * w + c
+            for l in range(n_l):
+                out[b, l, slot] = rows[v, l]
+    for l in range(n_l):
+        _pad_column(out, l, h, w)
