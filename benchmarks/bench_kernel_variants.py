@@ -42,6 +42,9 @@ WRITTEN_REV = "93c95c2"
 SCRATCH = Path(os.environ.get("TMPDIR", "/tmp")) / "hophy_kernel_variants"
 KERNEL_FILES = ("baselines", "bidir", "corridor", "cost", "graph", "heap", "layers", "matrix",
                 "search")
+#: Kernel files that later revisions import from the ones above (copied where the revision
+#: has them).
+HELPER_FILES = ("cuts", "intrinsics")
 
 
 # ----------------------------------------------------------------------------- the two sides
@@ -58,9 +61,12 @@ def kernels_at(rev: str) -> dict[str, Any]:
     pkg = f"kv_{sha}"
     where = SCRATCH / pkg
     where.mkdir(parents=True, exist_ok=True)
-    for f in ("__init__",) + KERNEL_FILES:
-        text = subprocess.run(["git", "show", f"{sha}:planner/kernels/{f}.py"], cwd=ROOT,
-                              check=True, capture_output=True, text=True).stdout
+    for f in ("__init__",) + KERNEL_FILES + HELPER_FILES:
+        shown = subprocess.run(["git", "show", f"{sha}:planner/kernels/{f}.py"], cwd=ROOT,
+                               check=f not in HELPER_FILES, capture_output=True, text=True)
+        if shown.returncode != 0:
+            continue  # a helper this revision does not have (nor import)
+        text = shown.stdout
         dest = where / f"{f}.py"
         if not dest.exists() or dest.read_text() != text:
             dest.write_text(text)
