@@ -510,14 +510,7 @@ def table_shape(shape: tuple[int, int], n_landmarks: int) -> tuple[int, int, int
 def cell_slots(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """``(blocks, slots)``: each cell's block and its slot in the block's runs, in cell
     order, so that ``table[blocks, :, slots]`` is the table cell by cell ``(H*W, L)``."""
-    h, w = shape
-    rr, cc = np.divmod(np.arange(h * w, dtype=np.int64), w)
-    q = K.QBLOCK
-    blocks = (rr // q) * ((w + q - 1) // q) + cc // q
-    rb, cb = rr % q, cc % q
-    patch = (rb // K.QPATCH_R) * (q // K.QPATCH_C) + cb // K.QPATCH_C
-    slots = patch * (K.QPATCH_R * K.QPATCH_C) + (rb % K.QPATCH_R) * K.QPATCH_C + cb % K.QPATCH_C
-    return blocks, slots
+    return K.cell_slots(int(shape[0]), int(shape[1]))
 
 
 #: Landmarks per agent unless told otherwise.

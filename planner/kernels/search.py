@@ -912,6 +912,18 @@ def _pad_column(table: np.ndarray, col: int, h: int, w: int) -> None:
                         table[b, col, qslot(r, c)] = Q_UNREACHED
 
 
+@njit(cache=True)
+def cell_slots(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each cell's block (:func:`qblock`) and slot (:func:`qslot`), in cell order."""
+    blocks = np.empty(h * w, dtype=np.int64)
+    slots = np.empty(h * w, dtype=np.int64)
+    for r in range(h):
+        for c in range(w):
+            blocks[r * w + c] = qblock(r, c, w)
+            slots[r * w + c] = qslot(r, c)
+    return blocks, slots
+
+
 @njit(cache=True, nogil=True)
 def tables_by_block(rows: np.ndarray, w: int, out: np.ndarray) -> None:
     """Write a table held one row of all landmarks per cell (``rows``, uint16 ``(H*W, L)``,
