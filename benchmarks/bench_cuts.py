@@ -44,7 +44,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
         context: str = "blockage wall") -> dict:
     from agents.costmodel import MLPCostModel
     from bench_contexts import context_script, pairs_in_largest_scc
-    from bench_query_parts import _alternating
+    from harness import alternating
     from harness import copy_store, stats
     from hophy_store.service import parse_update_request
     from hophy_store.store import open_store
@@ -81,7 +81,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
                 return r.query_ms, r.cost
             return go
 
-        after = _alternating(pairs, 0, {k: query(p) for k, p in planners.items()}, keep_first=True)
+        after = alternating(pairs, 0, {k: query(p) for k, p in planners.items()}, keep_first=True)
         want = [oracle.query((int(a), int(b)), (int(c), int(d)), method="astar",
                              heuristic="octile").cost for a, b, c, d in pairs]
         got = [planners["cut"].query((int(a), int(b)), (int(c), int(d))).cost
@@ -102,7 +102,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
                 return r.ms, r.cost
             return go
 
-        kernel = _alternating(pairs, reps, {"cut": search(cut, "cut"),
+        kernel = alternating(pairs, reps, {"cut": search(cut, "cut"),
                                             "no cut": search(None, "no cut")})
         for q in (*planners.values(), oracle):
             q.close()

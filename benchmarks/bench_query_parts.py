@@ -31,32 +31,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def _alternating(pairs: np.ndarray, reps: int, sides: dict,
-                 keep_first: bool = False) -> dict[str, list]:
-    """Run each side's function on every pair, the order swapped pair by pair; the first
-    round warms up and is not kept (unless ``keep_first``: the first queries are what is
-    measured).  Each function returns ``(ms, cost)``."""
-    names = list(sides)
-    ms: dict[str, list] = {k: [] for k in names}
-    for rep in range(reps + 1):
-        for i, (sr, sc, gr, gc) in enumerate(pairs):
-            s, g = (int(sr), int(sc)), (int(gr), int(gc))
-            order = names if (i + rep) % 2 == 0 else names[::-1]
-            cost = {}
-            for k in order:
-                t, cost[k] = sides[k](s, g)
-                if rep or keep_first:
-                    ms[k].append(t)
-            a, b = (cost[k] for k in names)
-            if not (a == b or abs(a - b) <= 1e-9 * max(abs(b), 1.0)):
-                raise RuntimeError(f"pair {s} -> {g}: {names[0]} cost {a} != {names[1]} {b}")
-    return ms
-
-
 def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int) -> dict:
     from agents.costmodel import MLPCostModel
     from bench_contexts import pairs_in_largest_scc
-    from harness import stats
+    from harness import alternating, stats
     from planner import Planner
     from planner.bidirectional import BidirectionalSearch, bidirectional_astar
 
@@ -78,7 +56,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int) -> di
             return r.ms, r.cost
         return go
 
-    pages = _alternating(pairs, reps, {k: kernel(ws) for k, ws in spaces.items()})
+    pages = alternating(pairs, reps, {k: kernel(ws) for k, ws in spaces.items()})
     ratio = np.array(pages["2 MB pages"]) / np.array(pages["4 kB pages"])
     for ws in spaces.values():
         ws.close()
@@ -92,7 +70,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int) -> di
                                 search=planner._bidir, **kw)
         return r.ms, r.cost
 
-    whole = _alternating(pairs, reps, {"Planner.query": query, "search alone": search})
+    whole = alternating(pairs, reps, {"Planner.query": query, "search alone": search})
     figures = []
     for sr, sc, gr, gc in pairs:
         cells = planner.query((int(sr), int(sc)), (int(gr), int(gc))).cells

@@ -121,7 +121,7 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
 def _alternate(planner, pairs, lm, rows, old, store, agent, seeds, reps, rows_rev) -> dict:
     """The two sides, pair by pair in alternating order; the figures."""
     from bench_kernel_variants import Swap
-    from harness import stats
+    from harness import alternating, stats
     from planner.bidirectional import bidirectional_astar
     from planner.search import _lower_bound
 
@@ -144,21 +144,7 @@ def _alternate(planner, pairs, lm, rows, old, store, agent, seeds, reps, rows_re
                                               h_params, rows, budget, None)
             return 1e3 * (time.perf_counter() - t), mu
 
-    sides = {"blocks": blocks_side, "cell rows": rows_side}
-    ms: dict[str, list[float]] = {k: [] for k in sides}
-    names = list(sides)
-    for rep in range(reps + 1):
-        for i, (sr, sc, gr, gc) in enumerate(pairs):
-            s, g = (int(sr), int(sc)), (int(gr), int(gc))
-            order = names if (i + rep) % 2 == 0 else names[::-1]
-            cost = {}
-            for k in order:
-                t, cost[k] = sides[k](s, g)
-                if rep:
-                    ms[k].append(t)
-            a, b = cost["blocks"], cost["cell rows"]
-            if not (a == b or abs(a - b) <= 1e-9 * max(abs(b), 1.0)):
-                raise RuntimeError(f"pair {s} -> {g}: blocks cost {a} != cell rows {b}")
+    ms = alternating(pairs, reps, {"blocks": blocks_side, "cell rows": rows_side})
     planner.close()
     a, b = np.array(ms["blocks"]), np.array(ms["cell rows"])
     return {"store": store, "agent": agent, "seeds": seeds, "pairs": int(len(pairs)),

@@ -277,6 +277,28 @@ def checked_seeds(ap: argparse.ArgumentParser, a: argparse.Namespace) -> list[in
     return seeds
 
 
+def alternating(pairs: np.ndarray, reps: int, sides: dict,
+                 keep_first: bool = False) -> dict[str, list]:
+    """Run each side's function on every pair, the order swapped pair by pair; the first
+    round warms up and is not kept (unless ``keep_first``: the first queries are what is
+    measured).  Each function returns ``(ms, cost)``."""
+    names = list(sides)
+    ms: dict[str, list] = {k: [] for k in names}
+    for rep in range(reps + 1):
+        for i, (sr, sc, gr, gc) in enumerate(pairs):
+            s, g = (int(sr), int(sc)), (int(gr), int(gc))
+            order = names if (i + rep) % 2 == 0 else names[::-1]
+            cost = {}
+            for k in order:
+                t, cost[k] = sides[k](s, g)
+                if rep or keep_first:
+                    ms[k].append(t)
+            a, b = (cost[k] for k in names)
+            if not (a == b or abs(a - b) <= 1e-9 * max(abs(b), 1.0)):
+                raise RuntimeError(f"pair {s} -> {g}: {names[0]} cost {a} != {names[1]} {b}")
+    return ms
+
+
 def write_figures(out: Path | None, payload: Any) -> None:
     """Write a benchmark's figures as JSON to ``out`` (nothing when None)."""
     if out:
