@@ -157,12 +157,17 @@ def _upgrade_rows(meta: dict, meta_p: Path, fwd_p: Path, rev_p: Path) -> dict | 
     """Rewrite tables of :data:`ROWS_FORMAT` (one row of all landmarks per cell) laid out by
     block, in place (the same entries and quantization; seconds where computing them again
     takes minutes), and return their new metadata; None, with a warning naming the fix,
-    when the files cannot be rewritten."""
+    when the files cannot be rewritten.  Each file is replaced whole, and one already laid
+    out by block is left as it is, so processes that load the tables at once, or a rewrite
+    cut short, leave them whole."""
     t0 = time.perf_counter()
     try:
         shape = (int(meta["shape"][0]), int(meta["shape"][1]))
+        n_cols = len(meta["cells"])
         for src in (fwd_p, rev_p):
             rows = np.load(src, mmap_mode="r")
+            if rows.shape == table_shape(shape, n_cols):
+                continue  # rewritten already (by another process, or before an interruption)
             if rows.ndim != 2 or rows.shape[0] != shape[0] * shape[1]:
                 raise ValueError(f"{src.name} holds {rows.shape}, not a row per cell")
             tmp = src.with_name(src.name + f".tmp-{os.getpid()}")

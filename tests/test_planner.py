@@ -326,6 +326,13 @@ def test_tables_laid_out_by_cell_rows_are_rewritten_by_block_once(tmp_path, cata
     s, g = tuple(cells[0]), tuple(cells[-1])
     assert again.query(s, g).cost == built.query(s, g).cost == built.query(s, g, method="astar").cost
 
+    write_rows(LM.ROWS_FORMAT)  # a rewrite cut short (or run by another process at once):
+    np.save(fwd_p, want.fwd_cells)  # one file already by block, the metadata still format 2
+    half = Planner(store, cost_model, "jackal")
+    assert half.landmarks is not None
+    assert np.array_equal(half.landmarks.fwd_cells, want.fwd_cells)
+    assert np.array_equal(half.landmarks.rev_cells, want.rev_cells)
+
     write_rows(LM.ROWS_FORMAT)  # the rewrite cannot write its file: the tables are not used
     caplog.clear()
     blocker = fwd_p.with_name(fwd_p.name + f".tmp-{os.getpid()}")
