@@ -6,14 +6,15 @@
 Both sides run in one process, on the same planner's costs and the same search workspace,
 alternating pair by pair, so that drifting load and the page cache hit both alike:
 
-- **blocks**: the library as it is, its tables (format 3) searched with
-  ``bidirectional_astar``;
+- **blocks**: the library as it is, its tables (format 3);
 - **cell rows**: the same entries copied into one row of all landmarks per cell (table
   format 2, ``(H*W, L)``), searched with the kernels of ``--rows-rev`` (the last revision
   that read that layout), imported as their own package by
   ``bench_kernel_variants.kernels_at`` and swapped in at the library's call sites.
 
-The first round warms up and is not counted.  Every pair's cost must be equal on both
+Both sides are timed alike, around the search's driver
+(``BidirectionalSearch.run``) on validated input.  The first round warms up and is not
+counted.  Every pair's cost must be equal on both
 sides.  Prints each side's median, p95 and worst search ms, the median of the per-pair
 ratios blocks / rows and the ratio of the summed times (below 1: blocks are faster), and
 the MB of each side's table files resident in the process after the searches (the pages
@@ -120,9 +121,8 @@ def run(store: str, agent: str, seeds: list[int], n_pairs: int, reps: int,
 
 def _alternate(planner, pairs, lm, rows, old, store, agent, seeds, reps, rows_rev) -> dict:
     """The two sides, pair by pair in alternating order; the figures."""
-    from bench_kernel_variants import Swap
+    from bench_kernel_variants import Swap, kernels_at
     from harness import alternating, stats
-    from planner.bidirectional import bidirectional_astar
     from planner.search import _lower_bound
 
     shape = planner.grid.shape
@@ -132,19 +132,18 @@ def _alternate(planner, pairs, lm, rows, old, store, agent, seeds, reps, rows_re
     h_params = _lower_bound(planner.lower_bound, planner.grid.cell_size_m)
     budget = shape[0] * shape[1] * 16
 
-    def blocks_side(s, g):
-        r = bidirectional_astar(out_cm, shape, s, g, cell_size_m=planner.grid.cell_size_m,
-                                lower_bound=planner.lower_bound, landmarks=lm, search=ws)
-        return r.ms, r.cost
+    def side(tables, kernels: dict):
+        def go(s, g):  # both sides timed alike: the search alone, on validated input
+            with Swap(kernels), ws.lock:
+                t = time.perf_counter()
+                _status, mu, _path, _exp = ws.run(out_cm, shape, s[0] * w + s[1],
+                                                  g[0] * w + g[1], h_params, tables, budget,
+                                                  None)
+                return 1e3 * (time.perf_counter() - t), mu
+        return go
 
-    def rows_side(s, g):
-        with Swap(old), ws.lock:
-            t = time.perf_counter()
-            _status, mu, _path, _exp = ws.run(out_cm, shape, s[0] * w + s[1], g[0] * w + g[1],
-                                              h_params, rows, budget, None)
-            return 1e3 * (time.perf_counter() - t), mu
-
-    ms = alternating(pairs, reps, {"blocks": blocks_side, "cell rows": rows_side})
+    ms = alternating(pairs, reps, {"blocks": side(lm, kernels_at("WORKTREE")),
+                                   "cell rows": side(rows, old)})
     planner.close()
     a, b = np.array(ms["blocks"]), np.array(ms["cell rows"])
     return {"store": store, "agent": agent, "seeds": seeds, "pairs": int(len(pairs)),

@@ -241,12 +241,8 @@ def _check_budgets(max_expansions: int | None, time_limit_s: float | None) -> in
     return budget
 
 
-def _no_tables(n: int) -> np.ndarray:
-    """A table of no landmarks (the kernels' types as with tables: no entry is read)."""
-    return _NO_TABLE
-
-
 _NO_QUANT = np.ones((2, 1, 0, 2), dtype=np.float64)
+#: A table of no landmarks: the kernels' types as with tables, and no entry read.
 _NO_TABLE = np.empty((1, 0, K.QCELLS), dtype=np.uint16)
 
 
@@ -299,7 +295,7 @@ def astar(
             raise InputError(f"landmarks were built for a {landmarks.shape} grid, not {shape}")
         fwd, rev, quant = landmarks.fwd_cells, landmarks.rev_cells, landmarks.quant
     else:
-        fwd = rev = _no_tables(n)
+        fwd = rev = _NO_TABLE
         quant = _NO_QUANT
     if active_landmarks is not None:
         check_active_landmarks(active_landmarks)

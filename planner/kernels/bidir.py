@@ -305,8 +305,8 @@ def bidir_run(side, cm, h, w, s, t, params, sets, cut, gp, parent, other_gp, hea
                 prefetch(cm, dn)
             prefetch(gp, 2 * up)
             prefetch(gp, 2 * dn)
-            # no table lines: a line holds 32 neighbouring cells' entries of one landmark,
-            # mostly in cache already from the cells labelled just before
+            # no table lines: a line holds one landmark's entries for 32 neighbouring
+            # cells, which the cells labelled just before share (not measured alone)
         ku = gp[2 * u] + gp[2 * u + 1]
         if _key(ku if ku > 0.0 else 0.0, u, buf32, bits) != key:
             continue  # queued again since with a lower key: this entry is stale

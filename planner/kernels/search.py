@@ -21,9 +21,10 @@ Landmark tables are uint16 entries quantized per block of ``QBLOCK x QBLOCK`` ce
 out by block ``(blocks, L, QCELLS)``: the entries of one block and one landmark lie together,
 in 4 x 8 patches of cells, so that one 64-byte cache line holds a landmark's entries for 32
 neighbouring cells (:func:`qslot`).  A search labels cells in a wavefront, so the cells it
-bounds one after another share lines: on zion-fine the bounds of the cells a search labels
-took 112 ns per cell in this layout against 195 ns with one row of all landmarks per cell
-(the row is a line of its own per cell, whatever few landmarks a query reads).  An entry holds ``q = floor((d - base) / step)`` for the distance
+bounds one after another share lines, where one row of all landmarks per cell was a line of
+its own per cell, whatever few landmarks a query reads (BENCHMARKS.md, session 25: on
+zion-fine 35 % fewer table pages touched, searches 4-8 % faster).  An entry holds
+``q = floor((d - base) / step)`` for the distance
 ``d`` to or from landmark ``l``, where ``base`` and ``step`` belong to the cell's block and the
 landmark (``quant[direction, block, l] = (base, step)``: the smallest finite distance in the
 block and its range over ``QMAX``), and ``Q_UNREACHED`` where ``d`` is infinite.  So
